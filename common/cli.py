@@ -1,0 +1,104 @@
+"""The `forkpath` command line: one entry point, one module per subcommand.
+
+Each subcommand module exposes `add_arguments(parser)` and `run(args) -> int`. Modules are imported
+only when their subcommand runs, so `forkpath --help` stays fast and a broken optional dependency in
+one node never breaks another. Errors that are the user's (bad config, bad input file, missing
+weights) are raised as `UserError` (or `ConfigError`) and printed as one line, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+from collections.abc import Sequence
+
+from common.config import Config, ConfigError, dump_config, load_config
+
+# name -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "demo": ("sim.demo", "simulated indoor flight: autopilot, sim, onboard and ground station, then a report"),
+    "onboard": ("onboard.node", "drone node: depth + pose -> map over Zenoh, pilot streaming offboard setpoints"),
+    "groundstation": ("groundstation.node", "ground station: maps in, TPNet + TSNet, k proposals and the choice out"),
+    "autopilot": ("sim.autopilot_node", "PX4-like mock autopilot over MAVLink (for MAVSDK, QGroundControl)"),
+    "sim": ("sim.sim_node", "simulator: worlds, simulated depth camera and VIO, recording RealSense logs"),
+    "replay": ("onboard.replay", "dry-run the mapper (and planner) over a recorded depth log + TUM poses"),
+    "datagen": ("groundstation.datagen", "make training scenes with ground-truth paths (OMPL RRT* or geodesic)"),
+    "train": ("groundstation.train", "train TPNet or TSNet"),
+    "propose": ("groundstation.propose", "batch inference: grids .npz in, k waypoint lists .npz out"),
+    "eval": ("groundstation.evaluate", "quality metrics on the synthetic test split and the real maps"),
+    "bench": ("groundstation.bench", "benchmarks: planners vs OMPL, mapping cost, latency"),
+}
+
+
+class UserError(Exception):
+    """An error caused by the user's input; printed as one line without a traceback."""
+
+
+def add_config_arguments(parser: argparse.ArgumentParser) -> None:
+    """The config flags every node shares."""
+    parser.add_argument("--config", metavar="FILE.toml", help="config file (TOML); defaults are built in")
+    parser.add_argument(
+        "--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+        help="override one config value, e.g. --set map.resolution_m=0.1 (repeatable)",
+    )
+    parser.add_argument("--print-config", action="store_true", help="print the effective config and exit")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+
+
+def config_from_args(args: argparse.Namespace) -> Config:
+    """Load the config named by the shared flags (raises ConfigError)."""
+    return load_config(getattr(args, "config", None), getattr(args, "overrides", []))
+
+
+def _top_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="forkpath",
+        description="Learned diverse trajectory proposals (TPNet + TSNet) for indoor drones.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="commands:\n" + "\n".join(f"  {n:<14} {h}" for n, (_, h) in COMMANDS.items())
+        + "\n\nRun `forkpath COMMAND --help` for a command's options.",
+    )
+    parser.add_argument("command", nargs="?", choices=list(COMMANDS), metavar="COMMAND")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    top = _top_parser()
+    if not argv or argv[0] in ("-h", "--help"):
+        top.print_help()
+        return 0 if argv else 2
+    name = argv[0]
+    if name not in COMMANDS:
+        top.error(f"unknown command {name!r}")
+    module_name, help_text = COMMANDS[name]
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as exc:
+        if exc.name == module_name:
+            print(f"forkpath {name}: not available in this build", file=sys.stderr)
+            return 2
+        raise
+    parser = argparse.ArgumentParser(prog=f"forkpath {name}", description=help_text)
+    module.add_arguments(parser)
+    args = parser.parse_args(argv[1:])
+    logging.basicConfig(
+        level=logging.DEBUG if getattr(args, "verbose", False) else logging.INFO,
+        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+    )
+    try:
+        if getattr(args, "print_config", False):
+            print(dump_config(config_from_args(args)))
+            return 0
+        return int(module.run(args) or 0)
+    except (UserError, ConfigError) as exc:
+        print(f"forkpath {name}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

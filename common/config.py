@@ -1,0 +1,209 @@
+"""Typed configuration for every forkpath node, in one place.
+
+Each section is a dataclass; each field has a default and a one-line reason (`why`). A config is
+loaded from an optional TOML file and then `--set section.key=value` overrides. Unknown sections or
+keys, and values of the wrong type, raise `ConfigError` with the offending key named.
+
+`forkpath <cmd> --print-config` (see common.cli) prints the effective config as TOML.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import types
+import typing
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, TypeVar
+
+
+class ConfigError(ValueError):
+    """Bad configuration: unknown key, wrong type, unreadable file."""
+
+
+def opt(default: Any, why: str) -> Any:
+    """A config field with a default and a one-line reason, shown by `--print-config`."""
+    if isinstance(default, list | dict):
+        return dataclasses.field(default_factory=lambda: type(default)(default), metadata={"why": why})
+    return dataclasses.field(default=default, metadata={"why": why})
+
+
+@dataclass
+class TransportConfig:
+    mode: str = opt("peer", "zenoh mode: 'peer' (embedded, default) or 'client' (to a zenohd router)")
+    listen: list[str] = opt([], "zenoh listen endpoints, e.g. ['tcp/0.0.0.0:7447'] on the drone's Wi-Fi")
+    connect: list[str] = opt([], "zenoh endpoints to connect to, e.g. ['tcp/192.168.1.10:7447']")
+    multicast_scouting: bool = opt(False, "off by default so tests and the demo never leak onto the LAN")
+    config_file: str = opt("", "full Zenoh JSON5 config file; overrides the fields above (TLS, ACL)")
+    drone_id: str = opt("drone1", "first segment after 'forkpath/' in every key expression")
+
+
+@dataclass
+class MapConfig:
+    rows: int = opt(128, "ego-window height in cells (the paper's input size)")
+    cols: int = opt(128, "ego-window width in cells")
+    resolution_m: float = opt(0.05, "cell size; 128 x 0.05 m = 6.4 m window, a few seconds of flight")
+    flight_height_m: float = opt(1.0, "height above the floor of the horizontal slice the map is cut at")
+    height_band_m: float = opt(0.3, "points within +-band/2 of the flight height count as obstacles")
+    world_size_m: float = opt(40.0, "side of the world-fixed rolling grid that holds the log-odds")
+    p_hit: float = opt(0.7, "OctoMap default sensor model: probability of occupancy on a hit")
+    p_miss: float = opt(0.4, "OctoMap default: probability on a pass-through (miss)")
+    p_min: float = opt(0.12, "OctoMap default lower clamp")
+    p_max: float = opt(0.97, "OctoMap default upper clamp")
+    p_occupied: float = opt(0.5, "cells above this probability are occupied, below free, unknown if never seen")
+    max_range_m: float = opt(6.0, "depth beyond this is not trusted; no-return pixels clear to this range")
+    publish_hz: float = opt(10.0, "map publication rate (ground station plans at this rate)")
+    track_length: int = opt(200, "past poses kept for the track channel")
+    pose_max_gap_s: float = opt(0.05, "depth frames with no pose within this gap are dropped")
+    camera_clock_offset_s: float = opt(0.0, "added to camera stamps to bring them into the pose clock")
+
+
+@dataclass
+class CameraConfig:
+    preset: str = opt("d435", "'d435' (848x480, ~87 deg) or 'd415' (~65 deg, as in the paper)")
+    width_px: int = opt(848, "depth stream width")
+    height_px: int = opt(480, "depth stream height")
+    fps: int = opt(30, "depth stream rate")
+    depth_scale_m: float = opt(0.001, "metres per depth unit (RealSense default 1 mm)")
+    pitch_rad: float = opt(0.0, "camera pitch up from the body's forward axis")
+    min_range_m: float = opt(0.2, "closer returns are dropped (the sensor's minimum z)")
+    max_range_m: float = opt(8.0, "farther returns are reported as 0 (no data)")
+    noise: bool = opt(True, "simulate depth noise and dropouts")
+
+
+@dataclass
+class AutopilotConfig:
+    onboard_port: int = opt(14540, "UDP port the onboard MAVSDK listens on (PX4 SITL onboard link)")
+    onboard_host: str = opt("127.0.0.1", "host the onboard link sends to")
+    gcs_port: int = opt(0, "UDP port of a GCS (QGroundControl uses 14550); 0 = no GCS link")
+    local_port: int = opt(0, "UDP port the autopilot sends from; 0 = any free port")
+    sim_rate_hz: float = opt(250.0, "fixed internal dynamics step rate")
+    state_hz: float = opt(100.0, "rate of true-state publication on forkpath/<id>/sim/state")
+
+
+@dataclass
+class PilotConfig:
+    max_speed_m_s: float = opt(0.8, "cruise speed along a trajectory, indoors")
+    max_accel_m_s2: float = opt(1.0, "acceleration limit for time parameterisation")
+    setpoint_hz: float = opt(20.0, "offboard setpoint rate; PX4 needs > 2 Hz, MAVSDK streams 20 Hz")
+    plan_timeout_s: float = opt(1.0, "no fresh valid plan for this long -> hold while still streaming")
+    link_lost_s: float = opt(3.0, "ground station silent this long -> link-lost action")
+    link_lost_action: str = opt("hold", "'hold' or 'land' when the ground station link is lost")
+    drone_radius_m: float = opt(0.2, "obstacle inflation when checking a trajectory")
+    geofence_radius_m: float = opt(50.0, "trajectories leaving this radius around home are refused")
+    max_plan_age_s: float = opt(1.0, "plans made from older maps are refused")
+    mavsdk_url: str = opt("udpin://127.0.0.1:14540", "MAVSDK connection url to the flight controller")
+
+
+@dataclass
+class PlannerConfig:
+    weights: str = opt("", "TPNet+TSNet checkpoint; empty = the shipped weights")
+    device: str = opt("cpu", "torch device for inference")
+    policy: str = opt("explore", "'explore' (prefer unknown, avoid track) or 'route' (follow operator route)")
+    stale_map_s: float = opt(0.5, "maps older than this on arrival are dropped and counted")
+
+
+@dataclass
+class Config:
+    transport: TransportConfig = dataclasses.field(default_factory=TransportConfig)
+    map: MapConfig = dataclasses.field(default_factory=MapConfig)
+    camera: CameraConfig = dataclasses.field(default_factory=CameraConfig)
+    autopilot: AutopilotConfig = dataclasses.field(default_factory=AutopilotConfig)
+    pilot: PilotConfig = dataclasses.field(default_factory=PilotConfig)
+    planner: PlannerConfig = dataclasses.field(default_factory=PlannerConfig)
+
+
+T = TypeVar("T")
+
+
+def _coerce(value: Any, annotation: Any, key: str) -> Any:
+    """Check `value` against a field annotation; ints are accepted for floats."""
+    origin = typing.get_origin(annotation)
+    if origin is list:
+        (item_type,) = typing.get_args(annotation)
+        if not isinstance(value, list):
+            raise ConfigError(f"{key}: expected a list, got {type(value).__name__} {value!r}")
+        return [_coerce(v, item_type, f"{key}[{i}]") for i, v in enumerate(value)]
+    if origin in (typing.Union, types.UnionType):
+        for arg in typing.get_args(annotation):
+            try:
+                return _coerce(value, arg, key)
+            except ConfigError:
+                continue
+        raise ConfigError(f"{key}: {value!r} does not match {annotation}")
+    if annotation is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if annotation is type(None):
+        if value is None:
+            return None
+        raise ConfigError(f"{key}: expected none")
+    if not isinstance(value, annotation) or (annotation is int and isinstance(value, bool)):
+        raise ConfigError(f"{key}: expected {annotation.__name__}, got {type(value).__name__} {value!r}")
+    return value
+
+
+def _apply(section: Any, values: dict[str, Any], prefix: str) -> None:
+    hints = typing.get_type_hints(type(section))
+    names = {f.name for f in dataclasses.fields(section)}
+    for key, value in values.items():
+        if key not in names:
+            raise ConfigError(f"unknown key '{prefix}{key}' (known: {', '.join(sorted(names))})")
+        setattr(section, key, _coerce(value, hints[key], prefix + key))
+
+
+def _parse_override(text: str) -> tuple[str, str, Any]:
+    if "=" not in text or "." not in text.split("=", 1)[0]:
+        raise ConfigError(f"override '{text}' is not of the form section.key=value")
+    dotted, raw = text.split("=", 1)
+    section, key = dotted.strip().split(".", 1)
+    try:  # TOML literal first (numbers, bools, lists, quoted strings), bare string otherwise
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return section, key, value
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | None = None, base: T | None = None) -> T:
+    """Build a config: defaults (or `base`), then the TOML file at `path`, then `section.key=value` overrides."""
+    cfg: Any = base if base is not None else Config()
+    data: dict[str, Any] = {}
+    if path:
+        try:
+            data = tomllib.loads(Path(path).read_text())
+        except FileNotFoundError as exc:
+            raise ConfigError(f"config file not found: {path}") from exc
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+            raise ConfigError(f"config file {path} is not valid TOML: {exc}") from exc
+    for text in overrides or []:
+        section, key, value = _parse_override(text)
+        data.setdefault(section, {})[key] = value
+    sections = {f.name for f in dataclasses.fields(cfg)}
+    for name, values in data.items():
+        if name not in sections:
+            raise ConfigError(f"unknown config section '{name}' (known: {', '.join(sorted(sections))})")
+        if not isinstance(values, dict):
+            raise ConfigError(f"config section '{name}' must be a table")
+        _apply(getattr(cfg, name), values, f"{name}.")
+    return typing.cast(T, cfg)
+
+
+def dump_config(cfg: Any) -> str:
+    """Effective config as TOML text, each key with its reason as a comment."""
+    lines: list[str] = []
+    for section in dataclasses.fields(cfg):
+        obj = getattr(cfg, section.name)
+        lines.append(f"[{section.name}]")
+        for f in dataclasses.fields(obj):
+            value = getattr(obj, f.name)
+            if isinstance(value, bool):
+                text = "true" if value else "false"
+            elif isinstance(value, str):
+                text = '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+            elif isinstance(value, list):
+                text = "[" + ", ".join(f'"{v}"' if isinstance(v, str) else str(v) for v in value) + "]"
+            else:
+                text = repr(value)
+            lines.append(f"{f.name} = {text}  # {f.metadata.get('why', '')}")
+        lines.append("")
+    return "\n".join(lines)

@@ -1,0 +1,334 @@
+"""The one schema for every message between forkpath processes (see README "Messages and topics").
+
+Wire format: a msgpack map {"schema": SCHEMA_VERSION, "type": <name>, "drone_id", "seq", "stamp_ns",
+...fields}. Arrays travel as {"dtype", "shape", "data"} and are checked against the schema on decode.
+`decode()` never trusts its input: anything wrong raises `MessageError` with a message that names
+the field, so a node can log it, count it and keep running.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import msgpack
+import numpy as np
+from numpy.typing import NDArray
+
+SCHEMA_VERSION = 1
+MAX_PAYLOAD_BYTES = 8 * 1024 * 1024  # a 4 x 512 x 512 map is 1 MiB; nothing legitimate is near this
+MAX_GRID_CELLS = 1024
+MAX_K = 32
+MAX_WAYPOINTS = 256
+_DRONE_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+
+
+class MessageError(ValueError):
+    """A payload that does not decode to a valid message (wrong version, shape, NaN, truncated ...)."""
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _pack_array(a: NDArray[Any]) -> dict[str, Any]:
+    a = np.ascontiguousarray(a)
+    return {"dtype": a.dtype.str, "shape": list(a.shape), "data": a.tobytes()}
+
+
+def _unpack_array(obj: Any, name: str, dtype: str, ndim: int) -> NDArray[Any]:
+    if not isinstance(obj, dict) or set(obj) != {"dtype", "shape", "data"}:
+        raise MessageError(f"{name}: not an array record")
+    if obj["dtype"] != np.dtype(dtype).str:
+        raise MessageError(f"{name}: dtype {obj['dtype']!r}, expected {np.dtype(dtype).str!r}")
+    shape = obj["shape"]
+    if not isinstance(shape, list) or len(shape) != ndim or not all(isinstance(s, int) and 0 <= s for s in shape):
+        raise MessageError(f"{name}: shape {shape!r} is not {ndim}-dimensional")
+    data = obj["data"]
+    if not isinstance(data, bytes):
+        raise MessageError(f"{name}: data is not bytes")
+    expected = int(np.prod(shape)) * np.dtype(dtype).itemsize
+    if len(data) != expected:
+        raise MessageError(f"{name}: {len(data)} bytes for shape {shape} ({expected} expected)")
+    arr = np.frombuffer(data, dtype=dtype).reshape(shape)
+    if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
+        raise MessageError(f"{name}: contains NaN or inf")
+    return arr
+
+
+def _finite(value: Any, name: str, lo: float = -1e9, hi: float = 1e9) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise MessageError(f"{name}: expected a number, got {type(value).__name__}")
+    if not math.isfinite(value) or not lo <= value <= hi:
+        raise MessageError(f"{name}: {value!r} out of range [{lo}, {hi}]")
+    return float(value)
+
+
+def _int(value: Any, name: str, lo: int, hi: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+        raise MessageError(f"{name}: expected an integer in [{lo}, {hi}], got {value!r}")
+    return value
+
+
+def _str(value: Any, name: str, choices: tuple[str, ...] | None = None, max_len: int = 256) -> str:
+    if not isinstance(value, str) or len(value) > max_len:
+        raise MessageError(f"{name}: expected a string of at most {max_len} characters")
+    if choices is not None and value not in choices:
+        raise MessageError(f"{name}: {value!r} is not one of {choices}")
+    return value
+
+
+# --------------------------------------------------------------------------- messages
+
+
+@dataclass
+class Header:
+    drone_id: str
+    seq: int
+    stamp_ns: int
+
+
+@dataclass
+class LocalMap:
+    """Ego-centric fixed-height map: grid (4, rows, cols) uint8 one-hot occupied/free/unknown + track 0/1."""
+
+    TYPE: ClassVar[str] = "map"
+    header: Header
+    grid: NDArray[np.uint8]
+    resolution_m: float
+    window_north_m: float
+    window_east_m: float
+    window_yaw_rad: float
+    flight_down_m: float  # NED down of the slice (negative above the origin)
+
+    def validate(self) -> None:
+        g = self.grid
+        if g.ndim != 3 or g.shape[0] != 4 or not (1 <= g.shape[1] <= MAX_GRID_CELLS and 1 <= g.shape[2] <= MAX_GRID_CELLS):
+            raise MessageError(f"grid: shape {g.shape}, expected (4, rows, cols)")
+        if g.max(initial=0) > 1:
+            raise MessageError("grid: values must be 0 or 1")
+        if not np.array_equal(g[:3].sum(axis=0), np.ones(g.shape[1:], dtype=np.uint64)):
+            raise MessageError("grid: occupied/free/unknown channels must be one-hot in every cell")
+        _finite(self.resolution_m, "resolution_m", 1e-3, 10.0)
+        _finite(self.window_yaw_rad, "window_yaw_rad", -10.0, 10.0)
+
+
+@dataclass
+class Proposals:
+    """k waypoint lists answering one map, in grid cells (row, col) and in NED (north, east)."""
+
+    TYPE: ClassVar[str] = "proposals"
+    header: Header
+    map_seq: int
+    waypoints_rc: NDArray[np.float32]  # (k, T, 2)
+    waypoints_ne: NDArray[np.float32]  # (k, T, 2)
+    scores: NDArray[np.float32]  # (k,) confidence in [0, 1]
+    chosen: int  # index into k, -1 = none acceptable
+    inference_ms: float
+    flight_down_m: float
+    map_stamp_ns: int = 0  # stamp of the map (and so of the depth frame) this answers
+
+    def validate(self) -> None:
+        k = self.waypoints_rc.shape[0]
+        if self.waypoints_rc.ndim != 3 or self.waypoints_rc.shape[2] != 2 or not 1 <= k <= MAX_K:
+            raise MessageError(f"waypoints_rc: shape {self.waypoints_rc.shape}, expected (k, T, 2)")
+        if not 1 <= self.waypoints_rc.shape[1] <= MAX_WAYPOINTS:
+            raise MessageError(f"waypoints_rc: T={self.waypoints_rc.shape[1]} out of range")
+        if self.waypoints_ne.shape != self.waypoints_rc.shape:
+            raise MessageError(f"waypoints_ne: shape {self.waypoints_ne.shape} != {self.waypoints_rc.shape}")
+        if self.scores.shape != (k,) or np.any(self.scores < 0) or np.any(self.scores > 1):
+            raise MessageError(f"scores: expected ({k},) in [0, 1]")
+        _int(self.chosen, "chosen", -1, k - 1)
+        _finite(self.inference_ms, "inference_ms", 0.0, 1e6)
+
+
+COMMANDS = ("takeoff", "land", "hold", "resume", "route", "heading")
+ROUTE_CHOICES = ("left", "straight", "right")
+
+
+@dataclass
+class Command:
+    """Operator command. `route` carries junction choices; `heading` a rough goal direction in NED."""
+
+    TYPE: ClassVar[str] = "command"
+    header: Header
+    kind: str
+    route: list[str] = field(default_factory=list)
+    goal_heading_rad: float = 0.0
+
+    def validate(self) -> None:
+        _str(self.kind, "kind", COMMANDS)
+        if not isinstance(self.route, list) or len(self.route) > 64:
+            raise MessageError("route: expected a list of at most 64 choices")
+        for i, choice in enumerate(self.route):
+            _str(choice, f"route[{i}]", ROUTE_CHOICES)
+        _finite(self.goal_heading_rad, "goal_heading_rad", -10.0, 10.0)
+
+
+@dataclass
+class Status:
+    """Node status/telemetry: who, what state, where, and counters (rejected payloads, drops ...)."""
+
+    TYPE: ClassVar[str] = "status"
+    header: Header
+    node: str
+    state: str
+    north_m: float = 0.0
+    east_m: float = 0.0
+    down_m: float = 0.0
+    yaw_rad: float = 0.0
+    armed: bool = False
+    flight_mode: str = ""
+    counters: dict[str, int] = field(default_factory=dict)
+    text: str = ""
+
+    def validate(self) -> None:
+        _str(self.node, "node", max_len=64)
+        _str(self.state, "state", max_len=64)
+        _str(self.flight_mode, "flight_mode", max_len=64)
+        _str(self.text, "text", max_len=1024)
+        for name in ("north_m", "east_m", "down_m", "yaw_rad"):
+            _finite(getattr(self, name), name)
+        if not isinstance(self.armed, bool):
+            raise MessageError("armed: expected a bool")
+        if not isinstance(self.counters, dict) or len(self.counters) > 256:
+            raise MessageError("counters: expected a map of at most 256 entries")
+        for key, value in self.counters.items():
+            _str(key, "counters key", max_len=64)
+            _int(value, f"counters[{key}]", 0, 2**62)
+
+
+@dataclass
+class VehicleState:
+    """A pose (plus velocity) in local NED: VIO output, or the simulator's true state."""
+
+    TYPE: ClassVar[str] = "state"
+    header: Header
+    position_ned_m: NDArray[np.float64]  # (3,)
+    velocity_ned_m_s: NDArray[np.float64]  # (3,)
+    q_wxyz: NDArray[np.float64]  # (4,) body FRD -> NED
+
+    def validate(self) -> None:
+        for name, n in (("position_ned_m", 3), ("velocity_ned_m_s", 3), ("q_wxyz", 4)):
+            arr = getattr(self, name)
+            if arr.shape != (n,):
+                raise MessageError(f"{name}: shape {arr.shape}, expected ({n},)")
+            if np.any(np.abs(arr) > 1e6):
+                raise MessageError(f"{name}: out of range")
+        norm = float(np.linalg.norm(self.q_wxyz))
+        if not 0.99 < norm < 1.01:
+            raise MessageError(f"q_wxyz: norm {norm:.3f} is not a unit quaternion")
+
+
+@dataclass
+class DepthFrame:
+    """One depth image in RealSense conventions (uint16 units of depth_scale_m, 0 = no data) with pinhole
+    intrinsics; the simulator publishes these in place of a camera driver."""
+
+    TYPE: ClassVar[str] = "depth"
+    header: Header  # stamp_ns: exposure time in the camera clock
+    depth: NDArray[np.uint16]  # (height, width)
+    fx_px: float
+    fy_px: float
+    cx_px: float
+    cy_px: float
+    depth_scale_m: float
+
+    def validate(self) -> None:
+        h, w = self.depth.shape if self.depth.ndim == 2 else (0, 0)
+        if not (1 <= h <= 4096 and 1 <= w <= 4096):
+            raise MessageError(f"depth: shape {self.depth.shape}, expected (height, width)")
+        for name in ("fx_px", "fy_px"):
+            _finite(getattr(self, name), name, 1.0, 1e5)
+        _finite(self.cx_px, "cx_px", 0.0, float(w))
+        _finite(self.cy_px, "cy_px", 0.0, float(h))
+        _finite(self.depth_scale_m, "depth_scale_m", 1e-6, 1.0)
+
+
+Message = LocalMap | Proposals | Command | Status | VehicleState | DepthFrame
+_TYPES: dict[str, type] = {cls.TYPE: cls for cls in (LocalMap, Proposals, Command, Status, VehicleState, DepthFrame)}
+# dtype and ndim of every array field, per message type
+_ARRAYS: dict[str, dict[str, tuple[str, int]]] = {
+    "map": {"grid": ("u1", 3)},
+    "proposals": {"waypoints_rc": ("<f4", 3), "waypoints_ne": ("<f4", 3), "scores": ("<f4", 1)},
+    "state": {"position_ned_m": ("<f8", 1), "velocity_ned_m_s": ("<f8", 1), "q_wxyz": ("<f8", 1)},
+    "depth": {"depth": ("<u2", 2)},
+}
+
+
+def encode(msg: Message) -> bytes:
+    """Validate and serialise a message. Raises MessageError if the message itself is invalid."""
+    msg.validate()
+    out: dict[str, Any] = {
+        "schema": SCHEMA_VERSION,
+        "type": msg.TYPE,
+        "drone_id": msg.header.drone_id,
+        "seq": msg.header.seq,
+        "stamp_ns": msg.header.stamp_ns,
+    }
+    arrays = _ARRAYS.get(msg.TYPE, {})
+    for f in dataclasses.fields(msg):
+        if f.name == "header":
+            continue
+        value = getattr(msg, f.name)
+        if f.name in arrays:
+            dtype, _ = arrays[f.name]
+            value = _pack_array(np.asarray(value, dtype=dtype))
+        out[f.name] = value
+    return msgpack.packb(out, use_bin_type=True)
+
+
+def decode(payload: bytes, expected: type | None = None) -> Message:
+    """Parse and validate a payload. Raises MessageError for anything malformed."""
+    if not isinstance(payload, bytes | bytearray | memoryview):
+        raise MessageError(f"payload is {type(payload).__name__}, not bytes")
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise MessageError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
+    try:
+        obj = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True, max_bin_len=MAX_PAYLOAD_BYTES)
+    except Exception as exc:  # msgpack raises several unrelated types for truncation/garbage
+        raise MessageError(f"not a msgpack message ({type(exc).__name__}: {exc})") from None
+    if not isinstance(obj, dict):
+        raise MessageError("payload is not a map")
+    if obj.get("schema") != SCHEMA_VERSION:
+        raise MessageError(f"schema version {obj.get('schema')!r}, this node speaks {SCHEMA_VERSION}")
+    type_name = obj.get("type")
+    cls = _TYPES.get(type_name) if isinstance(type_name, str) else None
+    if cls is None:
+        raise MessageError(f"unknown message type {type_name!r}")
+    if expected is not None and cls is not expected:
+        raise MessageError(f"got a {type_name!r} message where {getattr(expected, 'TYPE', expected)!r} was expected")
+    drone_id = obj.get("drone_id")
+    if not isinstance(drone_id, str) or not _DRONE_ID.match(drone_id):
+        raise MessageError(f"drone_id {drone_id!r} is not [A-Za-z0-9_-]{{1,64}}")
+    header = Header(drone_id, _int(obj.get("seq"), "seq", 0, 2**63 - 1), _int(obj.get("stamp_ns"), "stamp_ns", 0, 2**63 - 1))
+    arrays = _ARRAYS.get(cls.TYPE, {})
+    kwargs: dict[str, Any] = {"header": header}
+    for f in dataclasses.fields(cls):
+        if f.name == "header":
+            continue
+        if f.name not in obj:
+            if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING:
+                continue
+            raise MessageError(f"missing field {f.name!r}")
+        value = obj[f.name]
+        if f.name in arrays:
+            value = _unpack_array(value, f.name, *arrays[f.name])
+        elif f.type in ("float",):
+            value = _finite(value, f.name)
+        elif f.type in ("int",):
+            value = _int(value, f.name, -(2**63), 2**63 - 1)
+        kwargs[f.name] = value
+    extra = set(obj) - {f.name for f in dataclasses.fields(cls)} - {"schema", "type", "drone_id", "seq", "stamp_ns"}
+    if extra:
+        raise MessageError(f"unexpected fields {sorted(extra)}")
+    msg = cls(**kwargs)
+    try:
+        msg.validate()
+    except MessageError:
+        raise
+    except Exception as exc:  # a field of the wrong kind that validate() trips over
+        raise MessageError(f"invalid {type_name}: {exc}") from None
+    return msg

@@ -1,0 +1,201 @@
+"""Zenoh adapter: the only module in forkpath that imports zenoh.
+
+Key expressions are `forkpath/<drone_id>/<topic>` with topics `map`, `proposals`, `command`,
+`status`, `pose` (external VIO), `sim/state` (the simulator's true vehicle state) and `sim/depth`
+(the simulated depth camera).
+
+A session opens from `TransportConfig`: by default an embedded peer with multicast scouting off
+(no router); `listen`/`connect` endpoints for Wi-Fi; `mode = "client"` to a zenohd router; or a full
+Zenoh JSON5 file in `config_file` (TLS, access control) that replaces the rest.
+
+Payloads that fail to decode are logged and counted in `Transport.rejected[topic]`; the callback is
+never called with them and the subscriber keeps running.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+from collections import defaultdict
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from common.config import ConfigError, TransportConfig
+from common.messages import (
+    Command,
+    DepthFrame,
+    LocalMap,
+    Message,
+    MessageError,
+    Proposals,
+    Status,
+    VehicleState,
+    decode,
+    encode,
+)
+
+log = logging.getLogger("forkpath.transport")
+
+TOPICS: dict[str, type] = {
+    "map": LocalMap,
+    "proposals": Proposals,
+    "command": Command,
+    "status": Status,
+    "pose": VehicleState,
+    "sim/state": VehicleState,
+    "sim/depth": DepthFrame,
+}
+
+
+def key_expr(drone_id: str, topic: str) -> str:
+    """Key expression of a topic; drone_id '*' matches every drone."""
+    if topic not in TOPICS:
+        raise ValueError(f"unknown topic {topic!r} (known: {', '.join(TOPICS)})")
+    return f"forkpath/{drone_id}/{topic}"
+
+
+def zenoh_config(cfg: TransportConfig) -> zenoh.Config:
+    """Build the zenoh.Config a TransportConfig describes."""
+    if cfg.config_file:
+        path = Path(cfg.config_file)
+        if not path.is_file():
+            raise ConfigError(f"transport.config_file not found: {path}")
+        try:
+            return zenoh.Config.from_file(str(path))
+        except Exception as exc:  # zenoh raises ZError with the parser's message
+            raise ConfigError(f"transport.config_file {path}: {exc}") from None
+    if cfg.mode not in ("peer", "client"):
+        raise ConfigError(f"transport.mode must be 'peer' or 'client', got {cfg.mode!r}")
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(cfg.mode))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
+    if cfg.listen:
+        conf.insert_json5("listen/endpoints", json.dumps(cfg.listen))
+    if cfg.connect:
+        conf.insert_json5("connect/endpoints", json.dumps(cfg.connect))
+    return conf
+
+
+class LatestOnly:
+    """Keeps only the newest message per drone; consumers always work on fresh data.
+
+    `superseded` counts messages that were replaced before anyone took them (dropped as stale).
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._cond = threading.Condition(self._lock)
+        self._latest: dict[str, Message] = {}
+        self.superseded = 0
+
+    def put(self, msg: Message) -> None:
+        with self._cond:
+            if msg.header.drone_id in self._latest:
+                self.superseded += 1
+            self._latest[msg.header.drone_id] = msg
+            self._cond.notify_all()
+
+    def take(self, timeout_s: float | None = None) -> list[Message]:
+        """Return (and clear) the newest message of each drone, waiting up to timeout_s for one."""
+        with self._cond:
+            if not self._latest and timeout_s:
+                self._cond.wait(timeout_s)
+            out = list(self._latest.values())
+            self._latest.clear()
+            return out
+
+    def peek(self, drone_id: str) -> Message | None:
+        with self._lock:
+            return self._latest.get(drone_id)
+
+
+class Transport:
+    """A Zenoh session with typed publish/subscribe of forkpath messages."""
+
+    def __init__(self, cfg: TransportConfig) -> None:
+        self.cfg = cfg
+        try:
+            self._session = zenoh.open(zenoh_config(cfg))
+        except ConfigError:
+            raise
+        except Exception as exc:
+            raise ConfigError(f"cannot open zenoh session: {exc}") from None
+        self._publishers: dict[str, Any] = {}
+        self._subscribers: list[Any] = []
+        self._lock = threading.Lock()
+        self.rejected: defaultdict[str, int] = defaultdict(int)
+        self.received: defaultdict[str, int] = defaultdict(int)
+
+    def __enter__(self) -> Transport:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def publish(self, topic: str, msg: Message, drone_id: str | None = None) -> None:
+        """Publish a message on forkpath/<drone_id>/<topic> (drone_id defaults to the config's)."""
+        expected = TOPICS.get(topic)
+        if expected is None or not isinstance(msg, expected):
+            raise ValueError(f"topic {topic!r} carries {getattr(expected, '__name__', '?')}, not {type(msg).__name__}")
+        self.publish_raw(key_expr(drone_id or self.cfg.drone_id, topic), encode(msg))
+
+    def publish_raw(self, key: str, payload: bytes) -> None:
+        """Publish bytes as they are (tests use this to send garbage)."""
+        with self._lock:
+            pub = self._publishers.get(key)
+            if pub is None:
+                pub = self._session.declare_publisher(key)
+                self._publishers[key] = pub
+        pub.put(payload)
+
+    def subscribe(self, topic: str, callback: Callable[[Message], None], drone_id: str | None = None) -> None:
+        """Call `callback(msg)` for every valid message on the topic; drone_id '*' for all drones."""
+        expected = TOPICS[topic]
+        key = key_expr(drone_id or self.cfg.drone_id, topic)
+
+        def on_sample(sample: Any) -> None:
+            try:
+                msg = decode(sample.payload.to_bytes(), expected)
+                sender = str(sample.key_expr).split("/")[1]
+                if msg.header.drone_id != sender:
+                    raise MessageError(f"drone_id {msg.header.drone_id!r} does not match key {sample.key_expr}")
+            except MessageError as exc:
+                self.rejected[topic] += 1
+                log.warning("rejected payload on %s: %s", sample.key_expr, exc)
+                return
+            self.received[topic] += 1
+            try:
+                callback(msg)
+            except Exception:  # a consumer bug must not kill the zenoh callback thread silently
+                log.exception("subscriber callback for %s failed", key)
+
+        self._subscribers.append(self._session.declare_subscriber(key, on_sample))
+
+    def latest(self, topic: str, drone_id: str | None = None) -> LatestOnly:
+        """Subscribe keeping only the newest message per drone."""
+        box = LatestOnly()
+        self.subscribe(topic, box.put, drone_id)
+        return box
+
+    def close(self) -> None:
+        for sub in self._subscribers:
+            try:
+                sub.undeclare()
+            except Exception:
+                pass
+        self._subscribers.clear()
+        try:
+            self._session.close()
+        except Exception:
+            pass
+
+
+def loopback_pair_configs(port: int) -> tuple[TransportConfig, TransportConfig]:
+    """Two peer configs on 127.0.0.1 that find each other without scouting (for tests and the demo)."""
+    a = TransportConfig(listen=[f"tcp/127.0.0.1:{port}"])
+    b = TransportConfig(connect=[f"tcp/127.0.0.1:{port}"])
+    return a, b
