@@ -57,6 +57,10 @@ class MapConfig:
     track_length: int = opt(200, "past poses kept for the track channel")
     pose_max_gap_s: float = opt(0.05, "depth frames with no pose within this gap are dropped")
     camera_clock_offset_s: float = opt(0.0, "added to camera stamps to bring them into the pose clock")
+    pixel_stride: int = opt(4, "use every Nth depth row and column: 4 at 848x480 is ~1 cell at max range, 16x less work")
+    clear_no_return: bool = opt(False, "treat 0 (no data) pixels as free to max range; off: RealSense also gives 0 too close")
+    min_valid_fraction: float = opt(0.02, "frames with fewer valid depth pixels are skipped and counted (lens covered)")
+    pose_max_speed_m_s: float = opt(10.0, "poses implying a faster jump from the previous one are rejected")
 
 
 @dataclass

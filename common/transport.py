@@ -136,12 +136,12 @@ class Transport:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def publish(self, topic: str, msg: Message, drone_id: str | None = None) -> None:
-        """Publish a message on forkpath/<drone_id>/<topic> (drone_id defaults to the config's)."""
+    def publish(self, topic: str, msg: Message) -> None:
+        """Publish a message on forkpath/<msg.header.drone_id>/<topic>."""
         expected = TOPICS.get(topic)
         if expected is None or not isinstance(msg, expected):
             raise ValueError(f"topic {topic!r} carries {getattr(expected, '__name__', '?')}, not {type(msg).__name__}")
-        self.publish_raw(key_expr(drone_id or self.cfg.drone_id, topic), encode(msg))
+        self.publish_raw(key_expr(msg.header.drone_id, topic), encode(msg))
 
     def publish_raw(self, key: str, payload: bytes) -> None:
         """Publish bytes as they are (tests use this to send garbage)."""

@@ -1,0 +1,59 @@
+import tomllib
+
+import pytest
+
+from common.config import Config, ConfigError, dump_config, load_config
+
+
+def test_defaults_have_reasons():
+    import dataclasses
+
+    for section in dataclasses.fields(Config):
+        for f in dataclasses.fields(getattr(Config(), section.name)):
+            assert f.metadata.get("why"), f"{section.name}.{f.name} has no reason"
+
+
+def test_file_and_override(tmp_path):
+    path = tmp_path / "c.toml"
+    path.write_text('[map]\nresolution_m = 0.1\n[transport]\nconnect = ["tcp/127.0.0.1:7447"]\n')
+    cfg = load_config(path, ["map.rows=64", "transport.drone_id=alpha", "pilot.max_speed_m_s=1"])
+    assert cfg.map.resolution_m == 0.1
+    assert cfg.map.rows == 64
+    assert cfg.transport.drone_id == "alpha"
+    assert cfg.transport.connect == ["tcp/127.0.0.1:7447"]
+    assert cfg.pilot.max_speed_m_s == 1.0 and isinstance(cfg.pilot.max_speed_m_s, float)
+
+
+@pytest.mark.parametrize(
+    "override, match",
+    [
+        ("map.nope=1", "unknown key 'map.nope'"),
+        ("nosection.x=1", "unknown config section"),
+        ("map.rows=abc", "map.rows: expected int"),
+        ("map.rows=1.5", "map.rows: expected int"),
+        ("transport.multicast_scouting=1", "expected bool"),
+        ("map.rows", "section.key=value"),
+        ("transport.listen=[1]", r"listen\[0\]"),
+    ],
+)
+def test_bad_overrides(override, match):
+    with pytest.raises(ConfigError, match=match):
+        load_config(None, [override])
+
+
+def test_missing_and_broken_file(tmp_path):
+    with pytest.raises(ConfigError, match="not found"):
+        load_config(tmp_path / "missing.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[map\nrows=")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_config(bad)
+
+
+def test_dump_round_trips(tmp_path):
+    cfg = load_config(None, ["map.rows=96", 'transport.listen=["tcp/127.0.0.1:1"]'])
+    text = dump_config(cfg)
+    tomllib.loads(text)
+    path = tmp_path / "dump.toml"
+    path.write_text(text)
+    assert load_config(path) == cfg

@@ -1,0 +1,189 @@
+import math
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from common.messages import (
+    MAX_PAYLOAD_BYTES,
+    Command,
+    DepthFrame,
+    Header,
+    LocalMap,
+    MessageError,
+    Proposals,
+    Status,
+    VehicleState,
+    decode,
+    encode,
+)
+
+
+def one_hot_grid(rows: int, cols: int, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    labels = rng.integers(0, 3, size=(rows, cols))
+    grid = np.zeros((4, rows, cols), np.uint8)
+    for c in range(3):
+        grid[c] = labels == c
+    grid[3] = rng.integers(0, 2, size=(rows, cols))
+    return grid
+
+
+def a_map(rows: int = 16, cols: int = 16, seq: int = 1) -> LocalMap:
+    return LocalMap(Header("drone1", seq, 123), one_hot_grid(rows, cols), 0.05, 1.0, -2.0, 0.3, -1.0)
+
+
+def a_proposals(k: int = 4, t: int = 16) -> Proposals:
+    rng = np.random.default_rng(1)
+    wp = rng.uniform(0, 128, size=(k, t, 2)).astype(np.float32)
+    return Proposals(Header("drone1", 7, 456), 3, wp, wp + 1, np.linspace(0, 1, k, dtype=np.float32), 1, 12.5, -1.0, 99)
+
+
+def examples():
+    return [
+        a_map(),
+        a_proposals(),
+        Command(Header("drone1", 1, 2), "route", ["left", "straight"], 0.0),
+        Command(Header("drone1", 2, 3), "heading", [], 1.2),
+        Status(Header("drone1", 3, 4), "onboard", "flying", 1.0, 2.0, -1.0, 0.1, True, "OFFBOARD", {"rejected": 2}),
+        VehicleState(Header("drone1", 4, 5), np.array([1.0, 2, -1]), np.zeros(3), np.array([1.0, 0, 0, 0])),
+        DepthFrame(Header("drone1", 5, 6), np.arange(48 * 64, dtype=np.uint16).reshape(48, 64), 60.0, 60.0, 32.0, 24.0, 0.001),
+    ]
+
+
+def assert_same(a, b):
+    assert type(a) is type(b)
+    for name, value in vars(a).items():
+        other = getattr(b, name)
+        if isinstance(value, np.ndarray):
+            np.testing.assert_array_equal(value, other)
+            assert value.dtype == other.dtype or value.dtype.kind == other.dtype.kind
+        else:
+            assert value == other, name
+
+
+class TestRoundTrip:
+    @pytest.mark.parametrize("msg", examples(), ids=lambda m: m.TYPE)
+    def test_examples(self, msg):
+        assert_same(msg, decode(encode(msg)))
+
+    @settings(max_examples=40, deadline=None)
+    @given(st.integers(1, 64), st.integers(1, 64), st.integers(0, 2**40), st.floats(-3, 3), st.floats(-100, 100))
+    def test_map_property(self, rows, cols, seq, yaw, north):
+        msg = LocalMap(Header("d-1", seq, seq * 10), one_hot_grid(rows, cols, seq % 7), 0.05, north, 0.0, yaw, -1.0)
+        assert_same(msg, decode(encode(msg), LocalMap))
+
+    @settings(max_examples=40, deadline=None)
+    @given(st.integers(1, 8), st.integers(1, 32), st.integers(-1, 0))
+    def test_proposals_property(self, k, t, chosen):
+        msg = a_proposals(k, t)
+        msg.chosen = chosen
+        assert_same(msg, decode(encode(msg), Proposals))
+
+
+class TestRejects:
+    def test_wrong_version(self):
+        obj = msgpack.unpackb(encode(a_map()))
+        obj["schema"] = 999
+        with pytest.raises(MessageError, match="schema version"):
+            decode(msgpack.packb(obj))
+
+    def test_wrong_type_expected(self):
+        with pytest.raises(MessageError, match="expected"):
+            decode(encode(a_map()), Proposals)
+
+    def test_wrong_dtype(self):
+        obj = msgpack.unpackb(encode(a_map()))
+        obj["grid"]["dtype"] = "<f4"
+        with pytest.raises(MessageError, match="grid: dtype"):
+            decode(msgpack.packb(obj))
+
+    def test_wrong_shape(self):
+        obj = msgpack.unpackb(encode(a_map()))
+        obj["grid"]["shape"] = [4, 16, 17]
+        with pytest.raises(MessageError, match="bytes for shape"):
+            decode(msgpack.packb(obj))
+
+    def test_not_one_hot(self):
+        msg = a_map()
+        msg.grid[0, 0, 0] = msg.grid[1, 0, 0] = 1
+        msg.grid[2, 0, 0] = 0
+        with pytest.raises(MessageError, match="one-hot"):
+            encode(msg)
+
+    def test_nan_array(self):
+        msg = a_proposals()
+        obj = msgpack.unpackb(encode(msg))
+        wp = msg.waypoints_ne.copy()
+        wp[0, 0, 0] = np.nan
+        obj["waypoints_ne"]["data"] = wp.tobytes()
+        with pytest.raises(MessageError, match="NaN"):
+            decode(msgpack.packb(obj))
+
+    @pytest.mark.parametrize("value", [math.nan, math.inf, "1.0", None])
+    def test_bad_scalar(self, value):
+        obj = msgpack.unpackb(encode(a_map()))
+        obj["resolution_m"] = value
+        with pytest.raises(MessageError, match="resolution_m"):
+            decode(msgpack.packb(obj))
+
+    def test_out_of_range(self):
+        msg = a_proposals()
+        msg.scores[0] = 2.0
+        with pytest.raises(MessageError, match="scores"):
+            encode(msg)
+        msg = a_proposals()
+        msg.chosen = 4
+        with pytest.raises(MessageError, match="chosen"):
+            decode(msgpack.packb({**msgpack.unpackb(encode(a_proposals())), "chosen": 4}))
+
+    def test_bad_command(self):
+        with pytest.raises(MessageError, match="kind"):
+            encode(Command(Header("drone1", 1, 1), "selfdestruct"))
+        with pytest.raises(MessageError, match="route"):
+            encode(Command(Header("drone1", 1, 1), "route", ["up"]))
+
+    def test_bad_quaternion(self):
+        with pytest.raises(MessageError, match="unit quaternion"):
+            encode(VehicleState(Header("drone1", 1, 1), np.zeros(3), np.zeros(3), np.array([2.0, 0, 0, 0])))
+
+    def test_bad_drone_id(self):
+        obj = msgpack.unpackb(encode(a_map()))
+        obj["drone_id"] = "a/b"
+        with pytest.raises(MessageError, match="drone_id"):
+            decode(msgpack.packb(obj))
+
+    def test_extra_and_missing_fields(self):
+        obj = msgpack.unpackb(encode(a_map()))
+        with pytest.raises(MessageError, match="unexpected"):
+            decode(msgpack.packb({**obj, "evil": 1}))
+        del obj["grid"]
+        with pytest.raises(MessageError, match="missing field 'grid'"):
+            decode(msgpack.packb(obj))
+
+    def test_oversize(self):
+        with pytest.raises(MessageError, match="exceeds"):
+            decode(b"\x00" * (MAX_PAYLOAD_BYTES + 1))
+
+    @pytest.mark.parametrize("msg", examples(), ids=lambda m: m.TYPE)
+    def test_every_truncation_rejected(self, msg):
+        payload = encode(msg)
+        step = max(1, len(payload) // 200)
+        for cut in range(0, len(payload), step):
+            with pytest.raises(MessageError):
+                decode(payload[:cut])
+
+    @settings(max_examples=200, deadline=None)
+    @given(st.binary(max_size=512))
+    def test_garbage_never_crashes(self, data):
+        with pytest.raises(MessageError):
+            decode(data)
+
+    @settings(max_examples=100, deadline=None)
+    @given(st.dictionaries(st.sampled_from(["schema", "type", "drone_id", "seq", "stamp_ns", "grid", "x"]),
+                           st.one_of(st.integers(-(2**63), 2**63 - 1), st.text(max_size=5), st.none(), st.binary(max_size=8))))
+    def test_garbage_maps_never_crash(self, obj):
+        with pytest.raises(MessageError):
+            decode(msgpack.packb(obj))
