@@ -1,0 +1,159 @@
+"""Pure trajectory code for the pilot: check a plan against the latest map, time-parameterise it.
+
+A plan is a polyline of NED (north, east) waypoints at the fixed flight height. The pilot refuses a
+plan that crosses an occupied cell of the latest map inflated by the drone radius, leaves the
+geofence, or answers a map older than `max_plan_age_s`; otherwise it turns the polyline into a
+trapezoidal-speed trajectory that starts at the current setpoint (stitching, so the vehicle never
+jumps) and samples position + velocity setpoints from it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import ndimage
+
+from common.frames import GridSpec, WindowPose, ned_to_grid
+from common.messages import LocalMap
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class Verdict:
+    ok: bool
+    reason: str = ""
+
+
+def clearance_map_m(local_map: LocalMap) -> Array:
+    """Distance (m) from each cell centre to the nearest occupied cell, shape (rows, cols)."""
+    occupied = local_map.grid[0].astype(bool)
+    if not occupied.any():
+        return np.full(occupied.shape, np.inf)
+    return ndimage.distance_transform_edt(~occupied) * local_map.resolution_m
+
+
+def polyline_samples(points_ne: Array, step_m: float) -> Array:
+    """Points along a polyline (N, 2) at most `step_m` apart, endpoints included."""
+    out = [points_ne[:1]]
+    for a, b in zip(points_ne[:-1], points_ne[1:], strict=True):
+        n = max(1, int(math.ceil(float(np.linalg.norm(b - a)) / step_m)))
+        t = np.arange(1, n + 1)[:, None] / n
+        out.append(a + t * (b - a))
+    return np.concatenate(out)
+
+
+def check_plan(
+    waypoints_ne: Array,
+    local_map: LocalMap,
+    drone_radius_m: float,
+    home_ne: Array,
+    geofence_radius_m: float,
+    clearance_m: Array | None = None,
+) -> Verdict:
+    """Is the polyline (N, 2) in NED safe to fly on this map? Cells outside the window are not judged."""
+    pts = np.asarray(waypoints_ne, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < 2:
+        return Verdict(False, f"plan has shape {pts.shape}, expected (N >= 2, 2)")
+    if not np.all(np.isfinite(pts)):
+        return Verdict(False, "plan contains NaN or inf")
+    if np.any(np.linalg.norm(pts - home_ne, axis=1) > geofence_radius_m):
+        return Verdict(False, "plan leaves the geofence")
+    rows, cols = local_map.grid.shape[1:]
+    spec = GridSpec(rows, cols, local_map.resolution_m)
+    window = WindowPose(local_map.window_north_m, local_map.window_east_m, local_map.window_yaw_rad)
+    dist = clearance_map_m(local_map) if clearance_m is None else clearance_m
+    rc = ned_to_grid(polyline_samples(pts, local_map.resolution_m / 2), window, spec)
+    idx = np.floor(rc).astype(int)
+    inside = (idx[:, 0] >= 0) & (idx[:, 0] < rows) & (idx[:, 1] >= 0) & (idx[:, 1] < cols)
+    idx = idx[inside]
+    # A cell centre within radius + half a cell diagonal of an obstacle may put the drone in it.
+    margin = drone_radius_m + 0.5 * local_map.resolution_m
+    near = dist[idx[:, 0], idx[:, 1]] < margin
+    if near.any():
+        first = rc[inside][int(np.argmax(near))]
+        return Verdict(False, f"plan passes within {drone_radius_m:.2f} m of an obstacle at cell ({first[0]:.0f}, {first[1]:.0f})")
+    return Verdict(True)
+
+
+@dataclass
+class Trajectory:
+    """Trapezoidal speed profile along a polyline; `sample(t)` -> (position (2,), velocity (2,))."""
+
+    points_ne: Array  # (N, 2)
+    cum_m: Array  # (N,) arc length at each point
+    speed_m_s: float
+    accel_m_s2: float
+    v0_m_s: float
+
+    @property
+    def length_m(self) -> float:
+        return float(self.cum_m[-1])
+
+    def _phases(self) -> tuple[float, float, float, float, float, float]:
+        """(v0, vpeak, t_accel, s_accel, t_cruise, s_cruise): accelerate from v0, cruise, brake to 0."""
+        a, v0, length = self.accel_m_s2, min(self.v0_m_s, self.speed_m_s), self.length_m
+        # the peak speed is limited by the length available to accelerate and then brake
+        vpeak = max(v0, min(self.speed_m_s, math.sqrt(max(0.0, a * length + 0.5 * v0 * v0))))
+        t1 = (vpeak - v0) / a
+        s1 = v0 * t1 + 0.5 * a * t1 * t1
+        s2 = max(0.0, length - s1 - 0.5 * vpeak * vpeak / a)
+        return v0, vpeak, t1, s1, s2 / vpeak if vpeak > 1e-9 else 0.0, s2
+
+    @property
+    def duration_s(self) -> float:
+        _, vpeak, t1, _, t2, _ = self._phases()
+        return t1 + t2 + vpeak / self.accel_m_s2
+
+    def _profile(self, t_s: float) -> tuple[float, float]:
+        """Arc length (m) and speed (m/s) at time t_s."""
+        a = self.accel_m_s2
+        v0, vpeak, t1, s1, t2, s2 = self._phases()
+        if t_s <= t1:
+            return v0 * t_s + 0.5 * a * t_s * t_s, v0 + a * t_s
+        if t_s <= t1 + t2:
+            return s1 + vpeak * (t_s - t1), vpeak
+        tb = min(t_s - t1 - t2, vpeak / a)
+        return min(self.length_m, s1 + s2 + vpeak * tb - 0.5 * a * tb * tb), max(0.0, vpeak - a * tb)
+
+    def sample(self, t_s: float) -> tuple[Array, Array]:
+        s, v = self._profile(max(0.0, t_s))
+        if self.length_m < 1e-9:
+            return self.points_ne[-1].copy(), np.zeros(2)
+        i = int(np.clip(np.searchsorted(self.cum_m, s, side="right") - 1, 0, len(self.cum_m) - 2))
+        seg = self.points_ne[i + 1] - self.points_ne[i]
+        seg_len = float(np.linalg.norm(seg))
+        direction = seg / seg_len if seg_len > 1e-9 else np.zeros(2)
+        frac = (s - self.cum_m[i]) / seg_len if seg_len > 1e-9 else 0.0
+        return self.points_ne[i] + frac * seg, v * direction
+
+
+def time_parameterise(
+    waypoints_ne: Array, start_ne: Array, start_speed_m_s: float, max_speed_m_s: float, max_accel_m_s2: float
+) -> Trajectory:
+    """Stitch the plan to the current setpoint and give it a trapezoidal speed profile.
+
+    The plan's waypoints that lie behind the current setpoint (closer to the plan start than the point
+    of the plan nearest to it) are dropped, so a new plan never makes the vehicle go back.
+    """
+    pts = np.asarray(waypoints_ne, dtype=np.float64)
+    start = np.asarray(start_ne, dtype=np.float64)
+    nearest = int(np.argmin(np.linalg.norm(pts - start, axis=1)))
+    pts = np.concatenate([start[None], pts[nearest + 1:]]) if nearest + 1 < len(pts) else np.stack([start, pts[-1]])
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    keep = np.concatenate([[True], seg > 1e-6])
+    pts = pts[keep]
+    if len(pts) < 2:
+        pts = np.stack([start, start])
+    cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    return Trajectory(pts, cum, max_speed_m_s, max_accel_m_s2, start_speed_m_s)
+
+
+def path_yaw_rad(velocity_ne: Array, fallback_yaw_rad: float, min_speed_m_s: float = 0.05) -> float:
+    """Yaw that faces the direction of travel (the camera looks where the drone goes)."""
+    if float(np.linalg.norm(velocity_ne)) < min_speed_m_s:
+        return fallback_yaw_rad
+    return math.atan2(float(velocity_ne[1]), float(velocity_ne[0]))
