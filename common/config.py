@@ -109,6 +109,39 @@ class PlannerConfig:
 
 
 @dataclass
+class TrainConfig:
+    data: str = opt("data/forkpath", "dataset root from `forkpath datagen` (shards + manifest.json)")
+    out: str = opt("runs/train", "run directory: last.pt (resumable), best.pt (weights only), metrics.jsonl")
+    seed: int = opt(0, "seeds torch, the data order and the goal draws")
+    epochs: int = opt(40, "upper bound on epochs; time_budget_s usually ends a CPU run first")
+    time_budget_s: float = opt(0.0, "stop after this wall time (0 = none); the lr schedule follows whichever ends first")
+    max_train_samples: int = opt(0, "use at most this many training samples (0 = all)")
+    max_val_samples: int = opt(256, "validate on at most this many samples (0 = all)")
+    batch_size: int = opt(16, "samples per step (per process under torchrun)")
+    optimizer: str = opt("adamw", "'adamw' (default: converges in a CPU budget) or 'sgd' (the paper, momentum)")
+    lr: float = opt(2e-3, "peak learning rate (use ~0.05 with sgd)")
+    momentum: float = opt(0.9, "SGD momentum")
+    weight_decay: float = opt(1e-4, "L2 / decoupled weight decay")
+    lr_decay: str = opt("cosine", "'cosine' (to 2 % of lr) or 'step' (x0.1 at 60 % and 85 %, as the paper's decay)")
+    warmup_steps: int = opt(50, "linear warm-up steps")
+    threads: int = opt(0, "torch intra-op threads; 0 = torch's default")
+    checkpoint_every_s: float = opt(60.0, "write last.pt at least this often (and at every epoch end)")
+    flip: bool = opt(True, "left-right mirror augmentation (the ego frame is symmetric)")
+    k: int = opt(4, "TPNet proposals (the paper's k)")
+    skips: bool = opt(True, "TPNet skip connections (ablation: false)")
+    dilation: int = opt(2, "TPNet base dilation (ablation: 1 = no dilation)")
+    deep_supervision: bool = opt(True, "TPNet auxiliary head after the last decoder layer (ablation: false)")
+    pos_weight: float = opt(10.0, "cross-entropy weight of path cells (paths cover ~2 % of the grid)")
+    path_radius_cells: int = opt(2, "ground-truth paths are widened by this many cells before the loss")
+    obstacle_lambda: float = opt(1.0, "weight of the obstacle loss (the paper's lambda)")
+    conf_weight: float = opt(0.1, "weight of the confidence head's BCE")
+    wta_eps_start: float = opt(0.5, "relaxed-WTA share of the losers at the start (fights dead heads)")
+    wta_eps_end: float = opt(0.05, "relaxed-WTA share of the losers after 70 % of training")
+    tsnet_tpnet: str = opt("", "TPNet checkpoint: train TSNet on its proposals too (empty = ground-truth masks only)")
+    tsnet_tpnet_share: float = opt(0.5, "share of TSNet inputs taken from TPNet proposals when tsnet_tpnet is set")
+
+
+@dataclass
 class Config:
     transport: TransportConfig = dataclasses.field(default_factory=TransportConfig)
     map: MapConfig = dataclasses.field(default_factory=MapConfig)
@@ -116,6 +149,7 @@ class Config:
     autopilot: AutopilotConfig = dataclasses.field(default_factory=AutopilotConfig)
     pilot: PilotConfig = dataclasses.field(default_factory=PilotConfig)
     planner: PlannerConfig = dataclasses.field(default_factory=PlannerConfig)
+    train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
 
 
 T = TypeVar("T")
