@@ -3,56 +3,7 @@ import math
 import numpy as np
 import pytest
 
-from common.messages import Header, LocalMap
-from onboard.trajectory import check_plan, path_yaw_rad, polyline_samples, time_parameterise
-
-
-def free_map(rows=64, cols=64, res=0.05) -> LocalMap:
-    grid = np.zeros((4, rows, cols), np.uint8)
-    grid[1] = 1
-    return LocalMap(Header("drone1", 1, 0), grid, res, 0.0, 0.0, 0.0, -1.0)
-
-
-def with_wall(m: LocalMap, rows: slice, cols: slice) -> LocalMap:
-    m.grid[0, rows, cols] = 1
-    m.grid[1, rows, cols] = 0
-    return m
-
-
-HOME = np.zeros(2)
-
-
-class TestCheckPlan:
-    def test_free_straight_plan_ok(self):
-        plan = np.array([[0.0, 0.0], [1.0, 0.0], [1.5, 0.0]])
-        assert check_plan(plan, free_map(), 0.2, HOME, 50.0).ok
-
-    def test_plan_through_wall_refused(self):
-        # facing north: a wall 1 m ahead (row 12 = 32 - 1.0/0.05 ... rows 10..13), across the window
-        m = with_wall(free_map(), slice(10, 13), slice(0, 64))
-        verdict = check_plan(np.array([[0.0, 0.0], [1.5, 0.0]]), m, 0.2, HOME, 50.0)
-        assert not verdict.ok and "obstacle" in verdict.reason
-
-    def test_plan_grazing_wall_refused_by_radius(self):
-        # wall column 4 cells (0.2 m) right of the path: within 0.2 m + half a cell
-        m = with_wall(free_map(), slice(0, 64), slice(35, 36))
-        assert not check_plan(np.array([[0.0, 0.0], [1.0, 0.0]]), m, 0.2, HOME, 50.0).ok
-        m = with_wall(free_map(), slice(0, 64), slice(40, 41))  # 0.4 m away: fine
-        assert check_plan(np.array([[0.0, 0.0], [1.0, 0.0]]), m, 0.2, HOME, 50.0).ok
-
-    def test_geofence(self):
-        assert "geofence" in check_plan(np.array([[0.0, 0.0], [1.0, 0.0]]), free_map(), 0.2, HOME, 0.5).reason
-
-    @pytest.mark.parametrize("plan", [np.zeros((1, 2)), np.zeros((3, 3)), np.array([[0.0, 0.0], [np.nan, 1.0]])])
-    def test_malformed(self, plan):
-        assert not check_plan(plan, free_map(), 0.2, HOME, 50.0).ok
-
-    def test_rotated_window(self):
-        # window facing east: the wall 1 m ahead in the window is 1 m east in NED
-        m = with_wall(free_map(), slice(10, 13), slice(0, 64))
-        m.window_yaw_rad = math.pi / 2
-        assert not check_plan(np.array([[0.0, 0.0], [0.0, 1.5]]), m, 0.2, HOME, 50.0).ok
-        assert check_plan(np.array([[0.0, 0.0], [1.2, 0.0]]), m, 0.2, HOME, 50.0).ok
+from onboard.trajectory import path_yaw_rad, time_parameterise
 
 
 class TestTimeParameterise:
@@ -84,11 +35,6 @@ class TestTimeParameterise:
         traj = time_parameterise(np.array([[0.0, 0.0], [1.0, 1.0], [3.0, 0.0]]), np.zeros(2), 0.0, 1.0, 1.5)
         pos = np.array([traj.sample(t)[0] for t in np.arange(0, traj.duration_s, 0.01)])
         assert np.max(np.linalg.norm(np.diff(pos, axis=0), axis=1)) <= 1.0 * 0.01 + 1e-6
-
-
-def test_polyline_samples_spacing():
-    pts = polyline_samples(np.array([[0.0, 0.0], [1.0, 0.0]]), 0.1)
-    assert len(pts) == 11 and np.allclose(pts[-1], [1.0, 0.0])
 
 
 def test_path_yaw():

@@ -1,0 +1,111 @@
+import math
+
+import numpy as np
+
+from common.frames import GridSpec, WindowPose, grid_to_ned
+from common.messages import Header, LocalMap
+from groundstation.policy import PolicyState, bearing_class, choose
+
+SPEC = GridSpec(64, 64, 0.05)
+
+
+def free_map(north=0.0, east=0.0, yaw=0.0) -> LocalMap:
+    grid = np.zeros((4, 64, 64), np.uint8)
+    grid[1] = 1
+    return LocalMap(Header("drone1", 1, 0), grid, 0.05, north, east, yaw, -1.0)
+
+
+def straight_line(end_rc, t=8):
+    start = np.array([32.0, 32.0])
+    return np.linspace(start, np.asarray(end_rc, float), t).astype(np.float32)
+
+
+def proposals(m: LocalMap, ends_rc):
+    rc = np.stack([straight_line(e) for e in ends_rc])
+    window = WindowPose(m.window_north_m, m.window_east_m, m.window_yaw_rad)
+    ne = np.stack([grid_to_ned(p, window, SPEC) for p in rc]).astype(np.float32)
+    return rc, ne, np.full(len(ends_rc), 0.5, np.float32)
+
+
+LEFT, STRAIGHT, RIGHT, BACK = (32, 4), (4, 32), (32, 60), (60, 32)
+
+
+def test_bearing_class():
+    assert bearing_class(0.1) == "straight"
+    assert bearing_class(1.5) == "right"
+    assert bearing_class(-1.5) == "left"
+    assert bearing_class(3.0) == "back"
+
+
+def test_route_choices_at_junction():
+    m = free_map()
+    rc, ne, scores = proposals(m, [LEFT, STRAIGHT, RIGHT, BACK])
+    state = PolicyState(route=["left", "right"])
+    assert choose(state, m, rc, ne, scores) == 0
+    assert state.route == ["right"]
+    assert state.decisions[0].choice == "left"
+    assert state.desired_yaw_rad == math.pi * -0.5 or abs(state.desired_yaw_rad + math.pi / 2) < 1e-6
+    # still at the junction (cooldown): keep going left, do not consume "right"
+    assert choose(state, m, rc, ne, scores) == 0
+    assert state.route == ["right"]
+
+
+def test_next_junction_relative_to_new_heading():
+    state = PolicyState(route=["left", "right"])
+    m = free_map()
+    rc, ne, scores = proposals(m, [LEFT, STRAIGHT, RIGHT])
+    choose(state, m, rc, ne, scores)
+    # 3 m west, facing west now: a new junction; "right" relative to west is north
+    m2 = free_map(0.0, -3.0, -math.pi / 2)
+    rc, ne, scores = proposals(m2, [LEFT, STRAIGHT, RIGHT])
+    chosen = choose(state, m2, rc, ne, scores)
+    end = ne[chosen, -1] - np.array([0.0, -3.0])
+    assert end[0] > 1.0 and abs(end[1]) < 0.2  # north
+    assert [d.choice for d in state.decisions] == ["left", "right"]
+
+
+def test_corridor_follows_the_only_way_without_consuming_route():
+    m = free_map()
+    rc, ne, scores = proposals(m, [STRAIGHT, STRAIGHT])
+    state = PolicyState(route=["left"])
+    assert choose(state, m, rc, ne, scores) in (0, 1)
+    assert state.route == ["left"]
+
+
+def test_bend_updates_desired_heading():
+    m = free_map()
+    rc, ne, scores = proposals(m, [RIGHT, BACK])
+    state = PolicyState(route=["left"])
+    assert choose(state, m, rc, ne, scores) == 0
+    assert abs(state.desired_yaw_rad - math.pi / 2) < 1e-6
+    assert state.route == ["left"]
+
+
+def test_blocked_proposals_never_chosen():
+    m = free_map()
+    m.grid[0, 2:24, 28:36] = 1  # wall ahead
+    m.grid[1, 2:24, 28:36] = 0
+    rc, ne, scores = proposals(m, [STRAIGHT, RIGHT])
+    state = PolicyState()
+    assert choose(state, m, rc, ne, scores) == 1
+    rc, ne, scores = proposals(m, [STRAIGHT, STRAIGHT])
+    assert choose(PolicyState(), m, rc, ne, scores) == -1
+
+
+def test_explore_prefers_unknown_and_avoids_track():
+    m = free_map()
+    m.grid[1, :, :20] = 0
+    m.grid[2, :, :20] = 1  # unknown to the left
+    rc, ne, scores = proposals(m, [LEFT, RIGHT])
+    assert choose(PolicyState(), m, rc, ne, scores) == 0
+    m = free_map()
+    m.grid[3, 32, 32:64] = 1  # came from the right
+    rc, ne, scores = proposals(m, [LEFT, RIGHT])
+    assert choose(PolicyState(), m, rc, ne, scores) == 0
+
+
+def test_goal_heading():
+    m = free_map()
+    rc, ne, scores = proposals(m, [LEFT, STRAIGHT, RIGHT])
+    state = PolicyState(goal_heading_rad=math.pi / 2)  # east = right when facing north
+    assert choose(state, m, rc, ne, scores) == 2
