@@ -1,0 +1,361 @@
+"""Ground-truth paths from the drone to each goal, and their two training targets.
+
+Two labellers, both returning collision-free polylines (N, 2) in continuous grid coordinates
+(row, col) that start exactly at the drone and end exactly at the goal:
+
+- `geodesic_paths`: exact-on-the-grid shortest paths. One Dijkstra run from the drone over the
+  8-connected traversable cells (no corner cutting) labels every goal of a scene at once; each
+  cell path is then pulled taut (greedy line-of-sight shortcutting, then vertex pulling towards
+  the chord of its neighbours), which turns the 8-connected staircase into the any-angle shortest
+  path up to a fraction of a cell.
+- `rrtstar_paths`: the paper's labeller, OMPL RRT* (or Informed-RRT*, BIT*) via
+  `groundstation.ompl_planners`, same validity rule.
+
+Targets: `rasterise_4conn` gives the TPNet mask (every cell the polyline passes through, made
+4-connected), `smooth_waypoints` the TSNet target (T B-spline-smoothed waypoints, first at the
+drone, last at the goal, checked to stay in traversable space).
+
+Validity rule shared by everything here: a continuous point (r, c) is valid when the cell
+(floor r, floor c) is traversable; a segment is valid when points sampled every `SEGMENT_STEP`
+cells along it are. Traversable space is free (or past-track) space eroded by a clearance, so the
+sub-step corners a sampled check could clip are still that clearance away from any obstacle.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import interpolate, ndimage
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
+
+BoolGrid = NDArray[np.bool_]
+FloatArray = NDArray[np.float64]
+
+OCC, FREE, UNKNOWN, TRACK = 0, 1, 2, 3  # channel order of the 4 x H x W scene grid
+SEGMENT_STEP = 0.25  # cells between validity samples along a segment
+
+
+class LabelError(ValueError):
+    """Bad labeller input: wrong grid shape, start or goal outside the grid."""
+
+
+def check_grid(grid: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    """Validate a scene grid (4, H, W) of 0/1 values."""
+    arr = np.asarray(grid)
+    if arr.ndim != 3 or arr.shape[0] != 4:
+        raise LabelError(f"grid: expected shape (4, H, W), got {arr.shape}")
+    if arr.size and (arr.min() < 0 or arr.max() > 1):
+        raise LabelError("grid: values must be 0 or 1 (one-hot channels)")
+    return arr.astype(np.uint8, copy=False)
+
+
+def traversable(grid: NDArray[np.uint8], clearance_cells: float = 2.0) -> BoolGrid:
+    """Cells a path may use: free or past track, at least `clearance_cells` from any occupied cell.
+
+    Unknown cells are never traversable but need no clearance (frontier goals sit next to them).
+    grid: (4, H, W) one-hot occupied/free/unknown + track. Returns (H, W) bool.
+    """
+    g = check_grid(grid)
+    open_cells = (g[FREE] > 0) | ((g[TRACK] > 0) & (g[OCC] == 0))
+    if clearance_cells <= 0:
+        return open_cells
+    dist_to_occ = ndimage.distance_transform_edt(g[OCC] == 0)
+    return open_cells & (dist_to_occ > clearance_cells)
+
+
+def with_start_area(trav: BoolGrid, free: BoolGrid, start_rc: tuple[float, float], radius_cells: float) -> BoolGrid:
+    """`trav` plus the free cells within `radius_cells` of the drone, so a drone close to a wall can leave."""
+    h, w = trav.shape
+    rr, cc = np.mgrid[0:h, 0:w]
+    near = (rr + 0.5 - start_rc[0]) ** 2 + (cc + 0.5 - start_rc[1]) ** 2 <= radius_cells**2
+    out = trav | (near & free)
+    r, c = int(math.floor(start_rc[0])), int(math.floor(start_rc[1]))
+    if 0 <= r < h and 0 <= c < w:
+        out[r, c] = True  # the drone's own cell: it is there, so it is not an obstacle
+    return out
+
+
+def _check_point(p: tuple[float, float] | FloatArray, shape: tuple[int, int], name: str) -> FloatArray:
+    arr = np.asarray(p, dtype=np.float64).reshape(-1)
+    if arr.shape != (2,) or not np.all(np.isfinite(arr)):
+        raise LabelError(f"{name}: expected a finite (row, col), got {p!r}")
+    if not (0.0 <= arr[0] < shape[0] and 0.0 <= arr[1] < shape[1]):
+        raise LabelError(f"{name}: {tuple(arr)} is outside the {shape[0]} x {shape[1]} grid")
+    return arr
+
+
+def points_valid(trav: BoolGrid, pts: FloatArray) -> NDArray[np.bool_]:
+    """Validity of continuous points (..., 2): inside the grid and on a traversable cell."""
+    h, w = trav.shape
+    r = np.floor(pts[..., 0]).astype(np.int64)
+    c = np.floor(pts[..., 1]).astype(np.int64)
+    inside = (r >= 0) & (r < h) & (c >= 0) & (c < w)
+    out = np.zeros(r.shape, dtype=bool)
+    out[inside] = trav[r[inside], c[inside]]
+    return out
+
+
+def segments_valid(trav: BoolGrid, a: FloatArray, b: FloatArray, step: float = SEGMENT_STEP) -> NDArray[np.bool_]:
+    """Validity of segments a[i] -> b[i] (both (M, 2)), sampled every `step` cells. Returns (M,)."""
+    a = np.atleast_2d(a)
+    b = np.atleast_2d(b)
+    length = float(np.max(np.linalg.norm(b - a, axis=1), initial=0.0))
+    n = max(2, int(math.ceil(length / step)) + 1)
+    t = np.linspace(0.0, 1.0, n)[None, :, None]
+    pts = a[:, None, :] + t * (b - a)[:, None, :]
+    return np.all(points_valid(trav, pts), axis=1)
+
+
+def path_valid(trav: BoolGrid, path: FloatArray, step: float = SEGMENT_STEP) -> bool:
+    """True when every segment of the polyline (N, 2) is valid."""
+    path = np.asarray(path, dtype=np.float64)
+    if len(path) == 1:
+        return bool(points_valid(trav, path).all())
+    return bool(segments_valid(trav, path[:-1], path[1:], step).all())
+
+
+def path_length(path: FloatArray) -> float:
+    """Euclidean length of a polyline (N, 2), in cells."""
+    return float(np.sum(np.linalg.norm(np.diff(np.asarray(path), axis=0), axis=1)))
+
+
+# --------------------------------------------------------------------------- geodesic
+
+
+def _grid_graph(trav: BoolGrid) -> coo_matrix:
+    """Undirected 8-connected graph over traversable cells; diagonals only when both sides are open."""
+    h, w = trav.shape
+    idx = np.arange(h * w).reshape(h, w)
+    rows: list[NDArray[np.int64]] = []
+    cols: list[NDArray[np.int64]] = []
+    weights: list[FloatArray] = []
+
+    def add(mask: BoolGrid, src: NDArray[np.int64], dst: NDArray[np.int64], cost: float) -> None:
+        rows.append(src[mask])
+        cols.append(dst[mask])
+        weights.append(np.full(int(mask.sum()), cost))
+
+    add(trav[:, :-1] & trav[:, 1:], idx[:, :-1], idx[:, 1:], 1.0)
+    add(trav[:-1, :] & trav[1:, :], idx[:-1, :], idx[1:, :], 1.0)
+    side = trav[:-1, :-1] & trav[1:, 1:] & trav[:-1, 1:] & trav[1:, :-1]
+    add(side, idx[:-1, :-1], idx[1:, 1:], math.sqrt(2.0))
+    add(side, idx[:-1, 1:], idx[1:, :-1], math.sqrt(2.0))
+    n = h * w
+    return coo_matrix((np.concatenate(weights), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
+
+
+def geodesic_field(trav: BoolGrid, start_rc: tuple[float, float]) -> tuple[FloatArray, NDArray[np.int32]]:
+    """Dijkstra from the drone's cell: distances (H, W) in cells (inf = unreachable) and predecessors (H*W,)."""
+    start = _check_point(start_rc, trav.shape, "start_rc")
+    h, w = trav.shape
+    s = int(start[0]) * w + int(start[1])
+    if not trav.reshape(-1)[s]:
+        raise LabelError(f"start_rc {tuple(start)} is not on a traversable cell")
+    dist, pred = dijkstra(_grid_graph(trav), directed=False, indices=s, return_predecessors=True)
+    return dist.reshape(h, w), pred
+
+
+def _cell_path(pred: NDArray[np.int32], goal_idx: int, w: int) -> FloatArray:
+    chain = [goal_idx]
+    while pred[chain[-1]] >= 0:
+        chain.append(int(pred[chain[-1]]))
+    cells = np.array(chain[::-1])
+    return np.stack([cells // w + 0.5, cells % w + 0.5], axis=1).astype(np.float64)
+
+
+def shortcut(trav: BoolGrid, path: FloatArray) -> FloatArray:
+    """Greedy line of sight: from each kept vertex jump to the farthest later vertex it can see."""
+    out = [path[0]]
+    i = 0
+    while i < len(path) - 1:
+        later = path[i + 1:]
+        ok = segments_valid(trav, np.repeat(path[i][None], len(later), axis=0), later)
+        j = i + 1 + int(np.nonzero(ok)[0].max()) if ok.any() else i + 1
+        out.append(path[j])
+        i = j
+    return np.array(out)
+
+
+def pull_taut(trav: BoolGrid, path: FloatArray, sweeps: int = 3, min_step: float = 1.0 / 32) -> FloatArray:
+    """Local length minimisation of the interior vertices, keeping every segment valid.
+
+    Cell-centre corners sit up to half a cell off the true tangent points. Each interior vertex is
+    moved by a pattern search (8 directions, step halving from one cell to `min_step`) to shorten
+    |a - v| + |v - b| with its neighbours a, b; vertices that become redundant are dropped.
+    """
+    dirs = np.array([[1, 0], [-1, 0], [0, 1], [0, -1], [1, 1], [1, -1], [-1, 1], [-1, -1]], dtype=np.float64)
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    p = path.copy()
+    for _ in range(sweeps):
+        for i in range(1, len(p) - 1):
+            a, b = p[i - 1], p[i + 1]
+            v = p[i]
+            best = float(np.linalg.norm(v - a) + np.linalg.norm(b - v))
+            step = 1.0
+            while step >= min_step:
+                cand = v + step * dirs
+                cost = np.linalg.norm(cand - a, axis=1) + np.linalg.norm(b - cand, axis=1)
+                better = cost < best - 1e-9
+                if better.any():
+                    idx = np.nonzero(better)[0]
+                    n = len(idx)
+                    ok = segments_valid(
+                        trav, np.concatenate([np.repeat(a[None], n, 0), cand[idx]]),
+                        np.concatenate([cand[idx], np.repeat(b[None], n, 0)]),
+                    )
+                    ok = ok[:n] & ok[n:]
+                    if ok.any():
+                        j = idx[ok][np.argmin(cost[idx][ok])]
+                        v, best = cand[j], float(cost[j])
+                        continue
+                step *= 0.5
+            p[i] = v
+        p = shortcut(trav, p)
+    return p
+
+
+def geodesic_paths(
+    trav: BoolGrid, start_rc: tuple[float, float], goals_rc: FloatArray
+) -> list[FloatArray | None]:
+    """Shortest collision-free polyline from the drone to every goal (None where unreachable).
+
+    trav: (H, W) bool traversable cells; start_rc: drone (row, col); goals_rc: (G, 2).
+    Each path (N, 2) starts exactly at start_rc and ends exactly at its goal.
+    """
+    start = _check_point(start_rc, trav.shape, "start_rc")
+    goals = np.asarray(goals_rc, dtype=np.float64).reshape(-1, 2)
+    dist, pred = geodesic_field(trav, (float(start[0]), float(start[1])))
+    w = trav.shape[1]
+    out: list[FloatArray | None] = []
+    for g in goals:
+        g = _check_point(g, trav.shape, "goal")
+        gi = int(g[0]) * w + int(g[1])
+        if not np.isfinite(dist.reshape(-1)[gi]):
+            out.append(None)
+            continue
+        cells = _cell_path(pred, gi, w)
+        cells[0], cells[-1] = start, g  # exact endpoints; they lie in the first / last cell
+        out.append(pull_taut(trav, shortcut(trav, cells)))
+    return out
+
+
+def rrtstar_paths(
+    trav: BoolGrid,
+    start_rc: tuple[float, float],
+    goals_rc: FloatArray,
+    planner: str = "rrtstar",
+    time_limit_s: float = 1.0,
+    seed: int | None = None,
+) -> list[FloatArray | None]:
+    """The paper's labeller: one OMPL solve per goal, in this process (call it from worker processes)."""
+    from groundstation import ompl_planners  # the one module importing ompl
+
+    start = _check_point(start_rc, trav.shape, "start_rc")
+    out: list[FloatArray | None] = []
+    for k, g in enumerate(np.asarray(goals_rc, dtype=np.float64).reshape(-1, 2)):
+        g = _check_point(g, trav.shape, "goal")
+        path = ompl_planners.plan(
+            trav, (float(start[0]), float(start[1])), (float(g[0]), float(g[1])), planner=planner,
+            time_limit_s=time_limit_s, seed=None if seed is None else seed + k,
+        )
+        out.append(path if path is not None and path_valid(trav, path) else None)
+    return out
+
+
+# --------------------------------------------------------------------------- targets
+
+
+def rasterise_4conn(path: FloatArray, shape: tuple[int, int]) -> NDArray[np.uint8]:
+    """Cells a polyline (N, 2) passes through, as a 4-connected (H, W) uint8 mask.
+
+    Exact grid traversal (Amanatides-Woo): every crossed cell is marked; where a segment passes
+    exactly through a cell corner, the cell before the row step is added to keep 4-connectivity.
+    """
+    h, w = shape
+    mask = np.zeros((h, w), dtype=np.uint8)
+    pts = np.asarray(path, dtype=np.float64)
+
+    def mark(r: int, c: int) -> None:
+        if 0 <= r < h and 0 <= c < w:
+            mask[r, c] = 1
+
+    for a, b in zip(pts[:-1], pts[1:], strict=True):
+        r, c = int(math.floor(a[0])), int(math.floor(a[1]))
+        r_end, c_end = int(math.floor(b[0])), int(math.floor(b[1]))
+        d = b - a
+        step_r = 1 if d[0] > 0 else -1
+        step_c = 1 if d[1] > 0 else -1
+        t_max_r = ((r + (step_r > 0)) - a[0]) / d[0] if d[0] != 0 else math.inf
+        t_max_c = ((c + (step_c > 0)) - a[1]) / d[1] if d[1] != 0 else math.inf
+        t_dr = abs(1.0 / d[0]) if d[0] != 0 else math.inf
+        t_dc = abs(1.0 / d[1]) if d[1] != 0 else math.inf
+        mark(r, c)
+        for _ in range(abs(r_end - r) + abs(c_end - c)):
+            if t_max_r < t_max_c:
+                r += step_r
+                t_max_r += t_dr
+            elif t_max_c < t_max_r:
+                c += step_c
+                t_max_c += t_dc
+            else:  # exact corner: step both, through the column neighbour first
+                c += step_c
+                mark(r, c)
+                r += step_r
+                t_max_r += t_dr
+                t_max_c += t_dc
+            mark(r, c)
+        mark(r_end, c_end)
+    return mask
+
+
+def resample_polyline(path: FloatArray, n: int) -> FloatArray:
+    """`n` points equally spaced by arc length along a polyline (N, 2); endpoints kept exactly."""
+    path = np.asarray(path, dtype=np.float64)
+    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    if s[-1] <= 0:
+        return np.repeat(path[:1], n, axis=0)
+    target = np.linspace(0.0, s[-1], n)
+    out = np.stack([np.interp(target, s, path[:, 0]), np.interp(target, s, path[:, 1])], axis=1)
+    out[0], out[-1] = path[0], path[-1]
+    return out
+
+
+def smooth_waypoints(
+    space: BoolGrid, path: FloatArray, n_waypoints: int = 16, smoothing_cells: float = 1.0
+) -> FloatArray:
+    """TSNet target: `n_waypoints` (T, 2) along a cubic smoothing B-spline of the path.
+
+    The spline (scipy splprep) is fitted to the path densified every ~2 cells with a residual of
+    about `smoothing_cells` per point; its endpoints are pinned to the drone and the goal. If the
+    curve or the waypoint polyline leaves `space` (H, W) bool (the free space: paths run at a
+    clearance inside it, so smoothing has room to cut corners), the smoothing is halved down to an
+    interpolating spline, and as a last resort the path itself is resampled by arc length (check
+    the result with `path_valid` if that matters).
+    """
+    path = np.asarray(path, dtype=np.float64)
+    length = path_length(path)
+    if length < 1e-6:
+        return np.repeat(path[:1], n_waypoints, axis=0)
+    dense = resample_polyline(path, max(8, int(math.ceil(length / 2.0)) + 1))
+    # Drop duplicates splprep cannot take.
+    keep = np.concatenate([[True], np.linalg.norm(np.diff(dense, axis=0), axis=1) > 1e-9])
+    dense = dense[keep]
+    weights = np.ones(len(dense))
+    weights[[0, -1]] = 100.0  # pin the endpoints
+    s = len(dense) * smoothing_cells**2
+    for _ in range(6):
+        try:
+            tck, _u = interpolate.splprep([dense[:, 0], dense[:, 1]], w=weights, s=s, k=3)
+        except (ValueError, TypeError):
+            break
+        curve = np.stack(interpolate.splev(np.linspace(0.0, 1.0, 8 * n_waypoints), tck), axis=1)
+        curve[0], curve[-1] = path[0], path[-1]
+        wps = resample_polyline(curve, n_waypoints)
+        if path_valid(space, curve) and path_valid(space, wps):
+            return wps
+        s *= 0.5 if s > 0.05 else 0.0
+    return resample_polyline(path, n_waypoints)
