@@ -11,7 +11,9 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import signal
 import sys
+import threading
 from collections.abc import Sequence
 
 from common.config import Config, ConfigError, dump_config, load_config
@@ -50,6 +52,14 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
 def config_from_args(args: argparse.Namespace) -> Config:
     """Load the config named by the shared flags (raises ConfigError)."""
     return load_config(getattr(args, "config", None), getattr(args, "overrides", []))
+
+
+def stop_on_signals() -> threading.Event:
+    """An event set by SIGINT or SIGTERM, so nodes shut down cleanly when the demo or a user stops them."""
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    return stop
 
 
 def _top_parser() -> argparse.ArgumentParser:

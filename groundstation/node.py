@@ -1,0 +1,183 @@
+"""`forkpath groundstation`: newest map of each drone in, k proposals and the chosen one out.
+
+Thin node: the transport delivers the newest map per drone (older ones are superseded and
+counted), maps older than `planner.stale_map_s` are dropped and counted, the planner runs TPNet and
+TSNet for all fresh maps in one batch, waypoints go back to NED with each map's window pose, the
+policy chooses, and a `Proposals` message goes out per map. Operator commands on
+`forkpath/<drone>/command` set the route or goal heading of that drone.
+
+`forkpath groundstation --send KIND` publishes one operator command and exits.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import threading
+import time
+from collections import defaultdict
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from common.cli import UserError, add_config_arguments, config_from_args, stop_on_signals
+from common.config import Config
+from common.frames import GridSpec, WindowPose, grid_to_ned
+from common.messages import COMMANDS, ROUTE_CHOICES, Command, Header, LocalMap, Proposals, Status
+from common.transport import Transport
+from groundstation.policy import PolicyParams, PolicyState, choose
+
+log = logging.getLogger("forkpath.groundstation")
+
+
+class ProposalModel(Protocol):
+    """What the node needs of the networks (groundstation.inference.Planner)."""
+
+    def propose(self, grids: NDArray[np.uint8]) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float16]]: ...
+
+
+def waypoints_to_ned(waypoints_rc: NDArray[np.float32], m: LocalMap) -> NDArray[np.float32]:
+    """(k, T, 2) grid (row, col) -> (k, T, 2) NED (north, east) with the map's window pose."""
+    rows, cols = m.grid.shape[1:]
+    spec = GridSpec(rows, cols, m.resolution_m)
+    window = WindowPose(m.window_north_m, m.window_east_m, m.window_yaw_rad)
+    flat = grid_to_ned(waypoints_rc.reshape(-1, 2).astype(np.float64), window, spec)
+    return flat.reshape(waypoints_rc.shape).astype(np.float32)
+
+
+class GroundStation:
+    """Plans for every drone that sends maps; `step()` is one batch, `run()` loops until stopped."""
+
+    def __init__(self, cfg: Config, model: ProposalModel, transport: Transport, viewer: Any = None) -> None:
+        self.cfg = cfg
+        self.model = model
+        self.transport = transport
+        self.viewer = viewer
+        self.params = PolicyParams(drone_radius_m=cfg.pilot.drone_radius_m)
+        self.policies: defaultdict[str, PolicyState] = defaultdict(PolicyState)
+        self.counters: defaultdict[str, int] = defaultdict(int)
+        self.seq = 0
+        self._maps = transport.latest("map", drone_id="*")
+        transport.subscribe("command", self.on_command, drone_id="*")
+
+    def on_command(self, cmd: Any) -> None:
+        state = self.policies[cmd.header.drone_id]
+        if cmd.kind == "route":
+            state.route = list(cmd.route)
+            state.cooldown_from_ne = None
+            log.info("%s: route %s", cmd.header.drone_id, cmd.route)
+        elif cmd.kind == "heading":
+            state.goal_heading_rad = cmd.goal_heading_rad
+            state.desired_yaw_rad = cmd.goal_heading_rad
+
+    def step(self, timeout_s: float = 0.2) -> list[Proposals]:
+        maps = [m for m in self._maps.take(timeout_s) if isinstance(m, LocalMap)]
+        self.counters["superseded_maps"] = self._maps.superseded
+        now_ns = time.time_ns()
+        fresh = []
+        for m in maps:
+            if (now_ns - m.header.stamp_ns) * 1e-9 > self.cfg.planner.stale_map_s:
+                self.counters["stale_maps"] += 1
+            else:
+                fresh.append(m)
+        if not fresh:
+            return []
+        t0 = time.perf_counter()
+        waypoints, scores, _ = self.model.propose(np.stack([m.grid for m in fresh]))
+        inference_ms = (time.perf_counter() - t0) * 1e3
+        out = []
+        for m, wp_rc, sc in zip(fresh, waypoints, scores, strict=True):
+            wp_ne = waypoints_to_ned(wp_rc, m)
+            chosen = choose(self.policies[m.header.drone_id], m, wp_rc, wp_ne, sc, self.params)
+            self.counters["planned"] += 1
+            if chosen < 0:
+                self.counters["no_valid_proposal"] += 1
+            self.seq += 1
+            msg = Proposals(Header(m.header.drone_id, self.seq, time.time_ns()), m.header.seq, wp_rc.astype(np.float32),
+                            wp_ne, np.clip(sc, 0, 1).astype(np.float32), chosen, inference_ms, m.flight_down_m,
+                            m.header.stamp_ns)
+            self.transport.publish("proposals", msg)
+            if self.viewer is not None:
+                self.viewer.log(m, msg)
+            out.append(msg)
+        return out
+
+    def status(self) -> Status:
+        text = ";".join(f"{d}:{','.join(s.route)}" for d, s in self.policies.items())
+        return Status(Header("groundstation", self.seq, time.time_ns()), "groundstation", "planning",
+                      counters=dict(self.counters), text=text[:1000])
+
+    def run(self, stop: threading.Event) -> None:
+        last_status = 0.0
+        while not stop.is_set():
+            self.step(0.2)
+            if time.monotonic() - last_status > 0.5:
+                self.transport.publish("status", self.status())
+                last_status = time.monotonic()
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_config_arguments(parser)
+    parser.add_argument("--route", default="", help="junction choices for --drone, e.g. left,straight,right")
+    parser.add_argument("--heading-deg", type=float, default=None, help="rough goal direction in NED (0 = north)")
+    parser.add_argument("--drone", default=None, help="drone id the route/command is for (default transport.drone_id)")
+    parser.add_argument("--send", choices=COMMANDS, default=None,
+                        help="publish one operator command (with --route / --heading-deg) and exit")
+    parser.add_argument("--rrd", default="", help="save the live view to this .rrd file (headless)")
+    parser.add_argument("--view", action="store_true", help="open a rerun viewer window")
+    parser.add_argument("--duration-s", type=float, default=0.0, help="stop after this long (0 = until Ctrl-C)")
+
+
+def parse_route(text: str) -> list[str]:
+    route = [c.strip() for c in text.split(",") if c.strip()]
+    bad = [c for c in route if c not in ROUTE_CHOICES]
+    if bad:
+        raise UserError(f"route choices must be {', '.join(ROUTE_CHOICES)}; got {', '.join(bad)}")
+    return route
+
+
+def send_command(transport: Transport, drone_id: str, kind: str, route: list[str], heading_rad: float) -> None:
+    """Publish a command a few times: a fresh peer's routes take a moment to appear."""
+    for seq in range(5):
+        transport.publish("command", Command(Header(drone_id, seq, time.time_ns()), kind, route, heading_rad))
+        time.sleep(0.2)
+
+
+def run(args: argparse.Namespace) -> int:
+    from groundstation.inference import Planner  # torch is imported only by the node that needs it
+
+    cfg = config_from_args(args)
+    drone_id = args.drone or cfg.transport.drone_id
+    route = parse_route(args.route)
+    heading = math.radians(args.heading_deg) if args.heading_deg is not None else None
+    with Transport(cfg.transport) as transport:
+        if args.send:
+            send_command(transport, drone_id, args.send, route, heading or 0.0)
+            return 0
+        model = Planner(cfg.planner.weights or None, device=cfg.planner.device)
+        viewer = None
+        if args.rrd or args.view:
+            from groundstation.viewer import Viewer
+
+            viewer = Viewer(rrd_path=args.rrd or None, spawn=args.view)
+        node = GroundStation(cfg, model, transport, viewer)
+        if route:
+            node.policies[drone_id].route = route
+        if heading is not None:
+            node.policies[drone_id].goal_heading_rad = heading
+        stop = stop_on_signals()
+        if args.duration_s > 0:
+            threading.Timer(args.duration_s, stop.set).start()
+        log.info("ground station planning for forkpath/*/map (k proposals per map)")
+        try:
+            node.run(stop)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            stop.set()
+            if viewer is not None:
+                viewer.close()
+        log.info("counters: %s", dict(node.counters))
+    return 0

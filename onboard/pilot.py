@@ -1,0 +1,151 @@
+"""The onboard pilot's decisions, as pure code: which setpoint to stream next.
+
+Inputs arrive as they come (newest map, proposals from the ground station, operator commands);
+`setpoint(now_ns)` is called at the setpoint rate and always returns a setpoint, so the flight
+controller never falls out of offboard:
+
+- a plan is accepted only if its chosen trajectory is safe on the *newest* local map (inflated by the
+  drone radius), stays in the geofence, and answers a map younger than `max_plan_age_s`; it is then
+  time-parameterised from the current setpoint (stitching) and followed;
+- no fresh valid plan for `plan_timeout_s` -> hold the current setpoint (still streaming);
+- ground station silent for `link_lost_s` -> the configured action (hold, or land);
+- operator commands: hold (stop following plans), resume, land, takeoff.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+from collections import defaultdict
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.config import PilotConfig
+from common.messages import Command, LocalMap, Proposals
+from common.plan_check import check_plan
+from onboard.trajectory import Trajectory, path_yaw_rad, time_parameterise
+
+log = logging.getLogger("forkpath.pilot")
+
+
+class Mode(enum.Enum):
+    FOLLOW = "follow"  # following the newest accepted plan
+    HOLD = "hold"  # holding position, waiting for a fresh valid plan
+    PAUSED = "paused"  # operator said hold: plans are ignored until resume
+    LAND = "land"  # the flight node must land the vehicle
+
+
+@dataclass(frozen=True)
+class Setpoint:
+    north_m: float
+    east_m: float
+    down_m: float
+    north_m_s: float
+    east_m_s: float
+    yaw_rad: float
+
+
+class Pilot:
+    def __init__(self, cfg: PilotConfig, flight_down_m: float, start_ne: np.ndarray, start_yaw_rad: float,
+                 now_ns: int) -> None:
+        self.cfg = cfg
+        self.flight_down_m = flight_down_m
+        self.home_ne = np.asarray(start_ne, dtype=np.float64)
+        self.mode = Mode.HOLD
+        self.hold_ne = self.home_ne.copy()
+        self.yaw_rad = start_yaw_rad
+        self.trajectory: Trajectory | None = None
+        self.trajectory_start_ns = now_ns
+        self.last_plan_ns = now_ns  # last accepted plan
+        self.last_link_ns = now_ns  # last message of any kind from the ground station
+        self.latest_map: LocalMap | None = None
+        self.counters: defaultdict[str, int] = defaultdict(int)
+        self.last_setpoint = Setpoint(self.home_ne[0], self.home_ne[1], flight_down_m, 0.0, 0.0, start_yaw_rad)
+        self._pending_latency_stamp_ns: int | None = None
+        self.latencies_ms: list[float] = []  # depth frame stamp -> first setpoint that follows a plan made from it
+
+    # ------------------------------------------------------------------ inputs
+
+    def on_map(self, m: LocalMap) -> None:
+        self.latest_map = m
+
+    def on_command(self, cmd: Command) -> None:
+        if cmd.kind == "hold":
+            self._hold(Mode.PAUSED)
+        elif cmd.kind == "resume" and self.mode == Mode.PAUSED:
+            self.mode = Mode.HOLD
+        elif cmd.kind == "land":
+            self._hold(Mode.LAND)
+        self.counters[f"command_{cmd.kind}"] += 1
+
+    def on_proposals(self, p: Proposals, now_ns: int) -> str:
+        """Accept or refuse a plan; returns '' when accepted, else the reason (also counted)."""
+        self.last_link_ns = now_ns
+        reason = self._judge(p, now_ns)
+        if reason:
+            self.counters["plans_refused"] += 1
+            key = reason.split(" ")[0] if reason else ""
+            self.counters[f"refused_{key}"] += 1
+            log.debug("plan %d refused: %s", p.header.seq, reason)
+            return reason
+        sp = self.last_setpoint
+        start = np.array([sp.north_m, sp.east_m])
+        speed = float(np.hypot(sp.north_m_s, sp.east_m_s))
+        self.trajectory = time_parameterise(p.waypoints_ne[p.chosen].astype(np.float64), start, speed,
+                                            self.cfg.max_speed_m_s, self.cfg.max_accel_m_s2)
+        self.trajectory_start_ns = now_ns
+        self.last_plan_ns = now_ns
+        self.mode = Mode.FOLLOW
+        self.counters["plans_accepted"] += 1
+        self._pending_latency_stamp_ns = p.map_stamp_ns or None
+        return ""
+
+    def _judge(self, p: Proposals, now_ns: int) -> str:
+        if self.mode in (Mode.PAUSED, Mode.LAND):
+            return f"{self.mode.value} mode: plans ignored"
+        if p.chosen < 0:
+            return "no_choice: the ground station found no valid proposal"
+        if p.map_stamp_ns and (now_ns - p.map_stamp_ns) * 1e-9 > self.cfg.max_plan_age_s:
+            return f"stale: plan answers a map {(now_ns - p.map_stamp_ns) * 1e-9:.2f} s old"
+        if self.latest_map is None:
+            return "no_map: no local map to check the plan against"
+        verdict = check_plan(p.waypoints_ne[p.chosen].astype(np.float64), self.latest_map, self.cfg.drone_radius_m,
+                             self.home_ne, self.cfg.geofence_radius_m)
+        return "" if verdict.ok else f"unsafe: {verdict.reason}"
+
+    # ------------------------------------------------------------------ output
+
+    def _hold(self, mode: Mode) -> None:
+        sp = self.last_setpoint
+        self.hold_ne = np.array([sp.north_m, sp.east_m])
+        self.trajectory = None
+        if self.mode != mode:
+            self.counters[f"enter_{mode.value}"] += 1
+        self.mode = mode
+
+    def setpoint(self, now_ns: int) -> Setpoint:
+        """The setpoint to stream now (position + velocity at the flight height, yaw along the path)."""
+        if self.mode == Mode.FOLLOW:
+            if (now_ns - self.last_link_ns) * 1e-9 > self.cfg.link_lost_s:
+                log.warning("ground station link lost: %s", self.cfg.link_lost_action)
+                self._hold(Mode.LAND if self.cfg.link_lost_action == "land" else Mode.HOLD)
+                self.counters["link_lost"] += 1
+            elif (now_ns - self.last_plan_ns) * 1e-9 > self.cfg.plan_timeout_s:
+                self._hold(Mode.HOLD)
+                self.counters["plan_timeout"] += 1
+        if self.mode == Mode.HOLD and (now_ns - self.last_link_ns) * 1e-9 > self.cfg.link_lost_s \
+                and self.cfg.link_lost_action == "land":
+            self._hold(Mode.LAND)
+            self.counters["link_lost"] += 1
+        if self.mode == Mode.FOLLOW and self.trajectory is not None:
+            pos, vel = self.trajectory.sample((now_ns - self.trajectory_start_ns) * 1e-9)
+            yaw = path_yaw_rad(vel, self.yaw_rad)
+            if self._pending_latency_stamp_ns is not None:
+                self.latencies_ms.append((now_ns - self._pending_latency_stamp_ns) * 1e-6)
+                self._pending_latency_stamp_ns = None
+        else:
+            pos, vel, yaw = self.hold_ne, np.zeros(2), self.yaw_rad
+        self.yaw_rad = yaw
+        self.last_setpoint = Setpoint(float(pos[0]), float(pos[1]), self.flight_down_m, float(vel[0]), float(vel[1]), yaw)
+        return self.last_setpoint
