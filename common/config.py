@@ -74,6 +74,15 @@ class CameraConfig:
     min_range_m: float = opt(0.2, "closer returns are dropped (the sensor's minimum z)")
     max_range_m: float = opt(8.0, "farther returns are reported as 0 (no data)")
     noise: bool = opt(True, "simulate depth noise and dropouts")
+    hfov_deg: float = opt(0.0, "horizontal field of view; 0 = the preset's (d435 87 deg, d415 65 deg)")
+    noise_rel: float = opt(0.001, "depth noise sigma per metre of depth (sigma = rel*z + stereo*z^2)")
+    noise_stereo_per_m: float = opt(0.0035, "stereo term of the noise sigma (subpixel / (fx * baseline)), 1/m")
+    edge_dropout: float = opt(0.5, "probability a pixel at a depth discontinuity returns no data")
+    edge_jump_rel: float = opt(0.05, "relative depth jump to a neighbour that marks a pixel as an edge")
+    grazing_max_deg: float = opt(80.0, "surfaces seen more obliquely than this (from the normal) return no data")
+    random_dropout: float = opt(0.002, "probability any pixel returns no data")
+    serial: str = opt("", "live camera: serial number to open; empty = the first camera found")
+    filters: list[str] = opt([], "live/playback SDK post-processing: decimation, threshold, spatial, temporal, hole_filling")
 
 
 @dataclass
@@ -142,6 +151,22 @@ class TrainConfig:
 
 
 @dataclass
+class SimConfig:
+    world: str = opt("maze", "world kind (corridor_L, corridor_T, corridor_X, rooms, hall_pillars, clutter, dead_end, maze) or a .yaml/.json/.pgm file")
+    world_seed: int = opt(0, "seed of a generated world (same seed, same world)")
+    pgm_resolution_m: float = opt(0.05, "cell size of a .pgm world")
+    route: list[str] = opt([], "forced junction choices for generated worlds, e.g. ['left', 'straight']")
+    speed_m_s: float = opt(0.8, "scripted path: flying speed along the world's centre-line")
+    vio_hz: float = opt(100.0, "VIO pose rate (30-200 Hz)")
+    vio_noise_m: float = opt(0.005, "VIO white position noise sigma per sample")
+    vio_noise_rad: float = opt(0.002, "VIO white attitude noise sigma per sample")
+    vio_drift_m_per_sqrt_s: float = opt(0.01, "VIO position random-walk drift")
+    vio_drift_rad_per_sqrt_s: float = opt(0.002, "VIO yaw random-walk drift")
+    seed: int = opt(0, "seed of the camera noise and VIO noise")
+    render_threads: int = opt(1, "ray-casting threads (0 = all cores)")
+
+
+@dataclass
 class Config:
     transport: TransportConfig = dataclasses.field(default_factory=TransportConfig)
     map: MapConfig = dataclasses.field(default_factory=MapConfig)
@@ -149,6 +174,7 @@ class Config:
     autopilot: AutopilotConfig = dataclasses.field(default_factory=AutopilotConfig)
     pilot: PilotConfig = dataclasses.field(default_factory=PilotConfig)
     planner: PlannerConfig = dataclasses.field(default_factory=PlannerConfig)
+    sim: SimConfig = dataclasses.field(default_factory=SimConfig)
     train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
 
 
