@@ -1,0 +1,120 @@
+"""The planner the ground station runs: TPNet for k proposals, then TSNet on all k in one batch.
+
+`Planner(weights=None)` loads the shipped checkpoints in groundstation/weights/ (tpnet.pt and
+tsnet.pt). `weights` may name another directory holding both files, or one combined file written
+by `save_combined`. A missing file, a file of the wrong kind, or a TPNet and TSNet trained for
+different grids is a `CheckpointError` naming the file.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+from groundstation import checkpoints
+from groundstation.checkpoints import CheckpointError
+from groundstation.models.tpnet import traversable_probability
+
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+
+
+class PlannerInputError(ValueError):
+    """Grids of the wrong shape, dtype or values for the loaded model."""
+
+
+def _resolve(weights: str | Path | None) -> tuple[dict[str, Any], dict[str, Any], str]:
+    path = Path(weights) if weights else WEIGHTS_DIR
+    if path.is_dir():
+        tp, ts = path / "tpnet.pt", path / "tsnet.pt"
+        for p in (tp, ts):
+            if not p.is_file():
+                hint = " (the shipped weights are missing: reinstall, or train with `forkpath train`)" if not weights else ""
+                raise CheckpointError(f"weights file not found: {p}{hint}")
+        return checkpoints.load(tp, "tpnet"), checkpoints.load(ts, "tsnet"), str(path)
+    if not path.is_file():
+        raise CheckpointError(f"weights not found: {path}")
+    try:
+        combined = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise CheckpointError(f"weights file {path} is not readable: {exc}") from exc
+    if not isinstance(combined, dict) or combined.get("kind") != "planner":
+        raise CheckpointError(f"{path} is not a combined planner file (expected kind 'planner'; or pass a directory)")
+    return combined["tpnet"], combined["tsnet"], str(path)
+
+
+def save_combined(tpnet_path: str | Path, tsnet_path: str | Path, out: str | Path) -> None:
+    """One file holding both checkpoints (what `planner.weights` may point at)."""
+    checkpoints.save(out, {"format": checkpoints.FORMAT, "kind": "planner",
+                           "tpnet": checkpoints.load(tpnet_path, "tpnet"), "tsnet": checkpoints.load(tsnet_path, "tsnet")})
+
+
+def _model(ckpt: dict[str, Any], kind: str, source: str) -> torch.nn.Module:
+    if ckpt.get("kind") != kind:
+        raise CheckpointError(f"{source}: expected a {kind} checkpoint, got {ckpt.get('kind')!r}")
+    model = checkpoints.build_model(kind, ckpt["model_config"])
+    try:
+        model.load_state_dict(ckpt["state_dict"])
+    except RuntimeError as exc:
+        raise CheckpointError(f"{source}: {kind} weights do not match the model config they carry: {exc}") from exc
+    return model.eval()
+
+
+class Planner:
+    """k trajectory proposals per grid: propose(grids) -> (waypoints, scores, proposals)."""
+
+    def __init__(self, weights: str | Path | None = None, device: str = "cpu") -> None:
+        tp_ckpt, ts_ckpt, self.source = _resolve(weights)
+        self.device = torch.device(device)
+        self.tpnet = _model(tp_ckpt, "tpnet", self.source).to(self.device)
+        self.tsnet = _model(ts_ckpt, "tsnet", self.source).to(self.device)
+        g_tp, g_ts = tp_ckpt["grid"], ts_ckpt["grid"]
+        if (g_tp["rows"], g_tp["cols"]) != (g_ts["rows"], g_ts["cols"]) or abs(g_tp["resolution_m"] - g_ts["resolution_m"]) > 1e-9:
+            raise CheckpointError(f"{self.source}: TPNet grid {g_tp} and TSNet grid {g_ts} differ")
+        self.rows, self.cols = int(g_tp["rows"]), int(g_tp["cols"])
+        self.resolution_m = float(g_tp["resolution_m"])
+        self.k = int(tp_ckpt["model_config"]["k"])
+        self.n_waypoints = int(ts_ckpt["model_config"]["n_waypoints"])
+
+    def describe(self) -> dict[str, Any]:
+        return {"rows": self.rows, "cols": self.cols, "resolution_m": self.resolution_m, "k": self.k,
+                "T": self.n_waypoints, "channels": ["occupied", "free", "unknown", "track"], "weights": self.source}
+
+    def check_grids(self, grids: Any) -> NDArray[np.uint8]:
+        """Raise PlannerInputError unless grids is (N, 4, rows, cols) uint8 of 0/1, channels 0-2 one-hot."""
+        if not isinstance(grids, np.ndarray):
+            raise PlannerInputError(f"grids: expected a numpy array, got {type(grids).__name__}")
+        if grids.dtype != np.uint8:
+            raise PlannerInputError(f"grids: expected dtype uint8, got {grids.dtype}")
+        want = (4, self.rows, self.cols)
+        if grids.ndim != 4 or grids.shape[1:] != want:
+            raise PlannerInputError(f"grids: expected shape (N, {', '.join(map(str, want))}), got {grids.shape}")
+        if grids.size and int(grids.max()) > 1:
+            raise PlannerInputError(f"grids: values must be 0 or 1, found {int(grids.max())}")
+        if grids.size and not np.all(grids[:, :3].sum(axis=1) == 1):
+            raise PlannerInputError("grids: channels occupied/free/unknown must be one-hot (exactly one set per cell)")
+        return grids
+
+    @torch.inference_mode()
+    def propose(self, grids: NDArray[np.uint8]) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float16]]:
+        """grids (N, 4, H, W) uint8 -> waypoints (N, k, T, 2) float32 grid (row, col) from the top-left
+        corner, scores (N, k) float32 in [0, 1], proposals (N, k, H, W) float16 traversable probability."""
+        g = self.check_grids(grids)
+        n, k, t = g.shape[0], self.k, self.n_waypoints
+        if n == 0:
+            return (np.zeros((0, k, t, 2), np.float32), np.zeros((0, k), np.float32),
+                    np.zeros((0, k, self.rows, self.cols), np.float16))
+        x = torch.from_numpy(g).to(self.device).float()
+        out = self.tpnet(x)
+        prob = traversable_probability(out["logits"])  # (N, k, H, W)
+        occupied = x[:, 0:1].expand(n, k, self.rows, self.cols)
+        ts_in = torch.stack([prob, occupied], dim=2).reshape(n * k, 2, self.rows, self.cols)
+        wps = self.tsnet(ts_in).reshape(n, k, t, 2)
+        wps[..., 0].clamp_(0.0, float(self.rows))
+        wps[..., 1].clamp_(0.0, float(self.cols))
+        scores = torch.sigmoid(out["conf_logits"])
+        return (wps.cpu().numpy().astype(np.float32), scores.cpu().numpy().astype(np.float32),
+                prob.cpu().numpy().astype(np.float16))

@@ -1,0 +1,74 @@
+"""`forkpath propose INPUT.npz --out OUT.npz`: batch inference with TPNet + TSNet.
+
+INPUT holds `grids` (N, 4, H, W) uint8 (occupied, free, unknown, track; 0/1; the first three
+one-hot) at the model's grid size and resolution. OUT gets `waypoints` (N, k, T, 2) float32 grid
+cells (row, col) from the window's top-left corner, `scores` (N, k) float32 and `proposals`
+(N, k, H, W) float16. `--describe` prints the model's grid size, resolution, k and T as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from common.cli import UserError, add_config_arguments, config_from_args
+from groundstation.checkpoints import CheckpointError
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("input", nargs="?", metavar="INPUT.npz", help="file with a 'grids' array (N, 4, H, W) uint8")
+    parser.add_argument("--out", metavar="OUT.npz", help="where to write waypoints, scores and proposals")
+    parser.add_argument("--describe", action="store_true", help="print grid size, resolution, k and T as JSON and exit")
+    parser.add_argument("--weights", help="weights directory or combined file (default: planner.weights, else shipped)")
+    parser.add_argument("--batch-size", type=int, default=32, help="grids per network call")
+    add_config_arguments(parser)
+
+
+def read_grids(path: Path) -> np.ndarray:
+    if not path.is_file():
+        raise UserError(f"input not found: {path}")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            if "grids" not in data.files:
+                raise UserError(f"{path}: no 'grids' array (found: {', '.join(data.files) or 'none'})")
+            return data["grids"]
+    except (ValueError, OSError, zipfile.BadZipFile) as exc:
+        raise UserError(f"{path}: not a readable .npz file ({exc})") from exc
+
+
+def run(args: argparse.Namespace) -> int:
+    from groundstation.inference import Planner, PlannerInputError  # torch only when needed
+
+    cfg = config_from_args(args)
+    try:
+        planner = Planner(args.weights or cfg.planner.weights or None, device=cfg.planner.device)
+    except CheckpointError as exc:
+        raise UserError(str(exc)) from exc
+    if args.describe:
+        print(json.dumps(planner.describe()))
+        return 0
+    if not args.input or not args.out:
+        raise UserError("give INPUT.npz and --out OUT.npz (or --describe)")
+    src, dst = Path(args.input), Path(args.out)
+    if dst.resolve() == src.resolve():
+        raise UserError("--out must not be the input file")
+    if args.batch_size < 1:
+        raise UserError("--batch-size must be >= 1")
+    grids = read_grids(src)
+    try:
+        planner.check_grids(grids)
+        parts = [planner.propose(grids[i : i + args.batch_size]) for i in range(0, max(1, len(grids)), args.batch_size)]
+    except PlannerInputError as exc:
+        raise UserError(f"{src}: {exc}") from exc
+    waypoints, scores, proposals = (np.concatenate([p[j] for p in parts]) for j in range(3))
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_name(dst.name + ".tmp.npz")
+    np.savez_compressed(tmp, waypoints=waypoints, scores=scores, proposals=proposals)
+    os.replace(tmp, dst)
+    print(json.dumps({"out": str(dst), "n": int(len(grids)), "k": planner.k, "T": planner.n_waypoints}))
+    return 0

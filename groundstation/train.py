@@ -1,0 +1,491 @@
+"""`forkpath train tpnet|tsnet`: one readable training script for both networks.
+
+CPU by default. Under torchrun (WORLD_SIZE > 1) it runs DDP over gloo, one shard of every epoch
+per process; only rank 0 validates, logs and writes checkpoints. Every epoch ends with a
+validation pass and one JSON line in OUT/metrics.jsonl; OUT/last.pt (with optimizer state) is
+written at least every `train.checkpoint_every_s` and `--resume` continues from it; OUT/best.pt holds
+the best validation weights only (the file to ship).
+
+Optimiser: AdamW with warm-up and cosine decay by default: on a 20-minute CPU budget it converges
+in far fewer steps than the paper's SGD; `--set train.optimizer='sgd' --set train.lr=0.05
+--set train.lr_decay='step'` gives the paper's SGD with step decay. With `train.time_budget_s`
+the schedule is driven by whichever of steps or wall time runs out first.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import math
+import os
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import nn
+from torch.nn import functional as F
+from tqdm import tqdm
+
+from common.cli import UserError, add_config_arguments, config_from_args
+from common.config import TrainConfig
+from groundstation import checkpoints
+from groundstation.losses import (
+    TPNetLossWeights,
+    dilate_paths,
+    head_win_counts,
+    obstacle_loss,
+    pair_losses,
+    sample_goal,
+    tpnet_loss,
+    waypoint_loss,
+    wta_epsilon,
+)
+from groundstation.models.tpnet import TPNetConfig, traversable_probability
+from groundstation.models.tsnet import TSNetConfig
+
+log = logging.getLogger("forkpath.train")
+
+
+@dataclass
+class Split:
+    """One dataset split held in memory (uint8 grids are ~200 kB a sample).
+
+    grids (N, 4, H, W) uint8; path_masks (N, G, H, W) uint8; waypoints (N, G, T, 2) float32 (row, col);
+    n_goals (N,) int64.
+    """
+
+    grids: torch.Tensor
+    path_masks: torch.Tensor
+    waypoints: torch.Tensor
+    n_goals: torch.Tensor
+
+    def __len__(self) -> int:
+        return int(self.grids.shape[0])
+
+    @staticmethod
+    def from_arrays(arrays: dict[str, np.ndarray], limit: int = 0) -> Split:
+        """Check shapes and dtypes of the dataset arrays and wrap them (first `limit` samples if > 0)."""
+        for key in ("grids", "path_masks", "waypoints", "n_goals"):
+            if key not in arrays:
+                raise UserError(f"dataset lacks '{key}'")
+        sl = slice(0, limit) if limit > 0 else slice(None)
+        grids = torch.as_tensor(np.ascontiguousarray(arrays["grids"][sl]))
+        masks = torch.as_tensor(np.ascontiguousarray(arrays["path_masks"][sl]))
+        wps = torch.as_tensor(np.ascontiguousarray(arrays["waypoints"][sl], dtype=np.float32))
+        n_goals = torch.as_tensor(np.asarray(arrays["n_goals"][sl], dtype=np.int64))
+        n = grids.shape[0]
+        if grids.dtype != torch.uint8 or grids.ndim != 4 or grids.shape[1] != 4:
+            raise UserError(f"grids: expected (N, 4, H, W) uint8, got {tuple(grids.shape)} {grids.dtype}")
+        if masks.ndim != 4 or masks.shape[0] != n or masks.shape[2:] != grids.shape[2:]:
+            raise UserError(f"path_masks: expected (N, G, H, W) matching grids, got {tuple(masks.shape)}")
+        if wps.ndim != 4 or wps.shape[:2] != masks.shape[:2] or wps.shape[3] != 2:
+            raise UserError(f"waypoints: expected (N, G, T, 2), got {tuple(wps.shape)}")
+        if n_goals.shape != (n,) or bool((n_goals < 0).any()) or bool((n_goals > masks.shape[1]).any()):
+            raise UserError("n_goals: expected (N,) with values in [0, G]")
+        return Split(grids, masks.to(torch.uint8), wps, n_goals)
+
+
+def load_split(root: str, split: str, limit: int = 0) -> tuple[Split, dict[str, Any]]:
+    """Read a split of a `forkpath datagen` dataset into memory -> (Split, grid {rows, cols, resolution_m})."""
+    from groundstation.dataset import ShardDataset  # owned by datagen; imported only when training
+
+    if not (Path(root) / "manifest.json").is_file():
+        raise UserError(f"no dataset at {root} (expected {root}/manifest.json; make one with `forkpath datagen`)")
+    ds = ShardDataset(root, split)
+    n = len(ds) if limit <= 0 else min(limit, len(ds))
+    if n == 0:
+        raise UserError(f"dataset {root} has no '{split}' samples")
+    keys = ("grids", "path_masks", "waypoints", "n_goals")
+    items = [ds[i] for i in range(n)]
+    arrays = {k: np.stack([np.asarray(it[k]) for it in items]) for k in keys}
+    manifest = json.loads((Path(root) / "manifest.json").read_text())
+    return Split.from_arrays(arrays), grid_from_manifest(manifest, arrays["grids"].shape[2:])
+
+
+def grid_from_manifest(manifest: dict[str, Any], shape: tuple[int, ...]) -> dict[str, Any]:
+    spec = manifest.get("grid") or manifest.get("grid_spec") or {}
+    resolution = float(spec.get("resolution_m", 0.05))
+    return {"rows": int(shape[0]), "cols": int(shape[1]), "resolution_m": resolution}
+
+
+# --------------------------------------------------------------------------- distributed
+
+
+@dataclass
+class Dist:
+    rank: int = 0
+    world: int = 1
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def setup_distributed() -> Dist:
+    """torchrun sets WORLD_SIZE/RANK/MASTER_ADDR; gloo works on CPUs and across machines."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return Dist()
+    if not dist.is_initialized():
+        dist.init_process_group("gloo")
+    return Dist(dist.get_rank(), dist.get_world_size())
+
+
+def _any_rank(flag: bool, d: Dist) -> bool:
+    if d.world == 1:
+        return flag
+    t = torch.tensor([1.0 if flag else 0.0])
+    dist.all_reduce(t, op=dist.ReduceOp.MAX)
+    return bool(t.item() > 0)
+
+
+# --------------------------------------------------------------------------- batches
+
+
+def _flip(batch: dict[str, torch.Tensor], cols: int, gen: torch.Generator) -> dict[str, torch.Tensor]:
+    """Mirror a random half of the batch left-right (cols -> W - cols for waypoints)."""
+    n = batch["grids"].shape[0]
+    f = torch.rand(n, generator=gen) < 0.5
+    out = dict(batch)
+    for key in ("grids", "path_masks"):
+        out[key] = torch.where(f.view(n, 1, 1, 1), batch[key].flip(-1), batch[key])
+    mirrored = batch["waypoints"].clone()
+    mirrored[..., 1] = cols - mirrored[..., 1]
+    out["waypoints"] = torch.where(f.view(n, 1, 1, 1), mirrored, batch["waypoints"])
+    return out
+
+
+def _batch(split: Split, idx: torch.Tensor) -> dict[str, torch.Tensor]:
+    return {
+        "grids": split.grids[idx],
+        "path_masks": split.path_masks[idx],
+        "waypoints": split.waypoints[idx],
+        "n_goals": split.n_goals[idx],
+    }
+
+
+def soft_proposal(mask: torch.Tensor, radius_cells: torch.Tensor | int, blur_cells: int = 2) -> torch.Tensor:
+    """A proposal-like map from a ground-truth path: widen by radius (per sample), then box blur.
+
+    mask (B, H, W) {0,1}; radius_cells int or (B,) int64 in [0, 4] -> (B, H, W) float in [0, 1].
+    """
+    m = mask.float().unsqueeze(1)
+    radius = torch.as_tensor(radius_cells).expand(m.shape[0])
+    widened = torch.stack([F.max_pool2d(m, 2 * r + 1, 1, r) for r in range(5)], dim=0)  # (5, B, 1, H, W)
+    m = widened[radius, torch.arange(m.shape[0])]
+    k = 2 * blur_cells + 1
+    return F.avg_pool2d(m, k, 1, blur_cells, count_include_pad=False).squeeze(1)
+
+
+def tsnet_inputs(
+    batch: dict[str, torch.Tensor],
+    gen: torch.Generator,
+    train: bool,
+    tpnet: nn.Module | None,
+    tpnet_share: float,
+    path_radius_cells: int,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """One (proposal, occupied) input and its waypoint target per sample that has a goal.
+
+    -> x (B', 2, H, W) float, target (B', T, 2). Proposals come from the ground-truth mask (softened,
+    randomly widened while training) or, for a `tpnet_share` of samples, from TPNet's head that best
+    matches that ground truth (what TSNet sees at inference).
+    """
+    keep = batch["n_goals"] > 0
+    b = {k: v[keep] for k, v in batch.items()}
+    n = b["grids"].shape[0]
+    goal = sample_goal(b["n_goals"], gen) if train else torch.zeros(n, dtype=torch.long)
+    rows = torch.arange(n)
+    mask = b["path_masks"][rows, goal]
+    radius = torch.randint(1, 5, (n,), generator=gen) if train else torch.full((n,), 2)
+    proposal = soft_proposal(mask, radius)
+    if tpnet is not None and n > 0:
+        use = torch.rand(n, generator=gen) < tpnet_share
+        if bool(use.any()):
+            with torch.no_grad():
+                logits = tpnet(b["grids"][use].float())["logits"]
+                target = dilate_paths(mask[use].unsqueeze(1), path_radius_cells)
+                best = pair_losses(logits, target, 10.0)[:, :, 0].argmin(dim=1)
+                prob = traversable_probability(logits)
+                proposal[use] = prob[torch.arange(prob.shape[0]), best]
+    x = torch.stack([proposal, b["grids"][:, 0].float()], dim=1)
+    return x, b["waypoints"][rows, goal]
+
+
+# --------------------------------------------------------------------------- schedule
+
+
+def lr_factor(cfg: TrainConfig, step: int, progress: float) -> float:
+    warm = min(1.0, (step + 1) / max(1, cfg.warmup_steps))
+    if cfg.lr_decay == "cosine":
+        return warm * (0.02 + 0.98 * 0.5 * (1.0 + math.cos(math.pi * min(progress, 1.0))))
+    if cfg.lr_decay == "step":
+        return warm * (1.0 if progress < 0.6 else 0.1 if progress < 0.85 else 0.01)
+    raise UserError(f"train.lr_decay: unknown {cfg.lr_decay!r} (use 'cosine' or 'step')")
+
+
+def make_optimizer(cfg: TrainConfig, model: nn.Module) -> torch.optim.Optimizer:
+    if cfg.optimizer == "adamw":
+        return torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    if cfg.optimizer == "sgd":
+        return torch.optim.SGD(model.parameters(), lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay)
+    raise UserError(f"train.optimizer: unknown {cfg.optimizer!r} (use 'adamw' or 'sgd')")
+
+
+def model_config_for(kind: str, cfg: TrainConfig, grid: dict[str, Any], n_waypoints: int) -> dict[str, Any]:
+    if kind == "tpnet":
+        return checkpoints.model_config_dict(
+            TPNetConfig(k=cfg.k, skips=cfg.skips, dilation=cfg.dilation, deep_supervision=cfg.deep_supervision)
+        )
+    if kind == "tsnet":
+        return checkpoints.model_config_dict(TSNetConfig(rows=grid["rows"], cols=grid["cols"], n_waypoints=n_waypoints))
+    raise UserError(f"unknown model {kind!r} (use tpnet or tsnet)")
+
+
+# --------------------------------------------------------------------------- validation
+
+
+def _chunks(n: int, size: int) -> Iterator[torch.Tensor]:
+    for start in range(0, n, size):
+        yield torch.arange(start, min(n, start + size))
+
+
+@torch.no_grad()
+def validate_tpnet(model: nn.Module, split: Split, cfg: TrainConfig) -> dict[str, Any]:
+    """Deterministic: the hard minimum over k for every valid goal (not one random draw)."""
+    model.eval()
+    w = _loss_weights(cfg)
+    td_sum, obs_sum, pairs_n, batches = 0.0, 0.0, 0, 0
+    wins = torch.zeros(cfg.k, dtype=torch.long)
+    for idx in _chunks(len(split), cfg.batch_size):
+        b = _batch(split, idx)
+        out = model(b["grids"].float())
+        pairs = pair_losses(out["logits"], dilate_paths(b["path_masks"], cfg.path_radius_cells), w.pos_weight)
+        valid = torch.arange(pairs.shape[2]).unsqueeze(0) < b["n_goals"].unsqueeze(1)  # (N, G)
+        best, winner = pairs.min(dim=1)  # (N, G)
+        td_sum += float(best[valid].sum())
+        pairs_n += int(valid.sum())
+        wins += torch.bincount(winner[valid], minlength=cfg.k)[: cfg.k]
+        obs_sum += float(obstacle_loss(out["logits"], b["grids"][:, 0]))
+        batches += 1
+    model.train()
+    td = td_sum / max(1, pairs_n)
+    obs = obs_sum / max(1, batches)
+    return {"val_loss": td + cfg.obstacle_lambda * obs, "val_td": td, "val_obs": obs, "val_head_wins": wins.tolist()}
+
+
+@torch.no_grad()
+def validate_tsnet(model: nn.Module, split: Split, cfg: TrainConfig, grid: dict[str, Any]) -> dict[str, Any]:
+    model.eval()
+    gen = torch.Generator().manual_seed(0)
+    sq, ade, fde, n = 0.0, 0.0, 0.0, 0
+    for idx in _chunks(len(split), cfg.batch_size):
+        x, target = tsnet_inputs(_batch(split, idx), gen, False, None, 0.0, cfg.path_radius_cells)
+        if x.shape[0] == 0:
+            continue
+        pred = model(x)
+        sq += float(waypoint_loss(pred, target, grid["rows"], grid["cols"])) * x.shape[0]
+        dist_cells = (pred - target).norm(dim=2)
+        ade += float(dist_cells.mean(dim=1).sum())
+        fde += float(dist_cells[:, -1].sum())
+        n += x.shape[0]
+    model.train()
+    res = grid["resolution_m"]
+    n = max(1, n)
+    return {"val_loss": sq / n, "val_ade_m": ade / n * res, "val_fde_m": fde / n * res}
+
+
+def _loss_weights(cfg: TrainConfig) -> TPNetLossWeights:
+    return TPNetLossWeights(cfg.pos_weight, cfg.obstacle_lambda, 1.0, cfg.conf_weight)
+
+
+# --------------------------------------------------------------------------- training
+
+
+def train(
+    kind: str,
+    cfg: TrainConfig,
+    train_set: Split,
+    val_set: Split,
+    grid: dict[str, Any],
+    resume: bool = False,
+    progress: bool = True,
+    on_step: Callable[[int, float], None] | None = None,
+) -> dict[str, Any]:
+    """Train `kind` ('tpnet' | 'tsnet') into cfg.out; returns the last validation metrics."""
+    d = setup_distributed()
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
+    out_dir = Path(cfg.out)
+    n_waypoints = int(train_set.waypoints.shape[2])
+    model_config = model_config_for(kind, cfg, grid, n_waypoints)
+    torch.manual_seed(cfg.seed)  # identical initial weights on every rank
+    model = checkpoints.build_model(kind, model_config)
+    optimizer = make_optimizer(cfg, model)
+    epoch, step, batch_in_epoch, elapsed_before, best_val = 0, 0, 0, 0.0, math.inf
+    last_path, best_path = out_dir / "last.pt", out_dir / "best.pt"
+    if resume and last_path.is_file():
+        ckpt = checkpoints.load(last_path, kind)
+        if ckpt["model_config"] != model_config:
+            raise UserError(f"--resume: {last_path} was trained with {ckpt['model_config']}, config now gives {model_config}")
+        model.load_state_dict(ckpt["state_dict"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        epoch, step, batch_in_epoch = ckpt["epoch"], ckpt["step"], ckpt["batch_in_epoch"]
+        elapsed_before, best_val = ckpt["elapsed_s"], ckpt.get("best_val", math.inf)
+        if d.main:
+            log.info("resumed %s at epoch %d step %d", last_path, epoch, step)
+    elif resume and d.main:
+        log.info("--resume: no %s yet, starting fresh", last_path)
+    tpnet_teacher: nn.Module | None = None
+    if kind == "tsnet" and cfg.tsnet_tpnet:
+        tpnet_teacher, _ = checkpoints.load_model(cfg.tsnet_tpnet, "tpnet")
+    net: nn.Module = nn.parallel.DistributedDataParallel(model) if d.world > 1 else model
+    net.train()
+
+    steps_per_epoch = len(train_set) // d.world // cfg.batch_size
+    if steps_per_epoch == 0:
+        raise UserError(f"{len(train_set)} training samples are fewer than one batch of {cfg.batch_size} per process")
+    total_steps = steps_per_epoch * cfg.epochs
+    weights = _loss_weights(cfg)
+    t_start = time.monotonic() - elapsed_before
+    last_save = time.monotonic()
+    metrics_path = out_dir / "metrics.jsonl"
+    if d.main:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    metrics: dict[str, Any] = {}
+
+    def progress_of(s: int) -> float:
+        p = s / total_steps
+        if cfg.time_budget_s > 0:
+            p = max(p, (time.monotonic() - t_start) / cfg.time_budget_s)
+        return p
+
+    def checkpoint(with_optimizer: bool, extra: dict[str, Any]) -> dict[str, Any]:
+        c: dict[str, Any] = {
+            "format": checkpoints.FORMAT, "kind": kind, "model_config": model_config,
+            "state_dict": model.state_dict(), "grid": grid, "n_waypoints": n_waypoints,
+            "train_config": dataclasses.asdict(cfg), "epoch": epoch, "step": step,
+            "elapsed_s": time.monotonic() - t_start, "metrics": metrics, "best_val": best_val,
+            "train_samples": len(train_set), "world_size": d.world,
+        }
+        if with_optimizer:
+            c["optimizer"] = optimizer.state_dict()
+        c.update(extra)
+        return c
+
+    stop = False
+    while epoch < cfg.epochs and not stop:
+        gen = torch.Generator().manual_seed(cfg.seed * 100_003 + epoch)  # same order on every rank
+        order = torch.randperm(len(train_set), generator=gen)[: steps_per_epoch * d.world * cfg.batch_size]
+        local = order[d.rank :: d.world]
+        aug = torch.Generator().manual_seed(cfg.seed * 7919 + epoch * 31 + d.rank)
+        sums: dict[str, float] = {}
+        n_done = 0
+        wins = torch.zeros(cfg.k, dtype=torch.long)
+        bar = tqdm(
+            range(batch_in_epoch, steps_per_epoch), desc=f"{kind} epoch {epoch}", disable=not (progress and d.main),
+            mininterval=5.0, leave=False,
+        )
+        for b_i in bar:
+            batch = _batch(train_set, local[b_i * cfg.batch_size : (b_i + 1) * cfg.batch_size])
+            if cfg.flip:
+                batch = _flip(batch, grid["cols"], aug)
+            p = progress_of(step)
+            for group in optimizer.param_groups:
+                group["lr"] = cfg.lr * lr_factor(cfg, step, p)
+            if kind == "tpnet":
+                eps = wta_epsilon(p, cfg.wta_eps_start, cfg.wta_eps_end)
+                out = net(batch["grids"].float())
+                targets = dilate_paths(batch["path_masks"], cfg.path_radius_cells)
+                loss, parts = tpnet_loss(out, batch["grids"][:, 0], targets, batch["n_goals"], eps, weights, aug)
+                wins += head_win_counts(parts["winners"], cfg.k)
+                part_values = {k: float(v) for k, v in parts.items() if k != "winners"}
+            else:
+                x, target = tsnet_inputs(batch, aug, True, tpnet_teacher, cfg.tsnet_tpnet_share, cfg.path_radius_cells)
+                pred = net(x)
+                loss = waypoint_loss(pred, target, grid["rows"], grid["cols"])
+                part_values = {}
+            if not torch.isfinite(loss):
+                raise RuntimeError(f"{kind}: loss is {float(loss)} at step {step}; lower train.lr")
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            step += 1
+            batch_in_epoch = b_i + 1
+            n_done += 1
+            for k_, v in {"loss": loss.item(), **part_values}.items():
+                sums[k_] = sums.get(k_, 0.0) + v
+            bar.set_postfix(loss=f"{sums['loss'] / n_done:.4f}")
+            if on_step is not None:
+                on_step(step, loss.item())
+            over_time = cfg.time_budget_s > 0 and time.monotonic() - t_start >= cfg.time_budget_s
+            if _any_rank(over_time, d):
+                stop = True
+                break
+            if d.main and time.monotonic() - last_save >= cfg.checkpoint_every_s:
+                checkpoints.save(last_path, checkpoint(True, {"batch_in_epoch": batch_in_epoch}))
+                last_save = time.monotonic()
+        bar.close()
+        epoch_complete = batch_in_epoch >= steps_per_epoch
+        if d.main:
+            val = validate_tpnet(model, val_set, cfg) if kind == "tpnet" else validate_tsnet(model, val_set, cfg, grid)
+            metrics = {
+                "epoch": epoch, "step": step, "elapsed_s": round(time.monotonic() - t_start, 1),
+                "lr": optimizer.param_groups[0]["lr"],
+                **{f"train_{k_}": v / max(1, n_done) for k_, v in sums.items()},
+                **val,
+            }
+            if kind == "tpnet":
+                metrics["train_head_wins"] = wins.tolist()
+                metrics["wta_epsilon"] = wta_epsilon(progress_of(step), cfg.wta_eps_start, cfg.wta_eps_end)
+            with metrics_path.open("a") as fh:
+                fh.write(json.dumps(metrics) + "\n")
+            log.info("%s", json.dumps(metrics))
+            if val["val_loss"] < best_val:
+                best_val = val["val_loss"]
+                checkpoints.save(best_path, checkpoint(False, {}))
+        if epoch_complete:
+            epoch, batch_in_epoch = epoch + 1, 0
+        if d.main:
+            checkpoints.save(last_path, checkpoint(True, {"batch_in_epoch": batch_in_epoch}))
+            last_save = time.monotonic()
+        if d.world > 1:
+            dist.barrier()
+    return metrics
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("model", choices=["tpnet", "tsnet"], help="which network to train")
+    parser.add_argument("--data", help="dataset root (default: train.data)")
+    parser.add_argument("--out", help="run directory (default: train.out)")
+    parser.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_config_arguments(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    config = config_from_args(args)
+    cfg = config.train
+    if args.data:
+        cfg.data = args.data
+    if args.out:
+        cfg.out = args.out
+    if cfg.k < 1:
+        raise UserError("train.k must be >= 1")
+    train_set, grid = load_split(cfg.data, "train", cfg.max_train_samples)
+    val_set, _ = load_split(cfg.data, "val", cfg.max_val_samples)
+    metrics = train(args.model, cfg, train_set, val_set, grid, resume=args.resume, progress=not args.no_progress)
+    if dist.is_initialized():
+        dist.destroy_process_group()
+    print(json.dumps(metrics))
+    return 0
