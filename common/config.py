@@ -167,6 +167,26 @@ class SimConfig:
 
 
 @dataclass
+class DatagenConfig:
+    out: str = opt("data/train", "dataset directory (shards + manifest.json)")
+    scenes: int = opt(3000, "samples to generate")
+    seed: int = opt(0, "master seed: same seed and config, same samples")
+    labeller: str = opt("geodesic", "'geodesic' (exact, fast) or 'rrtstar' (OMPL, the paper's labeller)")
+    source: str = opt("mixed", "'sim' worlds, 'pgm' real floor plans, or 'mixed' (every pgm_every-th shard from pgm)")
+    pgm_every: int = opt(4, "in 'mixed', one shard in this many comes from the real floor plans")
+    sensor: str = opt("visibility", "'camera' (sim depth camera + onboard mapper) or 'visibility' (2D rays, fast)")
+    fov_deg: float = opt(87.0, "horizontal field of view of the 'visibility' sensor (D435)")
+    shard_size: int = opt(64, "samples per shard file (one world per shard)")
+    g_max: int = opt(8, "goal slots per sample")
+    n_waypoints: int = opt(16, "T: waypoints per TSNet target")
+    clearance_cells: float = opt(2.0, "paths keep this many cells from occupied cells")
+    scene_spacing_m: float = opt(0.5, "flight distance between two scenes of one flight")
+    warmup_m: float = opt(1.0, "flight distance before the first scene (builds map and track)")
+    rrt_planner: str = opt("rrtstar", "OMPL planner of the 'rrtstar' labeller: rrtstar, informed, bitstar")
+    rrt_time_s: float = opt(1.0, "OMPL time per goal for the 'rrtstar' labeller")
+
+
+@dataclass
 class Config:
     transport: TransportConfig = dataclasses.field(default_factory=TransportConfig)
     map: MapConfig = dataclasses.field(default_factory=MapConfig)
@@ -176,6 +196,7 @@ class Config:
     planner: PlannerConfig = dataclasses.field(default_factory=PlannerConfig)
     sim: SimConfig = dataclasses.field(default_factory=SimConfig)
     train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
+    datagen: DatagenConfig = dataclasses.field(default_factory=DatagenConfig)
 
 
 T = TypeVar("T")
