@@ -94,19 +94,24 @@ class Split:
 
 def load_split(root: str, split: str, limit: int = 0) -> tuple[Split, dict[str, Any]]:
     """Read a split of a `forkpath datagen` dataset into memory -> (Split, grid {rows, cols, resolution_m})."""
-    from groundstation.dataset import ShardDataset  # owned by datagen; imported only when training
+    from groundstation.dataset import DatasetError, ShardDataset, read_shard  # owned by datagen
 
-    if not (Path(root) / "manifest.json").is_file():
-        raise UserError(f"no dataset at {root} (expected {root}/manifest.json; make one with `forkpath datagen`)")
-    ds = ShardDataset(root, split)
-    n = len(ds) if limit <= 0 else min(limit, len(ds))
-    if n == 0:
+    try:
+        ds = ShardDataset(root, split)
+        parts: list[dict[str, np.ndarray]] = []
+        total = 0
+        for shard in ds.shards:  # whole shards at once: far faster than item by item
+            if limit > 0 and total >= limit:
+                break
+            parts.append(read_shard(shard))
+            total += len(parts[-1]["grids"])
+    except DatasetError as exc:
+        raise UserError(str(exc)) from exc
+    if total == 0:
         raise UserError(f"dataset {root} has no '{split}' samples")
     keys = ("grids", "path_masks", "waypoints", "n_goals")
-    items = [ds[i] for i in range(n)]
-    arrays = {k: np.stack([np.asarray(it[k]) for it in items]) for k in keys}
-    manifest = json.loads((Path(root) / "manifest.json").read_text())
-    return Split.from_arrays(arrays), grid_from_manifest(manifest, arrays["grids"].shape[2:])
+    arrays = {k: np.concatenate([p[k] for p in parts]) for k in keys}
+    return Split.from_arrays(arrays, limit), grid_from_manifest(ds.manifest, arrays["grids"].shape[2:])
 
 
 def grid_from_manifest(manifest: dict[str, Any], shape: tuple[int, ...]) -> dict[str, Any]:

@@ -1,0 +1,110 @@
+"""Training: a few steps lower the loss, checkpoints round-trip and resume, DDP over gloo with 2 processes."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from common.cli import UserError
+from common.config import TrainConfig
+from groundstation import checkpoints
+from groundstation.train import Split, load_split, train
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # --import-mode=importlib: sibling helper by path
+import nets_fixtures as nf  # noqa: E402
+
+GRID = {"rows": 128, "cols": 128, "resolution_m": 0.05}
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _cfg(out: Path, **kw: object) -> TrainConfig:
+    base = dict(out=str(out), epochs=1, batch_size=4, threads=1, warmup_steps=1, checkpoint_every_s=0.0,
+                max_val_samples=4, wta_eps_start=0.0, wta_eps_end=0.0)
+    base.update(kw)
+    return TrainConfig(**base)  # type: ignore[arg-type]
+
+
+@pytest.fixture(scope="module")
+def splits() -> tuple[Split, Split]:
+    return Split.from_arrays(nf.make_arrays(16, 0)), Split.from_arrays(nf.make_arrays(4, 1))
+
+
+@pytest.mark.parametrize("kind", ["tpnet", "tsnet"])
+def test_a_few_steps_lower_the_loss(kind: str, splits: tuple[Split, Split], tmp_path: Path) -> None:
+    losses: list[float] = []
+    train(kind, _cfg(tmp_path, epochs=3, lr=3e-3), *splits, GRID, progress=False, on_step=lambda s, loss: losses.append(loss))
+    assert len(losses) == 12
+    assert sum(losses[-3:]) / 3 < 0.8 * sum(losses[:3]) / 3, losses
+
+
+def test_checkpoint_round_trip_and_resume(splits: tuple[Split, Split], tmp_path: Path) -> None:
+    metrics = train("tpnet", _cfg(tmp_path, k=2), *splits, GRID, progress=False)
+    model, ckpt = checkpoints.load_model(tmp_path / "best.pt", "tpnet")
+    assert ckpt["model_config"]["k"] == 2 and ckpt["grid"] == GRID and "optimizer" not in ckpt
+    last = checkpoints.load(tmp_path / "last.pt")
+    assert "optimizer" in last and last["epoch"] == 1 and last["step"] == 4
+    rebuilt = checkpoints.build_model("tpnet", last["model_config"])
+    rebuilt.load_state_dict(last["state_dict"])
+    x = torch.rand(1, 4, 128, 128)
+    with torch.no_grad():
+        assert torch.equal(rebuilt.eval()(x)["logits"], model(x)["logits"])  # best == last after one epoch
+    lines = (tmp_path / "metrics.jsonl").read_text().splitlines()
+    assert json.loads(lines[-1])["val_loss"] == pytest.approx(metrics["val_loss"])
+    # resume: one more epoch continues the step count instead of starting over
+    train("tpnet", _cfg(tmp_path, k=2, epochs=2), *splits, GRID, resume=True, progress=False)
+    assert checkpoints.load(tmp_path / "last.pt")["step"] == 8
+    with pytest.raises(UserError, match="resume"):
+        train("tpnet", _cfg(tmp_path, k=3, epochs=3), *splits, GRID, resume=True, progress=False)
+
+
+def test_bad_checkpoints_are_clear_errors(tmp_path: Path) -> None:
+    with pytest.raises(checkpoints.CheckpointError, match="not found"):
+        checkpoints.load(tmp_path / "none.pt")
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(checkpoints.CheckpointError, match="not readable"):
+        checkpoints.load(tmp_path / "junk.pt")
+    with pytest.raises(checkpoints.CheckpointError, match="unknown keys"):
+        checkpoints.build_model("tpnet", {"k": 4, "colour": "red"})
+
+
+def test_too_few_samples_is_a_user_error(splits: tuple[Split, Split], tmp_path: Path) -> None:
+    with pytest.raises(UserError, match="fewer than one batch"):
+        train("tpnet", _cfg(tmp_path, batch_size=64), *splits, GRID, progress=False)
+
+
+def test_load_split_reads_the_shard_format(tmp_path: Path) -> None:
+    nf.write_dataset(tmp_path / "data", n_train=6, n_val=2, n_test=2)
+    split, grid = load_split(str(tmp_path / "data"), "train", limit=5)
+    assert len(split) == 5 and grid == GRID
+    with pytest.raises(UserError):
+        load_split(str(tmp_path / "missing"), "train")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.mark.timeout(240)
+def test_ddp_gloo_two_processes(tmp_path: Path) -> None:
+    data = nf.write_dataset(tmp_path / "data", n_train=16, n_val=4, n_test=2)
+    out = tmp_path / "run"
+    env = dict(os.environ, OMP_NUM_THREADS="1", GLOO_SOCKET_IFNAME="lo", PYTHONPATH=str(REPO))
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nnodes=1", "--nproc-per-node=2",
+           "--master-addr=127.0.0.1", f"--master-port={_free_port()}", "-m", "common.cli", "train", "tpnet",
+           "--data", str(data), "--out", str(out), "--no-progress",
+           "--set", "train.epochs=1", "--set", "train.batch_size=4", "--set", "train.threads=1"]
+    proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=200)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    last = checkpoints.load(out / "last.pt", "tpnet")
+    assert last["world_size"] == 2
+    assert last["step"] == 2  # 16 samples / 2 processes / batch 4
+    assert len((out / "metrics.jsonl").read_text().splitlines()) == 1  # only rank 0 logs
