@@ -43,6 +43,16 @@ def wrap_angle_rad(angle_rad: float | FloatArray) -> FloatArray | float:
     return float(wrapped) if np.ndim(wrapped) == 0 else wrapped
 
 
+def turn_class(relative_rad: float, half_width_rad: float = math.pi / 4) -> str:
+    """'straight', 'right', 'left' or 'back' for a bearing relative to a heading (clockwise positive)."""
+    rel = float(wrap_angle_rad(relative_rad))
+    if abs(rel) <= half_width_rad:
+        return "straight"
+    if abs(rel) >= math.pi - half_width_rad:
+        return "back"
+    return "right" if rel > 0 else "left"
+
+
 # --------------------------------------------------------------------------- quaternions
 
 

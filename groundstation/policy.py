@@ -21,21 +21,11 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from common.frames import wrap_angle_rad
+from common.frames import turn_class, wrap_angle_rad
 from common.messages import LocalMap
 from common.plan_check import check_plan, clearance_map_m
 
 TURN_RAD = {"left": -math.pi / 2, "straight": 0.0, "right": math.pi / 2}
-CLASS_HALF_WIDTH_RAD = math.radians(45)
-
-
-def bearing_class(relative_rad: float) -> str:
-    """Class of a bearing relative to the desired heading (positive = clockwise = right)."""
-    if abs(relative_rad) <= CLASS_HALF_WIDTH_RAD:
-        return "straight"
-    if abs(relative_rad) >= math.pi - CLASS_HALF_WIDTH_RAD:
-        return "back"
-    return "right" if relative_rad > 0 else "left"
 
 
 @dataclass
@@ -118,7 +108,7 @@ def choose(
         state.cooldown_from_ne = None
 
     relative = np.array([wrap_angle_rad(b - state.desired_yaw_rad) for b in bearings])
-    classes = [bearing_class(r) for r in relative]
+    classes = [turn_class(r) for r in relative]
     ways = {classes[i] for i in np.flatnonzero(valid)} - {"back"}
 
     if state.route and len(ways) >= 2 and state.cooldown_from_ne is None:

@@ -24,6 +24,7 @@ from common.frames import (
     se3_inverse,
     se3_matrix,
     transform_points,
+    turn_class,
     wrap_angle_rad,
 )
 
@@ -129,3 +130,11 @@ class TestGrid:
         c = cell_centres(GridSpec(2, 3, 1.0))
         assert c.shape == (6, 2)
         np.testing.assert_allclose(c[4], [1.5, 1.5])
+
+
+def test_turn_class():
+    assert turn_class(0.1) == "straight"
+    assert turn_class(1.5) == "right"
+    assert turn_class(-1.5) == "left"
+    assert turn_class(3.0) == "back"
+    assert turn_class(2 * math.pi + 1.5) == "right"

@@ -4,7 +4,7 @@ import numpy as np
 
 from common.frames import GridSpec, WindowPose, grid_to_ned
 from common.messages import Header, LocalMap
-from groundstation.policy import PolicyState, bearing_class, choose
+from groundstation.policy import PolicyState, choose
 
 SPEC = GridSpec(64, 64, 0.05)
 
@@ -28,13 +28,6 @@ def proposals(m: LocalMap, ends_rc):
 
 
 LEFT, STRAIGHT, RIGHT, BACK = (32, 4), (4, 32), (32, 60), (60, 32)
-
-
-def test_bearing_class():
-    assert bearing_class(0.1) == "straight"
-    assert bearing_class(1.5) == "right"
-    assert bearing_class(-1.5) == "left"
-    assert bearing_class(3.0) == "back"
 
 
 def test_route_choices_at_junction():

@@ -1,0 +1,136 @@
+"""The flight part of `forkpath onboard`: take off, stream the pilot's setpoints, land.
+
+Glue only: `Pilot` (pure) decides, `MavsdkLink` (the MAVSDK adapter) talks to the flight
+controller, `Transport` brings proposals and operator commands. The setpoint loop runs at
+`pilot.setpoint_hz` and never stops streaming while in offboard, whatever the ground station does.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import threading
+import time
+from typing import Any
+
+import numpy as np
+
+from common.config import Config
+from common.messages import Command, Header, LocalMap, Proposals, Status
+from common.transport import Transport
+from onboard.mavsdk_link import MavsdkLink
+from onboard.pilot import Mode, Pilot
+
+log = logging.getLogger("forkpath.flight")
+
+
+class Flight:
+    """One flight: wait for takeoff (command or `auto_takeoff`), follow plans until told to land."""
+
+    def __init__(self, cfg: Config, transport: Transport, auto_takeoff: bool = False) -> None:
+        self.cfg = cfg
+        self.transport = transport
+        self.drone_id = cfg.transport.drone_id
+        self.flight_down_m = -cfg.map.flight_height_m
+        self.pilot: Pilot | None = None
+        self.lock = threading.Lock()
+        self.takeoff_requested = threading.Event()
+        if auto_takeoff:
+            self.takeoff_requested.set()
+        self.land_requested = threading.Event()
+        self._early: LocalMap | None = None
+        self.state = "connecting"
+        self.seq = 0
+        transport.subscribe("proposals", self._on_proposals)
+        transport.subscribe("command", self._on_command)
+
+    # inputs arrive on Zenoh threads; the pilot is only touched under the lock
+    def on_map(self, m: LocalMap) -> None:
+        with self.lock:
+            if self.pilot is not None:
+                self.pilot.on_map(m)
+            else:
+                self._early = m
+
+    def _on_proposals(self, p: Any) -> None:
+        if not isinstance(p, Proposals):
+            return
+        with self.lock:
+            if self.pilot is not None:
+                self.pilot.on_proposals(p, time.time_ns())
+
+    def _on_command(self, cmd: Any) -> None:
+        if not isinstance(cmd, Command):
+            return
+        if cmd.kind == "takeoff":
+            self.takeoff_requested.set()
+        if cmd.kind == "land":
+            self.land_requested.set()
+        with self.lock:
+            if self.pilot is not None:
+                self.pilot.on_command(cmd)
+
+    def _status(self, pos: tuple[float, ...] | None, yaw_rad: float) -> Status:
+        self.seq += 1
+        counters: dict[str, int] = {}
+        if self.pilot is not None:
+            counters = {k: int(v) for k, v in self.pilot.counters.items()}
+        n, e, d = (pos[0], pos[1], pos[2]) if pos else (0.0, 0.0, 0.0)
+        mode = self.pilot.mode.value if self.pilot is not None else ""
+        return Status(Header(self.drone_id, self.seq, time.time_ns()), "pilot", self.state, n, e, d, yaw_rad,
+                      self.state not in ("connecting", "ready", "landed"), mode, counters)
+
+    async def fly(self, stop: threading.Event) -> dict[str, Any]:
+        """The whole flight; returns a summary (counters, latencies)."""
+        link = MavsdkLink(self.cfg.pilot.mavsdk_url)
+        await link.connect(timeout_s=30.0)
+        try:
+            await link.wait_ready(timeout_s=30.0)
+            self.state = "ready"
+            while not self.takeoff_requested.is_set():
+                if stop.is_set():
+                    return {}
+                self.transport.publish("status", self._status(None, 0.0))
+                await asyncio.sleep(0.2)
+            self.state = "taking_off"
+            await link.arm_and_takeoff(self.cfg.map.flight_height_m)
+            n, e, _, _, _ = await link.position_ned()
+            yaw = await link.yaw_rad()
+            with self.lock:
+                self.pilot = Pilot(self.cfg.pilot, self.flight_down_m, np.array([n, e]), yaw, time.time_ns())
+                if self._early is not None:
+                    self.pilot.on_map(self._early)
+            await self._send(link)
+            await link.start_offboard()
+            self.state = "flying"
+            await self._stream(link, stop)
+            self.state = "landing"
+            await link.stop_offboard()
+            await link.land_and_wait()
+            self.state = "landed"
+            self.transport.publish("status", self._status(await link.position_ned(), 0.0))
+        finally:
+            await link.close()
+        assert self.pilot is not None
+        return {"counters": dict(self.pilot.counters), "latencies_ms": list(self.pilot.latencies_ms)}
+
+    async def _send(self, link: MavsdkLink) -> None:
+        with self.lock:
+            assert self.pilot is not None
+            sp = self.pilot.setpoint(time.time_ns())
+        await link.set_setpoint(sp.north_m, sp.east_m, sp.down_m, sp.north_m_s, sp.east_m_s, sp.yaw_rad)
+
+    async def _stream(self, link: MavsdkLink, stop: threading.Event) -> None:
+        period_s = 1.0 / self.cfg.pilot.setpoint_hz
+        next_status = 0.0
+        next_tick = time.monotonic()
+        while not stop.is_set() and not self.land_requested.is_set():
+            await self._send(link)
+            if self.pilot is not None and self.pilot.mode == Mode.LAND:
+                break
+            if time.monotonic() >= next_status:
+                pos = await link.position_ned()
+                self.transport.publish("status", self._status(pos, self.pilot.yaw_rad if self.pilot else 0.0))
+                next_status = time.monotonic() + 0.5
+            next_tick += period_s
+            await asyncio.sleep(max(0.0, next_tick - time.monotonic()))

@@ -1,0 +1,147 @@
+"""Scoring a simulated flight against its world: collisions, clearance, distance, junction decisions.
+
+Pure code over the true vehicle states (from the mock autopilot) and the proposals seen during the
+flight; the picture is drawn with matplotlib (Agg, headless).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import ndimage
+
+from common.frames import turn_class
+from common.messages import Proposals, VehicleState
+from sim.world import World
+
+
+@dataclass
+class FlightLog:
+    """True states and a few proposals, appended from transport threads."""
+
+    stamps_ns: list[int] = field(default_factory=list)
+    positions_ned_m: list[NDArray[np.float64]] = field(default_factory=list)
+    proposals: list[Proposals] = field(default_factory=list)
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+    _last_proposal_ns: int = 0
+
+    def on_state(self, s: VehicleState) -> None:
+        with self._lock:
+            self.stamps_ns.append(s.header.stamp_ns)
+            self.positions_ned_m.append(np.array(s.position_ned_m, dtype=np.float64))
+
+    def on_proposals(self, p: Proposals) -> None:
+        with self._lock:  # keep one every 3 s for the picture
+            if p.header.stamp_ns - self._last_proposal_ns > 3_000_000_000:
+                self.proposals.append(p)
+                self._last_proposal_ns = p.header.stamp_ns
+
+    def track(self) -> NDArray[np.float64]:
+        with self._lock:
+            return np.array(self.positions_ned_m).reshape(-1, 3)
+
+    def times_s(self) -> NDArray[np.float64]:
+        with self._lock:
+            return (np.array(self.stamps_ns, dtype=np.float64) - (self.stamps_ns[0] if self.stamps_ns else 0)) * 1e-9
+
+    def distance_to(self, point_ne: NDArray[np.float64]) -> float:
+        with self._lock:
+            if not self.positions_ned_m:
+                return math.inf
+            return float(np.linalg.norm(self.positions_ned_m[-1][:2] - point_ne))
+
+
+def clearance_along(world: World, track_ne: NDArray[np.float64], height_m: float, resolution_m: float = 0.02) -> NDArray[np.float64]:
+    """Distance (m) from each track point to the nearest wall in the world's slice at `height_m`."""
+    occ, (origin_n, origin_e) = world.occupancy(height_m, resolution_m)
+    dist = ndimage.distance_transform_edt(~occ) * resolution_m
+    i = np.clip(((track_ne[:, 0] - origin_n) / resolution_m).astype(int), 0, occ.shape[0] - 1)
+    j = np.clip(((track_ne[:, 1] - origin_e) / resolution_m).astype(int), 0, occ.shape[1] - 1)
+    return dist[i, j]
+
+
+def score_flight(world: World, flight: FlightLog, collision_radius_m: float, height_m: float) -> dict[str, Any]:
+    track = flight.track()
+    t = flight.times_s()
+    airborne = track[:, 2] < -0.5 * height_m if len(track) else np.zeros(0, bool)
+    air = track[airborne]
+    if len(air) < 2:
+        return {"collisions": 0, "min_clearance_m": math.nan, "distance_m": 0.0, "mean_speed_m_s": 0.0,
+                "airborne_s": 0.0, "samples": int(len(track))}
+    clearance = clearance_along(world, air[:, :2], height_m)
+    touching = clearance < collision_radius_m
+    # count contacts, not samples: a collision is a run of touching samples
+    collisions = int(np.count_nonzero(np.diff(np.concatenate([[0], touching.astype(int)])) == 1))
+    distance = float(np.sum(np.linalg.norm(np.diff(air[:, :2], axis=0), axis=1)))
+    air_t = t[airborne]
+    duration = float(air_t[-1] - air_t[0])
+    return {
+        "collisions": collisions,
+        "min_clearance_m": round(float(clearance.min()), 3),
+        "distance_m": round(distance, 2),
+        "mean_speed_m_s": round(distance / duration, 3) if duration > 0 else 0.0,
+        "airborne_s": round(duration, 1),
+        "samples": int(len(track)),
+    }
+
+
+def junction_decisions(world: World, flight: FlightLog) -> list[dict[str, Any]]:
+    """For each junction of the world's route: the exit asked for and the exit the drone really took.
+
+    The exit taken is the direction, relative to the junction's arrival heading, of the first point
+    of the track that leaves the junction area after the track entered it.
+    """
+    track = flight.track()[:, :2]
+    out = []
+    for k, j in enumerate(world.junctions):
+        centre = np.array([j.north_m, j.east_m])
+        d = np.linalg.norm(track - centre, axis=1) if len(track) else np.zeros(0)
+        inside = np.flatnonzero(d < 0.5 * j.width_m + 0.3)
+        taken = "not reached"
+        if len(inside):
+            after = np.flatnonzero((d > 0.5 * j.width_m + 1.0) & (np.arange(len(d)) > inside[0]))
+            if len(after):
+                v = track[after[0]] - centre
+                taken = turn_class(math.atan2(v[1], v[0]) - j.heading_in_rad)
+            else:
+                taken = "not left"
+        out.append({"junction": k, "north_m": j.north_m, "east_m": j.east_m, "asked": j.choice, "taken": taken})
+    return out
+
+
+def write_picture(world: World, flight: FlightLog, path: Path, height_m: float) -> None:
+    """World slice, flown path, junctions and the proposals at a few moments, as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    res = 0.05
+    occ, (origin_n, origin_e) = world.occupancy(height_m, res)
+    fig, ax = plt.subplots(figsize=(8, 8))
+    extent = (origin_e, origin_e + occ.shape[1] * res, origin_n, origin_n + occ.shape[0] * res)
+    ax.imshow(occ, cmap="Greys", origin="lower", extent=extent, interpolation="nearest")
+    colours = ["tab:red", "tab:green", "tab:orange", "tab:blue", "tab:purple", "tab:brown"]
+    for p in flight.proposals:
+        for i, wp in enumerate(p.waypoints_ne):
+            ax.plot(wp[:, 1], wp[:, 0], color=colours[i % len(colours)], lw=2.5 if i == p.chosen else 0.8, alpha=0.8)
+    track = flight.track()
+    if len(track):
+        ax.plot(track[:, 1], track[:, 0], color="black", lw=1.5, label="flown path")
+    for k, j in enumerate(world.junctions):
+        ax.plot(j.east_m, j.north_m, "s", color="tab:cyan", ms=8)
+        ax.annotate(f"J{k}: {j.choice}", (j.east_m, j.north_m), textcoords="offset points", xytext=(6, 6))
+    ax.set_xlabel("east (m)")
+    ax.set_ylabel("north (m)")
+    ax.set_title(f"forkpath demo: {world.name} (proposals every 3 s, chosen bold)")
+    ax.set_aspect("equal")
+    ax.legend(loc="best")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
