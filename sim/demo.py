@@ -31,7 +31,7 @@ from common.cli import add_config_arguments, config_from_args
 from common.config import TransportConfig
 from common.messages import Command, Header, Proposals, Status, VehicleState
 from common.transport import Transport
-from sim.flight_report import FlightLog, junction_decisions, score_flight, write_picture
+from sim.flight_report import FlightLog, junction_decisions, mission_goal_ne, score_flight, write_picture
 from sim.world import World, save_world
 from sim.world_gen import generate_world
 
@@ -197,8 +197,8 @@ def operate(demo: Demo, hub: Transport, drone: str, flight: FlightLog, statuses:
         return False, err
     command("route", demo.route)
     command("takeoff")
-    end = demo.world.centerline_ne[-1] if len(demo.world.centerline_ne) else None
-    err = wait(lambda: end is not None and flight.distance_to(end) < 0.8, "the end of the route", deadline)
+    goal = mission_goal_ne(demo.world)
+    err = wait(lambda: flight.distance_to(goal) < 0.5, "the end of the route", deadline)
     if err:
         command("land")
         wait(lambda: statuses.get("pilot") is not None and statuses["pilot"].state == "landed", "landing",

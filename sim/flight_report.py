@@ -57,6 +57,15 @@ class FlightLog:
             return float(np.linalg.norm(self.positions_ned_m[-1][:2] - point_ne))
 
 
+def mission_goal_ne(world: World, short_m: float = 1.0) -> NDArray[np.float64]:
+    """Where the route's mission ends: `short_m` before the end of the centre-line (its end is a wall)."""
+    line = world.centerline_ne
+    if len(line) < 2:
+        raise ValueError(f"world {world.name} has no route centre-line to fly")
+    last = line[-1] - line[-2]
+    return line[-1] - last / np.linalg.norm(last) * min(short_m, 0.5 * float(np.linalg.norm(last)))
+
+
 def clearance_along(world: World, track_ne: NDArray[np.float64], height_m: float, resolution_m: float = 0.02) -> NDArray[np.float64]:
     """Distance (m) from each track point to the nearest wall in the world's slice at `height_m`."""
     occ, (origin_n, origin_e) = world.occupancy(height_m, resolution_m)

@@ -1,0 +1,63 @@
+import numpy as np
+
+from common.messages import Header, VehicleState
+from sim.flight_report import FlightLog, junction_decisions, mission_goal_ne, score_flight, write_picture
+from sim.world_gen import generate_world
+
+
+def fly_along(points_ne: np.ndarray, height_m: float = 1.0, step_m: float = 0.05) -> FlightLog:
+    log = FlightLog()
+    t = 0
+    for a, b in zip(points_ne[:-1], points_ne[1:], strict=True):
+        n = max(1, int(np.linalg.norm(b - a) / step_m))
+        for k in range(n):
+            p = a + (b - a) * k / n
+            log.on_state(VehicleState(Header("drone1", t, t * 50_000_000), np.array([p[0], p[1], -height_m]),
+                                      np.zeros(3), np.array([1.0, 0, 0, 0])))
+            t += 1
+    return log
+
+
+def mission_goal_line(world):
+    return np.concatenate([world.centerline_ne[:-1], mission_goal_ne(world)[None]])
+
+
+def test_mission_goal_stops_short_of_the_end_wall():
+    world = generate_world("maze", seed=1, route=["left", "right"], width_range_m=(1.6, 2.0))
+    goal = mission_goal_ne(world)
+    assert np.linalg.norm(goal - world.centerline_ne[-1]) == 1.0 or abs(np.linalg.norm(goal - world.centerline_ne[-1]) - 1.0) < 1e-9
+
+
+def test_centreline_flight_takes_the_asked_exits_without_collision(tmp_path):
+    world = generate_world("maze", seed=1, route=["left", "right"], width_range_m=(1.6, 2.0))
+    log = fly_along(mission_goal_line(world))
+    report = score_flight(world, log, 0.15, 1.0)
+    assert report["collisions"] == 0
+    assert report["min_clearance_m"] >= 0.7
+    assert report["distance_m"] > 5
+    assert report["mean_speed_m_s"] > 0.9  # 5 cm per 50 ms
+    decisions = junction_decisions(world, log)
+    assert [d["taken"] for d in decisions] == [d["asked"] for d in decisions] == ["left", "right"]
+    write_picture(world, log, tmp_path / "r.png", 1.0)
+    assert (tmp_path / "r.png").stat().st_size > 10_000
+
+
+def test_flight_into_a_wall_is_a_collision_and_a_wrong_turn_is_reported():
+    world = generate_world("corridor_T", seed=2, route=["left"], width_range_m=(1.6, 1.6))
+    j = world.junctions[0]
+    centre = np.array([j.north_m, j.east_m])
+    start = world.centerline_ne[0]
+    # arrive, then turn the other way (right of the arrival heading) and keep going into the wall
+    right = np.array([np.cos(j.heading_in_rad + np.pi / 2), np.sin(j.heading_in_rad + np.pi / 2)])
+    log = fly_along(np.array([start, centre, centre + 6.0 * right]))
+    decisions = junction_decisions(world, log)
+    assert decisions[0]["asked"] == "left"
+    assert decisions[0]["taken"] != "left"
+    if "right" not in j.exits:  # a left/straight T: the right turn ends in the wall
+        assert score_flight(world, log, 0.15, 1.0)["collisions"] >= 1
+
+
+def test_never_reached():
+    world = generate_world("corridor_L", seed=0)
+    log = fly_along(world.centerline_ne[:1].repeat(2, axis=0) + [[0, 0], [0.1, 0]])
+    assert junction_decisions(world, log)[0]["taken"] == "not reached"
