@@ -146,7 +146,9 @@ def send_command(transport: Transport, drone_id: str, kind: str, route: list[str
 
 
 def run(args: argparse.Namespace) -> int:
-    from groundstation.inference import Planner  # torch is imported only by the node that needs it
+    # torch is imported only by the node that needs it
+    from groundstation.checkpoints import CheckpointError
+    from groundstation.inference import Planner
 
     cfg = config_from_args(args)
     drone_id = args.drone or cfg.transport.drone_id
@@ -156,7 +158,10 @@ def run(args: argparse.Namespace) -> int:
         if args.send:
             send_command(transport, drone_id, args.send, route, heading or 0.0)
             return 0
-        model = Planner(cfg.planner.weights or None, device=cfg.planner.device)
+        try:
+            model = Planner(cfg.planner.weights or None, device=cfg.planner.device)
+        except (CheckpointError, OSError) as exc:
+            raise UserError(f"cannot load the planner's weights: {exc}") from None
         viewer = None
         if args.rrd or args.view:
             from groundstation.viewer import Viewer

@@ -1,0 +1,120 @@
+"""The ground-station node over real Zenoh on 127.0.0.1, with a scripted model standing in for the networks
+(the networks themselves are tested in test_inference.py)."""
+
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from common.cli import UserError
+from common.config import Config
+from common.messages import Command, Header, LocalMap, Proposals
+from common.transport import Transport, loopback_pair_configs
+from groundstation.node import GroundStation, parse_route, waypoints_to_ned
+
+ENDS = np.array([[64.0, 8.0], [8.0, 64.0], [64.0, 120.0], [120.0, 64.0]])  # left, straight, right, back
+
+
+class ScriptedModel:
+    """Four straight proposals from the drone to the window's left, front, right and back edges."""
+
+    def __init__(self):
+        self.batches = []
+
+    def propose(self, grids):
+        self.batches.append(len(grids))
+        n = len(grids)
+        line = np.linspace([64.0, 64.0], ENDS, 16, axis=1).astype(np.float32)  # (4, 16, 2)
+        wp = np.broadcast_to(line, (n, 4, 16, 2)).copy()
+        return wp, np.full((n, 4), 0.7, np.float32), np.zeros((n, 4, 128, 128), np.float16)
+
+
+def free_map(drone="drone1", seq=1, stamp_ns=None, yaw=0.0) -> LocalMap:
+    grid = np.zeros((4, 128, 128), np.uint8)
+    grid[1] = 1
+    return LocalMap(Header(drone, seq, time.time_ns() if stamp_ns is None else stamp_ns), grid, 0.05, 10.0, 5.0, yaw, -1.0)
+
+
+@pytest.fixture
+def nodes():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    a, b = loopback_pair_configs(port)
+    gs_t, drone_t = Transport(a), Transport(b)
+    model = ScriptedModel()
+    gs = GroundStation(Config(), model, gs_t)
+    stop = threading.Event()
+    thread = threading.Thread(target=gs.run, args=(stop,), daemon=True)
+    thread.start()
+    yield gs, drone_t, model
+    stop.set()
+    thread.join(5)
+    gs_t.close()
+    drone_t.close()
+
+
+def collect(drone_t, drone="drone1"):
+    got = []
+    drone_t.subscribe("proposals", got.append, drone_id=drone)
+    return got
+
+
+def wait_for(pred, timeout_s=10.0):
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def test_waypoints_to_ned_uses_window_pose():
+    m = free_map(yaw=np.pi / 2)
+    ne = waypoints_to_ned(np.array([[[64.0, 64.0], [8.0, 64.0]]], np.float32), m)
+    np.testing.assert_allclose(ne[0], [[10.0, 5.0], [10.0, 5.0 + 56 * 0.05]], atol=1e-5)
+
+
+def test_plans_each_map_and_follows_route(nodes):
+    gs, drone_t, _ = nodes
+    got = collect(drone_t)
+    for _ in range(3):
+        drone_t.publish("command", Command(Header("drone1", 1, time.time_ns()), "route", ["right"]))
+        time.sleep(0.1)
+    assert wait_for(lambda: (drone_t.publish("map", free_map()), len(got) > 0)[1])
+    p: Proposals = got[-1]
+    assert p.waypoints_rc.shape == (4, 16, 2)
+    assert p.chosen == 2  # right
+    assert gs.policies["drone1"].decisions[0].choice == "right"
+    np.testing.assert_allclose(p.waypoints_ne[1, -1], [10.0 + 56 * 0.05, 5.0], atol=1e-4)
+    assert p.map_stamp_ns > 0 and p.inference_ms >= 0
+
+
+def test_stale_maps_dropped_and_counted(nodes):
+    gs, drone_t, model = nodes
+    got = collect(drone_t)
+    assert wait_for(lambda: (drone_t.publish("map", free_map()), len(got) > 0)[1])
+    time.sleep(0.5)  # let the maps still in flight be planned
+    before = len(model.batches)
+    for seq in range(5):
+        drone_t.publish("map", free_map(seq=seq, stamp_ns=time.time_ns() - 5_000_000_000))
+    assert wait_for(lambda: gs.counters["stale_maps"] >= 1)
+    time.sleep(0.3)
+    assert len(model.batches) == before  # nothing planned for stale maps
+
+
+def test_several_drones(nodes):
+    gs, drone_t, _ = nodes
+    got_a, got_b = collect(drone_t, "alpha"), collect(drone_t, "bravo")
+    assert wait_for(lambda: (drone_t.publish("map", free_map("alpha")), drone_t.publish("map", free_map("bravo")),
+                             len(got_a) > 0 and len(got_b) > 0)[2])
+    assert all(p.header.drone_id == "alpha" for p in got_a)
+    assert all(p.header.drone_id == "bravo" for p in got_b)
+
+
+def test_parse_route():
+    assert parse_route("left, straight,right") == ["left", "straight", "right"]
+    with pytest.raises(UserError, match="route choices"):
+        parse_route("left,up")
