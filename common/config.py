@@ -57,6 +57,7 @@ class MapConfig:
     track_length: int = opt(200, "past poses kept for the track channel")
     pose_max_gap_s: float = opt(0.05, "depth frames with no pose within this gap are dropped")
     camera_clock_offset_s: float = opt(0.0, "added to camera stamps to bring them into the pose clock")
+    hit_max_range_m: float = opt(4.0, "farther returns bound free space but mark no obstacle (stereo error ~ z^2)")
     pixel_stride: int = opt(4, "use every Nth depth row and column: 4 at 848x480 is ~1 cell at max range, 16x less work")
     clear_no_return: bool = opt(False, "treat 0 (no data) pixels as free to max range; off: RealSense also gives 0 too close")
     min_valid_fraction: float = opt(0.02, "frames with fewer valid depth pixels are skipped and counted (lens covered)")
@@ -90,9 +91,15 @@ class AutopilotConfig:
     onboard_port: int = opt(14540, "UDP port the onboard MAVSDK listens on (PX4 SITL onboard link)")
     onboard_host: str = opt("127.0.0.1", "host the onboard link sends to")
     gcs_port: int = opt(0, "UDP port of a GCS (QGroundControl uses 14550); 0 = no GCS link")
+    gcs_host: str = opt("127.0.0.1", "host the GCS link sends to")
     local_port: int = opt(0, "UDP port the autopilot sends from; 0 = any free port")
+    gcs_local_port: int = opt(0, "UDP port the GCS link sends from (PX4 SITL: 18570); 0 = any free port")
     sim_rate_hz: float = opt(250.0, "fixed internal dynamics step rate")
     state_hz: float = opt(100.0, "rate of true-state publication on forkpath/<id>/sim/state")
+    publish_state: bool = opt(True, "`forkpath autopilot` publishes the true state on Zenoh sim/state")
+    home_lat_deg: float = opt(47.397742, "latitude of the local NED origin (PX4 SITL default)")
+    home_lon_deg: float = opt(8.545594, "longitude of the local NED origin")
+    home_alt_m: float = opt(488.0, "altitude AMSL of the local NED origin")
 
 
 @dataclass
