@@ -2,10 +2,10 @@
 
 Method (one goal = one way to go):
 1. Traversable space: free or past-track cells at least `clearance_cells` from obstacles
-   (`labellers.traversable`), plus the drone's own neighbourhood.
+   and 1.5 cells from unknown (`labellers.scene_traversable`), plus the drone's own neighbourhood.
 2. Reachable space: one Dijkstra from the drone over it (8-connected, `labellers.geodesic_field`).
 3. Candidate cells: reachable cells where the drone can leave what the window knows: the window
-   border band (`edge_margin_cells` wide) and frontiers (cells touching unknown), at least
+   border band (`edge_margin_cells` wide) and frontiers (cells two cells from unknown), at least
    `min_goal_dist_cells` of geodesic distance away (so the unknown wedge beside a limited-FOV
    camera at the drone does not count).
 4. Clusters: 8-connected components of the candidates. A component spanning more than
@@ -15,7 +15,9 @@ Method (one goal = one way to go):
    dropped, and so are clusters smaller than `min_cluster_cells` (mapping noise).
 6. One goal per cluster: among its cells with near-maximal clearance (the middle of a doorway or
    corridor), the one closest to the cluster's middle bearing; farthest first on ties.
-7. At most `max_goals` (the dataset's G_max) goals, the largest clusters kept, sorted by bearing
+7. Near-duplicates merged: a goal within `merge_dist_cells` of a bigger cluster's goal, with a
+   free straight line between them (two edges of one pillar's shadow), is dropped.
+8. At most `max_goals` (the dataset's G_max) goals, the largest clusters kept, sorted by bearing
    (left to right).
 
 So a dead end gives 0 goals, a corridor 1, a T junction 2, an X junction 3, an open room several.
@@ -46,6 +48,7 @@ class GoalParams:
     max_goals: int = 8  # the dataset's G_max
     good_clearance_frac: float = 0.7  # goal cells: clearance within this fraction of the cluster's best
     clearance_cap_cells: float = 6.0  # more clearance than this does not make a better goal
+    merge_dist_cells: float = 20.0  # goals closer than this, in sight of each other, are one choice
 
 
 def bearing_rad(cells_rc: FloatArray, start_rc: tuple[float, float]) -> FloatArray:
@@ -78,15 +81,15 @@ def detect_goals(
     g = lab.check_grid(grid)
     _, h, w = g.shape
     start = (h / 2.0, w / 2.0) if start_rc is None else (float(start_rc[0]), float(start_rc[1]))
-    open_cells = (g[lab.FREE] > 0) | (g[lab.TRACK] > 0) & (g[lab.OCC] == 0)
-    trav = lab.with_start_area(lab.traversable(g, p.clearance_cells), open_cells, start, p.clearance_cells + 1.0)
+    trav = lab.scene_traversable(g, start, p.clearance_cells)
     dist, _ = lab.geodesic_field(trav, start)
     reachable = np.isfinite(dist)
 
     border = np.zeros((h, w), dtype=bool)
     m = p.edge_margin_cells
     border[:m, :] = border[-m:, :] = border[:, :m] = border[:, -m:] = True
-    frontier = ndimage.binary_dilation(g[lab.UNKNOWN] > 0, structure=np.ones((3, 3), bool))
+    # traversable cells keep 1.5 cells off unknown, so frontier cells are those 2 cells away
+    frontier = ndimage.binary_dilation(lab.effective_unknown(g), structure=np.ones((3, 3), bool), iterations=2)
     candidates = reachable & (border | frontier) & (dist >= p.min_goal_dist_cells)
     if not candidates.any():
         return np.zeros((0, 2))
@@ -106,7 +109,15 @@ def detect_goals(
                 continue
             clusters.append((int(sel.sum()), _pick_goal(centres[sel], bearings[sel], rr[sel], cc[sel], clearance, dist, p)))
     clusters.sort(key=lambda t: -t[0])  # stable: ties keep scan order, so the result is deterministic
-    goals = np.array([goal for _, goal in clusters[: p.max_goals]]).reshape(-1, 2)
+    kept: list[FloatArray] = []
+    for _, goal in clusters:
+        if len(kept) >= p.max_goals:
+            break
+        near = [q for q in kept if np.linalg.norm(q - goal) < p.merge_dist_cells]
+        if near and lab.segments_valid(trav, np.array(near), np.repeat(goal[None], len(near), 0)).any():
+            continue
+        kept.append(goal)
+    goals = np.array(kept).reshape(-1, 2)
     return goals[np.argsort(bearing_rad(goals, start), kind="stable")]
 
 

@@ -15,10 +15,11 @@ Targets: `rasterise_4conn` gives the TPNet mask (every cell the polyline passes 
 4-connected), `smooth_waypoints` the TSNet target (T B-spline-smoothed waypoints, first at the
 drone, last at the goal, checked to stay in traversable space).
 
-Validity rule shared by everything here: a continuous point (r, c) is valid when the cell
-(floor r, floor c) is traversable; a segment is valid when points sampled every `SEGMENT_STEP`
-cells along it are. Traversable space is free (or past-track) space eroded by a clearance, so the
-sub-step corners a sampled check could clip are still that clearance away from any obstacle.
+Validity: a continuous point (r, c) is valid when the cell (floor r, floor c) is traversable; the
+geodesic labeller checks segments exactly (every crossed cell), OMPL samples them every
+`SEGMENT_STEP` cells (its discrete motion validator). Traversable space is open space eroded by a
+clearance (2 cells from occupied, 1.5 from unknown), so the sub-step corners OMPL may clip are still
+well inside open space: both labellers' masks and waypoints are checked against open space.
 """
 
 from __future__ import annotations
@@ -52,18 +53,43 @@ def check_grid(grid: NDArray[np.uint8]) -> NDArray[np.uint8]:
     return arr.astype(np.uint8, copy=False)
 
 
-def traversable(grid: NDArray[np.uint8], clearance_cells: float = 2.0) -> BoolGrid:
-    """Cells a path may use: free or past track, at least `clearance_cells` from any occupied cell.
+SMALL_HOLE_CELLS = 4  # unknown specks up to this size inside seen space are sensor gaps, not frontiers
+UNKNOWN_CLEARANCE_CELLS = 1.5  # keeps paths off unknown cells' corners (below the sampling step's reach)
 
-    Unknown cells are never traversable but need no clearance (frontier goals sit next to them).
+
+def effective_unknown(grid: NDArray[np.uint8]) -> BoolGrid:
+    """Unknown cells minus the small specks (<= SMALL_HOLE_CELLS, 8-connected) that gaps between rays leave."""
+    g = check_grid(grid)
+    unknown = g[UNKNOWN] > 0
+    labels, n = ndimage.label(unknown, structure=np.ones((3, 3), bool))
+    if n == 0:
+        return unknown
+    sizes = np.bincount(labels.ravel())
+    small = sizes <= SMALL_HOLE_CELLS
+    small[0] = False
+    return unknown & ~small[labels]
+
+
+def open_space(grid: NDArray[np.uint8]) -> BoolGrid:
+    """Cells a drone may be in: free, past track (unless occupied), and unknown specks inside seen space."""
+    g = check_grid(grid)
+    return ((g[FREE] > 0) | (g[TRACK] > 0) | (g[UNKNOWN] > 0)) & (g[OCC] == 0) & ~effective_unknown(g)
+
+
+def traversable(grid: NDArray[np.uint8], clearance_cells: float = 2.0) -> BoolGrid:
+    """Cells a path may use: open space at least `clearance_cells` from any occupied cell and
+    `UNKNOWN_CLEARANCE_CELLS` from unknown (frontier goals then sit two cells from the unknown).
+
     grid: (4, H, W) one-hot occupied/free/unknown + track. Returns (H, W) bool.
     """
     g = check_grid(grid)
-    open_cells = (g[FREE] > 0) | ((g[TRACK] > 0) & (g[OCC] == 0))
-    if clearance_cells <= 0:
-        return open_cells
-    dist_to_occ = ndimage.distance_transform_edt(g[OCC] == 0)
-    return open_cells & (dist_to_occ > clearance_cells)
+    out = open_space(g)
+    unknown = effective_unknown(g)
+    if unknown.any():
+        out &= ndimage.distance_transform_edt(~unknown) > UNKNOWN_CLEARANCE_CELLS
+    if clearance_cells > 0:
+        out &= ndimage.distance_transform_edt(g[OCC] == 0) > clearance_cells
+    return out
 
 
 def with_start_area(trav: BoolGrid, free: BoolGrid, start_rc: tuple[float, float], radius_cells: float) -> BoolGrid:
@@ -76,6 +102,23 @@ def with_start_area(trav: BoolGrid, free: BoolGrid, start_rc: tuple[float, float
     if 0 <= r < h and 0 <= c < w:
         out[r, c] = True  # the drone's own cell: it is there, so it is not an obstacle
     return out
+
+
+def start_area(grid: NDArray[np.uint8], start_rc: tuple[float, float], radius_cells: float) -> BoolGrid:
+    """Non-occupied cells within `radius_cells` of the drone: its body is there, so they are not obstacles
+    even where the camera has not seen them (beside it, below its minimum range)."""
+    g = check_grid(grid)
+    return with_start_area(np.zeros(g.shape[1:], bool), g[OCC] == 0, start_rc, radius_cells)
+
+
+def scene_traversable(grid: NDArray[np.uint8], start_rc: tuple[float, float], clearance_cells: float = 2.0) -> BoolGrid:
+    """The space labels are planned in: `traversable` plus the drone's start area (radius clearance + 1)."""
+    return traversable(grid, clearance_cells) | start_area(grid, start_rc, clearance_cells + 1.0)
+
+
+def scene_open(grid: NDArray[np.uint8], start_rc: tuple[float, float], clearance_cells: float = 2.0) -> BoolGrid:
+    """The space labels must stay in (checked): `open_space` plus the drone's start area."""
+    return open_space(grid) | start_area(grid, start_rc, clearance_cells + 1.0)
 
 
 def _check_point(p: tuple[float, float] | FloatArray, shape: tuple[int, int], name: str) -> FloatArray:
@@ -98,23 +141,52 @@ def points_valid(trav: BoolGrid, pts: FloatArray) -> NDArray[np.bool_]:
     return out
 
 
-def segments_valid(trav: BoolGrid, a: FloatArray, b: FloatArray, step: float = SEGMENT_STEP) -> NDArray[np.bool_]:
-    """Validity of segments a[i] -> b[i] (both (M, 2)), sampled every `step` cells. Returns (M,)."""
+def segments_valid(trav: BoolGrid, a: FloatArray, b: FloatArray) -> NDArray[np.bool_]:
+    """Exact validity of segments a[i] -> b[i] (both (M, 2)): every cell a segment crosses is traversable.
+
+    The segment is cut where it crosses grid lines; the midpoint of every piece lies inside one
+    crossed cell, and those cells plus both endpoints are checked (touching a cell corner only,
+    a single point, does not count as entering it). Returns (M,) bool.
+    """
+    a = np.atleast_2d(np.asarray(a, dtype=np.float64))
+    b = np.atleast_2d(np.asarray(b, dtype=np.float64))
+    d = b - a
+    ts = [np.zeros((len(a), 1)), np.ones((len(a), 1))]
+    for axis in (0, 1):
+        lo = np.floor(np.minimum(a[:, axis], b[:, axis])) + 1.0
+        count = np.maximum(np.ceil(np.maximum(a[:, axis], b[:, axis])) - lo, 0).astype(np.int64)
+        k_max = int(count.max(initial=0))
+        if k_max == 0:
+            continue
+        lines = lo[:, None] + np.arange(k_max)[None, :]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (lines - a[:, axis, None]) / d[:, axis, None]
+        ts.append(np.where(np.arange(k_max)[None, :] < count[:, None], t, 1.0))
+    t_all = np.sort(np.clip(np.concatenate(ts, axis=1), 0.0, 1.0), axis=1)
+    mids = 0.5 * (t_all[:, :-1] + t_all[:, 1:])
+    pts = a[:, None, :] + mids[:, :, None] * d[:, None, :]
+    return np.all(points_valid(trav, pts), axis=1) & points_valid(trav, a) & points_valid(trav, b)
+
+
+def segments_valid_sampled(trav: BoolGrid, a: FloatArray, b: FloatArray, step: float = SEGMENT_STEP) -> NDArray[np.bool_]:
+    """Validity of segments sampled every `step` cells: the rule OMPL's motion validator applies."""
     a = np.atleast_2d(a)
     b = np.atleast_2d(b)
-    length = float(np.max(np.linalg.norm(b - a, axis=1), initial=0.0))
-    n = max(2, int(math.ceil(length / step)) + 1)
-    t = np.linspace(0.0, 1.0, n)[None, :, None]
-    pts = a[:, None, :] + t * (b - a)[:, None, :]
-    return np.all(points_valid(trav, pts), axis=1)
+    out = np.empty(len(a), dtype=bool)
+    for i, (p, q) in enumerate(zip(a, b, strict=True)):  # per segment: sample positions must not depend on the batch
+        n = max(2, int(math.ceil(float(np.linalg.norm(q - p)) / step)) + 1)
+        t = np.linspace(0.0, 1.0, n)[:, None]
+        out[i] = bool(points_valid(trav, p + t * (q - p)).all())
+    return out
 
 
-def path_valid(trav: BoolGrid, path: FloatArray, step: float = SEGMENT_STEP) -> bool:
-    """True when every segment of the polyline (N, 2) is valid."""
+def path_valid(trav: BoolGrid, path: FloatArray, exact: bool = True) -> bool:
+    """True when every segment of the polyline (N, 2) is valid (exactly, or sampled as OMPL does)."""
     path = np.asarray(path, dtype=np.float64)
     if len(path) == 1:
         return bool(points_valid(trav, path).all())
-    return bool(segments_valid(trav, path[:-1], path[1:], step).all())
+    check = segments_valid if exact else segments_valid_sampled
+    return bool(check(trav, path[:-1], path[1:]).all())
 
 
 def path_length(path: FloatArray) -> float:
@@ -261,7 +333,7 @@ def rrtstar_paths(
             trav, (float(start[0]), float(start[1])), (float(g[0]), float(g[1])), planner=planner,
             time_limit_s=time_limit_s, seed=None if seed is None else seed + k,
         )
-        out.append(path if path is not None and path_valid(trav, path) else None)
+        out.append(path if path is not None and path_valid(trav, path, exact=False) else None)
     return out
 
 
@@ -293,7 +365,9 @@ def rasterise_4conn(path: FloatArray, shape: tuple[int, int]) -> NDArray[np.uint
         t_dr = abs(1.0 / d[0]) if d[0] != 0 else math.inf
         t_dc = abs(1.0 / d[1]) if d[1] != 0 else math.inf
         mark(r, c)
-        for _ in range(abs(r_end - r) + abs(c_end - c)):
+        for _ in range(abs(r_end - r) + abs(c_end - c)):  # each step cuts this distance by >= 1
+            if (r, c) == (r_end, c_end):
+                break
             if t_max_r < t_max_c:
                 r += step_r
                 t_max_r += t_dr
@@ -327,35 +401,40 @@ def resample_polyline(path: FloatArray, n: int) -> FloatArray:
 def smooth_waypoints(
     space: BoolGrid, path: FloatArray, n_waypoints: int = 16, smoothing_cells: float = 1.0
 ) -> FloatArray:
-    """TSNet target: `n_waypoints` (T, 2) along a cubic smoothing B-spline of the path.
+    """TSNet target: `n_waypoints` (T, 2) equally spaced along a cubic smoothing B-spline of the path.
 
     The spline (scipy splprep) is fitted to the path densified every ~2 cells with a residual of
-    about `smoothing_cells` per point; its endpoints are pinned to the drone and the goal. If the
-    curve or the waypoint polyline leaves `space` (H, W) bool (the free space: paths run at a
-    clearance inside it, so smoothing has room to cut corners), the smoothing is halved down to an
-    interpolating spline, and as a last resort the path itself is resampled by arc length (check
-    the result with `path_valid` if that matters).
+    about `smoothing_cells` per point; its endpoints are pinned to the drone and the goal. The curve
+    must stay in `space` (H, W) bool (the open space: paths run at a clearance inside it, so the
+    smoothing has room to cut corners); the smoothing is halved down to an interpolating spline
+    until it does. Preferred: also the straight chords between consecutive waypoints stay in
+    `space`; where T is too coarse for that (long paths with sharp turns), the waypoints of the
+    first valid curve are returned, and with no valid curve the path itself is resampled. The
+    waypoints always lie on a collision-free curve, hence in `space`.
     """
     path = np.asarray(path, dtype=np.float64)
     length = path_length(path)
     if length < 1e-6:
         return np.repeat(path[:1], n_waypoints, axis=0)
     dense = resample_polyline(path, max(8, int(math.ceil(length / 2.0)) + 1))
-    # Drop duplicates splprep cannot take.
-    keep = np.concatenate([[True], np.linalg.norm(np.diff(dense, axis=0), axis=1) > 1e-9])
+    keep = np.concatenate([[True], np.linalg.norm(np.diff(dense, axis=0), axis=1) > 1e-9])  # splprep needs distinct points
     dense = dense[keep]
     weights = np.ones(len(dense))
     weights[[0, -1]] = 100.0  # pin the endpoints
     s = len(dense) * smoothing_cells**2
+    fallback: FloatArray | None = None
     for _ in range(6):
         try:
-            tck, _u = interpolate.splprep([dense[:, 0], dense[:, 1]], w=weights, s=s, k=3)
+            tck, _u = interpolate.splprep([dense[:, 0], dense[:, 1]], w=weights, s=s, k=min(3, len(dense) - 1))
         except (ValueError, TypeError):
             break
         curve = np.stack(interpolate.splev(np.linspace(0.0, 1.0, 8 * n_waypoints), tck), axis=1)
         curve[0], curve[-1] = path[0], path[-1]
-        wps = resample_polyline(curve, n_waypoints)
-        if path_valid(space, curve) and path_valid(space, wps):
-            return wps
-        s *= 0.5 if s > 0.05 else 0.0
-    return resample_polyline(path, n_waypoints)
+        if path_valid(space, curve):
+            wps = resample_polyline(curve, n_waypoints)
+            if path_valid(space, wps):
+                return wps
+            if fallback is None:
+                fallback = wps
+        s = s * 0.5 if s > 0.05 else 0.0
+    return fallback if fallback is not None else resample_polyline(path, n_waypoints)
