@@ -56,7 +56,7 @@ PARAM_SPECS: dict[str, ParamSpec] = {
     "COM_DISARM_LAND": ParamSpec(2.0, "f", -1.0, 20.0, "auto-disarm this long after landing, s (<0 off)"),
     "COM_DISARM_PRFLT": ParamSpec(10.0, "f", -1.0, 20.0, "auto-disarm if armed this long without takeoff, s (<0 off)"),
     "LNDMC_TRIG_TIME": ParamSpec(1.0, "f", 0.1, 10.0, "land detector: on ground and still this long = landed, s"),
-    "MAV_SYS_ID": ParamSpec(1, "i", 1, 250, "MAVLink system id (read only here: always 1)"),
+    "MAV_SYS_ID": ParamSpec(1, "i", 1, 1, "MAVLink system id (fixed at 1 here)"),
     "SYS_AUTOSTART": ParamSpec(4001, "i", 0, 9999999, "airframe: 4001 = generic quadrotor x"),
     # Not in PX4: the mock's own model parameters.
     "SIM_LAG_T": ParamSpec(0.15, "f", 0.0, 1.0, "mock only: first-order lag of the acceleration response, s"),

@@ -120,11 +120,11 @@ class MockAutopilot:
     @property
     def local_port(self) -> int:
         """UDP port the onboard link sends from (and listens on)."""
-        return self._links[0][0].local_port if self._links else 0
+        return self._links[0][0].local_port if self._threads else 0
 
     @property
     def gcs_local_port(self) -> int:
-        return self._links[1][0].local_port if len(self._links) > 1 else 0
+        return self._links[1][0].local_port if self._threads and len(self._links) > 1 else 0
 
     def true_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
         """(position_ned_m (3,), velocity_ned_m_s (3,), q_wxyz (4,) body FRD -> NED, stamp_ns wall clock)."""
@@ -171,6 +171,7 @@ class MockAutopilot:
 
     def _open_links(self) -> None:
         cfg = self.cfg
+        self._links = []
         bind_host = "127.0.0.1" if is_loopback(cfg.onboard_host) else "0.0.0.0"
         onboard = UdpLink("onboard", (bind_host, cfg.local_port), (cfg.onboard_host, cfg.onboard_port),
                           SYSTEM_ID, COMPONENT_ID)
@@ -182,8 +183,7 @@ class MockAutopilot:
 
     def _close_links(self) -> None:
         for link, _ in self._links:
-            link.close()
-        self._links = []
+            link.close()  # the list stays, so counters survive stop()
 
     def _rx_loop(self) -> None:
         import select
