@@ -283,8 +283,13 @@ class Playback:
             except Exception as exc:  # delivered to the consumer instead of dying in the SDK thread
                 put(exc)
 
+        playing = threading.Event()
+
         def on_status(status: Any) -> None:
-            if status == rs.playback_status.stopped:
+            # a 'stopped' left over from ending the previous iteration early arrives before 'playing'
+            if status == rs.playback_status.playing:
+                playing.set()
+            elif status == rs.playback_status.stopped and playing.is_set():
                 put(_END)
 
         self._playback.set_status_changed_callback(on_status)
@@ -338,6 +343,12 @@ def _timedelta0() -> Any:
 
 
 # --------------------------------------------------------------------------- live camera
+
+
+def connected_serials() -> list[str]:
+    """Serial numbers of the RealSense cameras plugged in now."""
+    rs = _rs()
+    return [d.get_info(rs.camera_info.serial_number) for d in rs.context().query_devices()]
 
 
 class LiveCamera:

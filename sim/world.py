@@ -362,8 +362,8 @@ def world_from_dict(data: Any, where: str = "world") -> World:
         junctions.append(Junction(_num(jd, "north_m", w), _num(jd, "east_m", w), _num(jd, "heading_in_rad", w, 0.0),
                                   tuple(exits), choice, _num(jd, "width_m", w, 1.5)))
     ceiling = data.get("ceiling_height_m", 2.6)
-    if ceiling is not None:
-        ceiling = _num(data, "ceiling_height_m", where)
+    if ceiling is not None:  # an explicit null means an open top
+        ceiling = _num(data, "ceiling_height_m", where, 2.6)
     route = data.get("route") or []
     if not isinstance(route, list):
         raise WorldError(f"{where}.route: expected a list")

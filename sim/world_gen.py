@@ -121,7 +121,7 @@ def _corridor_network(rng: np.random.Generator, exits_per_junction: list[tuple[s
         length = _snap(rng.uniform(s_lo, s_hi))
         end = pos + length * _dir(heading)
         segs.append((pos, end, width, heading))
-        centre.append(end)
+        centre.append(end - 0.6 * _dir(heading))  # the route stops short of the closing wall
         rects = [_seg_rect(p0, p1, w, back_m=1.0 if i == 0 else 0.0) for i, (p0, p1, w, _h) in enumerate(segs)]
         # segments touching the same node are expected to meet; any other contact is a self-crossing
         ends = [(tuple(np.round(p0, 6)), tuple(np.round(p1, 6))) for p0, p1, _w, _h in segs]
@@ -269,7 +269,7 @@ def _dead_end(rng: np.random.Generator, params: GenParams, seed: int) -> World:
     rects = [_seg_rect(a, b, w1, back_m=1.0), _seg_rect(b, c, w2)]
     return _raster_world(rects, params, name=f"dead_end-{seed}", kind="dead_end", seed=seed,
                          start=PoseNED.from_yaw(0.0, 0.0, -params.flight_height_m, 0.0),
-                         route=["straight"], centerline_ne=np.array([a, b, c]),
+                         route=["straight"], centerline_ne=np.array([a, b, c - [0.6, 0.0]]),
                          extras={"dead_ends_ne": [c.tolist()], "widths_m": [w1, w2]})
 
 
