@@ -1,0 +1,110 @@
+"""`forkpath bench`: the paper's planner comparison, and the pytest benchmarks.
+
+    forkpath bench planners [--quick] [--out DIR] [--scenes N] [--workers K] [--data DATASET]
+    forkpath bench all      [same options]   # planners, then `pytest -m bench --benchmark-enable`
+
+`planners` writes DIR/bench.md (the tables), DIR/bench.json (every figure) and DIR/scaling.png
+(time against k); see `groundstation.bench_planners` for what is measured and how. `--quick` is a
+seconds-long smoke version (2 scenes, tiny PL budgets) for CI.
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+from pathlib import Path
+
+from common.cli import UserError, add_config_arguments, config_from_args
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+VERBS = ("planners", "all")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("verb", choices=VERBS, help="planners: the paper's tables; all: planners + pytest benchmarks")
+    parser.add_argument("--quick", action="store_true", help="smoke run: 2 scenes, PL budgets 0.05/0.1 s, 1 repeat")
+    parser.add_argument("--out", default="out/bench", help="output directory (default: out/bench)")
+    parser.add_argument("--scenes", type=int, help="scenes in all, half synthetic, half real (default 16; quick 2)")
+    parser.add_argument("--real-scenes", type=int, help="real-map scenes (default: half of --scenes)")
+    parser.add_argument("--workers", type=int, default=2, help="OMPL worker processes (default 2)")
+    parser.add_argument("--data", help="datagen dataset whose test split gives the scenes (default: train.data if "
+                                       "it exists, else scenes are flown afresh on held-out worlds)")
+    parser.add_argument("--weights", help="weights directory or combined file (default: planner.weights, else shipped)")
+    parser.add_argument("--budgets", default=None, help="PL budgets in seconds, comma-separated (default 2,5)")
+    parser.add_argument("--tpl-limit", type=float, help="T-PL cap per plan in seconds (default 2)")
+    parser.add_argument("--max-k", type=int, default=8, help="scaling series k = 1..MAX_K (default 8)")
+    parser.add_argument("--repeats", type=int, help="timed calls per forkpath / detection figure (default 3)")
+    parser.add_argument("--torch-threads", type=int, default=1, help="torch threads for forkpath (default 1)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--ablations", help="ablation results JSON (default: the first of bench_report.ABLATION_FILES)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_config_arguments(parser)
+
+
+def options_from_args(args: argparse.Namespace):  # -> BenchOptions
+    from groundstation.bench_planners import BenchOptions
+
+    total = args.scenes if args.scenes is not None else (2 if args.quick else 16)
+    real = args.real_scenes if args.real_scenes is not None else total // 2
+    if args.budgets:
+        try:
+            budgets = tuple(float(b) for b in args.budgets.split(","))
+        except ValueError:
+            raise UserError(f"--budgets {args.budgets!r}: expected seconds separated by commas, e.g. 2,5") from None
+    else:
+        budgets = (0.05, 0.1) if args.quick else (2.0, 5.0)
+    return BenchOptions(
+        synthetic_scenes=max(total - real, 0), real_scenes=real, workers=args.workers, budgets_s=budgets,
+        tpl_time_limit_s=args.tpl_limit or (0.5 if args.quick else 2.0), max_k=args.max_k,
+        repeats=args.repeats or (1 if args.quick else 3), torch_threads=args.torch_threads, seed=args.seed,
+    )
+
+
+def run_planners(args: argparse.Namespace) -> int:
+    from groundstation import bench_report
+    from groundstation.bench_planners import BenchError, load_scenes, run_benchmark
+    from groundstation.checkpoints import CheckpointError
+    from groundstation.dataset import DatasetError
+    from groundstation.inference import Planner
+    from groundstation.scenes import SceneError
+
+    cfg = config_from_args(args)
+    opts = options_from_args(args)
+    try:
+        opts.check()
+        planner = Planner(args.weights or cfg.planner.weights or None, cfg.planner.device)
+        data = args.data
+        if data is None and (Path(cfg.train.data) / "manifest.json").is_file():
+            data = cfg.train.data
+        if data is not None and not (Path(data) / "manifest.json").is_file():
+            raise UserError(f"--data {data}: no dataset there (missing manifest.json)")
+        scenes = load_scenes(opts, data, planner.rows, planner.cols, planner.resolution_m)
+        result = run_benchmark(planner, scenes, opts, show_progress=not args.no_progress)
+        paths = bench_report.write_outputs(result, Path(args.out), bench_report.find_ablations(REPO_ROOT, args.ablations))
+    except (BenchError, CheckpointError, DatasetError, SceneError) as exc:
+        raise UserError(str(exc)) from None
+    except OSError as exc:
+        raise UserError(f"cannot write {args.out}: {exc}") from None
+    print(paths["markdown"].read_text())
+    print("wrote " + ", ".join(str(p) for p in paths.values()))
+    return 0
+
+
+def run_pytest_benchmarks() -> int:
+    """`pytest -m bench --benchmark-enable` over the repo's tests; its table goes to stdout."""
+    cmd = [sys.executable, "-m", "pytest", "-m", "bench", "--benchmark-enable", "-q", "-p", "no:cacheprovider",
+           str(REPO_ROOT / "tests")]
+    print("$ " + " ".join(cmd), flush=True)
+    proc = subprocess.run(cmd, cwd=REPO_ROOT, check=False)
+    if proc.returncode == 5:  # pytest: no tests collected
+        print("no benchmarks collected")
+        return 0
+    return proc.returncode
+
+
+def run(args: argparse.Namespace) -> int:
+    code = run_planners(args)
+    if args.verb == "all":
+        code = run_pytest_benchmarks() or code
+    return code

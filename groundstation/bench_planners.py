@@ -1,0 +1,508 @@
+"""The paper's planner benchmark: forkpath (TPNet + TSNet) against TPNet + RRT*, RRT*, Informed-RRT*, BIT*.
+
+On the same scenes and the same goal points, in one run on one machine:
+- time to produce 4 trajectories per scene (median, p95). Sampling planners pay for goal detection
+  (`groundstation.goals.detect_goals`, the paper counts it) plus one plan per goal in the paper's
+  T-PL mode: stop at the first solution whose length is within a loose threshold
+  (`tpl_cost_factor` x the grid-geodesic length to that goal), capped at `tpl_time_limit_s`.
+  forkpath's time is one `Planner.propose` call (TPNet + TSNet for the k trajectories in one batch);
+  TPNet + RRT* is TPNet, then per proposal: its goal (the geodesically farthest high-probability
+  cell) and RRT* restricted to the proposal's cells;
+- path length to each goal (the scene's first `n_goals` goals): OMPL planners in T-PL mode and with
+  the PL budgets (`budgets_s`, the paper's 2 s and 5 s); forkpath and TPNet + RRT*: the trajectory
+  whose end is nearest the goal. Means are over the goals every method reached with a path; the
+  share of collision-free paths is checked against the occupied cells inflated by the drone radius;
+- scaling: time per scene against k = 1..max_k. OMPL planners plan k goals (the scene's goals in
+  turn, repeated when the scene has fewer); forkpath runs a TPNet with k heads (random-initialised
+  heads where no checkpoint has k heads: same cost, meaningless output, timing only).
+
+Timing rules: forkpath and the per-proposal preparation run in this process with the OMPL workers
+idle, on `torch_threads` threads (default 1: one core, like each OMPL worker); OMPL runs in worker
+processes (its solve() holds the GIL), each plan timed inside its worker. Every planner plans in
+the same space: free space at least the drone radius from occupied cells and clear of unknown
+(`labellers.scene_traversable`), plus the drone's own neighbourhood; goals are snapped into it.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import copy
+import dataclasses
+import importlib.metadata
+import math
+import os
+import platform
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import ndimage
+
+from groundstation import goals as goals_mod
+from groundstation import labellers as lab
+from groundstation import ompl_planners
+from groundstation.evaluate import collides
+
+FloatArray = NDArray[np.float64]
+BoolGrid = NDArray[np.bool_]
+
+OMPL_METHODS = ("rrtstar", "informed", "bitstar")
+LABELS = {"forkpath": "forkpath (TPNet + TSNet)", "tpnet_rrtstar": "TPNet + RRT*", "rrtstar": "RRT*",
+          "informed": "Informed-RRT*", "bitstar": "BIT*", "geodesic": "grid geodesic (optimum, reference)"}
+TIME_METHODS = ("forkpath", "tpnet_rrtstar", *OMPL_METHODS)
+SOURCES = ("synthetic", "real")
+PROPOSAL_THRESHOLD = 0.5  # a cell belongs to a proposal above this traversable probability
+GOAL_SNAP_CELLS = 6.0  # detected goals this close to the planning space are moved into it
+
+
+class BenchError(ValueError):
+    """Bad benchmark options or inputs (no scenes, unusable weights)."""
+
+
+@dataclass(frozen=True)
+class BenchOptions:
+    synthetic_scenes: int = 12
+    real_scenes: int = 8
+    workers: int = 2
+    budgets_s: tuple[float, ...] = (2.0, 5.0)  # PL mode: fixed planning time per goal
+    tpl_time_limit_s: float = 2.0  # T-PL mode: cap on the search for a first good-enough solution
+    tpl_cost_factor: float = 2.0  # T-PL loose threshold, x the grid-geodesic length to the goal
+    max_k: int = 8
+    n_goals: int = 4  # trajectories per scene in the time and length tables (the paper's 4)
+    repeats: int = 3  # forkpath / detection timings: median of this many calls
+    torch_threads: int = 1
+    drone_radius_m: float = 0.2
+    seed: int = 0
+
+    def check(self) -> None:
+        if self.synthetic_scenes < 0 or self.real_scenes < 0 or self.synthetic_scenes + self.real_scenes < 1:
+            raise BenchError("scenes: need at least one synthetic or real scene")
+        if self.workers < 1 or self.max_k < 1 or self.n_goals < 1 or self.repeats < 1 or self.torch_threads < 1:
+            raise BenchError("workers, max_k, n_goals, repeats and torch_threads must be >= 1")
+        if self.max_k < self.n_goals:
+            raise BenchError(f"max_k ({self.max_k}) must be >= n_goals ({self.n_goals})")
+        times = (*self.budgets_s, self.tpl_time_limit_s)
+        if not self.budgets_s or not all(t > 0 and math.isfinite(t) for t in times):
+            raise BenchError("budgets_s and tpl_time_limit_s must be positive")
+        if not self.tpl_cost_factor >= 1.0:
+            raise BenchError(f"tpl_cost_factor must be >= 1, got {self.tpl_cost_factor}")
+
+
+# --------------------------------------------------------------------------- scenes
+
+
+@dataclass
+class BenchScene:
+    """One benchmark problem. grid (4, H, W); goals (G, 2) (row, col) inside `space`, 1 <= G."""
+
+    name: str
+    source: str  # "synthetic" | "real"
+    grid: NDArray[np.uint8]
+    start_rc: tuple[float, float]
+    goals: FloatArray
+    space: BoolGrid  # where every planner may be
+    geodesic: list[FloatArray]  # grid-optimal path to each goal (reference and T-PL threshold)
+    detect_s: float  # goal detection time (median of repeats)
+    clearance_cells: FloatArray = field(repr=False, default_factory=lambda: np.zeros((0, 0)))
+
+
+def _median_time(repeats: int, fn: Callable[..., Any], *args: Any) -> tuple[float, Any]:
+    """Median wall time of `repeats` calls fn(*args), and the last result."""
+    times, out = [], None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn(*args)
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times)), out
+
+
+def prepare_scene(grid: NDArray[np.uint8], name: str, source: str, opts: BenchOptions,
+                  resolution_m: float) -> BenchScene | None:
+    """Detect (and time) the goals, build the planning space, snap goals into it; None if no goal is reachable."""
+    g = lab.check_grid(grid)
+    _, h, w = g.shape
+    start = (h / 2.0, w / 2.0)
+    detect_s, detected = _median_time(opts.repeats, goals_mod.detect_goals, g, start)
+    radius_cells = opts.drone_radius_m / resolution_m
+    space = lab.scene_traversable(g, start, radius_cells)
+    dist, _ = lab.geodesic_field(space, start)
+    reach = np.isfinite(dist)
+    if not reach.any() or len(detected) == 0:
+        return None
+    # nearest reachable cell for every cell: a detected goal may sit closer to a wall than the radius
+    far, (near_r, near_c) = ndimage.distance_transform_edt(~reach, return_indices=True)
+    goals: list[FloatArray] = []
+    for goal in detected:
+        r, c = int(goal[0]), int(goal[1])
+        if far[r, c] > GOAL_SNAP_CELLS:
+            continue
+        snapped = np.array([near_r[r, c] + 0.5, near_c[r, c] + 0.5]) if far[r, c] > 0 else np.asarray(goal, float)
+        if all(np.linalg.norm(snapped - q) > 1.0 for q in goals):
+            goals.append(snapped)
+    if not goals:
+        return None
+    goal_arr = np.array(goals)
+    geo = lab.geodesic_paths(space, start, goal_arr)
+    keep = [(i, p) for i, p in enumerate(geo) if p is not None and lab.path_length(p) > 1.0]
+    if not keep:
+        return None
+    clearance = ndimage.distance_transform_edt(g[lab.OCC] == 0)
+    return BenchScene(name, source, g, start, goal_arr[[i for i, _ in keep]], space, [p for _, p in keep],
+                      detect_s, clearance)
+
+
+def _spread(n_available: int, n: int) -> list[int]:
+    """Up to n indices spread evenly over range(n_available)."""
+    if n <= 0 or n_available <= 0:
+        return []
+    return sorted({int(i) for i in np.linspace(0, n_available - 1, min(n, n_available)).round()})
+
+
+def dataset_grids(root: str | Path, split: str = "test") -> tuple[NDArray[np.uint8], NDArray[np.int64]]:
+    """All grids (N, 4, H, W) and world ids (N,) of one split of a `forkpath datagen` dataset."""
+    from groundstation.dataset import ShardDataset, read_shard
+
+    shards = [read_shard(p) for p in ShardDataset(root, split).shards]
+    if not shards:
+        return np.zeros((0, 4, 0, 0), np.uint8), np.zeros(0, np.int64)
+    return np.concatenate([s["grids"] for s in shards]), np.concatenate([s["world_id"] for s in shards])
+
+
+def generated_grids(source: str, n: int, seed: int, rows: int, cols: int, resolution_m: float) -> NDArray[np.uint8]:
+    """Scene grids flown afresh: held-out sim worlds (seeds no dataset uses) or the real maps' test regions."""
+    from common.frames import GridSpec
+    from groundstation import datagen
+    from groundstation import scenes as sc
+
+    params = sc.SceneParams(spec=GridSpec(rows, cols, resolution_m))
+    out: list[NDArray[np.uint8]] = []
+    if source == "real":
+        worlds = [(name, sc.pgm_world(name), (datagen.PGM_TEST_REGION, sc.PGM_REGIONS)) for name in sc.PGM_MAPS]
+    else:
+        worlds = [(kind, sc.sim_world(kind, 900_000 + seed * 101 + i), None) for i, kind in enumerate(sc.SIM_KINDS)]
+    per_world = -(-n // len(worlds))
+    for i, (_, world, region) in enumerate(worlds):
+        rng = np.random.default_rng([seed, 77, i])
+        # take every 3rd scene of a flight: neighbours 0.5 m apart look alike
+        flown = list(sc.flight_scenes(world, i, rng, 3 * per_world, params, start_region=region))
+        out += [s.grid for s in flown[::3]]
+    return np.array(out[: max(n, 0)] if len(out) >= n else out, dtype=np.uint8).reshape(-1, 4, rows, cols)
+
+
+def load_scenes(opts: BenchOptions, data: str | Path | None, rows: int, cols: int, resolution_m: float,
+                log: Callable[[str], None] = print) -> list[BenchScene]:
+    """Synthetic test-split scenes and real-map scenes with at least one reachable goal.
+
+    With `data` (a datagen dataset), its test split gives both (sim worlds, and real-map regions by
+    world id); otherwise scenes are flown afresh on held-out sim worlds and the real maps' test regions.
+    """
+    from groundstation.evaluate import REAL_WORLD_ID_MIN
+
+    pools: dict[str, NDArray[np.uint8]] = {}
+    if data is not None:
+        grids, world_id = dataset_grids(data)
+        if grids.size and grids.shape[2:] != (rows, cols):
+            raise BenchError(f"dataset {data}: grids are {grids.shape[2:]}, the model wants {(rows, cols)}")
+        pools["synthetic"], pools["real"] = grids[world_id < REAL_WORLD_ID_MIN], grids[world_id >= REAL_WORLD_ID_MIN]
+    wanted = {"synthetic": opts.synthetic_scenes, "real": opts.real_scenes}
+    scenes: list[BenchScene] = []
+    for source in SOURCES:
+        n = wanted[source]
+        if n == 0:
+            continue
+        pool = pools.get(source)
+        origin = f"{data} test split"
+        if pool is None or len(pool) == 0:
+            pool = generated_grids(source, 2 * n, opts.seed, rows, cols, resolution_m)
+            origin = "held-out sim worlds" if source == "synthetic" else "real maps' test regions"
+        picked: list[BenchScene] = []
+        order = _spread(len(pool), len(pool))
+        first = _spread(len(pool), n)
+        for i in first + [j for j in order if j not in set(first)]:  # evenly spread, then fill up
+            if len(picked) >= n:
+                break
+            scene = prepare_scene(pool[i], f"{source}-{i:04d}", source, opts, resolution_m)
+            if scene is not None:
+                picked.append(scene)
+        log(f"{source}: {len(picked)} scenes from {origin} ({len(pool)} available)")
+        scenes += picked
+    if not scenes:
+        raise BenchError("no scene with a reachable goal")
+    return scenes
+
+
+# --------------------------------------------------------------------------- forkpath
+
+
+def planner_with_k(base: Any, k: int) -> tuple[Any, bool]:
+    """A `Planner` like `base` whose TPNet has k heads, and whether its weights are trained.
+
+    k == base.k: `base` itself. Otherwise a TPNet built from base's config with k heads, every weight
+    but the k-sized heads copied from base (the heads stay random): the right cost, for timing only.
+    """
+    from groundstation.models.tpnet import TPNet
+
+    if k == base.k:
+        return base, True
+    cfg = dataclasses.replace(base.tpnet.cfg, k=k)
+    model = TPNet(cfg)
+    own = model.state_dict()
+    shared = {n: t for n, t in base.tpnet.state_dict().items() if n in own and own[n].shape == t.shape}
+    model.load_state_dict(shared, strict=False)
+    other = copy.copy(base)
+    other.tpnet, other.k = model.eval().to(base.device), k
+    return other, False
+
+
+def tpnet_only(planner: Any, grids: NDArray[np.uint8]) -> NDArray[np.float32]:
+    """TPNet alone (the first half of `Planner.propose`): proposals (N, k, H, W) traversable probability."""
+    import torch
+
+    from groundstation.models.tpnet import traversable_probability
+
+    with torch.inference_mode():
+        x = torch.from_numpy(planner.check_grids(grids)).to(planner.device).float()
+        return traversable_probability(planner.tpnet(x)["logits"]).cpu().numpy()
+
+
+def proposal_problem(prob: NDArray[np.floating], scene: BenchScene) -> tuple[BoolGrid, FloatArray, float] | None:
+    """RRT* inside one proposal: its cells (in the planning space), the goal (the geodesically
+    farthest proposal cell from the drone) and the geodesic length to it; None if it leads nowhere."""
+    region = (np.asarray(prob) >= PROPOSAL_THRESHOLD) & scene.space
+    r, c = int(scene.start_rc[0]), int(scene.start_rc[1])
+    region[r, c] = True
+    dist, _ = lab.geodesic_field(region, scene.start_rc)
+    if not np.isfinite(dist).any():
+        return None
+    flat = int(np.argmax(np.where(np.isfinite(dist), dist, -1.0)))
+    length = float(dist.reshape(-1)[flat])
+    if length < 2.0:
+        return None
+    goal = np.array([flat // region.shape[1] + 0.5, flat % region.shape[1] + 0.5])
+    return region, goal, length
+
+
+# --------------------------------------------------------------------------- OMPL in workers
+
+
+def timed_plan(req: ompl_planners.PlanRequest) -> tuple[FloatArray | None, float]:
+    """One OMPL plan (in a worker process) and its wall time, measured where it runs."""
+    t0 = time.perf_counter()
+    path = ompl_planners.plan(req.grid_free, req.start_rc, req.goal_rc, req.planner, req.time_limit_s,
+                              req.cost_threshold, req.seed)
+    return path, time.perf_counter() - t0
+
+
+def run_plans(pool: concurrent.futures.Executor, requests: Sequence[ompl_planners.PlanRequest],
+              progress: Callable[[int], None] | None = None) -> list[tuple[FloatArray | None, float]]:
+    """All requests in the pool, results in request order; progress(n_done) after each."""
+    futures = [pool.submit(timed_plan, r) for r in requests]
+    for n, _ in enumerate(concurrent.futures.as_completed(futures), start=1):
+        if progress:
+            progress(n)
+    return [f.result() for f in futures]
+
+
+# --------------------------------------------------------------------------- the run
+
+
+@dataclass
+class PathRecord:
+    """The path one method gives for one goal of one scene (lengths in metres; None: no path)."""
+
+    scene: str
+    source: str
+    goal: int
+    method: str
+    length_m: float | None
+    collision_free: bool | None
+    end_error_m: float | None
+
+
+def _nearest_end(paths: Iterable[FloatArray | None], goal: FloatArray) -> FloatArray | None:
+    best, best_d = None, math.inf
+    for p in paths:
+        if p is not None and len(p):
+            d = float(np.linalg.norm(np.asarray(p[-1], float) - goal))
+            if d < best_d:
+                best, best_d = p, d
+    return best
+
+
+def _record(scene: BenchScene, j: int, method: str, path: FloatArray | None, res_m: float, radius_cells: float) -> PathRecord:
+    if path is None:
+        return PathRecord(scene.name, scene.source, j, method, None, None, None)
+    p = np.asarray(path, dtype=np.float64)
+    return PathRecord(scene.name, scene.source, j, method, lab.path_length(p) * res_m,
+                      not collides(p, scene.clearance_cells, radius_cells),
+                      float(np.linalg.norm(p[-1] - scene.goals[j])) * res_m)
+
+
+def mode_names(opts: BenchOptions) -> list[str]:
+    return ["T-PL", *[f"PL {b:g} s" for b in opts.budgets_s]]
+
+
+def run_benchmark(planner: Any, scenes: Sequence[BenchScene], opts: BenchOptions,
+                  log: Callable[[str], None] = print, show_progress: bool = True) -> dict[str, Any]:
+    """Every figure of the benchmark as plain data (see the module doc); `report` renders it."""
+    import torch
+    from tqdm import tqdm
+
+    opts.check()
+    torch.set_num_threads(opts.torch_threads)
+    res_m, radius_cells = planner.resolution_m, opts.drone_radius_m / planner.resolution_m
+    ks = list(range(1, opts.max_k + 1))
+    models = {k: planner_with_k(planner, k) for k in ks}
+    k0 = planner.k
+    started = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    load_start = os.getloadavg()
+
+    # Phase A, this process, workers idle: forkpath, TPNet alone, and the proposals' RRT* problems.
+    fork_s = {k: [] for k in ks}  # per scene
+    tpnet_s = {k: [] for k in ks}
+    wps4, problems, prep_s = [], [], []
+    warm = scenes[0].grid[None]
+    for k in ks:  # first calls allocate; keep them out of the figures
+        models[k][0].propose(warm)
+        tpnet_only(models[k][0], warm)
+    for scene in tqdm(scenes, desc="forkpath", disable=not show_progress):
+        batch = scene.grid[None]
+        for k in ks:
+            t, out = _median_time(opts.repeats, models[k][0].propose, batch)
+            fork_s[k].append(t)
+            if k == k0:
+                wps4.append(out[0][0].astype(np.float64))
+            t, prob = _median_time(opts.repeats, tpnet_only, models[k][0], batch)
+            tpnet_s[k].append(t)
+            if k == k0:
+                scene_problems, scene_prep = [], []
+                for i in range(k0):
+                    t0 = time.perf_counter()
+                    scene_problems.append(proposal_problem(prob[0, i], scene))
+                    scene_prep.append(time.perf_counter() - t0)
+                problems.append(scene_problems)
+                prep_s.append(scene_prep)
+
+    # Phase B, OMPL workers: T-PL (k goals per scene, cycled), RRT* inside proposals, then PL.
+    tpl_reqs, prop_reqs, pl_reqs = [], [], []
+    seed = opts.seed * 1_000_003
+    for s, scene in enumerate(scenes):
+        for m in OMPL_METHODS:
+            for i in range(opts.max_k):
+                j = i % len(scene.goals)
+                tpl_reqs.append(ompl_planners.PlanRequest(
+                    scene.space, scene.start_rc, tuple(scene.goals[j]), m, opts.tpl_time_limit_s,
+                    opts.tpl_cost_factor * lab.path_length(scene.geodesic[j]), seed + len(tpl_reqs)))
+        for i, prob_problem in enumerate(problems[s]):
+            if prob_problem is not None:
+                region, goal, length = prob_problem
+                prop_reqs.append(ompl_planners.PlanRequest(region, scene.start_rc, (float(goal[0]), float(goal[1])),
+                                                           "rrtstar", opts.tpl_time_limit_s,
+                                                           opts.tpl_cost_factor * length, seed + 7 + i))
+        for b in opts.budgets_s:
+            for m in OMPL_METHODS:
+                for j in range(min(opts.n_goals, len(scene.goals))):
+                    pl_reqs.append(ompl_planners.PlanRequest(scene.space, scene.start_rc, tuple(scene.goals[j]),
+                                                             m, b, None, seed + 11 + j))
+    pl_wall = sum(r.time_limit_s for r in pl_reqs) / opts.workers
+    log(f"OMPL: {len(tpl_reqs)} T-PL + {len(prop_reqs)} in-proposal plans, then {len(pl_reqs)} PL plans "
+        f"(about {pl_wall / 60:.1f} min on {opts.workers} workers)")
+    with concurrent.futures.ProcessPoolExecutor(max_workers=opts.workers) as pool:
+        bar = tqdm(total=len(tpl_reqs) + len(prop_reqs) + len(pl_reqs), desc="OMPL", disable=not show_progress)
+
+        def tick(_: int) -> None:
+            bar.update(1)
+
+        # one batch at a time, so that short T-PL plans never share the cores with PL runs
+        tpl_out = run_plans(pool, tpl_reqs, tick)
+        prop_out = run_plans(pool, prop_reqs, tick)
+        pl_out = run_plans(pool, pl_reqs, tick)
+        bar.close()
+
+    # Unpack in request order.
+    tpl: dict[str, list[list[tuple[FloatArray | None, float]]]] = {m: [] for m in OMPL_METHODS}
+    it = iter(tpl_out)
+    for _scene in scenes:
+        for m in OMPL_METHODS:
+            tpl[m].append([next(it) for _ in range(opts.max_k)])
+    prop_it = iter(prop_out)
+    prop_paths: list[list[FloatArray | None]] = []
+    prop_time: list[list[float]] = []
+    for s in range(len(scenes)):
+        paths_s, time_s = [], []
+        for i, prob_problem in enumerate(problems[s]):
+            path, t = next(prop_it) if prob_problem is not None else (None, 0.0)
+            paths_s.append(path)
+            time_s.append(prep_s[s][i] + t)
+        prop_paths.append(paths_s)
+        prop_time.append(time_s)
+    pl: dict[tuple[str, float], list[list[FloatArray | None]]] = {}
+    pl_it = iter(pl_out)
+    for scene in scenes:
+        for b in opts.budgets_s:
+            for m in OMPL_METHODS:
+                pl.setdefault((m, b), []).append([next(pl_it)[0] for _ in range(min(opts.n_goals, len(scene.goals)))])
+
+    # Times per scene for k trajectories.
+    scaling: dict[str, dict[int, list[float]]] = {m: {k: [] for k in ks} for m in TIME_METHODS}
+    for s, scene in enumerate(scenes):
+        for k in ks:
+            scaling["forkpath"][k].append(fork_s[k][s])
+            scaling["tpnet_rrtstar"][k].append(tpnet_s[k][s] + sum(prop_time[s][i % k0] for i in range(k)))
+            for m in OMPL_METHODS:
+                scaling[m][k].append(scene.detect_s + sum(t for _, t in tpl[m][s][:k]))
+    tpl_found = {m: float(np.mean([p is not None for s in tpl[m] for p, _ in s])) for m in OMPL_METHODS}
+
+    # Paths to each of the first n_goals goals.
+    records: list[PathRecord] = []
+    for s, scene in enumerate(scenes):
+        for j in range(min(opts.n_goals, len(scene.goals))):
+            goal = scene.goals[j]
+            records.append(_record(scene, j, "forkpath", _nearest_end(list(wps4[s]), goal), res_m, radius_cells))
+            records.append(_record(scene, j, "tpnet_rrtstar", _nearest_end(prop_paths[s], goal), res_m, radius_cells))
+            records.append(_record(scene, j, "geodesic", scene.geodesic[j], res_m, radius_cells))
+            for m in OMPL_METHODS:
+                records.append(_record(scene, j, f"{m}/T-PL", tpl[m][s][j][0], res_m, radius_cells))
+                for b in opts.budgets_s:
+                    records.append(_record(scene, j, f"{m}/PL {b:g} s", pl[(m, b)][s][j], res_m, radius_cells))
+
+    return {
+        "options": dataclasses.asdict(opts),
+        "machine": machine_info(),
+        "started": started,
+        "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "load_average": {"start": list(load_start), "end": list(os.getloadavg())},
+        "planner": {**planner.describe(), "trained_heads_for_k": {k: models[k][1] for k in ks}},
+        "scenes": [{"name": s.name, "source": s.source, "goals": len(s.goals), "detect_ms": s.detect_s * 1e3}
+                   for s in scenes],
+        "scaling_s": {m: {str(k): v for k, v in per_k.items()} for m, per_k in scaling.items()},
+        "parts_s": {"detect": [s.detect_s for s in scenes], "tpnet_k": {str(k): v for k, v in tpnet_s.items()},
+                    "proposal_prep": prep_s,
+                    "tpl_plan": {m: [[t for _, t in s] for s in tpl[m]] for m in OMPL_METHODS}},
+        "tpl_solution_rate": tpl_found,
+        "paths": [dataclasses.asdict(r) for r in records],
+    }
+
+
+def machine_info() -> dict[str, Any]:
+    import torch
+
+    model = platform.processor()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    try:
+        ompl_version = importlib.metadata.version("ompl")
+    except importlib.metadata.PackageNotFoundError:
+        ompl_version = "unknown"
+    return {"cpus": os.cpu_count(), "cpu_model": model, "platform": platform.platform(),
+            "python": platform.python_version(), "torch": torch.__version__, "ompl": ompl_version,
+            "torch_threads": torch.get_num_threads()}
