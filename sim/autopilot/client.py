@@ -24,6 +24,7 @@ class MavlinkClient:
     def __init__(self, port: int = 0, host: str = "127.0.0.1", system_id: int = 245, component_id: int = 190) -> None:
         self.link = UdpLink("client", (host, port), None, system_id, component_id, follow_sender=True)
         self.received: list[tuple[float, Any]] = []  # (monotonic time, message), everything seen
+        self._pending: list[Any] = []  # arrived after the message a wait_for returned
 
     @property
     def port(self) -> int:
@@ -33,6 +34,10 @@ class MavlinkClient:
         return self.link.send(msg)
 
     def poll(self, timeout_s: float = 0.05) -> list[Any]:
+        """Messages not yet handed out, waiting up to timeout_s if there are none."""
+        if self._pending:
+            msgs, self._pending = self._pending, []
+            return msgs
         msgs = self.link.receive(timeout_s)
         now = time.monotonic()
         self.received.extend((now, m) for m in msgs)
@@ -43,8 +48,10 @@ class MavlinkClient:
         """The first message of type `kind` (arriving from now on) that satisfies predicate."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            for msg in self.poll(min(0.05, max(deadline - time.monotonic(), 0.0))):
+            batch = self.poll(min(0.05, max(deadline - time.monotonic(), 0.0)))
+            for i, msg in enumerate(batch):
                 if msg.get_type() == kind and predicate(msg):
+                    self._pending = batch[i + 1:] + self._pending
                     return msg
         return None
 

@@ -112,7 +112,8 @@ class UdpLink:
         except Exception:  # pymavlink raises assorted types on hostile input
             self.counters["rx_garbage"] += 1
             return []
-        good = [m for m in messages if m.get_type() != "BAD_DATA"]
+        # BAD_DATA: bad CRC or framing; UNKNOWN_<id>: an id outside the dialect (no CRC check possible)
+        good = [m for m in messages if m.get_type() != "BAD_DATA" and not m.get_type().startswith("UNKNOWN_")]
         if len(good) != len(messages) or decoder.buf_len() > 0 or not messages:
             self.counters["rx_garbage"] += 1
         self.counters["rx"] += len(good)

@@ -161,7 +161,7 @@ class Protocol:
         if not math.isfinite(p[0]) or int(p[0]) not in telemetry.BUILDERS:
             return Result.UNSUPPORTED, []
         interval = streams.interval_s(int(p[0]))
-        interval_us = int(interval * 1e6) if interval > 0 else -1
+        interval_us = round(interval * 1e6) if interval > 0 else -1
         return Result.ACCEPTED, [mavlink.MAVLink_message_interval_message(int(p[0]), interval_us)]
 
     def _request_message(self, p: list[float], now_s: float, _: Streams) -> Reply:
