@@ -52,7 +52,7 @@ class DatagenJobConfig:
     labeller: str = "geodesic"
     source: str = "mixed"
     pgm_every: int = 4
-    sensor: str = "visibility"
+    sensor: str = "camera"
     fov_deg: float = 87.0
     shard_size: int = 64
     g_max: int = 8

@@ -5,7 +5,8 @@ Method (one goal = one way to go):
    and 1.5 cells from unknown (`labellers.scene_traversable`), plus the drone's own neighbourhood.
 2. Reachable space: one Dijkstra from the drone over it (8-connected, `labellers.geodesic_field`).
 3. Candidate cells: reachable cells where the drone can leave what the window knows: the window
-   border band (`edge_margin_cells` wide) and frontiers (cells two cells from unknown), at least
+   border band (`edge_margin_cells` wide) and frontiers (cells two cells from unknown that lies more
+   than `frontier_wall_gap_cells` from any wall: gaps in a noisily mapped wall are no exit), at least
    `min_goal_dist_cells` of geodesic distance away (so the unknown wedge beside a limited-FOV
    camera at the drone does not count).
 4. Clusters: 8-connected components of the candidates. A component spanning more than
@@ -49,6 +50,7 @@ class GoalParams:
     good_clearance_frac: float = 0.7  # goal cells: clearance within this fraction of the cluster's best
     clearance_cap_cells: float = 6.0  # more clearance than this does not make a better goal
     merge_dist_cells: float = 20.0  # goals closer than this, in sight of each other, are one choice
+    frontier_wall_gap_cells: float = 3.0  # unknown this close to walls is a gap in a wall, not a way to go
 
 
 def bearing_rad(cells_rc: FloatArray, start_rc: tuple[float, float]) -> FloatArray:
@@ -88,8 +90,10 @@ def detect_goals(
     border = np.zeros((h, w), dtype=bool)
     m = p.edge_margin_cells
     border[:m, :] = border[-m:, :] = border[:, :m] = border[:, -m:] = True
-    # traversable cells keep 1.5 cells off unknown, so frontier cells are those 2 cells away
-    frontier = ndimage.binary_dilation(lab.effective_unknown(g), structure=np.ones((3, 3), bool), iterations=2)
+    # Unknown that matters: not the gaps a noisy wall leaves (within frontier_wall_gap_cells of it).
+    # Traversable cells keep 1.5 cells off unknown, so frontier cells are those 2 cells from it.
+    wide_unknown = lab.effective_unknown(g) & (ndimage.distance_transform_edt(g[lab.OCC] == 0) > p.frontier_wall_gap_cells)
+    frontier = ndimage.binary_dilation(wide_unknown, structure=np.ones((3, 3), bool), iterations=2)
     candidates = reachable & (border | frontier) & (dist >= p.min_goal_dist_cells)
     if not candidates.any():
         return np.zeros((0, 2))

@@ -251,11 +251,11 @@ def shortcut(trav: BoolGrid, path: FloatArray) -> FloatArray:
     return np.array(out)
 
 
-def pull_taut(trav: BoolGrid, path: FloatArray, sweeps: int = 3, min_step: float = 1.0 / 32) -> FloatArray:
+def pull_taut(trav: BoolGrid, path: FloatArray, sweeps: int = 2, min_step: float = 1.0 / 16) -> FloatArray:
     """Local length minimisation of the interior vertices, keeping every segment valid.
 
     Cell-centre corners sit up to half a cell off the true tangent points. Each interior vertex is
-    moved by a pattern search (8 directions, step halving from one cell to `min_step`) to shorten
+    moved by a pattern search (8 directions, step halving from half a cell to `min_step`) to shorten
     |a - v| + |v - b| with its neighbours a, b; vertices that become redundant are dropped.
     """
     dirs = np.array([[1, 0], [-1, 0], [0, 1], [0, -1], [1, 1], [1, -1], [-1, 1], [-1, -1]], dtype=np.float64)
@@ -266,7 +266,7 @@ def pull_taut(trav: BoolGrid, path: FloatArray, sweeps: int = 3, min_step: float
             a, b = p[i - 1], p[i + 1]
             v = p[i]
             best = float(np.linalg.norm(v - a) + np.linalg.norm(b - v))
-            step = 1.0
+            step = 0.5
             while step >= min_step:
                 cand = v + step * dirs
                 cost = np.linalg.norm(cand - a, axis=1) + np.linalg.norm(b - cand, axis=1)
@@ -360,10 +360,11 @@ def rasterise_4conn(path: FloatArray, shape: tuple[int, int]) -> NDArray[np.uint
         d = b - a
         step_r = 1 if d[0] > 0 else -1
         step_c = 1 if d[1] > 0 else -1
-        t_max_r = ((r + (step_r > 0)) - a[0]) / d[0] if d[0] != 0 else math.inf
-        t_max_c = ((c + (step_c > 0)) - a[1]) / d[1] if d[1] != 0 else math.inf
-        t_dr = abs(1.0 / d[0]) if d[0] != 0 else math.inf
-        t_dc = abs(1.0 / d[1]) if d[1] != 0 else math.inf
+        moves_r, moves_c = abs(d[0]) > 1e-12, abs(d[1]) > 1e-12
+        t_max_r = ((r + (step_r > 0)) - a[0]) / d[0] if moves_r else math.inf
+        t_max_c = ((c + (step_c > 0)) - a[1]) / d[1] if moves_c else math.inf
+        t_dr = abs(1.0 / d[0]) if moves_r else math.inf
+        t_dc = abs(1.0 / d[1]) if moves_c else math.inf
         mark(r, c)
         for _ in range(abs(r_end - r) + abs(c_end - c)):  # each step cuts this distance by >= 1
             if (r, c) == (r_end, c_end):

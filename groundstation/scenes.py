@@ -55,7 +55,7 @@ class SceneParams:
     spec: GridSpec = GridSpec()
     flight_height_m: float = 1.0
     drone_radius_m: float = 0.25  # flights keep this clearance from ground-truth walls
-    sensor: str = "visibility"  # "camera" (DepthCamera + Mapper) or "visibility" (2D rays)
+    sensor: str = "camera"  # "camera" (DepthCamera + Mapper) or "visibility" (2D rays)
     fov_rad: float = math.radians(87.0)  # RealSense D435 horizontal field of view
     max_range_m: float = 6.0
     frame_step_m: float = 0.1  # a sensor frame every this much travel (or 10 deg of yaw)
@@ -255,32 +255,43 @@ class VisibilitySensor:
 
 
 class CameraSensor:
-    """The real pipeline: simulated depth frames into the onboard mapper."""
+    """The real pipeline: simulated depth frames (`sim.depth_camera.DepthCamera`) into `onboard.mapper.Mapper`.
 
-    def __init__(self, world, params: SceneParams, camera_cfg: CameraConfig | None = None,
-                 map_cfg: MapConfig | None = None) -> None:
+    The camera renders at 1/4 of the configured width and height with the mapper's pixel stride set
+    to 1: the same rays the mapper samples at its default stride of 4, 16 times less ray casting.
+    """
+
+    def __init__(self, world, params: SceneParams, rng: np.random.Generator,
+                 camera_cfg: CameraConfig | None = None, map_cfg: MapConfig | None = None) -> None:
+        import dataclasses
+
         try:
             from sim.depth_camera import DepthCamera
         except ImportError as exc:
             raise SceneError(f"sensor 'camera' needs sim.depth_camera ({exc}); use sensor 'visibility'") from None
-        cam_cfg = camera_cfg or CameraConfig(noise=False)
-        mcfg = map_cfg or MapConfig()
-        mcfg.rows, mcfg.cols, mcfg.resolution_m = params.spec.rows, params.spec.cols, params.spec.resolution_m
-        mcfg.flight_height_m, mcfg.track_length = params.flight_height_m, params.track_length
-        self.camera = DepthCamera(world, cam_cfg)
-        self.mapper = Mapper(mcfg, body_from_camera(cam_cfg.pitch_rad))
+        cam = camera_cfg or CameraConfig()
+        stride = (map_cfg or MapConfig()).pixel_stride
+        cam = dataclasses.replace(cam, width_px=max(8, cam.width_px // stride), height_px=max(8, cam.height_px // stride),
+                                  max_range_m=max(cam.max_range_m, params.max_range_m))
+        mcfg = dataclasses.replace(map_cfg or MapConfig(), rows=params.spec.rows, cols=params.spec.cols,
+                                   resolution_m=params.spec.resolution_m, flight_height_m=params.flight_height_m,
+                                   track_length=params.track_length, max_range_m=params.max_range_m, pixel_stride=1)
+        b_from_c = body_from_camera(cam.pitch_rad)
+        self.camera = DepthCamera(world, cam, b_from_c)
+        self.mapper = Mapper(mcfg, b_from_c)
         self.height_m = params.flight_height_m
+        self.rng = rng
 
     def _pose(self, north_m: float, east_m: float, yaw_rad: float) -> PoseNED:
         return PoseNED.from_yaw(north_m, east_m, -self.height_m, yaw_rad)
 
     def observe(self, north_m: float, east_m: float, yaw_rad: float) -> None:
         pose = self._pose(north_m, east_m, yaw_rad)
-        depth, intr = self.camera.render(pose)
-        self.mapper.integrate(depth, intr, pose)
+        depth = self.camera.render(pose, self.rng)
+        self.mapper.integrate(depth, self.camera.intrinsics, pose)
 
     def record(self, north_m: float, east_m: float) -> None:
-        self.mapper._record_track(north_m, east_m)
+        pass  # the mapper keeps its own track from the poses it integrates
 
     def ego_grid(self, north_m: float, east_m: float, yaw_rad: float) -> NDArray[np.uint8]:
         return self.mapper.ego_grid(self._pose(north_m, east_m, yaw_rad))
@@ -302,7 +313,12 @@ def flight_scenes(
         start = (world.start.north_m, world.start.east_m) if flights == 1 and start_region is None else None
         poses = fly(omap, rng, length, params, start_ne=start, start_region=start_region)
         sensor: VisibilitySensor | CameraSensor
-        sensor = CameraSensor(world, params) if params.sensor == "camera" else VisibilitySensor(omap, params)
+        if params.sensor == "camera":
+            sensor = CameraSensor(world, params, rng)
+        elif params.sensor == "visibility":
+            sensor = VisibilitySensor(omap, params)
+        else:
+            raise SceneError(f"sensor {params.sensor!r} is not 'camera' or 'visibility'")
         since_frame, since_scene, flown = math.inf, 0.0, 0.0
         last_yaw = poses[0, 2]
         for k, (n, e, yaw) in enumerate(poses):

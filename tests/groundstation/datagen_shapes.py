@@ -48,3 +48,21 @@ def x_junction() -> np.ndarray:
 
 def open_room() -> np.ndarray:
     return scene([(0, H, 0, W)])
+
+
+def walls() -> np.ndarray:
+    """An open room with three wall segments to go around (shortest paths bend at their ends)."""
+    g = scene([(0, H, 0, W)])
+    for r0, r1, c0, c1 in ((20, 110, 90, 100), (40, 50, 10, 50), (80, 90, 70, 120)):
+        g[0, r0:r1, c0:c1] = 1
+        g[1, r0:r1, c0:c1] = 0
+    return g
+
+
+def sim_scenes(n: int = 4, seed: int = 0, sensor: str = "camera") -> list[np.ndarray]:
+    """Scenes flown through a generated maze with the real camera + mapper."""
+    from groundstation import scenes
+
+    world = scenes.sim_world("maze", seed)
+    params = scenes.SceneParams(sensor=sensor)
+    return [s.grid for s in scenes.flight_scenes(world, 0, np.random.default_rng(seed), n, params)]
