@@ -95,6 +95,7 @@ class DepthCamera:
     def render(self, pose: PoseNED, rng: np.random.Generator | None = None) -> NDArray[np.uint16]:
         """Depth image (height, width) uint16 in depth units, 0 = no data. `rng` drives the noise."""
         cfg = self.cfg
+        z: NDArray[np.floating[Any]]
         z, cos_inc = self.render_metric(pose)
         valid = np.isfinite(z)
         if cfg.noise:

@@ -49,6 +49,11 @@ class Trajectory:
     def __len__(self) -> int:
         return len(self.stamps_ns)
 
+    def __iter__(self) -> Iterator[tuple[int, PoseNED]]:
+        """(stamp_ns, pose) per line."""
+        for i in range(len(self)):
+            yield int(self.stamps_ns[i]), self.pose(i)
+
     def pose(self, i: int) -> PoseNED:
         p, q = self.positions[i], self.quats_wxyz[i]
         return PoseNED(float(p[0]), float(p[1]), float(p[2]), (float(q[0]), float(q[1]), float(q[2]), float(q[3])))

@@ -106,6 +106,7 @@ def _read_path_csv(path: str) -> np.ndarray:
 
 
 def cmd_record(args: argparse.Namespace, cfg: Config) -> int:
+    from sim.depth_camera import CameraError
     from sim.recording import RecordError, ScriptedPath, record_log
 
     world = _world_from_args(args, cfg)
@@ -115,7 +116,7 @@ def cmd_record(args: argparse.Namespace, cfg: Config) -> int:
     try:
         path = ScriptedPath(waypoints, cfg.sim.speed_m_s, cfg.map.flight_height_m)
         meta = record_log(world, path, args.out, cfg.camera, cfg.sim, duration_s=args.duration, progress=True)
-    except RecordError as exc:
+    except (RecordError, CameraError) as exc:
         raise UserError(str(exc)) from None
     print(f"wrote {meta['frames']} depth frames and {meta['poses']} poses ({meta['duration_s']:.1f} s) to {args.out}")
     return 0
@@ -227,10 +228,15 @@ class ClosedLoop:
 
 def cmd_run(args: argparse.Namespace, cfg: Config) -> int:
     from common.transport import Transport
+    from sim.depth_camera import CameraError
+    from sim.vio import VioError
 
     world = _world_from_args(args, cfg)
     with Transport(cfg.transport) as transport:
-        loop = ClosedLoop(cfg, world, transport)
+        try:
+            loop = ClosedLoop(cfg, world, transport)
+        except (CameraError, VioError) as exc:
+            raise UserError(str(exc)) from None
         log.info("simulating %s: depth %dx%d at %d Hz on sim/depth, VIO at %.0f Hz on pose",
                  world.name, cfg.camera.width_px, cfg.camera.height_px, cfg.camera.fps, cfg.sim.vio_hz)
         try:

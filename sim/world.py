@@ -133,8 +133,8 @@ class World:
 
         verts, tris = self.triangle_mesh()
         mesh = o3d.t.geometry.TriangleMesh()
-        mesh.vertex.positions = o3d.core.Tensor(verts)
-        mesh.triangle.indices = o3d.core.Tensor(tris)
+        mesh.vertex.positions = o3d.core.Tensor.from_numpy(verts)
+        mesh.triangle.indices = o3d.core.Tensor.from_numpy(tris)
         scene = o3d.t.geometry.RaycastingScene()
         scene.add_triangles(mesh)
         return scene

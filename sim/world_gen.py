@@ -275,7 +275,7 @@ def _dead_end(rng: np.random.Generator, params: GenParams, seed: int) -> World:
 
 # --------------------------------------------------------------------------- entry point
 
-_JUNCTION_EXITS = {"L": [("left",), ("right",)], "T": [("left", "right"), ("left", "straight"), ("straight", "right")],
+_JUNCTION_EXITS: dict[str, list[tuple[str, ...]]] = {"L": [("left",), ("right",)], "T": [("left", "right"), ("left", "straight"), ("straight", "right")],
                    "X": [("left", "straight", "right")]}
 
 
