@@ -57,7 +57,7 @@ class MapConfig:
     track_length: int = opt(200, "past poses kept for the track channel")
     pose_max_gap_s: float = opt(0.05, "depth frames with no pose within this gap are dropped")
     camera_clock_offset_s: float = opt(0.0, "added to camera stamps to bring them into the pose clock")
-    hit_max_range_m: float = opt(4.0, "farther returns bound free space but mark no obstacle (stereo error ~ z^2)")
+    hit_max_range_m: float = opt(2.5, "farther returns bound free space but mark no obstacle (stereo error ~ z^2)")
     free_margin_per_m2: float = opt(0.007, "free rays stop this * range^2 short of a return (~2 sigma of D435 depth error)")
     pixel_stride: int = opt(4, "use every Nth depth row and column: 4 at 848x480 is ~1 cell at max range, 16x less work")
     clear_no_return: bool = opt(False, "treat 0 (no data) pixels as free to max range; off: RealSense also gives 0 too close")

@@ -66,8 +66,13 @@ def _model(ckpt: dict[str, Any], kind: str, source: str) -> torch.nn.Module:
 class Planner:
     """k trajectory proposals per grid: propose(grids) -> (waypoints, scores, proposals)."""
 
-    def __init__(self, weights: str | Path | None = None, device: str = "cpu") -> None:
+    def __init__(self, weights: str | Path | None = None, device: str = "cpu", tpnet: str | Path | None = None) -> None:
+        """weights: directory with tpnet.pt + tsnet.pt, or a combined file (None: the shipped weights).
+        tpnet: a TPNet checkpoint to use instead of the one in `weights` (ablations)."""
         tp_ckpt, ts_ckpt, self.source = _resolve(weights)
+        if tpnet is not None:
+            tp_ckpt = checkpoints.load(tpnet, "tpnet")
+            self.source = f"{tpnet} + {self.source}"
         self.device = torch.device(device)
         self.tpnet = _model(tp_ckpt, "tpnet", self.source).to(self.device)
         self.tsnet = _model(ts_ckpt, "tsnet", self.source).to(self.device)

@@ -16,7 +16,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
+from scipy.optimize import linear_sum_assignment
 from torch.nn import functional as F
 
 
@@ -88,6 +90,39 @@ def mcl_loss(pairs: torch.Tensor, chosen: torch.Tensor, valid: torch.Tensor, eps
     return loss, torch.where(valid, winners, torch.full_like(winners, -1))
 
 
+def assignment_loss(pairs: torch.Tensor, n_goals: torch.Tensor, epsilon: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every valid goal matched to a head (distinct heads while goals <= k), relaxed for idle heads.
+
+    pairs (N, k, G), n_goals (N,) -> (scalar loss, head per goal (N, G) int64, -1 for invalid goals).
+    """
+    n, k, g_max = pairs.shape
+    cost = pairs.detach().cpu().numpy()
+    head_of = np.full((n, g_max), -1, dtype=np.int64)
+    for i in range(n):
+        g = int(n_goals[i])
+        if g == 0:
+            continue
+        heads, goals = linear_sum_assignment(cost[i, :, :g])
+        head_of[i, goals] = heads
+        rest = np.setdiff1d(np.arange(g), goals)
+        if rest.size:  # more goals than heads: the extra ones train their best head
+            head_of[i, rest] = cost[i][:, rest].argmin(axis=0)
+    head_t = torch.from_numpy(head_of).to(pairs.device)
+    valid = head_t >= 0
+    picked = pairs.gather(1, head_t.clamp_min(0).unsqueeze(1)).squeeze(1)  # (N, G)
+    per_sample = (picked * valid).sum(dim=1) / valid.sum(dim=1).clamp_min(1)
+    has = n_goals > 0
+    loss = (per_sample * has).sum() / has.sum().clamp_min(1)
+    if epsilon > 0 and k > 1:
+        used = torch.zeros(n, k, dtype=torch.bool, device=pairs.device)
+        used.scatter_(1, head_t.clamp_min(0), valid)
+        goal_ok = torch.arange(g_max, device=pairs.device).unsqueeze(0) < n_goals.unsqueeze(1)
+        nearest = pairs.masked_fill(~goal_ok.unsqueeze(1), float("inf")).amin(dim=2)  # (N, k)
+        idle = (~used) & has.unsqueeze(1)
+        loss = loss + epsilon * torch.where(idle, nearest, torch.zeros_like(nearest)).sum() / (has.sum() * k).clamp_min(1)
+    return loss, head_t
+
+
 def confidence_targets(pairs: torch.Tensor, n_goals: torch.Tensor) -> torch.Tensor:
     """(N, k, G) pair losses -> (N, k) float: 1 where the head is the best match of some valid goal."""
     n, k, g = pairs.shape
@@ -111,18 +146,33 @@ def tpnet_loss(
     epsilon: float,
     w: TPNetLossWeights,
     generator: torch.Generator | None = None,
+    mode: str = "assign",
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """Total TPNet loss and its parts. out: TPNet.forward output; occupied (N,H,W); path_targets (N,G,H,W)."""
+    """Total TPNet loss and its parts. out: TPNet.forward output; occupied (N,H,W); path_targets (N,G,H,W).
+
+    mode: "random" (the paper: one random ground truth, min over k) or "assign" (all ground truths,
+    matched to distinct heads). parts["winners"] holds the winning head of every counted match.
+    """
+    if mode not in ("random", "assign"):
+        raise ValueError(f"mode: expected 'random' or 'assign', got {mode!r}")
     valid = n_goals > 0
     chosen = sample_goal(n_goals, generator)
-    pairs = pair_losses(out["logits"], path_targets, w.pos_weight)
-    td, winners = mcl_loss(pairs, chosen, valid, epsilon)
+
+    def td_of(logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        pairs = pair_losses(logits, path_targets, w.pos_weight)
+        if mode == "random":
+            td, winners = mcl_loss(pairs, chosen, valid, epsilon)
+        else:
+            td, head_of = assignment_loss(pairs, n_goals, epsilon)
+            winners = head_of.flatten()
+        return td, winners, pairs
+
+    td, winners, pairs = td_of(out["logits"])
     obs = obstacle_loss(out["logits"], occupied)
     total = td + w.obstacle_lambda * obs
     parts = {"td": td.detach(), "obs": obs.detach(), "winners": winners}
     if "aux_logits" in out:
-        aux_pairs = pair_losses(out["aux_logits"], path_targets, w.pos_weight)
-        aux_td, _ = mcl_loss(aux_pairs, chosen, valid, epsilon)
+        aux_td, _, _ = td_of(out["aux_logits"])
         aux_obs = obstacle_loss(out["aux_logits"], occupied)
         total = total + w.aux_weight * (aux_td + w.obstacle_lambda * aux_obs)
         parts["aux_td"] = aux_td.detach()

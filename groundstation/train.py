@@ -351,6 +351,12 @@ def train(
     tpnet_teacher: nn.Module | None = None
     if kind == "tsnet" and cfg.tsnet_tpnet:
         tpnet_teacher, _ = checkpoints.load_model(cfg.tsnet_tpnet, "tpnet")
+    radius = cfg.path_radius_cells
+    if kind == "tpnet" and radius > 0:  # widen the targets once, not every step (max-pooling is slow on CPU)
+        widened = torch.cat([dilate_paths(train_set.path_masks[i : i + 256], radius).to(torch.uint8)
+                             for i in range(0, len(train_set), 256)])
+        train_set = dataclasses.replace(train_set, path_masks=widened)
+        radius = 0
     net: nn.Module = nn.parallel.DistributedDataParallel(model) if d.world > 1 else model
     net.train()
 
@@ -408,8 +414,8 @@ def train(
             if kind == "tpnet":
                 eps = wta_epsilon(p, cfg.wta_eps_start, cfg.wta_eps_end)
                 out = net(batch["grids"].float())
-                targets = dilate_paths(batch["path_masks"], cfg.path_radius_cells)
-                loss, parts = tpnet_loss(out, batch["grids"][:, 0], targets, batch["n_goals"], eps, weights, aug)
+                targets = dilate_paths(batch["path_masks"], radius)
+                loss, parts = tpnet_loss(out, batch["grids"][:, 0], targets, batch["n_goals"], eps, weights, aug, cfg.mcl)
                 wins += head_win_counts(parts["winners"], cfg.k)
                 part_values = {k: float(v) for k, v in parts.items() if k != "winners"}
             else:

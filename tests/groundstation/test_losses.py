@@ -9,6 +9,7 @@ import torch
 
 from groundstation.losses import (
     TPNetLossWeights,
+    assignment_loss,
     confidence_targets,
     dilate_paths,
     head_win_counts,
@@ -86,6 +87,35 @@ class TestMCL:
         assert set(g[n_goals == 3].tolist()) == {0, 1, 2}
 
 
+class TestAssignment:
+    def test_distinct_heads_even_when_one_head_is_best_for_both(self) -> None:
+        # head 0 is best for both goals; the assignment must still give goal 1 to head 1
+        pairs = torch.tensor([[[1.0, 2.0], [5.0, 3.0]]])  # (N=1, k=2, G=2)
+        loss, head_of = assignment_loss(pairs, torch.tensor([2]), epsilon=0.0)
+        assert head_of.tolist() == [[0, 1]]
+        assert float(loss) == pytest.approx((1.0 + 3.0) / 2)
+
+    def test_minimum_total_cost(self) -> None:
+        pairs = torch.tensor([[[1.0, 2.0], [2.0, 10.0]]])  # greedy (0->0) would cost 1 + 10
+        loss, head_of = assignment_loss(pairs, torch.tensor([2]), epsilon=0.0)
+        assert head_of.tolist() == [[1, 0]] and float(loss) == pytest.approx(2.0)
+
+    def test_more_goals_than_heads_and_invalid_slots(self) -> None:
+        pairs = torch.tensor([[[1.0, 4.0, 2.0, 0.0]]])  # k=1, G=4, 3 valid goals
+        loss, head_of = assignment_loss(pairs, torch.tensor([3]), epsilon=0.0)
+        assert head_of.tolist() == [[0, 0, 0, -1]]
+        assert float(loss) == pytest.approx((1.0 + 4.0 + 2.0) / 3)
+
+    def test_idle_heads_get_epsilon_of_their_nearest_goal(self) -> None:
+        pairs = torch.tensor([[[1.0], [3.0], [2.0]]])  # k=3, one goal: heads 1 and 2 idle
+        loss, _ = assignment_loss(pairs, torch.tensor([1]), epsilon=0.3)
+        assert float(loss) == pytest.approx(1.0 + 0.3 * (3.0 + 2.0) / 3)
+
+    def test_scene_without_goals(self) -> None:
+        loss, head_of = assignment_loss(torch.ones(1, 2, 3), torch.tensor([0]), epsilon=0.5)
+        assert float(loss) == 0.0 and head_of.tolist() == [[-1, -1, -1]]
+
+
 class TestObstacleAndConfidence:
     def test_obstacle_loss_known_value(self) -> None:
         p = torch.tensor([[[[0.5, 0.9]], [[0.2, 0.9]]]])  # (1, k=2, 1, 2)
@@ -116,7 +146,7 @@ class TestTotal:
         logits = _logits_from_prob(torch.stack([bad, good])[None])
         out = {"logits": logits}
         occ = torch.zeros(1, 8, 8)
-        loss, parts = tpnet_loss(out, occ, dilate_paths(path, 0), torch.tensor([1]), 0.0, TPNetLossWeights())
+        loss, parts = tpnet_loss(out, occ, dilate_paths(path, 0), torch.tensor([1]), 0.0, TPNetLossWeights(), mode="random")
         assert parts["winners"].tolist() == [1]
         assert float(loss) == pytest.approx(float(pair_losses(logits, path, 10.0)[0, 1, 0]), rel=1e-5)
 
