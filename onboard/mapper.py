@@ -6,7 +6,12 @@ Pure code, no I/O. One depth frame is integrated in four vectorised steps:
    is ~0.009 rad, about one 5 cm cell at 6 m, so the slice loses nothing the grid could hold).
 2. Transform camera -> body -> NED and intersect each pixel's ray with the height band around the
    flight height: the horizontal range where it enters/leaves the band, and whether it ends in the
-   band (an obstacle hit). Returns beyond `max_range_m` are cut there and clear free space only.
+   band (an obstacle hit). Returns beyond `max_range_m` are cut there and clear free space only;
+   returns beyond `hit_max_range_m` bound free space but mark no cell (stereo error grows with z^2:
+   a D435's error passes half a 5 cm cell near 2.5 m; what is farther is marked when the vehicle
+   comes closer, and the world grid keeps it when the vehicle turns away).
+   For the same reason free space stops `free_margin_per_m2` * range^2 (plus half a cell) short
+   of a return, so one far, noisy reading never clears a cell inside a wall.
 3. Free space is cast per world bearing bin rather than per pixel: all pixels whose rays fall in a
    bin of one cell at max range share one horizontal ray, cleared up to the *nearest* hit in that
    bin (conservative: a ray never clears past an obstacle any pixel of the bin saw) or, with no hit,
@@ -25,7 +30,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import astuple, dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -33,30 +38,20 @@ from numpy.typing import NDArray
 from common.config import MapConfig
 from common.frames import FloatArray, GridSpec, PoseNED, WindowPose
 from common.messages import Header, LocalMap
+from common.realsense import Intrinsics
 
 
 class MapperError(ValueError):
     """A depth frame the mapper cannot use (wrong size or dtype, bad intrinsics, non-finite pose)."""
 
 
-@dataclass(frozen=True)
-class Intrinsics:
-    """Pinhole intrinsics of a depth image in RealSense conventions (z-depth in units of depth_scale_m)."""
-
-    width_px: int
-    height_px: int
-    fx_px: float
-    fy_px: float
-    cx_px: float
-    cy_px: float
-    depth_scale_m: float = 0.001
-
-    def check(self) -> None:
-        values = (self.fx_px, self.fy_px, self.cx_px, self.cy_px, self.depth_scale_m)
-        if not all(math.isfinite(v) for v in values) or self.fx_px <= 0 or self.fy_px <= 0 or self.depth_scale_m <= 0:
-            raise MapperError(f"bad intrinsics {self}")
-        if self.width_px < 1 or self.height_px < 1:
-            raise MapperError(f"bad image size {self.width_px}x{self.height_px}")
+def check_intrinsics(intr: Intrinsics) -> None:
+    """Raise MapperError for intrinsics no depth image can have."""
+    values = (intr.fx_px, intr.fy_px, intr.cx_px, intr.cy_px, intr.depth_scale_m)
+    if not all(math.isfinite(v) for v in values) or intr.fx_px <= 0 or intr.fy_px <= 0 or intr.depth_scale_m <= 0:
+        raise MapperError(f"bad intrinsics {intr}")
+    if intr.width_px < 1 or intr.height_px < 1:
+        raise MapperError(f"bad image size {intr.width_px}x{intr.height_px}")
 
 
 @dataclass
@@ -115,43 +110,48 @@ def band_segments(
 
 def bearing_bins(
     bearing_rad: NDArray[np.float32], r_in: NDArray[np.float32], r_out: NDArray[np.float32],
-    hit: NDArray[np.bool_], n_bins: int,
+    ret: NDArray[np.bool_], n_bins: int,
 ) -> tuple[NDArray[np.intp], NDArray[np.float32], NDArray[np.float32]]:
-    """Reduce per-pixel band segments to one free ray per bearing bin.
+    """Reduce per-pixel band segments (N,) to one free ray per bearing bin.
 
-    Returns the active bins (B,), their start (B,) and end (B,) horizontal ranges: start is the
-    nearest band entry, end the nearest hit in the bin, or with no hit the farthest band exit.
+    Each bin's ray follows one of its pixels exactly (aiming at the bin centre instead would let a
+    ray grazing a wall cut into it): the nearest return in the band (`ret`) or, with none, the
+    pixel that stayed in the band farthest. Returns that pixel's index (B,), the ray's start (the
+    bin's nearest band entry) and end (B,) horizontal ranges, for the bins with a ray.
     """
     width = 2.0 * math.pi / n_bins
     b = np.floor((bearing_rad + np.float32(math.pi)) / np.float32(width)).astype(np.intp)
     np.clip(b, 0, n_bins - 1, out=b)
+    # one sort picks both cases: returns by range (< 1e6), then the rest by decreasing reach
+    key = np.where(ret, r_out, np.float32(1e6) - r_out)
+    order = np.lexsort((key, b))
+    b_sorted = b[order]
+    first = np.ones(order.size, np.bool_)
+    first[1:] = b_sorted[1:] != b_sorted[:-1]
+    pick = order[first]
     start = np.full(n_bins, np.inf, np.float32)
     np.minimum.at(start, b, r_in)
-    far = np.zeros(n_bins, np.float32)
-    np.maximum.at(far, b, r_out)
-    near_hit = np.full(n_bins, np.inf, np.float32)
-    np.minimum.at(near_hit, b[hit], r_out[hit])
-    end = np.where(np.isfinite(near_hit), near_hit, far)
-    active = np.flatnonzero(end > start)
-    return active, start[active], end[active]
+    start_p, end_p = start[b_sorted[first]], r_out[pick]
+    keep = end_p > start_p
+    return pick[keep], start_p[keep], end_p[keep]
 
 
 def ray_cells(
-    origin_ne: tuple[float, float], bins: NDArray[np.intp], start_m: NDArray[np.float32], end_m: NDArray[np.float32],
-    n_bins: int, step_m: float, stop_short_m: float,
+    origin_ne: tuple[float, float], direction_ne: NDArray[np.float32], start_m: NDArray[np.float32],
+    end_m: NDArray[np.float32], step_m: float, stop_short_m: NDArray[np.float32] | float,
 ) -> NDArray[np.float32]:
-    """Sample points (M, 2) north/east every step_m along each bin's ray from start to end - stop_short."""
-    stop = end_m - np.float32(stop_short_m)
+    """Sample points (M, 2) north/east every step_m along rays (unit directions (B, 2)) from start
+    to end - stop_short (B,) metres from origin."""
+    stop = end_m - np.asarray(stop_short_m, np.float32)
     counts = np.maximum(np.ceil((stop - start_m) / np.float32(step_m)).astype(np.intp), 0)
     total = int(counts.sum())
     if total == 0:
         return np.zeros((0, 2), np.float32)
-    ray = np.repeat(np.arange(bins.size), counts)
+    ray = np.repeat(np.arange(start_m.size), counts)
     first = np.cumsum(counts) - counts
     k = np.arange(total) - np.repeat(first, counts)
-    r = start_m[ray] + k.astype(np.float32) * np.float32(step_m)
-    theta = (bins[ray].astype(np.float32) + np.float32(0.5)) * np.float32(2.0 * math.pi / n_bins) - np.float32(math.pi)
-    return np.stack([np.float32(origin_ne[0]) + r * np.cos(theta), np.float32(origin_ne[1]) + r * np.sin(theta)], axis=1)
+    r = (start_m[ray] + k.astype(np.float32) * np.float32(step_m))[:, None]
+    return np.asarray(origin_ne, np.float32) + r * direction_ne[ray]
 
 
 def window_offsets(spec: GridSpec) -> tuple[FloatArray, FloatArray]:
@@ -234,7 +234,7 @@ class Mapper:
         self.threshold = logodds(cfg.p_occupied)
         # one bin spans one cell at max range, so neighbouring bins' rays never skip a cell there
         self.n_bins = int(math.ceil(2.0 * math.pi * cfg.max_range_m / cfg.resolution_m))
-        self._rays_key: tuple[Intrinsics, int] | None = None
+        self._rays_key: tuple[object, ...] | None = None
         self._rays: tuple[NDArray[np.float32], NDArray[np.float32]] | None = None
         self.track: deque[tuple[float, float]] = deque(maxlen=cfg.track_length)
         self.reset()
@@ -279,7 +279,7 @@ class Mapper:
 
     def integrate(self, depth: NDArray[np.uint16], intr: Intrinsics, pose: PoseNED) -> FrameStats:
         """Integrate one depth frame (height, width) taken at `pose`. Raises MapperError on unusable input."""
-        intr.check()
+        check_intrinsics(intr)
         if not isinstance(depth, np.ndarray) or depth.dtype != np.uint16 or depth.shape != (intr.height_px, intr.width_px):
             shape = getattr(depth, "shape", None)
             raise MapperError(f"depth: {getattr(depth, 'dtype', type(depth))} {shape}, expected uint16 {(intr.height_px, intr.width_px)}")
@@ -287,9 +287,10 @@ class Mapper:
         if not np.all(np.isfinite(position)) or not np.all(np.isfinite(pose.q_wxyz)):
             raise MapperError("pose is not finite")
         cfg = self.cfg
-        if self._rays_key != (intr, cfg.pixel_stride):
+        key = (*astuple(intr), cfg.pixel_stride)
+        if self._rays_key != key:
             self._rays = pixel_rays(intr, cfg.pixel_stride)
-            self._rays_key = (intr, cfg.pixel_stride)
+            self._rays_key = key
         assert self._rays is not None
         rays, ray_len = self._rays
         k = cfg.pixel_stride
@@ -313,13 +314,18 @@ class Mapper:
         pts = (rays * z[:, None]) @ rot.T + cam.astype(np.float32)
 
         r_in, r_out, inside = band_segments(pts, cam, self.band_down_m)
-        hit = inside & ~far & (pts[:, 2] >= self.band_down_m[0]) & (pts[:, 2] <= self.band_down_m[1])
-        sel = inside
-        pts_s, r_in, r_out, hit = pts[sel], r_in[sel], r_out[sel], hit[sel]
-        bearing = np.arctan2(pts_s[:, 1] - np.float32(cam[1]), pts_s[:, 0] - np.float32(cam[0]))
-        bins, start, end = bearing_bins(bearing, r_in, r_out, hit, self.n_bins)
-        samples = ray_cells((float(cam[0]), float(cam[1])), bins, start, end, self.n_bins,
-                            step_m=0.5 * cfg.resolution_m, stop_short_m=0.5 * cfg.resolution_m)
+        sel = np.flatnonzero(inside)
+        pts_s, r_in, r_out = pts[sel], r_in[sel], r_out[sel]
+        # a return in the band bounds its bin's free ray; it marks a cell only within hit_max_range_m
+        ret = ~far[sel] & (pts_s[:, 2] >= self.band_down_m[0]) & (pts_s[:, 2] <= self.band_down_m[1])
+        hit = ret & (z[sel] * ray_len[sel] <= np.float32(cfg.hit_max_range_m))
+        d_ne = pts_s[:, :2] - cam[:2].astype(np.float32)
+        bearing = np.arctan2(d_ne[:, 1], d_ne[:, 0])
+        pick, start, end = bearing_bins(bearing, r_in, r_out, ret, self.n_bins)
+        direction = d_ne[pick] / np.maximum(np.hypot(d_ne[pick, 0], d_ne[pick, 1]), np.float32(1e-6))[:, None]
+        samples = ray_cells((float(cam[0]), float(cam[1])), direction, start, end,
+                            step_m=0.5 * cfg.resolution_m,
+                            stop_short_m=0.5 * cfg.resolution_m + np.float32(cfg.free_margin_per_m2) * end * end)
 
         occ_idx = self._cell_index(pts_s[hit, :2])
         free_idx = self._cell_index(samples)

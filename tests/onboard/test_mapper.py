@@ -10,8 +10,8 @@ import pytest
 from common.config import MapConfig
 from common.frames import GridSpec, PoseNED, WindowPose, body_from_camera
 from common.messages import Header, decode, encode
+from common.realsense import Intrinsics
 from onboard.mapper import (
-    Intrinsics,
     Mapper,
     MapperError,
     band_segments,
@@ -21,6 +21,11 @@ from onboard.mapper import (
 
 INTR = Intrinsics(848, 480, 425.0, 425.0, 424.0, 240.0, 0.001)
 OCC, FREE, UNKNOWN, TRACK = 0, 1, 2, 3
+
+
+def exact() -> MapConfig:
+    """Hand-computable geometry: hits marked to max range, free rays stop only half a cell short."""
+    return MapConfig(hit_max_range_m=6.0, free_margin_per_m2=0.0)
 
 
 def wall_depth(z_m: float) -> np.ndarray:
@@ -99,7 +104,7 @@ class TestTrack:
         assert rasterise_track(np.zeros((0, 2)), WindowPose(0.0, 0.0, 0.0), self.SPEC).sum() == 0
 
     def test_mapper_records_track_every_cell_of_travel(self) -> None:
-        m = Mapper(MapConfig(), body_from_camera())
+        m = Mapper(exact(), body_from_camera())
         for k in range(11):  # 1 m north in 10 cm steps: the polyline fills the cells in between
             m.integrate(wall_depth(3.02), INTR, PoseNED(0.1 * k + 0.01, 0.0, -1.0))
         grid = m.ego_grid(PoseNED(1.01, 0.0, -1.0))
@@ -110,7 +115,7 @@ class TestTrack:
 
 class TestIntegrate:
     def test_wall_ahead(self) -> None:
-        m = Mapper(MapConfig(), body_from_camera())
+        m = Mapper(exact(), body_from_camera())
         pose = PoseNED(0.0, 0.0, -1.0)
         stats = m.integrate(wall_depth(3.02), INTR, pose)
         assert stats.used and stats.hits > 0
@@ -127,8 +132,8 @@ class TestIntegrate:
         assert g[FREE, 43, 64 + 18] == 1 and g[UNKNOWN, 43, 64 + 24] == 1
 
     def test_heading_aligned_window_is_rotation_invariant(self) -> None:
-        a = Mapper(MapConfig(), body_from_camera())
-        b = Mapper(MapConfig(), body_from_camera())
+        a = Mapper(exact(), body_from_camera())
+        b = Mapper(exact(), body_from_camera())
         pa = PoseNED(0.0, 0.0, -1.0)
         pb = PoseNED.from_yaw(2.0, -1.0, -1.0, math.pi / 2)
         a.integrate(wall_depth(3.02), INTR, pa)
@@ -161,7 +166,7 @@ class TestIntegrate:
         assert g[FREE, 64 - 38, 64] == 1 and g[UNKNOWN, 64 - 41, 64] == 1  # cleared to ~2 m ahead
 
     def test_repeated_hits_saturate_and_misses_clear(self) -> None:
-        cfg = MapConfig()
+        cfg = exact()
         m = Mapper(cfg, body_from_camera())
         pose = PoseNED(0.0, 0.0, -1.0)
         for _ in range(20):
@@ -173,8 +178,24 @@ class TestIntegrate:
         g = m.ego_grid(pose)
         assert g[OCC, 3, 30:100].sum() == 0 and g[FREE, 3, 30:100].all()
 
+    def test_defaults_mark_only_near_returns_and_keep_a_margin(self) -> None:
+        cfg = MapConfig()
+        pose = PoseNED(0.0, 0.0, -1.0)
+        far = Mapper(cfg, body_from_camera())
+        far.integrate(wall_depth(3.02), INTR, pose)
+        g = far.ego_grid(pose)
+        assert g[OCC].sum() == 0  # beyond hit_max_range_m: bounds free space, marks nothing
+        margin_m = 0.5 * cfg.resolution_m + cfg.free_margin_per_m2 * 3.02**2
+        last_free_row = int(np.nonzero(g[FREE, :, 64])[0].min())
+        assert (64 - last_free_row) * cfg.resolution_m <= 3.02 - margin_m + cfg.resolution_m
+        assert g[UNKNOWN, : 64 - int(3.02 / cfg.resolution_m), 64].all()  # nothing past the wall
+        near = Mapper(cfg, body_from_camera())
+        near.integrate(wall_depth(2.02), INTR, pose)
+        rows = set(np.nonzero(near.ego_grid(pose)[OCC])[0].tolist())
+        assert rows == {64 - 41}  # forward [2.0, 2.05)
+
     def test_local_map_message_round_trips(self) -> None:
-        m = Mapper(MapConfig(), body_from_camera())
+        m = Mapper(exact(), body_from_camera())
         pose = PoseNED.from_yaw(1.0, 2.0, -1.0, 0.4)
         m.integrate(wall_depth(3.02), INTR, pose)
         msg = m.local_map(pose, Header("drone1", 7, 123))
@@ -229,3 +250,88 @@ class TestBadInput:
         m = Mapper(MapConfig(), body_from_camera())
         with pytest.raises(MapperError, match="intrinsics"):
             m.integrate(wall_depth(3.0), Intrinsics(848, 480, 0.0, 425.0, 424.0, 240.0), PoseNED(0, 0, -1))
+
+
+# --------------------------------------------------------------------------- simulated worlds
+
+
+def centreline_poses(world: object, step_m: float, every: int) -> list[PoseNED]:
+    """Poses along a world's centre-line every `step_m`, facing along it with a gentle yaw sway."""
+    line = np.asarray(world.centerline_ne)  # type: ignore[attr-defined]
+    pts = [line[0]]
+    for a, b in zip(line[:-1], line[1:], strict=True):
+        n = int(np.ceil(np.linalg.norm(b - a) / step_m))
+        pts += [a + (b - a) * k / n for k in range(1, n + 1)]
+    arr = np.array(pts)
+    poses = []
+    for k in range(0, len(arr) - 1, every):
+        d = arr[min(k + 5, len(arr) - 1)] - arr[k]
+        yaw = math.atan2(d[1], d[0]) + 0.3 * math.sin(k / 7.0)
+        poses.append(PoseNED.from_yaw(float(arr[k, 0]), float(arr[k, 1]), -1.0, yaw))
+    return poses
+
+
+def map_against_truth(kind: str, seed: int, cfg: MapConfig) -> dict[str, float]:
+    """Fly a simulated D435 (noise on) along the world's centre-line, then score the map.
+
+    Truth is the world's occupancy of every 5 cm slice in the height band (the mapper's obstacles).
+    - precision: mapped occupied cells with a true occupied cell within one cell (8-neighbourhood);
+    - recall: true wall-surface cells (occupied, 4-adjacent to a seen true-free cell, within
+      hit_max_range_m of a camera position) with a mapped occupied cell within one cell;
+    - free_in_wall: mapped free cells inside an obstacle at the flight height (the cell and its
+      4 neighbours have their centres inside: a cell on an obstacle's edge may be half free);
+    - free_on_wall_edge: mapped free cells whose centre alone is inside (reported, not asserted).
+    """
+    from scipy import ndimage
+
+    from common.config import CameraConfig
+    from sim.depth_camera import DepthCamera
+    from sim.world_gen import generate_world
+
+    world = generate_world(kind, seed)
+    camera = DepthCamera(world, CameraConfig(), body_from_camera())
+    mapper = Mapper(cfg, body_from_camera())
+    rng = np.random.default_rng(seed)
+    poses = centreline_poses(world, 0.1, 3)
+    for pose in poses:
+        assert mapper.integrate(camera.render(pose, rng), camera.intrinsics, pose).used
+    occ, free, (on, oe) = mapper.world_layers()
+    res = cfg.resolution_m
+
+    def truth_at(height_m: float) -> np.ndarray:
+        grid, (gn, ge) = world.occupancy(height_m, res)
+        out = np.zeros_like(occ)
+        ii, jj = np.nonzero(grid)
+        mi, mj = ii + int(round((gn - on) / res)), jj + int(round((ge - oe) / res))
+        ok = (mi >= 0) & (mi < occ.shape[0]) & (mj >= 0) & (mj < occ.shape[1])
+        out[mi[ok], mj[ok]] = True
+        return out
+
+    at_height = truth_at(cfg.flight_height_m)
+    band = np.zeros_like(occ)
+    for h in np.arange(-cfg.height_band_m / 2, cfg.height_band_m / 2 + 1e-9, 0.05) + cfg.flight_height_m:
+        band |= truth_at(float(h))
+    ring = np.ones((3, 3), bool)
+    cross = ndimage.generate_binary_structure(2, 1)
+    seen_free_truth = (free | occ) & ~band
+    i_idx, j_idx = np.indices(occ.shape)
+    near_camera = np.zeros_like(occ)
+    for p in poses:
+        near_camera |= np.hypot(on + (i_idx + 0.5) * res - p.north_m, oe + (j_idx + 0.5) * res - p.east_m) <= cfg.hit_max_range_m
+    surface = band & ndimage.binary_dilation(seen_free_truth, cross) & near_camera
+    precision = float((occ & ndimage.binary_dilation(band, ring)).sum() / max(occ.sum(), 1))
+    recall = float((surface & ndimage.binary_dilation(occ, ring)).sum() / max(surface.sum(), 1))
+    inside = ndimage.binary_erosion(at_height, cross, border_value=1)
+    return {"precision": precision, "recall": recall, "free_in_wall": float((free & inside).sum()),
+            "free_on_wall_edge": float((free & at_height & ~inside).sum()),
+            "occupied_cells": float(occ.sum()), "surface_cells": float(surface.sum()), "frames": float(len(poses))}
+
+
+@pytest.mark.parametrize(("kind", "seed"), [("corridor_L", 3), ("clutter", 3)])
+def test_map_matches_world_truth(kind: str, seed: int) -> None:
+    scores = map_against_truth(kind, seed, MapConfig())
+    print(f"{kind} seed {seed}: {scores}")  # the figures for the report (pytest -s)
+    assert scores["surface_cells"] > 200 and scores["occupied_cells"] > 200  # a real map, not an empty one
+    assert scores["precision"] >= 0.95
+    assert scores["recall"] >= 0.95
+    assert scores["free_in_wall"] == 0
