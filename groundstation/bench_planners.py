@@ -180,6 +180,7 @@ def generated_grids(source: str, n: int, seed: int, rows: int, cols: int, resolu
 
     params = sc.SceneParams(spec=GridSpec(rows, cols, resolution_m))
     out: list[NDArray[np.uint8]] = []
+    worlds: list[tuple[str, Any, tuple[int, int] | None]]
     if source == "real":
         worlds = [(name, sc.pgm_world(name), (datagen.PGM_TEST_REGION, sc.PGM_REGIONS)) for name in sc.PGM_MAPS]
     else:
@@ -355,16 +356,18 @@ def run_benchmark(planner: Any, scenes: Sequence[BenchScene], opts: BenchOptions
     opts.check()
     torch.set_num_threads(opts.torch_threads)
     res_m, radius_cells = planner.resolution_m, opts.drone_radius_m / planner.resolution_m
-    ks = list(range(1, opts.max_k + 1))
-    models = {k: planner_with_k(planner, k) for k in ks}
     k0 = planner.k
+    ks = list(range(1, max(opts.max_k, k0) + 1))  # k0 included: its trajectories give the path lengths
+    models = {k: planner_with_k(planner, k) for k in ks}
     started = time.strftime("%Y-%m-%dT%H:%M:%S%z")
     load_start = os.getloadavg()
 
     # Phase A, this process, workers idle: forkpath, TPNet alone, and the proposals' RRT* problems.
-    fork_s = {k: [] for k in ks}  # per scene
-    tpnet_s = {k: [] for k in ks}
-    wps4, problems, prep_s = [], [], []
+    fork_s: dict[int, list[float]] = {k: [] for k in ks}  # per scene
+    tpnet_s: dict[int, list[float]] = {k: [] for k in ks}
+    wps4: list[FloatArray] = []  # the shipped model's k0 trajectories per scene
+    problems: list[list[tuple[BoolGrid, FloatArray, float] | None]] = []
+    prep_s: list[list[float]] = []
     warm = scenes[0].grid[None]
     for k in ks:  # first calls allocate; keep them out of the figures
         models[k][0].propose(warm)
@@ -379,7 +382,8 @@ def run_benchmark(planner: Any, scenes: Sequence[BenchScene], opts: BenchOptions
             t, prob = _median_time(opts.repeats, tpnet_only, models[k][0], batch)
             tpnet_s[k].append(t)
             if k == k0:
-                scene_problems, scene_prep = [], []
+                scene_problems: list[tuple[BoolGrid, FloatArray, float] | None] = []
+                scene_prep: list[float] = []
                 for i in range(k0):
                     t0 = time.perf_counter()
                     scene_problems.append(proposal_problem(prob[0, i], scene))
@@ -388,11 +392,13 @@ def run_benchmark(planner: Any, scenes: Sequence[BenchScene], opts: BenchOptions
                 prep_s.append(scene_prep)
 
     # Phase B, OMPL workers: T-PL (k goals per scene, cycled), RRT* inside proposals, then PL.
-    tpl_reqs, prop_reqs, pl_reqs = [], [], []
+    tpl_reqs: list[ompl_planners.PlanRequest] = []
+    prop_reqs: list[ompl_planners.PlanRequest] = []
+    pl_reqs: list[ompl_planners.PlanRequest] = []
     seed = opts.seed * 1_000_003
     for s, scene in enumerate(scenes):
         for m in OMPL_METHODS:
-            for i in range(opts.max_k):
+            for i in range(len(ks)):
                 j = i % len(scene.goals)
                 tpl_reqs.append(ompl_planners.PlanRequest(
                     scene.space, scene.start_rc, tuple(scene.goals[j]), m, opts.tpl_time_limit_s,
@@ -428,7 +434,7 @@ def run_benchmark(planner: Any, scenes: Sequence[BenchScene], opts: BenchOptions
     it = iter(tpl_out)
     for _scene in scenes:
         for m in OMPL_METHODS:
-            tpl[m].append([next(it) for _ in range(opts.max_k)])
+            tpl[m].append([next(it) for _ in range(len(ks))])
     prop_it = iter(prop_out)
     prop_paths: list[list[FloatArray | None]] = []
     prop_time: list[list[float]] = []

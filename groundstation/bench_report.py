@@ -119,7 +119,7 @@ def _ms(v: float) -> str:
 def time_table(result: dict[str, Any], summary: dict[str, Any]) -> str:
     n4 = result["options"]["n_goals"]
     fork = summary["times"]["forkpath"]["all"]["median_ms"]
-    lines = [f"| method | synthetic median | synthetic p95 | real median | real p95 | all median | all p95 | x forkpath |",
+    lines = ["| method | synthetic median | synthetic p95 | real median | real p95 | all median | all p95 | x forkpath |",
              "|---|---:|---:|---:|---:|---:|---:|---:|"]
     for m in TIME_METHODS:
         t = summary["times"][m]
