@@ -235,10 +235,11 @@ def _run_local(jobs: list[ShardJob], cfg: DatagenJobConfig, workers: int) -> Ite
                 fut.cancel()
 
 
-def _run_dask(jobs: list[ShardJob], cfg: DatagenJobConfig, scheduler: str) -> Iterator[tuple[ShardJob, Any]]:
+def _run_dask(jobs: list[ShardJob], cfg: DatagenJobConfig, scheduler: str,
+              timeout_s: float) -> Iterator[tuple[ShardJob, Any]]:
     from distributed import Client, as_completed
 
-    with Client(scheduler, timeout=30) as client:
+    with Client(scheduler, timeout=timeout_s) as client:
         futures = [client.submit(make_shard, job, cfg, key=f"forkpath-shard-{cfg.seed}-{job.index}-{time.time_ns()}",
                                  pure=False) for job in jobs]
         by_key = {f.key: job for f, job in zip(futures, jobs, strict=True)}
@@ -251,7 +252,7 @@ def _run_dask(jobs: list[ShardJob], cfg: DatagenJobConfig, scheduler: str) -> It
 
 def generate(
     root: Path, cfg: DatagenJobConfig, workers: int = 2, scheduler: str | None = None, progress: bool = True,
-    on_shard: Callable[[ShardJob, dict[str, float]], None] | None = None,
+    on_shard: Callable[[ShardJob, dict[str, float]], None] | None = None, scheduler_timeout_s: float = 30.0,
 ) -> dict[str, Any]:
     """Generate (or resume) the dataset at `root`; returns the final manifest."""
     cfg.check()
@@ -274,7 +275,7 @@ def generate(
                disable=not progress, desc="datagen")
     t_start = time.perf_counter()
     try:
-        runner = _run_dask(todo, cfg, scheduler) if scheduler else _run_local(todo, cfg, workers)
+        runner = _run_dask(todo, cfg, scheduler, scheduler_timeout_s) if scheduler else _run_local(todo, cfg, workers)
         for job, (arrays, stats) in runner:
             name = ds.write_shard(root, job.index, arrays).name
             ds.add_shard(manifest, name, job.split, arrays, stats["seconds"])
@@ -310,6 +311,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--shard-size", type=int, help="samples per shard (default: datagen.shard_size)")
     parser.add_argument("--workers", type=int, default=2, help="local worker processes (0 = in this process)")
     parser.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler, e.g. tcp://10.0.0.5:8786")
+    parser.add_argument("--scheduler-timeout-s", type=float, default=30.0, help="give up connecting after this long")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -338,7 +340,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out or cfg.datagen.out)
     try:
         manifest = generate(out, job_cfg, workers=args.workers, scheduler=args.scheduler,
-                            progress=not args.no_progress)
+                            progress=not args.no_progress, scheduler_timeout_s=args.scheduler_timeout_s)
     except (ds.DatasetError, sc.SceneError, lab.LabelError) as exc:
         raise UserError(str(exc)) from None
     except OSError as exc:

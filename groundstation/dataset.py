@@ -21,6 +21,7 @@ import json
 import os
 import subprocess
 import time
+import zipfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -94,7 +95,7 @@ def read_shard(path: Path) -> dict[str, NDArray[Any]]:
             arrays = {k: data[k] for k in data.files}
     except FileNotFoundError:
         raise DatasetError(f"shard not found: {path}") from None
-    except (OSError, ValueError, EOFError) as exc:
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as exc:
         raise DatasetError(f"shard {path} is unreadable: {exc}") from None
     check_arrays(arrays)
     return arrays
