@@ -311,7 +311,11 @@ class Mapper:
         world_from_camera = pose.matrix() @ self.body_from_camera
         rot = world_from_camera[:3, :3].astype(np.float32)
         cam = world_from_camera[:3, 3]
-        pts = (rays * z[:, None]) @ rot.T + cam.astype(np.float32)
+        # camera rays have z = 1, so point = (R @ ray) * z + cam; column-wise is faster than (N,3) @ (3,3)
+        rx, ry = rays[:, 0], rays[:, 1]
+        pts = np.empty((z.size, 3), np.float32)
+        for axis in range(3):
+            pts[:, axis] = (rot[axis, 0] * rx + rot[axis, 1] * ry + rot[axis, 2]) * z + np.float32(cam[axis])
 
         r_in, r_out, inside = band_segments(pts, cam, self.band_down_m)
         sel = np.flatnonzero(inside)
