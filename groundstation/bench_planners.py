@@ -191,7 +191,7 @@ def generated_grids(source: str, n: int, seed: int, rows: int, cols: int, resolu
         # take every 3rd scene of a flight: neighbours 0.5 m apart look alike
         flown = list(sc.flight_scenes(world, i, rng, 3 * per_world, params, start_region=region))
         out += [s.grid for s in flown[::3]]
-    return np.array(out[: max(n, 0)] if len(out) >= n else out, dtype=np.uint8).reshape(-1, 4, rows, cols)
+    return np.array(out[:n], dtype=np.uint8).reshape(-1, 4, rows, cols)
 
 
 def load_scenes(opts: BenchOptions, data: str | Path | None, rows: int, cols: int, resolution_m: float,
@@ -221,9 +221,9 @@ def load_scenes(opts: BenchOptions, data: str | Path | None, rows: int, cols: in
             pool = generated_grids(source, 2 * n, opts.seed, rows, cols, resolution_m)
             origin = "held-out sim worlds" if source == "synthetic" else "real maps' test regions"
         picked: list[BenchScene] = []
-        order = _spread(len(pool), len(pool))
         first = _spread(len(pool), n)
-        for i in first + [j for j in order if j not in set(first)]:  # evenly spread, then fill up
+        rest = sorted(set(range(len(pool))) - set(first))
+        for i in first + rest:  # evenly spread, then fill up where a pick had no reachable goal
             if len(picked) >= n:
                 break
             scene = prepare_scene(pool[i], f"{source}-{i:04d}", source, opts, resolution_m)

@@ -18,8 +18,8 @@ import numpy as np
 from groundstation.bench_planners import LABELS, OMPL_METHODS, SOURCES, TIME_METHODS
 
 # Where the networks' evaluation may leave ablation results (first existing file wins).
-ABLATION_FILES = ("groundstation/weights/ablations.json", "out/ablations.json", "out/eval/eval.json",
-                  "runs/ablations/eval.json", "runs/eval/eval.json")
+ABLATION_FILES = ("groundstation/weights/ablations.json", "groundstation/weights/eval.json", "out/ablations.json",
+                  "out/eval/eval.json", "runs/ablations.json", "runs/ablations/eval.json", "runs/eval/eval.json")
 TARGETS = {"time_ratio": 0.1, "length_ratio": 1.01, "k_ratio": 1.25}
 
 
@@ -127,8 +127,12 @@ def time_table(result: dict[str, Any], summary: dict[str, Any]) -> str:
         lines.append(f"| {LABELS[m]}{mode} | " + " | ".join(
             _ms(t[src][stat]) for src in (*SOURCES, "all") for stat in ("median_ms", "p95_ms"))
             + f" | {_f(t['all']['median_ms'] / fork)} |")
+    detect = _stats(result["parts_s"]["detect"])
+    tpnet = _stats(result["parts_s"]["tpnet_k"][str(result["planner"]["k"])])
     return (f"Time to compute {n4} trajectories per scene (ms; goal detection included for the sampling "
-            f"planners; scenes: {_scene_counts(result)}).\n\n" + "\n".join(lines) + "\n")
+            f"planners; scenes: {_scene_counts(result)}).\n\n" + "\n".join(lines) + "\n\n"
+            f"Parts: goal detection median {_ms(detect['median_ms'])} ms (p95 {_ms(detect['p95_ms'])}); "
+            f"TPNet alone (k = {result['planner']['k']}) median {_ms(tpnet['median_ms'])} ms.\n")
 
 
 def _scene_counts(result: dict[str, Any]) -> str:
