@@ -31,6 +31,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import astuple, dataclass
+from typing import Any, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -39,6 +40,8 @@ from common.config import MapConfig
 from common.frames import FloatArray, GridSpec, PoseNED, WindowPose
 from common.messages import Header, LocalMap
 from common.realsense import Intrinsics
+
+_Grid = TypeVar("_Grid", bound=np.ndarray[Any, Any])
 
 
 class MapperError(ValueError):
@@ -384,7 +387,7 @@ class Mapper:
         return occ, free, origin
 
 
-def _shift(a: NDArray[np.generic], si: int, sj: int, fill: float | bool) -> NDArray[np.generic]:
+def _shift(a: _Grid, si: int, sj: int, fill: float | bool) -> _Grid:
     """a moved by (-si, -sj) cells: new[i, j] = old[i + si, j + sj], cells from outside set to fill."""
     out = np.full_like(a, fill)
     n, m = a.shape

@@ -1,0 +1,180 @@
+"""Depth sources behind one interface: `read(timeout_s) -> DepthSample | None`, `finished`, `close()`.
+
+- `LiveDepthSource(cfg)`: a RealSense camera through `common.realsense.LiveCamera` (stream size,
+  depth scale and SDK post-processing filters from CameraConfig).
+- `PlaybackDepthSource(path)`: a recording through `common.realsense.Playback` (pyrealsense2
+  playback, not real time: every frame is delivered, none dropped, so a dry run is repeatable;
+  `realtime=True` paces frames by their stamps for a node fed by a recording).
+- `ZenohDepthSource(transport)`: DepthFrame messages on `forkpath/<drone>/sim/depth` (the simulator).
+
+Sources count what they skip in `counters` (frames of the wrong size, unreadable frames, frames
+dropped because the consumer was slower than the camera) instead of raising mid-stream. Only a
+source that cannot start at all raises `DepthSourceError`.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import time
+from collections import Counter
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from common.messages import DepthFrame, Message
+from common.realsense import Intrinsics
+
+log = logging.getLogger("forkpath.onboard.depth")
+
+
+class DepthSourceError(ValueError):
+    """A depth source that cannot start: no camera, unreadable or corrupt recording."""
+
+
+@dataclass
+class DepthSample:
+    """One depth image: stamp in the camera clock, uint16 depth (height, width), its intrinsics."""
+
+    stamp_ns: int
+    depth: NDArray[np.uint16]
+    intrinsics: Intrinsics
+
+
+class DepthSource:
+    """Common interface of every depth source."""
+
+    name = "depth"
+
+    def __init__(self) -> None:
+        self.counters: Counter[str] = Counter()
+        self.finished = False  # True once a finite source (a recording) has no more frames
+
+    def read(self, timeout_s: float = 1.0) -> DepthSample | None:
+        """The next frame, or None if none came within timeout_s (or the source is finished)."""
+        raise NotImplementedError
+
+    def close(self) -> None:
+        pass
+
+    def __iter__(self) -> Iterator[DepthSample]:
+        while not self.finished:
+            sample = self.read(1.0)
+            if sample is not None:
+                yield sample
+
+    def __enter__(self) -> DepthSource:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class PlaybackDepthSource(DepthSource):
+    """Every frame of a RealSense recording, in order, as fast as the consumer reads."""
+
+    name = "playback"
+
+    def __init__(self, path: str | Path, filters: list[str] | tuple[str, ...] = (), realtime: bool = False) -> None:
+        super().__init__()
+        self.realtime = realtime  # sleep between frames as their stamps say (a node fed by a recording)
+        self._first: tuple[int, float] | None = None
+        from common.realsense import Playback, RealSenseError
+
+        self.path = Path(path)
+        try:
+            self._playback = Playback(self.path, filters)
+            self._frames = iter(self._playback)
+        except RealSenseError as exc:
+            raise DepthSourceError(str(exc)) from None
+
+    def read(self, timeout_s: float = 1.0) -> DepthSample | None:
+        if self.finished:
+            return None
+        try:
+            stamp_ns, depth, intr = next(self._frames)
+        except StopIteration:
+            self.finished = True
+            return None
+        except Exception as exc:  # RecordingError: a truncated or corrupt file ends the stream early
+            self.finished = True
+            self.counters["recording_errors"] += 1
+            log.warning("%s: recording ends early: %s", self.path, exc)
+            return None
+        self.counters["frames_read"] += 1
+        if self.realtime:
+            if self._first is None:
+                self._first = (int(stamp_ns), time.monotonic())
+            due = self._first[1] + (int(stamp_ns) - self._first[0]) * 1e-9
+            time.sleep(max(0.0, due - time.monotonic()))
+        return DepthSample(int(stamp_ns), np.asarray(depth), intr)
+
+    def close(self) -> None:
+        self._playback.close()
+
+
+class LiveDepthSource(DepthSource):
+    """A RealSense camera (pyrealsense2 pipeline inside common.realsense.LiveCamera)."""
+
+    name = "realsense"
+
+    def __init__(self, camera_cfg: Any) -> None:
+        super().__init__()
+        from common.realsense import LiveCamera, RealSenseError
+
+        self._error_type = RealSenseError
+        try:
+            self._camera = LiveCamera(camera_cfg)
+        except RealSenseError as exc:
+            raise DepthSourceError(f"cannot start the RealSense camera: {exc}") from None
+
+    def read(self, timeout_s: float = 1.0) -> DepthSample | None:
+        try:
+            stamp_ns, depth, intr = self._camera.read(timeout_s)
+        except self._error_type as exc:  # no frame in time or a USB hiccup: count it and keep going
+            self.counters["camera_timeouts"] += 1
+            log.warning("camera read failed: %s", exc)
+            return None
+        self.counters["frames_read"] += 1
+        return DepthSample(int(stamp_ns), np.asarray(depth), intr)
+
+    def close(self) -> None:
+        self._camera.close()
+
+
+class ZenohDepthSource(DepthSource):
+    """Simulated depth frames from `sim/depth`; keeps the newest few, counts the ones it had to drop."""
+
+    name = "zenoh:sim/depth"
+
+    def __init__(self, transport: Any, queue_size: int = 2) -> None:
+        super().__init__()
+        self._queue: queue.Queue[DepthFrame] = queue.Queue(maxsize=queue_size)
+        transport.subscribe("sim/depth", self._on_frame)
+
+    def _on_frame(self, msg: Message) -> None:
+        assert isinstance(msg, DepthFrame)
+        while True:
+            try:
+                self._queue.put_nowait(msg)
+                return
+            except queue.Full:
+                try:
+                    self._queue.get_nowait()
+                    self.counters["frames_dropped_slow_consumer"] += 1
+                except queue.Empty:
+                    pass
+
+    def read(self, timeout_s: float = 1.0) -> DepthSample | None:
+        try:
+            msg = self._queue.get(timeout=timeout_s)
+        except queue.Empty:
+            return None
+        self.counters["frames_read"] += 1
+        h, w = msg.depth.shape
+        intr = Intrinsics(w, h, msg.fx_px, msg.fy_px, msg.cx_px, msg.cy_px, msg.depth_scale_m)
+        return DepthSample(msg.header.stamp_ns, msg.depth, intr)

@@ -1,0 +1,240 @@
+"""`forkpath onboard`: the drone node. Mapping part: depth source + pose source -> mapper -> `map` on Zenoh.
+
+A thin node: `OnboardNode` wires a DepthSource, a PoseSource, the PoseBuffer and the Mapper, and
+runs the mapping loop in its own thread (`mapping_loop`). Every depth frame with a pose is
+integrated; a LocalMap is published at `map.publish_hz` (default 10 Hz, the camera runs at 30)
+and a Status twice a second. The pilot (onboard/pilot.py, the flight part) attaches to the same
+node: it reads `latest_map` / `latest_pose` or registers in `map_listeners`.
+
+Map stamps are the depth frame's stamp in the pose clock (camera stamp + map.camera_clock_offset_s),
+so a ground station can tell how old the data behind a plan is.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from common.cli import UserError, add_config_arguments, config_from_args
+from common.config import Config
+from common.frames import PoseNED, body_from_camera
+from common.messages import Header, LocalMap, Status
+from onboard.depth_sources import DepthSample, DepthSource
+from onboard.mapper import Mapper, MapperError
+from onboard.pose_buffer import Lookup, PoseBuffer
+from onboard.pose_sources import PoseSource
+
+log = logging.getLogger("forkpath.onboard")
+
+STATUS_PERIOD_S = 0.5
+
+
+class OnboardNode:
+    """Depth + pose -> map over Zenoh. `start()` runs the loops in threads, `stop()` ends them."""
+
+    def __init__(self, cfg: Config, transport: Any, depth: DepthSource, poses: PoseSource) -> None:
+        self.cfg = cfg
+        self.transport = transport
+        self.depth = depth
+        self.poses = poses
+        self.buffer = PoseBuffer.from_config(cfg.map)
+        self.mapper = Mapper(cfg.map, body_from_camera(cfg.camera.pitch_rad))
+        self.counters: Counter[str] = Counter()
+        self.latest_map: LocalMap | None = None
+        self.latest_pose: tuple[int, PoseNED] | None = None
+        self.map_listeners: list[Callable[[LocalMap], None]] = []
+        self.state = "starting"
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._map_seq = 0
+        self._status_seq = 0
+        self._resets_seen = 0
+
+    # ----------------------------------------------------------------- inputs
+
+    def on_pose(self, stamp_ns: int, pose: PoseNED) -> None:
+        """Pose sink (any thread)."""
+        with self._lock:
+            if self.buffer.add(stamp_ns, pose):
+                self.latest_pose = (stamp_ns, pose)
+
+    def _pose_for(self, sample: DepthSample) -> PoseNED | None:
+        """Wait (a little) for poses bracketing the frame; None if it has to be dropped."""
+        deadline = time.monotonic() + self.cfg.map.pose_max_gap_s + 0.1
+        while True:
+            with self._lock:
+                status, pose = self.buffer.lookup(sample.stamp_ns)
+                if self.buffer.resets != self._resets_seen:  # VIO reset: the old map is in another frame
+                    self._resets_seen = self.buffer.resets
+                    self.mapper.reset()
+                    self.counters["map_resets"] += 1
+            if status is Lookup.OK:
+                return pose
+            if status is Lookup.DROPPED or time.monotonic() > deadline or self._stop.is_set():
+                return None
+            time.sleep(0.002)
+
+    # ----------------------------------------------------------------- loops
+
+    def mapping_loop(self) -> None:
+        """Integrate every frame with a pose; publish the map at publish_hz. Returns when stopped."""
+        period_s = 1.0 / self.cfg.map.publish_hz if self.cfg.map.publish_hz > 0 else 0.0
+        expected = (self.cfg.camera.height_px, self.cfg.camera.width_px)
+        last_publish = 0.0
+        while not self._stop.is_set():
+            sample = self.depth.read(0.2)
+            if sample is None:
+                if self.depth.finished:
+                    self.state = "depth_finished"
+                    return
+                self.state = "waiting_for_depth"
+                continue
+            self.counters["frames"] += 1
+            if sample.depth.shape != expected or sample.depth.dtype != np.uint16:
+                self.counters["frames_wrong_size"] += 1
+                continue
+            pose = self._pose_for(sample)
+            if pose is None:
+                self.counters["frames_no_pose"] += 1
+                self.state = "waiting_for_pose"
+                continue
+            try:
+                stats = self.mapper.integrate(sample.depth, sample.intrinsics, pose)
+            except MapperError as exc:
+                self.counters["frames_rejected"] += 1
+                log.debug("frame rejected: %s", exc)
+                continue
+            if not stats.used:
+                self.counters["frames_empty"] += 1
+                continue
+            self.counters["frames_mapped"] += 1
+            self.state = "mapping"
+            now = time.monotonic()
+            if now - last_publish >= period_s:
+                last_publish = now
+                self.publish_map(sample.stamp_ns + self.buffer.offset_ns, pose)
+
+    def publish_map(self, stamp_ns: int, pose: PoseNED) -> LocalMap:
+        self._map_seq += 1
+        m = self.mapper.local_map(pose, Header(self.cfg.transport.drone_id, self._map_seq, max(stamp_ns, 0)))
+        self.transport.publish("map", m)
+        self.counters["maps_published"] += 1
+        self.latest_map = m
+        for listener in self.map_listeners:
+            listener(m)
+        return m
+
+    def status(self) -> Status:
+        with self._lock:
+            counters = Counter(self.counters)
+            counters.update(self.buffer.counters)
+            latest = self.latest_pose
+        counters.update(self.depth.counters)
+        counters.update(self.poses.counters)
+        self._status_seq += 1
+        pose = latest[1] if latest else PoseNED(0.0, 0.0, 0.0)
+        text = self.poses.error[:1000] if self.poses.error else ""
+        return Status(Header(self.cfg.transport.drone_id, self._status_seq, time.time_ns()), "onboard", self.state,
+                      pose.north_m, pose.east_m, pose.down_m, pose.yaw_rad if latest else 0.0,
+                      counters={k: int(v) for k, v in counters.items() if v >= 0}, text=text)
+
+    def status_loop(self) -> None:
+        while not self._stop.wait(STATUS_PERIOD_S):
+            self.transport.publish("status", self.status())
+
+    # ----------------------------------------------------------------- lifecycle
+
+    def start(self) -> None:
+        self.poses.start(self.on_pose)
+        for target, name in ((self.mapping_loop, "mapping"), (self.status_loop, "status")):
+            t = threading.Thread(target=target, name=f"onboard-{name}", daemon=True)
+            t.start()
+            self._threads.append(t)
+
+    def stop(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=5.0)
+        self.poses.close()
+        self.depth.close()
+
+    def wait(self, timeout_s: float | None = None) -> bool:
+        """Block until the mapping loop ends (a finished recording) or timeout; True if it ended."""
+        self._threads[0].join(timeout_s)
+        return not self._threads[0].is_alive()
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--depth", choices=("realsense", "playback", "sim"), default="realsense",
+                        help="depth source: a RealSense camera, a recording (--log), or the simulator (sim/depth)")
+    parser.add_argument("--log", metavar="FILE", help="recording for --depth playback")
+    parser.add_argument("--realtime", action="store_true", help="play a recording at its own pace")
+    parser.add_argument("--poses", choices=("mavsdk", "tum", "zenoh", "sim"), default="mavsdk",
+                        help="pose source: autopilot telemetry, a TUM file (--tum), an external VIO on `pose`, "
+                             "or the simulator's true state (sim/state)")
+    parser.add_argument("--tum", metavar="FILE", help="TUM trajectory for --poses tum")
+    parser.add_argument("--duration-s", type=float, default=0.0, help="stop after this long (0 = until Ctrl-C)")
+    add_config_arguments(parser)
+
+
+def make_sources(cfg: Config, args: argparse.Namespace, transport: Any) -> tuple[DepthSource, PoseSource]:
+    from onboard.depth_sources import DepthSourceError, LiveDepthSource, PlaybackDepthSource, ZenohDepthSource
+    from onboard.pose_sources import MavsdkPoseSource, PoseSourceError, TumPoseSource, ZenohPoseSource
+
+    try:
+        poses: PoseSource
+        if args.poses == "tum":
+            if not args.tum:
+                raise UserError("--poses tum needs --tum FILE")
+            poses = TumPoseSource(args.tum)
+        elif args.poses == "mavsdk":
+            poses = MavsdkPoseSource(cfg.pilot.mavsdk_url)
+        else:
+            poses = ZenohPoseSource(transport, "pose" if args.poses == "zenoh" else "sim/state")
+        depth: DepthSource
+        if args.depth == "playback":
+            if not args.log:
+                raise UserError("--depth playback needs --log FILE")
+            depth = PlaybackDepthSource(args.log, cfg.camera.filters, realtime=args.realtime)
+        elif args.depth == "sim":
+            depth = ZenohDepthSource(transport)
+        else:
+            depth = LiveDepthSource(cfg.camera)
+    except (DepthSourceError, PoseSourceError) as exc:
+        raise UserError(str(exc)) from None
+    return depth, poses
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = config_from_args(args)
+    if cfg.map.publish_hz <= 0:
+        raise UserError("map.publish_hz must be positive")
+    from common.transport import Transport
+
+    transport = Transport(cfg.transport)
+    try:
+        depth, poses = make_sources(cfg, args, transport)
+        node = OnboardNode(cfg, transport, depth, poses)
+        node.start()
+        log.info("onboard: %s depth, %s poses, maps on forkpath/%s/map at %.0f Hz", depth.name, poses.name,
+                 cfg.transport.drone_id, cfg.map.publish_hz)
+        try:
+            node.wait(args.duration_s if args.duration_s > 0 else None)
+        finally:
+            node.stop()
+            transport.publish("status", node.status())
+            log.info("onboard: %s", dict(node.status().counters))
+    finally:
+        transport.close()
+    return 0
