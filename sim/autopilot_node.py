@@ -109,7 +109,8 @@ def run(args: argparse.Namespace) -> int:
             transport.close()
         raise UserError(str(exc)) from None
     done = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    if threading.current_thread() is threading.main_thread():  # signals only reach the main thread
+        signal.signal(signal.SIGTERM, lambda *_: done.set())
     try:
         done.wait(args.duration_s if args.duration_s > 0 else None)
     except KeyboardInterrupt:

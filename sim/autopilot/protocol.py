@@ -87,12 +87,16 @@ class Protocol:
             elif kind == "TIMESYNC":
                 if msg.tc1 == 0:  # a request: answer with our clock, echo theirs
                     link.send(mavlink.MAVLink_timesync_message(int(now_s * 1e9), msg.ts1))
+            elif kind == "PING":
+                if msg.target_system == 0:  # a request (MAVSDK measures link latency with these)
+                    link.send(mavlink.MAVLink_ping_message(msg.time_usec, msg.seq, msg.get_srcSystem(),
+                                                           msg.get_srcComponent()))
             elif kind == "HEARTBEAT":
                 self.counters["peer_heartbeats"] += 1
             elif kind in ("SET_POSITION_TARGET_GLOBAL_INT", "SET_ATTITUDE_TARGET"):
                 self.counters["unsupported_setpoints"] += 1
             else:
-                self.counters["ignored_messages"] += 1
+                self.counters[f"ignored_{kind}"] += 1
         except Exception:  # a handler bug must never stop the autopilot; count it and go on
             self.counters["handler_errors"] += 1
 

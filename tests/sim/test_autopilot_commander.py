@@ -107,9 +107,14 @@ class TestFlight:
         s.run(8.0)
         s.stream = None
         assert s.c.return_to_launch(s.t, s.state) == Result.ACCEPTED
-        heights, speeds = [], []
-        s.run(30.0, until=lambda s: (heights.append(s.state.height_m), speeds.append(
-            np.linalg.norm(s.state.velocity_ned_m_s[:2])), not s.c.armed)[-1])
+        heights: list[float] = []
+        speeds: list[float] = []
+
+        def record(s: Sim) -> bool:
+            heights.append(s.state.height_m)
+            speeds.append(float(np.linalg.norm(s.state.velocity_ned_m_s[:2])))
+            return not s.c.armed
+        s.run(30.0, until=record)
         assert not s.c.armed
         assert max(heights) > 2.9 and max(speeds) < 2.05
         assert np.linalg.norm(s.state.position_ned_m[:2]) < 0.35

@@ -3,6 +3,7 @@
 import math
 
 import numpy as np
+import pytest
 
 from sim.autopilot.dynamics import IDLE, Limits, RigidState, Target, step
 from sim.autopilot.params import Params
@@ -81,3 +82,12 @@ class TestStep:
         q = traj[-1].q_wxyz
         assert abs(np.linalg.norm(q) - 1) < 1e-9
         assert abs(2 * math.atan2(q[3], q[0]) - 1.0) < 0.01
+
+
+@pytest.mark.bench
+def test_bench_step(benchmark) -> None:
+    """Cost of one dynamics step; the real-time loop has 1/sim_rate_hz = 4 ms for it and the rest."""
+    lim = Limits.from_params(Params())
+    target = Target(position_ned_m=np.array([3.0, 1.0, -2.0]), yaw_rad=0.5)
+    state = benchmark(step, hovering(), target, lim, DT)
+    assert np.all(np.isfinite(state.position_ned_m))

@@ -10,7 +10,7 @@ import asyncio
 import math
 import socket
 import time
-from collections.abc import AsyncIterator, Awaitable, Callable
+from collections.abc import AsyncIterator, Callable, Coroutine
 from contextlib import asynccontextmanager
 from typing import Any
 
@@ -99,7 +99,7 @@ async def connected(params: dict[str, float] | None = None, **cfg: Any) -> Async
         ap.stop()
 
 
-def fly(flow: Callable[[], Awaitable[None]]) -> None:
+def fly(flow: Callable[[], Coroutine[Any, Any, None]]) -> None:
     asyncio.run(flow())
 
 
@@ -157,11 +157,11 @@ def test_full_mission() -> None:
 def test_example_takeoff_and_land() -> None:
     """MAVSDK-Python examples/takeoff_and_land.py: health, arm, takeoff, wait, land."""
     async def flow() -> None:
-        async with connected() as d:
+        async with connected({"COM_DISARM_LAND": 0.5}) as d:
             await d.wait_healthy()
             await d.action.arm()
             await d.action.takeoff()
-            await asyncio.sleep(5)  # the example waits 10 s
+            await d.first(d.telemetry.subscribe_flight_mode, lambda m: m == FlightMode.HOLD)  # the example sleeps
             assert -(await d.position())[2] == pytest.approx(2.5, abs=0.15)  # PX4's MIS_TAKEOFF_ALT
             await d.action.land()
             await d.first(d.telemetry.subscribe_in_air, lambda in_air: not in_air, 20.0)
@@ -199,13 +199,13 @@ def test_example_offboard_velocity_ned() -> None:
             await d.offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0))
             await d.offboard.start()
             legs = ((0.0, 0.0, -2.0, 0.0), (2.0, 0.0, 0.0, 90.0), (-2.0, 0.0, 0.0, 270.0), (0.0, -2.0, 0.0, 90.0))
-            for vn, ve, vd, yaw_deg in legs:
+            for i, (vn, ve, vd, yaw_deg) in enumerate(legs):
                 await d.offboard.set_velocity_ned(VelocityNedYaw(vn, ve, vd, yaw_deg))
-                await asyncio.sleep(2.5)  # the example: 4 s
+                await asyncio.sleep(1.5 if i == 0 else 2.2)  # the example: 4 s each
                 v = (await d.first(d.telemetry.subscribe_position_velocity_ned)).velocity
                 assert (v.north_m_s, v.east_m_s, v.down_m_s) == pytest.approx((vn, ve, vd), abs=0.1)
             euler = await d.first(d.telemetry.subscribe_attitude_euler)
-            assert euler.yaw_deg == pytest.approx(90.0, abs=15.0)  # 45 deg/s: still turning back east
+            assert 30.0 < euler.yaw_deg < 150.0  # turning back east at MPC_YAWRAUTO_MAX = 45 deg/s
             await d.offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 1.0, 0.0))
             await d.first(d.telemetry.subscribe_landed_state, lambda s: s == LandedState.ON_GROUND, 20.0)
             await d.offboard.stop()

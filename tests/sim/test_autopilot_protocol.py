@@ -107,7 +107,7 @@ class TestCommands:
     def test_garbage_flood_does_not_stop_it(self, fx: Fixture) -> None:
         raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         rng = np.random.default_rng(0)
-        for i in range(300):
+        for _ in range(300):
             raw.sendto(rng.bytes(int(rng.integers(1, 300))), ("127.0.0.1", fx.ap.local_port))
         raw.sendto(b"\xfd" + b"\xff" * 20, ("127.0.0.1", fx.ap.local_port))
         raw.close()
@@ -159,7 +159,8 @@ class TestParams:
 
     def test_list(self, fx: Fixture) -> None:
         fx.client.send(mavlink.MAVLink_param_request_list_message(1, 1))
-        names = set()
+        names: set[str] = set()
+        count = 1
         deadline = time.monotonic() + 3.0
         while time.monotonic() < deadline and (not names or len(names) < count):
             for m in fx.client.poll():
@@ -300,7 +301,7 @@ class TestLinksAndState:
         pub_cfg, sub_cfg = loopback_pair_configs(free_tcp_port())
         with Transport(pub_cfg) as pub, Transport(sub_cfg) as sub:
             got: list[VehicleState] = []
-            sub.subscribe("sim/state", got.append)
+            sub.subscribe("sim/state", lambda m: got.append(m) if isinstance(m, VehicleState) else None)
             client = MavlinkClient()
             ap = MockAutopilot(AutopilotConfig(onboard_port=client.port, state_hz=50.0), transport=pub)
             ap.set_initial_pose([1.0, 2.0, 0.0], 0.0)
