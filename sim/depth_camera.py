@@ -54,10 +54,19 @@ def intrinsics_from_config(cfg: CameraConfig) -> Intrinsics:
 
 
 class DepthCamera:
-    """Renders uint16 depth images of a world from vehicle poses."""
+    """Renders uint16 depth images of a world from vehicle poses.
+
+    Speed-up, exact for the worlds we build: rays are cast only along a grid of lines every
+    `tile_px` pixels. A tile whose whole border sees one and the same plane (every surface of a
+    box world is an axis-aligned plane) is filled from that plane's equation, which is what per-pixel
+    rays would return; every other tile is ray cast pixel by pixel. Anything that could hide inside a
+    tile must be smaller than the tile in the image, so `tile_px` is chosen from `min_feature_m`
+    (the smallest object height or width in the world) at max range: 16 px at 848x480 for 0.3 m.
+    `tile_px=1` casts every pixel. A `scene` passed in must hold this world's `triangle_mesh()`.
+    """
 
     def __init__(self, world: World, cfg: CameraConfig, body_from_camera: NDArray[np.float64],
-                 nthreads: int = 1, scene: Any = None) -> None:
+                 nthreads: int = 1, scene: Any = None, min_feature_m: float = 0.3, tile_px: int | None = None) -> None:
         import open3d as o3d
 
         self._o3d = o3d
@@ -69,48 +78,147 @@ class DepthCamera:
         self.nthreads = int(nthreads)
         self.scene = scene if scene is not None else world.raycast_scene()
         k = self.intrinsics
-        u, v = np.meshgrid(np.arange(k.width_px, dtype=np.float32), np.arange(k.height_px, dtype=np.float32))
+        h, w = k.height_px, k.width_px
+        u, v = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
         # optical-frame ray (x, y, 1): z = 1 makes the ray parameter t the z-depth
         self._x_cam = (u - np.float32(k.cx_px)) / np.float32(k.fx_px)
         self._y_cam = (v - np.float32(k.cy_px)) / np.float32(k.fy_px)
         self._dir_norm = np.sqrt(self._x_cam**2 + self._y_cam**2 + 1.0).astype(np.float32)
-        self._rays = np.empty((k.height_px, k.width_px, 6), dtype=np.float32)
+        if tile_px is None:
+            tile_px = int(min(k.fx_px, k.fy_px) * min_feature_m / cfg.max_range_m)
+        self.tile_px = max(1, min(int(tile_px), 32))
+        self._plane_axis, self._plane_offset, self._tri_plane = _plane_table(world)
+        self._setup_tiles(h, w, self.tile_px)
 
-    def render_metric(self, pose: PoseNED) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
-        """Noise-free z-depth in metres (inf where nothing is hit) and |cos| of the incidence angle."""
-        world_from_cam = pose.matrix() @ self.body_from_camera
-        rot, origin = world_from_cam[:3, :3], world_from_cam[:3, 3]
-        rays = self._rays
-        rays[..., :3] = origin.astype(np.float32)
-        rot32 = rot.astype(np.float32)
+    def _setup_tiles(self, h: int, w: int, t: int) -> None:
+        rows = np.unique(np.r_[np.arange(0, h, t), h - 1])
+        cols = np.unique(np.r_[np.arange(0, w, t), w - 1])
+        self._line_rows, self._line_cols = rows, cols
+        line = np.zeros((h, w), dtype=bool)
+        line[rows, :] = True
+        line[:, cols] = True
+        self._line_flat = np.flatnonzero(line)
+        # tile id of every interior pixel; tiles lie between consecutive grid lines
+        ti = np.searchsorted(rows, np.arange(h), side="right") - 1
+        tj = np.searchsorted(cols, np.arange(w), side="right") - 1
+        tile = (ti[:, None] * (len(cols) - 1) + tj[None, :]).ravel()
+        interior = np.flatnonzero(~line.ravel())
+        # interior pixels grouped tile by tile, so per-tile values expand with np.repeat
+        order = np.argsort(tile[interior], kind="stable")
+        self._interior_flat = interior[order]
+        self._tile_counts = np.bincount(tile[self._interior_flat], minlength=(len(rows) - 1) * (len(cols) - 1))
+        self._x_sorted = self._x_cam.ravel()[self._interior_flat]
+        self._y_sorted = self._y_cam.ravel()[self._interior_flat]
+        self._norm_sorted = self._dir_norm.ravel()[self._interior_flat]
+
+    def _cast(self, origin: NDArray[np.float32], rot: NDArray[np.float32], flat: NDArray[np.intp]) -> tuple[
+            NDArray[np.float32], NDArray[np.float32], NDArray[np.int64]]:
+        """Cast the rays of the pixels `flat`: (z-depth, |cos incidence|, plane id, -1 = no hit)."""
+        x, y = self._x_cam.ravel()[flat], self._y_cam.ravel()[flat]
+        rays = np.empty((len(flat), 6), dtype=np.float32)
+        rays[:, :3] = origin
         for j in range(3):  # world direction = rot @ (x, y, 1), per component (no BLAS threads)
-            np.multiply(self._x_cam, rot32[j, 0], out=rays[..., 3 + j])
-            rays[..., 3 + j] += self._y_cam * rot32[j, 1] + rot32[j, 2]
+            rays[:, 3 + j] = x * rot[j, 0] + y * rot[j, 1] + rot[j, 2]
         hits = self.scene.cast_rays(self._o3d.core.Tensor.from_numpy(rays), nthreads=self.nthreads)
         z = hits["t_hit"].numpy()
         n = hits["primitive_normals"].numpy()
-        dot = n[..., 0] * rays[..., 3] + n[..., 1] * rays[..., 4] + n[..., 2] * rays[..., 5]
-        return z, np.abs(dot) / self._dir_norm
+        prim = hits["primitive_ids"].numpy().astype(np.int64)
+        hit = np.isfinite(z)
+        plane = np.where(hit, self._tri_plane[np.where(hit, prim, 0)], -1)
+        dot = n[:, 0] * rays[:, 3] + n[:, 1] * rays[:, 4] + n[:, 2] * rays[:, 5]
+        return z, np.abs(dot) / self._dir_norm.ravel()[flat], plane
+
+    def render_metric(self, pose: PoseNED) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+        """Noise-free z-depth in metres (inf where nothing is hit) and |cos| of the incidence angle."""
+        k = self.intrinsics
+        h, w = k.height_px, k.width_px
+        world_from_cam = pose.matrix() @ self.body_from_camera
+        rot = world_from_cam[:3, :3].astype(np.float32)
+        origin = world_from_cam[:3, 3].astype(np.float32)
+        z = np.empty(h * w, dtype=np.float32)
+        cos = np.empty(h * w, dtype=np.float32)
+        if self.tile_px == 1:
+            everything = np.arange(h * w)
+            z[:], cos[:], _ = self._cast(origin, rot, everything)
+            return z.reshape(h, w), cos.reshape(h, w)
+        plane = np.full(h * w, -2, dtype=np.int64)
+        line = self._line_flat
+        z[line], cos[line], plane[line] = self._cast(origin, rot, line)
+        tile_plane = self._tile_planes(plane.reshape(h, w))
+        # tiles with one plane on their whole border: fill from the plane's equation, per tile
+        # z = (offset - origin[axis]) / d_axis with d_axis = rot[axis] . (x, y, 1)
+        safe = np.maximum(tile_plane, 0)
+        axis = self._plane_axis[safe]
+        counts = self._tile_counts
+        num = np.repeat(self._plane_offset[safe] - origin[axis], counts)
+        d_axis = self._x_sorted * np.repeat(rot[axis, 0], counts)
+        d_axis += self._y_sorted * np.repeat(rot[axis, 1], counts)
+        d_axis += np.repeat(rot[axis, 2], counts)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            z_in = num / d_axis
+        cos_in = np.abs(d_axis) / self._norm_sorted
+        kind = np.repeat(tile_plane, counts)
+        z_in[kind == -1] = np.inf
+        rest = kind == -2
+        if rest.any():
+            z_in[rest], cos_in[rest], _ = self._cast(origin, rot, self._interior_flat[rest])
+        z[self._interior_flat] = z_in
+        cos[self._interior_flat] = cos_in
+        return z.reshape(h, w), cos.reshape(h, w)
+
+    def _tile_planes(self, plane: NDArray[np.int64]) -> NDArray[np.int64]:
+        """Per tile: the plane id its whole border sees, -1 if it sees nothing, -2 if mixed."""
+        rows, cols = self._line_rows, self._line_cols
+        prow = plane[rows, :]  # (n_rows, W)
+        pcol = plane[:, cols]  # (H, n_cols)
+        hmin = np.minimum.reduceat(prow, cols[:-1], axis=1)
+        hmax = np.maximum.reduceat(prow, cols[:-1], axis=1)
+        vmin = np.minimum.reduceat(pcol, rows[:-1], axis=0)
+        vmax = np.maximum.reduceat(pcol, rows[:-1], axis=0)
+        p = hmin[:-1]
+        same = (hmax[:-1] == p) & (hmin[1:] == p) & (hmax[1:] == p)
+        same &= (vmin[:, :-1] == p) & (vmax[:, :-1] == p) & (vmin[:, 1:] == p) & (vmax[:, 1:] == p)
+        same &= plane[rows[1:]][:, cols[1:]] == p  # the bottom-right corner no segment above covers
+        return np.where(same, p, -2).ravel()
 
     def render(self, pose: PoseNED, rng: np.random.Generator | None = None) -> NDArray[np.uint16]:
         """Depth image (height, width) uint16 in depth units, 0 = no data. `rng` drives the noise."""
         cfg = self.cfg
-        z: NDArray[np.floating[Any]]
-        z, cos_inc = self.render_metric(pose)
-        valid = np.isfinite(z)
+        z, cos_inc = self.render_metric(pose)  # our own buffers: modified in place below
+        hit = np.isfinite(z)
+        z[~hit] = 0.0
+        valid = hit
         if cfg.noise:
             if rng is None:
                 raise CameraError("render: a numpy Generator is needed when camera.noise is on")
-            zf = np.where(valid, z, 0.0).astype(np.float32)
-            valid &= cos_inc >= math.cos(math.radians(cfg.grazing_max_deg))
-            edge = _edges(zf, valid, cfg.edge_jump_rel)
+            edge = _edges(z, hit, cfg.edge_jump_rel)
+            valid = hit & (cos_inc >= np.float32(math.cos(math.radians(cfg.grazing_max_deg))))
             drop_p = np.where(edge, np.float32(cfg.edge_dropout), np.float32(cfg.random_dropout))
             valid &= rng.random(z.shape, dtype=np.float32) >= drop_p
-            sigma = zf * (np.float32(cfg.noise_rel) + np.float32(cfg.noise_stereo_per_m) * zf)
-            z = zf + sigma * rng.standard_normal(z.shape, dtype=np.float32)
-        valid &= (z >= cfg.min_range_m) & (z <= cfg.max_range_m)
-        units = np.rint(np.where(valid, z, 0.0) / cfg.depth_scale_m)
-        return np.clip(units, 0, 65535).astype(np.uint16)
+            # z += sigma(z) * N(0, 1) with sigma = (rel + stereo * z) * z
+            noise = rng.standard_normal(z.shape, dtype=np.float32)
+            sigma = z * np.float32(cfg.noise_stereo_per_m)
+            sigma += np.float32(cfg.noise_rel)
+            sigma *= z
+            sigma *= noise
+            z += sigma
+        valid &= (z >= np.float32(cfg.min_range_m)) & (z <= np.float32(cfg.max_range_m))
+        z *= np.float32(1.0 / cfg.depth_scale_m)
+        np.rint(z, out=z)
+        z[~valid] = 0.0
+        np.clip(z, 0.0, 65535.0, out=z)
+        return z.astype(np.uint16)
+
+
+def _plane_table(world: World) -> tuple[NDArray[np.intp], NDArray[np.float32], NDArray[np.int64]]:
+    """Axis-aligned planes of the world's triangles: (axis per plane, offset per plane, plane per triangle)."""
+    verts, tris = world.triangle_mesh()
+    corners = verts[tris]  # (T, 3 vertices, 3 coords)
+    flat = np.ptp(corners, axis=1) == 0.0  # the coordinate all three vertices share
+    axis = np.argmax(flat, axis=1)
+    offset = corners[np.arange(len(tris)), 0, axis]
+    keys, tri_plane = np.unique(np.column_stack([axis, offset]), axis=0, return_inverse=True)
+    return keys[:, 0].astype(np.intp), keys[:, 1].astype(np.float32), tri_plane.ravel().astype(np.int64)
 
 
 def _edges(z: NDArray[np.float32], valid: NDArray[np.bool_], jump_rel: float) -> NDArray[np.bool_]:

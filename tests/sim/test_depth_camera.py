@@ -137,12 +137,36 @@ class TestNoise:
         assert np.array_equal(a, b) and not np.array_equal(a, c)
 
 
+class TestTiling:
+    @pytest.mark.parametrize("kind", ["maze", "hall_pillars", "clutter", "rooms"])
+    def test_tiles_match_per_pixel_rays(self, kind: str) -> None:
+        """Plane-filled tiles give what casting every pixel gives, obstacles and edges included."""
+        world = generate_world(kind, 1)
+        cfg = CameraConfig(width_px=424, height_px=240)
+        tiled = DepthCamera(world, cfg, body_from_camera(0.15))
+        exact = DepthCamera(world, cfg, body_from_camera(0.15), scene=tiled.scene, tile_px=1)
+        assert tiled.tile_px == 8
+        rng = np.random.default_rng(5)
+        line = world.centerline_ne
+        for i in range(6):
+            p = line[i % (len(line) - 1)] + rng.random() * (line[i % (len(line) - 1) + 1] - line[i % (len(line) - 1)])
+            pose = PoseNED.from_yaw(float(p[0]), float(p[1]), -1.0, float(rng.uniform(-math.pi, math.pi)))
+            za, ca = tiled.render_metric(pose)
+            zb, cb = exact.render_metric(pose)
+            assert np.array_equal(np.isfinite(za), np.isfinite(zb))
+            fin = np.isfinite(zb)
+            assert np.abs(za[fin] - zb[fin]).max() < 1e-3
+            assert np.abs(ca[fin] - cb[fin]).max() < 1e-3
+
+
 @pytest.mark.bench
-@pytest.mark.parametrize("size", [(848, 480), (424, 240)], ids=["848x480", "424x240"])
-def test_bench_render(benchmark, size: tuple[int, int]) -> None:  # type: ignore[no-untyped-def]
+@pytest.mark.parametrize("size, tile", [((848, 480), None), ((848, 480), 1), ((424, 240), None), ((424, 240), 1)],
+                         ids=["848x480", "848x480-every-pixel", "424x240", "424x240-every-pixel"])
+def test_bench_render(benchmark, size: tuple[int, int], tile: int | None) -> None:  # type: ignore[no-untyped-def]
     """Frames/s of a full noisy render in a maze on one thread; compare with the 30 Hz camera rate."""
     world = generate_world("maze", 0)
-    cam = DepthCamera(world, CameraConfig(width_px=size[0], height_px=size[1]), body_from_camera(0.0), nthreads=1)
+    cam = DepthCamera(world, CameraConfig(width_px=size[0], height_px=size[1]), body_from_camera(0.0), nthreads=1,
+                      tile_px=tile)
     rng = np.random.default_rng(0)
     poses = [PoseNED.from_yaw(0.1 * i, 0.02 * i, -1.0, 0.05 * i) for i in range(10)]
     state = {"i": 0}
