@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 import torch
 from numpy.typing import NDArray
+from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 from groundstation import checkpoints
 from groundstation.checkpoints import CheckpointError
@@ -52,6 +53,19 @@ def save_combined(tpnet_path: str | Path, tsnet_path: str | Path, out: str | Pat
                            "tpnet": checkpoints.load(tpnet_path, "tpnet"), "tsnet": checkpoints.load(tsnet_path, "tsnet")})
 
 
+def fuse_batchnorm(module: torch.nn.Module) -> torch.nn.Module:
+    """Fold every eval-mode BatchNorm that follows a conv into that conv (same output, fewer passes)."""
+    for child in module.children():
+        fuse_batchnorm(child)
+    if isinstance(module, torch.nn.Sequential):
+        for i in range(len(module) - 1):
+            conv, bn = module[i], module[i + 1]
+            if isinstance(conv, torch.nn.Conv2d) and isinstance(bn, torch.nn.BatchNorm2d):
+                module[i] = fuse_conv_bn_eval(conv, bn)
+                module[i + 1] = torch.nn.Identity()
+    return module
+
+
 def _model(ckpt: dict[str, Any], kind: str, source: str) -> torch.nn.Module:
     if ckpt.get("kind") != kind:
         raise CheckpointError(f"{source}: expected a {kind} checkpoint, got {ckpt.get('kind')!r}")
@@ -60,7 +74,7 @@ def _model(ckpt: dict[str, Any], kind: str, source: str) -> torch.nn.Module:
         model.load_state_dict(ckpt["state_dict"])
     except RuntimeError as exc:
         raise CheckpointError(f"{source}: {kind} weights do not match the model config they carry: {exc}") from exc
-    return model.eval()
+    return fuse_batchnorm(model.eval())
 
 
 class Planner:

@@ -336,6 +336,11 @@ def train(
     optimizer = make_optimizer(cfg, model)
     epoch, step, batch_in_epoch, elapsed_before, best_val = 0, 0, 0, 0.0, math.inf
     last_path, best_path = out_dir / "last.pt", out_dir / "best.pt"
+    if cfg.init_from and not (resume and last_path.is_file()):
+        init = checkpoints.load(cfg.init_from, kind)
+        if init["model_config"] != model_config:
+            raise UserError(f"train.init_from: {cfg.init_from} has model config {init['model_config']}, not {model_config}")
+        model.load_state_dict(init["state_dict"])
     if resume and last_path.is_file():
         ckpt = checkpoints.load(last_path, kind)
         if ckpt["model_config"] != model_config:
@@ -433,7 +438,7 @@ def train(
             n_done += 1
             for k_, v in {"loss": loss.item(), **part_values}.items():
                 sums[k_] = sums.get(k_, 0.0) + v
-            bar.set_postfix(loss=f"{sums['loss'] / n_done:.4f}")
+            bar.set_postfix(loss=f"{sums['loss'] / n_done:.4f}", refresh=False)
             if on_step is not None:
                 on_step(step, loss.item())
             over_time = cfg.time_budget_s > 0 and time.monotonic() - t_start >= cfg.time_budget_s

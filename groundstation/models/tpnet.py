@@ -40,12 +40,12 @@ class DilatedConv2d(nn.Conv2d):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         d = self.dilation[0]
         if d == 1:
-            return F.conv2d(x, self.weight, None, 1, 1)
+            return F.conv2d(x, self.weight, self.bias, 1, 1)
         n, c, h, w = x.shape
         if h % d or w % d:
             raise ValueError(f"input {h}x{w} is not divisible by the dilation {d}")
         sub = x.view(n, c, h // d, d, w // d, d).permute(0, 3, 5, 1, 2, 4).reshape(n * d * d, c, h // d, w // d)
-        y = F.conv2d(sub, self.weight, None, 1, 1)
+        y = F.conv2d(sub, self.weight, self.bias, 1, 1)
         return y.view(n, d, d, -1, h // d, w // d).permute(0, 3, 4, 1, 5, 2).reshape(n, -1, h, w)
 
 

@@ -1,0 +1,249 @@
+"""`forkpath eval`: proposal quality on the synthetic test split and on scenes cut from real maps.
+
+Metrics (over every ground-truth path g of every scene, k proposals each; distances in metres):
+- minADE_k / minFDE_k: for each ground-truth path, the smallest mean / final waypoint distance
+  over the k proposals; averaged over all ground-truth paths.
+- coverage: share of ground-truth goals that some proposal's polyline passes within 0.3 m of
+  (`coverage_end`: the proposal's last waypoint within 0.3 m).
+- collision rate: share of proposals whose waypoint polyline (sampled every 0.25 cell) comes
+  closer than the drone radius (0.2 m) to an occupied cell; the first 0.2 m around the drone are
+  not checked (the drone's own footprint, already where it is).
+- diversity: mean pairwise distance between the k endpoints of a scene.
+- head wins: for each ground-truth path, which head has the smallest ADE.
+Tables are written as markdown and JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import ndimage
+
+from common.cli import UserError, add_config_arguments, config_from_args
+
+COVERAGE_M = 0.3
+DRONE_RADIUS_M = 0.2
+
+
+@dataclass
+class EvalSet:
+    """Scenes with ground truth: grids (N,4,H,W) uint8, waypoints (N,G,T,2) grid (row, col), n_goals (N,)."""
+
+    name: str
+    grids: NDArray[np.uint8]
+    waypoints: NDArray[np.float32]
+    n_goals: NDArray[np.int64]
+
+
+def polyline_points(wps: NDArray[np.floating], step_cells: float = 0.25) -> NDArray[np.float64]:
+    """(T, 2) waypoints -> (M, 2) points along the polyline every `step_cells` (ends included)."""
+    pts = [wps[:1].astype(np.float64)]
+    for a, b in zip(wps[:-1], wps[1:], strict=True):
+        n = max(1, int(np.ceil(np.linalg.norm(b - a) / step_cells)))
+        t = np.linspace(0.0, 1.0, n + 1)[1:, None]
+        pts.append(a + t * (b - a))
+    return np.concatenate(pts)
+
+
+def collides(wps: NDArray[np.floating], clearance_cells: NDArray[np.float64], radius_cells: float) -> bool:
+    """True if the polyline comes within radius of an occupied cell (outside the start footprint).
+
+    clearance_cells (H, W): distance from each cell centre to the nearest occupied cell centre.
+    """
+    pts = polyline_points(wps)
+    h, w = clearance_cells.shape
+    away = np.linalg.norm(pts - pts[0], axis=1) > radius_cells
+    pts = pts[away]
+    r = np.clip(np.floor(pts[:, 0]).astype(int), 0, h - 1)
+    c = np.clip(np.floor(pts[:, 1]).astype(int), 0, w - 1)
+    return bool(np.any(clearance_cells[r, c] < radius_cells))
+
+
+def _point_to_polyline(p: NDArray[np.floating], wps: NDArray[np.floating]) -> float:
+    a, b = wps[:-1].astype(np.float64), wps[1:].astype(np.float64)
+    d = b - a
+    t = np.clip(((p - a) * d).sum(1) / np.maximum((d * d).sum(1), 1e-12), 0.0, 1.0)
+    return float(np.min(np.linalg.norm(a + t[:, None] * d - p, axis=1)))
+
+
+def scene_metrics(
+    pred: NDArray[np.float32], gt: NDArray[np.float32], n_goals: int, occupied: NDArray[np.uint8], resolution_m: float
+) -> dict[str, Any]:
+    """Per-scene raw numbers. pred (k, T, 2), gt (G, T, 2) grid cells, occupied (H, W)."""
+    k = pred.shape[0]
+    clearance = ndimage.distance_transform_edt(occupied == 0)
+    radius = DRONE_RADIUS_M / resolution_m
+    out: dict[str, Any] = {"collisions": [collides(p, clearance, radius) for p in pred]}
+    ends = pred[:, -1]
+    pair = [np.linalg.norm(ends[i] - ends[j]) for i in range(k) for j in range(i + 1, k)]
+    out["diversity_m"] = float(np.mean(pair)) * resolution_m if pair else 0.0
+    ade, fde, cov, cov_end, wins = [], [], [], [], []
+    for g in range(n_goals):
+        d = np.linalg.norm(pred - gt[g][None], axis=2)  # (k, T)
+        ade_k, fde_k = d.mean(axis=1), d[:, -1]
+        ade.append(float(ade_k.min()) * resolution_m)
+        fde.append(float(fde_k.min()) * resolution_m)
+        reach = min(_point_to_polyline(gt[g, -1], p) for p in pred) * resolution_m
+        cov.append(reach <= COVERAGE_M)
+        cov_end.append(float(fde_k.min()) * resolution_m <= COVERAGE_M)
+        wins.append(int(ade_k.argmin()))
+    out.update(ade=ade, fde=fde, cov=cov, cov_end=cov_end, wins=wins)
+    return out
+
+
+def summarise(per_scene: list[dict[str, Any]], k: int) -> dict[str, Any]:
+    def flat(key: str) -> list[Any]:
+        return [v for s in per_scene for v in s[key]]
+
+    ade, fde = flat("ade"), flat("fde")
+    wins = np.bincount(np.asarray(flat("wins"), dtype=np.int64), minlength=k)[:k]
+    return {
+        "scenes": len(per_scene),
+        "gt_paths": len(ade),
+        "k": k,
+        "minADE_k_m": float(np.mean(ade)) if ade else float("nan"),
+        "minFDE_k_m": float(np.mean(fde)) if fde else float("nan"),
+        "coverage": float(np.mean(flat("cov"))) if ade else float("nan"),
+        "coverage_end": float(np.mean(flat("cov_end"))) if ade else float("nan"),
+        "collision_rate": float(np.mean(flat("collisions"))),
+        "diversity_m": float(np.mean([s["diversity_m"] for s in per_scene])),
+        "head_wins": wins.tolist(),
+    }
+
+
+def evaluate_set(planner: Any, data: EvalSet, batch_size: int = 32) -> dict[str, Any]:
+    """Run the planner on every scene of `data` and summarise (see the module doc)."""
+    per_scene: list[dict[str, Any]] = []
+    t0 = time.perf_counter()
+    for i in range(0, len(data.grids), batch_size):
+        wps, _, _ = planner.propose(data.grids[i : i + batch_size])
+        for j in range(wps.shape[0]):
+            n = i + j
+            per_scene.append(scene_metrics(wps[j], data.waypoints[n], int(data.n_goals[n]), data.grids[n, 0], planner.resolution_m))
+    summary = summarise(per_scene, planner.k)
+    summary["ms_per_scene"] = (time.perf_counter() - t0) * 1e3 / max(1, len(data.grids))
+    return summary
+
+
+TARGETS = {"synthetic": {"coverage": (">=", 0.95), "collision_rate": ("<=", 0.005), "minFDE_k_m": ("<=", 0.3)},
+           "real": {"coverage": (">=", 0.85), "collision_rate": ("<=", 0.02)}}
+
+
+def markdown_table(results: dict[str, dict[str, Any]]) -> str:
+    """Columns = result sets, rows = metrics."""
+    names = list(results)
+    keys = [k for k in next(iter(results.values())) if k != "head_wins"] + ["head_wins"]
+    lines = ["| metric | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for key in keys:
+        cells = []
+        for n in names:
+            v = results[n].get(key, "")
+            cells.append(f"{v:.4g}" if isinstance(v, float) else str(v))
+        lines.append(f"| {key} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+# --------------------------------------------------------------------------- data and CLI
+
+REAL_WORLD_ID_MIN = 1_000_000  # datagen gives real-map regions world ids from here on
+
+
+def synthetic_test_set(root: str, limit: int = 0) -> EvalSet:
+    """The dataset's held-out test split, sim worlds only (real-map regions are evaluated apart)."""
+    from groundstation.dataset import DatasetError, ShardDataset, read_shard
+
+    try:
+        shards = [read_shard(p) for p in ShardDataset(root, "test").shards]
+    except DatasetError as exc:
+        raise UserError(str(exc)) from exc
+    if not shards:
+        raise UserError(f"dataset {root} has no test split")
+    arrays = {k: np.concatenate([s[k] for s in shards]) for k in ("grids", "waypoints", "n_goals", "world_id")}
+    keep = np.flatnonzero(arrays["world_id"] < REAL_WORLD_ID_MIN)
+    if limit > 0:
+        keep = keep[:limit]
+    return EvalSet("synthetic test", arrays["grids"][keep], arrays["waypoints"][keep], arrays["n_goals"][keep])
+
+
+def real_map_set(scenes_per_map: int, seed: int = 0) -> EvalSet:
+    """Scenes from the real floor plans, cut by datagen's flights in each map's held-out test region."""
+    from groundstation import datagen
+    from groundstation import scenes as sc
+
+    cfg = datagen.DatagenJobConfig(n_scenes=scenes_per_map, seed=seed, source="pgm", shard_size=scenes_per_map)
+    parts = []
+    for m, name in enumerate(sc.PGM_MAPS):
+        region = datagen.PGM_TEST_REGION
+        job = datagen.ShardJob(10_000 + m, "test", scenes_per_map, "pgm", name, 0,
+                               REAL_WORLD_ID_MIN + m * sc.PGM_REGIONS**2 + region, region)
+        arrays, _ = datagen.make_shard(job, cfg)
+        parts.append(arrays)
+    arrays = {k: np.concatenate([p[k] for p in parts]) for k in ("grids", "waypoints", "n_goals")}
+    return EvalSet("real maps", arrays["grids"], arrays["waypoints"], arrays["n_goals"])
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", help="dataset root with a test split (default: train.data)")
+    parser.add_argument("--weights", help="weights directory or combined file (default: planner.weights, else shipped)")
+    parser.add_argument("--compare", action="append", default=[], metavar="NAME=TPNET.pt",
+                        help="also evaluate this TPNet checkpoint (with the same TSNet), e.g. ablations; repeatable")
+    parser.add_argument("--real-scenes", type=int, default=64, help="scenes per real map (0 = skip the real maps)")
+    parser.add_argument("--max-test", type=int, default=0, help="evaluate at most this many test scenes (0 = all)")
+    parser.add_argument("--out", default="runs/eval", help="directory for eval.md and eval.json")
+    add_config_arguments(parser)
+
+
+def _target_lines(results: dict[str, dict[str, dict[str, Any]]]) -> list[str]:
+    lines = []
+    for set_name, targets in TARGETS.items():
+        if set_name not in results:
+            continue
+        first = next(iter(results[set_name].values()))
+        for key, (op, bound) in targets.items():
+            v = first.get(key)
+            if v is None:
+                continue
+            ok = v >= bound if op == ">=" else v <= bound
+            lines.append(f"- {set_name} {key}: {v:.4g} (target {op} {bound}) {'met' if ok else 'NOT met'}")
+    return lines
+
+
+def run(args: argparse.Namespace) -> int:
+    from groundstation.checkpoints import CheckpointError
+    from groundstation.inference import Planner
+
+    cfg = config_from_args(args)
+    weights = args.weights or cfg.planner.weights or None
+    planners: dict[str, Any] = {}
+    try:
+        planners["shipped" if weights is None else "model"] = Planner(weights, cfg.planner.device)
+        for item in args.compare:
+            if "=" not in item:
+                raise UserError(f"--compare {item!r}: expected NAME=TPNET.pt")
+            name, path = item.split("=", 1)
+            planners[name] = Planner(weights, cfg.planner.device, tpnet=path)
+    except CheckpointError as exc:
+        raise UserError(str(exc)) from exc
+    sets = [synthetic_test_set(args.data or cfg.train.data, args.max_test)]
+    if args.real_scenes > 0:
+        sets.append(real_map_set(args.real_scenes))
+    results: dict[str, dict[str, dict[str, Any]]] = {}
+    for key, data in zip(("synthetic", "real"), sets, strict=False):
+        results[key] = {name: evaluate_set(p, data) for name, p in planners.items()}
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    md = []
+    for key, data in zip(("synthetic", "real"), sets, strict=False):
+        md += [f"### {data.name} ({len(data.grids)} scenes)", "", markdown_table(results[key])]
+    md += ["Targets (first column):", "", *_target_lines(results), ""]
+    (out / "eval.md").write_text("\n".join(md))
+    (out / "eval.json").write_text(json.dumps(results, indent=1))
+    print("\n".join(md))
+    return 0

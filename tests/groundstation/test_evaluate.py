@@ -1,0 +1,88 @@
+"""Quality metrics: collisions against inflated obstacles, minADE/minFDE, coverage, diversity, head wins."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from common.cli import main
+from groundstation.evaluate import collides, markdown_table, polyline_points, scene_metrics, summarise
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # --import-mode=importlib: sibling helper by path
+import nets_fixtures as nf  # noqa: E402
+
+
+def _line(a: tuple[float, float], b: tuple[float, float], t: int = 16) -> np.ndarray:
+    return np.linspace(a, b, t).astype(np.float32)
+
+
+class TestCollides:
+    def test_inflation_radius(self) -> None:
+        occ = np.zeros((40, 40), np.uint8)
+        occ[:, 30] = 1  # wall at column 30
+        clearance = ndimage.distance_transform_edt(occ == 0)
+        assert not collides(_line((20, 10), (20, 25)), clearance, 4.0)  # ends 5 cells from the wall
+        assert collides(_line((20, 10), (20, 27)), clearance, 4.0)  # ends 3 cells from it
+
+    def test_start_footprint_is_not_checked(self) -> None:
+        occ = np.zeros((40, 40), np.uint8)
+        occ[20, 22] = 1  # obstacle 2 cells beside the drone
+        clearance = ndimage.distance_transform_edt(occ == 0)
+        assert not collides(_line((20.5, 20.5), (5, 20.5)), clearance, 2.5)
+        assert collides(_line((20.5, 20.5), (20.5, 35)), clearance, 2.5)  # flies through it
+
+    def test_polyline_sampling(self) -> None:
+        pts = polyline_points(np.array([[0.0, 0.0], [0.0, 1.0], [2.0, 1.0]]), 0.25)
+        assert len(pts) == 1 + 4 + 8
+        assert np.allclose(pts[-1], [2.0, 1.0])
+
+
+class TestSceneMetrics:
+    def test_known_values(self) -> None:
+        occ = np.zeros((64, 64), np.uint8)
+        gt = np.zeros((8, 16, 2), np.float32)
+        gt[0] = _line((32, 32), (2, 32))  # forward
+        gt[1] = _line((32, 32), (32, 2))  # left
+        pred = np.stack([_line((32, 32), (2, 34)), _line((32, 32), (32, 62)), _line((32, 32), (60, 32))])
+        m = scene_metrics(pred, gt, 2, occ, 0.05)
+        assert m["fde"][0] == pytest.approx(2 * 0.05, abs=1e-6)  # head 0 ends 2 cells from the forward goal
+        assert m["wins"] == [0, 2]  # the left goal: the backward line is nearer on average than the forward one
+        assert m["cov"] == [True, False] and m["cov_end"] == [True, False]
+        assert m["collisions"] == [False, False, False]
+        ends = pred[:, -1]
+        want = np.mean([np.linalg.norm(ends[i] - ends[j]) for i, j in ((0, 1), (0, 2), (1, 2))]) * 0.05
+        assert m["diversity_m"] == pytest.approx(want, rel=1e-6)
+
+    def test_summary_and_table(self) -> None:
+        per = [
+            {"ade": [0.1], "fde": [0.2], "cov": [True], "cov_end": [False], "wins": [1], "collisions": [False, True],
+             "diversity_m": 1.0},
+            {"ade": [0.3, 0.5], "fde": [0.4, 0.6], "cov": [False, True], "cov_end": [True, True], "wins": [1, 0],
+             "collisions": [False, False], "diversity_m": 2.0},
+        ]
+        s = summarise(per, 2)
+        assert s["minADE_k_m"] == pytest.approx(0.3) and s["minFDE_k_m"] == pytest.approx(0.4)
+        assert s["coverage"] == pytest.approx(2 / 3) and s["coverage_end"] == pytest.approx(2 / 3)
+        assert s["collision_rate"] == pytest.approx(0.25) and s["diversity_m"] == pytest.approx(1.5)
+        assert s["head_wins"] == [1, 2] and s["gt_paths"] == 3
+        table = markdown_table({"a": s, "b": s})
+        assert table.splitlines()[0] == "| metric | a | b |" and "| head_wins | [1, 2] | [1, 2] |" in table
+
+
+def test_eval_cli_on_a_tiny_dataset(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    data = nf.write_dataset(tmp_path / "data", n_train=2, n_val=2, n_test=6)
+    out = tmp_path / "eval"
+    assert main(["eval", "--data", str(data), "--real-scenes", "0", "--out", str(out)]) == 0
+    res = json.loads((out / "eval.json").read_text())
+    s = res["synthetic"]["shipped"]
+    assert s["scenes"] == 6 and 0.0 <= s["coverage"] <= 1.0 and 0.0 <= s["collision_rate"] <= 1.0
+    assert sum(s["head_wins"]) == s["gt_paths"]
+    assert "| minFDE_k_m |" in (out / "eval.md").read_text()
+    assert main(["eval", "--data", str(tmp_path / "none"), "--real-scenes", "0", "--out", str(out)]) == 2
+    assert main(["eval", "--data", str(data), "--compare", "oops", "--real-scenes", "0"]) == 2
+    assert "NAME=TPNET.pt" in capsys.readouterr().err
