@@ -189,6 +189,21 @@ def _trajectory(poses: list[PoseNED], stamps: NDArray[np.int64]) -> Trajectory:
                       np.array([p.q_wxyz for p in poses], dtype=np.float64).reshape(-1, 4))
 
 
+def check_output_dir(out_dir: str | Path) -> Path:
+    """A recording folder that does not exist yet or is empty (recordings are never overwritten)."""
+    out = Path(out_dir)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise RecordError(f"{out} exists and is not empty; refusing to overwrite a recording")
+    return out
+
+
+def write_poses(out: Path, stamps_ns: list[int], truth: list[PoseNED], estimates: list[PoseNED]) -> None:
+    """truth.tum and vio.tum of a recording folder."""
+    stamps = np.asarray(stamps_ns, dtype=np.int64)
+    write_tum(out / "truth.tum", stamps, *_arrays(_trajectory(truth, stamps)))
+    write_tum(out / "vio.tum", stamps, *_arrays(_trajectory(estimates, stamps)))
+
+
 def record_log(world: World, path: ScriptedPath, out_dir: str | Path, camera: CameraConfig, sim: SimConfig,
                duration_s: float | None = None, stamp0_ns: int = 1_000_000_000, progress: bool = False) -> dict[str, object]:
     """Fly `path` through `world` and write a recording folder (see module doc). Returns meta.json's content.
@@ -196,9 +211,7 @@ def record_log(world: World, path: ScriptedPath, out_dir: str | Path, camera: Ca
     Refuses an existing non-empty `out_dir`. Deterministic: the same world, path, configs and seeds
     give the same frames, the same TUM files and the same meta.
     """
-    out = Path(out_dir)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise RecordError(f"{out} exists and is not empty; refusing to overwrite a recording")
+    out = check_output_dir(out_dir)
     if not 30.0 <= sim.vio_hz <= 1000.0:
         raise RecordError(f"sim.vio_hz {sim.vio_hz} outside 30..1000 Hz")
     if not 1 <= camera.fps <= 120:
@@ -213,8 +226,7 @@ def record_log(world: World, path: ScriptedPath, out_dir: str | Path, camera: Ca
     vio = VioSimulator(VioNoise(sim.vio_noise_m, sim.vio_noise_rad, sim.vio_drift_m_per_sqrt_s,
                                 sim.vio_drift_rad_per_sqrt_s), np.random.default_rng([sim.seed, 2]))
     estimates = [vio.measure(p, int(s)) for p, s in zip(truth, vio_stamps, strict=True)]
-    write_tum(out / "truth.tum", vio_stamps, *_arrays(_trajectory(truth, vio_stamps)))
-    write_tum(out / "vio.tum", vio_stamps, *_arrays(_trajectory(estimates, vio_stamps)))
+    write_poses(out, vio_stamps.tolist(), truth, estimates)
 
     depth_stamps = _stamps(stamp0_ns, camera.fps, duration)
     rng = np.random.default_rng([sim.seed, 1])

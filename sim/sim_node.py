@@ -1,18 +1,23 @@
 """`forkpath sim`: worlds, simulated depth camera and VIO, RealSense recordings.
 
     forkpath sim record --out DIR [--world KIND|FILE] [--seed N] [--route left,straight] [--duration S] [--path CSV]
-    forkpath sim run [--world KIND|FILE] [--duration S]       closed loop over Zenoh
+    forkpath sim run [--world KIND|FILE] [--duration S] [--record DIR]   closed loop over Zenoh
     forkpath sim worlds list | generate KIND --out FILE | show WORLD --png FILE
 
 `run` subscribes to the mock autopilot's true state (`sim/state`) and publishes depth frames on
 `sim/depth` at camera.fps and noisy VIO poses on `pose` at sim.vio_hz. Their stamps are the true
-state's stamp plus the time since it arrived, so both share the autopilot's clock.
+state's stamp plus the time since it arrived, so both share the autopilot's clock. With
+`--record DIR` the flight (flown interactively, e.g. from QGroundControl or the demo) is also written
+as a recording folder like `record`'s.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
 import logging
+import queue
 import threading
 import time
 from pathlib import Path
@@ -128,11 +133,16 @@ def cmd_record(args: argparse.Namespace, cfg: Config) -> int:
 class ClosedLoop:
     """Depth and VIO from the latest true state; `stop()` ends both loops. Counters in `counts`."""
 
-    def __init__(self, cfg: Config, world: World, transport: Any) -> None:
+    def __init__(self, cfg: Config, world: World, transport: Any, record_dir: str | Path | None = None) -> None:
         from sim.depth_camera import DepthCamera
+        from sim.recording import check_output_dir
         from sim.vio import VioNoise, VioSimulator
 
         self.cfg = cfg
+        self.world = world
+        self.record_dir = check_output_dir(record_dir) if record_dir is not None else None
+        self._frames: queue.Queue[tuple[int, np.ndarray] | None] = queue.Queue()
+        self._poses: list[tuple[int, PoseNED, PoseNED]] = []  # stamp, truth, VIO estimate
         self.transport = transport
         self.camera = DepthCamera(world, cfg.camera, body_from_camera(cfg.camera.pitch_rad),
                                   nthreads=cfg.sim.render_threads)
@@ -193,6 +203,8 @@ class ClosedLoop:
                          k.fx_px, k.fy_px, k.cx_px, k.cy_px, k.depth_scale_m)
         self.transport.publish("sim/depth", msg)
         self.counts["depth"] += 1
+        if self.record_dir is not None:
+            self._frames.put((stamp, depth))
 
     def _pose_step(self) -> None:
         state = self._now("pose")
@@ -204,23 +216,67 @@ class ClosedLoop:
                            np.asarray(vel, dtype=np.float64), np.asarray(est.q_wxyz))
         self.transport.publish("pose", msg)
         self.counts["pose"] += 1
+        if self.record_dir is not None:
+            self._poses.append((stamp, pose, est))
 
     def run(self, duration_s: float | None = None) -> dict[str, int]:
         """Subscribe and simulate until `stop()` or `duration_s`; returns the counters."""
         if not 1.0 <= self.cfg.sim.vio_hz <= 1000.0 or not 1 <= self.cfg.camera.fps <= 120:
             raise UserError("sim.vio_hz must be in 1..1000 and camera.fps in 1..120")
         self.transport.subscribe("sim/state", self.on_state)
+        writer = self._start_writer() if self.record_dir is not None else None
         threads = [threading.Thread(target=self._loop, args=(float(self.cfg.camera.fps), self._depth_step, "depth"),
                                     daemon=True, name="sim-depth"),
                    threading.Thread(target=self._loop, args=(self.cfg.sim.vio_hz, self._pose_step, "pose"),
                                     daemon=True, name="sim-vio")]
         for t in threads:
             t.start()
-        self._stop.wait(duration_s)
-        self._stop.set()
-        for t in threads:
-            t.join(timeout=10.0)
+        try:
+            self._stop.wait(duration_s)
+        finally:  # Ctrl-C too: stop the loops and close the recording so no data is lost
+            self._stop.set()
+            for t in threads:
+                t.join(timeout=10.0)
+            if writer is not None:
+                self._finish_recording(writer)
         return dict(self.counts)
+
+    def _start_writer(self) -> threading.Thread:
+        """Depth frames go to the RealSense recorder as they are made (an interactive flight's log)."""
+        from common.realsense import write_recording
+
+        assert self.record_dir is not None
+        self.record_dir.mkdir(parents=True, exist_ok=True)
+
+        def frames() -> Any:
+            while (item := self._frames.get()) is not None:
+                yield item
+
+        def write() -> None:
+            assert self.record_dir is not None
+            self.counts["recorded"] = write_recording(self.record_dir / "depth.db3", frames(),
+                                                      self.camera.intrinsics, fps=self.cfg.camera.fps)
+
+        writer = threading.Thread(target=write, daemon=True, name="sim-recorder")
+        writer.start()
+        return writer
+
+    def _finish_recording(self, writer: threading.Thread) -> None:
+        from sim.recording import write_poses
+
+        assert self.record_dir is not None
+        self._frames.put(None)
+        writer.join(timeout=60.0)
+        if self._poses:
+            write_poses(self.record_dir, [p[0] for p in self._poses], [p[1] for p in self._poses],
+                        [p[2] for p in self._poses])
+        save_world(self.world, self.record_dir / "world.yaml")
+        meta = {"depth": "depth.db3", "vio": "vio.tum", "truth": "truth.tum", "world": "world.yaml",
+                "frames": self.counts.get("recorded", 0), "poses": len(self._poses), "source": "closed loop",
+                "intrinsics": dataclasses.asdict(self.camera.intrinsics),
+                "body_from_camera": self.camera.body_from_camera.tolist(),
+                "camera": dataclasses.asdict(self.cfg.camera), "sim": dataclasses.asdict(self.cfg.sim)}
+        (self.record_dir / "meta.json").write_text(json.dumps(meta, indent=2))
 
     def stop(self) -> None:
         self._stop.set()
@@ -229,13 +285,14 @@ class ClosedLoop:
 def cmd_run(args: argparse.Namespace, cfg: Config) -> int:
     from common.transport import Transport
     from sim.depth_camera import CameraError
+    from sim.recording import RecordError
     from sim.vio import VioError
 
     world = _world_from_args(args, cfg)
     with Transport(cfg.transport) as transport:
         try:
-            loop = ClosedLoop(cfg, world, transport)
-        except (CameraError, VioError) as exc:
+            loop = ClosedLoop(cfg, world, transport, record_dir=args.record)
+        except (CameraError, VioError, RecordError) as exc:
             raise UserError(str(exc)) from None
         log.info("simulating %s: depth %dx%d at %d Hz on sim/depth, VIO at %.0f Hz on pose",
                  world.name, cfg.camera.width_px, cfg.camera.height_px, cfg.camera.fps, cfg.sim.vio_hz)
@@ -293,6 +350,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     run = verbs.add_parser("run", help="closed loop: sim/state in, sim/depth and pose out over Zenoh")
     run.add_argument("--world", default=None, help="kind, shipped world name, or .yaml/.json/.pgm (default sim.world)")
     run.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: Ctrl-C)")
+    run.add_argument("--record", default=None, metavar="DIR",
+                     help="also record the flight (depth.db3 + vio.tum + truth.tum + world.yaml) into DIR")
     wor = verbs.add_parser("worlds", help="list kinds, generate a world file, or show a world as PNG")
     wor.add_argument("action", choices=["list", "generate", "show"])
     wor.add_argument("target", nargs="?", help="world kind, shipped world name or file")

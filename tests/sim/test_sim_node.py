@@ -18,7 +18,7 @@ from common.messages import DepthFrame, Header, VehicleState
 from common.realsense import Playback
 from common.transport import Transport, loopback_pair_configs
 from sim.depth_camera import DepthCamera
-from sim.recording import read_tum
+from sim.recording import RecordError, read_tum
 from sim.sim_node import ClosedLoop
 from sim.world import load_world
 from sim.world_gen import generate_world
@@ -83,8 +83,9 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def test_closed_loop_over_zenoh() -> None:
-    """True states in on sim/state; depth frames of the world from that pose and VIO poses come out."""
+def test_closed_loop_over_zenoh(tmp_path: Path) -> None:
+    """True states in on sim/state; depth frames of the world from that pose and VIO poses come out,
+    and the flight is recorded."""
     test_cfg, sim_transport_cfg = loopback_pair_configs(_free_port())
     cfg = Config()
     cfg.transport = sim_transport_cfg
@@ -97,7 +98,7 @@ def test_closed_loop_over_zenoh() -> None:
     with Transport(test_cfg) as tester, Transport(sim_transport_cfg) as sim_transport:
         tester.subscribe("sim/depth", lambda m: depth.append(m))  # type: ignore[arg-type]
         tester.subscribe("pose", lambda m: poses.append(m))  # type: ignore[arg-type]
-        loop = ClosedLoop(cfg, world, sim_transport)
+        loop = ClosedLoop(cfg, world, sim_transport, record_dir=tmp_path / "rec")
         runner = threading.Thread(target=loop.run, kwargs={"duration_s": 60.0})
         runner.start()
         try:
@@ -124,3 +125,10 @@ def test_closed_loop_over_zenoh() -> None:
     stamps = [p.header.stamp_ns for p in poses]
     assert stamps == sorted(stamps) and stamps[0] >= stamp0  # the autopilot's clock, increasing
     assert max(np.linalg.norm(p.position_ned_m - truth.position) for p in poses) < 0.2
+    played = list(Playback(tmp_path / "rec" / "depth.db3"))
+    assert len(played) == loop.counts["depth"] == loop.counts["recorded"]
+    published = {m.header.stamp_ns: m.depth for m in depth}
+    assert all(np.array_equal(published[s], d) for s, d, _k in played if s in published)
+    assert len(read_tum(tmp_path / "rec" / "vio.tum")) == loop.counts["pose"]
+    with pytest.raises(RecordError, match="refusing"):
+        ClosedLoop(cfg, world, None, record_dir=tmp_path / "rec")
