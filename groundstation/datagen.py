@@ -213,10 +213,10 @@ def make_shard(job: ShardJob, cfg: DatagenJobConfig) -> tuple[dict[str, NDArray[
         k += 1
     if k < job.n:
         raise ds.DatasetError(f"world {job.world} (id {job.world_id}) gave only {k} of {job.n} scenes")
-    arrays = {"grids": grids, "path_masks": masks, "waypoints": wps, "goals": goals, "n_goals": n_goals,
+    arrays: dict[str, NDArray[Any]] = {"grids": grids, "path_masks": masks, "waypoints": wps, "goals": goals, "n_goals": n_goals,
               "world_id": np.full(job.n, job.world_id, np.int64)}
-    stats = {"seconds": time.perf_counter() - t0, "label_seconds": label_s, "scenes": scenes,
-             "dropped_goals": dropped, "labels": int(n_goals.sum())}
+    stats = {"seconds": time.perf_counter() - t0, "label_seconds": label_s, "scenes": float(scenes),
+             "dropped_goals": float(dropped), "labels": float(n_goals.sum())}
     return arrays, stats
 
 

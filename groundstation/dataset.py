@@ -84,7 +84,7 @@ def write_shard(root: Path, index: int, arrays: Mapping[str, NDArray[Any]]) -> P
     check_arrays(arrays)
     path = root / shard_name(index)
     tmp = root / f".{shard_name(index)}.tmp.npz"
-    np.savez_compressed(tmp, **{k: arrays[k] for k in ARRAY_KEYS})
+    np.savez_compressed(tmp, **{k: arrays[k] for k in ARRAY_KEYS})  # type: ignore[arg-type]
     os.replace(tmp, path)
     return path
 
