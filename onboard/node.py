@@ -13,11 +13,13 @@ so a ground station can tell how old the data behind a plan is.
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import threading
 import time
 from collections import Counter
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -180,11 +182,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="depth source: a RealSense camera, a recording (--log), or the simulator (sim/depth)")
     parser.add_argument("--log", metavar="FILE", help="recording for --depth playback")
     parser.add_argument("--realtime", action="store_true", help="play a recording at its own pace")
-    parser.add_argument("--poses", choices=("mavsdk", "tum", "zenoh", "sim"), default="mavsdk",
+    parser.add_argument("--poses", "--pose", dest="poses", choices=("mavsdk", "tum", "zenoh", "sim"), default="mavsdk",
                         help="pose source: autopilot telemetry, a TUM file (--tum), an external VIO on `pose`, "
                              "or the simulator's true state (sim/state)")
     parser.add_argument("--tum", metavar="FILE", help="TUM trajectory for --poses tum")
     parser.add_argument("--duration-s", type=float, default=0.0, help="stop after this long (0 = until Ctrl-C)")
+    parser.add_argument("--summary", metavar="FILE.json", help="write the node's counters here when it stops")
     add_config_arguments(parser)
 
 
@@ -233,8 +236,11 @@ def run(args: argparse.Namespace) -> int:
             node.wait(args.duration_s if args.duration_s > 0 else None)
         finally:
             node.stop()
-            transport.publish("status", node.status())
-            log.info("onboard: %s", dict(node.status().counters))
+            final = node.status()
+            transport.publish("status", final)
+            log.info("onboard: %s", dict(final.counters))
+            if args.summary:
+                Path(args.summary).write_text(json.dumps({"state": final.state, "counters": final.counters}, indent=2))
     finally:
         transport.close()
     return 0
