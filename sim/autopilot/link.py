@@ -109,12 +109,13 @@ class UdpLink:
         decoder.robust_parsing = True
         try:
             messages = decoder.parse_buffer(data) or []
+            # BAD_DATA: bad CRC or framing; UNKNOWN_<id>: an id outside the dialect (no CRC check possible)
+            good = [m for m in messages if m.get_type() != "BAD_DATA" and not m.get_type().startswith("UNKNOWN_")]
+            leftover = decoder.buf_len() > 0
         except Exception:  # pymavlink raises assorted types on hostile input
             self.counters["rx_garbage"] += 1
             return []
-        # BAD_DATA: bad CRC or framing; UNKNOWN_<id>: an id outside the dialect (no CRC check possible)
-        good = [m for m in messages if m.get_type() != "BAD_DATA" and not m.get_type().startswith("UNKNOWN_")]
-        if len(good) != len(messages) or decoder.buf_len() > 0 or not messages:
+        if len(good) != len(messages) or leftover or not messages:
             self.counters["rx_garbage"] += 1
         self.counters["rx"] += len(good)
         return good

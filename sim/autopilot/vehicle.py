@@ -196,7 +196,13 @@ class MockAutopilot:
                 return
             for fd in ready:
                 index = socks[fd]
-                for msg in self._links[index][0].drain():
+                try:
+                    msgs = self._links[index][0].drain()
+                except Exception:  # hostile input must never kill the receiver
+                    self._counters["rx_errors"] += 1
+                    log.exception("receive failed")
+                    continue
+                for msg in msgs:
                     try:
                         self._inbox.put_nowait((index, msg))
                     except queue.Full:
