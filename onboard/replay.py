@@ -49,6 +49,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-send", action="store_true", help="do not open Zenoh: map only")
     parser.add_argument("--rate-hz", type=float, default=0.0, help="pace the maps sent (0 = as fast as mapped)")
     parser.add_argument("--wait-s", type=float, default=1.0, help="after the last map, wait this long for proposals")
+    parser.add_argument("--connect-s", type=float, default=3.0,
+                        help="wait this long for a ground station's status before mapping (0 = do not wait)")
     add_config_arguments(parser)
 
 
@@ -66,11 +68,13 @@ class ReplayResult:
 
 
 def _check_out_dir(out: Path, inputs: list[Path]) -> None:
+    """Refuse an output folder that is, holds, or lies inside the folder of an input."""
     out_r = out.resolve()
     for p in inputs:
-        p_r = p.resolve()
-        if out_r == p_r or out_r in p_r.parents:
-            raise UserError(f"output folder {out} holds the input {p}; replay never writes next to its inputs")
+        p_r, folder = p.resolve(), p.resolve().parent
+        if out_r == p_r or out_r in p_r.parents or out_r == folder or folder in out_r.parents:
+            raise UserError(f"output folder {out} is in or around the input {p}; replay never writes next to its "
+                            "inputs (choose another --out)")
     if out_r.exists() and not out_r.is_dir():
         raise UserError(f"output path {out} exists and is not a folder")
 
@@ -158,8 +162,7 @@ def replay(cfg: Config, source: DepthSource, poses: PoseBuffer, out_dir: Path, t
     expected = (cfg.camera.height_px, cfg.camera.width_px)
     seq = 0
     last_send = 0.0
-    for sample in source:
-        c["frames_read"] += 1
+    for sample in source:  # the source counts frames_read (and recording errors)
         if sample.depth.shape != expected or sample.depth.dtype != np.uint16:
             c["frames_wrong_size"] += 1
             continue
@@ -259,10 +262,18 @@ def run(args: argparse.Namespace) -> int:
     tum.start(buffer.add)
     planner = LocalPlanner(cfg) if args.local else None
     transport = None
+    groundstation_seen = False
     if planner is None and not args.no_send:
         from common.transport import Transport
 
         transport = Transport(cfg.transport)
+        # the ground station publishes its status twice a second: once one arrives, the routes are up
+        # and no map is lost to a session still connecting
+        seen = transport.latest("status", drone_id="groundstation")
+        groundstation_seen = args.connect_s > 0 and bool(seen.take(args.connect_s))
+        if not groundstation_seen:
+            log.warning("no ground station answered within %.1f s: maps are sent anyway, proposals may not come",
+                        args.connect_s)
     t0 = time.monotonic()
     try:
         result = replay(cfg, source, buffer, out_dir, transport, planner, args.every, args.rate_hz, args.wait_s,
@@ -272,7 +283,7 @@ def run(args: argparse.Namespace) -> int:
         if transport is not None:
             transport.close()
     summary = {"log": str(log_path), "poses": str(poses_path), "mode": "local" if planner else
-               ("zenoh" if transport else "map-only"), "wall_s": round(time.monotonic() - t0, 3), **result.summary()}
+               ("zenoh" if transport else "map-only"), "groundstation_seen": groundstation_seen, "wall_s": round(time.monotonic() - t0, 3), **result.summary()}
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     counters = result.counters
     print(f"replay: {counters['frames_mapped']} of {counters['frames_read']} frames mapped, "
