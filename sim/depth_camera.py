@@ -13,6 +13,8 @@ Noise model (CameraConfig; all off with `noise = false` except range limits and 
 - at depth discontinuities (a 4-neighbour more than edge_jump_rel * z away) no data with
   probability edge_dropout (stereo matching fails at occlusion edges);
 - random missing pixels with probability random_dropout.
+Random numbers come from pools drawn once per camera, read at a random offset per frame (see
+`DepthCamera.__init__`): independent within a frame, and the same seed gives the same image.
 """
 
 from __future__ import annotations
@@ -88,6 +90,12 @@ class DepthCamera:
             tile_px = int(min(k.fx_px, k.fy_px) * min_feature_m / cfg.max_range_m)
         self.tile_px = max(1, min(int(tile_px), 32))
         self._plane_axis, self._plane_offset, self._tri_plane = _plane_table(world)
+        # Noise comes from fixed pools of N(0, 1) and U(0, 1) samples read at a random offset per
+        # frame: drawing 400k fresh normals costs as much as a quarter of the render. Pixels of
+        # one frame get independent samples; frames reuse the pool, shifted.
+        pool_rng = np.random.default_rng(0x5EED)
+        self._normal_pool = pool_rng.standard_normal(3 * h * w, dtype=np.float32)
+        self._uniform_pool = pool_rng.random(3 * h * w, dtype=np.float32)
         self._setup_tiles(h, w, self.tile_px)
 
     def _setup_tiles(self, h: int, w: int, t: int) -> None:
@@ -150,13 +158,17 @@ class DepthCamera:
         safe = np.maximum(tile_plane, 0)
         axis = self._plane_axis[safe]
         counts = self._tile_counts
-        num = np.repeat(self._plane_offset[safe] - origin[axis], counts)
-        d_axis = self._x_sorted * np.repeat(rot[axis, 0], counts)
-        d_axis += self._y_sorted * np.repeat(rot[axis, 1], counts)
+        z_in = np.repeat(self._plane_offset[safe] - origin[axis], counts)
+        d_axis = np.repeat(rot[axis, 0], counts)
+        d_axis *= self._x_sorted
+        tmp = np.repeat(rot[axis, 1], counts)
+        tmp *= self._y_sorted
+        d_axis += tmp
         d_axis += np.repeat(rot[axis, 2], counts)
         with np.errstate(divide="ignore", invalid="ignore"):
-            z_in = num / d_axis
-        cos_in = np.abs(d_axis) / self._norm_sorted
+            z_in /= d_axis
+        cos_in = np.abs(d_axis, out=d_axis)
+        cos_in /= self._norm_sorted
         kind = np.repeat(tile_plane, counts)
         z_in[kind == -1] = np.inf
         rest = kind == -2
@@ -194,9 +206,11 @@ class DepthCamera:
             edge = _edges(z, hit, cfg.edge_jump_rel)
             valid = hit & (cos_inc >= np.float32(math.cos(math.radians(cfg.grazing_max_deg))))
             drop_p = np.where(edge, np.float32(cfg.edge_dropout), np.float32(cfg.random_dropout))
-            valid &= rng.random(z.shape, dtype=np.float32) >= drop_p
+            n = z.size
+            uniform = self._uniform_pool[(o := int(rng.integers(0, 2 * n + 1))):o + n].reshape(z.shape)
+            valid &= uniform >= drop_p
             # z += sigma(z) * N(0, 1) with sigma = (rel + stereo * z) * z
-            noise = rng.standard_normal(z.shape, dtype=np.float32)
+            noise = self._normal_pool[(o := int(rng.integers(0, 2 * n + 1))):o + n].reshape(z.shape)
             sigma = z * np.float32(cfg.noise_stereo_per_m)
             sigma += np.float32(cfg.noise_rel)
             sigma *= z
