@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 import time
 from pathlib import Path
 
@@ -17,7 +18,9 @@ from onboard.depth_sources import (
     PlaybackDepthSource,
     ZenohDepthSource,
 )
-from tests.onboard.onboard_fixtures import INTR, loopback_pair, wait_for, write_wall_recording
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # sibling helper module, by path
+from onboard_fixtures import INTR, loopback_pair, wait_for, write_wall_recording  # noqa: E402
 
 
 class TestPlayback:

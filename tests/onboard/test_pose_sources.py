@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import socket
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +14,9 @@ from common.frames import PoseNED, quat_from_euler
 from common.messages import Header, VehicleState
 from onboard.pose_buffer import PoseBuffer
 from onboard.pose_sources import MavsdkPoseSource, PoseSourceError, TumPoseSource, ZenohPoseSource
-from tests.onboard.onboard_fixtures import FakeAutopilot, free_port, loopback_pair, wait_for
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # sibling helper module, by path
+from onboard_fixtures import FakeAutopilot, free_port, loopback_pair, wait_for  # noqa: E402
 
 
 def test_tum_round_trip_through_the_recorder_format(tmp_path: Path) -> None:
