@@ -247,18 +247,20 @@ class Commander:
         self._set_mode(FlightMode.LAND)
 
     def _start_return(self, state: RigidState) -> None:
+        self._hold_here(state)  # the climb happens over the braking point
         self._return_phase = "climb"
         self._set_mode(FlightMode.RETURN)
 
     def _return_target(self, state: RigidState) -> Target:
+        """Climb to at least RTL_RETURN_ALT, cruise home at that height, then land at home."""
         home = self.home_ned_m
-        return_down = min(home[2] - self.params["RTL_RETURN_ALT"], float(state.position_ned_m[2]))
         if self._return_phase == "climb":
-            target = np.array([state.position_ned_m[0], state.position_ned_m[1], return_down])
-            if abs(state.position_ned_m[2] - return_down) < 0.3 or state.position_ned_m[2] <= return_down:
+            return_down = min(home[2] - self.params["RTL_RETURN_ALT"], float(state.position_ned_m[2]))
+            climb_xy = self._hold_target.position_ned_m[:2]
+            if state.position_ned_m[2] - return_down < 0.3:
                 self._return_phase = "cruise"
                 self._return_down_m = return_down
-            return Target(position_ned_m=target, yaw_rad=state.yaw_rad)
+            return Target(position_ned_m=np.array([climb_xy[0], climb_xy[1], return_down]), yaw_rad=state.yaw_rad)
         if self._return_phase == "cruise":
             target = np.array([home[0], home[1], self._return_down_m])
             if np.linalg.norm(state.position_ned_m[:2] - home[:2]) < RETURN_REACHED_M:

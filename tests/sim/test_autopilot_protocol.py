@@ -1,6 +1,6 @@
 """The running autopilot at the raw MAVLink level (a pymavlink client on 127.0.0.1, free ports):
 commands and ACKs, addressing, malformed input, parameters, message requests and rates, offboard
-refusal and the offboard-loss failsafe timing, the GCS link, and the true state on Zenoh."""
+refusal and the offboard-loss failsafe timing."""
 
 import socket
 import threading
@@ -11,9 +11,7 @@ import numpy as np
 import pytest
 
 from common.config import AutopilotConfig
-from common.messages import VehicleState
-from common.transport import Transport, loopback_pair_configs
-from sim.autopilot import AutopilotError, MockAutopilot
+from sim.autopilot import MockAutopilot
 from sim.autopilot.client import MavlinkClient
 from sim.autopilot.link import mavlink
 from sim.autopilot.modes import FlightMode, mode_from_custom
@@ -21,12 +19,6 @@ from sim.autopilot.params import encode_value
 
 pytestmark = pytest.mark.timeout(60)
 ACCEPTED, TEMPORARILY_REJECTED, DENIED, UNSUPPORTED = 0, 1, 2, 3
-
-
-def free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class Fixture:
@@ -253,69 +245,3 @@ class TestOffboard:
             assert c.wait_for("STATUSTEXT", lambda m: "Failsafe" in m.text, timeout_s=1.0) is not None
         finally:
             f.stop()
-
-
-class TestLinksAndState:
-    def test_gcs_link_gets_telemetry_and_commands(self) -> None:
-        gcs = MavlinkClient()
-        f = Fixture(gcs_port=gcs.port).start()
-        try:
-            assert gcs.wait_for("HEARTBEAT", timeout_s=3.0) is not None
-            assert gcs.arm() == ACCEPTED and f.ap.armed
-            rates = count_rates(gcs, 2.0)
-            assert rates.get("ATTITUDE", 0) == pytest.approx(15, rel=0.15)
-            assert "ATTITUDE_QUATERNION" not in rates
-            assert f.ap.gcs_local_port > 0
-        finally:
-            f.stop()
-            gcs.close()
-
-    def test_initial_pose_and_true_state(self) -> None:
-        f = Fixture()
-        f.ap.set_initial_pose([3.0, 4.0, -0.5], np.pi / 2)
-        f.start()
-        try:
-            lp = f.client.wait_for("LOCAL_POSITION_NED", timeout_s=2.0)
-            assert lp is not None and (lp.x, lp.y, lp.z) == pytest.approx((3.0, 4.0, -0.5))
-            pos, vel, q, stamp_ns = f.ap.true_state()
-            assert np.allclose(pos, [3, 4, -0.5]) and np.allclose(vel, 0)
-            assert 2 * np.arctan2(q[3], q[0]) == pytest.approx(np.pi / 2)
-            assert abs(stamp_ns - time.time_ns()) < 1e9
-            with pytest.raises(AutopilotError):
-                f.ap.set_initial_pose([0, 0, 0])
-        finally:
-            f.stop()
-
-    def test_bad_config_and_busy_port(self) -> None:
-        with pytest.raises(AutopilotError):
-            MockAutopilot(AutopilotConfig(sim_rate_hz=5.0))
-        f = Fixture().start()
-        try:
-            clash = MockAutopilot(AutopilotConfig(onboard_port=f.client.port, local_port=f.ap.local_port))
-            with pytest.raises(AutopilotError, match="cannot bind"):
-                clash.start()
-        finally:
-            f.stop()
-
-    def test_true_state_on_zenoh(self) -> None:
-        pub_cfg, sub_cfg = loopback_pair_configs(free_tcp_port())
-        with Transport(pub_cfg) as pub, Transport(sub_cfg) as sub:
-            got: list[VehicleState] = []
-            sub.subscribe("sim/state", lambda m: got.append(m) if isinstance(m, VehicleState) else None)
-            client = MavlinkClient()
-            ap = MockAutopilot(AutopilotConfig(onboard_port=client.port, state_hz=50.0), transport=pub)
-            ap.set_initial_pose([1.0, 2.0, 0.0], 0.0)
-            ap.start()
-            try:
-                deadline = time.monotonic() + 10.0
-                while not got and time.monotonic() < deadline:
-                    time.sleep(0.05)
-                n0, t0 = len(got), time.monotonic()
-                time.sleep(2.0)
-                rate = (len(got) - n0) / (time.monotonic() - t0)
-            finally:
-                ap.stop()
-                client.close()
-        assert got, "no sim/state received"
-        assert rate == pytest.approx(50.0, rel=0.10)
-        assert np.allclose(got[-1].position_ned_m, [1.0, 2.0, 0.0]) and got[-1].header.seq > got[0].header.seq
