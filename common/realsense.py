@@ -299,17 +299,24 @@ class Playback:
         self._running = True
         count = 0
         try:
-            while True:
+            waited_s = 0.0
+            while not self._closing.is_set():
                 try:
-                    item = frames.get(timeout=self._timeout_s)
+                    item = frames.get(timeout=0.1)
                 except queue.Empty:
-                    raise RecordingError(f"{self.path}: no frame for {self._timeout_s} s after frame {count}") from None
+                    waited_s += 0.1
+                    if waited_s >= self._timeout_s:
+                        raise RecordingError(f"{self.path}: no frame for {self._timeout_s} s after frame {count}") from None
+                    continue
+                waited_s = 0.0
                 if item is _END:
                     break
                 if isinstance(item, Exception):
                     raise RecordingError(f"{self.path}: frame {count}: {item}") from item
                 count += 1
                 yield item
+            if self._closing.is_set():
+                return
             if self.frames_expected is not None and count != self.frames_expected:
                 raise RecordingError(f"{self.path}: played {count} of {self.frames_expected} frames (truncated?)")
         finally:

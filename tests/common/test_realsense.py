@@ -81,6 +81,15 @@ class TestRoundTrip:
         assert [f[0] for f in first] == [f[0] for f in frames[:3]]
         assert len(again) == 12 and np.array_equal(again[-1][1], frames[-1][1])
 
+    def test_close_ends_iteration(self, recording: tuple[Path, list]) -> None:
+        path, _ = recording
+        pb = Playback(path, frame_timeout_s=30.0)
+        got = []
+        for frame in pb:
+            got.append(frame)
+            pb.close()  # e.g. from another thread on shutdown: ends without an error
+        assert len(got) == 1
+
     def test_filters_run_in_playback(self, recording: tuple[Path, list]) -> None:
         path, _ = recording
         got = list(Playback(path, filters=["decimation"]))
