@@ -21,6 +21,9 @@ from common.frames import quat_from_euler, wrap_angle_rad
 from sim.autopilot.params import Params
 
 GRAVITY_M_S2 = 9.80665
+# Closer than this to the ground while not climbing = touching it (landing-gear give); without it a
+# P controller with its setpoint on the ground would approach it forever and never land.
+GROUND_CONTACT_M = 0.02
 Vec3 = NDArray[np.float64]
 
 
@@ -181,7 +184,7 @@ def step(state: RigidState, target: Target, lim: Limits, dt_s: float) -> RigidSt
     vel = state.velocity_ned_m_s + acc * dt_s
     pos = state.position_ned_m + vel * dt_s
     on_ground = False
-    if pos[2] >= state.ground_down_m and vel[2] >= 0.0:
+    if pos[2] >= state.ground_down_m - GROUND_CONTACT_M and vel[2] >= 0.0:
         # Ground contact: no penetration, friction stops sliding, yaw stays.
         pos = np.array([state.position_ned_m[0], state.position_ned_m[1], state.ground_down_m])
         vel = np.zeros(3)

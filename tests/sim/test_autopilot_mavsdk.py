@@ -179,11 +179,12 @@ def test_example_offboard_position_ned() -> None:
             await d.offboard.set_position_ned(PositionNedYaw(0.0, 0.0, 0.0, 0.0))
             await d.offboard.start()
             for north, east, down, yaw_deg in ((0.0, 0.0, -5.0, 0.0), (5.0, 0.0, -5.0, 90.0),
-                                               (5.0, 10.0, -5.0, 90.0), (0.0, 10.0, -5.0, 0.0)):
+                                               (5.0, 10.0, -5.0, 90.0), (0.0, 10.0, 0.0, 180.0)):
                 await d.offboard.set_position_ned(PositionNedYaw(north, east, down, yaw_deg))
                 await d.reach((north, east, down), timeout_s=15.0)  # the example sleeps 10-15 s
             heading = await d.first(d.telemetry.subscribe_heading)
-            assert heading.heading_deg == pytest.approx(0.0, abs=3.0) or heading.heading_deg > 357.0
+            assert heading.heading_deg == pytest.approx(180.0, abs=3.0)
+            await d.first(d.telemetry.subscribe_landed_state, lambda s: s == LandedState.ON_GROUND, 10.0)
             await d.offboard.stop()
             await d.first(d.telemetry.subscribe_flight_mode, lambda m: m == FlightMode.HOLD, 5.0)
     fly(flow)
