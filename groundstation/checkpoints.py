@@ -44,7 +44,7 @@ def build_model(kind: str, model_config: dict[str, Any]) -> nn.Module:
     unknown = set(model_config) - names
     if unknown:
         raise CheckpointError(f"{kind} config has unknown keys {sorted(unknown)}")
-    values = {k: tuple(v) if isinstance(v, list) else v for k, v in model_config.items()}
+    values: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in model_config.items()}
     cfg = cls_cfg(**values)
     return TPNet(cfg) if isinstance(cfg, TPNetConfig) else TSNet(cfg)
 

@@ -53,6 +53,15 @@ def save_combined(tpnet_path: str | Path, tsnet_path: str | Path, out: str | Pat
                            "tpnet": checkpoints.load(tpnet_path, "tpnet"), "tsnet": checkpoints.load(tsnet_path, "tsnet")})
 
 
+def tsnet_input(prob: torch.Tensor, occupied: torch.Tensor) -> torch.Tensor:
+    """TSNet input from proposals: (B, H, W) traversable probability and (B, H, W) occupied -> (B, 2, H, W).
+
+    Each proposal is scaled to a peak of 1, so TSNet sees the shape of a proposal, not how sure
+    TPNet was (training inputs from ground-truth masks and from TPNet get the same treatment)."""
+    peak = prob.flatten(1).amax(dim=1).clamp_min(1e-3).view(-1, 1, 1)
+    return torch.stack([prob / peak, occupied.float()], dim=1)
+
+
 def fuse_batchnorm(module: torch.nn.Module) -> torch.nn.Module:
     """Fold every eval-mode BatchNorm that follows a conv into that conv (same output, fewer passes)."""
     for child in module.children():
@@ -129,9 +138,8 @@ class Planner:
         x = torch.from_numpy(g).to(self.device).float()
         out = self.tpnet(x)
         prob = traversable_probability(out["logits"])  # (N, k, H, W)
-        occupied = x[:, 0:1].expand(n, k, self.rows, self.cols)
-        ts_in = torch.stack([prob, occupied], dim=2).reshape(n * k, 2, self.rows, self.cols)
-        wps = self.tsnet(ts_in).reshape(n, k, t, 2)
+        occupied = x[:, 0:1].expand(n, k, self.rows, self.cols).reshape(n * k, self.rows, self.cols)
+        wps = self.tsnet(tsnet_input(prob.reshape(n * k, self.rows, self.cols), occupied)).reshape(n, k, t, 2)
         wps[..., 0].clamp_(0.0, float(self.rows))
         wps[..., 1].clamp_(0.0, float(self.cols))
         scores = torch.sigmoid(out["conf_logits"])

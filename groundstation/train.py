@@ -36,6 +36,7 @@ from tqdm import tqdm
 from common.cli import UserError, add_config_arguments, config_from_args
 from common.config import TrainConfig
 from groundstation import checkpoints
+from groundstation.inference import tsnet_input
 from groundstation.losses import (
     TPNetLossWeights,
     dilate_paths,
@@ -220,8 +221,7 @@ def tsnet_inputs(
                 best = pair_losses(logits, target, 10.0)[:, :, 0].argmin(dim=1)
                 prob = traversable_probability(logits)
                 proposal[use] = prob[torch.arange(prob.shape[0]), best]
-    x = torch.stack([proposal, b["grids"][:, 0].float()], dim=1)
-    return x, b["waypoints"][rows, goal]
+    return tsnet_input(proposal, b["grids"][:, 0]), b["waypoints"][rows, goal]
 
 
 # --------------------------------------------------------------------------- schedule

@@ -47,8 +47,8 @@ class TSNet(nn.Module):
             nn.LSTMCell(2 + cfg.hidden if i == 0 else cfg.hidden, cfg.hidden) for i in range(cfg.lstm_layers)
         )
         self.to_delta = nn.Linear(cfg.hidden, 2)
-        scale = torch.tensor([cfg.rows / 2.0, cfg.cols / 2.0])
-        self.register_buffer("scale", scale, persistent=False)
+        self.scale: torch.Tensor
+        self.register_buffer("scale", torch.tensor([cfg.rows / 2.0, cfg.cols / 2.0]), persistent=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x (N, C, H, W) -> waypoints (N, T, 2) in grid cells; waypoint 0 is the grid centre."""

@@ -1,0 +1,134 @@
+"""Planner: loads the shipped weights, output shapes and dtypes, clear errors for bad weights and bad grids."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from groundstation import checkpoints
+from groundstation.checkpoints import CheckpointError
+from groundstation.inference import WEIGHTS_DIR, Planner, PlannerInputError, save_combined
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # --import-mode=importlib: sibling helper by path
+import nets_fixtures as nf  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def planner() -> Planner:
+    return Planner()
+
+
+def test_shipped_weights_load_by_default(planner: Planner) -> None:
+    assert Path(planner.source) == WEIGHTS_DIR
+    d = planner.describe()
+    assert (d["rows"], d["cols"], d["k"], d["T"]) == (128, 128, 4, 16)
+    assert d["resolution_m"] == pytest.approx(0.05)
+
+
+def test_shapes_dtypes_and_ranges(planner: Planner) -> None:
+    grids = nf.make_arrays(3)["grids"]
+    wps, scores, props = planner.propose(grids)
+    assert wps.shape == (3, 4, 16, 2) and wps.dtype == np.float32
+    assert scores.shape == (3, 4) and scores.dtype == np.float32
+    assert props.shape == (3, 4, 128, 128) and props.dtype == np.float16
+    assert np.allclose(wps[:, :, 0], 64.0)  # every trajectory starts at the drone
+    assert 0.0 <= float(scores.min()) and float(scores.max()) <= 1.0
+    assert 0.0 <= float(props.min()) and float(props.max()) <= 1.0
+    assert float(wps.min()) >= 0.0 and float(wps.max()) <= 128.0
+
+
+def test_batching_does_not_change_results(planner: Planner) -> None:
+    grids = nf.make_arrays(3)["grids"]
+    together, _, _ = planner.propose(grids)
+    alone, _, _ = planner.propose(grids[1:2])
+    assert np.allclose(together[1], alone[0], atol=1e-3)
+
+
+def test_empty_batch(planner: Planner) -> None:
+    wps, scores, props = planner.propose(np.zeros((0, 4, 128, 128), np.uint8))
+    assert wps.shape == (0, 4, 16, 2) and scores.shape == (0, 4) and props.shape == (0, 4, 128, 128)
+
+
+@pytest.mark.parametrize(
+    ("grids", "match"),
+    [
+        (np.zeros((1, 4, 128, 128), np.float32), "dtype"),
+        (np.zeros((4, 128, 128), np.uint8), "shape"),
+        (np.zeros((1, 3, 128, 128), np.uint8), "shape"),
+        (np.zeros((1, 4, 64, 64), np.uint8), "shape"),
+        (np.full((1, 4, 128, 128), 2, np.uint8), "0 or 1"),
+        (np.zeros((1, 4, 128, 128), np.uint8), "one-hot"),
+        ([[1, 2]], "numpy"),
+    ],
+)
+def test_bad_grids_are_clear_errors(planner: Planner, grids: object, match: str) -> None:
+    with pytest.raises(PlannerInputError, match=match):
+        planner.propose(grids)  # type: ignore[arg-type]
+
+
+def test_missing_and_mismatched_weights(tmp_path: Path) -> None:
+    with pytest.raises(CheckpointError, match="not found"):
+        Planner(tmp_path)
+    with pytest.raises(CheckpointError, match="not found"):
+        Planner(tmp_path / "nothing.pt")
+    tp = checkpoints.load(WEIGHTS_DIR / "tpnet.pt", "tpnet")
+    ts = checkpoints.load(WEIGHTS_DIR / "tsnet.pt", "tsnet")
+    # a TSNet where the TPNet should be
+    checkpoints.save(tmp_path / "tpnet.pt", ts)
+    checkpoints.save(tmp_path / "tsnet.pt", ts)
+    with pytest.raises(CheckpointError, match="expected a tpnet"):
+        Planner(tmp_path)
+    # weights that do not fit the config they carry
+    bad = dict(tp, model_config=dict(tp["model_config"], k=2))
+    checkpoints.save(tmp_path / "tpnet.pt", bad)
+    with pytest.raises(CheckpointError, match="do not match"):
+        Planner(tmp_path)
+    # grids of different resolution
+    checkpoints.save(tmp_path / "tpnet.pt", dict(tp, grid=dict(tp["grid"], resolution_m=0.1)))
+    with pytest.raises(CheckpointError, match="differ"):
+        Planner(tmp_path)
+
+
+def test_combined_file_round_trip(tmp_path: Path, planner: Planner) -> None:
+    save_combined(WEIGHTS_DIR / "tpnet.pt", WEIGHTS_DIR / "tsnet.pt", tmp_path / "planner.pt")
+    other = Planner(tmp_path / "planner.pt")
+    grids = nf.make_arrays(1)["grids"]
+    assert np.allclose(other.propose(grids)[0], planner.propose(grids)[0])
+    torch.save({"kind": "something"}, tmp_path / "other.pt")
+    with pytest.raises(CheckpointError, match="combined"):
+        Planner(tmp_path / "other.pt")
+
+
+def test_batchnorm_folding_keeps_the_output() -> None:
+    import copy
+
+    from groundstation.inference import fuse_batchnorm
+    from groundstation.models.tpnet import TPNet, TPNetConfig
+
+    torch.manual_seed(0)
+    net = TPNet(TPNetConfig())
+    x = torch.rand(2, 4, 64, 64)
+    for _ in range(3):
+        net(x)  # move the running statistics away from their initial values
+    net.eval()
+    fused = fuse_batchnorm(copy.deepcopy(net))
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fused.modules())
+    with torch.no_grad():
+        assert torch.allclose(net(x)["logits"], fused(x)["logits"], atol=1e-4)
+
+
+@pytest.mark.bench
+def test_bench_propose_one_grid_one_thread(benchmark, planner: Planner) -> None:  # type: ignore[no-untyped-def]
+    """TPNet + TSNet for k = 4 on one 128 x 128 grid (target: well under 30 ms on one core)."""
+    grids = nf.make_arrays(1)["grids"]
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        wps, _, _ = benchmark(planner.propose, grids)
+    finally:
+        torch.set_num_threads(threads)
+    assert wps.shape == (1, 4, 16, 2)
