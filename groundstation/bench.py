@@ -38,6 +38,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--torch-threads", type=int, default=1, help="torch threads for forkpath (default 1)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--ablations", help="ablation results JSON (default: the first of bench_report.ABLATION_FILES)")
+    parser.add_argument("--from-json", metavar="BENCH.json", help="no run: render the tables and plot again from an "
+                                                              "earlier run's bench.json (e.g. once ablations exist)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     add_config_arguments(parser)
 
@@ -61,8 +63,29 @@ def options_from_args(args: argparse.Namespace):  # -> BenchOptions
     )
 
 
+def rerender(args: argparse.Namespace) -> int:
+    """Tables and plot from an earlier bench.json (its 'result' part)."""
+    import json
+
+    from groundstation import bench_report
+
+    try:
+        result = json.loads(Path(args.from_json).read_text())["result"]
+        paths = bench_report.write_outputs(result, Path(args.out), bench_report.find_ablations(REPO_ROOT, args.ablations))
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise UserError(f"--from-json {args.from_json}: {exc}") from None
+    except (KeyError, TypeError, ValueError) as exc:
+        raise UserError(f"--from-json {args.from_json}: not a bench.json from `forkpath bench planners` ({exc})") from None
+    print(paths["markdown"].read_text())
+    print("wrote " + ", ".join(str(p) for p in paths.values()))
+    return 0
+
+
 def run_planners(args: argparse.Namespace) -> int:
     from groundstation import bench_report
+
+    if args.from_json:
+        return rerender(args)
     from groundstation.bench_planners import BenchError, load_scenes, run_benchmark
     from groundstation.checkpoints import CheckpointError
     from groundstation.dataset import DatasetError

@@ -242,20 +242,25 @@ def load_scenes(opts: BenchOptions, data: str | Path | None, rows: int, cols: in
 def planner_with_k(base: Any, k: int) -> tuple[Any, bool]:
     """A `Planner` like `base` whose TPNet has k heads, and whether its weights are trained.
 
-    k == base.k: `base` itself. Otherwise a TPNet built from base's config with k heads, every weight
-    but the k-sized heads copied from base (the heads stay random): the right cost, for timing only.
+    k == base.k: `base` itself. Otherwise a TPNet built from base's config with k heads and prepared
+    as the Planner prepares its own (batch norm folded), every weight but the k-sized heads copied
+    from base (the heads stay random): the right cost, for timing only.
     """
+    from groundstation import inference
     from groundstation.models.tpnet import TPNet
 
     if k == base.k:
         return base, True
-    cfg = dataclasses.replace(base.tpnet.cfg, k=k)
-    model = TPNet(cfg)
-    own = model.state_dict()
-    shared = {n: t for n, t in base.tpnet.state_dict().items() if n in own and own[n].shape == t.shape}
-    model.load_state_dict(shared, strict=False)
+    model: Any = TPNet(dataclasses.replace(base.tpnet.cfg, k=k)).eval()
+    fold = getattr(inference, "fuse_batchnorm", None)
+    if fold is not None:
+        model = fold(model)
+    own, theirs = model.state_dict(), base.tpnet.state_dict()
+    if set(own) != set(theirs):
+        raise BenchError("cannot rebuild the loaded TPNet with other k: its layers differ from a fresh TPNet's")
+    model.load_state_dict({n: t for n, t in theirs.items() if own[n].shape == t.shape}, strict=False)
     other = copy.copy(base)
-    other.tpnet, other.k = model.eval().to(base.device), k
+    other.tpnet, other.k = model.to(base.device), k
     return other, False
 
 
@@ -374,22 +379,29 @@ def run_benchmark(planner: Any, scenes: Sequence[BenchScene], opts: BenchOptions
         tpnet_only(models[k][0], warm)
     for scene in tqdm(scenes, desc="forkpath", disable=not show_progress):
         batch = scene.grid[None]
+        calls: dict[int, list[float]] = {k: [] for k in ks}
+        tp_calls: dict[int, list[float]] = {k: [] for k in ks}
+        for _ in range(opts.repeats):  # k round-robin inside each repeat: load changes hit every k alike
+            for k in ks:
+                t, out = _median_time(1, models[k][0].propose, batch)
+                calls[k].append(t)
+                if k == k0 and len(calls[k]) == 1:
+                    wps4.append(out[0][0].astype(np.float64))
+                t, prob = _median_time(1, tpnet_only, models[k][0], batch)
+                tp_calls[k].append(t)
+                if k == k0 and len(tp_calls[k]) == 1:
+                    probs = prob
         for k in ks:
-            t, out = _median_time(opts.repeats, models[k][0].propose, batch)
-            fork_s[k].append(t)
-            if k == k0:
-                wps4.append(out[0][0].astype(np.float64))
-            t, prob = _median_time(opts.repeats, tpnet_only, models[k][0], batch)
-            tpnet_s[k].append(t)
-            if k == k0:
-                scene_problems: list[tuple[BoolGrid, FloatArray, float] | None] = []
-                scene_prep: list[float] = []
-                for i in range(k0):
-                    t0 = time.perf_counter()
-                    scene_problems.append(proposal_problem(prob[0, i], scene))
-                    scene_prep.append(time.perf_counter() - t0)
-                problems.append(scene_problems)
-                prep_s.append(scene_prep)
+            fork_s[k].append(float(np.median(calls[k])))
+            tpnet_s[k].append(float(np.median(tp_calls[k])))
+        scene_problems: list[tuple[BoolGrid, FloatArray, float] | None] = []
+        scene_prep: list[float] = []
+        for i in range(k0):
+            t0 = time.perf_counter()
+            scene_problems.append(proposal_problem(probs[0, i], scene))
+            scene_prep.append(time.perf_counter() - t0)
+        problems.append(scene_problems)
+        prep_s.append(scene_prep)
 
     # Phase B, OMPL workers: T-PL (k goals per scene, cycled), RRT* inside proposals, then PL.
     tpl_reqs: list[ompl_planners.PlanRequest] = []

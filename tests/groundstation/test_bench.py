@@ -114,6 +114,22 @@ class TestQuickRun:
             assert isinstance(t["met"], bool) and t["value"] is not None and t["value"] > 0
 
 
+    def test_from_json_renders_the_same_tables(self, quick_run: tuple[int, Path], tmp_path: Path) -> None:
+        out = quick_run[1]
+        assert cli_main(["bench", "planners", "--from-json", str(out / "bench.json"), "--out", str(tmp_path)]) == 0
+        assert (tmp_path / "bench.md").read_text() == (out / "bench.md").read_text()
+        assert (tmp_path / "scaling.png").is_file()
+
+
+def test_from_json_of_another_file_is_a_user_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps({"result": {"scenes": []}}))
+    for path in (other, tmp_path / "missing.json"):
+        assert cli_main(["bench", "planners", "--from-json", str(path), "--out", str(tmp_path / "o")]) == 2
+        err = capsys.readouterr().err
+        assert "--from-json" in err and "Traceback" not in err
+
+
 class TestPieces:
     def test_planner_with_k_keeps_the_trunk_and_changes_the_heads(self, planner: Planner) -> None:
         same, trained = bp.planner_with_k(planner, planner.k)
@@ -124,7 +140,8 @@ class TestPieces:
         assert wps.shape == (1, 7, planner.n_waypoints, 2) and props.shape == (1, 7, 128, 128)
         base, new = planner.tpnet.state_dict(), other.tpnet.state_dict()
         kept = [n for n, t in new.items() if n in base and base[n].shape == t.shape]
-        assert len(kept) > len(new) // 2 and all(torch.equal(new[n], base[n]) for n in kept)
+        assert set(new) == set(base) and len(kept) > len(new) // 2
+        assert all(torch.equal(new[n], base[n]) for n in kept)
         assert any(base[n].shape != t.shape for n, t in new.items() if n in base)  # the k-sized heads
 
     def test_prepare_scene_puts_goals_inside_the_planning_space(self) -> None:
