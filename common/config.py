@@ -109,6 +109,7 @@ class PilotConfig:
     max_accel_m_s2: float = opt(1.0, "acceleration limit for time parameterisation")
     setpoint_hz: float = opt(20.0, "offboard setpoint rate; PX4 needs > 2 Hz, MAVSDK streams 20 Hz")
     plan_timeout_s: float = opt(1.0, "no fresh valid plan for this long -> hold while still streaming")
+    link_hold_s: float = opt(0.3, "ground station heartbeat (10 Hz) silent this long -> stop following plans and hold")
     link_lost_s: float = opt(3.0, "ground station silent this long -> link-lost action")
     link_lost_action: str = opt("hold", "'hold' or 'land' when the ground station link is lost")
     drone_radius_m: float = opt(0.2, "obstacle inflation when checking a trajectory")

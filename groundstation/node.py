@@ -31,6 +31,7 @@ from groundstation.policy import PolicyParams, PolicyState, choose
 
 log = logging.getLogger("forkpath.groundstation")
 
+HEARTBEAT_HZ = 10.0
 
 class ProposalModel(Protocol):
     """What the node needs of the networks (groundstation.inference.Planner)."""
@@ -90,7 +91,13 @@ class GroundStation:
         out = []
         for m, wp_rc, sc in zip(fresh, waypoints, scores, strict=True):
             wp_ne = waypoints_to_ned(wp_rc, m)
-            chosen = choose(self.policies[m.header.drone_id], m, wp_rc, wp_ne, sc, self.params)
+            policy = self.policies[m.header.drone_id]
+            decisions = len(policy.decisions)
+            chosen = choose(policy, m, wp_rc, wp_ne, sc, self.params)
+            if len(policy.decisions) > decisions:
+                d = policy.decisions[-1]
+                log.info("%s: junction at (%.1f, %.1f) N/E: took %s, heading %.0f deg", m.header.drone_id, d.north_m,
+                         d.east_m, d.choice, math.degrees(d.desired_yaw_rad))
             self.counters["planned"] += 1
             if chosen < 0:
                 self.counters["no_valid_proposal"] += 1
@@ -109,13 +116,18 @@ class GroundStation:
         return Status(Header("groundstation", self.seq, time.time_ns()), "groundstation", "planning",
                       counters=dict(self.counters), text=text[:1000])
 
+    def heartbeat(self, stop: threading.Event) -> None:
+        """Status at HEARTBEAT_HZ from its own thread: pilots hold at once when it stops (a dead ground
+        station), not when inference is merely slow."""
+        while not stop.wait(1.0 / HEARTBEAT_HZ):
+            self.transport.publish("status", self.status())
+
     def run(self, stop: threading.Event) -> None:
-        last_status = 0.0
+        beat = threading.Thread(target=self.heartbeat, args=(stop,), name="gs-heartbeat", daemon=True)
+        beat.start()
         while not stop.is_set():
             self.step(0.2)
-            if time.monotonic() - last_status > 0.5:
-                self.transport.publish("status", self.status())
-                last_status = time.monotonic()
+        beat.join(2.0)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -20,15 +20,31 @@ from common.messages import Command, Header, LocalMap, Proposals, Status
 from common.transport import Transport
 from onboard.mavsdk_link import MavsdkLink
 from onboard.pilot import Mode, Pilot
+from onboard.pose_sources import PoseSink, PoseSource
 
 log = logging.getLogger("forkpath.flight")
+
+
+class LinkPoseSource(PoseSource):
+    """Poses from the flight's own MAVSDK link (one UDP port cannot serve two MAVSDK instances)."""
+
+    name = "mavsdk"
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.sink: PoseSink | None = None
+
+    def start(self, sink: PoseSink) -> None:
+        self.sink = sink
 
 
 class Flight:
     """One flight: wait for takeoff (command or `auto_takeoff`), follow plans until told to land."""
 
-    def __init__(self, cfg: Config, transport: Transport, auto_takeoff: bool = False) -> None:
+    def __init__(self, cfg: Config, transport: Transport, auto_takeoff: bool = False,
+                 poses: LinkPoseSource | None = None) -> None:
         self.cfg = cfg
+        self.poses = poses
         self.transport = transport
         self.drone_id = cfg.transport.drone_id
         self.flight_down_m = -cfg.map.flight_height_m
@@ -43,6 +59,7 @@ class Flight:
         self.seq = 0
         transport.subscribe("proposals", self._on_proposals)
         transport.subscribe("command", self._on_command)
+        transport.subscribe("status", self._on_ground_station, drone_id="groundstation")
 
     # inputs arrive on Zenoh threads; the pilot is only touched under the lock
     def on_map(self, m: LocalMap) -> None:
@@ -58,6 +75,11 @@ class Flight:
         with self.lock:
             if self.pilot is not None:
                 self.pilot.on_proposals(p, time.time_ns())
+
+    def _on_ground_station(self, status: Any) -> None:
+        with self.lock:
+            if self.pilot is not None:
+                self.pilot.on_link(time.time_ns())
 
     def _on_command(self, cmd: Any) -> None:
         if not isinstance(cmd, Command):
@@ -84,6 +106,7 @@ class Flight:
         """The whole flight; returns a summary (counters, latencies)."""
         link = MavsdkLink(self.cfg.pilot.mavsdk_url)
         await link.connect(timeout_s=30.0)
+        pose_task = asyncio.create_task(self._follow_poses(link)) if self.poses is not None else None
         try:
             await link.wait_ready(timeout_s=30.0)
             self.state = "ready"
@@ -110,9 +133,18 @@ class Flight:
             self.state = "landed"
             self.transport.publish("status", self._status(await link.position_ned(), 0.0))
         finally:
+            if pose_task is not None:
+                pose_task.cancel()
             await link.close()
         assert self.pilot is not None
         return {"counters": dict(self.pilot.counters), "latencies_ms": list(self.pilot.latencies_ms)}
+
+    async def _follow_poses(self, link: MavsdkLink) -> None:
+        assert self.poses is not None
+        async for stamp_ns, pose in link.poses():
+            self.poses.counters["poses_received"] += 1
+            if self.poses.sink is not None:
+                self.poses.sink(stamp_ns, pose)
 
     async def _send(self, link: MavsdkLink) -> None:
         with self.lock:

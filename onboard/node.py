@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from common.cli import UserError, add_config_arguments, config_from_args
+from common.cli import UserError, add_config_arguments, config_from_args, stop_on_signals
 from common.config import Config
 from common.frames import PoseNED, body_from_camera
 from common.messages import Header, LocalMap, Status
@@ -188,6 +188,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tum", metavar="FILE", help="TUM trajectory for --poses tum")
     parser.add_argument("--duration-s", type=float, default=0.0, help="stop after this long (0 = until Ctrl-C)")
     parser.add_argument("--summary", metavar="FILE.json", help="write the node's counters here when it stops")
+    parser.add_argument("--fly", action="store_true",
+                        help="also fly: connect to the autopilot (pilot.mavsdk_url), take off on a `takeoff` command, "
+                             "follow the ground station's plans, land on `land`")
+    parser.add_argument("--auto-takeoff", action="store_true", help="with --fly: take off without waiting for a command")
     add_config_arguments(parser)
 
 
@@ -201,6 +205,10 @@ def make_sources(cfg: Config, args: argparse.Namespace, transport: Any) -> tuple
             if not args.tum:
                 raise UserError("--poses tum needs --tum FILE")
             poses = TumPoseSource(args.tum)
+        elif args.poses == "mavsdk" and getattr(args, "fly", False):
+            from onboard.flight import LinkPoseSource
+
+            poses = LinkPoseSource()  # the flight's MAVSDK link delivers them
         elif args.poses == "mavsdk":
             poses = MavsdkPoseSource(cfg.pilot.mavsdk_url)
         else:
@@ -226,21 +234,61 @@ def run(args: argparse.Namespace) -> int:
     from common.transport import Transport
 
     transport = Transport(cfg.transport)
+    stop = stop_on_signals()
+    flight_result: dict[str, Any] = {}
     try:
         depth, poses = make_sources(cfg, args, transport)
         node = OnboardNode(cfg, transport, depth, poses)
+        flight_thread = start_flight(cfg, args, transport, node, stop, flight_result) if args.fly else None
         node.start()
         log.info("onboard: %s depth, %s poses, maps on forkpath/%s/map at %.0f Hz", depth.name, poses.name,
                  cfg.transport.drone_id, cfg.map.publish_hz)
+        end = time.monotonic() + args.duration_s if args.duration_s > 0 else float("inf")
         try:
-            node.wait(args.duration_s if args.duration_s > 0 else None)
+            while not stop.is_set() and time.monotonic() < end and not node.wait(0.2):
+                pass
         finally:
+            stop.set()
+            if flight_thread is not None:
+                flight_thread.join(timeout=10.0)
             node.stop()
             final = node.status()
             transport.publish("status", final)
             log.info("onboard: %s", dict(final.counters))
             if args.summary:
-                Path(args.summary).write_text(json.dumps({"state": final.state, "counters": final.counters}, indent=2))
+                write_summary(args.summary, final, flight_result)
     finally:
         transport.close()
     return 0
+
+
+def write_summary(path: str, final: Status, flight_result: dict[str, Any]) -> None:
+    summary = {"state": final.state, "mapping_counters": final.counters, **flight_result}
+    Path(path).write_text(json.dumps(summary, indent=2))
+
+
+def start_flight(cfg: Config, args: argparse.Namespace, transport: Any, node: OnboardNode, stop: threading.Event,
+                 result: dict[str, Any]) -> threading.Thread:
+    """Run the flight (onboard/flight.py) on its own event loop; its summary lands in `result`."""
+    import asyncio
+
+    from onboard.flight import Flight, LinkPoseSource
+    from onboard.mavsdk_link import MavsdkLinkError
+
+    flight = Flight(cfg, transport, auto_takeoff=args.auto_takeoff,
+                    poses=node.poses if isinstance(node.poses, LinkPoseSource) else None)
+    node.map_listeners.append(flight.on_map)
+
+    def fly() -> None:
+        try:
+            result.update(asyncio.run(flight.fly(stop)))
+            if args.summary:  # written at once: the flight's figures must survive whatever comes next
+                write_summary(args.summary, node.status(), result)
+        except MavsdkLinkError as exc:
+            result["error"] = str(exc)
+            log.error("flight failed: %s", exc)
+            stop.set()
+
+    thread = threading.Thread(target=fly, name="onboard-flight", daemon=True)
+    thread.start()
+    return thread

@@ -8,6 +8,8 @@ controller never falls out of offboard:
   drone radius), stays in the geofence, and answers a map younger than `max_plan_age_s`; it is then
   time-parameterised from the current setpoint (stitching) and followed;
 - no fresh valid plan for `plan_timeout_s` -> hold the current setpoint (still streaming);
+- ground station heartbeat silent for `link_hold_s` -> hold at once (a dead ground station is not
+  waited out for a whole plan timeout);
 - ground station silent for `link_lost_s` -> the configured action (hold, or land);
 - operator commands: hold (stop following plans), resume, land, takeoff.
 """
@@ -79,9 +81,13 @@ class Pilot:
             self._hold(Mode.LAND)
         self.counters[f"command_{cmd.kind}"] += 1
 
+    def on_link(self, now_ns: int) -> None:
+        """Any sign of life from the ground station (its heartbeat status)."""
+        self.last_link_ns = max(self.last_link_ns, now_ns)
+
     def on_proposals(self, p: Proposals, now_ns: int) -> str:
         """Accept or refuse a plan; returns '' when accepted, else the reason (also counted)."""
-        self.last_link_ns = now_ns
+        self.on_link(now_ns)
         reason = self._judge(p, now_ns)
         if reason:
             self.counters["plans_refused"] += 1
@@ -126,16 +132,19 @@ class Pilot:
 
     def setpoint(self, now_ns: int) -> Setpoint:
         """The setpoint to stream now (position + velocity at the flight height, yaw along the path)."""
+        silent_s = (now_ns - self.last_link_ns) * 1e-9
         if self.mode == Mode.FOLLOW:
-            if (now_ns - self.last_link_ns) * 1e-9 > self.cfg.link_lost_s:
+            if silent_s > self.cfg.link_lost_s:
                 log.warning("ground station link lost: %s", self.cfg.link_lost_action)
                 self._hold(Mode.LAND if self.cfg.link_lost_action == "land" else Mode.HOLD)
                 self.counters["link_lost"] += 1
+            elif silent_s > self.cfg.link_hold_s:
+                self._hold(Mode.HOLD)
+                self.counters["link_hold"] += 1
             elif (now_ns - self.last_plan_ns) * 1e-9 > self.cfg.plan_timeout_s:
                 self._hold(Mode.HOLD)
                 self.counters["plan_timeout"] += 1
-        if self.mode == Mode.HOLD and (now_ns - self.last_link_ns) * 1e-9 > self.cfg.link_lost_s \
-                and self.cfg.link_lost_action == "land":
+        if self.mode == Mode.HOLD and silent_s > self.cfg.link_lost_s and self.cfg.link_lost_action == "land":
             self._hold(Mode.LAND)
             self.counters["link_lost"] += 1
         if self.mode == Mode.FOLLOW and self.trajectory is not None:

@@ -38,6 +38,10 @@ from sim.world_gen import generate_world
 log = logging.getLogger("forkpath.demo")
 
 
+# A half-size depth stream at 15 Hz keeps all four nodes within two CPU cores; --set overrides these.
+DEMO_DEFAULTS = ["camera.width_px=424", "camera.height_px=240", "camera.fps=15"]
+
+
 def free_port(kind: int = socket.SOCK_STREAM) -> int:
     with socket.socket(socket.AF_INET, kind) as s:
         s.bind(("127.0.0.1", 0))
@@ -64,6 +68,8 @@ class Demo:
 
     def common_args(self) -> list[str]:
         args = ["--set", f'transport.connect=["tcp/127.0.0.1:{self.zenoh_port}"]']
+        for o in DEMO_DEFAULTS:
+            args += ["--set", o]
         for o in self.overrides:
             args += ["--set", o]
         return args
@@ -137,9 +143,8 @@ def run(args: argparse.Namespace) -> int:
     t_start = time.monotonic()
     try:
         start = world.start
-        demo.start("autopilot", ["autopilot", "--set", f"autopilot.onboard_port={demo.mavlink_port}",
-                                 "--start-ned", f"{start.north_m},{start.east_m}", "--start-yaw-deg",
-                                 f"{math.degrees(start.yaw_rad):.3f}"])
+        demo.start("autopilot", ["autopilot", "--onboard-port", str(demo.mavlink_port), "--north-m", str(start.north_m),
+                                 "--east-m", str(start.east_m), "--yaw-deg", f"{math.degrees(start.yaw_rad):.3f}"])
         demo.start("sim", ["sim", "run", "--world", str(world_path)])
         demo.start("groundstation", ["groundstation", "--route", ",".join(route)])
         demo.start("onboard", ["onboard", "--depth", "sim", "--pose", "sim", "--fly", "--summary", str(summary_path),

@@ -22,6 +22,7 @@ def plan(end_ne=(1.5, 0.0), stamp_ns=0, map_stamp_ns=0, chosen=0) -> Proposals:
 
 
 def pilot(**kw) -> Pilot:
+    kw.setdefault("link_hold_s", 100.0)  # these tests script the ground station's messages, not its heartbeat
     p = Pilot(PilotConfig(**kw), -1.0, np.zeros(2), 0.0, now_ns=0)
     p.on_map(free_map())
     return p
@@ -113,3 +114,13 @@ def test_new_plan_is_stitched_to_current_setpoint():
     p.on_proposals(plan(end_ne=(0.0, 3.0)), S)  # a plan from the origin to the east
     first = p.setpoint(S)
     assert first.north_m == pytest.approx(last.north_m, abs=0.05)
+
+
+def test_silent_ground_station_holds_at_once():
+    p = pilot(link_hold_s=0.3, plan_timeout_s=1.0, link_lost_s=3.0)
+    p.on_proposals(plan(end_ne=(3.0, 0.0)), 0)
+    p.on_link(int(0.2 * S))
+    p.setpoint(int(0.45 * S))
+    assert p.mode == Mode.FOLLOW
+    p.setpoint(int(0.55 * S))
+    assert p.mode == Mode.HOLD and p.counters["link_hold"] == 1
