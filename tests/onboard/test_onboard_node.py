@@ -127,8 +127,9 @@ def test_cli_replays_a_log_and_writes_a_summary(log_dir: Path, tmp_path: Path) -
     assert rc == 0
     data = json.loads(summary.read_text())
     frames = int(json.loads((log_dir / "meta.json").read_text())["frames"])
-    assert data["state"] == "depth_finished" and data["counters"]["frames_mapped"] == frames
-    assert 1 <= data["counters"]["maps_published"] <= frames  # throttled to map.publish_hz
+    counters = data["mapping_counters"] if "mapping_counters" in data else data["counters"]
+    assert data["state"] == "depth_finished" and counters["frames_mapped"] == frames
+    assert 1 <= counters["maps_published"] <= frames  # throttled to map.publish_hz
 
 
 def test_cli_bad_source_arguments(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -139,3 +139,20 @@ def test_poses_that_miss_the_frames_are_dropped_and_counted(log_dir: Path, tmp_p
     c = json.loads((out / "summary.json").read_text())["counters"]
     n = n_frames(log_dir)
     assert c["frames_read"] == n and c["frames_no_pose"] == n and "frames_mapped" not in c
+
+
+def test_local_runs_the_networks_in_process(log_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from groundstation.inference import WEIGHTS_DIR
+
+    out = tmp_path / "out"
+    rc = main(["replay", str(log_dir), "--out", str(out), "--local", "--every", "8"])
+    if not (WEIGHTS_DIR / "tpnet.pt").is_file():  # a checkout without the trained weights: a clear error
+        assert rc == 2 and "weights" in capsys.readouterr().err
+        return
+    assert rc == 0
+    n = n_frames(log_dir)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["mode"] == "local" and summary["proposals_written"] == n
+    p = np.load(out / "proposals" / f"{n:06d}.npz")
+    assert p["waypoints_rc"].shape[0] == p["scores"].shape[0] >= 1 and int(p["map_seq"]) == n
+    assert len(list((out / "pictures").glob("*.png"))) == n // 8
