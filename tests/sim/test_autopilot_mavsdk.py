@@ -31,6 +31,7 @@ from mavsdk.asyncio.plugins.telemetry import FlightMode, LandedState, TelemetryA
 from common.config import AutopilotConfig
 from sim.autopilot import MockAutopilot
 
+pytestmark = pytest.mark.slow  # real-time flights: about 100 s for the file
 CORNER_TOLERANCE_M = 0.2
 
 
