@@ -87,6 +87,10 @@ class Protocol:
             elif kind == "TIMESYNC":
                 if msg.tc1 == 0:  # a request: answer with our clock, echo theirs
                     link.send(mavlink.MAVLink_timesync_message(int(now_s * 1e9), msg.ts1))
+            elif kind == "MISSION_REQUEST_LIST":
+                # No missions here: an empty plan lets QGroundControl and MAVProxy finish connecting.
+                link.send(mavlink.MAVLink_mission_count_message(
+                    msg.get_srcSystem(), msg.get_srcComponent(), 0, getattr(msg, "mission_type", 0)))
             elif kind == "PING":
                 if msg.target_system == 0:  # a request (MAVSDK measures link latency with these)
                     link.send(mavlink.MAVLink_ping_message(msg.time_usec, msg.seq, msg.get_srcSystem(),

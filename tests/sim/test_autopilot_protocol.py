@@ -114,6 +114,11 @@ class TestCommands:
         assert fx.client.wait_for("HOME_POSITION", timeout_s=1.0) is not None
         assert fx.client.command(mavlink.MAV_CMD_REQUEST_MESSAGE, 12345) == UNSUPPORTED
 
+    def test_empty_mission_list_for_gcs(self, fx: Fixture) -> None:
+        fx.client.send(mavlink.MAVLink_mission_request_list_message(1, 1, 0))
+        count = fx.client.wait_for("MISSION_COUNT", timeout_s=1.0)
+        assert count is not None and count.count == 0 and count.target_system == 245
+
     def test_timesync_answered(self, fx: Fixture) -> None:
         fx.client.send(mavlink.MAVLink_timesync_message(0, 123456789))
         reply = fx.client.wait_for("TIMESYNC", lambda m: m.ts1 == 123456789, timeout_s=1.0)
