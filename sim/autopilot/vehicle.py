@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import queue
+import select
 import threading
 import time
 from collections import Counter
@@ -100,8 +101,8 @@ class MockAutopilot:
                          threading.Thread(target=self._main_loop, name="autopilot-loop", daemon=True)]
         for t in self._threads:
             t.start()
-        log.info("autopilot up: onboard link %s:%d -> %s:%d%s", "udp", self.local_port, self.cfg.onboard_host,
-                 self.cfg.onboard_port, f", GCS -> {self.cfg.gcs_host}:{self.cfg.gcs_port}" if self.cfg.gcs_port else "")
+        log.info("autopilot up: onboard link udp %d -> %s:%d%s", self.local_port, self.cfg.onboard_host,
+                 self.cfg.onboard_port, f", GCS link -> {self.cfg.gcs_host}:{self.cfg.gcs_port}" if self.cfg.gcs_port else "")
         return self
 
     def stop(self) -> None:
@@ -186,8 +187,6 @@ class MockAutopilot:
             link.close()  # the list stays, so counters survive stop()
 
     def _rx_loop(self) -> None:
-        import select
-
         socks = {link.fileno(): i for i, (link, _) in enumerate(self._links)}
         while not self._stop.is_set():
             try:
