@@ -92,7 +92,7 @@ class Flight:
             if self.pilot is not None:
                 self.pilot.on_command(cmd)
 
-    def _status(self, pos: tuple[float, ...] | None, yaw_rad: float) -> Status:
+    def _status(self, pos: tuple[float, ...] | None, yaw_rad: float, autopilot_mode: str = "") -> Status:
         self.seq += 1
         counters: dict[str, int] = {}
         if self.pilot is not None:
@@ -100,7 +100,7 @@ class Flight:
         n, e, d = (pos[0], pos[1], pos[2]) if pos else (0.0, 0.0, 0.0)
         mode = self.pilot.mode.value if self.pilot is not None else ""
         return Status(Header(self.drone_id, self.seq, time.time_ns()), "pilot", self.state, n, e, d, yaw_rad,
-                      self.state not in ("connecting", "ready", "landed"), mode, counters)
+                      self.state not in ("connecting", "ready", "landed"), autopilot_mode, counters, f"pilot={mode}")
 
     async def fly(self, stop: threading.Event) -> dict[str, Any]:
         """The whole flight; returns a summary (counters, latencies)."""
@@ -162,7 +162,8 @@ class Flight:
                 break
             if time.monotonic() >= next_status:
                 pos = await link.position_ned()
-                self.transport.publish("status", self._status(pos, self.pilot.yaw_rad if self.pilot else 0.0))
-                next_status = time.monotonic() + 0.5
+                mode = await link.flight_mode()
+                self.transport.publish("status", self._status(pos, self.pilot.yaw_rad if self.pilot else 0.0, mode))
+                next_status = time.monotonic() + 0.2
             next_tick += period_s
             await asyncio.sleep(max(0.0, next_tick - time.monotonic()))

@@ -111,105 +111,174 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--timeout-s", type=float, default=150.0, help="give up on the mission after this long")
     parser.add_argument("--collision-radius-m", type=float, default=0.15,
                         help="the airframe's physical radius: closer to a wall than this is a collision")
+    parser.add_argument("--kill-groundstation-after-m", type=float, default=0.0,
+                        help="failure drill: SIGKILL the ground station once the drone has flown this far, "
+                             "check that the drone holds in offboard, restart it and check that the flight resumes")
+
+
+def make_world(args: argparse.Namespace, route: list[str]) -> tuple[World, list[str]]:
+    if args.world:
+        from sim.world import load_world
+
+        world = load_world(args.world)
+        return world, route or list(world.route)
+    world = generate_world("maze", seed=args.seed, route=route, width_range_m=(1.6, 2.4), segment_range_m=(4.0, 5.0))
+    return world, route
 
 
 def run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     from groundstation.node import parse_route
 
-    route = parse_route(args.route)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    if args.world:
-        from sim.world import load_world
-
-        world = load_world(args.world)
-        route = route or list(world.route)
-    else:
-        world = generate_world("maze", seed=args.seed, route=route, width_range_m=(1.6, 2.4), segment_range_m=(4.0, 5.0))
+    world, route = make_world(args, parse_route(args.route))
     world_path = out / "world.yaml"
     save_world(world, world_path)
     demo = Demo(out, world, route, free_port(), free_port(socket.SOCK_DGRAM), list(args.overrides), args.timeout_s)
     flight = FlightLog()
     hub = Transport(TransportConfig(listen=[f"tcp/127.0.0.1:{demo.zenoh_port}"], drone_id=cfg.transport.drone_id))
-    drone = cfg.transport.drone_id
     hub.subscribe("sim/state", lambda m: flight.on_state(m) if isinstance(m, VehicleState) else None)
     hub.subscribe("proposals", lambda m: flight.on_proposals(m) if isinstance(m, Proposals) else None)
     statuses: dict[str, Status] = {}
-    hub.subscribe("status", lambda m: statuses.__setitem__(m.node, m) if isinstance(m, Status) else None, drone_id="*")
+    hub.subscribe("status", lambda m: statuses.__setitem__(m.node, m) if isinstance(m, Status) else None)
     summary_path = out / "onboard-summary.json"
-    ok = False
-    reason = ""
+    op = Operator(demo, hub, cfg.transport.drone_id, flight, statuses, args.kill_groundstation_after_m)
     t_start = time.monotonic()
     try:
         start = world.start
         demo.start("autopilot", ["autopilot", "--onboard-port", str(demo.mavlink_port), "--north-m", str(start.north_m),
                                  "--east-m", str(start.east_m), "--yaw-deg", f"{math.degrees(start.yaw_rad):.3f}"])
         demo.start("sim", ["sim", "run", "--world", str(world_path)])
-        demo.start("groundstation", ["groundstation", "--route", ",".join(route)])
+        op.start_groundstation(route)
         demo.start("onboard", ["onboard", "--depth", "sim", "--pose", "sim", "--fly", "--summary", str(summary_path),
                                "--set", f"pilot.mavsdk_url=udpin://127.0.0.1:{demo.mavlink_port}"])
-        ok, reason = operate(demo, hub, drone, flight, statuses)
+        op.fly()
     except KeyboardInterrupt:
-        reason = "interrupted"
+        op.failure = "interrupted"
     finally:
         demo.stop_all()
         hub.close()
-    onboard_summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
-    report = score_flight(world, flight, args.collision_radius_m, cfg.map.flight_height_m)
-    report["junctions"] = junction_decisions(world, flight)
-    report["mission_completed"] = ok
-    report["failure"] = reason
+    report = make_report(world, flight, op, summary_path, args.collision_radius_m, cfg.map.flight_height_m)
     report["wall_time_s"] = round(time.monotonic() - t_start, 1)
-    lat = onboard_summary.get("latencies_ms", [])
-    report["latency_ms"] = ({"median": float(np.median(lat)), "p95": float(np.percentile(lat, 95)), "n": len(lat)}
-                            if lat else {})
-    report["pilot_counters"] = onboard_summary.get("counters", {})
-    report["route_asked"] = route
     (out / "report.json").write_text(json.dumps(report, indent=2))
     write_picture(world, flight, out / "report.png", cfg.map.flight_height_m)
+    print(summary_line(report, out))
+    return 0 if report["passed"] else 1
+
+
+def make_report(world: World, flight: FlightLog, op: Operator, summary_path: Path, collision_radius_m: float,
+                height_m: float) -> dict[str, Any]:
+    onboard = json.loads(summary_path.read_text()) if summary_path.exists() else {}
+    report = score_flight(world, flight, collision_radius_m, height_m)
+    report["junctions"] = junction_decisions(world, flight)
+    report["route_asked"] = op.demo.route
+    report["mission_completed"] = not op.failure
+    report["failure"] = op.failure
+    lat = onboard.get("latencies_ms", [])
+    report["latency_ms"] = {"median": round(float(np.median(lat)), 1), "p95": round(float(np.percentile(lat, 95)), 1),
+                            "n": len(lat)} if lat else {}
+    report["pilot_counters"] = onboard.get("counters", {})
+    if op.drill:
+        report["groundstation_kill"] = op.drill
     decisions_ok = all(j["taken"] == j["asked"] for j in report["junctions"])
-    passed = ok and report["collisions"] == 0 and decisions_ok
-    print(f"forkpath demo: {'PASS' if passed else 'FAIL'}"
-          f"{' (' + reason + ')' if reason else ''}: distance {report['distance_m']:.1f} m, mean speed "
-          f"{report['mean_speed_m_s']:.2f} m/s, min clearance {report['min_clearance_m']:.2f} m, "
-          f"collisions {report['collisions']}, junctions {[j['taken'] for j in report['junctions']]} "
-          f"asked {route}, latency p95 {report['latency_ms'].get('p95', float('nan')):.0f} ms, "
-          f"{report['wall_time_s']:.0f} s. Report: {out / 'report.json'}, {out / 'report.png'}")
-    return 0 if passed else 1
+    drill_ok = not op.drill or (op.drill.get("held_in_s", 99) <= 0.5 + HOLD_DETECT_S and op.drill.get("stayed_offboard")
+                                and op.drill.get("resumed"))
+    report["passed"] = bool(not op.failure and report["collisions"] == 0 and decisions_ok and drill_ok)
+    return report
 
 
-def operate(demo: Demo, hub: Transport, drone: str, flight: FlightLog, statuses: dict[str, Status]) -> tuple[bool, str]:
-    """The operator's part: wait for the nodes, send route and takeoff, land at the end of the route."""
-    deadline = time.monotonic() + demo.timeout_s
+def summary_line(report: dict[str, Any], out: Path) -> str:
+    lat = report["latency_ms"]
+    return (f"forkpath demo: {'PASS' if report['passed'] else 'FAIL'}"
+            f"{' (' + report['failure'] + ')' if report['failure'] else ''}: distance {report['distance_m']:.1f} m, "
+            f"mean speed {report['mean_speed_m_s']:.2f} m/s, min clearance {report['min_clearance_m']:.2f} m, "
+            f"collisions {report['collisions']}, junctions taken {[j['taken'] for j in report['junctions']]} "
+            f"asked {report['route_asked']}, latency median {lat.get('median', float('nan')):.0f} ms "
+            f"p95 {lat.get('p95', float('nan')):.0f} ms, {report['wall_time_s']:.0f} s. "
+            f"Report: {out / 'report.json'}, {out / 'report.png'}")
 
-    def command(kind: str, route: list[str] | None = None) -> None:
-        hub.publish("command", Command(Header(drone, int(time.time()), time.time_ns()), kind, route or []))
 
-    def wait(pred: Any, what: str, until: float) -> str:
+# the pilot's heartbeat timeout plus one setpoint period: when a hold can start after a kill
+HOLD_DETECT_S = 0.35
+
+
+class Operator:
+    """The operator's part: send route and takeoff, land at the end of the route (and the failure drill)."""
+
+    def __init__(self, demo: Demo, hub: Transport, drone: str, flight: FlightLog, statuses: dict[str, Status],
+                 kill_after_m: float) -> None:
+        self.demo = demo
+        self.hub = hub
+        self.drone = drone
+        self.flight = flight
+        self.statuses = statuses
+        self.kill_after_m = kill_after_m
+        self.failure = ""
+        self.drill: dict[str, Any] = {}
+        self.groundstation: Child | None = None
+
+    def start_groundstation(self, route: list[str]) -> None:
+        self.groundstation = self.demo.start("groundstation", ["groundstation", "--route", ",".join(route)])
+
+    def command(self, kind: str, route: list[str] | None = None) -> None:
+        self.hub.publish("command", Command(Header(self.drone, int(time.time()), time.time_ns()), kind, route or []))
+
+    def pilot(self) -> Status | None:
+        return self.statuses.get("pilot")
+
+    def wait(self, pred: Any, what: str, timeout_s: float) -> str:
+        until = time.monotonic() + timeout_s
         while time.monotonic() < until:
-            dead = demo.dead_child()
+            dead = self.demo.dead_child()
             if dead is not None:
                 return f"{dead.name} exited with {dead.proc.returncode} (see {dead.log_path})"
             if pred():
                 return ""
-            time.sleep(0.1)
+            time.sleep(0.05)
         return f"timed out waiting for {what}"
 
-    err = wait(lambda: statuses.get("pilot") is not None and statuses["pilot"].state == "ready", "the pilot to be ready",
-               time.monotonic() + 60.0)
-    if err:
-        return False, err
-    command("route", demo.route)
-    command("takeoff")
-    goal = mission_goal_ne(demo.world)
-    err = wait(lambda: flight.distance_to(goal) < 0.5, "the end of the route", deadline)
-    if err:
-        command("land")
-        wait(lambda: statuses.get("pilot") is not None and statuses["pilot"].state == "landed", "landing",
-             time.monotonic() + 30.0)
-        return False, err
-    command("land")
-    err = wait(lambda: statuses.get("pilot") is not None and statuses["pilot"].state == "landed", "landing",
-               time.monotonic() + 40.0)
-    return (not err), err
+    def fly(self) -> None:
+        deadline = time.monotonic() + self.demo.timeout_s
+        err = self.wait(lambda: (p := self.pilot()) is not None and p.state == "ready", "the pilot to be ready", 60.0)
+        if err:
+            self.failure = err
+            return
+        self.command("route", self.demo.route)
+        self.command("takeoff")
+        goal = mission_goal_ne(self.demo.world)
+        if self.kill_after_m > 0:
+            err = self.wait(lambda: self.flight.distance_flown_m() >= self.kill_after_m, "the kill distance",
+                            deadline - time.monotonic())
+            err = err or self.kill_and_restart()
+        err = err or self.wait(lambda: self.flight.distance_to(goal) < 0.5, "the end of the route",
+                               deadline - time.monotonic())
+        self.command("land")
+        landed = self.wait(lambda: (p := self.pilot()) is not None and p.state == "landed", "landing", 40.0)
+        self.failure = err or landed
+
+    def kill_and_restart(self) -> str:
+        """SIGKILL the ground station by its PID: the drone must hold in offboard, then resume after a restart."""
+        assert self.groundstation is not None
+        self.groundstation.proc.kill()
+        self.groundstation.proc.wait()
+        self.demo.children.remove(self.groundstation)
+        t_kill = time.monotonic()
+        modes: set[str] = set()
+        held_in = math.inf
+        while time.monotonic() - t_kill < 4.0:
+            if (p := self.pilot()) is not None:
+                modes.add(p.flight_mode)
+            if held_in == math.inf and self.flight.speed_m_s() < 0.1:
+                held_in = time.monotonic() - t_kill
+            time.sleep(0.02)
+        stay = self.flight.track()[-1, :2]
+        self.drill = {"held_in_s": round(held_in, 2), "autopilot_modes": sorted(modes),
+                      "stayed_offboard": modes == {"OFFBOARD"}}
+        remaining = [j.choice for j in self.demo.world.junctions
+                     if np.linalg.norm(self.flight.track()[:, :2] - [j.north_m, j.east_m], axis=1).min() > 0.5 * j.width_m]
+        self.start_groundstation(remaining)
+        err = self.wait(lambda: float(np.linalg.norm(self.flight.track()[-1, :2] - stay)) > 0.5, "the flight to resume", 60.0)
+        self.drill["resumed"] = not err
+        return err
+

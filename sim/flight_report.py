@@ -27,6 +27,7 @@ class FlightLog:
 
     stamps_ns: list[int] = field(default_factory=list)
     positions_ned_m: list[NDArray[np.float64]] = field(default_factory=list)
+    velocities_ned_m_s: list[NDArray[np.float64]] = field(default_factory=list)
     proposals: list[Proposals] = field(default_factory=list)
     _lock: threading.Lock = field(default_factory=threading.Lock)
     _last_proposal_ns: int = 0
@@ -35,6 +36,7 @@ class FlightLog:
         with self._lock:
             self.stamps_ns.append(s.header.stamp_ns)
             self.positions_ned_m.append(np.array(s.position_ned_m, dtype=np.float64))
+            self.velocities_ned_m_s.append(np.array(s.velocity_ned_m_s, dtype=np.float64))
 
     def on_proposals(self, p: Proposals) -> None:
         with self._lock:  # keep one every 3 s for the picture
@@ -49,6 +51,15 @@ class FlightLog:
     def times_s(self) -> NDArray[np.float64]:
         with self._lock:
             return (np.array(self.stamps_ns, dtype=np.float64) - (self.stamps_ns[0] if self.stamps_ns else 0)) * 1e-9
+
+    def speed_m_s(self) -> float:
+        """Newest horizontal speed."""
+        with self._lock:
+            return float(np.linalg.norm(self.velocities_ned_m_s[-1][:2])) if self.velocities_ned_m_s else math.inf
+
+    def distance_flown_m(self) -> float:
+        track = self.track()
+        return float(np.sum(np.linalg.norm(np.diff(track[:, :2], axis=0), axis=1))) if len(track) > 1 else 0.0
 
     def distance_to(self, point_ne: NDArray[np.float64]) -> float:
         with self._lock:
