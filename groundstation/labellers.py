@@ -3,11 +3,13 @@
 Two labellers, both returning collision-free polylines (N, 2) in continuous grid coordinates
 (row, col) that start exactly at the drone and end exactly at the goal:
 
-- `geodesic_paths`: exact-on-the-grid shortest paths. One Dijkstra run from the drone over the
-  8-connected traversable cells (no corner cutting) labels every goal of a scene at once; each
-  cell path is then pulled taut (greedy line-of-sight shortcutting, then vertex pulling towards
-  the chord of its neighbours), which turns the 8-connected staircase into the any-angle shortest
-  path up to a fraction of a cell.
+- `geodesic_paths`: exact shortest paths. One Dijkstra run from the drone over the 8-connected
+  traversable cells (no corner cutting) labels every goal of a scene at once and fixes each
+  path's homotopy; the 8-connected staircase is then replaced by the any-angle shortest path: a
+  Dijkstra over the visibility graph of the drone, the goal and the convex obstacle corners in a
+  3-cell corridor around the cell path (shortest paths among obstacles bend only at convex
+  corners). Greedy line-of-sight shortcutting is the safety net (the shorter of the two is kept),
+  and local vertex pulling the fallback when a corridor holds too many corners.
 - `rrtstar_paths`: the paper's labeller, OMPL RRT* (or Informed-RRT*, BIT*) via
   `groundstation.ompl_planners`, same validity rule.
 
@@ -289,6 +291,65 @@ def pull_taut(trav: BoolGrid, path: FloatArray, sweeps: int = 2, min_step: float
     return p
 
 
+CORNER_EPS = 1e-6  # corner nodes sit this far off the blocked cell's corner, on the open side
+CORRIDOR_CELLS = 3.0  # corners this close to the cell path are candidate bend points
+MAX_CORNER_NODES = 160  # beyond this the visibility graph costs more than it gains; pull_taut alone then
+
+
+def convex_corners(trav: BoolGrid) -> FloatArray:
+    """Bend points of any-angle shortest paths: grid points where exactly one of the 4 cells is blocked.
+
+    Returns (K, 2) points nudged by CORNER_EPS diagonally away from the blocked cell.
+    """
+    h, w = trav.shape
+    pad = np.zeros((h + 2, w + 2), bool)  # outside the grid counts as blocked
+    pad[1:-1, 1:-1] = trav
+    # grid point (i, j), 0 <= i <= h, 0 <= j <= w, touches cells (i-1, j-1), (i-1, j), (i, j-1), (i, j)
+    nw, ne, sw, se = pad[:-1, :-1], pad[:-1, 1:], pad[1:, :-1], pad[1:, 1:]
+    blocked = (~nw).astype(int) + (~ne) + (~sw) + (~se)
+    ii, jj = np.nonzero(blocked == 1)
+    dr = np.where(~nw[ii, jj] | ~ne[ii, jj], 1.0, -1.0)  # blocked cell above the point: nudge down
+    dc = np.where(~nw[ii, jj] | ~sw[ii, jj], 1.0, -1.0)  # blocked cell on the left: nudge right
+    pts = np.stack([ii + dr * CORNER_EPS, jj + dc * CORNER_EPS], axis=1)
+    inside = (pts[:, 0] > 0) & (pts[:, 0] < h) & (pts[:, 1] > 0) & (pts[:, 1] < w)
+    return pts[inside]
+
+
+def _point_segment_distance(p: FloatArray, a: FloatArray, b: FloatArray) -> FloatArray:
+    """Distance from each point p (K, 2) to the nearest of the segments a[m] -> b[m] (M, 2). Returns (K,)."""
+    ab = b - a
+    t = np.einsum("kmd,md->km", p[:, None, :] - a[None], ab) / np.maximum(np.einsum("md,md->m", ab, ab), 1e-12)
+    q = a[None] + np.clip(t, 0.0, 1.0)[..., None] * ab[None]
+    return np.min(np.linalg.norm(p[:, None, :] - q, axis=2), axis=1)
+
+
+def visibility_refine(trav: BoolGrid, path: FloatArray, corners: FloatArray) -> FloatArray | None:
+    """Shortest path through the visibility graph of path[0], path[-1] and the corners near `path`.
+
+    Any-angle shortest paths among polygonal obstacles bend only at convex corners, so with the
+    corners of the corridor around a path of the right homotopy this is the exact shortest path
+    (up to CORNER_EPS). None when the corridor holds too many corners or no connection.
+    """
+    if len(corners) == 0 or len(path) < 2:
+        return None
+    near = corners[_point_segment_distance(corners, path[:-1], path[1:]) <= CORRIDOR_CELLS]
+    if len(near) > MAX_CORNER_NODES:
+        return None
+    nodes = np.concatenate([path[:1], near, path[-1:]])
+    n = len(nodes)
+    iu, ju = np.triu_indices(n, k=1)
+    ok = segments_valid(trav, nodes[iu], nodes[ju])
+    lengths = np.linalg.norm(nodes[iu] - nodes[ju], axis=1)
+    graph = coo_matrix((lengths[ok], (iu[ok], ju[ok])), shape=(n, n))
+    dist, pred = dijkstra(graph, directed=False, indices=0, return_predecessors=True)
+    if not np.isfinite(dist[n - 1]):
+        return None
+    chain = [n - 1]
+    while pred[chain[-1]] >= 0:
+        chain.append(int(pred[chain[-1]]))
+    return nodes[chain[::-1]]
+
+
 def geodesic_paths(
     trav: BoolGrid, start_rc: tuple[float, float], goals_rc: FloatArray
 ) -> list[FloatArray | None]:
@@ -301,6 +362,7 @@ def geodesic_paths(
     goals = np.asarray(goals_rc, dtype=np.float64).reshape(-1, 2)
     dist, pred = geodesic_field(trav, (float(start[0]), float(start[1])))
     w = trav.shape[1]
+    corners = convex_corners(trav)
     out: list[FloatArray | None] = []
     for g in goals:
         g = _check_point(g, trav.shape, "goal")
@@ -310,7 +372,12 @@ def geodesic_paths(
             continue
         cells = _cell_path(pred, gi, w)
         cells[0], cells[-1] = start, g  # exact endpoints; they lie in the first / last cell
-        out.append(pull_taut(trav, shortcut(trav, cells)))
+        taut = shortcut(trav, cells)
+        exact = visibility_refine(trav, cells, corners)
+        if exact is not None and path_length(exact) <= path_length(taut):
+            out.append(exact)
+        else:  # too many corners around the path: local pulling gets within a fraction of a cell
+            out.append(pull_taut(trav, taut))
     return out
 
 

@@ -134,7 +134,7 @@ class TestSegments:
         mask = lab.rasterise_4conn(path, (32, 32))
         assert ndimage.label(mask, structure=[[0, 1, 0], [1, 1, 1], [0, 1, 0]])[1] == 1
         crossed = np.zeros((32, 32), bool)
-        for a, b in zip(path[:-1], path[1:], strict=True):  # the exact check agrees on which cells are crossed
+        for a, b in zip(path[:-1], path[1:], strict=True):  # cells the exact check says a segment enters
             only = np.zeros((32, 32), bool)
             for r, c in zip(*np.nonzero(mask), strict=True):
                 only[:] = True
@@ -145,7 +145,12 @@ class TestSegments:
         on_path = np.zeros((32, 32), bool)
         on_path[np.floor(dense[:, 0]).astype(int), np.floor(dense[:, 1]).astype(int)] = True
         assert (mask.astype(bool) >= on_path).all()  # every cell the path visits is in the mask
-        np.testing.assert_array_equal(crossed, mask.astype(bool))  # and no other (no exact corners here)
+        assert (crossed <= mask.astype(bool)).all()
+        for r, c in zip(*np.nonzero(mask.astype(bool) & ~crossed), strict=True):
+            # an extra cell only where the path passes exactly through a cell corner (kept 4-connected)
+            corners = np.array([[r, c], [r + 1, c], [r, c + 1], [r + 1, c + 1]], dtype=np.float64)
+            d = lab._point_segment_distance(corners, path[:-1], path[1:])
+            assert d.min() < 1e-9
 
 
 class TestWaypoints:
