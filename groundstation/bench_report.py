@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from groundstation.bench_planners import LABELS, OMPL_METHODS, SOURCES, TIME_METHODS
+from groundstation.evaluate import COVERAGE_M
 
 # Where the networks' evaluation may leave ablation results (first existing file wins).
 ABLATION_FILES = ("groundstation/weights/ablations.json", "groundstation/weights/eval.json", "out/ablations.json",
@@ -69,15 +70,19 @@ def summarise(result: dict[str, Any]) -> dict[str, Any]:
         found = [r for r in recs if r["length_m"] is not None]
         paired = [(by_key[k][m]["length_m"], by_key[k][ref]["length_m"]) for k in by_key
                   if by_key[k][m]["length_m"] is not None and by_key[k][ref]["length_m"] is not None]
+        reached = [(by_key[k][m]["length_m"], by_key[k][ref]["length_m"]) for k in by_key
+                   if by_key[k][m]["length_m"] is not None and by_key[k][ref]["length_m"] is not None
+                   and by_key[k][m]["end_error_m"] <= COVERAGE_M]
         entry: dict[str, Any] = {
             "goals": len(recs),
             "found": len(found) / len(recs) if recs else math.nan,
             "mean_m": float(np.mean([r["length_m"] for r in found])) if found else math.nan,
             "collision_free": float(np.mean([r["collision_free"] for r in found])) if found else math.nan,
             "end_error_m": float(np.mean([r["end_error_m"] for r in found])) if found else math.nan,
-            "ratio_to_reference": (float(sum(a for a, _ in paired) / sum(b for _, b in paired))
-                                   if paired and sum(b for _, b in paired) > 0 else math.nan),
+            "ratio_to_reference": _ratio(paired),
             "paired_goals": len(paired),
+            "reached": (sum(r["end_error_m"] <= COVERAGE_M for r in found) / len(recs)) if recs else math.nan,
+            "ratio_to_reference_reached": _ratio(reached),
         }
         for src in (*SOURCES, "all"):
             keys = [k for k in common if src == "all" or source_of[k[0]] == src]
@@ -101,6 +106,12 @@ def summarise(result: dict[str, Any]) -> dict[str, Any]:
     }
     return {"times": times, "lengths": lengths, "common_goals": len(common), "scaling_ms": scaling,
             "fastest_tpl": fastest, "reference": ref, "targets": targets}
+
+
+def _ratio(pairs: Sequence[tuple[float, float]]) -> float:
+    """sum(a) / sum(b): the ratio of mean lengths over the same goals."""
+    den = sum(b for _, b in pairs)
+    return float(sum(a for a, _ in pairs) / den) if pairs and den > 0 else math.nan
 
 
 def _method_label(method: str) -> str:
@@ -219,6 +230,10 @@ def target_lines(summary: dict[str, Any]) -> str:
     lines = []
     for t in summary["targets"].values():
         lines.append(f"- {t['what']}: {_f(t['value'], 4)} (target <= {t['bound']:g}): {'met' if t['met'] else 'NOT met'}")
+    fork = summary["lengths"]["forkpath"]
+    lines.append(f"- for reference: forkpath's nearest trajectory ends within {COVERAGE_M:g} m of {_f(fork['reached'])} "
+                 f"of the goals; over those goals its length is {_f(fork['ratio_to_reference_reached'], 4)} x "
+                 f"{_method_label(summary['reference'])}")
     return "\n".join(lines) + "\n"
 
 
@@ -249,12 +264,9 @@ def plot_scaling(result: dict[str, Any], summary: dict[str, Any], path: Path) ->
     fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
     for m in TIME_METHODS:
         ks = sorted(summary["scaling_ms"][m])
-        med = [summary["scaling_ms"][m][k] for k in ks]
-        p95 = [float(np.percentile(result["scaling_s"][m][str(k)], 95)) * 1e3 for k in ks]
-        line = ax.plot(ks, med, marker="o", label=LABELS[m])[0]
-        ax.fill_between(ks, med, p95, color=line.get_color(), alpha=0.12, linewidth=0)
+        ax.plot(ks, [summary["scaling_ms"][m][k] for k in ks], marker="o", label=LABELS[m])
     ax.set_xlabel("number of choices k")
-    ax.set_ylabel("time per scene (ms, median; band to p95)")
+    ax.set_ylabel("time per scene (ms, median)")
     ax.set_yscale("log")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
