@@ -91,6 +91,7 @@ class OnboardNode:
         period_s = 1.0 / self.cfg.map.publish_hz if self.cfg.map.publish_hz > 0 else 0.0
         expected = (self.cfg.camera.height_px, self.cfg.camera.width_px)
         last_publish = 0.0
+        last_stamp_ns = -1
         while not self._stop.is_set():
             sample = self.depth.read(0.2)
             if sample is None:
@@ -103,6 +104,10 @@ class OnboardNode:
             if sample.depth.shape != expected or sample.depth.dtype != np.uint16:
                 self.counters["frames_wrong_size"] += 1
                 continue
+            if sample.stamp_ns <= last_stamp_ns:  # out of order or repeated: its pose would be wrong
+                self.counters["frames_backwards"] += 1
+                continue
+            last_stamp_ns = sample.stamp_ns
             pose = self._pose_for(sample)
             if pose is None:
                 self.counters["frames_no_pose"] += 1

@@ -162,10 +162,15 @@ def replay(cfg: Config, source: DepthSource, poses: PoseBuffer, out_dir: Path, t
     expected = (cfg.camera.height_px, cfg.camera.width_px)
     seq = 0
     last_send = 0.0
+    last_stamp_ns = -1
     for sample in source:  # the source counts frames_read (and recording errors)
         if sample.depth.shape != expected or sample.depth.dtype != np.uint16:
             c["frames_wrong_size"] += 1
             continue
+        if sample.stamp_ns <= last_stamp_ns:
+            c["frames_backwards"] += 1
+            continue
+        last_stamp_ns = sample.stamp_ns
         pose = poses.pose_at(sample.stamp_ns)
         if pose is None:
             c["frames_no_pose"] += 1

@@ -86,9 +86,12 @@ class SimFeed:
             if k % 3 == 0:
                 seq += 1
                 depth = np.full((INTR.height_px, INTR.width_px), 2020, np.uint16)
+                stamp = now - 5_000_000
                 if self.bad_every and seq % self.bad_every == 0:
                     depth = np.zeros((240, 424), np.uint16) if seq % (2 * self.bad_every) else np.zeros_like(depth)
-                self.t.publish("sim/depth", DepthFrame(Header("drone1", seq, now - 5_000_000), depth, INTR.fx_px,
+                if self.bad_every and seq % (self.bad_every + 2) == 0:
+                    stamp = now - 500_000_000  # half a second in the past: out of order
+                self.t.publish("sim/depth", DepthFrame(Header("drone1", seq, stamp), depth, INTR.fx_px,
                                                        INTR.fy_px, INTR.cx_px, INTR.cy_px, 0.001))
                 self.sent += 1
             k += 1
@@ -99,13 +102,15 @@ def test_simulator_sources_over_zenoh_with_bad_frames() -> None:
     cfg = Config()
     with loopback_pair() as (a, b, _):
         maps = collect(a, "map")
-        feed = SimFeed(a, bad_every=3)  # every 3rd frame bad: alternately the wrong size and all zeros
+        # every 3rd frame bad (alternately the wrong size and all zeros), every 5th out of order
+        feed = SimFeed(a, bad_every=3)
         feed.thread.start()
         node = OnboardNode(cfg, b, ZenohDepthSource(b), ZenohPoseSource(b, "sim/state"))
         node.start()
         try:
             assert wait_for(lambda: len(maps) >= 5 and node.counters["frames_wrong_size"] >= 1
-                            and node.counters["frames_empty"] >= 1, 30.0), dict(node.counters)
+                            and node.counters["frames_empty"] >= 1 and node.counters["frames_backwards"] >= 1,
+                            30.0), dict(node.counters)
         finally:
             feed.stop.set()
             feed.thread.join()
