@@ -348,13 +348,9 @@ def _record(scene: BenchScene, j: int, method: str, path: FloatArray | None, res
                       float(np.linalg.norm(p[-1] - scene.goals[j])) * res_m)
 
 
-def mode_names(opts: BenchOptions) -> list[str]:
-    return ["T-PL", *[f"PL {b:g} s" for b in opts.budgets_s]]
-
-
 def run_benchmark(planner: Any, scenes: Sequence[BenchScene], opts: BenchOptions,
                   log: Callable[[str], None] = print, show_progress: bool = True) -> dict[str, Any]:
-    """Every figure of the benchmark as plain data (see the module doc); `report` renders it."""
+    """Every figure of the benchmark as plain data (see the module doc); `bench_report` renders it."""
     import torch
     from tqdm import tqdm
 
