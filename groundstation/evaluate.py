@@ -4,7 +4,9 @@ Metrics (over every ground-truth path g of every scene, k proposals each; distan
 - minADE_k / minFDE_k: for each ground-truth path, the smallest mean / final waypoint distance
   over the k proposals; averaged over all ground-truth paths.
 - coverage: share of ground-truth goals that some proposal's polyline passes within 0.3 m of
-  (`coverage_end`: the proposal's last waypoint within 0.3 m).
+  (`coverage_end`: the proposal's last waypoint within 0.3 m). Scenes can have more goals than
+  k: `coverage_bound` is the best any k proposals could do, `coverage_G_le_k` the coverage over
+  scenes with at most k goals.
 - collision rate: share of proposals whose waypoint polyline (sampled every 0.25 cell) comes
   closer than the drone radius (0.2 m) to an occupied cell; the first 0.2 m around the drone are
   not checked (the drone's own footprint, already where it is).
@@ -94,7 +96,7 @@ def scene_metrics(
         cov.append(reach <= COVERAGE_M)
         cov_end.append(float(fde_k.min()) * resolution_m <= COVERAGE_M)
         wins.append(int(ade_k.argmin()))
-    out.update(ade=ade, fde=fde, cov=cov, cov_end=cov_end, wins=wins)
+    out.update(ade=ade, fde=fde, cov=cov, cov_end=cov_end, wins=wins, k=k)
     return out
 
 
@@ -104,6 +106,8 @@ def summarise(per_scene: list[dict[str, Any]], k: int) -> dict[str, Any]:
 
     ade, fde = flat("ade"), flat("fde")
     wins = np.bincount(np.asarray(flat("wins"), dtype=np.int64), minlength=k)[:k]
+    n_goals = np.array([len(s["ade"]) for s in per_scene])
+    few = [v for s in per_scene if 0 < len(s["ade"]) <= k for v in s["cov"]]
     return {
         "scenes": len(per_scene),
         "gt_paths": len(ade),
@@ -112,6 +116,9 @@ def summarise(per_scene: list[dict[str, Any]], k: int) -> dict[str, Any]:
         "minFDE_k_m": float(np.mean(fde)) if fde else float("nan"),
         "coverage": float(np.mean(flat("cov"))) if ade else float("nan"),
         "coverage_end": float(np.mean(flat("cov_end"))) if ade else float("nan"),
+        # k proposals can reach at most k goals: the best coverage possible, and coverage where G <= k
+        "coverage_bound": float(np.minimum(n_goals, k).sum() / max(1, n_goals.sum())),
+        "coverage_G_le_k": float(np.mean(few)) if few else float("nan"),
         "collision_rate": float(np.mean(flat("collisions"))),
         "diversity_m": float(np.mean([s["diversity_m"] for s in per_scene])),
         "head_wins": wins.tolist(),

@@ -66,6 +66,8 @@ class TestSceneMetrics:
              "collisions": [False, False], "diversity_m": 2.0},
         ]
         s = summarise(per, 2)
+        assert s["coverage_bound"] == pytest.approx(1.0) and s["coverage_G_le_k"] == pytest.approx(2 / 3)
+        assert summarise(per, 1)["coverage_bound"] == pytest.approx(2 / 3)  # 1 head: one goal per scene at most
         assert s["minADE_k_m"] == pytest.approx(0.3) and s["minFDE_k_m"] == pytest.approx(0.4)
         assert s["coverage"] == pytest.approx(2 / 3) and s["coverage_end"] == pytest.approx(2 / 3)
         assert s["collision_rate"] == pytest.approx(0.25) and s["diversity_m"] == pytest.approx(1.5)
