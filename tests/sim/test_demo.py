@@ -1,0 +1,50 @@
+"""End to end: `forkpath demo` as a user runs it (mock autopilot, simulator, onboard node, ground station as
+separate processes; real Zenoh on 127.0.0.1, real MAVSDK over UDP), on a short world."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from sim.world import save_world
+from sim.world_gen import generate_world
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(420)]
+
+
+def short_world(tmp_path, route):
+    world = generate_world("corridor_L", seed=4, route=route, width_range_m=(1.8, 2.0), segment_range_m=(3.0, 3.5))
+    path = tmp_path / "world.yaml"
+    save_world(world, path)
+    return path
+
+
+def run_demo(tmp_path, *extra):
+    out = tmp_path / "out"
+    proc = subprocess.run([sys.executable, "-m", "common.cli", "demo", "--world", str(short_world(tmp_path, ["left"])),
+                           "--route", "left", "--out", str(out), "--timeout-s", "150", *extra],
+                          capture_output=True, text=True, timeout=400)
+    report = json.loads((out / "report.json").read_text())
+    return proc, report, out
+
+
+def test_short_flight_completes_without_collision(tmp_path):
+    proc, report, out = run_demo(tmp_path)
+    assert "forkpath demo: PASS" in proc.stdout, proc.stdout + proc.stderr
+    assert proc.returncode == 0
+    assert report["mission_completed"] and report["collisions"] == 0
+    assert [j["taken"] for j in report["junctions"]] == ["left"]
+    assert report["distance_m"] > 4.0
+    assert report["latency_ms"]["n"] > 0
+    assert (out / "report.png").stat().st_size > 10_000
+
+
+def test_killed_ground_station_holds_in_offboard_and_resumes(tmp_path):
+    proc, report, _ = run_demo(tmp_path, "--kill-groundstation-after-m", "1.5")
+    drill = report["groundstation_kill"]
+    assert drill["stayed_offboard"], drill
+    assert drill["held_in_s"] <= 0.85, drill  # 0.3 s heartbeat timeout + braking within 0.5 s
+    assert drill["resumed"], drill
+    assert report["mission_completed"], report["failure"]
+    assert proc.returncode == 0, proc.stdout
