@@ -295,7 +295,7 @@ def decode(payload: bytes, expected: type | None = None) -> Message:
     if obj.get("schema") != SCHEMA_VERSION:
         raise MessageError(f"schema version {obj.get('schema')!r}, this node speaks {SCHEMA_VERSION}")
     type_name = obj.get("type")
-    cls = _TYPES.get(type_name) if isinstance(type_name, str) else None
+    cls: Any = _TYPES.get(type_name) if isinstance(type_name, str) else None
     if cls is None:
         raise MessageError(f"unknown message type {type_name!r}")
     if expected is not None and cls is not expected:

@@ -113,15 +113,15 @@ def choose(
 
     if state.route and len(ways) >= 2 and state.cooldown_from_ne is None:
         choice = state.route.pop(0)
-        candidates = [i for i in np.flatnonzero(valid) if classes[i] == choice]
+        candidates = [int(i) for i in np.flatnonzero(valid) if classes[i] == choice]
         if candidates:
             # the way most aligned with the asked turn, the longer the better
             target = state.desired_yaw_rad + TURN_RAD[choice]
-            best = min(candidates, key=lambda i: abs(wrap_angle_rad(bearings[i] - target)) - 0.05 * lengths[i])
-            state.desired_yaw_rad = float(wrap_angle_rad(bearings[best]))
+            turned = min(candidates, key=lambda i: abs(float(wrap_angle_rad(bearings[i] - target))) - 0.05 * lengths[i])
+            state.desired_yaw_rad = float(wrap_angle_rad(bearings[turned]))
             state.decisions.append(Decision(choice, float(origin[0]), float(origin[1]), state.desired_yaw_rad))
             state.cooldown_from_ne = (float(origin[0]), float(origin[1]))
-            return int(best)
+            return turned
         state.route.insert(0, choice)  # the asked way is not (yet) visible: keep the choice for later
 
     cost = np.abs(relative) - 0.1 * lengths - 0.2 * scores.astype(np.float64)
