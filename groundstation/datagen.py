@@ -39,7 +39,7 @@ log = logging.getLogger(__name__)
 
 LABELLERS = ("geodesic", "rrtstar")
 SOURCES = ("sim", "pgm", "mixed")
-SENSORS = ("visibility", "camera")
+SENSORS = ("camera", "visibility")
 PGM_TEST_REGION, PGM_VAL_REGION = 8, 0  # of the PGM_REGIONS x PGM_REGIONS regions of each real map
 
 
