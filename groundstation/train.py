@@ -287,12 +287,16 @@ def validate_tpnet(model: nn.Module, split: Split, cfg: TrainConfig) -> dict[str
 
 
 @torch.no_grad()
-def validate_tsnet(model: nn.Module, split: Split, cfg: TrainConfig, grid: dict[str, Any]) -> dict[str, Any]:
+def validate_tsnet(
+    model: nn.Module, split: Split, cfg: TrainConfig, grid: dict[str, Any], teacher: nn.Module | None = None
+) -> dict[str, Any]:
+    """ADE / FDE on the first goal of every sample: on TPNet's proposals when training with a teacher
+    (what TSNet sees in use), else on softened ground-truth masks."""
     model.eval()
     gen = torch.Generator().manual_seed(0)
     sq, ade, fde, n = 0.0, 0.0, 0.0, 0
     for idx in _chunks(len(split), cfg.batch_size):
-        x, target = tsnet_inputs(_batch(split, idx), gen, False, None, 0.0, cfg.path_radius_cells)
+        x, target = tsnet_inputs(_batch(split, idx), gen, False, teacher, 1.0, cfg.path_radius_cells)
         if x.shape[0] == 0:
             continue
         pred = model(x)
@@ -451,7 +455,7 @@ def train(
         bar.close()
         epoch_complete = batch_in_epoch >= steps_per_epoch
         if d.main:
-            val = validate_tpnet(model, val_set, cfg) if kind == "tpnet" else validate_tsnet(model, val_set, cfg, grid)
+            val = validate_tpnet(model, val_set, cfg) if kind == "tpnet" else validate_tsnet(model, val_set, cfg, grid, tpnet_teacher)
             metrics = {
                 "epoch": epoch, "step": step, "elapsed_s": round(time.monotonic() - t_start, 1),
                 "lr": optimizer.param_groups[0]["lr"],

@@ -108,3 +108,15 @@ def test_ddp_gloo_two_processes(tmp_path: Path) -> None:
     assert last["world_size"] == 2
     assert last["step"] == 2  # 16 samples / 2 processes / batch 4
     assert len((out / "metrics.jsonl").read_text().splitlines()) == 1  # only rank 0 logs
+
+
+def test_tsnet_on_tpnet_proposals_and_init_from(splits: tuple[Split, Split], tmp_path: Path) -> None:
+    train("tpnet", _cfg(tmp_path / "tp"), *splits, GRID, progress=False)
+    train("tsnet", _cfg(tmp_path / "ts"), *splits, GRID, progress=False)
+    metrics = train("tsnet", _cfg(tmp_path / "ft", tsnet_tpnet=str(tmp_path / "tp" / "best.pt"), tsnet_tpnet_share=1.0,
+                                  init_from=str(tmp_path / "ts" / "best.pt")), *splits, GRID, progress=False)
+    assert metrics["val_ade_m"] > 0.0
+    ft = checkpoints.load(tmp_path / "ft" / "best.pt", "tsnet")
+    assert ft["train_config"]["tsnet_tpnet"].endswith("best.pt")
+    with pytest.raises(checkpoints.CheckpointError, match="expected a tsnet"):
+        train("tsnet", _cfg(tmp_path / "bad", init_from=str(tmp_path / "tp" / "best.pt")), *splits, GRID, progress=False)
