@@ -490,7 +490,8 @@ def run_benchmark(planner: Any, scenes: Sequence[BenchScene], opts: BenchOptions
         "started": started,
         "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "load_average": {"start": list(load_start), "end": list(os.getloadavg())},
-        "planner": {**planner.describe(), "trained_heads_for_k": {k: models[k][1] for k in ks}},
+        "planner": {**planner.describe(), "trained_heads_for_k": {k: models[k][1] for k in ks},
+                    "weights_files": weights_digest(planner.source)},
         "scenes": [{"name": s.name, "source": s.source, "goals": len(s.goals), "detect_ms": s.detect_s * 1e3}
                    for s in scenes],
         "scaling_s": {m: {str(k): v for k, v in per_k.items()} for m, per_k in scaling.items()},
@@ -500,6 +501,20 @@ def run_benchmark(planner: Any, scenes: Sequence[BenchScene], opts: BenchOptions
         "tpl_solution_rate": tpl_found,
         "paths": [dataclasses.asdict(r) for r in records],
     }
+
+
+def weights_digest(source: str) -> dict[str, str]:
+    """sha256 (first 16 hex digits) and modification time of the checkpoint files a Planner loaded."""
+    import hashlib
+
+    out: dict[str, str] = {}
+    for part in source.split(" + "):
+        path = Path(part)
+        files = sorted(path.glob("*.pt")) if path.is_dir() else [path] if path.is_file() else []
+        for f in files:
+            digest = hashlib.sha256(f.read_bytes()).hexdigest()[:16]
+            out[str(f)] = f"{digest} {time.strftime('%Y-%m-%dT%H:%M:%S', time.localtime(f.stat().st_mtime))}"
+    return out
 
 
 def machine_info() -> dict[str, Any]:

@@ -243,7 +243,8 @@ def markdown(result: dict[str, Any], summary: dict[str, Any], ablations: Path | 
             f"torch {mach['torch']} on {result['options']['torch_threads']} thread(s), OMPL {mach['ompl']} in "
             f"{result['options']['workers']} worker processes; load average at start "
             f"{result['load_average']['start'][0]:.2f}, at end {result['load_average']['end'][0]:.2f}. "
-            f"Weights: {result['planner']['weights']}.\n")
+            f"Weights: {result['planner']['weights']}"
+            + "".join(f"; {Path(f).name} {d}" for f, d in result["planner"].get("weights_files", {}).items()) + ".\n")
     return "\n".join([
         "# forkpath bench planners", "", head,
         "## Table 1: time for 4 trajectories", "", time_table(result, summary),
