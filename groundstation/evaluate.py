@@ -201,6 +201,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--weights", help="weights directory or combined file (default: planner.weights, else shipped)")
     parser.add_argument("--compare", action="append", default=[], metavar="NAME=TPNET.pt",
                         help="also evaluate this TPNet checkpoint (with the same TSNet), e.g. ablations; repeatable")
+    parser.add_argument("--waypoints", choices=["tsnet", "geodesic"], default="tsnet",
+                        help="waypoints from TSNet (the paper) or a shortest path to each proposal's far end")
+    parser.add_argument("--geodesic-too", action="store_true", help="also evaluate the main model with geodesic waypoints")
     parser.add_argument("--real-scenes", type=int, default=64, help="scenes per real map (0 = skip the real maps)")
     parser.add_argument("--max-test", type=int, default=0, help="evaluate at most this many test scenes (0 = all)")
     parser.add_argument("--out", default="runs/eval", help="directory for eval.md and eval.json")
@@ -230,12 +233,15 @@ def run(args: argparse.Namespace) -> int:
     weights = args.weights or cfg.planner.weights or None
     planners: dict[str, Any] = {}
     try:
-        planners["shipped" if weights is None else "model"] = Planner(weights, cfg.planner.device)
+        main_name = "shipped" if weights is None else "model"
+        planners[main_name] = Planner(weights, cfg.planner.device, waypoints=args.waypoints)
+        if args.geodesic_too:
+            planners[f"{main_name}+geodesic"] = Planner(weights, cfg.planner.device, waypoints="geodesic")
         for item in args.compare:
             if "=" not in item:
                 raise UserError(f"--compare {item!r}: expected NAME=TPNET.pt")
             name, path = item.split("=", 1)
-            planners[name] = Planner(weights, cfg.planner.device, tpnet=path)
+            planners[name] = Planner(weights, cfg.planner.device, tpnet=path, waypoints=args.waypoints)
     except CheckpointError as exc:
         raise UserError(str(exc)) from exc
     sets = [synthetic_test_set(args.data or cfg.train.data, args.max_test)]

@@ -89,9 +89,17 @@ def _model(ckpt: dict[str, Any], kind: str, source: str) -> torch.nn.Module:
 class Planner:
     """k trajectory proposals per grid: propose(grids) -> (waypoints, scores, proposals)."""
 
-    def __init__(self, weights: str | Path | None = None, device: str = "cpu", tpnet: str | Path | None = None) -> None:
+    def __init__(
+        self, weights: str | Path | None = None, device: str = "cpu", tpnet: str | Path | None = None,
+        waypoints: str = "tsnet",
+    ) -> None:
         """weights: directory with tpnet.pt + tsnet.pt, or a combined file (None: the shipped weights).
-        tpnet: a TPNet checkpoint to use instead of the one in `weights` (ablations)."""
+        tpnet: a TPNet checkpoint to use instead of the one in `weights` (ablations).
+        waypoints: 'tsnet' (the paper) or 'geodesic' (shortest path to each proposal's far end,
+        groundstation.refine; TSNet's output is the fallback)."""
+        if waypoints not in ("tsnet", "geodesic"):
+            raise ValueError(f"waypoints: expected 'tsnet' or 'geodesic', got {waypoints!r}")
+        self.waypoints = waypoints
         tp_ckpt, ts_ckpt, self.source = _resolve(weights)
         if tpnet is not None:
             tp_ckpt = checkpoints.load(tpnet, "tpnet")
@@ -143,5 +151,10 @@ class Planner:
         wps[..., 0].clamp_(0.0, float(self.rows))
         wps[..., 1].clamp_(0.0, float(self.cols))
         scores = torch.sigmoid(out["conf_logits"])
-        return (wps.cpu().numpy().astype(np.float32), scores.cpu().numpy().astype(np.float32),
-                prob.cpu().numpy().astype(np.float16))
+        wps_np = wps.cpu().numpy().astype(np.float32)
+        prob_np = prob.cpu().numpy()
+        if self.waypoints == "geodesic":
+            from groundstation.refine import geodesic_waypoints
+
+            wps_np = np.stack([geodesic_waypoints(g[i], prob_np[i], wps_np[i]) for i in range(n)])
+        return wps_np, scores.cpu().numpy().astype(np.float32), prob_np.astype(np.float16)

@@ -25,6 +25,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", metavar="OUT.npz", help="where to write waypoints, scores and proposals")
     parser.add_argument("--describe", action="store_true", help="print grid size, resolution, k and T as JSON and exit")
     parser.add_argument("--weights", help="weights directory or combined file (default: planner.weights, else shipped)")
+    parser.add_argument("--waypoints", choices=["tsnet", "geodesic"], default="tsnet",
+                        help="TSNet (the paper, default) or a shortest path to each proposal's far end (collision-free)")
     parser.add_argument("--batch-size", type=int, default=32, help="grids per network call")
     add_config_arguments(parser)
 
@@ -46,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = config_from_args(args)
     try:
-        planner = Planner(args.weights or cfg.planner.weights or None, device=cfg.planner.device)
+        planner = Planner(args.weights or cfg.planner.weights or None, device=cfg.planner.device, waypoints=args.waypoints)
     except CheckpointError as exc:
         raise UserError(str(exc)) from exc
     if args.describe:

@@ -1,0 +1,41 @@
+"""TPNet + geodesic waypoints: collision-free at the drone radius, follows the proposal, falls back cleanly."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+from scipy import ndimage
+
+from groundstation.evaluate import collides
+from groundstation.refine import geodesic_waypoints
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # --import-mode=importlib: sibling helper by path
+import nets_fixtures as nf  # noqa: E402
+
+
+def test_follows_each_proposal_to_its_far_end_without_collisions() -> None:
+    scene = nf.make_scene("x", half_width=10)
+    grid = scene["grids"]
+    prob = np.zeros((3, 128, 128), np.float32)
+    for g in range(3):  # perfect proposals: the ground-truth corridors, widened
+        prob[g] = ndimage.binary_dilation(scene["path_masks"][g], iterations=3)
+    fallback = np.full((3, 16, 2), 64.0, np.float32)
+    wps = geodesic_waypoints(grid, prob, fallback)
+    clearance = ndimage.distance_transform_edt(grid[0] == 0)
+    for g in range(3):
+        assert np.allclose(wps[g, 0], 64.0, atol=0.6)
+        assert np.linalg.norm(wps[g, -1] - scene["goals"][g]) < 8.0  # within 0.4 m of the exit
+        assert not collides(wps[g], clearance, 4.0)
+
+
+def test_unreachable_proposal_keeps_the_fallback() -> None:
+    grid = nf.make_scene("corridor")["grids"]
+    prob = np.zeros((2, 128, 128), np.float32)
+    prob[0, 5:20, 60:68] = 1.0  # up the corridor: reachable
+    prob[1, 60:68, 5:20] = 1.0  # inside the wall region to the left: unreachable
+    fallback = np.random.default_rng(0).uniform(0, 128, (2, 16, 2)).astype(np.float32)
+    wps = geodesic_waypoints(grid, prob, fallback)
+    assert np.array_equal(wps[1], fallback[1])
+    assert wps[0, -1, 0] < 25.0
