@@ -9,7 +9,8 @@ Metrics (over every ground-truth path g of every scene, k proposals each; distan
   scenes with at most k goals.
 - collision rate: share of proposals whose waypoint polyline (sampled every 0.25 cell) comes
   closer than the drone radius (0.2 m) to an occupied cell; the first 0.2 m around the drone are
-  not checked (the drone's own footprint, already where it is).
+  not checked (the drone's own footprint, already where it is). `gt_collision_rate` applies the
+  same check to the ground-truth waypoints.
 - diversity: mean pairwise distance between the k endpoints of a scene.
 - head wins: for each ground-truth path, which head has the smallest ADE.
 Tables are written as markdown and JSON.
@@ -82,7 +83,8 @@ def scene_metrics(
     k = pred.shape[0]
     clearance = ndimage.distance_transform_edt(occupied == 0)
     radius = DRONE_RADIUS_M / resolution_m
-    out: dict[str, Any] = {"collisions": [collides(p, clearance, radius) for p in pred]}
+    out: dict[str, Any] = {"collisions": [collides(p, clearance, radius) for p in pred],
+                           "gt_collisions": [collides(gt[g], clearance, radius) for g in range(n_goals)]}
     ends = pred[:, -1]
     pair = [np.linalg.norm(ends[i] - ends[j]) for i in range(k) for j in range(i + 1, k)]
     out["diversity_m"] = float(np.mean(pair)) * resolution_m if pair else 0.0
@@ -120,6 +122,8 @@ def summarise(per_scene: list[dict[str, Any]], k: int) -> dict[str, Any]:
         "coverage_bound": float(np.minimum(n_goals, k).sum() / max(1, n_goals.sum())),
         "coverage_G_le_k": float(np.mean(few)) if few else float("nan"),
         "collision_rate": float(np.mean(flat("collisions"))),
+        # the same check on the ground-truth waypoints (labelled at datagen's clearance): the floor for imitation
+        "gt_collision_rate": float(np.mean(flat("gt_collisions"))) if ade else float("nan"),
         "diversity_m": float(np.mean([s["diversity_m"] for s in per_scene])),
         "head_wins": wins.tolist(),
     }

@@ -61,9 +61,9 @@ class TestSceneMetrics:
     def test_summary_and_table(self) -> None:
         per = [
             {"ade": [0.1], "fde": [0.2], "cov": [True], "cov_end": [False], "wins": [1], "collisions": [False, True],
-             "diversity_m": 1.0},
+             "gt_collisions": [True], "diversity_m": 1.0},
             {"ade": [0.3, 0.5], "fde": [0.4, 0.6], "cov": [False, True], "cov_end": [True, True], "wins": [1, 0],
-             "collisions": [False, False], "diversity_m": 2.0},
+             "collisions": [False, False], "gt_collisions": [False, False], "diversity_m": 2.0},
         ]
         s = summarise(per, 2)
         assert s["coverage_bound"] == pytest.approx(1.0) and s["coverage_G_le_k"] == pytest.approx(2 / 3)
@@ -71,7 +71,7 @@ class TestSceneMetrics:
         assert s["minADE_k_m"] == pytest.approx(0.3) and s["minFDE_k_m"] == pytest.approx(0.4)
         assert s["coverage"] == pytest.approx(2 / 3) and s["coverage_end"] == pytest.approx(2 / 3)
         assert s["collision_rate"] == pytest.approx(0.25) and s["diversity_m"] == pytest.approx(1.5)
-        assert s["head_wins"] == [1, 2] and s["gt_paths"] == 3
+        assert s["head_wins"] == [1, 2] and s["gt_paths"] == 3 and s["gt_collision_rate"] == pytest.approx(1 / 3)
         table = markdown_table({"a": s, "b": s})
         assert table.splitlines()[0] == "| metric | a | b |" and "| head_wins | [1, 2] | [1, 2] |" in table
 
