@@ -67,7 +67,7 @@ class GroundStation:
         state = self.policies[cmd.header.drone_id]
         if cmd.kind == "route":
             state.route = list(cmd.route)
-            state.cooldown_from_ne = None
+            state.cooldown_until_m = -1.0
             log.info("%s: route %s", cmd.header.drone_id, cmd.route)
         elif cmd.kind == "heading":
             state.goal_heading_rad = cmd.goal_heading_rad
@@ -170,9 +170,12 @@ def run(args: argparse.Namespace) -> int:
         if args.send:
             send_command(transport, drone_id, args.send, route, heading or 0.0)
             return 0
+        import torch
+
+        torch.set_num_threads(max(1, cfg.planner.threads))
         try:
-            model = Planner(cfg.planner.weights or None, device=cfg.planner.device)
-        except (CheckpointError, OSError) as exc:
+            model = Planner(cfg.planner.weights or None, device=cfg.planner.device, waypoints=cfg.planner.waypoints)
+        except (CheckpointError, OSError, ValueError) as exc:
             raise UserError(f"cannot load the planner's weights: {exc}") from None
         viewer = None
         if args.rrd or args.view:

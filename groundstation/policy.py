@@ -4,9 +4,10 @@ Pure code. Each proposal is judged by where it ends, seen from the drone: its be
 its class relative to the direction the operator wants (left / straight / right / back).
 
 - Route mode ("rough direction known, goal unknown"): the policy keeps a desired heading in NED.
-  When the valid proposals split into two or more classes (a junction), it takes the next choice
-  of the route, turns the desired heading to the best proposal of that class, and does not look for
-  a new junction until the drone has moved `junction_cooldown_m` on. Between junctions it follows
+  When the valid proposals that do not retrace the past track split into two or more classes (a
+  junction), it takes the next choice of the route, turns the desired heading by that choice (a
+  quarter turn for left/right), and does not look for a new junction until the drone has flown
+  `junction_cooldown_m` on (proposals see a junction about 3 m before and after it). Between junctions it follows
   the proposal nearest the desired heading and lets the heading follow bends of the corridor.
 - Explore mode (default without a route): prefer proposals that end in unknown space, far from the
   past track, without turning back, with hysteresis towards the previous heading.
@@ -42,14 +43,17 @@ class PolicyState:
     desired_yaw_rad: float | None = None
     goal_heading_rad: float | None = None  # operator's rough goal direction, overrides exploration
     decisions: list[Decision] = field(default_factory=list)
-    cooldown_from_ne: tuple[float, float] | None = None
+    odometer_m: float = 0.0  # distance the drone has moved, from map to map
+    last_ne: tuple[float, float] | None = None
+    cooldown_until_m: float = -1.0  # no junction detection until the odometer passes this
 
 
 @dataclass(frozen=True)
 class PolicyParams:
     drone_radius_m: float = 0.2
     min_length_m: float = 0.6  # shorter proposals are not a way to go
-    junction_cooldown_m: float = 2.0
+    junction_cooldown_m: float = 4.0
+    max_track_overlap: float = 0.3  # proposals with more of their waypoints on the past track retrace it
     follow_bend_rad: float = math.radians(50)  # no proposal this close to the desired heading: follow the bend
     geofence_radius_m: float = 1e6
 
@@ -71,6 +75,15 @@ def valid_proposals(waypoints_ne: NDArray[np.float32], local_map: LocalMap, para
         for i in range(len(waypoints_ne))
     ]
     return np.array(ok, dtype=bool)
+
+
+def _track_overlap(waypoints_rc: NDArray[np.float32], local_map: LocalMap) -> NDArray[np.float64]:
+    """Share of each proposal's waypoints (beyond the first quarter) that lie on the past track."""
+    rows, cols = local_map.grid.shape[1:]
+    track = local_map.grid[3]
+    t0 = waypoints_rc.shape[1] // 4  # the start is always on the track: the drone is there
+    idx = np.clip(waypoints_rc[:, t0:].astype(int), 0, [rows - 1, cols - 1])
+    return track[idx[..., 0], idx[..., 1]].mean(axis=1).astype(np.float64)
 
 
 def _explore_gain(waypoints_rc: NDArray[np.float32], local_map: LocalMap) -> NDArray[np.float64]:
@@ -104,23 +117,27 @@ def choose(
         state.desired_yaw_rad = local_map.window_yaw_rad
     if state.goal_heading_rad is not None and not state.route:
         state.desired_yaw_rad = state.goal_heading_rad
-    if state.cooldown_from_ne is not None and math.dist(state.cooldown_from_ne, origin) >= params.junction_cooldown_m:
-        state.cooldown_from_ne = None
+    if state.last_ne is not None:
+        state.odometer_m += math.dist(state.last_ne, origin)
+    state.last_ne = (float(origin[0]), float(origin[1]))
+    cooling = state.odometer_m < state.cooldown_until_m
 
     relative = np.array([wrap_angle_rad(b - state.desired_yaw_rad) for b in bearings])
     classes = [turn_class(r) for r in relative]
-    ways = {classes[i] for i in np.flatnonzero(valid)} - {"back"}
+    fresh = valid & (_track_overlap(waypoints_rc, local_map) <= params.max_track_overlap)
+    ways = {classes[i] for i in np.flatnonzero(fresh)} - {"back"}
 
-    if state.route and len(ways) >= 2 and state.cooldown_from_ne is None:
+    if state.route and len(ways) >= 2 and not cooling:
         choice = state.route.pop(0)
-        candidates = [int(i) for i in np.flatnonzero(valid) if classes[i] == choice]
+        candidates = [int(i) for i in np.flatnonzero(fresh) if classes[i] == choice]
         if candidates:
             # the way most aligned with the asked turn, the longer the better
             target = state.desired_yaw_rad + TURN_RAD[choice]
             turned = min(candidates, key=lambda i: abs(float(wrap_angle_rad(bearings[i] - target))) - 0.05 * lengths[i])
-            state.desired_yaw_rad = float(wrap_angle_rad(bearings[turned]))
+            # turn by the choice itself: a proposal's end cuts the corner and would under-turn the heading
+            state.desired_yaw_rad = float(wrap_angle_rad(target))
             state.decisions.append(Decision(choice, float(origin[0]), float(origin[1]), state.desired_yaw_rad))
-            state.cooldown_from_ne = (float(origin[0]), float(origin[1]))
+            state.cooldown_until_m = state.odometer_m + params.junction_cooldown_m
             return turned
         state.route.insert(0, choice)  # the asked way is not (yet) visible: keep the choice for later
 
@@ -130,7 +147,7 @@ def choose(
         cost[np.array(classes) == "back"] += 2.0
     cost[~valid] = np.inf
     best = int(np.argmin(cost))
-    if abs(relative[best]) > params.follow_bend_rad and state.cooldown_from_ne is None:
+    if abs(relative[best]) > params.follow_bend_rad and not cooling:
         state.desired_yaw_rad = float(wrap_angle_rad(bearings[best]))  # the corridor bends: follow it
     elif not state.route and state.goal_heading_rad is None:
         # exploring: the heading drifts with the chosen way (hysteresis, not a fixed goal)

@@ -37,7 +37,7 @@ def test_route_choices_at_junction():
     assert choose(state, m, rc, ne, scores) == 0
     assert state.route == ["right"]
     assert state.decisions[0].choice == "left"
-    assert state.desired_yaw_rad == math.pi * -0.5 or abs(state.desired_yaw_rad + math.pi / 2) < 1e-6
+    assert abs(state.desired_yaw_rad + math.pi / 2) < 1e-6  # a quarter turn, not the proposal's bearing
     # still at the junction (cooldown): keep going left, do not consume "right"
     assert choose(state, m, rc, ne, scores) == 0
     assert state.route == ["right"]
@@ -48,11 +48,11 @@ def test_next_junction_relative_to_new_heading():
     m = free_map()
     rc, ne, scores = proposals(m, [LEFT, STRAIGHT, RIGHT])
     choose(state, m, rc, ne, scores)
-    # 3 m west, facing west now: a new junction; "right" relative to west is north
-    m2 = free_map(0.0, -3.0, -math.pi / 2)
+    # 5 m west (past the cooldown), facing west now: a new junction; "right" relative to west is north
+    m2 = free_map(0.0, -5.0, -math.pi / 2)
     rc, ne, scores = proposals(m2, [LEFT, STRAIGHT, RIGHT])
     chosen = choose(state, m2, rc, ne, scores)
-    end = ne[chosen, -1] - np.array([0.0, -3.0])
+    end = ne[chosen, -1] - np.array([0.0, -5.0])
     assert end[0] > 1.0 and abs(end[1]) < 0.2  # north
     assert [d.choice for d in state.decisions] == ["left", "right"]
 
@@ -102,3 +102,24 @@ def test_goal_heading():
     rc, ne, scores = proposals(m, [LEFT, STRAIGHT, RIGHT])
     state = PolicyState(goal_heading_rad=math.pi / 2)  # east = right when facing north
     assert choose(state, m, rc, ne, scores) == 2
+
+
+def test_way_back_along_the_track_is_not_a_junction():
+    m = free_map()
+    m.grid[3, 32:64, 30:35] = 1  # came from behind-right... along the back edge
+    m.grid[3, 32, 32:64] = 1  # and from the right
+    rc, ne, scores = proposals(m, [STRAIGHT, RIGHT])
+    state = PolicyState(route=["right"])
+    assert choose(state, m, rc, ne, scores) == 0  # straight on; the right is where we came from
+    assert state.route == ["right"]
+
+
+def test_no_second_decision_at_the_same_junction():
+    state = PolicyState(route=["left", "right"])
+    m = free_map()
+    rc, ne, scores = proposals(m, [LEFT, STRAIGHT, RIGHT])
+    choose(state, m, rc, ne, scores)
+    m2 = free_map(0.0, -2.0, -math.pi / 2)  # 2 m on, the junction's other branches still in view
+    rc, ne, scores = proposals(m2, [LEFT, STRAIGHT, RIGHT])
+    choose(state, m2, rc, ne, scores)
+    assert state.route == ["right"]
