@@ -22,9 +22,10 @@ def test_describe_prints_the_model_as_json(capsys: pytest.CaptureFixture[str]) -
     assert d["resolution_m"] == pytest.approx(0.05)
 
 
-def test_x_junction_is_collision_free_and_diverse(tmp_path: Path) -> None:
+@pytest.mark.parametrize("waypoints", ["tsnet", "geodesic"])
+def test_x_junction_is_collision_free_and_diverse(tmp_path: Path, waypoints: str) -> None:
     out = tmp_path / "out.npz"
-    assert main(["propose", str(EXAMPLE), "--out", str(out)]) == 0
+    assert main(["propose", str(EXAMPLE), "--out", str(out), "--waypoints", waypoints]) == 0
     with np.load(EXAMPLE) as ex, np.load(out) as res:
         grids, exits = ex["grids"], ex["exits"]
         wps, scores, props = res["waypoints"], res["scores"], res["proposals"]
