@@ -362,6 +362,7 @@ def run_benchmark(planner: Any, scenes: Sequence[BenchScene], opts: BenchOptions
     models = {k: planner_with_k(planner, k) for k in ks}
     started = time.strftime("%Y-%m-%dT%H:%M:%S%z")
     load_start = os.getloadavg()
+    weights_files = weights_digest(planner.source)  # now: a file replaced during the run must not be credited
 
     # Phase A, this process, workers idle: forkpath, TPNet alone, and the proposals' RRT* problems.
     fork_s: dict[int, list[float]] = {k: [] for k in ks}  # per scene
@@ -491,7 +492,7 @@ def run_benchmark(planner: Any, scenes: Sequence[BenchScene], opts: BenchOptions
         "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "load_average": {"start": list(load_start), "end": list(os.getloadavg())},
         "planner": {**planner.describe(), "trained_heads_for_k": {k: models[k][1] for k in ks},
-                    "weights_files": weights_digest(planner.source)},
+                    "weights_files": weights_files},
         "scenes": [{"name": s.name, "source": s.source, "goals": len(s.goals), "detect_ms": s.detect_s * 1e3}
                    for s in scenes],
         "scaling_s": {m: {str(k): v for k, v in per_k.items()} for m, per_k in scaling.items()},
