@@ -263,12 +263,18 @@ def plot_scaling(result: dict[str, Any], summary: dict[str, Any], path: Path) ->
     from matplotlib import pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
+    values = []
     for m in TIME_METHODS:
         ks = sorted(summary["scaling_ms"][m])
+        values += [summary["scaling_ms"][m][k] for k in ks]
         ax.plot(ks, [summary["scaling_ms"][m][k] for k in ks], marker="o", label=LABELS[m])
     ax.set_xlabel("number of choices k")
     ax.set_ylabel("time per scene (ms, median)")
-    ax.set_yscale("log")
+    finite = [v for v in values if math.isfinite(v) and v > 0]
+    if finite and max(finite) / min(finite) > 30:
+        ax.set_yscale("log")  # a planner far off the others would flatten everyone else
+    else:
+        ax.set_ylim(bottom=0)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title(f"{len(result['scenes'])} scenes, {result['machine']['cpus']} CPUs")
