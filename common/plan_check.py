@@ -43,6 +43,34 @@ def polyline_samples(points_ne: Array, step_m: float) -> Array:
     return np.concatenate(out)
 
 
+def safe_length_m(waypoints_ne: Array, local_map: LocalMap, drone_radius_m: float, clearance_m: Array | None = None) -> float:
+    """Arc length (m) along the polyline (N, 2) before it first comes within the drone radius of an
+    obstacle of the map (inf when it never does)."""
+    pts = np.asarray(waypoints_ne, dtype=np.float64)
+    rows, cols = local_map.grid.shape[1:]
+    spec = GridSpec(rows, cols, local_map.resolution_m)
+    window = WindowPose(local_map.window_north_m, local_map.window_east_m, local_map.window_yaw_rad)
+    dist = clearance_map_m(local_map) if clearance_m is None else clearance_m
+    samples = polyline_samples(pts, local_map.resolution_m / 2)
+    idx = np.floor(ned_to_grid(samples, window, spec)).astype(int)
+    inside = (idx[:, 0] >= 0) & (idx[:, 0] < rows) & (idx[:, 1] >= 0) & (idx[:, 1] < cols)
+    near = np.zeros(len(samples), dtype=bool)
+    # A cell centre within radius + half a cell diagonal of an obstacle may put the drone in it.
+    near[inside] = dist[idx[inside, 0], idx[inside, 1]] < drone_radius_m + 0.5 * local_map.resolution_m
+    if not near.any():
+        return math.inf
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(samples, axis=0), axis=1))])
+    return float(arc[int(np.argmax(near))])
+
+
+def truncate_polyline(points_ne: Array, length_m: float) -> Array:
+    """The first `length_m` of a polyline (N, 2), resampled to the same N points."""
+    pts = np.asarray(points_ne, dtype=np.float64)
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    s = np.linspace(0.0, min(length_m, float(arc[-1])), len(pts))
+    return np.stack([np.interp(s, arc, pts[:, 0]), np.interp(s, arc, pts[:, 1])], axis=1)
+
+
 def check_plan(
     waypoints_ne: Array,
     local_map: LocalMap,
@@ -59,18 +87,7 @@ def check_plan(
         return Verdict(False, "plan contains NaN or inf")
     if np.any(np.linalg.norm(pts - home_ne, axis=1) > geofence_radius_m):
         return Verdict(False, "plan leaves the geofence")
-    rows, cols = local_map.grid.shape[1:]
-    spec = GridSpec(rows, cols, local_map.resolution_m)
-    window = WindowPose(local_map.window_north_m, local_map.window_east_m, local_map.window_yaw_rad)
-    dist = clearance_map_m(local_map) if clearance_m is None else clearance_m
-    rc = ned_to_grid(polyline_samples(pts, local_map.resolution_m / 2), window, spec)
-    idx = np.floor(rc).astype(int)
-    inside = (idx[:, 0] >= 0) & (idx[:, 0] < rows) & (idx[:, 1] >= 0) & (idx[:, 1] < cols)
-    idx = idx[inside]
-    # A cell centre within radius + half a cell diagonal of an obstacle may put the drone in it.
-    margin = drone_radius_m + 0.5 * local_map.resolution_m
-    near = dist[idx[:, 0], idx[:, 1]] < margin
-    if near.any():
-        first = rc[inside][int(np.argmax(near))]
-        return Verdict(False, f"plan passes within {drone_radius_m:.2f} m of an obstacle at cell ({first[0]:.0f}, {first[1]:.0f})")
+    unsafe_at_m = safe_length_m(pts, local_map, drone_radius_m, clearance_m)
+    if unsafe_at_m < math.inf:
+        return Verdict(False, f"plan passes within {drone_radius_m:.2f} m of an obstacle {unsafe_at_m:.2f} m along it")
     return Verdict(True)

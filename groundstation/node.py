@@ -24,10 +24,10 @@ from numpy.typing import NDArray
 
 from common.cli import UserError, add_config_arguments, config_from_args, stop_on_signals
 from common.config import Config
-from common.frames import GridSpec, WindowPose, grid_to_ned
+from common.frames import GridSpec, WindowPose, grid_to_ned, ned_to_grid
 from common.messages import COMMANDS, ROUTE_CHOICES, Command, Header, LocalMap, Proposals, Status
 from common.transport import Transport
-from groundstation.policy import PolicyParams, PolicyState, choose
+from groundstation.policy import PolicyParams, PolicyState, choose, usable_proposals
 
 log = logging.getLogger("forkpath.groundstation")
 
@@ -46,6 +46,15 @@ def waypoints_to_ned(waypoints_rc: NDArray[np.float32], m: LocalMap) -> NDArray[
     window = WindowPose(m.window_north_m, m.window_east_m, m.window_yaw_rad)
     flat = grid_to_ned(waypoints_rc.reshape(-1, 2).astype(np.float64), window, spec)
     return flat.reshape(waypoints_rc.shape).astype(np.float32)
+
+
+def ned_to_waypoints(waypoints_ne: NDArray[np.float32], m: LocalMap) -> NDArray[np.float32]:
+    """(k, T, 2) NED (north, east) -> (k, T, 2) grid (row, col) with the map's window pose."""
+    rows, cols = m.grid.shape[1:]
+    spec = GridSpec(rows, cols, m.resolution_m)
+    window = WindowPose(m.window_north_m, m.window_east_m, m.window_yaw_rad)
+    flat = ned_to_grid(waypoints_ne.reshape(-1, 2).astype(np.float64), window, spec)
+    return flat.reshape(waypoints_ne.shape).astype(np.float32)
 
 
 class GroundStation:
@@ -67,7 +76,7 @@ class GroundStation:
         state = self.policies[cmd.header.drone_id]
         if cmd.kind == "route":
             state.route = list(cmd.route)
-            state.cooldown_until_m = -1.0
+            state.decided_at_ne = None
             log.info("%s: route %s", cmd.header.drone_id, cmd.route)
         elif cmd.kind == "heading":
             state.goal_heading_rad = cmd.goal_heading_rad
@@ -89,11 +98,13 @@ class GroundStation:
         waypoints, scores, _ = self.model.propose(np.stack([m.grid for m in fresh]))
         inference_ms = (time.perf_counter() - t0) * 1e3
         out = []
-        for m, wp_rc, sc in zip(fresh, waypoints, scores, strict=True):
-            wp_ne = waypoints_to_ned(wp_rc, m)
+        for m, wp_net, sc in zip(fresh, waypoints, scores, strict=True):
+            # proposals are cut short of obstacles; what goes out is what the policy judged
+            wp_ne, valid = usable_proposals(waypoints_to_ned(wp_net, m), m, self.params)
+            wp_rc = ned_to_waypoints(wp_ne, m)
             policy = self.policies[m.header.drone_id]
             decisions = len(policy.decisions)
-            chosen = choose(policy, m, wp_rc, wp_ne, sc, self.params)
+            chosen = choose(policy, m, wp_rc, wp_ne, sc, self.params, valid)
             if len(policy.decisions) > decisions:
                 d = policy.decisions[-1]
                 log.info("%s: junction at (%.1f, %.1f) N/E: took %s, heading %.0f deg", m.header.drone_id, d.north_m,

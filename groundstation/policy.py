@@ -5,13 +5,17 @@ its class relative to the direction the operator wants (left / straight / right 
 
 - Route mode ("rough direction known, goal unknown"): the policy keeps a desired heading in NED.
   When the valid proposals that do not retrace the past track split into two or more classes (a
-  junction), it takes the next choice of the route, turns the desired heading by that choice (a
-  quarter turn for left/right), and does not look for a new junction until the drone has flown
-  `junction_cooldown_m` on (proposals see a junction about 3 m before and after it). Between junctions it follows
-  the proposal nearest the desired heading and lets the heading follow bends of the corridor.
+  junction), or offer a single turn that is the route's next choice (an L junction), it takes that
+  choice, turns the desired heading by it (a quarter turn for left/right), and does not look for a
+  new junction until the drone is `junction_cooldown_m` away from where it decided (proposals see a
+  junction about 3 m before and after it). A single turn the route does not name is a bend: the
+  heading turns with it. Between junctions the policy follows the proposal nearest the desired
+  heading, preferring one that ends near the last chosen end, so the drone does not hop between
+  ways from map to map.
 - Explore mode (default without a route): prefer proposals that end in unknown space, far from the
   past track, without turning back, with hysteresis towards the previous heading.
-Invalid proposals (crossing inflated obstacles) are never chosen; if none is valid, -1.
+Proposals are cut before they come within the drone radius of an obstacle; what is left must be at
+least `min_length_m` long to be chosen; if none is, -1.
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ from numpy.typing import NDArray
 
 from common.frames import turn_class, wrap_angle_rad
 from common.messages import LocalMap
-from common.plan_check import check_plan, clearance_map_m
+from common.plan_check import check_plan, clearance_map_m, safe_length_m, truncate_polyline
 
 TURN_RAD = {"left": -math.pi / 2, "straight": 0.0, "right": math.pi / 2}
 
@@ -43,18 +47,18 @@ class PolicyState:
     desired_yaw_rad: float | None = None
     goal_heading_rad: float | None = None  # operator's rough goal direction, overrides exploration
     decisions: list[Decision] = field(default_factory=list)
-    odometer_m: float = 0.0  # distance the drone has moved, from map to map
-    last_ne: tuple[float, float] | None = None
-    cooldown_until_m: float = -1.0  # no junction detection until the odometer passes this
+    decided_at_ne: tuple[float, float] | None = None  # no new junction until the drone is far from here
+    last_goal_ne: tuple[float, float] | None = None  # end of the last chosen proposal (hysteresis)
 
 
 @dataclass(frozen=True)
 class PolicyParams:
     drone_radius_m: float = 0.2
     min_length_m: float = 0.6  # shorter proposals are not a way to go
-    junction_cooldown_m: float = 4.0
+    cut_margin_m: float = 0.15  # a proposal is cut this far before it would come too close to an obstacle
+    junction_cooldown_m: float = 3.5  # straight-line distance from the decision point (immune to hovering)
+    hysteresis_per_m: float = 0.3  # cost per metre between a proposal's end and the last chosen end
     max_track_overlap: float = 0.3  # proposals with more of their waypoints on the past track retrace it
-    follow_bend_rad: float = math.radians(50)  # no proposal this close to the desired heading: follow the bend
     geofence_radius_m: float = 1e6
 
 
@@ -63,18 +67,25 @@ def _endpoint_bearings(waypoints_ne: NDArray[np.float32], origin_ne: NDArray[np.
     return np.arctan2(ends[:, 1], ends[:, 0]), np.linalg.norm(ends, axis=1)
 
 
-def valid_proposals(waypoints_ne: NDArray[np.float32], local_map: LocalMap, params: PolicyParams) -> NDArray[np.bool_]:
-    """Which proposals are long enough and clear of inflated obstacles on this map."""
+def usable_proposals(waypoints_ne: NDArray[np.float32], local_map: LocalMap,
+                     params: PolicyParams) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
+    """Cut each proposal (k, T, 2) in NED where it first comes within the drone radius of an obstacle
+    (less a margin), resampled to T points; valid = what is left is long enough and in the geofence.
+
+    Cutting rather than dropping keeps the way a proposal shows when only its far end is blocked
+    (a dead end ahead, a corner cut short)."""
     clearance = clearance_map_m(local_map)
     origin = np.array([local_map.window_north_m, local_map.window_east_m])
-    _, lengths = _endpoint_bearings(waypoints_ne, origin)
-    ok = [
-        lengths[i] >= params.min_length_m
-        and check_plan(waypoints_ne[i].astype(np.float64), local_map, params.drone_radius_m, origin,
-                       params.geofence_radius_m, clearance).ok
-        for i in range(len(waypoints_ne))
-    ]
-    return np.array(ok, dtype=bool)
+    cut = waypoints_ne.astype(np.float64)
+    valid = np.zeros(len(cut), dtype=bool)
+    for i in range(len(cut)):
+        safe_m = safe_length_m(cut[i], local_map, params.drone_radius_m, clearance)
+        if safe_m < math.inf:
+            cut[i] = truncate_polyline(cut[i], max(0.0, safe_m - params.cut_margin_m))
+        length = float(np.sum(np.linalg.norm(np.diff(cut[i], axis=0), axis=1)))
+        valid[i] = length >= params.min_length_m and check_plan(
+            cut[i], local_map, params.drone_radius_m, origin, params.geofence_radius_m, clearance).ok
+    return cut.astype(np.float32), valid
 
 
 def _track_overlap(waypoints_rc: NDArray[np.float32], local_map: LocalMap) -> NDArray[np.float64]:
@@ -106,10 +117,14 @@ def choose(
     waypoints_ne: NDArray[np.float32],
     scores: NDArray[np.float32],
     params: PolicyParams = PolicyParams(),
+    valid: NDArray[np.bool_] | None = None,
 ) -> int:
-    """Pick a proposal index (or -1) and update `state` (route progress, desired heading)."""
+    """Pick a proposal index (or -1) and update `state` (route progress, desired heading).
+
+    `valid` comes with waypoints already cut by `usable_proposals`; without it they are cut here."""
     origin = np.array([local_map.window_north_m, local_map.window_east_m])
-    valid = valid_proposals(waypoints_ne, local_map, params)
+    if valid is None:
+        waypoints_ne, valid = usable_proposals(waypoints_ne, local_map, params)
     if not valid.any():
         return -1
     bearings, lengths = _endpoint_bearings(waypoints_ne, origin)
@@ -117,39 +132,46 @@ def choose(
         state.desired_yaw_rad = local_map.window_yaw_rad
     if state.goal_heading_rad is not None and not state.route:
         state.desired_yaw_rad = state.goal_heading_rad
-    if state.last_ne is not None:
-        state.odometer_m += math.dist(state.last_ne, origin)
-    state.last_ne = (float(origin[0]), float(origin[1]))
-    cooling = state.odometer_m < state.cooldown_until_m
+    cooling = state.decided_at_ne is not None and math.dist(state.decided_at_ne, origin) < params.junction_cooldown_m
 
     relative = np.array([wrap_angle_rad(b - state.desired_yaw_rad) for b in bearings])
     classes = [turn_class(r) for r in relative]
     fresh = valid & (_track_overlap(waypoints_rc, local_map) <= params.max_track_overlap)
     ways = {classes[i] for i in np.flatnonzero(fresh)} - {"back"}
 
-    if state.route and len(ways) >= 2 and not cooling:
-        choice = state.route.pop(0)
+    # a junction: several ways; or a bend the route names (an L junction offers one way, and it is the choice)
+    turn = next(iter(ways)) if len(ways) == 1 and ways <= {"left", "right"} else ""
+    if state.route and not cooling and (len(ways) >= 2 or turn == state.route[0]):
+        choice = state.route[0]
         candidates = [int(i) for i in np.flatnonzero(fresh) if classes[i] == choice]
-        if candidates:
-            # the way most aligned with the asked turn, the longer the better
+        if candidates:  # else the asked way is not (yet) visible: keep the choice for later
+            state.route.pop(0)
             target = state.desired_yaw_rad + TURN_RAD[choice]
+            # the way most aligned with the asked turn, the longer the better
             turned = min(candidates, key=lambda i: abs(float(wrap_angle_rad(bearings[i] - target))) - 0.05 * lengths[i])
             # turn by the choice itself: a proposal's end cuts the corner and would under-turn the heading
             state.desired_yaw_rad = float(wrap_angle_rad(target))
             state.decisions.append(Decision(choice, float(origin[0]), float(origin[1]), state.desired_yaw_rad))
-            state.cooldown_until_m = state.odometer_m + params.junction_cooldown_m
+            state.decided_at_ne = (float(origin[0]), float(origin[1]))
+            state.last_goal_ne = (float(waypoints_ne[turned, -1, 0]), float(waypoints_ne[turned, -1, 1]))
             return turned
-        state.route.insert(0, choice)  # the asked way is not (yet) visible: keep the choice for later
+    if turn and not cooling:
+        # the corridor bends (and the route does not name it): turn the heading with it, once
+        state.desired_yaw_rad = float(wrap_angle_rad(state.desired_yaw_rad + TURN_RAD[turn]))
+        state.decided_at_ne = (float(origin[0]), float(origin[1]))
+        relative = np.array([wrap_angle_rad(b - state.desired_yaw_rad) for b in bearings])
+        classes = [turn_class(r) for r in relative]
 
     cost = np.abs(relative) - 0.1 * lengths - 0.2 * scores.astype(np.float64)
     if not state.route and state.goal_heading_rad is None:
         cost -= 1.0 * _explore_gain(waypoints_rc, local_map)
         cost[np.array(classes) == "back"] += 2.0
+    if state.last_goal_ne is not None:
+        cost += params.hysteresis_per_m * np.linalg.norm(waypoints_ne[:, -1, :].astype(np.float64) - state.last_goal_ne, axis=1)
     cost[~valid] = np.inf
     best = int(np.argmin(cost))
-    if abs(relative[best]) > params.follow_bend_rad and not cooling:
-        state.desired_yaw_rad = float(wrap_angle_rad(bearings[best]))  # the corridor bends: follow it
-    elif not state.route and state.goal_heading_rad is None:
+    state.last_goal_ne = (float(waypoints_ne[best, -1, 0]), float(waypoints_ne[best, -1, 1]))
+    if not state.route and state.goal_heading_rad is None:
         # exploring: the heading drifts with the chosen way (hysteresis, not a fixed goal)
         state.desired_yaw_rad = float(wrap_angle_rad(state.desired_yaw_rad + 0.5 * relative[best]))
     return best

@@ -30,6 +30,8 @@ from onboard.trajectory import Trajectory, path_yaw_rad, time_parameterise
 
 log = logging.getLogger("forkpath.pilot")
 
+YAW_LOOKAHEAD_S = 1.5  # face where the trajectory will be this much later
+
 
 class Mode(enum.Enum):
     FOLLOW = "follow"  # following the newest accepted plan
@@ -148,8 +150,10 @@ class Pilot:
             self._hold(Mode.LAND)
             self.counters["link_lost"] += 1
         if self.mode == Mode.FOLLOW and self.trajectory is not None:
-            pos, vel = self.trajectory.sample((now_ns - self.trajectory_start_ns) * 1e-9)
-            yaw = path_yaw_rad(vel, self.yaw_rad)
+            t_s = (now_ns - self.trajectory_start_ns) * 1e-9
+            pos, vel = self.trajectory.sample(t_s)
+            ahead, _ = self.trajectory.sample(t_s + YAW_LOOKAHEAD_S)
+            yaw = path_yaw_rad(pos, ahead, self.yaw_rad)
             if self._pending_latency_stamp_ns is not None:
                 self.latencies_ms.append((now_ns - self._pending_latency_stamp_ns) * 1e-6)
                 self._pending_latency_stamp_ns = None

@@ -89,8 +89,10 @@ def time_parameterise(
     return Trajectory(pts, cum, max_speed_m_s, max_accel_m_s2, start_speed_m_s)
 
 
-def path_yaw_rad(velocity_ne: Array, fallback_yaw_rad: float, min_speed_m_s: float = 0.05) -> float:
-    """Yaw that faces the direction of travel (the camera looks where the drone goes)."""
-    if float(np.linalg.norm(velocity_ne)) < min_speed_m_s:
+def path_yaw_rad(position_ne: Array, ahead_ne: Array, fallback_yaw_rad: float, min_distance_m: float = 0.15) -> float:
+    """Yaw that faces a point further along the path (the camera looks where the drone is going, and
+    does not swing with every small velocity change)."""
+    d = np.asarray(ahead_ne, dtype=np.float64) - np.asarray(position_ne, dtype=np.float64)
+    if float(np.linalg.norm(d)) < min_distance_m:
         return fallback_yaw_rad
-    return math.atan2(float(velocity_ne[1]), float(velocity_ne[0]))
+    return math.atan2(float(d[1]), float(d[0]))

@@ -122,7 +122,7 @@ def make_world(args: argparse.Namespace, route: list[str]) -> tuple[World, list[
 
         world = load_world(args.world)
         return world, route or list(world.route)
-    world = generate_world("maze", seed=args.seed, route=route, width_range_m=(1.6, 2.4), segment_range_m=(4.0, 5.0))
+    world = generate_world("maze", seed=args.seed, route=route, width_range_m=(1.6, 2.4), segment_range_m=(5.5, 6.5))
     return world, route
 
 

@@ -123,3 +123,18 @@ def test_no_second_decision_at_the_same_junction():
     rc, ne, scores = proposals(m2, [LEFT, STRAIGHT, RIGHT])
     choose(state, m2, rc, ne, scores)
     assert state.route == ["right"]
+
+
+def test_proposal_blocked_at_its_far_end_is_cut_not_dropped():
+    from groundstation.policy import PolicyParams, usable_proposals
+
+    m = free_map()
+    m.grid[0, 0:6, :] = 1  # a wall across the window 1.3 m ahead
+    m.grid[1, 0:6, :] = 0
+    rc, ne, scores = proposals(m, [STRAIGHT])
+    cut, valid = usable_proposals(ne, m, PolicyParams(drone_radius_m=0.2))
+    assert valid[0]
+    reach = float(cut[0, -1, 0])  # north of the drone
+    assert 0.6 < reach < 1.3 - 0.2  # stops short of the wall by the radius
+    assert cut.shape == ne.shape
+    assert choose(PolicyState(), m, rc, ne, scores) == 0

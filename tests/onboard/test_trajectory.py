@@ -38,5 +38,5 @@ class TestTimeParameterise:
 
 
 def test_path_yaw():
-    assert path_yaw_rad(np.array([0.0, 1.0]), 0.3) == pytest.approx(math.pi / 2)
-    assert path_yaw_rad(np.array([0.0, 0.01]), 0.3) == 0.3
+    assert path_yaw_rad(np.array([1.0, 1.0]), np.array([1.0, 2.0]), 0.3) == pytest.approx(math.pi / 2)
+    assert path_yaw_rad(np.array([1.0, 1.0]), np.array([1.0, 1.05]), 0.3) == 0.3
