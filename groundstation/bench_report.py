@@ -207,7 +207,11 @@ def ablation_tables(path: Path | None) -> str:
     first = next(iter(data.values()))
     nested = isinstance(first, dict) and first and all(isinstance(v, dict) for v in first.values())
     sets = data if nested else {"": data}
-    out = [f"From `{path}`.\n"]
+    try:
+        shown = path.resolve().relative_to(Path.cwd())
+    except ValueError:
+        shown = path
+    out = [f"From `{shown}`.\n"]
     for set_name, models in sets.items():
         if not isinstance(models, dict):
             continue
