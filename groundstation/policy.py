@@ -56,7 +56,9 @@ class PolicyParams:
     drone_radius_m: float = 0.2
     min_length_m: float = 0.6  # shorter proposals are not a way to go
     cut_margin_m: float = 0.15  # a proposal is cut this far before it would come too close to an obstacle
-    junction_cooldown_m: float = 3.5  # straight-line distance from the decision point (immune to hovering)
+    junction_cooldown_m: float = 4.5  # straight-line distance from the decision point (immune to hovering)
+    way_min_length_m: float = 1.2  # a way out of a junction is an opening at least this long
+    look_rad: float = math.radians(45)  # junctions and bends are judged only when the camera faces the desired heading
     hysteresis_per_m: float = 0.3  # cost per metre between a proposal's end and the last chosen end
     max_track_overlap: float = 0.3  # proposals with more of their waypoints on the past track retrace it
     geofence_radius_m: float = 1e6
@@ -133,10 +135,12 @@ def choose(
     if state.goal_heading_rad is not None and not state.route:
         state.desired_yaw_rad = state.goal_heading_rad
     cooling = state.decided_at_ne is not None and math.dist(state.decided_at_ne, origin) < params.junction_cooldown_m
+    # a drone turned away from its heading (swinging round a corner) sees ways that are not the junction's
+    cooling = cooling or abs(float(wrap_angle_rad(local_map.window_yaw_rad - state.desired_yaw_rad))) > params.look_rad
 
     relative = np.array([wrap_angle_rad(b - state.desired_yaw_rad) for b in bearings])
     classes = [turn_class(r) for r in relative]
-    fresh = valid & (_track_overlap(waypoints_rc, local_map) <= params.max_track_overlap)
+    fresh = valid & (lengths >= params.way_min_length_m) & (_track_overlap(waypoints_rc, local_map) <= params.max_track_overlap)
     ways = {classes[i] for i in np.flatnonzero(fresh)} - {"back"}
 
     # a junction: several ways; or a bend the route names (an L junction offers one way, and it is the choice)
@@ -163,9 +167,9 @@ def choose(
         classes = [turn_class(r) for r in relative]
 
     cost = np.abs(relative) - 0.1 * lengths - 0.2 * scores.astype(np.float64)
+    cost[np.array(classes) == "back"] += 2.0  # turning back is the last resort in every mode
     if not state.route and state.goal_heading_rad is None:
         cost -= 1.0 * _explore_gain(waypoints_rc, local_map)
-        cost[np.array(classes) == "back"] += 2.0
     if state.last_goal_ne is not None:
         cost += params.hysteresis_per_m * np.linalg.norm(waypoints_ne[:, -1, :].astype(np.float64) - state.last_goal_ne, axis=1)
     cost[~valid] = np.inf

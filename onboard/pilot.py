@@ -50,6 +50,18 @@ class Setpoint:
     yaw_rad: float
 
 
+def entry_speed_m_s(velocity_ne: np.ndarray, start_ne: np.ndarray, plan_ne: np.ndarray) -> float:
+    """Speed to enter a new plan with: the current speed's component along the plan's first metre, so a
+    plan that turns sharply starts slowly and tight instead of swinging wide (the vehicle keeps its
+    momentum only in the direction it is asked to go)."""
+    speed = float(np.linalg.norm(velocity_ne))
+    ahead = plan_ne[np.argmax(np.linalg.norm(plan_ne - start_ne, axis=1) > 1.0)] - start_ne
+    norm = float(np.linalg.norm(ahead))
+    if speed < 1e-6 or norm < 1e-6:
+        return speed
+    return max(0.0, float(np.dot(velocity_ne, ahead)) / norm)
+
+
 class Pilot:
     def __init__(self, cfg: PilotConfig, flight_down_m: float, start_ne: np.ndarray, start_yaw_rad: float,
                  now_ns: int) -> None:
@@ -99,7 +111,7 @@ class Pilot:
             return reason
         sp = self.last_setpoint
         start = np.array([sp.north_m, sp.east_m])
-        speed = float(np.hypot(sp.north_m_s, sp.east_m_s))
+        speed = entry_speed_m_s(np.array([sp.north_m_s, sp.east_m_s]), start, p.waypoints_ne[p.chosen].astype(np.float64))
         self.trajectory = time_parameterise(p.waypoints_ne[p.chosen].astype(np.float64), start, speed,
                                             self.cfg.max_speed_m_s, self.cfg.max_accel_m_s2)
         self.trajectory_start_ns = now_ns

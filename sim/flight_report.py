@@ -68,8 +68,9 @@ class FlightLog:
             return float(np.linalg.norm(self.positions_ned_m[-1][:2] - point_ne))
 
 
-def mission_goal_ne(world: World, short_m: float = 1.0) -> NDArray[np.float64]:
-    """Where the route's mission ends: `short_m` before the end of the centre-line (its end is a wall)."""
+def mission_goal_ne(world: World, short_m: float = 2.0) -> NDArray[np.float64]:
+    """Where the route's mission ends: `short_m` before the end of the centre-line (its end is a wall,
+    and proposals stop short of walls by the drone radius plus a margin)."""
     line = world.centerline_ne
     if len(line) < 2:
         raise ValueError(f"world {world.name} has no route centre-line to fly")

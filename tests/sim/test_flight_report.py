@@ -25,7 +25,7 @@ def mission_goal_line(world):
 def test_mission_goal_stops_short_of_the_end_wall():
     world = generate_world("maze", seed=1, route=["left", "right"], width_range_m=(1.6, 2.0))
     goal = mission_goal_ne(world)
-    assert np.linalg.norm(goal - world.centerline_ne[-1]) == 1.0 or abs(np.linalg.norm(goal - world.centerline_ne[-1]) - 1.0) < 1e-9
+    assert abs(np.linalg.norm(goal - world.centerline_ne[-1]) - 2.0) < 1e-9
 
 
 def test_centreline_flight_takes_the_asked_exits_without_collision(tmp_path):
