@@ -14,7 +14,7 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(420)]
 
 
 def short_world(tmp_path, route):
-    world = generate_world("corridor_L", seed=4, route=route, width_range_m=(1.8, 2.0), segment_range_m=(3.0, 3.5))
+    world = generate_world("corridor_L", seed=4, route=route, width_range_m=(1.8, 2.0), segment_range_m=(5.0, 5.5))
     path = tmp_path / "world.yaml"
     save_world(world, path)
     return path
