@@ -39,22 +39,21 @@ class ProposalModel(Protocol):
     def propose(self, grids: NDArray[np.uint8]) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float16]]: ...
 
 
+def _window(m: LocalMap) -> tuple[GridSpec, WindowPose]:
+    rows, cols = m.grid.shape[1:]
+    return GridSpec(rows, cols, m.resolution_m), WindowPose(m.window_north_m, m.window_east_m, m.window_yaw_rad)
+
+
 def waypoints_to_ned(waypoints_rc: NDArray[np.float32], m: LocalMap) -> NDArray[np.float32]:
     """(k, T, 2) grid (row, col) -> (k, T, 2) NED (north, east) with the map's window pose."""
-    rows, cols = m.grid.shape[1:]
-    spec = GridSpec(rows, cols, m.resolution_m)
-    window = WindowPose(m.window_north_m, m.window_east_m, m.window_yaw_rad)
-    flat = grid_to_ned(waypoints_rc.reshape(-1, 2).astype(np.float64), window, spec)
-    return flat.reshape(waypoints_rc.shape).astype(np.float32)
+    spec, window = _window(m)
+    return grid_to_ned(waypoints_rc.reshape(-1, 2).astype(np.float64), window, spec).reshape(waypoints_rc.shape).astype(np.float32)
 
 
 def ned_to_waypoints(waypoints_ne: NDArray[np.float32], m: LocalMap) -> NDArray[np.float32]:
     """(k, T, 2) NED (north, east) -> (k, T, 2) grid (row, col) with the map's window pose."""
-    rows, cols = m.grid.shape[1:]
-    spec = GridSpec(rows, cols, m.resolution_m)
-    window = WindowPose(m.window_north_m, m.window_east_m, m.window_yaw_rad)
-    flat = ned_to_grid(waypoints_ne.reshape(-1, 2).astype(np.float64), window, spec)
-    return flat.reshape(waypoints_ne.shape).astype(np.float32)
+    spec, window = _window(m)
+    return ned_to_grid(waypoints_ne.reshape(-1, 2).astype(np.float64), window, spec).reshape(waypoints_ne.shape).astype(np.float32)
 
 
 class GroundStation:
