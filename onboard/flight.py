@@ -164,6 +164,6 @@ class Flight:
                 pos = await link.position_ned()
                 mode = await link.flight_mode()
                 self.transport.publish("status", self._status(pos, self.pilot.yaw_rad if self.pilot else 0.0, mode))
-                next_status = time.monotonic() + 0.2
+                next_status = time.monotonic() + 0.1  # 10 Hz: the operator sees a hold within 0.1 s
             next_tick += period_s
             await asyncio.sleep(max(0.0, next_tick - time.monotonic()))

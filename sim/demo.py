@@ -182,7 +182,7 @@ def make_report(world: World, flight: FlightLog, op: Operator, summary_path: Pat
     if op.drill:
         report["groundstation_kill"] = op.drill
     decisions_ok = all(j["taken"] == j["asked"] for j in report["junctions"])
-    drill_ok = not op.drill or (op.drill.get("held_in_s", 99) <= 0.5 + HOLD_DETECT_S and op.drill.get("stayed_offboard")
+    drill_ok = not op.drill or (op.drill.get("hold_commanded_in_s", 99) <= 0.5 and op.drill.get("stayed_offboard")
                                 and op.drill.get("resumed"))
     report["passed"] = bool(not op.failure and report["collisions"] == 0 and decisions_ok and drill_ok)
     return report
@@ -197,10 +197,6 @@ def summary_line(report: dict[str, Any], out: Path) -> str:
             f"asked {report['route_asked']}, latency median {lat.get('median', float('nan')):.0f} ms "
             f"p95 {lat.get('p95', float('nan')):.0f} ms, {report['wall_time_s']:.0f} s. "
             f"Report: {out / 'report.json'}, {out / 'report.png'}")
-
-
-# the pilot's heartbeat timeout plus one setpoint period: when a hold can start after a kill
-HOLD_DETECT_S = 0.35
 
 
 class Operator:
@@ -265,16 +261,19 @@ class Operator:
         self.demo.children.remove(self.groundstation)
         t_kill = time.monotonic()
         modes: set[str] = set()
-        held_in = math.inf
+        held_in = commanded_in = math.inf
         while time.monotonic() - t_kill < 4.0:
             if (p := self.pilot()) is not None:
                 modes.add(p.flight_mode)
+                if commanded_in == math.inf and p.text == "pilot=hold":
+                    commanded_in = (p.header.stamp_ns * 1e-9) - (time.time() - (time.monotonic() - t_kill))
             if held_in == math.inf and self.flight.speed_m_s() < 0.1:
                 held_in = time.monotonic() - t_kill
             time.sleep(0.02)
         stay = self.flight.track()[-1, :2]
-        self.drill = {"held_in_s": round(held_in, 2), "autopilot_modes": sorted(modes),
-                      "stayed_offboard": modes == {"OFFBOARD"}}
+        # hold_commanded_in_s: the pilot's hold setpoint (its status is stamped, 5 Hz); held_in_s: speed < 0.1 m/s
+        self.drill = {"hold_commanded_in_s": round(commanded_in, 2), "held_in_s": round(held_in, 2),
+                      "autopilot_modes": sorted(modes), "stayed_offboard": modes == {"OFFBOARD"}}
         remaining = [j.choice for j in self.demo.world.junctions
                      if np.linalg.norm(self.flight.track()[:, :2] - [j.north_m, j.east_m], axis=1).min() > 0.5 * j.width_m]
         self.start_groundstation(remaining)

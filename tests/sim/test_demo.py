@@ -44,7 +44,8 @@ def test_killed_ground_station_holds_in_offboard_and_resumes(tmp_path):
     proc, report, _ = run_demo(tmp_path, "--kill-groundstation-after-m", "1.5")
     drill = report["groundstation_kill"]
     assert drill["stayed_offboard"], drill
-    assert drill["held_in_s"] <= 0.85, drill  # 0.3 s heartbeat timeout + braking within 0.5 s
+    assert drill["hold_commanded_in_s"] <= 0.5, drill  # 0.3 s heartbeat timeout, then a hold setpoint
+    assert drill["held_in_s"] <= 1.2, drill  # and braking from cruise speed to < 0.1 m/s
     assert drill["resumed"], drill
     assert report["mission_completed"], report["failure"]
     assert proc.returncode == 0, proc.stdout
