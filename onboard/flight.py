@@ -57,6 +57,8 @@ class Flight:
         self._early: LocalMap | None = None
         self.state = "connecting"
         self.seq = 0
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._wake: asyncio.Event | None = None
         transport.subscribe("proposals", self._on_proposals)
         transport.subscribe("command", self._on_command)
         transport.subscribe("status", self._on_ground_station, drone_id="groundstation")
@@ -73,8 +75,10 @@ class Flight:
         if not isinstance(p, Proposals):
             return
         with self.lock:
-            if self.pilot is not None:
-                self.pilot.on_proposals(p, time.time_ns())
+            accepted = self.pilot is not None and self.pilot.on_proposals(p, time.time_ns()) == ""
+        if accepted and self._loop is not None and self._wake is not None:
+            # stream the new plan's first setpoint now, not at the next 20 Hz tick (end-to-end latency)
+            self._loop.call_soon_threadsafe(self._wake.set)
 
     def _on_ground_station(self, status: Any) -> None:
         with self.lock:
@@ -155,7 +159,8 @@ class Flight:
     async def _stream(self, link: MavsdkLink, stop: threading.Event) -> None:
         period_s = 1.0 / self.cfg.pilot.setpoint_hz
         next_status = 0.0
-        next_tick = time.monotonic()
+        next_tick = time.monotonic() + period_s
+        self._loop, self._wake = asyncio.get_running_loop(), asyncio.Event()
         while not stop.is_set() and not self.land_requested.is_set():
             await self._send(link)
             if self.pilot is not None and self.pilot.mode == Mode.LAND:
@@ -165,5 +170,8 @@ class Flight:
                 mode = await link.flight_mode()
                 self.transport.publish("status", self._status(pos, self.pilot.yaw_rad if self.pilot else 0.0, mode))
                 next_status = time.monotonic() + 0.1  # 10 Hz: the operator sees a hold within 0.1 s
-            next_tick += period_s
-            await asyncio.sleep(max(0.0, next_tick - time.monotonic()))
+            try:  # sleep until the next tick, or until a new plan is accepted (then the tick stays)
+                await asyncio.wait_for(self._wake.wait(), max(0.0, next_tick - time.monotonic()))
+            except TimeoutError:
+                next_tick = max(next_tick + period_s, time.monotonic())
+            self._wake.clear()
