@@ -11,6 +11,7 @@ seconds-long smoke version (2 scenes, tiny PL budgets) for CI.
 from __future__ import annotations
 
 import argparse
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -18,11 +19,12 @@ from pathlib import Path
 from common.cli import UserError, add_config_arguments, config_from_args
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-VERBS = ("planners", "all")
+VERBS = ("planners", "latency", "all")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("verb", choices=VERBS, help="planners: the paper's tables; all: planners + pytest benchmarks")
+    parser.add_argument("verb", choices=VERBS, help="planners: the paper's tables; latency: a demo flight's depth-to-"
+                                                    "setpoint latency; all: planners + latency + pytest benchmarks")
     parser.add_argument("--quick", action="store_true", help="smoke run: 2 scenes, PL budgets 0.05/0.1 s, 1 repeat")
     parser.add_argument("--out", default="out/bench", help="output directory (default: out/bench)")
     parser.add_argument("--scenes", type=int, help="scenes in all, half synthetic, half real (default 16; quick 2)")
@@ -126,8 +128,27 @@ def run_pytest_benchmarks() -> int:
     return proc.returncode
 
 
+def run_latency(args: argparse.Namespace) -> int:
+    """End-to-end latency (depth frame stamp -> first setpoint following a plan made from it) over one
+    `forkpath demo` flight: four processes, real Zenoh on loopback, real MAVSDK. Target p95 <= 66 ms."""
+    out = Path(args.out) / "latency"
+    cmd = [sys.executable, "-m", "common.cli", "demo", "--out", str(out)]
+    print("$ " + " ".join(cmd), flush=True)
+    proc = subprocess.run(cmd, cwd=REPO_ROOT, check=False)
+    try:
+        lat = json.loads((out / "report.json").read_text())["latency_ms"]
+    except (OSError, ValueError, KeyError) as exc:
+        raise UserError(f"the demo flight wrote no latency figures ({exc}); see {out}") from None
+    print(f"end-to-end latency over {lat['n']} plans: median {lat['median']:.1f} ms, p95 {lat['p95']:.1f} ms "
+          f"(target p95 <= 66 ms: {'met' if lat['p95'] <= 66.0 else 'not met'})")
+    return proc.returncode
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.verb == "latency":
+        return run_latency(args)
     code = run_planners(args)
     if args.verb == "all":
+        code = run_latency(args) or code
         code = run_pytest_benchmarks() or code
     return code
