@@ -134,7 +134,7 @@ def test_cli_replays_a_log_and_writes_a_summary(log_dir: Path, tmp_path: Path) -
     frames = int(json.loads((log_dir / "meta.json").read_text())["frames"])
     counters = data["mapping_counters"] if "mapping_counters" in data else data["counters"]
     assert data["state"] == "depth_finished" and counters["frames_mapped"] == frames
-    assert 1 <= counters["maps_published"] <= frames  # throttled to map.publish_hz
+    assert counters["maps_published"] >= 1 and counters["maps_published"] <= frames  # throttled to map.publish_hz
 
 
 def test_cli_bad_source_arguments(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
