@@ -30,6 +30,7 @@ import numpy as np
 from common.cli import add_config_arguments, config_from_args
 from common.config import TransportConfig
 from common.messages import Command, Header, Proposals, Status, VehicleState
+from common.net import free_port
 from common.transport import Transport
 from sim.flight_report import FlightLog, junction_decisions, mission_goal_ne, score_flight, write_picture
 from sim.world import World, save_world
@@ -40,12 +41,6 @@ log = logging.getLogger("forkpath.demo")
 
 # A half-size depth stream at 15 Hz keeps all four nodes within two CPU cores; --set overrides these.
 DEMO_DEFAULTS = ["camera.width_px=424", "camera.height_px=240", "camera.fps=15"]
-
-
-def free_port(kind: int = socket.SOCK_STREAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @dataclass

@@ -1,6 +1,5 @@
 """Two real Zenoh peers on 127.0.0.1 (multicast scouting off), as the nodes use them."""
 
-import socket
 import threading
 import time
 
@@ -9,13 +8,8 @@ import pytest
 
 from common.config import ConfigError, TransportConfig
 from common.messages import Header, LocalMap, Status, encode
+from common.net import free_port
 from common.transport import LatestOnly, Transport, key_expr, loopback_pair_configs, zenoh_config
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture

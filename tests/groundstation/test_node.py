@@ -1,7 +1,6 @@
 """The ground-station node over real Zenoh on 127.0.0.1, with a scripted model standing in for the networks
 (the networks themselves are tested in test_inference.py)."""
 
-import socket
 import threading
 import time
 
@@ -11,6 +10,7 @@ import pytest
 from common.cli import UserError
 from common.config import Config
 from common.messages import Command, Header, LocalMap, Proposals
+from common.net import free_port
 from common.transport import Transport, loopback_pair_configs
 from groundstation.node import GroundStation, parse_route, waypoints_to_ned
 
@@ -39,10 +39,7 @@ def free_map(drone="drone1", seq=1, stamp_ns=None, yaw=0.0) -> LocalMap:
 
 @pytest.fixture
 def nodes():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    a, b = loopback_pair_configs(port)
+    a, b = loopback_pair_configs(free_port())
     gs_t, drone_t = Transport(a), Transport(b)
     model = ScriptedModel()
     gs = GroundStation(Config(), model, gs_t)

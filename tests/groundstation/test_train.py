@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -19,6 +18,8 @@ from groundstation.train import Split, load_split, train
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # --import-mode=importlib: sibling helper by path
 import nets_fixtures as nf  # noqa: E402
+
+from common.net import free_port as _free_port
 
 GRID = {"rows": 128, "cols": 128, "resolution_m": 0.05}
 REPO = Path(__file__).resolve().parents[2]
@@ -85,12 +86,6 @@ def test_load_split_reads_the_shard_format(tmp_path: Path) -> None:
     assert len(split) == 5 and grid == GRID
     with pytest.raises(UserError):
         load_split(str(tmp_path / "missing"), "train")
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @pytest.mark.timeout(240)

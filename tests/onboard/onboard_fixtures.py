@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -14,16 +13,11 @@ import numpy as np
 
 from common.config import CameraConfig, SimConfig, TransportConfig
 from common.frames import PoseNED
+from common.net import free_port
 from common.realsense import Intrinsics, write_recording
 from common.transport import Transport, loopback_pair_configs
 
 INTR = Intrinsics(848, 480, 425.0, 425.0, 423.5, 239.5, 0.001)
-
-
-def free_port(kind: int = socket.SOCK_STREAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def wait_for(pred: Callable[[], bool], timeout_s: float = 10.0) -> bool:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import socket
 import threading
 import time
 from pathlib import Path
@@ -15,6 +14,7 @@ from common.cli import main
 from common.config import Config
 from common.frames import PoseNED, body_from_camera
 from common.messages import DepthFrame, Header, VehicleState
+from common.net import free_port as _free_port
 from common.realsense import Playback
 from common.transport import Transport, loopback_pair_configs
 from sim.depth_camera import DepthCamera
@@ -75,12 +75,6 @@ class TestCli:
     def test_no_verb(self, capsys: pytest.CaptureFixture[str]) -> None:
         assert main(["sim"]) == 2
         assert "choose a verb" in capsys.readouterr().err
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def test_closed_loop_over_zenoh(tmp_path: Path) -> None:
