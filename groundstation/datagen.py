@@ -55,9 +55,9 @@ class DatagenJobConfig:
     sensor: str = "camera"
     fov_deg: float = 87.0
     shard_size: int = 64
-    g_max: int = 8
+    g_max: int = 4
     n_waypoints: int = 16
-    clearance_cells: float = 2.0
+    clearance_cells: float = 5.0
     scene_spacing_m: float = 0.5
     warmup_m: float = 1.0
     rrt_planner: str = "rrtstar"
@@ -150,6 +150,8 @@ def label_scene(grid: NDArray[np.uint8], cfg: DatagenJobConfig, seed: int = 0) -
     goals = goals_mod.detect_goals(grid, start, params)
     open_cells = lab.scene_open(grid, start, cfg.clearance_cells)
     trav = lab.scene_traversable(grid, start, cfg.clearance_cells)
+    # the B-spline may cut corners into one cell of the clearance, never closer to the walls
+    smooth_space = lab.scene_traversable(grid, start, max(0.0, cfg.clearance_cells - 1.0))
     t0 = time.perf_counter()
     if cfg.labeller == "geodesic":
         paths = lab.geodesic_paths(trav, start, goals)
@@ -161,7 +163,7 @@ def label_scene(grid: NDArray[np.uint8], cfg: DatagenJobConfig, seed: int = 0) -
         if path is None:
             continue
         mask = lab.rasterise_4conn(path, (h, w))
-        wps = lab.smooth_waypoints(open_cells, path, cfg.n_waypoints)
+        wps = lab.smooth_waypoints(smooth_space, path, cfg.n_waypoints)
         if (mask.astype(bool) & ~open_cells).any() or not lab.points_valid(open_cells, wps).all():
             continue
         kept_g.append(goal)

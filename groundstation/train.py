@@ -373,6 +373,8 @@ def train(
     if steps_per_epoch == 0:
         raise UserError(f"{len(train_set)} training samples are fewer than one batch of {cfg.batch_size} per process")
     total_steps = steps_per_epoch * cfg.epochs
+    if cfg.max_steps > 0:
+        total_steps = min(total_steps, cfg.max_steps)
     weights = _loss_weights(cfg)
     t_start = time.monotonic() - elapsed_before
     last_save = time.monotonic()
@@ -445,7 +447,7 @@ def train(
             bar.set_postfix(loss=f"{sums['loss'] / n_done:.4f}", refresh=False)
             if on_step is not None:
                 on_step(step, loss.item())
-            over_time = cfg.time_budget_s > 0 and time.monotonic() - t_start >= cfg.time_budget_s
+            over_time = (cfg.time_budget_s > 0 and time.monotonic() - t_start >= cfg.time_budget_s) or step >= total_steps
             if _any_rank(over_time, d):
                 stop = True
                 break

@@ -54,7 +54,7 @@ class TestGenerate:
     def test_manifest_and_counts(self, local_run: Path) -> None:
         m = ds.read_manifest(local_run)
         assert m["complete"] and m["seed"] == 3 and m["labeller"] == "geodesic"
-        assert m["T"] == 16 and m["G_max"] == 8 and m["grid"] == {"rows": 128, "cols": 128, "resolution_m": 0.05}
+        assert m["T"] == 16 and m["G_max"] == CFG.g_max == 4 and m["grid"] == {"rows": 128, "cols": 128, "resolution_m": 0.05}
         assert sum(m["counts"][s] for s in ds.SPLITS) == 12
         assert m["code_version"] and m["config"] == dataclasses.asdict(CFG)
         names = sorted(n for s in ds.SPLITS for n in m["splits"][s])
@@ -76,6 +76,21 @@ class TestGenerate:
                     goal_cell = np.floor(arrays["goals"][i, k]).astype(int)
                     assert mask[goal_cell[0], goal_cell[1]]
                 assert not arrays["path_masks"][i, g:].any() and not arrays["waypoints"][i, g:].any()
+
+    def test_waypoints_keep_the_eval_drone_radius(self, local_run: Path) -> None:
+        """Targets keep 0.2 m (4 cells) from walls outside the start footprint: eval's collision check."""
+        from scipy import ndimage
+
+        from groundstation.evaluate import collides
+
+        checked = 0
+        for arrays in shard_arrays(local_run).values():
+            for i in range(len(arrays["grids"])):
+                clearance = ndimage.distance_transform_edt(arrays["grids"][i, 0] == 0)
+                for k in range(int(arrays["n_goals"][i])):
+                    assert not collides(arrays["waypoints"][i, k], clearance, 4.0), (i, k)
+                    checked += 1
+        assert checked >= 12
 
     def test_deterministic_for_a_seed(self, local_run: Path, tmp_path: Path) -> None:
         generate(tmp_path, CFG, workers=0, progress=False)  # in-process this time

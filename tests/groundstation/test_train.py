@@ -45,6 +45,15 @@ def test_a_few_steps_lower_the_loss(kind: str, splits: tuple[Split, Split], tmp_
     assert sum(losses[-3:]) / 3 < 0.8 * sum(losses[:3]) / 3, losses
 
 
+def test_max_steps_stops_mid_epoch(splits: tuple[Split, Split], tmp_path: Path) -> None:
+    steps: list[int] = []
+    train("tpnet", _cfg(tmp_path, k=2, epochs=3, max_steps=6), *splits, GRID, progress=False,
+          on_step=lambda s, loss: steps.append(s))
+    assert steps == [1, 2, 3, 4, 5, 6]  # 4 steps per epoch: stops in the second one
+    assert checkpoints.load(tmp_path / "last.pt")["step"] == 6
+    assert (tmp_path / "best.pt").is_file()  # validated at the stop
+
+
 def test_checkpoint_round_trip_and_resume(splits: tuple[Split, Split], tmp_path: Path) -> None:
     metrics = train("tpnet", _cfg(tmp_path, k=2), *splits, GRID, progress=False)
     model, ckpt = checkpoints.load_model(tmp_path / "best.pt", "tpnet")
