@@ -6,7 +6,8 @@ baseline, with the exact geodesic labeller instead of RRT*): one Dijkstra from t
 over cells with `clearance_cells` from obstacles (5.5 cells: a 0.2 m drone radius plus margin for
 segments that cross cell corners; a narrower 3-cell pass is tried where nothing is reachable),
 then per proposal the farthest reachable cell
-with probability >= `rel_threshold` x the proposal's peak, its shortest path, B-spline smoothed to
+with probability >= `rel_threshold` x the proposal's peak (0.8: lower thresholds let a proposal's
+faint spill into a neighbouring way pull its end there), its shortest path, B-spline smoothed to
 T waypoints. Collision-free at that clearance by construction; slower than TSNet (milliseconds per
 scene on a CPU). Proposals with no reachable high-probability cell keep the fallback waypoints.
 """
@@ -24,7 +25,7 @@ def geodesic_waypoints(
     prob: NDArray[np.floating],
     fallback: NDArray[np.float32],
     clearances_cells: tuple[float, ...] = (5.5, 3.0),
-    rel_threshold: float = 0.5,
+    rel_threshold: float = 0.8,  # tuned on the validation split: 0.5 -> 0.8 raised coverage 0.63 -> 0.68
 ) -> NDArray[np.float32]:
     """grid (4, H, W) uint8, prob (k, H, W) traversable probability, fallback (k, T, 2) -> (k, T, 2) float32."""
     out = fallback.astype(np.float32).copy()

@@ -39,3 +39,14 @@ def test_unreachable_proposal_keeps_the_fallback() -> None:
     wps = geodesic_waypoints(grid, prob, fallback)
     assert np.array_equal(wps[1], fallback[1])
     assert wps[0, -1, 0] < 25.0
+
+
+def test_faint_spill_into_another_way_does_not_move_the_end() -> None:
+    scene = nf.make_scene("x", half_width=10)
+    grid = scene["grids"]
+    prob = np.zeros((1, 128, 128), np.float32)
+    for g, level in ((1, 0.95), (0, 0.6), (2, 0.6)):  # confident straight on, faint spills into the longer side ways
+        way = ndimage.binary_dilation(scene["path_masks"][g], iterations=3)
+        prob[0] = np.maximum(prob[0], np.where(way, level, 0.0))
+    wps = geodesic_waypoints(grid, prob, np.full((1, 16, 2), 64.0, np.float32))
+    assert np.linalg.norm(wps[0, -1] - scene["goals"][1]) < 8.0
