@@ -8,7 +8,7 @@ import pytest
 
 from common.config import ConfigError, TransportConfig
 from common.messages import Header, LocalMap, Status, encode
-from common.net import free_port
+from common.net import free_port, wait_until
 from common.transport import LatestOnly, Transport, key_expr, loopback_pair_configs, zenoh_config
 
 
@@ -21,14 +21,6 @@ def pair():
     b.close()
 
 
-def wait_for(pred, timeout_s=5.0):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return False
-
 
 def status(seq: int, drone: str = "drone1") -> Status:
     return Status(Header(drone, seq, time.time_ns()), "test", "ok")
@@ -36,7 +28,7 @@ def status(seq: int, drone: str = "drone1") -> Status:
 
 def publish_until(a: Transport, got: list, msg_fn, n: int = 1) -> None:
     """Zenoh routes appear asynchronously: publish until the first message arrives."""
-    assert wait_for(lambda: (a.publish("status", msg_fn()), len(got) >= n)[1], 10.0)
+    assert wait_until(lambda: (a.publish("status", msg_fn()), len(got) >= n)[1], 10.0)
 
 
 def test_key_expr():
@@ -51,7 +43,7 @@ def test_publish_subscribe(pair):
     b.subscribe("status", got.append)
     publish_until(a, got, lambda: status(0))
     a.publish("status", status(42))
-    assert wait_for(lambda: any(m.header.seq == 42 for m in got))
+    assert wait_until(lambda: any(m.header.seq == 42 for m in got))
 
 
 def test_bad_payload_counted_and_subscriber_survives(pair):
@@ -63,7 +55,7 @@ def test_bad_payload_counted_and_subscriber_survives(pair):
     a.publish_raw("forkpath/drone1/status", encode(status(1))[:-3])  # truncated
     a.publish_raw("forkpath/drone1/status", encode(status(2, "impostor")))  # id does not match key
     a.publish("status", status(7))
-    assert wait_for(lambda: any(m.header.seq == 7 for m in got))
+    assert wait_until(lambda: any(m.header.seq == 7 for m in got))
     assert b.rejected["status"] == 3
     assert all(m.header.drone_id == "drone1" for m in got)
 
@@ -83,13 +75,13 @@ def test_latest_only_keeps_newest_per_drone(pair):
     def a_map(seq: int, drone: str) -> LocalMap:
         return LocalMap(Header(drone, seq, 0), grid, 0.05, 0.0, 0.0, 0.0, -1.0)
 
-    assert wait_for(lambda: (a.publish("map", a_map(0, "d1")), box.peek("d1") is not None)[1], 10.0)
+    assert wait_until(lambda: (a.publish("map", a_map(0, "d1")), box.peek("d1") is not None)[1], 10.0)
     box.take()
     for seq in range(1, 6):
         a.publish("map", a_map(seq, "d1"))
         a.publish("map", a_map(seq, "d2"))
-    assert wait_for(lambda: (p := box.peek("d1")) is not None and p.header.seq == 5)
-    assert wait_for(lambda: (p := box.peek("d2")) is not None and p.header.seq == 5)
+    assert wait_until(lambda: (p := box.peek("d1")) is not None and p.header.seq == 5)
+    assert wait_until(lambda: (p := box.peek("d2")) is not None and p.header.seq == 5)
     newest = {m.header.drone_id: m.header.seq for m in box.take()}
     assert newest == {"d1": 5, "d2": 5}
     assert box.superseded >= 1

@@ -32,10 +32,12 @@ class TestShardDataset:
         item = ds.ShardDataset(tiny, "train")[0]
         assert set(item) == set(ds.ARRAY_KEYS)
         assert item["grids"].shape == (4, 128, 128) and item["grids"].dtype == torch.uint8
-        assert item["path_masks"].shape == (8, 128, 128) and item["path_masks"].dtype == torch.uint8
-        assert item["waypoints"].shape == (8, 16, 2) and item["waypoints"].dtype == torch.float32
-        assert item["goals"].shape == (8, 2) and item["goals"].dtype == torch.float32
-        assert item["n_goals"].dtype == torch.int64 and 1 <= int(item["n_goals"]) <= 8
+        g_max = ds.read_manifest(tiny)["G_max"]
+        assert g_max == 4  # datagen.g_max: the k = 4 largest ways to go
+        assert item["path_masks"].shape == (g_max, 128, 128) and item["path_masks"].dtype == torch.uint8
+        assert item["waypoints"].shape == (g_max, 16, 2) and item["waypoints"].dtype == torch.float32
+        assert item["goals"].shape == (g_max, 2) and item["goals"].dtype == torch.float32
+        assert item["n_goals"].dtype == torch.int64 and 1 <= int(item["n_goals"]) <= g_max
 
     def test_worlds_never_shared_between_splits(self, tiny: Path) -> None:
         worlds = {s: {int(ds.ShardDataset(tiny, s)[i]["world_id"]) for i in range(len(ds.ShardDataset(tiny, s)))}

@@ -10,7 +10,7 @@ import pytest
 from common.cli import UserError
 from common.config import Config
 from common.messages import Command, Header, LocalMap, Proposals
-from common.net import free_port
+from common.net import free_port, wait_until
 from common.transport import Transport, loopback_pair_configs
 from groundstation.node import GroundStation, parse_route, waypoints_to_ned
 
@@ -59,14 +59,6 @@ def collect(drone_t, drone="drone1"):
     return got
 
 
-def wait_for(pred, timeout_s=10.0):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return False
-
 
 def test_waypoints_to_ned_uses_window_pose():
     m = free_map(yaw=np.pi / 2)
@@ -80,7 +72,7 @@ def test_plans_each_map_and_follows_route(nodes):
     for _ in range(3):
         drone_t.publish("command", Command(Header("drone1", 1, time.time_ns()), "route", ["right"]))
         time.sleep(0.1)
-    assert wait_for(lambda: (drone_t.publish("map", free_map()), len(got) > 0)[1])
+    assert wait_until(lambda: (drone_t.publish("map", free_map()), len(got) > 0)[1])
     p: Proposals = got[-1]
     assert p.waypoints_rc.shape == (4, 16, 2)
     assert p.chosen == 2  # right
@@ -92,12 +84,12 @@ def test_plans_each_map_and_follows_route(nodes):
 def test_stale_maps_dropped_and_counted(nodes):
     gs, drone_t, model = nodes
     got = collect(drone_t)
-    assert wait_for(lambda: (drone_t.publish("map", free_map()), len(got) > 0)[1])
+    assert wait_until(lambda: (drone_t.publish("map", free_map()), len(got) > 0)[1])
     time.sleep(0.5)  # let the maps still in flight be planned
     before = len(model.batches)
     for seq in range(5):
         drone_t.publish("map", free_map(seq=seq, stamp_ns=time.time_ns() - 5_000_000_000))
-    assert wait_for(lambda: gs.counters["stale_maps"] >= 1)
+    assert wait_until(lambda: gs.counters["stale_maps"] >= 1)
     time.sleep(0.3)
     assert len(model.batches) == before  # nothing planned for stale maps
 
@@ -105,7 +97,7 @@ def test_stale_maps_dropped_and_counted(nodes):
 def test_several_drones(nodes):
     gs, drone_t, _ = nodes
     got_a, got_b = collect(drone_t, "alpha"), collect(drone_t, "bravo")
-    assert wait_for(lambda: (drone_t.publish("map", free_map("alpha")), drone_t.publish("map", free_map("bravo")),
+    assert wait_until(lambda: (drone_t.publish("map", free_map("alpha")), drone_t.publish("map", free_map("bravo")),
                              len(got_a) > 0 and len(got_b) > 0)[2])
     assert all(p.header.drone_id == "alpha" for p in got_a)
     assert all(p.header.drone_id == "bravo" for p in got_b)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -18,15 +18,6 @@ from common.realsense import Intrinsics, write_recording
 from common.transport import Transport, loopback_pair_configs
 
 INTR = Intrinsics(848, 480, 425.0, 425.0, 423.5, 239.5, 0.001)
-
-
-def wait_for(pred: Callable[[], bool], timeout_s: float = 10.0) -> bool:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return False
 
 
 @contextmanager

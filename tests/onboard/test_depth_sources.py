@@ -11,6 +11,7 @@ import pytest
 
 from common.config import CameraConfig
 from common.messages import DepthFrame, Header
+from common.net import wait_until
 from onboard.depth_sources import (
     DepthSample,
     DepthSourceError,
@@ -20,7 +21,7 @@ from onboard.depth_sources import (
 )
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # sibling helper module, by path
-from onboard_fixtures import INTR, loopback_pair, wait_for, write_wall_recording  # noqa: E402
+from onboard_fixtures import INTR, loopback_pair, write_wall_recording  # noqa: E402
 
 
 class TestPlayback:
@@ -90,20 +91,20 @@ class TestZenoh:
                     got.append(sample)
                 return any(g.stamp_ns == 1000 + seq for g in got)
 
-            assert wait_for(lambda: publish_and_read(0))  # routes appear asynchronously
+            assert wait_until(lambda: publish_and_read(0))  # routes appear asynchronously
             a.publish_raw("forkpath/drone1/sim/depth", b"garbage")  # rejected by the transport, source unaffected
-            assert wait_for(lambda: publish_and_read(99))
+            assert wait_until(lambda: publish_and_read(99))
             s = got[0]
             assert np.array_equal(s.depth, depth)
             assert (s.intrinsics.width_px, s.intrinsics.height_px, s.intrinsics.fy_px) == (64, 48, 41.0)
-            assert wait_for(lambda: b.rejected["sim/depth"] >= 1)
+            assert wait_until(lambda: b.rejected["sim/depth"] >= 1)
 
     def test_slow_consumer_drops_oldest_and_counts(self) -> None:
         with loopback_pair() as (a, b, _):
             src = ZenohDepthSource(b, queue_size=2)
             depth = np.zeros((8, 8), np.uint16)
             seq = iter(range(10**6))
-            assert wait_for(lambda: (a.publish("sim/depth", DepthFrame(Header("drone1", next(seq), 1), depth,
+            assert wait_until(lambda: (a.publish("sim/depth", DepthFrame(Header("drone1", next(seq), 1), depth,
                                                                          5.0, 5.0, 3.5, 3.5, 0.001)),
                                      src.counters["frames_dropped_slow_consumer"] >= 3)[1])
             assert src.read(1.0) is not None

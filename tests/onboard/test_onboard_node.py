@@ -15,13 +15,14 @@ from common.cli import main
 from common.config import Config
 from common.frames import PoseNED
 from common.messages import DepthFrame, Header, LocalMap, Message, Status, VehicleState
+from common.net import wait_until
 from common.transport import Transport
 from onboard.depth_sources import PlaybackDepthSource, ZenohDepthSource
 from onboard.node import OnboardNode
 from onboard.pose_sources import TumPoseSource, ZenohPoseSource
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # sibling helper module, by path
-from onboard_fixtures import INTR, loopback_pair, record_corridor, wait_for  # noqa: E402
+from onboard_fixtures import INTR, loopback_pair, record_corridor  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -46,13 +47,13 @@ def test_recording_through_the_node_to_a_subscriber(log_dir: Path) -> None:
         statuses = collect(b, "status")
         probe = iter(range(1, 10**6))
         # wait until a's publications reach b before the node starts (routes are asynchronous)
-        assert wait_for(lambda: (a.publish("status", Status(Header("drone1", next(probe), 0), "probe", "x")),
+        assert wait_until(lambda: (a.publish("status", Status(Header("drone1", next(probe), 0), "probe", "x")),
                                  len(statuses) > 0)[1])
         node = OnboardNode(cfg, a, PlaybackDepthSource(log_dir / "depth.db3"), TumPoseSource(log_dir / "vio.tum"))
         node.start()
         try:
             assert node.wait(60.0) and node.state == "depth_finished"
-            assert wait_for(lambda: len(maps) == frames and any(
+            assert wait_until(lambda: len(maps) == frames and any(
                 isinstance(s, Status) and s.node == "onboard" for s in statuses), 10.0)
         finally:
             node.stop()
@@ -108,7 +109,7 @@ def test_simulator_sources_over_zenoh_with_bad_frames() -> None:
         node = OnboardNode(cfg, b, ZenohDepthSource(b), ZenohPoseSource(b, "sim/state"))
         node.start()
         try:
-            assert wait_for(lambda: len(maps) >= 5 and node.counters["frames_wrong_size"] >= 1
+            assert wait_until(lambda: len(maps) >= 5 and node.counters["frames_wrong_size"] >= 1
                             and node.counters["frames_empty"] >= 1 and node.counters["frames_backwards"] >= 1,
                             30.0), dict(node.counters)
         finally:

@@ -12,11 +12,12 @@ import pytest
 
 from common.frames import PoseNED, quat_from_euler
 from common.messages import Header, VehicleState
+from common.net import wait_until
 from onboard.pose_buffer import PoseBuffer
 from onboard.pose_sources import MavsdkPoseSource, PoseSourceError, TumPoseSource, ZenohPoseSource
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # sibling helper module, by path
-from onboard_fixtures import FakeAutopilot, free_port, loopback_pair, wait_for  # noqa: E402
+from onboard_fixtures import FakeAutopilot, free_port, loopback_pair  # noqa: E402
 
 
 def test_tum_round_trip_through_the_recorder_format(tmp_path: Path) -> None:
@@ -61,7 +62,7 @@ def test_zenoh_vio_topic_feeds_the_buffer() -> None:
                                            np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0])))
             return len(buf) >= 3
 
-        assert wait_for(send)
+        assert wait_until(send)
         assert buf.newest is not None and buf.newest.down_m == -1.0
 
 
@@ -77,7 +78,7 @@ def test_mavsdk_telemetry_poses_from_a_mavlink_autopilot() -> None:
         src = MavsdkPoseSource(f"udpin://127.0.0.1:{port}", connect_timeout_s=20.0)
         src.start(lambda t, p: got.append((t, p)))
         try:
-            assert wait_for(lambda: len(got) >= 10, 30.0), src.error
+            assert wait_until(lambda: len(got) >= 10, 30.0), src.error
         finally:
             src.close()
     stamp, pose = got[-1]
@@ -90,6 +91,6 @@ def test_mavsdk_telemetry_poses_from_a_mavlink_autopilot() -> None:
 def test_mavsdk_no_autopilot_reports_an_error() -> None:
     src = MavsdkPoseSource(f"udpin://127.0.0.1:{free_port(socket.SOCK_DGRAM)}", connect_timeout_s=0.5)
     src.start(lambda t, p: None)
-    assert wait_for(lambda: bool(src.error), 15.0)
+    assert wait_until(lambda: bool(src.error), 15.0)
     src.close()
     assert "no autopilot" in src.error and src.counters["pose_source_errors"] == 1

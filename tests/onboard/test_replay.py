@@ -15,10 +15,11 @@ import pytest
 from common.cli import main
 from common.config import TransportConfig
 from common.messages import Header, LocalMap, Message, Proposals, Status
+from common.net import wait_until
 from common.transport import Transport
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # sibling helper module, by path
-from onboard_fixtures import free_port, record_corridor, wait_for  # noqa: E402
+from onboard_fixtures import free_port, record_corridor  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -89,7 +90,7 @@ def test_full_path_through_zenoh_to_a_ground_station(log_dir: Path, tmp_path: Pa
         rc = main(["replay", str(log_dir), "--out", str(out), "--every", "0", "--connect-s", "10", "--wait-s", "5",
                    "--set", f'transport.connect=["tcp/127.0.0.1:{port}"]'])
         assert rc == 0
-        assert wait_for(lambda: len(maps) == n, 5.0)
+        assert wait_until(lambda: len(maps) == n, 5.0)
     finally:
         stop = True
         beat.join()
