@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from common.config import DatagenConfig, MapConfig
 from groundstation import dataset as ds
 from groundstation import goals as goals_mod
 from groundstation import labellers as lab
@@ -43,30 +44,33 @@ SENSORS = ("camera", "visibility")
 PGM_TEST_REGION, PGM_VAL_REGION = 8, 0  # of the PGM_REGIONS x PGM_REGIONS regions of each real map
 
 
+_DG, _MAP = DatagenConfig(), MapConfig()  # the defaults live once, in common.config
+
+
 @dataclass(frozen=True)
 class DatagenJobConfig:
     """Everything that determines the samples (it goes into the manifest; resuming requires it equal)."""
 
     n_scenes: int
-    seed: int = 0
-    labeller: str = "geodesic"
-    source: str = "mixed"
-    pgm_every: int = 4
-    sensor: str = "camera"
-    fov_deg: float = 87.0
-    shard_size: int = 64
-    g_max: int = 4
-    n_waypoints: int = 16
-    clearance_cells: float = 5.0
-    scene_spacing_m: float = 0.5
-    warmup_m: float = 1.0
-    rrt_planner: str = "rrtstar"
-    rrt_time_s: float = 1.0
-    rows: int = 128
-    cols: int = 128
-    resolution_m: float = 0.05
-    flight_height_m: float = 1.0
-    max_range_m: float = 6.0
+    seed: int = _DG.seed
+    labeller: str = _DG.labeller
+    source: str = _DG.source
+    pgm_every: int = _DG.pgm_every
+    sensor: str = _DG.sensor
+    fov_deg: float = _DG.fov_deg
+    shard_size: int = _DG.shard_size
+    g_max: int = _DG.g_max
+    n_waypoints: int = _DG.n_waypoints
+    clearance_cells: float = _DG.clearance_cells
+    scene_spacing_m: float = _DG.scene_spacing_m
+    warmup_m: float = _DG.warmup_m
+    rrt_planner: str = _DG.rrt_planner
+    rrt_time_s: float = _DG.rrt_time_s
+    rows: int = _MAP.rows
+    cols: int = _MAP.cols
+    resolution_m: float = _MAP.resolution_m
+    flight_height_m: float = _MAP.flight_height_m
+    max_range_m: float = _MAP.max_range_m
 
     def check(self) -> None:
         if self.n_scenes < 1:
