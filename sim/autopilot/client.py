@@ -43,6 +43,17 @@ class MavlinkClient:
         self.received.extend((now, m) for m in msgs)
         return msgs
 
+    def message_rates_hz(self, seconds: float) -> dict[str, float]:
+        """Messages per second of each type over the next `seconds` (what was queued before is dropped)."""
+        self.poll(0.0)
+        counts: dict[str, int] = {}
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < seconds:
+            for m in self.poll():
+                counts[m.get_type()] = counts.get(m.get_type(), 0) + 1
+        elapsed = time.monotonic() - t0
+        return {k: v / elapsed for k, v in counts.items()}
+
     def wait_for(self, kind: str, predicate: Callable[[Any], bool] = lambda m: True,
                  timeout_s: float = 5.0) -> Any | None:
         """The first message of type `kind` (arriving from now on) that satisfies predicate."""

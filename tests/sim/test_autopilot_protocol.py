@@ -167,20 +167,9 @@ class TestParams:
         assert len(names) == count and {"COM_OF_LOSS_T", "MPC_XY_VEL_MAX", "RTL_RETURN_ALT"} <= names
 
 
-def count_rates(client: MavlinkClient, seconds: float) -> dict[str, float]:
-    counts: dict[str, int] = {}
-    client.poll(0.0)
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < seconds:
-        for m in client.poll():
-            counts[m.get_type()] = counts.get(m.get_type(), 0) + 1
-    elapsed = time.monotonic() - t0
-    return {k: v / elapsed for k, v in counts.items()}
-
-
 class TestRates:
     def test_default_onboard_rates_within_10_percent(self, fx: Fixture) -> None:
-        rates = count_rates(fx.client, 4.0)
+        rates = fx.client.message_rates_hz(4.0)
         expected = {"ATTITUDE": 100, "ATTITUDE_QUATERNION": 50, "LOCAL_POSITION_NED": 30, "GLOBAL_POSITION_INT": 50,
                     "ODOMETRY": 30, "ALTITUDE": 10, "EXTENDED_SYS_STATE": 5, "SYS_STATUS": 5}
         for name, hz in expected.items():
@@ -190,7 +179,7 @@ class TestRates:
         assert fx.client.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 32, 1e6 / 10) == ACCEPTED
         assert fx.client.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 30, -1) == ACCEPTED
         assert fx.client.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 9999, 1000) == UNSUPPORTED
-        rates = count_rates(fx.client, 3.0)
+        rates = fx.client.message_rates_hz(3.0)
         assert rates["LOCAL_POSITION_NED"] == pytest.approx(10, rel=0.10)
         assert rates.get("ATTITUDE", 0) == 0
         assert fx.client.command(mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, 32) == ACCEPTED

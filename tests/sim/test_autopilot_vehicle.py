@@ -38,16 +38,6 @@ class Fixture:
         self.client.close()
 
 
-def count_rates(client: MavlinkClient, seconds: float) -> dict[str, float]:
-    counts: dict[str, int] = {}
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < seconds:
-        for m in client.poll():
-            counts[m.get_type()] = counts.get(m.get_type(), 0) + 1
-    elapsed = time.monotonic() - t0
-    return {k: v / elapsed for k, v in counts.items()}
-
-
 class TestLinksAndState:
     def test_gcs_link_gets_telemetry_and_commands(self) -> None:
         gcs = MavlinkClient()
@@ -55,7 +45,7 @@ class TestLinksAndState:
         try:
             assert gcs.wait_for("HEARTBEAT", timeout_s=3.0) is not None
             assert gcs.arm() == ACCEPTED and f.ap.armed
-            rates = count_rates(gcs, 2.0)
+            rates = gcs.message_rates_hz(2.0)
             assert rates.get("ATTITUDE", 0) == pytest.approx(15, rel=0.15)
             assert "ATTITUDE_QUATERNION" not in rates
             assert f.ap.gcs_local_port > 0
