@@ -121,9 +121,8 @@ def test_batchnorm_folding_keeps_the_output() -> None:
         assert torch.allclose(net(x)["logits"], fused(x)["logits"], atol=1e-4)
 
 
-@pytest.mark.bench
-def test_bench_propose_one_grid_one_thread(benchmark, planner: Planner) -> None:  # type: ignore[no-untyped-def]
-    """TPNet + TSNet for k = 4 on one 128 x 128 grid (target: well under 30 ms on one core)."""
+def _bench_x_junction_one_thread(benchmark, planner: Planner) -> np.ndarray:  # type: ignore[no-untyped-def]
+    """Benchmark planner.propose on the shipped X-junction example with torch on one thread; its waypoints."""
     with np.load(Path(__file__).resolve().parents[2] / "groundstation" / "examples" / "x_junction.npz") as ex:
         grids = ex["grids"]
     threads = torch.get_num_threads()
@@ -132,19 +131,16 @@ def test_bench_propose_one_grid_one_thread(benchmark, planner: Planner) -> None:
         wps, _, _ = benchmark(planner.propose, grids)
     finally:
         torch.set_num_threads(threads)
-    assert wps.shape == (1, 4, 16, 2)
+    return wps
+
+
+@pytest.mark.bench
+def test_bench_propose_one_grid_one_thread(benchmark, planner: Planner) -> None:  # type: ignore[no-untyped-def]
+    """TPNet + TSNet for k = 4 on one 128 x 128 grid (target: well under 30 ms on one core)."""
+    assert _bench_x_junction_one_thread(benchmark, planner).shape == (1, 4, 16, 2)
 
 
 @pytest.mark.bench
 def test_bench_propose_geodesic_one_thread(benchmark) -> None:  # type: ignore[no-untyped-def]
     """The same with geodesic waypoints (TPNet + shortest paths): the cost of collision-free by construction."""
-    geo = Planner(waypoints="geodesic")
-    with np.load(Path(__file__).resolve().parents[2] / "groundstation" / "examples" / "x_junction.npz") as ex:
-        grids = ex["grids"]
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        wps, _, _ = benchmark(geo.propose, grids)
-    finally:
-        torch.set_num_threads(threads)
-    assert wps.shape == (1, 4, 16, 2)
+    assert _bench_x_junction_one_thread(benchmark, Planner(waypoints="geodesic")).shape == (1, 4, 16, 2)
