@@ -118,12 +118,15 @@ class PilotConfig:
     mavsdk_url: str = opt("udpin://127.0.0.1:14540", "MAVSDK connection url to the flight controller")
 
 
+WAYPOINT_MODES = ("tsnet", "checked", "geodesic")  # planner.waypoints: see groundstation.inference.Planner
+
+
 @dataclass
 class PlannerConfig:
     weights: str = opt("", "TPNet+TSNet checkpoint; empty = the shipped weights")
     device: str = opt("cpu", "torch device for inference")
     threads: int = opt(1, "torch CPU threads; 1 because several threads on busy cores are ~80x slower here")
-    waypoints: str = opt("tsnet", "'tsnet' (the paper's network) or 'geodesic' (shortest path inside each proposal)")
+    waypoints: str = opt("geodesic", "'tsnet' (the paper's network), 'checked' (TSNet's; colliding ones replaced by 'geodesic') or 'geodesic' (shortest path inside each proposal)")
     policy: str = opt("explore", "'explore' (prefer unknown, avoid track) or 'route' (follow operator route)")
     stale_map_s: float = opt(0.5, "maps older than this on arrival are dropped and counted")
 
@@ -284,7 +287,14 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
         if not isinstance(values, dict):
             raise ConfigError(f"config section '{name}' must be a table")
         _apply(getattr(cfg, name), values, f"{name}.")
+    for (name, key), allowed in CHOICES.items():
+        value = getattr(getattr(cfg, name, None), key, None)
+        if value is not None and value not in allowed:
+            raise ConfigError(f"{name}.{key}: {value!r} is not one of {', '.join(allowed)}")
     return typing.cast(T, cfg)
+
+
+CHOICES: dict[tuple[str, str], tuple[str, ...]] = {("planner", "waypoints"): WAYPOINT_MODES}
 
 
 def dump_config(cfg: Any) -> str:

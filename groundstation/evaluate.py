@@ -30,6 +30,7 @@ from numpy.typing import NDArray
 from scipy import ndimage
 
 from common.cli import UserError, add_config_arguments, config_from_args
+from common.config import WAYPOINT_MODES
 
 COVERAGE_M = 0.3
 DRONE_RADIUS_M = 0.2
@@ -205,9 +206,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--weights", help="weights directory or combined file (default: planner.weights, else shipped)")
     parser.add_argument("--compare", action="append", default=[], metavar="NAME=TPNET.pt",
                         help="also evaluate this TPNet checkpoint (with the same TSNet), e.g. ablations; repeatable")
-    parser.add_argument("--waypoints", choices=["tsnet", "geodesic"], default="tsnet",
-                        help="waypoints from TSNet (the paper) or a shortest path to each proposal's far end")
-    parser.add_argument("--geodesic-too", action="store_true", help="also evaluate the main model with geodesic waypoints")
+    parser.add_argument("--waypoints", choices=WAYPOINT_MODES,
+                        help="waypoints from TSNet (the paper), TSNet checked and repaired, or a shortest path to each "
+                             "proposal's far end (default: planner.waypoints)")
+    parser.add_argument("--also-waypoints", default="", metavar="MODE[,MODE]",
+                        help="also evaluate the main model with these waypoint modes, e.g. tsnet,geodesic")
     parser.add_argument("--real-scenes", type=int, default=64, help="scenes per real map (0 = skip the real maps)")
     parser.add_argument("--max-test", type=int, default=0, help="evaluate at most this many test scenes (0 = all)")
     parser.add_argument("--out", default="runs/eval", help="directory for eval.md and eval.json")
@@ -235,17 +238,23 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = config_from_args(args)
     weights = args.weights or cfg.planner.weights or None
+    mode = args.waypoints or cfg.planner.waypoints
+    also = [m for m in args.also_waypoints.split(",") if m]
+    bad = [m for m in also if m not in WAYPOINT_MODES]
+    if bad:
+        raise UserError(f"--also-waypoints: unknown mode(s) {', '.join(bad)} (known: {', '.join(WAYPOINT_MODES)})")
+    radius_m = DRONE_RADIUS_M
     planners: dict[str, Any] = {}
     try:
         main_name = "shipped" if weights is None else "model"
-        planners[main_name] = Planner(weights, cfg.planner.device, waypoints=args.waypoints)
-        if args.geodesic_too:
-            planners[f"{main_name}+geodesic"] = Planner(weights, cfg.planner.device, waypoints="geodesic")
+        planners[f"{main_name}+{mode}"] = Planner(weights, cfg.planner.device, waypoints=mode, radius_m=radius_m)
+        for m in also:
+            planners[f"{main_name}+{m}"] = Planner(weights, cfg.planner.device, waypoints=m, radius_m=radius_m)
         for item in args.compare:
             if "=" not in item:
                 raise UserError(f"--compare {item!r}: expected NAME=TPNET.pt")
             name, path = item.split("=", 1)
-            planners[name] = Planner(weights, cfg.planner.device, tpnet=path, waypoints=args.waypoints)
+            planners[f"{name}+{mode}"] = Planner(weights, cfg.planner.device, tpnet=path, waypoints=mode, radius_m=radius_m)
     except CheckpointError as exc:
         raise UserError(str(exc)) from exc
     sets = [synthetic_test_set(args.data or cfg.train.data, args.max_test)]

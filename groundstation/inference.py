@@ -1,4 +1,8 @@
-"""The planner the ground station runs: TPNet for k proposals, then TSNet on all k in one batch.
+"""The planner the ground station runs: TPNet for k proposals, then waypoints for each.
+
+Waypoints (`planner.waypoints`): 'geodesic' by default (groundstation.refine: a shortest path to
+where each proposal leaves the map; TSNet only for proposals with no such path), 'tsnet' (the
+paper's TSNet on all k in one batch) or 'checked' (TSNet, colliding ones repaired geodesically).
 
 `Planner(weights=None)` loads the shipped checkpoints in groundstation/weights/ (tpnet.pt and
 tsnet.pt). `weights` may name another directory holding both files, or one combined file written
@@ -16,6 +20,7 @@ import torch
 from numpy.typing import NDArray
 from torch.nn.utils.fusion import fuse_conv_bn_eval
 
+from common.config import WAYPOINT_MODES
 from groundstation import checkpoints
 from groundstation.checkpoints import CheckpointError
 from groundstation.models.tpnet import traversable_probability
@@ -91,15 +96,18 @@ class Planner:
 
     def __init__(
         self, weights: str | Path | None = None, device: str = "cpu", tpnet: str | Path | None = None,
-        waypoints: str = "tsnet",
+        waypoints: str = "geodesic", radius_m: float = 0.2,
     ) -> None:
         """weights: directory with tpnet.pt + tsnet.pt, or a combined file (None: the shipped weights).
         tpnet: a TPNet checkpoint to use instead of the one in `weights` (ablations).
-        waypoints: 'tsnet' (the paper) or 'geodesic' (shortest path to each proposal's far end,
-        groundstation.refine; TSNet's output is the fallback)."""
-        if waypoints not in ("tsnet", "geodesic"):
-            raise ValueError(f"waypoints: expected 'tsnet' or 'geodesic', got {waypoints!r}")
+        waypoints: 'geodesic' (the default: a shortest path to where each proposal leaves the map,
+        groundstation.refine; TSNet's waypoints where no such path exists), 'tsnet' (the paper's
+        network for every proposal) or 'checked' (TSNet's, those that come within `radius_m` of an
+        obstacle replaced by the geodesic path in the same proposal)."""
+        if waypoints not in WAYPOINT_MODES:
+            raise ValueError(f"waypoints: expected one of {', '.join(WAYPOINT_MODES)}, got {waypoints!r}")
         self.waypoints = waypoints
+        self.radius_m = radius_m
         tp_ckpt, ts_ckpt, self.source = _resolve(weights)
         if tpnet is not None:
             tp_ckpt = checkpoints.load(tpnet, "tpnet")
@@ -134,6 +142,13 @@ class Planner:
             raise PlannerInputError("grids: channels occupied/free/unknown must be one-hot (exactly one set per cell)")
         return grids
 
+    def _tsnet(self, prob: torch.Tensor, occupied: torch.Tensor) -> NDArray[np.float32]:
+        """(M, H, W) proposals and occupied cells -> (M, T, 2) TSNet waypoints inside the grid."""
+        wps = self.tsnet(tsnet_input(prob, occupied))
+        wps[..., 0].clamp_(0.0, float(self.rows))
+        wps[..., 1].clamp_(0.0, float(self.cols))
+        return wps.cpu().numpy().astype(np.float32)
+
     @torch.inference_mode()
     def propose(self, grids: NDArray[np.uint8]) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float16]]:
         """grids (N, 4, H, W) uint8 -> waypoints (N, k, T, 2) float32 grid (row, col) from the top-left
@@ -146,15 +161,23 @@ class Planner:
         x = torch.from_numpy(g).to(self.device).float()
         out = self.tpnet(x)
         prob = traversable_probability(out["logits"])  # (N, k, H, W)
-        occupied = x[:, 0:1].expand(n, k, self.rows, self.cols).reshape(n * k, self.rows, self.cols)
-        wps = self.tsnet(tsnet_input(prob.reshape(n * k, self.rows, self.cols), occupied)).reshape(n, k, t, 2)
-        wps[..., 0].clamp_(0.0, float(self.rows))
-        wps[..., 1].clamp_(0.0, float(self.cols))
         scores = torch.sigmoid(out["conf_logits"])
-        wps_np = wps.cpu().numpy().astype(np.float32)
         prob_np = prob.cpu().numpy()
-        if self.waypoints == "geodesic":
+        if self.waypoints == "geodesic":  # TSNet only for the proposals the geodesic rule cannot serve
             from groundstation.refine import geodesic_waypoints
 
-            wps_np = np.stack([geodesic_waypoints(g[i], prob_np[i], wps_np[i]) for i in range(n)])
+            wps_np = np.stack([geodesic_waypoints(g[i], prob_np[i], np.full((k, t, 2), np.nan, np.float32))
+                               for i in range(n)])
+            missing = np.isnan(wps_np).any(axis=(2, 3))
+            if missing.any():
+                sel = torch.from_numpy(missing).to(self.device)
+                wps_np[missing] = self._tsnet(prob[sel], x[:, 0:1].expand(n, k, self.rows, self.cols)[sel])
+        else:
+            occupied = x[:, 0:1].expand(n, k, self.rows, self.cols).reshape(n * k, self.rows, self.cols)
+            wps_np = self._tsnet(prob.reshape(n * k, self.rows, self.cols), occupied).reshape(n, k, t, 2)
+        if self.waypoints == "checked":
+            from groundstation.refine import repair_colliding
+
+            radius_cells = self.radius_m / self.resolution_m
+            wps_np = np.stack([repair_colliding(g[i], prob_np[i], wps_np[i], radius_cells)[0] for i in range(n)])
         return wps_np, scores.cpu().numpy().astype(np.float32), prob_np.astype(np.float16)

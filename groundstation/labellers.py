@@ -351,18 +351,21 @@ def visibility_refine(trav: BoolGrid, path: FloatArray, corners: FloatArray) -> 
 
 
 def geodesic_paths(
-    trav: BoolGrid, start_rc: tuple[float, float], goals_rc: FloatArray
+    trav: BoolGrid, start_rc: tuple[float, float], goals_rc: FloatArray,
+    field: tuple[FloatArray, NDArray[np.int32]] | None = None, exact: bool = True,
 ) -> list[FloatArray | None]:
     """Shortest collision-free polyline from the drone to every goal (None where unreachable).
 
-    trav: (H, W) bool traversable cells; start_rc: drone (row, col); goals_rc: (G, 2).
+    trav: (H, W) bool traversable cells; start_rc: drone (row, col); goals_rc: (G, 2); field: the
+    caller's `geodesic_field(trav, start_rc)` if it has one (saves the Dijkstra); exact=False stops
+    at the line-of-sight shortcut of the cell path (within a few % of the length, ~3x cheaper).
     Each path (N, 2) starts exactly at start_rc and ends exactly at its goal.
     """
     start = _check_point(start_rc, trav.shape, "start_rc")
     goals = np.asarray(goals_rc, dtype=np.float64).reshape(-1, 2)
-    dist, pred = geodesic_field(trav, (float(start[0]), float(start[1])))
+    dist, pred = field if field is not None else geodesic_field(trav, (float(start[0]), float(start[1])))
     w = trav.shape[1]
-    corners = convex_corners(trav)
+    corners = convex_corners(trav) if exact else np.zeros((0, 2))
     out: list[FloatArray | None] = []
     for g in goals:
         g = _check_point(g, trav.shape, "goal")
@@ -373,9 +376,12 @@ def geodesic_paths(
         cells = _cell_path(pred, gi, w)
         cells[0], cells[-1] = start, g  # exact endpoints; they lie in the first / last cell
         taut = shortcut(trav, cells)
-        exact = visibility_refine(trav, cells, corners)
-        if exact is not None and path_length(exact) <= path_length(taut):
-            out.append(exact)
+        if not exact:
+            out.append(taut)
+            continue
+        refined = visibility_refine(trav, cells, corners)
+        if refined is not None and path_length(refined) <= path_length(taut):
+            out.append(refined)
         else:  # too many corners around the path: local pulling gets within a fraction of a cell
             out.append(pull_taut(trav, taut))
     return out

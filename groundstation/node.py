@@ -184,7 +184,8 @@ def run(args: argparse.Namespace) -> int:
 
         torch.set_num_threads(max(1, cfg.planner.threads))
         try:
-            model = Planner(cfg.planner.weights or None, device=cfg.planner.device, waypoints=cfg.planner.waypoints)
+            model = Planner(cfg.planner.weights or None, device=cfg.planner.device, waypoints=cfg.planner.waypoints,
+                            radius_m=cfg.pilot.drone_radius_m)
         except (CheckpointError, OSError, ValueError) as exc:
             raise UserError(f"cannot load the planner's weights: {exc}") from None
         viewer = None

@@ -1,23 +1,102 @@
-"""TPNet + geodesic: waypoints from a proposal by a shortest path, the paper's TSNet target rule.
+"""TPNet + geodesic: waypoints from a proposal by a shortest path to where the proposal leaves the map.
 
-The paper trains TSNet on an RRT* + B-spline path from the drone to the farthest high-probability
-cell of the proposal. This module computes that path directly (the paper's "TPNet + RRT*"
-baseline, with the exact geodesic labeller instead of RRT*): one Dijkstra from the drone per scene
-over cells with `clearance_cells` from obstacles (5.5 cells: a 0.2 m drone radius plus margin for
-segments that cross cell corners; a narrower 3-cell pass is tried where nothing is reachable),
-then per proposal the farthest reachable cell
-with probability >= `rel_threshold` x the proposal's peak (0.8: lower thresholds let a proposal's
-faint spill into a neighbouring way pull its end there), its shortest path, B-spline smoothed to
-T waypoints. Collision-free at that clearance by construction; slower than TSNet (milliseconds per
-scene on a CPU). Proposals with no reachable high-probability cell keep the fallback waypoints.
+The paper trains TSNet on an RRT* + B-spline path from the drone to the far end of the proposal.
+This module computes such a path directly (the paper's "TPNet + RRT*" baseline, with the exact
+geodesic labeller instead of RRT*), with one Dijkstra from the drone per scene over cells
+`clearance_cells` from obstacles (5.5 cells: a 0.2 m drone radius plus margin for segments that
+cross cell corners; a narrower 3-cell pass is tried where nothing is reachable).
+
+Where a proposal ends: a way to go leaves what the window knows, at the window's border or at
+unknown space, so a proposal's end candidates are the connected patches of its confident cells
+(>= `rel_threshold` of its peak) in that exit band, each represented by the cell nearest its
+probability-weighted centre. One proposal often spills into a second way, and two proposals often
+share one, so the ends are chosen jointly: candidates in order of probability mass, each head takes
+its own best candidate that is `separation_cells` from every end already taken; a head left without
+one takes the best free candidate of any head (a way another head saw second), else its own best.
+A head with no candidate ends at its farthest cell above `fallback_rel_threshold` of its peak. The
+chosen ends get shortest paths, B-spline smoothed to T waypoints: collision-free at that clearance
+by construction; slower than TSNet (milliseconds per scene on a CPU). Proposals with no reachable
+end keep the fallback waypoints. The thresholds were chosen on the validation split
+(`groundstation/weights/eval.md`).
+
+`repair_colliding` is the cheaper middle way (`planner.waypoints = 'checked'`): TSNet's waypoints
+are kept where they clear every obstacle by the drone radius (the eval's check) and only the others
+are replaced by the geodesic path in the same proposal, so the Dijkstra runs only in scenes where
+TSNet cut a corner.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from numpy.typing import NDArray
+from scipy import ndimage
 
 from groundstation import labellers as lab
+from groundstation.evaluate import collides
+
+Point = tuple[float, float]
+
+
+@dataclass(frozen=True)
+class EndParams:
+    rel_threshold: float = 0.5  # a proposal's confident cells: at least this share of its peak
+    edge_margin_cells: int = 3  # the window-border band where a way leaves the window
+    unknown_ring_cells: int = 3  # cells this close to unknown space are where a way leaves the map
+    min_dist_cells: float = 16.0  # ends nearer than 0.8 m of path are the camera's blind wedge, not a way
+    separation_cells: float = 20.0  # two ends closer than 1 m are one way (the goal labeller merges at 1 m too)
+    fallback_rel_threshold: float = 0.8  # no exit: the farthest cell above this share of the peak
+
+
+def exit_band(grid: NDArray[np.uint8], p: EndParams) -> NDArray[np.bool_]:
+    """(H, W) cells where a path leaves what the window knows: its border band and unknown's rim."""
+    _, h, w = grid.shape
+    m = p.edge_margin_cells
+    band = np.zeros((h, w), dtype=bool)
+    band[:m, :] = band[-m:, :] = band[:, :m] = band[:, -m:] = True
+    ring = ndimage.binary_dilation(lab.effective_unknown(grid), structure=np.ones((3, 3), bool),
+                                   iterations=p.unknown_ring_cells)
+    return band | ring
+
+
+def end_candidates(rel: NDArray[np.floating], dist: NDArray[np.float64], exits: NDArray[np.bool_],
+                   p: EndParams) -> list[tuple[float, int, Point]]:
+    """(mass, head, end) for every patch of a head's confident cells in the exit band, largest mass first.
+
+    rel (k, H, W): each proposal scaled to a peak of 1; dist (H, W): geodesic distance from the drone."""
+    out = []
+    usable = exits & np.isfinite(dist) & (dist >= p.min_dist_cells)
+    for head in range(rel.shape[0]):
+        labels, n = ndimage.label(usable & (rel[head] >= p.rel_threshold), structure=np.ones((3, 3), bool))
+        for patch in range(1, n + 1):
+            rr, cc = np.nonzero(labels == patch)
+            weights = rel[head, rr, cc].astype(np.float64)
+            centre = np.array([rr @ weights, cc @ weights]) / weights.sum()
+            j = int(np.argmin((rr - centre[0]) ** 2 + (cc - centre[1]) ** 2))
+            out.append((float(weights.sum()), head, (rr[j] + 0.5, cc[j] + 0.5)))
+    out.sort(key=lambda c: -c[0])
+    return out
+
+
+def choose_ends(cands: list[tuple[float, int, Point]], heads: list[int], taken: list[Point],
+                separation_cells: float) -> dict[int, Point]:
+    """One end per head from `end_candidates`, kept `separation_cells` apart where the candidates allow."""
+    ends: dict[int, Point] = {}
+
+    def free(q: Point) -> bool:
+        return all(np.hypot(q[0] - t[0], q[1] - t[1]) >= separation_cells for t in [*taken, *ends.values()])
+
+    for _, head, q in cands:  # each head's own ways first, the most confident ways first
+        if head in heads and head not in ends and free(q):
+            ends[head] = q
+    for head in heads:  # a head whose ways are all taken: a way another head saw, else its own best
+        if head in ends:
+            continue
+        spare = [q for _, _, q in cands if free(q)] or [q for _, h, q in cands if h == head]
+        if spare:
+            ends[head] = spare[0]
+    return ends
 
 
 def geodesic_waypoints(
@@ -25,41 +104,65 @@ def geodesic_waypoints(
     prob: NDArray[np.floating],
     fallback: NDArray[np.float32],
     clearances_cells: tuple[float, ...] = (5.5, 3.0),
-    rel_threshold: float = 0.8,  # tuned on the validation split: 0.5 -> 0.8 raised coverage 0.63 -> 0.68
+    params: EndParams | None = None,
+    taken: list[Point] | None = None,
 ) -> NDArray[np.float32]:
-    """grid (4, H, W) uint8, prob (k, H, W) traversable probability, fallback (k, T, 2) -> (k, T, 2) float32."""
+    """grid (4, H, W) uint8, prob (k, H, W) traversable probability, fallback (k, T, 2) -> (k, T, 2) float32.
+
+    taken: ends of other trajectories of the scene (row, col) that the chosen ends keep away from."""
+    p = params or EndParams()
     out = fallback.astype(np.float32).copy()
+    rel = prob / np.maximum(prob.reshape(prob.shape[0], -1).max(axis=1), 1e-6)[:, None, None]
+    exits = exit_band(grid, p)
     todo = list(range(prob.shape[0]))
+    ends: list[Point] = list(taken or [])
     for clearance in clearances_cells:
-        todo = _pass(grid, prob, out, todo, clearance, rel_threshold)
+        todo = _pass(grid, rel, exits, out, todo, ends, clearance, p)
         if not todo:
             break
     return out
 
 
-def _pass(grid: NDArray[np.uint8], prob: NDArray[np.floating], out: NDArray[np.float32], todo: list[int],
-          clearance_cells: float, rel_threshold: float) -> list[int]:
-    """Fill out[k] for the proposals in `todo` that reach a high-probability cell; returns the rest."""
+def _pass(grid: NDArray[np.uint8], rel: NDArray[np.floating], exits: NDArray[np.bool_], out: NDArray[np.float32],
+          todo: list[int], ends: list[Point], clearance_cells: float, p: EndParams) -> list[int]:
+    """Fill out[k] for the heads in `todo` that reach an end at this clearance; returns the rest."""
     _, h, w = grid.shape
     start = (h / 2.0, w / 2.0)
     trav = lab.scene_traversable(grid, start, clearance_cells)
-    dist, _ = lab.geodesic_field(trav, start)
-    reachable = np.isfinite(dist)
-    space = lab.scene_traversable(grid, start, clearance_cells * 0.75)  # smoothing may use a little of the margin
-    goals: list[tuple[int, NDArray[np.float64]]] = []
-    for k in todo:
-        cand = reachable & (prob[k] >= rel_threshold * float(prob[k].max()))
-        if not cand.any():
-            continue
-        flat = np.where(cand, dist, -np.inf).reshape(-1)
-        gi = int(flat.argmax())
-        goals.append((k, np.array([gi // w + 0.5, gi % w + 0.5])))
+    dist, pred = lab.geodesic_field(trav, start)
+    chosen = choose_ends(end_candidates(rel[todo], dist, exits, p), list(range(len(todo))), ends, p.separation_cells)
+    goals: list[tuple[int, Point]] = [(todo[i], q) for i, q in chosen.items()]
+    for i, k in enumerate(todo):
+        cand = np.isfinite(dist) & (rel[k] >= p.fallback_rel_threshold)
+        if i not in chosen and cand.any():
+            gi = int(np.where(cand, dist, -np.inf).reshape(-1).argmax())
+            goals.append((k, (gi // w + 0.5, gi % w + 0.5)))
     if not goals:
         return todo
     done = set()
-    paths = lab.geodesic_paths(trav, start, np.stack([g for _, g in goals]))
-    for (k, _), path in zip(goals, paths, strict=True):
+    space = lab.scene_traversable(grid, start, clearance_cells * 0.75)  # smoothing may use a little of the margin
+    paths = lab.geodesic_paths(trav, start, np.array([q for _, q in goals]), field=(dist, pred), exact=False)
+    for (k, q), path in zip(goals, paths, strict=True):
         if path is not None and len(path) >= 2:
             out[k] = lab.smooth_waypoints(space, path, out.shape[1]).astype(np.float32)
+            ends.append(q)
             done.add(k)
     return [k for k in todo if k not in done]
+
+
+def repair_colliding(
+    grid: NDArray[np.uint8], prob: NDArray[np.floating], waypoints: NDArray[np.float32], radius_cells: float,
+) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
+    """grid (4, H, W), prob (k, H, W), waypoints (k, T, 2) -> (waypoints, repaired (k,) bool).
+
+    Proposals whose polyline comes within `radius_cells` of an occupied cell get `geodesic_waypoints`
+    (ends kept apart from the kept trajectories' ends; where no end is reachable the original stays,
+    flagged repaired=False)."""
+    clearance = ndimage.distance_transform_edt(grid[lab.OCC] == 0)
+    bad = np.array([collides(w, clearance, radius_cells) for w in waypoints], dtype=bool)
+    out = waypoints.astype(np.float32).copy()
+    if bad.any():
+        kept: list[Point] = [(float(w[-1, 0]), float(w[-1, 1])) for w in waypoints[~bad]]
+        out[bad] = geodesic_waypoints(grid, prob[bad], out[bad], taken=kept)
+    repaired = bad & np.any(out != waypoints, axis=(1, 2))
+    return out, repaired

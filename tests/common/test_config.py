@@ -34,6 +34,7 @@ def test_file_and_override(tmp_path):
         ("transport.multicast_scouting=1", "expected bool"),
         ("map.rows", "section.key=value"),
         ("transport.listen=[1]", r"listen\[0\]"),
+        ("planner.waypoints='astar'", "planner.waypoints: 'astar' is not one of tsnet, checked, geodesic"),
     ],
 )
 def test_bad_overrides(override, match):

@@ -79,12 +79,17 @@ class TestSceneMetrics:
 def test_eval_cli_on_a_tiny_dataset(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     data = nf.write_dataset(tmp_path / "data", n_train=2, n_val=2, n_test=6)
     out = tmp_path / "eval"
-    assert main(["eval", "--data", str(data), "--real-scenes", "0", "--out", str(out)]) == 0
+    assert main(["eval", "--data", str(data), "--real-scenes", "0", "--out", str(out), "--waypoints", "tsnet",
+                 "--also-waypoints", "checked"]) == 0
     res = json.loads((out / "eval.json").read_text())
-    s = res["synthetic"]["shipped"]
+    assert list(res["synthetic"]) == ["shipped+tsnet", "shipped+checked"]  # --waypoints first
+    assert res["synthetic"]["shipped+checked"]["collision_rate"] <= res["synthetic"]["shipped+tsnet"]["collision_rate"]
+    s = res["synthetic"]["shipped+tsnet"]
     assert s["scenes"] == 6 and 0.0 <= s["coverage"] <= 1.0 and 0.0 <= s["collision_rate"] <= 1.0
     assert sum(s["head_wins"]) == s["gt_paths"]
     assert "| minFDE_k_m |" in (out / "eval.md").read_text()
     assert main(["eval", "--data", str(tmp_path / "none"), "--real-scenes", "0", "--out", str(out)]) == 2
     assert main(["eval", "--data", str(data), "--compare", "oops", "--real-scenes", "0"]) == 2
     assert "NAME=TPNET.pt" in capsys.readouterr().err
+    assert main(["eval", "--data", str(data), "--also-waypoints", "tsnet,astar", "--real-scenes", "0"]) == 2
+    assert "unknown mode(s) astar" in capsys.readouterr().err

@@ -22,7 +22,7 @@ def test_describe_prints_the_model_as_json(capsys: pytest.CaptureFixture[str]) -
     assert d["resolution_m"] == pytest.approx(0.05)
 
 
-@pytest.mark.parametrize("waypoints", ["tsnet", "geodesic"])
+@pytest.mark.parametrize("waypoints", ["tsnet", "checked", "geodesic"])
 def test_x_junction_is_collision_free_and_diverse(tmp_path: Path, waypoints: str) -> None:
     out = tmp_path / "out.npz"
     assert main(["propose", str(EXAMPLE), "--out", str(out), "--waypoints", waypoints]) == 0

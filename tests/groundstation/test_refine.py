@@ -1,4 +1,5 @@
-"""TPNet + geodesic waypoints: collision-free at the drone radius, follows the proposal, falls back cleanly."""
+"""TPNet + geodesic waypoints: collision-free at the drone radius, follows the proposal, falls back cleanly;
+the checked mode repairs only the waypoints that collide."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import numpy as np
 from scipy import ndimage
 
 from groundstation.evaluate import collides
-from groundstation.refine import geodesic_waypoints
+from groundstation.refine import choose_ends, geodesic_waypoints, repair_colliding
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # --import-mode=importlib: sibling helper by path
 import nets_fixtures as nf  # noqa: E402
@@ -50,3 +51,42 @@ def test_faint_spill_into_another_way_does_not_move_the_end() -> None:
         prob[0] = np.maximum(prob[0], np.where(way, level, 0.0))
     wps = geodesic_waypoints(grid, prob, np.full((1, 16, 2), 64.0, np.float32))
     assert np.linalg.norm(wps[0, -1] - scene["goals"][1]) < 8.0
+
+
+def test_two_proposals_sharing_a_way_end_in_different_ways() -> None:
+    scene = nf.make_scene("x", half_width=10)
+    grid = scene["grids"]
+    ways = [ndimage.binary_dilation(scene["path_masks"][g], iterations=3) for g in range(3)]
+    prob = np.zeros((2, 128, 128), np.float32)
+    prob[0] = np.maximum(np.where(ways[0], 1.0, 0.0), np.where(ways[1], 0.6, 0.0))  # left, spilling straight on
+    prob[1] = np.where(ways[0], 1.0, 0.0)  # left only
+    wps = geodesic_waypoints(grid, prob, np.full((2, 16, 2), 64.0, np.float32))
+    ends = wps[:, -1]
+    exits = [int(np.argmin(np.linalg.norm(scene["goals"] - e, axis=1))) for e in ends]
+    assert sorted(exits) == [0, 1], (ends, scene["goals"])  # left and straight on, not left twice
+    assert all(np.linalg.norm(scene["goals"][x] - e) < 8.0 for x, e in zip(exits, ends, strict=True))
+
+
+def test_choose_ends_keeps_ends_apart_where_it_can() -> None:
+    cands = [(5.0, 0, (10.0, 10.0)), (4.0, 1, (10.0, 12.0)), (3.0, 0, (50.0, 50.0))]
+    assert choose_ends(cands, [0, 1], [], 10.0) == {0: (10.0, 10.0), 1: (50.0, 50.0)}  # head 1 takes head 0's spare way
+    assert choose_ends(cands[:2], [0, 1], [], 10.0) == {0: (10.0, 10.0), 1: (10.0, 12.0)}  # nothing spare: its own
+    assert choose_ends(cands, [1], [(10.0, 11.0)], 10.0) == {1: (50.0, 50.0)}  # away from ends already taken
+    assert choose_ends([], [0], [], 10.0) == {}
+
+
+def test_repair_replaces_only_colliding_waypoints() -> None:
+    scene = nf.make_scene("x", half_width=10)
+    grid = scene["grids"]
+    prob = np.zeros((2, 128, 128), np.float32)
+    for k, g in enumerate((1, 0)):  # straight on, left
+        prob[k] = ndimage.binary_dilation(scene["path_masks"][g], iterations=3)
+    clearance = ndimage.distance_transform_edt(grid[0] == 0)
+    good = scene["waypoints"][1].astype(np.float32)  # ground truth straight on: clear of the walls
+    cut = np.linspace([64.0, 64.0], scene["goals"][0], 16).astype(np.float32)  # to the left exit through a corner
+    assert not collides(good, clearance, 4.0) and collides(cut, clearance, 4.0)
+    wps, repaired = repair_colliding(grid, prob, np.stack([good, cut]), 4.0)
+    assert repaired.tolist() == [False, True]
+    assert np.array_equal(wps[0], good)
+    assert not collides(wps[1], clearance, 4.0)
+    assert np.linalg.norm(wps[1, -1] - scene["goals"][0]) < 8.0  # still the way the proposal goes
