@@ -16,8 +16,10 @@ one takes the best free candidate of any head (a way another head saw second), e
 A head with no candidate ends at its farthest cell above `fallback_rel_threshold` of its peak. The
 chosen ends get shortest paths, B-spline smoothed to T waypoints: collision-free at that clearance
 by construction; slower than TSNet (milliseconds per scene on a CPU). Proposals with no reachable
-end keep the fallback waypoints. The thresholds were chosen on the validation split
-(`groundstation/weights/eval.md`).
+end keep the fallback waypoints. The thresholds were chosen on the validation splits (synthetic, and
+real-map scenes of the maps' validation region; `groundstation/weights/eval.md`). Scored against
+ground truth this rule lifts coverage over the farthest-cell rule on every split, and it is not the
+labeller in disguise: fed uniform proposals instead of TPNet's it covers less than half the goals.
 
 `repair_colliding` is the cheaper middle way (`planner.waypoints = 'checked'`): TSNet's waypoints
 are kept where they clear every obstacle by the drone radius (the eval's check) and only the others
@@ -41,9 +43,11 @@ Point = tuple[float, float]
 
 @dataclass(frozen=True)
 class EndParams:
-    rel_threshold: float = 0.5  # a proposal's confident cells: at least this share of its peak
+    rel_threshold: float = 0.6  # a proposal's confident cells: at least this share of its peak
     edge_margin_cells: int = 3  # the window-border band where a way leaves the window
-    unknown_ring_cells: int = 3  # cells this close to unknown space are where a way leaves the map
+    unknown_ring_cells: int = 2  # cells this close to unknown space are where a way leaves the map
+    # (traversable cells keep 1.5 cells off unknown, so 1 would mean the window border only; 3 picked up
+    # the camera's field-of-view edges on the real maps as ends)
     min_dist_cells: float = 16.0  # ends nearer than 0.8 m of path are the camera's blind wedge, not a way
     separation_cells: float = 20.0  # two ends closer than 1 m are one way (the goal labeller merges at 1 m too)
     fallback_rel_threshold: float = 0.8  # no exit: the farthest cell above this share of the peak
