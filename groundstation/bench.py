@@ -98,8 +98,8 @@ def run_planners(args: argparse.Namespace) -> int:
     opts = options_from_args(args)
     try:
         opts.check()
-        planner = Planner(args.weights or cfg.planner.weights or None, cfg.planner.device, waypoints=cfg.planner.waypoints,
-                          radius_m=cfg.pilot.drone_radius_m)
+        # the paper's pipeline, as the benchmark's tables name it (geodesic waypoints: pytest -m bench)
+        planner = Planner(args.weights or cfg.planner.weights or None, cfg.planner.device, waypoints="tsnet")
         data = args.data
         if data is None and (Path(cfg.train.data) / "manifest.json").is_file():
             data = cfg.train.data
