@@ -84,14 +84,18 @@ def traversable(grid: NDArray[np.uint8], clearance_cells: float = 2.0) -> BoolGr
 
     grid: (4, H, W) one-hot occupied/free/unknown + track. Returns (H, W) bool.
     """
+    return traversable_levels(grid, (clearance_cells,))[0]
+
+
+def traversable_levels(grid: NDArray[np.uint8], clearances_cells: tuple[float, ...]) -> list[BoolGrid]:
+    """`traversable` at several clearances, sharing the distance transforms (one per clearance)."""
     g = check_grid(grid)
-    out = open_space(g)
+    base = open_space(g)
     unknown = effective_unknown(g)
     if unknown.any():
-        out &= ndimage.distance_transform_edt(~unknown) > UNKNOWN_CLEARANCE_CELLS
-    if clearance_cells > 0:
-        out &= ndimage.distance_transform_edt(g[OCC] == 0) > clearance_cells
-    return out
+        base &= ndimage.distance_transform_edt(~unknown) > UNKNOWN_CLEARANCE_CELLS
+    wall_dist = ndimage.distance_transform_edt(g[OCC] == 0) if any(c > 0 for c in clearances_cells) else None
+    return [base & (wall_dist > c) if c > 0 and wall_dist is not None else base.copy() for c in clearances_cells]
 
 
 def with_start_area(trav: BoolGrid, free: BoolGrid, start_rc: tuple[float, float], radius_cells: float) -> BoolGrid:
@@ -115,7 +119,14 @@ def start_area(grid: NDArray[np.uint8], start_rc: tuple[float, float], radius_ce
 
 def scene_traversable(grid: NDArray[np.uint8], start_rc: tuple[float, float], clearance_cells: float = 2.0) -> BoolGrid:
     """The space labels are planned in: `traversable` plus the drone's start area (radius clearance + 1)."""
-    return traversable(grid, clearance_cells) | start_area(grid, start_rc, clearance_cells + 1.0)
+    return scene_traversable_levels(grid, start_rc, (clearance_cells,))[0]
+
+
+def scene_traversable_levels(grid: NDArray[np.uint8], start_rc: tuple[float, float],
+                             clearances_cells: tuple[float, ...]) -> list[BoolGrid]:
+    """`scene_traversable` at several clearances, computed together."""
+    levels = traversable_levels(grid, clearances_cells)
+    return [t | start_area(grid, start_rc, c + 1.0) for t, c in zip(levels, clearances_cells, strict=True)]
 
 
 def scene_open(grid: NDArray[np.uint8], start_rc: tuple[float, float], clearance_cells: float = 2.0) -> BoolGrid:

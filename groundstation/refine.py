@@ -132,7 +132,8 @@ def _pass(grid: NDArray[np.uint8], rel: NDArray[np.floating], exits: NDArray[np.
     """Fill out[k] for the heads in `todo` that reach an end at this clearance; returns the rest."""
     _, h, w = grid.shape
     start = (h / 2.0, w / 2.0)
-    trav = lab.scene_traversable(grid, start, clearance_cells)
+    # the space smoothing may use keeps a little less margin
+    trav, space = lab.scene_traversable_levels(grid, start, (clearance_cells, clearance_cells * 0.75))
     dist, pred = lab.geodesic_field(trav, start)
     chosen = choose_ends(end_candidates(rel[todo], dist, exits, p), list(range(len(todo))), ends, p.separation_cells)
     goals: list[tuple[int, Point]] = [(todo[i], q) for i, q in chosen.items()]
@@ -144,7 +145,6 @@ def _pass(grid: NDArray[np.uint8], rel: NDArray[np.floating], exits: NDArray[np.
     if not goals:
         return todo
     done = set()
-    space = lab.scene_traversable(grid, start, clearance_cells * 0.75)  # smoothing may use a little of the margin
     paths = lab.geodesic_paths(trav, start, np.array([q for _, q in goals]), field=(dist, pred), exact=False)
     for (k, q), path in zip(goals, paths, strict=True):
         if path is not None and len(path) >= 2:
