@@ -126,7 +126,7 @@ class PlannerConfig:
     weights: str = opt("", "TPNet+TSNet checkpoint; empty = the shipped weights")
     device: str = opt("cpu", "torch device for inference")
     threads: int = opt(1, "torch CPU threads; 1 because several threads on busy cores are ~80x slower here")
-    waypoints: str = opt("geodesic", "'tsnet' (the paper's network), 'checked' (TSNet's; colliding ones replaced by 'geodesic') or 'geodesic' (shortest path inside each proposal)")
+    waypoints: str = opt("tsnet", "'tsnet' (the paper's network), 'checked' (TSNet's; colliding ones replaced by 'geodesic') or 'geodesic' (shortest path inside each proposal)")
     policy: str = opt("explore", "'explore' (prefer unknown, avoid track) or 'route' (follow operator route)")
     stale_map_s: float = opt(0.5, "maps older than this on arrival are dropped and counted")
 

@@ -1,8 +1,8 @@
 """The planner the ground station runs: TPNet for k proposals, then waypoints for each.
 
-Waypoints (`planner.waypoints`): 'geodesic' by default (groundstation.refine: a shortest path to
-where each proposal leaves the map; TSNet only for proposals with no such path), 'tsnet' (the
-paper's TSNet on all k in one batch) or 'checked' (TSNet, colliding ones repaired geodesically).
+Waypoints (`planner.waypoints`): 'tsnet' by default (the paper's TSNet on all k in one batch),
+'geodesic' (groundstation.refine: a shortest path to where each proposal leaves the map; TSNet only
+for proposals with no such path) or 'checked' (TSNet, colliding ones repaired geodesically).
 
 `Planner(weights=None)` loads the shipped checkpoints in groundstation/weights/ (tpnet.pt and
 tsnet.pt). `weights` may name another directory holding both files, or one combined file written
@@ -96,13 +96,13 @@ class Planner:
 
     def __init__(
         self, weights: str | Path | None = None, device: str = "cpu", tpnet: str | Path | None = None,
-        waypoints: str = "geodesic", radius_m: float = 0.2,
+        waypoints: str = "tsnet", radius_m: float = 0.2,
     ) -> None:
         """weights: directory with tpnet.pt + tsnet.pt, or a combined file (None: the shipped weights).
         tpnet: a TPNet checkpoint to use instead of the one in `weights` (ablations).
-        waypoints: 'geodesic' (the default: a shortest path to where each proposal leaves the map,
-        groundstation.refine; TSNet's waypoints where no such path exists), 'tsnet' (the paper's
-        network for every proposal) or 'checked' (TSNet's, those that come within `radius_m` of an
+        waypoints: 'tsnet' (the default: the paper's network for every proposal), 'geodesic' (a
+        shortest path to where each proposal leaves the map, groundstation.refine; TSNet's waypoints
+        where no such path exists) or 'checked' (TSNet's, those that come within `radius_m` of an
         obstacle replaced by the geodesic path in the same proposal)."""
         if waypoints not in WAYPOINT_MODES:
             raise ValueError(f"waypoints: expected one of {', '.join(WAYPOINT_MODES)}, got {waypoints!r}")

@@ -52,8 +52,8 @@ def test_geodesic_mode_falls_back_to_tsnet_where_nothing_is_reachable(planner: P
     grids = nf.make_arrays(2)["grids"].copy()
     grids[1, :3] = 0
     grids[1, 0] = 1  # the second scene is all wall: no shortest path anywhere, TSNet's waypoints stay
-    geo = planner.propose(grids)[0]
-    tsnet = Planner(waypoints="tsnet").propose(grids)[0]
+    geo = Planner(waypoints="geodesic").propose(grids)[0]
+    tsnet = planner.propose(grids)[0]
     assert np.isfinite(geo).all()
     assert np.allclose(geo[1], tsnet[1], atol=1e-4)
     assert not np.allclose(geo[0], tsnet[0], atol=1e-2)  # the open scene got geodesic paths
@@ -146,12 +146,12 @@ def _bench_x_junction_one_thread(benchmark, planner: Planner) -> np.ndarray:  # 
 
 
 @pytest.mark.bench
-def test_bench_propose_tsnet_one_thread(benchmark) -> None:  # type: ignore[no-untyped-def]
-    """TPNet + TSNet for k = 4 on one 128 x 128 grid (target: well under 30 ms on one core)."""
-    assert _bench_x_junction_one_thread(benchmark, Planner(waypoints="tsnet")).shape == (1, 4, 16, 2)
+def test_bench_propose_tsnet_one_thread(benchmark, planner: Planner) -> None:  # type: ignore[no-untyped-def]
+    """TPNet + TSNet (the default) for k = 4 on one 128 x 128 grid (target: well under 30 ms on one core)."""
+    assert _bench_x_junction_one_thread(benchmark, planner).shape == (1, 4, 16, 2)
 
 
 @pytest.mark.bench
-def test_bench_propose_geodesic_one_thread(benchmark, planner: Planner) -> None:  # type: ignore[no-untyped-def]
-    """The default, geodesic waypoints (TPNet + shortest paths): the cost of collision-free by construction."""
-    assert _bench_x_junction_one_thread(benchmark, planner).shape == (1, 4, 16, 2)
+def test_bench_propose_geodesic_one_thread(benchmark) -> None:  # type: ignore[no-untyped-def]
+    """Geodesic waypoints (TPNet + shortest paths): the cost of collision-free by construction."""
+    assert _bench_x_junction_one_thread(benchmark, Planner(waypoints="geodesic")).shape == (1, 4, 16, 2)
