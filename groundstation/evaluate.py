@@ -243,18 +243,17 @@ def run(args: argparse.Namespace) -> int:
     bad = [m for m in also if m not in WAYPOINT_MODES]
     if bad:
         raise UserError(f"--also-waypoints: unknown mode(s) {', '.join(bad)} (known: {', '.join(WAYPOINT_MODES)})")
-    radius_m = DRONE_RADIUS_M
     planners: dict[str, Any] = {}
     try:
         main_name = "shipped" if weights is None else "model"
-        planners[f"{main_name}+{mode}"] = Planner(weights, cfg.planner.device, waypoints=mode, radius_m=radius_m)
+        planners[f"{main_name}+{mode}"] = Planner(weights, cfg.planner.device, waypoints=mode, radius_m=DRONE_RADIUS_M)
         for m in also:
-            planners[f"{main_name}+{m}"] = Planner(weights, cfg.planner.device, waypoints=m, radius_m=radius_m)
+            planners[f"{main_name}+{m}"] = Planner(weights, cfg.planner.device, waypoints=m, radius_m=DRONE_RADIUS_M)
         for item in args.compare:
             if "=" not in item:
                 raise UserError(f"--compare {item!r}: expected NAME=TPNET.pt")
             name, path = item.split("=", 1)
-            planners[f"{name}+{mode}"] = Planner(weights, cfg.planner.device, tpnet=path, waypoints=mode, radius_m=radius_m)
+            planners[f"{name}+{mode}"] = Planner(weights, cfg.planner.device, tpnet=path, waypoints=mode, radius_m=DRONE_RADIUS_M)
     except CheckpointError as exc:
         raise UserError(str(exc)) from exc
     sets = [synthetic_test_set(args.data or cfg.train.data, args.max_test)]

@@ -88,7 +88,7 @@ def traversable(grid: NDArray[np.uint8], clearance_cells: float = 2.0) -> BoolGr
 
 
 def traversable_levels(grid: NDArray[np.uint8], clearances_cells: tuple[float, ...]) -> list[BoolGrid]:
-    """`traversable` at several clearances, sharing the distance transforms (one per clearance)."""
+    """`traversable` at several clearances from one unknown and one wall distance transform."""
     g = check_grid(grid)
     base = open_space(g)
     unknown = effective_unknown(g)
