@@ -8,8 +8,10 @@ cross cell corners; a narrower 3-cell pass is tried where nothing is reachable).
 
 Where a proposal ends: a way to go leaves what the window knows, at the window's border or at
 unknown space, so a proposal's end candidates are the connected patches of its confident cells
-(>= `rel_threshold` of its peak) in that exit band, each represented by the cell nearest its
-probability-weighted centre. One proposal often spills into a second way, and two proposals often
+(>= `rel_threshold` of its peak) in that exit band. A patch's end is picked as the goal labeller
+picks a goal in a cluster (`groundstation.goals`): among its cells with near-best clearance (the
+middle of the doorway, not the side the heat leans to), the one nearest the patch's
+probability-weighted bearing from the drone, farthest on ties. One proposal often spills into a second way, and two proposals often
 share one, so the ends are chosen jointly: candidates in order of probability mass, each head takes
 its own best candidate that is `separation_cells` from every end already taken; a head left without
 one takes the best free candidate of any head (a way another head saw second), else its own best.
@@ -37,6 +39,7 @@ from scipy import ndimage
 
 from groundstation import labellers as lab
 from groundstation.evaluate import collides
+from groundstation.goals import bearing_rad
 
 Point = tuple[float, float]
 
@@ -51,6 +54,8 @@ class EndParams:
     min_dist_cells: float = 16.0  # ends nearer than 0.8 m of path are the camera's blind wedge, not a way
     separation_cells: float = 20.0  # two ends closer than 1 m are one way (the goal labeller merges at 1 m too)
     fallback_rel_threshold: float = 0.8  # no exit: the farthest cell above this share of the peak
+    good_clearance_frac: float = 0.7  # a patch's end cells: clearance within this share of the patch's best
+    clearance_cap_cells: float = 6.0  # more clearance than this does not make a better end
 
 
 def exit_band(grid: NDArray[np.uint8], p: EndParams) -> NDArray[np.bool_]:
@@ -65,19 +70,26 @@ def exit_band(grid: NDArray[np.uint8], p: EndParams) -> NDArray[np.bool_]:
 
 
 def end_candidates(rel: NDArray[np.floating], dist: NDArray[np.float64], exits: NDArray[np.bool_],
-                   p: EndParams) -> list[tuple[float, int, Point]]:
+                   clearance: NDArray[np.float64], p: EndParams) -> list[tuple[float, int, Point]]:
     """(mass, head, end) for every patch of a head's confident cells in the exit band, largest mass first.
 
-    rel (k, H, W): each proposal scaled to a peak of 1; dist (H, W): geodesic distance from the drone."""
+    rel (k, H, W): each proposal scaled to a peak of 1; dist (H, W): geodesic distance from the drone;
+    clearance (H, W): distance from the edge of the traversable space, in cells."""
     out = []
+    h, w = dist.shape
     usable = exits & np.isfinite(dist) & (dist >= p.min_dist_cells)
     for head in range(rel.shape[0]):
         labels, n = ndimage.label(usable & (rel[head] >= p.rel_threshold), structure=np.ones((3, 3), bool))
         for patch in range(1, n + 1):
             rr, cc = np.nonzero(labels == patch)
             weights = rel[head, rr, cc].astype(np.float64)
-            centre = np.array([rr @ weights, cc @ weights]) / weights.sum()
-            j = int(np.argmin((rr - centre[0]) ** 2 + (cc - centre[1]) ** 2))
+            clear = np.minimum(clearance[rr, cc], p.clearance_cap_cells)
+            good = clear >= p.good_clearance_frac * clear.max()
+            bearings = bearing_rad(np.stack([rr + 0.5, cc + 0.5], axis=1), (h / 2.0, w / 2.0))
+            mid = np.arctan2(np.sin(bearings[good]) @ weights[good], np.cos(bearings[good]) @ weights[good])
+            off = np.where(good, np.abs((bearings - mid + np.pi) % (2 * np.pi) - np.pi), np.inf)
+            near = np.flatnonzero(off <= off.min() + 0.02)  # ~1 cell at 50 cells: ties, the farthest wins
+            j = int(near[np.argmax(dist[rr[near], cc[near]])])
             out.append((float(weights.sum()), head, (rr[j] + 0.5, cc[j] + 0.5)))
     out.sort(key=lambda c: -c[0])
     return out
@@ -135,7 +147,8 @@ def _pass(grid: NDArray[np.uint8], rel: NDArray[np.floating], exits: NDArray[np.
     # the space smoothing may use keeps a little less margin
     trav, space = lab.scene_traversable_levels(grid, start, (clearance_cells, clearance_cells * 0.75))
     dist, pred = lab.geodesic_field(trav, start)
-    chosen = choose_ends(end_candidates(rel[todo], dist, exits, p), list(range(len(todo))), ends, p.separation_cells)
+    cands = end_candidates(rel[todo], dist, exits, ndimage.distance_transform_edt(trav), p)
+    chosen = choose_ends(cands, list(range(len(todo))), ends, p.separation_cells)
     goals: list[tuple[int, Point]] = [(todo[i], q) for i, q in chosen.items()]
     for i, k in enumerate(todo):
         cand = np.isfinite(dist) & (rel[k] >= p.fallback_rel_threshold)

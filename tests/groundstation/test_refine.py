@@ -10,7 +10,7 @@ import numpy as np
 from scipy import ndimage
 
 from groundstation.evaluate import collides
-from groundstation.refine import choose_ends, geodesic_waypoints, repair_colliding
+from groundstation.refine import EndParams, choose_ends, end_candidates, geodesic_waypoints, repair_colliding
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # --import-mode=importlib: sibling helper by path
 import nets_fixtures as nf  # noqa: E402
@@ -65,6 +65,22 @@ def test_two_proposals_sharing_a_way_end_in_different_ways() -> None:
     exits = [int(np.argmin(np.linalg.norm(scene["goals"] - e, axis=1))) for e in ends]
     assert sorted(exits) == [0, 1], (ends, scene["goals"])  # left and straight on, not left twice
     assert all(np.linalg.norm(scene["goals"][x] - e) < 8.0 for x, e in zip(exits, ends, strict=True))
+
+
+def test_end_of_a_patch_is_where_the_labeller_would_put_a_goal() -> None:
+    rr, cc = np.mgrid[:128, :128]
+    dist = np.hypot(rr + 0.5 - 64.0, cc + 0.5 - 64.0)  # open space: geodesic = straight-line distance
+    exits = np.zeros((128, 128), bool)
+    exits[:3, :] = True  # the top border band
+    rel = np.zeros((1, 128, 128))
+    rel[0, :3, 40:71] = 1.0  # one patch leaving the window, cols 40..70
+    clearance = np.full((128, 128), 6.0)
+    clearance[:, 40:51] = 1.0  # ... whose left part hugs a wall
+    [(mass, head, end)] = end_candidates(rel, dist, exits, clearance, EndParams())
+    assert (mass, head) == (93.0, 0)
+    # not the patch's centroid (row 1.5, col 55.5): the middle bearing of the cells with good clearance,
+    # on the outermost row
+    assert end[0] == 0.5 and abs(end[1] - 61.0) <= 1.5, end
 
 
 def test_choose_ends_keeps_ends_apart_where_it_can() -> None:
