@@ -133,7 +133,7 @@ class PlannerConfig:
 
 @dataclass
 class TrainConfig:
-    data: str = opt("data/train", "dataset root from `forkpath datagen` (its datagen.out default)")
+    data: str = opt("data/train", "dataset root from `forkpath datagen` (its datagen.out default); several: comma-separated")
     out: str = opt("runs/train", "run directory: last.pt (resumable), best.pt (weights only), metrics.jsonl")
     seed: int = opt(0, "seeds torch, the data order and the goal draws")
     epochs: int = opt(40, "upper bound on epochs; time_budget_s usually ends a CPU run first")

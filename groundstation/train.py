@@ -94,25 +94,42 @@ class Split:
 
 
 def load_split(root: str, split: str, limit: int = 0) -> tuple[Split, dict[str, Any]]:
-    """Read a split of a `forkpath datagen` dataset into memory -> (Split, grid {rows, cols, resolution_m})."""
+    """Read a split of `forkpath datagen` datasets into memory -> (Split, grid {rows, cols, resolution_m}).
+
+    root: one dataset directory, or several separated by commas (their splits are concatenated in
+    that order; they must share the grid)."""
     from groundstation.dataset import DatasetError, ShardDataset, read_shard  # owned by datagen
 
-    try:
-        ds = ShardDataset(root, split)
-        parts: list[dict[str, np.ndarray]] = []
-        total = 0
-        for shard in ds.shards:  # whole shards at once: far faster than item by item
-            if limit > 0 and total >= limit:
-                break
-            parts.append(read_shard(shard))
-            total += len(parts[-1]["grids"])
-    except DatasetError as exc:
-        raise UserError(str(exc)) from exc
+    roots = [r.strip() for r in root.split(",") if r.strip()]
+    if not roots:
+        raise UserError("no dataset given (train.data is empty)")
+    parts: list[dict[str, np.ndarray]] = []
+    grids: list[tuple[str, dict[str, Any]]] = []
+    total = 0
+    for one in roots:
+        try:
+            ds = ShardDataset(one, split)
+            n_before = len(parts)
+            for shard in ds.shards:  # whole shards at once: far faster than item by item
+                if limit > 0 and total >= limit:
+                    break
+                parts.append(read_shard(shard))
+                total += len(parts[-1]["grids"])
+        except DatasetError as exc:
+            raise UserError(str(exc)) from exc
+        if len(parts) > n_before:
+            grids.append((one, grid_from_manifest(ds.manifest, parts[-1]["grids"].shape[2:])))
     if total == 0:
         raise UserError(f"dataset {root} has no '{split}' samples")
+    for one, grid in grids[1:]:
+        if grid != grids[0][1]:
+            raise UserError(f"datasets {grids[0][0]} and {one} have different grids: {grids[0][1]} vs {grid}")
     keys = ("grids", "path_masks", "waypoints", "n_goals")
-    arrays = {k: np.concatenate([p[k] for p in parts]) for k in keys}
-    return Split.from_arrays(arrays, limit), grid_from_manifest(ds.manifest, arrays["grids"].shape[2:])
+    try:
+        arrays = {k: np.concatenate([p[k] for p in parts]) for k in keys}
+    except ValueError as exc:  # e.g. a different G_max or T
+        raise UserError(f"datasets {root} cannot be joined: {exc}") from exc
+    return Split.from_arrays(arrays, limit), grids[0][1]
 
 
 def grid_from_manifest(manifest: dict[str, Any], shape: tuple[int, ...]) -> dict[str, Any]:
@@ -488,7 +505,8 @@ def train(
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("model", choices=["tpnet", "tsnet"], help="which network to train")
-    parser.add_argument("--data", help="dataset root (default: train.data)")
+    parser.add_argument("--data", nargs="+", metavar="DIR",
+                        help="dataset root(s); several are concatenated (default: train.data)")
     parser.add_argument("--out", help="run directory (default: train.out)")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -499,7 +517,7 @@ def run(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     cfg = config.train
     if args.data:
-        cfg.data = args.data
+        cfg.data = ",".join(args.data)
     if args.out:
         cfg.out = args.out
     if cfg.k < 1:

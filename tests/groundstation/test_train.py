@@ -97,6 +97,24 @@ def test_load_split_reads_the_shard_format(tmp_path: Path) -> None:
         load_split(str(tmp_path / "missing"), "train")
 
 
+def test_load_split_joins_several_datasets_of_one_grid(tmp_path: Path) -> None:
+    a = nf.write_dataset(tmp_path / "a", n_train=6, n_val=2, n_test=2, seed=0)
+    b = nf.write_dataset(tmp_path / "b", n_train=4, n_val=2, n_test=2, seed=10)
+    joined, grid = load_split(f"{a},{b}", "train")
+    first, _ = load_split(str(a), "train")
+    second, _ = load_split(str(b), "train")
+    assert len(joined) == 10 and grid == GRID
+    assert torch.equal(joined.grids[:6], first.grids) and torch.equal(joined.grids[6:], second.grids)
+    assert len(load_split(f"{a},{b}", "train", limit=7)[0]) == 7
+    manifest = json.loads((b / "manifest.json").read_text())
+    manifest["grid"]["resolution_m"] = 0.1
+    (b / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(UserError, match="different grids"):
+        load_split(f"{a},{b}", "train")
+    with pytest.raises(UserError, match="no dataset"):
+        load_split(" , ", "train")
+
+
 @pytest.mark.timeout(240)
 def test_ddp_gloo_two_processes(tmp_path: Path) -> None:
     data = nf.write_dataset(tmp_path / "data", n_train=16, n_val=4, n_test=2)
