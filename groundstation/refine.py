@@ -8,7 +8,8 @@ cross cell corners; a narrower 3-cell pass is tried where nothing is reachable).
 
 Where a proposal ends: a way to go leaves what the window knows, at the window's border or at
 unknown space, so a proposal's end candidates are the connected patches of its confident cells
-(>= `rel_threshold` of its peak) in that exit band. A patch's end is picked as the goal labeller
+(>= `rel_threshold` of its peak, grown by `reach_cells`: heat that fades just short of an exit still
+leaves through it) in that exit band. A patch's end is picked as the goal labeller
 picks a goal in a cluster (`groundstation.goals`): among its cells with near-best clearance (the
 middle of the doorway, not the side the heat leans to), the one nearest the patch's
 probability-weighted bearing from the drone, farthest on ties. One proposal often spills into a second way, and two proposals often
@@ -51,6 +52,7 @@ class EndParams:
     unknown_ring_cells: int = 2  # cells this close to unknown space are where a way leaves the map
     # (traversable cells keep 1.5 cells off unknown, so 1 would mean the window border only; 3 picked up
     # the camera's field-of-view edges on the real maps as ends)
+    reach_cells: int = 3  # confident cells this close to the exit band still reach it (real maps' heat stops short)
     min_dist_cells: float = 16.0  # ends nearer than 0.8 m of path are the camera's blind wedge, not a way
     separation_cells: float = 20.0  # two ends closer than 1 m are one way (the goal labeller merges at 1 m too)
     fallback_rel_threshold: float = 0.8  # no exit: the farthest cell above this share of the peak
@@ -78,18 +80,26 @@ def end_candidates(rel: NDArray[np.floating], dist: NDArray[np.float64], exits: 
     out = []
     h, w = dist.shape
     usable = exits & np.isfinite(dist) & (dist >= p.min_dist_cells)
+    # cells up to reach_cells beyond a head's confident ones count, with their confident neighbour's heat
+    grown = rel
+    if p.reach_cells:  # within reach_cells 4-connected steps
+        diamond = ndimage.iterate_structure(ndimage.generate_binary_structure(2, 1), p.reach_cells)
+        grown = ndimage.maximum_filter(rel, footprint=diamond[None])
     for head in range(rel.shape[0]):
-        labels, n = ndimage.label(usable & (rel[head] >= p.rel_threshold), structure=np.ones((3, 3), bool))
+        confident = rel[head] >= p.rel_threshold
+        near = (grown[head] >= p.rel_threshold) & ~confident
+        heat = np.where(near, grown[head], rel[head])
+        labels, n = ndimage.label(usable & (confident | near), structure=np.ones((3, 3), bool))
         for patch in range(1, n + 1):
             rr, cc = np.nonzero(labels == patch)
-            weights = rel[head, rr, cc].astype(np.float64)
+            weights = heat[rr, cc].astype(np.float64)
             clear = np.minimum(clearance[rr, cc], p.clearance_cap_cells)
             good = clear >= p.good_clearance_frac * clear.max()
             bearings = bearing_rad(np.stack([rr + 0.5, cc + 0.5], axis=1), (h / 2.0, w / 2.0))
             mid = np.arctan2(np.sin(bearings[good]) @ weights[good], np.cos(bearings[good]) @ weights[good])
             off = np.where(good, np.abs((bearings - mid + np.pi) % (2 * np.pi) - np.pi), np.inf)
-            near = np.flatnonzero(off <= off.min() + 0.02)  # ~1 cell at 50 cells: ties, the farthest wins
-            j = int(near[np.argmax(dist[rr[near], cc[near]])])
+            ties = np.flatnonzero(off <= off.min() + 0.02)  # ~1 cell at 50 cells: ties, the farthest wins
+            j = int(ties[np.argmax(dist[rr[ties], cc[ties]])])
             out.append((float(weights.sum()), head, (rr[j] + 0.5, cc[j] + 0.5)))
     out.sort(key=lambda c: -c[0])
     return out

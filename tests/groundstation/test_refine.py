@@ -76,11 +76,26 @@ def test_end_of_a_patch_is_where_the_labeller_would_put_a_goal() -> None:
     rel[0, :3, 40:71] = 1.0  # one patch leaving the window, cols 40..70
     clearance = np.full((128, 128), 6.0)
     clearance[:, 40:51] = 1.0  # ... whose left part hugs a wall
-    [(mass, head, end)] = end_candidates(rel, dist, exits, clearance, EndParams())
+    [(mass, head, end)] = end_candidates(rel, dist, exits, clearance, EndParams(reach_cells=0))
     assert (mass, head) == (93.0, 0)
     # not the patch's centroid (row 1.5, col 55.5): the middle bearing of the cells with good clearance,
     # on the outermost row
     assert end[0] == 0.5 and abs(end[1] - 61.0) <= 1.5, end
+
+
+def test_heat_that_stops_just_short_of_the_exit_still_ends_there() -> None:
+    rr, cc = np.mgrid[:128, :128]
+    dist = np.hypot(rr + 0.5 - 64.0, cc + 0.5 - 64.0)
+    exits = np.zeros((128, 128), bool)
+    exits[:3, :] = True
+    rel = np.zeros((1, 128, 128))
+    rel[0, 5:40, 60:69] = 1.0  # up the corridor, fading out two rows before the border band
+    clearance = np.full((128, 128), 6.0)
+    assert end_candidates(rel, dist, exits, clearance, EndParams(reach_cells=0)) == []
+    [(_, _, end)] = end_candidates(rel, dist, exits, clearance, EndParams(reach_cells=3))
+    assert end[0] == 2.5 and abs(end[1] - 64.5) <= 1.0, end  # in the band, straight on
+    rel[0, 4, 60:69] = 1.0  # one row closer: a band cell three 4-connected steps away, still no farther
+    assert end_candidates(rel, dist, exits, clearance, EndParams(reach_cells=3))[0][2][0] == 1.5
 
 
 def test_choose_ends_keeps_ends_apart_where_it_can() -> None:
