@@ -8,21 +8,23 @@ cross cell corners; a narrower 3-cell pass is tried where nothing is reachable).
 
 Where a proposal ends: a way to go leaves what the window knows, at the window's border or at
 unknown space, so a proposal's end candidates are the connected patches of its confident cells
-(>= `rel_threshold` of its peak, grown by `reach_cells`: heat that fades just short of an exit still
-leaves through it) in that exit band. A patch's end is picked as the goal labeller
-picks a goal in a cluster (`groundstation.goals`): among its cells with near-best clearance (the
-middle of the doorway, not the side the heat leans to), the one nearest the patch's
-probability-weighted bearing from the drone, farthest on ties. One proposal often spills into a second way, and two proposals often
-share one, so the ends are chosen jointly: candidates in order of probability mass, each head takes
-its own best candidate that is `separation_cells` from every end already taken; a head left without
-one takes the best free candidate of any head (a way another head saw second), else its own best.
+(>= `rel_threshold` of its peak, grown by `reach_cells`: heat that fades just short of an exit
+still leaves through it) in that exit band. A patch ends where the goal labeller
+(`groundstation.goals`) puts a goal in a cluster: among its cells of near-best clearance (the
+middle of a doorway, not the side the heat leans to), the one nearest the patch's heat-weighted
+bearing from the drone, farthest out on ties. One proposal often spills into a second way, and two
+proposals often share one, so the ends are chosen jointly: candidates in order of probability
+mass, each head takes its own best candidate that is `separation_cells` from every end already
+taken; a head left without one takes the best free candidate of any head (a way another head saw
+second), else its own best.
 A head with no candidate ends at its farthest cell above `fallback_rel_threshold` of its peak. The
 chosen ends get shortest paths, B-spline smoothed to T waypoints: collision-free at that clearance
 by construction; slower than TSNet (milliseconds per scene on a CPU). Proposals with no reachable
 end keep the fallback waypoints. The thresholds were chosen on the validation splits (synthetic, and
 real-map scenes of the maps' validation region; `groundstation/weights/eval.md`). Scored against
-ground truth this rule lifts coverage over the farthest-cell rule on every split, and it is not the
-labeller in disguise: fed uniform proposals instead of TPNet's it covers less than half the goals.
+ground truth this rule lifts coverage over the farthest-cell rule on every split; fed uniform
+proposals instead of TPNet's (the map's largest exits) it covers about half the synthetic goals, so
+there the network finds the ways (on the real maps' few corridors the exits alone go far).
 
 `repair_colliding` is the cheaper middle way (`planner.waypoints = 'checked'`): TSNet's waypoints
 are kept where they clear every obstacle by the drone radius (the eval's check) and only the others
