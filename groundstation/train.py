@@ -263,9 +263,11 @@ def make_optimizer(cfg: TrainConfig, model: nn.Module) -> torch.optim.Optimizer:
 
 def model_config_for(kind: str, cfg: TrainConfig, grid: dict[str, Any], n_waypoints: int) -> dict[str, Any]:
     if kind == "tpnet":
-        return checkpoints.model_config_dict(
-            TPNetConfig(k=cfg.k, skips=cfg.skips, dilation=cfg.dilation, deep_supervision=cfg.deep_supervision)
-        )
+        if len(cfg.widths) != 3 or min(cfg.widths) < 1:
+            raise UserError(f"train.widths: expected 3 positive channel counts, got {cfg.widths}")
+        widths = (cfg.widths[0], cfg.widths[1], cfg.widths[2])
+        return checkpoints.model_config_dict(TPNetConfig(k=cfg.k, widths=widths, skips=cfg.skips, dilation=cfg.dilation,
+                                                         deep_supervision=cfg.deep_supervision))
     if kind == "tsnet":
         return checkpoints.model_config_dict(TSNetConfig(rows=grid["rows"], cols=grid["cols"], n_waypoints=n_waypoints))
     raise UserError(f"unknown model {kind!r} (use tpnet or tsnet)")

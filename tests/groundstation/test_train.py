@@ -14,6 +14,7 @@ import torch
 from common.cli import UserError
 from common.config import TrainConfig
 from groundstation import checkpoints
+from groundstation.models.tpnet import TPNetConfig
 from groundstation.train import Split, load_split, train
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # --import-mode=importlib: sibling helper by path
@@ -72,6 +73,19 @@ def test_checkpoint_round_trip_and_resume(splits: tuple[Split, Split], tmp_path:
     assert checkpoints.load(tmp_path / "last.pt")["step"] == 8
     with pytest.raises(UserError, match="resume"):
         train("tpnet", _cfg(tmp_path, k=3, epochs=3), *splits, GRID, resume=True, progress=False)
+
+
+def test_widths_make_a_wider_tpnet_that_loads(splits: tuple[Split, Split], tmp_path: Path) -> None:
+    train("tpnet", _cfg(tmp_path, k=2, max_steps=1, widths=[8, 16, 40]), *splits, GRID, progress=False)
+    model, ckpt = checkpoints.load_model(tmp_path / "best.pt", "tpnet")
+    assert ckpt["model_config"]["widths"] == [8, 16, 40]
+    default = checkpoints.build_model("tpnet", checkpoints.model_config_dict(TPNetConfig(k=2)))
+    assert sum(p.numel() for p in model.parameters()) != sum(p.numel() for p in default.parameters())
+    with pytest.raises(UserError, match="train.widths"):
+        train("tpnet", _cfg(tmp_path / "bad", widths=[8, 16]), *splits, GRID, progress=False)
+    with pytest.raises(UserError, match="init_from"):  # a checkpoint of other widths cannot seed this run
+        train("tpnet", _cfg(tmp_path / "other", k=2, max_steps=1, init_from=str(tmp_path / "best.pt")), *splits, GRID,
+              progress=False)
 
 
 def test_bad_checkpoints_are_clear_errors(tmp_path: Path) -> None:
