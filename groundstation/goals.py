@@ -125,15 +125,26 @@ def detect_goals(
     return goals[np.argsort(bearing_rad(goals, start), kind="stable")]
 
 
+def way_end_index(
+    bearings: FloatArray, clearance: FloatArray, dist: FloatArray, weights: FloatArray | None,
+    good_clearance_frac: float, clearance_cap_cells: float, tie_rad: float,
+) -> int:
+    """Index of the cell a way ends at, among candidate cells given by their bearing from the drone,
+    clearance and geodesic distance (N,): of the cells with near-best (capped) clearance, the one
+    nearest their mean bearing (weighted by `weights` if given), the farthest within `tie_rad` of it.
+    Shared by the goal labeller and `refine.end_candidates`, so a proposal ends where a goal would."""
+    clear = np.minimum(clearance, clearance_cap_cells)
+    good = clear >= good_clearance_frac * clear.max()
+    w = None if weights is None else weights[good]
+    mid = math.atan2(float(np.average(np.sin(bearings[good]), weights=w)), float(np.average(np.cos(bearings[good]), weights=w)))
+    off = np.where(good, np.abs((bearings - mid + math.pi) % (2 * math.pi) - math.pi), np.inf)
+    ties = np.flatnonzero(off <= off.min() + tie_rad)
+    return int(ties[np.argmax(dist[ties])])
+
+
 def _pick_goal(
     centres: FloatArray, bearings: FloatArray, rr: NDArray[np.int64], cc: NDArray[np.int64],
     clearance: FloatArray, dist: FloatArray, p: GoalParams,
 ) -> FloatArray:
-    clear = np.minimum(clearance[rr, cc], p.clearance_cap_cells)
-    good = clear >= p.good_clearance_frac * clear.max()
-    ref = bearings[good]
-    mid = math.atan2(float(np.mean(np.sin(ref))), float(np.mean(np.cos(ref))))
-    off = np.abs((bearings - mid + math.pi) % (2 * math.pi) - math.pi)
-    score = np.where(good, off, np.inf)
-    best = np.flatnonzero(score <= score.min() + 1e-9)
-    return centres[best[np.argmax(dist[rr[best], cc[best]])]]
+    j = way_end_index(bearings, clearance[rr, cc], dist[rr, cc], None, p.good_clearance_frac, p.clearance_cap_cells, 1e-9)
+    return centres[j]

@@ -42,7 +42,7 @@ from scipy import ndimage
 
 from groundstation import labellers as lab
 from groundstation.evaluate import collides
-from groundstation.goals import bearing_rad
+from groundstation.goals import bearing_rad, way_end_index
 
 Point = tuple[float, float]
 
@@ -95,13 +95,10 @@ def end_candidates(rel: NDArray[np.floating], dist: NDArray[np.float64], exits: 
         for patch in range(1, n + 1):
             rr, cc = np.nonzero(labels == patch)
             weights = heat[rr, cc].astype(np.float64)
-            clear = np.minimum(clearance[rr, cc], p.clearance_cap_cells)
-            good = clear >= p.good_clearance_frac * clear.max()
             bearings = bearing_rad(np.stack([rr + 0.5, cc + 0.5], axis=1), (h / 2.0, w / 2.0))
-            mid = np.arctan2(np.sin(bearings[good]) @ weights[good], np.cos(bearings[good]) @ weights[good])
-            off = np.where(good, np.abs((bearings - mid + np.pi) % (2 * np.pi) - np.pi), np.inf)
-            ties = np.flatnonzero(off <= off.min() + 0.02)  # ~1 cell at 50 cells: ties, the farthest wins
-            j = int(ties[np.argmax(dist[rr[ties], cc[ties]])])
+            # ties: within ~1 cell at 50 cells of the mid bearing
+            j = way_end_index(bearings, clearance[rr, cc], dist[rr, cc], weights, p.good_clearance_frac,
+                              p.clearance_cap_cells, 0.02)
             out.append((float(weights.sum()), head, (rr[j] + 0.5, cc[j] + 0.5)))
     out.sort(key=lambda c: -c[0])
     return out
