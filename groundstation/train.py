@@ -104,7 +104,7 @@ def load_split(root: str, split: str, limit: int = 0) -> tuple[Split, dict[str, 
     if not roots:
         raise UserError("no dataset given (train.data is empty)")
     parts: list[dict[str, np.ndarray]] = []
-    grids: list[tuple[str, dict[str, Any]]] = []
+    first: tuple[str, dict[str, Any]] | None = None  # the first dataset that gave samples, and its grid
     total = 0
     for one in roots:
         try:
@@ -117,19 +117,20 @@ def load_split(root: str, split: str, limit: int = 0) -> tuple[Split, dict[str, 
                 total += len(parts[-1]["grids"])
         except DatasetError as exc:
             raise UserError(str(exc)) from exc
-        if len(parts) > n_before:
-            grids.append((one, grid_from_manifest(ds.manifest, parts[-1]["grids"].shape[2:])))
-    if total == 0:
+        if len(parts) > n_before:  # a dataset that gave samples must match the first one's grid
+            grid = grid_from_manifest(ds.manifest, parts[-1]["grids"].shape[2:])
+            if first is None:
+                first = (one, grid)
+            elif grid != first[1]:
+                raise UserError(f"datasets {first[0]} and {one} have different grids: {first[1]} vs {grid}")
+    if total == 0 or first is None:
         raise UserError(f"dataset {root} has no '{split}' samples")
-    for one, grid in grids[1:]:
-        if grid != grids[0][1]:
-            raise UserError(f"datasets {grids[0][0]} and {one} have different grids: {grids[0][1]} vs {grid}")
     keys = ("grids", "path_masks", "waypoints", "n_goals")
     try:
         arrays = {k: np.concatenate([p[k] for p in parts]) for k in keys}
     except ValueError as exc:  # e.g. a different G_max or T
         raise UserError(f"datasets {root} cannot be joined: {exc}") from exc
-    return Split.from_arrays(arrays, limit), grids[0][1]
+    return Split.from_arrays(arrays, limit), first[1]
 
 
 def grid_from_manifest(manifest: dict[str, Any], shape: tuple[int, ...]) -> dict[str, Any]:
