@@ -163,7 +163,7 @@ class TrainConfig:
     mcl: str = opt("assign", "'assign': every ground truth to its own head (Hungarian); 'random': the paper's one draw")
     wta_eps_start: float = opt(0.5, "relaxed-WTA share of the losers at the start (fights dead heads)")
     wta_eps_end: float = opt(0.05, "relaxed-WTA share of the losers after 70 % of training")
-    init_from: str = opt("", "start from this checkpoint's weights (same model config), e.g. to fine-tune")
+    init_from: str = opt("", "start from this checkpoint's weights (same model config, or a TPNet of narrower widths that divide train.widths: widened), e.g. to fine-tune")
     tsnet_tpnet: str = opt("", "TPNet checkpoint: train TSNet on its proposals too (empty = ground-truth masks only)")
     tsnet_tpnet_share: float = opt(0.5, "share of TSNet inputs taken from TPNet proposals when tsnet_tpnet is set")
 

@@ -50,6 +50,7 @@ from groundstation.losses import (
 )
 from groundstation.models.tpnet import TPNetConfig, traversable_probability
 from groundstation.models.tsnet import TSNetConfig
+from groundstation.widen import WidenError, widen_tpnet_state
 
 log = logging.getLogger("forkpath.train")
 
@@ -338,6 +339,25 @@ def _loss_weights(cfg: TrainConfig) -> TPNetLossWeights:
 # --------------------------------------------------------------------------- training
 
 
+def _init_state(kind: str, cfg: TrainConfig, model_config: dict[str, Any]) -> dict[str, torch.Tensor]:
+    """train.init_from's weights for `model_config`; a narrower TPNet is widened (groundstation.widen)."""
+    init = checkpoints.load(cfg.init_from, kind)
+    state: dict[str, torch.Tensor] = init["state_dict"]
+    if init["model_config"] == model_config:
+        return state
+    if kind == "tpnet" and {**init["model_config"], "widths": None} == {**model_config, "widths": None}:
+        old_cfg = TPNetConfig(**{**init["model_config"], "widths": tuple(init["model_config"]["widths"])})
+        new_cfg = TPNetConfig(**{**model_config, "widths": tuple(model_config["widths"])})
+        try:
+            state = widen_tpnet_state(state, old_cfg, new_cfg, generator=torch.Generator().manual_seed(cfg.seed))
+        except WidenError as e:
+            raise UserError(f"train.init_from: {cfg.init_from}: {e}") from None
+        log.info("train.init_from: widened %s from widths %s to %s", cfg.init_from, init["model_config"]["widths"],
+                 model_config["widths"])
+        return state
+    raise UserError(f"train.init_from: {cfg.init_from} has model config {init['model_config']}, not {model_config}")
+
+
 def train(
     kind: str,
     cfg: TrainConfig,
@@ -361,10 +381,7 @@ def train(
     epoch, step, batch_in_epoch, elapsed_before, best_val = 0, 0, 0, 0.0, math.inf
     last_path, best_path = out_dir / "last.pt", out_dir / "best.pt"
     if cfg.init_from and not (resume and last_path.is_file()):
-        init = checkpoints.load(cfg.init_from, kind)
-        if init["model_config"] != model_config:
-            raise UserError(f"train.init_from: {cfg.init_from} has model config {init['model_config']}, not {model_config}")
-        model.load_state_dict(init["state_dict"])
+        model.load_state_dict(_init_state(kind, cfg, model_config))
     if resume and last_path.is_file():
         ckpt = checkpoints.load(last_path, kind)
         if ckpt["model_config"] != model_config:

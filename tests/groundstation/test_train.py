@@ -83,9 +83,16 @@ def test_widths_make_a_wider_tpnet_that_loads(splits: tuple[Split, Split], tmp_p
     assert sum(p.numel() for p in model.parameters()) != sum(p.numel() for p in default.parameters())
     with pytest.raises(UserError, match="train.widths"):
         train("tpnet", _cfg(tmp_path / "bad", widths=[8, 16]), *splits, GRID, progress=False)
-    with pytest.raises(UserError, match="init_from"):  # a checkpoint of other widths cannot seed this run
+    with pytest.raises(UserError, match="init_from.*multiples"):  # [8, 16, 40] cannot be widened to the default
         train("tpnet", _cfg(tmp_path / "other", k=2, max_steps=1, init_from=str(tmp_path / "best.pt")), *splits, GRID,
               progress=False)
+    # whole multiples can: the narrow network is widened (groundstation.widen) and training goes on from it
+    train("tpnet", _cfg(tmp_path / "wide", k=2, max_steps=1, widths=[16, 32, 80], init_from=str(tmp_path / "best.pt")),
+          *splits, GRID, progress=False)
+    assert checkpoints.load(tmp_path / "wide" / "best.pt")["model_config"]["widths"] == [16, 32, 80]
+    with pytest.raises(UserError, match="init_from"):  # other k: no widening
+        train("tpnet", _cfg(tmp_path / "k3", k=3, max_steps=1, widths=[16, 32, 80], init_from=str(tmp_path / "best.pt")),
+              *splits, GRID, progress=False)
 
 
 def test_bad_checkpoints_are_clear_errors(tmp_path: Path) -> None:
