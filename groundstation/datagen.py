@@ -146,10 +146,12 @@ class Labelled:
     label_seconds: float
 
 
-def label_scene(grid: NDArray[np.uint8], cfg: DatagenJobConfig, seed: int = 0) -> Labelled:
-    """Goals, paths and both targets for one scene grid (4, H, W), drone at the window centre."""
+def label_scene(grid: NDArray[np.uint8], cfg: DatagenJobConfig, seed: int = 0,
+                start_rc: tuple[float, float] | None = None) -> Labelled:
+    """Goals, paths and both targets for one scene grid (4, H, W), drone at the window centre
+    (or at start_rc, for `groundstation.label_reference`)."""
     _, h, w = grid.shape
-    start = (h / 2.0, w / 2.0)
+    start = (h / 2.0, w / 2.0) if start_rc is None else start_rc
     params = goals_mod.GoalParams(clearance_cells=cfg.clearance_cells, max_goals=cfg.g_max)
     goals = goals_mod.detect_goals(grid, start, params)
     open_cells = lab.scene_open(grid, start, cfg.clearance_cells)

@@ -130,17 +130,33 @@ def summarise(per_scene: list[dict[str, Any]], k: int) -> dict[str, Any]:
     }
 
 
-def evaluate_set(planner: Any, data: EvalSet, batch_size: int = 32) -> dict[str, Any]:
-    """Run the planner on every scene of `data` and summarise (see the module doc)."""
+def _per_scene(planner: Any, data: EvalSet, batch_size: int) -> list[dict[str, Any]]:
     per_scene: list[dict[str, Any]] = []
-    t0 = time.perf_counter()
     for i in range(0, len(data.grids), batch_size):
         wps, _, _ = planner.propose(data.grids[i : i + batch_size])
         for j in range(wps.shape[0]):
             n = i + j
             per_scene.append(scene_metrics(wps[j], data.waypoints[n], int(data.n_goals[n]), data.grids[n, 0], planner.resolution_m))
-    summary = summarise(per_scene, planner.k)
+    return per_scene
+
+
+def evaluate_set(planner: Any, data: EvalSet, batch_size: int = 32) -> dict[str, Any]:
+    """Run the planner on every scene of `data` and summarise (see the module doc)."""
+    t0 = time.perf_counter()
+    summary = summarise(_per_scene(planner, data, batch_size), planner.k)
     summary["ms_per_scene"] = (time.perf_counter() - t0) * 1e3 / max(1, len(data.grids))
+    return summary
+
+
+def evaluate_reference(data: EvalSet, manifest_config: dict[str, Any] | None, k: int) -> dict[str, Any]:
+    """The labeller with the drone one cell off (`groundstation.label_reference`), pooled over 4 directions."""
+    from groundstation.label_reference import OFFSETS_CELLS, OffsetLabeller, reference_config
+
+    cfg = reference_config(data.waypoints, manifest_config)
+    t0 = time.perf_counter()
+    per_scene = [m for off in OFFSETS_CELLS for m in _per_scene(OffsetLabeller(cfg, k, off), data, 32)]
+    summary = summarise(per_scene, k)
+    summary["ms_per_scene"] = (time.perf_counter() - t0) * 1e3 / max(1, len(per_scene))
     return summary
 
 
@@ -201,6 +217,13 @@ def real_map_set(scenes_per_map: int, seed: int = 0) -> EvalSet:
     return EvalSet("real maps", arrays["grids"], arrays["waypoints"], arrays["n_goals"])
 
 
+def _manifest_config(root: str) -> dict[str, Any] | None:
+    from groundstation.dataset import read_manifest
+
+    config = read_manifest(root).get("config")
+    return config if isinstance(config, dict) else None
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", help="dataset root with a test split (default: train.data)")
     parser.add_argument("--weights", help="weights directory or combined file (default: planner.weights, else shipped)")
@@ -214,6 +237,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--real-scenes", type=int, default=64, help="scenes per real map (0 = skip the real maps)")
     parser.add_argument("--max-test", type=int, default=0, help="evaluate at most this many test scenes (0 = all)")
     parser.add_argument("--out", default="runs/eval", help="directory for eval.md and eval.json")
+    parser.add_argument("--reference", action="store_true",
+                        help="add a column: the ground-truth labeller itself with the drone one cell off (the "
+                             "ceiling of these metrics at a 5 cm pose error; slow)")
     add_config_arguments(parser)
 
 
@@ -256,12 +282,18 @@ def run(args: argparse.Namespace) -> int:
             planners[f"{name}+{mode}"] = Planner(weights, cfg.planner.device, tpnet=path, waypoints=mode, radius_m=DRONE_RADIUS_M)
     except CheckpointError as exc:
         raise UserError(str(exc)) from exc
-    sets = [synthetic_test_set(args.data or cfg.train.data, args.max_test)]
+    root = args.data or cfg.train.data
+    sets = [synthetic_test_set(root, args.max_test)]
+    manifests: list[dict[str, Any] | None] = [_manifest_config(root)]
     if args.real_scenes > 0:
         sets.append(real_map_set(args.real_scenes))
+        manifests.append(None)  # cut with datagen's defaults
     results: dict[str, dict[str, dict[str, Any]]] = {}
-    for key, data in zip(("synthetic", "real"), sets, strict=False):
+    k = next(iter(planners.values())).k
+    for key, data, manifest in zip(("synthetic", "real"), sets, manifests, strict=False):
         results[key] = {name: evaluate_set(p, data) for name, p in planners.items()}
+        if args.reference:
+            results[key]["labeller, drone 1 cell off"] = evaluate_reference(data, manifest, k)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     md = []

@@ -88,6 +88,9 @@ def test_eval_cli_on_a_tiny_dataset(tmp_path: Path, capsys: pytest.CaptureFixtur
     assert s["scenes"] == 6 and 0.0 <= s["coverage"] <= 1.0 and 0.0 <= s["collision_rate"] <= 1.0
     assert sum(s["head_wins"]) == s["gt_paths"]
     assert "| minFDE_k_m |" in (out / "eval.md").read_text()
+    assert main(["eval", "--data", str(data), "--real-scenes", "0", "--out", str(out), "--reference", "--max-test", "2"]) == 0
+    ref = json.loads((out / "eval.json").read_text())["synthetic"]["labeller, drone 1 cell off"]
+    assert ref["scenes"] == 2 * 4 and ref["k"] == 4  # each scene from 4 offsets
     assert main(["eval", "--data", str(tmp_path / "none"), "--real-scenes", "0", "--out", str(out)]) == 2
     assert main(["eval", "--data", str(data), "--compare", "oops", "--real-scenes", "0"]) == 2
     assert "NAME=TPNET.pt" in capsys.readouterr().err
