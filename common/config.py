@@ -152,7 +152,7 @@ class TrainConfig:
     checkpoint_every_s: float = opt(60.0, "write last.pt at least this often (and at every epoch end)")
     flip: bool = opt(True, "left-right mirror augmentation (the ego frame is symmetric)")
     k: int = opt(4, "TPNet proposals (the paper's k)")
-    widths: list[int] = opt([12, 24, 48], "TPNet channels at 1/2, 1/4, 1/8 resolution (wider, e.g. [24, 48, 96], for a GPU run)")
+    widths: list[int] = opt([12, 24, 48], "TPNet channels at 1/2, 1/4, 1/8 resolution (the shipped TPNet: [24, 48, 96], widened from a default run)")
     skips: bool = opt(True, "TPNet skip connections (ablation: false)")
     dilation: int = opt(2, "TPNet base dilation (ablation: 1 = no dilation)")
     deep_supervision: bool = opt(True, "TPNet auxiliary head after the last decoder layer (ablation: false)")
