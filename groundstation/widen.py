@@ -6,9 +6,9 @@ on the copies are split so that they add up to the original weight. The wider ne
 exactly what the narrow one did (every copy of a channel carries the same activation, BatchNorm
 included), so training goes on from the narrow network's loss instead of from scratch.
 
-The split is random per weight (shares r and 1 - r, r in [0.5 - split_jitter, 0.5 + split_jitter]
-for two copies) rather than even: with even shares the copies would get equal gradients and stay
-copies forever. Each width must be a whole multiple of the old one (12 -> 24 -> 48 ...).
+The split is random per weight (shares 1 +- 2 * split_jitter, normalised to sum to 1; for two copies
+between 0.5 - split_jitter and 0.5 + split_jitter) rather than even: with even shares the copies would
+get equal gradients and stay copies forever. Each width must be a whole multiple of the old one.
 """
 
 from __future__ import annotations
@@ -106,23 +106,19 @@ def _jitter_split(
     w: torch.Tensor, in_groups: tuple[int | None, ...], new: TPNetConfig, factors: tuple[int, int, int],
     jitter: float, generator: torch.Generator | None,
 ) -> torch.Tensor:
-    """Replace the even split over two copies by r / (1 - r) per weight (the sum is unchanged)."""
-    if jitter == 0.0:
-        return w
-    if in_groups == (None,):
+    """Replace the even split over a channel's f copies by random shares that still sum to 1."""
+    if jitter == 0.0 or in_groups == (None,):
         return w
     w = w.clone()
     base = 0
     for g in in_groups:
         assert g is not None
-        c_new = new.widths[g]
-        if factors[g] == 2:
-            c_old = c_new // 2
-            a = w[:, base : base + c_old]
-            b = w[:, base + c_old : base + c_new]
-            r = 1.0 + (torch.rand(a.shape, generator=generator) * 2.0 - 1.0) * (2.0 * jitter)
-            total = a + b
-            w[:, base : base + c_old] = total * r / 2.0
-            w[:, base + c_old : base + c_new] = total * (2.0 - r) / 2.0
+        f, c_new = factors[g], new.widths[g]
+        if f > 1:
+            block = w[:, base : base + c_new]
+            blocks = block.reshape(block.shape[0], f, c_new // f, *block.shape[2:])  # copy j of channel i at j*c+i
+            r = 1.0 + (torch.rand(blocks.shape, generator=generator) * 2.0 - 1.0) * (2.0 * jitter)
+            shares = r / r.sum(dim=1, keepdim=True)
+            w[:, base : base + c_new] = (blocks.sum(dim=1, keepdim=True) * shares).reshape(block.shape)
         base += c_new
     return w
