@@ -31,8 +31,8 @@ def model_config_dict(cfg: TPNetConfig | TSNetConfig) -> dict[str, Any]:
     return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(cfg).items()}
 
 
-def build_model(kind: str, model_config: dict[str, Any]) -> nn.Module:
-    """Network of `kind` from a config dict (lists become tuples); unknown keys are an error."""
+def model_config_from_dict(kind: str, model_config: dict[str, Any]) -> TPNetConfig | TSNetConfig:
+    """The config dataclass of `kind` from a config dict (lists become tuples); unknown keys are an error."""
     cls_cfg: type[TPNetConfig] | type[TSNetConfig]
     if kind == "tpnet":
         cls_cfg = TPNetConfig
@@ -45,7 +45,12 @@ def build_model(kind: str, model_config: dict[str, Any]) -> nn.Module:
     if unknown:
         raise CheckpointError(f"{kind} config has unknown keys {sorted(unknown)}")
     values: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in model_config.items()}
-    cfg = cls_cfg(**values)
+    return cls_cfg(**values)
+
+
+def build_model(kind: str, model_config: dict[str, Any]) -> nn.Module:
+    """Network of `kind` from a config dict (see `model_config_from_dict`)."""
+    cfg = model_config_from_dict(kind, model_config)
     return TPNet(cfg) if isinstance(cfg, TPNetConfig) else TSNet(cfg)
 
 

@@ -345,17 +345,16 @@ def _init_state(kind: str, cfg: TrainConfig, model_config: dict[str, Any]) -> di
     state: dict[str, torch.Tensor] = init["state_dict"]
     if init["model_config"] == model_config:
         return state
-    if kind == "tpnet" and {**init["model_config"], "widths": None} == {**model_config, "widths": None}:
-        old_cfg = TPNetConfig(**{**init["model_config"], "widths": tuple(init["model_config"]["widths"])})
-        new_cfg = TPNetConfig(**{**model_config, "widths": tuple(model_config["widths"])})
-        try:
-            state = widen_tpnet_state(state, old_cfg, new_cfg, generator=torch.Generator().manual_seed(cfg.seed))
-        except WidenError as e:
-            raise UserError(f"train.init_from: {cfg.init_from}: {e}") from None
-        log.info("train.init_from: widened %s from widths %s to %s", cfg.init_from, init["model_config"]["widths"],
-                 model_config["widths"])
-        return state
-    raise UserError(f"train.init_from: {cfg.init_from} has model config {init['model_config']}, not {model_config}")
+    old_cfg = checkpoints.model_config_from_dict(kind, init["model_config"])
+    new_cfg = checkpoints.model_config_from_dict(kind, model_config)
+    if not (isinstance(old_cfg, TPNetConfig) and isinstance(new_cfg, TPNetConfig)):
+        raise UserError(f"train.init_from: {cfg.init_from} has model config {init['model_config']}, not {model_config}")
+    try:  # widen_tpnet_state checks that only the widths differ, by whole multiples
+        state = widen_tpnet_state(state, old_cfg, new_cfg, generator=torch.Generator().manual_seed(cfg.seed))
+    except WidenError as e:
+        raise UserError(f"train.init_from: {cfg.init_from}: {e}") from None
+    log.info("train.init_from: widened %s from widths %s to %s", cfg.init_from, list(old_cfg.widths), list(new_cfg.widths))
+    return state
 
 
 def train(
