@@ -284,7 +284,7 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(str(exc)) from exc
     root = args.data or cfg.train.data
     sets = [synthetic_test_set(root, args.max_test)]
-    manifests: list[dict[str, Any] | None] = [_manifest_config(root)]
+    manifests: list[dict[str, Any] | None] = [_manifest_config(root) if args.reference else None]
     if args.real_scenes > 0:
         sets.append(real_map_set(args.real_scenes))
         manifests.append(None)  # cut with datagen's defaults
