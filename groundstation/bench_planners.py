@@ -272,7 +272,7 @@ def tpnet_only(planner: Any, grids: NDArray[np.uint8]) -> NDArray[np.float32]:
 
     with torch.inference_mode():
         x = torch.from_numpy(planner.check_grids(grids)).to(planner.device).float()
-        return traversable_probability(planner.tpnet(x)["logits"]).cpu().numpy()
+        return traversable_probability(planner.tpnet(x, ends=False)["logits"]).cpu().numpy()
 
 
 def proposal_problem(prob: NDArray[np.floating], scene: BenchScene) -> tuple[BoolGrid, FloatArray, float] | None:

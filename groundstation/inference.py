@@ -23,7 +23,7 @@ from torch.nn.utils.fusion import fuse_conv_bn_eval
 from common.config import WAYPOINT_MODES
 from groundstation import checkpoints
 from groundstation.checkpoints import CheckpointError
-from groundstation.models.tpnet import traversable_probability
+from groundstation.models.tpnet import end_probability, traversable_probability
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 
@@ -159,15 +159,16 @@ class Planner:
             return (np.zeros((0, k, t, 2), np.float32), np.zeros((0, k), np.float32),
                     np.zeros((0, k, self.rows, self.cols), np.float16))
         x = torch.from_numpy(g).to(self.device).float()
-        out = self.tpnet(x)
+        out = self.tpnet(x, ends=self.waypoints != "tsnet")
         prob = traversable_probability(out["logits"])  # (N, k, H, W)
         scores = torch.sigmoid(out["conf_logits"])
         prob_np = prob.cpu().numpy()
+        ends = end_probability(out["end_logits"]).cpu().numpy() if "end_logits" in out else None
         if self.waypoints == "geodesic":  # TSNet only for the proposals the geodesic rule cannot serve
             from groundstation.refine import geodesic_waypoints
 
-            wps_np = np.stack([geodesic_waypoints(g[i], prob_np[i], np.full((k, t, 2), np.nan, np.float32))
-                               for i in range(n)])
+            wps_np = np.stack([geodesic_waypoints(g[i], prob_np[i], np.full((k, t, 2), np.nan, np.float32),
+                                                  end_prob=None if ends is None else ends[i]) for i in range(n)])
             missing = np.isnan(wps_np).any(axis=(2, 3))
             if missing.any():
                 sel = torch.from_numpy(missing).to(self.device)
@@ -179,5 +180,6 @@ class Planner:
             from groundstation.refine import repair_colliding
 
             radius_cells = self.radius_m / self.resolution_m
-            wps_np = np.stack([repair_colliding(g[i], prob_np[i], wps_np[i], radius_cells)[0] for i in range(n)])
+            wps_np = np.stack([repair_colliding(g[i], prob_np[i], wps_np[i], radius_cells,
+                                                None if ends is None else ends[i])[0] for i in range(n)])
         return wps_np, scores.cpu().numpy().astype(np.float32), prob_np.astype(np.float16)

@@ -7,7 +7,9 @@ probability on occupied cells; L = L_td + lambda * L_obs, and the same L_td on t
 head. Winner-takes-all leaves "dead" heads; the fix here is relaxed WTA (losers get eps / (k-1) of
 their loss) with eps annealed from a large to a small value over training (`wta_epsilon`).
 Beyond the paper: a confidence logit per head, trained with BCE to predict "this head is the best
-match of some ground-truth path of the scene".
+match of some ground-truth path of the scene"; and an end map per head (`end_loss`): the cross
+entropy of its softmax over cells against a small Gaussian at the end of the ground-truth path the
+head was matched to.
 
 All shapes are in the docstrings; logits are (N, k, 2, H, W) with channel 1 = traversable.
 """
@@ -28,6 +30,8 @@ class TPNetLossWeights:
     obstacle_lambda: float = 1.0
     aux_weight: float = 1.0  # deep-supervision head
     conf_weight: float = 0.1
+    end_weight: float = 0.02  # end maps (cross entropy over ~16 k cells: ~10 at the start, ~4 trained)
+    end_sigma_cells: float = 1.5  # spread of the end target
 
 
 def dilate_paths(path_masks: torch.Tensor, radius_cells: int) -> torch.Tensor:
@@ -132,6 +136,29 @@ def confidence_targets(pairs: torch.Tensor, n_goals: torch.Tensor) -> torch.Tens
     return hits.amax(dim=1)
 
 
+def end_targets(goals_rc: torch.Tensor, h: int, w: int, sigma_cells: float) -> torch.Tensor:
+    """(M, 2) end points (row, col; continuous, cell centres at +0.5) -> (M, H, W) Gaussians summing to 1."""
+    rows = torch.arange(h, dtype=torch.float32, device=goals_rc.device) + 0.5
+    cols = torch.arange(w, dtype=torch.float32, device=goals_rc.device) + 0.5
+    d2 = (rows.view(1, h, 1) - goals_rc[:, 0].view(-1, 1, 1)) ** 2 + (cols.view(1, 1, w) - goals_rc[:, 1].view(-1, 1, 1)) ** 2
+    g = torch.exp(-d2 / (2.0 * sigma_cells**2))
+    return g / g.sum(dim=(1, 2), keepdim=True).clamp_min(1e-12)
+
+
+def end_loss(end_logits: torch.Tensor, goals_rc: torch.Tensor, head_of: torch.Tensor, sigma_cells: float) -> torch.Tensor:
+    """Cross entropy of each matched head's end map against its ground truth's end.
+
+    end_logits (N, k, H, W); goals_rc (N, G, 2) path ends; head_of (N, G) int64 head per goal, -1 =
+    no match -> scalar mean over matched goals (0 when there is none)."""
+    n, _, h, w = end_logits.shape
+    ni, gi = torch.nonzero(head_of >= 0, as_tuple=True)
+    if ni.numel() == 0:
+        return end_logits.sum() * 0.0
+    logp = F.log_softmax(end_logits[ni, head_of[ni, gi]].reshape(-1, h * w).float(), dim=1)
+    target = end_targets(goals_rc[ni, gi].float(), h, w, sigma_cells).reshape(-1, h * w)
+    return -(target * logp).sum(dim=1).mean()
+
+
 def wta_epsilon(progress: float, start: float, end: float) -> float:
     """Annealed relaxation: linear from `start` at progress 0 to `end` at progress >= 0.7."""
     t = min(max(progress / 0.7, 0.0), 1.0)
@@ -147,8 +174,10 @@ def tpnet_loss(
     w: TPNetLossWeights,
     generator: torch.Generator | None = None,
     mode: str = "assign",
+    goals_rc: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """Total TPNet loss and its parts. out: TPNet.forward output; occupied (N,H,W); path_targets (N,G,H,W).
+    """Total TPNet loss and its parts. out: TPNet.forward output; occupied (N,H,W); path_targets (N,G,H,W);
+    goals_rc (N, G, 2): the paths' ends, needed when `out` has end_logits.
 
     mode: "random" (the paper: one random ground truth, min over k) or "assign" (all ground truths,
     matched to distinct heads). parts["winners"] holds the winning head of every counted match.
@@ -159,15 +188,18 @@ def tpnet_loss(
     chosen = sample_goal(n_goals, generator)
 
     def td_of(logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """-> (loss, head per goal (N, G) with -1 where unmatched, pairs)"""
         pairs = pair_losses(logits, path_targets, w.pos_weight)
         if mode == "random":
             td, winners = mcl_loss(pairs, chosen, valid, epsilon)
-        else:
-            td, head_of = assignment_loss(pairs, n_goals, epsilon)
-            winners = head_of.flatten()
-        return td, winners, pairs
+            head_of = torch.full(n_goals.shape + (pairs.shape[2],), -1, dtype=torch.long, device=pairs.device)
+            head_of[valid, chosen[valid]] = winners[valid]
+            return td, head_of, pairs
+        td, head_of = assignment_loss(pairs, n_goals, epsilon)
+        return td, head_of, pairs
 
-    td, winners, pairs = td_of(out["logits"])
+    td, head_of, pairs = td_of(out["logits"])
+    winners = head_of.flatten() if mode == "assign" else head_of.amax(dim=1)
     obs = obstacle_loss(out["logits"], occupied)
     total = td + w.obstacle_lambda * obs
     parts = {"td": td.detach(), "obs": obs.detach(), "winners": winners}
@@ -180,6 +212,12 @@ def tpnet_loss(
         conf = F.binary_cross_entropy_with_logits(out["conf_logits"], confidence_targets(pairs.detach(), n_goals))
         total = total + w.conf_weight * conf
         parts["conf"] = conf.detach()
+    if "end_logits" in out:
+        if goals_rc is None:
+            raise ValueError("tpnet_loss: the model has an end head; pass goals_rc")
+        end = end_loss(out["end_logits"], goals_rc, head_of, w.end_sigma_cells)
+        total = total + w.end_weight * end
+        parts["end"] = end.detach()
     return total, parts
 
 

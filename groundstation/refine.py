@@ -16,7 +16,8 @@ bearing from the drone, farthest out on ties. One proposal often spills into a s
 proposals often share one, so the ends are chosen jointly: candidates in order of probability
 mass, each head takes its own best candidate that is `separation_cells` from every end already
 taken; a head left without one takes the best free candidate of any head (a way another head saw
-second), else its own best.
+second), else its own best. With a TPNet that has an end head, a patch ends instead at the cell its
+head's end map rates highest, where the map puts at least `end_min_mass` on the patch.
 A head with no candidate ends at its farthest cell above `fallback_rel_threshold` of its peak. The
 chosen ends get shortest paths, B-spline smoothed to T waypoints: collision-free at that clearance
 by construction; slower than TSNet (milliseconds per scene on a CPU). Proposals with no reachable
@@ -60,6 +61,7 @@ class EndParams:
     fallback_rel_threshold: float = 0.8  # no exit: the farthest cell above this share of the peak
     good_clearance_frac: float = 0.7  # a patch's end cells: clearance within this share of the patch's best
     clearance_cap_cells: float = 6.0  # more clearance than this does not make a better end
+    end_min_mass: float = 0.0  # end map: a patch holding less of its head's end probability ends by the rule above
 
 
 def exit_band(grid: NDArray[np.uint8], p: EndParams) -> NDArray[np.bool_]:
@@ -74,11 +76,13 @@ def exit_band(grid: NDArray[np.uint8], p: EndParams) -> NDArray[np.bool_]:
 
 
 def end_candidates(rel: NDArray[np.floating], dist: NDArray[np.float64], exits: NDArray[np.bool_],
-                   clearance: NDArray[np.float64], p: EndParams) -> list[tuple[float, int, Point]]:
+                   clearance: NDArray[np.float64], p: EndParams,
+                   end_prob: NDArray[np.floating] | None = None) -> list[tuple[float, int, Point]]:
     """(mass, head, end) for every patch of a head's confident cells in the exit band, largest mass first.
 
     rel (k, H, W): each proposal scaled to a peak of 1; dist (H, W): geodesic distance from the drone;
-    clearance (H, W): distance from the edge of the traversable space, in cells."""
+    clearance (H, W): distance from the edge of the traversable space, in cells; end_prob (k, H, W):
+    TPNet's end maps, if it has them."""
     out = []
     h, w = dist.shape
     usable = exits & np.isfinite(dist) & (dist >= p.min_dist_cells)
@@ -96,9 +100,12 @@ def end_candidates(rel: NDArray[np.floating], dist: NDArray[np.float64], exits: 
             rr, cc = np.nonzero(labels == patch)
             weights = heat[rr, cc].astype(np.float64)
             bearings = bearing_rad(np.stack([rr + 0.5, cc + 0.5], axis=1), (h / 2.0, w / 2.0))
-            # ties: within ~1 cell at 50 cells of the mid bearing
-            j = way_end_index(bearings, clearance[rr, cc], dist[rr, cc], weights, p.good_clearance_frac,
-                              p.clearance_cap_cells, 0.02)
+            ends = None if end_prob is None else end_prob[head][rr, cc]
+            if ends is not None and float(ends.sum()) > p.end_min_mass:
+                j = int(np.argmax(ends))
+            else:  # ties: within ~1 cell at 50 cells of the mid bearing
+                j = way_end_index(bearings, clearance[rr, cc], dist[rr, cc], weights, p.good_clearance_frac,
+                                  p.clearance_cap_cells, 0.02)
             out.append((float(weights.sum()), head, (rr[j] + 0.5, cc[j] + 0.5)))
     out.sort(key=lambda c: -c[0])
     return out
@@ -131,10 +138,12 @@ def geodesic_waypoints(
     clearances_cells: tuple[float, ...] = (5.5, 3.0),
     params: EndParams | None = None,
     taken: list[Point] | None = None,
+    end_prob: NDArray[np.floating] | None = None,
 ) -> NDArray[np.float32]:
     """grid (4, H, W) uint8, prob (k, H, W) traversable probability, fallback (k, T, 2) -> (k, T, 2) float32.
 
-    taken: ends of other trajectories of the scene (row, col) that the chosen ends keep away from."""
+    taken: ends of other trajectories of the scene (row, col) that the chosen ends keep away from;
+    end_prob (k, H, W): TPNet's end maps (None: ends by the goal labeller's rule)."""
     p = params or EndParams()
     out = fallback.astype(np.float32).copy()
     rel = prob / np.maximum(prob.reshape(prob.shape[0], -1).max(axis=1), 1e-6)[:, None, None]
@@ -142,21 +151,23 @@ def geodesic_waypoints(
     todo = list(range(prob.shape[0]))
     ends: list[Point] = list(taken or [])
     for clearance in clearances_cells:
-        todo = _pass(grid, rel, exits, out, todo, ends, clearance, p)
+        todo = _pass(grid, rel, exits, out, todo, ends, clearance, p, end_prob)
         if not todo:
             break
     return out
 
 
 def _pass(grid: NDArray[np.uint8], rel: NDArray[np.floating], exits: NDArray[np.bool_], out: NDArray[np.float32],
-          todo: list[int], ends: list[Point], clearance_cells: float, p: EndParams) -> list[int]:
+          todo: list[int], ends: list[Point], clearance_cells: float, p: EndParams,
+          end_prob: NDArray[np.floating] | None) -> list[int]:
     """Fill out[k] for the heads in `todo` that reach an end at this clearance; returns the rest."""
     _, h, w = grid.shape
     start = (h / 2.0, w / 2.0)
     # the space smoothing may use keeps a little less margin
     trav, space = lab.scene_traversable_levels(grid, start, (clearance_cells, clearance_cells * 0.75))
     dist, pred = lab.geodesic_field(trav, start)
-    cands = end_candidates(rel[todo], dist, exits, ndimage.distance_transform_edt(trav), p)
+    cands = end_candidates(rel[todo], dist, exits, ndimage.distance_transform_edt(trav), p,
+                           None if end_prob is None else end_prob[todo])
     chosen = choose_ends(cands, list(range(len(todo))), ends, p.separation_cells)
     goals: list[tuple[int, Point]] = [(todo[i], q) for i, q in chosen.items()]
     for i, k in enumerate(todo):
@@ -178,8 +189,10 @@ def _pass(grid: NDArray[np.uint8], rel: NDArray[np.floating], exits: NDArray[np.
 
 def repair_colliding(
     grid: NDArray[np.uint8], prob: NDArray[np.floating], waypoints: NDArray[np.float32], radius_cells: float,
+    end_prob: NDArray[np.floating] | None = None,
 ) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
-    """grid (4, H, W), prob (k, H, W), waypoints (k, T, 2) -> (waypoints, repaired (k,) bool).
+    """grid (4, H, W), prob (k, H, W), waypoints (k, T, 2) -> (waypoints, repaired (k,) bool); end_prob as
+    in `geodesic_waypoints`.
 
     Proposals whose polyline comes within `radius_cells` of an occupied cell get `geodesic_waypoints`
     (ends kept apart from the kept trajectories' ends; where no end is reachable the original stays,
@@ -189,6 +202,7 @@ def repair_colliding(
     out = waypoints.astype(np.float32).copy()
     if bad.any():
         kept: list[Point] = [(float(w[-1, 0]), float(w[-1, 1])) for w in waypoints[~bad]]
-        out[bad] = geodesic_waypoints(grid, prob[bad], out[bad], taken=kept)
+        out[bad] = geodesic_waypoints(grid, prob[bad], out[bad], taken=kept,
+                                      end_prob=None if end_prob is None else end_prob[bad])
     repaired = bad & np.any(out != waypoints, axis=(1, 2))
     return out, repaired

@@ -40,6 +40,7 @@ from groundstation.inference import tsnet_input
 from groundstation.losses import (
     TPNetLossWeights,
     dilate_paths,
+    end_loss,
     head_win_counts,
     obstacle_loss,
     pair_losses,
@@ -235,7 +236,7 @@ def tsnet_inputs(
         use = torch.rand(n, generator=gen) < tpnet_share
         if bool(use.any()):
             with torch.no_grad():
-                logits = tpnet(b["grids"][use].float())["logits"]
+                logits = tpnet(b["grids"][use].float(), ends=False)["logits"]
                 target = dilate_paths(mask[use].unsqueeze(1), path_radius_cells)
                 best = pair_losses(logits, target, 10.0)[:, :, 0].argmin(dim=1)
                 prob = traversable_probability(logits)
@@ -256,10 +257,11 @@ def lr_factor(cfg: TrainConfig, step: int, progress: float) -> float:
 
 
 def make_optimizer(cfg: TrainConfig, model: nn.Module) -> torch.optim.Optimizer:
+    params = [p for p in model.parameters() if p.requires_grad]
     if cfg.optimizer == "adamw":
-        return torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        return torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     if cfg.optimizer == "sgd":
-        return torch.optim.SGD(model.parameters(), lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay)
+        return torch.optim.SGD(params, lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay)
     raise UserError(f"train.optimizer: unknown {cfg.optimizer!r} (use 'adamw' or 'sgd')")
 
 
@@ -269,7 +271,7 @@ def model_config_for(kind: str, cfg: TrainConfig, grid: dict[str, Any], n_waypoi
             raise UserError(f"train.widths: expected 3 positive channel counts, got {cfg.widths}")
         widths = (cfg.widths[0], cfg.widths[1], cfg.widths[2])
         return checkpoints.model_config_dict(TPNetConfig(k=cfg.k, widths=widths, skips=cfg.skips, dilation=cfg.dilation,
-                                                         deep_supervision=cfg.deep_supervision))
+                                                         deep_supervision=cfg.deep_supervision, end_head=cfg.end_head))
     if kind == "tsnet":
         return checkpoints.model_config_dict(TSNetConfig(rows=grid["rows"], cols=grid["cols"], n_waypoints=n_waypoints))
     raise UserError(f"unknown model {kind!r} (use tpnet or tsnet)")
@@ -288,7 +290,7 @@ def validate_tpnet(model: nn.Module, split: Split, cfg: TrainConfig) -> dict[str
     """Deterministic: the hard minimum over k for every valid goal (not one random draw)."""
     model.eval()
     w = _loss_weights(cfg)
-    td_sum, obs_sum, pairs_n, batches = 0.0, 0.0, 0, 0
+    td_sum, obs_sum, end_sum, end_m_sum, pairs_n, batches = 0.0, 0.0, 0.0, 0.0, 0, 0
     wins = torch.zeros(cfg.k, dtype=torch.long)
     for idx in _chunks(len(split), cfg.batch_size):
         b = _batch(split, idx)
@@ -300,11 +302,31 @@ def validate_tpnet(model: nn.Module, split: Split, cfg: TrainConfig) -> dict[str
         pairs_n += int(valid.sum())
         wins += torch.bincount(winner[valid], minlength=cfg.k)[: cfg.k]
         obs_sum += float(obstacle_loss(out["logits"], b["grids"][:, 0]))
+        if "end_logits" in out:  # the best-matching head's end map against its goal
+            head_of = torch.where(valid, winner, torch.full_like(winner, -1))
+            goals = b["waypoints"][:, :, -1]
+            end_sum += float(end_loss(out["end_logits"], goals, head_of, w.end_sigma_cells)) * int(valid.sum())
+            end_m_sum += float(_end_error_cells(out["end_logits"], goals, head_of).sum())
         batches += 1
     model.train()
     td = td_sum / max(1, pairs_n)
     obs = obs_sum / max(1, batches)
-    return {"val_loss": td + cfg.obstacle_lambda * obs, "val_td": td, "val_obs": obs, "val_head_wins": wins.tolist()}
+    loss = td + cfg.obstacle_lambda * obs
+    res: dict[str, Any] = {"val_td": td, "val_obs": obs, "val_head_wins": wins.tolist()}
+    if end_sum:
+        end = end_sum / max(1, pairs_n)
+        res.update(val_end=end, val_end_error_cells=end_m_sum / max(1, pairs_n))
+        loss += cfg.end_weight * end
+    return {"val_loss": loss, **res}
+
+
+def _end_error_cells(end_logits: torch.Tensor, goals_rc: torch.Tensor, head_of: torch.Tensor) -> torch.Tensor:
+    """Distance (cells) from each matched head's most likely end cell to its goal -> (M,)."""
+    ni, gi = torch.nonzero(head_of >= 0, as_tuple=True)
+    w = end_logits.shape[3]
+    flat = end_logits[ni, head_of[ni, gi]].flatten(1).argmax(dim=1)
+    cell = torch.stack([flat // w, flat % w], dim=1).float() + 0.5
+    return (cell - goals_rc[ni, gi]).norm(dim=1)
 
 
 @torch.no_grad()
@@ -333,14 +355,16 @@ def validate_tsnet(
 
 
 def _loss_weights(cfg: TrainConfig) -> TPNetLossWeights:
-    return TPNetLossWeights(cfg.pos_weight, cfg.obstacle_lambda, 1.0, cfg.conf_weight)
+    return TPNetLossWeights(cfg.pos_weight, cfg.obstacle_lambda, 1.0, cfg.conf_weight, cfg.end_weight)
 
 
 # --------------------------------------------------------------------------- training
 
 
-def _init_state(kind: str, cfg: TrainConfig, model_config: dict[str, Any]) -> dict[str, torch.Tensor]:
-    """train.init_from's weights for `model_config`; a narrower TPNet is widened (groundstation.widen)."""
+def _init_state(kind: str, cfg: TrainConfig, model_config: dict[str, Any],
+                fresh: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """train.init_from's weights for `model_config`; a narrower TPNet is widened (groundstation.widen), and
+    a TPNet without an end head gets `fresh`'s (the new model's initial) end head."""
     init = checkpoints.load(cfg.init_from, kind)
     state: dict[str, torch.Tensor] = init["state_dict"]
     if init["model_config"] == model_config:
@@ -349,12 +373,32 @@ def _init_state(kind: str, cfg: TrainConfig, model_config: dict[str, Any]) -> di
     new_cfg = checkpoints.model_config_from_dict(kind, model_config)
     if not (isinstance(old_cfg, TPNetConfig) and isinstance(new_cfg, TPNetConfig)):
         raise UserError(f"train.init_from: {cfg.init_from} has model config {init['model_config']}, not {model_config}")
+    if new_cfg.end_head and not old_cfg.end_head and dataclasses.replace(old_cfg, end_head=True) == new_cfg:
+        log.info("train.init_from: %s plus a new end head", cfg.init_from)
+        return {**state, **{k: v for k, v in fresh.items() if k.startswith("end_head.")}}
     try:  # widen_tpnet_state checks that only the widths differ, by whole multiples
         state = widen_tpnet_state(state, old_cfg, new_cfg, generator=torch.Generator().manual_seed(cfg.seed))
     except WidenError as e:
         raise UserError(f"train.init_from: {cfg.init_from}: {e}") from None
     log.info("train.init_from: widened %s from widths %s to %s", cfg.init_from, list(old_cfg.widths), list(new_cfg.widths))
     return state
+
+
+def _freeze_trunk(kind: str, cfg: TrainConfig, model: nn.Module) -> None:
+    """train.freeze_trunk: only the end head learns; everything else keeps init_from's weights."""
+    if kind != "tpnet" or not cfg.end_head or not cfg.init_from:
+        raise UserError("train.freeze_trunk trains TPNet's end head alone: it needs train.end_head and train.init_from")
+    for name, p in model.named_parameters():
+        p.requires_grad_(name.startswith("end_head."))
+
+
+def _train_mode(model: nn.Module, cfg: TrainConfig) -> None:
+    """Training mode; with a frozen trunk only the end head's (BatchNorm statistics of the rest stay put)."""
+    if cfg.freeze_trunk:
+        model.eval()
+        model.end_head.train()  # type: ignore[union-attr]
+    else:
+        model.train()
 
 
 def train(
@@ -376,11 +420,13 @@ def train(
     model_config = model_config_for(kind, cfg, grid, n_waypoints)
     torch.manual_seed(cfg.seed)  # identical initial weights on every rank
     model = checkpoints.build_model(kind, model_config)
+    if cfg.freeze_trunk:
+        _freeze_trunk(kind, cfg, model)
     optimizer = make_optimizer(cfg, model)
     epoch, step, batch_in_epoch, elapsed_before, best_val = 0, 0, 0, 0.0, math.inf
     last_path, best_path = out_dir / "last.pt", out_dir / "best.pt"
     if cfg.init_from and not (resume and last_path.is_file()):
-        model.load_state_dict(_init_state(kind, cfg, model_config))
+        model.load_state_dict(_init_state(kind, cfg, model_config, model.state_dict()))
     if resume and last_path.is_file():
         ckpt = checkpoints.load(last_path, kind)
         if ckpt["model_config"] != model_config:
@@ -403,7 +449,7 @@ def train(
         train_set = dataclasses.replace(train_set, path_masks=widened)
         radius = 0
     net: nn.Module = nn.parallel.DistributedDataParallel(model) if d.world > 1 else model
-    net.train()
+    _train_mode(model, cfg)
 
     steps_per_epoch = len(train_set) // d.world // cfg.batch_size
     if steps_per_epoch == 0:
@@ -462,7 +508,8 @@ def train(
                 eps = wta_epsilon(p, cfg.wta_eps_start, cfg.wta_eps_end)
                 out = net(batch["grids"].float())
                 targets = dilate_paths(batch["path_masks"], radius)
-                loss, parts = tpnet_loss(out, batch["grids"][:, 0], targets, batch["n_goals"], eps, weights, aug, cfg.mcl)
+                loss, parts = tpnet_loss(out, batch["grids"][:, 0], targets, batch["n_goals"], eps, weights, aug, cfg.mcl,
+                                         batch["waypoints"][:, :, -1])
                 wins += head_win_counts(parts["winners"], cfg.k)
                 part_values = {k: float(v) for k, v in parts.items() if k != "winners"}
             else:
@@ -494,6 +541,7 @@ def train(
         epoch_complete = batch_in_epoch >= steps_per_epoch
         if d.main:
             val = validate_tpnet(model, val_set, cfg) if kind == "tpnet" else validate_tsnet(model, val_set, cfg, grid, tpnet_teacher)
+            _train_mode(model, cfg)
             metrics = {
                 "epoch": epoch, "step": step, "elapsed_s": round(time.monotonic() - t_start, 1),
                 "lr": optimizer.param_groups[0]["lr"],

@@ -44,6 +44,8 @@ class WidenError(ValueError):
 
 
 def _factors(old: TPNetConfig, new: TPNetConfig) -> tuple[int, int, int]:
+    if old.end_head or new.end_head:
+        raise WidenError("a TPNet with an end head cannot be widened: widen first, then add the head (train.end_head)")
     same = {**vars(old), "widths": None} == {**vars(new), "widths": None}
     if not same:
         raise WidenError(f"only widths may differ: {vars(old)} vs {vars(new)}")

@@ -5,9 +5,15 @@ no spatial extent). The stem is a 2x2 space-to-depth then a dilated conv and the
 bilinearly to H x W: a documented choice that makes CPU training and inference ~3x cheaper, and
 paths (widened to ~5 cells for the loss) survive it. Deep supervision: an auxiliary head right
 after the last decoder layer; the main head follows one more dilated conv. Beyond the paper: a
-confidence logit per proposal from the pooled bottleneck and decoder features.
+confidence logit per proposal from the pooled bottleneck and decoder features, and (`end_head`) an end
+map per proposal: where its way leaves what the window knows, as a softmax over the grid's cells (the
+geodesic waypoint rule reads ends off it instead of off the heat's shape; `groundstation.refine`). The
+end head reads the decoder features and the proposals' own traversable probability, so it can be
+trained alone on a frozen TPNet (`train.freeze_trunk`).
 
-Shapes: input (N, 4, H, W) float in {0, 1}, H and W divisible by 8; logits (N, k, 2, H, W).
+Shapes: input (N, 4, H, W) float in {0, 1}, H and W divisible by 8 (16 with the end head, whose widest
+conv is dilated 8 at half resolution); logits (N, k, 2, H, W); end_logits
+(N, k, H, W).
 """
 
 from __future__ import annotations
@@ -27,6 +33,7 @@ class TPNetConfig:
     dilation: int = 2  # base dilation; the deeper encoder convs use 2x this (1 = the no-dilation ablation)
     skips: bool = True
     deep_supervision: bool = True
+    end_head: bool = False  # an end map per proposal (end_logits)
 
 
 class DilatedConv2d(nn.Conv2d):
@@ -74,6 +81,10 @@ class TPNet(nn.Module):
         self.main_body = _conv(w1, w1, d)
         self.main_head = nn.Conv2d(w1, 2 * cfg.k, 1)
         self.conf_head = nn.Linear(w3 + w1, cfg.k)
+        # ends: a wider view (dilations d, 2d, 4d) over the decoder features and each proposal's heat
+        self.end_head = nn.Sequential(
+            _conv(w1 + cfg.k, w1, d), _conv(w1, w1, 2 * d), _conv(w1, w1, 4 * d), nn.Conv2d(w1, cfg.k, 1),
+        ) if cfg.end_head else None
 
     def _up(self, x: torch.Tensor, skip: torch.Tensor) -> torch.Tensor:
         x = F.interpolate(x, scale_factor=2.0, mode="nearest")
@@ -83,15 +94,21 @@ class TPNet(nn.Module):
         up = F.interpolate(logits, size=(h, w), mode="bilinear", align_corners=False)
         return up.view(n, self.cfg.k, 2, h, w)
 
-    def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
-        """x (N, 4, H, W) -> logits (N, k, 2, H, W), aux_logits (same; training only), conf_logits (N, k)."""
+    def forward(self, x: torch.Tensor, ends: bool = True) -> dict[str, torch.Tensor]:
+        """x (N, 4, H, W) -> logits (N, k, 2, H, W), aux_logits (same; training only), conf_logits (N, k),
+        end_logits (N, k, H, W) with end_head unless `ends` is False (TSNet waypoints do not read them)."""
         n, _, h, w = x.shape
         s1 = self.enc1(self.stem(F.pixel_unshuffle(x, 2)))
         s2 = self.enc2(F.max_pool2d(s1, 2))
         b = self.enc3(F.max_pool2d(s2, 2))
         y = self.dec2(self._up(self.red3(b), s2))
         y = self.dec1(self._up(self.red2(y), s1))
-        out = {"logits": self._full(self.main_head(self.main_body(y)), n, h, w)}
+        main = self.main_head(self.main_body(y))
+        out = {"logits": self._full(main, n, h, w)}
+        if self.end_head is not None and ends:  # the heat enters detached: the end loss must not reshape the proposals
+            heat = torch.softmax(main.detach().view(n, self.cfg.k, 2, h // 2, w // 2), dim=2)[:, :, 1]
+            end = self.end_head(torch.cat([y, heat], dim=1))
+            out["end_logits"] = F.interpolate(end, size=(h, w), mode="bilinear", align_corners=False)
         if self.aux_head is not None and self.training:
             out["aux_logits"] = self._full(self.aux_head(y), n, h, w)
         pooled = torch.cat([b.mean(dim=(2, 3)), y.mean(dim=(2, 3))], dim=1)
@@ -102,3 +119,9 @@ class TPNet(nn.Module):
 def traversable_probability(logits: torch.Tensor) -> torch.Tensor:
     """(N, k, 2, H, W) logits -> (N, k, H, W) probability of channel 1 (traversable) per proposal."""
     return torch.softmax(logits, dim=2)[:, :, 1]
+
+
+def end_probability(end_logits: torch.Tensor) -> torch.Tensor:
+    """(N, k, H, W) end logits -> (N, k, H, W) probability that the proposal's way ends at each cell."""
+    n, k, h, w = end_logits.shape
+    return torch.softmax(end_logits.reshape(n, k, h * w), dim=2).view(n, k, h, w)

@@ -59,6 +59,33 @@ def test_geodesic_mode_falls_back_to_tsnet_where_nothing_is_reachable(planner: P
     assert not np.allclose(geo[0], tsnet[0], atol=1e-2)  # the open scene got geodesic paths
 
 
+def test_end_maps_reach_the_geodesic_rule(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from groundstation import refine
+    from groundstation.models.tpnet import TPNet
+
+    tp = checkpoints.load(WEIGHTS_DIR / "tpnet.pt", "tpnet")
+    cfg = dict(tp["model_config"], end_head=True)
+    fresh = TPNet(checkpoints.model_config_from_dict("tpnet", cfg)).state_dict()  # type: ignore[arg-type]
+    state = {**fresh, **tp["state_dict"]}
+    checkpoints.save(tmp_path / "tpnet.pt", dict(tp, model_config=cfg, state_dict=state))
+    seen: list[object] = []
+    real = refine.geodesic_waypoints
+
+    def spy(*args: object, **kw: object) -> np.ndarray:
+        seen.append(kw.get("end_prob"))
+        return real(*args, **kw)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(refine, "geodesic_waypoints", spy)
+    grids = nf.make_arrays(2)["grids"]
+    wps = Planner(tpnet=tmp_path / "tpnet.pt", waypoints="geodesic").propose(grids)[0]
+    assert np.isfinite(wps).all() and len(seen) == 2
+    ends = [e for e in seen if isinstance(e, np.ndarray)]
+    assert len(ends) == 2 and ends[0].shape == (4, 128, 128) and np.allclose(ends[0].sum(axis=(1, 2)), 1.0, atol=1e-3)
+    # the proposals themselves are the shipped network's: the end head only adds maps
+    same = Planner(waypoints="tsnet").propose(grids)
+    assert np.allclose(Planner(tpnet=tmp_path / "tpnet.pt").propose(grids)[2], same[2], atol=1e-3)
+
+
 def test_empty_batch(planner: Planner) -> None:
     wps, scores, props = planner.propose(np.zeros((0, 4, 128, 128), np.uint8))
     assert wps.shape == (0, 4, 16, 2) and scores.shape == (0, 4) and props.shape == (0, 4, 128, 128)

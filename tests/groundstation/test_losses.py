@@ -12,6 +12,8 @@ from groundstation.losses import (
     assignment_loss,
     confidence_targets,
     dilate_paths,
+    end_loss,
+    end_targets,
     head_win_counts,
     mcl_loss,
     obstacle_loss,
@@ -161,3 +163,44 @@ class TestTotal:
         assert float(waypoint_loss(pred, target, 2, 2)) == pytest.approx(25.0 / 2)
         with pytest.raises(ValueError):
             waypoint_loss(pred, target[:, :1], 2, 2)
+
+
+class TestEndLoss:
+    def test_targets_are_distributions_peaked_at_the_end(self) -> None:
+        t = end_targets(torch.tensor([[10.5, 20.5], [0.5, 31.5]]), 32, 32, 1.5)
+        assert torch.allclose(t.sum(dim=(1, 2)), torch.ones(2))
+        assert divmod(int(t[0].argmax()), 32) == (10, 20) and divmod(int(t[1].argmax()), 32) == (0, 31)
+
+    def test_known_values(self) -> None:
+        h = w = 16
+        goals = torch.tensor([[[4.5, 8.5], [12.5, 2.5]]])  # (1, G=2, 2)
+        target = end_targets(goals[0], h, w, 1.5)
+        logits = torch.zeros(1, 2, h, w)  # head 0 uniform
+        logits[0, 1] = torch.log(target[1])  # head 1 exactly goal 1's target
+        uniform = end_loss(logits, goals, torch.tensor([[0, -1]]), 1.5)
+        assert float(uniform) == pytest.approx(math.log(h * w), rel=1e-5)
+        exact = end_loss(logits, goals, torch.tensor([[-1, 1]]), 1.5)
+        entropy = float(-(target[1] * torch.log(target[1].clamp_min(1e-30))).sum())
+        assert float(exact) == pytest.approx(entropy, rel=1e-4) and float(exact) < float(uniform)
+        both = end_loss(logits, goals, torch.tensor([[0, 1]]), 1.5)  # mean over matched goals
+        assert float(both) == pytest.approx((float(uniform) + float(exact)) / 2, rel=1e-5)
+        assert float(end_loss(logits, goals, torch.tensor([[-1, -1]]), 1.5)) == 0.0
+
+    def test_tpnet_loss_adds_the_end_term_for_the_matched_head(self) -> None:
+        h = w = 16
+        prob = torch.full((1, 2, h, w), 0.05)
+        prob[0, 1, :, 8] = 0.95  # head 1 matches the path
+        masks = torch.zeros(1, 1, h, w)
+        masks[0, 0, :, 8] = 1.0
+        goals = torch.tensor([[[0.5, 8.5]]])
+        end_logits = torch.zeros(1, 2, h, w)
+        target = end_targets(goals[0], h, w, 1.5)[0]
+        end_logits[0, 1] = torch.log(target)  # head 1's end map is right, head 0's uniform
+        out = {"logits": _logits_from_prob(prob), "end_logits": end_logits}
+        w_ = TPNetLossWeights(end_weight=1.0)
+        _, parts = tpnet_loss(out, torch.zeros(1, h, w), masks, torch.tensor([1]), 0.0, w_, goals_rc=goals)
+        entropy = float(-(target * torch.log(target.clamp_min(1e-30))).sum())
+        assert float(parts["end"]) == pytest.approx(entropy, rel=1e-4)  # scored on head 1 (head 0: log(h w))
+        assert entropy < math.log(h * w) - 1.0
+        with pytest.raises(ValueError, match="goals_rc"):
+            tpnet_loss(out, torch.zeros(1, h, w), masks, torch.tensor([1]), 0.0, w_)

@@ -1,4 +1,4 @@
-"""TPNet: output shapes, softmax per proposal, gradients reach every layer, ablation switches."""
+"""TPNet: output shapes, softmax per proposal, gradients reach every layer, ablation switches, end head."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import pytest
 import torch
 from torch import nn
 
-from groundstation.models.tpnet import TPNet, TPNetConfig, traversable_probability
+from groundstation.models.tpnet import TPNet, TPNetConfig, end_probability, traversable_probability
 
 
 class TestTPNet:
@@ -64,3 +64,29 @@ class TestTPNet:
     @pytest.mark.parametrize("k", [1, 4, 6])
     def test_k_is_configurable(self, k: int) -> None:
         assert TPNet(TPNetConfig(k=k)).eval()(torch.rand(1, 4, 32, 32))["logits"].shape[1] == k
+
+
+class TestEndHead:
+    def test_end_maps_are_one_distribution_per_proposal(self) -> None:
+        net = TPNet(TPNetConfig(k=3, end_head=True)).eval()
+        with torch.no_grad():
+            out = net(torch.rand(2, 4, 64, 64))
+        assert out["end_logits"].shape == (2, 3, 64, 64)
+        p = end_probability(out["end_logits"])
+        assert torch.allclose(p.sum(dim=(2, 3)), torch.ones(2, 3))
+
+    def test_ends_false_skips_the_head_and_keeps_the_proposals(self) -> None:
+        net = TPNet(TPNetConfig(end_head=True)).eval()
+        x = torch.rand(1, 4, 32, 32)
+        with torch.no_grad():
+            full, light = net(x), net(x, ends=False)
+        assert "end_logits" not in light and "end_logits" not in TPNet(TPNetConfig()).eval()(x)
+        assert torch.equal(full["logits"], light["logits"])
+
+    def test_end_loss_cannot_reshape_the_proposals(self) -> None:
+        # the head reads the proposals' heat detached: its gradient reaches the shared decoder, not the heads
+        net = TPNet(TPNetConfig(end_head=True))
+        net(torch.rand(2, 4, 32, 32))["end_logits"].sum().backward()
+        assert net.main_head.weight.grad is None and net.main_body[0].weight.grad is None
+        assert net.dec1[0].weight.grad is not None and float(net.dec1[0].weight.grad.abs().sum()) > 0
+        assert all(p.grad is not None for p in net.end_head.parameters())  # type: ignore[union-attr]

@@ -163,3 +163,26 @@ def test_tsnet_on_tpnet_proposals_and_init_from(splits: tuple[Split, Split], tmp
     assert ft["train_config"]["tsnet_tpnet"].endswith("best.pt")
     with pytest.raises(checkpoints.CheckpointError, match="expected a tsnet"):
         train("tsnet", _cfg(tmp_path / "bad", init_from=str(tmp_path / "tp" / "best.pt")), *splits, GRID, progress=False)
+
+
+def test_end_head_trained_alone_on_a_frozen_tpnet(splits: tuple[Split, Split], tmp_path: Path) -> None:
+    train("tpnet", _cfg(tmp_path / "tp", k=2, max_steps=2), *splits, GRID, progress=False)
+    base = checkpoints.load(tmp_path / "tp" / "best.pt", "tpnet")["state_dict"]
+    losses: list[float] = []
+    metrics = train("tpnet", _cfg(tmp_path / "end", k=2, epochs=4, lr=3e-3, end_head=True, freeze_trunk=True, end_weight=1.0,
+                                  init_from=str(tmp_path / "tp" / "best.pt")),
+                    *splits, GRID, progress=False, on_step=lambda s, loss: losses.append(loss))
+    ckpt = checkpoints.load(tmp_path / "end" / "last.pt", "tpnet")
+    state = ckpt["state_dict"]
+    assert ckpt["model_config"]["end_head"] is True
+    assert all(torch.equal(state[k], v) for k, v in base.items())  # BatchNorm statistics included
+    assert any(k.startswith("end_head.") for k in state)
+    assert sum(losses[-3:]) < sum(losses[:3])  # only the end term can move
+    assert metrics["val_end"] > 0 and metrics["val_end_error_cells"] >= 0
+    with pytest.raises(UserError, match="freeze_trunk"):
+        train("tpnet", _cfg(tmp_path / "bad", k=2, end_head=True, freeze_trunk=True), *splits, GRID, progress=False)
+    # joint training from the end-head checkpoint moves the trunk too
+    train("tpnet", _cfg(tmp_path / "joint", k=2, max_steps=2, end_head=True, init_from=str(tmp_path / "end" / "last.pt")),
+          *splits, GRID, progress=False)
+    joint = checkpoints.load(tmp_path / "joint" / "last.pt", "tpnet")["state_dict"]
+    assert not torch.equal(joint["stem.0.weight"], base["stem.0.weight"])

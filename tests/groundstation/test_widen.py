@@ -71,3 +71,5 @@ def test_bad_widenings_are_clear_errors() -> None:
         widen_tpnet_state(state, narrow.cfg, TPNetConfig(k=4, widths=(8, 16, 24)))
     with pytest.raises(WidenError, match="split_jitter"):
         widen_tpnet_state(state, narrow.cfg, TPNetConfig(k=3, widths=(8, 16, 24)), split_jitter=0.5)
+    with pytest.raises(WidenError, match="end head"):  # its layers have no widening rule
+        widen_tpnet_state(state, narrow.cfg, TPNetConfig(k=3, widths=(8, 16, 24), end_head=True))
