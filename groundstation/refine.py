@@ -16,8 +16,11 @@ bearing from the drone, farthest out on ties. One proposal often spills into a s
 proposals often share one, so the ends are chosen jointly: candidates in order of probability
 mass, each head takes its own best candidate that is `separation_cells` from every end already
 taken; a head left without one takes the best free candidate of any head (a way another head saw
-second), else its own best. With a TPNet that has an end head, a patch ends instead at the cell its
-head's end map rates highest, where the map puts at least `end_min_mass` on the patch.
+second), else its own best. With a TPNet that has an end head (`train.end_head`), the patch's bearing
+is weighted by heat times the head's end map (where TPNet expects the way to end) instead of by heat
+alone. On the synthetic validation scenes that took coverage 0.849 -> 0.863 (the end map's peak, 0.844,
+and the end map alone, 0.862, were also tried; real-map validation unchanged at 0.731), but not on the
+test splits (`groundstation/weights/eval.md`), so the shipped TPNet has no end head.
 A head with no candidate ends at its farthest cell above `fallback_rel_threshold` of its peak. The
 chosen ends get shortest paths, B-spline smoothed to T waypoints: collision-free at that clearance
 by construction; slower than TSNet (milliseconds per scene on a CPU). Proposals with no reachable
@@ -61,7 +64,6 @@ class EndParams:
     fallback_rel_threshold: float = 0.8  # no exit: the farthest cell above this share of the peak
     good_clearance_frac: float = 0.7  # a patch's end cells: clearance within this share of the patch's best
     clearance_cap_cells: float = 6.0  # more clearance than this does not make a better end
-    end_min_mass: float = 0.0  # end map: a patch holding less of its head's end probability ends by the rule above
 
 
 def exit_band(grid: NDArray[np.uint8], p: EndParams) -> NDArray[np.bool_]:
@@ -100,12 +102,10 @@ def end_candidates(rel: NDArray[np.floating], dist: NDArray[np.float64], exits: 
             rr, cc = np.nonzero(labels == patch)
             weights = heat[rr, cc].astype(np.float64)
             bearings = bearing_rad(np.stack([rr + 0.5, cc + 0.5], axis=1), (h / 2.0, w / 2.0))
-            ends = None if end_prob is None else end_prob[head][rr, cc]
-            if ends is not None and float(ends.sum()) > p.end_min_mass:
-                j = int(np.argmax(ends))
-            else:  # ties: within ~1 cell at 50 cells of the mid bearing
-                j = way_end_index(bearings, clearance[rr, cc], dist[rr, cc], weights, p.good_clearance_frac,
-                                  p.clearance_cap_cells, 0.02)
+            bearing_w = weights if end_prob is None else weights * (end_prob[head][rr, cc] + 1e-12)
+            # ties: within ~1 cell at 50 cells of the mid bearing
+            j = way_end_index(bearings, clearance[rr, cc], dist[rr, cc], bearing_w, p.good_clearance_frac,
+                              p.clearance_cap_cells, 0.02)
             out.append((float(weights.sum()), head, (rr[j] + 0.5, cc[j] + 0.5)))
     out.sort(key=lambda c: -c[0])
     return out

@@ -92,14 +92,15 @@ def test_an_end_map_moves_the_end_within_the_patch() -> None:
     rel[0, :3, 40:71] = 1.0  # one patch leaving the window, cols 40..70
     clearance = np.full((128, 128), 6.0)
     [(_, _, rule_end)] = end_candidates(rel, dist, exits, clearance, EndParams(reach_cells=0))
+    assert abs(rule_end[1] - 55.5) <= 1.5  # even heat: the patch's middle bearing
     end_prob = np.full((1, 128, 128), 1e-6)
-    end_prob[0, 1, 44] = 0.5  # TPNet's end map: near the patch's left edge
-    end_prob[0, 100, 100] = 0.9  # (outside the patch: not an end of this patch)
+    end_prob[0, :3, 42:47] = 0.05  # TPNet's end map: near the patch's left edge
+    end_prob[0, 100, 100] = 0.2  # (outside the patch: not an end of this patch)
     [(mass, _, end)] = end_candidates(rel, dist, exits, clearance, EndParams(reach_cells=0), end_prob)
-    assert end == (1.5, 44.5) and mass == 93.0 and abs(rule_end[1] - 55.5) <= 1.5
-    # a patch where the end map puts almost nothing ends by the labeller's rule
-    [(_, _, end)] = end_candidates(rel, dist, exits, clearance, EndParams(reach_cells=0, end_min_mass=0.6), end_prob)
-    assert end == rule_end
+    assert mass == 93.0  # the candidates' order still follows the heat
+    assert end[0] == 0.5 and abs(end[1] - 44.5) <= 1.5, end  # outermost row, the end map's bearing
+    flat = np.full((1, 128, 128), 1.0 / 128**2)  # an end map with no opinion changes nothing
+    assert end_candidates(rel, dist, exits, clearance, EndParams(reach_cells=0), flat)[0][2] == rule_end
 
 
 def test_heat_that_stops_just_short_of_the_exit_still_ends_there() -> None:
