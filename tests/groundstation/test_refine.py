@@ -67,14 +67,19 @@ def test_two_proposals_sharing_a_way_end_in_different_ways() -> None:
     assert all(np.linalg.norm(scene["goals"][x] - e) < 8.0 for x, e in zip(exits, ends, strict=True))
 
 
-def test_end_of_a_patch_is_where_the_labeller_would_put_a_goal() -> None:
+def _open_space_top_exit() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """dist (open space: geodesic = straight-line distance from the drone), exits (the top border band,
+    3 rows) and clearance (6 cells everywhere) for end_candidates."""
     rr, cc = np.mgrid[:128, :128]
-    dist = np.hypot(rr + 0.5 - 64.0, cc + 0.5 - 64.0)  # open space: geodesic = straight-line distance
     exits = np.zeros((128, 128), bool)
-    exits[:3, :] = True  # the top border band
+    exits[:3, :] = True
+    return np.hypot(rr + 0.5 - 64.0, cc + 0.5 - 64.0), exits, np.full((128, 128), 6.0)
+
+
+def test_end_of_a_patch_is_where_the_labeller_would_put_a_goal() -> None:
+    dist, exits, clearance = _open_space_top_exit()
     rel = np.zeros((1, 128, 128))
     rel[0, :3, 40:71] = 1.0  # one patch leaving the window, cols 40..70
-    clearance = np.full((128, 128), 6.0)
     clearance[:, 40:51] = 1.0  # ... whose left part hugs a wall
     [(mass, head, end)] = end_candidates(rel, dist, exits, clearance, EndParams(reach_cells=0))
     assert (mass, head) == (93.0, 0)
@@ -84,13 +89,9 @@ def test_end_of_a_patch_is_where_the_labeller_would_put_a_goal() -> None:
 
 
 def test_an_end_map_moves_the_end_within_the_patch() -> None:
-    rr, cc = np.mgrid[:128, :128]
-    dist = np.hypot(rr + 0.5 - 64.0, cc + 0.5 - 64.0)
-    exits = np.zeros((128, 128), bool)
-    exits[:3, :] = True
+    dist, exits, clearance = _open_space_top_exit()
     rel = np.zeros((1, 128, 128))
     rel[0, :3, 40:71] = 1.0  # one patch leaving the window, cols 40..70
-    clearance = np.full((128, 128), 6.0)
     [(_, _, rule_end)] = end_candidates(rel, dist, exits, clearance, EndParams(reach_cells=0))
     assert abs(rule_end[1] - 55.5) <= 1.5  # even heat: the patch's middle bearing
     end_prob = np.full((1, 128, 128), 1e-6)
@@ -104,13 +105,9 @@ def test_an_end_map_moves_the_end_within_the_patch() -> None:
 
 
 def test_heat_that_stops_just_short_of_the_exit_still_ends_there() -> None:
-    rr, cc = np.mgrid[:128, :128]
-    dist = np.hypot(rr + 0.5 - 64.0, cc + 0.5 - 64.0)
-    exits = np.zeros((128, 128), bool)
-    exits[:3, :] = True
+    dist, exits, clearance = _open_space_top_exit()
     rel = np.zeros((1, 128, 128))
     rel[0, 5:40, 60:69] = 1.0  # up the corridor, fading out two rows before the border band
-    clearance = np.full((128, 128), 6.0)
     assert end_candidates(rel, dist, exits, clearance, EndParams(reach_cells=0)) == []
     [(_, _, end)] = end_candidates(rel, dist, exits, clearance, EndParams(reach_cells=3))
     assert end[0] == 2.5 and abs(end[1] - 64.5) <= 1.0, end  # in the band, straight on
