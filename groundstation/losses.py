@@ -30,7 +30,7 @@ class TPNetLossWeights:
     obstacle_lambda: float = 1.0
     aux_weight: float = 1.0  # deep-supervision head
     conf_weight: float = 0.1
-    end_weight: float = 0.02  # end maps (cross entropy over ~16 k cells: ~10 at the start, ~4 trained)
+    end_weight: float = 0.02  # end maps (cross entropy over ~16 k cells: ~10 nats at the start, ~5 trained)
     end_sigma_cells: float = 1.5  # spread of the end target
 
 
