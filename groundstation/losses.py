@@ -145,17 +145,24 @@ def end_targets(goals_rc: torch.Tensor, h: int, w: int, sigma_cells: float) -> t
     return g / g.sum(dim=(1, 2), keepdim=True).clamp_min(1e-12)
 
 
-def end_loss(end_logits: torch.Tensor, goals_rc: torch.Tensor, head_of: torch.Tensor, sigma_cells: float) -> torch.Tensor:
-    """Cross entropy of each matched head's end map against its ground truth's end.
+def matched_ends(end_logits: torch.Tensor, goals_rc: torch.Tensor, head_of: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The end logits of each goal's matched head and that goal's end point.
 
-    end_logits (N, k, H, W); goals_rc (N, G, 2) path ends; head_of (N, G) int64 head per goal, -1 =
-    no match -> scalar mean over matched goals (0 when there is none)."""
-    n, _, h, w = end_logits.shape
+    end_logits (N, k, H, W); goals_rc (N, G, 2) path ends; head_of (N, G) int64 head per goal, -1 = no
+    match -> (M, H, W) logits and (M, 2) float ends, one per matched goal."""
     ni, gi = torch.nonzero(head_of >= 0, as_tuple=True)
-    if ni.numel() == 0:
+    return end_logits[ni, head_of[ni, gi]], goals_rc[ni, gi].float()
+
+
+def end_loss(end_logits: torch.Tensor, goals_rc: torch.Tensor, head_of: torch.Tensor, sigma_cells: float) -> torch.Tensor:
+    """Cross entropy of each matched head's end map against its ground truth's end (shapes as in
+    `matched_ends`) -> scalar mean over matched goals (0 when there is none)."""
+    h, w = end_logits.shape[2:]
+    maps, goals = matched_ends(end_logits, goals_rc, head_of)
+    if maps.shape[0] == 0:
         return end_logits.sum() * 0.0
-    logp = F.log_softmax(end_logits[ni, head_of[ni, gi]].reshape(-1, h * w).float(), dim=1)
-    target = end_targets(goals_rc[ni, gi].float(), h, w, sigma_cells).reshape(-1, h * w)
+    logp = F.log_softmax(maps.reshape(-1, h * w).float(), dim=1)
+    target = end_targets(goals, h, w, sigma_cells).reshape(-1, h * w)
     return -(target * logp).sum(dim=1).mean()
 
 

@@ -42,6 +42,7 @@ from groundstation.losses import (
     dilate_paths,
     end_loss,
     head_win_counts,
+    matched_ends,
     obstacle_loss,
     pair_losses,
     sample_goal,
@@ -287,10 +288,12 @@ def _chunks(n: int, size: int) -> Iterator[torch.Tensor]:
 
 @torch.no_grad()
 def validate_tpnet(model: nn.Module, split: Split, cfg: TrainConfig) -> dict[str, Any]:
-    """Deterministic: the hard minimum over k for every valid goal (not one random draw)."""
+    """Deterministic: the hard minimum over k for every valid goal (not one random draw). Leaves the
+    model in eval mode (the training loop sets its own mode back)."""
     model.eval()
     w = _loss_weights(cfg)
     td_sum, obs_sum, end_sum, end_m_sum, pairs_n, batches = 0.0, 0.0, 0.0, 0.0, 0, 0
+    has_end = False
     wins = torch.zeros(cfg.k, dtype=torch.long)
     for idx in _chunks(len(split), cfg.batch_size):
         b = _batch(split, idx)
@@ -302,18 +305,18 @@ def validate_tpnet(model: nn.Module, split: Split, cfg: TrainConfig) -> dict[str
         pairs_n += int(valid.sum())
         wins += torch.bincount(winner[valid], minlength=cfg.k)[: cfg.k]
         obs_sum += float(obstacle_loss(out["logits"], b["grids"][:, 0]))
-        if "end_logits" in out:  # the best-matching head's end map against its goal
+        has_end = "end_logits" in out
+        if has_end:  # the best-matching head's end map against its goal
             head_of = torch.where(valid, winner, torch.full_like(winner, -1))
             goals = b["waypoints"][:, :, -1]
             end_sum += float(end_loss(out["end_logits"], goals, head_of, w.end_sigma_cells)) * int(valid.sum())
             end_m_sum += float(_end_error_cells(out["end_logits"], goals, head_of).sum())
         batches += 1
-    model.train()
     td = td_sum / max(1, pairs_n)
     obs = obs_sum / max(1, batches)
     loss = td + cfg.obstacle_lambda * obs
     res: dict[str, Any] = {"val_td": td, "val_obs": obs, "val_head_wins": wins.tolist()}
-    if end_sum:
+    if has_end:
         end = end_sum / max(1, pairs_n)
         res.update(val_end=end, val_end_error_cells=end_m_sum / max(1, pairs_n))
         loss += cfg.end_weight * end
@@ -322,11 +325,11 @@ def validate_tpnet(model: nn.Module, split: Split, cfg: TrainConfig) -> dict[str
 
 def _end_error_cells(end_logits: torch.Tensor, goals_rc: torch.Tensor, head_of: torch.Tensor) -> torch.Tensor:
     """Distance (cells) from each matched head's most likely end cell to its goal -> (M,)."""
-    ni, gi = torch.nonzero(head_of >= 0, as_tuple=True)
+    maps, goals = matched_ends(end_logits, goals_rc, head_of)
     w = end_logits.shape[3]
-    flat = end_logits[ni, head_of[ni, gi]].flatten(1).argmax(dim=1)
+    flat = maps.flatten(1).argmax(dim=1)
     cell = torch.stack([flat // w, flat % w], dim=1).float() + 0.5
-    return (cell - goals_rc[ni, gi]).norm(dim=1)
+    return (cell - goals).norm(dim=1)
 
 
 @torch.no_grad()
@@ -334,7 +337,7 @@ def validate_tsnet(
     model: nn.Module, split: Split, cfg: TrainConfig, grid: dict[str, Any], teacher: nn.Module | None = None
 ) -> dict[str, Any]:
     """ADE / FDE on the first goal of every sample: on TPNet's proposals when training with a teacher
-    (what TSNet sees in use), else on softened ground-truth masks."""
+    (what TSNet sees in use), else on softened ground-truth masks. Leaves the model in eval mode."""
     model.eval()
     gen = torch.Generator().manual_seed(0)
     sq, ade, fde, n = 0.0, 0.0, 0.0, 0
@@ -348,7 +351,6 @@ def validate_tsnet(
         ade += float(dist_cells.mean(dim=1).sum())
         fde += float(dist_cells[:, -1].sum())
         n += x.shape[0]
-    model.train()
     res = grid["resolution_m"]
     n = max(1, n)
     return {"val_loss": sq / n, "val_ade_m": ade / n * res, "val_fde_m": fde / n * res}
