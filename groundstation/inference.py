@@ -13,7 +13,7 @@ different grids is a `CheckpointError` naming the file.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -23,7 +23,7 @@ from torch.nn.utils.fusion import fuse_conv_bn_eval
 from common.config import WAYPOINT_MODES
 from groundstation import checkpoints
 from groundstation.checkpoints import CheckpointError
-from groundstation.models.tpnet import end_probability, traversable_probability
+from groundstation.models.tpnet import TPNet, end_probability, traversable_probability
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 
@@ -113,7 +113,7 @@ class Planner:
             tp_ckpt = checkpoints.load(tpnet, "tpnet")
             self.source = f"{tpnet} + {self.source}"
         self.device = torch.device(device)
-        self.tpnet = _model(tp_ckpt, "tpnet", self.source).to(self.device)
+        self.tpnet = cast(TPNet, _model(tp_ckpt, "tpnet", self.source).to(self.device))
         self.tsnet = _model(ts_ckpt, "tsnet", self.source).to(self.device)
         g_tp, g_ts = tp_ckpt["grid"], ts_ckpt["grid"]
         if (g_tp["rows"], g_tp["cols"]) != (g_ts["rows"], g_ts["cols"]) or abs(g_tp["resolution_m"] - g_ts["resolution_m"]) > 1e-9:
@@ -159,7 +159,8 @@ class Planner:
             return (np.zeros((0, k, t, 2), np.float32), np.zeros((0, k), np.float32),
                     np.zeros((0, k, self.rows, self.cols), np.float16))
         x = torch.from_numpy(g).to(self.device).float()
-        out = self.tpnet(x, ends=self.waypoints != "tsnet")
+        # end maps: geodesic waypoints read them for every proposal, checked ones only where TSNet's collide
+        out = self.tpnet(x, ends=self.waypoints == "geodesic", features=self.waypoints == "checked")
         prob = traversable_probability(out["logits"])  # (N, k, H, W)
         scores = torch.sigmoid(out["conf_logits"])
         prob_np = prob.cpu().numpy()
@@ -177,9 +178,16 @@ class Planner:
             occupied = x[:, 0:1].expand(n, k, self.rows, self.cols).reshape(n * k, self.rows, self.cols)
             wps_np = self._tsnet(prob.reshape(n * k, self.rows, self.cols), occupied).reshape(n, k, t, 2)
         if self.waypoints == "checked":
-            from groundstation.refine import repair_colliding
+            from groundstation.refine import colliding, repair_colliding
 
             radius_cells = self.radius_m / self.resolution_m
-            wps_np = np.stack([repair_colliding(g[i], prob_np[i], wps_np[i], radius_cells,
-                                                None if ends is None else ends[i])[0] for i in range(n)])
+            bad = np.stack([colliding(g[i], wps_np[i], radius_cells) for i in range(n)])  # (N, k)
+            ends_of: dict[int, NDArray[np.float32]] = {}
+            need = np.flatnonzero(bad.any(axis=1))
+            if self.tpnet.end_head is not None and len(need):  # only the scenes that need a repair
+                idx = torch.from_numpy(need).to(self.device)
+                maps = end_probability(self.tpnet.end_logits(out["decoder"][idx], out["main_half"][idx])).cpu().numpy()
+                ends_of = {int(i): m for i, m in zip(need, maps, strict=True)}
+            wps_np = np.stack([repair_colliding(g[i], prob_np[i], wps_np[i], radius_cells, ends_of.get(i),
+                                                bad=bad[i])[0] for i in range(n)])
         return wps_np, scores.cpu().numpy().astype(np.float32), prob_np.astype(np.float16)

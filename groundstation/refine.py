@@ -16,11 +16,10 @@ bearing from the drone, farthest out on ties. One proposal often spills into a s
 proposals often share one, so the ends are chosen jointly: candidates in order of probability
 mass, each head takes its own best candidate that is `separation_cells` from every end already
 taken; a head left without one takes the best free candidate of any head (a way another head saw
-second), else its own best. With a TPNet that has an end head (`train.end_head`), the patch's bearing
-is weighted by heat times the head's end map (where TPNet expects the way to end) instead of by heat
-alone. On the synthetic validation scenes that took coverage 0.849 -> 0.863 (the end map's peak, 0.844,
-and the end map alone, 0.862, were also tried; real-map validation unchanged at 0.731), but not on the
-test splits (`groundstation/weights/eval.md`), so the shipped TPNet has no end head.
+second), else its own best. With a TPNet that has an end head (`train.end_head`, the shipped one since
+generation 6), the patch's bearing is weighted by heat times the head's end map (where TPNet expects the
+way to end) instead of by heat alone (the end map's peak and the end map alone were also tried, on an
+end head trained on a frozen TPNet: no better on validation; `groundstation/weights/eval.md`).
 A head with no candidate ends at its farthest cell above `fallback_rel_threshold` of its peak. The
 chosen ends get shortest paths, B-spline smoothed to T waypoints: collision-free at that clearance
 by construction; slower than TSNet (milliseconds per scene on a CPU). Proposals with no reachable
@@ -31,9 +30,9 @@ proposals instead of TPNet's (the map's largest exits) it covers about half the 
 there the network finds the ways (on the real maps' few corridors the exits alone go far).
 
 `repair_colliding` is the cheaper middle way (`planner.waypoints = 'checked'`): TSNet's waypoints
-are kept where they clear every obstacle by the drone radius (the eval's check) and only the others
-are replaced by the geodesic path in the same proposal, so the Dijkstra runs only in scenes where
-TSNet cut a corner.
+are kept where they clear every obstacle by the drone radius (`colliding`, the eval's check) and only
+the others are replaced by the geodesic path in the same proposal, so the Dijkstra (and TPNet's end
+head, in `Planner`) runs only in scenes where TSNet cut a corner.
 """
 
 from __future__ import annotations
@@ -187,18 +186,25 @@ def _pass(grid: NDArray[np.uint8], rel: NDArray[np.floating], exits: NDArray[np.
     return [k for k in todo if k not in done]
 
 
+def colliding(grid: NDArray[np.uint8], waypoints: NDArray[np.float32], radius_cells: float) -> NDArray[np.bool_]:
+    """grid (4, H, W), waypoints (k, T, 2) -> (k,) bool: the polyline comes within `radius_cells` of an
+    occupied cell (the eval's check)."""
+    clearance = ndimage.distance_transform_edt(grid[lab.OCC] == 0)
+    return np.array([collides(w, clearance, radius_cells) for w in waypoints], dtype=bool)
+
+
 def repair_colliding(
     grid: NDArray[np.uint8], prob: NDArray[np.floating], waypoints: NDArray[np.float32], radius_cells: float,
-    end_prob: NDArray[np.floating] | None = None,
+    end_prob: NDArray[np.floating] | None = None, bad: NDArray[np.bool_] | None = None,
 ) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
     """grid (4, H, W), prob (k, H, W), waypoints (k, T, 2) -> (waypoints, repaired (k,) bool); end_prob as
-    in `geodesic_waypoints`.
+    in `geodesic_waypoints`; bad: `colliding`'s answer, if the caller has it.
 
     Proposals whose polyline comes within `radius_cells` of an occupied cell get `geodesic_waypoints`
     (ends kept apart from the kept trajectories' ends; where no end is reachable the original stays,
     flagged repaired=False)."""
-    clearance = ndimage.distance_transform_edt(grid[lab.OCC] == 0)
-    bad = np.array([collides(w, clearance, radius_cells) for w in waypoints], dtype=bool)
+    if bad is None:
+        bad = colliding(grid, waypoints, radius_cells)
     out = waypoints.astype(np.float32).copy()
     if bad.any():
         kept: list[Point] = [(float(w[-1, 0]), float(w[-1, 1])) for w in waypoints[~bad]]

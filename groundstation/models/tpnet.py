@@ -94,9 +94,11 @@ class TPNet(nn.Module):
         up = F.interpolate(logits, size=(h, w), mode="bilinear", align_corners=False)
         return up.view(n, self.cfg.k, 2, h, w)
 
-    def forward(self, x: torch.Tensor, ends: bool = True) -> dict[str, torch.Tensor]:
+    def forward(self, x: torch.Tensor, ends: bool = True, features: bool = False) -> dict[str, torch.Tensor]:
         """x (N, 4, H, W) -> logits (N, k, 2, H, W), aux_logits (same; training only), conf_logits (N, k),
-        end_logits (N, k, H, W) with end_head unless `ends` is False (TSNet waypoints do not read them)."""
+        end_logits (N, k, H, W) with end_head unless `ends` is False (TSNet waypoints do not read them).
+        features: also return what `end_logits` needs, `decoder` (N, w1, H/2, W/2) and `main_half`
+        (N, 2k, H/2, W/2), so a caller can compute the end maps later, only where it needs them."""
         n, _, h, w = x.shape
         s1 = self.enc1(self.stem(F.pixel_unshuffle(x, 2)))
         s2 = self.enc2(F.max_pool2d(s1, 2))
@@ -105,15 +107,25 @@ class TPNet(nn.Module):
         y = self.dec1(self._up(self.red2(y), s1))
         main = self.main_head(self.main_body(y))
         out = {"logits": self._full(main, n, h, w)}
-        if self.end_head is not None and ends:  # the heat enters detached: the end loss must not reshape the proposals
-            heat = torch.softmax(main.detach().view(n, self.cfg.k, 2, h // 2, w // 2), dim=2)[:, :, 1]
-            end = self.end_head(torch.cat([y, heat], dim=1))
-            out["end_logits"] = F.interpolate(end, size=(h, w), mode="bilinear", align_corners=False)
+        if self.end_head is not None and ends:
+            out["end_logits"] = self.end_logits(y, main)
+        if features:
+            out["decoder"], out["main_half"] = y, main
         if self.aux_head is not None and self.training:
             out["aux_logits"] = self._full(self.aux_head(y), n, h, w)
         pooled = torch.cat([b.mean(dim=(2, 3)), y.mean(dim=(2, 3))], dim=1)
         out["conf_logits"] = self.conf_head(pooled)
         return out
+
+    def end_logits(self, decoder: torch.Tensor, main_half: torch.Tensor) -> torch.Tensor:
+        """Decoder features (N, w1, H/2, W/2) and main-head logits (N, 2k, H/2, W/2) -> end logits (N, k, H, W)."""
+        if self.end_head is None:
+            raise ValueError("this TPNet has no end head (train.end_head)")
+        n, _, h2, w2 = main_half.shape
+        # the heat enters detached: the end loss must not reshape the proposals
+        heat = torch.softmax(main_half.detach().view(n, self.cfg.k, 2, h2, w2), dim=2)[:, :, 1]
+        end = self.end_head(torch.cat([decoder, heat], dim=1))
+        return F.interpolate(end, size=(2 * h2, 2 * w2), mode="bilinear", align_corners=False)
 
 
 def traversable_probability(logits: torch.Tensor) -> torch.Tensor:

@@ -61,13 +61,9 @@ def test_geodesic_mode_falls_back_to_tsnet_where_nothing_is_reachable(planner: P
 
 def test_end_maps_reach_the_geodesic_rule(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     from groundstation import refine
-    from groundstation.models.tpnet import TPNet
 
     tp = checkpoints.load(WEIGHTS_DIR / "tpnet.pt", "tpnet")
-    cfg = dict(tp["model_config"], end_head=True)
-    fresh = TPNet(checkpoints.model_config_from_dict("tpnet", cfg)).state_dict()  # type: ignore[arg-type]
-    state = {**fresh, **tp["state_dict"]}
-    checkpoints.save(tmp_path / "tpnet.pt", dict(tp, model_config=cfg, state_dict=state))
+    assert tp["model_config"]["end_head"]  # the shipped TPNet has one (generation 6)
     seen: list[object] = []
     real = refine.geodesic_waypoints
 
@@ -77,13 +73,46 @@ def test_end_maps_reach_the_geodesic_rule(tmp_path: Path, monkeypatch: pytest.Mo
 
     monkeypatch.setattr(refine, "geodesic_waypoints", spy)
     grids = nf.make_arrays(2)["grids"]
-    wps = Planner(tpnet=tmp_path / "tpnet.pt", waypoints="geodesic").propose(grids)[0]
+    wps, _, props = Planner(waypoints="geodesic").propose(grids)
     assert np.isfinite(wps).all() and len(seen) == 2
     ends = [e for e in seen if isinstance(e, np.ndarray)]
     assert len(ends) == 2 and ends[0].shape == (4, 128, 128) and np.allclose(ends[0].sum(axis=(1, 2)), 1.0, atol=1e-3)
-    # the proposals themselves are the shipped network's: the end head only adds maps
-    same = Planner(waypoints="tsnet").propose(grids)
-    assert np.allclose(Planner(tpnet=tmp_path / "tpnet.pt").propose(grids)[2], same[2], atol=1e-3)
+    # the end head only adds maps: the same network without it gives the same proposals
+    cfg = dict(tp["model_config"], end_head=False)
+    state = {k: v for k, v in tp["state_dict"].items() if not k.startswith("end_head.")}
+    checkpoints.save(tmp_path / "tpnet.pt", dict(tp, model_config=cfg, state_dict=state))
+    assert np.allclose(Planner(tpnet=tmp_path / "tpnet.pt").propose(grids)[2], props, atol=1e-3)
+
+
+def test_checked_computes_end_maps_only_for_scenes_it_repairs(monkeypatch: pytest.MonkeyPatch) -> None:
+    from groundstation import refine
+    from groundstation.models.tpnet import TPNet
+
+    grids = nf.make_arrays(3)["grids"]
+    planner = Planner(waypoints="checked")
+    calls = iter([np.zeros(4, bool), np.array([False, True, False, False]), np.zeros(4, bool)])
+    monkeypatch.setattr(refine, "colliding", lambda *a, **kw: next(calls))  # scene 1 alone needs a repair
+    batch_sizes: list[int] = []
+    real_end, real_repair = TPNet.end_logits, refine.repair_colliding
+
+    def end_spy(self: TPNet, decoder: torch.Tensor, main_half: torch.Tensor) -> torch.Tensor:
+        batch_sizes.append(decoder.shape[0])
+        return real_end(self, decoder, main_half)
+
+    handed: list[object] = []
+
+    def repair_spy(*args: object, **kw: object) -> tuple[np.ndarray, np.ndarray]:
+        handed.append(args[4])
+        return real_repair(*args, **kw)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(TPNet, "end_logits", end_spy)
+    monkeypatch.setattr(refine, "repair_colliding", repair_spy)
+    wps = planner.propose(grids)[0]
+    assert batch_sizes == [1]  # one end-head pass, for the one scene that needs it
+    assert handed[0] is None and handed[2] is None
+    assert isinstance(handed[1], np.ndarray) and handed[1].shape == (4, 128, 128)
+    tsnet = Planner().propose(grids)[0]
+    np.testing.assert_allclose(wps[[0, 2]], tsnet[[0, 2]], atol=1e-4)  # nothing repaired there
 
 
 def test_empty_batch(planner: Planner) -> None:
