@@ -83,6 +83,17 @@ class TestEndHead:
         assert "end_logits" not in light and "end_logits" not in TPNet(TPNetConfig()).eval()(x)
         assert torch.equal(full["logits"], light["logits"])
 
+    def test_end_maps_later_from_the_kept_features_are_the_same(self) -> None:
+        net = TPNet(TPNetConfig(end_head=True)).eval()
+        x = torch.rand(3, 4, 32, 32)
+        with torch.no_grad():
+            full, kept = net(x), net(x, ends=False, features=True)
+            later = net.end_logits(kept["decoder"][1:], kept["main_half"][1:])  # a subset of the batch
+        assert "end_logits" not in kept and torch.equal(kept["logits"], full["logits"])
+        assert torch.allclose(later, full["end_logits"][1:], atol=1e-6)
+        with pytest.raises(ValueError, match="no end head"):
+            TPNet(TPNetConfig()).eval().end_logits(kept["decoder"], kept["main_half"])
+
     def test_end_loss_cannot_reshape_the_proposals(self) -> None:
         # the head reads the proposals' heat detached: its gradient reaches the shared decoder, not the heads
         net = TPNet(TPNetConfig(end_head=True))
