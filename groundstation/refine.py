@@ -18,8 +18,9 @@ mass, each head takes its own best candidate that is `separation_cells` from eve
 taken; a head left without one takes the best free candidate of any head (a way another head saw
 second), else its own best. With a TPNet that has an end head (`train.end_head`, the shipped one since
 generation 6), the patch's bearing is weighted by heat times the head's end map (where TPNet expects the
-way to end) instead of by heat alone (the end map's peak and the end map alone were also tried, on an
-end head trained on a frozen TPNet: no better on validation; `groundstation/weights/eval.md`).
+way to end) instead of by heat alone. Also tried, with an end head trained on a frozen TPNet (coverage on
+the synthetic / real validation scenes): heat x map 0.863 / 0.731, the end map alone 0.862 / 0.734, the
+end map's peak 0.844 / 0.696.
 A head with no candidate ends at its farthest cell above `fallback_rel_threshold` of its peak. The
 chosen ends get shortest paths, B-spline smoothed to T waypoints: collision-free at that clearance
 by construction; slower than TSNet (milliseconds per scene on a CPU). Proposals with no reachable
