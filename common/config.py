@@ -149,6 +149,7 @@ class TrainConfig:
     lr_decay: str = opt("cosine", "'cosine' (to 2 % of lr) or 'step' (x0.1 at 60 % and 85 %, as the paper's decay)")
     warmup_steps: int = opt(50, "linear warm-up steps")
     threads: int = opt(0, "torch intra-op threads; 0 = torch's default")
+    device: str = opt("cpu", "'cpu', 'cuda' (under torchrun each process takes GPU LOCAL_RANK, DDP over nccl) or 'auto' (cuda if torch sees one)")
     checkpoint_every_s: float = opt(60.0, "write last.pt at least this often (and at every epoch end)")
     flip: bool = opt(True, "left-right mirror augmentation (the ego frame is symmetric)")
     k: int = opt(4, "TPNet proposals (the paper's k)")
@@ -169,6 +170,7 @@ class TrainConfig:
     init_from: str = opt("", "start from this checkpoint's weights (same model config, or a TPNet of narrower widths that divide train.widths: widened), e.g. to fine-tune")
     tsnet_tpnet: str = opt("", "TPNet checkpoint: train TSNet on its proposals too (empty = ground-truth masks only)")
     tsnet_tpnet_share: float = opt(0.5, "share of TSNet inputs taken from TPNet proposals when tsnet_tpnet is set")
+    tsnet_targets: str = opt("labeller", "TSNet's target on TPNet proposals: 'labeller' (the ground-truth path of the best-matching head) or 'geodesic' (the paper's: the planned path to where a random head's proposal leaves the map)")
 
 
 @dataclass
@@ -298,7 +300,9 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
     return typing.cast(T, cfg)
 
 
-CHOICES: dict[tuple[str, str], tuple[str, ...]] = {("planner", "waypoints"): WAYPOINT_MODES}
+CHOICES: dict[tuple[str, str], tuple[str, ...]] = {("planner", "waypoints"): WAYPOINT_MODES,
+                                                   ("train", "tsnet_targets"): ("labeller", "geodesic"),
+                                                   ("train", "device"): ("cpu", "cuda", "auto")}
 
 
 def dump_config(cfg: Any) -> str:

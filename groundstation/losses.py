@@ -69,7 +69,7 @@ def obstacle_loss(logits: torch.Tensor, occupied: torch.Tensor) -> torch.Tensor:
 
 def sample_goal(n_goals: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
     """One random valid goal index per sample. n_goals (N,) int -> (N,) int64 (0 where n_goals == 0)."""
-    u = torch.rand(n_goals.shape, generator=generator, device=n_goals.device)
+    u = torch.rand(n_goals.shape, generator=generator).to(n_goals.device)  # a CPU generator, on any device
     return (u * n_goals.clamp_min(1)).long().clamp_max(n_goals.clamp_min(1) - 1)
 
 
@@ -101,9 +101,10 @@ def assignment_loss(pairs: torch.Tensor, n_goals: torch.Tensor, epsilon: float) 
     """
     n, k, g_max = pairs.shape
     cost = pairs.detach().cpu().numpy()
+    counts = n_goals.cpu().numpy()
     head_of = np.full((n, g_max), -1, dtype=np.int64)
     for i in range(n):
-        g = int(n_goals[i])
+        g = int(counts[i])
         if g == 0:
             continue
         heads, goals = linear_sum_assignment(cost[i, :, :g])

@@ -50,7 +50,7 @@ from groundstation.losses import (
     waypoint_loss,
     wta_epsilon,
 )
-from groundstation.models.tpnet import TPNetConfig, traversable_probability
+from groundstation.models.tpnet import TPNetConfig, end_probability, traversable_probability
 from groundstation.models.tsnet import TSNetConfig
 from groundstation.widen import WidenError, widen_tpnet_state
 
@@ -149,26 +149,39 @@ def grid_from_manifest(manifest: dict[str, Any], shape: tuple[int, ...]) -> dict
 class Dist:
     rank: int = 0
     world: int = 1
+    device: torch.device = dataclasses.field(default_factory=lambda: torch.device("cpu"))
 
     @property
     def main(self) -> bool:
         return self.rank == 0
 
 
-def setup_distributed() -> Dist:
-    """torchrun sets WORLD_SIZE/RANK/MASTER_ADDR; gloo works on CPUs and across machines."""
+def resolve_device(name: str) -> torch.device:
+    """train.device -> this process's device: 'cuda' is GPU LOCAL_RANK (torchrun sets it; 0 alone)."""
+    if name not in ("cpu", "cuda", "auto"):
+        raise UserError(f"train.device: {name!r} is not one of cpu, cuda, auto")
+    if name == "cpu" or (name == "auto" and not torch.cuda.is_available()):
+        return torch.device("cpu")
+    if not torch.cuda.is_available():
+        raise UserError(f"train.device='cuda': this torch ({torch.__version__}) sees no CUDA GPU; use 'cpu' or 'auto'")
+    return torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")) % torch.cuda.device_count())
+
+
+def setup_distributed(device: torch.device) -> Dist:
+    """torchrun sets WORLD_SIZE/RANK/MASTER_ADDR; gloo between CPU processes (also across machines),
+    nccl between GPUs."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world <= 1:
-        return Dist()
+        return Dist(device=device)
     if not dist.is_initialized():
-        dist.init_process_group("gloo")
-    return Dist(dist.get_rank(), dist.get_world_size())
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    return Dist(dist.get_rank(), dist.get_world_size(), device)
 
 
 def _any_rank(flag: bool, d: Dist) -> bool:
     if d.world == 1:
         return flag
-    t = torch.tensor([1.0 if flag else 0.0])
+    t = torch.tensor([1.0 if flag else 0.0], device=d.device)  # nccl reduces GPU tensors only
     dist.all_reduce(t, op=dist.ReduceOp.MAX)
     return bool(t.item() > 0)
 
@@ -189,13 +202,15 @@ def _flip(batch: dict[str, torch.Tensor], cols: int, gen: torch.Generator) -> di
     return out
 
 
-def _batch(split: Split, idx: torch.Tensor) -> dict[str, torch.Tensor]:
-    return {
+def _batch(split: Split, idx: torch.Tensor, device: torch.device | None = None) -> dict[str, torch.Tensor]:
+    """The samples idx of a split (held on the CPU), on `device` (None: where the split is)."""
+    b = {
         "grids": split.grids[idx],
         "path_masks": split.path_masks[idx],
         "waypoints": split.waypoints[idx],
         "n_goals": split.n_goals[idx],
     }
+    return b if device is None else {k: v.to(device, non_blocking=True) for k, v in b.items()}
 
 
 def soft_proposal(mask: torch.Tensor, radius_cells: torch.Tensor | int, blur_cells: int = 2) -> torch.Tensor:
@@ -204,11 +219,32 @@ def soft_proposal(mask: torch.Tensor, radius_cells: torch.Tensor | int, blur_cel
     mask (B, H, W) {0,1}; radius_cells int or (B,) int64 in [0, 4] -> (B, H, W) float in [0, 1].
     """
     m = mask.float().unsqueeze(1)
-    radius = torch.as_tensor(radius_cells).expand(m.shape[0])
+    radius = torch.as_tensor(radius_cells, device=m.device).expand(m.shape[0])
     widened = torch.stack([F.max_pool2d(m, 2 * r + 1, 1, r) for r in range(5)], dim=0)  # (5, B, 1, H, W)
-    m = widened[radius, torch.arange(m.shape[0])]
+    m = widened[radius, torch.arange(m.shape[0], device=m.device)]
     k = 2 * blur_cells + 1
     return F.avg_pool2d(m, k, 1, blur_cells, count_include_pad=False).squeeze(1)
+
+
+def geodesic_targets(grids: torch.Tensor, prob: torch.Tensor, end_prob: torch.Tensor | None, heads: torch.Tensor,
+                     fallback: torch.Tensor) -> torch.Tensor:
+    """The paper's TSNet target: the planned path to where proposal `heads[i]` of scene i leaves the map.
+
+    grids (B, 4, H, W) uint8, prob (B, k, H, W), end_prob (B, k, H, W) or None, heads (B,) int64,
+    fallback (B, T, 2) -> (B, T, 2): what the Planner's geodesic mode gives that proposal
+    (`refine.geodesic_waypoints`, ends chosen jointly over the scene's k proposals), `fallback` where
+    no such path exists."""
+    from groundstation.refine import geodesic_waypoints
+
+    k = prob.shape[1]
+    out = fallback.detach().cpu().clone()  # the planner works on numpy arrays
+    grids_np, prob_np = grids.cpu().numpy(), prob.float().cpu().numpy()
+    end_np = None if end_prob is None else end_prob.float().cpu().numpy()
+    for i in range(grids_np.shape[0]):
+        fb = np.repeat(out[i].numpy()[None], k, axis=0)
+        wps = geodesic_waypoints(grids_np[i], prob_np[i], fb, end_prob=None if end_np is None else end_np[i])
+        out[i] = torch.from_numpy(wps[int(heads[i])])
+    return out.to(fallback.device)
 
 
 def tsnet_inputs(
@@ -218,31 +254,43 @@ def tsnet_inputs(
     tpnet: nn.Module | None,
     tpnet_share: float,
     path_radius_cells: int,
+    targets: str = "labeller",
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """One (proposal, occupied) input and its waypoint target per sample that has a goal.
 
     -> x (B', 2, H, W) float, target (B', T, 2). Proposals come from the ground-truth mask (softened,
-    randomly widened while training) or, for a `tpnet_share` of samples, from TPNet's head that best
-    matches that ground truth (what TSNet sees at inference).
+    randomly widened while training; target: that path's waypoints) or, for a `tpnet_share` of samples,
+    from TPNet (what TSNet sees at inference). targets 'labeller': TPNet's head that best matches the
+    ground truth, target the ground-truth waypoints; 'geodesic' (the paper's): a random head, target the
+    planned path to where that proposal leaves the map (`geodesic_targets`), so input and target always
+    agree, also for heads on a way the labeller did not take.
     """
     keep = batch["n_goals"] > 0
     b = {k: v[keep] for k, v in batch.items()}
-    n = b["grids"].shape[0]
-    goal = sample_goal(b["n_goals"], gen) if train else torch.zeros(n, dtype=torch.long)
-    rows = torch.arange(n)
+    n, dev = b["grids"].shape[0], b["grids"].device  # random draws on the CPU generator, then moved
+    goal = sample_goal(b["n_goals"], gen) if train else torch.zeros(n, dtype=torch.long, device=dev)
+    rows = torch.arange(n, device=dev)
     mask = b["path_masks"][rows, goal]
     radius = torch.randint(1, 5, (n,), generator=gen) if train else torch.full((n,), 2)
-    proposal = soft_proposal(mask, radius)
+    proposal = soft_proposal(mask, radius.to(dev))
+    target = b["waypoints"][rows, goal]
     if tpnet is not None and n > 0:
-        use = torch.rand(n, generator=gen) < tpnet_share
+        use = (torch.rand(n, generator=gen) < tpnet_share).to(dev)
         if bool(use.any()):
             with torch.no_grad():
-                logits = tpnet(b["grids"][use].float(), ends=False)["logits"]
-                target = dilate_paths(mask[use].unsqueeze(1), path_radius_cells)
-                best = pair_losses(logits, target, 10.0)[:, :, 0].argmin(dim=1)
-                prob = traversable_probability(logits)
-                proposal[use] = prob[torch.arange(prob.shape[0]), best]
-    return tsnet_input(proposal, b["grids"][:, 0]), b["waypoints"][rows, goal]
+                out = tpnet(b["grids"][use].float(), ends=targets == "geodesic")
+                prob = traversable_probability(out["logits"])
+                sel = torch.arange(prob.shape[0], device=dev)
+                if targets == "geodesic":
+                    head = torch.randint(0, prob.shape[1], (prob.shape[0],), generator=gen).to(dev)
+                    end_prob = end_probability(out["end_logits"]) if "end_logits" in out else None
+                    target = target.clone()
+                    target[use] = geodesic_targets(b["grids"][use], prob, end_prob, head, target[use])
+                else:
+                    pairs = pair_losses(out["logits"], dilate_paths(mask[use].unsqueeze(1), path_radius_cells), 10.0)
+                    head = pairs[:, :, 0].argmin(dim=1)
+                proposal[use] = prob[sel, head]
+    return tsnet_input(proposal, b["grids"][:, 0]), target
 
 
 # --------------------------------------------------------------------------- schedule
@@ -291,19 +339,20 @@ def validate_tpnet(model: nn.Module, split: Split, cfg: TrainConfig) -> dict[str
     """Deterministic: the hard minimum over k for every valid goal (not one random draw). Leaves the
     model in eval mode (the training loop sets its own mode back)."""
     model.eval()
+    device = next(model.parameters()).device
     w = _loss_weights(cfg)
     td_sum, obs_sum, end_sum, end_m_sum, pairs_n, batches = 0.0, 0.0, 0.0, 0.0, 0, 0
     has_end = False
     wins = torch.zeros(cfg.k, dtype=torch.long)
     for idx in _chunks(len(split), cfg.batch_size):
-        b = _batch(split, idx)
+        b = _batch(split, idx, device)
         out = model(b["grids"].float())
         pairs = pair_losses(out["logits"], dilate_paths(b["path_masks"], cfg.path_radius_cells), w.pos_weight)
-        valid = torch.arange(pairs.shape[2]).unsqueeze(0) < b["n_goals"].unsqueeze(1)  # (N, G)
+        valid = torch.arange(pairs.shape[2], device=device).unsqueeze(0) < b["n_goals"].unsqueeze(1)  # (N, G)
         best, winner = pairs.min(dim=1)  # (N, G)
         td_sum += float(best[valid].sum())
         pairs_n += int(valid.sum())
-        wins += torch.bincount(winner[valid], minlength=cfg.k)[: cfg.k]
+        wins += torch.bincount(winner[valid], minlength=cfg.k)[: cfg.k].cpu()
         obs_sum += float(obstacle_loss(out["logits"], b["grids"][:, 0]))
         has_end = "end_logits" in out
         if has_end:  # the best-matching head's end map against its goal
@@ -342,7 +391,8 @@ def validate_tsnet(
     gen = torch.Generator().manual_seed(0)
     sq, ade, fde, n = 0.0, 0.0, 0.0, 0
     for idx in _chunks(len(split), cfg.batch_size):
-        x, target = tsnet_inputs(_batch(split, idx), gen, False, teacher, 1.0, cfg.path_radius_cells)
+        b = _batch(split, idx, next(model.parameters()).device)
+        x, target = tsnet_inputs(b, gen, False, teacher, 1.0, cfg.path_radius_cells, cfg.tsnet_targets)
         if x.shape[0] == 0:
             continue
         pred = model(x)
@@ -414,7 +464,10 @@ def train(
     on_step: Callable[[int, float], None] | None = None,
 ) -> dict[str, Any]:
     """Train `kind` ('tpnet' | 'tsnet') into cfg.out; returns the last validation metrics."""
-    d = setup_distributed()
+    device = resolve_device(cfg.device)
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+    d = setup_distributed(device)
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     out_dir = Path(cfg.out)
@@ -429,6 +482,7 @@ def train(
     last_path, best_path = out_dir / "last.pt", out_dir / "best.pt"
     if cfg.init_from and not (resume and last_path.is_file()):
         model.load_state_dict(_init_state(kind, cfg, model_config, model.state_dict()))
+    model.to(device)  # in place: the optimizer keeps the same parameters
     if resume and last_path.is_file():
         ckpt = checkpoints.load(last_path, kind)
         if ckpt["model_config"] != model_config:
@@ -442,15 +496,20 @@ def train(
     elif resume and d.main:
         log.info("--resume: no %s yet, starting fresh", last_path)
     tpnet_teacher: nn.Module | None = None
+    if kind == "tsnet" and cfg.tsnet_targets == "geodesic" and not cfg.tsnet_tpnet:
+        raise UserError("train.tsnet_targets='geodesic' plans paths in TPNet's proposals: set train.tsnet_tpnet")
     if kind == "tsnet" and cfg.tsnet_tpnet:
         tpnet_teacher, _ = checkpoints.load_model(cfg.tsnet_tpnet, "tpnet")
+        tpnet_teacher.to(device)
     radius = cfg.path_radius_cells
     if kind == "tpnet" and radius > 0:  # widen the targets once, not every step (max-pooling is slow on CPU)
         widened = torch.cat([dilate_paths(train_set.path_masks[i : i + 256], radius).to(torch.uint8)
                              for i in range(0, len(train_set), 256)])
         train_set = dataclasses.replace(train_set, path_masks=widened)
         radius = 0
-    net: nn.Module = nn.parallel.DistributedDataParallel(model) if d.world > 1 else model
+    net: nn.Module = model
+    if d.world > 1:
+        net = nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
     _train_mode(model, cfg)
 
     steps_per_epoch = len(train_set) // d.world // cfg.batch_size
@@ -503,6 +562,7 @@ def train(
             batch = _batch(train_set, local[b_i * cfg.batch_size : (b_i + 1) * cfg.batch_size])
             if cfg.flip:
                 batch = _flip(batch, grid["cols"], aug)
+            batch = {k_: v.to(device, non_blocking=True) for k_, v in batch.items()}
             p = progress_of(step)
             for group in optimizer.param_groups:
                 group["lr"] = cfg.lr * lr_factor(cfg, step, p)
@@ -512,10 +572,11 @@ def train(
                 targets = dilate_paths(batch["path_masks"], radius)
                 loss, parts = tpnet_loss(out, batch["grids"][:, 0], targets, batch["n_goals"], eps, weights, aug, cfg.mcl,
                                          batch["waypoints"][:, :, -1])
-                wins += head_win_counts(parts["winners"], cfg.k)
+                wins += head_win_counts(parts["winners"], cfg.k).cpu()
                 part_values = {k: float(v) for k, v in parts.items() if k != "winners"}
             else:
-                x, target = tsnet_inputs(batch, aug, True, tpnet_teacher, cfg.tsnet_tpnet_share, cfg.path_radius_cells)
+                x, target = tsnet_inputs(batch, aug, True, tpnet_teacher, cfg.tsnet_tpnet_share, cfg.path_radius_cells,
+                                         cfg.tsnet_targets)
                 pred = net(x)
                 loss = waypoint_loss(pred, target, grid["rows"], grid["cols"])
                 part_values = {}
@@ -579,6 +640,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", help="run directory (default: train.out)")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--device", choices=["cpu", "cuda", "auto"], help="train on this device (default: train.device)")
     add_config_arguments(parser)
 
 
@@ -589,6 +651,8 @@ def run(args: argparse.Namespace) -> int:
         cfg.data = ",".join(args.data)
     if args.out:
         cfg.out = args.out
+    if args.device:
+        cfg.device = args.device
     if cfg.k < 1:
         raise UserError("train.k must be >= 1")
     train_set, grid = load_split(cfg.data, "train", cfg.max_train_samples)

@@ -35,6 +35,8 @@ def test_file_and_override(tmp_path):
         ("map.rows", "section.key=value"),
         ("transport.listen=[1]", r"listen\[0\]"),
         ("planner.waypoints='astar'", "planner.waypoints: 'astar' is not one of tsnet, checked, geodesic"),
+        ("train.tsnet_targets='rrt'", "train.tsnet_targets: 'rrt' is not one of labeller, geodesic"),
+        ("train.device='gpu'", "train.device: 'gpu' is not one of cpu, cuda, auto"),
     ],
 )
 def test_bad_overrides(override, match):

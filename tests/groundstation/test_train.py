@@ -8,14 +8,28 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
-from common.cli import UserError
+from common.cli import UserError, main
 from common.config import TrainConfig
 from groundstation import checkpoints
-from groundstation.models.tpnet import TPNetConfig
-from groundstation.train import Split, load_split, train
+from groundstation import train as train_module
+from groundstation.inference import tsnet_input
+from groundstation.models.tpnet import TPNet, TPNetConfig
+from groundstation.refine import geodesic_waypoints
+from groundstation.train import (
+    Split,
+    _batch,
+    geodesic_targets,
+    load_split,
+    resolve_device,
+    setup_distributed,
+    soft_proposal,
+    train,
+    tsnet_inputs,
+)
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # --import-mode=importlib: sibling helper by path
 import nets_fixtures as nf  # noqa: E402
@@ -186,3 +200,93 @@ def test_end_head_trained_alone_on_a_frozen_tpnet(splits: tuple[Split, Split], t
           *splits, GRID, progress=False)
     joint = checkpoints.load(tmp_path / "joint" / "last.pt", "tpnet")["state_dict"]
     assert not torch.equal(joint["stem.0.weight"], base["stem.0.weight"])
+
+
+def test_geodesic_targets_are_the_planners_path_in_the_chosen_proposal() -> None:
+    scene = nf.make_scene("x")
+    grid = torch.from_numpy(scene["grids"])[None]
+    prob = soft_proposal(torch.from_numpy(scene["path_masks"][:2]), 2)[None]  # heads on the left and forward ways
+    fallback = torch.full((1, nf.T, 2), -1.0)
+    for head in (0, 1):
+        out = geodesic_targets(grid, prob, None, torch.tensor([head]), fallback)
+        want = geodesic_waypoints(scene["grids"], prob[0].numpy(), np.full((2, nf.T, 2), -1.0, np.float32))[head]
+        assert torch.allclose(out[0], torch.from_numpy(want))
+        assert np.linalg.norm(out[0, -1].numpy() - scene["goals"][head]) < 6.0  # where that way leaves the window
+        assert np.linalg.norm(out[0, 0].numpy() - np.array([nf.H / 2, nf.W / 2])) < 1.5  # from the drone
+    flat = geodesic_targets(grid, torch.zeros(1, 2, nf.H, nf.W), None, torch.tensor([0]), fallback)
+    assert torch.equal(flat, fallback)  # nothing to plan in: the fallback (the ground truth, in training)
+
+
+def test_tsnet_inputs_geodesic_targets_follow_the_drawn_head(splits: tuple[Split, Split], monkeypatch: pytest.MonkeyPatch) -> None:
+    torch.manual_seed(0)
+    teacher = TPNet(TPNetConfig(k=2)).eval()
+    batch = _batch(splits[0], torch.arange(8))
+    seen: dict[str, torch.Tensor] = {}
+
+    def fake(grids: torch.Tensor, prob: torch.Tensor, end_prob: torch.Tensor | None, heads: torch.Tensor,
+             fallback: torch.Tensor) -> torch.Tensor:
+        seen.update(grids=grids, prob=prob, heads=heads)
+        return fallback + 1000.0
+
+    monkeypatch.setattr(train_module, "geodesic_targets", fake)
+    x, target = tsnet_inputs(batch, torch.Generator().manual_seed(1), True, teacher, 1.0, 2, "geodesic")
+    assert bool((target > 500).all())  # every sample took its target from the planner
+    assert torch.equal(seen["grids"], batch["grids"])
+    want = tsnet_input(seen["prob"][torch.arange(8), seen["heads"]], batch["grids"][:, 0])
+    assert torch.allclose(x, want)  # the input is the proposal of the head the target was planned in
+    x0, target0 = tsnet_inputs(batch, torch.Generator().manual_seed(1), True, teacher, 0.0, 2, "geodesic")
+    assert bool((target0 < 500).all())  # ground-truth masks keep their own path as the target
+
+
+def test_geodesic_tsnet_targets_need_a_teacher(splits: tuple[Split, Split], tmp_path: Path) -> None:
+    with pytest.raises(UserError, match="tsnet_tpnet"):
+        train("tsnet", _cfg(tmp_path, tsnet_targets="geodesic"), *splits, GRID, progress=False)
+    train("tpnet", _cfg(tmp_path / "tp", max_steps=1), *splits, GRID, progress=False)
+    metrics = train("tsnet", _cfg(tmp_path / "ts", tsnet_targets="geodesic", tsnet_tpnet=str(tmp_path / "tp" / "best.pt"),
+                                  tsnet_tpnet_share=0.5, max_steps=2), *splits, GRID, progress=False)
+    assert np.isfinite(metrics["val_ade_m"])
+    assert checkpoints.load(tmp_path / "ts" / "best.pt", "tsnet")["train_config"]["tsnet_targets"] == "geodesic"
+
+
+def test_resolve_device_cpu_auto_and_cuda(monkeypatch: pytest.MonkeyPatch) -> None:
+    assert resolve_device("cpu") == torch.device("cpu")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert resolve_device("auto") == torch.device("cpu")
+    with pytest.raises(UserError, match="sees no CUDA GPU"):
+        resolve_device("cuda")
+    with pytest.raises(UserError, match="not one of"):
+        resolve_device("gpu")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)  # a machine with two GPUs, process 3 of torchrun
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+    monkeypatch.setenv("LOCAL_RANK", "3")
+    assert resolve_device("cuda") == torch.device("cuda", 1)
+    assert resolve_device("auto") == torch.device("cuda", 1)
+    assert resolve_device("cpu") == torch.device("cpu")
+
+
+def test_setup_distributed_takes_nccl_between_gpus_and_gloo_between_cpus(monkeypatch: pytest.MonkeyPatch) -> None:
+    backends: list[str] = []
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    monkeypatch.setattr(train_module.dist, "is_initialized", lambda: False)
+    monkeypatch.setattr(train_module.dist, "init_process_group", lambda backend: backends.append(backend))
+    monkeypatch.setattr(train_module.dist, "get_rank", lambda: 1)
+    monkeypatch.setattr(train_module.dist, "get_world_size", lambda: 2)
+    d = setup_distributed(torch.device("cuda", 1))
+    assert (d.rank, d.world, d.device, d.main) == (1, 2, torch.device("cuda", 1), False)
+    assert setup_distributed(torch.device("cpu")).device == torch.device("cpu")
+    assert backends == ["nccl", "gloo"]
+    monkeypatch.setenv("WORLD_SIZE", "1")
+    assert setup_distributed(torch.device("cpu")) == train_module.Dist(0, 1, torch.device("cpu"))
+
+
+def test_train_cli_device_cuda_without_a_gpu_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    data = nf.write_dataset(tmp_path / "data", n_train=8, n_val=2, n_test=2)
+    args = ["train", "tsnet", "--data", str(data), "--out", str(tmp_path / "run"), "--no-progress",
+            "--set", "train.epochs=1", "--set", "train.batch_size=4", "--set", "train.threads=1"]
+    assert main([*args, "--device", "cuda"]) == 2
+    assert "sees no CUDA GPU" in capsys.readouterr().err
+    assert not (tmp_path / "run" / "last.pt").exists()
+    assert main([*args, "--device", "auto"]) == 0  # no GPU: auto trains on the CPU
+    assert checkpoints.load(tmp_path / "run" / "last.pt", "tsnet")["train_config"]["device"] == "auto"
