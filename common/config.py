@@ -119,6 +119,8 @@ class PilotConfig:
 
 
 WAYPOINT_MODES = ("tsnet", "checked", "geodesic")  # planner.waypoints: see groundstation.inference.Planner
+TRAIN_DEVICES = ("cpu", "cuda", "auto")  # train.device: see groundstation.train.resolve_device
+TSNET_TARGETS = ("labeller", "geodesic")  # train.tsnet_targets: see groundstation.train.tsnet_inputs
 
 
 @dataclass
@@ -301,8 +303,8 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
 
 
 CHOICES: dict[tuple[str, str], tuple[str, ...]] = {("planner", "waypoints"): WAYPOINT_MODES,
-                                                   ("train", "tsnet_targets"): ("labeller", "geodesic"),
-                                                   ("train", "device"): ("cpu", "cuda", "auto")}
+                                                   ("train", "tsnet_targets"): TSNET_TARGETS,
+                                                   ("train", "device"): TRAIN_DEVICES}
 
 
 def dump_config(cfg: Any) -> str:

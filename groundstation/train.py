@@ -34,7 +34,7 @@ from torch.nn import functional as F
 from tqdm import tqdm
 
 from common.cli import UserError, add_config_arguments, config_from_args
-from common.config import TrainConfig
+from common.config import TRAIN_DEVICES, TrainConfig
 from groundstation import checkpoints
 from groundstation.inference import tsnet_input
 from groundstation.losses import (
@@ -158,8 +158,8 @@ class Dist:
 
 def resolve_device(name: str) -> torch.device:
     """train.device -> this process's device: 'cuda' is GPU LOCAL_RANK (torchrun sets it; 0 alone)."""
-    if name not in ("cpu", "cuda", "auto"):
-        raise UserError(f"train.device: {name!r} is not one of cpu, cuda, auto")
+    if name not in TRAIN_DEVICES:
+        raise UserError(f"train.device: {name!r} is not one of {', '.join(TRAIN_DEVICES)}")
     if name == "cpu" or (name == "auto" and not torch.cuda.is_available()):
         return torch.device("cpu")
     if not torch.cuda.is_available():
@@ -192,7 +192,7 @@ def _any_rank(flag: bool, d: Dist) -> bool:
 def _flip(batch: dict[str, torch.Tensor], cols: int, gen: torch.Generator) -> dict[str, torch.Tensor]:
     """Mirror a random half of the batch left-right (cols -> W - cols for waypoints)."""
     n = batch["grids"].shape[0]
-    f = torch.rand(n, generator=gen) < 0.5
+    f = (torch.rand(n, generator=gen) < 0.5).to(batch["grids"].device)  # drawn on the CPU generator
     out = dict(batch)
     for key in ("grids", "path_masks"):
         out[key] = torch.where(f.view(n, 1, 1, 1), batch[key].flip(-1), batch[key])
@@ -559,10 +559,9 @@ def train(
             mininterval=5.0, leave=False,
         )
         for b_i in bar:
-            batch = _batch(train_set, local[b_i * cfg.batch_size : (b_i + 1) * cfg.batch_size])
+            batch = _batch(train_set, local[b_i * cfg.batch_size : (b_i + 1) * cfg.batch_size], device)
             if cfg.flip:
                 batch = _flip(batch, grid["cols"], aug)
-            batch = {k_: v.to(device, non_blocking=True) for k_, v in batch.items()}
             p = progress_of(step)
             for group in optimizer.param_groups:
                 group["lr"] = cfg.lr * lr_factor(cfg, step, p)
@@ -640,7 +639,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", help="run directory (default: train.out)")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    parser.add_argument("--device", choices=["cpu", "cuda", "auto"], help="train on this device (default: train.device)")
+    parser.add_argument("--device", choices=TRAIN_DEVICES, help="train on this device (default: train.device)")
     add_config_arguments(parser)
 
 
