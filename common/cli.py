@@ -17,20 +17,21 @@ import threading
 from collections.abc import Sequence
 
 from common.config import Config, ConfigError, dump_config, load_config
+from common.messages import ROUTE_CHOICES
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("sim.demo", "simulated indoor flight: autopilot, sim, onboard and ground station, then a report"),
     "onboard": ("onboard.node", "drone node: depth + pose -> map over Zenoh, pilot streaming offboard setpoints"),
-    "groundstation": ("groundstation.node", "ground station: maps in, TPNet + TSNet, k proposals and the choice out"),
+    "groundstation": ("groundstation.flight.node", "ground station: maps in, TPNet + TSNet, k proposals and the choice out"),
     "autopilot": ("sim.autopilot_node", "PX4-like mock autopilot over MAVLink (for MAVSDK, QGroundControl)"),
     "sim": ("sim.sim_node", "simulator: worlds, simulated depth camera and VIO, recording RealSense logs"),
     "replay": ("onboard.replay", "dry-run the mapper (and planner) over a recorded depth log + TUM poses"),
-    "datagen": ("groundstation.datagen", "make training scenes with ground-truth paths (OMPL RRT* or geodesic)"),
-    "train": ("groundstation.train", "train TPNet or TSNet"),
-    "propose": ("groundstation.propose", "batch inference: grids .npz in, k waypoint lists .npz out"),
-    "eval": ("groundstation.evaluate", "quality metrics on the synthetic test split and the real maps"),
-    "bench": ("groundstation.bench", "benchmarks: planners vs OMPL, mapping cost, latency"),
+    "datagen": ("groundstation.datagen.generate", "make training scenes with ground-truth paths (OMPL RRT* or geodesic)"),
+    "train": ("groundstation.training.train", "train TPNet or TSNet"),
+    "propose": ("groundstation.evaluation.propose", "batch inference: grids .npz in, k waypoint lists .npz out"),
+    "eval": ("groundstation.evaluation.evaluate", "quality metrics on the synthetic test split and the real maps"),
+    "bench": ("groundstation.evaluation.bench", "benchmarks: planners vs OMPL, mapping cost, latency"),
 }
 
 
@@ -52,6 +53,15 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
 def config_from_args(args: argparse.Namespace) -> Config:
     """Load the config named by the shared flags (raises ConfigError)."""
     return load_config(getattr(args, "config", None), getattr(args, "overrides", []))
+
+
+def parse_route(text: str | None) -> list[str]:
+    """A route flag, e.g. 'left, straight,right' -> ['left', 'straight', 'right'] (empty: no route)."""
+    route = [c.strip() for c in (text or "").split(",") if c.strip()]
+    bad = [c for c in route if c not in ROUTE_CHOICES]
+    if bad:
+        raise UserError(f"route choices must be {', '.join(ROUTE_CHOICES)}; got {', '.join(bad)}")
+    return route
 
 
 def stop_on_signals() -> threading.Event:

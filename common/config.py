@@ -118,9 +118,9 @@ class PilotConfig:
     mavsdk_url: str = opt("udpin://127.0.0.1:14540", "MAVSDK connection url to the flight controller")
 
 
-WAYPOINT_MODES = ("tsnet", "checked", "geodesic")  # planner.waypoints: see groundstation.inference.Planner
-TRAIN_DEVICES = ("cpu", "cuda", "auto")  # train.device: see groundstation.train.resolve_device
-TSNET_TARGETS = ("labeller", "geodesic")  # train.tsnet_targets: see groundstation.train.tsnet_inputs
+WAYPOINT_MODES = ("tsnet", "checked", "geodesic")  # planner.waypoints: see groundstation.flight.planner.Planner
+TRAIN_DEVICES = ("cpu", "cuda", "auto")  # train.device: see groundstation.training.train.resolve_device
+TSNET_TARGETS = ("labeller", "geodesic")  # train.tsnet_targets: see groundstation.training.train.tsnet_inputs
 
 
 @dataclass

@@ -9,6 +9,7 @@ the field, so a node can log it, count it and keep running.
 from __future__ import annotations
 
 import dataclasses
+import enum
 import math
 import re
 from dataclasses import dataclass, field
@@ -90,6 +91,19 @@ class Header:
     stamp_ns: int
 
 
+class GridChannel(enum.IntEnum):
+    """Channel order of `LocalMap.grid` and of the networks' input: one-hot occupied / free / unknown, then
+    the past track (0/1). The schema owns it: everything that indexes a grid names the channel."""
+
+    OCCUPIED = 0
+    FREE = 1
+    UNKNOWN = 2
+    TRACK = 3
+
+
+MAP_CLASSES = slice(GridChannel.OCCUPIED, GridChannel.UNKNOWN + 1)  # the three one-hot channels
+
+
 @dataclass
 class LocalMap:
     """Ego-centric fixed-height map: grid (4, rows, cols) uint8 one-hot occupied/free/unknown + track 0/1."""
@@ -109,7 +123,7 @@ class LocalMap:
             raise MessageError(f"grid: shape {g.shape}, expected (4, rows, cols)")
         if g.max(initial=0) > 1:
             raise MessageError("grid: values must be 0 or 1")
-        if not np.array_equal(g[:3].sum(axis=0), np.ones(g.shape[1:], dtype=np.uint64)):
+        if not np.array_equal(g[MAP_CLASSES].sum(axis=0), np.ones(g.shape[1:], dtype=np.uint64)):
             raise MessageError("grid: occupied/free/unknown channels must be one-hot in every cell")
         _finite(self.resolution_m, "resolution_m", 1e-3, 10.0)
         _finite(self.window_yaw_rad, "window_yaw_rad", -10.0, 10.0)

@@ -11,10 +11,10 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy import ndimage
 
 from common.frames import GridSpec, WindowPose, ned_to_grid
-from common.messages import LocalMap
+from common.grid_geometry import arc_length, clearance_cells, polyline_points, too_close
+from common.messages import GridChannel, LocalMap
 
 Array = NDArray[np.float64]
 
@@ -26,47 +26,31 @@ class Verdict:
 
 
 def clearance_map_m(local_map: LocalMap) -> Array:
-    """Distance (m) from each cell centre to the nearest occupied cell, shape (rows, cols)."""
-    occupied = local_map.grid[0].astype(bool)
-    if not occupied.any():
-        return np.full(occupied.shape, np.inf)
-    return ndimage.distance_transform_edt(~occupied) * local_map.resolution_m
-
-
-def polyline_samples(points_ne: Array, step_m: float) -> Array:
-    """Points along a polyline (N, 2) at most `step_m` apart, endpoints included."""
-    out = [points_ne[:1]]
-    for a, b in zip(points_ne[:-1], points_ne[1:], strict=True):
-        n = max(1, int(math.ceil(float(np.linalg.norm(b - a)) / step_m)))
-        t = np.arange(1, n + 1)[:, None] / n
-        out.append(a + t * (b - a))
-    return np.concatenate(out)
+    """Distance (m) from each cell centre to the nearest occupied cell, shape (rows, cols) (inf: none)."""
+    return clearance_cells(local_map.grid[GridChannel.OCCUPIED].astype(bool)) * local_map.resolution_m
 
 
 def safe_length_m(waypoints_ne: Array, local_map: LocalMap, drone_radius_m: float, clearance_m: Array | None = None) -> float:
     """Arc length (m) along the polyline (N, 2) before it first comes within the drone radius of an
-    obstacle of the map (inf when it never does)."""
+    obstacle of the map (inf when it never does). Cells outside the window are not judged."""
     pts = np.asarray(waypoints_ne, dtype=np.float64)
     rows, cols = local_map.grid.shape[1:]
-    spec = GridSpec(rows, cols, local_map.resolution_m)
+    res = local_map.resolution_m
+    spec = GridSpec(rows, cols, res)
     window = WindowPose(local_map.window_north_m, local_map.window_east_m, local_map.window_yaw_rad)
-    dist = clearance_map_m(local_map) if clearance_m is None else clearance_m
-    samples = polyline_samples(pts, local_map.resolution_m / 2)
-    idx = np.floor(ned_to_grid(samples, window, spec)).astype(int)
-    inside = (idx[:, 0] >= 0) & (idx[:, 0] < rows) & (idx[:, 1] >= 0) & (idx[:, 1] < cols)
-    near = np.zeros(len(samples), dtype=bool)
+    dist_m = clearance_map_m(local_map) if clearance_m is None else clearance_m
+    samples = polyline_points(pts, res / 2)
     # A cell centre within radius + half a cell diagonal of an obstacle may put the drone in it.
-    near[inside] = dist[idx[inside, 0], idx[inside, 1]] < drone_radius_m + 0.5 * local_map.resolution_m
+    near = too_close(ned_to_grid(samples, window, spec), dist_m / res, drone_radius_m / res + 0.5, clip=False)
     if not near.any():
         return math.inf
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(samples, axis=0), axis=1))])
-    return float(arc[int(np.argmax(near))])
+    return float(arc_length(samples)[int(np.argmax(near))])
 
 
 def truncate_polyline(points_ne: Array, length_m: float) -> Array:
     """The first `length_m` of a polyline (N, 2), resampled to the same N points."""
     pts = np.asarray(points_ne, dtype=np.float64)
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    arc = arc_length(pts)
     s = np.linspace(0.0, min(length_m, float(arc[-1])), len(pts))
     return np.stack([np.interp(s, arc, pts[:, 0]), np.interp(s, arc, pts[:, 1])], axis=1)
 

@@ -38,7 +38,7 @@ from numpy.typing import NDArray
 
 from common.config import MapConfig
 from common.frames import FloatArray, GridSpec, PoseNED, WindowPose
-from common.messages import Header, LocalMap
+from common.messages import MAP_CLASSES, GridChannel, Header, LocalMap
 from common.realsense import Intrinsics
 
 _Grid = TypeVar("_Grid", bound=np.ndarray[Any, Any])
@@ -187,9 +187,9 @@ def cut_window(
     lo = logodds_grid[ii, jj]
     seen = observed[ii, jj] & inside
     out = np.zeros((3, spec.rows, spec.cols), np.uint8)
-    out[0] = seen & (lo > threshold_logodds)
-    out[1] = seen & (lo < threshold_logodds)
-    out[2] = 1 - out[0] - out[1]
+    out[GridChannel.OCCUPIED] = seen & (lo > threshold_logodds)
+    out[GridChannel.FREE] = seen & (lo < threshold_logodds)
+    out[GridChannel.UNKNOWN] = 1 - out[GridChannel.OCCUPIED] - out[GridChannel.FREE]
     return out
 
 
@@ -364,12 +364,12 @@ class Mapper:
         window = self.window_pose(pose)
         out = np.zeros((4, self.spec.rows, self.spec.cols), np.uint8)
         if self.origin_ne_m is None:
-            out[2] = 1
+            out[GridChannel.UNKNOWN] = 1
         else:
-            out[:3] = cut_window(self.logodds, self.observed, self.origin_ne_m, self.cfg.resolution_m,
+            out[MAP_CLASSES] = cut_window(self.logodds, self.observed, self.origin_ne_m, self.cfg.resolution_m,
                                  window, self.spec, self.threshold)
         track = np.array(list(self.track) + [(pose.north_m, pose.east_m)], dtype=np.float64)
-        out[3] = rasterise_track(track, window, self.spec)
+        out[GridChannel.TRACK] = rasterise_track(track, window, self.spec)
         return out
 
     def local_map(self, pose: PoseNED, header: Header) -> LocalMap:

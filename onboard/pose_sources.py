@@ -23,6 +23,7 @@ from typing import Any
 
 from common.frames import PoseNED
 from common.messages import Message, VehicleState
+from common.tum import TumError, read_tum
 
 log = logging.getLogger("forkpath.onboard.poses")
 
@@ -77,16 +78,14 @@ class ZenohPoseSource(PoseSource):
 def read_tum_poses(path: str | Path) -> list[tuple[int, PoseNED]]:
     """A TUM trajectory (`stamp_s north east down qx qy qz qw`, body FRD -> NED) as (stamp_ns, pose).
 
-    Uses the recorder's reader (`sim.recording.read_tum`) so that writer and reader agree on one format.
+    One reader and writer for the format (`common.tum`), shared with the recorder.
     """
-    from sim.recording import read_tum
-
     p = Path(path)
     if not p.is_file():
         raise PoseSourceError(f"pose file not found: {p}")
     try:
         return list(read_tum(p))
-    except ValueError as exc:  # TumError names the line
+    except TumError as exc:  # it names the line
         raise PoseSourceError(str(exc)) from None
 
 

@@ -10,7 +10,7 @@ speed) and a TUM trajectory, maps every frame with a pose close enough, and writ
 
 Maps go out on Zenoh (`map`, stamped when sent so a ground station does not drop them as stale;
 the log stamp is kept in the npz) and proposals are collected from `proposals` when a ground
-station answers. `--local` plans in-process with groundstation.inference.Planner instead. The
+station answers. `--local` plans in-process with groundstation.flight.planner.Planner instead. The
 inputs are only ever read: an output folder that holds an input is refused.
 """
 
@@ -30,7 +30,7 @@ import numpy as np
 from common.cli import UserError, add_config_arguments, config_from_args
 from common.config import Config
 from common.frames import body_from_camera
-from common.messages import Header, LocalMap, Message, Proposals
+from common.messages import GridChannel, Header, LocalMap, Message, Proposals
 from onboard.depth_sources import DepthSource, DepthSourceError, PlaybackDepthSource
 from onboard.mapper import Mapper, MapperError
 from onboard.pose_buffer import PoseBuffer
@@ -84,8 +84,8 @@ class LocalPlanner:
 
     def __init__(self, cfg: Config) -> None:
         try:
-            from groundstation.inference import Planner
-            from groundstation.node import waypoints_to_ned
+            from groundstation.flight.node import waypoints_to_ned
+            from groundstation.flight.planner import Planner
         except ImportError as exc:
             raise UserError(f"--local needs the ground-station package: {exc}") from None
         try:
@@ -126,9 +126,9 @@ def save_picture(path: Path, m: LocalMap, p: Proposals | None) -> None:
 
     g = m.grid
     rgb = np.full(g.shape[1:] + (3,), 0.55)  # unknown grey
-    rgb[g[1] == 1] = (1.0, 1.0, 1.0)
-    rgb[g[0] == 1] = (0.0, 0.0, 0.0)
-    rgb[g[3] == 1] = (0.2, 0.5, 1.0)
+    rgb[g[GridChannel.FREE] == 1] = (1.0, 1.0, 1.0)
+    rgb[g[GridChannel.OCCUPIED] == 1] = (0.0, 0.0, 0.0)
+    rgb[g[GridChannel.TRACK] == 1] = (0.2, 0.5, 1.0)
     fig, ax = plt.subplots(figsize=(4, 4), dpi=100)
     ax.imshow(rgb, origin="upper", extent=(0, g.shape[2], g.shape[1], 0))
     if p is not None:

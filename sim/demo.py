@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from common.cli import add_config_arguments, config_from_args
+from common.cli import add_config_arguments, config_from_args, parse_route
 from common.config import TransportConfig
 from common.messages import Command, Header, Proposals, Status, VehicleState
 from common.net import free_port
@@ -123,8 +123,6 @@ def make_world(args: argparse.Namespace, route: list[str]) -> tuple[World, list[
 
 def run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
-    from groundstation.node import parse_route
-
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     world, route = make_world(args, parse_route(args.route))

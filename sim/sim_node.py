@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from common.cli import UserError, add_config_arguments, config_from_args
+from common.cli import UserError, add_config_arguments, config_from_args, parse_route
 from common.config import Config
 from common.frames import PoseNED, body_from_camera
 from common.messages import DepthFrame, Header, VehicleState
@@ -86,14 +86,10 @@ def plot_world(world: World, png: str | Path, height_m: float = 1.0, resolution_
     plt.close(fig)
 
 
-def _route(text: str | None) -> list[str]:
-    return [c.strip() for c in text.split(",") if c.strip()] if text else []
-
-
 def _world_from_args(args: argparse.Namespace, cfg: Config) -> World:
     spec = args.world or cfg.sim.world
     seed = cfg.sim.world_seed if args.seed is None else args.seed
-    route = _route(args.route) or list(cfg.sim.route)
+    route = parse_route(args.route) or list(cfg.sim.route)
     return resolve_world(spec, seed, route, cfg.sim.pgm_resolution_m, cfg.map.flight_height_m)
 
 

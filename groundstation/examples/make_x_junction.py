@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from groundstation import datagen
-from groundstation import goals as goals_mod
-from groundstation import scenes as sc
+from groundstation.datagen import generate as datagen
+from groundstation.datagen import scenes as sc
+from groundstation.flight import geodesic as geo
 
 WORLD_SEED = 424_242  # datagen seeds are seed * 1_000_003 + shard index: never these for small seeds
 N_WORLDS = 20
@@ -30,7 +30,7 @@ def is_left_straight_right(goals_rc: NDArray[np.floating], size_cells: int = 128
     g = np.asarray(goals_rc, dtype=np.float64)
     if len(g) != 3 or np.any(np.minimum(g, size_cells - g).min(axis=1) > 3.0):
         return False
-    b = np.sort(np.degrees(goals_mod.bearing_rad(g, (size_cells / 2.0, size_cells / 2.0))))
+    b = np.sort(np.degrees(geo.bearing_rad(g, (size_cells / 2.0, size_cells / 2.0))))
     return bool(-120 < b[0] < -60 and abs(b[1]) < 25 and 60 < b[2] < 120)
 
 
@@ -45,7 +45,7 @@ def main() -> None:
                 out = Path(__file__).with_name("x_junction.npz")
                 np.savez_compressed(out, grids=scene.grid[None], exits=lb.goals.astype(np.float32),
                                     waypoints=lb.waypoints.astype(np.float32))
-                bearings = np.degrees(goals_mod.bearing_rad(lb.goals, (64.0, 64.0)))
+                bearings = np.degrees(geo.bearing_rad(lb.goals, (64.0, 64.0)))
                 print(f"wrote {out} (world seed {seed}): exits at bearings {bearings.round(0).tolist()} deg")
                 return
     raise SystemExit("no X-junction scene found")

@@ -7,7 +7,7 @@ paths (widened to ~5 cells for the loss) survive it. Deep supervision: an auxili
 after the last decoder layer; the main head follows one more dilated conv. Beyond the paper: a
 confidence logit per proposal from the pooled bottleneck and decoder features, and (`end_head`) an end
 map per proposal: where its way leaves what the window knows, as a softmax over the grid's cells (the
-geodesic waypoint rule weights a proposal's end bearing by it; `groundstation.refine`). The
+geodesic waypoint rule weights a proposal's end bearing by it; `groundstation.flight.waypoints`). The
 end head reads the decoder features and the proposals' own traversable probability, so it can be
 trained alone on a frozen TPNet (`train.freeze_trunk`).
 

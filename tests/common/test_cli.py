@@ -3,7 +3,7 @@ import sys
 
 import pytest
 
-from common.cli import COMMANDS, main
+from common.cli import COMMANDS, UserError, main, parse_route
 
 
 def test_top_help_lists_commands(capsys):
@@ -35,3 +35,10 @@ def test_bad_config_is_one_line_error():
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr
     assert "map.rows: expected int" in proc.stderr
+
+
+def test_parse_route():
+    assert parse_route("left, straight,right") == ["left", "straight", "right"]
+    with pytest.raises(UserError, match="route choices"):
+        parse_route("left,up")
+    assert parse_route("") == [] and parse_route(None) == []

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from common.messages import Header, LocalMap
-from common.plan_check import check_plan, polyline_samples
+from common.plan_check import check_plan
 
 
 def free_map(rows=64, cols=64, res=0.05) -> LocalMap:
@@ -53,10 +53,3 @@ class TestCheckPlan:
         m.window_yaw_rad = math.pi / 2
         assert not check_plan(np.array([[0.0, 0.0], [0.0, 1.5]]), m, 0.2, HOME, 50.0).ok
         assert check_plan(np.array([[0.0, 0.0], [1.2, 0.0]]), m, 0.2, HOME, 50.0).ok
-
-
-def test_polyline_samples_spacing():
-    pts = polyline_samples(np.array([[0.0, 0.0], [1.0, 0.0]]), 0.1)
-    assert len(pts) == 11 and np.allclose(pts[-1], [1.0, 0.0])
-
-

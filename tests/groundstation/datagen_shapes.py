@@ -61,7 +61,7 @@ def walls() -> np.ndarray:
 
 def sim_scenes(n: int = 4, seed: int = 0, sensor: str = "camera") -> list[np.ndarray]:
     """Scenes flown through a generated maze with the real camera + mapper."""
-    from groundstation import scenes
+    from groundstation.datagen import scenes
 
     world = scenes.sim_world("maze", seed)
     params = scenes.SceneParams(sensor=sensor)

@@ -12,13 +12,14 @@ import pytest
 import torch
 
 from common.cli import main as cli_main
-from groundstation import bench_planners as bp
-from groundstation import bench_report as br
-from groundstation import checkpoints
-from groundstation.inference import Planner
+from groundstation.datagen.scenes import REAL_MAPS_DIR
+from groundstation.evaluation import bench_planners as bp
+from groundstation.evaluation import bench_report as br
+from groundstation.flight import geodesic as geo
+from groundstation.flight.planner import Planner
+from groundstation.models import checkpoints
 from groundstation.models.tpnet import TPNet, TPNetConfig
 from groundstation.models.tsnet import TSNet, TSNetConfig
-from groundstation.scenes import REAL_MAPS_DIR
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # --import-mode=importlib: sibling helper by path
 import nets_fixtures as nf  # noqa: E402
@@ -174,7 +175,7 @@ class TestPieces:
         grid = nf.make_scene("corridor")["grids"]
         scene = bp.prepare_scene(grid, "c", "synthetic", bp.BenchOptions(repeats=1), 0.05)
         assert scene is not None
-        from groundstation.ompl_planners import PlanRequest
+        from groundstation.datagen.ompl_planners import PlanRequest
 
         path, seconds = bp.timed_plan(PlanRequest(scene.space, scene.start_rc, tuple(scene.goals[0]), "bitstar", 1.0))
         assert path is not None and np.allclose(path[-1], scene.goals[0]) and 0 < seconds < 1.5
@@ -237,16 +238,15 @@ def test_bench_forkpath_four_trajectories(benchmark, planner: Planner, t_scene: 
 
 @pytest.mark.bench
 def test_bench_bitstar_four_goals_tpl(benchmark, t_scene: bp.BenchScene) -> None:  # type: ignore[no-untyped-def]
-    from groundstation import goals as goals_mod
-    from groundstation import labellers as lab
-    from groundstation.ompl_planners import plan
+    from groundstation.datagen import goals as goals_mod
+    from groundstation.datagen.ompl_planners import plan
 
     def four() -> int:
         goals_mod.detect_goals(t_scene.grid)
         found = 0
         for i in range(4):
             j = i % len(t_scene.goals)
-            threshold = 2.0 * lab.path_length(t_scene.geodesic[j])
+            threshold = 2.0 * geo.path_length(t_scene.geodesic[j])
             found += plan(t_scene.space, t_scene.start_rc, tuple(t_scene.goals[j]), "bitstar", 2.0, threshold) is not None
         return found
 

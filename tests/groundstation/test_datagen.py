@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from common.cli import main as cli_main
-from groundstation import dataset as ds
-from groundstation.datagen import DatagenJobConfig, generate, label_scene, make_shard, plan_jobs
+from groundstation.datagen import dataset as ds
+from groundstation.datagen.generate import DatagenJobConfig, generate, label_scene, make_shard, plan_jobs
 
 CFG = DatagenJobConfig(n_scenes=12, seed=3, source="mixed", pgm_every=3, shard_size=4)
 
@@ -81,7 +81,7 @@ class TestGenerate:
         """Targets keep 0.2 m (4 cells) from walls outside the start footprint: eval's collision check."""
         from scipy import ndimage
 
-        from groundstation.evaluate import collides
+        from common.grid_geometry import collides
 
         checked = 0
         for arrays in shard_arrays(local_run).values():
@@ -146,9 +146,9 @@ class TestGenerate:
                 generate(tmp_path, dataclasses.replace(CFG, **bad), workers=0, progress=False)
 
     def test_label_scene_bad_grid(self) -> None:
-        from groundstation.labellers import LabelError
+        from groundstation.datagen.labellers import GridPathError
 
-        with pytest.raises(LabelError):
+        with pytest.raises(GridPathError):
             label_scene(np.zeros((2, 8, 8), np.uint8), CFG)
 
 

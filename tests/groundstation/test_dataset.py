@@ -9,12 +9,13 @@ import numpy as np
 import pytest
 import torch
 
-from groundstation import dataset as ds
+from groundstation.datagen import dataset as ds
+from groundstation.datagen.generate import make_tiny_dataset
 
 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return ds.make_tiny_dataset(tmp_path_factory.mktemp("tiny"), n=32, seed=0)
+    return make_tiny_dataset(tmp_path_factory.mktemp("tiny"), n=32, seed=0)
 
 
 def arrays(n: int = 3, g: int = 8, t: int = 16, h: int = 16) -> dict[str, np.ndarray]:
@@ -74,7 +75,7 @@ class TestShardDataset:
             ds.ShardDataset(tmp_path, "train")[0]
 
     def test_tiny_dataset_is_fixed(self, tiny: Path, tmp_path: Path) -> None:
-        again = ds.make_tiny_dataset(tmp_path, n=32, seed=0)
+        again = make_tiny_dataset(tmp_path, n=32, seed=0)
         for s in ds.SPLITS:
             a, b = ds.ShardDataset(tiny, s), ds.ShardDataset(again, s)
             assert len(a) == len(b)

@@ -8,10 +8,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from scipy import ndimage
 
 from common.cli import main
-from groundstation.evaluate import collides, markdown_table, polyline_points, scene_metrics, summarise
+from groundstation.evaluation.evaluate import (
+    markdown_table,
+    scene_metrics,
+    summarise,
+)
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # --import-mode=importlib: sibling helper by path
 import nets_fixtures as nf  # noqa: E402
@@ -19,27 +22,6 @@ import nets_fixtures as nf  # noqa: E402
 
 def _line(a: tuple[float, float], b: tuple[float, float], t: int = 16) -> np.ndarray:
     return np.linspace(a, b, t).astype(np.float32)
-
-
-class TestCollides:
-    def test_inflation_radius(self) -> None:
-        occ = np.zeros((40, 40), np.uint8)
-        occ[:, 30] = 1  # wall at column 30
-        clearance = ndimage.distance_transform_edt(occ == 0)
-        assert not collides(_line((20, 10), (20, 25)), clearance, 4.0)  # ends 5 cells from the wall
-        assert collides(_line((20, 10), (20, 27)), clearance, 4.0)  # ends 3 cells from it
-
-    def test_start_footprint_is_not_checked(self) -> None:
-        occ = np.zeros((40, 40), np.uint8)
-        occ[20, 22] = 1  # obstacle 2 cells beside the drone
-        clearance = ndimage.distance_transform_edt(occ == 0)
-        assert not collides(_line((20.5, 20.5), (5, 20.5)), clearance, 2.5)
-        assert collides(_line((20.5, 20.5), (20.5, 35)), clearance, 2.5)  # flies through it
-
-    def test_polyline_sampling(self) -> None:
-        pts = polyline_points(np.array([[0.0, 0.0], [0.0, 1.0], [2.0, 1.0]]), 0.25)
-        assert len(pts) == 1 + 4 + 8
-        assert np.allclose(pts[-1], [2.0, 1.0])
 
 
 class TestSceneMetrics:

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from groundstation import datagen
+from groundstation.datagen import generate as datagen
 from groundstation.examples.make_x_junction import is_left_straight_right
 
 EXAMPLE = Path(__file__).resolve().parents[2] / "groundstation" / "examples" / "x_junction.npz"

@@ -9,8 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from groundstation import labellers as lab
-from groundstation.goals import GoalParams, _split_by_bearing, bearing_rad, detect_goals
+from groundstation.datagen import labellers as lab
+from groundstation.datagen.goals import GoalParams, _split_by_bearing, detect_goals
+from groundstation.flight import geodesic as geo
+from groundstation.flight.geodesic import bearing_rad
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # --import-mode=importlib: sibling helper by path
 import datagen_shapes as shapes  # noqa: E402
@@ -56,8 +58,8 @@ class TestDetectGoals:
     def test_goals_are_reachable_and_far_enough(self) -> None:
         for make in (shapes.corridor, shapes.t_junction, shapes.x_junction, shapes.open_room):
             grid = make()
-            trav = lab.scene_traversable(grid, START)
-            dist, _ = lab.geodesic_field(trav, START)
+            trav = geo.scene_traversable(grid, START)
+            dist, _ = geo.geodesic_field(trav, START)
             for r, c in detect_goals(grid):
                 assert np.isfinite(dist[int(r), int(c)])
                 assert dist[int(r), int(c)] >= GoalParams().min_goal_dist_cells
@@ -76,14 +78,14 @@ class TestDetectGoals:
         np.testing.assert_array_equal(a, b)
 
     def test_bad_grid_raises(self) -> None:
-        with pytest.raises(lab.LabelError):
+        with pytest.raises(lab.GridPathError):
             detect_goals(np.zeros((3, 128, 128), np.uint8))
-        with pytest.raises(lab.LabelError):
+        with pytest.raises(lab.GridPathError):
             detect_goals(np.full((4, 16, 16), 7, np.uint8))
 
     def test_drone_inside_a_wall_raises_nothing_silently(self) -> None:
         grid = shapes.corridor()
-        with pytest.raises(lab.LabelError):
+        with pytest.raises(lab.GridPathError):
             detect_goals(grid, start_rc=(200.0, 5.0))
 
 

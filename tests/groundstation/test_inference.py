@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from groundstation import checkpoints
-from groundstation.checkpoints import CheckpointError
-from groundstation.inference import WEIGHTS_DIR, Planner, PlannerInputError, save_combined
+from groundstation.flight.planner import WEIGHTS_DIR, Planner, PlannerInputError, save_combined
+from groundstation.models import checkpoints
+from groundstation.models.checkpoints import CheckpointError
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # --import-mode=importlib: sibling helper by path
 import nets_fixtures as nf  # noqa: E402
@@ -60,7 +60,7 @@ def test_geodesic_mode_falls_back_to_tsnet_where_nothing_is_reachable(planner: P
 
 
 def test_end_maps_reach_the_geodesic_rule(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from groundstation import refine
+    from groundstation.flight import waypoints as refine
 
     tp = checkpoints.load(WEIGHTS_DIR / "tpnet.pt", "tpnet")
     assert tp["model_config"]["end_head"]  # the shipped TPNet has one (generation 6)
@@ -85,7 +85,7 @@ def test_end_maps_reach_the_geodesic_rule(tmp_path: Path, monkeypatch: pytest.Mo
 
 
 def test_checked_computes_end_maps_only_for_scenes_it_repairs(monkeypatch: pytest.MonkeyPatch) -> None:
-    from groundstation import refine
+    from groundstation.flight import waypoints as refine
     from groundstation.models.tpnet import TPNet
 
     grids = nf.make_arrays(3)["grids"]
@@ -173,7 +173,7 @@ def test_combined_file_round_trip(tmp_path: Path, planner: Planner) -> None:
 def test_batchnorm_folding_keeps_the_output() -> None:
     import copy
 
-    from groundstation.inference import fuse_batchnorm
+    from groundstation.flight.planner import fuse_batchnorm
     from groundstation.models.tpnet import TPNet, TPNetConfig
 
     torch.manual_seed(0)

@@ -6,10 +6,10 @@ from pathlib import Path
 
 import numpy as np
 
-from groundstation import datagen
-from groundstation import labellers as lab
-from groundstation.evaluate import scene_metrics
-from groundstation.label_reference import OFFSETS_CELLS, OffsetLabeller, reference_config
+from common.messages import GridChannel
+from groundstation.datagen import generate as datagen
+from groundstation.datagen.label_reference import OFFSETS_CELLS, OffsetLabeller, reference_config
+from groundstation.evaluation.evaluate import scene_metrics
 
 EXAMPLE = Path(__file__).resolve().parents[2] / "groundstation" / "examples" / "x_junction.npz"
 
@@ -42,7 +42,7 @@ def test_one_cell_off_starts_there_and_stays_close() -> None:
 
 def test_a_scene_without_ways_hovers() -> None:
     grids = np.zeros((1, 4, 128, 128), np.uint8)
-    grids[0, lab.OCC] = 1  # all walls: nowhere to go
+    grids[0, GridChannel.OCCUPIED] = 1  # all walls: nowhere to go
     wps, scores, _ = OffsetLabeller(reference_config(np.zeros((1, 4, 16, 2)), None), 4, (0, 1)).propose(grids)
     assert np.allclose(wps, [64.0, 65.0]) and not scores.any()
 

@@ -13,9 +13,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import ndimage
 
-from groundstation import labellers as lab
-from groundstation.goals import detect_goals
-from groundstation.ompl_planners import PlannerPool, PlanRequest
+from groundstation.datagen import labellers as lab
+from groundstation.datagen.goals import detect_goals
+from groundstation.datagen.ompl_planners import PlannerPool, PlanRequest
+from groundstation.flight import geodesic as geo
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # --import-mode=importlib: sibling helper by path
 import datagen_shapes as shapes  # noqa: E402
@@ -29,9 +30,9 @@ def scenes() -> list[np.ndarray]:
 
 
 def labelled(grid: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[np.ndarray | None]]:
-    trav = lab.scene_traversable(grid, START)
+    trav = geo.scene_traversable(grid, START)
     goals = detect_goals(grid, START)
-    return trav, lab.scene_open(grid, START), goals, lab.geodesic_paths(trav, START, goals)
+    return trav, geo.scene_open(grid, START), goals, geo.geodesic_paths(trav, START, goals)
 
 
 class TestGeodesic:
@@ -43,63 +44,63 @@ class TestGeodesic:
                 assert path is not None
                 np.testing.assert_array_equal(path[0], START)
                 np.testing.assert_array_equal(path[-1], goal)
-                assert lab.path_valid(trav, path)
-                assert lab.path_valid(open_cells, path)
+                assert geo.path_valid(trav, path)
+                assert geo.path_valid(open_cells, path)
                 # no point on the path is ever in an occupied cell, checked densely
-                dense = lab.resample_polyline(path, int(lab.path_length(path) * 20) + 2)
+                dense = geo.resample_polyline(path, int(geo.path_length(path) * 20) + 2)
                 assert not grid[0][np.floor(dense[:, 0]).astype(int), np.floor(dense[:, 1]).astype(int)].any()
                 n += 1
         assert n >= 10
 
     def test_straight_line_when_in_sight(self) -> None:
-        trav = lab.traversable(shapes.open_room())
-        (path,) = lab.geodesic_paths(trav, START, np.array([[10.5, 20.5]]))
+        trav = geo.traversable(shapes.open_room())
+        (path,) = geo.geodesic_paths(trav, START, np.array([[10.5, 20.5]]))
         assert path is not None and len(path) == 2
-        assert lab.path_length(path) == pytest.approx(math.hypot(64 - 10.5, 64 - 20.5))
+        assert geo.path_length(path) == pytest.approx(math.hypot(64 - 10.5, 64 - 20.5))
 
     def test_shorter_than_the_8_connected_staircase(self) -> None:
         grid = shapes.walls()
-        trav = lab.scene_traversable(grid, START)
+        trav = geo.scene_traversable(grid, START)
         goals = np.array([[5.5, 120.5], [120.5, 110.5]])
-        dist, _ = lab.geodesic_field(trav, START)
-        for goal, path in zip(goals, lab.geodesic_paths(trav, START, goals), strict=True):
+        dist, _ = geo.geodesic_field(trav, START)
+        for goal, path in zip(goals, geo.geodesic_paths(trav, START, goals), strict=True):
             assert path is not None
-            assert lab.path_length(path) < dist[int(goal[0]), int(goal[1])]
+            assert geo.path_length(path) < dist[int(goal[0]), int(goal[1])]
 
     def test_unreachable_goal_is_none(self) -> None:
         grid = shapes.corridor()
-        trav = lab.scene_traversable(grid, START)
-        assert lab.geodesic_paths(trav, START, np.array([[64.5, 5.5]])) == [None]
+        trav = geo.scene_traversable(grid, START)
+        assert geo.geodesic_paths(trav, START, np.array([[64.5, 5.5]])) == [None]
 
     def test_bad_inputs(self) -> None:
-        trav = lab.traversable(shapes.corridor())
-        with pytest.raises(lab.LabelError):
-            lab.geodesic_paths(trav, (500.0, 1.0), np.zeros((0, 2)))
-        with pytest.raises(lab.LabelError):
-            lab.geodesic_paths(trav, START, np.array([[float("nan"), 3.0]]))
-        with pytest.raises(lab.LabelError):
-            lab.geodesic_paths(trav, (64.0, 5.0), np.zeros((0, 2)))  # the drone inside a wall
+        trav = geo.traversable(shapes.corridor())
+        with pytest.raises(lab.GridPathError):
+            geo.geodesic_paths(trav, (500.0, 1.0), np.zeros((0, 2)))
+        with pytest.raises(lab.GridPathError):
+            geo.geodesic_paths(trav, START, np.array([[float("nan"), 3.0]]))
+        with pytest.raises(lab.GridPathError):
+            geo.geodesic_paths(trav, (64.0, 5.0), np.zeros((0, 2)))  # the drone inside a wall
 
 
 class TestAgainstRrtStar:
     def test_geodesic_never_longer_than_rrtstar_by_1pct(self, scenes: list[np.ndarray]) -> None:
-        requests, geo = [], []
+        requests, geodesic = [], []
         for grid in scenes[:4]:
             trav, open_cells, goals, paths = labelled(grid)
             for goal, path in list(zip(goals, paths, strict=True))[:3]:
                 requests.append(PlanRequest(trav, START, (float(goal[0]), float(goal[1])), "rrtstar", 1.0))
-                geo.append(path)
+                geodesic.append(path)
         with PlannerPool(2) as pool:
             rrt = pool.map(requests)
         compared = 0
-        for req, g, r in zip(requests, geo, rrt, strict=True):
+        for req, g, r in zip(requests, geodesic, rrt, strict=True):
             assert g is not None
             if r is None:
                 continue  # RRT* may miss a goal in its time; the geodesic labeller never does
-            assert lab.path_valid(req.grid_free, r, exact=False)
+            assert geo.path_valid(req.grid_free, r, exact=False)
             np.testing.assert_array_equal(r[0], START)
             np.testing.assert_array_equal(r[-1], req.goal_rc)
-            assert lab.path_length(g) <= 1.01 * lab.path_length(r)
+            assert geo.path_length(g) <= 1.01 * geo.path_length(r)
             compared += 1
         assert compared >= 6
 
@@ -112,7 +113,7 @@ class TestAgainstRrtStar:
             if path is not None:
                 np.testing.assert_array_equal(path[0], START)
                 np.testing.assert_array_equal(path[-1], goal)
-                assert lab.path_valid(trav, path, exact=False)
+                assert geo.path_valid(trav, path, exact=False)
                 mask = lab.rasterise_4conn(path, trav.shape)
                 assert not (mask.astype(bool) & ~open_cells).any()
 
@@ -123,9 +124,9 @@ class TestSegments:
         trav[5, 5] = False
         # passes 0.05 cells inside the blocked cell's corner: a 0.25-cell sampler can miss it
         a, b = np.array([[4.1, 5.93]]), np.array([[6.1, 3.93]])  # crosses row 5 at col 5.03
-        assert lab.segments_valid_sampled(trav, a, b)[0]
-        assert not lab.segments_valid(trav, a, b)[0]
-        assert lab.segments_valid(trav, np.array([[4.0, 4.5]]), np.array([[6.0, 4.5]]))[0]
+        assert geo.segments_valid_sampled(trav, a, b)[0]
+        assert not geo.segments_valid(trav, a, b)[0]
+        assert geo.segments_valid(trav, np.array([[4.0, 4.5]]), np.array([[6.0, 4.5]]))[0]
 
     @settings(max_examples=25, deadline=None)
     @given(st.lists(st.tuples(st.floats(0.0, 31.99), st.floats(0.0, 31.99)), min_size=2, max_size=5))
@@ -139,9 +140,9 @@ class TestSegments:
             for r, c in zip(*np.nonzero(mask), strict=True):
                 only[:] = True
                 only[r, c] = False
-                if not lab.segments_valid(only, a[None], b[None])[0]:
+                if not geo.segments_valid(only, a[None], b[None])[0]:
                     crossed[r, c] = True
-        dense = lab.resample_polyline(path, 4000)
+        dense = geo.resample_polyline(path, 4000)
         on_path = np.zeros((32, 32), bool)
         on_path[np.floor(dense[:, 0]).astype(int), np.floor(dense[:, 1]).astype(int)] = True
         assert (mask.astype(bool) >= on_path).all()  # every cell the path visits is in the mask
@@ -149,7 +150,7 @@ class TestSegments:
         for r, c in zip(*np.nonzero(mask.astype(bool) & ~crossed), strict=True):
             # an extra cell only where the path passes exactly through a cell corner (kept 4-connected)
             corners = np.array([[r, c], [r + 1, c], [r, c + 1], [r + 1, c + 1]], dtype=np.float64)
-            d = lab._point_segment_distance(corners, path[:-1], path[1:])
+            d = geo._point_segment_distance(corners, path[:-1], path[1:])
             assert d.min() < 1e-9
 
 
@@ -159,24 +160,24 @@ class TestWaypoints:
             trav, open_cells, goals, paths = labelled(grid)
             for goal, path in zip(goals, paths, strict=True):
                 assert path is not None
-                wps = lab.smooth_waypoints(open_cells, path, 16)
+                wps = geo.smooth_waypoints(open_cells, path, 16)
                 assert wps.shape == (16, 2)
                 np.testing.assert_array_equal(wps[0], START)
                 np.testing.assert_array_equal(wps[-1], goal)
-                assert lab.points_valid(open_cells, wps).all()
+                assert geo.points_valid(open_cells, wps).all()
                 steps = np.linalg.norm(np.diff(wps, axis=0), axis=1)
                 assert steps.max() < 2.0 * steps.mean() + 1e-6  # evenly spread along the curve
 
     def test_smooth_rounds_a_corner(self) -> None:
         space = np.ones((64, 64), bool)
         path = np.array([[60.0, 4.0], [10.0, 4.0], [10.0, 60.0]])
-        wps = lab.smooth_waypoints(space, path, 16)
+        wps = geo.smooth_waypoints(space, path, 16)
         corner = np.min(np.linalg.norm(wps - [10.0, 4.0], axis=1))
         assert corner > 0.5  # the corner is cut, not followed
-        assert lab.path_length(wps) < lab.path_length(path)
+        assert geo.path_length(wps) < geo.path_length(path)
 
     def test_zero_length_path(self) -> None:
-        wps = lab.smooth_waypoints(np.ones((8, 8), bool), np.array([[4.0, 4.0], [4.0, 4.0]]), 5)
+        wps = geo.smooth_waypoints(np.ones((8, 8), bool), np.array([[4.0, 4.0], [4.0, 4.0]]), 5)
         assert wps.shape == (5, 2) and np.all(wps == 4.0)
 
 
@@ -185,21 +186,21 @@ def test_bench_labels_per_second(benchmark, scenes: list[np.ndarray]) -> None:  
     """Labels per second, geodesic vs OMPL RRT* (1 s per goal, as the paper's labeller), same scenes."""
     problems = []
     for grid in scenes[2:6]:  # the walls scene and three flown scenes; two goals each keeps the smoke run short
-        trav = lab.scene_traversable(grid, START)
+        trav = geo.scene_traversable(grid, START)
         problems.append((trav, detect_goals(grid, START)[:2]))
     n_labels = sum(len(g) for _, g in problems)
 
     def geodesic() -> list[list[np.ndarray | None]]:
-        return [lab.geodesic_paths(trav, START, goals) for trav, goals in problems]
+        return [geo.geodesic_paths(trav, START, goals) for trav, goals in problems]
 
-    geo = benchmark.pedantic(geodesic, rounds=3, iterations=1)
+    geo_paths = benchmark.pedantic(geodesic, rounds=3, iterations=1)
     t0 = time.perf_counter()
     geodesic()
     geo_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     rrt = [lab.rrtstar_paths(trav, START, goals, time_limit_s=1.0) for trav, goals in problems]
     rrt_s = time.perf_counter() - t0
-    ratios = [lab.path_length(g) / lab.path_length(r) for gs, rs in zip(geo, rrt, strict=True)
+    ratios = [geo.path_length(g) / geo.path_length(r) for gs, rs in zip(geo_paths, rrt, strict=True)
               for g, r in zip(gs, rs, strict=True) if g is not None and r is not None]
     benchmark.extra_info.update({
         "labels": n_labels, "geodesic_labels_per_s": n_labels / geo_s, "rrtstar_labels_per_s": n_labels / rrt_s,

@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from groundstation.losses import (
+from groundstation.training.losses import (
     TPNetLossWeights,
     assignment_loss,
     confidence_targets,

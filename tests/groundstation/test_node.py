@@ -7,12 +7,11 @@ import time
 import numpy as np
 import pytest
 
-from common.cli import UserError
 from common.config import Config
 from common.messages import Command, Header, LocalMap, Proposals
 from common.net import free_port, wait_until
 from common.transport import Transport, loopback_pair_configs
-from groundstation.node import GroundStation, parse_route, waypoints_to_ned
+from groundstation.flight.node import GroundStation, waypoints_to_ned
 
 ENDS = np.array([[64.0, 8.0], [8.0, 64.0], [64.0, 120.0], [120.0, 64.0]])  # left, straight, right, back
 
@@ -101,9 +100,3 @@ def test_several_drones(nodes):
                              len(got_a) > 0 and len(got_b) > 0)[2])
     assert all(p.header.drone_id == "alpha" for p in got_a)
     assert all(p.header.drone_id == "bravo" for p in got_b)
-
-
-def test_parse_route():
-    assert parse_route("left, straight,right") == ["left", "straight", "right"]
-    with pytest.raises(UserError, match="route choices"):
-        parse_route("left,up")

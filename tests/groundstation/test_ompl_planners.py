@@ -8,8 +8,8 @@ import time
 import numpy as np
 import pytest
 
-from groundstation import labellers as lab
-from groundstation.ompl_planners import PLANNERS, PlannerError, PlannerPool, PlanRequest, plan
+from groundstation.datagen.ompl_planners import PLANNERS, PlannerError, PlannerPool, PlanRequest, plan
+from groundstation.flight import geodesic as geo
 
 
 def wall_grid() -> np.ndarray:
@@ -29,11 +29,11 @@ class TestPlan:
         assert path is not None
         np.testing.assert_array_equal(path[0], START)
         np.testing.assert_array_equal(path[-1], GOAL)
-        assert lab.path_valid(free, path, exact=False)
+        assert geo.path_valid(free, path, exact=False)
         straight = math.dist(START, GOAL)
-        assert lab.path_length(path) > straight  # it had to go around the wall
+        assert geo.path_length(path) > straight  # it had to go around the wall
         around = 2 * math.hypot(22.0, 22.0)  # via a wall end: the shortest way is about this long
-        assert lab.path_length(path) < 1.3 * around
+        assert geo.path_length(path) < 1.3 * around
 
     def test_cost_threshold_stops_early(self) -> None:
         free = np.ones((64, 64), bool)
@@ -73,7 +73,7 @@ class TestPlannerPool:
         for g, p in zip(goals, paths, strict=True):
             assert p is not None
             np.testing.assert_array_equal(p[-1], g)
-            assert lab.path_valid(free, p, exact=False)
+            assert geo.path_valid(free, p, exact=False)
 
     def test_bad_worker_count(self) -> None:
         with pytest.raises(PlannerError):

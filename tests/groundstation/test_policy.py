@@ -4,7 +4,7 @@ import numpy as np
 
 from common.frames import GridSpec, WindowPose, grid_to_ned
 from common.messages import Header, LocalMap
-from groundstation.policy import PolicyState, choose
+from groundstation.flight.policy import PolicyState, choose
 
 SPEC = GridSpec(64, 64, 0.05)
 
@@ -126,7 +126,7 @@ def test_no_second_decision_at_the_same_junction():
 
 
 def test_proposal_blocked_at_its_far_end_is_cut_not_dropped():
-    from groundstation.policy import PolicyParams, usable_proposals
+    from groundstation.flight.policy import PolicyParams, usable_proposals
 
     m = free_map()
     m.grid[0, 0:6, :] = 1  # a wall across the window 1.3 m ahead

@@ -10,7 +10,7 @@ import pytest
 from scipy import ndimage
 
 from common.cli import main
-from groundstation.evaluate import collides
+from common.grid_geometry import collides
 
 EXAMPLE = Path(__file__).resolve().parents[2] / "groundstation" / "examples" / "x_junction.npz"
 

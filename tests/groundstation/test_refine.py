@@ -9,8 +9,14 @@ from pathlib import Path
 import numpy as np
 from scipy import ndimage
 
-from groundstation.evaluate import collides
-from groundstation.refine import EndParams, choose_ends, end_candidates, geodesic_waypoints, repair_colliding
+from common.grid_geometry import collides
+from groundstation.flight.waypoints import (
+    EndParams,
+    choose_ends,
+    end_candidates,
+    geodesic_waypoints,
+    repair_colliding,
+)
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # --import-mode=importlib: sibling helper by path
 import nets_fixtures as nf  # noqa: E402

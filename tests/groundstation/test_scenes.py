@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from groundstation import scenes as sc
+from groundstation.datagen import scenes as sc
 
 
 @pytest.fixture(scope="module")

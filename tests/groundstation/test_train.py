@@ -14,12 +14,12 @@ import torch
 
 from common.cli import UserError, main
 from common.config import TrainConfig
-from groundstation import checkpoints
-from groundstation import train as train_module
-from groundstation.inference import tsnet_input
+from groundstation.flight.planner import tsnet_input
+from groundstation.flight.waypoints import geodesic_waypoints
+from groundstation.models import checkpoints
 from groundstation.models.tpnet import TPNet, TPNetConfig
-from groundstation.refine import geodesic_waypoints
-from groundstation.train import (
+from groundstation.training import train as train_module
+from groundstation.training.train import (
     Split,
     _batch,
     geodesic_targets,
@@ -100,7 +100,7 @@ def test_widths_make_a_wider_tpnet_that_loads(splits: tuple[Split, Split], tmp_p
     with pytest.raises(UserError, match="init_from.*multiples"):  # [8, 16, 40] cannot be widened to the default
         train("tpnet", _cfg(tmp_path / "other", k=2, max_steps=1, init_from=str(tmp_path / "best.pt")), *splits, GRID,
               progress=False)
-    # whole multiples can: the narrow network is widened (groundstation.widen) and training goes on from it
+    # whole multiples can: the narrow network is widened (groundstation.models.widen) and training goes on from it
     train("tpnet", _cfg(tmp_path / "wide", k=2, max_steps=1, widths=[16, 32, 80], init_from=str(tmp_path / "best.pt")),
           *splits, GRID, progress=False)
     assert checkpoints.load(tmp_path / "wide" / "best.pt")["model_config"]["widths"] == [16, 32, 80]

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from groundstation.models.tpnet import TPNet, TPNetConfig
-from groundstation.widen import WidenError, widen_tpnet_state
+from groundstation.models.widen import WidenError, widen_tpnet_state
 
 
 def _trained_narrow(widths: tuple[int, int, int], k: int = 3) -> TPNet:

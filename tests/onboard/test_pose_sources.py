@@ -21,7 +21,7 @@ from onboard_fixtures import FakeAutopilot, free_port, loopback_pair  # noqa: E4
 
 
 def test_tum_round_trip_through_the_recorder_format(tmp_path: Path) -> None:
-    from sim.recording import write_tum
+    from common.tum import write_tum
 
     stamps = [1_000_000_000 + 10_000_000 * k for k in range(5)]
     pos = np.array([[0.1 * k, -0.2 * k, -1.0] for k in range(5)])

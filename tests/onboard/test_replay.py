@@ -143,7 +143,7 @@ def test_poses_that_miss_the_frames_are_dropped_and_counted(log_dir: Path, tmp_p
 
 
 def test_local_runs_the_networks_in_process(log_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from groundstation.inference import WEIGHTS_DIR
+    from groundstation.flight.planner import WEIGHTS_DIR
 
     out = tmp_path / "out"
     rc = main(["replay", str(log_dir), "--out", str(out), "--local", "--every", "8"])

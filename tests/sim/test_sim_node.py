@@ -17,8 +17,9 @@ from common.messages import DepthFrame, Header, VehicleState
 from common.net import free_port as _free_port
 from common.realsense import Playback
 from common.transport import Transport, loopback_pair_configs
+from common.tum import read_tum
 from sim.depth_camera import DepthCamera
-from sim.recording import RecordError, read_tum
+from sim.recording import RecordError
 from sim.sim_node import ClosedLoop
 from sim.world import load_world
 from sim.world_gen import generate_world

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import rerun as rr
 
-from common.messages import LocalMap, Proposals
+from common.messages import MAP_CLASSES, GridChannel, LocalMap, Proposals
 
 # RGB per map class: occupied dark, free light, unknown grey; track drawn blue on top
 _COLOURS = np.array([[30, 30, 30], [235, 235, 235], [150, 150, 150]], np.uint8)
@@ -20,9 +20,9 @@ _PROPOSAL_COLOURS = [(230, 25, 75), (60, 180, 75), (255, 225, 25), (0, 130, 200)
 
 def map_rgb(m: LocalMap) -> np.ndarray:
     """(rows, cols, 3) uint8 picture of a map (row 0 = forward)."""
-    labels = np.argmax(m.grid[:3], axis=0)
+    labels = np.argmax(m.grid[MAP_CLASSES], axis=0)
     rgb = _COLOURS[labels].copy()
-    rgb[m.grid[3].astype(bool)] = (70, 110, 230)
+    rgb[m.grid[GridChannel.TRACK].astype(bool)] = (70, 110, 230)
     return rgb
 
 

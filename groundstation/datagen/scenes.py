@@ -32,7 +32,8 @@ from scipy import ndimage
 
 from common.config import CameraConfig, MapConfig
 from common.frames import GridSpec, PoseNED, WindowPose, body_from_camera
-from groundstation import labellers as lab
+from common.messages import GridChannel
+from groundstation.flight import geodesic as geo
 from onboard.mapper import Mapper, cut_window, rasterise_track
 
 BoolGrid = NDArray[np.bool_]
@@ -150,7 +151,7 @@ def fly(
         i0, j0 = max(i - half, 0), max(j - half, 0)
         crop = trav[i0:i + half, j0:j + half]
         start_rc = (i - i0 + 0.5, j - j0 + 0.5)
-        dist, _ = lab.geodesic_field(crop, start_rc)
+        dist, _ = geo.geodesic_field(crop, start_rc)
         ok = np.isfinite(dist) & (dist * res >= 2.0)
         if not ok.any():
             break  # boxed in: end the flight here
@@ -159,15 +160,15 @@ def fly(
         bearing = np.arctan2(d[:, 1], d[:, 0])
         weight = np.cos(bearing - heading) + 1.1  # prefer going on over turning back
         k = int(rng.choice(len(ci), p=weight / weight.sum()))
-        path = lab.geodesic_paths(crop, start_rc, np.array([[ci[k] + 0.5, cj[k] + 0.5]]))[0]
+        path = geo.geodesic_paths(crop, start_rc, np.array([[ci[k] + 0.5, cj[k] + 0.5]]))[0]
         if path is None:
             break
         path_ne = np.stack([omap.origin_ne_m[0] + (path[:, 0] + i0) * res,
                             omap.origin_ne_m[1] + (path[:, 1] + j0) * res], axis=1)
-        n = max(2, int(math.ceil(lab.path_length(path) + 1)))
-        seg = lab.resample_polyline(path_ne, n)[1:]
+        n = max(2, int(math.ceil(geo.path_length(path) + 1)))
+        seg = geo.resample_polyline(path_ne, n)[1:]
         points.extend(seg)
-        flown += lab.path_length(path) * res
+        flown += geo.path_length(path) * res
         pos = seg[-1]
         heading = _heading_rad(seg[-1] - seg[max(len(seg) - 10, 0)])
     pts = np.array(points)
@@ -250,7 +251,7 @@ class VisibilitySensor:
         logodds = np.where(om.occ, 1.0, -1.0).astype(np.float32)
         out[:3] = cut_window(logodds, self.seen, om.origin_ne_m, om.resolution_m, window, spec, 0.0)
         track = np.array(self.track + [(north_m, east_m)], dtype=np.float64)
-        out[3] = rasterise_track(track, window, spec)
+        out[GridChannel.TRACK] = rasterise_track(track, window, spec)
         return out
 
 

@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common.frames import turn_class, wrap_angle_rad
-from common.messages import LocalMap
+from common.messages import GridChannel, LocalMap
 from common.plan_check import check_plan, clearance_map_m, safe_length_m, truncate_polyline
 
 TURN_RAD = {"left": -math.pi / 2, "straight": 0.0, "right": math.pi / 2}
@@ -93,7 +93,7 @@ def usable_proposals(waypoints_ne: NDArray[np.float32], local_map: LocalMap,
 def _track_overlap(waypoints_rc: NDArray[np.float32], local_map: LocalMap) -> NDArray[np.float64]:
     """Share of each proposal's waypoints (beyond the first quarter) that lie on the past track."""
     rows, cols = local_map.grid.shape[1:]
-    track = local_map.grid[3]
+    track = local_map.grid[GridChannel.TRACK]
     t0 = waypoints_rc.shape[1] // 4  # the start is always on the track: the drone is there
     idx = np.clip(waypoints_rc[:, t0:].astype(int), 0, [rows - 1, cols - 1])
     return track[idx[..., 0], idx[..., 1]].mean(axis=1).astype(np.float64)
@@ -102,7 +102,7 @@ def _track_overlap(waypoints_rc: NDArray[np.float32], local_map: LocalMap) -> ND
 def _explore_gain(waypoints_rc: NDArray[np.float32], local_map: LocalMap) -> NDArray[np.float64]:
     """Unknown cells around each endpoint minus past-track cells along the path, in [−1, 1]."""
     rows, cols = local_map.grid.shape[1:]
-    unknown, track = local_map.grid[2], local_map.grid[3]
+    unknown, track = local_map.grid[GridChannel.UNKNOWN], local_map.grid[GridChannel.TRACK]
     gains = []
     for wp in waypoints_rc:
         r, c = np.clip(wp[-1].astype(int), 0, [rows - 1, cols - 1])

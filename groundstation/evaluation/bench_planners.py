@@ -2,7 +2,7 @@
 
 On the same scenes and the same goal points, in one run on one machine:
 - time to produce 4 trajectories per scene (median, p95). Sampling planners pay for goal detection
-  (`groundstation.goals.detect_goals`, the paper counts it) plus one plan per goal in the paper's
+  (`groundstation.datagen.goals.detect_goals`, the paper counts it) plus one plan per goal in the paper's
   T-PL mode: stop at the first solution whose length is within a loose threshold
   (`tpl_cost_factor` x the grid-geodesic length to that goal), capped at `tpl_time_limit_s`.
   forkpath's time is one `Planner.propose` call (TPNet + TSNet for the k trajectories in one batch);
@@ -42,10 +42,11 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
 
-from groundstation import goals as goals_mod
-from groundstation import labellers as lab
-from groundstation import ompl_planners
-from groundstation.evaluate import collides
+from common.grid_geometry import collides
+from common.messages import GridChannel
+from groundstation.datagen import goals as goals_mod
+from groundstation.datagen import ompl_planners
+from groundstation.flight import geodesic as geo
 
 FloatArray = NDArray[np.float64]
 BoolGrid = NDArray[np.bool_]
@@ -123,13 +124,13 @@ def _median_time(repeats: int, fn: Callable[..., Any], *args: Any) -> tuple[floa
 def prepare_scene(grid: NDArray[np.uint8], name: str, source: str, opts: BenchOptions,
                   resolution_m: float) -> BenchScene | None:
     """Detect (and time) the goals, build the planning space, snap goals into it; None if no goal is reachable."""
-    g = lab.check_grid(grid)
+    g = geo.check_grid(grid)
     _, h, w = g.shape
     start = (h / 2.0, w / 2.0)
     detect_s, detected = _median_time(opts.repeats, goals_mod.detect_goals, g, start)
     radius_cells = opts.drone_radius_m / resolution_m
-    space = lab.scene_traversable(g, start, radius_cells)
-    dist, _ = lab.geodesic_field(space, start)
+    space = geo.scene_traversable(g, start, radius_cells)
+    dist, _ = geo.geodesic_field(space, start)
     reach = np.isfinite(dist)
     if not reach.any() or len(detected) == 0:
         return None
@@ -146,11 +147,11 @@ def prepare_scene(grid: NDArray[np.uint8], name: str, source: str, opts: BenchOp
     if not goals:
         return None
     goal_arr = np.array(goals)
-    geo = lab.geodesic_paths(space, start, goal_arr)
-    keep = [(i, p) for i, p in enumerate(geo) if p is not None and lab.path_length(p) > 1.0]
+    geodesic = geo.geodesic_paths(space, start, goal_arr)
+    keep = [(i, p) for i, p in enumerate(geodesic) if p is not None and geo.path_length(p) > 1.0]
     if not keep:
         return None
-    clearance = ndimage.distance_transform_edt(g[lab.OCC] == 0)
+    clearance = ndimage.distance_transform_edt(g[GridChannel.OCCUPIED] == 0)
     return BenchScene(name, source, g, start, goal_arr[[i for i, _ in keep]], space, [p for _, p in keep],
                       detect_s, clearance)
 
@@ -164,7 +165,7 @@ def _spread(n_available: int, n: int) -> list[int]:
 
 def dataset_grids(root: str | Path, split: str = "test") -> tuple[NDArray[np.uint8], NDArray[np.int64]]:
     """All grids (N, 4, H, W) and world ids (N,) of one split of a `forkpath datagen` dataset."""
-    from groundstation.dataset import ShardDataset, read_shard
+    from groundstation.datagen.dataset import ShardDataset, read_shard
 
     shards = [read_shard(p) for p in ShardDataset(root, split).shards]
     if not shards:
@@ -175,8 +176,8 @@ def dataset_grids(root: str | Path, split: str = "test") -> tuple[NDArray[np.uin
 def generated_grids(source: str, n: int, seed: int, rows: int, cols: int, resolution_m: float) -> NDArray[np.uint8]:
     """Scene grids flown afresh: held-out sim worlds (seeds no dataset uses) or the real maps' test regions."""
     from common.frames import GridSpec
-    from groundstation import datagen
-    from groundstation import scenes as sc
+    from groundstation.datagen import generate as datagen
+    from groundstation.datagen import scenes as sc
 
     params = sc.SceneParams(spec=GridSpec(rows, cols, resolution_m))
     out: list[NDArray[np.uint8]] = []
@@ -201,7 +202,7 @@ def load_scenes(opts: BenchOptions, data: str | Path | None, rows: int, cols: in
     With `data` (a datagen dataset), its test split gives both (sim worlds, and real-map regions by
     world id); otherwise scenes are flown afresh on held-out sim worlds and the real maps' test regions.
     """
-    from groundstation.evaluate import REAL_WORLD_ID_MIN
+    from groundstation.evaluation.evaluate import REAL_WORLD_ID_MIN
 
     pools: dict[str, NDArray[np.uint8]] = {}
     if data is not None:
@@ -246,7 +247,7 @@ def planner_with_k(base: Any, k: int) -> tuple[Any, bool]:
     as the Planner prepares its own (batch norm folded), every weight but the k-sized heads copied
     from base (the heads stay random): the right cost, for timing only.
     """
-    from groundstation import inference
+    from groundstation.flight import planner as inference
     from groundstation.models.tpnet import TPNet
 
     if k == base.k:
@@ -281,7 +282,7 @@ def proposal_problem(prob: NDArray[np.floating], scene: BenchScene) -> tuple[Boo
     region = (np.asarray(prob) >= PROPOSAL_THRESHOLD) & scene.space
     r, c = int(scene.start_rc[0]), int(scene.start_rc[1])
     region[r, c] = True
-    dist, _ = lab.geodesic_field(region, scene.start_rc)
+    dist, _ = geo.geodesic_field(region, scene.start_rc)
     if not np.isfinite(dist).any():
         return None
     flat = int(np.argmax(np.where(np.isfinite(dist), dist, -1.0)))
@@ -343,7 +344,7 @@ def _record(scene: BenchScene, j: int, method: str, path: FloatArray | None, res
     if path is None:
         return PathRecord(scene.name, scene.source, j, method, None, None, None)
     p = np.asarray(path, dtype=np.float64)
-    return PathRecord(scene.name, scene.source, j, method, lab.path_length(p) * res_m,
+    return PathRecord(scene.name, scene.source, j, method, geo.path_length(p) * res_m,
                       not collides(p, scene.clearance_cells, radius_cells),
                       float(np.linalg.norm(p[-1] - scene.goals[j])) * res_m)
 
@@ -411,7 +412,7 @@ def run_benchmark(planner: Any, scenes: Sequence[BenchScene], opts: BenchOptions
                 j = i % len(scene.goals)
                 tpl_reqs.append(ompl_planners.PlanRequest(
                     scene.space, scene.start_rc, tuple(scene.goals[j]), m, opts.tpl_time_limit_s,
-                    opts.tpl_cost_factor * lab.path_length(scene.geodesic[j]), seed + len(tpl_reqs)))
+                    opts.tpl_cost_factor * geo.path_length(scene.geodesic[j]), seed + len(tpl_reqs)))
         for i, prob_problem in enumerate(problems[s]):
             if prob_problem is not None:
                 region, goal, length = prob_problem

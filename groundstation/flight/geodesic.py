@@ -1,27 +1,22 @@
-"""Ground-truth paths from the drone to each goal, and their two training targets.
+"""Shortest paths on the ego grid: traversable space, one Dijkstra per scene, any-angle paths, smoothing.
 
-Two labellers, both returning collision-free polylines (N, 2) in continuous grid coordinates
-(row, col) that start exactly at the drone and end exactly at the goal:
+Used at run time by the geodesic and checked waypoints (`groundstation.flight.waypoints`) and, for
+ground truth, by the labellers (`groundstation.datagen.labellers`) and the goal detector.
 
-- `geodesic_paths`: exact shortest paths. One Dijkstra run from the drone over the 8-connected
-  traversable cells (no corner cutting) labels every goal of a scene at once and fixes each
-  path's homotopy; the 8-connected staircase is then replaced by the any-angle shortest path: a
-  Dijkstra over the visibility graph of the drone, the goal and the convex obstacle corners in a
-  3-cell corridor around the cell path (shortest paths among obstacles bend only at convex
-  corners). Greedy line-of-sight shortcutting is the safety net (the shorter of the two is kept),
-  and local vertex pulling the fallback when a corridor holds too many corners.
-- `rrtstar_paths`: the paper's labeller, OMPL RRT* (or Informed-RRT*, BIT*) via
-  `groundstation.ompl_planners`, same validity rule.
+`geodesic_paths` gives exact shortest paths: one Dijkstra run from the drone over the 8-connected
+traversable cells (no corner cutting) serves every goal of a scene and fixes each path's homotopy;
+the 8-connected staircase is then replaced by the any-angle shortest path: a Dijkstra over the
+visibility graph of the drone, the goal and the convex obstacle corners in a 3-cell corridor
+around the cell path (shortest paths among obstacles bend only at convex corners). Greedy
+line-of-sight shortcutting is the safety net (the shorter of the two is kept), and local vertex
+pulling the fallback when a corridor holds too many corners. `smooth_waypoints` turns a path into
+T B-spline-smoothed waypoints, first at the drone, last at the goal, checked to stay in traversable
+space.
 
-Targets: `rasterise_4conn` gives the TPNet mask (every cell the polyline passes through, made
-4-connected), `smooth_waypoints` the TSNet target (T B-spline-smoothed waypoints, first at the
-drone, last at the goal, checked to stay in traversable space).
-
-Validity: a continuous point (r, c) is valid when the cell (floor r, floor c) is traversable; the
-geodesic labeller checks segments exactly (every crossed cell), OMPL samples them every
-`SEGMENT_STEP` cells (its discrete motion validator). Traversable space is open space eroded by a
-clearance (2 cells from occupied, 1.5 from unknown), so the sub-step corners OMPL may clip are still
-well inside open space: both labellers' masks and waypoints are checked against open space.
+Validity: a continuous point (r, c) is valid when the cell (floor r, floor c) is traversable;
+segments are checked exactly (every crossed cell) or sampled every `SEGMENT_STEP` cells (OMPL's
+discrete motion validator). Traversable space is open space eroded by a clearance (2 cells from
+occupied, 1.5 from unknown).
 """
 
 from __future__ import annotations
@@ -34,24 +29,25 @@ from scipy import interpolate, ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
+from common.messages import GridChannel
+
 BoolGrid = NDArray[np.bool_]
 FloatArray = NDArray[np.float64]
 
-OCC, FREE, UNKNOWN, TRACK = 0, 1, 2, 3  # channel order of the 4 x H x W scene grid
 SEGMENT_STEP = 0.25  # cells between validity samples along a segment
 
 
-class LabelError(ValueError):
-    """Bad labeller input: wrong grid shape, start or goal outside the grid."""
+class GridPathError(ValueError):
+    """Bad input: wrong grid shape, start or goal outside the grid."""
 
 
 def check_grid(grid: NDArray[np.uint8]) -> NDArray[np.uint8]:
     """Validate a scene grid (4, H, W) of 0/1 values."""
     arr = np.asarray(grid)
     if arr.ndim != 3 or arr.shape[0] != 4:
-        raise LabelError(f"grid: expected shape (4, H, W), got {arr.shape}")
+        raise GridPathError(f"grid: expected shape (4, H, W), got {arr.shape}")
     if arr.size and (arr.min() < 0 or arr.max() > 1):
-        raise LabelError("grid: values must be 0 or 1 (one-hot channels)")
+        raise GridPathError("grid: values must be 0 or 1 (one-hot channels)")
     return arr.astype(np.uint8, copy=False)
 
 
@@ -62,7 +58,7 @@ UNKNOWN_CLEARANCE_CELLS = 1.5  # keeps paths off unknown cells' corners (below t
 def effective_unknown(grid: NDArray[np.uint8]) -> BoolGrid:
     """Unknown cells minus the small specks (<= SMALL_HOLE_CELLS, 8-connected) that gaps between rays leave."""
     g = check_grid(grid)
-    unknown = g[UNKNOWN] > 0
+    unknown = g[GridChannel.UNKNOWN] > 0
     labels, n = ndimage.label(unknown, structure=np.ones((3, 3), bool))
     if n == 0:
         return unknown
@@ -75,7 +71,7 @@ def effective_unknown(grid: NDArray[np.uint8]) -> BoolGrid:
 def open_space(grid: NDArray[np.uint8]) -> BoolGrid:
     """Cells a drone may be in: free, past track (unless occupied), and unknown specks inside seen space."""
     g = check_grid(grid)
-    return ((g[FREE] > 0) | (g[TRACK] > 0) | (g[UNKNOWN] > 0)) & (g[OCC] == 0) & ~effective_unknown(g)
+    return ((g[GridChannel.FREE] > 0) | (g[GridChannel.TRACK] > 0) | (g[GridChannel.UNKNOWN] > 0)) & (g[GridChannel.OCCUPIED] == 0) & ~effective_unknown(g)
 
 
 def traversable(grid: NDArray[np.uint8], clearance_cells: float = 2.0) -> BoolGrid:
@@ -94,7 +90,7 @@ def traversable_levels(grid: NDArray[np.uint8], clearances_cells: tuple[float, .
     unknown = effective_unknown(g)
     if unknown.any():
         base &= ndimage.distance_transform_edt(~unknown) > UNKNOWN_CLEARANCE_CELLS
-    wall_dist = ndimage.distance_transform_edt(g[OCC] == 0) if any(c > 0 for c in clearances_cells) else None
+    wall_dist = ndimage.distance_transform_edt(g[GridChannel.OCCUPIED] == 0) if any(c > 0 for c in clearances_cells) else None
     return [base & (wall_dist > c) if c > 0 and wall_dist is not None else base.copy() for c in clearances_cells]
 
 
@@ -114,7 +110,7 @@ def start_area(grid: NDArray[np.uint8], start_rc: tuple[float, float], radius_ce
     """Non-occupied cells within `radius_cells` of the drone: its body is there, so they are not obstacles
     even where the camera has not seen them (beside it, below its minimum range)."""
     g = check_grid(grid)
-    return with_start_area(np.zeros(g.shape[1:], bool), g[OCC] == 0, start_rc, radius_cells)
+    return with_start_area(np.zeros(g.shape[1:], bool), g[GridChannel.OCCUPIED] == 0, start_rc, radius_cells)
 
 
 def scene_traversable(grid: NDArray[np.uint8], start_rc: tuple[float, float], clearance_cells: float = 2.0) -> BoolGrid:
@@ -134,12 +130,12 @@ def scene_open(grid: NDArray[np.uint8], start_rc: tuple[float, float], clearance
     return open_space(grid) | start_area(grid, start_rc, clearance_cells + 1.0)
 
 
-def _check_point(p: tuple[float, float] | FloatArray, shape: tuple[int, int], name: str) -> FloatArray:
+def check_point(p: tuple[float, float] | FloatArray, shape: tuple[int, int], name: str) -> FloatArray:
     arr = np.asarray(p, dtype=np.float64).reshape(-1)
     if arr.shape != (2,) or not np.all(np.isfinite(arr)):
-        raise LabelError(f"{name}: expected a finite (row, col), got {p!r}")
+        raise GridPathError(f"{name}: expected a finite (row, col), got {p!r}")
     if not (0.0 <= arr[0] < shape[0] and 0.0 <= arr[1] < shape[1]):
-        raise LabelError(f"{name}: {tuple(arr)} is outside the {shape[0]} x {shape[1]} grid")
+        raise GridPathError(f"{name}: {tuple(arr)} is outside the {shape[0]} x {shape[1]} grid")
     return arr
 
 
@@ -234,11 +230,11 @@ def _grid_graph(trav: BoolGrid) -> coo_matrix:
 
 def geodesic_field(trav: BoolGrid, start_rc: tuple[float, float]) -> tuple[FloatArray, NDArray[np.int32]]:
     """Dijkstra from the drone's cell: distances (H, W) in cells (inf = unreachable) and predecessors (H*W,)."""
-    start = _check_point(start_rc, trav.shape, "start_rc")
+    start = check_point(start_rc, trav.shape, "start_rc")
     h, w = trav.shape
     s = int(start[0]) * w + int(start[1])
     if not trav.reshape(-1)[s]:
-        raise LabelError(f"start_rc {tuple(start)} is not on a traversable cell")
+        raise GridPathError(f"start_rc {tuple(start)} is not on a traversable cell")
     dist, pred = dijkstra(_grid_graph(trav), directed=False, indices=s, return_predecessors=True)
     return dist.reshape(h, w), pred
 
@@ -372,14 +368,14 @@ def geodesic_paths(
     at the line-of-sight shortcut of the cell path (within a few % of the length, ~3x cheaper).
     Each path (N, 2) starts exactly at start_rc and ends exactly at its goal.
     """
-    start = _check_point(start_rc, trav.shape, "start_rc")
+    start = check_point(start_rc, trav.shape, "start_rc")
     goals = np.asarray(goals_rc, dtype=np.float64).reshape(-1, 2)
     dist, pred = field if field is not None else geodesic_field(trav, (float(start[0]), float(start[1])))
     w = trav.shape[1]
     corners = convex_corners(trav) if exact else np.zeros((0, 2))
     out: list[FloatArray | None] = []
     for g in goals:
-        g = _check_point(g, trav.shape, "goal")
+        g = check_point(g, trav.shape, "goal")
         gi = int(g[0]) * w + int(g[1])
         if not np.isfinite(dist.reshape(-1)[gi]):
             out.append(None)
@@ -398,76 +394,7 @@ def geodesic_paths(
     return out
 
 
-def rrtstar_paths(
-    trav: BoolGrid,
-    start_rc: tuple[float, float],
-    goals_rc: FloatArray,
-    planner: str = "rrtstar",
-    time_limit_s: float = 1.0,
-    seed: int | None = None,
-) -> list[FloatArray | None]:
-    """The paper's labeller: one OMPL solve per goal, in this process (call it from worker processes)."""
-    from groundstation import ompl_planners  # the one module importing ompl
-
-    start = _check_point(start_rc, trav.shape, "start_rc")
-    out: list[FloatArray | None] = []
-    for k, g in enumerate(np.asarray(goals_rc, dtype=np.float64).reshape(-1, 2)):
-        g = _check_point(g, trav.shape, "goal")
-        path = ompl_planners.plan(
-            trav, (float(start[0]), float(start[1])), (float(g[0]), float(g[1])), planner=planner,
-            time_limit_s=time_limit_s, seed=None if seed is None else seed + k,
-        )
-        out.append(path if path is not None and path_valid(trav, path, exact=False) else None)
-    return out
-
-
 # --------------------------------------------------------------------------- targets
-
-
-def rasterise_4conn(path: FloatArray, shape: tuple[int, int]) -> NDArray[np.uint8]:
-    """Cells a polyline (N, 2) passes through, as a 4-connected (H, W) uint8 mask.
-
-    Exact grid traversal (Amanatides-Woo): every crossed cell is marked; where a segment passes
-    exactly through a cell corner, the cell before the row step is added to keep 4-connectivity.
-    """
-    h, w = shape
-    mask = np.zeros((h, w), dtype=np.uint8)
-    pts = np.asarray(path, dtype=np.float64)
-
-    def mark(r: int, c: int) -> None:
-        if 0 <= r < h and 0 <= c < w:
-            mask[r, c] = 1
-
-    for a, b in zip(pts[:-1], pts[1:], strict=True):
-        r, c = int(math.floor(a[0])), int(math.floor(a[1]))
-        r_end, c_end = int(math.floor(b[0])), int(math.floor(b[1]))
-        d = b - a
-        step_r = 1 if d[0] > 0 else -1
-        step_c = 1 if d[1] > 0 else -1
-        moves_r, moves_c = abs(d[0]) > 1e-12, abs(d[1]) > 1e-12
-        t_max_r = ((r + (step_r > 0)) - a[0]) / d[0] if moves_r else math.inf
-        t_max_c = ((c + (step_c > 0)) - a[1]) / d[1] if moves_c else math.inf
-        t_dr = abs(1.0 / d[0]) if moves_r else math.inf
-        t_dc = abs(1.0 / d[1]) if moves_c else math.inf
-        mark(r, c)
-        for _ in range(abs(r_end - r) + abs(c_end - c)):  # each step cuts this distance by >= 1
-            if (r, c) == (r_end, c_end):
-                break
-            if t_max_r < t_max_c:
-                r += step_r
-                t_max_r += t_dr
-            elif t_max_c < t_max_r:
-                c += step_c
-                t_max_c += t_dc
-            else:  # exact corner: step both, through the column neighbour first
-                c += step_c
-                mark(r, c)
-                r += step_r
-                t_max_r += t_dr
-                t_max_c += t_dc
-            mark(r, c)
-        mark(r_end, c_end)
-    return mask
 
 
 def resample_polyline(path: FloatArray, n: int) -> FloatArray:
@@ -523,3 +450,29 @@ def smooth_waypoints(
                 fallback = wps
         s = s * 0.5 if s > 0.05 else 0.0
     return fallback if fallback is not None else resample_polyline(path, n_waypoints)
+
+
+# --------------------------------------------------------------------------- where a way ends
+
+
+def bearing_rad(cells_rc: FloatArray, start_rc: tuple[float, float]) -> FloatArray:
+    """Bearing of points (N, 2) seen from the drone: 0 = forward (row decreasing), + to the right."""
+    d = np.asarray(cells_rc, dtype=np.float64) - np.asarray(start_rc, dtype=np.float64)
+    return np.arctan2(d[:, 1], -d[:, 0])
+
+
+def way_end_index(
+    bearings: FloatArray, clearance: FloatArray, dist: FloatArray, weights: FloatArray | None,
+    good_clearance_frac: float, clearance_cap_cells: float, tie_rad: float,
+) -> int:
+    """Index of the cell a way ends at, among candidate cells given by their bearing from the drone,
+    clearance and geodesic distance (N,): of the cells with near-best (capped) clearance, the one
+    nearest their mean bearing (weighted by `weights` if given), the farthest within `tie_rad` of it.
+    Shared by the goal detector and `waypoints.end_candidates`, so a proposal ends where a goal would."""
+    clear = np.minimum(clearance, clearance_cap_cells)
+    good = clear >= good_clearance_frac * clear.max()
+    w = None if weights is None else weights[good]
+    mid = math.atan2(float(np.average(np.sin(bearings[good]), weights=w)), float(np.average(np.cos(bearings[good]), weights=w)))
+    off = np.where(good, np.abs((bearings - mid + math.pi) % (2 * math.pi) - math.pi), np.inf)
+    ties = np.flatnonzero(off <= off.min() + tie_rad)
+    return int(ties[np.argmax(dist[ties])])

@@ -5,8 +5,8 @@ plan) and is fully determined by (config, shard index), so shards can run anywhe
 and give the same bytes: a local process pool and a Dask cluster produce identical datasets.
 Splits are by world: every world belongs to exactly one of train / val / test.
 
-Per sample: fly, take the ego window (`groundstation.scenes`), detect the goals
-(`groundstation.goals`), label each goal (`groundstation.labellers`: geodesic or OMPL RRT*), and
+Per sample: fly, take the ego window (`groundstation.datagen.scenes`), detect the goals
+(`groundstation.datagen.goals`), label each goal (`groundstation.datagen.labellers`: geodesic or OMPL RRT*), and
 build the targets (4-connected mask, T smoothed waypoints). Goals whose path or targets would leave
 free space are dropped (counted); scenes without goals (dead ends) are skipped while others remain.
 
@@ -31,10 +31,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common.config import DatagenConfig, MapConfig
-from groundstation import dataset as ds
-from groundstation import goals as goals_mod
-from groundstation import labellers as lab
-from groundstation import scenes as sc
+from groundstation.datagen import dataset as ds
+from groundstation.datagen import goals as goals_mod
+from groundstation.datagen import labellers as lab
+from groundstation.datagen import scenes as sc
+from groundstation.flight import geodesic as geo
 
 log = logging.getLogger(__name__)
 
@@ -149,18 +150,18 @@ class Labelled:
 def label_scene(grid: NDArray[np.uint8], cfg: DatagenJobConfig, seed: int = 0,
                 start_rc: tuple[float, float] | None = None) -> Labelled:
     """Goals, paths and both targets for one scene grid (4, H, W), drone at the window centre
-    (or at start_rc, for `groundstation.label_reference`)."""
+    (or at start_rc, for `groundstation.datagen.label_reference`)."""
     _, h, w = grid.shape
     start = (h / 2.0, w / 2.0) if start_rc is None else start_rc
     params = goals_mod.GoalParams(clearance_cells=cfg.clearance_cells, max_goals=cfg.g_max)
     goals = goals_mod.detect_goals(grid, start, params)
-    open_cells = lab.scene_open(grid, start, cfg.clearance_cells)
-    trav = lab.scene_traversable(grid, start, cfg.clearance_cells)
+    open_cells = geo.scene_open(grid, start, cfg.clearance_cells)
+    trav = geo.scene_traversable(grid, start, cfg.clearance_cells)
     # the B-spline may cut corners into one cell of the clearance, never closer to the walls
-    smooth_space = lab.scene_traversable(grid, start, max(0.0, cfg.clearance_cells - 1.0))
+    smooth_space = geo.scene_traversable(grid, start, max(0.0, cfg.clearance_cells - 1.0))
     t0 = time.perf_counter()
     if cfg.labeller == "geodesic":
-        paths = lab.geodesic_paths(trav, start, goals)
+        paths = geo.geodesic_paths(trav, start, goals)
     else:
         paths = lab.rrtstar_paths(trav, start, goals, cfg.rrt_planner, cfg.rrt_time_s, seed=seed)
     label_s = time.perf_counter() - t0
@@ -169,8 +170,8 @@ def label_scene(grid: NDArray[np.uint8], cfg: DatagenJobConfig, seed: int = 0,
         if path is None:
             continue
         mask = lab.rasterise_4conn(path, (h, w))
-        wps = lab.smooth_waypoints(smooth_space, path, cfg.n_waypoints)
-        if (mask.astype(bool) & ~open_cells).any() or not lab.points_valid(open_cells, wps).all():
+        wps = geo.smooth_waypoints(smooth_space, path, cfg.n_waypoints)
+        if (mask.astype(bool) & ~open_cells).any() or not geo.points_valid(open_cells, wps).all():
             continue
         kept_g.append(goal)
         kept_m.append(mask)
@@ -306,6 +307,13 @@ def generate(
 # --------------------------------------------------------------------------- CLI
 
 
+def make_tiny_dataset(root: str | Path, n: int = 32, seed: int = 0, workers: int = 0) -> Path:
+    """A small fixed dataset for CI (seconds): geodesic labels, sim worlds, 4 shards over 3 splits."""
+    cfg = DatagenJobConfig(n_scenes=n, seed=seed, labeller="geodesic", source="sim", shard_size=max(1, -(-n // 4)))
+    generate(Path(root), cfg, workers=workers, progress=False)
+    return Path(root)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from common.cli import add_config_arguments
 
@@ -349,7 +357,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         manifest = generate(out, job_cfg, workers=args.workers, scheduler=args.scheduler,
                             progress=not args.no_progress, scheduler_timeout_s=args.scheduler_timeout_s)
-    except (ds.DatasetError, sc.SceneError, lab.LabelError) as exc:
+    except (ds.DatasetError, sc.SceneError, lab.GridPathError) as exc:
         raise UserError(str(exc)) from None
     except OSError as exc:
         if args.scheduler and ("connect" in str(exc).lower() or "timed out" in str(exc).lower()):

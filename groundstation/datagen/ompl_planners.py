@@ -2,7 +2,7 @@
 
 The state space is R^2 in continuous grid coordinates (row, col), bounded by the grid. A state is
 valid when its cell (floor row, floor col) is traversable; motions are checked every
-`SEGMENT_STEP` cells, the same rule as `groundstation.labellers`, so OMPL and the geodesic
+`SEGMENT_STEP` cells, the same rule as `groundstation.datagen.labellers`, so OMPL and the geodesic
 labeller solve the same problem. The validity checker returns a Python bool (OMPL's bindings
 reject numpy bools).
 
@@ -24,7 +24,7 @@ from ompl import geometric as og
 from ompl import util as ou
 
 PLANNERS = {"rrtstar": og.RRTstar, "informed": og.InformedRRTstar, "bitstar": og.BITstar}
-SEGMENT_STEP = 0.25  # cells; keep equal to groundstation.labellers.SEGMENT_STEP
+SEGMENT_STEP = 0.25  # cells; keep equal to groundstation.datagen.labellers.SEGMENT_STEP
 
 ou.setLogLevel(ou.LogLevel.LOG_NONE)  # OMPL's INFO lines on every solve drown the progress bar
 _seeded = False

@@ -31,6 +31,7 @@ from scipy import ndimage
 
 from common.cli import UserError, add_config_arguments, config_from_args
 from common.config import WAYPOINT_MODES
+from common.grid_geometry import collides
 
 COVERAGE_M = 0.3
 DRONE_RADIUS_M = 0.2
@@ -44,30 +45,6 @@ class EvalSet:
     grids: NDArray[np.uint8]
     waypoints: NDArray[np.float32]
     n_goals: NDArray[np.int64]
-
-
-def polyline_points(wps: NDArray[np.floating], step_cells: float = 0.25) -> NDArray[np.float64]:
-    """(T, 2) waypoints -> (M, 2) points along the polyline every `step_cells` (ends included)."""
-    pts = [wps[:1].astype(np.float64)]
-    for a, b in zip(wps[:-1], wps[1:], strict=True):
-        n = max(1, int(np.ceil(np.linalg.norm(b - a) / step_cells)))
-        t = np.linspace(0.0, 1.0, n + 1)[1:, None]
-        pts.append(a + t * (b - a))
-    return np.concatenate(pts)
-
-
-def collides(wps: NDArray[np.floating], clearance_cells: NDArray[np.float64], radius_cells: float) -> bool:
-    """True if the polyline comes within radius of an occupied cell (outside the start footprint).
-
-    clearance_cells (H, W): distance from each cell centre to the nearest occupied cell centre.
-    """
-    pts = polyline_points(wps)
-    h, w = clearance_cells.shape
-    away = np.linalg.norm(pts - pts[0], axis=1) > radius_cells
-    pts = pts[away]
-    r = np.clip(np.floor(pts[:, 0]).astype(int), 0, h - 1)
-    c = np.clip(np.floor(pts[:, 1]).astype(int), 0, w - 1)
-    return bool(np.any(clearance_cells[r, c] < radius_cells))
 
 
 def _point_to_polyline(p: NDArray[np.floating], wps: NDArray[np.floating]) -> float:
@@ -149,8 +126,8 @@ def evaluate_set(planner: Any, data: EvalSet, batch_size: int = 32) -> dict[str,
 
 
 def evaluate_reference(data: EvalSet, manifest_config: dict[str, Any] | None, k: int) -> dict[str, Any]:
-    """The labeller with the drone one cell off (`groundstation.label_reference`), pooled over 4 directions."""
-    from groundstation.label_reference import OFFSETS_CELLS, OffsetLabeller, reference_config
+    """The labeller with the drone one cell off (`groundstation.datagen.label_reference`), pooled over 4 directions."""
+    from groundstation.datagen.label_reference import OFFSETS_CELLS, OffsetLabeller, reference_config
 
     cfg = reference_config(data.waypoints, manifest_config)
     t0 = time.perf_counter()
@@ -185,7 +162,7 @@ REAL_WORLD_ID_MIN = 1_000_000  # datagen gives real-map regions world ids from h
 
 def synthetic_test_set(root: str, limit: int = 0) -> EvalSet:
     """The dataset's held-out test split, sim worlds only (real-map regions are evaluated apart)."""
-    from groundstation.dataset import DatasetError, ShardDataset, read_shard
+    from groundstation.datagen.dataset import DatasetError, ShardDataset, read_shard
 
     try:
         shards = [read_shard(p) for p in ShardDataset(root, "test").shards]
@@ -202,8 +179,8 @@ def synthetic_test_set(root: str, limit: int = 0) -> EvalSet:
 
 def real_map_set(scenes_per_map: int, seed: int = 0) -> EvalSet:
     """Scenes from the real floor plans, cut by datagen's flights in each map's held-out test region."""
-    from groundstation import datagen
-    from groundstation import scenes as sc
+    from groundstation.datagen import generate as datagen
+    from groundstation.datagen import scenes as sc
 
     cfg = datagen.DatagenJobConfig(n_scenes=scenes_per_map, seed=seed, source="pgm", shard_size=scenes_per_map)
     parts = []
@@ -218,7 +195,7 @@ def real_map_set(scenes_per_map: int, seed: int = 0) -> EvalSet:
 
 
 def _manifest_config(root: str) -> dict[str, Any] | None:
-    from groundstation.dataset import read_manifest
+    from groundstation.datagen.dataset import read_manifest
 
     config = read_manifest(root).get("config")
     return config if isinstance(config, dict) else None
@@ -259,8 +236,8 @@ def _target_lines(results: dict[str, dict[str, dict[str, Any]]]) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from groundstation.checkpoints import CheckpointError
-    from groundstation.inference import Planner
+    from groundstation.flight.planner import Planner
+    from groundstation.models.checkpoints import CheckpointError
 
     cfg = config_from_args(args)
     weights = args.weights or cfg.planner.weights or None

@@ -4,7 +4,7 @@
     forkpath bench all      [same options]   # planners, then `pytest -m bench --benchmark-enable`
 
 `planners` writes DIR/bench.md (the tables), DIR/bench.json (every figure) and DIR/scaling.png
-(time against k); see `groundstation.bench_planners` for what is measured and how. `--quick` is a
+(time against k); see `groundstation.evaluation.bench_planners` for what is measured and how. `--quick` is a
 seconds-long smoke version (2 scenes, tiny PL budgets) for CI.
 """
 
@@ -18,7 +18,7 @@ from pathlib import Path
 
 from common.cli import UserError, add_config_arguments, config_from_args
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
+REPO_ROOT = Path(__file__).resolve().parents[2]
 VERBS = ("planners", "latency", "all")
 
 
@@ -47,7 +47,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def options_from_args(args: argparse.Namespace):  # -> BenchOptions
-    from groundstation.bench_planners import BenchOptions
+    from groundstation.evaluation.bench_planners import BenchOptions
 
     total = args.scenes if args.scenes is not None else (2 if args.quick else 16)
     real = args.real_scenes if args.real_scenes is not None else total // 2
@@ -69,7 +69,7 @@ def rerender(args: argparse.Namespace) -> int:
     """Tables and plot from an earlier bench.json (its 'result' part)."""
     import json
 
-    from groundstation import bench_report
+    from groundstation.evaluation import bench_report
 
     try:
         result = json.loads(Path(args.from_json).read_text())["result"]
@@ -84,15 +84,15 @@ def rerender(args: argparse.Namespace) -> int:
 
 
 def run_planners(args: argparse.Namespace) -> int:
-    from groundstation import bench_report
+    from groundstation.evaluation import bench_report
 
     if args.from_json:
         return rerender(args)
-    from groundstation.bench_planners import BenchError, load_scenes, run_benchmark
-    from groundstation.checkpoints import CheckpointError
-    from groundstation.dataset import DatasetError
-    from groundstation.inference import Planner
-    from groundstation.scenes import SceneError
+    from groundstation.datagen.dataset import DatasetError
+    from groundstation.datagen.scenes import SceneError
+    from groundstation.evaluation.bench_planners import BenchError, load_scenes, run_benchmark
+    from groundstation.flight.planner import Planner
+    from groundstation.models.checkpoints import CheckpointError
 
     cfg = config_from_args(args)
     opts = options_from_args(args)

@@ -15,8 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from groundstation.bench_planners import LABELS, OMPL_METHODS, SOURCES, TIME_METHODS
-from groundstation.evaluate import COVERAGE_M
+from groundstation.evaluation.bench_planners import LABELS, OMPL_METHODS, SOURCES, TIME_METHODS
+from groundstation.evaluation.evaluate import COVERAGE_M
 
 # Where the networks' evaluation may leave ablation results (first existing file wins).
 ABLATION_FILES = ("groundstation/weights/ablations.json", "groundstation/weights/eval.json", "out/ablations.json",

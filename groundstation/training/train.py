@@ -35,9 +35,13 @@ from tqdm import tqdm
 
 from common.cli import UserError, add_config_arguments, config_from_args
 from common.config import TRAIN_DEVICES, TrainConfig
-from groundstation import checkpoints
-from groundstation.inference import tsnet_input
-from groundstation.losses import (
+from common.messages import GridChannel
+from groundstation.flight.planner import tsnet_input
+from groundstation.models import checkpoints
+from groundstation.models.tpnet import TPNetConfig, end_probability, traversable_probability
+from groundstation.models.tsnet import TSNetConfig
+from groundstation.models.widen import WidenError, widen_tpnet_state
+from groundstation.training.losses import (
     TPNetLossWeights,
     dilate_paths,
     end_loss,
@@ -50,9 +54,6 @@ from groundstation.losses import (
     waypoint_loss,
     wta_epsilon,
 )
-from groundstation.models.tpnet import TPNetConfig, end_probability, traversable_probability
-from groundstation.models.tsnet import TSNetConfig
-from groundstation.widen import WidenError, widen_tpnet_state
 
 log = logging.getLogger("forkpath.train")
 
@@ -101,7 +102,7 @@ def load_split(root: str, split: str, limit: int = 0) -> tuple[Split, dict[str, 
 
     root: one dataset directory, or several separated by commas (their splits are concatenated in
     that order; they must share the grid)."""
-    from groundstation.dataset import DatasetError, ShardDataset, read_shard  # owned by datagen
+    from groundstation.datagen.dataset import DatasetError, ShardDataset, read_shard  # owned by datagen
 
     roots = [r.strip() for r in root.split(",") if r.strip()]
     if not roots:
@@ -234,7 +235,7 @@ def geodesic_targets(grids: torch.Tensor, prob: torch.Tensor, end_prob: torch.Te
     fallback (B, T, 2) -> (B, T, 2): what the Planner's geodesic mode gives that proposal
     (`refine.geodesic_waypoints`, ends chosen jointly over the scene's k proposals), `fallback` where
     no such path exists."""
-    from groundstation.refine import geodesic_waypoints
+    from groundstation.flight.waypoints import geodesic_waypoints
 
     k = prob.shape[1]
     out = fallback.detach().cpu().clone()  # the planner works on numpy arrays
@@ -290,7 +291,7 @@ def tsnet_inputs(
                     pairs = pair_losses(out["logits"], dilate_paths(mask[use].unsqueeze(1), path_radius_cells), 10.0)
                     head = pairs[:, :, 0].argmin(dim=1)
                 proposal[use] = prob[sel, head]
-    return tsnet_input(proposal, b["grids"][:, 0]), target
+    return tsnet_input(proposal, b["grids"][:, GridChannel.OCCUPIED]), target
 
 
 # --------------------------------------------------------------------------- schedule
@@ -353,7 +354,7 @@ def validate_tpnet(model: nn.Module, split: Split, cfg: TrainConfig) -> dict[str
         td_sum += float(best[valid].sum())
         pairs_n += int(valid.sum())
         wins += torch.bincount(winner[valid], minlength=cfg.k)[: cfg.k].cpu()
-        obs_sum += float(obstacle_loss(out["logits"], b["grids"][:, 0]))
+        obs_sum += float(obstacle_loss(out["logits"], b["grids"][:, GridChannel.OCCUPIED]))
         has_end = "end_logits" in out
         if has_end:  # the best-matching head's end map against its goal
             head_of = torch.where(valid, winner, torch.full_like(winner, -1))
@@ -415,7 +416,7 @@ def _loss_weights(cfg: TrainConfig) -> TPNetLossWeights:
 
 def _init_state(kind: str, cfg: TrainConfig, model_config: dict[str, Any],
                 fresh: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """train.init_from's weights for `model_config`; a narrower TPNet is widened (groundstation.widen), and
+    """train.init_from's weights for `model_config`; a narrower TPNet is widened (groundstation.models.widen), and
     a TPNet without an end head gets `fresh`'s (the new model's initial) end head."""
     init = checkpoints.load(cfg.init_from, kind)
     state: dict[str, torch.Tensor] = init["state_dict"]
@@ -569,7 +570,7 @@ def train(
                 eps = wta_epsilon(p, cfg.wta_eps_start, cfg.wta_eps_end)
                 out = net(batch["grids"].float())
                 targets = dilate_paths(batch["path_masks"], radius)
-                loss, parts = tpnet_loss(out, batch["grids"][:, 0], targets, batch["n_goals"], eps, weights, aug, cfg.mcl,
+                loss, parts = tpnet_loss(out, batch["grids"][:, GridChannel.OCCUPIED], targets, batch["n_goals"], eps, weights, aug, cfg.mcl,
                                          batch["waypoints"][:, :, -1])
                 wins += head_win_counts(parts["winners"], cfg.k).cpu()
                 part_values = {k: float(v) for k, v in parts.items() if k != "winners"}

@@ -33,7 +33,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
 
-from groundstation import labellers as lab
+from common.messages import GridChannel
+from groundstation.flight import geodesic as geo
 
 FloatArray = NDArray[np.float64]
 
@@ -51,12 +52,6 @@ class GoalParams:
     clearance_cap_cells: float = 6.0  # more clearance than this does not make a better goal
     merge_dist_cells: float = 20.0  # goals closer than this, in sight of each other, are one choice
     frontier_wall_gap_cells: float = 3.0  # unknown this close to walls is a gap in a wall, not a way to go
-
-
-def bearing_rad(cells_rc: FloatArray, start_rc: tuple[float, float]) -> FloatArray:
-    """Bearing of points (N, 2) seen from the drone: 0 = forward (row decreasing), + to the right."""
-    d = np.asarray(cells_rc, dtype=np.float64) - np.asarray(start_rc, dtype=np.float64)
-    return np.arctan2(d[:, 1], -d[:, 0])
 
 
 def _split_by_bearing(bearings: FloatArray, max_arc_rad: float) -> NDArray[np.int64]:
@@ -77,14 +72,14 @@ def detect_goals(
 ) -> FloatArray:
     """Goals (G, 2) (row, col, continuous cell centres) for a scene grid (4, H, W), 0 <= G <= max_goals.
 
-    start_rc defaults to the window centre (the vehicle). Raises `labellers.LabelError` on a bad grid.
+    start_rc defaults to the window centre (the vehicle). Raises `labellers.GridPathError` on a bad grid.
     """
     p = params or GoalParams()
-    g = lab.check_grid(grid)
+    g = geo.check_grid(grid)
     _, h, w = g.shape
     start = (h / 2.0, w / 2.0) if start_rc is None else (float(start_rc[0]), float(start_rc[1]))
-    trav = lab.scene_traversable(g, start, p.clearance_cells)
-    dist, _ = lab.geodesic_field(trav, start)
+    trav = geo.scene_traversable(g, start, p.clearance_cells)
+    dist, _ = geo.geodesic_field(trav, start)
     reachable = np.isfinite(dist)
 
     border = np.zeros((h, w), dtype=bool)
@@ -92,20 +87,20 @@ def detect_goals(
     border[:m, :] = border[-m:, :] = border[:, :m] = border[:, -m:] = True
     # Unknown that matters: not the gaps a noisy wall leaves (within frontier_wall_gap_cells of it).
     # Traversable cells keep 1.5 cells off unknown, so frontier cells are those 2 cells from it.
-    wide_unknown = lab.effective_unknown(g) & (ndimage.distance_transform_edt(g[lab.OCC] == 0) > p.frontier_wall_gap_cells)
+    wide_unknown = geo.effective_unknown(g) & (ndimage.distance_transform_edt(g[GridChannel.OCCUPIED] == 0) > p.frontier_wall_gap_cells)
     frontier = ndimage.binary_dilation(wide_unknown, structure=np.ones((3, 3), bool), iterations=2)
     candidates = reachable & (border | frontier) & (dist >= p.min_goal_dist_cells)
     if not candidates.any():
         return np.zeros((0, 2))
 
-    near_track = ndimage.distance_transform_edt(g[lab.TRACK] == 0) <= p.track_exclusion_cells
+    near_track = ndimage.distance_transform_edt(g[GridChannel.TRACK] == 0) <= p.track_exclusion_cells
     clearance = ndimage.distance_transform_edt(trav)
     components, n_comp = ndimage.label(candidates, structure=np.ones((3, 3), bool))
     clusters: list[tuple[int, FloatArray]] = []  # (size, goal)
     for k in range(1, n_comp + 1):
         rr, cc = np.nonzero(components == k)
         centres = np.stack([rr + 0.5, cc + 0.5], axis=1)
-        bearings = bearing_rad(centres, start)
+        bearings = geo.bearing_rad(centres, start)
         sectors = _split_by_bearing(bearings, p.max_arc_rad)
         for s in np.unique(sectors):
             sel = sectors == s
@@ -118,33 +113,16 @@ def detect_goals(
         if len(kept) >= p.max_goals:
             break
         near = [q for q in kept if np.linalg.norm(q - goal) < p.merge_dist_cells]
-        if near and lab.segments_valid(trav, np.array(near), np.repeat(goal[None], len(near), 0)).any():
+        if near and geo.segments_valid(trav, np.array(near), np.repeat(goal[None], len(near), 0)).any():
             continue
         kept.append(goal)
     goals = np.array(kept).reshape(-1, 2)
-    return goals[np.argsort(bearing_rad(goals, start), kind="stable")]
-
-
-def way_end_index(
-    bearings: FloatArray, clearance: FloatArray, dist: FloatArray, weights: FloatArray | None,
-    good_clearance_frac: float, clearance_cap_cells: float, tie_rad: float,
-) -> int:
-    """Index of the cell a way ends at, among candidate cells given by their bearing from the drone,
-    clearance and geodesic distance (N,): of the cells with near-best (capped) clearance, the one
-    nearest their mean bearing (weighted by `weights` if given), the farthest within `tie_rad` of it.
-    Shared by the goal labeller and `refine.end_candidates`, so a proposal ends where a goal would."""
-    clear = np.minimum(clearance, clearance_cap_cells)
-    good = clear >= good_clearance_frac * clear.max()
-    w = None if weights is None else weights[good]
-    mid = math.atan2(float(np.average(np.sin(bearings[good]), weights=w)), float(np.average(np.cos(bearings[good]), weights=w)))
-    off = np.where(good, np.abs((bearings - mid + math.pi) % (2 * math.pi) - math.pi), np.inf)
-    ties = np.flatnonzero(off <= off.min() + tie_rad)
-    return int(ties[np.argmax(dist[ties])])
+    return goals[np.argsort(geo.bearing_rad(goals, start), kind="stable")]
 
 
 def _pick_goal(
     centres: FloatArray, bearings: FloatArray, rr: NDArray[np.int64], cc: NDArray[np.int64],
     clearance: FloatArray, dist: FloatArray, p: GoalParams,
 ) -> FloatArray:
-    j = way_end_index(bearings, clearance[rr, cc], dist[rr, cc], None, p.good_clearance_frac, p.clearance_cap_cells, 1e-9)
+    j = geo.way_end_index(bearings, clearance[rr, cc], dist[rr, cc], None, p.good_clearance_frac, p.clearance_cap_cells, 1e-9)
     return centres[j]

@@ -186,12 +186,3 @@ class ShardDataset:
         arrays = self._shard(k)
         j = i - int(self._offsets[k])
         return {key: torch.from_numpy(np.array(arrays[key][j])) for key in ARRAY_KEYS}
-
-
-def make_tiny_dataset(root: str | Path, n: int = 32, seed: int = 0, workers: int = 0) -> Path:
-    """A small fixed dataset for CI (seconds): geodesic labels, sim worlds, 4 shards over 3 splits."""
-    from groundstation.datagen import DatagenJobConfig, generate
-
-    cfg = DatagenJobConfig(n_scenes=n, seed=seed, labeller="geodesic", source="sim", shard_size=max(1, -(-n // 4)))
-    generate(Path(root), cfg, workers=workers, progress=False)
-    return Path(root)

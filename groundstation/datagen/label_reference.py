@@ -1,6 +1,6 @@
 """The ground-truth labeller as a proposer, with the drone one cell off: a reference for `forkpath eval`.
 
-Coverage counts a goal as reached within 0.3 m, but where the labeller (`groundstation.goals`)
+Coverage counts a goal as reached within 0.3 m, but where the labeller (`groundstation.datagen.goals`)
 puts a goal depends on where the drone is: in an open hall a goal is the middle of a sector of the
 hall's border, and the sectors follow the drone. This proposer runs the labeller that made the
 dataset (`datagen.label_scene`, same config) on each scene with the drone moved by one cell (0.05 m)
@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from groundstation import datagen
+from groundstation.datagen import generate as datagen
 
 OFFSETS_CELLS: tuple[tuple[int, int], ...] = ((-1, 0), (1, 0), (0, -1), (0, 1))  # forward, back, left, right
 

@@ -1,7 +1,7 @@
 """The planner the ground station runs: TPNet for k proposals, then waypoints for each.
 
 Waypoints (`planner.waypoints`): 'tsnet' by default (the paper's TSNet on all k in one batch),
-'geodesic' (groundstation.refine: a shortest path to where each proposal leaves the map; TSNet only
+'geodesic' (groundstation.flight.waypoints: a shortest path to where each proposal leaves the map; TSNet only
 for proposals with no such path) or 'checked' (TSNet, colliding ones repaired geodesically).
 
 `Planner(weights=None)` loads the shipped checkpoints in groundstation/weights/ (tpnet.pt and
@@ -21,11 +21,11 @@ from numpy.typing import NDArray
 from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 from common.config import WAYPOINT_MODES
-from groundstation import checkpoints
-from groundstation.checkpoints import CheckpointError
+from groundstation.models import checkpoints
+from groundstation.models.checkpoints import CheckpointError
 from groundstation.models.tpnet import TPNet, end_probability, traversable_probability
 
-WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
 
 
 class PlannerInputError(ValueError):
@@ -101,7 +101,7 @@ class Planner:
         """weights: directory with tpnet.pt + tsnet.pt, or a combined file (None: the shipped weights).
         tpnet: a TPNet checkpoint to use instead of the one in `weights` (ablations).
         waypoints: 'tsnet' (the default: the paper's network for every proposal), 'geodesic' (a
-        shortest path to where each proposal leaves the map, groundstation.refine; TSNet's waypoints
+        shortest path to where each proposal leaves the map, groundstation.flight.waypoints; TSNet's waypoints
         where no such path exists) or 'checked' (TSNet's, those that come within `radius_m` of an
         obstacle replaced by the geodesic path in the same proposal)."""
         if waypoints not in WAYPOINT_MODES:
@@ -166,7 +166,7 @@ class Planner:
         prob_np = prob.cpu().numpy()
         ends = end_probability(out["end_logits"]).cpu().numpy() if "end_logits" in out else None
         if self.waypoints == "geodesic":  # TSNet only for the proposals the geodesic rule cannot serve
-            from groundstation.refine import geodesic_waypoints
+            from groundstation.flight.waypoints import geodesic_waypoints
 
             wps_np = np.stack([geodesic_waypoints(g[i], prob_np[i], np.full((k, t, 2), np.nan, np.float32),
                                                   end_prob=None if ends is None else ends[i]) for i in range(n)])
@@ -178,7 +178,7 @@ class Planner:
             occupied = x[:, 0:1].expand(n, k, self.rows, self.cols).reshape(n * k, self.rows, self.cols)
             wps_np = self._tsnet(prob.reshape(n * k, self.rows, self.cols), occupied).reshape(n, k, t, 2)
         if self.waypoints == "checked":
-            from groundstation.refine import colliding, repair_colliding
+            from groundstation.flight.waypoints import colliding, repair_colliding
 
             radius_cells = self.radius_m / self.resolution_m
             bad = np.stack([colliding(g[i], wps_np[i], radius_cells) for i in range(n)])  # (N, k)

@@ -18,7 +18,7 @@ import numpy as np
 
 from common.cli import UserError, add_config_arguments, config_from_args
 from common.config import WAYPOINT_MODES
-from groundstation.checkpoints import CheckpointError
+from groundstation.models.checkpoints import CheckpointError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -46,7 +46,7 @@ def read_grids(path: Path) -> np.ndarray:
 
 
 def run(args: argparse.Namespace) -> int:
-    from groundstation.inference import Planner, PlannerInputError  # torch only when needed
+    from groundstation.flight.planner import Planner, PlannerInputError  # torch only when needed
 
     cfg = config_from_args(args)
     try:

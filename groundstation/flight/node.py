@@ -22,19 +22,19 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from common.cli import UserError, add_config_arguments, config_from_args, stop_on_signals
+from common.cli import UserError, add_config_arguments, config_from_args, parse_route, stop_on_signals
 from common.config import Config
 from common.frames import GridSpec, WindowPose, grid_to_ned, ned_to_grid
-from common.messages import COMMANDS, ROUTE_CHOICES, Command, Header, LocalMap, Proposals, Status
+from common.messages import COMMANDS, Command, Header, LocalMap, Proposals, Status
 from common.transport import Transport
-from groundstation.policy import PolicyParams, PolicyState, choose, usable_proposals
+from groundstation.flight.policy import PolicyParams, PolicyState, choose, usable_proposals
 
 log = logging.getLogger("forkpath.groundstation")
 
 HEARTBEAT_HZ = 10.0
 
 class ProposalModel(Protocol):
-    """What the node needs of the networks (groundstation.inference.Planner)."""
+    """What the node needs of the networks (groundstation.flight.planner.Planner)."""
 
     def propose(self, grids: NDArray[np.uint8]) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float16]]: ...
 
@@ -152,14 +152,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration-s", type=float, default=0.0, help="stop after this long (0 = until Ctrl-C)")
 
 
-def parse_route(text: str) -> list[str]:
-    route = [c.strip() for c in text.split(",") if c.strip()]
-    bad = [c for c in route if c not in ROUTE_CHOICES]
-    if bad:
-        raise UserError(f"route choices must be {', '.join(ROUTE_CHOICES)}; got {', '.join(bad)}")
-    return route
-
-
 def send_command(transport: Transport, drone_id: str, kind: str, route: list[str], heading_rad: float) -> None:
     """Publish a command a few times: a fresh peer's routes take a moment to appear."""
     for seq in range(5):
@@ -169,8 +161,8 @@ def send_command(transport: Transport, drone_id: str, kind: str, route: list[str
 
 def run(args: argparse.Namespace) -> int:
     # torch is imported only by the node that needs it
-    from groundstation.checkpoints import CheckpointError
-    from groundstation.inference import Planner
+    from groundstation.flight.planner import Planner
+    from groundstation.models.checkpoints import CheckpointError
 
     cfg = config_from_args(args)
     drone_id = args.drone or cfg.transport.drone_id
@@ -190,7 +182,7 @@ def run(args: argparse.Namespace) -> int:
             raise UserError(f"cannot load the planner's weights: {exc}") from None
         viewer = None
         if args.rrd or args.view:
-            from groundstation.viewer import Viewer
+            from groundstation.flight.viewer import Viewer
 
             viewer = Viewer(rrd_path=args.rrd or None, spawn=args.view)
         node = GroundStation(cfg, model, transport, viewer)

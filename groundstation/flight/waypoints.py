@@ -10,7 +10,7 @@ Where a proposal ends: a way to go leaves what the window knows, at the window's
 unknown space, so a proposal's end candidates are the connected patches of its confident cells
 (>= `rel_threshold` of its peak, grown by `reach_cells`: heat that fades just short of an exit
 still leaves through it) in that exit band. A patch ends where the goal labeller
-(`groundstation.goals`) puts a goal in a cluster: among its cells of near-best clearance (the
+(`groundstation.datagen.goals`) puts a goal in a cluster: among its cells of near-best clearance (the
 middle of a doorway, not the side the heat leans to), the one nearest the patch's heat-weighted
 bearing from the drone, farthest out on ties. One proposal often spills into a second way, and two
 proposals often share one, so the ends are chosen jointly: candidates in order of probability
@@ -44,9 +44,10 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
 
-from groundstation import labellers as lab
-from groundstation.evaluate import collides
-from groundstation.goals import bearing_rad, way_end_index
+from common.grid_geometry import collides
+from common.messages import GridChannel
+from groundstation.flight import geodesic as geo
+from groundstation.flight.geodesic import bearing_rad, way_end_index
 
 Point = tuple[float, float]
 
@@ -72,7 +73,7 @@ def exit_band(grid: NDArray[np.uint8], p: EndParams) -> NDArray[np.bool_]:
     m = p.edge_margin_cells
     band = np.zeros((h, w), dtype=bool)
     band[:m, :] = band[-m:, :] = band[:, :m] = band[:, -m:] = True
-    ring = ndimage.binary_dilation(lab.effective_unknown(grid), structure=np.ones((3, 3), bool),
+    ring = ndimage.binary_dilation(geo.effective_unknown(grid), structure=np.ones((3, 3), bool),
                                    iterations=p.unknown_ring_cells)
     return band | ring
 
@@ -164,8 +165,8 @@ def _pass(grid: NDArray[np.uint8], rel: NDArray[np.floating], exits: NDArray[np.
     _, h, w = grid.shape
     start = (h / 2.0, w / 2.0)
     # the space smoothing may use keeps a little less margin
-    trav, space = lab.scene_traversable_levels(grid, start, (clearance_cells, clearance_cells * 0.75))
-    dist, pred = lab.geodesic_field(trav, start)
+    trav, space = geo.scene_traversable_levels(grid, start, (clearance_cells, clearance_cells * 0.75))
+    dist, pred = geo.geodesic_field(trav, start)
     cands = end_candidates(rel[todo], dist, exits, ndimage.distance_transform_edt(trav), p,
                            None if end_prob is None else end_prob[todo])
     chosen = choose_ends(cands, list(range(len(todo))), ends, p.separation_cells)
@@ -178,10 +179,10 @@ def _pass(grid: NDArray[np.uint8], rel: NDArray[np.floating], exits: NDArray[np.
     if not goals:
         return todo
     done = set()
-    paths = lab.geodesic_paths(trav, start, np.array([q for _, q in goals]), field=(dist, pred), exact=False)
+    paths = geo.geodesic_paths(trav, start, np.array([q for _, q in goals]), field=(dist, pred), exact=False)
     for (k, q), path in zip(goals, paths, strict=True):
         if path is not None and len(path) >= 2:
-            out[k] = lab.smooth_waypoints(space, path, out.shape[1]).astype(np.float32)
+            out[k] = geo.smooth_waypoints(space, path, out.shape[1]).astype(np.float32)
             ends.append(q)
             done.add(k)
     return [k for k in todo if k not in done]
@@ -190,7 +191,7 @@ def _pass(grid: NDArray[np.uint8], rel: NDArray[np.floating], exits: NDArray[np.
 def colliding(grid: NDArray[np.uint8], waypoints: NDArray[np.float32], radius_cells: float) -> NDArray[np.bool_]:
     """grid (4, H, W), waypoints (k, T, 2) -> (k,) bool: the polyline comes within `radius_cells` of an
     occupied cell (the eval's check)."""
-    clearance = ndimage.distance_transform_edt(grid[lab.OCC] == 0)
+    clearance = ndimage.distance_transform_edt(grid[GridChannel.OCCUPIED] == 0)
     return np.array([collides(w, clearance, radius_cells) for w in waypoints], dtype=bool)
 
 

@@ -1,0 +1,65 @@
+"""Geometry on the ego grid shared by what flies and what is evaluated: polyline sampling and collision checks.
+
+Points are (N, 2) in any one unit (grid cells (row, col) or metres (north, east)); a clearance map
+(rows, cols) holds each cell centre's distance to the nearest occupied cell centre, in cells. A
+point is looked up in the cell that contains it (floor of its grid coordinates).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import ndimage
+
+FloatArray = NDArray[np.float64]
+
+
+def polyline_points(points: NDArray[np.floating], step: float) -> FloatArray:
+    """(N, 2) polyline -> (M, 2) points along it at most `step` apart, both ends included."""
+    pts = np.asarray(points, dtype=np.float64)
+    out = [pts[:1]]
+    for a, b in zip(pts[:-1], pts[1:], strict=True):
+        n = max(1, int(math.ceil(float(np.linalg.norm(b - a)) / step)))
+        t = np.arange(1, n + 1)[:, None] / n
+        out.append(a + t * (b - a))
+    return np.concatenate(out)
+
+
+def arc_length(points: NDArray[np.floating]) -> FloatArray:
+    """(N,) distance along the polyline (N, 2) from its first point to each point."""
+    pts = np.asarray(points, dtype=np.float64)
+    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+
+
+def clearance_cells(occupied: NDArray[np.bool_]) -> FloatArray:
+    """(rows, cols) distance in cells from each cell centre to the nearest occupied one (inf: none)."""
+    occ = np.asarray(occupied, dtype=bool)
+    if not occ.any():
+        return np.full(occ.shape, np.inf)
+    return np.asarray(ndimage.distance_transform_edt(~occ), dtype=np.float64)
+
+
+def too_close(points_rc: FloatArray, clearance: FloatArray, limit_cells: float, clip: bool) -> NDArray[np.bool_]:
+    """(M,) whether each grid point lies in a cell closer than `limit_cells` to an obstacle.
+
+    Points outside the grid are judged at the nearest border cell when `clip`, else never too close
+    (what the window cannot see is not judged)."""
+    h, w = clearance.shape
+    idx = np.floor(points_rc).astype(np.int64)
+    if clip:
+        r, c = np.clip(idx[:, 0], 0, h - 1), np.clip(idx[:, 1], 0, w - 1)
+        return np.asarray(clearance[r, c] < limit_cells)
+    inside = (idx[:, 0] >= 0) & (idx[:, 0] < h) & (idx[:, 1] >= 0) & (idx[:, 1] < w)
+    near = np.zeros(len(idx), dtype=bool)
+    near[inside] = clearance[idx[inside, 0], idx[inside, 1]] < limit_cells
+    return near
+
+
+def collides(waypoints_rc: NDArray[np.floating], clearance: FloatArray, radius_cells: float) -> bool:
+    """True if the polyline (T, 2) in cells comes within `radius_cells` of an occupied cell, outside
+    the footprint of its start (a drone already next to a wall may leave it): the evaluation's rule."""
+    pts = polyline_points(waypoints_rc, 0.25)
+    pts = pts[np.linalg.norm(pts - pts[0], axis=1) > radius_cells]
+    return bool(np.any(too_close(pts, clearance, radius_cells, clip=True)))

@@ -1,0 +1,1 @@
+"""Training data: simulated scenes, goals, ground-truth labellers and the shard format."""

@@ -1,0 +1,1 @@
+"""Evaluation and benchmarks: quality metrics, batch inference, planner benchmarks and reports."""

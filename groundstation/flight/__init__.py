@@ -1,0 +1,1 @@
+"""What flies: the ground-station node, the networks at inference, waypoints and the junction policy."""

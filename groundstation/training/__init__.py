@@ -1,0 +1,1 @@
+"""Training TPNet and TSNet: the training loop and the losses."""
