@@ -15,9 +15,10 @@ import signal
 import sys
 import threading
 from collections.abc import Sequence
+from typing import cast
 
 from common.config import Config, ConfigError, dump_config, load_config
-from common.messages import ROUTE_CHOICES
+from common.messages import ROUTE_CHOICES, RouteChoice
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -55,13 +56,13 @@ def config_from_args(args: argparse.Namespace) -> Config:
     return load_config(getattr(args, "config", None), getattr(args, "overrides", []))
 
 
-def parse_route(text: str | None) -> list[str]:
+def parse_route(text: str | None) -> list[RouteChoice]:
     """A route flag, e.g. 'left, straight,right' -> ['left', 'straight', 'right'] (empty: no route)."""
-    route = [c.strip() for c in (text or "").split(",") if c.strip()]
-    bad = [c for c in route if c not in ROUTE_CHOICES]
+    words = [c.strip() for c in (text or "").split(",") if c.strip()]
+    bad = [c for c in words if c not in ROUTE_CHOICES]
     if bad:
         raise UserError(f"route choices must be {', '.join(ROUTE_CHOICES)}; got {', '.join(bad)}")
-    return route
+    return [cast(RouteChoice, w) for w in words]
 
 
 def stop_on_signals() -> threading.Event:

@@ -127,7 +127,7 @@ TSNET_TARGETS = ("labeller", "geodesic")  # train.tsnet_targets: see groundstati
 class PlannerConfig:
     weights: str = opt("", "TPNet+TSNet checkpoint; empty = the shipped weights")
     device: str = opt("cpu", "torch device for inference")
-    threads: int = opt(1, "torch CPU threads; 1 because several threads on busy cores are ~80x slower here")
+    threads: int = opt(1, "torch CPU threads; keep 1 on a machine whose cores other nodes share (threads then wait on each other)")
     waypoints: str = opt("tsnet", "'tsnet' (the paper's network), 'checked' (TSNet's; colliding ones replaced by 'geodesic') or 'geodesic' (shortest path inside each proposal)")
     policy: str = opt("explore", "'explore' (prefer unknown, avoid track) or 'route' (follow operator route)")
     stale_map_s: float = opt(0.5, "maps older than this on arrival are dropped and counted")

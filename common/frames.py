@@ -1,6 +1,6 @@
 """Frames and transforms: local NED poses, yaw, SE(2)/SE(3), quaternions, ego-window grid <-> NED.
 
-Conventions (see README "Frames"):
+Conventions (docs/architecture.md, "Frames and units"):
 - World frame is MAVLink local NED: x north, y east, z down, metres. Yaw in radians, 0 = north,
   positive clockwise seen from above (rotation about +down).
 - Quaternions are (w, x, y, z), Hamilton, rotating body vectors into the world frame.

@@ -1,4 +1,4 @@
-"""The one schema for every message between forkpath processes (see README "Messages and topics").
+"""The one schema for every message between forkpath processes, and the topics that carry them (docs/architecture.md).
 
 Wire format: a msgpack map {"schema": SCHEMA_VERSION, "type": <name>, "drone_id", "seq", "stamp_ns",
 ...fields}. Arrays travel as {"dtype", "shape", "data"} and are checked against the schema on decode.
@@ -13,7 +13,7 @@ import enum
 import math
 import re
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Generic, Literal, TypeVar, get_args
 
 import msgpack
 import numpy as np
@@ -158,8 +158,10 @@ class Proposals:
         _finite(self.inference_ms, "inference_ms", 0.0, 1e6)
 
 
-COMMANDS = ("takeoff", "land", "hold", "resume", "route", "heading")
-ROUTE_CHOICES = ("left", "straight", "right")
+CommandKind = Literal["takeoff", "land", "hold", "resume", "route", "heading"]
+RouteChoice = Literal["left", "straight", "right"]
+COMMANDS: tuple[CommandKind, ...] = get_args(CommandKind)
+ROUTE_CHOICES: tuple[RouteChoice, ...] = get_args(RouteChoice)
 
 
 @dataclass
@@ -168,8 +170,8 @@ class Command:
 
     TYPE: ClassVar[str] = "command"
     header: Header
-    kind: str
-    route: list[str] = field(default_factory=list)
+    kind: CommandKind
+    route: list[RouteChoice] = field(default_factory=list)
     goal_heading_rad: float = 0.0
 
     def validate(self) -> None:
@@ -262,6 +264,30 @@ class DepthFrame:
 
 
 Message = LocalMap | Proposals | Command | Status | VehicleState | DepthFrame
+M = TypeVar("M", LocalMap, Proposals, Command, Status, VehicleState, DepthFrame)
+
+
+@dataclass(frozen=True)
+class Topic(Generic[M]):
+    """One topic: its key `forkpath/<drone_id>/<name>` and the one message type it carries (PX4 uORB's rule:
+    declared once, here; a subscriber gets that type and nothing else)."""
+
+    name: str
+    message: type[M]
+
+    def key(self, drone_id: str) -> str:
+        """Key expression of this topic for one drone; drone_id '*' matches every drone."""
+        return f"forkpath/{drone_id}/{self.name}"
+
+
+MAP = Topic("map", LocalMap)  # onboard -> ground station
+PROPOSALS = Topic("proposals", Proposals)  # ground station -> onboard pilot, viewers
+COMMAND = Topic("command", Command)  # operator -> onboard, ground station
+STATUS = Topic("status", Status)  # every node -> operator (the ground station's is the pilot's heartbeat)
+POSE = Topic("pose", VehicleState)  # external VIO -> onboard
+SIM_STATE = Topic("sim/state", VehicleState)  # mock autopilot's true state -> simulator
+SIM_DEPTH = Topic("sim/depth", DepthFrame)  # simulated depth camera -> onboard
+TOPICS: tuple[Topic[Any], ...] = (MAP, PROPOSALS, COMMAND, STATUS, POSE, SIM_STATE, SIM_DEPTH)
 _TYPES: dict[str, type] = {cls.TYPE: cls for cls in (LocalMap, Proposals, Command, Status, VehicleState, DepthFrame)}
 # dtype and ndim of every array field, per message type
 _ARRAYS: dict[str, dict[str, tuple[str, int]]] = {

@@ -21,8 +21,17 @@ Array = NDArray[np.float64]
 
 @dataclass(frozen=True)
 class Verdict:
+    """A judgement of a plan: ok, or why not (`code`: one word, for counters; `reason`: for people)."""
+
     ok: bool
+    code: str = ""
     reason: str = ""
+
+    def __str__(self) -> str:
+        return "ok" if self.ok else f"{self.code}: {self.reason}"
+
+
+ACCEPTED = Verdict(True)
 
 
 def clearance_map_m(local_map: LocalMap) -> Array:
@@ -66,12 +75,12 @@ def check_plan(
     """Is the polyline (N, 2) in NED safe to fly on this map? Cells outside the window are not judged."""
     pts = np.asarray(waypoints_ne, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < 2:
-        return Verdict(False, f"plan has shape {pts.shape}, expected (N >= 2, 2)")
+        return Verdict(False, "shape", f"plan has shape {pts.shape}, expected (N >= 2, 2)")
     if not np.all(np.isfinite(pts)):
-        return Verdict(False, "plan contains NaN or inf")
+        return Verdict(False, "not_finite", "plan contains NaN or inf")
     if np.any(np.linalg.norm(pts - home_ne, axis=1) > geofence_radius_m):
-        return Verdict(False, "plan leaves the geofence")
+        return Verdict(False, "geofence", "plan leaves the geofence")
     unsafe_at_m = safe_length_m(pts, local_map, drone_radius_m, clearance_m)
     if unsafe_at_m < math.inf:
-        return Verdict(False, f"plan passes within {drone_radius_m:.2f} m of an obstacle {unsafe_at_m:.2f} m along it")
-    return Verdict(True)
+        return Verdict(False, "obstacle", f"plan passes within {drone_radius_m:.2f} m of an obstacle {unsafe_at_m:.2f} m along it")
+    return ACCEPTED

@@ -1,8 +1,7 @@
 """Zenoh adapter: the only module in forkpath that imports zenoh.
 
-Key expressions are `forkpath/<drone_id>/<topic>` with topics `map`, `proposals`, `command`,
-`status`, `pose` (external VIO), `sim/state` (the simulator's true vehicle state) and `sim/depth`
-(the simulated depth camera).
+Key expressions are `forkpath/<drone_id>/<topic>`; the topics and their message types are declared
+once, in `common.messages` (`MAP`, `PROPOSALS`, `COMMAND`, `STATUS`, `POSE`, `SIM_STATE`, `SIM_DEPTH`).
 
 A session opens from `TransportConfig`: by default an embedded peer with multicast scouting off
 (no router); `listen`/`connect` endpoints for Wi-Fi; `mode = "client"` to a zenohd router; or a full
@@ -20,43 +19,14 @@ import threading
 from collections import defaultdict
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, Generic
 
 import zenoh
 
 from common.config import ConfigError, TransportConfig
-from common.messages import (
-    Command,
-    DepthFrame,
-    LocalMap,
-    Message,
-    MessageError,
-    Proposals,
-    Status,
-    VehicleState,
-    decode,
-    encode,
-)
+from common.messages import M, MessageError, Topic, decode, encode
 
 log = logging.getLogger("forkpath.transport")
-
-TOPICS: dict[str, type] = {
-    "map": LocalMap,
-    "proposals": Proposals,
-    "command": Command,
-    "status": Status,
-    "pose": VehicleState,
-    "sim/state": VehicleState,
-    "sim/depth": DepthFrame,
-}
-
-
-def key_expr(drone_id: str, topic: str) -> str:
-    """Key expression of a topic; drone_id '*' matches every drone."""
-    if topic not in TOPICS:
-        raise ValueError(f"unknown topic {topic!r} (known: {', '.join(TOPICS)})")
-    return f"forkpath/{drone_id}/{topic}"
-
 
 def zenoh_config(cfg: TransportConfig) -> zenoh.Config:
     """Build the zenoh.Config a TransportConfig describes."""
@@ -80,7 +50,7 @@ def zenoh_config(cfg: TransportConfig) -> zenoh.Config:
     return conf
 
 
-class LatestOnly:
+class LatestOnly(Generic[M]):
     """Keeps only the newest message per drone; consumers always work on fresh data.
 
     `superseded` counts messages that were replaced before anyone took them (dropped as stale).
@@ -89,17 +59,17 @@ class LatestOnly:
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self._cond = threading.Condition(self._lock)
-        self._latest: dict[str, Message] = {}
+        self._latest: dict[str, M] = {}
         self.superseded = 0
 
-    def put(self, msg: Message) -> None:
+    def put(self, msg: M) -> None:
         with self._cond:
             if msg.header.drone_id in self._latest:
                 self.superseded += 1
             self._latest[msg.header.drone_id] = msg
             self._cond.notify_all()
 
-    def take(self, timeout_s: float | None = None) -> list[Message]:
+    def take(self, timeout_s: float | None = None) -> list[M]:
         """Return (and clear) the newest message of each drone, waiting up to timeout_s for one."""
         with self._cond:
             if not self._latest and timeout_s:
@@ -108,7 +78,7 @@ class LatestOnly:
             self._latest.clear()
             return out
 
-    def peek(self, drone_id: str) -> Message | None:
+    def peek(self, drone_id: str) -> M | None:
         with self._lock:
             return self._latest.get(drone_id)
 
@@ -136,12 +106,11 @@ class Transport:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def publish(self, topic: str, msg: Message) -> None:
+    def publish(self, topic: Topic[M], msg: M) -> None:
         """Publish a message on forkpath/<msg.header.drone_id>/<topic>."""
-        expected = TOPICS.get(topic)
-        if expected is None or not isinstance(msg, expected):
-            raise ValueError(f"topic {topic!r} carries {getattr(expected, '__name__', '?')}, not {type(msg).__name__}")
-        self.publish_raw(key_expr(msg.header.drone_id, topic), encode(msg))
+        if not isinstance(msg, topic.message):
+            raise ValueError(f"topic {topic.name!r} carries {topic.message.__name__}, not {type(msg).__name__}")
+        self.publish_raw(topic.key(msg.header.drone_id), encode(msg))
 
     def publish_raw(self, key: str, payload: bytes) -> None:
         """Publish bytes as they are (tests use this to send garbage)."""
@@ -152,22 +121,21 @@ class Transport:
                 self._publishers[key] = pub
         pub.put(payload)
 
-    def subscribe(self, topic: str, callback: Callable[[Message], None], drone_id: str | None = None) -> None:
-        """Call `callback(msg)` for every valid message on the topic; drone_id '*' for all drones."""
-        expected = TOPICS[topic]
-        key = key_expr(drone_id or self.cfg.drone_id, topic)
+    def subscribe(self, topic: Topic[M], callback: Callable[[M], None], drone_id: str | None = None) -> None:
+        """Call `callback(msg)` for every valid message of the topic's type; drone_id '*' for all drones."""
+        key = topic.key(drone_id or self.cfg.drone_id)
 
         def on_sample(sample: Any) -> None:
             try:
-                msg = decode(sample.payload.to_bytes(), expected)
+                msg: M = decode(sample.payload.to_bytes(), topic.message)  # type: ignore[assignment]
                 sender = str(sample.key_expr).split("/")[1]
                 if msg.header.drone_id != sender:
                     raise MessageError(f"drone_id {msg.header.drone_id!r} does not match key {sample.key_expr}")
             except MessageError as exc:
-                self.rejected[topic] += 1
+                self.rejected[topic.name] += 1
                 log.warning("rejected payload on %s: %s", sample.key_expr, exc)
                 return
-            self.received[topic] += 1
+            self.received[topic.name] += 1
             try:
                 callback(msg)
             except Exception:  # a consumer bug must not kill the zenoh callback thread silently
@@ -175,9 +143,9 @@ class Transport:
 
         self._subscribers.append(self._session.declare_subscriber(key, on_sample))
 
-    def latest(self, topic: str, drone_id: str | None = None) -> LatestOnly:
+    def latest(self, topic: Topic[M], drone_id: str | None = None) -> LatestOnly[M]:
         """Subscribe keeping only the newest message per drone."""
-        box = LatestOnly()
+        box: LatestOnly[M] = LatestOnly()
         self.subscribe(topic, box.put, drone_id)
         return box
 

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from common.messages import DepthFrame, Message
+from common.messages import SIM_DEPTH, DepthFrame
 from common.realsense import Intrinsics
 
 log = logging.getLogger("forkpath.onboard.depth")
@@ -154,10 +154,9 @@ class ZenohDepthSource(DepthSource):
     def __init__(self, transport: Any, queue_size: int = 2) -> None:
         super().__init__()
         self._queue: queue.Queue[DepthFrame] = queue.Queue(maxsize=queue_size)
-        transport.subscribe("sim/depth", self._on_frame)
+        transport.subscribe(SIM_DEPTH, self._on_frame)
 
-    def _on_frame(self, msg: Message) -> None:
-        assert isinstance(msg, DepthFrame)
+    def _on_frame(self, msg: DepthFrame) -> None:
         while True:
             try:
                 self._queue.put_nowait(msg)

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from common.config import Config
-from common.messages import Command, Header, LocalMap, Proposals, Status
+from common.messages import COMMAND, PROPOSALS, STATUS, Command, Header, LocalMap, Proposals, Status
 from common.transport import Transport
 from onboard.mavsdk_link import MavsdkLink
 from onboard.pilot import Mode, Pilot
@@ -59,9 +59,9 @@ class Flight:
         self.seq = 0
         self._loop: asyncio.AbstractEventLoop | None = None
         self._wake: asyncio.Event | None = None
-        transport.subscribe("proposals", self._on_proposals)
-        transport.subscribe("command", self._on_command)
-        transport.subscribe("status", self._on_ground_station, drone_id="groundstation")
+        transport.subscribe(PROPOSALS, self._on_proposals)
+        transport.subscribe(COMMAND, self._on_command)
+        transport.subscribe(STATUS, self._on_ground_station, drone_id="groundstation")
 
     # inputs arrive on Zenoh threads; the pilot is only touched under the lock
     def on_map(self, m: LocalMap) -> None:
@@ -71,23 +71,19 @@ class Flight:
             else:
                 self._early = m
 
-    def _on_proposals(self, p: Any) -> None:
-        if not isinstance(p, Proposals):
-            return
+    def _on_proposals(self, p: Proposals) -> None:
         with self.lock:
-            accepted = self.pilot is not None and self.pilot.on_proposals(p, time.time_ns()) == ""
+            accepted = self.pilot is not None and self.pilot.on_proposals(p, time.time_ns()).ok
         if accepted and self._loop is not None and self._wake is not None:
             # stream the new plan's first setpoint now, not at the next 20 Hz tick (end-to-end latency)
             self._loop.call_soon_threadsafe(self._wake.set)
 
-    def _on_ground_station(self, status: Any) -> None:
+    def _on_ground_station(self, status: Status) -> None:
         with self.lock:
             if self.pilot is not None:
                 self.pilot.on_link(time.time_ns())
 
-    def _on_command(self, cmd: Any) -> None:
-        if not isinstance(cmd, Command):
-            return
+    def _on_command(self, cmd: Command) -> None:
         if cmd.kind == "takeoff":
             self.takeoff_requested.set()
         if cmd.kind == "land":
@@ -117,7 +113,7 @@ class Flight:
             while not self.takeoff_requested.is_set():
                 if stop.is_set():
                     return {}
-                self.transport.publish("status", self._status(None, 0.0))
+                self.transport.publish(STATUS, self._status(None, 0.0))
                 await asyncio.sleep(0.2)
             self.state = "taking_off"
             await link.arm_and_takeoff(self.cfg.map.flight_height_m)
@@ -135,7 +131,7 @@ class Flight:
             await link.stop_offboard()
             await link.land_and_wait()
             self.state = "landed"
-            self.transport.publish("status", self._status(await link.position_ned(), 0.0))
+            self.transport.publish(STATUS, self._status(await link.position_ned(), 0.0))
         finally:
             if pose_task is not None:
                 pose_task.cancel()
@@ -168,7 +164,7 @@ class Flight:
             if time.monotonic() >= next_status:
                 pos = await link.position_ned()
                 mode = await link.flight_mode()
-                self.transport.publish("status", self._status(pos, self.pilot.yaw_rad if self.pilot else 0.0, mode))
+                self.transport.publish(STATUS, self._status(pos, self.pilot.yaw_rad if self.pilot else 0.0, mode))
                 next_status = time.monotonic() + 0.1  # 10 Hz: the operator sees a hold within 0.1 s
             try:  # sleep until the next tick, or until a new plan is accepted (then the tick stays)
                 await asyncio.wait_for(self._wake.wait(), max(0.0, next_tick - time.monotonic()))

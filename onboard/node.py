@@ -27,7 +27,7 @@ import numpy as np
 from common.cli import UserError, add_config_arguments, config_from_args, stop_on_signals
 from common.config import Config
 from common.frames import PoseNED, body_from_camera
-from common.messages import Header, LocalMap, Status
+from common.messages import MAP, POSE, SIM_STATE, STATUS, Header, LocalMap, Status
 from onboard.depth_sources import DepthSample, DepthSource
 from onboard.mapper import Mapper, MapperError
 from onboard.pose_buffer import Lookup, PoseBuffer
@@ -132,7 +132,7 @@ class OnboardNode:
     def publish_map(self, stamp_ns: int, pose: PoseNED) -> LocalMap:
         self._map_seq += 1
         m = self.mapper.local_map(pose, Header(self.cfg.transport.drone_id, self._map_seq, max(stamp_ns, 0)))
-        self.transport.publish("map", m)
+        self.transport.publish(MAP, m)
         self.counters["maps_published"] += 1
         self.latest_map = m
         for listener in self.map_listeners:
@@ -155,7 +155,7 @@ class OnboardNode:
 
     def status_loop(self) -> None:
         while not self._stop.wait(STATUS_PERIOD_S):
-            self.transport.publish("status", self.status())
+            self.transport.publish(STATUS, self.status())
 
     # ----------------------------------------------------------------- lifecycle
 
@@ -217,7 +217,7 @@ def make_sources(cfg: Config, args: argparse.Namespace, transport: Any) -> tuple
         elif args.poses == "mavsdk":
             poses = MavsdkPoseSource(cfg.pilot.mavsdk_url)
         else:
-            poses = ZenohPoseSource(transport, "pose" if args.poses == "zenoh" else "sim/state")
+            poses = ZenohPoseSource(transport, POSE if args.poses == "zenoh" else SIM_STATE)
         depth: DepthSource
         if args.depth == "playback":
             if not args.log:
@@ -258,7 +258,7 @@ def run(args: argparse.Namespace) -> int:
                 flight_thread.join(timeout=10.0)
             node.stop()
             final = node.status()
-            transport.publish("status", final)
+            transport.publish(STATUS, final)
             log.info("onboard: %s", dict(final.counters))
             if args.summary:
                 write_summary(args.summary, final, flight_result)

@@ -25,7 +25,7 @@ import numpy as np
 
 from common.config import PilotConfig
 from common.messages import Command, LocalMap, Proposals
-from common.plan_check import check_plan
+from common.plan_check import Verdict, check_plan
 from onboard.trajectory import Trajectory, path_yaw_rad, time_parameterise
 
 log = logging.getLogger("forkpath.pilot")
@@ -99,16 +99,15 @@ class Pilot:
         """Any sign of life from the ground station (its heartbeat status)."""
         self.last_link_ns = max(self.last_link_ns, now_ns)
 
-    def on_proposals(self, p: Proposals, now_ns: int) -> str:
-        """Accept or refuse a plan; returns '' when accepted, else the reason (also counted)."""
+    def on_proposals(self, p: Proposals, now_ns: int) -> Verdict:
+        """Accept or refuse a plan; a refusal is counted by its code."""
         self.on_link(now_ns)
-        reason = self._judge(p, now_ns)
-        if reason:
+        verdict = self._judge(p, now_ns)
+        if not verdict.ok:
             self.counters["plans_refused"] += 1
-            key = reason.split(" ")[0] if reason else ""
-            self.counters[f"refused_{key}"] += 1
-            log.debug("plan %d refused: %s", p.header.seq, reason)
-            return reason
+            self.counters[f"refused_{verdict.code}"] += 1
+            log.debug("plan %d refused: %s", p.header.seq, verdict)
+            return verdict
         sp = self.last_setpoint
         start = np.array([sp.north_m, sp.east_m])
         speed = entry_speed_m_s(np.array([sp.north_m_s, sp.east_m_s]), start, p.waypoints_ne[p.chosen].astype(np.float64))
@@ -119,20 +118,20 @@ class Pilot:
         self.mode = Mode.FOLLOW
         self.counters["plans_accepted"] += 1
         self._pending_latency_stamp_ns = p.map_stamp_ns or None
-        return ""
+        return verdict
 
-    def _judge(self, p: Proposals, now_ns: int) -> str:
+    def _judge(self, p: Proposals, now_ns: int) -> Verdict:
         if self.mode in (Mode.PAUSED, Mode.LAND):
-            return f"{self.mode.value} mode: plans ignored"
+            return Verdict(False, self.mode.value, f"{self.mode.value} mode: plans ignored")
         if p.chosen < 0:
-            return "no_choice: the ground station found no valid proposal"
+            return Verdict(False, "no_choice", "the ground station found no valid proposal")
         if p.map_stamp_ns and (now_ns - p.map_stamp_ns) * 1e-9 > self.cfg.max_plan_age_s:
-            return f"stale: plan answers a map {(now_ns - p.map_stamp_ns) * 1e-9:.2f} s old"
+            return Verdict(False, "stale", f"plan answers a map {(now_ns - p.map_stamp_ns) * 1e-9:.2f} s old")
         if self.latest_map is None:
-            return "no_map: no local map to check the plan against"
+            return Verdict(False, "no_map", "no local map to check the plan against")
         verdict = check_plan(p.waypoints_ne[p.chosen].astype(np.float64), self.latest_map, self.cfg.drone_radius_m,
                              self.home_ne, self.cfg.geofence_radius_m)
-        return "" if verdict.ok else f"unsafe: {verdict.reason}"
+        return verdict if verdict.ok else Verdict(False, "unsafe", str(verdict))
 
     # ------------------------------------------------------------------ output
 

@@ -19,11 +19,14 @@ import threading
 from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from common.frames import PoseNED
-from common.messages import Message, VehicleState
+from common.messages import POSE, SIM_STATE, Topic, VehicleState
 from common.tum import TumError, read_tum
+
+if TYPE_CHECKING:
+    from common.transport import Transport
 
 log = logging.getLogger("forkpath.onboard.poses")
 
@@ -58,17 +61,16 @@ def pose_from_state(msg: VehicleState) -> PoseNED:
 class ZenohPoseSource(PoseSource):
     """VehicleState on `forkpath/<drone>/pose` (external VIO) or `.../sim/state` (simulator)."""
 
-    def __init__(self, transport: Any, topic: str = "pose") -> None:
+    def __init__(self, transport: Transport, topic: Topic[VehicleState] = POSE) -> None:
         super().__init__()
-        if topic not in ("pose", "sim/state"):
-            raise PoseSourceError(f"pose topic must be 'pose' or 'sim/state', got {topic!r}")
+        if topic not in (POSE, SIM_STATE):
+            raise PoseSourceError(f"pose topic must be {POSE.name!r} or {SIM_STATE.name!r}, got {topic.name!r}")
         self.transport = transport
         self.topic = topic
-        self.name = f"zenoh:{topic}"
+        self.name = f"zenoh:{topic.name}"
 
     def start(self, sink: PoseSink) -> None:
-        def on_msg(msg: Message) -> None:
-            assert isinstance(msg, VehicleState)
+        def on_msg(msg: VehicleState) -> None:
             self.counters["poses_received"] += 1
             sink(msg.header.stamp_ns, pose_from_state(msg))
 

@@ -17,24 +17,31 @@ inputs are only ever read: an output folder that holds an input is refused.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
+import threading
 import time
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from common.cli import UserError, add_config_arguments, config_from_args
 from common.config import Config
 from common.frames import body_from_camera
-from common.messages import GridChannel, Header, LocalMap, Message, Proposals
+from common.messages import MAP, PROPOSALS, STATUS, GridChannel, Header, LocalMap, Proposals
+from common.net import free_port
+from common.processes import Child, start_node, stop_nodes
 from onboard.depth_sources import DepthSource, DepthSourceError, PlaybackDepthSource
 from onboard.mapper import Mapper, MapperError
 from onboard.pose_buffer import PoseBuffer
 from onboard.pose_sources import PoseSourceError, TumPoseSource
+
+if TYPE_CHECKING:
+    from common.transport import Transport
 
 log = logging.getLogger("forkpath.replay")
 
@@ -44,7 +51,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--poses", metavar="FILE", help="TUM trajectory; default vio.tum next to the recording, "
                                                         "else LOG with the suffix .tum")
     parser.add_argument("--out", metavar="DIR", help="output folder; default replay-<LOG name> here")
-    parser.add_argument("--local", action="store_true", help="plan in-process (TPNet + TSNet) instead of over Zenoh")
+    parser.add_argument("--local", action="store_true",
+                        help="start a ground station on loopback and plan every map with it (TPNet + TSNet)")
     parser.add_argument("--every", type=int, default=10, metavar="N", help="write a picture every N mapped frames (0 = none)")
     parser.add_argument("--no-send", action="store_true", help="do not open Zenoh: map only")
     parser.add_argument("--rate-hz", type=float, default=0.0, help="pace the maps sent (0 = as fast as mapped)")
@@ -79,32 +87,33 @@ def _check_out_dir(out: Path, inputs: list[Path]) -> None:
         raise UserError(f"output path {out} exists and is not a folder")
 
 
-class LocalPlanner:
-    """The ground station's networks in-process: LocalMap -> Proposals (no Zenoh)."""
+LOCAL_START_S = 90.0  # the ground station imports torch and loads its weights before it answers
+LOCAL_ANSWER_S = 30.0  # longest wait for the proposals of one map before going on without them
 
-    def __init__(self, cfg: Config) -> None:
-        try:
-            from groundstation.flight.node import waypoints_to_ned
-            from groundstation.flight.planner import Planner
-        except ImportError as exc:
-            raise UserError(f"--local needs the ground-station package: {exc}") from None
-        try:
-            self.planner = Planner(cfg.planner.weights or None, cfg.planner.device)
-        except Exception as exc:  # CheckpointError and friends: the user's weights
-            raise UserError(f"--local: cannot load the planner: {exc}") from None
-        self._to_ned = waypoints_to_ned
-        self.seq = 0
 
-    def propose(self, m: LocalMap) -> Proposals:
-        t0 = time.perf_counter()
-        waypoints, scores, _ = self.planner.propose(m.grid[None])
-        ms = (time.perf_counter() - t0) * 1e3
-        wp_rc = waypoints[0].astype(np.float32)
-        sc = np.clip(scores[0], 0.0, 1.0).astype(np.float32)
-        self.seq += 1
-        chosen = int(np.argmax(sc)) if sc.size else -1  # the pilot's policy is not part of a dry run
-        return Proposals(Header(m.header.drone_id, self.seq, time.time_ns()), m.header.seq, wp_rc,
-                         self._to_ned(wp_rc, m), sc, chosen, ms, m.flight_down_m, m.header.stamp_ns)
+def start_local_groundstation(args: argparse.Namespace, cfg: Config, out_dir: Path) -> tuple[Transport, Child]:
+    """A ground station of this config as a child process, connected to a session of ours on a free loopback
+    port; returns once its first status arrives (or raises UserError with the end of its log)."""
+    from common.transport import Transport
+
+    port = free_port()
+    transport = Transport(dataclasses.replace(cfg.transport, listen=[f"tcp/127.0.0.1:{port}"], connect=[],
+                                              config_file="", mode="peer"))
+    seen = transport.latest(STATUS, drone_id="groundstation")
+    argv = ["groundstation", *(["--config", args.config] if args.config else [])]
+    for o in [*args.overrides, "transport.listen=[]", f'transport.connect=["tcp/127.0.0.1:{port}"]',
+              'transport.config_file=""', 'transport.mode="peer"']:
+        argv += ["--set", o]
+    out_dir.mkdir(parents=True, exist_ok=True)
+    child = start_node("groundstation", argv, out_dir / "groundstation.log")
+    deadline = time.monotonic() + LOCAL_START_S
+    while not seen.take(0.2):
+        if not child.alive() or time.monotonic() > deadline:
+            stop_nodes([child])
+            transport.close()
+            why = child.log_tail(1) or "no output"
+            raise UserError(f"--local: the ground station did not start ({why}; log {child.log_path})")
+    return transport, child
 
 
 def save_map(path: Path, m: LocalMap, log_stamp_ns: int) -> None:
@@ -141,10 +150,17 @@ def save_picture(path: Path, m: LocalMap, p: Proposals | None) -> None:
     plt.close(fig)
 
 
-def replay(cfg: Config, source: DepthSource, poses: PoseBuffer, out_dir: Path, transport: Any = None,
-           planner: LocalPlanner | None = None, every: int = 10, rate_hz: float = 0.0, wait_s: float = 1.0,
-           b_from_c: np.ndarray | None = None) -> ReplayResult:
-    """Map every frame of `source` with `poses`; write the results to out_dir (see module doc)."""
+def _wait_for_answer(answer: threading.Condition, answered: dict[int, Proposals], seq: int, timeout_s: float) -> bool:
+    with answer:
+        return answer.wait_for(lambda: seq in answered, timeout_s)
+
+
+def replay(cfg: Config, source: DepthSource, poses: PoseBuffer, out_dir: Path, transport: Transport | None = None,
+           every: int = 10, rate_hz: float = 0.0, wait_s: float = 1.0, b_from_c: np.ndarray | None = None,
+           lockstep_s: float = 0.0) -> ReplayResult:
+    """Map every frame of `source` with `poses`; write the results to out_dir (see module doc).
+
+    lockstep_s > 0: after sending a map, wait up to this long for the proposals answering it."""
     for sub in ("maps", "proposals", "pictures"):
         (out_dir / sub).mkdir(parents=True, exist_ok=True)
     result = ReplayResult(out_dir)
@@ -152,13 +168,15 @@ def replay(cfg: Config, source: DepthSource, poses: PoseBuffer, out_dir: Path, t
     mapper = Mapper(cfg.map, body_from_camera(cfg.camera.pitch_rad) if b_from_c is None else b_from_c)
     maps: dict[int, LocalMap] = {}
     answered: dict[int, Proposals] = {}
+    answer = threading.Condition()
 
-    def on_proposals(msg: Message) -> None:
-        assert isinstance(msg, Proposals)
-        answered[msg.map_seq] = msg
+    def on_proposals(msg: Proposals) -> None:
+        with answer:
+            answered[msg.map_seq] = msg
+            answer.notify_all()
 
     if transport is not None:
-        transport.subscribe("proposals", on_proposals)
+        transport.subscribe(PROPOSALS, on_proposals)
     expected = (cfg.camera.height_px, cfg.camera.width_px)
     seq = 0
     last_send = 0.0
@@ -191,17 +209,18 @@ def replay(cfg: Config, source: DepthSource, poses: PoseBuffer, out_dir: Path, t
         m = mapper.local_map(pose, Header(cfg.transport.drone_id, seq, time.time_ns()))
         save_map(out_dir / "maps" / f"{seq:06d}.npz", m, sample.stamp_ns)
         maps[seq] = m
-        if planner is not None:
-            answered[seq] = planner.propose(m)
-        elif transport is not None:
+        if transport is not None:
             if rate_hz > 0:
                 time.sleep(max(0.0, last_send + 1.0 / rate_hz - time.monotonic()))
             last_send = time.monotonic()
-            transport.publish("map", m)
+            transport.publish(MAP, m)
             c["maps_sent"] += 1
+            if lockstep_s > 0:
+                if not _wait_for_answer(answer, answered, seq, lockstep_s):
+                    c["maps_unanswered"] += 1
         if every > 0 and seq % every == 0:
             save_picture(out_dir / "pictures" / f"{seq:06d}.png", m, answered.get(seq))
-    if transport is not None and planner is None and maps:
+    if transport is not None and maps:
         deadline = time.monotonic() + wait_s
         while time.monotonic() < deadline and max(maps) not in answered:
             time.sleep(0.05)
@@ -265,29 +284,34 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(str(exc)) from None
     buffer = PoseBuffer.from_config(cfg.map)
     tum.start(buffer.add)
-    planner = LocalPlanner(cfg) if args.local else None
     transport = None
+    groundstation: Child | None = None
     groundstation_seen = False
-    if planner is None and not args.no_send:
+    if args.local:
+        transport, groundstation = start_local_groundstation(args, cfg, out_dir)
+        groundstation_seen = True
+    elif not args.no_send:
         from common.transport import Transport
 
         transport = Transport(cfg.transport)
         # the ground station publishes its status twice a second: once one arrives, the routes are up
         # and no map is lost to a session still connecting
-        seen = transport.latest("status", drone_id="groundstation")
+        seen = transport.latest(STATUS, drone_id="groundstation")
         groundstation_seen = args.connect_s > 0 and bool(seen.take(args.connect_s))
         if not groundstation_seen:
             log.warning("no ground station answered within %.1f s: maps are sent anyway, proposals may not come",
                         args.connect_s)
     t0 = time.monotonic()
     try:
-        result = replay(cfg, source, buffer, out_dir, transport, planner, args.every, args.rate_hz, args.wait_s,
-                        b_from_c)
+        result = replay(cfg, source, buffer, out_dir, transport, args.every, args.rate_hz, args.wait_s, b_from_c,
+                        lockstep_s=LOCAL_ANSWER_S if args.local else 0.0)
     finally:
         source.close()
         if transport is not None:
             transport.close()
-    summary = {"log": str(log_path), "poses": str(poses_path), "mode": "local" if planner else
+        if groundstation is not None:
+            stop_nodes([groundstation])
+    summary = {"log": str(log_path), "poses": str(poses_path), "mode": "local" if args.local else
                ("zenoh" if transport else "map-only"), "groundstation_seen": groundstation_seen, "wall_s": round(time.monotonic() - t0, 3), **result.summary()}
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     counters = result.counters

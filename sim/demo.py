@@ -15,12 +15,9 @@ import argparse
 import json
 import logging
 import math
-import os
-import signal
 import socket
-import subprocess
-import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -29,8 +26,19 @@ import numpy as np
 
 from common.cli import add_config_arguments, config_from_args, parse_route
 from common.config import TransportConfig
-from common.messages import Command, Header, Proposals, Status, VehicleState
+from common.messages import (
+    COMMAND,
+    PROPOSALS,
+    SIM_STATE,
+    STATUS,
+    Command,
+    CommandKind,
+    Header,
+    RouteChoice,
+    Status,
+)
 from common.net import free_port
+from common.processes import Child, start_node, stop_nodes
 from common.transport import Transport
 from sim.flight_report import FlightLog, junction_decisions, mission_goal_ne, score_flight, write_picture
 from sim.world import World, save_world
@@ -44,17 +52,10 @@ DEMO_DEFAULTS = ["camera.width_px=424", "camera.height_px=240", "camera.fps=15"]
 
 
 @dataclass
-class Child:
-    name: str
-    proc: subprocess.Popen[bytes]
-    log_path: Path
-
-
-@dataclass
 class Demo:
     out: Path
     world: World
-    route: list[str]
+    route: list[RouteChoice]
     zenoh_port: int
     mavlink_port: int
     overrides: list[str]
@@ -70,28 +71,13 @@ class Demo:
         return args
 
     def start(self, name: str, argv: list[str]) -> Child:
-        log_path = self.out / f"{name}.log"
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        fh = open(log_path, "wb")  # noqa: SIM115 - the child owns it until it exits
-        proc = subprocess.Popen([sys.executable, "-m", "common.cli", *argv, *self.common_args()],
-                                stdout=fh, stderr=subprocess.STDOUT, env=env, start_new_session=True)
-        child = Child(name, proc, log_path)
+        child = start_node(name, [*argv, *self.common_args()], self.out / f"{name}.log")
         self.children.append(child)
-        log.info("started %s (pid %d), log %s", name, proc.pid, log_path)
+        log.info("started %s (pid %d), log %s", name, child.proc.pid, child.log_path)
         return child
 
     def stop_all(self) -> None:
-        """SIGTERM every child by its own PID, then SIGKILL what is left after 5 s."""
-        for c in self.children:
-            if c.proc.poll() is None:
-                c.proc.send_signal(signal.SIGTERM)
-        deadline = time.monotonic() + 5.0
-        for c in self.children:
-            try:
-                c.proc.wait(max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                c.proc.kill()
-                c.proc.wait()
+        stop_nodes(self.children)
 
     def dead_child(self) -> Child | None:
         return next((c for c in self.children if c.proc.poll() is not None), None)
@@ -111,12 +97,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "check that the drone holds in offboard, restart it and check that the flight resumes")
 
 
-def make_world(args: argparse.Namespace, route: list[str]) -> tuple[World, list[str]]:
+def make_world(args: argparse.Namespace, route: list[RouteChoice]) -> tuple[World, list[RouteChoice]]:
     if args.world:
         from sim.world import load_world
 
         world = load_world(args.world)
-        return world, route or list(world.route)
+        return world, route or parse_route(",".join(world.route))
     world = generate_world("maze", seed=args.seed, route=route, width_range_m=(1.6, 2.4), segment_range_m=(5.5, 6.5))
     return world, route
 
@@ -131,10 +117,10 @@ def run(args: argparse.Namespace) -> int:
     demo = Demo(out, world, route, free_port(), free_port(socket.SOCK_DGRAM), list(args.overrides), args.timeout_s)
     flight = FlightLog()
     hub = Transport(TransportConfig(listen=[f"tcp/127.0.0.1:{demo.zenoh_port}"], drone_id=cfg.transport.drone_id))
-    hub.subscribe("sim/state", lambda m: flight.on_state(m) if isinstance(m, VehicleState) else None)
-    hub.subscribe("proposals", lambda m: flight.on_proposals(m) if isinstance(m, Proposals) else None)
+    hub.subscribe(SIM_STATE, flight.on_state)
+    hub.subscribe(PROPOSALS, flight.on_proposals)
     statuses: dict[str, Status] = {}
-    hub.subscribe("status", lambda m: statuses.__setitem__(m.node, m) if isinstance(m, Status) else None)
+    hub.subscribe(STATUS, lambda m: statuses.__setitem__(m.node, m))
     summary_path = out / "onboard-summary.json"
     op = Operator(demo, hub, cfg.transport.drone_id, flight, statuses, args.kill_groundstation_after_m)
     t_start = time.monotonic()
@@ -207,11 +193,11 @@ class Operator:
         self.drill: dict[str, Any] = {}
         self.groundstation: Child | None = None
 
-    def start_groundstation(self, route: list[str]) -> None:
+    def start_groundstation(self, route: Sequence[str]) -> None:
         self.groundstation = self.demo.start("groundstation", ["groundstation", "--route", ",".join(route)])
 
-    def command(self, kind: str, route: list[str] | None = None) -> None:
-        self.hub.publish("command", Command(Header(self.drone, int(time.time()), time.time_ns()), kind, route or []))
+    def command(self, kind: CommandKind, route: list[RouteChoice] | None = None) -> None:
+        self.hub.publish(COMMAND, Command(Header(self.drone, int(time.time()), time.time_ns()), kind, route or []))
 
     def pilot(self) -> Status | None:
         return self.statuses.get("pilot")

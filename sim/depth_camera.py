@@ -1,4 +1,4 @@
-"""Simulated RealSense depth camera: ray casting a `World` with open3d, plus a sensor noise model.
+"""Simulated RealSense depth camera: ray casting a `World` (open3d, `sim.open3d_scene`), plus a sensor noise model.
 
 Pixel (v, u) (row, column) looks along the optical-frame ray ((u - cx) / fx, (v - cy) / fy, 1), the
 librealsense deprojection convention with integer pixel coordinates, and reports its z-depth in
@@ -20,7 +20,6 @@ Random numbers come from pools drawn once per camera, read at a random offset pe
 from __future__ import annotations
 
 import math
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -28,6 +27,7 @@ from numpy.typing import NDArray
 from common.config import CameraConfig
 from common.frames import PoseNED
 from common.realsense import Intrinsics
+from sim.open3d_scene import RaycastScene
 from sim.world import World
 
 PRESET_HFOV_DEG = {"d435": 87.0, "d415": 65.0}
@@ -68,10 +68,8 @@ class DepthCamera:
     """
 
     def __init__(self, world: World, cfg: CameraConfig, body_from_camera: NDArray[np.float64],
-                 nthreads: int = 1, scene: Any = None, min_feature_m: float = 0.3, tile_px: int | None = None) -> None:
-        import open3d as o3d
-
-        self._o3d = o3d
+                 nthreads: int = 1, scene: RaycastScene | None = None, min_feature_m: float = 0.3,
+                 tile_px: int | None = None) -> None:
         self.cfg = cfg
         self.intrinsics = intrinsics_from_config(cfg)
         self.body_from_camera = np.asarray(body_from_camera, dtype=np.float64)
@@ -127,10 +125,8 @@ class DepthCamera:
         rays[:, :3] = origin
         for j in range(3):  # world direction = rot @ (x, y, 1), per component (no BLAS threads)
             rays[:, 3 + j] = x * rot[j, 0] + y * rot[j, 1] + rot[j, 2]
-        hits = self.scene.cast_rays(self._o3d.core.Tensor.from_numpy(rays), nthreads=self.nthreads)
-        z = hits["t_hit"].numpy()
-        n = hits["primitive_normals"].numpy()
-        prim = hits["primitive_ids"].numpy().astype(np.int64)
+        hits = self.scene.cast(rays, self.nthreads)
+        z, n, prim = hits.t_hit, hits.normals, hits.triangle_ids
         hit = np.isfinite(z)
         plane = np.where(hit, self._tri_plane[np.where(hit, prim, 0)], -1)
         dot = n[:, 0] * rays[:, 3] + n[:, 1] * rays[:, 4] + n[:, 2] * rays[:, 5]

@@ -20,6 +20,7 @@ import logging
 import queue
 import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +29,7 @@ import numpy as np
 from common.cli import UserError, add_config_arguments, config_from_args, parse_route
 from common.config import Config
 from common.frames import PoseNED, body_from_camera
-from common.messages import DepthFrame, Header, VehicleState
+from common.messages import POSE, SIM_DEPTH, SIM_STATE, DepthFrame, Header, VehicleState
 from sim.world import World, WorldError, load_world, save_world, world_from_pgm
 from sim.world_gen import KINDS, generate_world
 
@@ -39,7 +40,7 @@ WORLDS_DIR = Path(__file__).parent / "worlds"
 # --------------------------------------------------------------------------- worlds
 
 
-def resolve_world(spec: str, seed: int = 0, route: list[str] | None = None, pgm_resolution_m: float = 0.05,
+def resolve_world(spec: str, seed: int = 0, route: Sequence[str] | None = None, pgm_resolution_m: float = 0.05,
                   flight_height_m: float = 1.0) -> World:
     """A world from a kind name (generated with `seed`), a shipped example name, or a .yaml/.json/.pgm file."""
     try:
@@ -89,7 +90,7 @@ def plot_world(world: World, png: str | Path, height_m: float = 1.0, resolution_
 def _world_from_args(args: argparse.Namespace, cfg: Config) -> World:
     spec = args.world or cfg.sim.world
     seed = cfg.sim.world_seed if args.seed is None else args.seed
-    route = parse_route(args.route) or list(cfg.sim.route)
+    route = parse_route(args.route) or parse_route(",".join(cfg.sim.route))
     return resolve_world(spec, seed, route, cfg.sim.pgm_resolution_m, cfg.map.flight_height_m)
 
 
@@ -152,7 +153,7 @@ class ClosedLoop:
         self._stop = threading.Event()
         self._last_stamp = {"depth": -1, "pose": -1}
 
-    def on_state(self, msg: Any) -> None:
+    def on_state(self, msg: VehicleState) -> None:
         with self._lock:
             self._latest = (msg, time.monotonic())
             self.counts["states"] += 1
@@ -197,7 +198,7 @@ class ClosedLoop:
         k = self.camera.intrinsics
         msg = DepthFrame(Header(self.cfg.transport.drone_id, self.counts["depth"], stamp), depth,
                          k.fx_px, k.fy_px, k.cx_px, k.cy_px, k.depth_scale_m)
-        self.transport.publish("sim/depth", msg)
+        self.transport.publish(SIM_DEPTH, msg)
         self.counts["depth"] += 1
         if self.record_dir is not None:
             self._frames.put((stamp, depth))
@@ -210,7 +211,7 @@ class ClosedLoop:
         est = self.vio.measure(pose, stamp)
         msg = VehicleState(Header(self.cfg.transport.drone_id, self.counts["pose"], stamp), est.position,
                            np.asarray(vel, dtype=np.float64), np.asarray(est.q_wxyz))
-        self.transport.publish("pose", msg)
+        self.transport.publish(POSE, msg)
         self.counts["pose"] += 1
         if self.record_dir is not None:
             self._poses.append((stamp, pose, est))
@@ -219,7 +220,7 @@ class ClosedLoop:
         """Subscribe and simulate until `stop()` or `duration_s`; returns the counters."""
         if not 1.0 <= self.cfg.sim.vio_hz <= 1000.0 or not 1 <= self.cfg.camera.fps <= 120:
             raise UserError("sim.vio_hz must be in 1..1000 and camera.fps in 1..120")
-        self.transport.subscribe("sim/state", self.on_state)
+        self.transport.subscribe(SIM_STATE, self.on_state)
         writer = self._start_writer() if self.record_dir is not None else None
         threads = [threading.Thread(target=self._loop, args=(float(self.cfg.camera.fps), self._depth_step, "depth"),
                                     daemon=True, name="sim-depth"),

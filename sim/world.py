@@ -27,6 +27,7 @@ import yaml
 from numpy.typing import NDArray
 
 from common.frames import PoseNED
+from sim.open3d_scene import RaycastScene
 
 BoolGrid = NDArray[np.bool_]
 FloatArray = NDArray[np.float64]
@@ -127,17 +128,9 @@ class World:
             boxes = np.concatenate([boxes, np.asarray(slabs)], axis=0)
         return _boxes_to_mesh(boxes)
 
-    def raycast_scene(self) -> Any:
-        """An `open3d.t.geometry.RaycastingScene` holding this world (built once per call)."""
-        import open3d as o3d  # heavy import kept local: worlds are used without rendering too
-
-        verts, tris = self.triangle_mesh()
-        mesh = o3d.t.geometry.TriangleMesh()
-        mesh.vertex.positions = o3d.core.Tensor.from_numpy(verts)
-        mesh.triangle.indices = o3d.core.Tensor.from_numpy(tris)
-        scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(mesh)
-        return scene
+    def raycast_scene(self) -> RaycastScene:
+        """A ray-casting scene holding this world (built once per call)."""
+        return RaycastScene(*self.triangle_mesh())
 
     def is_free(self, north_m: float, east_m: float, height_m: float, radius_m: float = 0.0) -> bool:
         """True if a vertical cylinder of `radius_m` at this point touches no box at this height."""

@@ -10,6 +10,7 @@ exact boxes. The same (kind, seed, parameters) always gives the same world. Head
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -82,7 +83,7 @@ def _raster_world(free_rects: list[Rect], params: GenParams, margin_m: float = 0
 # --------------------------------------------------------------------------- corridor networks
 
 
-def _corridor_network(rng: np.random.Generator, exits_per_junction: list[tuple[str, ...]], route: list[str] | None,
+def _corridor_network(rng: np.random.Generator, exits_per_junction: list[tuple[str, ...]], route: Sequence[str] | None,
                       params: GenParams, kind: str, seed: int) -> World:
     """A route through junctions; exits not taken become dead-end side branches."""
     w_lo, w_hi = params.width_range_m
@@ -279,7 +280,7 @@ _JUNCTION_EXITS: dict[str, list[tuple[str, ...]]] = {"L": [("left",), ("right",)
                    "X": [("left", "straight", "right")]}
 
 
-def generate_world(kind: str, seed: int = 0, route: list[str] | None = None, **overrides: Any) -> World:
+def generate_world(kind: str, seed: int = 0, route: Sequence[str] | None = None, **overrides: Any) -> World:
     """A procedural world of `kind` (see KINDS) from `seed`; same inputs -> same world.
 
     `route` (corridor kinds and maze only) forces the choice at each junction, e.g. ["left", "straight"];

@@ -357,7 +357,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         manifest = generate(out, job_cfg, workers=args.workers, scheduler=args.scheduler,
                             progress=not args.no_progress, scheduler_timeout_s=args.scheduler_timeout_s)
-    except (ds.DatasetError, sc.SceneError, lab.GridPathError) as exc:
+    except (ds.DatasetError, sc.SceneError, geo.GridPathError) as exc:
         raise UserError(str(exc)) from None
     except OSError as exc:
         if args.scheduler and ("connect" in str(exc).lower() or "timed out" in str(exc).lower()):

@@ -17,7 +17,7 @@ import math
 import threading
 import time
 from collections import defaultdict
-from typing import Any, Protocol
+from typing import Any, Protocol, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -25,7 +25,20 @@ from numpy.typing import NDArray
 from common.cli import UserError, add_config_arguments, config_from_args, parse_route, stop_on_signals
 from common.config import Config
 from common.frames import GridSpec, WindowPose, grid_to_ned, ned_to_grid
-from common.messages import COMMANDS, Command, Header, LocalMap, Proposals, Status
+from common.messages import (
+    COMMAND,
+    COMMANDS,
+    MAP,
+    PROPOSALS,
+    STATUS,
+    Command,
+    CommandKind,
+    Header,
+    LocalMap,
+    Proposals,
+    RouteChoice,
+    Status,
+)
 from common.transport import Transport
 from groundstation.flight.policy import PolicyParams, PolicyState, choose, usable_proposals
 
@@ -68,10 +81,10 @@ class GroundStation:
         self.policies: defaultdict[str, PolicyState] = defaultdict(PolicyState)
         self.counters: defaultdict[str, int] = defaultdict(int)
         self.seq = 0
-        self._maps = transport.latest("map", drone_id="*")
-        transport.subscribe("command", self.on_command, drone_id="*")
+        self._maps = transport.latest(MAP, drone_id="*")
+        transport.subscribe(COMMAND, self.on_command, drone_id="*")
 
-    def on_command(self, cmd: Any) -> None:
+    def on_command(self, cmd: Command) -> None:
         state = self.policies[cmd.header.drone_id]
         if cmd.kind == "route":
             state.route = list(cmd.route)
@@ -82,7 +95,7 @@ class GroundStation:
             state.desired_yaw_rad = cmd.goal_heading_rad
 
     def step(self, timeout_s: float = 0.2) -> list[Proposals]:
-        maps = [m for m in self._maps.take(timeout_s) if isinstance(m, LocalMap)]
+        maps = self._maps.take(timeout_s)
         self.counters["superseded_maps"] = self._maps.superseded
         now_ns = time.time_ns()
         fresh = []
@@ -115,7 +128,7 @@ class GroundStation:
             msg = Proposals(Header(m.header.drone_id, self.seq, time.time_ns()), m.header.seq, wp_rc.astype(np.float32),
                             wp_ne, np.clip(sc, 0, 1).astype(np.float32), chosen, inference_ms, m.flight_down_m,
                             m.header.stamp_ns)
-            self.transport.publish("proposals", msg)
+            self.transport.publish(PROPOSALS, msg)
             if self.viewer is not None:
                 self.viewer.log(m, msg)
             out.append(msg)
@@ -130,7 +143,7 @@ class GroundStation:
         """Status at HEARTBEAT_HZ from its own thread: pilots hold at once when it stops (a dead ground
         station), not when inference is merely slow."""
         while not stop.wait(1.0 / HEARTBEAT_HZ):
-            self.transport.publish("status", self.status())
+            self.transport.publish(STATUS, self.status())
 
     def run(self, stop: threading.Event) -> None:
         beat = threading.Thread(target=self.heartbeat, args=(stop,), name="gs-heartbeat", daemon=True)
@@ -152,10 +165,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration-s", type=float, default=0.0, help="stop after this long (0 = until Ctrl-C)")
 
 
-def send_command(transport: Transport, drone_id: str, kind: str, route: list[str], heading_rad: float) -> None:
+def send_command(transport: Transport, drone_id: str, kind: CommandKind, route: list[RouteChoice],
+                 heading_rad: float) -> None:
     """Publish a command a few times: a fresh peer's routes take a moment to appear."""
     for seq in range(5):
-        transport.publish("command", Command(Header(drone_id, seq, time.time_ns()), kind, route, heading_rad))
+        transport.publish(COMMAND, Command(Header(drone_id, seq, time.time_ns()), kind, route, heading_rad))
         time.sleep(0.2)
 
 
@@ -170,7 +184,7 @@ def run(args: argparse.Namespace) -> int:
     heading = math.radians(args.heading_deg) if args.heading_deg is not None else None
     with Transport(cfg.transport) as transport:
         if args.send:
-            send_command(transport, drone_id, args.send, route, heading or 0.0)
+            send_command(transport, drone_id, cast(CommandKind, args.send), route, heading or 0.0)
             return 0
         import torch
 

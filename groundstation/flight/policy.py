@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common.frames import turn_class, wrap_angle_rad
-from common.messages import GridChannel, LocalMap
+from common.messages import GridChannel, LocalMap, RouteChoice
 from common.plan_check import check_plan, clearance_map_m, safe_length_m, truncate_polyline
 
 TURN_RAD = {"left": -math.pi / 2, "straight": 0.0, "right": math.pi / 2}
@@ -43,7 +43,7 @@ class Decision:
 
 @dataclass
 class PolicyState:
-    route: list[str] = field(default_factory=list)  # remaining junction choices
+    route: list[RouteChoice] = field(default_factory=list)  # remaining junction choices
     desired_yaw_rad: float | None = None
     goal_heading_rad: float | None = None  # operator's rough goal direction, overrides exploration
     decisions: list[Decision] = field(default_factory=list)

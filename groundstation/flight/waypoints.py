@@ -16,19 +16,14 @@ bearing from the drone, farthest out on ties. One proposal often spills into a s
 proposals often share one, so the ends are chosen jointly: candidates in order of probability
 mass, each head takes its own best candidate that is `separation_cells` from every end already
 taken; a head left without one takes the best free candidate of any head (a way another head saw
-second), else its own best. With a TPNet that has an end head (`train.end_head`, the shipped one since
-generation 6), the patch's bearing is weighted by heat times the head's end map (where TPNet expects the
-way to end) instead of by heat alone. Also tried, with an end head trained on a frozen TPNet (coverage on
-the synthetic / real validation scenes): heat x map 0.863 / 0.731, the end map alone 0.862 / 0.734, the
-end map's peak 0.844 / 0.696.
+second), else its own best. With a TPNet that has an end head (`train.end_head`), the patch's bearing
+is weighted by heat times the head's end map (where TPNet expects the way to end) instead of by heat
+alone.
 A head with no candidate ends at its farthest cell above `fallback_rel_threshold` of its peak. The
 chosen ends get shortest paths, B-spline smoothed to T waypoints: collision-free at that clearance
 by construction; slower than TSNet (milliseconds per scene on a CPU). Proposals with no reachable
-end keep the fallback waypoints. The thresholds were chosen on the validation splits (synthetic, and
-real-map scenes of the maps' validation region; `groundstation/weights/eval.md`). Scored against
-ground truth this rule lifts coverage over the farthest-cell rule on every split; fed uniform
-proposals instead of TPNet's (the map's largest exits) it covers about half the synthetic goals, so
-there the network finds the ways (on the real maps' few corridors the exits alone go far).
+end keep the fallback waypoints. The thresholds are chosen on the validation splits only (how, and
+what else was tried: docs/experiments/).
 
 `repair_colliding` is the cheaper middle way (`planner.waypoints = 'checked'`): TSNet's waypoints
 are kept where they clear every obstacle by the drone radius (`colliding`, the eval's check) and only

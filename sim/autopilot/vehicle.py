@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from common.config import AutopilotConfig
-from common.messages import Header, VehicleState
+from common.messages import SIM_STATE, Header, VehicleState
 from sim.autopilot import dynamics, telemetry
 from sim.autopilot.commander import Commander, LandedState
 from sim.autopilot.link import LinkError, UdpLink, is_loopback, mavlink
@@ -276,6 +276,6 @@ class MockAutopilot:
         self._state_seq += 1
         msg = VehicleState(Header(self._drone_id, self._state_seq, stamp_ns), pos, vel, q)
         try:
-            self._transport.publish("sim/state", msg)
+            self._transport.publish(SIM_STATE, msg)
         except Exception:  # a Zenoh hiccup must not stop the flight controller
             self._counters["state_publish_errors"] += 1

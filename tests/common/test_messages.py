@@ -7,9 +7,16 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from common.messages import (
+    MAP,
+    MAP_CLASSES,
     MAX_PAYLOAD_BYTES,
+    SIM_DEPTH,
+    SIM_STATE,
+    STATUS,
+    TOPICS,
     Command,
     DepthFrame,
+    GridChannel,
     Header,
     LocalMap,
     MessageError,
@@ -187,3 +194,21 @@ class TestRejects:
     def test_garbage_maps_never_crash(self, obj):
         with pytest.raises(MessageError):
             decode(msgpack.packb(obj))
+
+
+class TestTopics:
+    def test_each_topic_once_with_one_type(self) -> None:
+        names = [t.name for t in TOPICS]
+        assert len(set(names)) == len(names)
+        assert MAP.message is LocalMap and STATUS.message is Status and SIM_DEPTH.message is DepthFrame
+
+    def test_keys(self) -> None:
+        assert MAP.key("drone1") == "forkpath/drone1/map"
+        assert SIM_STATE.key("*") == "forkpath/*/sim/state"
+
+
+class TestGridChannel:
+    def test_order_is_the_wire_order(self) -> None:
+        assert [c.name for c in GridChannel] == ["OCCUPIED", "FREE", "UNKNOWN", "TRACK"]
+        assert [int(c) for c in GridChannel] == [0, 1, 2, 3]
+        assert list(range(4))[MAP_CLASSES] == [0, 1, 2]

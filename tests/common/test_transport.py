@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from common.config import ConfigError, TransportConfig
-from common.messages import Header, LocalMap, Status, encode
+from common.messages import MAP, STATUS, Header, LocalMap, Status, encode
 from common.net import free_port, wait_until
-from common.transport import LatestOnly, Transport, key_expr, loopback_pair_configs, zenoh_config
+from common.transport import LatestOnly, Transport, loopback_pair_configs, zenoh_config
 
 
 @pytest.fixture
@@ -28,33 +28,42 @@ def status(seq: int, drone: str = "drone1") -> Status:
 
 def publish_until(a: Transport, got: list, msg_fn, n: int = 1) -> None:
     """Zenoh routes appear asynchronously: publish until the first message arrives."""
-    assert wait_until(lambda: (a.publish("status", msg_fn()), len(got) >= n)[1], 10.0)
+    assert wait_until(lambda: (a.publish(STATUS, msg_fn()), len(got) >= n)[1], 10.0)
 
 
-def test_key_expr():
-    assert key_expr("drone1", "map") == "forkpath/drone1/map"
-    with pytest.raises(ValueError):
-        key_expr("drone1", "nope")
+def test_a_subscriber_gets_only_its_topics_type(pair):
+    # a valid message of another type, sent on the status key, never reaches a status subscriber
+    a, b = pair
+    got: list = []
+    b.subscribe(STATUS, got.append)
+    publish_until(a, got, lambda: status(1))
+    grid = np.zeros((4, 8, 8), np.uint8)
+    grid[2] = 1
+    other = LocalMap(Header("drone1", 2, time.time_ns()), grid, 0.05, 0.0, 0.0, 0.0, -1.0)
+    before = b.rejected["status"]
+    a.publish_raw(STATUS.key("drone1"), encode(other))
+    assert wait_until(lambda: b.rejected["status"] > before, 5.0)
+    assert all(isinstance(m, Status) for m in got)
 
 
 def test_publish_subscribe(pair):
     a, b = pair
     got = []
-    b.subscribe("status", got.append)
+    b.subscribe(STATUS, got.append)
     publish_until(a, got, lambda: status(0))
-    a.publish("status", status(42))
+    a.publish(STATUS, status(42))
     assert wait_until(lambda: any(m.header.seq == 42 for m in got))
 
 
 def test_bad_payload_counted_and_subscriber_survives(pair):
     a, b = pair
     got = []
-    b.subscribe("status", got.append)
+    b.subscribe(STATUS, got.append)
     publish_until(a, got, lambda: status(0))
     a.publish_raw("forkpath/drone1/status", b"\x93garbage")
     a.publish_raw("forkpath/drone1/status", encode(status(1))[:-3])  # truncated
     a.publish_raw("forkpath/drone1/status", encode(status(2, "impostor")))  # id does not match key
-    a.publish("status", status(7))
+    a.publish(STATUS, status(7))
     assert wait_until(lambda: any(m.header.seq == 7 for m in got))
     assert b.rejected["status"] == 3
     assert all(m.header.drone_id == "drone1" for m in got)
@@ -63,23 +72,23 @@ def test_bad_payload_counted_and_subscriber_survives(pair):
 def test_wrong_message_type_for_topic(pair):
     a, _ = pair
     with pytest.raises(ValueError, match="carries"):
-        a.publish("map", status(1))
+        a.publish(MAP, status(1))
 
 
 def test_latest_only_keeps_newest_per_drone(pair):
     a, b = pair
-    box = b.latest("map", drone_id="*")
+    box = b.latest(MAP, drone_id="*")
     grid = np.zeros((4, 8, 8), np.uint8)
     grid[2] = 1
 
     def a_map(seq: int, drone: str) -> LocalMap:
         return LocalMap(Header(drone, seq, 0), grid, 0.05, 0.0, 0.0, 0.0, -1.0)
 
-    assert wait_until(lambda: (a.publish("map", a_map(0, "d1")), box.peek("d1") is not None)[1], 10.0)
+    assert wait_until(lambda: (a.publish(MAP, a_map(0, "d1")), box.peek("d1") is not None)[1], 10.0)
     box.take()
     for seq in range(1, 6):
-        a.publish("map", a_map(seq, "d1"))
-        a.publish("map", a_map(seq, "d2"))
+        a.publish(MAP, a_map(seq, "d1"))
+        a.publish(MAP, a_map(seq, "d2"))
     assert wait_until(lambda: (p := box.peek("d1")) is not None and p.header.seq == 5)
     assert wait_until(lambda: (p := box.peek("d2")) is not None and p.header.seq == 5)
     newest = {m.header.drone_id: m.header.seq for m in box.take()}
@@ -113,7 +122,7 @@ def test_json5_config_file(tmp_path):
     b = Transport(TransportConfig(connect=[f"tcp/127.0.0.1:{port}"]))
     try:
         got = []
-        b.subscribe("status", got.append)
+        b.subscribe(STATUS, got.append)
         publish_until(a, got, lambda: status(0))
     finally:
         a.close()

@@ -146,7 +146,7 @@ class TestGenerate:
                 generate(tmp_path, dataclasses.replace(CFG, **bad), workers=0, progress=False)
 
     def test_label_scene_bad_grid(self) -> None:
-        from groundstation.datagen.labellers import GridPathError
+        from groundstation.flight.geodesic import GridPathError
 
         with pytest.raises(GridPathError):
             label_scene(np.zeros((2, 8, 8), np.uint8), CFG)

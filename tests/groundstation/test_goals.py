@@ -9,7 +9,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from groundstation.datagen import labellers as lab
 from groundstation.datagen.goals import GoalParams, _split_by_bearing, detect_goals
 from groundstation.flight import geodesic as geo
 from groundstation.flight.geodesic import bearing_rad
@@ -78,14 +77,14 @@ class TestDetectGoals:
         np.testing.assert_array_equal(a, b)
 
     def test_bad_grid_raises(self) -> None:
-        with pytest.raises(lab.GridPathError):
+        with pytest.raises(geo.GridPathError):
             detect_goals(np.zeros((3, 128, 128), np.uint8))
-        with pytest.raises(lab.GridPathError):
+        with pytest.raises(geo.GridPathError):
             detect_goals(np.full((4, 16, 16), 7, np.uint8))
 
     def test_drone_inside_a_wall_raises_nothing_silently(self) -> None:
         grid = shapes.corridor()
-        with pytest.raises(lab.GridPathError):
+        with pytest.raises(geo.GridPathError):
             detect_goals(grid, start_rc=(200.0, 5.0))
 
 

@@ -74,11 +74,11 @@ class TestGeodesic:
 
     def test_bad_inputs(self) -> None:
         trav = geo.traversable(shapes.corridor())
-        with pytest.raises(lab.GridPathError):
+        with pytest.raises(geo.GridPathError):
             geo.geodesic_paths(trav, (500.0, 1.0), np.zeros((0, 2)))
-        with pytest.raises(lab.GridPathError):
+        with pytest.raises(geo.GridPathError):
             geo.geodesic_paths(trav, START, np.array([[float("nan"), 3.0]]))
-        with pytest.raises(lab.GridPathError):
+        with pytest.raises(geo.GridPathError):
             geo.geodesic_paths(trav, (64.0, 5.0), np.zeros((0, 2)))  # the drone inside a wall
 
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from common.config import Config
-from common.messages import Command, Header, LocalMap, Proposals
+from common.messages import COMMAND, MAP, PROPOSALS, Command, Header, LocalMap, Proposals
 from common.net import free_port, wait_until
 from common.transport import Transport, loopback_pair_configs
 from groundstation.flight.node import GroundStation, waypoints_to_ned
@@ -54,7 +54,7 @@ def nodes():
 
 def collect(drone_t, drone="drone1"):
     got = []
-    drone_t.subscribe("proposals", got.append, drone_id=drone)
+    drone_t.subscribe(PROPOSALS, got.append, drone_id=drone)
     return got
 
 
@@ -69,9 +69,9 @@ def test_plans_each_map_and_follows_route(nodes):
     gs, drone_t, _ = nodes
     got = collect(drone_t)
     for _ in range(3):
-        drone_t.publish("command", Command(Header("drone1", 1, time.time_ns()), "route", ["right"]))
+        drone_t.publish(COMMAND, Command(Header("drone1", 1, time.time_ns()), "route", ["right"]))
         time.sleep(0.1)
-    assert wait_until(lambda: (drone_t.publish("map", free_map()), len(got) > 0)[1])
+    assert wait_until(lambda: (drone_t.publish(MAP, free_map()), len(got) > 0)[1])
     p: Proposals = got[-1]
     assert p.waypoints_rc.shape == (4, 16, 2)
     assert p.chosen == 2  # right
@@ -83,11 +83,11 @@ def test_plans_each_map_and_follows_route(nodes):
 def test_stale_maps_dropped_and_counted(nodes):
     gs, drone_t, model = nodes
     got = collect(drone_t)
-    assert wait_until(lambda: (drone_t.publish("map", free_map()), len(got) > 0)[1])
+    assert wait_until(lambda: (drone_t.publish(MAP, free_map()), len(got) > 0)[1])
     time.sleep(0.5)  # let the maps still in flight be planned
     before = len(model.batches)
     for seq in range(5):
-        drone_t.publish("map", free_map(seq=seq, stamp_ns=time.time_ns() - 5_000_000_000))
+        drone_t.publish(MAP, free_map(seq=seq, stamp_ns=time.time_ns() - 5_000_000_000))
     assert wait_until(lambda: gs.counters["stale_maps"] >= 1)
     time.sleep(0.3)
     assert len(model.batches) == before  # nothing planned for stale maps
@@ -96,7 +96,7 @@ def test_stale_maps_dropped_and_counted(nodes):
 def test_several_drones(nodes):
     gs, drone_t, _ = nodes
     got_a, got_b = collect(drone_t, "alpha"), collect(drone_t, "bravo")
-    assert wait_until(lambda: (drone_t.publish("map", free_map("alpha")), drone_t.publish("map", free_map("bravo")),
+    assert wait_until(lambda: (drone_t.publish(MAP, free_map("alpha")), drone_t.publish(MAP, free_map("bravo")),
                              len(got_a) > 0 and len(got_b) > 0)[2])
     assert all(p.header.drone_id == "alpha" for p in got_a)
     assert all(p.header.drone_id == "bravo" for p in got_b)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from common.config import CameraConfig
-from common.messages import DepthFrame, Header
+from common.messages import SIM_DEPTH, DepthFrame, Header
 from common.net import wait_until
 from onboard.depth_sources import (
     DepthSample,
@@ -85,7 +85,7 @@ class TestZenoh:
             got: list[DepthSample] = []
 
             def publish_and_read(seq: int) -> bool:
-                a.publish("sim/depth", frame(seq))
+                a.publish(SIM_DEPTH, frame(seq))
                 sample = src.read(0.05)
                 if sample is not None:
                     got.append(sample)
@@ -104,7 +104,7 @@ class TestZenoh:
             src = ZenohDepthSource(b, queue_size=2)
             depth = np.zeros((8, 8), np.uint16)
             seq = iter(range(10**6))
-            assert wait_until(lambda: (a.publish("sim/depth", DepthFrame(Header("drone1", next(seq), 1), depth,
+            assert wait_until(lambda: (a.publish(SIM_DEPTH, DepthFrame(Header("drone1", next(seq), 1), depth,
                                                                          5.0, 5.0, 3.5, 3.5, 0.001)),
                                      src.counters["frames_dropped_slow_consumer"] >= 3)[1])
             assert src.read(1.0) is not None

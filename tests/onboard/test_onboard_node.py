@@ -14,7 +14,19 @@ import pytest
 from common.cli import main
 from common.config import Config
 from common.frames import PoseNED
-from common.messages import DepthFrame, Header, LocalMap, Message, Status, VehicleState
+from common.messages import (
+    MAP,
+    SIM_DEPTH,
+    SIM_STATE,
+    STATUS,
+    DepthFrame,
+    Header,
+    LocalMap,
+    M,
+    Status,
+    Topic,
+    VehicleState,
+)
 from common.net import wait_until
 from common.transport import Transport
 from onboard.depth_sources import PlaybackDepthSource, ZenohDepthSource
@@ -32,8 +44,8 @@ def log_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
-def collect(t: Transport, topic: str) -> list[Message]:
-    got: list[Message] = []
+def collect(t: Transport, topic: Topic[M]) -> list[M]:
+    got: list[M] = []
     t.subscribe(topic, got.append)
     return got
 
@@ -43,11 +55,11 @@ def test_recording_through_the_node_to_a_subscriber(log_dir: Path) -> None:
     cfg.map.publish_hz = 1000.0  # one map per frame, so the count below is exact
     frames = int(json.loads((log_dir / "meta.json").read_text())["frames"])
     with loopback_pair() as (a, b, _):
-        maps = collect(b, "map")
-        statuses = collect(b, "status")
+        maps = collect(b, MAP)
+        statuses = collect(b, STATUS)
         probe = iter(range(1, 10**6))
         # wait until a's publications reach b before the node starts (routes are asynchronous)
-        assert wait_until(lambda: (a.publish("status", Status(Header("drone1", next(probe), 0), "probe", "x")),
+        assert wait_until(lambda: (a.publish(STATUS, Status(Header("drone1", next(probe), 0), "probe", "x")),
                                  len(statuses) > 0)[1])
         node = OnboardNode(cfg, a, PlaybackDepthSource(log_dir / "depth.db3"), TumPoseSource(log_dir / "vio.tum"))
         node.start()
@@ -82,7 +94,7 @@ class SimFeed:
         while not self.stop.is_set():
             now = time.time_ns()
             pose = PoseNED.from_yaw(0.0, 0.0, -1.0, 0.0)  # hovering: the wall stays in one place
-            self.t.publish("sim/state", VehicleState(Header("drone1", k, now), pose.position, np.zeros(3),
+            self.t.publish(SIM_STATE, VehicleState(Header("drone1", k, now), pose.position, np.zeros(3),
                                                      np.asarray(pose.q_wxyz)))
             if k % 3 == 0:
                 seq += 1
@@ -92,7 +104,7 @@ class SimFeed:
                     depth = np.zeros((240, 424), np.uint16) if seq % (2 * self.bad_every) else np.zeros_like(depth)
                 if self.bad_every and seq % (self.bad_every + 2) == 0:
                     stamp = now - 500_000_000  # half a second in the past: out of order
-                self.t.publish("sim/depth", DepthFrame(Header("drone1", seq, stamp), depth, INTR.fx_px,
+                self.t.publish(SIM_DEPTH, DepthFrame(Header("drone1", seq, stamp), depth, INTR.fx_px,
                                                        INTR.fy_px, INTR.cx_px, INTR.cy_px, 0.001))
                 self.sent += 1
             k += 1
@@ -102,11 +114,11 @@ class SimFeed:
 def test_simulator_sources_over_zenoh_with_bad_frames() -> None:
     cfg = Config()
     with loopback_pair() as (a, b, _):
-        maps = collect(a, "map")
+        maps = collect(a, MAP)
         # every 3rd frame bad (alternately the wrong size and all zeros), every 5th out of order
         feed = SimFeed(a, bad_every=3)
         feed.thread.start()
-        node = OnboardNode(cfg, b, ZenohDepthSource(b), ZenohPoseSource(b, "sim/state"))
+        node = OnboardNode(cfg, b, ZenohDepthSource(b), ZenohPoseSource(b, SIM_STATE))
         node.start()
         try:
             assert wait_until(lambda: len(maps) >= 5 and node.counters["frames_wrong_size"] >= 1

@@ -30,7 +30,7 @@ def pilot(**kw) -> Pilot:
 
 def test_follows_accepted_plan_at_limited_speed():
     p = pilot(max_speed_m_s=0.8)
-    assert p.on_proposals(plan(), 0) == ""
+    assert p.on_proposals(plan(), 0).ok
     sps = [p.setpoint(int(t * S)) for t in np.arange(0.0, 0.9, 0.05)]
     assert p.mode == Mode.FOLLOW
     assert sps[-1].north_m > 0.2
@@ -44,9 +44,9 @@ def test_refuses_plan_through_obstacle_in_latest_map():
     m.grid[0, 10:14, :] = 1  # a wall 1 m ahead, across the window
     m.grid[1, 10:14, :] = 0
     p.on_map(m)
-    reason = p.on_proposals(plan(), 0)
-    assert reason.startswith("unsafe")
-    assert p.counters["plans_refused"] == 1
+    verdict = p.on_proposals(plan(), 0)
+    assert not verdict.ok and verdict.code == "unsafe" and "obstacle" in verdict.reason
+    assert p.counters["plans_refused"] == 1 and p.counters["refused_unsafe"] == 1
     assert p.mode == Mode.HOLD
     sp = p.setpoint(S // 10)
     assert (sp.north_m, sp.east_m, sp.north_m_s) == (0.0, 0.0, 0.0)
@@ -54,10 +54,10 @@ def test_refuses_plan_through_obstacle_in_latest_map():
 
 def test_refuses_stale_and_unchosen_plans():
     p = pilot(max_plan_age_s=1.0)
-    assert p.on_proposals(plan(map_stamp_ns=1), 3 * S).startswith("stale")
-    assert p.on_proposals(plan(chosen=-1), 0).startswith("no_choice")
+    assert p.on_proposals(plan(map_stamp_ns=1), 3 * S).code == "stale"
+    assert p.on_proposals(plan(chosen=-1), 0).code == "no_choice"
     q = Pilot(PilotConfig(), -1.0, np.zeros(2), 0.0, 0)
-    assert q.on_proposals(plan(), 0).startswith("no_map")
+    assert q.on_proposals(plan(), 0).code == "no_map"
 
 
 def test_no_fresh_plan_holds_but_keeps_streaming():
@@ -72,7 +72,7 @@ def test_no_fresh_plan_holds_but_keeps_streaming():
     assert held.north_m_s == 0.0
     later = p.setpoint(5 * S)
     assert later.north_m == held.north_m  # still streaming the same hold setpoint
-    assert p.on_proposals(plan(end_ne=(3.0, 0.0)), 5 * S) == ""  # a fresh plan resumes the flight
+    assert p.on_proposals(plan(end_ne=(3.0, 0.0)), 5 * S).ok  # a fresh plan resumes the flight
     assert p.mode == Mode.FOLLOW
 
 
@@ -91,9 +91,9 @@ def test_operator_hold_resume_land():
     p.on_proposals(plan(), 0)
     p.on_command(Command(Header("drone1", 1, 0), "hold"))
     assert p.mode == Mode.PAUSED
-    assert p.on_proposals(plan(), 0).startswith("paused")
+    assert p.on_proposals(plan(), 0).code == "paused"
     p.on_command(Command(Header("drone1", 2, 0), "resume"))
-    assert p.on_proposals(plan(), 0) == ""
+    assert p.on_proposals(plan(), 0).ok
     p.on_command(Command(Header("drone1", 3, 0), "land"))
     assert p.mode == Mode.LAND
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from common.frames import PoseNED, quat_from_euler
-from common.messages import Header, VehicleState
+from common.messages import MAP, POSE, Header, VehicleState
 from common.net import wait_until
 from onboard.pose_buffer import PoseBuffer
 from onboard.pose_sources import MavsdkPoseSource, PoseSourceError, TumPoseSource, ZenohPoseSource
@@ -53,12 +53,12 @@ def test_missing_tum_file(tmp_path: Path) -> None:
 def test_zenoh_vio_topic_feeds_the_buffer() -> None:
     with loopback_pair() as (a, b, _):
         buf = PoseBuffer()
-        ZenohPoseSource(b, "pose").start(buf.add)
+        ZenohPoseSource(b, POSE).start(buf.add)
         k = iter(range(1, 10**6))
 
         def send() -> bool:
             n = next(k)
-            a.publish("pose", VehicleState(Header("drone1", n, n * 10_000_000), np.array([0.01 * n, 0.0, -1.0]),
+            a.publish(POSE, VehicleState(Header("drone1", n, n * 10_000_000), np.array([0.01 * n, 0.0, -1.0]),
                                            np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0])))
             return len(buf) >= 3
 
@@ -68,7 +68,7 @@ def test_zenoh_vio_topic_feeds_the_buffer() -> None:
 
 def test_zenoh_rejects_unknown_topic() -> None:
     with pytest.raises(PoseSourceError):
-        ZenohPoseSource(object(), "map")
+        ZenohPoseSource(object(), MAP)  # type: ignore[arg-type]
 
 
 def test_mavsdk_telemetry_poses_from_a_mavlink_autopilot() -> None:

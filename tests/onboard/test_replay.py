@@ -14,7 +14,7 @@ import pytest
 
 from common.cli import main
 from common.config import TransportConfig
-from common.messages import Header, LocalMap, Message, Proposals, Status
+from common.messages import MAP, PROPOSALS, STATUS, Header, LocalMap, Message, Proposals, Status
 from common.net import wait_until
 from common.transport import Transport
 
@@ -69,17 +69,17 @@ def test_full_path_through_zenoh_to_a_ground_station(log_dir: Path, tmp_path: Pa
         assert isinstance(msg, LocalMap)
         maps.append(msg)
         wp = np.tile(np.array([[64.0, 64.0], [32.0, 64.0]], np.float32), (4, 1, 1))
-        gs.publish("proposals", Proposals(Header("drone1", len(maps), time.time_ns()), msg.header.seq, wp, wp,
+        gs.publish(PROPOSALS, Proposals(Header("drone1", len(maps), time.time_ns()), msg.header.seq, wp, wp,
                                           np.full(4, 0.5, np.float32), 0, 1.0, msg.flight_down_m, msg.header.stamp_ns))
 
-    gs.subscribe("map", answer, drone_id="drone1")
+    gs.subscribe(MAP, answer, drone_id="drone1")
     stop = False
 
     def heartbeat() -> None:
         seq = 0
         while not stop:
             seq += 1
-            gs.publish("status", Status(Header("groundstation", seq, time.time_ns()), "groundstation", "planning"))
+            gs.publish(STATUS, Status(Header("groundstation", seq, time.time_ns()), "groundstation", "planning"))
             time.sleep(0.1)
 
     beat = threading.Thread(target=heartbeat, daemon=True)

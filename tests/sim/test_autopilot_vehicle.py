@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from common.config import AutopilotConfig
-from common.messages import VehicleState
+from common.messages import SIM_STATE, VehicleState
 from common.transport import Transport, loopback_pair_configs
 from sim.autopilot import AutopilotError, MockAutopilot
 from sim.autopilot.client import MavlinkClient
@@ -84,7 +84,7 @@ class TestLinksAndState:
         pub_cfg, sub_cfg = loopback_pair_configs(free_tcp_port())
         with Transport(pub_cfg) as pub, Transport(sub_cfg) as sub:
             got: list[VehicleState] = []
-            sub.subscribe("sim/state", lambda m: got.append(m) if isinstance(m, VehicleState) else None)
+            sub.subscribe(SIM_STATE, got.append)
             client = MavlinkClient()
             ap = MockAutopilot(AutopilotConfig(onboard_port=client.port, state_hz=50.0), transport=pub)
             ap.set_initial_pose([1.0, 2.0, 0.0], 0.0)

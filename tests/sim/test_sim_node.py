@@ -13,7 +13,7 @@ import pytest
 from common.cli import main
 from common.config import Config
 from common.frames import PoseNED, body_from_camera
-from common.messages import DepthFrame, Header, VehicleState
+from common.messages import POSE, SIM_DEPTH, SIM_STATE, DepthFrame, Header, VehicleState
 from common.net import free_port as _free_port
 from common.realsense import Playback
 from common.transport import Transport, loopback_pair_configs
@@ -91,8 +91,8 @@ def test_closed_loop_over_zenoh(tmp_path: Path) -> None:
     depth: list[DepthFrame] = []
     poses: list[VehicleState] = []
     with Transport(test_cfg) as tester, Transport(sim_transport_cfg) as sim_transport:
-        tester.subscribe("sim/depth", lambda m: depth.append(m))  # type: ignore[arg-type]
-        tester.subscribe("pose", lambda m: poses.append(m))  # type: ignore[arg-type]
+        tester.subscribe(SIM_DEPTH, lambda m: depth.append(m))  # type: ignore[arg-type]
+        tester.subscribe(POSE, lambda m: poses.append(m))  # type: ignore[arg-type]
         loop = ClosedLoop(cfg, world, sim_transport, record_dir=tmp_path / "rec")
         runner = threading.Thread(target=loop.run, kwargs={"duration_s": 60.0})
         runner.start()
@@ -103,7 +103,7 @@ def test_closed_loop_over_zenoh(tmp_path: Path) -> None:
             while (len(depth) < 3 or len(poses) < 10) and time.monotonic() < deadline:
                 state = VehicleState(Header("drone1", i, stamp0 + i * 20_000_000), truth.position, np.zeros(3),
                                      np.asarray(truth.q_wxyz))
-                tester.publish("sim/state", state)
+                tester.publish(SIM_STATE, state)
                 i += 1
                 time.sleep(0.02)
         finally:

@@ -1,0 +1,55 @@
+"""Child nodes: `forkpath` commands started as processes of their own and stopped by their own PID.
+
+Used by the commands that run several nodes on one machine (`forkpath demo`, `forkpath replay --local`).
+A child gets its own session (a Ctrl-C in the terminal reaches the parent, which stops its children in
+order) and writes its output to a log file.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+
+@dataclass
+class Child:
+    name: str
+    proc: subprocess.Popen[bytes]
+    log_path: Path
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def log_tail(self, n_lines: int = 5) -> str:
+        try:
+            return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-n_lines:])
+        except OSError:
+            return ""
+
+
+def start_node(name: str, argv: list[str], log_path: Path) -> Child:
+    """Start `forkpath ARGV...` with this interpreter; its stdout and stderr go to log_path."""
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    with open(log_path, "wb") as fh:  # the child keeps its own copy of the descriptor
+        proc = subprocess.Popen([sys.executable, "-m", "common.cli", *argv], stdout=fh, stderr=subprocess.STDOUT,
+                                env=env, start_new_session=True)
+    return Child(name, proc, log_path)
+
+
+def stop_nodes(children: list[Child], grace_s: float = 5.0) -> None:
+    """SIGTERM every child still running, by its own PID; SIGKILL what is left after grace_s."""
+    for c in children:
+        if c.alive():
+            c.proc.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + grace_s
+    for c in children:
+        try:
+            c.proc.wait(max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            c.proc.kill()
+            c.proc.wait()
