@@ -314,15 +314,49 @@ def dump_config(cfg: Any) -> str:
         obj = getattr(cfg, section.name)
         lines.append(f"[{section.name}]")
         for f in dataclasses.fields(obj):
-            value = getattr(obj, f.name)
-            if isinstance(value, bool):
-                text = "true" if value else "false"
-            elif isinstance(value, str):
-                text = '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
-            elif isinstance(value, list):
-                text = "[" + ", ".join(f'"{v}"' if isinstance(v, str) else str(v) for v in value) + "]"
-            else:
-                text = repr(value)
-            lines.append(f"{f.name} = {text}  # {f.metadata.get('why', '')}")
+            lines.append(f"{f.name} = {_toml_value(getattr(obj, f.name))}  # {f.metadata.get('why', '')}")
         lines.append("")
     return "\n".join(lines)
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    return repr(value)
+
+
+REFERENCE_HEADER = """# Configuration
+
+Every node reads the same typed config (`common/config.py`): built-in defaults, then an optional TOML
+file (`--config FILE.toml`), then `--set section.key=value` overrides (values are TOML literals:
+`--set "transport.connect=['tcp/192.168.1.10:7447']"`). Unknown sections or keys, wrong types and values
+outside a field's choices are one-line errors. `forkpath <command> --print-config` prints the effective
+config as TOML, every field with its reason.
+
+This page is generated from the defaults: `python -m common.config > docs/configuration.md`.
+"""
+
+
+def reference_markdown(cfg: Any | None = None) -> str:
+    """Every section and key with its default, choices and reason, as the markdown of docs/configuration.md."""
+    cfg = Config() if cfg is None else cfg
+    lines = [REFERENCE_HEADER]
+    for section in dataclasses.fields(cfg):
+        lines += [f"## [{section.name}]", "", "| key | default | meaning |", "|---|---|---|"]
+        for f in dataclasses.fields(getattr(cfg, section.name)):
+            why = f.metadata.get("why", "").replace("|", "\\|")
+            choices = CHOICES.get((section.name, f.name))
+            if choices:
+                why += " (one of " + ", ".join(f"`{c}`" for c in choices) + ")"
+            default = _toml_value(getattr(getattr(cfg, section.name), f.name)).replace("|", "\\|")
+            lines.append(f"| `{f.name}` | `{default}` | {why} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    print(reference_markdown(), end="")

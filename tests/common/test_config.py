@@ -60,3 +60,13 @@ def test_dump_round_trips(tmp_path):
     path = tmp_path / "dump.toml"
     path.write_text(text)
     assert load_config(path) == cfg
+
+
+def test_docs_configuration_page_is_generated_from_the_defaults() -> None:
+    from pathlib import Path
+
+    from common.config import reference_markdown
+
+    page = Path(__file__).resolve().parents[2] / "docs" / "configuration.md"
+    assert page.read_text() == reference_markdown(), "regenerate: python -m common.config > docs/configuration.md"
+    assert "| `threads` |" in page.read_text() and "(one of `tsnet`, `checked`, `geodesic`)" in page.read_text()
