@@ -454,6 +454,246 @@ def _train_mode(model: nn.Module, cfg: TrainConfig) -> None:
         model.train()
 
 
+@dataclass
+class Progress:
+    """Where a run is: saved in last.pt and restored by --resume."""
+
+    epoch: int = 0
+    step: int = 0
+    batch_in_epoch: int = 0
+    elapsed_before_s: float = 0.0
+    best_val: float = math.inf
+
+
+@dataclass
+class Run:
+    """Everything one training run holds, built by `_start_run`."""
+
+    kind: str
+    cfg: TrainConfig
+    train_set: Split
+    val_set: Split
+    grid: dict[str, Any]
+    device: torch.device
+    d: Dist
+    model: nn.Module
+    net: nn.Module  # the model, or its DDP wrapper
+    optimizer: torch.optim.Optimizer
+    model_config: dict[str, Any]
+    progress: Progress
+    teacher: nn.Module | None  # TSNet's TPNet (train.tsnet_tpnet)
+    radius_cells: int  # path widening left to do per batch (0 once the targets are widened up front)
+    steps_per_epoch: int
+    total_steps: int
+    t_start: float
+    out_dir: Path
+    loss_weights: TPNetLossWeights
+    metrics: dict[str, Any] = dataclasses.field(default_factory=dict)
+    last_save: float = 0.0
+
+    @property
+    def last_path(self) -> Path:
+        return self.out_dir / "last.pt"
+
+    def progress_of(self, step: int) -> float:
+        """Share of the run done: by steps, or by wall time when train.time_budget_s runs out first."""
+        p = step / self.total_steps
+        if self.cfg.time_budget_s > 0:
+            p = max(p, (time.monotonic() - self.t_start) / self.cfg.time_budget_s)
+        return p
+
+    def checkpoint(self, with_optimizer: bool) -> dict[str, Any]:
+        pr = self.progress
+        c: dict[str, Any] = {
+            "format": checkpoints.FORMAT, "kind": self.kind, "model_config": self.model_config,
+            "state_dict": self.model.state_dict(), "grid": self.grid, "n_waypoints": int(self.train_set.waypoints.shape[2]),
+            "train_config": dataclasses.asdict(self.cfg), "epoch": pr.epoch, "step": pr.step,
+            "elapsed_s": time.monotonic() - self.t_start, "metrics": self.metrics, "best_val": pr.best_val,
+            "train_samples": len(self.train_set), "world_size": self.d.world,
+        }
+        if with_optimizer:
+            c["optimizer"] = self.optimizer.state_dict()
+            c["batch_in_epoch"] = pr.batch_in_epoch
+        return c
+
+    def save_last(self) -> None:
+        checkpoints.save(self.last_path, self.checkpoint(True))
+        self.last_save = time.monotonic()
+
+
+def _restore(kind: str, cfg: TrainConfig, model: nn.Module, optimizer: torch.optim.Optimizer,
+             model_config: dict[str, Any], last_path: Path, resume: bool, main: bool) -> Progress:
+    """--resume's progress and weights from last.pt, else train.init_from's weights (if any) and a fresh start."""
+    if not (resume and last_path.is_file()):
+        if resume and main:
+            log.info("--resume: no %s yet, starting fresh", last_path)
+        if cfg.init_from:
+            model.load_state_dict(_init_state(kind, cfg, model_config, model.state_dict()))
+        return Progress()
+    ckpt = checkpoints.load(last_path, kind)
+    if ckpt["model_config"] != model_config:
+        raise UserError(f"--resume: {last_path} was trained with {ckpt['model_config']}, config now gives {model_config}")
+    model.load_state_dict(ckpt["state_dict"])
+    optimizer.load_state_dict(ckpt["optimizer"])
+    if main:
+        log.info("resumed %s at epoch %d step %d", last_path, ckpt["epoch"], ckpt["step"])
+    return Progress(ckpt["epoch"], ckpt["step"], ckpt["batch_in_epoch"], ckpt["elapsed_s"], ckpt.get("best_val", math.inf))
+
+
+def _tsnet_teacher(kind: str, cfg: TrainConfig, device: torch.device) -> nn.Module | None:
+    """The TPNet whose proposals TSNet learns on (train.tsnet_tpnet), or None."""
+    if kind == "tsnet" and cfg.tsnet_targets == "geodesic" and not cfg.tsnet_tpnet:
+        raise UserError("train.tsnet_targets='geodesic' plans paths in TPNet's proposals: set train.tsnet_tpnet")
+    if kind != "tsnet" or not cfg.tsnet_tpnet:
+        return None
+    teacher, _ = checkpoints.load_model(cfg.tsnet_tpnet, "tpnet")
+    return teacher.to(device)
+
+
+def _widen_targets(kind: str, cfg: TrainConfig, train_set: Split) -> tuple[Split, int]:
+    """TPNet's path masks widened once, not every step (max-pooling is slow on CPU); returns the radius left."""
+    radius = cfg.path_radius_cells
+    if kind != "tpnet" or radius <= 0:
+        return train_set, radius
+    widened = torch.cat([dilate_paths(train_set.path_masks[i : i + 256], radius).to(torch.uint8)
+                         for i in range(0, len(train_set), 256)])
+    return dataclasses.replace(train_set, path_masks=widened), 0
+
+
+def _start_run(kind: str, cfg: TrainConfig, train_set: Split, val_set: Split, grid: dict[str, Any],
+               resume: bool) -> Run:
+    """Device, process group, model (initialised, restored or widened), optimizer, teacher and schedule."""
+    device = resolve_device(cfg.device)
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+    d = setup_distributed(device)
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
+    out_dir = Path(cfg.out)
+    model_config = model_config_for(kind, cfg, grid, int(train_set.waypoints.shape[2]))
+    torch.manual_seed(cfg.seed)  # identical initial weights on every rank
+    model = checkpoints.build_model(kind, model_config)
+    if cfg.freeze_trunk:
+        _freeze_trunk(kind, cfg, model)
+    optimizer = make_optimizer(cfg, model)
+    progress = _restore(kind, cfg, model, optimizer, model_config, out_dir / "last.pt", resume, d.main)
+    model.to(device)  # in place: the optimizer keeps the same parameters
+    teacher = _tsnet_teacher(kind, cfg, device)
+    train_set, radius = _widen_targets(kind, cfg, train_set)
+    net: nn.Module = model
+    if d.world > 1:
+        net = nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+    _train_mode(model, cfg)
+    steps_per_epoch = len(train_set) // d.world // cfg.batch_size
+    if steps_per_epoch == 0:
+        raise UserError(f"{len(train_set)} training samples are fewer than one batch of {cfg.batch_size} per process")
+    total_steps = steps_per_epoch * cfg.epochs
+    if cfg.max_steps > 0:
+        total_steps = min(total_steps, cfg.max_steps)
+    if d.main:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    return Run(kind, cfg, train_set, val_set, grid, device, d, model, net, optimizer, model_config, progress, teacher,
+               radius, steps_per_epoch, total_steps, time.monotonic() - progress.elapsed_before_s, out_dir,
+               _loss_weights(cfg), last_save=time.monotonic())
+
+
+def _step_loss(r: Run, batch: dict[str, torch.Tensor], p: float, aug: torch.Generator,
+               wins: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+    """One batch's loss (and its parts, for the log); TPNet's head wins are added to `wins`."""
+    cfg = r.cfg
+    if r.kind == "tpnet":
+        eps = wta_epsilon(p, cfg.wta_eps_start, cfg.wta_eps_end)
+        out = r.net(batch["grids"].float())
+        targets = dilate_paths(batch["path_masks"], r.radius_cells)
+        loss, parts = tpnet_loss(out, batch["grids"][:, GridChannel.OCCUPIED], targets, batch["n_goals"], eps,
+                                 r.loss_weights, aug, cfg.mcl, batch["waypoints"][:, :, -1])
+        wins += head_win_counts(parts["winners"], cfg.k).cpu()
+        return loss, {k: float(v) for k, v in parts.items() if k != "winners"}
+    x, target = tsnet_inputs(batch, aug, True, r.teacher, cfg.tsnet_tpnet_share, cfg.path_radius_cells,
+                             cfg.tsnet_targets)
+    return waypoint_loss(r.net(x), target, r.grid["rows"], r.grid["cols"]), {}
+
+
+def _train_epoch(r: Run, show_progress: bool,
+                 on_step: Callable[[int, float], None] | None) -> tuple[dict[str, float], int, torch.Tensor, bool]:
+    """The rest of the current epoch (from batch_in_epoch); returns loss sums, batches done, head wins and
+    whether the run is over (steps or time budget)."""
+    cfg, d, pr = r.cfg, r.d, r.progress
+    gen = torch.Generator().manual_seed(cfg.seed * 100_003 + pr.epoch)  # same order on every rank
+    order = torch.randperm(len(r.train_set), generator=gen)[: r.steps_per_epoch * d.world * cfg.batch_size]
+    local = order[d.rank :: d.world]
+    aug = torch.Generator().manual_seed(cfg.seed * 7919 + pr.epoch * 31 + d.rank)
+    sums: dict[str, float] = {}
+    n_done = 0
+    wins = torch.zeros(cfg.k, dtype=torch.long)
+    bar = tqdm(range(pr.batch_in_epoch, r.steps_per_epoch), desc=f"{r.kind} epoch {pr.epoch}",
+               disable=not (show_progress and d.main), mininterval=5.0, leave=False)
+    over = False
+    for b_i in bar:
+        batch = _batch(r.train_set, local[b_i * cfg.batch_size : (b_i + 1) * cfg.batch_size], r.device)
+        if cfg.flip:
+            batch = _flip(batch, r.grid["cols"], aug)
+        p = r.progress_of(pr.step)
+        for group in r.optimizer.param_groups:
+            group["lr"] = cfg.lr * lr_factor(cfg, pr.step, p)
+        loss, part_values = _step_loss(r, batch, p, aug, wins)
+        if not torch.isfinite(loss):
+            raise RuntimeError(f"{r.kind}: loss is {float(loss)} at step {pr.step}; lower train.lr")
+        r.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        r.optimizer.step()
+        pr.step += 1
+        pr.batch_in_epoch = b_i + 1
+        n_done += 1
+        for k_, v in {"loss": loss.item(), **part_values}.items():
+            sums[k_] = sums.get(k_, 0.0) + v
+        bar.set_postfix(loss=f"{sums['loss'] / n_done:.4f}", refresh=False)
+        if on_step is not None:
+            on_step(pr.step, loss.item())
+        over_time = (cfg.time_budget_s > 0 and time.monotonic() - r.t_start >= cfg.time_budget_s) or pr.step >= r.total_steps
+        if _any_rank(over_time, d):
+            over = True
+            break
+        if d.main and time.monotonic() - r.last_save >= cfg.checkpoint_every_s:
+            r.save_last()
+    bar.close()
+    return sums, n_done, wins, over
+
+
+def _end_epoch(r: Run, sums: dict[str, float], n_done: int, wins: torch.Tensor) -> None:
+    """Validate, log one metrics line, keep best.pt (rank 0); move to the next epoch when this one is done;
+    save last.pt."""
+    cfg, d, pr = r.cfg, r.d, r.progress
+    epoch_complete = pr.batch_in_epoch >= r.steps_per_epoch
+    if d.main:
+        if r.kind == "tpnet":
+            val = validate_tpnet(r.model, r.val_set, cfg)
+        else:
+            val = validate_tsnet(r.model, r.val_set, cfg, r.grid, r.teacher)
+        _train_mode(r.model, cfg)
+        r.metrics = {
+            "epoch": pr.epoch, "step": pr.step, "elapsed_s": round(time.monotonic() - r.t_start, 1),
+            "lr": r.optimizer.param_groups[0]["lr"],
+            **{f"train_{k_}": v / max(1, n_done) for k_, v in sums.items()},
+            **val,
+        }
+        if r.kind == "tpnet":
+            r.metrics["train_head_wins"] = wins.tolist()
+            r.metrics["wta_epsilon"] = wta_epsilon(r.progress_of(pr.step), cfg.wta_eps_start, cfg.wta_eps_end)
+        with (r.out_dir / "metrics.jsonl").open("a") as fh:
+            fh.write(json.dumps(r.metrics) + "\n")
+        log.info("%s", json.dumps(r.metrics))
+        if val["val_loss"] < pr.best_val:
+            pr.best_val = val["val_loss"]
+            checkpoints.save(r.out_dir / "best.pt", r.checkpoint(False))
+    if epoch_complete:
+        pr.epoch, pr.batch_in_epoch = pr.epoch + 1, 0
+    if d.main:
+        r.save_last()
+    if d.world > 1:
+        dist.barrier()
+
+
 def train(
     kind: str,
     cfg: TrainConfig,
@@ -465,169 +705,12 @@ def train(
     on_step: Callable[[int, float], None] | None = None,
 ) -> dict[str, Any]:
     """Train `kind` ('tpnet' | 'tsnet') into cfg.out; returns the last validation metrics."""
-    device = resolve_device(cfg.device)
-    if device.type == "cuda":
-        torch.cuda.set_device(device)
-    d = setup_distributed(device)
-    if cfg.threads > 0:
-        torch.set_num_threads(cfg.threads)
-    out_dir = Path(cfg.out)
-    n_waypoints = int(train_set.waypoints.shape[2])
-    model_config = model_config_for(kind, cfg, grid, n_waypoints)
-    torch.manual_seed(cfg.seed)  # identical initial weights on every rank
-    model = checkpoints.build_model(kind, model_config)
-    if cfg.freeze_trunk:
-        _freeze_trunk(kind, cfg, model)
-    optimizer = make_optimizer(cfg, model)
-    epoch, step, batch_in_epoch, elapsed_before, best_val = 0, 0, 0, 0.0, math.inf
-    last_path, best_path = out_dir / "last.pt", out_dir / "best.pt"
-    if cfg.init_from and not (resume and last_path.is_file()):
-        model.load_state_dict(_init_state(kind, cfg, model_config, model.state_dict()))
-    model.to(device)  # in place: the optimizer keeps the same parameters
-    if resume and last_path.is_file():
-        ckpt = checkpoints.load(last_path, kind)
-        if ckpt["model_config"] != model_config:
-            raise UserError(f"--resume: {last_path} was trained with {ckpt['model_config']}, config now gives {model_config}")
-        model.load_state_dict(ckpt["state_dict"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        epoch, step, batch_in_epoch = ckpt["epoch"], ckpt["step"], ckpt["batch_in_epoch"]
-        elapsed_before, best_val = ckpt["elapsed_s"], ckpt.get("best_val", math.inf)
-        if d.main:
-            log.info("resumed %s at epoch %d step %d", last_path, epoch, step)
-    elif resume and d.main:
-        log.info("--resume: no %s yet, starting fresh", last_path)
-    tpnet_teacher: nn.Module | None = None
-    if kind == "tsnet" and cfg.tsnet_targets == "geodesic" and not cfg.tsnet_tpnet:
-        raise UserError("train.tsnet_targets='geodesic' plans paths in TPNet's proposals: set train.tsnet_tpnet")
-    if kind == "tsnet" and cfg.tsnet_tpnet:
-        tpnet_teacher, _ = checkpoints.load_model(cfg.tsnet_tpnet, "tpnet")
-        tpnet_teacher.to(device)
-    radius = cfg.path_radius_cells
-    if kind == "tpnet" and radius > 0:  # widen the targets once, not every step (max-pooling is slow on CPU)
-        widened = torch.cat([dilate_paths(train_set.path_masks[i : i + 256], radius).to(torch.uint8)
-                             for i in range(0, len(train_set), 256)])
-        train_set = dataclasses.replace(train_set, path_masks=widened)
-        radius = 0
-    net: nn.Module = model
-    if d.world > 1:
-        net = nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
-    _train_mode(model, cfg)
-
-    steps_per_epoch = len(train_set) // d.world // cfg.batch_size
-    if steps_per_epoch == 0:
-        raise UserError(f"{len(train_set)} training samples are fewer than one batch of {cfg.batch_size} per process")
-    total_steps = steps_per_epoch * cfg.epochs
-    if cfg.max_steps > 0:
-        total_steps = min(total_steps, cfg.max_steps)
-    weights = _loss_weights(cfg)
-    t_start = time.monotonic() - elapsed_before
-    last_save = time.monotonic()
-    metrics_path = out_dir / "metrics.jsonl"
-    if d.main:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    metrics: dict[str, Any] = {}
-
-    def progress_of(s: int) -> float:
-        p = s / total_steps
-        if cfg.time_budget_s > 0:
-            p = max(p, (time.monotonic() - t_start) / cfg.time_budget_s)
-        return p
-
-    def checkpoint(with_optimizer: bool, extra: dict[str, Any]) -> dict[str, Any]:
-        c: dict[str, Any] = {
-            "format": checkpoints.FORMAT, "kind": kind, "model_config": model_config,
-            "state_dict": model.state_dict(), "grid": grid, "n_waypoints": n_waypoints,
-            "train_config": dataclasses.asdict(cfg), "epoch": epoch, "step": step,
-            "elapsed_s": time.monotonic() - t_start, "metrics": metrics, "best_val": best_val,
-            "train_samples": len(train_set), "world_size": d.world,
-        }
-        if with_optimizer:
-            c["optimizer"] = optimizer.state_dict()
-        c.update(extra)
-        return c
-
-    stop = False
-    while epoch < cfg.epochs and not stop:
-        gen = torch.Generator().manual_seed(cfg.seed * 100_003 + epoch)  # same order on every rank
-        order = torch.randperm(len(train_set), generator=gen)[: steps_per_epoch * d.world * cfg.batch_size]
-        local = order[d.rank :: d.world]
-        aug = torch.Generator().manual_seed(cfg.seed * 7919 + epoch * 31 + d.rank)
-        sums: dict[str, float] = {}
-        n_done = 0
-        wins = torch.zeros(cfg.k, dtype=torch.long)
-        bar = tqdm(
-            range(batch_in_epoch, steps_per_epoch), desc=f"{kind} epoch {epoch}", disable=not (progress and d.main),
-            mininterval=5.0, leave=False,
-        )
-        for b_i in bar:
-            batch = _batch(train_set, local[b_i * cfg.batch_size : (b_i + 1) * cfg.batch_size], device)
-            if cfg.flip:
-                batch = _flip(batch, grid["cols"], aug)
-            p = progress_of(step)
-            for group in optimizer.param_groups:
-                group["lr"] = cfg.lr * lr_factor(cfg, step, p)
-            if kind == "tpnet":
-                eps = wta_epsilon(p, cfg.wta_eps_start, cfg.wta_eps_end)
-                out = net(batch["grids"].float())
-                targets = dilate_paths(batch["path_masks"], radius)
-                loss, parts = tpnet_loss(out, batch["grids"][:, GridChannel.OCCUPIED], targets, batch["n_goals"], eps, weights, aug, cfg.mcl,
-                                         batch["waypoints"][:, :, -1])
-                wins += head_win_counts(parts["winners"], cfg.k).cpu()
-                part_values = {k: float(v) for k, v in parts.items() if k != "winners"}
-            else:
-                x, target = tsnet_inputs(batch, aug, True, tpnet_teacher, cfg.tsnet_tpnet_share, cfg.path_radius_cells,
-                                         cfg.tsnet_targets)
-                pred = net(x)
-                loss = waypoint_loss(pred, target, grid["rows"], grid["cols"])
-                part_values = {}
-            if not torch.isfinite(loss):
-                raise RuntimeError(f"{kind}: loss is {float(loss)} at step {step}; lower train.lr")
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            step += 1
-            batch_in_epoch = b_i + 1
-            n_done += 1
-            for k_, v in {"loss": loss.item(), **part_values}.items():
-                sums[k_] = sums.get(k_, 0.0) + v
-            bar.set_postfix(loss=f"{sums['loss'] / n_done:.4f}", refresh=False)
-            if on_step is not None:
-                on_step(step, loss.item())
-            over_time = (cfg.time_budget_s > 0 and time.monotonic() - t_start >= cfg.time_budget_s) or step >= total_steps
-            if _any_rank(over_time, d):
-                stop = True
-                break
-            if d.main and time.monotonic() - last_save >= cfg.checkpoint_every_s:
-                checkpoints.save(last_path, checkpoint(True, {"batch_in_epoch": batch_in_epoch}))
-                last_save = time.monotonic()
-        bar.close()
-        epoch_complete = batch_in_epoch >= steps_per_epoch
-        if d.main:
-            val = validate_tpnet(model, val_set, cfg) if kind == "tpnet" else validate_tsnet(model, val_set, cfg, grid, tpnet_teacher)
-            _train_mode(model, cfg)
-            metrics = {
-                "epoch": epoch, "step": step, "elapsed_s": round(time.monotonic() - t_start, 1),
-                "lr": optimizer.param_groups[0]["lr"],
-                **{f"train_{k_}": v / max(1, n_done) for k_, v in sums.items()},
-                **val,
-            }
-            if kind == "tpnet":
-                metrics["train_head_wins"] = wins.tolist()
-                metrics["wta_epsilon"] = wta_epsilon(progress_of(step), cfg.wta_eps_start, cfg.wta_eps_end)
-            with metrics_path.open("a") as fh:
-                fh.write(json.dumps(metrics) + "\n")
-            log.info("%s", json.dumps(metrics))
-            if val["val_loss"] < best_val:
-                best_val = val["val_loss"]
-                checkpoints.save(best_path, checkpoint(False, {}))
-        if epoch_complete:
-            epoch, batch_in_epoch = epoch + 1, 0
-        if d.main:
-            checkpoints.save(last_path, checkpoint(True, {"batch_in_epoch": batch_in_epoch}))
-            last_save = time.monotonic()
-        if d.world > 1:
-            dist.barrier()
-    return metrics
+    r = _start_run(kind, cfg, train_set, val_set, grid, resume)
+    over = False
+    while r.progress.epoch < cfg.epochs and not over:
+        sums, n_done, wins, over = _train_epoch(r, progress, on_step)
+        _end_epoch(r, sums, n_done, wins)
+    return r.metrics
 
 
 # --------------------------------------------------------------------------- CLI
