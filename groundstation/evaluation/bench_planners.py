@@ -349,28 +349,35 @@ def _record(scene: BenchScene, j: int, method: str, path: FloatArray | None, res
                       float(np.linalg.norm(p[-1] - scene.goals[j])) * res_m)
 
 
-def run_benchmark(planner: Any, scenes: Sequence[BenchScene], opts: BenchOptions,
-                  log: Callable[[str], None] = print, show_progress: bool = True) -> dict[str, Any]:
-    """Every figure of the benchmark as plain data (see the module doc); `bench_report` renders it."""
-    import torch
+@dataclass
+class ForkpathTimes:
+    """Phase A's results, per scene: forkpath's and TPNet's times for each k, the shipped model's k0
+    trajectories, and the RRT* problem inside each of its proposals (with the time to set it up)."""
+
+    fork_s: dict[int, list[float]]
+    tpnet_s: dict[int, list[float]]
+    wps4: list[FloatArray]
+    problems: list[list[tuple[BoolGrid, FloatArray, float] | None]]
+    prep_s: list[list[float]]
+
+
+@dataclass
+class OmplResults:
+    """Phase B's plans, unpacked per scene: T-PL (path, time) per method and k, the in-proposal RRT* paths
+    and times, and the PL paths per (method, budget)."""
+
+    tpl: dict[str, list[list[tuple[FloatArray | None, float]]]]
+    prop_paths: list[list[FloatArray | None]]
+    prop_time: list[list[float]]
+    pl: dict[tuple[str, float], list[list[FloatArray | None]]]
+
+
+def _time_forkpath(models: dict[int, tuple[Any, Any]], ks: list[int], k0: int, scenes: Sequence[BenchScene],
+                   opts: BenchOptions, show_progress: bool) -> ForkpathTimes:
+    """Phase A, this process, workers idle: forkpath, TPNet alone, and the proposals' RRT* problems."""
     from tqdm import tqdm
 
-    opts.check()
-    torch.set_num_threads(opts.torch_threads)
-    res_m, radius_cells = planner.resolution_m, opts.drone_radius_m / planner.resolution_m
-    k0 = planner.k
-    ks = list(range(1, max(opts.max_k, k0) + 1))  # k0 included: its trajectories give the path lengths
-    models = {k: planner_with_k(planner, k) for k in ks}
-    started = time.strftime("%Y-%m-%dT%H:%M:%S%z")
-    load_start = os.getloadavg()
-    weights_files = weights_digest(planner.source)  # now: a file replaced during the run must not be credited
-
-    # Phase A, this process, workers idle: forkpath, TPNet alone, and the proposals' RRT* problems.
-    fork_s: dict[int, list[float]] = {k: [] for k in ks}  # per scene
-    tpnet_s: dict[int, list[float]] = {k: [] for k in ks}
-    wps4: list[FloatArray] = []  # the shipped model's k0 trajectories per scene
-    problems: list[list[tuple[BoolGrid, FloatArray, float] | None]] = []
-    prep_s: list[list[float]] = []
+    out = ForkpathTimes({k: [] for k in ks}, {k: [] for k in ks}, [], [], [])
     warm = scenes[0].grid[None]
     for k in ks:  # first calls allocate; keep them out of the figures
         models[k][0].propose(warm)
@@ -381,27 +388,31 @@ def run_benchmark(planner: Any, scenes: Sequence[BenchScene], opts: BenchOptions
         tp_calls: dict[int, list[float]] = {k: [] for k in ks}
         for _ in range(opts.repeats):  # k round-robin inside each repeat: load changes hit every k alike
             for k in ks:
-                t, out = _median_time(1, models[k][0].propose, batch)
+                t, res = _median_time(1, models[k][0].propose, batch)
                 calls[k].append(t)
                 if k == k0 and len(calls[k]) == 1:
-                    wps4.append(out[0][0].astype(np.float64))
+                    out.wps4.append(res[0][0].astype(np.float64))
                 t, prob = _median_time(1, tpnet_only, models[k][0], batch)
                 tp_calls[k].append(t)
                 if k == k0 and len(tp_calls[k]) == 1:
                     probs = prob
         for k in ks:
-            fork_s[k].append(float(np.median(calls[k])))
-            tpnet_s[k].append(float(np.median(tp_calls[k])))
+            out.fork_s[k].append(float(np.median(calls[k])))
+            out.tpnet_s[k].append(float(np.median(tp_calls[k])))
         scene_problems: list[tuple[BoolGrid, FloatArray, float] | None] = []
         scene_prep: list[float] = []
         for i in range(k0):
             t0 = time.perf_counter()
             scene_problems.append(proposal_problem(probs[0, i], scene))
             scene_prep.append(time.perf_counter() - t0)
-        problems.append(scene_problems)
-        prep_s.append(scene_prep)
+        out.problems.append(scene_problems)
+        out.prep_s.append(scene_prep)
+    return out
 
-    # Phase B, OMPL workers: T-PL (k goals per scene, cycled), RRT* inside proposals, then PL.
+
+def _ompl_requests(scenes: Sequence[BenchScene], fork: ForkpathTimes, ks: list[int], opts: BenchOptions) -> tuple[
+        list[ompl_planners.PlanRequest], list[ompl_planners.PlanRequest], list[ompl_planners.PlanRequest]]:
+    """Phase B's plans: T-PL (k goals per scene, cycled), RRT* inside proposals, then PL."""
     tpl_reqs: list[ompl_planners.PlanRequest] = []
     prop_reqs: list[ompl_planners.PlanRequest] = []
     pl_reqs: list[ompl_planners.PlanRequest] = []
@@ -413,7 +424,7 @@ def run_benchmark(planner: Any, scenes: Sequence[BenchScene], opts: BenchOptions
                 tpl_reqs.append(ompl_planners.PlanRequest(
                     scene.space, scene.start_rc, tuple(scene.goals[j]), m, opts.tpl_time_limit_s,
                     opts.tpl_cost_factor * geo.path_length(scene.geodesic[j]), seed + len(tpl_reqs)))
-        for i, prob_problem in enumerate(problems[s]):
+        for i, prob_problem in enumerate(fork.problems[s]):
             if prob_problem is not None:
                 region, goal, length = prob_problem
                 prop_reqs.append(ompl_planners.PlanRequest(region, scene.start_rc, (float(goal[0]), float(goal[1])),
@@ -424,6 +435,15 @@ def run_benchmark(planner: Any, scenes: Sequence[BenchScene], opts: BenchOptions
                 for j in range(min(opts.n_goals, len(scene.goals))):
                     pl_reqs.append(ompl_planners.PlanRequest(scene.space, scene.start_rc, tuple(scene.goals[j]),
                                                              m, b, None, seed + 11 + j))
+    return tpl_reqs, prop_reqs, pl_reqs
+
+
+def _run_ompl(scenes: Sequence[BenchScene], fork: ForkpathTimes, ks: list[int], opts: BenchOptions,
+              log: Callable[[str], None], show_progress: bool) -> OmplResults:
+    """Phase B on OMPL worker processes, one batch at a time, unpacked in request order."""
+    from tqdm import tqdm
+
+    tpl_reqs, prop_reqs, pl_reqs = _ompl_requests(scenes, fork, ks, opts)
     pl_wall = sum(r.time_limit_s for r in pl_reqs) / opts.workers
     log(f"OMPL: {len(tpl_reqs)} T-PL + {len(prop_reqs)} in-proposal plans, then {len(pl_reqs)} PL plans "
         f"(about {pl_wall / 60:.1f} min on {opts.workers} workers)")
@@ -439,7 +459,6 @@ def run_benchmark(planner: Any, scenes: Sequence[BenchScene], opts: BenchOptions
         pl_out = run_plans(pool, pl_reqs, tick)
         bar.close()
 
-    # Unpack in request order.
     tpl: dict[str, list[list[tuple[FloatArray | None, float]]]] = {m: [] for m in OMPL_METHODS}
     it = iter(tpl_out)
     for _scene in scenes:
@@ -450,10 +469,10 @@ def run_benchmark(planner: Any, scenes: Sequence[BenchScene], opts: BenchOptions
     prop_time: list[list[float]] = []
     for s in range(len(scenes)):
         paths_s, time_s = [], []
-        for i, prob_problem in enumerate(problems[s]):
+        for i, prob_problem in enumerate(fork.problems[s]):
             path, t = next(prop_it) if prob_problem is not None else (None, 0.0)
             paths_s.append(path)
-            time_s.append(prep_s[s][i] + t)
+            time_s.append(fork.prep_s[s][i] + t)
         prop_paths.append(paths_s)
         prop_time.append(time_s)
     pl: dict[tuple[str, float], list[list[FloatArray | None]]] = {}
@@ -462,30 +481,58 @@ def run_benchmark(planner: Any, scenes: Sequence[BenchScene], opts: BenchOptions
         for b in opts.budgets_s:
             for m in OMPL_METHODS:
                 pl.setdefault((m, b), []).append([next(pl_it)[0] for _ in range(min(opts.n_goals, len(scene.goals)))])
+    return OmplResults(tpl, prop_paths, prop_time, pl)
 
-    # Times per scene for k trajectories.
+
+def _scaling(scenes: Sequence[BenchScene], fork: ForkpathTimes, ompl: OmplResults, ks: list[int],
+             k0: int) -> dict[str, dict[int, list[float]]]:
+    """Time per scene for k trajectories, per method."""
     scaling: dict[str, dict[int, list[float]]] = {m: {k: [] for k in ks} for m in TIME_METHODS}
     for s, scene in enumerate(scenes):
         for k in ks:
-            scaling["forkpath"][k].append(fork_s[k][s])
-            scaling["tpnet_rrtstar"][k].append(tpnet_s[k][s] + sum(prop_time[s][i % k0] for i in range(k)))
+            scaling["forkpath"][k].append(fork.fork_s[k][s])
+            scaling["tpnet_rrtstar"][k].append(fork.tpnet_s[k][s] + sum(ompl.prop_time[s][i % k0] for i in range(k)))
             for m in OMPL_METHODS:
-                scaling[m][k].append(scene.detect_s + sum(t for _, t in tpl[m][s][:k]))
-    tpl_found = {m: float(np.mean([p is not None for s in tpl[m] for p, _ in s])) for m in OMPL_METHODS}
+                scaling[m][k].append(scene.detect_s + sum(t for _, t in ompl.tpl[m][s][:k]))
+    return scaling
 
-    # Paths to each of the first n_goals goals.
+
+def _path_records(scenes: Sequence[BenchScene], fork: ForkpathTimes, ompl: OmplResults, opts: BenchOptions,
+                  res_m: float, radius_cells: float) -> list[PathRecord]:
+    """Every method's path to each of the first n_goals goals of each scene."""
     records: list[PathRecord] = []
     for s, scene in enumerate(scenes):
         for j in range(min(opts.n_goals, len(scene.goals))):
             goal = scene.goals[j]
-            records.append(_record(scene, j, "forkpath", _nearest_end(list(wps4[s]), goal), res_m, radius_cells))
-            records.append(_record(scene, j, "tpnet_rrtstar", _nearest_end(prop_paths[s], goal), res_m, radius_cells))
+            records.append(_record(scene, j, "forkpath", _nearest_end(list(fork.wps4[s]), goal), res_m, radius_cells))
+            records.append(_record(scene, j, "tpnet_rrtstar", _nearest_end(ompl.prop_paths[s], goal), res_m,
+                                   radius_cells))
             records.append(_record(scene, j, "geodesic", scene.geodesic[j], res_m, radius_cells))
             for m in OMPL_METHODS:
-                records.append(_record(scene, j, f"{m}/T-PL", tpl[m][s][j][0], res_m, radius_cells))
+                records.append(_record(scene, j, f"{m}/T-PL", ompl.tpl[m][s][j][0], res_m, radius_cells))
                 for b in opts.budgets_s:
-                    records.append(_record(scene, j, f"{m}/PL {b:g} s", pl[(m, b)][s][j], res_m, radius_cells))
+                    records.append(_record(scene, j, f"{m}/PL {b:g} s", ompl.pl[(m, b)][s][j], res_m, radius_cells))
+    return records
 
+
+def run_benchmark(planner: Any, scenes: Sequence[BenchScene], opts: BenchOptions,
+                  log: Callable[[str], None] = print, show_progress: bool = True) -> dict[str, Any]:
+    """Every figure of the benchmark as plain data (see the module doc); `bench_report` renders it."""
+    import torch
+
+    opts.check()
+    torch.set_num_threads(opts.torch_threads)
+    res_m, radius_cells = planner.resolution_m, opts.drone_radius_m / planner.resolution_m
+    k0 = planner.k
+    ks = list(range(1, max(opts.max_k, k0) + 1))  # k0 included: its trajectories give the path lengths
+    models = {k: planner_with_k(planner, k) for k in ks}
+    started = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    load_start = os.getloadavg()
+    weights_files = weights_digest(planner.source)  # now: a file replaced during the run must not be credited
+    fork = _time_forkpath(models, ks, k0, scenes, opts, show_progress)
+    ompl = _run_ompl(scenes, fork, ks, opts, log, show_progress)
+    scaling = _scaling(scenes, fork, ompl, ks, k0)
+    records = _path_records(scenes, fork, ompl, opts, res_m, radius_cells)
     return {
         "options": dataclasses.asdict(opts),
         "machine": machine_info(),
@@ -497,10 +544,11 @@ def run_benchmark(planner: Any, scenes: Sequence[BenchScene], opts: BenchOptions
         "scenes": [{"name": s.name, "source": s.source, "goals": len(s.goals), "detect_ms": s.detect_s * 1e3}
                    for s in scenes],
         "scaling_s": {m: {str(k): v for k, v in per_k.items()} for m, per_k in scaling.items()},
-        "parts_s": {"detect": [s.detect_s for s in scenes], "tpnet_k": {str(k): v for k, v in tpnet_s.items()},
-                    "proposal_prep": prep_s,
-                    "tpl_plan": {m: [[t for _, t in s] for s in tpl[m]] for m in OMPL_METHODS}},
-        "tpl_solution_rate": tpl_found,
+        "parts_s": {"detect": [s.detect_s for s in scenes], "tpnet_k": {str(k): v for k, v in fork.tpnet_s.items()},
+                    "proposal_prep": fork.prep_s,
+                    "tpl_plan": {m: [[t for _, t in s] for s in ompl.tpl[m]] for m in OMPL_METHODS}},
+        "tpl_solution_rate": {m: float(np.mean([p is not None for s in ompl.tpl[m] for p, _ in s]))
+                              for m in OMPL_METHODS},
         "paths": [dataclasses.asdict(r) for r in records],
     }
 
