@@ -5,6 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 SYSTEM_PACKAGES := libusb-1.0-0 libgl1 libgomp1
+CODE := common onboard groundstation sim tests
 
 .PHONY: demo test lint bench system clean
 
@@ -27,9 +28,13 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/forkpath demo
 
-test: $(STAMP)
-	$(BIN)/ruff check common onboard groundstation sim tests
+# ruff (lint and format, line length 120: pyproject.toml) and mypy; also run by pre-commit (.pre-commit-config.yaml)
+lint: $(STAMP)
+	$(BIN)/ruff check $(CODE)
+	$(BIN)/ruff format --check $(CODE)
 	$(BIN)/mypy
+
+test: lint
 	$(BIN)/pytest
 
 bench: $(STAMP)

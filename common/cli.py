@@ -24,11 +24,17 @@ from common.messages import ROUTE_CHOICES, RouteChoice
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("sim.demo", "simulated indoor flight: autopilot, sim, onboard and ground station, then a report"),
     "onboard": ("onboard.node", "drone node: depth + pose -> map over Zenoh, pilot streaming offboard setpoints"),
-    "groundstation": ("groundstation.flight.node", "ground station: maps in, TPNet + TSNet, k proposals and the choice out"),
+    "groundstation": (
+        "groundstation.flight.node",
+        "ground station: maps in, TPNet + TSNet, k proposals and the choice out",
+    ),
     "autopilot": ("sim.autopilot_node", "PX4-like mock autopilot over MAVLink (for MAVSDK, QGroundControl)"),
     "sim": ("sim.sim_node", "simulator: worlds, simulated depth camera and VIO, recording RealSense logs"),
     "replay": ("onboard.replay", "dry-run the mapper (and planner) over a recorded depth log + TUM poses"),
-    "datagen": ("groundstation.datagen.generate", "make training scenes with ground-truth paths (OMPL RRT* or geodesic)"),
+    "datagen": (
+        "groundstation.datagen.generate",
+        "make training scenes with ground-truth paths (OMPL RRT* or geodesic)",
+    ),
     "train": ("groundstation.training.train", "train TPNet or TSNet"),
     "propose": ("groundstation.evaluation.propose", "batch inference: grids .npz in, k waypoint lists .npz out"),
     "eval": ("groundstation.evaluation.evaluate", "quality metrics on the synthetic test split and the real maps"),
@@ -44,7 +50,11 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
     """The config flags every node shares."""
     parser.add_argument("--config", metavar="FILE.toml", help="config file (TOML); defaults are built in")
     parser.add_argument(
-        "--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
         help="override one config value, e.g. --set map.resolution_m=0.1 (repeatable)",
     )
     parser.add_argument("--print-config", action="store_true", help="print the effective config and exit")
@@ -78,7 +88,8 @@ def _top_parser() -> argparse.ArgumentParser:
         prog="forkpath",
         description="Learned diverse trajectory proposals (TPNet + TSNet) for indoor drones.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog="commands:\n" + "\n".join(f"  {n:<14} {h}" for n, (_, h) in COMMANDS.items())
+        epilog="commands:\n"
+        + "\n".join(f"  {n:<14} {h}" for n, (_, h) in COMMANDS.items())
         + "\n\nRun `forkpath COMMAND --help` for a command's options.",
     )
     parser.add_argument("command", nargs="?", choices=list(COMMANDS), metavar="COMMAND")

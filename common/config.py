@@ -58,9 +58,15 @@ class MapConfig:
     pose_max_gap_s: float = opt(0.05, "depth frames with no pose within this gap are dropped")
     camera_clock_offset_s: float = opt(0.0, "added to camera stamps to bring them into the pose clock")
     hit_max_range_m: float = opt(2.5, "farther returns bound free space but mark no obstacle (stereo error ~ z^2)")
-    free_margin_per_m2: float = opt(0.007, "free rays stop this * range^2 short of a return (~2 sigma of D435 depth error)")
-    pixel_stride: int = opt(4, "use every Nth depth row and column: 4 at 848x480 is ~1 cell at max range, 16x less work")
-    clear_no_return: bool = opt(False, "treat 0 (no data) pixels as free to max range; off: RealSense also gives 0 too close")
+    free_margin_per_m2: float = opt(
+        0.007, "free rays stop this * range^2 short of a return (~2 sigma of D435 depth error)"
+    )
+    pixel_stride: int = opt(
+        4, "use every Nth depth row and column: 4 at 848x480 is ~1 cell at max range, 16x less work"
+    )
+    clear_no_return: bool = opt(
+        False, "treat 0 (no data) pixels as free to max range; off: RealSense also gives 0 too close"
+    )
     min_valid_fraction: float = opt(0.02, "frames with fewer valid depth pixels are skipped and counted (lens covered)")
     pose_max_speed_m_s: float = opt(10.0, "poses implying a faster jump from the previous one are rejected")
 
@@ -84,7 +90,9 @@ class CameraConfig:
     grazing_max_deg: float = opt(80.0, "surfaces seen more obliquely than this (from the normal) return no data")
     random_dropout: float = opt(0.002, "probability any pixel returns no data")
     serial: str = opt("", "live camera: serial number to open; empty = the first camera found")
-    filters: list[str] = opt([], "live/playback SDK post-processing: decimation, threshold, spatial, temporal, hole_filling")
+    filters: list[str] = opt(
+        [], "live/playback SDK post-processing: decimation, threshold, spatial, temporal, hole_filling"
+    )
 
 
 @dataclass
@@ -127,20 +135,30 @@ TSNET_TARGETS = ("labeller", "geodesic")  # train.tsnet_targets: see groundstati
 class PlannerConfig:
     weights: str = opt("", "TPNet+TSNet checkpoint; empty = the shipped weights")
     device: str = opt("cpu", "torch device for inference")
-    threads: int = opt(1, "torch CPU threads; keep 1 on a machine whose cores other nodes share (threads then wait on each other)")
-    waypoints: str = opt("tsnet", "'tsnet' (the paper's network), 'checked' (TSNet's; colliding ones replaced by 'geodesic') or 'geodesic' (shortest path inside each proposal)")
+    threads: int = opt(
+        1, "torch CPU threads; keep 1 on a machine whose cores other nodes share (threads then wait on each other)"
+    )
+    waypoints: str = opt(
+        "tsnet",
+        "'tsnet' (the paper's network), 'checked' (TSNet's; colliding ones replaced by 'geodesic') or 'geodesic' "
+        "(shortest path inside each proposal)",
+    )
     policy: str = opt("explore", "'explore' (prefer unknown, avoid track) or 'route' (follow operator route)")
     stale_map_s: float = opt(0.5, "maps older than this on arrival are dropped and counted")
 
 
 @dataclass
 class TrainConfig:
-    data: str = opt("data/train", "dataset root from `forkpath datagen` (its datagen.out default); several: comma-separated")
+    data: str = opt(
+        "data/train", "dataset root from `forkpath datagen` (its datagen.out default); several: comma-separated"
+    )
     out: str = opt("runs/train", "run directory: last.pt (resumable), best.pt (weights only), metrics.jsonl")
     seed: int = opt(0, "seeds torch, the data order and the goal draws")
     epochs: int = opt(40, "upper bound on epochs; time_budget_s usually ends a CPU run first")
     max_steps: int = opt(0, "stop after this many optimizer steps (0 = none): equal-step ablations")
-    time_budget_s: float = opt(0.0, "stop after this wall time (0 = none); the lr schedule follows whichever ends first")
+    time_budget_s: float = opt(
+        0.0, "stop after this wall time (0 = none); the lr schedule follows whichever ends first"
+    )
     max_train_samples: int = opt(0, "use at most this many training samples (0 = all)")
     max_val_samples: int = opt(256, "validate on at most this many samples (0 = all)")
     batch_size: int = opt(16, "samples per step (per process under torchrun)")
@@ -151,17 +169,28 @@ class TrainConfig:
     lr_decay: str = opt("cosine", "'cosine' (to 2 % of lr) or 'step' (x0.1 at 60 % and 85 %, as the paper's decay)")
     warmup_steps: int = opt(50, "linear warm-up steps")
     threads: int = opt(0, "torch intra-op threads; 0 = torch's default")
-    device: str = opt("cpu", "'cpu', 'cuda' (under torchrun each process takes GPU LOCAL_RANK, DDP over nccl) or 'auto' (cuda if torch sees one)")
+    device: str = opt(
+        "cpu",
+        "'cpu', 'cuda' (under torchrun each process takes GPU LOCAL_RANK, DDP over nccl) or 'auto' (cuda if "
+        "torch sees one)",
+    )
     checkpoint_every_s: float = opt(60.0, "write last.pt at least this often (and at every epoch end)")
     flip: bool = opt(True, "left-right mirror augmentation (the ego frame is symmetric)")
     k: int = opt(4, "TPNet proposals (the paper's k)")
-    widths: list[int] = opt([12, 24, 48], "TPNet channels at 1/2, 1/4, 1/8 resolution (the shipped TPNet: [24, 48, 96], widened from a default run)")
+    widths: list[int] = opt(
+        [12, 24, 48],
+        "TPNet channels at 1/2, 1/4, 1/8 resolution (the shipped TPNet: [24, 48, 96], widened from a default run)",
+    )
     skips: bool = opt(True, "TPNet skip connections (ablation: false)")
     dilation: int = opt(2, "TPNet base dilation (ablation: 1 = no dilation)")
     deep_supervision: bool = opt(True, "TPNet auxiliary head after the last decoder layer (ablation: false)")
-    end_head: bool = opt(False, "TPNet end map per proposal (where its way leaves the window; read by the geodesic waypoints)")
+    end_head: bool = opt(
+        False, "TPNet end map per proposal (where its way leaves the window; read by the geodesic waypoints)"
+    )
     end_weight: float = opt(0.02, "weight of the end maps' cross entropy")
-    freeze_trunk: bool = opt(False, "train only TPNet's end head, on a frozen train.init_from (its proposals stay as they were)")
+    freeze_trunk: bool = opt(
+        False, "train only TPNet's end head, on a frozen train.init_from (its proposals stay as they were)"
+    )
     pos_weight: float = opt(10.0, "cross-entropy weight of path cells (paths cover ~2 % of the grid)")
     path_radius_cells: int = opt(2, "ground-truth paths are widened by this many cells before the loss")
     obstacle_lambda: float = opt(1.0, "weight of the obstacle loss (the paper's lambda)")
@@ -169,15 +198,27 @@ class TrainConfig:
     mcl: str = opt("assign", "'assign': every ground truth to its own head (Hungarian); 'random': the paper's one draw")
     wta_eps_start: float = opt(0.5, "relaxed-WTA share of the losers at the start (fights dead heads)")
     wta_eps_end: float = opt(0.05, "relaxed-WTA share of the losers after 70 % of training")
-    init_from: str = opt("", "start from this checkpoint's weights (same model config, or a TPNet of narrower widths that divide train.widths: widened), e.g. to fine-tune")
+    init_from: str = opt(
+        "",
+        "start from this checkpoint's weights (same model config, or a TPNet of narrower widths that divide "
+        "train.widths: widened), e.g. to fine-tune",
+    )
     tsnet_tpnet: str = opt("", "TPNet checkpoint: train TSNet on its proposals too (empty = ground-truth masks only)")
     tsnet_tpnet_share: float = opt(0.5, "share of TSNet inputs taken from TPNet proposals when tsnet_tpnet is set")
-    tsnet_targets: str = opt("labeller", "TSNet's target on TPNet proposals: 'labeller' (the ground-truth path of the best-matching head) or 'geodesic' (the paper's: the planned path to where a random head's proposal leaves the map)")
+    tsnet_targets: str = opt(
+        "labeller",
+        "TSNet's target on TPNet proposals: 'labeller' (the ground-truth path of the best-matching head) or "
+        "'geodesic' (the paper's: the planned path to where a random head's proposal leaves the map)",
+    )
 
 
 @dataclass
 class SimConfig:
-    world: str = opt("maze", "world kind (corridor_L, corridor_T, corridor_X, rooms, hall_pillars, clutter, dead_end, maze) or a .yaml/.json/.pgm file")
+    world: str = opt(
+        "maze",
+        "world kind (corridor_L, corridor_T, corridor_X, rooms, hall_pillars, clutter, dead_end, maze) or a "
+        ".yaml/.json/.pgm file",
+    )
     world_seed: int = opt(0, "seed of a generated world (same seed, same world)")
     pgm_resolution_m: float = opt(0.05, "cell size of a .pgm world")
     route: list[str] = opt([], "forced junction choices for generated worlds, e.g. ['left', 'straight']")
@@ -202,9 +243,13 @@ class DatagenConfig:
     sensor: str = opt("camera", "'camera' (sim depth camera + onboard mapper) or 'visibility' (2D rays, faster)")
     fov_deg: float = opt(87.0, "horizontal field of view of the 'visibility' sensor (D435)")
     shard_size: int = opt(64, "samples per shard file (one world per shard)")
-    g_max: int = opt(4, "goal slots per sample: the k = 4 largest ways to go (more cannot all be covered by k proposals)")
+    g_max: int = opt(
+        4, "goal slots per sample: the k = 4 largest ways to go (more cannot all be covered by k proposals)"
+    )
     n_waypoints: int = opt(16, "T: waypoints per TSNet target")
-    clearance_cells: float = opt(5.0, "paths keep this many cells from occupied cells (0.25 m: more than the 0.2 m drone radius the eval checks)")
+    clearance_cells: float = opt(
+        5.0, "paths keep this many cells from occupied cells (0.25 m: more than the 0.2 m drone radius the eval checks)"
+    )
     scene_spacing_m: float = opt(0.5, "flight distance between two scenes of one flight")
     warmup_m: float = opt(1.0, "flight distance before the first scene (builds map and track)")
     rrt_planner: str = opt("rrtstar", "OMPL planner of the 'rrtstar' labeller: rrtstar, informed, bitstar")
@@ -302,9 +347,11 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
     return typing.cast(T, cfg)
 
 
-CHOICES: dict[tuple[str, str], tuple[str, ...]] = {("planner", "waypoints"): WAYPOINT_MODES,
-                                                   ("train", "tsnet_targets"): TSNET_TARGETS,
-                                                   ("train", "device"): TRAIN_DEVICES}
+CHOICES: dict[tuple[str, str], tuple[str, ...]] = {
+    ("planner", "waypoints"): WAYPOINT_MODES,
+    ("train", "tsnet_targets"): TSNET_TARGETS,
+    ("train", "device"): TRAIN_DEVICES,
+}
 
 
 def dump_config(cfg: Any) -> str:

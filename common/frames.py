@@ -30,7 +30,7 @@ class FrameError(ValueError):
 
 def _check(a: NDArray[np.floating] | list[float], shape_tail: tuple[int, ...], name: str) -> FloatArray:
     arr = np.asarray(a, dtype=np.float64)
-    if arr.shape[arr.ndim - len(shape_tail):] != shape_tail:
+    if arr.shape[arr.ndim - len(shape_tail) :] != shape_tail:
         raise FrameError(f"{name}: expected shape (..., {', '.join(map(str, shape_tail))}), got {arr.shape}")
     if not np.all(np.isfinite(arr)):
         raise FrameError(f"{name}: contains NaN or inf")

@@ -119,7 +119,11 @@ class LocalMap:
 
     def validate(self) -> None:
         g = self.grid
-        if g.ndim != 3 or g.shape[0] != 4 or not (1 <= g.shape[1] <= MAX_GRID_CELLS and 1 <= g.shape[2] <= MAX_GRID_CELLS):
+        if (
+            g.ndim != 3
+            or g.shape[0] != 4
+            or not (1 <= g.shape[1] <= MAX_GRID_CELLS and 1 <= g.shape[2] <= MAX_GRID_CELLS)
+        ):
             raise MessageError(f"grid: shape {g.shape}, expected (4, rows, cols)")
         if g.max(initial=0) > 1:
             raise MessageError("grid: values must be 0 or 1")
@@ -343,7 +347,9 @@ def decode(payload: bytes, expected: type | None = None) -> Message:
     drone_id = obj.get("drone_id")
     if not isinstance(drone_id, str) or not _DRONE_ID.match(drone_id):
         raise MessageError(f"drone_id {drone_id!r} is not [A-Za-z0-9_-]{{1,64}}")
-    header = Header(drone_id, _int(obj.get("seq"), "seq", 0, 2**63 - 1), _int(obj.get("stamp_ns"), "stamp_ns", 0, 2**63 - 1))
+    header = Header(
+        drone_id, _int(obj.get("seq"), "seq", 0, 2**63 - 1), _int(obj.get("stamp_ns"), "stamp_ns", 0, 2**63 - 1)
+    )
     arrays = _ARRAYS.get(cls.TYPE, {})
     kwargs: dict[str, Any] = {"header": header}
     for f in dataclasses.fields(cls):

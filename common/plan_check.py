@@ -39,7 +39,9 @@ def clearance_map_m(local_map: LocalMap) -> Array:
     return clearance_cells(local_map.grid[GridChannel.OCCUPIED].astype(bool)) * local_map.resolution_m
 
 
-def safe_length_m(waypoints_ne: Array, local_map: LocalMap, drone_radius_m: float, clearance_m: Array | None = None) -> float:
+def safe_length_m(
+    waypoints_ne: Array, local_map: LocalMap, drone_radius_m: float, clearance_m: Array | None = None
+) -> float:
     """Arc length (m) along the polyline (N, 2) before it first comes within the drone radius of an
     obstacle of the map (inf when it never does). Cells outside the window are not judged."""
     pts = np.asarray(waypoints_ne, dtype=np.float64)
@@ -82,5 +84,7 @@ def check_plan(
         return Verdict(False, "geofence", "plan leaves the geofence")
     unsafe_at_m = safe_length_m(pts, local_map, drone_radius_m, clearance_m)
     if unsafe_at_m < math.inf:
-        return Verdict(False, "obstacle", f"plan passes within {drone_radius_m:.2f} m of an obstacle {unsafe_at_m:.2f} m along it")
+        return Verdict(
+            False, "obstacle", f"plan passes within {drone_radius_m:.2f} m of an obstacle {unsafe_at_m:.2f} m along it"
+        )
     return ACCEPTED

@@ -36,8 +36,13 @@ def start_node(name: str, argv: list[str], log_path: Path) -> Child:
     """Start `forkpath ARGV...` with this interpreter; its stdout and stderr go to log_path."""
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     with open(log_path, "wb") as fh:  # the child keeps its own copy of the descriptor
-        proc = subprocess.Popen([sys.executable, "-m", "common.cli", *argv], stdout=fh, stderr=subprocess.STDOUT,
-                                env=env, start_new_session=True)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "common.cli", *argv],
+            stdout=fh,
+            stderr=subprocess.STDOUT,
+            env=env,
+            start_new_session=True,
+        )
     return Child(name, proc, log_path)
 
 

@@ -79,8 +79,9 @@ def _round_scale(scale: float) -> float:
 
 def _intrinsics_of(profile: Any, depth_scale_m: float) -> Intrinsics:
     k = profile.as_video_stream_profile().get_intrinsics()
-    return Intrinsics(int(k.width), int(k.height), float(k.fx), float(k.fy), float(k.ppx), float(k.ppy),
-                      _round_scale(depth_scale_m))
+    return Intrinsics(
+        int(k.width), int(k.height), float(k.fx), float(k.fy), float(k.ppx), float(k.ppy), _round_scale(depth_scale_m)
+    )
 
 
 # --------------------------------------------------------------------------- filters
@@ -89,8 +90,13 @@ def _intrinsics_of(profile: Any, depth_scale_m: float) -> Intrinsics:
 def make_filters(names: Iterable[str]) -> list[Any]:
     """SDK post-processing blocks in the given order (default settings), e.g. ["decimation", "spatial"]."""
     rs = _rs()
-    makers = {"decimation": rs.decimation_filter, "threshold": rs.threshold_filter, "spatial": rs.spatial_filter,
-              "temporal": rs.temporal_filter, "hole_filling": rs.hole_filling_filter}
+    makers = {
+        "decimation": rs.decimation_filter,
+        "threshold": rs.threshold_filter,
+        "spatial": rs.spatial_filter,
+        "temporal": rs.temporal_filter,
+        "hole_filling": rs.hole_filling_filter,
+    }
     out = []
     for name in names:
         if name not in makers:
@@ -116,8 +122,13 @@ def _unpack(frame: Any, depth_scale_m: float) -> tuple[int, NDArray[np.uint16], 
 # --------------------------------------------------------------------------- writing
 
 
-def write_recording(path: str | Path, frames: Iterable[tuple[int, NDArray[np.uint16]]], intrinsics: Intrinsics,
-                    fps: int = 30, device_name: str = "forkpath simulated D4xx") -> int:
+def write_recording(
+    path: str | Path,
+    frames: Iterable[tuple[int, NDArray[np.uint16]]],
+    intrinsics: Intrinsics,
+    fps: int = 30,
+    device_name: str = "forkpath simulated D4xx",
+) -> int:
     """Record (stamp_ns, depth uint16 (H, W)) frames into a new `.db3` file; returns the frame count.
 
     Refuses to overwrite an existing file. Stamps must increase; every frame must match the
@@ -154,8 +165,9 @@ def write_recording(path: str | Path, frames: Iterable[tuple[int, NDArray[np.uin
         for stamp_ns, depth in frames:
             depth = np.ascontiguousarray(depth)
             if depth.dtype != np.uint16 or depth.shape != (k.height_px, k.width_px):
-                raise RecordingError(f"frame {count}: {depth.dtype} {depth.shape}, expected uint16 "
-                                     f"({k.height_px}, {k.width_px})")
+                raise RecordingError(
+                    f"frame {count}: {depth.dtype} {depth.shape}, expected uint16 ({k.height_px}, {k.width_px})"
+                )
             if int(stamp_ns) <= last_ns:
                 raise RecordingError(f"frame {count}: stamp {stamp_ns} ns does not increase")
             last_ns = int(stamp_ns)
@@ -197,7 +209,8 @@ def _db3_frame_count(p: Path) -> int:
                 raise RecordingError(f"{p}: corrupt recording (SQLite: {check})")
             rows = con.execute(
                 "SELECT t.name, COUNT(m.id) FROM topics t LEFT JOIN messages m ON m.topic_id = t.id "
-                "WHERE t.name LIKE '%/image/data%' GROUP BY t.id").fetchall()
+                "WHERE t.name LIKE '%/image/data%' GROUP BY t.id"
+            ).fetchall()
         finally:
             con.close()
     except sqlite3.DatabaseError as exc:
@@ -240,8 +253,9 @@ class Playback:
         self._playback = self._device.as_playback()
         self._playback.set_real_time(False)
         self._sensor, self._profile = self._depth_stream()
-        self.depth_scale_m = _round_scale(self._sensor.as_depth_sensor().get_depth_scale()) \
-            if self._sensor.is_depth_sensor() else 0.001
+        self.depth_scale_m = (
+            _round_scale(self._sensor.as_depth_sensor().get_depth_scale()) if self._sensor.is_depth_sensor() else 0.001
+        )
         self.intrinsics = _intrinsics_of(self._profile, self.depth_scale_m)
         self.fps = int(self._profile.fps())
         self._running = False
@@ -306,7 +320,9 @@ class Playback:
                 except queue.Empty:
                     waited_s += 0.1
                     if waited_s >= self._timeout_s:
-                        raise RecordingError(f"{self.path}: no frame for {self._timeout_s} s after frame {count}") from None
+                        raise RecordingError(
+                            f"{self.path}: no frame for {self._timeout_s} s after frame {count}"
+                        ) from None
                     continue
                 waited_s = 0.0
                 if item is _END:

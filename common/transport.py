@@ -28,6 +28,7 @@ from common.messages import M, MessageError, Topic, decode, encode
 
 log = logging.getLogger("forkpath.transport")
 
+
 def zenoh_config(cfg: TransportConfig) -> zenoh.Config:
     """Build the zenoh.Config a TransportConfig describes."""
     if cfg.config_file:

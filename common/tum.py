@@ -44,8 +44,12 @@ class Trajectory:
         return PoseNED(float(p[0]), float(p[1]), float(p[2]), (float(q[0]), float(q[1]), float(q[2]), float(q[3])))
 
 
-def write_tum(path: str | Path, stamps_ns: NDArray[np.integer] | list[int], positions: NDArray[np.floating],
-              quats_wxyz: NDArray[np.floating]) -> None:
+def write_tum(
+    path: str | Path,
+    stamps_ns: NDArray[np.integer] | list[int],
+    positions: NDArray[np.floating],
+    quats_wxyz: NDArray[np.floating],
+) -> None:
     """Write poses as TUM lines (seconds, NED metres, qx qy qz qw)."""
     stamps = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
     pos = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
@@ -58,8 +62,10 @@ def write_tum(path: str | Path, stamps_ns: NDArray[np.integer] | list[int], posi
         raise TumError("write_tum: NaN or inf in poses")
     lines = ["# timestamp[s] north[m] east[m] down[m] qx qy qz qw  (forkpath: local NED, body FRD -> NED)"]
     for s, p, qq in zip(stamps.tolist(), pos, q, strict=True):
-        lines.append(f"{s // 1_000_000_000}.{s % 1_000_000_000:09d} {p[0]:.9f} {p[1]:.9f} {p[2]:.9f} "
-                     f"{qq[1]:.9f} {qq[2]:.9f} {qq[3]:.9f} {qq[0]:.9f}")
+        lines.append(
+            f"{s // 1_000_000_000}.{s % 1_000_000_000:09d} {p[0]:.9f} {p[1]:.9f} {p[2]:.9f} "
+            f"{qq[1]:.9f} {qq[2]:.9f} {qq[3]:.9f} {qq[0]:.9f}"
+        )
     Path(path).write_text("\n".join(lines) + "\n")
 
 

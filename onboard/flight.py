@@ -41,8 +41,9 @@ class LinkPoseSource(PoseSource):
 class Flight:
     """One flight: wait for takeoff (command or `auto_takeoff`), follow plans until told to land."""
 
-    def __init__(self, cfg: Config, transport: Transport, auto_takeoff: bool = False,
-                 poses: LinkPoseSource | None = None) -> None:
+    def __init__(
+        self, cfg: Config, transport: Transport, auto_takeoff: bool = False, poses: LinkPoseSource | None = None
+    ) -> None:
         self.cfg = cfg
         self.poses = poses
         self.transport = transport
@@ -99,8 +100,19 @@ class Flight:
             counters = {k: int(v) for k, v in self.pilot.counters.items()}
         n, e, d = (pos[0], pos[1], pos[2]) if pos else (0.0, 0.0, 0.0)
         mode = self.pilot.mode.value if self.pilot is not None else ""
-        return Status(Header(self.drone_id, self.seq, time.time_ns()), "pilot", self.state, n, e, d, yaw_rad,
-                      self.state not in ("connecting", "ready", "landed"), autopilot_mode, counters, f"pilot={mode}")
+        return Status(
+            Header(self.drone_id, self.seq, time.time_ns()),
+            "pilot",
+            self.state,
+            n,
+            e,
+            d,
+            yaw_rad,
+            self.state not in ("connecting", "ready", "landed"),
+            autopilot_mode,
+            counters,
+            f"pilot={mode}",
+        )
 
     async def fly(self, stop: threading.Event) -> dict[str, Any]:
         """The whole flight; returns a summary (counters, latencies)."""

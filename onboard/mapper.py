@@ -112,8 +112,11 @@ def band_segments(
 
 
 def bearing_bins(
-    bearing_rad: NDArray[np.float32], r_in: NDArray[np.float32], r_out: NDArray[np.float32],
-    ret: NDArray[np.bool_], n_bins: int,
+    bearing_rad: NDArray[np.float32],
+    r_in: NDArray[np.float32],
+    r_out: NDArray[np.float32],
+    ret: NDArray[np.bool_],
+    n_bins: int,
 ) -> tuple[NDArray[np.intp], NDArray[np.float32], NDArray[np.float32]]:
     """Reduce per-pixel band segments (N,) to one free ray per bearing bin.
 
@@ -140,8 +143,12 @@ def bearing_bins(
 
 
 def ray_cells(
-    origin_ne: tuple[float, float], direction_ne: NDArray[np.float32], start_m: NDArray[np.float32],
-    end_m: NDArray[np.float32], step_m: float, stop_short_m: NDArray[np.float32] | float,
+    origin_ne: tuple[float, float],
+    direction_ne: NDArray[np.float32],
+    start_m: NDArray[np.float32],
+    end_m: NDArray[np.float32],
+    step_m: float,
+    stop_short_m: NDArray[np.float32] | float,
 ) -> NDArray[np.float32]:
     """Sample points (M, 2) north/east every step_m along rays (unit directions (B, 2)) from start
     to end - stop_short (B,) metres from origin."""
@@ -168,8 +175,13 @@ def window_offsets(spec: GridSpec) -> tuple[FloatArray, FloatArray]:
 
 
 def cut_window(
-    logodds_grid: NDArray[np.float32], observed: NDArray[np.bool_], origin_ne_m: tuple[float, float],
-    resolution_m: float, window: WindowPose, spec: GridSpec, threshold_logodds: float,
+    logodds_grid: NDArray[np.float32],
+    observed: NDArray[np.bool_],
+    origin_ne_m: tuple[float, float],
+    resolution_m: float,
+    window: WindowPose,
+    spec: GridSpec,
+    threshold_logodds: float,
 ) -> NDArray[np.uint8]:
     """Heading-aligned ego window (3, rows, cols) one-hot occupied / free / unknown from a world grid.
 
@@ -283,9 +295,16 @@ class Mapper:
     def integrate(self, depth: NDArray[np.uint16], intr: Intrinsics, pose: PoseNED) -> FrameStats:
         """Integrate one depth frame (height, width) taken at `pose`. Raises MapperError on unusable input."""
         check_intrinsics(intr)
-        if not isinstance(depth, np.ndarray) or depth.dtype != np.uint16 or depth.shape != (intr.height_px, intr.width_px):
+        if (
+            not isinstance(depth, np.ndarray)
+            or depth.dtype != np.uint16
+            or depth.shape != (intr.height_px, intr.width_px)
+        ):
             shape = getattr(depth, "shape", None)
-            raise MapperError(f"depth: {getattr(depth, 'dtype', type(depth))} {shape}, expected uint16 {(intr.height_px, intr.width_px)}")
+            raise MapperError(
+                f"depth: {getattr(depth, 'dtype', type(depth))} {shape}, "
+                f"expected uint16 {(intr.height_px, intr.width_px)}"
+            )
         position = pose.position
         if not np.all(np.isfinite(position)) or not np.all(np.isfinite(pose.q_wxyz)):
             raise MapperError("pose is not finite")
@@ -297,7 +316,7 @@ class Mapper:
         assert self._rays is not None
         rays, ray_len = self._rays
         k = cfg.pixel_stride
-        z = depth[k // 2::k, k // 2::k].ravel().astype(np.float32) * np.float32(intr.depth_scale_m)
+        z = depth[k // 2 :: k, k // 2 :: k].ravel().astype(np.float32) * np.float32(intr.depth_scale_m)
         valid = z > 0
         if np.count_nonzero(valid) < cfg.min_valid_fraction * z.size:
             return FrameStats(False, "too few valid depth pixels")
@@ -330,9 +349,14 @@ class Mapper:
         bearing = np.arctan2(d_ne[:, 1], d_ne[:, 0])
         pick, start, end = bearing_bins(bearing, r_in, r_out, ret, self.n_bins)
         direction = d_ne[pick] / np.maximum(np.hypot(d_ne[pick, 0], d_ne[pick, 1]), np.float32(1e-6))[:, None]
-        samples = ray_cells((float(cam[0]), float(cam[1])), direction, start, end,
-                            step_m=0.5 * cfg.resolution_m,
-                            stop_short_m=0.5 * cfg.resolution_m + np.float32(cfg.free_margin_per_m2) * end * end)
+        samples = ray_cells(
+            (float(cam[0]), float(cam[1])),
+            direction,
+            start,
+            end,
+            step_m=0.5 * cfg.resolution_m,
+            stop_short_m=0.5 * cfg.resolution_m + np.float32(cfg.free_margin_per_m2) * end * end,
+        )
 
         occ_idx = self._cell_index(pts_s[hit, :2])
         free_idx = self._cell_index(samples)
@@ -351,7 +375,10 @@ class Mapper:
         return FrameStats(True, "", int(np.count_nonzero(hit)), int(free_idx.size), int(occ_idx.size))
 
     def _record_track(self, north_m: float, east_m: float) -> None:
-        if not self.track or math.hypot(north_m - self.track[-1][0], east_m - self.track[-1][1]) >= self.cfg.resolution_m:
+        if (
+            not self.track
+            or math.hypot(north_m - self.track[-1][0], east_m - self.track[-1][1]) >= self.cfg.resolution_m
+        ):
             self.track.append((north_m, east_m))
 
     # ----------------------------------------------------------------- outputs
@@ -366,8 +393,9 @@ class Mapper:
         if self.origin_ne_m is None:
             out[GridChannel.UNKNOWN] = 1
         else:
-            out[MAP_CLASSES] = cut_window(self.logodds, self.observed, self.origin_ne_m, self.cfg.resolution_m,
-                                 window, self.spec, self.threshold)
+            out[MAP_CLASSES] = cut_window(
+                self.logodds, self.observed, self.origin_ne_m, self.cfg.resolution_m, window, self.spec, self.threshold
+            )
         track = np.array(list(self.track) + [(pose.north_m, pose.east_m)], dtype=np.float64)
         out[GridChannel.TRACK] = rasterise_track(track, window, self.spec)
         return out
@@ -375,9 +403,15 @@ class Mapper:
     def local_map(self, pose: PoseNED, header: Header) -> LocalMap:
         """The LocalMap message for the current state, cut around `pose`."""
         window = self.window_pose(pose)
-        return LocalMap(header=header, grid=self.ego_grid(pose), resolution_m=self.cfg.resolution_m,
-                        window_north_m=window.north_m, window_east_m=window.east_m,
-                        window_yaw_rad=window.yaw_rad, flight_down_m=self.flight_down_m)
+        return LocalMap(
+            header=header,
+            grid=self.ego_grid(pose),
+            resolution_m=self.cfg.resolution_m,
+            window_north_m=window.north_m,
+            window_east_m=window.east_m,
+            window_yaw_rad=window.yaw_rad,
+            flight_down_m=self.flight_down_m,
+        )
 
     def world_layers(self) -> tuple[NDArray[np.bool_], NDArray[np.bool_], tuple[float, float]]:
         """Occupied (n, n) and free (n, n) world cells (i north, j east) and the grid origin (north, east)."""
@@ -398,4 +432,3 @@ def _shift(a: _Grid, si: int, sj: int, fill: float | bool) -> _Grid:
     if src_i.start < src_i.stop and src_j.start < src_j.stop:
         out[dst_i, dst_j] = a[src_i, src_j]
     return out
-

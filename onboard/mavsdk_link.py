@@ -97,13 +97,20 @@ class MavsdkLink:
             if health.is_local_position_ok and health.is_armable:
                 return
             if time.monotonic() > end:
-                raise MavsdkLinkError(f"autopilot on {self.url} not ready (local position / armable) in {timeout_s:.0f} s")
+                raise MavsdkLinkError(
+                    f"autopilot on {self.url} not ready (local position / armable) in {timeout_s:.0f} s"
+                )
 
     async def position_ned(self) -> tuple[float, float, float, float, float]:
         """Newest (north_m, east_m, down_m, north_m_s, east_m_s) from LOCAL_POSITION_NED."""
         pv = await self._call("position", self.telemetry.position_velocity_ned())
-        return (float(pv.position.north_m), float(pv.position.east_m), float(pv.position.down_m),
-                float(pv.velocity.north_m_s), float(pv.velocity.east_m_s))
+        return (
+            float(pv.position.north_m),
+            float(pv.position.east_m),
+            float(pv.position.down_m),
+            float(pv.velocity.north_m_s),
+            float(pv.velocity.east_m_s),
+        )
 
     async def yaw_rad(self) -> float:
         """Newest heading from ATTITUDE (radians, 0 = north, clockwise positive)."""
@@ -126,12 +133,17 @@ class MavsdkLink:
             await asyncio.sleep(0.1)
         raise MavsdkLinkError(f"takeoff to {altitude_m:.1f} m not reached in {timeout_s:.0f} s")
 
-    async def set_setpoint(self, north_m: float, east_m: float, down_m: float,
-                           north_m_s: float, east_m_s: float, yaw_rad: float) -> None:
+    async def set_setpoint(
+        self, north_m: float, east_m: float, down_m: float, north_m_s: float, east_m_s: float, yaw_rad: float
+    ) -> None:
         """One offboard position + velocity setpoint in local NED (MAVSDK repeats it at 20 Hz)."""
         yaw_deg = math.degrees(yaw_rad)
-        await self._call("offboard setpoint", self.offboard.set_position_velocity_ned(
-            PositionNedYaw(north_m, east_m, down_m, yaw_deg), VelocityNedYaw(north_m_s, east_m_s, 0.0, yaw_deg)))
+        await self._call(
+            "offboard setpoint",
+            self.offboard.set_position_velocity_ned(
+                PositionNedYaw(north_m, east_m, down_m, yaw_deg), VelocityNedYaw(north_m_s, east_m_s, 0.0, yaw_deg)
+            ),
+        )
 
     async def start_offboard(self) -> None:
         """Switch to OFFBOARD; a setpoint must have been set first (PX4 refuses otherwise)."""

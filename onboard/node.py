@@ -149,9 +149,17 @@ class OnboardNode:
         self._status_seq += 1
         pose = latest[1] if latest else PoseNED(0.0, 0.0, 0.0)
         text = self.poses.error[:1000] if self.poses.error else ""
-        return Status(Header(self.cfg.transport.drone_id, self._status_seq, time.time_ns()), "onboard", self.state,
-                      pose.north_m, pose.east_m, pose.down_m, pose.yaw_rad if latest else 0.0,
-                      counters={k: int(v) for k, v in counters.items() if v >= 0}, text=text)
+        return Status(
+            Header(self.cfg.transport.drone_id, self._status_seq, time.time_ns()),
+            "onboard",
+            self.state,
+            pose.north_m,
+            pose.east_m,
+            pose.down_m,
+            pose.yaw_rad if latest else 0.0,
+            counters={k: int(v) for k, v in counters.items() if v >= 0},
+            text=text,
+        )
 
     def status_loop(self) -> None:
         while not self._stop.wait(STATUS_PERIOD_S):
@@ -183,20 +191,35 @@ class OnboardNode:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--depth", choices=("realsense", "playback", "sim"), default="realsense",
-                        help="depth source: a RealSense camera, a recording (--log), or the simulator (sim/depth)")
+    parser.add_argument(
+        "--depth",
+        choices=("realsense", "playback", "sim"),
+        default="realsense",
+        help="depth source: a RealSense camera, a recording (--log), or the simulator (sim/depth)",
+    )
     parser.add_argument("--log", metavar="FILE", help="recording for --depth playback")
     parser.add_argument("--realtime", action="store_true", help="play a recording at its own pace")
-    parser.add_argument("--poses", "--pose", dest="poses", choices=("mavsdk", "tum", "zenoh", "sim"), default="mavsdk",
-                        help="pose source: autopilot telemetry, a TUM file (--tum), an external VIO on `pose`, "
-                             "or the simulator's true state (sim/state)")
+    parser.add_argument(
+        "--poses",
+        "--pose",
+        dest="poses",
+        choices=("mavsdk", "tum", "zenoh", "sim"),
+        default="mavsdk",
+        help="pose source: autopilot telemetry, a TUM file (--tum), an external VIO on `pose`, "
+        "or the simulator's true state (sim/state)",
+    )
     parser.add_argument("--tum", metavar="FILE", help="TUM trajectory for --poses tum")
     parser.add_argument("--duration-s", type=float, default=0.0, help="stop after this long (0 = until Ctrl-C)")
     parser.add_argument("--summary", metavar="FILE.json", help="write the node's counters here when it stops")
-    parser.add_argument("--fly", action="store_true",
-                        help="also fly: connect to the autopilot (pilot.mavsdk_url), take off on a `takeoff` command, "
-                             "follow the ground station's plans, land on `land`")
-    parser.add_argument("--auto-takeoff", action="store_true", help="with --fly: take off without waiting for a command")
+    parser.add_argument(
+        "--fly",
+        action="store_true",
+        help="also fly: connect to the autopilot (pilot.mavsdk_url), take off on a `takeoff` command, "
+        "follow the ground station's plans, land on `land`",
+    )
+    parser.add_argument(
+        "--auto-takeoff", action="store_true", help="with --fly: take off without waiting for a command"
+    )
     add_config_arguments(parser)
 
 
@@ -246,8 +269,13 @@ def run(args: argparse.Namespace) -> int:
         node = OnboardNode(cfg, transport, depth, poses)
         flight_thread = start_flight(cfg, args, transport, node, stop, flight_result) if args.fly else None
         node.start()
-        log.info("onboard: %s depth, %s poses, maps on forkpath/%s/map at %.0f Hz", depth.name, poses.name,
-                 cfg.transport.drone_id, cfg.map.publish_hz)
+        log.info(
+            "onboard: %s depth, %s poses, maps on forkpath/%s/map at %.0f Hz",
+            depth.name,
+            poses.name,
+            cfg.transport.drone_id,
+            cfg.map.publish_hz,
+        )
         end = time.monotonic() + args.duration_s if args.duration_s > 0 else float("inf")
         try:
             while not stop.is_set() and time.monotonic() < end and not node.wait(0.2):
@@ -272,16 +300,26 @@ def write_summary(path: str, final: Status, flight_result: dict[str, Any]) -> No
     Path(path).write_text(json.dumps(summary, indent=2))
 
 
-def start_flight(cfg: Config, args: argparse.Namespace, transport: Any, node: OnboardNode, stop: threading.Event,
-                 result: dict[str, Any]) -> threading.Thread:
+def start_flight(
+    cfg: Config,
+    args: argparse.Namespace,
+    transport: Any,
+    node: OnboardNode,
+    stop: threading.Event,
+    result: dict[str, Any],
+) -> threading.Thread:
     """Run the flight (onboard/flight.py) on its own event loop; its summary lands in `result`."""
     import asyncio
 
     from onboard.flight import Flight, LinkPoseSource
     from onboard.mavsdk_link import MavsdkLinkError
 
-    flight = Flight(cfg, transport, auto_takeoff=args.auto_takeoff,
-                    poses=node.poses if isinstance(node.poses, LinkPoseSource) else None)
+    flight = Flight(
+        cfg,
+        transport,
+        auto_takeoff=args.auto_takeoff,
+        poses=node.poses if isinstance(node.poses, LinkPoseSource) else None,
+    )
     node.map_listeners.append(flight.on_map)
 
     def fly() -> None:

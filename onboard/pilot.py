@@ -63,8 +63,9 @@ def entry_speed_m_s(velocity_ne: np.ndarray, start_ne: np.ndarray, plan_ne: np.n
 
 
 class Pilot:
-    def __init__(self, cfg: PilotConfig, flight_down_m: float, start_ne: np.ndarray, start_yaw_rad: float,
-                 now_ns: int) -> None:
+    def __init__(
+        self, cfg: PilotConfig, flight_down_m: float, start_ne: np.ndarray, start_yaw_rad: float, now_ns: int
+    ) -> None:
         self.cfg = cfg
         self.flight_down_m = flight_down_m
         self.home_ne = np.asarray(start_ne, dtype=np.float64)
@@ -110,9 +111,12 @@ class Pilot:
             return verdict
         sp = self.last_setpoint
         start = np.array([sp.north_m, sp.east_m])
-        speed = entry_speed_m_s(np.array([sp.north_m_s, sp.east_m_s]), start, p.waypoints_ne[p.chosen].astype(np.float64))
-        self.trajectory = time_parameterise(p.waypoints_ne[p.chosen].astype(np.float64), start, speed,
-                                            self.cfg.max_speed_m_s, self.cfg.max_accel_m_s2)
+        speed = entry_speed_m_s(
+            np.array([sp.north_m_s, sp.east_m_s]), start, p.waypoints_ne[p.chosen].astype(np.float64)
+        )
+        self.trajectory = time_parameterise(
+            p.waypoints_ne[p.chosen].astype(np.float64), start, speed, self.cfg.max_speed_m_s, self.cfg.max_accel_m_s2
+        )
         self.trajectory_start_ns = now_ns
         self.last_plan_ns = now_ns
         self.mode = Mode.FOLLOW
@@ -129,8 +133,13 @@ class Pilot:
             return Verdict(False, "stale", f"plan answers a map {(now_ns - p.map_stamp_ns) * 1e-9:.2f} s old")
         if self.latest_map is None:
             return Verdict(False, "no_map", "no local map to check the plan against")
-        verdict = check_plan(p.waypoints_ne[p.chosen].astype(np.float64), self.latest_map, self.cfg.drone_radius_m,
-                             self.home_ne, self.cfg.geofence_radius_m)
+        verdict = check_plan(
+            p.waypoints_ne[p.chosen].astype(np.float64),
+            self.latest_map,
+            self.cfg.drone_radius_m,
+            self.home_ne,
+            self.cfg.geofence_radius_m,
+        )
         return verdict if verdict.ok else Verdict(False, "unsafe", str(verdict))
 
     # ------------------------------------------------------------------ output
@@ -171,5 +180,7 @@ class Pilot:
         else:
             pos, vel, yaw = self.hold_ne, np.zeros(2), self.yaw_rad
         self.yaw_rad = yaw
-        self.last_setpoint = Setpoint(float(pos[0]), float(pos[1]), self.flight_down_m, float(vel[0]), float(vel[1]), yaw)
+        self.last_setpoint = Setpoint(
+            float(pos[0]), float(pos[1]), self.flight_down_m, float(vel[0]), float(vel[1]), yaw
+        )
         return self.last_setpoint

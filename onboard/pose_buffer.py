@@ -33,8 +33,13 @@ class Lookup(Enum):
 class PoseBuffer:
     """Bounded buffer of (stamp_ns, PoseNED) with interpolation to camera stamps."""
 
-    def __init__(self, max_gap_s: float = 0.05, camera_clock_offset_s: float = 0.0,
-                 max_speed_m_s: float = 10.0, capacity: int = 2000) -> None:
+    def __init__(
+        self,
+        max_gap_s: float = 0.05,
+        camera_clock_offset_s: float = 0.0,
+        max_speed_m_s: float = 10.0,
+        capacity: int = 2000,
+    ) -> None:
         self.max_gap_ns = int(max_gap_s * 1e9)
         self.offset_ns = int(round(camera_clock_offset_s * 1e9))
         self.max_speed_m_s = max_speed_m_s

@@ -47,18 +47,32 @@ log = logging.getLogger("forkpath.replay")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("log", metavar="LOG", help="recording folder (`forkpath sim record`) or RealSense .db3/.bag file")
-    parser.add_argument("--poses", metavar="FILE", help="TUM trajectory; default vio.tum next to the recording, "
-                                                        "else LOG with the suffix .tum")
+    parser.add_argument(
+        "log", metavar="LOG", help="recording folder (`forkpath sim record`) or RealSense .db3/.bag file"
+    )
+    parser.add_argument(
+        "--poses",
+        metavar="FILE",
+        help="TUM trajectory; default vio.tum next to the recording, else LOG with the suffix .tum",
+    )
     parser.add_argument("--out", metavar="DIR", help="output folder; default replay-<LOG name> here")
-    parser.add_argument("--local", action="store_true",
-                        help="start a ground station on loopback and plan every map with it (TPNet + TSNet)")
-    parser.add_argument("--every", type=int, default=10, metavar="N", help="write a picture every N mapped frames (0 = none)")
+    parser.add_argument(
+        "--local",
+        action="store_true",
+        help="start a ground station on loopback and plan every map with it (TPNet + TSNet)",
+    )
+    parser.add_argument(
+        "--every", type=int, default=10, metavar="N", help="write a picture every N mapped frames (0 = none)"
+    )
     parser.add_argument("--no-send", action="store_true", help="do not open Zenoh: map only")
     parser.add_argument("--rate-hz", type=float, default=0.0, help="pace the maps sent (0 = as fast as mapped)")
     parser.add_argument("--wait-s", type=float, default=1.0, help="after the last map, wait this long for proposals")
-    parser.add_argument("--connect-s", type=float, default=3.0,
-                        help="wait this long for a ground station's status before mapping (0 = do not wait)")
+    parser.add_argument(
+        "--connect-s",
+        type=float,
+        default=3.0,
+        help="wait this long for a ground station's status before mapping (0 = do not wait)",
+    )
     add_config_arguments(parser)
 
 
@@ -71,8 +85,12 @@ class ReplayResult:
 
     def summary(self) -> dict[str, Any]:
         ms = np.asarray(self.map_ms) if self.map_ms else np.zeros(1)
-        return {"counters": dict(sorted(self.counters.items())), "proposals_written": self.proposals,
-                "map_ms_median": float(np.median(ms)), "map_ms_p95": float(np.percentile(ms, 95))}
+        return {
+            "counters": dict(sorted(self.counters.items())),
+            "proposals_written": self.proposals,
+            "map_ms_median": float(np.median(ms)),
+            "map_ms_p95": float(np.percentile(ms, 95)),
+        }
 
 
 def _check_out_dir(out: Path, inputs: list[Path]) -> None:
@@ -81,8 +99,10 @@ def _check_out_dir(out: Path, inputs: list[Path]) -> None:
     for p in inputs:
         p_r, folder = p.resolve(), p.resolve().parent
         if out_r == p_r or out_r in p_r.parents or out_r == folder or folder in out_r.parents:
-            raise UserError(f"output folder {out} is in or around the input {p}; replay never writes next to its "
-                            "inputs (choose another --out)")
+            raise UserError(
+                f"output folder {out} is in or around the input {p}; replay never writes next to its "
+                "inputs (choose another --out)"
+            )
     if out_r.exists() and not out_r.is_dir():
         raise UserError(f"output path {out} exists and is not a folder")
 
@@ -97,12 +117,18 @@ def start_local_groundstation(args: argparse.Namespace, cfg: Config, out_dir: Pa
     from common.transport import Transport
 
     port = free_port()
-    transport = Transport(dataclasses.replace(cfg.transport, listen=[f"tcp/127.0.0.1:{port}"], connect=[],
-                                              config_file="", mode="peer"))
+    transport = Transport(
+        dataclasses.replace(cfg.transport, listen=[f"tcp/127.0.0.1:{port}"], connect=[], config_file="", mode="peer")
+    )
     seen = transport.latest(STATUS, drone_id="groundstation")
     argv = ["groundstation", *(["--config", args.config] if args.config else [])]
-    for o in [*args.overrides, "transport.listen=[]", f'transport.connect=["tcp/127.0.0.1:{port}"]',
-              'transport.config_file=""', 'transport.mode="peer"']:
+    for o in [
+        *args.overrides,
+        "transport.listen=[]",
+        f'transport.connect=["tcp/127.0.0.1:{port}"]',
+        'transport.config_file=""',
+        'transport.mode="peer"',
+    ]:
         argv += ["--set", o]
     out_dir.mkdir(parents=True, exist_ok=True)
     child = start_node("groundstation", argv, out_dir / "groundstation.log")
@@ -117,14 +143,29 @@ def start_local_groundstation(args: argparse.Namespace, cfg: Config, out_dir: Pa
 
 
 def save_map(path: Path, m: LocalMap, log_stamp_ns: int) -> None:
-    np.savez_compressed(path, grid=m.grid, resolution_m=m.resolution_m, window_north_m=m.window_north_m,
-                        window_east_m=m.window_east_m, window_yaw_rad=m.window_yaw_rad,
-                        flight_down_m=m.flight_down_m, stamp_ns=log_stamp_ns, seq=m.header.seq)
+    np.savez_compressed(
+        path,
+        grid=m.grid,
+        resolution_m=m.resolution_m,
+        window_north_m=m.window_north_m,
+        window_east_m=m.window_east_m,
+        window_yaw_rad=m.window_yaw_rad,
+        flight_down_m=m.flight_down_m,
+        stamp_ns=log_stamp_ns,
+        seq=m.header.seq,
+    )
 
 
 def save_proposals(path: Path, p: Proposals) -> None:
-    np.savez_compressed(path, waypoints_rc=p.waypoints_rc, waypoints_ne=p.waypoints_ne, scores=p.scores,
-                        chosen=p.chosen, map_seq=p.map_seq, inference_ms=p.inference_ms)
+    np.savez_compressed(
+        path,
+        waypoints_rc=p.waypoints_rc,
+        waypoints_ne=p.waypoints_ne,
+        scores=p.scores,
+        chosen=p.chosen,
+        map_seq=p.map_seq,
+        inference_ms=p.inference_ms,
+    )
 
 
 def save_picture(path: Path, m: LocalMap, p: Proposals | None) -> None:
@@ -155,9 +196,18 @@ def _wait_for_answer(answer: threading.Condition, answered: dict[int, Proposals]
         return answer.wait_for(lambda: seq in answered, timeout_s)
 
 
-def replay(cfg: Config, source: DepthSource, poses: PoseBuffer, out_dir: Path, transport: Transport | None = None,
-           every: int = 10, rate_hz: float = 0.0, wait_s: float = 1.0, b_from_c: np.ndarray | None = None,
-           lockstep_s: float = 0.0) -> ReplayResult:
+def replay(
+    cfg: Config,
+    source: DepthSource,
+    poses: PoseBuffer,
+    out_dir: Path,
+    transport: Transport | None = None,
+    every: int = 10,
+    rate_hz: float = 0.0,
+    wait_s: float = 1.0,
+    b_from_c: np.ndarray | None = None,
+    lockstep_s: float = 0.0,
+) -> ReplayResult:
     """Map every frame of `source` with `poses`; write the results to out_dir (see module doc).
 
     lockstep_s > 0: after sending a map, wait up to this long for the proposals answering it."""
@@ -271,7 +321,11 @@ def camera_extrinsics(cfg: Config, meta_path: Path | None) -> np.ndarray:
 def run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     log_path, poses_path, meta_path = resolve_inputs(args.log, args.poses)
-    out_dir = Path(args.out) if args.out else Path(f"replay-{log_path.parent.name if log_path.name == 'depth.db3' else log_path.stem}")
+    out_dir = (
+        Path(args.out)
+        if args.out
+        else Path(f"replay-{log_path.parent.name if log_path.name == 'depth.db3' else log_path.stem}")
+    )
     if args.every < 0:
         raise UserError("--every must be 0 or more")
     inputs = [log_path, poses_path] + ([meta_path] if meta_path else [])
@@ -299,24 +353,43 @@ def run(args: argparse.Namespace) -> int:
         seen = transport.latest(STATUS, drone_id="groundstation")
         groundstation_seen = args.connect_s > 0 and bool(seen.take(args.connect_s))
         if not groundstation_seen:
-            log.warning("no ground station answered within %.1f s: maps are sent anyway, proposals may not come",
-                        args.connect_s)
+            log.warning(
+                "no ground station answered within %.1f s: maps are sent anyway, proposals may not come", args.connect_s
+            )
     t0 = time.monotonic()
     try:
-        result = replay(cfg, source, buffer, out_dir, transport, args.every, args.rate_hz, args.wait_s, b_from_c,
-                        lockstep_s=LOCAL_ANSWER_S if args.local else 0.0)
+        result = replay(
+            cfg,
+            source,
+            buffer,
+            out_dir,
+            transport,
+            args.every,
+            args.rate_hz,
+            args.wait_s,
+            b_from_c,
+            lockstep_s=LOCAL_ANSWER_S if args.local else 0.0,
+        )
     finally:
         source.close()
         if transport is not None:
             transport.close()
         if groundstation is not None:
             stop_nodes([groundstation])
-    summary = {"log": str(log_path), "poses": str(poses_path), "mode": "local" if args.local else
-               ("zenoh" if transport else "map-only"), "groundstation_seen": groundstation_seen, "wall_s": round(time.monotonic() - t0, 3), **result.summary()}
+    summary = {
+        "log": str(log_path),
+        "poses": str(poses_path),
+        "mode": "local" if args.local else ("zenoh" if transport else "map-only"),
+        "groundstation_seen": groundstation_seen,
+        "wall_s": round(time.monotonic() - t0, 3),
+        **result.summary(),
+    }
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     counters = result.counters
-    print(f"replay: {counters['frames_mapped']} of {counters['frames_read']} frames mapped, "
-          f"{result.proposals} proposals, median {summary['map_ms_median']:.1f} ms/frame -> {out_dir}")
+    print(
+        f"replay: {counters['frames_mapped']} of {counters['frames_read']} frames mapped, "
+        f"{result.proposals} proposals, median {summary['map_ms_median']:.1f} ms/frame -> {out_dir}"
+    )
     if counters["frames_read"] == 0:
         raise UserError(f"{log_path}: no frame could be read")
     return 0

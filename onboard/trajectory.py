@@ -79,7 +79,7 @@ def time_parameterise(
     pts = np.asarray(waypoints_ne, dtype=np.float64)
     start = np.asarray(start_ne, dtype=np.float64)
     nearest = int(np.argmin(np.linalg.norm(pts - start, axis=1)))
-    pts = np.concatenate([start[None], pts[nearest + 1:]]) if nearest + 1 < len(pts) else np.stack([start, pts[-1]])
+    pts = np.concatenate([start[None], pts[nearest + 1 :]]) if nearest + 1 < len(pts) else np.stack([start, pts[-1]])
     seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
     keep = np.concatenate([[True], seg > 1e-6])
     pts = pts[keep]

@@ -49,11 +49,14 @@ class ClosedLoop:
         self._frames: queue.Queue[tuple[int, np.ndarray] | None] = queue.Queue()
         self._poses: list[tuple[int, PoseNED, PoseNED]] = []  # stamp, truth, VIO estimate
         self.transport = transport
-        self.camera = DepthCamera(world, cfg.camera, body_from_camera(cfg.camera.pitch_rad),
-                                  nthreads=cfg.sim.render_threads)
+        self.camera = DepthCamera(
+            world, cfg.camera, body_from_camera(cfg.camera.pitch_rad), nthreads=cfg.sim.render_threads
+        )
         s = cfg.sim
-        self.vio = VioSimulator(VioNoise(s.vio_noise_m, s.vio_noise_rad, s.vio_drift_m_per_sqrt_s,
-                                         s.vio_drift_rad_per_sqrt_s), np.random.default_rng([s.seed, 2]))
+        self.vio = VioSimulator(
+            VioNoise(s.vio_noise_m, s.vio_noise_rad, s.vio_drift_m_per_sqrt_s, s.vio_drift_rad_per_sqrt_s),
+            np.random.default_rng([s.seed, 2]),
+        )
         self.rng = np.random.default_rng([s.seed, 1])
         self.counts = {"states": 0, "depth": 0, "pose": 0, "late_depth": 0}
         self._latest: tuple[VehicleState, float] | None = None
@@ -104,8 +107,15 @@ class ClosedLoop:
         pose, _vel, stamp = state
         depth = self.camera.render(pose, self.rng if self.cfg.camera.noise else None)
         k = self.camera.intrinsics
-        msg = DepthFrame(Header(self.cfg.transport.drone_id, self.counts["depth"], stamp), depth,
-                         k.fx_px, k.fy_px, k.cx_px, k.cy_px, k.depth_scale_m)
+        msg = DepthFrame(
+            Header(self.cfg.transport.drone_id, self.counts["depth"], stamp),
+            depth,
+            k.fx_px,
+            k.fy_px,
+            k.cx_px,
+            k.cy_px,
+            k.depth_scale_m,
+        )
         self.transport.publish(SIM_DEPTH, msg)
         self.counts["depth"] += 1
         if self.record_dir is not None:
@@ -117,8 +127,12 @@ class ClosedLoop:
             return
         pose, vel, stamp = state
         est = self.vio.measure(pose, stamp)
-        msg = VehicleState(Header(self.cfg.transport.drone_id, self.counts["pose"], stamp), est.position,
-                           np.asarray(vel, dtype=np.float64), np.asarray(est.q_wxyz))
+        msg = VehicleState(
+            Header(self.cfg.transport.drone_id, self.counts["pose"], stamp),
+            est.position,
+            np.asarray(vel, dtype=np.float64),
+            np.asarray(est.q_wxyz),
+        )
         self.transport.publish(POSE, msg)
         self.counts["pose"] += 1
         if self.record_dir is not None:
@@ -128,10 +142,17 @@ class ClosedLoop:
         """Subscribe and simulate until `stop()` or `duration_s`; returns the counters."""
         self.transport.subscribe(SIM_STATE, self.on_state)
         writer = self._start_writer() if self.record_dir is not None else None
-        threads = [threading.Thread(target=self._loop, args=(float(self.cfg.camera.fps), self._depth_step, "depth"),
-                                    daemon=True, name="sim-depth"),
-                   threading.Thread(target=self._loop, args=(self.cfg.sim.vio_hz, self._pose_step, "pose"),
-                                    daemon=True, name="sim-vio")]
+        threads = [
+            threading.Thread(
+                target=self._loop,
+                args=(float(self.cfg.camera.fps), self._depth_step, "depth"),
+                daemon=True,
+                name="sim-depth",
+            ),
+            threading.Thread(
+                target=self._loop, args=(self.cfg.sim.vio_hz, self._pose_step, "pose"), daemon=True, name="sim-vio"
+            ),
+        ]
         for t in threads:
             t.start()
         try:
@@ -157,8 +178,9 @@ class ClosedLoop:
 
         def write() -> None:
             assert self.record_dir is not None
-            self.counts["recorded"] = write_recording(self.record_dir / "depth.db3", frames(),
-                                                      self.camera.intrinsics, fps=self.cfg.camera.fps)
+            self.counts["recorded"] = write_recording(
+                self.record_dir / "depth.db3", frames(), self.camera.intrinsics, fps=self.cfg.camera.fps
+            )
 
         writer = threading.Thread(target=write, daemon=True, name="sim-recorder")
         writer.start()
@@ -171,14 +193,23 @@ class ClosedLoop:
         self._frames.put(None)
         writer.join(timeout=60.0)
         if self._poses:
-            write_poses(self.record_dir, [p[0] for p in self._poses], [p[1] for p in self._poses],
-                        [p[2] for p in self._poses])
+            write_poses(
+                self.record_dir, [p[0] for p in self._poses], [p[1] for p in self._poses], [p[2] for p in self._poses]
+            )
         save_world(self.world, self.record_dir / "world.yaml")
-        meta = {"depth": "depth.db3", "vio": "vio.tum", "truth": "truth.tum", "world": "world.yaml",
-                "frames": self.counts.get("recorded", 0), "poses": len(self._poses), "source": "closed loop",
-                "intrinsics": dataclasses.asdict(self.camera.intrinsics),
-                "body_from_camera": self.camera.body_from_camera.tolist(),
-                "camera": dataclasses.asdict(self.cfg.camera), "sim": dataclasses.asdict(self.cfg.sim)}
+        meta = {
+            "depth": "depth.db3",
+            "vio": "vio.tum",
+            "truth": "truth.tum",
+            "world": "world.yaml",
+            "frames": self.counts.get("recorded", 0),
+            "poses": len(self._poses),
+            "source": "closed loop",
+            "intrinsics": dataclasses.asdict(self.camera.intrinsics),
+            "body_from_camera": self.camera.body_from_camera.tolist(),
+            "camera": dataclasses.asdict(self.cfg.camera),
+            "sim": dataclasses.asdict(self.cfg.sim),
+        }
         (self.record_dir / "meta.json").write_text(json.dumps(meta, indent=2))
 
     def stop(self) -> None:

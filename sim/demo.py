@@ -90,11 +90,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--world", default="", help="fly this world file (YAML/JSON) instead of a generated one")
     parser.add_argument("--out", default="out/demo", help="output folder for logs and the flight report")
     parser.add_argument("--timeout-s", type=float, default=150.0, help="give up on the mission after this long")
-    parser.add_argument("--collision-radius-m", type=float, default=0.15,
-                        help="the airframe's physical radius: closer to a wall than this is a collision")
-    parser.add_argument("--kill-groundstation-after-m", type=float, default=0.0,
-                        help="failure drill: SIGKILL the ground station once the drone has flown this far, "
-                             "check that the drone holds in offboard, restart it and check that the flight resumes")
+    parser.add_argument(
+        "--collision-radius-m",
+        type=float,
+        default=0.15,
+        help="the airframe's physical radius: closer to a wall than this is a collision",
+    )
+    parser.add_argument(
+        "--kill-groundstation-after-m",
+        type=float,
+        default=0.0,
+        help="failure drill: SIGKILL the ground station once the drone has flown this far, "
+        "check that the drone holds in offboard, restart it and check that the flight resumes",
+    )
 
 
 def make_world(args: argparse.Namespace, route: list[RouteChoice]) -> tuple[World, list[RouteChoice]]:
@@ -126,12 +134,37 @@ def run(args: argparse.Namespace) -> int:
     t_start = time.monotonic()
     try:
         start = world.start
-        demo.start("autopilot", ["autopilot", "--onboard-port", str(demo.mavlink_port), "--north-m", str(start.north_m),
-                                 "--east-m", str(start.east_m), "--yaw-deg", f"{math.degrees(start.yaw_rad):.3f}"])
+        demo.start(
+            "autopilot",
+            [
+                "autopilot",
+                "--onboard-port",
+                str(demo.mavlink_port),
+                "--north-m",
+                str(start.north_m),
+                "--east-m",
+                str(start.east_m),
+                "--yaw-deg",
+                f"{math.degrees(start.yaw_rad):.3f}",
+            ],
+        )
         demo.start("sim", ["sim", "run", "--world", str(world_path)])
         op.start_groundstation(route)
-        demo.start("onboard", ["onboard", "--depth", "sim", "--pose", "sim", "--fly", "--summary", str(summary_path),
-                               "--set", f"pilot.mavsdk_url=udpin://127.0.0.1:{demo.mavlink_port}"])
+        demo.start(
+            "onboard",
+            [
+                "onboard",
+                "--depth",
+                "sim",
+                "--pose",
+                "sim",
+                "--fly",
+                "--summary",
+                str(summary_path),
+                "--set",
+                f"pilot.mavsdk_url=udpin://127.0.0.1:{demo.mavlink_port}",
+            ],
+        )
         op.fly()
     except KeyboardInterrupt:
         op.failure = "interrupted"
@@ -146,8 +179,9 @@ def run(args: argparse.Namespace) -> int:
     return 0 if report["passed"] else 1
 
 
-def make_report(world: World, flight: FlightLog, op: Operator, summary_path: Path, collision_radius_m: float,
-                height_m: float) -> dict[str, Any]:
+def make_report(
+    world: World, flight: FlightLog, op: Operator, summary_path: Path, collision_radius_m: float, height_m: float
+) -> dict[str, Any]:
     onboard = json.loads(summary_path.read_text()) if summary_path.exists() else {}
     report = score_flight(world, flight, collision_radius_m, height_m)
     report["junctions"] = junction_decisions(world, flight)
@@ -155,34 +189,47 @@ def make_report(world: World, flight: FlightLog, op: Operator, summary_path: Pat
     report["mission_completed"] = not op.failure
     report["failure"] = op.failure
     lat = onboard.get("latencies_ms", [])
-    report["latency_ms"] = {"median": round(float(np.median(lat)), 1), "p95": round(float(np.percentile(lat, 95)), 1),
-                            "n": len(lat)} if lat else {}
+    report["latency_ms"] = (
+        {"median": round(float(np.median(lat)), 1), "p95": round(float(np.percentile(lat, 95)), 1), "n": len(lat)}
+        if lat
+        else {}
+    )
     report["pilot_counters"] = onboard.get("counters", {})
     if op.drill:
         report["groundstation_kill"] = op.drill
     decisions_ok = all(j["taken"] == j["asked"] for j in report["junctions"])
-    drill_ok = not op.drill or (op.drill.get("hold_commanded_in_s", 99) <= 0.5 and op.drill.get("stayed_offboard")
-                                and op.drill.get("resumed"))
+    drill_ok = not op.drill or (
+        op.drill.get("hold_commanded_in_s", 99) <= 0.5 and op.drill.get("stayed_offboard") and op.drill.get("resumed")
+    )
     report["passed"] = bool(not op.failure and report["collisions"] == 0 and decisions_ok and drill_ok)
     return report
 
 
 def summary_line(report: dict[str, Any], out: Path) -> str:
     lat = report["latency_ms"]
-    return (f"forkpath demo: {'PASS' if report['passed'] else 'FAIL'}"
-            f"{' (' + report['failure'] + ')' if report['failure'] else ''}: distance {report['distance_m']:.1f} m, "
-            f"mean speed {report['mean_speed_m_s']:.2f} m/s, min clearance {report['min_clearance_m']:.2f} m, "
-            f"collisions {report['collisions']}, junctions taken {[j['taken'] for j in report['junctions']]} "
-            f"asked {report['route_asked']}, latency median {lat.get('median', float('nan')):.0f} ms "
-            f"p95 {lat.get('p95', float('nan')):.0f} ms, {report['wall_time_s']:.0f} s. "
-            f"Report: {out / 'report.json'}, {out / 'report.png'}")
+    return (
+        f"forkpath demo: {'PASS' if report['passed'] else 'FAIL'}"
+        f"{' (' + report['failure'] + ')' if report['failure'] else ''}: distance {report['distance_m']:.1f} m, "
+        f"mean speed {report['mean_speed_m_s']:.2f} m/s, min clearance {report['min_clearance_m']:.2f} m, "
+        f"collisions {report['collisions']}, junctions taken {[j['taken'] for j in report['junctions']]} "
+        f"asked {report['route_asked']}, latency median {lat.get('median', float('nan')):.0f} ms "
+        f"p95 {lat.get('p95', float('nan')):.0f} ms, {report['wall_time_s']:.0f} s. "
+        f"Report: {out / 'report.json'}, {out / 'report.png'}"
+    )
 
 
 class Operator:
     """The operator's part: send route and takeoff, land at the end of the route (and the failure drill)."""
 
-    def __init__(self, demo: Demo, hub: Transport, drone: str, flight: FlightLog, statuses: dict[str, Status],
-                 kill_after_m: float) -> None:
+    def __init__(
+        self,
+        demo: Demo,
+        hub: Transport,
+        drone: str,
+        flight: FlightLog,
+        statuses: dict[str, Status],
+        kill_after_m: float,
+    ) -> None:
         self.demo = demo
         self.hub = hub
         self.drone = drone
@@ -223,11 +270,15 @@ class Operator:
         self.command("takeoff")
         goal = mission_goal_ne(self.demo.world)
         if self.kill_after_m > 0:
-            err = self.wait(lambda: self.flight.distance_flown_m() >= self.kill_after_m, "the kill distance",
-                            deadline - time.monotonic())
+            err = self.wait(
+                lambda: self.flight.distance_flown_m() >= self.kill_after_m,
+                "the kill distance",
+                deadline - time.monotonic(),
+            )
             err = err or self.kill_and_restart()
-        err = err or self.wait(lambda: self.flight.distance_to(goal) < 0.5, "the end of the route",
-                               deadline - time.monotonic())
+        err = err or self.wait(
+            lambda: self.flight.distance_to(goal) < 0.5, "the end of the route", deadline - time.monotonic()
+        )
         self.command("land")
         landed = self.wait(lambda: (p := self.pilot()) is not None and p.state == "landed", "landing", 40.0)
         self.failure = err or landed
@@ -251,12 +302,20 @@ class Operator:
             time.sleep(0.02)
         stay = self.flight.track()[-1, :2]
         # hold_commanded_in_s: the pilot's hold setpoint (its status is stamped, 5 Hz); held_in_s: speed < 0.1 m/s
-        self.drill = {"hold_commanded_in_s": round(commanded_in, 2), "held_in_s": round(held_in, 2),
-                      "autopilot_modes": sorted(modes), "stayed_offboard": modes == {"OFFBOARD"}}
-        remaining = [j.choice for j in self.demo.world.junctions
-                     if np.linalg.norm(self.flight.track()[:, :2] - [j.north_m, j.east_m], axis=1).min() > 0.5 * j.width_m]
+        self.drill = {
+            "hold_commanded_in_s": round(commanded_in, 2),
+            "held_in_s": round(held_in, 2),
+            "autopilot_modes": sorted(modes),
+            "stayed_offboard": modes == {"OFFBOARD"},
+        }
+        remaining = [
+            j.choice
+            for j in self.demo.world.junctions
+            if np.linalg.norm(self.flight.track()[:, :2] - [j.north_m, j.east_m], axis=1).min() > 0.5 * j.width_m
+        ]
         self.start_groundstation(remaining)
-        err = self.wait(lambda: float(np.linalg.norm(self.flight.track()[-1, :2] - stay)) > 0.5, "the flight to resume", 60.0)
+        err = self.wait(
+            lambda: float(np.linalg.norm(self.flight.track()[-1, :2] - stay)) > 0.5, "the flight to resume", 60.0
+        )
         self.drill["resumed"] = not err
         return err
-

@@ -47,12 +47,20 @@ def intrinsics_from_config(cfg: CameraConfig) -> Intrinsics:
     if not (8 <= cfg.width_px <= 4096 and 8 <= cfg.height_px <= 4096):
         raise CameraError(f"camera size {cfg.width_px}x{cfg.height_px} outside 8..4096")
     if not 0 < cfg.min_range_m < cfg.max_range_m or cfg.max_range_m / cfg.depth_scale_m > 65535:
-        raise CameraError(f"camera range {cfg.min_range_m}..{cfg.max_range_m} m does not fit uint16 at "
-                          f"{cfg.depth_scale_m} m/unit")
+        raise CameraError(
+            f"camera range {cfg.min_range_m}..{cfg.max_range_m} m does not fit uint16 at {cfg.depth_scale_m} m/unit"
+        )
     # float32 values, as the SDK stores them, so recorded and simulated intrinsics compare equal
     fx = float(np.float32((cfg.width_px / 2.0) / math.tan(math.radians(hfov) / 2.0)))
-    return Intrinsics(width_px=cfg.width_px, height_px=cfg.height_px, fx_px=fx, fy_px=fx,
-                      cx_px=(cfg.width_px - 1) / 2.0, cy_px=(cfg.height_px - 1) / 2.0, depth_scale_m=cfg.depth_scale_m)
+    return Intrinsics(
+        width_px=cfg.width_px,
+        height_px=cfg.height_px,
+        fx_px=fx,
+        fy_px=fx,
+        cx_px=(cfg.width_px - 1) / 2.0,
+        cy_px=(cfg.height_px - 1) / 2.0,
+        depth_scale_m=cfg.depth_scale_m,
+    )
 
 
 class DepthCamera:
@@ -67,9 +75,16 @@ class DepthCamera:
     `tile_px=1` casts every pixel. A `scene` passed in must hold this world's `triangle_mesh()`.
     """
 
-    def __init__(self, world: World, cfg: CameraConfig, body_from_camera: NDArray[np.float64],
-                 nthreads: int = 1, scene: RaycastScene | None = None, min_feature_m: float = 0.3,
-                 tile_px: int | None = None) -> None:
+    def __init__(
+        self,
+        world: World,
+        cfg: CameraConfig,
+        body_from_camera: NDArray[np.float64],
+        nthreads: int = 1,
+        scene: RaycastScene | None = None,
+        min_feature_m: float = 0.3,
+        tile_px: int | None = None,
+    ) -> None:
         self.cfg = cfg
         self.intrinsics = intrinsics_from_config(cfg)
         self.body_from_camera = np.asarray(body_from_camera, dtype=np.float64)
@@ -117,8 +132,9 @@ class DepthCamera:
         self._y_sorted = self._y_cam.ravel()[self._interior_flat]
         self._norm_sorted = self._dir_norm.ravel()[self._interior_flat]
 
-    def _cast(self, origin: NDArray[np.float32], rot: NDArray[np.float32], flat: NDArray[np.intp]) -> tuple[
-            NDArray[np.float32], NDArray[np.float32], NDArray[np.int64]]:
+    def _cast(
+        self, origin: NDArray[np.float32], rot: NDArray[np.float32], flat: NDArray[np.intp]
+    ) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.int64]]:
         """Cast the rays of the pixels `flat`: (z-depth, |cos incidence|, plane id, -1 = no hit)."""
         x, y = self._x_cam.ravel()[flat], self._y_cam.ravel()[flat]
         rays = np.empty((len(flat), 6), dtype=np.float32)
@@ -203,10 +219,10 @@ class DepthCamera:
             valid = hit & (cos_inc >= np.float32(math.cos(math.radians(cfg.grazing_max_deg))))
             drop_p = np.where(edge, np.float32(cfg.edge_dropout), np.float32(cfg.random_dropout))
             n = z.size
-            uniform = self._uniform_pool[(o := int(rng.integers(0, 2 * n + 1))):o + n].reshape(z.shape)
+            uniform = self._uniform_pool[(o := int(rng.integers(0, 2 * n + 1))) : o + n].reshape(z.shape)
             valid &= uniform >= drop_p
             # z += sigma(z) * N(0, 1) with sigma = (rel + stereo * z) * z
-            noise = self._normal_pool[(o := int(rng.integers(0, 2 * n + 1))):o + n].reshape(z.shape)
+            noise = self._normal_pool[(o := int(rng.integers(0, 2 * n + 1))) : o + n].reshape(z.shape)
             sigma = z * np.float32(cfg.noise_stereo_per_m)
             sigma += np.float32(cfg.noise_rel)
             sigma *= z

@@ -78,7 +78,9 @@ def mission_goal_ne(world: World, short_m: float = 2.0) -> NDArray[np.float64]:
     return line[-1] - last / np.linalg.norm(last) * min(short_m, 0.5 * float(np.linalg.norm(last)))
 
 
-def clearance_along(world: World, track_ne: NDArray[np.float64], height_m: float, resolution_m: float = 0.02) -> NDArray[np.float64]:
+def clearance_along(
+    world: World, track_ne: NDArray[np.float64], height_m: float, resolution_m: float = 0.02
+) -> NDArray[np.float64]:
     """Distance (m) from each track point to the nearest wall in the world's slice at `height_m`."""
     occ, (origin_n, origin_e) = world.occupancy(height_m, resolution_m)
     dist = ndimage.distance_transform_edt(~occ) * resolution_m
@@ -93,8 +95,14 @@ def score_flight(world: World, flight: FlightLog, collision_radius_m: float, hei
     airborne = track[:, 2] < -0.5 * height_m if len(track) else np.zeros(0, bool)
     air = track[airborne]
     if len(air) < 2:
-        return {"collisions": 0, "min_clearance_m": math.nan, "distance_m": 0.0, "mean_speed_m_s": 0.0,
-                "airborne_s": 0.0, "samples": int(len(track))}
+        return {
+            "collisions": 0,
+            "min_clearance_m": math.nan,
+            "distance_m": 0.0,
+            "mean_speed_m_s": 0.0,
+            "airborne_s": 0.0,
+            "samples": int(len(track)),
+        }
     clearance = clearance_along(world, air[:, :2], height_m)
     touching = clearance < collision_radius_m
     # count contacts, not samples: a collision is a run of touching samples

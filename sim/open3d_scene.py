@@ -38,5 +38,6 @@ class RaycastScene:
     def cast(self, rays: NDArray[np.float32], nthreads: int = 1) -> RayHits:
         """Cast rays (N, 6): origin xyz then direction xyz."""
         hits = self._scene.cast_rays(self._o3d.core.Tensor.from_numpy(rays), nthreads=nthreads)
-        return RayHits(hits["t_hit"].numpy(), hits["primitive_normals"].numpy(),
-                       hits["primitive_ids"].numpy().astype(np.int64))
+        return RayHits(
+            hits["t_hit"].numpy(), hits["primitive_normals"].numpy(), hits["primitive_ids"].numpy().astype(np.int64)
+        )

@@ -1,7 +1,8 @@
 """Recorded logs: scripted flight paths and the recorder behind `forkpath sim record`.
 
-Poses are written as TUM trajectories (`common.tum`). A recording folder holds depth.db3 (RealSense), vio.tum (noisy VIO), truth.tum (true poses),
-world.yaml (the world, for scoring) and meta.json (intrinsics, extrinsics, rates, seeds).
+Poses are written as TUM trajectories (`common.tum`). A recording folder holds depth.db3 (RealSense),
+vio.tum (noisy VIO), truth.tum (true poses), world.yaml (the world, for scoring) and meta.json
+(intrinsics, extrinsics, rates, seeds).
 """
 
 from __future__ import annotations
@@ -38,8 +39,9 @@ class ScriptedPath:
     turned smoothly instead of in one frame.
     """
 
-    def __init__(self, waypoints_ne: NDArray[np.floating], speed_m_s: float, height_m: float,
-                 lookahead_m: float = 0.5) -> None:
+    def __init__(
+        self, waypoints_ne: NDArray[np.floating], speed_m_s: float, height_m: float, lookahead_m: float = 0.5
+    ) -> None:
         pts = np.asarray(waypoints_ne, dtype=np.float64).reshape(-1, 2)
         if len(pts) < 2:
             raise RecordError("a scripted path needs at least two waypoints")
@@ -82,8 +84,11 @@ def _stamps(stamp0_ns: int, rate_hz: float, duration_s: float) -> NDArray[np.int
 
 
 def _trajectory(poses: list[PoseNED], stamps: NDArray[np.int64]) -> Trajectory:
-    return Trajectory(stamps, np.array([p.position for p in poses]).reshape(-1, 3),
-                      np.array([p.q_wxyz for p in poses], dtype=np.float64).reshape(-1, 4))
+    return Trajectory(
+        stamps,
+        np.array([p.position for p in poses]).reshape(-1, 3),
+        np.array([p.q_wxyz for p in poses], dtype=np.float64).reshape(-1, 4),
+    )
 
 
 def check_output_dir(out_dir: str | Path) -> Path:
@@ -101,8 +106,16 @@ def write_poses(out: Path, stamps_ns: list[int], truth: list[PoseNED], estimates
     write_tum(out / "vio.tum", stamps, *_arrays(_trajectory(estimates, stamps)))
 
 
-def record_log(world: World, path: ScriptedPath, out_dir: str | Path, camera: CameraConfig, sim: SimConfig,
-               duration_s: float | None = None, stamp0_ns: int = 1_000_000_000, progress: bool = False) -> dict[str, object]:
+def record_log(
+    world: World,
+    path: ScriptedPath,
+    out_dir: str | Path,
+    camera: CameraConfig,
+    sim: SimConfig,
+    duration_s: float | None = None,
+    stamp0_ns: int = 1_000_000_000,
+    progress: bool = False,
+) -> dict[str, object]:
     """Fly `path` through `world` and write a recording folder (see module doc). Returns meta.json's content.
 
     Refuses an existing non-empty `out_dir`. Deterministic: the same world, path, configs and seeds
@@ -120,8 +133,10 @@ def record_log(world: World, path: ScriptedPath, out_dir: str | Path, camera: Ca
 
     vio_stamps = _stamps(stamp0_ns, sim.vio_hz, duration)
     truth = [path.pose_at((s - stamp0_ns) * 1e-9) for s in vio_stamps]
-    vio = VioSimulator(VioNoise(sim.vio_noise_m, sim.vio_noise_rad, sim.vio_drift_m_per_sqrt_s,
-                                sim.vio_drift_rad_per_sqrt_s), np.random.default_rng([sim.seed, 2]))
+    vio = VioSimulator(
+        VioNoise(sim.vio_noise_m, sim.vio_noise_rad, sim.vio_drift_m_per_sqrt_s, sim.vio_drift_rad_per_sqrt_s),
+        np.random.default_rng([sim.seed, 2]),
+    )
     estimates = [vio.measure(p, int(s)) for p, s in zip(truth, vio_stamps, strict=True)]
     write_poses(out, vio_stamps.tolist(), truth, estimates)
 
@@ -140,10 +155,18 @@ def record_log(world: World, path: ScriptedPath, out_dir: str | Path, camera: Ca
     n_frames = write_recording(out / "depth.db3", frames(), cam.intrinsics, fps=camera.fps)
     save_world(world, out / "world.yaml")
     meta: dict[str, object] = {
-        "depth": "depth.db3", "vio": "vio.tum", "truth": "truth.tum", "world": "world.yaml",
-        "frames": n_frames, "poses": len(vio_stamps), "duration_s": duration, "stamp0_ns": stamp0_ns,
-        "intrinsics": asdict(cam.intrinsics), "body_from_camera": b_from_c.tolist(),
-        "camera": asdict(camera), "sim": asdict(sim),
+        "depth": "depth.db3",
+        "vio": "vio.tum",
+        "truth": "truth.tum",
+        "world": "world.yaml",
+        "frames": n_frames,
+        "poses": len(vio_stamps),
+        "duration_s": duration,
+        "stamp0_ns": stamp0_ns,
+        "intrinsics": asdict(cam.intrinsics),
+        "body_from_camera": b_from_c.tolist(),
+        "camera": asdict(camera),
+        "sim": asdict(sim),
         "tum_convention": "timestamp[s] north east down qx qy qz qw, local NED, body FRD -> NED",
     }
     (out / "meta.json").write_text(json.dumps(meta, indent=2))

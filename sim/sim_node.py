@@ -30,8 +30,13 @@ WORLDS_DIR = Path(__file__).parent / "worlds"
 # --------------------------------------------------------------------------- worlds
 
 
-def resolve_world(spec: str, seed: int = 0, route: Sequence[str] | None = None, pgm_resolution_m: float = 0.05,
-                  flight_height_m: float = 1.0) -> World:
+def resolve_world(
+    spec: str,
+    seed: int = 0,
+    route: Sequence[str] | None = None,
+    pgm_resolution_m: float = 0.05,
+    flight_height_m: float = 1.0,
+) -> World:
     """A world from a kind name (generated with `seed`), a shipped example name, or a .yaml/.json/.pgm file."""
     try:
         if spec in KINDS:
@@ -46,8 +51,10 @@ def resolve_world(spec: str, seed: int = 0, route: Sequence[str] | None = None, 
     except WorldError as exc:
         raise UserError(str(exc)) from None
     shipped = sorted(p.stem for p in WORLDS_DIR.glob("*.yaml"))
-    raise UserError(f"world {spec!r} is neither a kind ({', '.join(KINDS)}), a shipped world "
-                    f"({', '.join(shipped)}) nor a .yaml/.json/.pgm file")
+    raise UserError(
+        f"world {spec!r} is neither a kind ({', '.join(KINDS)}), a shipped world "
+        f"({', '.join(shipped)}) nor a .yaml/.json/.pgm file"
+    )
 
 
 def plot_world(world: World, png: str | Path, height_m: float = 1.0, resolution_m: float = 0.05) -> None:
@@ -59,8 +66,13 @@ def plot_world(world: World, png: str | Path, height_m: float = 1.0, resolution_
 
     grid, (on, oe) = world.occupancy(height_m, resolution_m)
     fig, ax = plt.subplots(figsize=(8, 8))
-    ax.imshow(grid, origin="lower", cmap="gray_r", interpolation="nearest",
-              extent=(oe, oe + grid.shape[1] * resolution_m, on, on + grid.shape[0] * resolution_m))
+    ax.imshow(
+        grid,
+        origin="lower",
+        cmap="gray_r",
+        interpolation="nearest",
+        extent=(oe, oe + grid.shape[1] * resolution_m, on, on + grid.shape[0] * resolution_m),
+    )
     if len(world.centerline_ne):
         ax.plot(world.centerline_ne[:, 1], world.centerline_ne[:, 0], "r.-", label="route centre-line")
     for j in world.junctions:
@@ -127,8 +139,14 @@ def cmd_run(args: argparse.Namespace, cfg: Config) -> int:
             loop = ClosedLoop(cfg, world, transport, record_dir=args.record)
         except (CameraError, VioError, RecordError, ClosedLoopError) as exc:
             raise UserError(str(exc)) from None
-        log.info("simulating %s: depth %dx%d at %d Hz on sim/depth, VIO at %.0f Hz on pose",
-                 world.name, cfg.camera.width_px, cfg.camera.height_px, cfg.camera.fps, cfg.sim.vio_hz)
+        log.info(
+            "simulating %s: depth %dx%d at %d Hz on sim/depth, VIO at %.0f Hz on pose",
+            world.name,
+            cfg.camera.width_px,
+            cfg.camera.height_px,
+            cfg.camera.fps,
+            cfg.sim.vio_hz,
+        )
         try:
             counts = loop.run(args.duration)
         except KeyboardInterrupt:
@@ -160,8 +178,10 @@ def cmd_worlds(args: argparse.Namespace, cfg: Config) -> int:
         return 0
     png = args.png or f"{world.name}.png"
     plot_world(world, png, args.height if args.height is not None else cfg.map.flight_height_m)
-    print(f"{world.name} ({world.kind}): {len(world.boxes)} boxes, {len(world.junctions)} junctions, "
-          f"route {world.route}, start ({world.start.north_m:.2f}, {world.start.east_m:.2f}) -> {png}")
+    print(
+        f"{world.name} ({world.kind}): {len(world.boxes)} boxes, {len(world.junctions)} junctions, "
+        f"route {world.route}, start ({world.start.north_m:.2f}, {world.start.east_m:.2f}) -> {png}"
+    )
     return 0
 
 
@@ -183,8 +203,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     run = verbs.add_parser("run", help="closed loop: sim/state in, sim/depth and pose out over Zenoh")
     run.add_argument("--world", default=None, help="kind, shipped world name, or .yaml/.json/.pgm (default sim.world)")
     run.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: Ctrl-C)")
-    run.add_argument("--record", default=None, metavar="DIR",
-                     help="also record the flight (depth.db3 + vio.tum + truth.tum + world.yaml) into DIR")
+    run.add_argument(
+        "--record",
+        default=None,
+        metavar="DIR",
+        help="also record the flight (depth.db3 + vio.tum + truth.tum + world.yaml) into DIR",
+    )
     wor = verbs.add_parser("worlds", help="list kinds, generate a world file, or show a world as PNG")
     wor.add_argument("action", choices=["list", "generate", "show"])
     wor.add_argument("target", nargs="?", help="world kind, shipped world name or file")

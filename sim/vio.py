@@ -54,7 +54,11 @@ class VioSimulator:
         rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
         pos = rz @ truth.position + self.pos_drift_m + self.rng.normal(0.0, nz.noise_m, 3)
         roll_n, pitch_n, yaw_n = self.rng.normal(0.0, nz.noise_rad, 3)
-        q = quat_multiply(quat_from_euler(0.0, 0.0, self.yaw_drift_rad),
-                          quat_multiply(np.asarray(truth.q_wxyz), quat_from_euler(roll_n, pitch_n, yaw_n)))
+        q = quat_multiply(
+            quat_from_euler(0.0, 0.0, self.yaw_drift_rad),
+            quat_multiply(np.asarray(truth.q_wxyz), quat_from_euler(roll_n, pitch_n, yaw_n)),
+        )
         q = q / np.linalg.norm(q)
-        return PoseNED(float(pos[0]), float(pos[1]), float(pos[2]), (float(q[0]), float(q[1]), float(q[2]), float(q[3])))
+        return PoseNED(
+            float(pos[0]), float(pos[1]), float(pos[2]), (float(q[0]), float(q[1]), float(q[2]), float(q[3]))
+        )

@@ -81,8 +81,12 @@ class World:
 
     def bounds_ne(self) -> tuple[float, float, float, float]:
         """(north_min, north_max, east_min, east_max) of all boxes and the centre-line."""
-        pts = [self.boxes[:, [0, 2]], self.boxes[:, [1, 3]], self.centerline_ne,
-               np.array([[self.start.north_m, self.start.east_m]])]
+        pts = [
+            self.boxes[:, [0, 2]],
+            self.boxes[:, [1, 3]],
+            self.centerline_ne,
+            np.array([[self.start.north_m, self.start.east_m]]),
+        ]
         allp = np.concatenate([p for p in pts if len(p)], axis=0)
         return float(allp[:, 0].min()), float(allp[:, 0].max()), float(allp[:, 1].min()), float(allp[:, 1].max())
 
@@ -108,8 +112,9 @@ class World:
         i1 = np.floor((spans[:, 1] - origin_n) / resolution_m - 0.5).astype(int) + 1
         j0 = np.ceil((spans[:, 2] - origin_e) / resolution_m - 0.5).astype(int)
         j1 = np.floor((spans[:, 3] - origin_e) / resolution_m - 0.5).astype(int) + 1
-        for a, b, c, d in zip(np.clip(i0, 0, rows), np.clip(i1, 0, rows), np.clip(j0, 0, cols), np.clip(j1, 0, cols),
-                              strict=True):
+        for a, b, c, d in zip(
+            np.clip(i0, 0, rows), np.clip(i1, 0, rows), np.clip(j0, 0, cols), np.clip(j1, 0, cols), strict=True
+        ):
             grid[a:b, c:d] = True
         return grid, (origin_n, origin_e)
 
@@ -136,9 +141,14 @@ class World:
         """True if a vertical cylinder of `radius_m` at this point touches no box at this height."""
         down = -height_m
         b = self.boxes
-        hit = ((b[:, 0] - radius_m <= north_m) & (north_m <= b[:, 1] + radius_m)
-               & (b[:, 2] - radius_m <= east_m) & (east_m <= b[:, 3] + radius_m)
-               & (b[:, 4] <= down) & (down <= b[:, 5]))
+        hit = (
+            (b[:, 0] - radius_m <= north_m)
+            & (north_m <= b[:, 1] + radius_m)
+            & (b[:, 2] - radius_m <= east_m)
+            & (east_m <= b[:, 3] + radius_m)
+            & (b[:, 4] <= down)
+            & (down <= b[:, 5])
+        )
         return not bool(hit.any())
 
     # ----------------------------------------------------------------- (de)serialisation
@@ -151,12 +161,22 @@ class World:
             "seed": self.seed,
             "floor": self.floor,
             "ceiling_height_m": self.ceiling_height_m,
-            "start": {"north_m": self.start.north_m, "east_m": self.start.east_m, "down_m": self.start.down_m,
-                      "q_wxyz": [float(v) for v in q]},
+            "start": {
+                "north_m": self.start.north_m,
+                "east_m": self.start.east_m,
+                "down_m": self.start.down_m,
+                "q_wxyz": [float(v) for v in q],
+            },
             "route": list(self.route),
             "junctions": [
-                {"north_m": j.north_m, "east_m": j.east_m, "heading_in_rad": j.heading_in_rad,
-                 "exits": list(j.exits), "choice": j.choice, "width_m": j.width_m}
+                {
+                    "north_m": j.north_m,
+                    "east_m": j.east_m,
+                    "heading_in_rad": j.heading_in_rad,
+                    "exits": list(j.exits),
+                    "choice": j.choice,
+                    "width_m": j.width_m,
+                }
                 for j in self.junctions
             ],
             "centerline_ne": [[round(float(a), 4), round(float(b), 4)] for a, b in self.centerline_ne],
@@ -200,14 +220,22 @@ def _boxes_to_mesh(boxes: FloatArray) -> tuple[NDArray[np.float32], NDArray[np.i
     idx_e = np.array([2, 2, 3, 3, 2, 2, 3, 3])
     idx_d = np.array([4, 4, 4, 4, 5, 5, 5, 5])
     verts = np.stack([boxes[:, idx_n], boxes[:, idx_e], boxes[:, idx_d]], axis=-1).reshape(-1, 3)
-    faces = np.array([
-        [0, 2, 1], [1, 2, 3],  # down min (top)
-        [4, 5, 6], [5, 7, 6],  # down max (bottom)
-        [0, 1, 4], [1, 5, 4],  # east min
-        [2, 6, 3], [3, 6, 7],  # east max
-        [0, 4, 2], [2, 4, 6],  # north min
-        [1, 3, 5], [3, 7, 5],  # north max
-    ])
+    faces = np.array(
+        [
+            [0, 2, 1],
+            [1, 2, 3],  # down min (top)
+            [4, 5, 6],
+            [5, 7, 6],  # down max (bottom)
+            [0, 1, 4],
+            [1, 5, 4],  # east min
+            [2, 6, 3],
+            [3, 6, 7],  # east max
+            [0, 4, 2],
+            [2, 4, 6],  # north min
+            [1, 3, 5],
+            [3, 7, 5],  # north max
+        ]
+    )
     tris = (faces[None, :, :] + 8 * np.arange(n)[:, None, None]).reshape(-1, 3)
     return verts.astype(np.float32), tris.astype(np.int32)
 
@@ -238,8 +266,13 @@ def grid_to_rects(occ: BoolGrid) -> list[tuple[int, int, int, int]]:
     return rects
 
 
-def world_from_grid(occ: BoolGrid, resolution_m: float, wall_height_m: float,
-                    origin_ne_m: tuple[float, float] = (0.0, 0.0), **world_kwargs: Any) -> World:
+def world_from_grid(
+    occ: BoolGrid,
+    resolution_m: float,
+    wall_height_m: float,
+    origin_ne_m: tuple[float, float] = (0.0, 0.0),
+    **world_kwargs: Any,
+) -> World:
     """Extrude an occupancy grid (indexed [i, j] as in `World.occupancy`) into floor-to-ceiling boxes."""
     occ = np.asarray(occ, dtype=bool)
     if occ.ndim != 2:
@@ -248,11 +281,16 @@ def world_from_grid(occ: BoolGrid, resolution_m: float, wall_height_m: float,
         raise WorldError("resolution_m and wall_height_m must be positive")
     on, oe = origin_ne_m
     rects = np.asarray(grid_to_rects(occ), dtype=np.float64).reshape(-1, 4)
-    boxes = np.column_stack([
-        on + rects[:, 0] * resolution_m, on + rects[:, 1] * resolution_m,
-        oe + rects[:, 2] * resolution_m, oe + rects[:, 3] * resolution_m,
-        np.full(len(rects), -wall_height_m), np.zeros(len(rects)),
-    ])
+    boxes = np.column_stack(
+        [
+            on + rects[:, 0] * resolution_m,
+            on + rects[:, 1] * resolution_m,
+            oe + rects[:, 2] * resolution_m,
+            oe + rects[:, 3] * resolution_m,
+            np.full(len(rects), -wall_height_m),
+            np.zeros(len(rects)),
+        ]
+    )
     world_kwargs.setdefault("ceiling_height_m", wall_height_m)
     return World(boxes=boxes, **world_kwargs)
 
@@ -280,9 +318,14 @@ def read_pgm_occupancy(path: str | Path, unknown_as_occupied: bool = True) -> Bo
     return occupied
 
 
-def world_from_pgm(path: str | Path, resolution_m: float, wall_height_m: float = 2.6,
-                   unknown_as_occupied: bool = True, origin_ne_m: tuple[float, float] = (0.0, 0.0),
-                   flight_height_m: float = 1.0) -> World:
+def world_from_pgm(
+    path: str | Path,
+    resolution_m: float,
+    wall_height_m: float = 2.6,
+    unknown_as_occupied: bool = True,
+    origin_ne_m: tuple[float, float] = (0.0, 0.0),
+    flight_height_m: float = 1.0,
+) -> World:
     """A floor plan image (PGM, ROS map_server thresholds) extruded into walls `wall_height_m` tall.
 
     The image's top is north and its left is west; `origin_ne_m` is the south-west corner of the
@@ -299,10 +342,19 @@ def world_from_pgm(path: str | Path, resolution_m: float, wall_height_m: float =
     clearance = ndimage.distance_transform_edt(free)
     i, j = np.unravel_index(int(np.argmax(clearance)), clearance.shape)
     on, oe = origin_ne_m
-    start = PoseNED.from_yaw(float(on + (i + 0.5) * resolution_m), float(oe + (j + 0.5) * resolution_m),
-                             -flight_height_m, 0.0)
-    return world_from_grid(occ, resolution_m, wall_height_m, origin_ne_m, name=Path(path).stem, kind="pgm",
-                           start=start, extras={"source": str(path), "resolution_m": resolution_m})
+    start = PoseNED.from_yaw(
+        float(on + (i + 0.5) * resolution_m), float(oe + (j + 0.5) * resolution_m), -flight_height_m, 0.0
+    )
+    return world_from_grid(
+        occ,
+        resolution_m,
+        wall_height_m,
+        origin_ne_m,
+        name=Path(path).stem,
+        kind="pgm",
+        start=start,
+        extras={"source": str(path), "resolution_m": resolution_m},
+    )
 
 
 # --------------------------------------------------------------------------- files
@@ -319,8 +371,19 @@ def world_from_dict(data: Any, where: str = "world") -> World:
     """Build a World from the mapping `World.to_dict` writes (the YAML/JSON world format)."""
     if not isinstance(data, dict):
         raise WorldError(f"{where}: expected a mapping at the top level")
-    known = {"name", "kind", "seed", "floor", "ceiling_height_m", "start", "route", "junctions",
-             "centerline_ne", "boxes", "extras"}
+    known = {
+        "name",
+        "kind",
+        "seed",
+        "floor",
+        "ceiling_height_m",
+        "start",
+        "route",
+        "junctions",
+        "centerline_ne",
+        "boxes",
+        "extras",
+    }
     extra = set(data) - known
     if extra:
         raise WorldError(f"{where}: unknown keys {sorted(extra)} (known: {', '.join(sorted(known))})")
@@ -336,13 +399,19 @@ def world_from_dict(data: Any, where: str = "world") -> World:
         q = start_d["q_wxyz"]
         if not isinstance(q, list) or len(q) != 4:
             raise WorldError(f"{where}.start.q_wxyz: expected 4 numbers")
-        start = PoseNED(_num(start_d, "north_m", f"{where}.start", 0.0), _num(start_d, "east_m", f"{where}.start", 0.0),
-                        _num(start_d, "down_m", f"{where}.start", -1.0), tuple(float(v) for v in q))  # type: ignore[arg-type]
+        start = PoseNED(
+            _num(start_d, "north_m", f"{where}.start", 0.0),
+            _num(start_d, "east_m", f"{where}.start", 0.0),
+            _num(start_d, "down_m", f"{where}.start", -1.0),
+            tuple(float(v) for v in q),
+        )  # type: ignore[arg-type]
     else:
-        start = PoseNED.from_yaw(_num(start_d, "north_m", f"{where}.start", 0.0),
-                                 _num(start_d, "east_m", f"{where}.start", 0.0),
-                                 _num(start_d, "down_m", f"{where}.start", -1.0),
-                                 _num(start_d, "yaw_rad", f"{where}.start", 0.0))
+        start = PoseNED.from_yaw(
+            _num(start_d, "north_m", f"{where}.start", 0.0),
+            _num(start_d, "east_m", f"{where}.start", 0.0),
+            _num(start_d, "down_m", f"{where}.start", -1.0),
+            _num(start_d, "yaw_rad", f"{where}.start", 0.0),
+        )
     junctions = []
     for k, jd in enumerate(data.get("junctions") or []):
         w = f"{where}.junctions[{k}]"
@@ -352,8 +421,16 @@ def world_from_dict(data: Any, where: str = "world") -> World:
         choice = jd.get("choice", "straight")
         if not isinstance(exits, list) or any(e not in ROUTE_CHOICES for e in exits) or choice not in ROUTE_CHOICES:
             raise WorldError(f"{w}: exits and choice must be among {ROUTE_CHOICES}")
-        junctions.append(Junction(_num(jd, "north_m", w), _num(jd, "east_m", w), _num(jd, "heading_in_rad", w, 0.0),
-                                  tuple(exits), choice, _num(jd, "width_m", w, 1.5)))
+        junctions.append(
+            Junction(
+                _num(jd, "north_m", w),
+                _num(jd, "east_m", w),
+                _num(jd, "heading_in_rad", w, 0.0),
+                tuple(exits),
+                choice,
+                _num(jd, "width_m", w, 1.5),
+            )
+        )
     ceiling = data.get("ceiling_height_m", 2.6)
     if ceiling is not None:  # an explicit null means an open top
         ceiling = _num(data, "ceiling_height_m", where, 2.6)
@@ -366,9 +443,15 @@ def world_from_dict(data: Any, where: str = "world") -> World:
     try:
         return World(
             boxes=np.asarray(boxes, dtype=np.float64) if boxes else np.zeros((0, 6)),
-            name=str(data.get("name", "world")), kind=str(data.get("kind", "custom")), seed=seed,
-            floor=bool(data.get("floor", True)), ceiling_height_m=ceiling, start=start, junctions=junctions,
-            route=list(route), centerline_ne=np.asarray(data.get("centerline_ne") or np.zeros((0, 2)), dtype=np.float64),
+            name=str(data.get("name", "world")),
+            kind=str(data.get("kind", "custom")),
+            seed=seed,
+            floor=bool(data.get("floor", True)),
+            ceiling_height_m=ceiling,
+            start=start,
+            junctions=junctions,
+            route=list(route),
+            centerline_ne=np.asarray(data.get("centerline_ne") or np.zeros((0, 2)), dtype=np.float64),
             extras=dict(data.get("extras") or {}),
         )
     except (TypeError, ValueError) as exc:

@@ -83,8 +83,14 @@ def _raster_world(free_rects: list[Rect], params: GenParams, margin_m: float = 0
 # --------------------------------------------------------------------------- corridor networks
 
 
-def _corridor_network(rng: np.random.Generator, exits_per_junction: list[tuple[str, ...]], route: Sequence[str] | None,
-                      params: GenParams, kind: str, seed: int) -> World:
+def _corridor_network(
+    rng: np.random.Generator,
+    exits_per_junction: list[tuple[str, ...]],
+    route: Sequence[str] | None,
+    params: GenParams,
+    kind: str,
+    seed: int,
+) -> World:
     """A route through junctions; exits not taken become dead-end side branches."""
     w_lo, w_hi = params.width_range_m
     s_lo, s_hi = params.segment_range_m
@@ -128,7 +134,8 @@ def _corridor_network(rng: np.random.Generator, exits_per_junction: list[tuple[s
         ends = [(tuple(np.round(p0, 6)), tuple(np.round(p1, 6))) for p0, p1, _w, _h in segs]
         crossing = any(
             _overlap(rects[a], rects[b], 0.6) and not (set(ends[a]) & set(ends[b]))
-            for a in range(len(rects)) for b in range(a + 1, len(rects))
+            for a in range(len(rects))
+            for b in range(a + 1, len(rects))
         )
         if crossing:
             continue
@@ -140,9 +147,18 @@ def _corridor_network(rng: np.random.Generator, exits_per_junction: list[tuple[s
             node_rects.append((c[0] - hn, c[0] + hn, c[1] - he, c[1] + he))
         start = PoseNED.from_yaw(0.0, 0.0, -params.flight_height_m, 0.0)
         dead_ends = [p1.tolist() for p0, p1, _w, _h in segs[1:] if not any(np.allclose(p1, c) for c in centre[:-1])]
-        return _raster_world(rects + node_rects, params, name=f"{kind}-{seed}", kind=kind, seed=seed, start=start,
-                             junctions=junctions, route=choices, centerline_ne=np.asarray(centre),
-                             extras={"dead_ends_ne": dead_ends})
+        return _raster_world(
+            rects + node_rects,
+            params,
+            name=f"{kind}-{seed}",
+            kind=kind,
+            seed=seed,
+            start=start,
+            junctions=junctions,
+            route=choices,
+            centerline_ne=np.asarray(centre),
+            extras={"dead_ends_ne": dead_ends},
+        )
     raise WorldError(f"could not lay out a non-crossing {kind} for seed {seed}; try another seed")
 
 
@@ -155,8 +171,16 @@ def _rooms(rng: np.random.Generator, params: GenParams, seed: int) -> World:
     north_edges = np.concatenate([[0.0], np.cumsum([_snap(rng.uniform(3.0, 6.0)) for _ in range(nx)])]) - 1.5
     east_edges = np.concatenate([[0.0], np.cumsum([_snap(rng.uniform(3.0, 6.0)) for _ in range(ny)])])
     east_edges -= _snap(east_edges[1] / 2)  # first room roughly centred on east = 0
-    rooms = {(a, b): (north_edges[a] + wall / 2, north_edges[a + 1] - wall / 2,
-                      east_edges[b] + wall / 2, east_edges[b + 1] - wall / 2) for a in range(nx) for b in range(ny)}
+    rooms = {
+        (a, b): (
+            north_edges[a] + wall / 2,
+            north_edges[a + 1] - wall / 2,
+            east_edges[b] + wall / 2,
+            east_edges[b + 1] - wall / 2,
+        )
+        for a in range(nx)
+        for b in range(ny)
+    }
     # random spanning tree over the room lattice (randomised Prim), so every room is reachable
     tree: dict[tuple[int, int], tuple[int, int] | None] = {(0, 0): None}
     frontier = [((0, 0), n) for n in ((1, 0), (0, 1))]
@@ -200,9 +224,17 @@ def _rooms(rng: np.random.Generator, params: GenParams, seed: int) -> World:
     c0 = centre_of((0, 0))
     start = PoseNED.from_yaw(float(c0[0]), float(c0[1]), -params.flight_height_m, 0.0)
     centre[0] = c0
-    return _raster_world(free, params, margin_m=0.3, name=f"rooms-{seed}", kind="rooms", seed=seed, start=start,
-                         centerline_ne=np.asarray(centre),
-                         extras={"doors_ne": [d.tolist() for d in doors.values()], "rooms": [nx, ny]})
+    return _raster_world(
+        free,
+        params,
+        margin_m=0.3,
+        name=f"rooms-{seed}",
+        kind="rooms",
+        seed=seed,
+        start=start,
+        centerline_ne=np.asarray(centre),
+        extras={"doors_ne": [d.tolist() for d in doors.values()], "rooms": [nx, ny]},
+    )
 
 
 def _hall_pillars(rng: np.random.Generator, params: GenParams, seed: int) -> World:
@@ -211,16 +243,25 @@ def _hall_pillars(rng: np.random.Generator, params: GenParams, seed: int) -> Wor
     hall = (-1.0, length, -width / 2, width / 2)
     pillars = []
     for n in np.arange(1.5, length - 1.0, spacing):
-        for e in np.arange(spacing / 2, width / 2 - 0.5, spacing):  # columns at +-spacing/2 ...: the lane e=0 stays open
+        for e in np.arange(
+            spacing / 2, width / 2 - 0.5, spacing
+        ):  # columns at +-spacing/2 ...: the lane e=0 stays open
             for sign in (-1.0, 1.0):
                 side = _snap(rng.uniform(0.3, 0.6))
                 cn = n + rng.uniform(-0.3, 0.3)
                 ce = sign * e + rng.uniform(-0.15, 0.15)
                 pillars.append([cn - side / 2, cn + side / 2, ce - side / 2, ce + side / 2, -params.wall_height_m, 0.0])
-    world = _raster_world([hall], params, name=f"hall_pillars-{seed}", kind="hall_pillars", seed=seed,
-                          start=PoseNED.from_yaw(0.0, 0.0, -params.flight_height_m, 0.0),
-                          route=["straight"], centerline_ne=np.array([[0.0, 0.0], [length - 1.0, 0.0]]),
-                          extras={"pillar_spacing_m": spacing})
+    world = _raster_world(
+        [hall],
+        params,
+        name=f"hall_pillars-{seed}",
+        kind="hall_pillars",
+        seed=seed,
+        start=PoseNED.from_yaw(0.0, 0.0, -params.flight_height_m, 0.0),
+        route=["straight"],
+        centerline_ne=np.array([[0.0, 0.0], [length - 1.0, 0.0]]),
+        extras={"pillar_spacing_m": spacing},
+    )
     world.boxes = np.concatenate([world.boxes, np.asarray(pillars).reshape(-1, 6)])
     return world
 
@@ -254,9 +295,16 @@ def _clutter(rng: np.random.Generator, params: GenParams, seed: int) -> World:
         if _lane_distance(corners, lane).min() < 0.7:
             continue
         boxes.append([cn - sn / 2, cn + sn / 2, ce - se / 2, ce + se / 2, -height, 0.0])
-    world = _raster_world([hall], params, name=f"clutter-{seed}", kind="clutter", seed=seed,
-                          start=PoseNED.from_yaw(0.0, 0.0, -params.flight_height_m, 0.0),
-                          route=["straight"], centerline_ne=lane)
+    world = _raster_world(
+        [hall],
+        params,
+        name=f"clutter-{seed}",
+        kind="clutter",
+        seed=seed,
+        start=PoseNED.from_yaw(0.0, 0.0, -params.flight_height_m, 0.0),
+        route=["straight"],
+        centerline_ne=lane,
+    )
     world.boxes = np.concatenate([world.boxes, np.asarray(boxes).reshape(-1, 6)])
     return world
 
@@ -268,16 +316,26 @@ def _dead_end(rng: np.random.Generator, params: GenParams, seed: int) -> World:
     w1, w2 = _snap(rng.uniform(w_lo, w_hi)), _snap(rng.uniform(w_lo, w_hi))
     a, b, c = np.zeros(2), np.array([l1, 0.0]), np.array([l1 + l2, 0.0])
     rects = [_seg_rect(a, b, w1, back_m=1.0), _seg_rect(b, c, w2)]
-    return _raster_world(rects, params, name=f"dead_end-{seed}", kind="dead_end", seed=seed,
-                         start=PoseNED.from_yaw(0.0, 0.0, -params.flight_height_m, 0.0),
-                         route=["straight"], centerline_ne=np.array([a, b, c - [0.6, 0.0]]),
-                         extras={"dead_ends_ne": [c.tolist()], "widths_m": [w1, w2]})
+    return _raster_world(
+        rects,
+        params,
+        name=f"dead_end-{seed}",
+        kind="dead_end",
+        seed=seed,
+        start=PoseNED.from_yaw(0.0, 0.0, -params.flight_height_m, 0.0),
+        route=["straight"],
+        centerline_ne=np.array([a, b, c - [0.6, 0.0]]),
+        extras={"dead_ends_ne": [c.tolist()], "widths_m": [w1, w2]},
+    )
 
 
 # --------------------------------------------------------------------------- entry point
 
-_JUNCTION_EXITS: dict[str, list[tuple[str, ...]]] = {"L": [("left",), ("right",)], "T": [("left", "right"), ("left", "straight"), ("straight", "right")],
-                   "X": [("left", "straight", "right")]}
+_JUNCTION_EXITS: dict[str, list[tuple[str, ...]]] = {
+    "L": [("left",), ("right",)],
+    "T": [("left", "right"), ("left", "straight"), ("straight", "right")],
+    "X": [("left", "straight", "right")],
+}
 
 
 def generate_world(kind: str, seed: int = 0, route: Sequence[str] | None = None, **overrides: Any) -> World:

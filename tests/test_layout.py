@@ -19,10 +19,21 @@ FORBIDDEN: dict[str, tuple[str, ...]] = {
     "common": ("onboard", "groundstation", "sim"),
     "onboard": ("groundstation", "sim"),
     "sim": ("groundstation", "onboard"),
-    "groundstation.models": ("groundstation.flight", "groundstation.training", "groundstation.datagen",
-                             "groundstation.evaluation", "onboard", "sim"),
-    "groundstation.flight": ("groundstation.training", "groundstation.datagen", "groundstation.evaluation",
-                             "onboard", "sim"),
+    "groundstation.models": (
+        "groundstation.flight",
+        "groundstation.training",
+        "groundstation.datagen",
+        "groundstation.evaluation",
+        "onboard",
+        "sim",
+    ),
+    "groundstation.flight": (
+        "groundstation.training",
+        "groundstation.datagen",
+        "groundstation.evaluation",
+        "onboard",
+        "sim",
+    ),
     "groundstation.datagen": ("groundstation.training", "groundstation.evaluation"),
     "groundstation.training": ("groundstation.evaluation",),
 }
@@ -116,8 +127,14 @@ def test_no_import_cycles() -> None:
 
 @pytest.mark.parametrize("package", sorted(FORBIDDEN))
 def test_imports_flow_one_way(package: str) -> None:
-    bad = sorted(f"{m} -> {d}" for m, deps in _graph().items() if _within(m, package)
-                 for d in deps for f in FORBIDDEN[package] if _within(d, f))
+    bad = sorted(
+        f"{m} -> {d}"
+        for m, deps in _graph().items()
+        if _within(m, package)
+        for d in deps
+        for f in FORBIDDEN[package]
+        if _within(d, f)
+    )
     assert bad == []
 
 

@@ -45,8 +45,14 @@ def shard_name(index: int) -> str:
 def code_version() -> str:
     """`git describe --always --dirty` of the source tree, or 'unknown' outside a checkout."""
     try:
-        out = subprocess.run(["git", "describe", "--always", "--dirty", "--tags"], cwd=Path(__file__).parent,
-                             capture_output=True, text=True, timeout=10, check=True)
+        out = subprocess.run(
+            ["git", "describe", "--always", "--dirty", "--tags"],
+            cwd=Path(__file__).parent,
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=True,
+        )
         return out.stdout.strip() or "unknown"
     except (OSError, subprocess.SubprocessError):
         return "unknown"
@@ -120,24 +126,47 @@ def write_manifest(root: Path, manifest: Mapping[str, Any]) -> None:
     os.replace(tmp, root / "manifest.json")
 
 
-def new_manifest(config: Mapping[str, Any], seed: int, labeller: str, planned_shards: int,
-                 grid: Mapping[str, Any], n_waypoints: int, g_max: int) -> dict[str, Any]:
+def new_manifest(
+    config: Mapping[str, Any],
+    seed: int,
+    labeller: str,
+    planned_shards: int,
+    grid: Mapping[str, Any],
+    n_waypoints: int,
+    g_max: int,
+) -> dict[str, Any]:
     return {
-        "format": FORMAT, "config": dict(config), "seed": seed, "labeller": labeller,
-        "planned_shards": planned_shards, "grid": dict(grid), "T": n_waypoints, "G_max": g_max,
-        "code_version": code_version(), "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "shards": [], "splits": {s: [] for s in SPLITS}, "counts": {s: 0 for s in SPLITS},
-        "generation_seconds": 0.0, "complete": False,
+        "format": FORMAT,
+        "config": dict(config),
+        "seed": seed,
+        "labeller": labeller,
+        "planned_shards": planned_shards,
+        "grid": dict(grid),
+        "T": n_waypoints,
+        "G_max": g_max,
+        "code_version": code_version(),
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "shards": [],
+        "splits": {s: [] for s in SPLITS},
+        "counts": {s: 0 for s in SPLITS},
+        "generation_seconds": 0.0,
+        "complete": False,
     }
 
 
-def add_shard(manifest: dict[str, Any], name: str, split: str, arrays: Mapping[str, NDArray[Any]],
-              seconds: float) -> None:
+def add_shard(
+    manifest: dict[str, Any], name: str, split: str, arrays: Mapping[str, NDArray[Any]], seconds: float
+) -> None:
     """Record a written shard in the manifest (kept sorted by name)."""
     n = int(arrays["grids"].shape[0])
-    entry = {"name": name, "split": split, "n": n, "seconds": round(seconds, 3),
-             "world_ids": sorted({int(w) for w in arrays["world_id"]}),
-             "goals": int(arrays["n_goals"].sum())}
+    entry = {
+        "name": name,
+        "split": split,
+        "n": n,
+        "seconds": round(seconds, 3),
+        "world_ids": sorted({int(w) for w in arrays["world_id"]}),
+        "goals": int(arrays["n_goals"].sum()),
+    }
     manifest["shards"] = sorted([s for s in manifest["shards"] if s["name"] != name] + [entry], key=lambda s: s["name"])
     manifest["splits"] = {s: [e["name"] for e in manifest["shards"] if e["split"] == s] for s in SPLITS}
     manifest["counts"] = {s: sum(e["n"] for e in manifest["shards"] if e["split"] == s) for s in SPLITS}
@@ -172,7 +201,9 @@ class ShardDataset:
             arrays = read_shard(self.shards[k])
             expected = int(self._offsets[k + 1] - self._offsets[k])
             if arrays["grids"].shape[0] != expected:
-                raise DatasetError(f"{self.shards[k].name}: {arrays['grids'].shape[0]} samples, manifest says {expected}")
+                raise DatasetError(
+                    f"{self.shards[k].name}: {arrays['grids'].shape[0]} samples, manifest says {expected}"
+                )
             self._cache = (k, arrays)
         return self._cache[1]
 

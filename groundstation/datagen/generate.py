@@ -78,8 +78,11 @@ class DatagenJobConfig:
             raise ds.DatasetError(f"scenes: must be >= 1, got {self.n_scenes}")
         if self.shard_size < 1 or self.g_max < 1 or self.n_waypoints < 2:
             raise ds.DatasetError("shard_size and g_max must be >= 1, n_waypoints >= 2")
-        for name, value, allowed in (("labeller", self.labeller, LABELLERS), ("source", self.source, SOURCES),
-                                     ("sensor", self.sensor, SENSORS)):
+        for name, value, allowed in (
+            ("labeller", self.labeller, LABELLERS),
+            ("source", self.source, SOURCES),
+            ("sensor", self.sensor, SENSORS),
+        ):
             if value not in allowed:
                 raise ds.DatasetError(f"{name}: {value!r} is not one of {', '.join(allowed)}")
         if self.pgm_every < 1:
@@ -89,9 +92,13 @@ class DatagenJobConfig:
         from common.frames import GridSpec
 
         return sc.SceneParams(
-            spec=GridSpec(self.rows, self.cols, self.resolution_m), flight_height_m=self.flight_height_m,
-            sensor=self.sensor, fov_rad=math.radians(self.fov_deg), max_range_m=self.max_range_m,
-            scene_spacing_m=self.scene_spacing_m, warmup_m=self.warmup_m,
+            spec=GridSpec(self.rows, self.cols, self.resolution_m),
+            flight_height_m=self.flight_height_m,
+            sensor=self.sensor,
+            fov_rad=math.radians(self.fov_deg),
+            max_range_m=self.max_range_m,
+            scene_spacing_m=self.scene_spacing_m,
+            warmup_m=self.warmup_m,
         )
 
 
@@ -111,14 +118,16 @@ def plan_jobs(cfg: DatagenJobConfig) -> list[ShardJob]:
     """The shards of a dataset: sizes, worlds and splits (a pure function of the config)."""
     n_shards = -(-cfg.n_scenes // cfg.shard_size)
     sizes = [cfg.shard_size] * (n_shards - 1) + [cfg.n_scenes - cfg.shard_size * (n_shards - 1)]
-    is_pgm = [cfg.source == "pgm" or (cfg.source == "mixed" and i % cfg.pgm_every == cfg.pgm_every - 1)
-              for i in range(n_shards)]
+    is_pgm = [
+        cfg.source == "pgm" or (cfg.source == "mixed" and i % cfg.pgm_every == cfg.pgm_every - 1)
+        for i in range(n_shards)
+    ]
     sim_idx = [i for i in range(n_shards) if not is_pgm[i]]
     n_hold = max(1, round(0.1 * len(sim_idx))) if len(sim_idx) >= 3 else 0
     sim_split = {i: "train" for i in sim_idx}
-    for i in sim_idx[len(sim_idx) - n_hold:]:
+    for i in sim_idx[len(sim_idx) - n_hold :]:
         sim_split[i] = "test"
-    for i in sim_idx[len(sim_idx) - 2 * n_hold:len(sim_idx) - n_hold]:
+    for i in sim_idx[len(sim_idx) - 2 * n_hold : len(sim_idx) - n_hold]:
         sim_split[i] = "val"
     jobs = []
     n_regions = sc.PGM_REGIONS**2
@@ -147,8 +156,9 @@ class Labelled:
     label_seconds: float
 
 
-def label_scene(grid: NDArray[np.uint8], cfg: DatagenJobConfig, seed: int = 0,
-                start_rc: tuple[float, float] | None = None) -> Labelled:
+def label_scene(
+    grid: NDArray[np.uint8], cfg: DatagenJobConfig, seed: int = 0, start_rc: tuple[float, float] | None = None
+) -> Labelled:
     """Goals, paths and both targets for one scene grid (4, H, W), drone at the window centre
     (or at start_rc, for `groundstation.datagen.label_reference`)."""
     _, h, w = grid.shape
@@ -178,8 +188,11 @@ def label_scene(grid: NDArray[np.uint8], cfg: DatagenJobConfig, seed: int = 0,
         kept_w.append(wps)
     n = len(kept_g)
     return Labelled(
-        np.array(kept_g).reshape(n, 2), np.array(kept_m, dtype=np.uint8).reshape(n, h, w),
-        np.array(kept_w).reshape(n, cfg.n_waypoints, 2), len(goals) - n, label_s,
+        np.array(kept_g).reshape(n, 2),
+        np.array(kept_m, dtype=np.uint8).reshape(n, h, w),
+        np.array(kept_w).reshape(n, cfg.n_waypoints, 2),
+        len(goals) - n,
+        label_s,
     )
 
 
@@ -222,10 +235,21 @@ def make_shard(job: ShardJob, cfg: DatagenJobConfig) -> tuple[dict[str, NDArray[
         k += 1
     if k < job.n:
         raise ds.DatasetError(f"world {job.world} (id {job.world_id}) gave only {k} of {job.n} scenes")
-    arrays: dict[str, NDArray[Any]] = {"grids": grids, "path_masks": masks, "waypoints": wps, "goals": goals, "n_goals": n_goals,
-              "world_id": np.full(job.n, job.world_id, np.int64)}
-    stats = {"seconds": time.perf_counter() - t0, "label_seconds": label_s, "scenes": float(scenes),
-             "dropped_goals": float(dropped), "labels": float(n_goals.sum())}
+    arrays: dict[str, NDArray[Any]] = {
+        "grids": grids,
+        "path_masks": masks,
+        "waypoints": wps,
+        "goals": goals,
+        "n_goals": n_goals,
+        "world_id": np.full(job.n, job.world_id, np.int64),
+    }
+    stats = {
+        "seconds": time.perf_counter() - t0,
+        "label_seconds": label_s,
+        "scenes": float(scenes),
+        "dropped_goals": float(dropped),
+        "labels": float(n_goals.sum()),
+    }
     return arrays, stats
 
 
@@ -244,13 +268,18 @@ def _run_local(jobs: list[ShardJob], cfg: DatagenJobConfig, workers: int) -> Ite
                 fut.cancel()
 
 
-def _run_dask(jobs: list[ShardJob], cfg: DatagenJobConfig, scheduler: str,
-              timeout_s: float) -> Iterator[tuple[ShardJob, Any]]:
+def _run_dask(
+    jobs: list[ShardJob], cfg: DatagenJobConfig, scheduler: str, timeout_s: float
+) -> Iterator[tuple[ShardJob, Any]]:
     from distributed import Client, as_completed
 
     with Client(scheduler, timeout=timeout_s) as client:
-        futures = [client.submit(make_shard, job, cfg, key=f"forkpath-shard-{cfg.seed}-{job.index}-{time.time_ns()}",
-                                 pure=False) for job in jobs]
+        futures = [
+            client.submit(
+                make_shard, job, cfg, key=f"forkpath-shard-{cfg.seed}-{job.index}-{time.time_ns()}", pure=False
+            )
+            for job in jobs
+        ]
         by_key = {f.key: job for f, job in zip(futures, jobs, strict=True)}
         try:
             for fut in as_completed(futures):
@@ -260,8 +289,13 @@ def _run_dask(jobs: list[ShardJob], cfg: DatagenJobConfig, scheduler: str,
 
 
 def generate(
-    root: Path, cfg: DatagenJobConfig, workers: int = 2, scheduler: str | None = None, progress: bool = True,
-    on_shard: Callable[[ShardJob, dict[str, float]], None] | None = None, scheduler_timeout_s: float = 30.0,
+    root: Path,
+    cfg: DatagenJobConfig,
+    workers: int = 2,
+    scheduler: str | None = None,
+    progress: bool = True,
+    on_shard: Callable[[ShardJob, dict[str, float]], None] | None = None,
+    scheduler_timeout_s: float = 30.0,
 ) -> dict[str, Any]:
     """Generate (or resume) the dataset at `root`; returns the final manifest."""
     cfg.check()
@@ -273,15 +307,26 @@ def generate(
         if manifest.get("config") != config:
             raise ds.DatasetError(f"{root} holds a dataset made with another config; use a new --out")
     else:
-        manifest = ds.new_manifest(config, cfg.seed, cfg.labeller, len(jobs),
-                                   {"rows": cfg.rows, "cols": cfg.cols, "resolution_m": cfg.resolution_m},
-                                   cfg.n_waypoints, cfg.g_max)
+        manifest = ds.new_manifest(
+            config,
+            cfg.seed,
+            cfg.labeller,
+            len(jobs),
+            {"rows": cfg.rows, "cols": cfg.cols, "resolution_m": cfg.resolution_m},
+            cfg.n_waypoints,
+            cfg.g_max,
+        )
     done = {e["name"] for e in manifest["shards"] if (root / e["name"]).exists()}
     todo = [j for j in jobs if ds.shard_name(j.index) not in done]
     from tqdm import tqdm
 
-    bar = tqdm(total=cfg.n_scenes, initial=cfg.n_scenes - sum(j.n for j in todo), unit="scene",
-               disable=not progress, desc="datagen")
+    bar = tqdm(
+        total=cfg.n_scenes,
+        initial=cfg.n_scenes - sum(j.n for j in todo),
+        unit="scene",
+        disable=not progress,
+        desc="datagen",
+    )
     t_start = time.perf_counter()
     try:
         runner = _run_dask(todo, cfg, scheduler, scheduler_timeout_s) if scheduler else _run_local(todo, cfg, workers)
@@ -338,12 +383,25 @@ def job_config(cfg: Any, args: argparse.Namespace) -> DatagenJobConfig:
         return default if arg is None else arg
 
     return DatagenJobConfig(
-        n_scenes=pick(args.scenes, d.scenes), seed=pick(args.seed, d.seed), labeller=pick(args.labeller, d.labeller),
-        source=pick(args.source, d.source), pgm_every=d.pgm_every, sensor=pick(args.sensor, d.sensor),
-        fov_deg=d.fov_deg, shard_size=pick(args.shard_size, d.shard_size), g_max=d.g_max,
-        n_waypoints=d.n_waypoints, clearance_cells=d.clearance_cells, scene_spacing_m=d.scene_spacing_m,
-        warmup_m=d.warmup_m, rrt_planner=d.rrt_planner, rrt_time_s=d.rrt_time_s, rows=cfg.map.rows,
-        cols=cfg.map.cols, resolution_m=cfg.map.resolution_m, flight_height_m=cfg.map.flight_height_m,
+        n_scenes=pick(args.scenes, d.scenes),
+        seed=pick(args.seed, d.seed),
+        labeller=pick(args.labeller, d.labeller),
+        source=pick(args.source, d.source),
+        pgm_every=d.pgm_every,
+        sensor=pick(args.sensor, d.sensor),
+        fov_deg=d.fov_deg,
+        shard_size=pick(args.shard_size, d.shard_size),
+        g_max=d.g_max,
+        n_waypoints=d.n_waypoints,
+        clearance_cells=d.clearance_cells,
+        scene_spacing_m=d.scene_spacing_m,
+        warmup_m=d.warmup_m,
+        rrt_planner=d.rrt_planner,
+        rrt_time_s=d.rrt_time_s,
+        rows=cfg.map.rows,
+        cols=cfg.map.cols,
+        resolution_m=cfg.map.resolution_m,
+        flight_height_m=cfg.map.flight_height_m,
         max_range_m=cfg.map.max_range_m,
     )
 
@@ -355,8 +413,14 @@ def run(args: argparse.Namespace) -> int:
     job_cfg = job_config(cfg, args)
     out = Path(args.out or cfg.datagen.out)
     try:
-        manifest = generate(out, job_cfg, workers=args.workers, scheduler=args.scheduler,
-                            progress=not args.no_progress, scheduler_timeout_s=args.scheduler_timeout_s)
+        manifest = generate(
+            out,
+            job_cfg,
+            workers=args.workers,
+            scheduler=args.scheduler,
+            progress=not args.no_progress,
+            scheduler_timeout_s=args.scheduler_timeout_s,
+        )
     except (ds.DatasetError, sc.SceneError, geo.GridPathError) as exc:
         raise UserError(str(exc)) from None
     except OSError as exc:
@@ -364,6 +428,8 @@ def run(args: argparse.Namespace) -> int:
             raise UserError(f"cannot reach the Dask scheduler at {args.scheduler}: {exc}") from None
         raise UserError(f"cannot write {out}: {exc}") from None
     counts = manifest["counts"]
-    print(f"{out}: train {counts['train']}, val {counts['val']}, test {counts['test']} samples, "
-          f"{counts['goals']} labels, {manifest['wall_seconds_last_run']:.1f} s")
+    print(
+        f"{out}: train {counts['train']}, val {counts['val']}, test {counts['test']} samples, "
+        f"{counts['goals']} labels, {manifest['wall_seconds_last_run']:.1f} s"
+    )
     return 0

@@ -87,7 +87,9 @@ def detect_goals(
     border[:m, :] = border[-m:, :] = border[:, :m] = border[:, -m:] = True
     # Unknown that matters: not the gaps a noisy wall leaves (within frontier_wall_gap_cells of it).
     # Traversable cells keep 1.5 cells off unknown, so frontier cells are those 2 cells from it.
-    wide_unknown = geo.effective_unknown(g) & (ndimage.distance_transform_edt(g[GridChannel.OCCUPIED] == 0) > p.frontier_wall_gap_cells)
+    wide_unknown = geo.effective_unknown(g) & (
+        ndimage.distance_transform_edt(g[GridChannel.OCCUPIED] == 0) > p.frontier_wall_gap_cells
+    )
     frontier = ndimage.binary_dilation(wide_unknown, structure=np.ones((3, 3), bool), iterations=2)
     candidates = reachable & (border | frontier) & (dist >= p.min_goal_dist_cells)
     if not candidates.any():
@@ -106,7 +108,9 @@ def detect_goals(
             sel = sectors == s
             if sel.sum() < p.min_cluster_cells or near_track[rr[sel], cc[sel]].any():
                 continue
-            clusters.append((int(sel.sum()), _pick_goal(centres[sel], bearings[sel], rr[sel], cc[sel], clearance, dist, p)))
+            clusters.append(
+                (int(sel.sum()), _pick_goal(centres[sel], bearings[sel], rr[sel], cc[sel], clearance, dist, p))
+            )
     clusters.sort(key=lambda t: -t[0])  # stable: ties keep scan order, so the result is deterministic
     kept: list[FloatArray] = []
     for _, goal in clusters:
@@ -121,8 +125,15 @@ def detect_goals(
 
 
 def _pick_goal(
-    centres: FloatArray, bearings: FloatArray, rr: NDArray[np.int64], cc: NDArray[np.int64],
-    clearance: FloatArray, dist: FloatArray, p: GoalParams,
+    centres: FloatArray,
+    bearings: FloatArray,
+    rr: NDArray[np.int64],
+    cc: NDArray[np.int64],
+    clearance: FloatArray,
+    dist: FloatArray,
+    p: GoalParams,
 ) -> FloatArray:
-    j = geo.way_end_index(bearings, clearance[rr, cc], dist[rr, cc], None, p.good_clearance_frac, p.clearance_cap_cells, 1e-9)
+    j = geo.way_end_index(
+        bearings, clearance[rr, cc], dist[rr, cc], None, p.good_clearance_frac, p.clearance_cap_cells, 1e-9
+    )
     return centres[j]

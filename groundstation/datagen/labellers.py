@@ -39,8 +39,12 @@ def rrtstar_paths(
     for k, g in enumerate(np.asarray(goals_rc, dtype=np.float64).reshape(-1, 2)):
         g = check_point(g, trav.shape, "goal")
         path = ompl_planners.plan(
-            trav, (float(start[0]), float(start[1])), (float(g[0]), float(g[1])), planner=planner,
-            time_limit_s=time_limit_s, seed=None if seed is None else seed + k,
+            trav,
+            (float(start[0]), float(start[1])),
+            (float(g[0]), float(g[1])),
+            planner=planner,
+            time_limit_s=time_limit_s,
+            seed=None if seed is None else seed + k,
         )
         out.append(path if path is not None and path_valid(trav, path, exact=False) else None)
     return out

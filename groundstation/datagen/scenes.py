@@ -81,8 +81,10 @@ class OccupancyMap:
     resolution_m: float
 
     def to_cell(self, north_m: float, east_m: float) -> tuple[int, int]:
-        return (int(math.floor((north_m - self.origin_ne_m[0]) / self.resolution_m)),
-                int(math.floor((east_m - self.origin_ne_m[1]) / self.resolution_m)))
+        return (
+            int(math.floor((north_m - self.origin_ne_m[0]) / self.resolution_m)),
+            int(math.floor((east_m - self.origin_ne_m[1]) / self.resolution_m)),
+        )
 
 
 # --------------------------------------------------------------------------- worlds
@@ -125,8 +127,12 @@ def _heading_rad(d_ne: FloatArray) -> float:
 
 
 def fly(
-    omap: OccupancyMap, rng: np.random.Generator, length_m: float, params: SceneParams,
-    start_ne: tuple[float, float] | None = None, start_region: tuple[int, int] | None = None,
+    omap: OccupancyMap,
+    rng: np.random.Generator,
+    length_m: float,
+    params: SceneParams,
+    start_ne: tuple[float, float] | None = None,
+    start_region: tuple[int, int] | None = None,
 ) -> FloatArray:
     """An exploration flight: poses (N, 3) north_m, east_m, yaw_rad, one per cell of travel.
 
@@ -149,7 +155,7 @@ def fly(
     while flown < length_m:
         i, j = omap.to_cell(float(pos[0]), float(pos[1]))
         i0, j0 = max(i - half, 0), max(j - half, 0)
-        crop = trav[i0:i + half, j0:j + half]
+        crop = trav[i0 : i + half, j0 : j + half]
         start_rc = (i - i0 + 0.5, j - j0 + 0.5)
         dist, _ = geo.geodesic_field(crop, start_rc)
         ok = np.isfinite(dist) & (dist * res >= 2.0)
@@ -163,8 +169,9 @@ def fly(
         path = geo.geodesic_paths(crop, start_rc, np.array([[ci[k] + 0.5, cj[k] + 0.5]]))[0]
         if path is None:
             break
-        path_ne = np.stack([omap.origin_ne_m[0] + (path[:, 0] + i0) * res,
-                            omap.origin_ne_m[1] + (path[:, 1] + j0) * res], axis=1)
+        path_ne = np.stack(
+            [omap.origin_ne_m[0] + (path[:, 0] + i0) * res, omap.origin_ne_m[1] + (path[:, 1] + j0) * res], axis=1
+        )
         n = max(2, int(math.ceil(geo.path_length(path) + 1)))
         seg = geo.resample_polyline(path_ne, n)[1:]
         points.extend(seg)
@@ -186,7 +193,7 @@ def _random_free_cell(trav: BoolGrid, rng: np.random.Generator, region: tuple[in
         rows = np.array_split(np.arange(trav.shape[0]), n)[k // n]
         cols = np.array_split(np.arange(trav.shape[1]), n)[k % n]
         mask = np.zeros_like(trav)
-        mask[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1] = trav[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1]
+        mask[rows[0] : rows[-1] + 1, cols[0] : cols[-1] + 1] = trav[rows[0] : rows[-1] + 1, cols[0] : cols[-1] + 1]
         if not mask.any():
             raise SceneError(f"region {k} of {n} x {n} has no free space")
     ii, jj = np.nonzero(mask)
@@ -242,7 +249,7 @@ class VisibilitySensor:
         res = self.omap.resolution_m
         if not self.track or math.hypot(north_m - self.track[-1][0], east_m - self.track[-1][1]) >= res:
             self.track.append((north_m, east_m))
-            del self.track[:-self.params.track_length]
+            del self.track[: -self.params.track_length]
 
     def ego_grid(self, north_m: float, east_m: float, yaw_rad: float) -> NDArray[np.uint8]:
         om, spec = self.omap, self.params.spec
@@ -262,8 +269,14 @@ class CameraSensor:
     to 1: the same rays the mapper samples at its default stride of 4, 16 times less ray casting.
     """
 
-    def __init__(self, world, params: SceneParams, rng: np.random.Generator,
-                 camera_cfg: CameraConfig | None = None, map_cfg: MapConfig | None = None) -> None:
+    def __init__(
+        self,
+        world,
+        params: SceneParams,
+        rng: np.random.Generator,
+        camera_cfg: CameraConfig | None = None,
+        map_cfg: MapConfig | None = None,
+    ) -> None:
         import dataclasses
 
         try:
@@ -272,11 +285,22 @@ class CameraSensor:
             raise SceneError(f"sensor 'camera' needs sim.depth_camera ({exc}); use sensor 'visibility'") from None
         cam = camera_cfg or CameraConfig()
         stride = (map_cfg or MapConfig()).pixel_stride
-        cam = dataclasses.replace(cam, width_px=max(8, cam.width_px // stride), height_px=max(8, cam.height_px // stride),
-                                  max_range_m=max(cam.max_range_m, params.max_range_m))
-        mcfg = dataclasses.replace(map_cfg or MapConfig(), rows=params.spec.rows, cols=params.spec.cols,
-                                   resolution_m=params.spec.resolution_m, flight_height_m=params.flight_height_m,
-                                   track_length=params.track_length, max_range_m=params.max_range_m, pixel_stride=1)
+        cam = dataclasses.replace(
+            cam,
+            width_px=max(8, cam.width_px // stride),
+            height_px=max(8, cam.height_px // stride),
+            max_range_m=max(cam.max_range_m, params.max_range_m),
+        )
+        mcfg = dataclasses.replace(
+            map_cfg or MapConfig(),
+            rows=params.spec.rows,
+            cols=params.spec.cols,
+            resolution_m=params.spec.resolution_m,
+            flight_height_m=params.flight_height_m,
+            track_length=params.track_length,
+            max_range_m=params.max_range_m,
+            pixel_stride=1,
+        )
         b_from_c = body_from_camera(cam.pitch_rad)
         self.camera = DepthCamera(world, cam, b_from_c)
         self.mapper = Mapper(mcfg, b_from_c)
@@ -299,7 +323,11 @@ class CameraSensor:
 
 
 def flight_scenes(
-    world, world_id: int, rng: np.random.Generator, n_scenes: int, params: SceneParams,
+    world,
+    world_id: int,
+    rng: np.random.Generator,
+    n_scenes: int,
+    params: SceneParams,
     start_region: tuple[int, int] | None = None,
 ) -> Iterator[Scene]:
     """Fly through `world` (a sim.world.World) and yield up to `n_scenes` scenes.

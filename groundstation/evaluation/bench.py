@@ -23,15 +23,22 @@ VERBS = ("planners", "latency", "all")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("verb", choices=VERBS, help="planners: the paper's tables; latency: a demo flight's depth-to-"
-                                                    "setpoint latency; all: planners + latency + pytest benchmarks")
+    parser.add_argument(
+        "verb",
+        choices=VERBS,
+        help="planners: the paper's tables; latency: a demo flight's depth-to-"
+        "setpoint latency; all: planners + latency + pytest benchmarks",
+    )
     parser.add_argument("--quick", action="store_true", help="smoke run: 2 scenes, PL budgets 0.05/0.1 s, 1 repeat")
     parser.add_argument("--out", default="out/bench", help="output directory (default: out/bench)")
     parser.add_argument("--scenes", type=int, help="scenes in all, half synthetic, half real (default 16; quick 2)")
     parser.add_argument("--real-scenes", type=int, help="real-map scenes (default: half of --scenes)")
     parser.add_argument("--workers", type=int, default=2, help="OMPL worker processes (default 2)")
-    parser.add_argument("--data", help="datagen dataset whose test split gives the scenes (default: train.data if "
-                                       "it exists, else scenes are flown afresh on held-out worlds)")
+    parser.add_argument(
+        "--data",
+        help="datagen dataset whose test split gives the scenes (default: train.data if "
+        "it exists, else scenes are flown afresh on held-out worlds)",
+    )
     parser.add_argument("--weights", help="weights directory or combined file (default: planner.weights, else shipped)")
     parser.add_argument("--budgets", default=None, help="PL budgets in seconds, comma-separated (default 2,5)")
     parser.add_argument("--tpl-limit", type=float, help="T-PL cap per plan in seconds (default 2)")
@@ -40,8 +47,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--torch-threads", type=int, default=1, help="torch threads for forkpath (default 1)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--ablations", help="ablation results JSON (default: the first of bench_report.ABLATION_FILES)")
-    parser.add_argument("--from-json", metavar="BENCH.json", help="no run: render the tables and plot again from an "
-                                                              "earlier run's bench.json (e.g. once ablations exist)")
+    parser.add_argument(
+        "--from-json",
+        metavar="BENCH.json",
+        help="no run: render the tables and plot again from an earlier run's bench.json (e.g. once ablations exist)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     add_config_arguments(parser)
 
@@ -59,9 +69,15 @@ def options_from_args(args: argparse.Namespace):  # -> BenchOptions
     else:
         budgets = (0.05, 0.1) if args.quick else (2.0, 5.0)
     return BenchOptions(
-        synthetic_scenes=max(total - real, 0), real_scenes=real, workers=args.workers, budgets_s=budgets,
-        tpl_time_limit_s=args.tpl_limit or (0.5 if args.quick else 2.0), max_k=args.max_k,
-        repeats=args.repeats or (1 if args.quick else 3), torch_threads=args.torch_threads, seed=args.seed,
+        synthetic_scenes=max(total - real, 0),
+        real_scenes=real,
+        workers=args.workers,
+        budgets_s=budgets,
+        tpl_time_limit_s=args.tpl_limit or (0.5 if args.quick else 2.0),
+        max_k=args.max_k,
+        repeats=args.repeats or (1 if args.quick else 3),
+        torch_threads=args.torch_threads,
+        seed=args.seed,
     )
 
 
@@ -73,11 +89,15 @@ def rerender(args: argparse.Namespace) -> int:
 
     try:
         result = json.loads(Path(args.from_json).read_text())["result"]
-        paths = bench_report.write_outputs(result, Path(args.out), bench_report.find_ablations(REPO_ROOT, args.ablations))
+        paths = bench_report.write_outputs(
+            result, Path(args.out), bench_report.find_ablations(REPO_ROOT, args.ablations)
+        )
     except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise UserError(f"--from-json {args.from_json}: {exc}") from None
     except (KeyError, TypeError, ValueError) as exc:
-        raise UserError(f"--from-json {args.from_json}: not a bench.json from `forkpath bench planners` ({exc})") from None
+        raise UserError(
+            f"--from-json {args.from_json}: not a bench.json from `forkpath bench planners` ({exc})"
+        ) from None
     print(paths["markdown"].read_text())
     print("wrote " + ", ".join(str(p) for p in paths.values()))
     return 0
@@ -107,7 +127,9 @@ def run_planners(args: argparse.Namespace) -> int:
             raise UserError(f"--data {data}: no dataset there (missing manifest.json)")
         scenes = load_scenes(opts, data, planner.rows, planner.cols, planner.resolution_m)
         result = run_benchmark(planner, scenes, opts, show_progress=not args.no_progress)
-        paths = bench_report.write_outputs(result, Path(args.out), bench_report.find_ablations(REPO_ROOT, args.ablations))
+        paths = bench_report.write_outputs(
+            result, Path(args.out), bench_report.find_ablations(REPO_ROOT, args.ablations)
+        )
     except (BenchError, CheckpointError, DatasetError, SceneError) as exc:
         raise UserError(str(exc)) from None
     except OSError as exc:
@@ -119,8 +141,18 @@ def run_planners(args: argparse.Namespace) -> int:
 
 def run_pytest_benchmarks() -> int:
     """`pytest -m bench --benchmark-enable` over the repo's tests; its table goes to stdout."""
-    cmd = [sys.executable, "-m", "pytest", "-m", "bench", "--benchmark-enable", "-q", "-p", "no:cacheprovider",
-           str(REPO_ROOT / "tests")]
+    cmd = [
+        sys.executable,
+        "-m",
+        "pytest",
+        "-m",
+        "bench",
+        "--benchmark-enable",
+        "-q",
+        "-p",
+        "no:cacheprovider",
+        str(REPO_ROOT / "tests"),
+    ]
     print("$ " + " ".join(cmd), flush=True)
     proc = subprocess.run(cmd, cwd=REPO_ROOT, check=False)
     if proc.returncode == 5:  # pytest: no tests collected
@@ -140,8 +172,10 @@ def run_latency(args: argparse.Namespace) -> int:
         lat = json.loads((out / "report.json").read_text())["latency_ms"]
     except (OSError, ValueError, KeyError) as exc:
         raise UserError(f"the demo flight wrote no latency figures ({exc}); see {out}") from None
-    print(f"end-to-end latency over {lat['n']} plans: median {lat['median']:.1f} ms, p95 {lat['p95']:.1f} ms "
-          f"(target p95 <= 66 ms: {'met' if lat['p95'] <= 66.0 else 'not met'})")
+    print(
+        f"end-to-end latency over {lat['n']} plans: median {lat['median']:.1f} ms, p95 {lat['p95']:.1f} ms "
+        f"(target p95 <= 66 ms: {'met' if lat['p95'] <= 66.0 else 'not met'})"
+    )
     return proc.returncode
 
 

@@ -52,8 +52,14 @@ FloatArray = NDArray[np.float64]
 BoolGrid = NDArray[np.bool_]
 
 OMPL_METHODS = ("rrtstar", "informed", "bitstar")
-LABELS = {"forkpath": "forkpath (TPNet + TSNet)", "tpnet_rrtstar": "TPNet + RRT*", "rrtstar": "RRT*",
-          "informed": "Informed-RRT*", "bitstar": "BIT*", "geodesic": "grid geodesic (optimum, reference)"}
+LABELS = {
+    "forkpath": "forkpath (TPNet + TSNet)",
+    "tpnet_rrtstar": "TPNet + RRT*",
+    "rrtstar": "RRT*",
+    "informed": "Informed-RRT*",
+    "bitstar": "BIT*",
+    "geodesic": "grid geodesic (optimum, reference)",
+}
 TIME_METHODS = ("forkpath", "tpnet_rrtstar", *OMPL_METHODS)
 SOURCES = ("synthetic", "real")
 PROPOSAL_THRESHOLD = 0.5  # a cell belongs to a proposal above this traversable probability
@@ -121,8 +127,9 @@ def _median_time(repeats: int, fn: Callable[..., Any], *args: Any) -> tuple[floa
     return float(np.median(times)), out
 
 
-def prepare_scene(grid: NDArray[np.uint8], name: str, source: str, opts: BenchOptions,
-                  resolution_m: float) -> BenchScene | None:
+def prepare_scene(
+    grid: NDArray[np.uint8], name: str, source: str, opts: BenchOptions, resolution_m: float
+) -> BenchScene | None:
     """Detect (and time) the goals, build the planning space, snap goals into it; None if no goal is reachable."""
     g = geo.check_grid(grid)
     _, h, w = g.shape
@@ -152,8 +159,9 @@ def prepare_scene(grid: NDArray[np.uint8], name: str, source: str, opts: BenchOp
     if not keep:
         return None
     clearance = ndimage.distance_transform_edt(g[GridChannel.OCCUPIED] == 0)
-    return BenchScene(name, source, g, start, goal_arr[[i for i, _ in keep]], space, [p for _, p in keep],
-                      detect_s, clearance)
+    return BenchScene(
+        name, source, g, start, goal_arr[[i for i, _ in keep]], space, [p for _, p in keep], detect_s, clearance
+    )
 
 
 def _spread(n_available: int, n: int) -> list[int]:
@@ -195,8 +203,14 @@ def generated_grids(source: str, n: int, seed: int, rows: int, cols: int, resolu
     return np.array(out[:n], dtype=np.uint8).reshape(-1, 4, rows, cols)
 
 
-def load_scenes(opts: BenchOptions, data: str | Path | None, rows: int, cols: int, resolution_m: float,
-                log: Callable[[str], None] = print) -> list[BenchScene]:
+def load_scenes(
+    opts: BenchOptions,
+    data: str | Path | None,
+    rows: int,
+    cols: int,
+    resolution_m: float,
+    log: Callable[[str], None] = print,
+) -> list[BenchScene]:
     """Synthetic test-split scenes and real-map scenes with at least one reachable goal.
 
     With `data` (a datagen dataset), its test split gives both (sim worlds, and real-map regions by
@@ -299,13 +313,17 @@ def proposal_problem(prob: NDArray[np.floating], scene: BenchScene) -> tuple[Boo
 def timed_plan(req: ompl_planners.PlanRequest) -> tuple[FloatArray | None, float]:
     """One OMPL plan (in a worker process) and its wall time, measured where it runs."""
     t0 = time.perf_counter()
-    path = ompl_planners.plan(req.grid_free, req.start_rc, req.goal_rc, req.planner, req.time_limit_s,
-                              req.cost_threshold, req.seed)
+    path = ompl_planners.plan(
+        req.grid_free, req.start_rc, req.goal_rc, req.planner, req.time_limit_s, req.cost_threshold, req.seed
+    )
     return path, time.perf_counter() - t0
 
 
-def run_plans(pool: concurrent.futures.Executor, requests: Sequence[ompl_planners.PlanRequest],
-              progress: Callable[[int], None] | None = None) -> list[tuple[FloatArray | None, float]]:
+def run_plans(
+    pool: concurrent.futures.Executor,
+    requests: Sequence[ompl_planners.PlanRequest],
+    progress: Callable[[int], None] | None = None,
+) -> list[tuple[FloatArray | None, float]]:
     """All requests in the pool, results in request order; progress(n_done) after each."""
     futures = [pool.submit(timed_plan, r) for r in requests]
     for n, _ in enumerate(concurrent.futures.as_completed(futures), start=1):
@@ -340,13 +358,21 @@ def _nearest_end(paths: Iterable[FloatArray | None], goal: FloatArray) -> FloatA
     return best
 
 
-def _record(scene: BenchScene, j: int, method: str, path: FloatArray | None, res_m: float, radius_cells: float) -> PathRecord:
+def _record(
+    scene: BenchScene, j: int, method: str, path: FloatArray | None, res_m: float, radius_cells: float
+) -> PathRecord:
     if path is None:
         return PathRecord(scene.name, scene.source, j, method, None, None, None)
     p = np.asarray(path, dtype=np.float64)
-    return PathRecord(scene.name, scene.source, j, method, geo.path_length(p) * res_m,
-                      not collides(p, scene.clearance_cells, radius_cells),
-                      float(np.linalg.norm(p[-1] - scene.goals[j])) * res_m)
+    return PathRecord(
+        scene.name,
+        scene.source,
+        j,
+        method,
+        geo.path_length(p) * res_m,
+        not collides(p, scene.clearance_cells, radius_cells),
+        float(np.linalg.norm(p[-1] - scene.goals[j])) * res_m,
+    )
 
 
 @dataclass
@@ -372,8 +398,14 @@ class OmplResults:
     pl: dict[tuple[str, float], list[list[FloatArray | None]]]
 
 
-def _time_forkpath(models: dict[int, tuple[Any, Any]], ks: list[int], k0: int, scenes: Sequence[BenchScene],
-                   opts: BenchOptions, show_progress: bool) -> ForkpathTimes:
+def _time_forkpath(
+    models: dict[int, tuple[Any, Any]],
+    ks: list[int],
+    k0: int,
+    scenes: Sequence[BenchScene],
+    opts: BenchOptions,
+    show_progress: bool,
+) -> ForkpathTimes:
     """Phase A, this process, workers idle: forkpath, TPNet alone, and the proposals' RRT* problems."""
     from tqdm import tqdm
 
@@ -410,8 +442,9 @@ def _time_forkpath(models: dict[int, tuple[Any, Any]], ks: list[int], k0: int, s
     return out
 
 
-def _ompl_requests(scenes: Sequence[BenchScene], fork: ForkpathTimes, ks: list[int], opts: BenchOptions) -> tuple[
-        list[ompl_planners.PlanRequest], list[ompl_planners.PlanRequest], list[ompl_planners.PlanRequest]]:
+def _ompl_requests(
+    scenes: Sequence[BenchScene], fork: ForkpathTimes, ks: list[int], opts: BenchOptions
+) -> tuple[list[ompl_planners.PlanRequest], list[ompl_planners.PlanRequest], list[ompl_planners.PlanRequest]]:
     """Phase B's plans: T-PL (k goals per scene, cycled), RRT* inside proposals, then PL."""
     tpl_reqs: list[ompl_planners.PlanRequest] = []
     prop_reqs: list[ompl_planners.PlanRequest] = []
@@ -421,32 +454,59 @@ def _ompl_requests(scenes: Sequence[BenchScene], fork: ForkpathTimes, ks: list[i
         for m in OMPL_METHODS:
             for i in range(len(ks)):
                 j = i % len(scene.goals)
-                tpl_reqs.append(ompl_planners.PlanRequest(
-                    scene.space, scene.start_rc, tuple(scene.goals[j]), m, opts.tpl_time_limit_s,
-                    opts.tpl_cost_factor * geo.path_length(scene.geodesic[j]), seed + len(tpl_reqs)))
+                tpl_reqs.append(
+                    ompl_planners.PlanRequest(
+                        scene.space,
+                        scene.start_rc,
+                        tuple(scene.goals[j]),
+                        m,
+                        opts.tpl_time_limit_s,
+                        opts.tpl_cost_factor * geo.path_length(scene.geodesic[j]),
+                        seed + len(tpl_reqs),
+                    )
+                )
         for i, prob_problem in enumerate(fork.problems[s]):
             if prob_problem is not None:
                 region, goal, length = prob_problem
-                prop_reqs.append(ompl_planners.PlanRequest(region, scene.start_rc, (float(goal[0]), float(goal[1])),
-                                                           "rrtstar", opts.tpl_time_limit_s,
-                                                           opts.tpl_cost_factor * length, seed + 7 + i))
+                prop_reqs.append(
+                    ompl_planners.PlanRequest(
+                        region,
+                        scene.start_rc,
+                        (float(goal[0]), float(goal[1])),
+                        "rrtstar",
+                        opts.tpl_time_limit_s,
+                        opts.tpl_cost_factor * length,
+                        seed + 7 + i,
+                    )
+                )
         for b in opts.budgets_s:
             for m in OMPL_METHODS:
                 for j in range(min(opts.n_goals, len(scene.goals))):
-                    pl_reqs.append(ompl_planners.PlanRequest(scene.space, scene.start_rc, tuple(scene.goals[j]),
-                                                             m, b, None, seed + 11 + j))
+                    pl_reqs.append(
+                        ompl_planners.PlanRequest(
+                            scene.space, scene.start_rc, tuple(scene.goals[j]), m, b, None, seed + 11 + j
+                        )
+                    )
     return tpl_reqs, prop_reqs, pl_reqs
 
 
-def _run_ompl(scenes: Sequence[BenchScene], fork: ForkpathTimes, ks: list[int], opts: BenchOptions,
-              log: Callable[[str], None], show_progress: bool) -> OmplResults:
+def _run_ompl(
+    scenes: Sequence[BenchScene],
+    fork: ForkpathTimes,
+    ks: list[int],
+    opts: BenchOptions,
+    log: Callable[[str], None],
+    show_progress: bool,
+) -> OmplResults:
     """Phase B on OMPL worker processes, one batch at a time, unpacked in request order."""
     from tqdm import tqdm
 
     tpl_reqs, prop_reqs, pl_reqs = _ompl_requests(scenes, fork, ks, opts)
     pl_wall = sum(r.time_limit_s for r in pl_reqs) / opts.workers
-    log(f"OMPL: {len(tpl_reqs)} T-PL + {len(prop_reqs)} in-proposal plans, then {len(pl_reqs)} PL plans "
-        f"(about {pl_wall / 60:.1f} min on {opts.workers} workers)")
+    log(
+        f"OMPL: {len(tpl_reqs)} T-PL + {len(prop_reqs)} in-proposal plans, then {len(pl_reqs)} PL plans "
+        f"(about {pl_wall / 60:.1f} min on {opts.workers} workers)"
+    )
     with concurrent.futures.ProcessPoolExecutor(max_workers=opts.workers) as pool:
         bar = tqdm(total=len(tpl_reqs) + len(prop_reqs) + len(pl_reqs), desc="OMPL", disable=not show_progress)
 
@@ -484,8 +544,9 @@ def _run_ompl(scenes: Sequence[BenchScene], fork: ForkpathTimes, ks: list[int], 
     return OmplResults(tpl, prop_paths, prop_time, pl)
 
 
-def _scaling(scenes: Sequence[BenchScene], fork: ForkpathTimes, ompl: OmplResults, ks: list[int],
-             k0: int) -> dict[str, dict[int, list[float]]]:
+def _scaling(
+    scenes: Sequence[BenchScene], fork: ForkpathTimes, ompl: OmplResults, ks: list[int], k0: int
+) -> dict[str, dict[int, list[float]]]:
     """Time per scene for k trajectories, per method."""
     scaling: dict[str, dict[int, list[float]]] = {m: {k: [] for k in ks} for m in TIME_METHODS}
     for s, scene in enumerate(scenes):
@@ -497,16 +558,23 @@ def _scaling(scenes: Sequence[BenchScene], fork: ForkpathTimes, ompl: OmplResult
     return scaling
 
 
-def _path_records(scenes: Sequence[BenchScene], fork: ForkpathTimes, ompl: OmplResults, opts: BenchOptions,
-                  res_m: float, radius_cells: float) -> list[PathRecord]:
+def _path_records(
+    scenes: Sequence[BenchScene],
+    fork: ForkpathTimes,
+    ompl: OmplResults,
+    opts: BenchOptions,
+    res_m: float,
+    radius_cells: float,
+) -> list[PathRecord]:
     """Every method's path to each of the first n_goals goals of each scene."""
     records: list[PathRecord] = []
     for s, scene in enumerate(scenes):
         for j in range(min(opts.n_goals, len(scene.goals))):
             goal = scene.goals[j]
             records.append(_record(scene, j, "forkpath", _nearest_end(list(fork.wps4[s]), goal), res_m, radius_cells))
-            records.append(_record(scene, j, "tpnet_rrtstar", _nearest_end(ompl.prop_paths[s], goal), res_m,
-                                   radius_cells))
+            records.append(
+                _record(scene, j, "tpnet_rrtstar", _nearest_end(ompl.prop_paths[s], goal), res_m, radius_cells)
+            )
             records.append(_record(scene, j, "geodesic", scene.geodesic[j], res_m, radius_cells))
             for m in OMPL_METHODS:
                 records.append(_record(scene, j, f"{m}/T-PL", ompl.tpl[m][s][j][0], res_m, radius_cells))
@@ -515,8 +583,13 @@ def _path_records(scenes: Sequence[BenchScene], fork: ForkpathTimes, ompl: OmplR
     return records
 
 
-def run_benchmark(planner: Any, scenes: Sequence[BenchScene], opts: BenchOptions,
-                  log: Callable[[str], None] = print, show_progress: bool = True) -> dict[str, Any]:
+def run_benchmark(
+    planner: Any,
+    scenes: Sequence[BenchScene],
+    opts: BenchOptions,
+    log: Callable[[str], None] = print,
+    show_progress: bool = True,
+) -> dict[str, Any]:
     """Every figure of the benchmark as plain data (see the module doc); `bench_report` renders it."""
     import torch
 
@@ -539,16 +612,24 @@ def run_benchmark(planner: Any, scenes: Sequence[BenchScene], opts: BenchOptions
         "started": started,
         "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "load_average": {"start": list(load_start), "end": list(os.getloadavg())},
-        "planner": {**planner.describe(), "trained_heads_for_k": {k: models[k][1] for k in ks},
-                    "weights_files": weights_files},
-        "scenes": [{"name": s.name, "source": s.source, "goals": len(s.goals), "detect_ms": s.detect_s * 1e3}
-                   for s in scenes],
+        "planner": {
+            **planner.describe(),
+            "trained_heads_for_k": {k: models[k][1] for k in ks},
+            "weights_files": weights_files,
+        },
+        "scenes": [
+            {"name": s.name, "source": s.source, "goals": len(s.goals), "detect_ms": s.detect_s * 1e3} for s in scenes
+        ],
         "scaling_s": {m: {str(k): v for k, v in per_k.items()} for m, per_k in scaling.items()},
-        "parts_s": {"detect": [s.detect_s for s in scenes], "tpnet_k": {str(k): v for k, v in fork.tpnet_s.items()},
-                    "proposal_prep": fork.prep_s,
-                    "tpl_plan": {m: [[t for _, t in s] for s in ompl.tpl[m]] for m in OMPL_METHODS}},
-        "tpl_solution_rate": {m: float(np.mean([p is not None for s in ompl.tpl[m] for p, _ in s]))
-                              for m in OMPL_METHODS},
+        "parts_s": {
+            "detect": [s.detect_s for s in scenes],
+            "tpnet_k": {str(k): v for k, v in fork.tpnet_s.items()},
+            "proposal_prep": fork.prep_s,
+            "tpl_plan": {m: [[t for _, t in s] for s in ompl.tpl[m]] for m in OMPL_METHODS},
+        },
+        "tpl_solution_rate": {
+            m: float(np.mean([p is not None for s in ompl.tpl[m] for p, _ in s])) for m in OMPL_METHODS
+        },
         "paths": [dataclasses.asdict(r) for r in records],
     }
 
@@ -582,6 +663,12 @@ def machine_info() -> dict[str, Any]:
         ompl_version = importlib.metadata.version("ompl")
     except importlib.metadata.PackageNotFoundError:
         ompl_version = "unknown"
-    return {"cpus": os.cpu_count(), "cpu_model": model, "platform": platform.platform(),
-            "python": platform.python_version(), "torch": torch.__version__, "ompl": ompl_version,
-            "torch_threads": torch.get_num_threads()}
+    return {
+        "cpus": os.cpu_count(),
+        "cpu_model": model,
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "ompl": ompl_version,
+        "torch_threads": torch.get_num_threads(),
+    }

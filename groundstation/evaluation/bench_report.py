@@ -19,8 +19,15 @@ from groundstation.evaluation.bench_planners import LABELS, OMPL_METHODS, SOURCE
 from groundstation.evaluation.evaluate import COVERAGE_M
 
 # Where the networks' evaluation may leave ablation results (first existing file wins).
-ABLATION_FILES = ("groundstation/weights/ablations.json", "groundstation/weights/eval.json", "out/ablations.json",
-                  "out/eval/eval.json", "runs/ablations.json", "runs/ablations/eval.json", "runs/eval/eval.json")
+ABLATION_FILES = (
+    "groundstation/weights/ablations.json",
+    "groundstation/weights/eval.json",
+    "out/ablations.json",
+    "out/eval/eval.json",
+    "runs/ablations.json",
+    "runs/ablations/eval.json",
+    "runs/eval/eval.json",
+)
 TARGETS = {"time_ratio": 0.1, "length_ratio": 1.01, "k_ratio": 1.25}
 
 
@@ -28,8 +35,12 @@ def _stats(values: Sequence[float]) -> dict[str, float]:
     v = np.asarray(values, dtype=np.float64)
     if v.size == 0:
         return {"n": 0, "median_ms": math.nan, "p95_ms": math.nan, "mean_ms": math.nan}
-    return {"n": int(v.size), "median_ms": float(np.median(v)) * 1e3, "p95_ms": float(np.percentile(v, 95)) * 1e3,
-            "mean_ms": float(np.mean(v)) * 1e3}
+    return {
+        "n": int(v.size),
+        "median_ms": float(np.median(v)) * 1e3,
+        "p95_ms": float(np.percentile(v, 95)) * 1e3,
+        "mean_ms": float(np.mean(v)) * 1e3,
+    }
 
 
 def path_methods(result: dict[str, Any]) -> list[str]:
@@ -54,8 +65,9 @@ def summarise(result: dict[str, Any]) -> dict[str, Any]:
     times: dict[str, dict[str, dict[str, float]]] = {}
     for m in TIME_METHODS:
         per_scene = result["scaling_s"][m][n4]
-        times[m] = {src: _stats([t for t, n in zip(per_scene, names, strict=True) if source_of[n] == src])
-                    for src in SOURCES}
+        times[m] = {
+            src: _stats([t for t, n in zip(per_scene, names, strict=True) if source_of[n] == src]) for src in SOURCES
+        }
         times[m]["all"] = _stats(per_scene)
 
     by_key: dict[tuple[str, int], dict[str, dict[str, Any]]] = {}
@@ -68,11 +80,18 @@ def summarise(result: dict[str, Any]) -> dict[str, Any]:
     for m in methods:
         recs = [recs_k[m] for recs_k in by_key.values()]
         found = [r for r in recs if r["length_m"] is not None]
-        paired = [(by_key[k][m]["length_m"], by_key[k][ref]["length_m"]) for k in by_key
-                  if by_key[k][m]["length_m"] is not None and by_key[k][ref]["length_m"] is not None]
-        reached = [(by_key[k][m]["length_m"], by_key[k][ref]["length_m"]) for k in by_key
-                   if by_key[k][m]["length_m"] is not None and by_key[k][ref]["length_m"] is not None
-                   and by_key[k][m]["end_error_m"] <= COVERAGE_M]
+        paired = [
+            (by_key[k][m]["length_m"], by_key[k][ref]["length_m"])
+            for k in by_key
+            if by_key[k][m]["length_m"] is not None and by_key[k][ref]["length_m"] is not None
+        ]
+        reached = [
+            (by_key[k][m]["length_m"], by_key[k][ref]["length_m"])
+            for k in by_key
+            if by_key[k][m]["length_m"] is not None
+            and by_key[k][ref]["length_m"] is not None
+            and by_key[k][m]["end_error_m"] <= COVERAGE_M
+        ]
         entry: dict[str, Any] = {
             "goals": len(recs),
             "found": len(found) / len(recs) if recs else math.nan,
@@ -95,17 +114,35 @@ def summarise(result: dict[str, Any]) -> dict[str, Any]:
     time_ratio = times["forkpath"]["all"]["median_ms"] / times[fastest]["all"]["median_ms"]
     k_ratio = scaling["forkpath"][ks[-1]] / scaling["forkpath"][ks[0]]
     targets = {
-        "time_ratio": {"value": time_ratio, "bound": TARGETS["time_ratio"], "met": bool(time_ratio <= TARGETS["time_ratio"]),
-                       "what": f"forkpath / fastest OMPL planner in T-PL mode ({LABELS[fastest]}), median time for "
-                               f"{n4} trajectories"},
-        "length_ratio": {"value": lengths["forkpath"]["ratio_to_reference"], "bound": TARGETS["length_ratio"],
-                         "met": bool(lengths["forkpath"]["ratio_to_reference"] <= TARGETS["length_ratio"]),
-                         "what": f"forkpath path length / {_method_label(ref)} (same goals)"},
-        "k_ratio": {"value": k_ratio, "bound": TARGETS["k_ratio"], "met": bool(k_ratio <= TARGETS["k_ratio"]),
-                    "what": f"forkpath median time at k = {ks[-1]} / at k = {ks[0]}"},
+        "time_ratio": {
+            "value": time_ratio,
+            "bound": TARGETS["time_ratio"],
+            "met": bool(time_ratio <= TARGETS["time_ratio"]),
+            "what": f"forkpath / fastest OMPL planner in T-PL mode ({LABELS[fastest]}), median time for "
+            f"{n4} trajectories",
+        },
+        "length_ratio": {
+            "value": lengths["forkpath"]["ratio_to_reference"],
+            "bound": TARGETS["length_ratio"],
+            "met": bool(lengths["forkpath"]["ratio_to_reference"] <= TARGETS["length_ratio"]),
+            "what": f"forkpath path length / {_method_label(ref)} (same goals)",
+        },
+        "k_ratio": {
+            "value": k_ratio,
+            "bound": TARGETS["k_ratio"],
+            "met": bool(k_ratio <= TARGETS["k_ratio"]),
+            "what": f"forkpath median time at k = {ks[-1]} / at k = {ks[0]}",
+        },
     }
-    return {"times": times, "lengths": lengths, "common_goals": len(common), "scaling_ms": scaling,
-            "fastest_tpl": fastest, "reference": ref, "targets": targets}
+    return {
+        "times": times,
+        "lengths": lengths,
+        "common_goals": len(common),
+        "scaling_ms": scaling,
+        "fastest_tpl": fastest,
+        "reference": ref,
+        "targets": targets,
+    }
 
 
 def _ratio(pairs: Sequence[tuple[float, float]]) -> float:
@@ -130,20 +167,26 @@ def _ms(v: float) -> str:
 def time_table(result: dict[str, Any], summary: dict[str, Any]) -> str:
     n4 = result["options"]["n_goals"]
     fork = summary["times"]["forkpath"]["all"]["median_ms"]
-    lines = ["| method | synthetic median | synthetic p95 | real median | real p95 | all median | all p95 | x forkpath |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = [
+        "| method | synthetic median | synthetic p95 | real median | real p95 | all median | all p95 | x forkpath |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
     for m in TIME_METHODS:
         t = summary["times"][m]
         mode = "" if m in ("forkpath",) else " (T-PL)"
-        lines.append(f"| {LABELS[m]}{mode} | " + " | ".join(
-            _ms(t[src][stat]) for src in (*SOURCES, "all") for stat in ("median_ms", "p95_ms"))
-            + f" | {_f(t['all']['median_ms'] / fork)} |")
+        lines.append(
+            f"| {LABELS[m]}{mode} | "
+            + " | ".join(_ms(t[src][stat]) for src in (*SOURCES, "all") for stat in ("median_ms", "p95_ms"))
+            + f" | {_f(t['all']['median_ms'] / fork)} |"
+        )
     detect = _stats(result["parts_s"]["detect"])
     tpnet = _stats(result["parts_s"]["tpnet_k"][str(result["planner"]["k"])])
-    return (f"Time to compute {n4} trajectories per scene (ms; goal detection included for the sampling "
-            f"planners; scenes: {_scene_counts(result)}).\n\n" + "\n".join(lines) + "\n\n"
-            f"Parts: goal detection median {_ms(detect['median_ms'])} ms (p95 {_ms(detect['p95_ms'])}); "
-            f"TPNet alone (k = {result['planner']['k']}) median {_ms(tpnet['median_ms'])} ms.\n")
+    return (
+        f"Time to compute {n4} trajectories per scene (ms; goal detection included for the sampling "
+        f"planners; scenes: {_scene_counts(result)}).\n\n" + "\n".join(lines) + "\n\n"
+        f"Parts: goal detection median {_ms(detect['median_ms'])} ms (p95 {_ms(detect['p95_ms'])}); "
+        f"TPNet alone (k = {result['planner']['k']}) median {_ms(tpnet['median_ms'])} ms.\n"
+    )
 
 
 def _scene_counts(result: dict[str, Any]) -> str:
@@ -153,35 +196,50 @@ def _scene_counts(result: dict[str, Any]) -> str:
 
 def length_table(result: dict[str, Any], summary: dict[str, Any]) -> str:
     ref = summary["reference"]
-    lines = [f"| method | mode | synthetic (m) | real (m) | all (m) | x {_method_label(ref)} | found | collision-free | end error (m) |",
-             "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = [
+        f"| method | mode | synthetic (m) | real (m) | all (m) | x {_method_label(ref)} | found | collision-free "
+        "| end error (m) |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
     for m in path_methods(result):
         e = summary["lengths"][m]
         base, _, mode = m.partition("/")
         mode = mode or ("learned" if base in ("forkpath", "tpnet_rrtstar") else "exact")
-        lines.append(f"| {LABELS[base]} | {mode} | {_f(e['common_synthetic_m'])} | {_f(e['common_real_m'])} | "
-                     f"{_f(e['common_all_m'])} | {_f(e['ratio_to_reference'], 4)} | {_f(e['found'])} | "
-                     f"{_f(e['collision_free'])} | {_f(e['end_error_m'])} |")
-    return (f"Path length to each goal (the first {result['options']['n_goals']} goals of every scene; "
-            f"lengths are means over the {summary['common_goals']} goals every method reached; the ratio is over the "
-            f"goals both reached; forkpath and TPNet + RRT*: the trajectory ending nearest the goal, its end error "
-            f"in the last column; collision-free: against occupied cells inflated by "
-            f"{result['options']['drone_radius_m']:g} m).\n\n" + "\n".join(lines) + "\n")
+        lines.append(
+            f"| {LABELS[base]} | {mode} | {_f(e['common_synthetic_m'])} | {_f(e['common_real_m'])} | "
+            f"{_f(e['common_all_m'])} | {_f(e['ratio_to_reference'], 4)} | {_f(e['found'])} | "
+            f"{_f(e['collision_free'])} | {_f(e['end_error_m'])} |"
+        )
+    return (
+        f"Path length to each goal (the first {result['options']['n_goals']} goals of every scene; "
+        f"lengths are means over the {summary['common_goals']} goals every method reached; the ratio is over the "
+        f"goals both reached; forkpath and TPNet + RRT*: the trajectory ending nearest the goal, its end error "
+        f"in the last column; collision-free: against occupied cells inflated by "
+        f"{result['options']['drone_radius_m']:g} m).\n\n" + "\n".join(lines) + "\n"
+    )
 
 
 def scaling_table(result: dict[str, Any], summary: dict[str, Any]) -> str:
     ks = sorted(summary["scaling_ms"]["forkpath"])
-    lines = ["| method | " + " | ".join(f"k={k}" for k in ks) + f" | t(k={ks[-1]}) / t(k={ks[0]}) |",
-             "|---|" + "---:|" * (len(ks) + 1)]
+    lines = [
+        "| method | " + " | ".join(f"k={k}" for k in ks) + f" | t(k={ks[-1]}) / t(k={ks[0]}) |",
+        "|---|" + "---:|" * (len(ks) + 1),
+    ]
     for m in TIME_METHODS:
         row = summary["scaling_ms"][m]
         lines.append(f"| {LABELS[m]} | " + " | ".join(_ms(row[k]) for k in ks) + f" | {_f(row[ks[-1]] / row[ks[0]])} |")
     trained = result["planner"]["trained_heads_for_k"]
     random_k = [k for k, ok in trained.items() if not ok]
-    note = (f" forkpath for k in {{{', '.join(map(str, random_k))}}}: TPNet rebuilt from the shipped weights' config "
-            f"with k randomly initialised heads (same cost, timing only)." if random_k else "")
-    return ("Median time per scene (ms) against the number of choices k (sampling planners: goal detection + "
-            "k plans in T-PL mode, the scene's goals in turn)." + note + "\n\n" + "\n".join(lines) + "\n")
+    note = (
+        f" forkpath for k in {{{', '.join(map(str, random_k))}}}: TPNet rebuilt from the shipped weights' config "
+        f"with k randomly initialised heads (same cost, timing only)."
+        if random_k
+        else ""
+    )
+    return (
+        "Median time per scene (ms) against the number of choices k (sampling planners: goal detection + "
+        "k plans in T-PL mode, the scene's goals in turn)." + note + "\n\n" + "\n".join(lines) + "\n"
+    )
 
 
 def find_ablations(root: Path, explicit: str | None = None) -> Path | None:
@@ -196,8 +254,10 @@ def find_ablations(root: Path, explicit: str | None = None) -> Path | None:
 def ablation_tables(path: Path | None) -> str:
     """Tables from an ablation JSON: {set: {model: {metric: value}}} or {model: {metric: value}}."""
     if path is None:
-        return ("No ablation results found (looked for " + ", ".join(ABLATION_FILES) + "); the table is filled "
-                "from that file when the networks' evaluation writes it (`forkpath eval --compare NAME=TPNET.pt`).\n")
+        return (
+            "No ablation results found (looked for " + ", ".join(ABLATION_FILES) + "); the table is filled "
+            "from that file when the networks' evaluation writes it (`forkpath eval --compare NAME=TPNET.pt`).\n"
+        )
     try:
         data = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
@@ -224,8 +284,11 @@ def ablation_tables(path: Path | None) -> str:
         out.append("| model | " + " | ".join(metrics) + " |")
         out.append("|---|" + "---:|" * len(metrics))
         for name, m in rows.items():
-            out.append(f"| {name} | " + " | ".join(_f(float(m[k]), 4) if isinstance(m.get(k), int | float) else "—"
-                                                 for k in metrics) + " |")
+            out.append(
+                f"| {name} | "
+                + " | ".join(_f(float(m[k]), 4) if isinstance(m.get(k), int | float) else "—" for k in metrics)
+                + " |"
+            )
         out.append("")
     return "\n".join(out) + "\n"
 
@@ -233,31 +296,53 @@ def ablation_tables(path: Path | None) -> str:
 def target_lines(summary: dict[str, Any]) -> str:
     lines = []
     for t in summary["targets"].values():
-        lines.append(f"- {t['what']}: {_f(t['value'], 4)} (target <= {t['bound']:g}): {'met' if t['met'] else 'NOT met'}")
+        lines.append(
+            f"- {t['what']}: {_f(t['value'], 4)} (target <= {t['bound']:g}): {'met' if t['met'] else 'NOT met'}"
+        )
     fork = summary["lengths"]["forkpath"]
-    lines.append(f"- for reference: forkpath's nearest trajectory ends within {COVERAGE_M:g} m of {_f(fork['reached'])} "
-                 f"of the goals; over those goals its length is {_f(fork['ratio_to_reference_reached'], 4)} x "
-                 f"{_method_label(summary['reference'])}")
+    lines.append(
+        f"- for reference: forkpath's nearest trajectory ends within {COVERAGE_M:g} m of {_f(fork['reached'])} "
+        f"of the goals; over those goals its length is {_f(fork['ratio_to_reference_reached'], 4)} x "
+        f"{_method_label(summary['reference'])}"
+    )
     return "\n".join(lines) + "\n"
 
 
 def markdown(result: dict[str, Any], summary: dict[str, Any], ablations: Path | None) -> str:
     mach = result["machine"]
-    head = (f"Run {result['started']} to {result['finished']} on {mach['cpus']} CPUs ({mach['cpu_model']}), "
-            f"torch {mach['torch']} on {result['options']['torch_threads']} thread(s), OMPL {mach['ompl']} in "
-            f"{result['options']['workers']} worker processes; load average at start "
-            f"{result['load_average']['start'][0]:.2f}, at end {result['load_average']['end'][0]:.2f}. "
-            f"Weights: {result['planner']['weights']}"
-            + "".join(f"; {Path(f).name} {d}" for f, d in result["planner"].get("weights_files", {}).items()) + ".\n")
-    return "\n".join([
-        "# forkpath bench planners", "", head,
-        "## Table 1: time for 4 trajectories", "", time_table(result, summary),
-        "## Table 2: path length", "", length_table(result, summary),
-        "## Ablations", "", ablation_tables(ablations),
-        "## Time against the number of choices k", "", scaling_table(result, summary),
-        "![scaling](scaling.png)", "",
-        "## Targets (ratios from this run)", "", target_lines(summary),
-    ])
+    head = (
+        f"Run {result['started']} to {result['finished']} on {mach['cpus']} CPUs ({mach['cpu_model']}), "
+        f"torch {mach['torch']} on {result['options']['torch_threads']} thread(s), OMPL {mach['ompl']} in "
+        f"{result['options']['workers']} worker processes; load average at start "
+        f"{result['load_average']['start'][0]:.2f}, at end {result['load_average']['end'][0]:.2f}. "
+        f"Weights: {result['planner']['weights']}"
+        + "".join(f"; {Path(f).name} {d}" for f, d in result["planner"].get("weights_files", {}).items())
+        + ".\n"
+    )
+    return "\n".join(
+        [
+            "# forkpath bench planners",
+            "",
+            head,
+            "## Table 1: time for 4 trajectories",
+            "",
+            time_table(result, summary),
+            "## Table 2: path length",
+            "",
+            length_table(result, summary),
+            "## Ablations",
+            "",
+            ablation_tables(ablations),
+            "## Time against the number of choices k",
+            "",
+            scaling_table(result, summary),
+            "![scaling](scaling.png)",
+            "",
+            "## Targets (ratios from this run)",
+            "",
+            target_lines(summary),
+        ]
+    )
 
 
 def plot_scaling(result: dict[str, Any], summary: dict[str, Any], path: Path) -> None:
@@ -292,8 +377,9 @@ def write_outputs(result: dict[str, Any], out: Path, ablations: Path | None) -> 
     out.mkdir(parents=True, exist_ok=True)
     summary = summarise(result)
     paths = {"json": out / "bench.json", "markdown": out / "bench.md", "plot": out / "scaling.png"}
-    paths["json"].write_text(json.dumps(_finite({"summary": summary, "result": result}), indent=1,
-                                        default=_json_default, allow_nan=False))
+    paths["json"].write_text(
+        json.dumps(_finite({"summary": summary, "result": result}), indent=1, default=_json_default, allow_nan=False)
+    )
     paths["markdown"].write_text(markdown(result, summary, ablations))
     plot_scaling(result, summary, paths["plot"])
     return paths

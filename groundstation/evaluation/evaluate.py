@@ -61,8 +61,10 @@ def scene_metrics(
     k = pred.shape[0]
     clearance = ndimage.distance_transform_edt(occupied == 0)
     radius = DRONE_RADIUS_M / resolution_m
-    out: dict[str, Any] = {"collisions": [collides(p, clearance, radius) for p in pred],
-                           "gt_collisions": [collides(gt[g], clearance, radius) for g in range(n_goals)]}
+    out: dict[str, Any] = {
+        "collisions": [collides(p, clearance, radius) for p in pred],
+        "gt_collisions": [collides(gt[g], clearance, radius) for g in range(n_goals)],
+    }
     ends = pred[:, -1]
     pair = [np.linalg.norm(ends[i] - ends[j]) for i in range(k) for j in range(i + 1, k)]
     out["diversity_m"] = float(np.mean(pair)) * resolution_m if pair else 0.0
@@ -113,7 +115,9 @@ def _per_scene(planner: Any, data: EvalSet, batch_size: int) -> list[dict[str, A
         wps, _, _ = planner.propose(data.grids[i : i + batch_size])
         for j in range(wps.shape[0]):
             n = i + j
-            per_scene.append(scene_metrics(wps[j], data.waypoints[n], int(data.n_goals[n]), data.grids[n, 0], planner.resolution_m))
+            per_scene.append(
+                scene_metrics(wps[j], data.waypoints[n], int(data.n_goals[n]), data.grids[n, 0], planner.resolution_m)
+            )
     return per_scene
 
 
@@ -137,8 +141,10 @@ def evaluate_reference(data: EvalSet, manifest_config: dict[str, Any] | None, k:
     return summary
 
 
-TARGETS = {"synthetic": {"coverage": (">=", 0.95), "collision_rate": ("<=", 0.005), "minFDE_k_m": ("<=", 0.3)},
-           "real": {"coverage": (">=", 0.85), "collision_rate": ("<=", 0.02)}}
+TARGETS = {
+    "synthetic": {"coverage": (">=", 0.95), "collision_rate": ("<=", 0.005), "minFDE_k_m": ("<=", 0.3)},
+    "real": {"coverage": (">=", 0.85), "collision_rate": ("<=", 0.02)},
+}
 
 
 def markdown_table(results: dict[str, dict[str, Any]]) -> str:
@@ -186,8 +192,16 @@ def real_map_set(scenes_per_map: int, seed: int = 0) -> EvalSet:
     parts = []
     for m, name in enumerate(sc.PGM_MAPS):
         region = datagen.PGM_TEST_REGION
-        job = datagen.ShardJob(10_000 + m, "test", scenes_per_map, "pgm", name, 0,
-                               REAL_WORLD_ID_MIN + m * sc.PGM_REGIONS**2 + region, region)
+        job = datagen.ShardJob(
+            10_000 + m,
+            "test",
+            scenes_per_map,
+            "pgm",
+            name,
+            0,
+            REAL_WORLD_ID_MIN + m * sc.PGM_REGIONS**2 + region,
+            region,
+        )
         arrays, _ = datagen.make_shard(job, cfg)
         parts.append(arrays)
     arrays = {k: np.concatenate([p[k] for p in parts]) for k in ("grids", "waypoints", "n_goals")}
@@ -204,19 +218,34 @@ def _manifest_config(root: str) -> dict[str, Any] | None:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", help="dataset root with a test split (default: train.data)")
     parser.add_argument("--weights", help="weights directory or combined file (default: planner.weights, else shipped)")
-    parser.add_argument("--compare", action="append", default=[], metavar="NAME=TPNET.pt",
-                        help="also evaluate this TPNet checkpoint (with the same TSNet), e.g. ablations; repeatable")
-    parser.add_argument("--waypoints", choices=WAYPOINT_MODES,
-                        help="waypoints from TSNet (the paper), TSNet checked and repaired, or a shortest path to each "
-                             "proposal's far end (default: planner.waypoints)")
-    parser.add_argument("--also-waypoints", default="", metavar="MODE[,MODE]",
-                        help="also evaluate the main model with these waypoint modes, e.g. tsnet,geodesic")
+    parser.add_argument(
+        "--compare",
+        action="append",
+        default=[],
+        metavar="NAME=TPNET.pt",
+        help="also evaluate this TPNet checkpoint (with the same TSNet), e.g. ablations; repeatable",
+    )
+    parser.add_argument(
+        "--waypoints",
+        choices=WAYPOINT_MODES,
+        help="waypoints from TSNet (the paper), TSNet checked and repaired, or a shortest path to each "
+        "proposal's far end (default: planner.waypoints)",
+    )
+    parser.add_argument(
+        "--also-waypoints",
+        default="",
+        metavar="MODE[,MODE]",
+        help="also evaluate the main model with these waypoint modes, e.g. tsnet,geodesic",
+    )
     parser.add_argument("--real-scenes", type=int, default=64, help="scenes per real map (0 = skip the real maps)")
     parser.add_argument("--max-test", type=int, default=0, help="evaluate at most this many test scenes (0 = all)")
     parser.add_argument("--out", default="runs/eval", help="directory for eval.md and eval.json")
-    parser.add_argument("--reference", action="store_true",
-                        help="add a column: the ground-truth labeller itself with the drone one cell off (the "
-                             "ceiling of these metrics at a 5 cm pose error; slow)")
+    parser.add_argument(
+        "--reference",
+        action="store_true",
+        help="add a column: the ground-truth labeller itself with the drone one cell off (the "
+        "ceiling of these metrics at a 5 cm pose error; slow)",
+    )
     add_config_arguments(parser)
 
 
@@ -256,7 +285,9 @@ def run(args: argparse.Namespace) -> int:
             if "=" not in item:
                 raise UserError(f"--compare {item!r}: expected NAME=TPNET.pt")
             name, path = item.split("=", 1)
-            planners[f"{name}+{mode}"] = Planner(weights, cfg.planner.device, tpnet=path, waypoints=mode, radius_m=DRONE_RADIUS_M)
+            planners[f"{name}+{mode}"] = Planner(
+                weights, cfg.planner.device, tpnet=path, waypoints=mode, radius_m=DRONE_RADIUS_M
+            )
     except CheckpointError as exc:
         raise UserError(str(exc)) from exc
     root = args.data or cfg.train.data

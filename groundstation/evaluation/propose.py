@@ -26,9 +26,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", metavar="OUT.npz", help="where to write waypoints, scores and proposals")
     parser.add_argument("--describe", action="store_true", help="print grid size, resolution, k and T as JSON and exit")
     parser.add_argument("--weights", help="weights directory or combined file (default: planner.weights, else shipped)")
-    parser.add_argument("--waypoints", choices=WAYPOINT_MODES,
-                        help="tsnet (the paper), checked (TSNet's, colliding ones replaced by geodesic) or geodesic "
-                             "(a shortest path to each proposal's far end); default: planner.waypoints")
+    parser.add_argument(
+        "--waypoints",
+        choices=WAYPOINT_MODES,
+        help="tsnet (the paper), checked (TSNet's, colliding ones replaced by geodesic) or geodesic "
+        "(a shortest path to each proposal's far end); default: planner.waypoints",
+    )
     parser.add_argument("--batch-size", type=int, default=32, help="grids per network call")
     add_config_arguments(parser)
 
@@ -50,8 +53,12 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = config_from_args(args)
     try:
-        planner = Planner(args.weights or cfg.planner.weights or None, device=cfg.planner.device, waypoints=args.waypoints or cfg.planner.waypoints,
-                          radius_m=cfg.pilot.drone_radius_m)
+        planner = Planner(
+            args.weights or cfg.planner.weights or None,
+            device=cfg.planner.device,
+            waypoints=args.waypoints or cfg.planner.waypoints,
+            radius_m=cfg.pilot.drone_radius_m,
+        )
     except CheckpointError as exc:
         raise UserError(str(exc)) from exc
     if args.describe:

@@ -43,8 +43,12 @@ def main() -> None:
             lb = datagen.label_scene(scene.grid, cfg)
             if is_left_straight_right(lb.goals):
                 out = Path(__file__).with_name("x_junction.npz")
-                np.savez_compressed(out, grids=scene.grid[None], exits=lb.goals.astype(np.float32),
-                                    waypoints=lb.waypoints.astype(np.float32))
+                np.savez_compressed(
+                    out,
+                    grids=scene.grid[None],
+                    exits=lb.goals.astype(np.float32),
+                    waypoints=lb.waypoints.astype(np.float32),
+                )
                 bearings = np.degrees(geo.bearing_rad(lb.goals, (64.0, 64.0)))
                 print(f"wrote {out} (world seed {seed}): exits at bearings {bearings.round(0).tolist()} deg")
                 return

@@ -71,7 +71,11 @@ def effective_unknown(grid: NDArray[np.uint8]) -> BoolGrid:
 def open_space(grid: NDArray[np.uint8]) -> BoolGrid:
     """Cells a drone may be in: free, past track (unless occupied), and unknown specks inside seen space."""
     g = check_grid(grid)
-    return ((g[GridChannel.FREE] > 0) | (g[GridChannel.TRACK] > 0) | (g[GridChannel.UNKNOWN] > 0)) & (g[GridChannel.OCCUPIED] == 0) & ~effective_unknown(g)
+    return (
+        ((g[GridChannel.FREE] > 0) | (g[GridChannel.TRACK] > 0) | (g[GridChannel.UNKNOWN] > 0))
+        & (g[GridChannel.OCCUPIED] == 0)
+        & ~effective_unknown(g)
+    )
 
 
 def traversable(grid: NDArray[np.uint8], clearance_cells: float = 2.0) -> BoolGrid:
@@ -90,7 +94,9 @@ def traversable_levels(grid: NDArray[np.uint8], clearances_cells: tuple[float, .
     unknown = effective_unknown(g)
     if unknown.any():
         base &= ndimage.distance_transform_edt(~unknown) > UNKNOWN_CLEARANCE_CELLS
-    wall_dist = ndimage.distance_transform_edt(g[GridChannel.OCCUPIED] == 0) if any(c > 0 for c in clearances_cells) else None
+    wall_dist = (
+        ndimage.distance_transform_edt(g[GridChannel.OCCUPIED] == 0) if any(c > 0 for c in clearances_cells) else None
+    )
     return [base & (wall_dist > c) if c > 0 and wall_dist is not None else base.copy() for c in clearances_cells]
 
 
@@ -118,8 +124,9 @@ def scene_traversable(grid: NDArray[np.uint8], start_rc: tuple[float, float], cl
     return scene_traversable_levels(grid, start_rc, (clearance_cells,))[0]
 
 
-def scene_traversable_levels(grid: NDArray[np.uint8], start_rc: tuple[float, float],
-                             clearances_cells: tuple[float, ...]) -> list[BoolGrid]:
+def scene_traversable_levels(
+    grid: NDArray[np.uint8], start_rc: tuple[float, float], clearances_cells: tuple[float, ...]
+) -> list[BoolGrid]:
     """`scene_traversable` at several clearances, computed together."""
     levels = traversable_levels(grid, clearances_cells)
     return [t | start_area(grid, start_rc, c + 1.0) for t, c in zip(levels, clearances_cells, strict=True)]
@@ -177,7 +184,9 @@ def segments_valid(trav: BoolGrid, a: FloatArray, b: FloatArray) -> NDArray[np.b
     return np.all(points_valid(trav, pts), axis=1) & points_valid(trav, a) & points_valid(trav, b)
 
 
-def segments_valid_sampled(trav: BoolGrid, a: FloatArray, b: FloatArray, step: float = SEGMENT_STEP) -> NDArray[np.bool_]:
+def segments_valid_sampled(
+    trav: BoolGrid, a: FloatArray, b: FloatArray, step: float = SEGMENT_STEP
+) -> NDArray[np.bool_]:
     """Validity of segments sampled every `step` cells: the rule OMPL's motion validator applies."""
     a = np.atleast_2d(a)
     b = np.atleast_2d(b)
@@ -252,7 +261,7 @@ def shortcut(trav: BoolGrid, path: FloatArray) -> FloatArray:
     out = [path[0]]
     i = 0
     while i < len(path) - 1:
-        later = path[i + 1:]
+        later = path[i + 1 :]
         ok = segments_valid(trav, np.repeat(path[i][None], len(later), axis=0), later)
         j = i + 1 + int(np.nonzero(ok)[0].max()) if ok.any() else i + 1
         out.append(path[j])
@@ -284,7 +293,8 @@ def pull_taut(trav: BoolGrid, path: FloatArray, sweeps: int = 2, min_step: float
                     idx = np.nonzero(better)[0]
                     n = len(idx)
                     ok = segments_valid(
-                        trav, np.concatenate([np.repeat(a[None], n, 0), cand[idx]]),
+                        trav,
+                        np.concatenate([np.repeat(a[None], n, 0), cand[idx]]),
                         np.concatenate([cand[idx], np.repeat(b[None], n, 0)]),
                     )
                     ok = ok[:n] & ok[n:]
@@ -358,8 +368,11 @@ def visibility_refine(trav: BoolGrid, path: FloatArray, corners: FloatArray) -> 
 
 
 def geodesic_paths(
-    trav: BoolGrid, start_rc: tuple[float, float], goals_rc: FloatArray,
-    field: tuple[FloatArray, NDArray[np.int32]] | None = None, exact: bool = True,
+    trav: BoolGrid,
+    start_rc: tuple[float, float],
+    goals_rc: FloatArray,
+    field: tuple[FloatArray, NDArray[np.int32]] | None = None,
+    exact: bool = True,
 ) -> list[FloatArray | None]:
     """Shortest collision-free polyline from the drone to every goal (None where unreachable).
 
@@ -429,7 +442,9 @@ def smooth_waypoints(
     if length < 1e-6:
         return np.repeat(path[:1], n_waypoints, axis=0)
     dense = resample_polyline(path, max(8, int(math.ceil(length / 2.0)) + 1))
-    keep = np.concatenate([[True], np.linalg.norm(np.diff(dense, axis=0), axis=1) > 1e-9])  # splprep needs distinct points
+    keep = np.concatenate(
+        [[True], np.linalg.norm(np.diff(dense, axis=0), axis=1) > 1e-9]
+    )  # splprep needs distinct points
     dense = dense[keep]
     weights = np.ones(len(dense))
     weights[[0, -1]] = 100.0  # pin the endpoints
@@ -462,8 +477,13 @@ def bearing_rad(cells_rc: FloatArray, start_rc: tuple[float, float]) -> FloatArr
 
 
 def way_end_index(
-    bearings: FloatArray, clearance: FloatArray, dist: FloatArray, weights: FloatArray | None,
-    good_clearance_frac: float, clearance_cap_cells: float, tie_rad: float,
+    bearings: FloatArray,
+    clearance: FloatArray,
+    dist: FloatArray,
+    weights: FloatArray | None,
+    good_clearance_frac: float,
+    clearance_cap_cells: float,
+    tie_rad: float,
 ) -> int:
     """Index of the cell a way ends at, among candidate cells given by their bearing from the drone,
     clearance and geodesic distance (N,): of the cells with near-best (capped) clearance, the one
@@ -472,7 +492,9 @@ def way_end_index(
     clear = np.minimum(clearance, clearance_cap_cells)
     good = clear >= good_clearance_frac * clear.max()
     w = None if weights is None else weights[good]
-    mid = math.atan2(float(np.average(np.sin(bearings[good]), weights=w)), float(np.average(np.cos(bearings[good]), weights=w)))
+    mid = math.atan2(
+        float(np.average(np.sin(bearings[good]), weights=w)), float(np.average(np.cos(bearings[good]), weights=w))
+    )
     off = np.where(good, np.abs((bearings - mid + math.pi) % (2 * math.pi) - math.pi), np.inf)
     ties = np.flatnonzero(off <= off.min() + tie_rad)
     return int(ties[np.argmax(dist[ties])])

@@ -46,10 +46,13 @@ log = logging.getLogger("forkpath.groundstation")
 
 HEARTBEAT_HZ = 10.0
 
+
 class ProposalModel(Protocol):
     """What the node needs of the networks (groundstation.flight.planner.Planner)."""
 
-    def propose(self, grids: NDArray[np.uint8]) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float16]]: ...
+    def propose(
+        self, grids: NDArray[np.uint8]
+    ) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float16]]: ...
 
 
 def _window(m: LocalMap) -> tuple[GridSpec, WindowPose]:
@@ -60,13 +63,21 @@ def _window(m: LocalMap) -> tuple[GridSpec, WindowPose]:
 def waypoints_to_ned(waypoints_rc: NDArray[np.float32], m: LocalMap) -> NDArray[np.float32]:
     """(k, T, 2) grid (row, col) -> (k, T, 2) NED (north, east) with the map's window pose."""
     spec, window = _window(m)
-    return grid_to_ned(waypoints_rc.reshape(-1, 2).astype(np.float64), window, spec).reshape(waypoints_rc.shape).astype(np.float32)
+    return (
+        grid_to_ned(waypoints_rc.reshape(-1, 2).astype(np.float64), window, spec)
+        .reshape(waypoints_rc.shape)
+        .astype(np.float32)
+    )
 
 
 def ned_to_waypoints(waypoints_ne: NDArray[np.float32], m: LocalMap) -> NDArray[np.float32]:
     """(k, T, 2) NED (north, east) -> (k, T, 2) grid (row, col) with the map's window pose."""
     spec, window = _window(m)
-    return ned_to_grid(waypoints_ne.reshape(-1, 2).astype(np.float64), window, spec).reshape(waypoints_ne.shape).astype(np.float32)
+    return (
+        ned_to_grid(waypoints_ne.reshape(-1, 2).astype(np.float64), window, spec)
+        .reshape(waypoints_ne.shape)
+        .astype(np.float32)
+    )
 
 
 class GroundStation:
@@ -119,15 +130,29 @@ class GroundStation:
             chosen = choose(policy, m, wp_rc, wp_ne, sc, self.params, valid)
             if len(policy.decisions) > decisions:
                 d = policy.decisions[-1]
-                log.info("%s: junction at (%.1f, %.1f) N/E: took %s, heading %.0f deg", m.header.drone_id, d.north_m,
-                         d.east_m, d.choice, math.degrees(d.desired_yaw_rad))
+                log.info(
+                    "%s: junction at (%.1f, %.1f) N/E: took %s, heading %.0f deg",
+                    m.header.drone_id,
+                    d.north_m,
+                    d.east_m,
+                    d.choice,
+                    math.degrees(d.desired_yaw_rad),
+                )
             self.counters["planned"] += 1
             if chosen < 0:
                 self.counters["no_valid_proposal"] += 1
             self.seq += 1
-            msg = Proposals(Header(m.header.drone_id, self.seq, time.time_ns()), m.header.seq, wp_rc.astype(np.float32),
-                            wp_ne, np.clip(sc, 0, 1).astype(np.float32), chosen, inference_ms, m.flight_down_m,
-                            m.header.stamp_ns)
+            msg = Proposals(
+                Header(m.header.drone_id, self.seq, time.time_ns()),
+                m.header.seq,
+                wp_rc.astype(np.float32),
+                wp_ne,
+                np.clip(sc, 0, 1).astype(np.float32),
+                chosen,
+                inference_ms,
+                m.flight_down_m,
+                m.header.stamp_ns,
+            )
             self.transport.publish(PROPOSALS, msg)
             if self.viewer is not None:
                 self.viewer.log(m, msg)
@@ -136,8 +161,13 @@ class GroundStation:
 
     def status(self) -> Status:
         text = ";".join(f"{d}:{','.join(s.route)}" for d, s in self.policies.items())
-        return Status(Header("groundstation", self.seq, time.time_ns()), "groundstation", "planning",
-                      counters=dict(self.counters), text=text[:1000])
+        return Status(
+            Header("groundstation", self.seq, time.time_ns()),
+            "groundstation",
+            "planning",
+            counters=dict(self.counters),
+            text=text[:1000],
+        )
 
     def heartbeat(self, stop: threading.Event) -> None:
         """Status at HEARTBEAT_HZ from its own thread: pilots hold at once when it stops (a dead ground
@@ -158,15 +188,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--route", default="", help="junction choices for --drone, e.g. left,straight,right")
     parser.add_argument("--heading-deg", type=float, default=None, help="rough goal direction in NED (0 = north)")
     parser.add_argument("--drone", default=None, help="drone id the route/command is for (default transport.drone_id)")
-    parser.add_argument("--send", choices=COMMANDS, default=None,
-                        help="publish one operator command (with --route / --heading-deg) and exit")
+    parser.add_argument(
+        "--send",
+        choices=COMMANDS,
+        default=None,
+        help="publish one operator command (with --route / --heading-deg) and exit",
+    )
     parser.add_argument("--rrd", default="", help="save the live view to this .rrd file (headless)")
     parser.add_argument("--view", action="store_true", help="open a rerun viewer window")
     parser.add_argument("--duration-s", type=float, default=0.0, help="stop after this long (0 = until Ctrl-C)")
 
 
-def send_command(transport: Transport, drone_id: str, kind: CommandKind, route: list[RouteChoice],
-                 heading_rad: float) -> None:
+def send_command(
+    transport: Transport, drone_id: str, kind: CommandKind, route: list[RouteChoice], heading_rad: float
+) -> None:
     """Publish a command a few times: a fresh peer's routes take a moment to appear."""
     for seq in range(5):
         transport.publish(COMMAND, Command(Header(drone_id, seq, time.time_ns()), kind, route, heading_rad))
@@ -190,8 +225,12 @@ def run(args: argparse.Namespace) -> int:
 
         torch.set_num_threads(max(1, cfg.planner.threads))
         try:
-            model = Planner(cfg.planner.weights or None, device=cfg.planner.device, waypoints=cfg.planner.waypoints,
-                            radius_m=cfg.pilot.drone_radius_m)
+            model = Planner(
+                cfg.planner.weights or None,
+                device=cfg.planner.device,
+                waypoints=cfg.planner.waypoints,
+                radius_m=cfg.pilot.drone_radius_m,
+            )
         except (CheckpointError, OSError, ValueError) as exc:
             raise UserError(f"cannot load the planner's weights: {exc}") from None
         viewer = None

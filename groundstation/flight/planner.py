@@ -38,7 +38,11 @@ def _resolve(weights: str | Path | None) -> tuple[dict[str, Any], dict[str, Any]
         tp, ts = path / "tpnet.pt", path / "tsnet.pt"
         for p in (tp, ts):
             if not p.is_file():
-                hint = " (the shipped weights are missing: reinstall, or train with `forkpath train`)" if not weights else ""
+                hint = (
+                    " (the shipped weights are missing: reinstall, or train with `forkpath train`)"
+                    if not weights
+                    else ""
+                )
                 raise CheckpointError(f"weights file not found: {p}{hint}")
         return checkpoints.load(tp, "tpnet"), checkpoints.load(ts, "tsnet"), str(path)
     if not path.is_file():
@@ -54,8 +58,15 @@ def _resolve(weights: str | Path | None) -> tuple[dict[str, Any], dict[str, Any]
 
 def save_combined(tpnet_path: str | Path, tsnet_path: str | Path, out: str | Path) -> None:
     """One file holding both checkpoints (what `planner.weights` may point at)."""
-    checkpoints.save(out, {"format": checkpoints.FORMAT, "kind": "planner",
-                           "tpnet": checkpoints.load(tpnet_path, "tpnet"), "tsnet": checkpoints.load(tsnet_path, "tsnet")})
+    checkpoints.save(
+        out,
+        {
+            "format": checkpoints.FORMAT,
+            "kind": "planner",
+            "tpnet": checkpoints.load(tpnet_path, "tpnet"),
+            "tsnet": checkpoints.load(tsnet_path, "tsnet"),
+        },
+    )
 
 
 def tsnet_input(prob: torch.Tensor, occupied: torch.Tensor) -> torch.Tensor:
@@ -95,8 +106,12 @@ class Planner:
     """k trajectory proposals per grid: propose(grids) -> (waypoints, scores, proposals)."""
 
     def __init__(
-        self, weights: str | Path | None = None, device: str = "cpu", tpnet: str | Path | None = None,
-        waypoints: str = "tsnet", radius_m: float = 0.2,
+        self,
+        weights: str | Path | None = None,
+        device: str = "cpu",
+        tpnet: str | Path | None = None,
+        waypoints: str = "tsnet",
+        radius_m: float = 0.2,
     ) -> None:
         """weights: directory with tpnet.pt + tsnet.pt, or a combined file (None: the shipped weights).
         tpnet: a TPNet checkpoint to use instead of the one in `weights` (ablations).
@@ -116,7 +131,9 @@ class Planner:
         self.tpnet = cast(TPNet, _model(tp_ckpt, "tpnet", self.source).to(self.device))
         self.tsnet = _model(ts_ckpt, "tsnet", self.source).to(self.device)
         g_tp, g_ts = tp_ckpt["grid"], ts_ckpt["grid"]
-        if (g_tp["rows"], g_tp["cols"]) != (g_ts["rows"], g_ts["cols"]) or abs(g_tp["resolution_m"] - g_ts["resolution_m"]) > 1e-9:
+        if (g_tp["rows"], g_tp["cols"]) != (g_ts["rows"], g_ts["cols"]) or abs(
+            g_tp["resolution_m"] - g_ts["resolution_m"]
+        ) > 1e-9:
             raise CheckpointError(f"{self.source}: TPNet grid {g_tp} and TSNet grid {g_ts} differ")
         self.rows, self.cols = int(g_tp["rows"]), int(g_tp["cols"])
         self.resolution_m = float(g_tp["resolution_m"])
@@ -124,8 +141,15 @@ class Planner:
         self.n_waypoints = int(ts_ckpt["model_config"]["n_waypoints"])
 
     def describe(self) -> dict[str, Any]:
-        return {"rows": self.rows, "cols": self.cols, "resolution_m": self.resolution_m, "k": self.k,
-                "T": self.n_waypoints, "channels": ["occupied", "free", "unknown", "track"], "weights": self.source}
+        return {
+            "rows": self.rows,
+            "cols": self.cols,
+            "resolution_m": self.resolution_m,
+            "k": self.k,
+            "T": self.n_waypoints,
+            "channels": ["occupied", "free", "unknown", "track"],
+            "weights": self.source,
+        }
 
     def check_grids(self, grids: Any) -> NDArray[np.uint8]:
         """Raise PlannerInputError unless grids is (N, 4, rows, cols) uint8 of 0/1, channels 0-2 one-hot."""
@@ -156,8 +180,11 @@ class Planner:
         g = self.check_grids(grids)
         n, k, t = g.shape[0], self.k, self.n_waypoints
         if n == 0:
-            return (np.zeros((0, k, t, 2), np.float32), np.zeros((0, k), np.float32),
-                    np.zeros((0, k, self.rows, self.cols), np.float16))
+            return (
+                np.zeros((0, k, t, 2), np.float32),
+                np.zeros((0, k), np.float32),
+                np.zeros((0, k, self.rows, self.cols), np.float16),
+            )
         x = torch.from_numpy(g).to(self.device).float()
         # end maps: geodesic waypoints read them for every proposal, checked ones only where TSNet's collide
         out = self.tpnet(x, ends=self.waypoints == "geodesic", features=self.waypoints == "checked")
@@ -168,8 +195,17 @@ class Planner:
         if self.waypoints == "geodesic":  # TSNet only for the proposals the geodesic rule cannot serve
             from groundstation.flight.waypoints import geodesic_waypoints
 
-            wps_np = np.stack([geodesic_waypoints(g[i], prob_np[i], np.full((k, t, 2), np.nan, np.float32),
-                                                  end_prob=None if ends is None else ends[i]) for i in range(n)])
+            wps_np = np.stack(
+                [
+                    geodesic_waypoints(
+                        g[i],
+                        prob_np[i],
+                        np.full((k, t, 2), np.nan, np.float32),
+                        end_prob=None if ends is None else ends[i],
+                    )
+                    for i in range(n)
+                ]
+            )
             missing = np.isnan(wps_np).any(axis=(2, 3))
             if missing.any():
                 sel = torch.from_numpy(missing).to(self.device)
@@ -188,6 +224,10 @@ class Planner:
                 idx = torch.from_numpy(need).to(self.device)
                 maps = end_probability(self.tpnet.end_logits(out["decoder"][idx], out["main_half"][idx])).cpu().numpy()
                 ends_of = {int(i): m for i, m in zip(need, maps, strict=True)}
-            wps_np = np.stack([repair_colliding(g[i], prob_np[i], wps_np[i], radius_cells, ends_of.get(i),
-                                                bad=bad[i])[0] for i in range(n)])
+            wps_np = np.stack(
+                [
+                    repair_colliding(g[i], prob_np[i], wps_np[i], radius_cells, ends_of.get(i), bad=bad[i])[0]
+                    for i in range(n)
+                ]
+            )
         return wps_np, scores.cpu().numpy().astype(np.float32), prob_np.astype(np.float16)

@@ -64,13 +64,16 @@ class PolicyParams:
     geofence_radius_m: float = 1e6
 
 
-def _endpoint_bearings(waypoints_ne: NDArray[np.float32], origin_ne: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+def _endpoint_bearings(
+    waypoints_ne: NDArray[np.float32], origin_ne: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     ends = waypoints_ne[:, -1, :].astype(np.float64) - origin_ne
     return np.arctan2(ends[:, 1], ends[:, 0]), np.linalg.norm(ends, axis=1)
 
 
-def usable_proposals(waypoints_ne: NDArray[np.float32], local_map: LocalMap,
-                     params: PolicyParams) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
+def usable_proposals(
+    waypoints_ne: NDArray[np.float32], local_map: LocalMap, params: PolicyParams
+) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
     """Cut each proposal (k, T, 2) in NED where it first comes within the drone radius of an obstacle
     (less a margin), resampled to T points; valid = what is left is long enough and in the geofence.
 
@@ -85,8 +88,10 @@ def usable_proposals(waypoints_ne: NDArray[np.float32], local_map: LocalMap,
         if safe_m < math.inf:
             cut[i] = truncate_polyline(cut[i], max(0.0, safe_m - params.cut_margin_m))
         length = float(np.sum(np.linalg.norm(np.diff(cut[i], axis=0), axis=1)))
-        valid[i] = length >= params.min_length_m and check_plan(
-            cut[i], local_map, params.drone_radius_m, origin, params.geofence_radius_m, clearance).ok
+        valid[i] = (
+            length >= params.min_length_m
+            and check_plan(cut[i], local_map, params.drone_radius_m, origin, params.geofence_radius_m, clearance).ok
+        )
     return cut.astype(np.float32), valid
 
 
@@ -106,7 +111,7 @@ def _explore_gain(waypoints_rc: NDArray[np.float32], local_map: LocalMap) -> NDA
     gains = []
     for wp in waypoints_rc:
         r, c = np.clip(wp[-1].astype(int), 0, [rows - 1, cols - 1])
-        patch = unknown[max(0, r - 8): r + 9, max(0, c - 8): c + 9]
+        patch = unknown[max(0, r - 8) : r + 9, max(0, c - 8) : c + 9]
         idx = np.clip(wp.astype(int), 0, [rows - 1, cols - 1])
         gains.append(float(patch.mean()) - float(track[idx[:, 0], idx[:, 1]].mean()))
     return np.array(gains)
@@ -140,7 +145,11 @@ def choose(
 
     relative = np.array([wrap_angle_rad(b - state.desired_yaw_rad) for b in bearings])
     classes = [turn_class(r) for r in relative]
-    fresh = valid & (lengths >= params.way_min_length_m) & (_track_overlap(waypoints_rc, local_map) <= params.max_track_overlap)
+    fresh = (
+        valid
+        & (lengths >= params.way_min_length_m)
+        & (_track_overlap(waypoints_rc, local_map) <= params.max_track_overlap)
+    )
     ways = {classes[i] for i in np.flatnonzero(fresh)} - {"back"}
 
     # a junction: several ways; or a bend the route names (an L junction offers one way, and it is the choice)
@@ -171,7 +180,9 @@ def choose(
     if not state.route and state.goal_heading_rad is None:
         cost -= 1.0 * _explore_gain(waypoints_rc, local_map)
     if state.last_goal_ne is not None:
-        cost += params.hysteresis_per_m * np.linalg.norm(waypoints_ne[:, -1, :].astype(np.float64) - state.last_goal_ne, axis=1)
+        cost += params.hysteresis_per_m * np.linalg.norm(
+            waypoints_ne[:, -1, :].astype(np.float64) - state.last_goal_ne, axis=1
+        )
     cost[~valid] = np.inf
     best = int(np.argmin(cost))
     state.last_goal_ne = (float(waypoints_ne[best, -1, 0]), float(waypoints_ne[best, -1, 1]))

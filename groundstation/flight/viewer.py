@@ -43,14 +43,19 @@ class Viewer:
         # plan view in (east, north): rerun's 2D y axis points down, so north is flipped by the view
         strips = [np.stack([wp[:, 1], wp[:, 0]], axis=1) for wp in p.waypoints_ne]
         colours = [_PROPOSAL_COLOURS[i % len(_PROPOSAL_COLOURS)] for i in range(len(strips))]
-        self.rec.log(f"{drone}/world/proposals", rr.LineStrips2D(strips, colors=colours,
-                     labels=[f"{i}: {s:.2f}" for i, s in enumerate(p.scores)]))
+        self.rec.log(
+            f"{drone}/world/proposals",
+            rr.LineStrips2D(strips, colors=colours, labels=[f"{i}: {s:.2f}" for i, s in enumerate(p.scores)]),
+        )
         if p.chosen >= 0:
-            self.rec.log(f"{drone}/world/chosen", rr.LineStrips2D([strips[p.chosen]], colors=[(255, 255, 255)], radii=0.04))
+            self.rec.log(
+                f"{drone}/world/chosen", rr.LineStrips2D([strips[p.chosen]], colors=[(255, 255, 255)], radii=0.04)
+            )
         else:
             self.rec.log(f"{drone}/world/chosen", rr.Clear(recursive=False))
-        self.rec.log(f"{drone}/world/drone", rr.Points2D([[m.window_east_m, m.window_north_m]], radii=0.2,
-                     colors=[(255, 0, 0)]))
+        self.rec.log(
+            f"{drone}/world/drone", rr.Points2D([[m.window_east_m, m.window_north_m]], radii=0.2, colors=[(255, 0, 0)])
+        )
         self.rec.log(f"{drone}/inference_ms", rr.Scalars(p.inference_ms))
 
     def close(self) -> None:

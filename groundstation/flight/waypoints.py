@@ -68,14 +68,20 @@ def exit_band(grid: NDArray[np.uint8], p: EndParams) -> NDArray[np.bool_]:
     m = p.edge_margin_cells
     band = np.zeros((h, w), dtype=bool)
     band[:m, :] = band[-m:, :] = band[:, :m] = band[:, -m:] = True
-    ring = ndimage.binary_dilation(geo.effective_unknown(grid), structure=np.ones((3, 3), bool),
-                                   iterations=p.unknown_ring_cells)
+    ring = ndimage.binary_dilation(
+        geo.effective_unknown(grid), structure=np.ones((3, 3), bool), iterations=p.unknown_ring_cells
+    )
     return band | ring
 
 
-def end_candidates(rel: NDArray[np.floating], dist: NDArray[np.float64], exits: NDArray[np.bool_],
-                   clearance: NDArray[np.float64], p: EndParams,
-                   end_prob: NDArray[np.floating] | None = None) -> list[tuple[float, int, Point]]:
+def end_candidates(
+    rel: NDArray[np.floating],
+    dist: NDArray[np.float64],
+    exits: NDArray[np.bool_],
+    clearance: NDArray[np.float64],
+    p: EndParams,
+    end_prob: NDArray[np.floating] | None = None,
+) -> list[tuple[float, int, Point]]:
     """(mass, head, end) for every patch of a head's confident cells in the exit band, largest mass first.
 
     rel (k, H, W): each proposal scaled to a peak of 1; dist (H, W): geodesic distance from the drone;
@@ -100,15 +106,17 @@ def end_candidates(rel: NDArray[np.floating], dist: NDArray[np.float64], exits: 
             bearings = bearing_rad(np.stack([rr + 0.5, cc + 0.5], axis=1), (h / 2.0, w / 2.0))
             bearing_w = weights if end_prob is None else weights * (end_prob[head][rr, cc] + 1e-12)
             # ties: within ~1 cell at 50 cells of the mid bearing
-            j = way_end_index(bearings, clearance[rr, cc], dist[rr, cc], bearing_w, p.good_clearance_frac,
-                              p.clearance_cap_cells, 0.02)
+            j = way_end_index(
+                bearings, clearance[rr, cc], dist[rr, cc], bearing_w, p.good_clearance_frac, p.clearance_cap_cells, 0.02
+            )
             out.append((float(weights.sum()), head, (rr[j] + 0.5, cc[j] + 0.5)))
     out.sort(key=lambda c: -c[0])
     return out
 
 
-def choose_ends(cands: list[tuple[float, int, Point]], heads: list[int], taken: list[Point],
-                separation_cells: float) -> dict[int, Point]:
+def choose_ends(
+    cands: list[tuple[float, int, Point]], heads: list[int], taken: list[Point], separation_cells: float
+) -> dict[int, Point]:
     """One end per head from `end_candidates`, kept `separation_cells` apart where the candidates allow."""
     ends: dict[int, Point] = {}
 
@@ -153,17 +161,26 @@ def geodesic_waypoints(
     return out
 
 
-def _pass(grid: NDArray[np.uint8], rel: NDArray[np.floating], exits: NDArray[np.bool_], out: NDArray[np.float32],
-          todo: list[int], ends: list[Point], clearance_cells: float, p: EndParams,
-          end_prob: NDArray[np.floating] | None) -> list[int]:
+def _pass(
+    grid: NDArray[np.uint8],
+    rel: NDArray[np.floating],
+    exits: NDArray[np.bool_],
+    out: NDArray[np.float32],
+    todo: list[int],
+    ends: list[Point],
+    clearance_cells: float,
+    p: EndParams,
+    end_prob: NDArray[np.floating] | None,
+) -> list[int]:
     """Fill out[k] for the heads in `todo` that reach an end at this clearance; returns the rest."""
     _, h, w = grid.shape
     start = (h / 2.0, w / 2.0)
     # the space smoothing may use keeps a little less margin
     trav, space = geo.scene_traversable_levels(grid, start, (clearance_cells, clearance_cells * 0.75))
     dist, pred = geo.geodesic_field(trav, start)
-    cands = end_candidates(rel[todo], dist, exits, ndimage.distance_transform_edt(trav), p,
-                           None if end_prob is None else end_prob[todo])
+    cands = end_candidates(
+        rel[todo], dist, exits, ndimage.distance_transform_edt(trav), p, None if end_prob is None else end_prob[todo]
+    )
     chosen = choose_ends(cands, list(range(len(todo))), ends, p.separation_cells)
     goals: list[tuple[int, Point]] = [(todo[i], q) for i, q in chosen.items()]
     for i, k in enumerate(todo):
@@ -191,8 +208,12 @@ def colliding(grid: NDArray[np.uint8], waypoints: NDArray[np.float32], radius_ce
 
 
 def repair_colliding(
-    grid: NDArray[np.uint8], prob: NDArray[np.floating], waypoints: NDArray[np.float32], radius_cells: float,
-    end_prob: NDArray[np.floating] | None = None, bad: NDArray[np.bool_] | None = None,
+    grid: NDArray[np.uint8],
+    prob: NDArray[np.floating],
+    waypoints: NDArray[np.float32],
+    radius_cells: float,
+    end_prob: NDArray[np.floating] | None = None,
+    bad: NDArray[np.bool_] | None = None,
 ) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
     """grid (4, H, W), prob (k, H, W), waypoints (k, T, 2) -> (waypoints, repaired (k,) bool); end_prob as
     in `geodesic_waypoints`; bad: `colliding`'s answer, if the caller has it.
@@ -205,7 +226,8 @@ def repair_colliding(
     out = waypoints.astype(np.float32).copy()
     if bad.any():
         kept: list[Point] = [(float(w[-1, 0]), float(w[-1, 1])) for w in waypoints[~bad]]
-        out[bad] = geodesic_waypoints(grid, prob[bad], out[bad], taken=kept,
-                                      end_prob=None if end_prob is None else end_prob[bad])
+        out[bad] = geodesic_waypoints(
+            grid, prob[bad], out[bad], taken=kept, end_prob=None if end_prob is None else end_prob[bad]
+        )
     repaired = bad & np.any(out != waypoints, axis=(1, 2))
     return out, repaired

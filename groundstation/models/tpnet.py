@@ -82,9 +82,16 @@ class TPNet(nn.Module):
         self.main_head = nn.Conv2d(w1, 2 * cfg.k, 1)
         self.conf_head = nn.Linear(w3 + w1, cfg.k)
         # ends: a wider view (dilations d, 2d, 4d) over the decoder features and each proposal's heat
-        self.end_head = nn.Sequential(
-            _conv(w1 + cfg.k, w1, d), _conv(w1, w1, 2 * d), _conv(w1, w1, 4 * d), nn.Conv2d(w1, cfg.k, 1),
-        ) if cfg.end_head else None
+        self.end_head = (
+            nn.Sequential(
+                _conv(w1 + cfg.k, w1, d),
+                _conv(w1, w1, 2 * d),
+                _conv(w1, w1, 4 * d),
+                nn.Conv2d(w1, cfg.k, 1),
+            )
+            if cfg.end_head
+            else None
+        )
 
     def _up(self, x: torch.Tensor, skip: torch.Tensor) -> torch.Tensor:
         x = F.interpolate(x, scale_factor=2.0, mode="nearest")

@@ -66,8 +66,11 @@ def _layer_of(name: str) -> str:
 
 
 def widen_tpnet_state(
-    state: dict[str, torch.Tensor], old: TPNetConfig, new: TPNetConfig,
-    split_jitter: float = 0.2, generator: torch.Generator | None = None,
+    state: dict[str, torch.Tensor],
+    old: TPNetConfig,
+    new: TPNetConfig,
+    split_jitter: float = 0.2,
+    generator: torch.Generator | None = None,
 ) -> dict[str, torch.Tensor]:
     """A state dict for TPNet(new) that computes what TPNet(old) with `state` computes."""
     factors = _factors(old, new)
@@ -105,8 +108,12 @@ def widen_tpnet_state(
 
 
 def _jitter_split(
-    w: torch.Tensor, in_groups: tuple[int | None, ...], new: TPNetConfig, factors: tuple[int, int, int],
-    jitter: float, generator: torch.Generator | None,
+    w: torch.Tensor,
+    in_groups: tuple[int | None, ...],
+    new: TPNetConfig,
+    factors: tuple[int, int, int],
+    jitter: float,
+    generator: torch.Generator | None,
 ) -> torch.Tensor:
     """Replace the even split over a channel's f copies by random shares that still sum to 1."""
     if jitter == 0.0 or in_groups == (None,):

@@ -73,7 +73,9 @@ def sample_goal(n_goals: torch.Tensor, generator: torch.Generator | None = None)
     return (u * n_goals.clamp_min(1)).long().clamp_max(n_goals.clamp_min(1) - 1)
 
 
-def mcl_loss(pairs: torch.Tensor, chosen: torch.Tensor, valid: torch.Tensor, epsilon: float) -> tuple[torch.Tensor, torch.Tensor]:
+def mcl_loss(
+    pairs: torch.Tensor, chosen: torch.Tensor, valid: torch.Tensor, epsilon: float
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Relaxed winner-takes-all over k for the chosen ground truth of each sample.
 
     pairs (N, k, G), chosen (N,) goal index, valid (N,) bool (sample has a goal) ->
@@ -124,7 +126,9 @@ def assignment_loss(pairs: torch.Tensor, n_goals: torch.Tensor, epsilon: float) 
         goal_ok = torch.arange(g_max, device=pairs.device).unsqueeze(0) < n_goals.unsqueeze(1)
         nearest = pairs.masked_fill(~goal_ok.unsqueeze(1), float("inf")).amin(dim=2)  # (N, k)
         idle = (~used) & has.unsqueeze(1)
-        loss = loss + epsilon * torch.where(idle, nearest, torch.zeros_like(nearest)).sum() / (has.sum() * k).clamp_min(1)
+        loss = loss + epsilon * torch.where(idle, nearest, torch.zeros_like(nearest)).sum() / (has.sum() * k).clamp_min(
+            1
+        )
     return loss, head_t
 
 
@@ -141,12 +145,16 @@ def end_targets(goals_rc: torch.Tensor, h: int, w: int, sigma_cells: float) -> t
     """(M, 2) end points (row, col; continuous, cell centres at +0.5) -> (M, H, W) Gaussians summing to 1."""
     rows = torch.arange(h, dtype=torch.float32, device=goals_rc.device) + 0.5
     cols = torch.arange(w, dtype=torch.float32, device=goals_rc.device) + 0.5
-    d2 = (rows.view(1, h, 1) - goals_rc[:, 0].view(-1, 1, 1)) ** 2 + (cols.view(1, 1, w) - goals_rc[:, 1].view(-1, 1, 1)) ** 2
+    d2 = (rows.view(1, h, 1) - goals_rc[:, 0].view(-1, 1, 1)) ** 2 + (
+        cols.view(1, 1, w) - goals_rc[:, 1].view(-1, 1, 1)
+    ) ** 2
     g = torch.exp(-d2 / (2.0 * sigma_cells**2))
     return g / g.sum(dim=(1, 2), keepdim=True).clamp_min(1e-12)
 
 
-def matched_ends(end_logits: torch.Tensor, goals_rc: torch.Tensor, head_of: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def matched_ends(
+    end_logits: torch.Tensor, goals_rc: torch.Tensor, head_of: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """The end logits of each goal's matched head and that goal's end point.
 
     end_logits (N, k, H, W); goals_rc (N, G, 2) path ends; head_of (N, G) int64 head per goal, -1 = no
@@ -155,7 +163,9 @@ def matched_ends(end_logits: torch.Tensor, goals_rc: torch.Tensor, head_of: torc
     return end_logits[ni, head_of[ni, gi]], goals_rc[ni, gi].float()
 
 
-def end_loss(end_logits: torch.Tensor, goals_rc: torch.Tensor, head_of: torch.Tensor, sigma_cells: float) -> torch.Tensor:
+def end_loss(
+    end_logits: torch.Tensor, goals_rc: torch.Tensor, head_of: torch.Tensor, sigma_cells: float
+) -> torch.Tensor:
     """Cross entropy of each matched head's end map against its ground truth's end (shapes as in
     `matched_ends`) -> scalar mean over matched goals (0 when there is none)."""
     h, w = end_logits.shape[2:]

@@ -227,8 +227,9 @@ def soft_proposal(mask: torch.Tensor, radius_cells: torch.Tensor | int, blur_cel
     return F.avg_pool2d(m, k, 1, blur_cells, count_include_pad=False).squeeze(1)
 
 
-def geodesic_targets(grids: torch.Tensor, prob: torch.Tensor, end_prob: torch.Tensor | None, heads: torch.Tensor,
-                     fallback: torch.Tensor) -> torch.Tensor:
+def geodesic_targets(
+    grids: torch.Tensor, prob: torch.Tensor, end_prob: torch.Tensor | None, heads: torch.Tensor, fallback: torch.Tensor
+) -> torch.Tensor:
     """The paper's TSNet target: the planned path to where proposal `heads[i]` of scene i leaves the map.
 
     grids (B, 4, H, W) uint8, prob (B, k, H, W), end_prob (B, k, H, W) or None, heads (B,) int64,
@@ -320,8 +321,16 @@ def model_config_for(kind: str, cfg: TrainConfig, grid: dict[str, Any], n_waypoi
         if len(cfg.widths) != 3 or min(cfg.widths) < 1:
             raise UserError(f"train.widths: expected 3 positive channel counts, got {cfg.widths}")
         widths = (cfg.widths[0], cfg.widths[1], cfg.widths[2])
-        return checkpoints.model_config_dict(TPNetConfig(k=cfg.k, widths=widths, skips=cfg.skips, dilation=cfg.dilation,
-                                                         deep_supervision=cfg.deep_supervision, end_head=cfg.end_head))
+        return checkpoints.model_config_dict(
+            TPNetConfig(
+                k=cfg.k,
+                widths=widths,
+                skips=cfg.skips,
+                dilation=cfg.dilation,
+                deep_supervision=cfg.deep_supervision,
+                end_head=cfg.end_head,
+            )
+        )
     if kind == "tsnet":
         return checkpoints.model_config_dict(TSNetConfig(rows=grid["rows"], cols=grid["cols"], n_waypoints=n_waypoints))
     raise UserError(f"unknown model {kind!r} (use tpnet or tsnet)")
@@ -414,8 +423,9 @@ def _loss_weights(cfg: TrainConfig) -> TPNetLossWeights:
 # --------------------------------------------------------------------------- training
 
 
-def _init_state(kind: str, cfg: TrainConfig, model_config: dict[str, Any],
-                fresh: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+def _init_state(
+    kind: str, cfg: TrainConfig, model_config: dict[str, Any], fresh: dict[str, torch.Tensor]
+) -> dict[str, torch.Tensor]:
     """train.init_from's weights for `model_config`; a narrower TPNet is widened (groundstation.models.widen), and
     a TPNet without an end head gets `fresh`'s (the new model's initial) end head."""
     init = checkpoints.load(cfg.init_from, kind)
@@ -433,7 +443,9 @@ def _init_state(kind: str, cfg: TrainConfig, model_config: dict[str, Any],
         state = widen_tpnet_state(state, old_cfg, new_cfg, generator=torch.Generator().manual_seed(cfg.seed))
     except WidenError as e:
         raise UserError(f"train.init_from: {cfg.init_from}: {e}") from None
-    log.info("train.init_from: widened %s from widths %s to %s", cfg.init_from, list(old_cfg.widths), list(new_cfg.widths))
+    log.info(
+        "train.init_from: widened %s from widths %s to %s", cfg.init_from, list(old_cfg.widths), list(new_cfg.widths)
+    )
     return state
 
 
@@ -505,11 +517,20 @@ class Run:
     def checkpoint(self, with_optimizer: bool) -> dict[str, Any]:
         pr = self.progress
         c: dict[str, Any] = {
-            "format": checkpoints.FORMAT, "kind": self.kind, "model_config": self.model_config,
-            "state_dict": self.model.state_dict(), "grid": self.grid, "n_waypoints": int(self.train_set.waypoints.shape[2]),
-            "train_config": dataclasses.asdict(self.cfg), "epoch": pr.epoch, "step": pr.step,
-            "elapsed_s": time.monotonic() - self.t_start, "metrics": self.metrics, "best_val": pr.best_val,
-            "train_samples": len(self.train_set), "world_size": self.d.world,
+            "format": checkpoints.FORMAT,
+            "kind": self.kind,
+            "model_config": self.model_config,
+            "state_dict": self.model.state_dict(),
+            "grid": self.grid,
+            "n_waypoints": int(self.train_set.waypoints.shape[2]),
+            "train_config": dataclasses.asdict(self.cfg),
+            "epoch": pr.epoch,
+            "step": pr.step,
+            "elapsed_s": time.monotonic() - self.t_start,
+            "metrics": self.metrics,
+            "best_val": pr.best_val,
+            "train_samples": len(self.train_set),
+            "world_size": self.d.world,
         }
         if with_optimizer:
             c["optimizer"] = self.optimizer.state_dict()
@@ -521,8 +542,16 @@ class Run:
         self.last_save = time.monotonic()
 
 
-def _restore(kind: str, cfg: TrainConfig, model: nn.Module, optimizer: torch.optim.Optimizer,
-             model_config: dict[str, Any], last_path: Path, resume: bool, main: bool) -> Progress:
+def _restore(
+    kind: str,
+    cfg: TrainConfig,
+    model: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    model_config: dict[str, Any],
+    last_path: Path,
+    resume: bool,
+    main: bool,
+) -> Progress:
     """--resume's progress and weights from last.pt, else train.init_from's weights (if any) and a fresh start."""
     if not (resume and last_path.is_file()):
         if resume and main:
@@ -532,12 +561,16 @@ def _restore(kind: str, cfg: TrainConfig, model: nn.Module, optimizer: torch.opt
         return Progress()
     ckpt = checkpoints.load(last_path, kind)
     if ckpt["model_config"] != model_config:
-        raise UserError(f"--resume: {last_path} was trained with {ckpt['model_config']}, config now gives {model_config}")
+        raise UserError(
+            f"--resume: {last_path} was trained with {ckpt['model_config']}, config now gives {model_config}"
+        )
     model.load_state_dict(ckpt["state_dict"])
     optimizer.load_state_dict(ckpt["optimizer"])
     if main:
         log.info("resumed %s at epoch %d step %d", last_path, ckpt["epoch"], ckpt["step"])
-    return Progress(ckpt["epoch"], ckpt["step"], ckpt["batch_in_epoch"], ckpt["elapsed_s"], ckpt.get("best_val", math.inf))
+    return Progress(
+        ckpt["epoch"], ckpt["step"], ckpt["batch_in_epoch"], ckpt["elapsed_s"], ckpt.get("best_val", math.inf)
+    )
 
 
 def _tsnet_teacher(kind: str, cfg: TrainConfig, device: torch.device) -> nn.Module | None:
@@ -555,13 +588,15 @@ def _widen_targets(kind: str, cfg: TrainConfig, train_set: Split) -> tuple[Split
     radius = cfg.path_radius_cells
     if kind != "tpnet" or radius <= 0:
         return train_set, radius
-    widened = torch.cat([dilate_paths(train_set.path_masks[i : i + 256], radius).to(torch.uint8)
-                         for i in range(0, len(train_set), 256)])
+    widened = torch.cat(
+        [dilate_paths(train_set.path_masks[i : i + 256], radius).to(torch.uint8) for i in range(0, len(train_set), 256)]
+    )
     return dataclasses.replace(train_set, path_masks=widened), 0
 
 
-def _start_run(kind: str, cfg: TrainConfig, train_set: Split, val_set: Split, grid: dict[str, Any],
-               resume: bool) -> Run:
+def _start_run(
+    kind: str, cfg: TrainConfig, train_set: Split, val_set: Split, grid: dict[str, Any], resume: bool
+) -> Run:
     """Device, process group, model (initialised, restored or widened), optimizer, teacher and schedule."""
     device = resolve_device(cfg.device)
     if device.type == "cuda":
@@ -592,30 +627,61 @@ def _start_run(kind: str, cfg: TrainConfig, train_set: Split, val_set: Split, gr
         total_steps = min(total_steps, cfg.max_steps)
     if d.main:
         out_dir.mkdir(parents=True, exist_ok=True)
-    return Run(kind, cfg, train_set, val_set, grid, device, d, model, net, optimizer, model_config, progress, teacher,
-               radius, steps_per_epoch, total_steps, time.monotonic() - progress.elapsed_before_s, out_dir,
-               _loss_weights(cfg), last_save=time.monotonic())
+    return Run(
+        kind,
+        cfg,
+        train_set,
+        val_set,
+        grid,
+        device,
+        d,
+        model,
+        net,
+        optimizer,
+        model_config,
+        progress,
+        teacher,
+        radius,
+        steps_per_epoch,
+        total_steps,
+        time.monotonic() - progress.elapsed_before_s,
+        out_dir,
+        _loss_weights(cfg),
+        last_save=time.monotonic(),
+    )
 
 
-def _step_loss(r: Run, batch: dict[str, torch.Tensor], p: float, aug: torch.Generator,
-               wins: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+def _step_loss(
+    r: Run, batch: dict[str, torch.Tensor], p: float, aug: torch.Generator, wins: torch.Tensor
+) -> tuple[torch.Tensor, dict[str, float]]:
     """One batch's loss (and its parts, for the log); TPNet's head wins are added to `wins`."""
     cfg = r.cfg
     if r.kind == "tpnet":
         eps = wta_epsilon(p, cfg.wta_eps_start, cfg.wta_eps_end)
         out = r.net(batch["grids"].float())
         targets = dilate_paths(batch["path_masks"], r.radius_cells)
-        loss, parts = tpnet_loss(out, batch["grids"][:, GridChannel.OCCUPIED], targets, batch["n_goals"], eps,
-                                 r.loss_weights, aug, cfg.mcl, batch["waypoints"][:, :, -1])
+        loss, parts = tpnet_loss(
+            out,
+            batch["grids"][:, GridChannel.OCCUPIED],
+            targets,
+            batch["n_goals"],
+            eps,
+            r.loss_weights,
+            aug,
+            cfg.mcl,
+            batch["waypoints"][:, :, -1],
+        )
         wins += head_win_counts(parts["winners"], cfg.k).cpu()
         return loss, {k: float(v) for k, v in parts.items() if k != "winners"}
-    x, target = tsnet_inputs(batch, aug, True, r.teacher, cfg.tsnet_tpnet_share, cfg.path_radius_cells,
-                             cfg.tsnet_targets)
+    x, target = tsnet_inputs(
+        batch, aug, True, r.teacher, cfg.tsnet_tpnet_share, cfg.path_radius_cells, cfg.tsnet_targets
+    )
     return waypoint_loss(r.net(x), target, r.grid["rows"], r.grid["cols"]), {}
 
 
-def _train_epoch(r: Run, show_progress: bool,
-                 on_step: Callable[[int, float], None] | None) -> tuple[dict[str, float], int, torch.Tensor, bool]:
+def _train_epoch(
+    r: Run, show_progress: bool, on_step: Callable[[int, float], None] | None
+) -> tuple[dict[str, float], int, torch.Tensor, bool]:
     """The rest of the current epoch (from batch_in_epoch); returns loss sums, batches done, head wins and
     whether the run is over (steps or time budget)."""
     cfg, d, pr = r.cfg, r.d, r.progress
@@ -626,8 +692,13 @@ def _train_epoch(r: Run, show_progress: bool,
     sums: dict[str, float] = {}
     n_done = 0
     wins = torch.zeros(cfg.k, dtype=torch.long)
-    bar = tqdm(range(pr.batch_in_epoch, r.steps_per_epoch), desc=f"{r.kind} epoch {pr.epoch}",
-               disable=not (show_progress and d.main), mininterval=5.0, leave=False)
+    bar = tqdm(
+        range(pr.batch_in_epoch, r.steps_per_epoch),
+        desc=f"{r.kind} epoch {pr.epoch}",
+        disable=not (show_progress and d.main),
+        mininterval=5.0,
+        leave=False,
+    )
     over = False
     for b_i in bar:
         batch = _batch(r.train_set, local[b_i * cfg.batch_size : (b_i + 1) * cfg.batch_size], r.device)
@@ -650,7 +721,9 @@ def _train_epoch(r: Run, show_progress: bool,
         bar.set_postfix(loss=f"{sums['loss'] / n_done:.4f}", refresh=False)
         if on_step is not None:
             on_step(pr.step, loss.item())
-        over_time = (cfg.time_budget_s > 0 and time.monotonic() - r.t_start >= cfg.time_budget_s) or pr.step >= r.total_steps
+        over_time = (
+            cfg.time_budget_s > 0 and time.monotonic() - r.t_start >= cfg.time_budget_s
+        ) or pr.step >= r.total_steps
         if _any_rank(over_time, d):
             over = True
             break
@@ -672,7 +745,9 @@ def _end_epoch(r: Run, sums: dict[str, float], n_done: int, wins: torch.Tensor) 
             val = validate_tsnet(r.model, r.val_set, cfg, r.grid, r.teacher)
         _train_mode(r.model, cfg)
         r.metrics = {
-            "epoch": pr.epoch, "step": pr.step, "elapsed_s": round(time.monotonic() - r.t_start, 1),
+            "epoch": pr.epoch,
+            "step": pr.step,
+            "elapsed_s": round(time.monotonic() - r.t_start, 1),
             "lr": r.optimizer.param_groups[0]["lr"],
             **{f"train_{k_}": v / max(1, n_done) for k_, v in sums.items()},
             **val,
@@ -718,8 +793,9 @@ def train(
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("model", choices=["tpnet", "tsnet"], help="which network to train")
-    parser.add_argument("--data", nargs="+", metavar="DIR",
-                        help="dataset root(s); several are concatenated (default: train.data)")
+    parser.add_argument(
+        "--data", nargs="+", metavar="DIR", help="dataset root(s); several are concatenated (default: train.data)"
+    )
     parser.add_argument("--out", help="run directory (default: train.out)")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")

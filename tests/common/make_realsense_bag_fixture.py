@@ -30,7 +30,15 @@ def main() -> None:
     k.model, k.coeffs = rs.distortion.brown_conrady, [0.0] * 5
     vs = rs.video_stream()
     vs.type, vs.index, vs.uid, vs.width, vs.height, vs.fps, vs.bpp, vs.fmt = (
-        rs.stream.depth, 0, 0, WIDTH, HEIGHT, 30, 2, rs.format.z16)
+        rs.stream.depth,
+        0,
+        0,
+        WIDTH,
+        HEIGHT,
+        30,
+        2,
+        rs.format.z16,
+    )
     vs.intrinsics = k
     profile = sensor.add_video_stream(vs).as_video_stream_profile()
     sensor.add_read_only_option(rs.option.depth_units, 0.001)

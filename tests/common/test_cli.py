@@ -24,14 +24,20 @@ def test_unknown_command():
 
 @pytest.mark.parametrize("name", sorted(COMMANDS))
 def test_every_subcommand_has_help(name):
-    proc = subprocess.run([sys.executable, "-m", "common.cli", name, "--help"], capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "common.cli", name, "--help"], capture_output=True, text=True, timeout=120
+    )
     assert proc.returncode == 0, proc.stderr
     assert f"forkpath {name}" in proc.stdout
 
 
 def test_bad_config_is_one_line_error():
-    proc = subprocess.run([sys.executable, "-m", "common.cli", "groundstation", "--set", "map.rows=abc", "--print-config"],
-                          capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "common.cli", "groundstation", "--set", "map.rows=abc", "--print-config"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr
     assert "map.rows: expected int" in proc.stderr

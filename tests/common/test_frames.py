@@ -53,7 +53,9 @@ class TestQuaternions:
 
     def test_multiply_composes_rotations(self):
         a, b = quat_from_euler(0.1, 0.2, 0.3), quat_from_euler(-0.4, 0.1, 1.0)
-        np.testing.assert_allclose(quat_to_matrix(quat_multiply(a, b)), quat_to_matrix(a) @ quat_to_matrix(b), atol=1e-12)
+        np.testing.assert_allclose(
+            quat_to_matrix(quat_multiply(a, b)), quat_to_matrix(a) @ quat_to_matrix(b), atol=1e-12
+        )
 
     def test_slerp_midpoint(self):
         mid = quat_slerp(quat_from_euler(0, 0, 0), quat_from_euler(0, 0, 1.0), 0.5)

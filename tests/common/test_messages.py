@@ -56,7 +56,9 @@ def examples():
         Command(Header("drone1", 2, 3), "heading", [], 1.2),
         Status(Header("drone1", 3, 4), "onboard", "flying", 1.0, 2.0, -1.0, 0.1, True, "OFFBOARD", {"rejected": 2}),
         VehicleState(Header("drone1", 4, 5), np.array([1.0, 2, -1]), np.zeros(3), np.array([1.0, 0, 0, 0])),
-        DepthFrame(Header("drone1", 5, 6), np.arange(48 * 64, dtype=np.uint16).reshape(48, 64), 60.0, 60.0, 32.0, 24.0, 0.001),
+        DepthFrame(
+            Header("drone1", 5, 6), np.arange(48 * 64, dtype=np.uint16).reshape(48, 64), 60.0, 60.0, 32.0, 24.0, 0.001
+        ),
     ]
 
 
@@ -189,8 +191,12 @@ class TestRejects:
             decode(data)
 
     @settings(max_examples=100, deadline=None)
-    @given(st.dictionaries(st.sampled_from(["schema", "type", "drone_id", "seq", "stamp_ns", "grid", "x"]),
-                           st.one_of(st.integers(-(2**63), 2**63 - 1), st.text(max_size=5), st.none(), st.binary(max_size=8))))
+    @given(
+        st.dictionaries(
+            st.sampled_from(["schema", "type", "drone_id", "seq", "stamp_ns", "grid", "x"]),
+            st.one_of(st.integers(-(2**63), 2**63 - 1), st.text(max_size=5), st.none(), st.binary(max_size=8)),
+        )
+    )
     def test_garbage_maps_never_crash(self, obj):
         with pytest.raises(MessageError):
             decode(msgpack.packb(obj))

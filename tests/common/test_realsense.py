@@ -39,8 +39,10 @@ def _fixture_module():  # type: ignore[no-untyped-def]
 
 def _frames(n: int, seed: int = 0, k: Intrinsics = K) -> list[tuple[int, np.ndarray]]:
     rng = np.random.default_rng(seed)
-    return [(1_000_000_000 + i * 33_333_333, rng.integers(0, 65536, (k.height_px, k.width_px), dtype=np.uint16))
-            for i in range(n)]
+    return [
+        (1_000_000_000 + i * 33_333_333, rng.integers(0, 65536, (k.height_px, k.width_px), dtype=np.uint16))
+        for i in range(n)
+    ]
 
 
 @pytest.fixture

@@ -21,7 +21,6 @@ def pair():
     b.close()
 
 
-
 def status(seq: int, drone: str = "drone1") -> Status:
     return Status(Header(drone, seq, time.time_ns()), "test", "ok")
 
@@ -117,7 +116,10 @@ def test_config_errors(tmp_path):
 def test_json5_config_file(tmp_path):
     port = free_port()
     path = tmp_path / "z.json5"
-    path.write_text(f'{{ mode: "peer", listen: {{ endpoints: ["tcp/127.0.0.1:{port}"] }}, scouting: {{ multicast: {{ enabled: false }} }} }}')
+    path.write_text(
+        f'{{ mode: "peer", listen: {{ endpoints: ["tcp/127.0.0.1:{port}"] }}, scouting: {{ multicast: {{ '
+        f'enabled: false }} }} }}'
+    )
     a = Transport(TransportConfig(config_file=str(path)))
     b = Transport(TransportConfig(connect=[f"tcp/127.0.0.1:{port}"]))
     try:

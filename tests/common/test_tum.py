@@ -33,14 +33,17 @@ class TestTum:
         rows = list(t)
         assert rows[1][0] == 1_600_000_000 and rows[1][1].east_m == 2.0
 
-    @pytest.mark.parametrize("line, match", [
-        ("1.0 1 2 3 0 0 0", "expected 8 fields"),
-        ("1.0 1 2 x 0 0 0 1", "not numbers"),
-        ("1.0 1 2 nan 0 0 0 1", "NaN"),
-        ("1.0 1 2 3 0 0 0 2", "quaternion norm"),
-        ("0.5 1 2 3 0 0 0 1", "does not increase"),
-        ("-1 1 2 3 0 0 0 1", "not numbers|increase"),
-    ])
+    @pytest.mark.parametrize(
+        "line, match",
+        [
+            ("1.0 1 2 3 0 0 0", "expected 8 fields"),
+            ("1.0 1 2 x 0 0 0 1", "not numbers"),
+            ("1.0 1 2 nan 0 0 0 1", "NaN"),
+            ("1.0 1 2 3 0 0 0 2", "quaternion norm"),
+            ("0.5 1 2 3 0 0 0 1", "does not increase"),
+            ("-1 1 2 3 0 0 0 1", "not numbers|increase"),
+        ],
+    )
     def test_malformed_lines(self, tmp_path: Path, line: str, match: str) -> None:
         (tmp_path / "bad.tum").write_text(f"1.0 0 0 0 0 0 0 1\n{line}\n")
         with pytest.raises(TumError, match=match) as info:

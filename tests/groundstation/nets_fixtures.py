@@ -60,8 +60,13 @@ def make_scene(kind: str, half_width: int = 10, junction_row: int = 40, offset: 
         "left": [start, junction, np.array([junction[0], 2.5])],
         "right": [start, junction, np.array([junction[0], W - 2.5])],
     }
-    names = {"x": ["left", "forward", "right"], "t": ["left", "right"], "corridor": ["forward"],
-             "left": ["left"], "right": ["right"]}[kind]
+    names = {
+        "x": ["left", "forward", "right"],
+        "t": ["left", "right"],
+        "corridor": ["forward"],
+        "left": ["left"],
+        "right": ["right"],
+    }[kind]
     masks = np.zeros((G_MAX, H, W), dtype=np.uint8)
     wps = np.zeros((G_MAX, T, 2), dtype=np.float32)
     goals = np.zeros((G_MAX, 2), dtype=np.float32)
@@ -70,8 +75,7 @@ def make_scene(kind: str, half_width: int = 10, junction_row: int = 40, offset: 
         masks[g] = _polyline_mask(pts)
         wps[g] = _resample(pts, T)
         goals[g] = pts[-1]
-    return {"grids": grids, "path_masks": masks, "waypoints": wps, "goals": goals,
-            "n_goals": np.int64(len(names))}
+    return {"grids": grids, "path_masks": masks, "waypoints": wps, "goals": goals, "n_goals": np.int64(len(names))}
 
 
 def make_arrays(n: int, seed: int = 0) -> dict[str, np.ndarray]:

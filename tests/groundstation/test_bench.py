@@ -31,10 +31,20 @@ def write_random_weights(root: Path) -> Path:
     """Untrained TPNet + TSNet checkpoints: the real networks' cost, meaningless proposals."""
     root.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(0)
-    for kind, cfg, model in (("tpnet", TPNetConfig(), TPNet(TPNetConfig())), ("tsnet", TSNetConfig(), TSNet(TSNetConfig()))):
-        checkpoints.save(root / f"{kind}.pt", {"format": checkpoints.FORMAT, "kind": kind, "grid": GRID,
-                                               "model_config": checkpoints.model_config_dict(cfg),
-                                               "state_dict": model.state_dict()})
+    for kind, cfg, model in (
+        ("tpnet", TPNetConfig(), TPNet(TPNetConfig())),
+        ("tsnet", TSNetConfig(), TSNet(TSNetConfig())),
+    ):
+        checkpoints.save(
+            root / f"{kind}.pt",
+            {
+                "format": checkpoints.FORMAT,
+                "kind": kind,
+                "grid": GRID,
+                "model_config": checkpoints.model_config_dict(cfg),
+                "state_dict": model.state_dict(),
+            },
+        )
     return root
 
 
@@ -52,8 +62,20 @@ def planner(weights: Path) -> Planner:
 def quick_run(weights: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[int, Path]:
     out = tmp_path_factory.mktemp("bench")
     real = "1" if (REAL_MAPS_DIR / "intel.pgm").is_file() else "0"
-    code = cli_main(["bench", "planners", "--quick", "--out", str(out), "--weights", str(weights),
-                     "--real-scenes", real, "--no-progress"])
+    code = cli_main(
+        [
+            "bench",
+            "planners",
+            "--quick",
+            "--out",
+            str(out),
+            "--weights",
+            str(weights),
+            "--real-scenes",
+            real,
+            "--no-progress",
+        ]
+    )
     return code, out
 
 
@@ -113,7 +135,6 @@ class TestQuickRun:
         assert set(targets) == {"time_ratio", "length_ratio", "k_ratio"}
         for t in targets.values():
             assert isinstance(t["met"], bool) and t["value"] is not None and t["value"] > 0
-
 
     def test_from_json_renders_the_same_tables(self, quick_run: tuple[int, Path], tmp_path: Path) -> None:
         out = quick_run[1]
@@ -184,8 +205,16 @@ class TestPieces:
 class TestAblations:
     def test_nested_eval_json_becomes_tables(self, tmp_path: Path) -> None:
         path = tmp_path / "eval.json"
-        path.write_text(json.dumps({"synthetic": {"full": {"coverage": 0.9, "head_wins": [1, 2]},
-                                                  "no_skips": {"coverage": 0.7, "head_wins": [3, 0]}}}))
+        path.write_text(
+            json.dumps(
+                {
+                    "synthetic": {
+                        "full": {"coverage": 0.9, "head_wins": [1, 2]},
+                        "no_skips": {"coverage": 0.7, "head_wins": [3, 0]},
+                    }
+                }
+            )
+        )
         text = br.ablation_tables(path)
         assert "| full | 0.9 |" in text and "| no_skips | 0.7 |" in text and "head_wins" not in text
 
@@ -207,8 +236,9 @@ class TestAblations:
         (["--workers", "0"], "workers"),
     ],
 )
-def test_bad_options_are_one_line_errors(weights: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str],
-                                         extra: list[str], message: str) -> None:
+def test_bad_options_are_one_line_errors(
+    weights: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], extra: list[str], message: str
+) -> None:
     code = cli_main(["bench", "planners", "--quick", "--out", str(tmp_path), "--weights", str(weights), *extra])
     err = capsys.readouterr().err
     assert code == 2 and message in err and "Traceback" not in err
@@ -247,7 +277,9 @@ def test_bench_bitstar_four_goals_tpl(benchmark, t_scene: bp.BenchScene) -> None
         for i in range(4):
             j = i % len(t_scene.goals)
             threshold = 2.0 * geo.path_length(t_scene.geodesic[j])
-            found += plan(t_scene.space, t_scene.start_rc, tuple(t_scene.goals[j]), "bitstar", 2.0, threshold) is not None
+            found += (
+                plan(t_scene.space, t_scene.start_rc, tuple(t_scene.goals[j]), "bitstar", 2.0, threshold) is not None
+            )
         return found
 
     assert benchmark(four) == 4

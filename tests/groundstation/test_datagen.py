@@ -54,7 +54,11 @@ class TestGenerate:
     def test_manifest_and_counts(self, local_run: Path) -> None:
         m = ds.read_manifest(local_run)
         assert m["complete"] and m["seed"] == 3 and m["labeller"] == "geodesic"
-        assert m["T"] == 16 and m["G_max"] == CFG.g_max == 4 and m["grid"] == {"rows": 128, "cols": 128, "resolution_m": 0.05}
+        assert (
+            m["T"] == 16
+            and m["G_max"] == CFG.g_max == 4
+            and m["grid"] == {"rows": 128, "cols": 128, "resolution_m": 0.05}
+        )
         assert sum(m["counts"][s] for s in ds.SPLITS) == 12
         assert m["code_version"] and m["config"] == dataclasses.asdict(CFG)
         names = sorted(n for s in ds.SPLITS for n in m["splits"][s])
@@ -105,8 +109,9 @@ class TestGenerate:
     def test_dask_cluster_gives_the_same_samples(self, local_run: Path, tmp_path: Path) -> None:
         from distributed import LocalCluster
 
-        with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1",
-                          dashboard_address=None, protocol="tcp") as cluster:
+        with LocalCluster(
+            n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None, protocol="tcp"
+        ) as cluster:
             assert cluster.scheduler_address.startswith("tcp://127.0.0.1:")
             generate(tmp_path, CFG, scheduler=cluster.scheduler_address, progress=False)
         assert_same(shard_arrays(local_run), shard_arrays(tmp_path))
@@ -155,8 +160,26 @@ class TestGenerate:
 class TestCli:
     def test_datagen_command(self, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
         out = tmp_path / "d"
-        rc = cli_main(["datagen", "--out", str(out), "--scenes", "3", "--seed", "1", "--source", "sim",
-                       "--sensor", "visibility", "--shard-size", "2", "--workers", "0", "--no-progress"])
+        rc = cli_main(
+            [
+                "datagen",
+                "--out",
+                str(out),
+                "--scenes",
+                "3",
+                "--seed",
+                "1",
+                "--source",
+                "sim",
+                "--sensor",
+                "visibility",
+                "--shard-size",
+                "2",
+                "--workers",
+                "0",
+                "--no-progress",
+            ]
+        )
         assert rc == 0
         m = json.loads((out / "manifest.json").read_text())
         assert m["complete"] and sum(m["counts"][s] for s in ds.SPLITS) == 3
@@ -168,8 +191,20 @@ class TestCli:
         with socket.socket() as s:  # a free port nobody listens on
             s.bind(("127.0.0.1", 0))
             port = s.getsockname()[1]
-        rc = cli_main(["datagen", "--out", str(tmp_path / "x"), "--scenes", "2", "--scheduler",
-                       f"tcp://127.0.0.1:{port}", "--scheduler-timeout-s", "2", "--no-progress"])
+        rc = cli_main(
+            [
+                "datagen",
+                "--out",
+                str(tmp_path / "x"),
+                "--scenes",
+                "2",
+                "--scheduler",
+                f"tcp://127.0.0.1:{port}",
+                "--scheduler-timeout-s",
+                "2",
+                "--no-progress",
+            ]
+        )
         assert rc == 2
         err = capsys.readouterr().err
         assert "error" in err and "Traceback" not in err

@@ -20,9 +20,12 @@ def tiny(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def arrays(n: int = 3, g: int = 8, t: int = 16, h: int = 16) -> dict[str, np.ndarray]:
     return {
-        "grids": np.zeros((n, 4, h, h), np.uint8), "path_masks": np.zeros((n, g, h, h), np.uint8),
-        "waypoints": np.zeros((n, g, t, 2), np.float32), "goals": np.zeros((n, g, 2), np.float32),
-        "n_goals": np.ones(n, np.int64), "world_id": np.zeros(n, np.int64),
+        "grids": np.zeros((n, 4, h, h), np.uint8),
+        "path_masks": np.zeros((n, g, h, h), np.uint8),
+        "waypoints": np.zeros((n, g, t, 2), np.float32),
+        "goals": np.zeros((n, g, 2), np.float32),
+        "n_goals": np.ones(n, np.int64),
+        "world_id": np.zeros(n, np.int64),
     }
 
 
@@ -41,8 +44,10 @@ class TestShardDataset:
         assert item["n_goals"].dtype == torch.int64 and 1 <= int(item["n_goals"]) <= g_max
 
     def test_worlds_never_shared_between_splits(self, tiny: Path) -> None:
-        worlds = {s: {int(ds.ShardDataset(tiny, s)[i]["world_id"]) for i in range(len(ds.ShardDataset(tiny, s)))}
-                  for s in ds.SPLITS}
+        worlds = {
+            s: {int(ds.ShardDataset(tiny, s)[i]["world_id"]) for i in range(len(ds.ShardDataset(tiny, s)))}
+            for s in ds.SPLITS
+        }
         assert not worlds["train"] & worlds["val"] and not worlds["train"] & worlds["test"]
         assert not worlds["val"] & worlds["test"]
 
@@ -88,15 +93,18 @@ class TestCheckArrays:
     def test_valid(self) -> None:
         assert ds.check_arrays(arrays()) == 3
 
-    @pytest.mark.parametrize("key, value", [
-        ("grids", np.zeros((3, 3, 16, 16), np.uint8)),
-        ("grids", np.zeros((3, 4, 16, 16), np.float32)),
-        ("path_masks", np.zeros((3, 8, 15, 16), np.uint8)),
-        ("waypoints", np.zeros((3, 8, 16, 3), np.float32)),
-        ("goals", np.zeros((3, 7, 2), np.float32)),
-        ("n_goals", np.array([1, 2, 9], np.int64)),
-        ("world_id", np.zeros(3, np.int32)),
-    ])
+    @pytest.mark.parametrize(
+        "key, value",
+        [
+            ("grids", np.zeros((3, 3, 16, 16), np.uint8)),
+            ("grids", np.zeros((3, 4, 16, 16), np.float32)),
+            ("path_masks", np.zeros((3, 8, 15, 16), np.uint8)),
+            ("waypoints", np.zeros((3, 8, 16, 3), np.float32)),
+            ("goals", np.zeros((3, 7, 2), np.float32)),
+            ("n_goals", np.array([1, 2, 9], np.int64)),
+            ("world_id", np.zeros(3, np.int32)),
+        ],
+    )
     def test_invalid(self, key: str, value: np.ndarray) -> None:
         bad = arrays()
         bad[key] = value

@@ -42,10 +42,26 @@ class TestSceneMetrics:
 
     def test_summary_and_table(self) -> None:
         per = [
-            {"ade": [0.1], "fde": [0.2], "cov": [True], "cov_end": [False], "wins": [1], "collisions": [False, True],
-             "gt_collisions": [True], "diversity_m": 1.0},
-            {"ade": [0.3, 0.5], "fde": [0.4, 0.6], "cov": [False, True], "cov_end": [True, True], "wins": [1, 0],
-             "collisions": [False, False], "gt_collisions": [False, False], "diversity_m": 2.0},
+            {
+                "ade": [0.1],
+                "fde": [0.2],
+                "cov": [True],
+                "cov_end": [False],
+                "wins": [1],
+                "collisions": [False, True],
+                "gt_collisions": [True],
+                "diversity_m": 1.0,
+            },
+            {
+                "ade": [0.3, 0.5],
+                "fde": [0.4, 0.6],
+                "cov": [False, True],
+                "cov_end": [True, True],
+                "wins": [1, 0],
+                "collisions": [False, False],
+                "gt_collisions": [False, False],
+                "diversity_m": 2.0,
+            },
         ]
         s = summarise(per, 2)
         assert s["coverage_bound"] == pytest.approx(1.0) and s["coverage_G_le_k"] == pytest.approx(2 / 3)
@@ -61,8 +77,24 @@ class TestSceneMetrics:
 def test_eval_cli_on_a_tiny_dataset(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     data = nf.write_dataset(tmp_path / "data", n_train=2, n_val=2, n_test=6)
     out = tmp_path / "eval"
-    assert main(["eval", "--data", str(data), "--real-scenes", "0", "--out", str(out), "--waypoints", "tsnet",
-                 "--also-waypoints", "checked"]) == 0
+    assert (
+        main(
+            [
+                "eval",
+                "--data",
+                str(data),
+                "--real-scenes",
+                "0",
+                "--out",
+                str(out),
+                "--waypoints",
+                "tsnet",
+                "--also-waypoints",
+                "checked",
+            ]
+        )
+        == 0
+    )
     res = json.loads((out / "eval.json").read_text())
     assert list(res["synthetic"]) == ["shipped+tsnet", "shipped+checked"]  # --waypoints first
     assert res["synthetic"]["shipped+checked"]["collision_rate"] <= res["synthetic"]["shipped+tsnet"]["collision_rate"]
@@ -70,7 +102,10 @@ def test_eval_cli_on_a_tiny_dataset(tmp_path: Path, capsys: pytest.CaptureFixtur
     assert s["scenes"] == 6 and 0.0 <= s["coverage"] <= 1.0 and 0.0 <= s["collision_rate"] <= 1.0
     assert sum(s["head_wins"]) == s["gt_paths"]
     assert "| minFDE_k_m |" in (out / "eval.md").read_text()
-    assert main(["eval", "--data", str(data), "--real-scenes", "0", "--out", str(out), "--reference", "--max-test", "2"]) == 0
+    assert (
+        main(["eval", "--data", str(data), "--real-scenes", "0", "--out", str(out), "--reference", "--max-test", "2"])
+        == 0
+    )
     ref = json.loads((out / "eval.json").read_text())["synthetic"]["labeller, drone 1 cell off"]
     assert ref["scenes"] == 2 * 4 and ref["k"] == 4  # each scene from 4 offsets
     assert main(["eval", "--data", str(tmp_path / "none"), "--real-scenes", "0", "--out", str(out)]) == 2

@@ -48,5 +48,7 @@ def test_a_scene_without_ways_hovers() -> None:
 
 
 def test_config_follows_the_manifest() -> None:
-    cfg = reference_config(np.zeros((1, 4, 8, 2)), {"clearance_cells": 3.0, "g_max": 2, "seed": 9, "labeller": "geodesic"})
+    cfg = reference_config(
+        np.zeros((1, 4, 8, 2)), {"clearance_cells": 3.0, "g_max": 2, "seed": 9, "labeller": "geodesic"}
+    )
     assert cfg.clearance_cells == 3.0 and cfg.g_max == 2 and cfg.n_waypoints == 8

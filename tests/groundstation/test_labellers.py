@@ -200,13 +200,24 @@ def test_bench_labels_per_second(benchmark, scenes: list[np.ndarray]) -> None:  
     t0 = time.perf_counter()
     rrt = [lab.rrtstar_paths(trav, START, goals, time_limit_s=1.0) for trav, goals in problems]
     rrt_s = time.perf_counter() - t0
-    ratios = [geo.path_length(g) / geo.path_length(r) for gs, rs in zip(geo_paths, rrt, strict=True)
-              for g, r in zip(gs, rs, strict=True) if g is not None and r is not None]
-    benchmark.extra_info.update({
-        "labels": n_labels, "geodesic_labels_per_s": n_labels / geo_s, "rrtstar_labels_per_s": n_labels / rrt_s,
-        "speedup": rrt_s / geo_s, "length_ratio_geodesic_over_rrtstar_mean": float(np.mean(ratios)),
-        "length_ratio_max": float(np.max(ratios)),
-    })
-    print(f"\nlabels {n_labels}: geodesic {n_labels / geo_s:.1f}/s, rrtstar {n_labels / rrt_s:.2f}/s, "
-          f"speedup {rrt_s / geo_s:.0f}x, length geodesic/rrtstar mean {np.mean(ratios):.4f} max {np.max(ratios):.4f}")
+    ratios = [
+        geo.path_length(g) / geo.path_length(r)
+        for gs, rs in zip(geo_paths, rrt, strict=True)
+        for g, r in zip(gs, rs, strict=True)
+        if g is not None and r is not None
+    ]
+    benchmark.extra_info.update(
+        {
+            "labels": n_labels,
+            "geodesic_labels_per_s": n_labels / geo_s,
+            "rrtstar_labels_per_s": n_labels / rrt_s,
+            "speedup": rrt_s / geo_s,
+            "length_ratio_geodesic_over_rrtstar_mean": float(np.mean(ratios)),
+            "length_ratio_max": float(np.max(ratios)),
+        }
+    )
+    print(
+        f"\nlabels {n_labels}: geodesic {n_labels / geo_s:.1f}/s, rrtstar {n_labels / rrt_s:.2f}/s, "
+        f"speedup {rrt_s / geo_s:.0f}x, length geodesic/rrtstar mean {np.mean(ratios):.4f} max {np.max(ratios):.4f}"
+    )
     assert max(ratios) <= 1.01

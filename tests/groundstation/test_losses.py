@@ -148,7 +148,9 @@ class TestTotal:
         logits = _logits_from_prob(torch.stack([bad, good])[None])
         out = {"logits": logits}
         occ = torch.zeros(1, 8, 8)
-        loss, parts = tpnet_loss(out, occ, dilate_paths(path, 0), torch.tensor([1]), 0.0, TPNetLossWeights(), mode="random")
+        loss, parts = tpnet_loss(
+            out, occ, dilate_paths(path, 0), torch.tensor([1]), 0.0, TPNetLossWeights(), mode="random"
+        )
         assert parts["winners"].tolist() == [1]
         assert float(loss) == pytest.approx(float(pair_losses(logits, path, 10.0)[0, 1, 0]), rel=1e-5)
 

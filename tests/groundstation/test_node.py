@@ -33,7 +33,9 @@ class ScriptedModel:
 def free_map(drone="drone1", seq=1, stamp_ns=None, yaw=0.0) -> LocalMap:
     grid = np.zeros((4, 128, 128), np.uint8)
     grid[1] = 1
-    return LocalMap(Header(drone, seq, time.time_ns() if stamp_ns is None else stamp_ns), grid, 0.05, 10.0, 5.0, yaw, -1.0)
+    return LocalMap(
+        Header(drone, seq, time.time_ns() if stamp_ns is None else stamp_ns), grid, 0.05, 10.0, 5.0, yaw, -1.0
+    )
 
 
 @pytest.fixture
@@ -56,7 +58,6 @@ def collect(drone_t, drone="drone1"):
     got = []
     drone_t.subscribe(PROPOSALS, got.append, drone_id=drone)
     return got
-
 
 
 def test_waypoints_to_ned_uses_window_pose():
@@ -96,7 +97,12 @@ def test_stale_maps_dropped_and_counted(nodes):
 def test_several_drones(nodes):
     gs, drone_t, _ = nodes
     got_a, got_b = collect(drone_t, "alpha"), collect(drone_t, "bravo")
-    assert wait_until(lambda: (drone_t.publish(MAP, free_map("alpha")), drone_t.publish(MAP, free_map("bravo")),
-                             len(got_a) > 0 and len(got_b) > 0)[2])
+    assert wait_until(
+        lambda: (
+            drone_t.publish(MAP, free_map("alpha")),
+            drone_t.publish(MAP, free_map("bravo")),
+            len(got_a) > 0 and len(got_b) > 0,
+        )[2]
+    )
     assert all(p.header.drone_id == "alpha" for p in got_a)
     assert all(p.header.drone_id == "bravo" for p in got_b)

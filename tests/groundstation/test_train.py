@@ -41,8 +41,17 @@ REPO = Path(__file__).resolve().parents[2]
 
 
 def _cfg(out: Path, **kw: object) -> TrainConfig:
-    base = dict(out=str(out), epochs=1, batch_size=4, threads=1, warmup_steps=1, checkpoint_every_s=0.0,
-                max_val_samples=4, wta_eps_start=0.0, wta_eps_end=0.0)
+    base = dict(
+        out=str(out),
+        epochs=1,
+        batch_size=4,
+        threads=1,
+        warmup_steps=1,
+        checkpoint_every_s=0.0,
+        max_val_samples=4,
+        wta_eps_start=0.0,
+        wta_eps_end=0.0,
+    )
     base.update(kw)
     return TrainConfig(**base)  # type: ignore[arg-type]
 
@@ -55,15 +64,28 @@ def splits() -> tuple[Split, Split]:
 @pytest.mark.parametrize("kind", ["tpnet", "tsnet"])
 def test_a_few_steps_lower_the_loss(kind: str, splits: tuple[Split, Split], tmp_path: Path) -> None:
     losses: list[float] = []
-    train(kind, _cfg(tmp_path, epochs=3, lr=3e-3), *splits, GRID, progress=False, on_step=lambda s, loss: losses.append(loss))
+    train(
+        kind,
+        _cfg(tmp_path, epochs=3, lr=3e-3),
+        *splits,
+        GRID,
+        progress=False,
+        on_step=lambda s, loss: losses.append(loss),
+    )
     assert len(losses) == 12
     assert sum(losses[-3:]) / 3 < 0.8 * sum(losses[:3]) / 3, losses
 
 
 def test_max_steps_stops_mid_epoch(splits: tuple[Split, Split], tmp_path: Path) -> None:
     steps: list[int] = []
-    train("tpnet", _cfg(tmp_path, k=2, epochs=3, max_steps=6), *splits, GRID, progress=False,
-          on_step=lambda s, loss: steps.append(s))
+    train(
+        "tpnet",
+        _cfg(tmp_path, k=2, epochs=3, max_steps=6),
+        *splits,
+        GRID,
+        progress=False,
+        on_step=lambda s, loss: steps.append(s),
+    )
     assert steps == [1, 2, 3, 4, 5, 6]  # 4 steps per epoch: stops in the second one
     assert checkpoints.load(tmp_path / "last.pt")["step"] == 6
     assert (tmp_path / "best.pt").is_file()  # validated at the stop
@@ -98,15 +120,30 @@ def test_widths_make_a_wider_tpnet_that_loads(splits: tuple[Split, Split], tmp_p
     with pytest.raises(UserError, match="train.widths"):
         train("tpnet", _cfg(tmp_path / "bad", widths=[8, 16]), *splits, GRID, progress=False)
     with pytest.raises(UserError, match="init_from.*multiples"):  # [8, 16, 40] cannot be widened to the default
-        train("tpnet", _cfg(tmp_path / "other", k=2, max_steps=1, init_from=str(tmp_path / "best.pt")), *splits, GRID,
-              progress=False)
+        train(
+            "tpnet",
+            _cfg(tmp_path / "other", k=2, max_steps=1, init_from=str(tmp_path / "best.pt")),
+            *splits,
+            GRID,
+            progress=False,
+        )
     # whole multiples can: the narrow network is widened (groundstation.models.widen) and training goes on from it
-    train("tpnet", _cfg(tmp_path / "wide", k=2, max_steps=1, widths=[16, 32, 80], init_from=str(tmp_path / "best.pt")),
-          *splits, GRID, progress=False)
+    train(
+        "tpnet",
+        _cfg(tmp_path / "wide", k=2, max_steps=1, widths=[16, 32, 80], init_from=str(tmp_path / "best.pt")),
+        *splits,
+        GRID,
+        progress=False,
+    )
     assert checkpoints.load(tmp_path / "wide" / "best.pt")["model_config"]["widths"] == [16, 32, 80]
     with pytest.raises(UserError, match="init_from"):  # other k: no widening
-        train("tpnet", _cfg(tmp_path / "k3", k=3, max_steps=1, widths=[16, 32, 80], init_from=str(tmp_path / "best.pt")),
-              *splits, GRID, progress=False)
+        train(
+            "tpnet",
+            _cfg(tmp_path / "k3", k=3, max_steps=1, widths=[16, 32, 80], init_from=str(tmp_path / "best.pt")),
+            *splits,
+            GRID,
+            progress=False,
+        )
 
 
 def test_bad_checkpoints_are_clear_errors(tmp_path: Path) -> None:
@@ -155,10 +192,30 @@ def test_ddp_gloo_two_processes(tmp_path: Path) -> None:
     data = nf.write_dataset(tmp_path / "data", n_train=16, n_val=4, n_test=2)
     out = tmp_path / "run"
     env = dict(os.environ, OMP_NUM_THREADS="1", GLOO_SOCKET_IFNAME="lo", PYTHONPATH=str(REPO))
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nnodes=1", "--nproc-per-node=2",
-           "--master-addr=127.0.0.1", f"--master-port={_free_port()}", "-m", "common.cli", "train", "tpnet",
-           "--data", str(data), "--out", str(out), "--no-progress",
-           "--set", "train.epochs=1", "--set", "train.batch_size=4", "--set", "train.threads=1"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nnodes=1",
+        "--nproc-per-node=2",
+        "--master-addr=127.0.0.1",
+        f"--master-port={_free_port()}",
+        "-m",
+        "common.cli",
+        "train",
+        "tpnet",
+        "--data",
+        str(data),
+        "--out",
+        str(out),
+        "--no-progress",
+        "--set",
+        "train.epochs=1",
+        "--set",
+        "train.batch_size=4",
+        "--set",
+        "train.threads=1",
+    ]
     proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=200)
     assert proc.returncode == 0, proc.stderr[-3000:]
     last = checkpoints.load(out / "last.pt", "tpnet")
@@ -170,22 +227,48 @@ def test_ddp_gloo_two_processes(tmp_path: Path) -> None:
 def test_tsnet_on_tpnet_proposals_and_init_from(splits: tuple[Split, Split], tmp_path: Path) -> None:
     train("tpnet", _cfg(tmp_path / "tp"), *splits, GRID, progress=False)
     train("tsnet", _cfg(tmp_path / "ts"), *splits, GRID, progress=False)
-    metrics = train("tsnet", _cfg(tmp_path / "ft", tsnet_tpnet=str(tmp_path / "tp" / "best.pt"), tsnet_tpnet_share=1.0,
-                                  init_from=str(tmp_path / "ts" / "best.pt")), *splits, GRID, progress=False)
+    metrics = train(
+        "tsnet",
+        _cfg(
+            tmp_path / "ft",
+            tsnet_tpnet=str(tmp_path / "tp" / "best.pt"),
+            tsnet_tpnet_share=1.0,
+            init_from=str(tmp_path / "ts" / "best.pt"),
+        ),
+        *splits,
+        GRID,
+        progress=False,
+    )
     assert metrics["val_ade_m"] > 0.0
     ft = checkpoints.load(tmp_path / "ft" / "best.pt", "tsnet")
     assert ft["train_config"]["tsnet_tpnet"].endswith("best.pt")
     with pytest.raises(checkpoints.CheckpointError, match="expected a tsnet"):
-        train("tsnet", _cfg(tmp_path / "bad", init_from=str(tmp_path / "tp" / "best.pt")), *splits, GRID, progress=False)
+        train(
+            "tsnet", _cfg(tmp_path / "bad", init_from=str(tmp_path / "tp" / "best.pt")), *splits, GRID, progress=False
+        )
 
 
 def test_end_head_trained_alone_on_a_frozen_tpnet(splits: tuple[Split, Split], tmp_path: Path) -> None:
     train("tpnet", _cfg(tmp_path / "tp", k=2, max_steps=2), *splits, GRID, progress=False)
     base = checkpoints.load(tmp_path / "tp" / "best.pt", "tpnet")["state_dict"]
     losses: list[float] = []
-    metrics = train("tpnet", _cfg(tmp_path / "end", k=2, epochs=4, lr=3e-3, end_head=True, freeze_trunk=True, end_weight=1.0,
-                                  init_from=str(tmp_path / "tp" / "best.pt")),
-                    *splits, GRID, progress=False, on_step=lambda s, loss: losses.append(loss))
+    metrics = train(
+        "tpnet",
+        _cfg(
+            tmp_path / "end",
+            k=2,
+            epochs=4,
+            lr=3e-3,
+            end_head=True,
+            freeze_trunk=True,
+            end_weight=1.0,
+            init_from=str(tmp_path / "tp" / "best.pt"),
+        ),
+        *splits,
+        GRID,
+        progress=False,
+        on_step=lambda s, loss: losses.append(loss),
+    )
     ckpt = checkpoints.load(tmp_path / "end" / "last.pt", "tpnet")
     state = ckpt["state_dict"]
     assert ckpt["model_config"]["end_head"] is True
@@ -196,8 +279,13 @@ def test_end_head_trained_alone_on_a_frozen_tpnet(splits: tuple[Split, Split], t
     with pytest.raises(UserError, match="freeze_trunk"):
         train("tpnet", _cfg(tmp_path / "bad", k=2, end_head=True, freeze_trunk=True), *splits, GRID, progress=False)
     # joint training from the end-head checkpoint moves the trunk too
-    train("tpnet", _cfg(tmp_path / "joint", k=2, max_steps=2, end_head=True, init_from=str(tmp_path / "end" / "last.pt")),
-          *splits, GRID, progress=False)
+    train(
+        "tpnet",
+        _cfg(tmp_path / "joint", k=2, max_steps=2, end_head=True, init_from=str(tmp_path / "end" / "last.pt")),
+        *splits,
+        GRID,
+        progress=False,
+    )
     joint = checkpoints.load(tmp_path / "joint" / "last.pt", "tpnet")["state_dict"]
     assert not torch.equal(joint["stem.0.weight"], base["stem.0.weight"])
 
@@ -217,14 +305,21 @@ def test_geodesic_targets_are_the_planners_path_in_the_chosen_proposal() -> None
     assert torch.equal(flat, fallback)  # nothing to plan in: the fallback (the ground truth, in training)
 
 
-def test_tsnet_inputs_geodesic_targets_follow_the_drawn_head(splits: tuple[Split, Split], monkeypatch: pytest.MonkeyPatch) -> None:
+def test_tsnet_inputs_geodesic_targets_follow_the_drawn_head(
+    splits: tuple[Split, Split], monkeypatch: pytest.MonkeyPatch
+) -> None:
     torch.manual_seed(0)
     teacher = TPNet(TPNetConfig(k=2)).eval()
     batch = _batch(splits[0], torch.arange(8))
     seen: dict[str, torch.Tensor] = {}
 
-    def fake(grids: torch.Tensor, prob: torch.Tensor, end_prob: torch.Tensor | None, heads: torch.Tensor,
-             fallback: torch.Tensor) -> torch.Tensor:
+    def fake(
+        grids: torch.Tensor,
+        prob: torch.Tensor,
+        end_prob: torch.Tensor | None,
+        heads: torch.Tensor,
+        fallback: torch.Tensor,
+    ) -> torch.Tensor:
         seen.update(grids=grids, prob=prob, heads=heads)
         return fallback + 1000.0
 
@@ -242,8 +337,19 @@ def test_geodesic_tsnet_targets_need_a_teacher(splits: tuple[Split, Split], tmp_
     with pytest.raises(UserError, match="tsnet_tpnet"):
         train("tsnet", _cfg(tmp_path, tsnet_targets="geodesic"), *splits, GRID, progress=False)
     train("tpnet", _cfg(tmp_path / "tp", max_steps=1), *splits, GRID, progress=False)
-    metrics = train("tsnet", _cfg(tmp_path / "ts", tsnet_targets="geodesic", tsnet_tpnet=str(tmp_path / "tp" / "best.pt"),
-                                  tsnet_tpnet_share=0.5, max_steps=2), *splits, GRID, progress=False)
+    metrics = train(
+        "tsnet",
+        _cfg(
+            tmp_path / "ts",
+            tsnet_targets="geodesic",
+            tsnet_tpnet=str(tmp_path / "tp" / "best.pt"),
+            tsnet_tpnet_share=0.5,
+            max_steps=2,
+        ),
+        *splits,
+        GRID,
+        progress=False,
+    )
     assert np.isfinite(metrics["val_ade_m"])
     assert checkpoints.load(tmp_path / "ts" / "best.pt", "tsnet")["train_config"]["tsnet_targets"] == "geodesic"
 
@@ -279,12 +385,26 @@ def test_setup_distributed_takes_nccl_between_gpus_and_gloo_between_cpus(monkeyp
     assert setup_distributed(torch.device("cpu")) == train_module.Dist(0, 1, torch.device("cpu"))
 
 
-def test_train_cli_device_cuda_without_a_gpu_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture[str],
-                                                              monkeypatch: pytest.MonkeyPatch) -> None:
+def test_train_cli_device_cuda_without_a_gpu_is_a_clear_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     data = nf.write_dataset(tmp_path / "data", n_train=8, n_val=2, n_test=2)
-    args = ["train", "tsnet", "--data", str(data), "--out", str(tmp_path / "run"), "--no-progress",
-            "--set", "train.epochs=1", "--set", "train.batch_size=4", "--set", "train.threads=1"]
+    args = [
+        "train",
+        "tsnet",
+        "--data",
+        str(data),
+        "--out",
+        str(tmp_path / "run"),
+        "--no-progress",
+        "--set",
+        "train.epochs=1",
+        "--set",
+        "train.batch_size=4",
+        "--set",
+        "train.threads=1",
+    ]
     assert main([*args, "--device", "cuda"]) == 2
     assert "sees no CUDA GPU" in capsys.readouterr().err
     assert not (tmp_path / "run" / "last.pt").exists()

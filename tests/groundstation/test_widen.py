@@ -25,7 +25,9 @@ def _trained_narrow(widths: tuple[int, int, int], k: int = 3) -> TPNet:
 def _widened(narrow: TPNet, widths: tuple[int, int, int], jitter: float = 0.2) -> TPNet:
     cfg = TPNetConfig(**{**vars(narrow.cfg), "widths": widths})
     wide = TPNet(cfg)
-    wide.load_state_dict(widen_tpnet_state(narrow.state_dict(), narrow.cfg, cfg, jitter, torch.Generator().manual_seed(1)))
+    wide.load_state_dict(
+        widen_tpnet_state(narrow.state_dict(), narrow.cfg, cfg, jitter, torch.Generator().manual_seed(1))
+    )
     return wide
 
 

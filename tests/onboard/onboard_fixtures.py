@@ -36,8 +36,9 @@ def loopback_pair(drone_id: str = "drone1") -> Iterator[tuple[Transport, Transpo
 
 def wall_frames(n: int, start_ns: int = 1_000_000_000, period_ns: int = 33_333_333) -> list[tuple[int, np.ndarray]]:
     """n frames of a flat wall whose distance grows 1 cm per frame (distinct, checkable content)."""
-    return [(start_ns + k * period_ns, np.full((INTR.height_px, INTR.width_px), 2000 + 10 * k, np.uint16))
-            for k in range(n)]
+    return [
+        (start_ns + k * period_ns, np.full((INTR.height_px, INTR.width_px), 2000 + 10 * k, np.uint16)) for k in range(n)
+    ]
 
 
 def write_wall_recording(path: Path, n: int) -> list[tuple[int, np.ndarray]]:

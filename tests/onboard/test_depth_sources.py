@@ -104,9 +104,12 @@ class TestZenoh:
             src = ZenohDepthSource(b, queue_size=2)
             depth = np.zeros((8, 8), np.uint16)
             seq = iter(range(10**6))
-            assert wait_until(lambda: (a.publish(SIM_DEPTH, DepthFrame(Header("drone1", next(seq), 1), depth,
-                                                                         5.0, 5.0, 3.5, 3.5, 0.001)),
-                                     src.counters["frames_dropped_slow_consumer"] >= 3)[1])
+            assert wait_until(
+                lambda: (
+                    a.publish(SIM_DEPTH, DepthFrame(Header("drone1", next(seq), 1), depth, 5.0, 5.0, 3.5, 3.5, 0.001)),
+                    src.counters["frames_dropped_slow_consumer"] >= 3,
+                )[1]
+            )
             assert src.read(1.0) is not None
 
 

@@ -36,16 +36,22 @@ def wall_depth(z_m: float) -> np.ndarray:
 class TestBandSegments:
     def test_camera_in_band_looking_at_floor(self) -> None:
         # camera 1 m up, point on the floor 2 m ahead: ray leaves the +-0.15 m band after 15% of 2 m
-        r_in, r_out, inside = band_segments(np.array([[2.0, 0.0, 0.0]], np.float32), np.array([0.0, 0.0, -1.0]), (-1.15, -0.85))
+        r_in, r_out, inside = band_segments(
+            np.array([[2.0, 0.0, 0.0]], np.float32), np.array([0.0, 0.0, -1.0]), (-1.15, -0.85)
+        )
         assert inside[0] and r_in[0] == pytest.approx(0.0) and r_out[0] == pytest.approx(0.3, abs=1e-6)
 
     def test_camera_above_band(self) -> None:
         # camera 2 m up, floor point 4 m ahead: band crossed between 42.5% and 57.5% of the way
-        r_in, r_out, inside = band_segments(np.array([[4.0, 0.0, 0.0]], np.float32), np.array([0.0, 0.0, -2.0]), (-1.15, -0.85))
+        r_in, r_out, inside = band_segments(
+            np.array([[4.0, 0.0, 0.0]], np.float32), np.array([0.0, 0.0, -2.0]), (-1.15, -0.85)
+        )
         assert inside[0] and r_in[0] == pytest.approx(1.7, abs=1e-5) and r_out[0] == pytest.approx(2.3, abs=1e-5)
 
     def test_level_ray_outside_band_misses(self) -> None:
-        _, _, inside = band_segments(np.array([[4.0, 0.0, -2.0]], np.float32), np.array([0.0, 0.0, -2.0]), (-1.15, -0.85))
+        _, _, inside = band_segments(
+            np.array([[4.0, 0.0, -2.0]], np.float32), np.array([0.0, 0.0, -2.0]), (-1.15, -0.85)
+        )
         assert not inside[0]
 
 
@@ -317,14 +323,22 @@ def map_against_truth(kind: str, seed: int, cfg: MapConfig) -> dict[str, float]:
     i_idx, j_idx = np.indices(occ.shape)
     near_camera = np.zeros_like(occ)
     for p in poses:
-        near_camera |= np.hypot(on + (i_idx + 0.5) * res - p.north_m, oe + (j_idx + 0.5) * res - p.east_m) <= cfg.hit_max_range_m
+        near_camera |= (
+            np.hypot(on + (i_idx + 0.5) * res - p.north_m, oe + (j_idx + 0.5) * res - p.east_m) <= cfg.hit_max_range_m
+        )
     surface = band & ndimage.binary_dilation(seen_free_truth, cross) & near_camera
     precision = float((occ & ndimage.binary_dilation(band, ring)).sum() / max(occ.sum(), 1))
     recall = float((surface & ndimage.binary_dilation(occ, ring)).sum() / max(surface.sum(), 1))
     inside = ndimage.binary_erosion(at_height, cross, border_value=1)
-    return {"precision": precision, "recall": recall, "free_in_wall": float((free & inside).sum()),
-            "free_on_wall_edge": float((free & at_height & ~inside).sum()),
-            "occupied_cells": float(occ.sum()), "surface_cells": float(surface.sum()), "frames": float(len(poses))}
+    return {
+        "precision": precision,
+        "recall": recall,
+        "free_in_wall": float((free & inside).sum()),
+        "free_on_wall_edge": float((free & at_height & ~inside).sum()),
+        "occupied_cells": float(occ.sum()),
+        "surface_cells": float(surface.sum()),
+        "frames": float(len(poses)),
+    }
 
 
 @pytest.mark.parametrize(("kind", "seed"), [("corridor_L", 3), ("clutter", 3)])

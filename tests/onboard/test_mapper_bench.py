@@ -64,10 +64,12 @@ def reference_integrate(mapper: Mapper, depth: np.ndarray, intr: Intrinsics, pos
     free_parts = []
     idx = np.flatnonzero(inside)
     for s in range(0, idx.size, chunk):
-        i = idx[s:s + chunk]
+        i = idx[s : s + chunk]
         d_ne = pts[i, :2] - cam[:2]
         h = np.maximum(np.hypot(d_ne[:, 0], d_ne[:, 1]), np.float32(1e-6))
-        stop = r_out[i] - np.where(ret[i], np.float32(0.5 * cfg.resolution_m) + np.float32(cfg.free_margin_per_m2) * r_out[i] ** 2, 0)
+        stop = r_out[i] - np.where(
+            ret[i], np.float32(0.5 * cfg.resolution_m) + np.float32(cfg.free_margin_per_m2) * r_out[i] ** 2, 0
+        )
         n = np.maximum(np.ceil((stop - r_in[i]) / step).astype(np.intp), 0)
         ray = np.repeat(np.arange(i.size), n)
         k = np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)

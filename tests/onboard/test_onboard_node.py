@@ -59,14 +59,17 @@ def test_recording_through_the_node_to_a_subscriber(log_dir: Path) -> None:
         statuses = collect(b, STATUS)
         probe = iter(range(1, 10**6))
         # wait until a's publications reach b before the node starts (routes are asynchronous)
-        assert wait_until(lambda: (a.publish(STATUS, Status(Header("drone1", next(probe), 0), "probe", "x")),
-                                 len(statuses) > 0)[1])
+        assert wait_until(
+            lambda: (a.publish(STATUS, Status(Header("drone1", next(probe), 0), "probe", "x")), len(statuses) > 0)[1]
+        )
         node = OnboardNode(cfg, a, PlaybackDepthSource(log_dir / "depth.db3"), TumPoseSource(log_dir / "vio.tum"))
         node.start()
         try:
             assert node.wait(60.0) and node.state == "depth_finished"
-            assert wait_until(lambda: len(maps) == frames and any(
-                isinstance(s, Status) and s.node == "onboard" for s in statuses), 10.0)
+            assert wait_until(
+                lambda: len(maps) == frames and any(isinstance(s, Status) and s.node == "onboard" for s in statuses),
+                10.0,
+            )
         finally:
             node.stop()
     assert node.counters["frames_mapped"] == frames and node.counters["maps_published"] == frames
@@ -94,8 +97,9 @@ class SimFeed:
         while not self.stop.is_set():
             now = time.time_ns()
             pose = PoseNED.from_yaw(0.0, 0.0, -1.0, 0.0)  # hovering: the wall stays in one place
-            self.t.publish(SIM_STATE, VehicleState(Header("drone1", k, now), pose.position, np.zeros(3),
-                                                     np.asarray(pose.q_wxyz)))
+            self.t.publish(
+                SIM_STATE, VehicleState(Header("drone1", k, now), pose.position, np.zeros(3), np.asarray(pose.q_wxyz))
+            )
             if k % 3 == 0:
                 seq += 1
                 depth = np.full((INTR.height_px, INTR.width_px), 2020, np.uint16)
@@ -104,8 +108,12 @@ class SimFeed:
                     depth = np.zeros((240, 424), np.uint16) if seq % (2 * self.bad_every) else np.zeros_like(depth)
                 if self.bad_every and seq % (self.bad_every + 2) == 0:
                     stamp = now - 500_000_000  # half a second in the past: out of order
-                self.t.publish(SIM_DEPTH, DepthFrame(Header("drone1", seq, stamp), depth, INTR.fx_px,
-                                                       INTR.fy_px, INTR.cx_px, INTR.cy_px, 0.001))
+                self.t.publish(
+                    SIM_DEPTH,
+                    DepthFrame(
+                        Header("drone1", seq, stamp), depth, INTR.fx_px, INTR.fy_px, INTR.cx_px, INTR.cy_px, 0.001
+                    ),
+                )
                 self.sent += 1
             k += 1
             time.sleep(0.01)
@@ -121,9 +129,15 @@ def test_simulator_sources_over_zenoh_with_bad_frames() -> None:
         node = OnboardNode(cfg, b, ZenohDepthSource(b), ZenohPoseSource(b, SIM_STATE))
         node.start()
         try:
-            assert wait_until(lambda: len(maps) >= 5 and node.counters["frames_wrong_size"] >= 1
-                            and node.counters["frames_empty"] >= 1 and node.counters["frames_backwards"] >= 1,
-                            30.0), dict(node.counters)
+            assert wait_until(
+                lambda: (
+                    len(maps) >= 5
+                    and node.counters["frames_wrong_size"] >= 1
+                    and node.counters["frames_empty"] >= 1
+                    and node.counters["frames_backwards"] >= 1
+                ),
+                30.0,
+            ), dict(node.counters)
         finally:
             feed.stop.set()
             feed.thread.join()
@@ -140,8 +154,23 @@ def test_simulator_sources_over_zenoh_with_bad_frames() -> None:
 
 def test_cli_replays_a_log_and_writes_a_summary(log_dir: Path, tmp_path: Path) -> None:
     summary = tmp_path / "onboard.json"
-    rc = main(["onboard", "--depth", "playback", "--log", str(log_dir / "depth.db3"), "--pose", "tum",
-               "--tum", str(log_dir / "vio.tum"), "--duration-s", "60", "--summary", str(summary)])
+    rc = main(
+        [
+            "onboard",
+            "--depth",
+            "playback",
+            "--log",
+            str(log_dir / "depth.db3"),
+            "--pose",
+            "tum",
+            "--tum",
+            str(log_dir / "vio.tum"),
+            "--duration-s",
+            "60",
+            "--summary",
+            str(summary),
+        ]
+    )
     assert rc == 0
     data = json.loads(summary.read_text())
     frames = int(json.loads((log_dir / "meta.json").read_text())["frames"])

@@ -17,8 +17,9 @@ def free_map(stamp_ns=0) -> LocalMap:
 def plan(end_ne=(1.5, 0.0), stamp_ns=0, map_stamp_ns=0, chosen=0) -> Proposals:
     line = np.linspace([0.0, 0.0], end_ne, 16).astype(np.float32)
     wp = np.stack([line, line[:, ::-1]])
-    return Proposals(Header("drone1", 1, stamp_ns), 1, wp, wp, np.array([0.9, 0.1], np.float32), chosen, 5.0, -1.0,
-                     map_stamp_ns)
+    return Proposals(
+        Header("drone1", 1, stamp_ns), 1, wp, wp, np.array([0.9, 0.1], np.float32), chosen, 5.0, -1.0, map_stamp_ns
+    )
 
 
 def pilot(**kw) -> Pilot:

@@ -115,6 +115,8 @@ class TestBadPoses:
         assert buf.counters["pose_rejected_jump"] == 1 and buf.resets == 0
         assert buf.add(int(0.02e9), PoseNED(0.02, 0, -1))  # normal motion still accepted
         # a VIO reset: the new frame keeps coming, consistently far away
-        results = [buf.add(int((0.03 + 0.01 * k) * 1e9), PoseNED(10.0 + 0.001 * k, 0, -1)) for k in range(RESET_AFTER_JUMPS)]
+        results = [
+            buf.add(int((0.03 + 0.01 * k) * 1e9), PoseNED(10.0 + 0.001 * k, 0, -1)) for k in range(RESET_AFTER_JUMPS)
+        ]
         assert results[:-1] == [False] * (RESET_AFTER_JUMPS - 1) and results[-1]
         assert buf.resets == 1 and len(buf) == 1

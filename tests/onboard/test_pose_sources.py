@@ -33,12 +33,15 @@ def test_tum_round_trip_through_the_recorder_format(tmp_path: Path) -> None:
     assert got[3][1].north_m == pytest.approx(0.3) and got[3][1].yaw_rad == pytest.approx(0.9)
 
 
-@pytest.mark.parametrize(("text", "match"), [
-    ("1.0 0 0 0 0 0 0\n", "8 fields"),
-    ("1.0 0 0 nan 0 0 0 1\n", "NaN"),
-    ("2.0 0 0 0 0 0 0 1\n1.0 0 0 0 0 0 0 1\n", "increase"),
-    ("# only a comment\n", "no poses"),
-])
+@pytest.mark.parametrize(
+    ("text", "match"),
+    [
+        ("1.0 0 0 0 0 0 0\n", "8 fields"),
+        ("1.0 0 0 nan 0 0 0 1\n", "NaN"),
+        ("2.0 0 0 0 0 0 0 1\n1.0 0 0 0 0 0 0 1\n", "increase"),
+        ("# only a comment\n", "no poses"),
+    ],
+)
 def test_bad_tum_files_are_clear_errors(tmp_path: Path, text: str, match: str) -> None:
     (tmp_path / "bad.tum").write_text(text)
     with pytest.raises(PoseSourceError, match=match):
@@ -58,8 +61,15 @@ def test_zenoh_vio_topic_feeds_the_buffer() -> None:
 
         def send() -> bool:
             n = next(k)
-            a.publish(POSE, VehicleState(Header("drone1", n, n * 10_000_000), np.array([0.01 * n, 0.0, -1.0]),
-                                           np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0])))
+            a.publish(
+                POSE,
+                VehicleState(
+                    Header("drone1", n, n * 10_000_000),
+                    np.array([0.01 * n, 0.0, -1.0]),
+                    np.zeros(3),
+                    np.array([1.0, 0.0, 0.0, 0.0]),
+                ),
+            )
             return len(buf) >= 3
 
         assert wait_until(send)

@@ -38,8 +38,9 @@ def digest(folder: Path) -> dict[str, str]:
     return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.iterdir())}
 
 
-def test_map_only_writes_maps_pictures_summary_and_leaves_inputs_alone(log_dir: Path, tmp_path: Path,
-                                                                      capsys: pytest.CaptureFixture[str]) -> None:
+def test_map_only_writes_maps_pictures_summary_and_leaves_inputs_alone(
+    log_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     before = digest(log_dir)
     out = tmp_path / "out"
     n = n_frames(log_dir)
@@ -69,8 +70,20 @@ def test_full_path_through_zenoh_to_a_ground_station(log_dir: Path, tmp_path: Pa
         assert isinstance(msg, LocalMap)
         maps.append(msg)
         wp = np.tile(np.array([[64.0, 64.0], [32.0, 64.0]], np.float32), (4, 1, 1))
-        gs.publish(PROPOSALS, Proposals(Header("drone1", len(maps), time.time_ns()), msg.header.seq, wp, wp,
-                                          np.full(4, 0.5, np.float32), 0, 1.0, msg.flight_down_m, msg.header.stamp_ns))
+        gs.publish(
+            PROPOSALS,
+            Proposals(
+                Header("drone1", len(maps), time.time_ns()),
+                msg.header.seq,
+                wp,
+                wp,
+                np.full(4, 0.5, np.float32),
+                0,
+                1.0,
+                msg.flight_down_m,
+                msg.header.stamp_ns,
+            ),
+        )
 
     gs.subscribe(MAP, answer, drone_id="drone1")
     stop = False
@@ -87,8 +100,22 @@ def test_full_path_through_zenoh_to_a_ground_station(log_dir: Path, tmp_path: Pa
     out = tmp_path / "out"
     n = n_frames(log_dir)
     try:
-        rc = main(["replay", str(log_dir), "--out", str(out), "--every", "0", "--connect-s", "10", "--wait-s", "5",
-                   "--set", f'transport.connect=["tcp/127.0.0.1:{port}"]'])
+        rc = main(
+            [
+                "replay",
+                str(log_dir),
+                "--out",
+                str(out),
+                "--every",
+                "0",
+                "--connect-s",
+                "10",
+                "--wait-s",
+                "5",
+                "--set",
+                f'transport.connect=["tcp/127.0.0.1:{port}"]',
+            ]
+        )
         assert rc == 0
         assert wait_until(lambda: len(maps) == n, 5.0)
     finally:
@@ -121,7 +148,10 @@ def test_bad_inputs_are_one_line_errors(log_dir: Path, tmp_path: Path, capsys: p
         (["replay", str(garbage), "--out", str(tmp_path / "o1")], "bad.db3"),
         (["replay", str(inputs / "missing.db3")], "recording not found"),
         (["replay", str(log_dir / "depth.db3"), "--poses", str(inputs / "none.tum")], "pose file not found"),
-        (["replay", str(log_dir), "--poses", str(inputs / "broken.tum"), "--out", str(tmp_path / "o2")], "broken.tum:1"),
+        (
+            ["replay", str(log_dir), "--poses", str(inputs / "broken.tum"), "--out", str(tmp_path / "o2")],
+            "broken.tum:1",
+        ),
     ]
     for argv, expected in cases:
         assert main([*argv, "--no-send"]) == 2

@@ -46,8 +46,9 @@ def test_closed_loop_over_zenoh(tmp_path: Path) -> None:
             deadline = time.monotonic() + 30.0
             i = 0
             while (len(depth) < 3 or len(poses) < 10) and time.monotonic() < deadline:
-                state = VehicleState(Header("drone1", i, stamp0 + i * 20_000_000), truth.position, np.zeros(3),
-                                     np.asarray(truth.q_wxyz))
+                state = VehicleState(
+                    Header("drone1", i, stamp0 + i * 20_000_000), truth.position, np.zeros(3), np.asarray(truth.q_wxyz)
+                )
                 tester.publish(SIM_STATE, state)
                 i += 1
                 time.sleep(0.02)

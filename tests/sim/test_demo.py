@@ -22,9 +22,26 @@ def short_world(tmp_path, route):
 
 def run_demo(tmp_path, *extra):
     out = tmp_path / "out"
-    proc = subprocess.run([sys.executable, "-m", "common.cli", "demo", "--world", str(short_world(tmp_path, ["left"])),
-                           "--route", "left", "--out", str(out), "--timeout-s", "150", *extra],
-                          capture_output=True, text=True, timeout=400)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "common.cli",
+            "demo",
+            "--world",
+            str(short_world(tmp_path, ["left"])),
+            "--route",
+            "left",
+            "--out",
+            str(out),
+            "--timeout-s",
+            "150",
+            *extra,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=400,
+    )
     report = json.loads((out / "report.json").read_text())
     return proc, report, out
 

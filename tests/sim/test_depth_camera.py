@@ -74,8 +74,9 @@ class TestIntrinsics:
         assert math.degrees(2 * math.atan(k.width_px / 2 / k.fx_px)) == pytest.approx(hfov, abs=0.01)
         assert k.cx_px == 423.5 and k.depth_scale_m == 0.001
 
-    @pytest.mark.parametrize("kw", [{"preset": "d999"}, {"width_px": 0}, {"hfov_deg": 200.0},
-                                    {"min_range_m": 9.0}, {"max_range_m": 100.0}])
+    @pytest.mark.parametrize(
+        "kw", [{"preset": "d999"}, {"width_px": 0}, {"hfov_deg": 200.0}, {"min_range_m": 9.0}, {"max_range_m": 100.0}]
+    )
     def test_bad_config(self, kw: dict) -> None:
         with pytest.raises(CameraError):
             intrinsics_from_config(dataclasses.replace(CameraConfig(), **kw))
@@ -98,15 +99,17 @@ class TestNoise:
 
     def test_random_dropout_rate(self) -> None:
         cfg = dataclasses.replace(CameraConfig(width_px=200, height_px=150), **{**QUIET, "random_dropout": 0.1})
-        depth = DepthCamera(WALL, cfg, body_from_camera(0.0)).render(PoseNED.from_yaw(0, 0, -1, 0),
-                                                                      np.random.default_rng(1))
+        depth = DepthCamera(WALL, cfg, body_from_camera(0.0)).render(
+            PoseNED.from_yaw(0, 0, -1, 0), np.random.default_rng(1)
+        )
         assert (depth == 0).mean() == pytest.approx(0.1, abs=0.01)
 
     def test_grazing_surfaces_drop(self) -> None:
         """A wall running along the view: pixels that see it beyond grazing_max_deg return nothing."""
         world = World(boxes=[[-1, 50, 0.5, 0.7, -50, 50]], floor=False, ceiling_height_m=None)
-        cfg = dataclasses.replace(CameraConfig(width_px=160, height_px=120), **{**QUIET, "grazing_max_deg": 75.0,
-                                                                                "max_range_m": 60.0})
+        cfg = dataclasses.replace(
+            CameraConfig(width_px=160, height_px=120), **{**QUIET, "grazing_max_deg": 75.0, "max_range_m": 60.0}
+        )
         cam = DepthCamera(world, cfg, body_from_camera(0.0))
         pose = PoseNED.from_yaw(0.0, 0.0, -1.0, 0.0)
         z, cos_inc = cam.render_metric(pose)
@@ -122,8 +125,9 @@ class TestNoise:
         pillar = [[1.5, 1.7, -0.1, 0.1, -50, 50]]
         world = World(boxes=np.concatenate([WALL.boxes, pillar]), floor=False, ceiling_height_m=None)
         cfg = dataclasses.replace(CameraConfig(width_px=160, height_px=120), **{**QUIET, "edge_dropout": 1.0})
-        depth = DepthCamera(world, cfg, body_from_camera(0.0)).render(PoseNED.from_yaw(0, 0, -1, 0),
-                                                                       np.random.default_rng(3))
+        depth = DepthCamera(world, cfg, body_from_camera(0.0)).render(
+            PoseNED.from_yaw(0, 0, -1, 0), np.random.default_rng(3)
+        )
         zero_cols = np.nonzero((depth == 0).all(axis=0))[0]
         assert len(zero_cols) >= 2  # both silhouette edges, full height
         assert (depth == 0).mean() < 0.1
@@ -160,13 +164,17 @@ class TestTiling:
 
 
 @pytest.mark.bench
-@pytest.mark.parametrize("size, tile", [((848, 480), None), ((848, 480), 1), ((424, 240), None), ((424, 240), 1)],
-                         ids=["848x480", "848x480-every-pixel", "424x240", "424x240-every-pixel"])
+@pytest.mark.parametrize(
+    "size, tile",
+    [((848, 480), None), ((848, 480), 1), ((424, 240), None), ((424, 240), 1)],
+    ids=["848x480", "848x480-every-pixel", "424x240", "424x240-every-pixel"],
+)
 def test_bench_render(benchmark, size: tuple[int, int], tile: int | None) -> None:  # type: ignore[no-untyped-def]
     """Frames/s of a full noisy render in a maze on one thread; compare with the 30 Hz camera rate."""
     world = generate_world("maze", 0)
-    cam = DepthCamera(world, CameraConfig(width_px=size[0], height_px=size[1]), body_from_camera(0.0), nthreads=1,
-                      tile_px=tile)
+    cam = DepthCamera(
+        world, CameraConfig(width_px=size[0], height_px=size[1]), body_from_camera(0.0), nthreads=1, tile_px=tile
+    )
     rng = np.random.default_rng(0)
     poses = [PoseNED.from_yaw(0.1 * i, 0.02 * i, -1.0, 0.05 * i) for i in range(10)]
     state = {"i": 0}

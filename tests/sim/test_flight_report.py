@@ -12,8 +12,14 @@ def fly_along(points_ne: np.ndarray, height_m: float = 1.0, step_m: float = 0.05
         n = max(1, int(np.linalg.norm(b - a) / step_m))
         for k in range(n):
             p = a + (b - a) * k / n
-            log.on_state(VehicleState(Header("drone1", t, t * 50_000_000), np.array([p[0], p[1], -height_m]),
-                                      np.zeros(3), np.array([1.0, 0, 0, 0])))
+            log.on_state(
+                VehicleState(
+                    Header("drone1", t, t * 50_000_000),
+                    np.array([p[0], p[1], -height_m]),
+                    np.zeros(3),
+                    np.array([1.0, 0, 0, 0]),
+                )
+            )
             t += 1
     return log
 

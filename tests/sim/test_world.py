@@ -78,17 +78,20 @@ class TestFiles:
             world = load_world(f)
             assert world.is_free(world.start.north_m, world.start.east_m, -world.start.down_m, 0.2)
 
-    @pytest.mark.parametrize("text, match", [
-        ("name: x\n", "missing 'boxes'"),
-        ("boxes: [[0, 1, 0, 1, 0]]\n", "boxes"),
-        ("boxes: [[1, 0, 0, 1, -1, 0]]\n", "min greater than max"),
-        ("boxes: []\nroute: [up]\n", "route"),
-        ("boxes: []\nwalls: []\n", "unknown keys"),
-        ("boxes: [\n", "not valid YAML"),
-        ("- 1\n- 2\n", "mapping"),
-        ("boxes: []\nstart: {north_m: nope}\n", "start.north_m"),
-        ("boxes: []\njunctions: [{north_m: 1, east_m: 0, exits: [back], choice: left}]\n", "junctions"),
-    ])
+    @pytest.mark.parametrize(
+        "text, match",
+        [
+            ("name: x\n", "missing 'boxes'"),
+            ("boxes: [[0, 1, 0, 1, 0]]\n", "boxes"),
+            ("boxes: [[1, 0, 0, 1, -1, 0]]\n", "min greater than max"),
+            ("boxes: []\nroute: [up]\n", "route"),
+            ("boxes: []\nwalls: []\n", "unknown keys"),
+            ("boxes: [\n", "not valid YAML"),
+            ("- 1\n- 2\n", "mapping"),
+            ("boxes: []\nstart: {north_m: nope}\n", "start.north_m"),
+            ("boxes: []\njunctions: [{north_m: 1, east_m: 0, exits: [back], choice: left}]\n", "junctions"),
+        ],
+    )
     def test_bad_files(self, tmp_path: Path, text: str, match: str) -> None:
         path = tmp_path / "bad.yaml"
         path.write_text(text)
@@ -195,14 +198,17 @@ class TestGenerate:
         nx, ny = world.extras["rooms"]
         assert len(world.extras["doors_ne"]) == nx * ny - 1  # a spanning tree
 
-    @pytest.mark.parametrize("kwargs, match", [
-        ({"kind": "cave"}, "unknown world kind"),
-        ({"kind": "corridor_L", "route": ["straight"]}, "cannot be passed"),
-        ({"kind": "corridor_X", "route": ["left", "left"]}, "one junction"),
-        ({"kind": "maze", "route": ["back"]}, "route"),
-        ({"kind": "maze", "width_range_m": (3.0, 1.0)}, "width_range_m"),
-        ({"kind": "maze", "colour": "red"}, "bad world parameter"),
-    ])
+    @pytest.mark.parametrize(
+        "kwargs, match",
+        [
+            ({"kind": "cave"}, "unknown world kind"),
+            ({"kind": "corridor_L", "route": ["straight"]}, "cannot be passed"),
+            ({"kind": "corridor_X", "route": ["left", "left"]}, "one junction"),
+            ({"kind": "maze", "route": ["back"]}, "route"),
+            ({"kind": "maze", "width_range_m": (3.0, 1.0)}, "width_range_m"),
+            ({"kind": "maze", "colour": "red"}, "bad world parameter"),
+        ],
+    )
     def test_bad_requests(self, kwargs: dict, match: str) -> None:
         with pytest.raises(WorldError, match=match):
             generate_world(**kwargs)
