@@ -52,8 +52,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_config_arguments(parser)
     parser.add_argument("--onboard-port", type=int, help="UDP port of the onboard MAVSDK (autopilot.onboard_port)")
     parser.add_argument("--gcs-port", type=int, help="UDP port of a GCS, e.g. 14550 (autopilot.gcs_port)")
-    parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
-                        help="set a PX4 parameter at boot, e.g. --param MIS_TAKEOFF_ALT=1.5 (repeatable)")
+    parser.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="set a PX4 parameter at boot, e.g. --param MIS_TAKEOFF_ALT=1.5 (repeatable)",
+    )
     parser.add_argument("--north-m", type=float, default=0.0, help="initial position north of the origin")
     parser.add_argument("--east-m", type=float, default=0.0, help="initial position east of the origin")
     parser.add_argument("--yaw-deg", type=float, default=0.0, help="initial heading, degrees from north")

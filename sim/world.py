@@ -403,8 +403,8 @@ def world_from_dict(data: Any, where: str = "world") -> World:
             _num(start_d, "north_m", f"{where}.start", 0.0),
             _num(start_d, "east_m", f"{where}.start", 0.0),
             _num(start_d, "down_m", f"{where}.start", -1.0),
-            tuple(float(v) for v in q),
-        )  # type: ignore[arg-type]
+            (float(q[0]), float(q[1]), float(q[2]), float(q[3])),
+        )
     else:
         start = PoseNED.from_yaw(
             _num(start_d, "north_m", f"{where}.start", 0.0),

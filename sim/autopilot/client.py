@@ -54,20 +54,22 @@ class MavlinkClient:
         elapsed = time.monotonic() - t0
         return {k: v / elapsed for k, v in counts.items()}
 
-    def wait_for(self, kind: str, predicate: Callable[[Any], bool] = lambda m: True,
-                 timeout_s: float = 5.0) -> Any | None:
+    def wait_for(
+        self, kind: str, predicate: Callable[[Any], bool] = lambda m: True, timeout_s: float = 5.0
+    ) -> Any | None:
         """The first message of type `kind` (arriving from now on) that satisfies predicate."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             batch = self.poll(min(0.05, max(deadline - time.monotonic(), 0.0)))
             for i, msg in enumerate(batch):
                 if msg.get_type() == kind and predicate(msg):
-                    self._pending = batch[i + 1:] + self._pending
+                    self._pending = batch[i + 1 :] + self._pending
                     return msg
         return None
 
-    def command(self, command: int, *params: float, target_system: int = 1, target_component: int = 1,
-                timeout_s: float = 2.0) -> int | None:
+    def command(
+        self, command: int, *params: float, target_system: int = 1, target_component: int = 1, timeout_s: float = 2.0
+    ) -> int | None:
         """Send COMMAND_LONG and return the ACK's MAV_RESULT (None if no ACK came)."""
         p = list(params) + [0.0] * (7 - len(params))
         self.send(mavlink.MAVLink_command_long_message(target_system, target_component, command, 0, *p))
@@ -82,13 +84,17 @@ class MavlinkClient:
         return self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0 if arm else 0.0, 21196.0 if force else 0.0)
 
     def send_position_setpoint(self, north_m: float, east_m: float, down_m: float, yaw_rad: float = 0.0) -> None:
-        self.send(mavlink.MAVLink_set_position_target_local_ned_message(
-            0, 1, 1, FRAME_LOCAL_NED, MASK_POSITION_YAW, north_m, east_m, down_m, 0, 0, 0, 0, 0, 0, yaw_rad, 0))
+        self.send(
+            mavlink.MAVLink_set_position_target_local_ned_message(
+                0, 1, 1, FRAME_LOCAL_NED, MASK_POSITION_YAW, north_m, east_m, down_m, 0, 0, 0, 0, 0, 0, yaw_rad, 0
+            )
+        )
 
     def wait_mode(self, predicate: Callable[[FlightMode], bool], timeout_s: float = 5.0) -> FlightMode | None:
         """Wait for a heartbeat from the autopilot whose mode satisfies predicate."""
-        hb = self.wait_for("HEARTBEAT", lambda m: m.get_srcComponent() == 1 and predicate(mode_from_custom(m.custom_mode)),
-                           timeout_s)
+        hb = self.wait_for(
+            "HEARTBEAT", lambda m: m.get_srcComponent() == 1 and predicate(mode_from_custom(m.custom_mode)), timeout_s
+        )
         return None if hb is None else mode_from_custom(hb.custom_mode)
 
     def param(self, name: str, timeout_s: float = 2.0) -> Any | None:

@@ -42,7 +42,14 @@ class LandedState(IntEnum):
 
 # COM_OBL_RC_ACT -> what happens (PX4's numbering)
 OFFBOARD_LOSS_ACTIONS: dict[int, str] = {
-    0: "position", 1: "altitude", 2: "manual", 3: "return", 4: "land", 5: "hold", 6: "terminate", 7: "disarm",
+    0: "position",
+    1: "altitude",
+    2: "manual",
+    3: "return",
+    4: "land",
+    5: "hold",
+    6: "terminate",
+    7: "disarm",
 }
 MANUAL_MODES = (FlightMode.MANUAL, FlightMode.STABILIZED, FlightMode.ALTCTL, FlightMode.POSCTL)
 LIFTOFF_HEIGHT_M = 0.1  # above this the land detector says "in air"
@@ -118,8 +125,9 @@ class Commander:
         self._changed()
         return Result.ACCEPTED
 
-    def takeoff(self, now_s: float, state: RigidState, altitude_amsl_m: float = math.nan,
-                home_amsl_m: float = 0.0) -> Result:
+    def takeoff(
+        self, now_s: float, state: RigidState, altitude_amsl_m: float = math.nan, home_amsl_m: float = 0.0
+    ) -> Result:
         if not self.armed:
             self._say(4, "Takeoff denied: disarm")
             return Result.DENIED
@@ -130,8 +138,9 @@ class Commander:
             return Result.DENIED
         pos = state.position_ned_m.copy()
         pos[2] = self.home_ned_m[2] - height
-        self._hold_target = Target(position_ned_m=pos, yaw_rad=state.yaw_rad,
-                                   max_up_speed_m_s=self.params["MPC_TKO_SPEED"])
+        self._hold_target = Target(
+            position_ned_m=pos, yaw_rad=state.yaw_rad, max_up_speed_m_s=self.params["MPC_TKO_SPEED"]
+        )
         self._set_mode(FlightMode.TAKEOFF)
         return Result.ACCEPTED
 
@@ -265,11 +274,12 @@ class Commander:
             target = np.array([home[0], home[1], self._return_down_m])
             if np.linalg.norm(state.position_ned_m[:2] - home[:2]) < RETURN_REACHED_M:
                 self._return_phase = "land"
-            return Target(position_ned_m=target, yaw_rad=state.yaw_rad,
-                          max_xy_speed_m_s=self.params["MPC_XY_CRUISE"])
-        return Target(position_ned_m=np.array([home[0], home[1], np.nan]),
-                      velocity_ned_m_s=np.array([np.nan, np.nan, self.params["MPC_LAND_SPEED"]]),
-                      yaw_rad=state.yaw_rad)
+            return Target(position_ned_m=target, yaw_rad=state.yaw_rad, max_xy_speed_m_s=self.params["MPC_XY_CRUISE"])
+        return Target(
+            position_ned_m=np.array([home[0], home[1], np.nan]),
+            velocity_ned_m_s=np.array([np.nan, np.nan, self.params["MPC_LAND_SPEED"]]),
+            yaw_rad=state.yaw_rad,
+        )
 
     def _target(self, now_s: float, state: RigidState) -> Target:
         mode = self.mode
@@ -290,8 +300,10 @@ class Commander:
             # Sticks centred, no RC: level attitude, hover thrust; velocity decays (drag stand-in).
             return Target(velocity_ned_m_s=np.zeros(3))
         if mode == FlightMode.ALTCTL:
-            return Target(position_ned_m=np.array([np.nan, np.nan, self._hold_target.position_ned_m[2]]),
-                          velocity_ned_m_s=np.array([0.0, 0.0, np.nan]))
+            return Target(
+                position_ned_m=np.array([np.nan, np.nan, self._hold_target.position_ned_m[2]]),
+                velocity_ned_m_s=np.array([0.0, 0.0, np.nan]),
+            )
         return self._hold_target  # HOLD, POSCTL, LAND
 
     def _detect_landing(self, now_s: float, state: RigidState) -> None:

@@ -110,8 +110,9 @@ class RigidState:
     def at_rest(position_ned_m: Vec3, yaw_rad: float) -> RigidState:
         """A vehicle standing on the ground at `position_ned_m` (its down is the ground)."""
         pos = np.asarray(position_ned_m, dtype=np.float64).copy()
-        return RigidState(pos, np.zeros(3), np.zeros(3), 0.0, 0.0, float(wrap_angle_rad(yaw_rad)),
-                          np.zeros(3), float(pos[2]), True)
+        return RigidState(
+            pos, np.zeros(3), np.zeros(3), 0.0, 0.0, float(wrap_angle_rad(yaw_rad)), np.zeros(3), float(pos[2]), True
+        )
 
     @property
     def height_m(self) -> float:
@@ -132,8 +133,11 @@ def _velocity_setpoint(state: RigidState, t: Target, lim: Limits) -> Vec3:
     gains = np.array([lim.xy_p, lim.xy_p, lim.z_p])
     pos_err = t.position_ned_m - state.position_ned_m
     ff = np.where(np.isfinite(t.velocity_ned_m_s), t.velocity_ned_m_s, 0.0)
-    vel = np.where(np.isfinite(t.position_ned_m), ff + gains * pos_err,
-                   np.where(np.isfinite(t.velocity_ned_m_s), t.velocity_ned_m_s, 0.0))
+    vel = np.where(
+        np.isfinite(t.position_ned_m),
+        ff + gains * pos_err,
+        np.where(np.isfinite(t.velocity_ned_m_s), t.velocity_ned_m_s, 0.0),
+    )
     vel[:2] = _clip_norm(vel[:2], min(lim.xy_vel_max_m_s, t.max_xy_speed_m_s))
     up = min(lim.z_vel_up_max_m_s, t.max_up_speed_m_s)
     down = min(lim.z_vel_down_max_m_s, t.max_down_speed_m_s)
@@ -194,5 +198,14 @@ def step(state: RigidState, target: Target, lim: Limits, dt_s: float) -> RigidSt
     yaw = float(wrap_angle_rad(state.yaw_rad + yaw_rate * dt_s))
     roll, pitch = _tilt_from_accel(acc, yaw) if not on_ground else (0.0, 0.0)
     rates = np.array([(roll - state.roll_rad) / dt_s, (pitch - state.pitch_rad) / dt_s, yaw_rate])
-    return replace(state, position_ned_m=pos, velocity_ned_m_s=vel, accel_ned_m_s2=acc, roll_rad=roll,
-                   pitch_rad=pitch, yaw_rad=yaw, rates_rad_s=rates, on_ground=on_ground)
+    return replace(
+        state,
+        position_ned_m=pos,
+        velocity_ned_m_s=vel,
+        accel_ned_m_s2=acc,
+        roll_rad=roll,
+        pitch_rad=pitch,
+        yaw_rad=yaw,
+        rates_rad_s=rates,
+        on_ground=on_ground,
+    )

@@ -2,8 +2,8 @@
 
 `UdpLink` owns one UDP socket and a pymavlink codec. It sends to a fixed remote (like PX4's
 `mavlink start -o 14540`) or, with `follow_sender`, to whoever spoke last (what a GCS or a test
-client listening on a port does). Each datagram is decoded on its own, so a truncated or garbage datagram never corrupts the
-next one; what cannot be decoded is counted, never raised.
+client listening on a port does). Each datagram is decoded on its own, so a truncated or garbage datagram
+never corrupts the next one; what cannot be decoded is counted, never raised.
 
 Other modules build messages through `mavlink` (the pymavlink dialect module re-exported here).
 """
@@ -43,8 +43,15 @@ class LinkError(OSError):
 class UdpLink:
     """One MAVLink 2 endpoint on UDP."""
 
-    def __init__(self, name: str, bind: Address, remote: Address | None, system_id: int = 1,
-                 component_id: int = 1, follow_sender: bool = False) -> None:
+    def __init__(
+        self,
+        name: str,
+        bind: Address,
+        remote: Address | None,
+        system_id: int = 1,
+        component_id: int = 1,
+        follow_sender: bool = False,
+    ) -> None:
         self.name = name
         self.remote = remote
         self.follow_sender = follow_sender or remote is None

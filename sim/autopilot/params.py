@@ -50,7 +50,10 @@ PARAM_SPECS: dict[str, ParamSpec] = {
     "MC_YAW_P": ParamSpec(2.8, "f", 0.0, 5.0, "yaw angle gain, 1/s"),
     "COM_OF_LOSS_T": ParamSpec(1.0, "f", 0.0, 60.0, "offboard setpoints older than this = offboard lost, s"),
     "COM_OBL_RC_ACT": ParamSpec(
-        0, "i", 0, 7,
+        0,
+        "i",
+        0,
+        7,
         "offboard loss action: 0 position, 1 altitude, 2 manual, 3 return, 4 land, 5 hold, 6 terminate, 7 disarm",
     ),
     "COM_DISARM_LAND": ParamSpec(2.0, "f", -1.0, 20.0, "auto-disarm this long after landing, s (<0 off)"),

@@ -37,8 +37,15 @@ Reply = tuple[Result, list[Any]]
 class Protocol:
     """Turns received messages into commander calls and replies on the link they came from."""
 
-    def __init__(self, commander: Commander, params: Params, origin: Origin, counters: Counter[str],
-                 state: Callable[[], RigidState], snapshot: Callable[[], Snapshot]) -> None:
+    def __init__(
+        self,
+        commander: Commander,
+        params: Params,
+        origin: Origin,
+        counters: Counter[str],
+        state: Callable[[], RigidState],
+        snapshot: Callable[[], Snapshot],
+    ) -> None:
         self.commander = commander
         self.params = params
         self.origin = origin
@@ -49,16 +56,22 @@ class Protocol:
             mavlink.MAV_CMD_COMPONENT_ARM_DISARM: self._arm_disarm,
             mavlink.MAV_CMD_NAV_TAKEOFF: self._takeoff,
             mavlink.MAV_CMD_NAV_LAND: lambda p, now, _: (self.commander.land(now, self._state()), []),
-            mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH:
-                lambda p, now, _: (self.commander.return_to_launch(now, self._state()), []),
+            mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH: lambda p, now, _: (
+                self.commander.return_to_launch(now, self._state()),
+                [],
+            ),
             mavlink.MAV_CMD_DO_SET_MODE: self._do_set_mode,
             mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: self._set_message_interval,
             mavlink.MAV_CMD_GET_MESSAGE_INTERVAL: self._get_message_interval,
             mavlink.MAV_CMD_REQUEST_MESSAGE: self._request_message,
-            mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
-                lambda p, now, _: (Result.ACCEPTED, [telemetry.autopilot_version(self._snapshot())]),
-            mavlink.MAV_CMD_GET_HOME_POSITION:
-                lambda p, now, _: (Result.ACCEPTED, [telemetry.home_position(self._snapshot())]),
+            mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: lambda p, now, _: (
+                Result.ACCEPTED,
+                [telemetry.autopilot_version(self._snapshot())],
+            ),
+            mavlink.MAV_CMD_GET_HOME_POSITION: lambda p, now, _: (
+                Result.ACCEPTED,
+                [telemetry.home_position(self._snapshot())],
+            ),
             mavlink.MAV_CMD_DO_SET_HOME: self._set_home,
         }
 
@@ -89,12 +102,18 @@ class Protocol:
                     link.send(mavlink.MAVLink_timesync_message(int(now_s * 1e9), msg.ts1))
             elif kind == "MISSION_REQUEST_LIST":
                 # No missions here: an empty plan lets QGroundControl and MAVProxy finish connecting.
-                link.send(mavlink.MAVLink_mission_count_message(
-                    msg.get_srcSystem(), msg.get_srcComponent(), 0, getattr(msg, "mission_type", 0)))
+                link.send(
+                    mavlink.MAVLink_mission_count_message(
+                        msg.get_srcSystem(), msg.get_srcComponent(), 0, getattr(msg, "mission_type", 0)
+                    )
+                )
             elif kind == "PING":
                 if msg.target_system == 0:  # a request (MAVSDK measures link latency with these)
-                    link.send(mavlink.MAVLink_ping_message(msg.time_usec, msg.seq, msg.get_srcSystem(),
-                                                           msg.get_srcComponent()))
+                    link.send(
+                        mavlink.MAVLink_ping_message(
+                            msg.time_usec, msg.seq, msg.get_srcSystem(), msg.get_srcComponent()
+                        )
+                    )
             elif kind == "HEARTBEAT":
                 self.counters["peer_heartbeats"] += 1
             elif kind in ("SET_POSITION_TARGET_GLOBAL_INT", "SET_ATTITUDE_TARGET"):
@@ -122,8 +141,11 @@ class Protocol:
         else:
             result, followups = handler(params, now_s, streams)
             self.counters[f"command_{Result(result).name.lower()}"] += 1
-        link.send(mavlink.MAVLink_command_ack_message(
-            msg.command, int(result), 0, 0, msg.get_srcSystem(), msg.get_srcComponent()))
+        link.send(
+            mavlink.MAVLink_command_ack_message(
+                msg.command, int(result), 0, 0, msg.get_srcSystem(), msg.get_srcComponent()
+            )
+        )
         for reply in followups:
             link.send(reply)
 
@@ -189,8 +211,15 @@ class Protocol:
     # ------------------------------------------------------------------ offboard
 
     def _setpoint(self, msg: Any, now_s: float) -> None:
-        sp = LocalSetpoint(msg.coordinate_frame, msg.type_mask, (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz),
-                           (msg.afx, msg.afy, msg.afz), msg.yaw, msg.yaw_rate)
+        sp = LocalSetpoint(
+            msg.coordinate_frame,
+            msg.type_mask,
+            (msg.x, msg.y, msg.z),
+            (msg.vx, msg.vy, msg.vz),
+            (msg.afx, msg.afy, msg.afz),
+            msg.yaw,
+            msg.yaw_rate,
+        )
         try:
             target = to_target(sp, self._state())
         except SetpointError:
@@ -205,8 +234,12 @@ class Protocol:
         name = Params.names()[index]
         spec = self.params.spec(name)
         return mavlink.MAVLink_param_value_message(
-            name.encode(), encode_value(self.params[name], spec.kind), _PARAM_TYPE[spec.kind],
-            len(Params.names()), index)
+            name.encode(),
+            encode_value(self.params[name], spec.kind),
+            _PARAM_TYPE[spec.kind],
+            len(Params.names()),
+            index,
+        )
 
     def _param_index(self, name: Any) -> int | None:
         text = name.decode(errors="replace") if isinstance(name, bytes) else str(name)
@@ -230,8 +263,11 @@ class Protocol:
         name = Params.names()[index]
         kind = self.params.spec(name).kind
         # MAVSDK and QGC send PX4 integers bytewise (type INT32); a REAL32 claim means a plain float
-        value = decode_value(msg.param_value, kind) if msg.param_type != mavlink.MAV_PARAM_TYPE_REAL32 \
+        value = (
+            decode_value(msg.param_value, kind)
+            if msg.param_type != mavlink.MAV_PARAM_TYPE_REAL32
             else float(msg.param_value)
+        )
         try:
             self.params.set(name, value)
             self.counters["params_set"] += 1

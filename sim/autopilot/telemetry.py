@@ -22,34 +22,76 @@ from sim.autopilot.modes import MAIN_AUTO, MAIN_OFFBOARD, FlightMode
 EARTH_RADIUS_M = 6_371_000.0
 PX4_VERSION = (1, 15, 0)  # reported in AUTOPILOT_VERSION
 
-ID = {name: getattr(mavlink, f"MAVLINK_MSG_ID_{name}") for name in (
-    "HEARTBEAT", "SYS_STATUS", "SYSTEM_TIME", "ATTITUDE", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED",
-    "GLOBAL_POSITION_INT", "GPS_RAW_INT", "HOME_POSITION", "EXTENDED_SYS_STATE", "BATTERY_STATUS",
-    "ALTITUDE", "VFR_HUD", "ODOMETRY", "AUTOPILOT_VERSION",
-)}
+ID = {
+    name: getattr(mavlink, f"MAVLINK_MSG_ID_{name}")
+    for name in (
+        "HEARTBEAT",
+        "SYS_STATUS",
+        "SYSTEM_TIME",
+        "ATTITUDE",
+        "ATTITUDE_QUATERNION",
+        "LOCAL_POSITION_NED",
+        "GLOBAL_POSITION_INT",
+        "GPS_RAW_INT",
+        "HOME_POSITION",
+        "EXTENDED_SYS_STATE",
+        "BATTERY_STATUS",
+        "ALTITUDE",
+        "VFR_HUD",
+        "ODOMETRY",
+        "AUTOPILOT_VERSION",
+    )
+}
 
 # PX4 mavlink_main.cpp, MAVLINK_MODE_ONBOARD (GPS_RAW_INT there is "as fast as the GPS": 10 Hz here)
 ONBOARD_RATES_HZ: dict[int, float] = {
-    ID["HEARTBEAT"]: 1.0, ID["SYS_STATUS"]: 5.0, ID["SYSTEM_TIME"]: 1.0, ID["ATTITUDE"]: 100.0,
-    ID["ATTITUDE_QUATERNION"]: 50.0, ID["LOCAL_POSITION_NED"]: 30.0, ID["GLOBAL_POSITION_INT"]: 50.0,
-    ID["GPS_RAW_INT"]: 10.0, ID["HOME_POSITION"]: 0.5, ID["EXTENDED_SYS_STATE"]: 5.0,
-    ID["BATTERY_STATUS"]: 0.5, ID["ALTITUDE"]: 10.0, ID["VFR_HUD"]: 10.0, ID["ODOMETRY"]: 30.0,
+    ID["HEARTBEAT"]: 1.0,
+    ID["SYS_STATUS"]: 5.0,
+    ID["SYSTEM_TIME"]: 1.0,
+    ID["ATTITUDE"]: 100.0,
+    ID["ATTITUDE_QUATERNION"]: 50.0,
+    ID["LOCAL_POSITION_NED"]: 30.0,
+    ID["GLOBAL_POSITION_INT"]: 50.0,
+    ID["GPS_RAW_INT"]: 10.0,
+    ID["HOME_POSITION"]: 0.5,
+    ID["EXTENDED_SYS_STATE"]: 5.0,
+    ID["BATTERY_STATUS"]: 0.5,
+    ID["ALTITUDE"]: 10.0,
+    ID["VFR_HUD"]: 10.0,
+    ID["ODOMETRY"]: 30.0,
 }
 # PX4 MAVLINK_MODE_NORMAL (what QGroundControl gets on 14550)
 GCS_RATES_HZ: dict[int, float] = {
-    ID["HEARTBEAT"]: 1.0, ID["SYS_STATUS"]: 1.0, ID["SYSTEM_TIME"]: 1.0, ID["ATTITUDE"]: 15.0,
-    ID["ATTITUDE_QUATERNION"]: 0.0, ID["LOCAL_POSITION_NED"]: 1.0, ID["GLOBAL_POSITION_INT"]: 5.0,
-    ID["GPS_RAW_INT"]: 1.0, ID["HOME_POSITION"]: 0.5, ID["EXTENDED_SYS_STATE"]: 1.0,
-    ID["BATTERY_STATUS"]: 0.5, ID["ALTITUDE"]: 1.0, ID["VFR_HUD"]: 4.0, ID["ODOMETRY"]: 0.0,
+    ID["HEARTBEAT"]: 1.0,
+    ID["SYS_STATUS"]: 1.0,
+    ID["SYSTEM_TIME"]: 1.0,
+    ID["ATTITUDE"]: 15.0,
+    ID["ATTITUDE_QUATERNION"]: 0.0,
+    ID["LOCAL_POSITION_NED"]: 1.0,
+    ID["GLOBAL_POSITION_INT"]: 5.0,
+    ID["GPS_RAW_INT"]: 1.0,
+    ID["HOME_POSITION"]: 0.5,
+    ID["EXTENDED_SYS_STATE"]: 1.0,
+    ID["BATTERY_STATUS"]: 0.5,
+    ID["ALTITUDE"]: 1.0,
+    ID["VFR_HUD"]: 4.0,
+    ID["ODOMETRY"]: 0.0,
 }
 
 # SYS_STATUS sensor bits MAVSDK turns into health: gyro, accel, mag, baro, GPS; plus "pre-arm checks pass"
-_SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
-            | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
-            | mavlink.MAV_SYS_STATUS_SENSOR_GPS)
-_CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-                 | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
-                 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED)
+_SENSORS = (
+    mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO
+    | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG
+    | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    | mavlink.MAV_SYS_STATUS_SENSOR_GPS
+)
+_CAPABILITIES = (
+    mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+    | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+)
 
 
 @dataclass(frozen=True)
@@ -100,14 +142,27 @@ def heartbeat(s: Snapshot) -> Any:
         base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
     status = mavlink.MAV_STATE_ACTIVE if s.armed else mavlink.MAV_STATE_STANDBY
     return mavlink.MAVLink_heartbeat_message(
-        mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base, s.mode.custom_mode, status, 3)
+        mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base, s.mode.custom_mode, status, 3
+    )
 
 
 def sys_status(s: Snapshot) -> Any:
     health = _SENSORS | (mavlink.MAV_SYS_STATUS_PREARM_CHECK if s.prearm_ok else 0)
     return mavlink.MAVLink_sys_status_message(
-        _SENSORS | mavlink.MAV_SYS_STATUS_PREARM_CHECK, _SENSORS | mavlink.MAV_SYS_STATUS_PREARM_CHECK, health,
-        250, int(s.battery_v * 1000), -1, s.battery_remaining_pct, 0, 0, 0, 0, 0, 0)
+        _SENSORS | mavlink.MAV_SYS_STATUS_PREARM_CHECK,
+        _SENSORS | mavlink.MAV_SYS_STATUS_PREARM_CHECK,
+        health,
+        250,
+        int(s.battery_v * 1000),
+        -1,
+        s.battery_remaining_pct,
+        0,
+        0,
+        0,
+        0,
+        0,
+        0,
+    )
 
 
 def system_time(s: Snapshot) -> Any:
@@ -123,8 +178,9 @@ def attitude(s: Snapshot) -> Any:
 def attitude_quaternion(s: Snapshot) -> Any:
     q = s.state.q_wxyz
     r = s.state.rates_rad_s
-    return mavlink.MAVLink_attitude_quaternion_message(s.time_boot_ms, q[0], q[1], q[2], q[3], r[0], r[1], r[2],
-                                                       [0.0, 0.0, 0.0, 0.0])
+    return mavlink.MAVLink_attitude_quaternion_message(
+        s.time_boot_ms, q[0], q[1], q[2], q[3], r[0], r[1], r[2], [0.0, 0.0, 0.0, 0.0]
+    )
 
 
 def local_position_ned(s: Snapshot) -> Any:
@@ -141,8 +197,16 @@ def global_position_int(s: Snapshot) -> Any:
     rel = float(s.home_ned_m[2] - s.state.position_ned_m[2])
     v = s.state.velocity_ned_m_s * 100.0
     return mavlink.MAVLink_global_position_int_message(
-        s.time_boot_ms, int(lat * 1e7), int(lon * 1e7), int(alt * 1000), int(rel * 1000),
-        int(v[0]), int(v[1]), int(v[2]), _heading_cdeg(s.state.yaw_rad))
+        s.time_boot_ms,
+        int(lat * 1e7),
+        int(lon * 1e7),
+        int(alt * 1000),
+        int(rel * 1000),
+        int(v[0]),
+        int(v[1]),
+        int(v[2]),
+        _heading_cdeg(s.state.yaw_rad),
+    )
 
 
 def gps_raw_int(s: Snapshot) -> Any:
@@ -151,16 +215,41 @@ def gps_raw_int(s: Snapshot) -> Any:
     speed = float(np.linalg.norm(v[:2]))
     cog = _heading_cdeg(math.atan2(v[1], v[0])) if speed > 0.1 else 65535
     return mavlink.MAVLink_gps_raw_int_message(
-        s.time_unix_us, mavlink.GPS_FIX_TYPE_3D_FIX, int(lat * 1e7), int(lon * 1e7), int(alt * 1000),
-        80, 120, int(speed * 100), cog, 12, int(alt * 1000), 500, 800, 200, 0, 0)
+        s.time_unix_us,
+        mavlink.GPS_FIX_TYPE_3D_FIX,
+        int(lat * 1e7),
+        int(lon * 1e7),
+        int(alt * 1000),
+        80,
+        120,
+        int(speed * 100),
+        cog,
+        12,
+        int(alt * 1000),
+        500,
+        800,
+        200,
+        0,
+        0,
+    )
 
 
 def home_position(s: Snapshot) -> Any:
     lat, lon, alt = s.origin.to_global(s.home_ned_m)
     h = s.home_ned_m
     return mavlink.MAVLink_home_position_message(
-        int(lat * 1e7), int(lon * 1e7), int(alt * 1000), h[0], h[1], h[2], [1.0, 0.0, 0.0, 0.0],
-        0.0, 0.0, 0.0, s.time_unix_us)
+        int(lat * 1e7),
+        int(lon * 1e7),
+        int(alt * 1000),
+        h[0],
+        h[1],
+        h[2],
+        [1.0, 0.0, 0.0, 0.0],
+        0.0,
+        0.0,
+        0.0,
+        s.time_unix_us,
+    )
 
 
 def extended_sys_state(s: Snapshot) -> Any:
@@ -172,9 +261,21 @@ def battery_status(s: Snapshot) -> Any:
     cell_mv = int(s.battery_v * 1000 / cells)
     voltages = [cell_mv] * cells + [65535] * (10 - cells)  # UINT16_MAX = no cell
     return mavlink.MAVLink_battery_status_message(
-        0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, 2500, voltages,
-        800 if s.armed else 50, -1, -1, s.battery_remaining_pct, 0, mavlink.MAV_BATTERY_CHARGE_STATE_OK,
-        [0, 0, 0, 0], 0, 0)
+        0,
+        mavlink.MAV_BATTERY_FUNCTION_ALL,
+        mavlink.MAV_BATTERY_TYPE_LIPO,
+        2500,
+        voltages,
+        800 if s.armed else 50,
+        -1,
+        -1,
+        s.battery_remaining_pct,
+        0,
+        mavlink.MAV_BATTERY_CHARGE_STATE_OK,
+        [0, 0, 0, 0],
+        0,
+        0,
+    )
 
 
 def altitude(s: Snapshot) -> Any:
@@ -188,8 +289,9 @@ def vfr_hud(s: Snapshot) -> Any:
     v = s.state.velocity_ned_m_s
     _, _, amsl = s.origin.to_global(s.state.position_ned_m)
     throttle = 50 if s.armed and not s.state.on_ground else 0
-    return mavlink.MAVLink_vfr_hud_message(0.0, float(np.linalg.norm(v[:2])),
-                                           _heading_cdeg(s.state.yaw_rad) // 100, throttle, amsl, -float(v[2]))
+    return mavlink.MAVLink_vfr_hud_message(
+        0.0, float(np.linalg.norm(v[:2])), _heading_cdeg(s.state.yaw_rad) // 100, throttle, amsl, -float(v[2])
+    )
 
 
 def odometry(s: Snapshot) -> Any:
@@ -201,25 +303,50 @@ def odometry(s: Snapshot) -> Any:
     p, q, r = st.position_ned_m, st.q_wxyz, st.rates_rad_s
     unknown = [math.nan] + [0.0] * 20
     return mavlink.MAVLink_odometry_message(
-        s.time_unix_us, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD, p[0], p[1], p[2],
-        list(q), v_body[0], v_body[1], v_body[2], r[0], r[1], r[2], unknown, unknown, 0,
-        mavlink.MAV_ESTIMATOR_TYPE_NAIVE, 100)
+        s.time_unix_us,
+        mavlink.MAV_FRAME_LOCAL_NED,
+        mavlink.MAV_FRAME_BODY_FRD,
+        p[0],
+        p[1],
+        p[2],
+        list(q),
+        v_body[0],
+        v_body[1],
+        v_body[2],
+        r[0],
+        r[1],
+        r[2],
+        unknown,
+        unknown,
+        0,
+        mavlink.MAV_ESTIMATOR_TYPE_NAIVE,
+        100,
+    )
 
 
 def autopilot_version(s: Snapshot) -> Any:
     major, minor, patch = PX4_VERSION
     sw = major << 24 | minor << 16 | patch << 8 | 255  # FIRMWARE_VERSION_TYPE_OFFICIAL
     return mavlink.MAVLink_autopilot_version_message(
-        _CAPABILITIES, sw, sw, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x26AC, 0x0011, 0x4650524B, [0] * 18)
+        _CAPABILITIES, sw, sw, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x26AC, 0x0011, 0x4650524B, [0] * 18
+    )
 
 
 BUILDERS: dict[int, Callable[[Snapshot], Any]] = {
-    ID["HEARTBEAT"]: heartbeat, ID["SYS_STATUS"]: sys_status, ID["SYSTEM_TIME"]: system_time,
-    ID["ATTITUDE"]: attitude, ID["ATTITUDE_QUATERNION"]: attitude_quaternion,
-    ID["LOCAL_POSITION_NED"]: local_position_ned, ID["GLOBAL_POSITION_INT"]: global_position_int,
-    ID["GPS_RAW_INT"]: gps_raw_int, ID["HOME_POSITION"]: home_position,
-    ID["EXTENDED_SYS_STATE"]: extended_sys_state, ID["BATTERY_STATUS"]: battery_status,
-    ID["ALTITUDE"]: altitude, ID["VFR_HUD"]: vfr_hud, ID["ODOMETRY"]: odometry,
+    ID["HEARTBEAT"]: heartbeat,
+    ID["SYS_STATUS"]: sys_status,
+    ID["SYSTEM_TIME"]: system_time,
+    ID["ATTITUDE"]: attitude,
+    ID["ATTITUDE_QUATERNION"]: attitude_quaternion,
+    ID["LOCAL_POSITION_NED"]: local_position_ned,
+    ID["GLOBAL_POSITION_INT"]: global_position_int,
+    ID["GPS_RAW_INT"]: gps_raw_int,
+    ID["HOME_POSITION"]: home_position,
+    ID["EXTENDED_SYS_STATE"]: extended_sys_state,
+    ID["BATTERY_STATUS"]: battery_status,
+    ID["ALTITUDE"]: altitude,
+    ID["VFR_HUD"]: vfr_hud,
+    ID["ODOMETRY"]: odometry,
     ID["AUTOPILOT_VERSION"]: autopilot_version,
 }
 

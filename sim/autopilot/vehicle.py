@@ -45,8 +45,13 @@ class AutopilotError(RuntimeError):
 class MockAutopilot:
     """A PX4-like quadrotor flight controller on MAVLink 2 (system 1, component 1)."""
 
-    def __init__(self, cfg: AutopilotConfig, params: dict[str, float] | None = None, transport: Any = None,
-                 drone_id: str | None = None) -> None:
+    def __init__(
+        self,
+        cfg: AutopilotConfig,
+        params: dict[str, float] | None = None,
+        transport: Any = None,
+        drone_id: str | None = None,
+    ) -> None:
         if cfg.sim_rate_hz < 50 or cfg.sim_rate_hz > 1000:
             raise AutopilotError(f"autopilot.sim_rate_hz {cfg.sim_rate_hz} outside [50, 1000]")
         if cfg.state_hz < 0 or cfg.state_hz > cfg.sim_rate_hz:
@@ -61,8 +66,9 @@ class MockAutopilot:
         self._boot_s = time.monotonic()
         self._state = dynamics.RigidState.at_rest(np.zeros(3), 0.0)
         self.commander = Commander(self.params, self._state.position_ned_m, 0.0)
-        self._protocol = Protocol(self.commander, self.params, self.origin, self._counters,
-                                  lambda: self._state, self.snapshot)
+        self._protocol = Protocol(
+            self.commander, self.params, self.origin, self._counters, lambda: self._state, self.snapshot
+        )
         self._links: list[tuple[UdpLink, Streams]] = []
         self._inbox: queue.Queue[tuple[int, Any]] = queue.Queue(maxsize=10_000)
         self._snapshot_lock = threading.Lock()
@@ -97,12 +103,19 @@ class MockAutopilot:
             raise AutopilotError(str(exc)) from None
         self._stop.clear()
         self._boot_s = time.monotonic()
-        self._threads = [threading.Thread(target=self._rx_loop, name="autopilot-rx", daemon=True),
-                         threading.Thread(target=self._main_loop, name="autopilot-loop", daemon=True)]
+        self._threads = [
+            threading.Thread(target=self._rx_loop, name="autopilot-rx", daemon=True),
+            threading.Thread(target=self._main_loop, name="autopilot-loop", daemon=True),
+        ]
         for t in self._threads:
             t.start()
-        log.info("autopilot up: onboard link udp %d -> %s:%d%s", self.local_port, self.cfg.onboard_host,
-                 self.cfg.onboard_port, f", GCS link -> {self.cfg.gcs_host}:{self.cfg.gcs_port}" if self.cfg.gcs_port else "")
+        log.info(
+            "autopilot up: onboard link udp %d -> %s:%d%s",
+            self.local_port,
+            self.cfg.onboard_host,
+            self.cfg.onboard_port,
+            f", GCS link -> {self.cfg.gcs_host}:{self.cfg.gcs_port}" if self.cfg.gcs_port else "",
+        )
         return self
 
     def stop(self) -> None:
@@ -162,11 +175,18 @@ class MockAutopilot:
         now = time.monotonic()
         volts = self.params["SIM_BAT_V"]
         return Snapshot(
-            time_boot_ms=int((now - self._boot_s) * 1000) & 0xFFFFFFFF, time_unix_us=time.time_ns() // 1000,
-            state=self._state, armed=self.commander.armed, mode=self.commander.mode,
-            landed_state=int(self.commander.landed_state), home_ned_m=self.commander.home_ned_m.copy(),
-            origin=self.origin, prearm_ok=self.commander.preflight_ok and not self.commander.terminated,
-            battery_v=volts, battery_remaining_pct=100 if volts > 0 else 0)
+            time_boot_ms=int((now - self._boot_s) * 1000) & 0xFFFFFFFF,
+            time_unix_us=time.time_ns() // 1000,
+            state=self._state,
+            armed=self.commander.armed,
+            mode=self.commander.mode,
+            landed_state=int(self.commander.landed_state),
+            home_ned_m=self.commander.home_ned_m.copy(),
+            origin=self.origin,
+            prearm_ok=self.commander.preflight_ok and not self.commander.terminated,
+            battery_v=volts,
+            battery_remaining_pct=100 if volts > 0 else 0,
+        )
 
     # ------------------------------------------------------------------ threads
 
@@ -174,8 +194,9 @@ class MockAutopilot:
         cfg = self.cfg
         self._links = []
         bind_host = "127.0.0.1" if is_loopback(cfg.onboard_host) else "0.0.0.0"
-        onboard = UdpLink("onboard", (bind_host, cfg.local_port), (cfg.onboard_host, cfg.onboard_port),
-                          SYSTEM_ID, COMPONENT_ID)
+        onboard = UdpLink(
+            "onboard", (bind_host, cfg.local_port), (cfg.onboard_host, cfg.onboard_port), SYSTEM_ID, COMPONENT_ID
+        )
         self._links.append((onboard, Streams(telemetry.ONBOARD_RATES_HZ, cfg.sim_rate_hz)))
         if cfg.gcs_port:
             gcs_bind = "127.0.0.1" if is_loopback(cfg.gcs_host) else "0.0.0.0"

@@ -118,7 +118,7 @@ def test_json5_config_file(tmp_path):
     path = tmp_path / "z.json5"
     path.write_text(
         f'{{ mode: "peer", listen: {{ endpoints: ["tcp/127.0.0.1:{port}"] }}, scouting: {{ multicast: {{ '
-        f'enabled: false }} }} }}'
+        f"enabled: false }} }} }}"
     )
     a = Transport(TransportConfig(config_file=str(path)))
     b = Transport(TransportConfig(connect=[f"tcp/127.0.0.1:{port}"]))

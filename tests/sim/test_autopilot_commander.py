@@ -114,6 +114,7 @@ class TestFlight:
             heights.append(s.state.height_m)
             speeds.append(float(np.linalg.norm(s.state.velocity_ned_m_s[:2])))
             return not s.c.armed
+
         s.run(30.0, until=record)
         assert not s.c.armed
         assert max(heights) > 2.9 and max(speeds) < 2.05
@@ -135,8 +136,14 @@ class TestFlight:
 
 
 EXPECTED = {
-    0: FlightMode.POSCTL, 1: FlightMode.ALTCTL, 2: FlightMode.MANUAL, 3: FlightMode.RETURN,
-    4: FlightMode.LAND, 5: FlightMode.HOLD, 6: FlightMode.OFFBOARD, 7: FlightMode.OFFBOARD,
+    0: FlightMode.POSCTL,
+    1: FlightMode.ALTCTL,
+    2: FlightMode.MANUAL,
+    3: FlightMode.RETURN,
+    4: FlightMode.LAND,
+    5: FlightMode.HOLD,
+    6: FlightMode.OFFBOARD,
+    7: FlightMode.OFFBOARD,
 }
 
 

@@ -51,32 +51,42 @@ class Drone:
         self.telemetry = TelemetryAsync(system)
         self.param = ParamAsync(system)
 
-    async def first(self, stream: Callable[[], AsyncIterator[Any]], predicate: Callable[[Any], bool] = lambda v: True,
-                    timeout_s: float = 20.0) -> Any:
+    async def first(
+        self,
+        stream: Callable[[], AsyncIterator[Any]],
+        predicate: Callable[[Any], bool] = lambda v: True,
+        timeout_s: float = 20.0,
+    ) -> Any:
         """The first value of a telemetry subscription that satisfies predicate (fails on timeout)."""
+
         async def scan() -> Any:
             async for value in stream():
                 if predicate(value):
                     return value
+
         return await asyncio.wait_for(scan(), timeout_s)
 
     async def position(self) -> np.ndarray:
         pv = await self.first(self.telemetry.subscribe_position_velocity_ned)
         return np.array([pv.position.north_m, pv.position.east_m, pv.position.down_m])
 
-    async def reach(self, ned: tuple[float, float, float], tolerance_m: float = CORNER_TOLERANCE_M,
-                    timeout_s: float = 25.0) -> None:
+    async def reach(
+        self, ned: tuple[float, float, float], tolerance_m: float = CORNER_TOLERANCE_M, timeout_s: float = 25.0
+    ) -> None:
         target = np.array(ned)
 
         def near(pv: Any) -> bool:
             p = np.array([pv.position.north_m, pv.position.east_m, pv.position.down_m])
             return float(np.linalg.norm(p - target)) < tolerance_m
+
         await self.first(self.telemetry.subscribe_position_velocity_ned, near, timeout_s)
         assert np.linalg.norm(self.ap.true_state()[0] - target) < tolerance_m + 0.05
 
     async def wait_healthy(self) -> None:
-        await self.first(self.telemetry.subscribe_health,
-                         lambda h: h.is_global_position_ok and h.is_home_position_ok and h.is_armable)
+        await self.first(
+            self.telemetry.subscribe_health,
+            lambda h: h.is_global_position_ok and h.is_home_position_ok and h.is_armable,
+        )
 
     async def takeoff(self, altitude_m: float) -> None:
         await self.wait_healthy()
@@ -132,8 +142,10 @@ def test_full_mission() -> None:
             assert pv.velocity.north_m_s == pytest.approx(0.5, abs=0.05)
             assert pv.position.north_m > 0.9 and abs(pv.position.down_m + 1.5) < 0.1
 
-            await d.offboard.set_position_velocity_ned(PositionNedYaw(3.0, 1.0, -2.0, 30.0),  # position+velocity
-                                                       VelocityNedYaw(0.0, 0.0, 0.0, 30.0))
+            await d.offboard.set_position_velocity_ned(
+                PositionNedYaw(3.0, 1.0, -2.0, 30.0),  # position+velocity
+                VelocityNedYaw(0.0, 0.0, 0.0, 30.0),
+            )
             await d.reach((3.0, 1.0, -2.0))
             q = await d.first(d.telemetry.subscribe_attitude_quaternion)
             yaw = math.atan2(2 * (q.w * q.z + q.x * q.y), 1 - 2 * (q.y**2 + q.z**2))
@@ -151,12 +163,14 @@ def test_full_mission() -> None:
             await d.first(d.telemetry.subscribe_landed_state, lambda s: s == LandedState.ON_GROUND, 20.0)
             await d.first(d.telemetry.subscribe_armed, lambda a: not a, 10.0)  # auto-disarm
             assert d.ap.true_state()[0][2] == pytest.approx(0.0, abs=0.01)
+
     fly(flow)
 
 
 @pytest.mark.timeout(90)
 def test_example_takeoff_and_land() -> None:
     """MAVSDK-Python examples/takeoff_and_land.py: health, arm, takeoff, wait, land."""
+
     async def flow() -> None:
         async with connected({"COM_DISARM_LAND": 0.5}) as d:
             await d.wait_healthy()
@@ -167,20 +181,26 @@ def test_example_takeoff_and_land() -> None:
             await d.action.land()
             await d.first(d.telemetry.subscribe_in_air, lambda in_air: not in_air, 20.0)
             await d.first(d.telemetry.subscribe_armed, lambda a: not a, 10.0)
+
     fly(flow)
 
 
 @pytest.mark.timeout(90)
 def test_example_offboard_position_ned() -> None:
     """examples/offboard_position_ned.py: arm on the ground, initial setpoint, start, waypoints, stop."""
+
     async def flow() -> None:
         async with connected() as d:
             await d.wait_healthy()
             await d.action.arm()
             await d.offboard.set_position_ned(PositionNedYaw(0.0, 0.0, 0.0, 0.0))
             await d.offboard.start()
-            for north, east, down, yaw_deg in ((0.0, 0.0, -5.0, 0.0), (5.0, 0.0, -5.0, 90.0),
-                                               (5.0, 10.0, -5.0, 90.0), (0.0, 10.0, 0.0, 180.0)):
+            for north, east, down, yaw_deg in (
+                (0.0, 0.0, -5.0, 0.0),
+                (5.0, 0.0, -5.0, 90.0),
+                (5.0, 10.0, -5.0, 90.0),
+                (0.0, 10.0, 0.0, 180.0),
+            ):
                 await d.offboard.set_position_ned(PositionNedYaw(north, east, down, yaw_deg))
                 await d.reach((north, east, down), timeout_s=15.0)  # the example sleeps 10-15 s
             heading = await d.first(d.telemetry.subscribe_heading)
@@ -188,12 +208,14 @@ def test_example_offboard_position_ned() -> None:
             await d.first(d.telemetry.subscribe_landed_state, lambda s: s == LandedState.ON_GROUND, 10.0)
             await d.offboard.stop()
             await d.first(d.telemetry.subscribe_flight_mode, lambda m: m == FlightMode.HOLD, 5.0)
+
     fly(flow)
 
 
 @pytest.mark.timeout(90)
 def test_example_offboard_velocity_ned() -> None:
     """examples/offboard_velocity_ned.py: velocity + yaw setpoints, shorter legs."""
+
     async def flow() -> None:
         async with connected() as d:
             await d.wait_healthy()
@@ -211,16 +233,20 @@ def test_example_offboard_velocity_ned() -> None:
             await d.offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 1.0, 0.0))
             await d.first(d.telemetry.subscribe_landed_state, lambda s: s == LandedState.ON_GROUND, 20.0)
             await d.offboard.stop()
+
     fly(flow)
 
 
 @pytest.mark.timeout(60)
 def test_example_telemetry() -> None:
     """examples/telemetry.py: battery, gps_info, in_air, position all produce values."""
+
     async def flow() -> None:
         async with connected() as d:
             battery = await d.first(d.telemetry.subscribe_battery)
-            assert battery.remaining_percent == pytest.approx(100.0) and battery.voltage_v == pytest.approx(16.2, abs=0.01)
+            assert battery.remaining_percent == pytest.approx(100.0) and battery.voltage_v == pytest.approx(
+                16.2, abs=0.01
+            )
             gps = await d.first(d.telemetry.subscribe_gps_info)
             assert gps.num_satellites >= 8 and "3D" in str(gps.fix_type) or int(gps.fix_type) == 3
             assert await d.first(d.telemetry.subscribe_in_air) is False
@@ -228,6 +254,7 @@ def test_example_telemetry() -> None:
             assert pos.latitude_deg == pytest.approx(47.397742, abs=1e-6)
             assert pos.relative_altitude_m == pytest.approx(0.0, abs=0.01)
             assert await d.first(d.telemetry.subscribe_flight_mode) == FlightMode.HOLD
+
     fly(flow)
 
 
@@ -245,8 +272,11 @@ def test_params_unsupported_command_and_refusals() -> None:
             t0 = time.monotonic()
             with pytest.raises(ActionError) as err:
                 await d.action.reboot()
-            assert err.value.result.result == ActionResult.Result.UNSUPPORTED if hasattr(
-                err.value.result, "result") else err.value.result == ActionResult.UNSUPPORTED
+            assert (
+                err.value.result.result == ActionResult.Result.UNSUPPORTED
+                if hasattr(err.value.result, "result")
+                else err.value.result == ActionResult.UNSUPPORTED
+            )
             assert time.monotonic() - t0 < 1.5  # no retries: MAVSDK waits 0.5 s per try
 
             with pytest.raises(OffboardError) as off_err:  # MAVSDK itself refuses without a setpoint
@@ -258,6 +288,7 @@ def test_params_unsupported_command_and_refusals() -> None:
             with pytest.raises(ActionError):
                 await d.action.arm()
             assert not d.ap.armed
+
     fly(flow)
 
 
@@ -270,6 +301,7 @@ def test_telemetry_rates_and_set_rate() -> None:
             nonlocal n
             async for _ in stream():
                 n += 1
+
         task = asyncio.ensure_future(scan())
         await asyncio.sleep(0.5)  # let the subscription settle
         n, t0 = 0, time.monotonic()
@@ -281,14 +313,17 @@ def test_telemetry_rates_and_set_rate() -> None:
     async def flow() -> None:
         async with connected() as d:
             await d.wait_healthy()
-            pos, quat, euler = await asyncio.gather(count(d.telemetry.subscribe_position_velocity_ned, 3.0),
-                                                    count(d.telemetry.subscribe_attitude_quaternion, 3.0),
-                                                    count(d.telemetry.subscribe_attitude_euler, 3.0))
+            pos, quat, euler = await asyncio.gather(
+                count(d.telemetry.subscribe_position_velocity_ned, 3.0),
+                count(d.telemetry.subscribe_attitude_quaternion, 3.0),
+                count(d.telemetry.subscribe_attitude_euler, 3.0),
+            )
             assert pos == pytest.approx(30.0, rel=0.10)
             assert quat == pytest.approx(50.0, rel=0.10)
             assert euler == pytest.approx(100.0, rel=0.10)
             await d.telemetry.set_rate_position_velocity_ned(10.0)
             assert await count(d.telemetry.subscribe_position_velocity_ned, 3.0) == pytest.approx(10.0, rel=0.10)
+
     fly(flow)
 
 
@@ -296,10 +331,12 @@ def test_telemetry_rates_and_set_rate() -> None:
 def test_offboard_loss_seen_from_gcs_link() -> None:
     """Kill the onboard MAVSDK mid-offboard: its setpoint stream stops; a second MAVSDK on the
     GCS link sees Land within COM_OF_LOSS_T + 0.2 s and then the auto-disarm."""
+
     async def flow() -> None:
         onboard_port, gcs_port = free_udp_port(), free_udp_port()
-        ap = MockAutopilot(AutopilotConfig(onboard_port=onboard_port, gcs_port=gcs_port),
-                           {"COM_OBL_RC_ACT": 4, "MIS_TAKEOFF_ALT": 1.0}).start()
+        ap = MockAutopilot(
+            AutopilotConfig(onboard_port=onboard_port, gcs_port=gcs_port), {"COM_OBL_RC_ACT": 4, "MIS_TAKEOFF_ALT": 1.0}
+        ).start()
         cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
         try:
             async with Mavsdk(cfg) as gcs:
@@ -312,6 +349,7 @@ def test_offboard_loss_seen_from_gcs_link() -> None:
                 async def record() -> None:
                     async for mode in watch.subscribe_flight_mode():
                         modes.append((time.monotonic(), mode))
+
                 recorder = asyncio.ensure_future(record())
                 onboard = Mavsdk(cfg)
                 try:
@@ -333,6 +371,7 @@ def test_offboard_loss_seen_from_gcs_link() -> None:
                 recorder.cancel()
         finally:
             ap.stop()
+
     fly(flow)
 
 

@@ -15,17 +15,42 @@ def test_help_documents_ports_params_failsafes(capsys: pytest.CaptureFixture[str
         main(["autopilot", "--help"])
     assert exit_.value.code == 0
     text = capsys.readouterr().out
-    for needle in ("14540", "14550", "udpin://127.0.0.1:14540", "MIS_TAKEOFF_ALT", "MPC_XY_VEL_MAX",
-                   "COM_OF_LOSS_T", "COM_OBL_RC_ACT", "COM_DISARM_LAND", "4 land", "sim/state"):
+    for needle in (
+        "14540",
+        "14550",
+        "udpin://127.0.0.1:14540",
+        "MIS_TAKEOFF_ALT",
+        "MPC_XY_VEL_MAX",
+        "COM_OF_LOSS_T",
+        "COM_OBL_RC_ACT",
+        "COM_DISARM_LAND",
+        "4 land",
+        "sim/state",
+    ):
         assert needle in text, needle
 
 
 def test_runs_and_speaks_mavlink() -> None:
     client = MavlinkClient()
     rc: list[int] = []
-    node = threading.Thread(target=lambda: rc.append(main([
-        "autopilot", "--onboard-port", str(client.port), "--no-state", "--duration-s", "3",
-        "--param", "MIS_TAKEOFF_ALT=1.2", "--north-m", "2"])))
+    node = threading.Thread(
+        target=lambda: rc.append(
+            main(
+                [
+                    "autopilot",
+                    "--onboard-port",
+                    str(client.port),
+                    "--no-state",
+                    "--duration-s",
+                    "3",
+                    "--param",
+                    "MIS_TAKEOFF_ALT=1.2",
+                    "--north-m",
+                    "2",
+                ]
+            )
+        )
+    )
     node.start()
     try:
         hb = client.wait_for("HEARTBEAT", timeout_s=10.0)
@@ -40,13 +65,16 @@ def test_runs_and_speaks_mavlink() -> None:
     assert rc == [0]
 
 
-@pytest.mark.parametrize("args,message", [
-    (["--param", "NOPE=1"], "unknown parameter"),
-    (["--param", "MIS_TAKEOFF_ALT"], "NAME=VALUE"),
-    (["--param", "COM_OBL_RC_ACT=12"], "outside"),
-    (["--onboard-port", "70000"], "not a UDP port"),
-    (["--set", "autopilot.sim_rate_hz=1.0", "--no-state"], "sim_rate_hz"),
-])
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (["--param", "NOPE=1"], "unknown parameter"),
+        (["--param", "MIS_TAKEOFF_ALT"], "NAME=VALUE"),
+        (["--param", "COM_OBL_RC_ACT=12"], "outside"),
+        (["--onboard-port", "70000"], "not a UDP port"),
+        (["--set", "autopilot.sim_rate_hz=1.0", "--no-state"], "sim_rate_hz"),
+    ],
+)
 def test_user_errors_are_one_line(capsys: pytest.CaptureFixture[str], args: list[str], message: str) -> None:
     assert main(["autopilot", *args]) == 2
     err = capsys.readouterr().err

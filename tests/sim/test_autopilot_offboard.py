@@ -54,17 +54,20 @@ class TestToTarget:
         t = to_target(sp(0x09F8, vel=(math.nan, math.nan, math.nan)), STATE)
         assert np.allclose(t.position_ned_m, [5, 6, -2])
 
-    @pytest.mark.parametrize("setpoint", [
-        sp(0x09F8, frame=6),  # GLOBAL_RELATIVE_ALT_INT: not for this message
-        sp(0x09F8 | 0x200),  # force
-        sp(0x09F8 | 0x1000),  # takeoff setpoint type
-        sp(0x0DFF),  # everything ignored
-        sp(0x09F8, pos=(math.nan, 0.0, 0.0)),
-        sp(0x09F8, pos=(1e7, 0.0, 0.0)),
-        sp(0x09C7, vel=(math.inf, 0.0, 0.0)),
-        sp(0x09F8, yaw=math.nan),
-        sp(0x05C7, rate=1e9),
-    ])
+    @pytest.mark.parametrize(
+        "setpoint",
+        [
+            sp(0x09F8, frame=6),  # GLOBAL_RELATIVE_ALT_INT: not for this message
+            sp(0x09F8 | 0x200),  # force
+            sp(0x09F8 | 0x1000),  # takeoff setpoint type
+            sp(0x0DFF),  # everything ignored
+            sp(0x09F8, pos=(math.nan, 0.0, 0.0)),
+            sp(0x09F8, pos=(1e7, 0.0, 0.0)),
+            sp(0x09C7, vel=(math.inf, 0.0, 0.0)),
+            sp(0x09F8, yaw=math.nan),
+            sp(0x05C7, rate=1e9),
+        ],
+    )
     def test_malformed(self, setpoint: LocalSetpoint) -> None:
         with pytest.raises(SetpointError):
             to_target(setpoint, STATE)

@@ -24,10 +24,18 @@ class TestParams:
         assert p.set("COM_OBL_RC_ACT", 4) == 4.0
         assert p.version == version + 1
 
-    @pytest.mark.parametrize("name,value", [
-        ("NOPE", 1.0), ("MIS_TAKEOFF_ALT", math.nan), ("MIS_TAKEOFF_ALT", -1.0), ("COM_OBL_RC_ACT", 2.5),
-        ("COM_OBL_RC_ACT", 8), ("MIS_TAKEOFF_ALT", True), ("MIS_TAKEOFF_ALT", "2"),
-    ])
+    @pytest.mark.parametrize(
+        "name,value",
+        [
+            ("NOPE", 1.0),
+            ("MIS_TAKEOFF_ALT", math.nan),
+            ("MIS_TAKEOFF_ALT", -1.0),
+            ("COM_OBL_RC_ACT", 2.5),
+            ("COM_OBL_RC_ACT", 8),
+            ("MIS_TAKEOFF_ALT", True),
+            ("MIS_TAKEOFF_ALT", "2"),
+        ],
+    )
     def test_bad_values_raise_and_keep_the_old_value(self, name: str, value: object) -> None:
         p = Params()
         with pytest.raises(ParamError):
@@ -53,7 +61,10 @@ class TestEncoding:
 
 class TestParseParams:
     def test_parses_numbers(self) -> None:
-        assert parse_params(["MIS_TAKEOFF_ALT=1.5", "COM_OBL_RC_ACT=4"]) == {"MIS_TAKEOFF_ALT": 1.5, "COM_OBL_RC_ACT": 4}
+        assert parse_params(["MIS_TAKEOFF_ALT=1.5", "COM_OBL_RC_ACT=4"]) == {
+            "MIS_TAKEOFF_ALT": 1.5,
+            "COM_OBL_RC_ACT": 4,
+        }
 
     @pytest.mark.parametrize("item", ["MIS_TAKEOFF_ALT", "MIS_TAKEOFF_ALT=high", "FOO=1", "COM_OBL_RC_ACT=9"])
     def test_user_errors(self, item: str) -> None:

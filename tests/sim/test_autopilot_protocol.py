@@ -79,19 +79,23 @@ class TestCommands:
         assert not fx.ap.armed
         assert fx.ap.counters["ignored_other_system"] == 1 and fx.ap.counters["ignored_other_component"] == 1
         fx.client.send_position_setpoint(0, 0, -1)  # target system 1 is fine
-        fx.client.send(mavlink.MAVLink_set_position_target_local_ned_message(
-            0, 9, 1, 1, 0x09F8, 0, 0, -1, 0, 0, 0, 0, 0, 0, 0, 0))
+        fx.client.send(
+            mavlink.MAVLink_set_position_target_local_ned_message(0, 9, 1, 1, 0x09F8, 0, 0, -1, 0, 0, 0, 0, 0, 0, 0, 0)
+        )
         time.sleep(0.2)
         assert fx.ap.counters["setpoints"] == 1 and fx.ap.counters["ignored_other_system"] == 2
 
-    @pytest.mark.parametrize("command,params", [
-        (mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (0.5,)),
-        (mavlink.MAV_CMD_DO_SET_MODE, (float("nan"), 4, 3)),
-        (mavlink.MAV_CMD_DO_SET_MODE, (1, 99, 0)),
-        (mavlink.MAV_CMD_DO_SET_MODE, (0, 4, 3)),  # no custom-mode flag
-        (mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (float("nan"), 1000)),
-        (mavlink.MAV_CMD_DO_SET_HOME, (0, 0, 0, 0, 200.0, 0, 0)),
-    ])
+    @pytest.mark.parametrize(
+        "command,params",
+        [
+            (mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (0.5,)),
+            (mavlink.MAV_CMD_DO_SET_MODE, (float("nan"), 4, 3)),
+            (mavlink.MAV_CMD_DO_SET_MODE, (1, 99, 0)),
+            (mavlink.MAV_CMD_DO_SET_MODE, (0, 4, 3)),  # no custom-mode flag
+            (mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (float("nan"), 1000)),
+            (mavlink.MAV_CMD_DO_SET_HOME, (0, 0, 0, 0, 200.0, 0, 0)),
+        ],
+    )
     def test_malformed_commands_denied(self, fx: Fixture, command: int, params: tuple) -> None:
         assert fx.client.command(command, *params) == DENIED
         assert fx.ap.counters["malformed_commands"] == 1
@@ -137,8 +141,11 @@ class TestParams:
 
     def test_int_params_are_bytewise(self, fx: Fixture) -> None:
         c = fx.client
-        c.send(mavlink.MAVLink_param_set_message(1, 1, b"COM_OBL_RC_ACT", encode_value(4, "i"),
-                                                 mavlink.MAV_PARAM_TYPE_INT32))
+        c.send(
+            mavlink.MAVLink_param_set_message(
+                1, 1, b"COM_OBL_RC_ACT", encode_value(4, "i"), mavlink.MAV_PARAM_TYPE_INT32
+            )
+        )
         echo = c.wait_for("PARAM_VALUE", lambda m: m.param_id == "COM_OBL_RC_ACT", 2.0)
         assert echo is not None and echo.param_type == mavlink.MAV_PARAM_TYPE_INT32
         assert echo.param_value == encode_value(4, "i") and fx.ap.params["COM_OBL_RC_ACT"] == 4
@@ -170,8 +177,16 @@ class TestParams:
 class TestRates:
     def test_default_onboard_rates_within_10_percent(self, fx: Fixture) -> None:
         rates = fx.client.message_rates_hz(4.0)
-        expected = {"ATTITUDE": 100, "ATTITUDE_QUATERNION": 50, "LOCAL_POSITION_NED": 30, "GLOBAL_POSITION_INT": 50,
-                    "ODOMETRY": 30, "ALTITUDE": 10, "EXTENDED_SYS_STATE": 5, "SYS_STATUS": 5}
+        expected = {
+            "ATTITUDE": 100,
+            "ATTITUDE_QUATERNION": 50,
+            "LOCAL_POSITION_NED": 30,
+            "GLOBAL_POSITION_INT": 50,
+            "ODOMETRY": 30,
+            "ALTITUDE": 10,
+            "EXTENDED_SYS_STATE": 5,
+            "SYS_STATUS": 5,
+        }
         for name, hz in expected.items():
             assert rates.get(name, 0) == pytest.approx(hz, rel=0.10), (name, rates)
 
@@ -202,18 +217,29 @@ class TestOffboard:
         streamer.stop()
 
     def test_bad_setpoints_counted_and_not_flown(self, fx: Fixture) -> None:
-        fx.client.send(mavlink.MAVLink_set_position_target_local_ned_message(
-            0, 1, 1, 1, 0x09F8, float("nan"), 0, -1, 0, 0, 0, 0, 0, 0, 0, 0))
-        fx.client.send(mavlink.MAVLink_set_position_target_local_ned_message(
-            0, 1, 1, 3, 0x09F8, 0, 0, -1, 0, 0, 0, 0, 0, 0, 0, 0))
+        fx.client.send(
+            mavlink.MAVLink_set_position_target_local_ned_message(
+                0, 1, 1, 1, 0x09F8, float("nan"), 0, -1, 0, 0, 0, 0, 0, 0, 0, 0
+            )
+        )
+        fx.client.send(
+            mavlink.MAVLink_set_position_target_local_ned_message(0, 1, 1, 3, 0x09F8, 0, 0, -1, 0, 0, 0, 0, 0, 0, 0, 0)
+        )
         time.sleep(0.2)
         assert fx.ap.counters["bad_setpoints"] == 2
         assert fx.client.set_mode(FlightMode.OFFBOARD) == TEMPORARILY_REJECTED
 
     # action -> (mode after loss, armed after loss)
-    LOSS = {0: (FlightMode.POSCTL, True), 1: (FlightMode.ALTCTL, True), 2: (FlightMode.MANUAL, True),
-            3: (FlightMode.RETURN, True), 4: (FlightMode.LAND, True), 5: (FlightMode.HOLD, True),
-            6: (FlightMode.OFFBOARD, False), 7: (FlightMode.OFFBOARD, False)}
+    LOSS = {
+        0: (FlightMode.POSCTL, True),
+        1: (FlightMode.ALTCTL, True),
+        2: (FlightMode.MANUAL, True),
+        3: (FlightMode.RETURN, True),
+        4: (FlightMode.LAND, True),
+        5: (FlightMode.HOLD, True),
+        6: (FlightMode.OFFBOARD, False),
+        7: (FlightMode.OFFBOARD, False),
+    }
 
     @pytest.mark.parametrize("action", sorted(LOSS))
     def test_loss_triggers_action_in_time(self, action: int) -> None:
@@ -229,8 +255,14 @@ class TestOffboard:
             assert f.ap.true_state()[0][2] < -0.3
             last_sent = streamer.stop()
             mode, armed = self.LOSS[action]
-            hb = c.wait_for("HEARTBEAT", lambda m: m.get_srcComponent() == 1 and (
-                mode_from_custom(m.custom_mode) != FlightMode.OFFBOARD or not m.base_mode & 128), timeout_s=5.0)
+            hb = c.wait_for(
+                "HEARTBEAT",
+                lambda m: (
+                    m.get_srcComponent() == 1
+                    and (mode_from_custom(m.custom_mode) != FlightMode.OFFBOARD or not m.base_mode & 128)
+                ),
+                timeout_s=5.0,
+            )
             assert hb is not None
             delay = time.monotonic() - last_sent
             assert loss_s - 0.05 < delay <= loss_s + 0.2

@@ -12,8 +12,9 @@ from sim.autopilot.telemetry import BUILDERS, ID, ONBOARD_RATES_HZ, Origin, Snap
 
 
 def snapshot(armed: bool = True, mode: FlightMode = FlightMode.OFFBOARD) -> Snapshot:
-    state = RigidState(np.array([10.0, -5.0, -2.0]), np.array([1.0, 0.5, -0.2]), np.zeros(3), 0.05, -0.1, 1.2,
-                       np.zeros(3), 0.0, False)
+    state = RigidState(
+        np.array([10.0, -5.0, -2.0]), np.array([1.0, 0.5, -0.2]), np.zeros(3), 0.05, -0.1, 1.2, np.zeros(3), 0.0, False
+    )
     return Snapshot(1234, 1_700_000_000_000_000, state, armed, mode, 2, np.zeros(3), Origin(), True, 16.2, 100)
 
 
