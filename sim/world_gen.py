@@ -243,26 +243,39 @@ def _hall_pillars(rng: np.random.Generator, params: GenParams, seed: int) -> Wor
     hall = (-1.0, length, -width / 2, width / 2)
     pillars = []
     for n in np.arange(1.5, length - 1.0, spacing):
-        for e in np.arange(
-            spacing / 2, width / 2 - 0.5, spacing
-        ):  # columns at +-spacing/2 ...: the lane e=0 stays open
+        # columns at +-spacing/2 ...: the lane e=0 stays open
+        for e in np.arange(spacing / 2, width / 2 - 0.5, spacing):
             for sign in (-1.0, 1.0):
                 side = _snap(rng.uniform(0.3, 0.6))
                 cn = n + rng.uniform(-0.3, 0.3)
                 ce = sign * e + rng.uniform(-0.15, 0.15)
                 pillars.append([cn - side / 2, cn + side / 2, ce - side / 2, ce + side / 2, -params.wall_height_m, 0.0])
+    lane = np.array([[0.0, 0.0], [length - 1.0, 0.0]])
+    return _furnished_hall(hall, pillars, params, "hall_pillars", seed, lane, {"pillar_spacing_m": spacing})
+
+
+def _furnished_hall(
+    hall: tuple[float, float, float, float],
+    furniture: list[list[float]],
+    params: GenParams,
+    kind: str,
+    seed: int,
+    lane: np.ndarray,
+    extras: dict[str, Any] | None = None,
+) -> World:
+    """One hall flown straight along `lane` from the origin, with free-standing boxes in it."""
     world = _raster_world(
         [hall],
         params,
-        name=f"hall_pillars-{seed}",
-        kind="hall_pillars",
+        name=f"{kind}-{seed}",
+        kind=kind,
         seed=seed,
         start=PoseNED.from_yaw(0.0, 0.0, -params.flight_height_m, 0.0),
         route=["straight"],
-        centerline_ne=np.array([[0.0, 0.0], [length - 1.0, 0.0]]),
-        extras={"pillar_spacing_m": spacing},
+        centerline_ne=lane,
+        extras=extras or {},
     )
-    world.boxes = np.concatenate([world.boxes, np.asarray(pillars).reshape(-1, 6)])
+    world.boxes = np.concatenate([world.boxes, np.asarray(furniture).reshape(-1, 6)])
     return world
 
 
@@ -295,18 +308,7 @@ def _clutter(rng: np.random.Generator, params: GenParams, seed: int) -> World:
         if _lane_distance(corners, lane).min() < 0.7:
             continue
         boxes.append([cn - sn / 2, cn + sn / 2, ce - se / 2, ce + se / 2, -height, 0.0])
-    world = _raster_world(
-        [hall],
-        params,
-        name=f"clutter-{seed}",
-        kind="clutter",
-        seed=seed,
-        start=PoseNED.from_yaw(0.0, 0.0, -params.flight_height_m, 0.0),
-        route=["straight"],
-        centerline_ne=lane,
-    )
-    world.boxes = np.concatenate([world.boxes, np.asarray(boxes).reshape(-1, 6)])
-    return world
+    return _furnished_hall(hall, boxes, params, "clutter", seed, lane)
 
 
 def _dead_end(rng: np.random.Generator, params: GenParams, seed: int) -> World:

@@ -17,6 +17,7 @@ import math
 import threading
 import time
 from collections import defaultdict
+from collections.abc import Callable
 from typing import Any, Protocol, cast
 
 import numpy as np
@@ -62,22 +63,17 @@ def _window(m: LocalMap) -> tuple[GridSpec, WindowPose]:
 
 def waypoints_to_ned(waypoints_rc: NDArray[np.float32], m: LocalMap) -> NDArray[np.float32]:
     """(k, T, 2) grid (row, col) -> (k, T, 2) NED (north, east) with the map's window pose."""
-    spec, window = _window(m)
-    return (
-        grid_to_ned(waypoints_rc.reshape(-1, 2).astype(np.float64), window, spec)
-        .reshape(waypoints_rc.shape)
-        .astype(np.float32)
-    )
+    return _convert(grid_to_ned, waypoints_rc, m)
 
 
 def ned_to_waypoints(waypoints_ne: NDArray[np.float32], m: LocalMap) -> NDArray[np.float32]:
     """(k, T, 2) NED (north, east) -> (k, T, 2) grid (row, col) with the map's window pose."""
+    return _convert(ned_to_grid, waypoints_ne, m)
+
+
+def _convert(fn: Callable[..., NDArray[np.float64]], points: NDArray[np.float32], m: LocalMap) -> NDArray[np.float32]:
     spec, window = _window(m)
-    return (
-        ned_to_grid(waypoints_ne.reshape(-1, 2).astype(np.float64), window, spec)
-        .reshape(waypoints_ne.shape)
-        .astype(np.float32)
-    )
+    return fn(points.reshape(-1, 2).astype(np.float64), window, spec).reshape(points.shape).astype(np.float32)
 
 
 class GroundStation:

@@ -38,6 +38,15 @@ from common.net import free_port as _free_port
 
 GRID = {"rows": 128, "cols": 128, "resolution_m": 0.05}
 REPO = Path(__file__).resolve().parents[2]
+ONE_SMALL_EPOCH = [
+    "--no-progress",
+    "--set",
+    "train.epochs=1",
+    "--set",
+    "train.batch_size=4",
+    "--set",
+    "train.threads=1",
+]
 
 
 def _cfg(out: Path, **kw: object) -> TrainConfig:
@@ -208,13 +217,7 @@ def test_ddp_gloo_two_processes(tmp_path: Path) -> None:
         str(data),
         "--out",
         str(out),
-        "--no-progress",
-        "--set",
-        "train.epochs=1",
-        "--set",
-        "train.batch_size=4",
-        "--set",
-        "train.threads=1",
+        *ONE_SMALL_EPOCH,
     ]
     proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=200)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -397,13 +400,7 @@ def test_train_cli_device_cuda_without_a_gpu_is_a_clear_error(
         str(data),
         "--out",
         str(tmp_path / "run"),
-        "--no-progress",
-        "--set",
-        "train.epochs=1",
-        "--set",
-        "train.batch_size=4",
-        "--set",
-        "train.threads=1",
+        *ONE_SMALL_EPOCH,
     ]
     assert main([*args, "--device", "cuda"]) == 2
     assert "sees no CUDA GPU" in capsys.readouterr().err
