@@ -20,11 +20,30 @@ import numpy as np
 from numpy.typing import NDArray
 
 SCHEMA_VERSION = 1
-MAX_PAYLOAD_BYTES = 8 * 1024 * 1024  # a 4 x 512 x 512 map is 1 MiB; nothing legitimate is near this
 MAX_GRID_CELLS = 1024
 MAX_K = 32
 MAX_WAYPOINTS = 256
-_DRONE_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+MAX_DEPTH_PX = 1280 * 960  # every RealSense depth mode fits (1280 x 720 is the largest)
+_KIB = 1024
+# Payload size per message type, checked before anything is parsed: the largest valid message of the type
+# plus room for its scalar fields. A payload of unknown type may be as large as the largest of them.
+MAX_PAYLOAD_BYTES_BY_TYPE: dict[str, int] = {
+    "map": 4 * MAX_GRID_CELLS * MAX_GRID_CELLS + 4 * _KIB,
+    "proposals": 2 * MAX_K * MAX_WAYPOINTS * 2 * 4 + MAX_K * 4 + 4 * _KIB,
+    "command": 4 * _KIB,
+    "status": 32 * _KIB,
+    "state": 4 * _KIB,
+    "depth": 2 * MAX_DEPTH_PX + 4 * _KIB,
+}
+MAX_PAYLOAD_BYTES = max(MAX_PAYLOAD_BYTES_BY_TYPE.values())
+# Structure limits for the msgpack parser, so that a payload within its size cannot make it build millions of
+# objects: no valid message has a list longer than a route, a map larger than the status counters, or more
+# than a few nested containers.
+_MAX_LIST_LEN = 64
+_MAX_MAP_LEN = 256
+_MAX_STR_LEN = 1024
+_MAX_CONTAINERS = 64
+_DRONE_ID = re.compile(r"[A-Za-z0-9_-]{1,64}")
 
 
 class MessageError(ValueError):
@@ -45,12 +64,12 @@ def _unpack_array(obj: Any, name: str, dtype: str, ndim: int) -> NDArray[Any]:
     if obj["dtype"] != np.dtype(dtype).str:
         raise MessageError(f"{name}: dtype {obj['dtype']!r}, expected {np.dtype(dtype).str!r}")
     shape = obj["shape"]
-    if not isinstance(shape, list) or len(shape) != ndim or not all(isinstance(s, int) and 0 <= s for s in shape):
+    if not isinstance(shape, list) or len(shape) != ndim or not all(type(s) is int and 0 <= s for s in shape):
         raise MessageError(f"{name}: shape {shape!r} is not {ndim}-dimensional")
     data = obj["data"]
     if not isinstance(data, bytes):
         raise MessageError(f"{name}: data is not bytes")
-    expected = int(np.prod(shape)) * np.dtype(dtype).itemsize
+    expected = math.prod(shape) * np.dtype(dtype).itemsize  # Python ints: a huge shape cannot overflow to 0
     if len(data) != expected:
         raise MessageError(f"{name}: {len(data)} bytes for shape {shape} ({expected} expected)")
     arr = np.frombuffer(data, dtype=dtype).reshape(shape)
@@ -258,8 +277,10 @@ class DepthFrame:
 
     def validate(self) -> None:
         h, w = self.depth.shape if self.depth.ndim == 2 else (0, 0)
-        if not (1 <= h <= 4096 and 1 <= w <= 4096):
-            raise MessageError(f"depth: shape {self.depth.shape}, expected (height, width)")
+        if not (1 <= h <= 4096 and 1 <= w <= 4096 and h * w <= MAX_DEPTH_PX):
+            raise MessageError(
+                f"depth: shape {self.depth.shape}, expected (height, width) of at most {MAX_DEPTH_PX} px"
+            )
         for name in ("fx_px", "fy_px"):
             _finite(getattr(self, name), name, 1.0, 1e5)
         _finite(self.cx_px, "cx_px", 0.0, float(w))
@@ -324,28 +345,66 @@ def encode(msg: Message) -> bytes:
     return msgpack.packb(out, use_bin_type=True)
 
 
-def decode(payload: bytes, expected: type | None = None) -> Message:
-    """Parse and validate a payload. Raises MessageError for anything malformed."""
-    if not isinstance(payload, bytes | bytearray | memoryview):
-        raise MessageError(f"payload is {type(payload).__name__}, not bytes")
-    if len(payload) > MAX_PAYLOAD_BYTES:
-        raise MessageError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
+class _TooManyContainers(Exception):
+    pass
+
+
+def _unpack(payload: bytes, max_bytes: int) -> Any:
+    """msgpack -> Python objects with every size bounded before it is allocated."""
+    containers = 0
+
+    def count(obj: Any) -> Any:
+        nonlocal containers
+        containers += 1
+        if containers > _MAX_CONTAINERS:
+            raise _TooManyContainers
+        return obj
+
     try:
-        obj = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True, max_bin_len=MAX_PAYLOAD_BYTES)
+        return msgpack.unpackb(
+            payload,
+            raw=False,
+            strict_map_key=True,
+            max_bin_len=max_bytes,
+            max_str_len=_MAX_STR_LEN,
+            max_array_len=_MAX_LIST_LEN,
+            max_map_len=_MAX_MAP_LEN,
+            max_ext_len=0,
+            list_hook=count,
+            object_hook=count,
+        )
+    except _TooManyContainers:
+        raise MessageError(f"more than {_MAX_CONTAINERS} nested lists or maps") from None
     except Exception as exc:  # msgpack raises several unrelated types for truncation/garbage
         raise MessageError(f"not a msgpack message ({type(exc).__name__}: {exc})") from None
+
+
+def decode(payload: bytes, expected: type | None = None) -> Message:
+    """Parse and validate a payload. Raises MessageError for anything malformed, and nothing else."""
+    if not isinstance(payload, bytes | bytearray | memoryview):
+        raise MessageError(f"payload is {type(payload).__name__}, not bytes")
+    type_of: str | None = getattr(expected, "TYPE", None)
+    max_bytes = MAX_PAYLOAD_BYTES_BY_TYPE.get(type_of, MAX_PAYLOAD_BYTES) if type_of else MAX_PAYLOAD_BYTES
+    if len(payload) > max_bytes:
+        raise MessageError(f"payload of {len(payload)} bytes exceeds {max_bytes} for {type_of or 'any message'}")
+    obj = _unpack(bytes(payload), max_bytes)
     if not isinstance(obj, dict):
         raise MessageError("payload is not a map")
-    if obj.get("schema") != SCHEMA_VERSION:
-        raise MessageError(f"schema version {obj.get('schema')!r}, this node speaks {SCHEMA_VERSION}")
+    schema = obj.get("schema")
+    if type(schema) is not int or schema != SCHEMA_VERSION:  # 1.0 and True compare equal to 1
+        raise MessageError(f"schema version {schema!r}, this node speaks {SCHEMA_VERSION}")
     type_name = obj.get("type")
     cls: Any = _TYPES.get(type_name) if isinstance(type_name, str) else None
     if cls is None:
         raise MessageError(f"unknown message type {type_name!r}")
+    if len(payload) > MAX_PAYLOAD_BYTES_BY_TYPE[cls.TYPE]:
+        raise MessageError(
+            f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES_BY_TYPE[cls.TYPE]} for {type_name}"
+        )
     if expected is not None and cls is not expected:
         raise MessageError(f"got a {type_name!r} message where {getattr(expected, 'TYPE', expected)!r} was expected")
     drone_id = obj.get("drone_id")
-    if not isinstance(drone_id, str) or not _DRONE_ID.match(drone_id):
+    if not isinstance(drone_id, str) or not _DRONE_ID.fullmatch(drone_id):
         raise MessageError(f"drone_id {drone_id!r} is not [A-Za-z0-9_-]{{1,64}}")
     header = Header(
         drone_id, _int(obj.get("seq"), "seq", 0, 2**63 - 1), _int(obj.get("stamp_ns"), "stamp_ns", 0, 2**63 - 1)

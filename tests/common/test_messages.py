@@ -1,4 +1,5 @@
 import math
+from collections import Counter
 
 import msgpack
 import numpy as np
@@ -10,6 +11,7 @@ from common.messages import (
     MAP,
     MAP_CLASSES,
     MAX_PAYLOAD_BYTES,
+    MAX_PAYLOAD_BYTES_BY_TYPE,
     SIM_DEPTH,
     SIM_STATE,
     STATUS,
@@ -200,6 +202,111 @@ class TestRejects:
     def test_garbage_maps_never_crash(self, obj):
         with pytest.raises(MessageError):
             decode(msgpack.packb(obj))
+
+
+# Values a hostile peer can put in any field: every msgpack type, nested, including the shapes and sizes that
+# used to get through (huge shapes, long lists, floats and bools where ints belong).
+_ANY = st.recursive(
+    st.one_of(
+        st.none(),
+        st.booleans(),
+        st.integers(-(2**63), 2**64 - 1),  # all msgpack can carry
+        st.floats(allow_nan=True),
+        st.text(max_size=20),
+        st.binary(max_size=64),
+    ),
+    lambda inner: st.one_of(st.lists(inner, max_size=8), st.dictionaries(st.text(max_size=8), inner, max_size=8)),
+    max_leaves=24,
+)
+
+
+def _mutated(msg_index: int, field: str, value: object) -> bytes:
+    obj = msgpack.unpackb(encode(examples()[msg_index]))
+    keys = sorted(obj)
+    obj[keys[hash(field) % len(keys)] if field not in obj else field] = value
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+def _decode_or_message_error(payload: bytes) -> str:
+    """'valid' or 'refused'; anything but MessageError propagates and fails the test."""
+    try:
+        decode(payload)
+    except MessageError:
+        return "refused"
+    return "valid"
+
+
+class TestHostilePayloads:
+    """Each case once got through as another exception, or cost seconds and hundreds of MB."""
+
+    def test_huge_shape_with_no_data(self):
+        obj = msgpack.unpackb(encode(a_map()))
+        obj["grid"] = {"dtype": "|u1", "shape": [4, 2**32, 2**32], "data": b""}
+        with pytest.raises(MessageError, match="grid"):
+            decode(msgpack.packb(obj))
+
+    def test_megabytes_of_empty_lists_are_refused_fast_and_small(self):
+        import time
+        import tracemalloc
+
+        obj = msgpack.unpackb(encode(examples()[4]))  # a status
+        obj["text"] = [[]] * (1024 * 1024)
+        payload = msgpack.packb(obj)
+        tracemalloc.start()
+        t0 = time.perf_counter()
+        with pytest.raises(MessageError):
+            decode(payload)
+        with pytest.raises(MessageError):
+            decode(payload, Status)
+        seconds, peak = time.perf_counter() - t0, tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        assert seconds < 0.5 and peak < 20e6, (seconds, peak)
+
+    @pytest.mark.parametrize("schema", [1.0, True, "1", None])
+    def test_schema_must_be_the_integer(self, schema):
+        obj = msgpack.unpackb(encode(a_map()))
+        obj["schema"] = schema
+        with pytest.raises(MessageError, match="schema"):
+            decode(msgpack.packb(obj))
+
+    @pytest.mark.parametrize("drone_id", ["d\n", "d\x00", "", "x" * 65, "d/1"])
+    def test_drone_id_is_matched_whole(self, drone_id):
+        obj = msgpack.unpackb(encode(a_map()))
+        obj["drone_id"] = drone_id
+        with pytest.raises(MessageError, match="drone_id"):
+            decode(msgpack.packb(obj))
+
+    def test_size_limit_per_message_type(self):
+        obj = msgpack.unpackb(encode(examples()[4]))
+        obj["text"] = b"x" * 40_000  # a status beyond the largest valid one
+        payload = msgpack.packb(obj)
+        assert len(payload) > MAX_PAYLOAD_BYTES_BY_TYPE["status"]
+        with pytest.raises(MessageError, match="exceeds"):
+            decode(payload, Status)
+        with pytest.raises(MessageError, match="exceeds"):
+            decode(payload)
+
+    @settings(max_examples=2000, deadline=None)
+    @given(st.integers(0, 6), st.text(max_size=12), _ANY)
+    def test_any_field_any_value_gives_a_message_or_message_error(self, i, field, value):
+        _decode_or_message_error(_mutated(i, field, value))
+
+
+@pytest.mark.bench
+def test_fuzz_100k_only_message_error(pytestconfig: pytest.Config) -> None:
+    """The long run: `pytest -m bench tests/common/test_messages.py -k fuzz_100k -s` (counts in docs/results.md)."""
+    if "bench" not in (pytestconfig.getoption("markexpr") or ""):
+        pytest.skip("100,000 cases run with -m bench; the suite runs the 2,000-case test of TestHostilePayloads")
+    outcomes: Counter[str] = Counter()
+
+    @settings(max_examples=100_000, deadline=None, database=None)
+    @given(st.integers(0, 6), st.text(max_size=12), _ANY)
+    def case(i: int, field: str, value: object) -> None:
+        outcomes[_decode_or_message_error(_mutated(i, field, value))] += 1
+
+    case()
+    print(f"fuzzed decode: {sum(outcomes.values())} payloads, {dict(outcomes)}, no other exception")
+    assert sum(outcomes.values()) >= 100_000
 
 
 class TestTopics:
