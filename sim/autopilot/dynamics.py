@@ -87,6 +87,9 @@ class Target:
     max_up_speed_m_s: float = math.inf
     max_down_speed_m_s: float = math.inf
     motors_on: bool = True
+    # Offboard attitude (SET_ATTITUDE_TARGET): accel_ned_m_s2 is the thrust vector plus gravity, flown
+    # as is, without the position and velocity loops or their limits (PX4 bypasses them the same way).
+    attitude_control: bool = False
 
 
 IDLE = Target(motors_on=False)
@@ -172,7 +175,13 @@ def _tilt_from_accel(accel_ned: Vec3, yaw_rad: float) -> tuple[float, float]:
 
 def step(state: RigidState, target: Target, lim: Limits, dt_s: float) -> RigidState:
     """Advance the model by dt_s (the fixed internal step)."""
-    if target.motors_on:
+    if target.motors_on and target.attitude_control:
+        acc_sp = np.where(np.isfinite(target.accel_ned_m_s2), target.accel_ned_m_s2, [0.0, 0.0, 0.0])
+        yaw_rate_sp = _yaw_rate_setpoint(state, target, lim)
+        alpha = 1.0 - math.exp(-dt_s / lim.lag_s) if lim.lag_s > 0 else 1.0
+        acc = state.accel_ned_m_s2 + alpha * (acc_sp - state.accel_ned_m_s2)
+        yaw_rate = state.rates_rad_s[2] + alpha * (yaw_rate_sp - state.rates_rad_s[2])
+    elif target.motors_on:
         acc_sp = _accel_setpoint(state, _velocity_setpoint(state, target, lim), target, lim)
         yaw_rate_sp = _yaw_rate_setpoint(state, target, lim)
         alpha = 1.0 - math.exp(-dt_s / lim.lag_s) if lim.lag_s > 0 else 1.0

@@ -16,6 +16,8 @@ MAIN_AUTO = 4
 MAIN_ACRO = 5
 MAIN_OFFBOARD = 6
 MAIN_STABILIZED = 7
+# PX4 POSCTL sub modes
+SUB_POSCTL_ORBIT = 1
 # PX4 AUTO sub modes
 SUB_AUTO_READY = 1
 SUB_AUTO_TAKEOFF = 2
@@ -31,6 +33,8 @@ class FlightMode(Enum):
     MANUAL = (MAIN_MANUAL, 0)
     ALTCTL = (MAIN_ALTCTL, 0)
     POSCTL = (MAIN_POSCTL, 0)
+    ORBIT = (MAIN_POSCTL, SUB_POSCTL_ORBIT)  # PX4 reports NAVIGATION_STATE_ORBIT as POSCTL/ORBIT
+    MISSION = (MAIN_AUTO, SUB_AUTO_MISSION)
     HOLD = (MAIN_AUTO, SUB_AUTO_LOITER)
     TAKEOFF = (MAIN_AUTO, SUB_AUTO_TAKEOFF)
     LAND = (MAIN_AUTO, SUB_AUTO_LAND)
@@ -58,10 +62,12 @@ def mode_from_main_sub(main: int, sub: int) -> FlightMode:
     if main == MAIN_AUTO:
         if sub in (0, SUB_AUTO_LOITER):
             return FlightMode.HOLD
-        for mode in (FlightMode.TAKEOFF, FlightMode.LAND, FlightMode.RETURN):
+        for mode in (FlightMode.TAKEOFF, FlightMode.LAND, FlightMode.RETURN, FlightMode.MISSION):
             if mode.value[1] == sub:
                 return mode
-        raise ModeError(f"AUTO sub mode {sub} is not supported (missions are not emulated)")
+        raise ModeError(f"AUTO sub mode {sub} is not supported")
+    if main == MAIN_POSCTL and sub == SUB_POSCTL_ORBIT:
+        return FlightMode.ORBIT
     for mode in FlightMode:
         if mode.value == (main, 0):
             return mode

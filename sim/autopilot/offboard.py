@@ -99,3 +99,51 @@ def to_target(sp: LocalSetpoint, state: RigidState) -> Target:
     elif sp.frame == FRAME_LOCAL_OFFSET_NED:
         pos = state.position_ned_m + pos
     return Target(position_ned_m=pos, velocity_ned_m_s=vel, accel_ned_m_s2=acc, yaw_rad=yaw, yaw_rate_rad_s=yaw_rate)
+
+
+# SET_ATTITUDE_TARGET type_mask bits (ATTITUDE_TARGET_TYPEMASK): set = ignore
+ATT_IGNORE_ROLL_RATE, ATT_IGNORE_PITCH_RATE, ATT_IGNORE_YAW_RATE = 0x01, 0x02, 0x04
+ATT_THRUST_BODY_SET = 0x20
+ATT_IGNORE_THROTTLE = 0x40
+ATT_IGNORE_ATTITUDE = 0x80
+GRAVITY_M_S2 = 9.80665
+
+
+@dataclass(frozen=True)
+class AttitudeSetpoint:
+    """The fields of SET_ATTITUDE_TARGET that matter, as received."""
+
+    type_mask: int
+    q_wxyz: tuple[float, float, float, float]
+    body_rates_rad_s: tuple[float, float, float]
+    thrust: float  # normalised 0..1 (collective, upwards)
+
+
+def attitude_to_target(sp: AttitudeSetpoint, hover_thrust: float) -> Target:
+    """SET_ATTITUDE_TARGET (attitude quaternion + thrust, MAVSDK's set_attitude) -> Target.
+
+    PX4 flies the attitude with its attitude controller and the thrust as collective thrust; here the
+    thrust scales so that `hover_thrust` (MPC_THR_HOVER) holds altitude when level. Body-rate-only
+    setpoints (attitude ignored) are not flown: SetpointError.
+    """
+    mask = sp.type_mask
+    if mask & ATT_IGNORE_ATTITUDE:
+        raise SetpointError("body-rate setpoints (attitude ignored) are not emulated")
+    if mask & ATT_IGNORE_THROTTLE or mask & ATT_THRUST_BODY_SET:
+        raise SetpointError("attitude setpoints need the thrust field (throttle ignored / thrust_body)")
+    q = np.array(sp.q_wxyz, dtype=np.float64)
+    if not np.all(np.isfinite(q)) or not 0.9 < float(np.linalg.norm(q)) < 1.1:
+        raise SetpointError(f"attitude {sp.q_wxyz!r} is not a unit quaternion")
+    if not math.isfinite(sp.thrust) or not 0.0 <= sp.thrust <= 1.0:
+        raise SetpointError(f"thrust {sp.thrust!r} outside [0, 1]")
+    q /= np.linalg.norm(q)
+    w, x, y, z = q
+    # body z axis (down) in NED: third column of the rotation matrix body FRD -> NED
+    body_down = np.array([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)])
+    thrust_m_s2 = sp.thrust / hover_thrust * GRAVITY_M_S2
+    accel = -body_down * thrust_m_s2 + np.array([0.0, 0.0, GRAVITY_M_S2])
+    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    yaw_rate = math.nan
+    if not mask & ATT_IGNORE_YAW_RATE and math.isfinite(sp.body_rates_rad_s[2]) and sp.body_rates_rad_s[2] != 0.0:
+        yaw_rate = float(sp.body_rates_rad_s[2])
+    return Target(accel_ned_m_s2=accel, yaw_rad=yaw, yaw_rate_rad_s=yaw_rate, attitude_control=True)

@@ -8,6 +8,13 @@ Rules obeyed here (PX4's mavlink_receiver / commander, as MAVSDK relies on them)
   DENIED. Requested messages are sent right after the ACK.
 - PARAM_SET answers with PARAM_VALUE (the new value, or the unchanged one if the value is refused);
   unknown names get no answer, like PX4.
+- Command parameters: NaN means "default / keep" (MAVLink); an infinite parameter is never a value
+  and gets DENIED. In COMMAND_INT, x or y = INT32_MAX means "not set" (NaN).
+- SET_MESSAGE_INTERVAL: PX4 refuses HEARTBEAT (its rate is fixed) and unknown messages with FAILED
+  (mavlink_receiver.cpp set_message_interval returns an error, the command answers FAILED).
+- Missions (mission.py), FTP (ftp.py), MANUAL_CONTROL (virtual RC) and SET_ATTITUDE_TARGET are handled
+  here too; QGroundControl's connect probes (REQUEST_PROTOCOL_VERSION, PREFLIGHT_STORAGE,
+  RUN_PREARM_CHECKS) are answered like PX4 does.
 """
 
 from __future__ import annotations
@@ -17,12 +24,22 @@ from collections import Counter
 from collections.abc import Callable
 from typing import Any
 
-from sim.autopilot import telemetry
+import numpy as np
+
+from sim.autopilot import ftp, telemetry
+from sim.autopilot import mission as msn
 from sim.autopilot.commander import Commander, Result
 from sim.autopilot.dynamics import RigidState
 from sim.autopilot.link import UdpLink, mavlink
-from sim.autopilot.modes import ModeError, mode_from_custom, mode_from_main_sub
-from sim.autopilot.offboard import LocalSetpoint, SetpointError, to_target
+from sim.autopilot.modes import FlightMode, ModeError, mode_from_custom, mode_from_main_sub
+from sim.autopilot.navigator import Sticks
+from sim.autopilot.offboard import (
+    AttitudeSetpoint,
+    LocalSetpoint,
+    SetpointError,
+    attitude_to_target,
+    to_target,
+)
 from sim.autopilot.params import ParamError, Params, decode_value, encode_value
 from sim.autopilot.telemetry import Origin, Snapshot, Streams
 
@@ -30,6 +47,9 @@ SYSTEM_ID = 1
 COMPONENT_ID = 1
 FORCE_MAGIC = 21196  # COMPONENT_ARM_DISARM param2 that overrides the checks
 _PARAM_TYPE = {"f": mavlink.MAV_PARAM_TYPE_REAL32, "i": mavlink.MAV_PARAM_TYPE_INT32}
+INT32_MAX = 2**31 - 1
+FRAMES_RELATIVE_ALT = (mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
+REPOSITION_CHANGE_MODE = 1  # MAV_DO_REPOSITION_FLAGS_CHANGE_MODE
 
 Reply = tuple[Result, list[Any]]
 
@@ -60,7 +80,20 @@ class Protocol:
             mavlink.MAV_CMD_GET_HOME_POSITION:
                 lambda p, now, _: (Result.ACCEPTED, [telemetry.home_position(self._snapshot())]),
             mavlink.MAV_CMD_DO_SET_HOME: self._set_home,
+            mavlink.MAV_CMD_DO_REPOSITION: self._reposition,
+            mavlink.MAV_CMD_DO_ORBIT: self._orbit,
+            mavlink.MAV_CMD_MISSION_START: self._mission_start,
+            mavlink.MAV_CMD_DO_SET_MISSION_CURRENT: self._set_mission_current,
+            mavlink.MAV_CMD_REQUEST_PROTOCOL_VERSION:
+                lambda p, now, _: (Result.ACCEPTED, [telemetry.protocol_version()]),
+            # PX4 answers these during QGroundControl's connect: parameters live in RAM here, so
+            # load/save are accepted no-ops; the pre-arm checks run all the time (SYS_STATUS follows).
+            mavlink.MAV_CMD_PREFLIGHT_STORAGE:
+                lambda p, now, _: (Result.ACCEPTED, []) if p[0] in (0.0, 1.0) else self._malformed(),
+            mavlink.MAV_CMD_RUN_PREARM_CHECKS:
+                lambda p, now, _: (Result.ACCEPTED, [telemetry.sys_status(self._snapshot())]),
         }
+        self._frame = 0  # MAV_FRAME of the COMMAND_INT being handled (0 = GLOBAL, AMSL altitudes)
 
     # ------------------------------------------------------------------ dispatch
 
@@ -87,17 +120,21 @@ class Protocol:
             elif kind == "TIMESYNC":
                 if msg.tc1 == 0:  # a request: answer with our clock, echo theirs
                     link.send(mavlink.MAVLink_timesync_message(int(now_s * 1e9), msg.ts1))
-            elif kind == "MISSION_REQUEST_LIST":
-                # No missions here: an empty plan lets QGroundControl and MAVProxy finish connecting.
-                link.send(mavlink.MAVLink_mission_count_message(
-                    msg.get_srcSystem(), msg.get_srcComponent(), 0, getattr(msg, "mission_type", 0)))
+            elif kind.startswith("MISSION_"):
+                self._mission_message(link, msg, now_s)
+            elif kind == "FILE_TRANSFER_PROTOCOL":
+                self._ftp(link, msg)
+            elif kind == "MANUAL_CONTROL":
+                self._manual_control(msg, now_s)
             elif kind == "PING":
                 if msg.target_system == 0:  # a request (MAVSDK measures link latency with these)
                     link.send(mavlink.MAVLink_ping_message(msg.time_usec, msg.seq, msg.get_srcSystem(),
                                                            msg.get_srcComponent()))
             elif kind == "HEARTBEAT":
                 self.counters["peer_heartbeats"] += 1
-            elif kind in ("SET_POSITION_TARGET_GLOBAL_INT", "SET_ATTITUDE_TARGET"):
+            elif kind == "SET_ATTITUDE_TARGET":
+                self._attitude_setpoint(msg, now_s)
+            elif kind == "SET_POSITION_TARGET_GLOBAL_INT":
                 self.counters["unsupported_setpoints"] += 1
             else:
                 self.counters[f"ignored_{kind}"] += 1
@@ -110,15 +147,21 @@ class Protocol:
         if msg.target_component not in (0, COMPONENT_ID):
             self.counters["ignored_other_component"] += 1
             return
-        if msg.get_type() == "COMMAND_INT":  # x, y are lat/lon * 1e7
-            params = [msg.param1, msg.param2, msg.param3, msg.param4, msg.x * 1e-7, msg.y * 1e-7, msg.z]
+        if msg.get_type() == "COMMAND_INT":  # x, y are lat/lon * 1e7; INT32_MAX = not set
+            x = math.nan if msg.x == INT32_MAX else msg.x * 1e-7
+            y = math.nan if msg.y == INT32_MAX else msg.y * 1e-7
+            params = [msg.param1, msg.param2, msg.param3, msg.param4, x, y, msg.z]
+            self._frame = int(msg.frame)
         else:
             params = [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7]
+            self._frame = mavlink.MAV_FRAME_GLOBAL
         handler = self._commands.get(msg.command)
         followups: list[Any] = []
         if handler is None:
             result = Result.UNSUPPORTED
             self.counters["unsupported_commands"] += 1
+        elif any(math.isinf(v) for v in params):
+            result, _ = self._malformed()
         else:
             result, followups = handler(params, now_s, streams)
             self.counters[f"command_{Result(result).name.lower()}"] += 1
@@ -140,8 +183,11 @@ class Protocol:
         return self.commander.disarm(now_s, self._state(), force), []
 
     def _takeoff(self, p: list[float], now_s: float, _: Streams) -> Reply:
+        # MAVSDK sends every parameter NaN (PX4 then takes MIS_TAKEOFF_ALT); param7 is AMSL
         altitude = p[6] if math.isfinite(p[6]) else math.nan
         home_amsl = self.origin.to_global(self.commander.home_ned_m)[2]
+        if math.isfinite(altitude) and self._frame in FRAMES_RELATIVE_ALT:
+            altitude += home_amsl
         return self.commander.takeoff(now_s, self._state(), altitude, home_amsl), []
 
     def _do_set_mode(self, p: list[float], now_s: float, _: Streams) -> Reply:
@@ -162,8 +208,10 @@ class Protocol:
     def _set_message_interval(self, p: list[float], now_s: float, streams: Streams) -> Reply:
         if not (math.isfinite(p[0]) and math.isfinite(p[1])):
             return self._malformed()
+        if int(p[0]) == telemetry.ID["HEARTBEAT"]:
+            return Result.FAILED, []  # PX4: the heartbeat cannot be stopped or re-timed
         ok = streams.set_interval_us(int(p[0]), p[1])
-        return (Result.ACCEPTED if ok else Result.UNSUPPORTED), []
+        return (Result.ACCEPTED if ok else Result.FAILED), []
 
     def _get_message_interval(self, p: list[float], now_s: float, streams: Streams) -> Reply:
         if not math.isfinite(p[0]) or int(p[0]) not in telemetry.BUILDERS:
@@ -173,9 +221,185 @@ class Protocol:
         return Result.ACCEPTED, [mavlink.MAVLink_message_interval_message(int(p[0]), interval_us)]
 
     def _request_message(self, p: list[float], now_s: float, _: Streams) -> Reply:
+        if math.isfinite(p[0]) and int(p[0]) == telemetry.PROTOCOL_VERSION_ID:
+            return Result.ACCEPTED, [telemetry.protocol_version()]
         if not math.isfinite(p[0]) or int(p[0]) not in telemetry.BUILDERS:
+            # COMPONENT_INFORMATION / COMPONENT_METADATA / CURRENT_EVENT_SEQUENCE land here: no metadata
+            # files and no events service, so clients fall back to STATUSTEXT and their built-in tables.
             return Result.UNSUPPORTED, []
         return Result.ACCEPTED, [telemetry.build(int(p[0]), self._snapshot())]
+
+    # ------------------------------------------------------------------ navigation commands
+
+    def _global_to_local(self, lat_deg: float, lon_deg: float, alt_m: float) -> np.ndarray | None:
+        """Command position -> NED with NaN kept per axis (NaN = keep current). None if out of range."""
+        if (math.isfinite(lat_deg) and abs(lat_deg) > 90) or (math.isfinite(lon_deg) and abs(lon_deg) > 180):
+            return None
+        out = np.full(3, np.nan)
+        if math.isfinite(lat_deg) and math.isfinite(lon_deg):
+            out[:2] = self.origin.to_local(lat_deg, lon_deg, 0.0)[:2]
+        if math.isfinite(alt_m):
+            amsl = alt_m
+            if self._frame in FRAMES_RELATIVE_ALT:
+                amsl = alt_m + self.origin.to_global(self.commander.home_ned_m)[2]
+            out[2] = self.origin.alt_amsl_m - amsl
+        return out
+
+    def _reposition(self, p: list[float], now_s: float, _: Streams) -> Reply:
+        """DO_REPOSITION: p1 ground speed (<= 0 / NaN default), p2 flags, p4 yaw rad (NaN: face the goal),
+        p5/p6 lat/lon, p7 altitude (NaN: keep). MAVSDK's goto_location sends yaw in radians, as PX4 reads it."""
+        goal = self._global_to_local(p[4], p[5], p[6])
+        if goal is None:
+            return self._malformed()
+        return self.commander.reposition(now_s, self._state(), goal, p[0], p[3]), []
+
+    def _orbit(self, p: list[float], now_s: float, _: Streams) -> Reply:
+        """DO_ORBIT: p1 radius m (negative: counter-clockwise), p2 speed m/s, p3 yaw behaviour,
+        p4 orbits (ignored: orbits until another mode), p5/p6 centre, p7 altitude; NaN = keep/default."""
+        centre = self._global_to_local(p[4], p[5], p[6])
+        if centre is None:
+            return self._malformed()
+        return self.commander.orbit(now_s, self._state(), centre, p[0], p[1], p[2]), []
+
+    def _mission_start(self, p: list[float], now_s: float, _: Streams) -> Reply:
+        """MISSION_START: p1 first item (NaN / out of range: the current one)."""
+        items = self.commander.plans.plans[msn.MissionType.MISSION]
+        if math.isfinite(p[0]) and 0 <= int(p[0]) < len(items):
+            self.commander.plans.set_current(int(p[0]))
+        if not self.commander.armed:
+            return Result.DENIED, []
+        return self.commander.start_mission(now_s, self._state()), []
+
+    def _set_mission_current(self, p: list[float], now_s: float, _: Streams) -> Reply:
+        if not math.isfinite(p[0]):
+            return self._malformed()
+        try:
+            self.commander.plans.set_current(int(p[0]))
+        except msn.MissionError:
+            return self._malformed()
+        return Result.ACCEPTED, [telemetry.mission_current(self._snapshot())]
+
+    # ------------------------------------------------------------------ missions
+
+    def _mission_message(self, link: UdpLink, msg: Any, now_s: float) -> None:
+        kind = msg.get_type()
+        if getattr(msg, "target_component", 0) not in (0, COMPONENT_ID):
+            self.counters["ignored_other_component"] += 1
+            return
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        plans = self.commander.plans
+        try:
+            if kind == "MISSION_ACK":  # the end of a download; nothing to do
+                self.counters["mission_acks_received"] += 1
+                return
+            if kind == "MISSION_SET_CURRENT":
+                plans.set_current(int(msg.seq))
+                link.send(telemetry.mission_current(self._snapshot()))
+                return
+            if kind == "MISSION_ITEM_REACHED" or kind == "MISSION_CURRENT":
+                self.counters[f"ignored_{kind}"] += 1
+                return
+            mtype = plans.mission_type(getattr(msg, "mission_type", 0))
+            if kind == "MISSION_REQUEST_LIST":
+                link.send(mavlink.MAVLink_mission_count_message(*src, len(plans.plans[mtype]), int(mtype)))
+            elif kind in ("MISSION_REQUEST_INT", "MISSION_REQUEST"):
+                link.send(self._item_int(src, plans.get(mtype, int(msg.seq))))
+            elif kind == "MISSION_CLEAR_ALL":
+                if mtype == msn.MissionType.MISSION and self.commander.mode == FlightMode.MISSION:
+                    raise msn.MissionError(msn.MissionResult.DENIED, "cannot clear the mission being flown")
+                plans.clear(mtype)
+                self._after_plan_change(mtype)
+                link.send(mavlink.MAVLink_mission_ack_message(*src, msn.MissionResult.ACCEPTED, int(mtype)))
+            elif kind == "MISSION_COUNT":
+                if plans.begin_upload(mtype, int(msg.count), src, now_s):
+                    link.send(mavlink.MAVLink_mission_request_int_message(*src, 0, int(mtype)))
+                else:
+                    self._after_plan_change(mtype)
+                    link.send(mavlink.MAVLink_mission_ack_message(*src, msn.MissionResult.ACCEPTED, int(mtype)))
+            elif kind in ("MISSION_ITEM_INT", "MISSION_ITEM"):
+                self._receive_item(link, src, msg, mtype, now_s)
+            else:
+                self.counters[f"ignored_{kind}"] += 1
+        except msn.MissionError as exc:
+            self.counters["mission_errors"] += 1
+            mtype_value = getattr(msg, "mission_type", 0)
+            link.send(mavlink.MAVLink_mission_ack_message(*src, int(exc.result), mtype_value & 0xFF))
+
+    def _receive_item(self, link: UdpLink, src: tuple[int, int], msg: Any, mtype: msn.MissionType,
+                      now_s: float) -> None:
+        if msg.get_type() == "MISSION_ITEM":  # float lat/lon degrees for positional items
+            positional = int(msg.command) in msn.POSITIONAL
+            x = round(msg.x * 1e7) if positional and math.isfinite(msg.x) else 0
+            y = round(msg.y * 1e7) if positional and math.isfinite(msg.y) else 0
+            if positional and not (math.isfinite(msg.x) and math.isfinite(msg.y)):
+                raise msn.MissionError(msn.MissionResult.INVALID_PARAM5_X, "latitude/longitude is not a number")
+        else:
+            x, y = int(msg.x), int(msg.y)
+        item = msn.Item(int(msg.seq), int(msg.frame), int(msg.command), int(msg.current), int(msg.autocontinue),
+                        float(msg.param1), float(msg.param2), float(msg.param3), float(msg.param4), x, y,
+                        float(msg.z), int(mtype))
+        next_seq = self.commander.plans.receive_item(item, now_s)
+        if next_seq is not None:
+            link.send(mavlink.MAVLink_mission_request_int_message(*src, next_seq, int(mtype)))
+            return
+        self._after_plan_change(mtype)
+        self.counters["missions_uploaded"] += 1
+        link.send(mavlink.MAVLink_mission_ack_message(*src, msn.MissionResult.ACCEPTED, int(mtype)))
+
+    def _after_plan_change(self, mtype: msn.MissionType) -> None:
+        if mtype == msn.MissionType.FENCE:
+            self.commander.load_fence()
+
+    @staticmethod
+    def _item_int(dst: tuple[int, int], it: msn.Item) -> Any:
+        return mavlink.MAVLink_mission_item_int_message(
+            dst[0], dst[1], it.seq, it.frame, it.command, it.current, it.autocontinue, it.param1, it.param2,
+            it.param3, it.param4, it.x, it.y, it.z, it.mission_type)
+
+    # ------------------------------------------------------------------ FTP, virtual RC
+
+    def _ftp(self, link: UdpLink, msg: Any) -> None:
+        if msg.target_component not in (0, COMPONENT_ID):
+            self.counters["ignored_other_component"] += 1
+            return
+        try:
+            request = ftp.decode(msg.payload)
+        except ftp.FtpError:
+            self.counters["ftp_bad_payloads"] += 1
+            return
+        if request.opcode in (ftp.Op.ACK, ftp.Op.NAK):
+            return  # replies are not for a server
+        self.counters["ftp_requests"] += 1
+        link.send(mavlink.MAVLink_file_transfer_protocol_message(
+            0, msg.get_srcSystem(), msg.get_srcComponent(), ftp.encode(ftp.answer(request))))
+
+    def _manual_control(self, msg: Any, now_s: float) -> None:
+        """MANUAL_CONTROL: x pitch, y roll, r yaw in [-1000, 1000]; z throttle in [0, 1000] (INT16_MAX =
+        axis not used: centred). PX4 clamps out-of-range values; so does this."""
+        if msg.target != SYSTEM_ID:
+            self.counters["ignored_other_system"] += 1
+            return
+
+        def axis(raw: int, low: float, centre: float) -> float:
+            return centre if raw == 32767 else min(max(raw / 1000.0, low), 1.0)
+        sticks = Sticks(pitch=axis(msg.x, -1.0, 0.0), roll=axis(msg.y, -1.0, 0.0), throttle=axis(msg.z, 0.0, 0.5),
+                        yaw=axis(msg.r, -1.0, 0.0))
+        self.counters["manual_control"] += 1
+        self.commander.manual_control(now_s, sticks)
+
+    def _attitude_setpoint(self, msg: Any, now_s: float) -> None:
+        if msg.target_component not in (0, COMPONENT_ID):
+            self.counters["ignored_other_component"] += 1
+            return
+        sp = AttitudeSetpoint(msg.type_mask, tuple(msg.q), (msg.body_roll_rate, msg.body_pitch_rate,
+                                                             msg.body_yaw_rate), msg.thrust)
+        try:
+            target = attitude_to_target(sp, self.params["MPC_THR_HOVER"])
+        except SetpointError:
+            self.counters["bad_setpoints"] += 1
+            return
+        self.counters["attitude_setpoints"] += 1
+        self.commander.offboard_setpoint(now_s, target)
 
     def _set_home(self, p: list[float], now_s: float, _: Streams) -> Reply:
         if p[0] == 1.0:

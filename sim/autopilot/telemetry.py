@@ -9,6 +9,7 @@ SET_MESSAGE_INTERVAL. Default rates are PX4's `mavlink` module rates for an onbo
 from __future__ import annotations
 
 import math
+import struct
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -21,11 +22,14 @@ from sim.autopilot.modes import MAIN_AUTO, MAIN_OFFBOARD, FlightMode
 
 EARTH_RADIUS_M = 6_371_000.0
 PX4_VERSION = (1, 15, 0)  # reported in AUTOPILOT_VERSION
+# AUTOPILOT_VERSION.flight_custom_version: PX4 puts the first 8 bytes of its git hash here; clients show it
+# and some treat all zeros as "unknown firmware". This is the mock's own fixed, made-up hash.
+FIRMWARE_GIT_HASH = bytes.fromhex("f0a4c9b1d2e3f405")
 
 ID = {name: getattr(mavlink, f"MAVLINK_MSG_ID_{name}") for name in (
     "HEARTBEAT", "SYS_STATUS", "SYSTEM_TIME", "ATTITUDE", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED",
     "GLOBAL_POSITION_INT", "GPS_RAW_INT", "HOME_POSITION", "EXTENDED_SYS_STATE", "BATTERY_STATUS",
-    "ALTITUDE", "VFR_HUD", "ODOMETRY", "AUTOPILOT_VERSION",
+    "ALTITUDE", "VFR_HUD", "ODOMETRY", "AUTOPILOT_VERSION", "MISSION_CURRENT",
 )}
 
 # PX4 mavlink_main.cpp, MAVLINK_MODE_ONBOARD (GPS_RAW_INT there is "as fast as the GPS": 10 Hz here)
@@ -34,6 +38,7 @@ ONBOARD_RATES_HZ: dict[int, float] = {
     ID["ATTITUDE_QUATERNION"]: 50.0, ID["LOCAL_POSITION_NED"]: 30.0, ID["GLOBAL_POSITION_INT"]: 50.0,
     ID["GPS_RAW_INT"]: 10.0, ID["HOME_POSITION"]: 0.5, ID["EXTENDED_SYS_STATE"]: 5.0,
     ID["BATTERY_STATUS"]: 0.5, ID["ALTITUDE"]: 10.0, ID["VFR_HUD"]: 10.0, ID["ODOMETRY"]: 30.0,
+    ID["MISSION_CURRENT"]: 1.0,
 }
 # PX4 MAVLINK_MODE_NORMAL (what QGroundControl gets on 14550)
 GCS_RATES_HZ: dict[int, float] = {
@@ -41,15 +46,22 @@ GCS_RATES_HZ: dict[int, float] = {
     ID["ATTITUDE_QUATERNION"]: 0.0, ID["LOCAL_POSITION_NED"]: 1.0, ID["GLOBAL_POSITION_INT"]: 5.0,
     ID["GPS_RAW_INT"]: 1.0, ID["HOME_POSITION"]: 0.5, ID["EXTENDED_SYS_STATE"]: 1.0,
     ID["BATTERY_STATUS"]: 0.5, ID["ALTITUDE"]: 1.0, ID["VFR_HUD"]: 4.0, ID["ODOMETRY"]: 0.0,
+    ID["MISSION_CURRENT"]: 1.0,
 }
 
 # SYS_STATUS sensor bits MAVSDK turns into health: gyro, accel, mag, baro, GPS; plus "pre-arm checks pass"
 _SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
             | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
             | mavlink.MAV_SYS_STATUS_SENSOR_GPS)
+# MISSION_INT: MAVSDK refuses missions without it ("Int messages are not supported"); FENCE and RALLY:
+# the plans mission_type 1 and 2 are accepted. Not FTP: the FTP server here only says "no such file",
+# and advertising it would send MAVSDK's parameter and metadata downloads there first.
 _CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
                  | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
-                 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED)
+                 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+                 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+                 | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
+                 | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY)
 
 
 @dataclass(frozen=True)
@@ -87,6 +99,9 @@ class Snapshot:
     prearm_ok: bool
     battery_v: float
     battery_remaining_pct: int
+    mission_seq: int = 0
+    mission_total: int = 0
+    fence_ok: bool = True
 
 
 def heartbeat(s: Snapshot) -> Any:
@@ -104,9 +119,13 @@ def heartbeat(s: Snapshot) -> Any:
 
 
 def sys_status(s: Snapshot) -> Any:
-    health = _SENSORS | (mavlink.MAV_SYS_STATUS_PREARM_CHECK if s.prearm_ok else 0)
+    # The geofence is always present and enabled (PX4 checks GF_ACTION even without a fence plan);
+    # its health bit clears only in a breach (MAVProxy shows "fence breach" when it is clear).
+    fence = mavlink.MAV_SYS_STATUS_GEOFENCE
+    health = _SENSORS | (mavlink.MAV_SYS_STATUS_PREARM_CHECK if s.prearm_ok else 0) | (fence if s.fence_ok else 0)
+    present = _SENSORS | mavlink.MAV_SYS_STATUS_PREARM_CHECK | fence
     return mavlink.MAVLink_sys_status_message(
-        _SENSORS | mavlink.MAV_SYS_STATUS_PREARM_CHECK, _SENSORS | mavlink.MAV_SYS_STATUS_PREARM_CHECK, health,
+        present, present, health,
         250, int(s.battery_v * 1000), -1, s.battery_remaining_pct, 0, 0, 0, 0, 0, 0)
 
 
@@ -210,7 +229,40 @@ def autopilot_version(s: Snapshot) -> Any:
     major, minor, patch = PX4_VERSION
     sw = major << 24 | minor << 16 | patch << 8 | 255  # FIRMWARE_VERSION_TYPE_OFFICIAL
     return mavlink.MAVLink_autopilot_version_message(
-        _CAPABILITIES, sw, sw, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x26AC, 0x0011, 0x4650524B, [0] * 18)
+        _CAPABILITIES, sw, sw, 0, 0, list(FIRMWARE_GIT_HASH), [0] * 8, [0] * 8, 0x26AC, 0x0011, 0x4650524B,
+        [0] * 18)
+
+
+def mission_current(s: Snapshot) -> Any:
+    """MISSION_CURRENT with PX4's mission_state: 1 no mission, 2 not started, 3 active (in Mission mode)."""
+    state = 1 if s.mission_total == 0 else (3 if s.mode == FlightMode.MISSION else 2)
+    return mavlink.MAVLink_mission_current_message(s.mission_seq, s.mission_total, state,
+                                                   1 if s.mode == FlightMode.MISSION else 0)
+
+
+PROTOCOL_VERSION_ID = 300  # PROTOCOL_VERSION is not in pymavlink's dialect: encoded by hand below
+
+
+class _ProtocolVersion:
+    """PROTOCOL_VERSION (300): MAVLink 2.0 supported, 1.0 minimum, like PX4's answer to
+    MAV_CMD_REQUEST_PROTOCOL_VERSION. Hashes are the first 8 bytes of the spec's and library's git
+    hashes; unknown here, so zeros (allowed by the spec: 'zero if unknown')."""
+
+    msgname = "PROTOCOL_VERSION"
+    _CRC_EXTRA = 217
+
+    def get_type(self) -> str:
+        return self.msgname
+
+    def pack(self, mav: Any) -> bytes:
+        payload = struct.pack("<HHH8B8B", 200, 100, 200, *([0] * 16))
+        msg = mavlink.MAVLink_message(PROTOCOL_VERSION_ID, self.msgname)
+        msg._payload = payload
+        return bytes(msg._pack(mav, self._CRC_EXTRA, payload))
+
+
+def protocol_version() -> Any:
+    return _ProtocolVersion()
 
 
 BUILDERS: dict[int, Callable[[Snapshot], Any]] = {
@@ -220,7 +272,7 @@ BUILDERS: dict[int, Callable[[Snapshot], Any]] = {
     ID["GPS_RAW_INT"]: gps_raw_int, ID["HOME_POSITION"]: home_position,
     ID["EXTENDED_SYS_STATE"]: extended_sys_state, ID["BATTERY_STATUS"]: battery_status,
     ID["ALTITUDE"]: altitude, ID["VFR_HUD"]: vfr_hud, ID["ODOMETRY"]: odometry,
-    ID["AUTOPILOT_VERSION"]: autopilot_version,
+    ID["AUTOPILOT_VERSION"]: autopilot_version, ID["MISSION_CURRENT"]: mission_current,
 }
 
 

@@ -29,6 +29,7 @@ from common.messages import Header, VehicleState
 from sim.autopilot import dynamics, telemetry
 from sim.autopilot.commander import Commander, LandedState
 from sim.autopilot.link import LinkError, UdpLink, is_loopback, mavlink
+from sim.autopilot.mission import MissionType
 from sim.autopilot.modes import FlightMode
 from sim.autopilot.params import Params
 from sim.autopilot.protocol import COMPONENT_ID, SYSTEM_ID, Protocol
@@ -60,7 +61,7 @@ class MockAutopilot:
         self._dt_s = 1.0 / cfg.sim_rate_hz
         self._boot_s = time.monotonic()
         self._state = dynamics.RigidState.at_rest(np.zeros(3), 0.0)
-        self.commander = Commander(self.params, self._state.position_ned_m, 0.0)
+        self.commander = Commander(self.params, self._state.position_ned_m, 0.0, self.origin)
         self._protocol = Protocol(self.commander, self.params, self.origin, self._counters,
                                   lambda: self._state, self.snapshot)
         self._links: list[tuple[UdpLink, Streams]] = []
@@ -72,6 +73,7 @@ class MockAutopilot:
         self._limits_version = -1
         self._limits = dynamics.Limits.from_params(self.params)
         self._sent_version = -1
+        self._sent_mission = (-1, -1)
         self._state_seq = 0
 
     # ------------------------------------------------------------------ public API
@@ -166,7 +168,9 @@ class MockAutopilot:
             state=self._state, armed=self.commander.armed, mode=self.commander.mode,
             landed_state=int(self.commander.landed_state), home_ned_m=self.commander.home_ned_m.copy(),
             origin=self.origin, prearm_ok=self.commander.preflight_ok and not self.commander.terminated,
-            battery_v=volts, battery_remaining_pct=100 if volts > 0 else 0)
+            battery_v=volts, battery_remaining_pct=100 if volts > 0 else 0,
+            mission_seq=self.commander.mission_seq,
+            mission_total=len(self.commander.plans.plans[MissionType.MISSION]), fence_ok=self.commander.fence_ok)
 
     # ------------------------------------------------------------------ threads
 
@@ -256,11 +260,19 @@ class MockAutopilot:
         urgent_heartbeat = self.commander.version != self._sent_version
         self._sent_version = self.commander.version
         events, self.commander.events = self.commander.events, []
+        reached, self.commander.mission_reached = self.commander.mission_reached, []
+        mission = (self.commander.mission_seq, len(self.commander.plans.plans[MissionType.MISSION]))
+        mission_changed = mission != self._sent_mission  # PX4 sends MISSION_CURRENT at once on a change
+        self._sent_mission = mission
         for link, streams in self._links:
             due = streams.due(now_s)
-            if not due and not urgent_heartbeat and not events:
+            if not due and not urgent_heartbeat and not events and not reached and not mission_changed:
                 continue
             snap = snap or self.snapshot()
+            for seq in reached:
+                link.send(mavlink.MAVLink_mission_item_reached_message(seq))
+            if mission_changed and telemetry.ID["MISSION_CURRENT"] not in due:
+                link.send(telemetry.mission_current(snap))
             if urgent_heartbeat and telemetry.ID["HEARTBEAT"] not in due:
                 link.send(telemetry.heartbeat(snap))
                 link.send(telemetry.extended_sys_state(snap))

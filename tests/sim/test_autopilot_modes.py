@@ -19,7 +19,11 @@ class TestCustomMode:
     def test_auto_without_sub_is_hold(self) -> None:
         assert mode_from_main_sub(4, 0) == FlightMode.HOLD
 
-    @pytest.mark.parametrize("main,sub", [(4, 4), (4, 9), (0, 0), (5, 0), (99, 0)])
+    def test_mission_and_orbit(self) -> None:
+        assert mode_from_main_sub(4, 4) == FlightMode.MISSION
+        assert FlightMode.ORBIT.custom_mode == 3 << 16 | 1 << 24  # PX4: POSCTL main, ORBIT sub
+
+    @pytest.mark.parametrize("main,sub", [(4, 9), (0, 0), (5, 0), (99, 0)])
     def test_unsupported(self, main: int, sub: int) -> None:
         with pytest.raises(ModeError):
             mode_from_main_sub(main, sub)

@@ -18,7 +18,7 @@ from sim.autopilot.modes import FlightMode, mode_from_custom
 from sim.autopilot.params import encode_value
 
 pytestmark = pytest.mark.timeout(60)
-ACCEPTED, TEMPORARILY_REJECTED, DENIED, UNSUPPORTED = 0, 1, 2, 3
+ACCEPTED, TEMPORARILY_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
 
 
 class Fixture:
@@ -178,7 +178,7 @@ class TestRates:
     def test_set_message_interval(self, fx: Fixture) -> None:
         assert fx.client.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 32, 1e6 / 10) == ACCEPTED
         assert fx.client.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 30, -1) == ACCEPTED
-        assert fx.client.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 9999, 1000) == UNSUPPORTED
+        assert fx.client.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 9999, 1000) == FAILED  # PX4: FAILED
         rates = fx.client.message_rates_hz(3.0)
         assert rates["LOCAL_POSITION_NED"] == pytest.approx(10, rel=0.10)
         assert rates.get("ATTITUDE", 0) == 0
