@@ -86,6 +86,7 @@ class Commander:
         self.mission_reached: list[int] = []  # MISSION_ITEM_REACHED to send
         self._fence_version = -1
         self._mission: MissionRunner | None = None
+        self.mission_finished = False  # the last item was reached (MISSION_CURRENT then says COMPLETE)
         self._orbit: Orbit | None = None
         self._sticks = Sticks()
         self._sticks_stamp_s = -math.inf
@@ -234,12 +235,16 @@ class Commander:
                                       self.origin.to_global(self.home_ned_m)[2], self._to_local,
                                       self.params["MPC_XY_CRUISE"])
         self._mission_version = self.plans.version
+        self.mission_finished = False
         self._set_mode(FlightMode.MISSION)
         return Result.ACCEPTED
 
     @property
     def mission_seq(self) -> int:
-        """MISSION_CURRENT.seq: the item being flown (or the one a start would fly)."""
+        """MISSION_CURRENT.seq: the item being flown (or the one a start would fly); the item count once
+        finished (PX4 does this, and MAVSDK's is_mission_finished() reads it)."""
+        if self.mission_finished:
+            return len(self.plans.plans[MissionType.MISSION])
         return self._mission.seq if self._mission is not None else self.plans.current_seq
 
     def reposition(self, now_s: float, state: RigidState, goal_ned_m: np.ndarray, speed_m_s: float,
@@ -521,7 +526,10 @@ class Commander:
         self.mission_reached.extend(runner.reached)
         runner.reached.clear()
         self.plans.current_seq = min(runner.seq, max(len(runner.items) - 1, 0))
+        if step.action in ("return", "done") and runner.seq >= len(runner.items):
+            self.mission_finished = True
         if step.action == "return":
+            self._mission = None
             self._start_return(state)
             return self._hold_target
         if step.action == "land":

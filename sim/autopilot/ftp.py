@@ -117,4 +117,4 @@ def answer(request: Packet) -> Packet:
 
 
 def _reply(request: Packet, opcode: Op, data: bytes) -> Packet:
-    return Packet(request.seq_number + 1, request.session, int(opcode), len(data), request.opcode, 0, 0, data)
+    return Packet((request.seq_number + 1) & 0xFFFF, request.session, int(opcode), len(data), request.opcode, 0, 0, data)

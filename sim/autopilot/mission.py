@@ -150,7 +150,9 @@ def check_item(item: Item, mission_type: MissionType) -> None:
     for i, value in enumerate((item.param1, item.param2, item.param3, item.param4)):
         if math.isinf(value):  # NaN means "default" in MAVLink; infinity is never a value
             raise MissionError(MissionResult(MissionResult.INVALID_PARAM1 + i), f"param{i + 1} is infinite")
-    if math.isinf(item.z) or (math.isnan(item.z) and item.command in POSITIONAL - {NAV_LAND, NAV_TAKEOFF}):
+    # NaN altitude: "keep the current one" for land/takeoff; fence altitudes are not used (PX4 2D fences)
+    needs_alt = POSITIONAL - {NAV_LAND, NAV_TAKEOFF} - FENCE_COMMANDS
+    if math.isinf(item.z) or (math.isnan(item.z) and item.command in needs_alt):
         raise MissionError(MissionResult.INVALID_PARAM7, f"altitude {item.z!r} is not a number")
     if item.command in POSITIONAL:
         if item.frame not in GLOBAL_FRAMES:
@@ -266,6 +268,10 @@ class Plans:
             raise MissionError(MissionResult.INVALID_SEQUENCE, f"item {seq} of {len(self.plans[MissionType.MISSION])}")
         self.current_seq = seq
         self.version += 1
+        self.on_change()
+
+    def on_change(self) -> None:
+        """Hook for the owner (the commander clears its 'mission finished' flag)."""
 
     def _store(self, mission_type: MissionType, items: list[Item]) -> None:
         self.plans[mission_type] = [

@@ -20,6 +20,7 @@ from sim.autopilot.params import Params
 NAV_MC_ALT_RAD_M = 0.8  # PX4 NAV_MC_ALT_RAD: vertical acceptance radius of multicopter waypoints
 FACE_TARGET_MIN_M = 2.0  # farther than this from the target, auto modes yaw towards it (MPC_YAW_MODE 0)
 STICK_DEADZONE = 0.1  # PX4 MPC_HOLD_DZ
+BRAKED_M_S = 0.3  # centred sticks: hold the position once slower than this
 MAN_YAW_MAX_RAD_S = math.radians(150.0)  # PX4 MPC_MAN_Y_MAX
 MAN_TILT_MAX_RAD = math.radians(35.0)  # PX4 MPC_MAN_TILT_MAX
 ORBIT_RADIUS_MIN_M = 1.0
@@ -124,17 +125,24 @@ def manual_target(sticks: Sticks, state: RigidState, params: Params, hold: Manua
         vel[:2] = state.velocity_ned_m_s[:2]  # no velocity feedback: the stick sets the tilt
         hold.xy_ned_m = None
     elif fwd == 0.0 and right == 0.0 and position_hold:
-        if hold.xy_ned_m is None:
+        # PX4 brakes first and holds where the vehicle stops (a hold captured at speed would pull it back)
+        if hold.xy_ned_m is None and float(np.linalg.norm(state.velocity_ned_m_s[:2])) < BRAKED_M_S:
             hold.xy_ned_m = state.position_ned_m[:2].copy()
-        pos[:2] = hold.xy_ned_m
+        if hold.xy_ned_m is None:
+            vel[:2] = 0.0
+        else:
+            pos[:2] = hold.xy_ned_m
     else:
         v_max = params["MPC_VEL_MANUAL"]
         vel[:2] = (v_max * (c * fwd - s * right), v_max * (s * fwd + c * right))
         hold.xy_ned_m = None
     if climb == 0.0:
-        if hold.down_m is None:
+        if hold.down_m is None and abs(float(state.velocity_ned_m_s[2])) < BRAKED_M_S:
             hold.down_m = float(state.position_ned_m[2])
-        pos[2] = hold.down_m
+        if hold.down_m is None:
+            vel[2] = 0.0
+        else:
+            pos[2] = hold.down_m
     else:
         vel[2] = -climb * (params["MPC_Z_VEL_MAX_UP"] if climb > 0 else params["MPC_Z_VEL_MAX_DN"])
         hold.down_m = None

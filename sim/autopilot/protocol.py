@@ -48,7 +48,6 @@ COMPONENT_ID = 1
 FORCE_MAGIC = 21196  # COMPONENT_ARM_DISARM param2 that overrides the checks
 _PARAM_TYPE = {"f": mavlink.MAV_PARAM_TYPE_REAL32, "i": mavlink.MAV_PARAM_TYPE_INT32}
 INT32_MAX = 2**31 - 1
-FRAMES_RELATIVE_ALT = (mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
 REPOSITION_CHANGE_MODE = 1  # MAV_DO_REPOSITION_FLAGS_CHANGE_MODE
 
 Reply = tuple[Result, list[Any]]
@@ -93,7 +92,6 @@ class Protocol:
             mavlink.MAV_CMD_RUN_PREARM_CHECKS:
                 lambda p, now, _: (Result.ACCEPTED, [telemetry.sys_status(self._snapshot())]),
         }
-        self._frame = 0  # MAV_FRAME of the COMMAND_INT being handled (0 = GLOBAL, AMSL altitudes)
 
     # ------------------------------------------------------------------ dispatch
 
@@ -151,10 +149,8 @@ class Protocol:
             x = math.nan if msg.x == INT32_MAX else msg.x * 1e-7
             y = math.nan if msg.y == INT32_MAX else msg.y * 1e-7
             params = [msg.param1, msg.param2, msg.param3, msg.param4, x, y, msg.z]
-            self._frame = int(msg.frame)
         else:
             params = [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7]
-            self._frame = mavlink.MAV_FRAME_GLOBAL
         handler = self._commands.get(msg.command)
         followups: list[Any] = []
         if handler is None:
@@ -186,8 +182,6 @@ class Protocol:
         # MAVSDK sends every parameter NaN (PX4 then takes MIS_TAKEOFF_ALT); param7 is AMSL
         altitude = p[6] if math.isfinite(p[6]) else math.nan
         home_amsl = self.origin.to_global(self.commander.home_ned_m)[2]
-        if math.isfinite(altitude) and self._frame in FRAMES_RELATIVE_ALT:
-            altitude += home_amsl
         return self.commander.takeoff(now_s, self._state(), altitude, home_amsl), []
 
     def _do_set_mode(self, p: list[float], now_s: float, _: Streams) -> Reply:
@@ -239,10 +233,9 @@ class Protocol:
         if math.isfinite(lat_deg) and math.isfinite(lon_deg):
             out[:2] = self.origin.to_local(lat_deg, lon_deg, 0.0)[:2]
         if math.isfinite(alt_m):
-            amsl = alt_m
-            if self._frame in FRAMES_RELATIVE_ALT:
-                amsl = alt_m + self.origin.to_global(self.commander.home_ned_m)[2]
-            out[2] = self.origin.alt_amsl_m - amsl
+            # PX4 reads param7 / z of these commands as AMSL whatever the COMMAND_INT frame says;
+            # MAVSDK's do_orbit relies on it (it sends frame GLOBAL_RELATIVE_ALT with an AMSL altitude).
+            out[2] = self.origin.alt_amsl_m - alt_m
         return out
 
     def _reposition(self, p: list[float], now_s: float, _: Streams) -> Reply:

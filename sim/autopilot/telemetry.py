@@ -234,8 +234,10 @@ def autopilot_version(s: Snapshot) -> Any:
 
 
 def mission_current(s: Snapshot) -> Any:
-    """MISSION_CURRENT with PX4's mission_state: 1 no mission, 2 not started, 3 active (in Mission mode)."""
+    """MISSION_CURRENT with PX4's mission_state: 1 no mission, 2 not started, 3 active, 5 complete."""
     state = 1 if s.mission_total == 0 else (3 if s.mode == FlightMode.MISSION else 2)
+    if s.mission_total and s.mission_seq >= s.mission_total:
+        state = 5  # MISSION_STATE_COMPLETE
     return mavlink.MAVLink_mission_current_message(s.mission_seq, s.mission_total, state,
                                                    1 if s.mode == FlightMode.MISSION else 0)
 

@@ -46,6 +46,7 @@ class Drone:
 
     def __init__(self, ap: MockAutopilot, system: Any) -> None:
         self.ap = ap
+        self.ap_system = system  # for the other plugins (mission, geofence, manual control ...)
         self.action = ActionAsync(system)
         self.offboard = OffboardAsync(system)
         self.telemetry = TelemetryAsync(system)
