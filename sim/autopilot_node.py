@@ -27,12 +27,18 @@ links (MAVLink 2, system 1, component 1, UDP):
 
 modes: Hold (boot), Takeoff (to MIS_TAKEOFF_ALT, then Hold), Land (land detection, auto-disarm),
   Return (climb to RTL_RETURN_ALT, fly home at MPC_XY_CRUISE, land), Offboard
-  (SET_POSITION_TARGET_LOCAL_NED position/velocity/acceleration/yaw/yaw rate, LOCAL_NED or BODY_NED;
-  refused without a setpoint younger than COM_OF_LOSS_T).
+  (SET_POSITION_TARGET_LOCAL_NED position/velocity/acceleration/yaw/yaw rate, LOCAL_NED or BODY_NED, or
+  SET_ATTITUDE_TARGET attitude + thrust; refused without a setpoint younger than COM_OF_LOSS_T),
+  Mission (MISSION_INT upload/download; waypoint, takeoff, land, RTL, change speed, loiter time), Orbit
+  (DO_ORBIT), DO_REPOSITION in Hold, Position/Altitude/Manual/Stabilized on MANUAL_CONTROL (virtual RC).
+  Geofence plans (polygons, circles) with GF_ACTION; MAVLink FTP answered at once (no files).
+  See sim/autopilot/EMULATION.md.
 
 failsafes:
   offboard loss   no setpoint for COM_OF_LOSS_T s -> COM_OBL_RC_ACT: {actions}
   auto-disarm     COM_DISARM_LAND s after landing; COM_DISARM_PRFLT s armed without taking off
+  RC loss         no MANUAL_CONTROL for COM_RC_LOSS_T s (after it was seen armed) -> NAV_RCL_ACT
+  geofence        breach -> GF_ACTION (0 none, 1 warning, 2 hold, 3 return, 4 terminate, 5 land)
   arming checks   refused in Land/Return, when not landed, after flight termination
 
 parameters (PX4 names; set with --param NAME=VALUE or over MAVLink):
