@@ -59,6 +59,19 @@ PARAM_SPECS: dict[str, ParamSpec] = {
     "COM_DISARM_LAND": ParamSpec(2.0, "f", -1.0, 20.0, "auto-disarm this long after landing, s (<0 off)"),
     "COM_DISARM_PRFLT": ParamSpec(10.0, "f", -1.0, 20.0, "auto-disarm if armed this long without takeoff, s (<0 off)"),
     "LNDMC_TRIG_TIME": ParamSpec(1.0, "f", 0.1, 10.0, "land detector: on ground and still this long = landed, s"),
+    "MPC_VEL_MANUAL": ParamSpec(10.0, "f", 3.0, 20.0, "position mode: horizontal speed at full stick, m/s"),
+    "MPC_THR_HOVER": ParamSpec(0.5, "f", 0.1, 0.8, "hover thrust (offboard attitude thrust that holds altitude)"),
+    "NAV_ACC_RAD": ParamSpec(2.0, "f", 0.05, 200.0, "mission: horizontal acceptance radius of waypoints, m"),
+    "GF_ACTION": ParamSpec(
+        2, "i", 0, 5, "geofence breach action: 0 none, 1 warning, 2 hold, 3 return, 4 terminate, 5 land"
+    ),
+    "GF_MAX_HOR_DIST": ParamSpec(0.0, "f", 0.0, 10000.0, "geofence: max horizontal distance from home, m (0 off)"),
+    "GF_MAX_VER_DIST": ParamSpec(0.0, "f", 0.0, 10000.0, "geofence: max height above home, m (0 off)"),
+    "COM_RC_LOSS_T": ParamSpec(
+        0.5, "f", 0.0, 35.0, "manual control (RC / MANUAL_CONTROL) older than this = RC lost, s"
+    ),
+    "NAV_RCL_ACT": ParamSpec(2, "i", 0, 6, "RC loss action: 0 none, 1 hold, 2 return, 3 land, 5 terminate, 6 disarm"),
+    "COM_RCL_EXCEPT": ParamSpec(0, "i", 0, 7, "RC loss ignored in: bit 0 mission, bit 1 hold, bit 2 offboard"),
     "MAV_SYS_ID": ParamSpec(1, "i", 1, 1, "MAVLink system id (fixed at 1 here)"),
     "SYS_AUTOSTART": ParamSpec(4001, "i", 0, 9999999, "airframe: 4001 = generic quadrotor x"),
     # Not in PX4: the mock's own model parameters.
