@@ -176,7 +176,8 @@ def cmd_worlds(args: argparse.Namespace, cfg: Config) -> int:
         save_world(world, args.out)
         print(f"wrote {world.name}: {len(world.boxes)} boxes, route {world.route} -> {args.out}")
         return 0
-    png = args.png or f"{world.name}.png"
+    # the default picture is named after the user's argument, never after the world file's contents
+    png = args.png or f"{Path(args.target).stem}.png"
     plot_world(world, png, args.height if args.height is not None else cfg.map.flight_height_m)
     print(
         f"{world.name} ({world.kind}): {len(world.boxes)} boxes, {len(world.junctions)} junctions, "

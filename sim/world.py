@@ -35,6 +35,8 @@ FloatArray = NDArray[np.float64]
 ROUTE_CHOICES = ("left", "straight", "right")
 _FREE_THRESH = 0.196  # ROS map_server defaults: darkness below this is free
 _OCC_THRESH = 0.65  # above this is occupied, in between unknown
+MAX_COORD_M = 2000.0  # every coordinate of an indoor world lies within this of the origin
+MAX_RASTER_CELLS = 100_000_000  # an occupancy slice larger than this (a 0.05 m grid of 500 m x 500 m) is refused
 
 
 class WorldError(ValueError):
@@ -73,9 +75,24 @@ class World:
     def __post_init__(self) -> None:
         self.boxes = _check_boxes(self.boxes)
         self.centerline_ne = np.asarray(self.centerline_ne, dtype=np.float64).reshape(-1, 2)
+        if not np.all(np.isfinite(self.centerline_ne)) or np.any(np.abs(self.centerline_ne) > MAX_COORD_M):
+            raise WorldError(f"centerline_ne: every point must be finite and within {MAX_COORD_M:g} m of the origin")
         for i, choice in enumerate(self.route):
             if choice not in ROUTE_CHOICES:
                 raise WorldError(f"route[{i}]: {choice!r} is not one of {ROUTE_CHOICES}")
+        position = np.array([self.start.north_m, self.start.east_m, self.start.down_m])
+        if not np.all(np.isfinite(position)) or np.any(np.abs(position) > MAX_COORD_M):
+            raise WorldError(f"start: position must be finite and within {MAX_COORD_M:g} m of the origin")
+        q = np.asarray(self.start.q_wxyz, dtype=np.float64)
+        if q.shape != (4,) or not np.all(np.isfinite(q)) or not 0.99 < float(np.linalg.norm(q)) < 1.01:
+            raise WorldError(f"start.q_wxyz: {self.start.q_wxyz} is not a unit quaternion (w, x, y, z)")
+        if self.ceiling_height_m is not None and not (
+            math.isfinite(self.ceiling_height_m) and 0.0 < self.ceiling_height_m <= MAX_COORD_M
+        ):
+            raise WorldError(f"ceiling_height_m: {self.ceiling_height_m} must be positive (or null for an open top)")
+        for k, j in enumerate(self.junctions):
+            if not (0.0 < j.width_m <= MAX_COORD_M) or max(abs(j.north_m), abs(j.east_m)) > MAX_COORD_M:
+                raise WorldError(f"junctions[{k}]: width must be positive, position within {MAX_COORD_M:g} m")
 
     # ----------------------------------------------------------------- geometry
 
@@ -104,6 +121,10 @@ class World:
         origin_e = math.floor(e0 / resolution_m + eps) * resolution_m
         rows = max(1, math.ceil((n1 - origin_n) / resolution_m - eps))
         cols = max(1, math.ceil((e1 - origin_e) / resolution_m - eps))
+        if rows * cols > MAX_RASTER_CELLS:
+            raise WorldError(
+                f"a {rows} x {cols} occupancy grid at {resolution_m} m is too large (max {MAX_RASTER_CELLS})"
+            )
         grid = np.zeros((rows, cols), dtype=bool)
         down = -float(height_m)
         spans = self.boxes[(self.boxes[:, 4] <= down) & (self.boxes[:, 5] >= down)]
@@ -204,8 +225,8 @@ def _check_boxes(boxes: Any) -> FloatArray:
         return np.zeros((0, 6))
     if arr.ndim != 2 or arr.shape[1] != 6:
         raise WorldError(f"boxes: expected shape (N, 6), got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise WorldError("boxes: contain NaN or inf")
+    if not np.all(np.isfinite(arr)) or np.any(np.abs(arr) > MAX_COORD_M):
+        raise WorldError(f"boxes: NaN, inf or a coordinate beyond {MAX_COORD_M:g} m of the origin")
     bad = np.nonzero((arr[:, 0] > arr[:, 1]) | (arr[:, 2] > arr[:, 3]) | (arr[:, 4] > arr[:, 5]))[0]
     if len(bad):
         raise WorldError(f"boxes[{bad[0]}]: min greater than max in {arr[bad[0]].tolist()}")
@@ -399,11 +420,13 @@ def world_from_dict(data: Any, where: str = "world") -> World:
         q = start_d["q_wxyz"]
         if not isinstance(q, list) or len(q) != 4:
             raise WorldError(f"{where}.start.q_wxyz: expected 4 numbers")
+        qd = dict(zip("wxyz", q, strict=True))
+        w_, x_, y_, z_ = (_num(qd, c, f"{where}.start.q_wxyz") for c in "wxyz")
         start = PoseNED(
             _num(start_d, "north_m", f"{where}.start", 0.0),
             _num(start_d, "east_m", f"{where}.start", 0.0),
             _num(start_d, "down_m", f"{where}.start", -1.0),
-            (float(q[0]), float(q[1]), float(q[2]), float(q[3])),
+            (w_, x_, y_, z_),
         )
     else:
         start = PoseNED.from_yaw(

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from common.frames import PoseNED
 from sim.world import (
@@ -16,9 +18,29 @@ from sim.world import (
     load_world,
     read_pgm_occupancy,
     save_world,
+    world_from_dict,
     world_from_pgm,
 )
 from sim.world_gen import KINDS, generate_world
+
+_WORLD_KEYS = {
+    "name",
+    "kind",
+    "seed",
+    "floor",
+    "ceiling_height_m",
+    "start",
+    "route",
+    "junctions",
+    "centerline_ne",
+    "boxes",
+    "extras",
+}
+_ANY_YAML = st.recursive(
+    st.one_of(st.none(), st.booleans(), st.integers(), st.floats(), st.text(max_size=8)),
+    lambda inner: st.one_of(st.lists(inner, max_size=6), st.dictionaries(st.text(max_size=8), inner, max_size=6)),
+    max_leaves=20,
+)
 
 REAL_MAPS = Path(__file__).resolve().parents[3] / "shared" / "data" / "real-maps"
 SHIPPED = Path(__file__).resolve().parents[2] / "sim" / "worlds"
@@ -90,6 +112,13 @@ class TestFiles:
             ("- 1\n- 2\n", "mapping"),
             ("boxes: []\nstart: {north_m: nope}\n", "start.north_m"),
             ("boxes: []\njunctions: [{north_m: 1, east_m: 0, exits: [back], choice: left}]\n", "junctions"),
+            ("boxes: [[0, 1e12, 0, 1, -1, 0]]\n", "beyond"),
+            ("boxes: []\ncenterline_ne: [[0, 0], [1, .nan]]\n", "centerline_ne"),
+            ("boxes: []\nstart: {q_wxyz: [a, 0, 0, 0]}\n", "q_wxyz"),
+            ("boxes: []\nstart: {q_wxyz: [.nan, 0, 0, 0]}\n", "q_wxyz"),
+            ("boxes: []\nstart: {q_wxyz: [0, 0, 0, 0]}\n", "unit quaternion"),
+            ("boxes: []\nceiling_height_m: -1\n", "ceiling_height_m"),
+            ("boxes: []\njunctions: [{north_m: 1, east_m: 0, exits: [left], choice: left, width_m: 0}]\n", "width"),
         ],
     )
     def test_bad_files(self, tmp_path: Path, text: str, match: str) -> None:
@@ -215,3 +244,38 @@ class TestGenerate:
 
     def test_start_pose_type(self) -> None:
         assert isinstance(generate_world("dead_end", 0).start, PoseNED)
+
+
+class TestHostileFiles:
+    def test_picture_is_named_after_the_argument_not_the_file(self, tmp_path: Path, monkeypatch) -> None:
+        from common.cli import main
+
+        victim = tmp_path / "victim"
+        world = tmp_path / "w.yaml"
+        world.write_text(f"name: {victim}\nboxes: [[0, 1, 0, 1, -1, 0]]\n")
+        monkeypatch.chdir(tmp_path)
+        assert main(["sim", "worlds", "show", str(world)]) == 0
+        assert (tmp_path / "w.png").is_file() and not victim.with_suffix(".png").exists()
+
+    def test_a_huge_world_is_refused_before_it_is_rastered(self) -> None:
+        world = World(np.array([[0.0, 1.0, 0.0, 1.0, -1.0, 0.0], [1900.0, 1901.0, 1900.0, 1901.0, -1.0, 0.0]]))
+        with pytest.raises(WorldError, match="too large"):
+            world.occupancy(1.0, 0.05)
+
+    @settings(max_examples=300, deadline=None)
+    @given(st.dictionaries(st.sampled_from(sorted(_WORLD_KEYS)), _ANY_YAML, max_size=6))
+    def test_any_mapping_gives_a_world_or_world_error(self, data: dict) -> None:
+        try:
+            world_from_dict({"boxes": [], **data})
+        except WorldError:
+            pass
+
+    @settings(max_examples=300, deadline=None)
+    @given(st.text(max_size=200))
+    def test_any_text_gives_a_world_or_world_error(self, tmp_path_factory, text: str) -> None:
+        path = tmp_path_factory.mktemp("fuzz") / "w.yaml"
+        path.write_text(text)
+        try:
+            load_world(path)
+        except WorldError:
+            pass
