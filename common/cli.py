@@ -46,6 +46,15 @@ class UserError(Exception):
     """An error caused by the user's input; printed as one line without a traceback."""
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread the way Ctrl-C raises KeyboardInterrupt, so that a command's cleanup
+    (stopping its children, finalising its outputs) runs for either signal. Exit status 143."""
+
+
+def _raise_terminated(signum: int, frame: object) -> None:
+    raise Terminated
+
+
 def add_config_arguments(parser: argparse.ArgumentParser) -> None:
     """The config flags every node shares."""
     parser.add_argument("--config", metavar="FILE.toml", help="config file (TOML); defaults are built in")
@@ -76,7 +85,8 @@ def parse_route(text: str | None) -> list[RouteChoice]:
 
 
 def stop_on_signals() -> threading.Event:
-    """An event set by SIGINT or SIGTERM, so nodes shut down cleanly when the demo or a user stops them."""
+    """An event set by SIGINT or SIGTERM, so nodes shut down cleanly when the demo or a user stops them.
+    (Commands that do not call this get KeyboardInterrupt or `Terminated` raised instead.)"""
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -120,6 +130,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         level=logging.DEBUG if getattr(args, "verbose", False) else logging.INFO,
         format="%(asctime)s %(name)s %(levelname)s %(message)s",
     )
+    signal.signal(signal.SIGTERM, _raise_terminated)
     try:
         if getattr(args, "print_config", False):
             print(dump_config(config_from_args(args)))
@@ -128,6 +139,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (UserError, ConfigError) as exc:
         print(f"forkpath {name}: error: {exc}", file=sys.stderr)
         return 2
+    except Terminated:
+        return 143
     except KeyboardInterrupt:
         return 130
 

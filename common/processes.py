@@ -2,16 +2,19 @@
 
 Used by the commands that run several nodes on one machine (`forkpath demo`, `forkpath replay --local`).
 A child gets its own session (a Ctrl-C in the terminal reaches the parent, which stops its children in
-order) and writes its output to a log file.
+order), writes its output to a log file, and is sent SIGTERM by the kernel if the parent dies without stopping
+it (Linux PR_SET_PDEATHSIG), so no child outlives a killed parent.
 """
 
 from __future__ import annotations
 
+import ctypes
 import os
 import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -32,6 +35,21 @@ class Child:
             return ""
 
 
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def _die_with_parent(parent_pid: int) -> Callable[[], None]:
+    """A preexec_fn: SIGTERM this child when the parent dies; exit at once if it already has."""
+
+    def setup() -> None:
+        if sys.platform.startswith("linux"):
+            ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+        if os.getppid() != parent_pid:  # the parent died before prctl took effect
+            os._exit(1)
+
+    return setup
+
+
 def start_node(name: str, argv: list[str], log_path: Path) -> Child:
     """Start `forkpath ARGV...` with this interpreter; its stdout and stderr go to log_path."""
     env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -42,6 +60,7 @@ def start_node(name: str, argv: list[str], log_path: Path) -> Child:
             stderr=subprocess.STDOUT,
             env=env,
             start_new_session=True,
+            preexec_fn=_die_with_parent(os.getpid()),
         )
     return Child(name, proc, log_path)
 

@@ -15,6 +15,7 @@ import argparse
 import json
 import logging
 import math
+import signal
 import socket
 import time
 from collections.abc import Sequence
@@ -132,6 +133,7 @@ def run(args: argparse.Namespace) -> int:
     summary_path = out / "onboard-summary.json"
     op = Operator(demo, hub, cfg.transport.drone_id, flight, statuses, args.kill_groundstation_after_m)
     t_start = time.monotonic()
+    interrupted: KeyboardInterrupt | None = None
     try:
         start = world.start
         demo.start(
@@ -166,8 +168,11 @@ def run(args: argparse.Namespace) -> int:
             ],
         )
         op.fly()
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM (common.cli.Terminated)
         op.failure = "interrupted"
+        interrupted = exc
+        for sig in (signal.SIGINT, signal.SIGTERM):  # a second signal must not cut the cleanup and report short
+            signal.signal(sig, signal.SIG_IGN)
     finally:
         demo.stop_all()
         hub.close()
@@ -176,6 +181,8 @@ def run(args: argparse.Namespace) -> int:
     (out / "report.json").write_text(json.dumps(report, indent=2))
     write_picture(world, flight, out / "report.png", cfg.map.flight_height_m)
     print(summary_line(report, out))
+    if interrupted is not None:
+        raise interrupted  # exit 130 / 143, after the children are stopped and the report is written
     return 0 if report["passed"] else 1
 
 

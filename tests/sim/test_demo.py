@@ -66,3 +66,55 @@ def test_killed_ground_station_holds_in_offboard_and_resumes(tmp_path):
     assert drill["resumed"], drill
     assert report["mission_completed"], report["failure"]
     assert proc.returncode == 0, proc.stdout
+
+
+def test_sigterm_stops_every_child_and_still_writes_the_report(tmp_path):
+    import os
+    import re
+    import signal
+    import threading
+    import time
+
+    out = tmp_path / "out"
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "common.cli",
+            "demo",
+            "--world",
+            str(short_world(tmp_path, ["left"])),
+            "--route",
+            "left",
+            "--out",
+            str(out),
+            "--timeout-s",
+            "150",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(proc.stderr), daemon=True)
+    reader.start()
+    deadline = time.monotonic() + 120
+    while sum("started" in ln for ln in lines) < 4 and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+    pids = [int(m.group(1)) for ln in list(lines) if (m := re.search(r"started \w+ \(pid (\d+)\)", ln))]
+    assert len(pids) == 4, lines
+    time.sleep(3.0)  # the nodes are up and talking
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(30) == 143
+
+    def gone(pid: int) -> bool:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return True
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().split()[2] == "Z"
+
+    assert all(gone(p) for p in pids)
+    report = json.loads((out / "report.json").read_text())
+    assert report["failure"] == "interrupted" and not report["mission_completed"]
