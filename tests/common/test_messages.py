@@ -293,6 +293,7 @@ class TestHostilePayloads:
 
 
 @pytest.mark.bench
+@pytest.mark.timeout(3600)
 def test_fuzz_100k_only_message_error(pytestconfig: pytest.Config) -> None:
     """The long run: `pytest -m bench tests/common/test_messages.py -k fuzz_100k -s` (counts in docs/results.md)."""
     if "bench" not in (pytestconfig.getoption("markexpr") or ""):
