@@ -330,6 +330,8 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
             raise ConfigError(f"config file not found: {path}") from exc
         except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
             raise ConfigError(f"config file {path} is not valid TOML: {exc}") from exc
+        except OSError as exc:  # a folder, no permission ...
+            raise ConfigError(f"cannot read config file {path}: {exc.strerror or exc}") from None
     for text in overrides or []:
         section, key, value = _parse_override(text)
         data.setdefault(section, {})[key] = value

@@ -70,3 +70,8 @@ def test_docs_configuration_page_is_generated_from_the_defaults() -> None:
     page = Path(__file__).resolve().parents[2] / "docs" / "configuration.md"
     assert page.read_text() == reference_markdown(), "regenerate: python -m common.config > docs/configuration.md"
     assert "| `threads` |" in page.read_text() and "(one of `tsnet`, `checked`, `geodesic`)" in page.read_text()
+
+
+def test_a_folder_as_config_file_is_one_line(tmp_path) -> None:
+    with pytest.raises(ConfigError, match="cannot read config file"):
+        load_config(tmp_path)
