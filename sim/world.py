@@ -35,6 +35,21 @@ FloatArray = NDArray[np.float64]
 ROUTE_CHOICES = ("left", "straight", "right")
 _FREE_THRESH = 0.196  # ROS map_server defaults: darkness below this is free
 _OCC_THRESH = 0.65  # above this is occupied, in between unknown
+WORLD_KEYS = frozenset(
+    {
+        "name",
+        "kind",
+        "seed",
+        "floor",
+        "ceiling_height_m",
+        "start",
+        "route",
+        "junctions",
+        "centerline_ne",
+        "boxes",
+        "extras",
+    }
+)  # the keys of the YAML/JSON world format
 MAX_COORD_M = 2000.0  # every coordinate of an indoor world lies within this of the origin
 MAX_RASTER_CELLS = 100_000_000  # an occupancy slice larger than this (a 0.05 m grid of 500 m x 500 m) is refused
 
@@ -392,19 +407,7 @@ def world_from_dict(data: Any, where: str = "world") -> World:
     """Build a World from the mapping `World.to_dict` writes (the YAML/JSON world format)."""
     if not isinstance(data, dict):
         raise WorldError(f"{where}: expected a mapping at the top level")
-    known = {
-        "name",
-        "kind",
-        "seed",
-        "floor",
-        "ceiling_height_m",
-        "start",
-        "route",
-        "junctions",
-        "centerline_ne",
-        "boxes",
-        "extras",
-    }
+    known = WORLD_KEYS
     extra = set(data) - known
     if extra:
         raise WorldError(f"{where}: unknown keys {sorted(extra)} (known: {', '.join(sorted(known))})")
@@ -436,7 +439,13 @@ def world_from_dict(data: Any, where: str = "world") -> World:
             _num(start_d, "yaw_rad", f"{where}.start", 0.0),
         )
     junctions = []
-    for k, jd in enumerate(data.get("junctions") or []):
+    junctions_d = data.get("junctions") or []
+    if not isinstance(junctions_d, list):
+        raise WorldError(f"{where}.junctions: expected a list")
+    extras = data.get("extras") or {}
+    if not isinstance(extras, dict):
+        raise WorldError(f"{where}.extras: expected a mapping")
+    for k, jd in enumerate(junctions_d):
         w = f"{where}.junctions[{k}]"
         if not isinstance(jd, dict):
             raise WorldError(f"{w}: expected a mapping")
@@ -475,7 +484,7 @@ def world_from_dict(data: Any, where: str = "world") -> World:
             junctions=junctions,
             route=list(route),
             centerline_ne=np.asarray(data.get("centerline_ne") or np.zeros((0, 2)), dtype=np.float64),
-            extras=dict(data.get("extras") or {}),
+            extras=dict(extras),
         )
     except (TypeError, ValueError) as exc:
         if isinstance(exc, WorldError):

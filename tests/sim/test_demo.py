@@ -20,24 +20,29 @@ def short_world(tmp_path, route):
     return path
 
 
+def demo_argv(tmp_path, out, *extra):
+    world = short_world(tmp_path, ["left"])
+    return [
+        sys.executable,
+        "-m",
+        "common.cli",
+        "demo",
+        "--world",
+        str(world),
+        "--route",
+        "left",
+        "--out",
+        str(out),
+        "--timeout-s",
+        "150",
+        *extra,
+    ]
+
+
 def run_demo(tmp_path, *extra):
     out = tmp_path / "out"
     proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "common.cli",
-            "demo",
-            "--world",
-            str(short_world(tmp_path, ["left"])),
-            "--route",
-            "left",
-            "--out",
-            str(out),
-            "--timeout-s",
-            "150",
-            *extra,
-        ],
+        demo_argv(tmp_path, out, *extra),
         capture_output=True,
         text=True,
         timeout=400,
@@ -77,20 +82,7 @@ def test_sigterm_stops_every_child_and_still_writes_the_report(tmp_path):
 
     out = tmp_path / "out"
     proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "common.cli",
-            "demo",
-            "--world",
-            str(short_world(tmp_path, ["left"])),
-            "--route",
-            "left",
-            "--out",
-            str(out),
-            "--timeout-s",
-            "150",
-        ],
+        demo_argv(tmp_path, out),
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,

@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 
 from common.frames import PoseNED
 from sim.world import (
+    WORLD_KEYS,
     World,
     WorldError,
     grid_to_rects,
@@ -23,19 +24,6 @@ from sim.world import (
 )
 from sim.world_gen import KINDS, generate_world
 
-_WORLD_KEYS = {
-    "name",
-    "kind",
-    "seed",
-    "floor",
-    "ceiling_height_m",
-    "start",
-    "route",
-    "junctions",
-    "centerline_ne",
-    "boxes",
-    "extras",
-}
 _ANY_YAML = st.recursive(
     st.one_of(st.none(), st.booleans(), st.integers(), st.floats(), st.text(max_size=8)),
     lambda inner: st.one_of(st.lists(inner, max_size=6), st.dictionaries(st.text(max_size=8), inner, max_size=6)),
@@ -263,7 +251,7 @@ class TestHostileFiles:
             world.occupancy(1.0, 0.05)
 
     @settings(max_examples=300, deadline=None)
-    @given(st.dictionaries(st.sampled_from(sorted(_WORLD_KEYS)), _ANY_YAML, max_size=6))
+    @given(st.dictionaries(st.sampled_from(sorted(WORLD_KEYS)), _ANY_YAML, max_size=6))
     def test_any_mapping_gives_a_world_or_world_error(self, data: dict) -> None:
         try:
             world_from_dict({"boxes": [], **data})
