@@ -1,6 +1,8 @@
 import tomllib
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from common.config import Config, ConfigError, dump_config, load_config
 
@@ -75,3 +77,31 @@ def test_docs_configuration_page_is_generated_from_the_defaults() -> None:
 def test_a_folder_as_config_file_is_one_line(tmp_path) -> None:
     with pytest.raises(ConfigError, match="cannot read config file"):
         load_config(tmp_path)
+
+
+_KEYS = [f"{s}.{k}" for s, k in (("pilot", "max_speed_m_s"), ("map", "rows"), ("transport", "listen"), ("sim", "x"))]
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.text(max_size=200))
+def test_any_config_text_gives_a_config_or_config_error(tmp_path_factory, text: str) -> None:
+    path = tmp_path_factory.mktemp("cfg") / "c.toml"
+    path.write_text(text)
+    try:
+        load_config(path)
+    except ConfigError:
+        pass
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.lists(
+        st.one_of(st.text(max_size=30), st.builds("{}={}".format, st.sampled_from(_KEYS), st.text(max_size=12))),
+        max_size=4,
+    )
+)
+def test_any_override_gives_a_config_or_config_error(overrides: list[str]) -> None:
+    try:
+        load_config(None, overrides)
+    except ConfigError:
+        pass
