@@ -55,8 +55,12 @@ class MapConfig:
     max_range_m: float = opt(6.0, "depth beyond this is not trusted; no-return pixels clear to this range")
     publish_hz: float = opt(10.0, "map publication rate (ground station plans at this rate)")
     track_length: int = opt(200, "past poses kept for the track channel")
-    pose_max_gap_s: float = opt(0.05, "depth frames with no pose within this gap are dropped")
-    camera_clock_offset_s: float = opt(0.0, "added to camera stamps to bring them into the pose clock")
+    pose_max_gap_s: float = opt(
+        0.0, "depth frames with no pose within this gap are dropped; 0 = two periods of the poses' own rate"
+    )
+    camera_clock_offset_s: float = opt(
+        0.0, "added to camera stamps to bring them into the pose clock (replay estimates it when they disagree)"
+    )
     hit_max_range_m: float = opt(2.5, "farther returns bound free space but mark no obstacle (stereo error ~ z^2)")
     free_margin_per_m2: float = opt(
         0.007, "free rays stop this * range^2 short of a return (~2 sigma of D435 depth error)"

@@ -257,3 +257,52 @@ def cell_centres(spec: GridSpec) -> FloatArray:
     """Centres of all cells as (rows * cols, 2) (row, col) in row-major order."""
     r, c = np.meshgrid(np.arange(spec.rows) + 0.5, np.arange(spec.cols) + 0.5, indexing="ij")
     return np.stack([r.ravel(), c.ravel()], axis=1)
+
+
+# --------------------------------------------------------------------------- other tools' conventions
+
+# ROS (REP 103 / 105): world ENU (x east, y north, z up), body FLU (x forward, y left, z up).
+R_NED_FROM_ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+R_FLU_FROM_FRD = np.diag([1.0, -1.0, -1.0])
+POSE_FRAMES = ("ned", "enu", "optical")
+
+
+def matrix_to_quat(r: FloatArray) -> FloatArray:
+    """Rotation matrix (3, 3) -> unit quaternion (w, x, y, z) with w >= 0 (scipy, which orthonormalises)."""
+    from scipy.spatial.transform import Rotation
+
+    x, y, z, w = Rotation.from_matrix(_check(r, (3, 3), "r")).as_quat()
+    q = np.array([w, x, y, z])
+    return -q if w < 0 else q
+
+
+def pose_to_ned(
+    position: FloatArray, q_wxyz: FloatArray, frame: str, body_from_cam: FloatArray | None = None
+) -> PoseNED:
+    """A pose written in another tool's convention as this project's body FRD -> local NED pose.
+
+    frame:
+    - "ned": already body FRD in local NED (forkpath's own TUM files, PX4).
+    - "enu": body FLU in a world ENU frame (ROS odometry / tf, EuRoC-style z-up worlds): x east, y north, z up.
+    - "optical": the camera's optical frame (x right, y down, z forward) in the optical frame of the first
+      camera pose (visual odometry, KITTI, ORB-SLAM). The first camera's body is taken as level and facing
+      north, and the body pose is the camera pose less the camera mounting `body_from_cam` (4, 4), so the
+      mapper, which applies body_from_cam again, sees the camera exactly where the file put it.
+    """
+    p = _check(position, (3,), "position")
+    r = quat_to_matrix(_check(q_wxyz, (4,), "q_wxyz"))
+    if frame == "ned":
+        r_out, p_out = r, p
+    elif frame == "enu":
+        r_out, p_out = R_NED_FROM_ENU @ r @ R_FLU_FROM_FRD, R_NED_FROM_ENU @ p
+    elif frame == "optical":
+        b_c = body_from_camera() if body_from_cam is None else _check(body_from_cam, (4, 4), "body_from_cam")
+        ned_from_world = se3_matrix(b_c[:3, :3], np.zeros(3))
+        t = ned_from_world @ se3_matrix(r, p) @ se3_inverse(b_c)
+        r_out, p_out = t[:3, :3], t[:3, 3]
+    else:
+        raise FrameError(f"unknown pose frame {frame!r} (known: {', '.join(POSE_FRAMES)})")
+    q = matrix_to_quat(r_out)
+    return PoseNED(
+        float(p_out[0]), float(p_out[1]), float(p_out[2]), (float(q[0]), float(q[1]), float(q[2]), float(q[3]))
+    )

@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 
 from common.frames import PoseNED
 
+MAX_STAMP_S = 9.2e9  # stamps are int64 nanoseconds
 _STAMP = re.compile(r"^(\d+)(?:\.(\d{1,9})\d*)?$")
 
 
@@ -69,14 +70,17 @@ def write_tum(
     Path(path).write_text("\n".join(lines) + "\n")
 
 
-def _parse_stamp_ns(text: str) -> int:
+def parse_stamp_ns(text: str) -> int:
+    """Seconds as text -> integer nanoseconds, exact up to 9 decimals. Raises ValueError."""
     m = _STAMP.match(text)
     if not m:
         # scientific notation and the like: accept through float (loses sub-microsecond digits)
         value = float(text)
-        if not math.isfinite(value) or value < 0:
+        if not math.isfinite(value) or not 0 <= value < MAX_STAMP_S:
             raise ValueError(text)
         return int(round(value * 1e9))
+    if len(m.group(1)) > 10 or int(m.group(1)) >= MAX_STAMP_S:  # the length test keeps int() cheap
+        raise ValueError(text)
     return int(m.group(1)) * 1_000_000_000 + int((m.group(2) or "").ljust(9, "0"))
 
 
@@ -99,7 +103,7 @@ def read_tum(path: str | Path) -> Trajectory:
         if len(fields) != 8:
             raise TumError(f"{p}:{n}: expected 8 fields (timestamp tx ty tz qx qy qz qw), got {len(fields)}")
         try:
-            stamp = _parse_stamp_ns(fields[0])
+            stamp = parse_stamp_ns(fields[0])
             values = [float(f) for f in fields[1:]]
         except ValueError:
             raise TumError(f"{p}:{n}: not numbers: {line!r}") from None

@@ -5,9 +5,13 @@
 - `PlaybackDepthSource(path)`: a recording through `common.realsense.Playback` (pyrealsense2
   playback, not real time: every frame is delivered, none dropped, so a dry run is repeatable;
   `realtime=True` paces frames by their stamps for a node fed by a recording).
+- `BagDepthSource(path, image_topic, info_topic)`: `sensor_msgs/Image` depth with its `CameraInfo` from a
+  ROS 1 or ROS 2 bag (`common.rosbags_io`), every frame in order.
 - `ZenohDepthSource(transport)`: DepthFrame messages on `forkpath/<drone>/sim/depth` (the simulator).
 
-Sources count what they skip in `counters` (frames of the wrong size, unreadable frames, frames
+Every frame carries its own size and intrinsics (any RealSense mode, any ROS camera): nothing here
+filters on the configured size, which is only what a live camera is asked for. Sources count what
+they skip in `counters` (undecodable frames, frames
 dropped because the consumer was slower than the camera) instead of raising mid-stream. Only a
 source that cannot start at all raises `DepthSourceError`.
 """
@@ -45,6 +49,13 @@ class DepthSample:
     intrinsics: Intrinsics
 
 
+def frame_fits(sample: DepthSample) -> bool:
+    """A uint16 image of the size its own intrinsics give. The configured camera size is not checked: it is
+    what a live camera is asked for, and recordings (or a decimation filter) bring their own."""
+    intr = sample.intrinsics
+    return sample.depth.dtype == np.uint16 and sample.depth.shape == (intr.height_px, intr.width_px)
+
+
 class DepthSource:
     """Common interface of every depth source."""
 
@@ -53,6 +64,7 @@ class DepthSource:
     def __init__(self) -> None:
         self.counters: Counter[str] = Counter()
         self.finished = False  # True once a finite source (a recording) has no more frames
+        self.error = ""  # why a finite source ended early, if it did
 
     def read(self, timeout_s: float = 1.0) -> DepthSample | None:
         """The next frame, or None if none came within timeout_s (or the source is finished)."""
@@ -103,7 +115,8 @@ class PlaybackDepthSource(DepthSource):
         except Exception as exc:  # RecordingError: a truncated or corrupt file ends the stream early
             self.finished = True
             self.counters["recording_errors"] += 1
-            log.warning("%s: recording ends early: %s", self.path, exc)
+            self.error = f"{self.path}: recording ends early: {exc}"
+            log.warning("%s", self.error)
             return None
         self.counters["frames_read"] += 1
         if self.realtime:
@@ -115,6 +128,52 @@ class PlaybackDepthSource(DepthSource):
 
     def close(self) -> None:
         self._playback.close()
+
+
+class BagDepthSource(DepthSource):
+    """Every depth frame of one image topic of a ROS bag, in order, with the intrinsics of its camera info."""
+
+    name = "rosbag"
+
+    def __init__(self, path: str | Path, image_topic: str = "", info_topic: str = "") -> None:
+        super().__init__()
+        from common.rosbags_io import BagDepthReader, BagError
+
+        self.path = Path(path)
+        self._error_type = BagError
+        try:
+            self._reader = BagDepthReader(self.path, image_topic, info_topic)
+        except BagError as exc:
+            raise DepthSourceError(str(exc)) from None
+        self.name = f"rosbag:{self._reader.image_topic}"
+        self._frames = iter(self._reader)
+
+    @property
+    def frames_expected(self) -> int:
+        return self._reader.frames_expected
+
+    def read(self, timeout_s: float = 1.0) -> DepthSample | None:
+        if self.finished:
+            return None
+        try:
+            stamp_ns, depth, intr = next(self._frames)
+        except StopIteration:
+            self.finished = True
+            return None
+        except self._error_type as exc:  # no camera info, or a file that breaks mid-way
+            self.finished = True
+            self.counters["recording_errors"] += 1
+            self.error = str(exc)
+            log.warning("%s", exc)
+            return None
+        finally:
+            for key, count in self._reader.counters.items():  # the reader's skips, by reason
+                self.counters[key] = count
+        self.counters["frames_read"] += 1
+        return DepthSample(stamp_ns, depth, intr)
+
+    def close(self) -> None:
+        self.finished = True
 
 
 class LiveDepthSource(DepthSource):

@@ -22,13 +22,11 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from common.cli import UserError, add_config_arguments, config_from_args, stop_on_signals
 from common.config import Config
 from common.frames import PoseNED, body_from_camera
 from common.messages import MAP, POSE, SIM_STATE, STATUS, Header, LocalMap, Status
-from onboard.depth_sources import DepthSample, DepthSource
+from onboard.depth_sources import DepthSample, DepthSource, frame_fits
 from onboard.mapper import Mapper, MapperError
 from onboard.pose_buffer import Lookup, PoseBuffer
 from onboard.pose_sources import PoseSource
@@ -70,7 +68,7 @@ class OnboardNode:
 
     def _pose_for(self, sample: DepthSample) -> PoseNED | None:
         """Wait (a little) for poses bracketing the frame; None if it has to be dropped."""
-        deadline = time.monotonic() + self.cfg.map.pose_max_gap_s + 0.1
+        deadline = time.monotonic() + self.buffer.max_gap_s + 0.1
         while True:
             with self._lock:
                 status, pose = self.buffer.lookup(sample.stamp_ns)
@@ -89,7 +87,6 @@ class OnboardNode:
     def mapping_loop(self) -> None:
         """Integrate every frame with a pose; publish the map at publish_hz. Returns when stopped."""
         period_s = 1.0 / self.cfg.map.publish_hz if self.cfg.map.publish_hz > 0 else 0.0
-        expected = (self.cfg.camera.height_px, self.cfg.camera.width_px)
         last_publish = 0.0
         last_stamp_ns = -1
         while not self._stop.is_set():
@@ -101,7 +98,7 @@ class OnboardNode:
                 self.state = "waiting_for_depth"
                 continue
             self.counters["frames"] += 1
-            if sample.depth.shape != expected or sample.depth.dtype != np.uint16:
+            if not frame_fits(sample):
                 self.counters["frames_wrong_size"] += 1
                 continue
             if sample.stamp_ns <= last_stamp_ns:  # out of order or repeated: its pose would be wrong

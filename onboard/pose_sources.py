@@ -2,7 +2,11 @@
 
 - `MavsdkPoseSource(url)`: the autopilot's odometry over MAVSDK telemetry (VIO fused by the flight
   controller: the usual set-up), on a private asyncio loop in a thread.
-- `TumPoseSource(path)`: a TUM trajectory file (replay); all poses are delivered at `start`.
+- `TumPoseSource(path)`: a forkpath TUM trajectory file (NED); all poses are delivered at `start`.
+- `FilePoseSource(path, fmt, frame)`: TUM, EuRoC csv or KITTI poses in a stated frame (`common.pose_files`,
+  converted by `frames.pose_to_ned`).
+- `BagPoseSource(path, topic, ...)`: Odometry / PoseStamped / tf poses of a ROS bag (`common.rosbags_io`),
+  ENU / FLU by the ROS convention unless told otherwise.
 - `ZenohPoseSource(transport, topic)`: VehicleState messages from an external VIO process (`pose`)
   or the simulator's true state (`sim/state`).
 
@@ -21,7 +25,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from common.frames import PoseNED
+import numpy as np
+
+from common.frames import FrameError, PoseNED, pose_to_ned
 from common.messages import POSE, SIM_STATE, Topic, VehicleState
 from common.tum import TumError, read_tum
 
@@ -91,22 +97,86 @@ def read_tum_poses(path: str | Path) -> list[tuple[int, PoseNED]]:
         raise PoseSourceError(str(exc)) from None
 
 
-class TumPoseSource(PoseSource):
-    """All poses of a TUM file, delivered in file order when started."""
+class _ListPoseSource(PoseSource):
+    """Poses read up front (a file or a bag), delivered in order when started; `rate_hz` is their median rate."""
 
-    name = "tum"
-
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, poses: list[tuple[int, PoseNED]], where: str) -> None:
         super().__init__()
-        self.path = Path(path)
-        self.poses = read_tum_poses(self.path)
-        if not self.poses:
-            raise PoseSourceError(f"{self.path}: no poses")
+        if not poses:
+            raise PoseSourceError(f"{where}: no poses")
+        self.poses = poses
+        stamps = np.asarray([t for t, _ in poses], dtype=np.int64)
+        period_ns = float(np.median(np.diff(stamps))) if len(stamps) > 1 else 0.0
+        self.rate_hz = 1e9 / period_ns if period_ns > 0 else 0.0
 
     def start(self, sink: PoseSink) -> None:
         for stamp_ns, pose in self.poses:
             sink(stamp_ns, pose)
         self.counters["poses_received"] += len(self.poses)
+
+
+def _to_ned(
+    rows: list[tuple[int, np.ndarray, np.ndarray]], frame: str, b_from_c: np.ndarray | None, where: str
+) -> list[tuple[int, PoseNED]]:
+    try:
+        return [(int(t), pose_to_ned(p, q, frame, b_from_c)) for t, p, q in rows]
+    except FrameError as exc:
+        raise PoseSourceError(f"{where}: {exc}") from None
+
+
+class TumPoseSource(_ListPoseSource):
+    """All poses of a forkpath TUM file (body FRD -> NED), delivered in file order when started."""
+
+    name = "tum"
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        super().__init__(read_tum_poses(self.path), str(self.path))
+
+
+class FilePoseSource(_ListPoseSource):
+    """A pose file (TUM, EuRoC csv, KITTI) whose poses are in `frame` ('ned', 'enu' or 'optical')."""
+
+    def __init__(
+        self, path: str | Path, fmt: str = "auto", frame: str = "ned", b_from_c: np.ndarray | None = None
+    ) -> None:
+        from common.pose_files import PoseFileError, detect_format, read_pose_file
+
+        self.path = Path(path)
+        try:
+            self.format = detect_format(self.path) if fmt == "auto" else fmt
+            traj = read_pose_file(self.path, self.format)
+        except PoseFileError as exc:
+            raise PoseSourceError(str(exc)) from None
+        rows = list(zip(traj.stamps_ns.tolist(), traj.positions, traj.quats_wxyz, strict=True))
+        super().__init__(_to_ned(rows, frame, b_from_c, str(self.path)), str(self.path))
+        self.name = f"{self.format}:{self.path.name}"
+
+
+class BagPoseSource(_ListPoseSource):
+    """The poses of one topic of a ROS bag (Odometry, PoseStamped, tf), in `frame` (ROS: 'enu')."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        topic: str,
+        world_frame: str = "",
+        body_frame: str = "",
+        frame: str = "enu",
+        b_from_c: np.ndarray | None = None,
+    ) -> None:
+        from common.rosbags_io import BagError, read_bag_poses
+
+        self.path = Path(path)
+        try:
+            bag = read_bag_poses(self.path, topic, world_frame, body_frame)
+        except BagError as exc:
+            raise PoseSourceError(str(exc)) from None
+        where = f"{self.path} {topic}"
+        super().__init__(_to_ned(bag.poses, frame, b_from_c, where), where)
+        self.counters.update(bag.counters)
+        self.frames = (bag.frame_id, bag.child_frame_id)
+        self.name = f"rosbag:{topic} ({bag.frame_id} -> {bag.child_frame_id or 'pose'})"
 
 
 class MavsdkPoseSource(PoseSource):
