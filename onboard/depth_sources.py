@@ -65,6 +65,7 @@ class DepthSource:
         self.counters: Counter[str] = Counter()
         self.finished = False  # True once a finite source (a recording) has no more frames
         self.error = ""  # why a finite source ended early, if it did
+        self.first_error = ""  # why the first frame it skipped was skipped
 
     def read(self, timeout_s: float = 1.0) -> DepthSample | None:
         """The next frame, or None if none came within timeout_s (or the source is finished)."""
@@ -169,6 +170,7 @@ class BagDepthSource(DepthSource):
         finally:
             for key, count in self._reader.counters.items():  # the reader's skips, by reason
                 self.counters[key] = count
+            self.first_error = self._reader.first_error
         self.counters["frames_read"] += 1
         return DepthSample(stamp_ns, depth, intr)
 

@@ -27,6 +27,7 @@ from common.frames import PoseNED, quat_slerp
 RESET_AFTER_JUMPS = 10
 AUTO_GAP_PERIODS = 2.0  # interpolate across one missing pose, not across a hole
 AUTO_GAP_FALLBACK_S = 0.05  # the automatic gap before two poses have arrived
+END_HOLD_MAX_NS = 10_000_000  # a frame up to 10 ms (and 1/8 gap) beyond the first / last pose holds it
 RATE_WINDOW = 64  # pose intervals the automatic gap's median rate is taken over
 
 
@@ -59,8 +60,8 @@ class PoseBuffer:
         self.resets = 0
 
     @staticmethod
-    def from_config(cfg: MapConfig) -> PoseBuffer:
-        return PoseBuffer(cfg.pose_max_gap_s, cfg.camera_clock_offset_s, cfg.pose_max_speed_m_s)
+    def from_config(cfg: MapConfig, capacity: int = 2000) -> PoseBuffer:
+        return PoseBuffer(cfg.pose_max_gap_s, cfg.camera_clock_offset_s, cfg.pose_max_speed_m_s, capacity)
 
     @property
     def max_gap_ns(self) -> int:
@@ -137,15 +138,27 @@ class PoseBuffer:
         if stamps[i] == t:
             return Lookup.OK, self._poses[i]
         if i == 0:
+            if stamps[0] - t <= self.end_hold_ns:
+                return Lookup.OK, self._poses[0]
             return Lookup.DROPPED, None
         t0, t1 = stamps[i - 1], stamps[i]
         if t - t0 > self.max_gap_ns or t1 - t > self.max_gap_ns:
             return Lookup.DROPPED, None
         return Lookup.OK, interpolate(self._poses[i - 1], self._poses[i], (t - t0) / (t1 - t0))
 
+    @property
+    def end_hold_ns(self) -> int:
+        """A frame this close before the first pose (or, when final, after the last) takes that pose."""
+        return min(self.max_gap_ns // 8, END_HOLD_MAX_NS)
+
     def pose_at(self, camera_stamp_ns: int) -> PoseNED | None:
-        """Like lookup() but final: PENDING counts as dropped. Counts frames matched and dropped."""
+        """Like lookup() but final: PENDING counts as dropped, except within end_hold_ns of the newest pose.
+        Counts frames matched and dropped."""
         status, pose = self.lookup(camera_stamp_ns)
+        newest = self.newest_stamp_ns
+        if status is Lookup.PENDING and newest is not None:
+            if camera_stamp_ns + self.offset_ns - newest <= self.end_hold_ns:
+                status, pose = Lookup.OK, self.newest
         self.counters["frames_posed" if status is Lookup.OK else "frames_dropped_no_pose"] += 1
         return pose
 
@@ -207,7 +220,8 @@ def diagnose(
         return PoseDiagnosis(len(frames), len(dropped), gap_s, 0.0, 0.0, len(dropped), None, None)
     nearest = _nearest(poses, frames)
     offset_to_frames_s = float(np.median(nearest - frames)) * 1e-9 if len(frames) else 0.0
-    outside = (dropped < poses[0]) | (dropped > poses[-1])
+    hold_ns = min(int(gap_s * 1e9) // 8, END_HOLD_MAX_NS)  # as PoseBuffer.end_hold_ns
+    outside = (dropped < poses[0] - hold_ns) | (dropped > poses[-1] + hold_ns)
     inside = dropped[~outside]
     suggested = None
     if len(inside):

@@ -51,9 +51,14 @@ class PoseSource:
     def __init__(self) -> None:
         self.counters: Counter[str] = Counter()
         self.error = ""
+        self.frame = "ned"  # the convention the poses were read in (converted to NED before the sink)
 
     def start(self, sink: PoseSink) -> None:
         raise NotImplementedError
+
+    def stamps_ns(self) -> list[int]:
+        """The stamps of every pose a finite source (a file, a bag) holds; empty for a live one."""
+        return []
 
     def close(self) -> None:
         pass
@@ -114,6 +119,9 @@ class _ListPoseSource(PoseSource):
             sink(stamp_ns, pose)
         self.counters["poses_received"] += len(self.poses)
 
+    def stamps_ns(self) -> list[int]:
+        return [t for t, _ in self.poses]
+
 
 def _to_ned(
     rows: list[tuple[int, np.ndarray, np.ndarray]], frame: str, b_from_c: np.ndarray | None, where: str
@@ -150,6 +158,7 @@ class FilePoseSource(_ListPoseSource):
             raise PoseSourceError(str(exc)) from None
         rows = list(zip(traj.stamps_ns.tolist(), traj.positions, traj.quats_wxyz, strict=True))
         super().__init__(_to_ned(rows, frame, b_from_c, str(self.path)), str(self.path))
+        self.frame = frame
         self.name = f"{self.format}:{self.path.name}"
 
 
@@ -175,6 +184,7 @@ class BagPoseSource(_ListPoseSource):
         where = f"{self.path} {topic}"
         super().__init__(_to_ned(bag.poses, frame, b_from_c, where), where)
         self.counters.update(bag.counters)
+        self.frame = frame
         self.frames = (bag.frame_id, bag.child_frame_id)
         self.name = f"rosbag:{topic} ({bag.frame_id} -> {bag.child_frame_id or 'pose'})"
 

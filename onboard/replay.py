@@ -1,17 +1,26 @@
 """`forkpath replay LOG [--poses FILE]`: the dry run of the mapper (and planner) over a recorded log.
 
-Reads a RealSense recording frame by frame (playback, not real time: no frame is ever dropped for
-speed) and a TUM trajectory, maps every frame with a pose close enough, and writes to `--out`:
+LOG is a `forkpath sim record` folder, a RealSense recording (`.db3` / `.bag`, played by pyrealsense2),
+or a ROS bag (ROS 2 folder, `.db3`, `.mcap`, ROS 1 `.bag`: `sensor_msgs/Image` depth with its
+`CameraInfo`, read by `rosbags`); which one is decided by content, not by suffix. Poses come from a
+pose file (TUM, EuRoC csv, KITTI: `--pose-format`, `--pose-frame`) or from a pose topic of the bag.
+Every frame brings its own resolution and intrinsics; the configured camera size is not a filter.
+
+Frames are read one by one (playback, not real time: no frame is ever dropped for speed), every frame
+with a pose close enough is mapped, and `--out` gets:
 
 - maps/NNNNNN.npz: grid (4, rows, cols) uint8, window pose, stamp of the depth frame;
 - proposals/NNNNNN.npz: waypoints (grid and NED), scores, chosen, for the maps that got an answer;
 - pictures/NNNNNN.png every `--every` frames (the ego window, track and chosen proposal);
-- summary.json: counts of frames read, mapped, dropped (and why), proposals, timing.
+- mosaic.png / mosaic.npz: the whole run's occupancy in the world frame with the track;
+- summary.json: counts of frames read, mapped, dropped (and why, with the setting that would change
+  it), pose and frame rates, the mosaic's counters, timing.
 
 Maps go out on Zenoh (`map`, stamped when sent so a ground station does not drop them as stale;
 the log stamp is kept in the npz) and proposals are collected from `proposals` when a ground
-station answers. `--local` plans in-process with groundstation.flight.planner.Planner instead. The
-inputs are only ever read: an output folder that holds an input is refused.
+station answers. `--local` starts a ground station as a child process on loopback and plans every
+map with it. The inputs are only ever read: an output folder that holds an input is refused. A run
+that maps no frame exits non-zero with the reason.
 """
 
 from __future__ import annotations
@@ -31,16 +40,19 @@ import numpy as np
 
 from common.cli import UserError, add_config_arguments, config_from_args
 from common.config import Config
-from common.frames import body_from_camera
+from common.frames import POSE_FRAMES, body_from_camera
 from common.messages import MAP, PROPOSALS, STATUS, GridChannel, Header, LocalMap, Proposals
 from common.net import free_port
+from common.pose_files import POSE_FORMATS
 from common.processes import Child, start_node, stop_nodes
-from onboard.depth_sources import DepthSource, DepthSourceError, PlaybackDepthSource
+from onboard.depth_sources import BagDepthSource, DepthSource, DepthSourceError, PlaybackDepthSource, frame_fits
+from onboard.map_report import Mosaic
 from onboard.mapper import Mapper, MapperError
-from onboard.pose_buffer import PoseBuffer
-from onboard.pose_sources import PoseSourceError, TumPoseSource
+from onboard.pose_buffer import PoseBuffer, diagnose
+from onboard.pose_sources import BagPoseSource, FilePoseSource, PoseSource, PoseSourceError
 
 if TYPE_CHECKING:
+    from common.rosbags_io import TopicInfo
     from common.transport import Transport
 
 log = logging.getLogger("forkpath.replay")
@@ -48,13 +60,30 @@ log = logging.getLogger("forkpath.replay")
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "log", metavar="LOG", help="recording folder (`forkpath sim record`) or RealSense .db3/.bag file"
+        "log",
+        metavar="LOG",
+        help="`forkpath sim record` folder, RealSense .db3/.bag, or ROS bag (ROS 2 folder, .db3, .mcap, ROS 1 .bag)",
     )
+    parser.add_argument("--list-topics", action="store_true", help="list the topics of LOG (a bag) and exit")
     parser.add_argument(
         "--poses",
         metavar="FILE",
-        help="TUM trajectory; default vio.tum next to the recording, else LOG with the suffix .tum",
+        help="pose file (TUM, EuRoC data.csv, KITTI); default: the bag's pose topic, else vio.tum next to the "
+        "recording, else LOG with the suffix .tum",
     )
+    parser.add_argument("--pose-format", choices=("auto", *POSE_FORMATS), default="auto", help="format of --poses")
+    parser.add_argument(
+        "--pose-frame",
+        choices=("auto", *POSE_FRAMES),
+        default="auto",
+        help="convention of the poses: ned (body FRD in local NED), enu (ROS: body FLU in ENU), optical (camera "
+        "optical frame in the first camera's); auto: ned for TUM, enu for EuRoC and bag topics, optical for KITTI",
+    )
+    parser.add_argument("--depth-topic", default="", help="bag: the sensor_msgs/Image depth topic")
+    parser.add_argument("--camera-info-topic", default="", help="bag: its sensor_msgs/CameraInfo topic")
+    parser.add_argument("--pose-topic", default="", help="bag: Odometry, PoseStamped or /tf topic of the poses")
+    parser.add_argument("--world-frame", default="", help="bag: the pose's parent frame (e.g. odom), for /tf")
+    parser.add_argument("--body-frame", default="", help="bag: the pose's child frame (e.g. base_link), for /tf")
     parser.add_argument("--out", metavar="DIR", help="output folder; default replay-<LOG name> here")
     parser.add_argument(
         "--local",
@@ -82,14 +111,24 @@ class ReplayResult:
     counters: Counter[str] = field(default_factory=Counter)
     map_ms: list[float] = field(default_factory=list)
     proposals: int = 0
+    frame_stamps_ns: list[int] = field(default_factory=list)  # every frame that reached the pose lookup
+    no_pose_stamps_ns: list[int] = field(default_factory=list)
+    resolutions: Counter[str] = field(default_factory=Counter)  # "WxH" -> frames
+    first_rejection: str = ""
+    mosaic: Mosaic | None = None
+    clock_offset_estimate_s: float | None = None  # reported, never applied: map.camera_clock_offset_s applies one
 
     def summary(self) -> dict[str, Any]:
         ms = np.asarray(self.map_ms) if self.map_ms else np.zeros(1)
+        stamps = np.asarray(self.frame_stamps_ns, dtype=np.int64)
         return {
             "counters": dict(sorted(self.counters.items())),
             "proposals_written": self.proposals,
             "map_ms_median": float(np.median(ms)),
             "map_ms_p95": float(np.percentile(ms, 95)),
+            "resolutions": dict(self.resolutions),
+            "frame_rate_hz": round(1e9 / float(np.median(np.diff(stamps))), 3) if len(stamps) > 1 else 0.0,
+            "mosaic": self.mosaic.counters() if self.mosaic is not None else {},
         }
 
 
@@ -97,7 +136,8 @@ def _check_out_dir(out: Path, inputs: list[Path]) -> None:
     """Refuse an output folder that is, holds, or lies inside the folder of an input."""
     out_r = out.resolve()
     for p in inputs:
-        p_r, folder = p.resolve(), p.resolve().parent
+        p_r = p.resolve()
+        folder = p_r if p_r.is_dir() else p_r.parent  # a ROS 2 bag is a folder of its own
         if out_r == p_r or out_r in p_r.parents or out_r == folder or folder in out_r.parents:
             raise UserError(
                 f"output folder {out} is in or around the input {p}; replay never writes next to its "
@@ -107,6 +147,7 @@ def _check_out_dir(out: Path, inputs: list[Path]) -> None:
         raise UserError(f"output path {out} exists and is not a folder")
 
 
+MOSAIC_EVERY = 25  # mapped frames between merges of the rolling world grid into the mosaic
 LOCAL_START_S = 90.0  # the ground station imports torch and loads its weights before it answers
 LOCAL_ANSWER_S = 30.0  # longest wait for the proposals of one map before going on without them
 
@@ -216,6 +257,8 @@ def replay(
     result = ReplayResult(out_dir)
     c = result.counters
     mapper = Mapper(cfg.map, body_from_camera(cfg.camera.pitch_rad) if b_from_c is None else b_from_c)
+    mosaic = result.mosaic = Mosaic(cfg.map.resolution_m)
+    merged_origin: tuple[float, float] | None = None
     maps: dict[int, LocalMap] = {}
     answered: dict[int, Proposals] = {}
     answer = threading.Condition()
@@ -227,34 +270,43 @@ def replay(
 
     if transport is not None:
         transport.subscribe(PROPOSALS, on_proposals)
-    expected = (cfg.camera.height_px, cfg.camera.width_px)
     seq = 0
     last_send = 0.0
     last_stamp_ns = -1
     for sample in source:  # the source counts frames_read (and recording errors)
-        if sample.depth.shape != expected or sample.depth.dtype != np.uint16:
+        if not frame_fits(sample):  # its own intrinsics, not the configured camera size
             c["frames_wrong_size"] += 1
             continue
+        result.resolutions[f"{sample.intrinsics.width_px}x{sample.intrinsics.height_px}"] += 1
         if sample.stamp_ns <= last_stamp_ns:
             c["frames_backwards"] += 1
             continue
         last_stamp_ns = sample.stamp_ns
+        result.frame_stamps_ns.append(sample.stamp_ns)
         pose = poses.pose_at(sample.stamp_ns)
         if pose is None:
             c["frames_no_pose"] += 1
+            result.no_pose_stamps_ns.append(sample.stamp_ns)
             continue
         t0 = time.perf_counter()
         try:
             stats = mapper.integrate(sample.depth, sample.intrinsics, pose)
         except MapperError as exc:
             c["frames_rejected"] += 1
+            result.first_rejection = result.first_rejection or str(exc)
             log.debug("frame %d rejected: %s", c["frames_read"], exc)
             continue
         result.map_ms.append((time.perf_counter() - t0) * 1e3)
         if not stats.used:
             c["frames_empty"] += 1
+            result.first_rejection = result.first_rejection or stats.reason
             continue
         c["frames_mapped"] += 1
+        mosaic.add_pose(pose.north_m, pose.east_m)
+        if mapper.origin_ne_m != merged_origin or c["frames_mapped"] % MOSAIC_EVERY == 0:
+            # the world grid rolled (cells fell off its edge) or enough has changed: keep it in the mosaic
+            mosaic.merge(*mapper.world_layers())
+            merged_origin = mapper.origin_ne_m
         seq += 1
         m = mapper.local_map(pose, Header(cfg.transport.drone_id, seq, time.time_ns()))
         save_map(out_dir / "maps" / f"{seq:06d}.npz", m, sample.stamp_ns)
@@ -278,31 +330,85 @@ def replay(
         if map_seq in maps:
             save_proposals(out_dir / "proposals" / f"{map_seq:06d}.npz", p)
             result.proposals += 1
+    if c["frames_mapped"]:
+        mosaic.merge(*mapper.world_layers())
+        mosaic.save(out_dir / "mosaic.npz", out_dir / "mosaic.png")
     c.update({k: v for k, v in source.counters.items() if v})
     c.update({k: v for k, v in poses.counters.items() if v})
     return result
 
 
-def resolve_inputs(log_arg: str, poses_arg: str | None) -> tuple[Path, Path, Path | None]:
-    """(recording, TUM poses, meta.json or None) from LOG (a recording folder or file) and --poses.
+@dataclass
+class Inputs:
+    """What LOG and the flags name: the depth recording, its kind, and where the poses come from."""
 
-    A folder from `forkpath sim record` holds depth.db3, vio.tum and meta.json; next to a bare
-    recording file the poses default to vio.tum in the same folder, else the file's name with .tum.
+    log: Path  # the recording file, or the ROS 2 bag folder
+    kind: str  # "realsense" (pyrealsense2 playback) or "rosbag"
+    poses: Path | None  # a pose file, or None when the poses are a bag topic
+    pose_topic: str = ""
+    meta: Path | None = None  # meta.json of a `forkpath sim record` folder
+    topics: list[TopicInfo] = field(default_factory=list)
+
+
+def _default_pose_file(folder: Path, log_path: Path) -> Path:
+    return folder / "vio.tum" if (folder / "vio.tum").is_file() else log_path.with_suffix(".tum")
+
+
+def resolve_inputs(args: argparse.Namespace) -> Inputs:
+    """Inputs from LOG (a recording folder, a ROS 2 bag folder or a file) and --poses / --pose-topic.
+
+    A folder from `forkpath sim record` holds depth.db3, vio.tum and meta.json. A .db3 or .bag file is a
+    RealSense recording when its topics are librealsense's, else a ROS bag; .mcap is always a ROS bag.
     """
-    log_path = Path(log_arg)
+    from common.rosbags_io import BagError, bag_path, is_realsense, list_topics
+
+    log_path = Path(args.log)
     folder = log_path if log_path.is_dir() else log_path.parent
-    if log_path.is_dir():
+    if log_path.is_dir() and not (log_path / "metadata.yaml").is_file():
         log_path = log_path / "depth.db3"
-    if not log_path.is_file():
+    if not log_path.exists():
         raise UserError(f"recording not found: {log_path}")
-    if poses_arg:
-        poses_path = Path(poses_arg)
-    else:
-        poses_path = folder / "vio.tum" if (folder / "vio.tum").is_file() else log_path.with_suffix(".tum")
-    if not poses_path.is_file():
-        raise UserError(f"pose file not found: {poses_path} (give one with --poses)")
     meta = folder / "meta.json"
-    return log_path, poses_path, meta if meta.is_file() else None
+    meta_path = meta if meta.is_file() and log_path.name == "depth.db3" else None
+    kind, topics = "realsense", []
+    if bag_path(log_path) is not None:
+        try:
+            topics = list_topics(log_path)
+        except BagError as exc:
+            if log_path.suffix == ".mcap" or log_path.is_dir():
+                raise UserError(str(exc)) from None
+            topics = []  # not a bag rosbags can read: pyrealsense2 says what is wrong with it
+        kind = "realsense" if (not topics and log_path.suffix in (".db3", ".bag")) or is_realsense(topics) else "rosbag"
+    elif log_path.suffix not in (".db3", ".bag"):
+        raise UserError(f"{log_path}: not a recording (.db3, .bag, .mcap or a ROS 2 bag folder)")
+    if args.poses and args.pose_topic:
+        raise UserError("give the poses either as a file (--poses) or as a bag topic (--pose-topic), not both")
+    if args.poses:
+        poses = Path(args.poses)
+        if not poses.is_file():
+            raise UserError(f"pose file not found: {poses} (give one with --poses)")
+        return Inputs(log_path, kind, poses, meta=meta_path, topics=topics)
+    if kind == "rosbag":
+        from common.rosbags_io import choose_pose_topic
+
+        try:
+            topic = choose_pose_topic(topics, args.pose_topic)
+        except BagError as exc:
+            raise UserError(str(exc)) from None
+        if topic is not None:
+            return Inputs(log_path, kind, None, topic, meta_path, topics)
+        default = _default_pose_file(folder if log_path.is_file() else log_path.parent, log_path)
+        if not default.is_file():
+            raise UserError(
+                f"{log_path}: no pose topic in this bag and no {default}: give --poses FILE or --pose-topic"
+            )
+        return Inputs(log_path, kind, default, meta=meta_path, topics=topics)
+    if args.pose_topic:
+        raise UserError(f"{log_path} is a RealSense recording without pose topics: give the poses with --poses")
+    poses = _default_pose_file(folder, log_path)
+    if not poses.is_file():
+        raise UserError(f"pose file not found: {poses} (give one with --poses)")
+    return Inputs(log_path, kind, poses, meta=meta_path, topics=topics)
 
 
 def camera_extrinsics(cfg: Config, meta_path: Path | None) -> np.ndarray:
@@ -318,9 +424,98 @@ def camera_extrinsics(cfg: Config, meta_path: Path | None) -> np.ndarray:
     return value
 
 
+def open_sources(
+    args: argparse.Namespace, cfg: Config, inputs: Inputs, b_from_c: np.ndarray
+) -> tuple[DepthSource, PoseSource]:
+    """The depth source and the pose source the inputs name (UserError with the reason if one cannot start)."""
+    try:
+        if inputs.poses is not None:
+            frame = args.pose_frame
+            if frame == "auto":
+                from common.pose_files import detect_format
+
+                fmt = detect_format(inputs.poses) if args.pose_format == "auto" else args.pose_format
+                frame = {"tum": "ned", "euroc": "enu", "kitti": "optical"}[fmt]
+            pose_source: PoseSource = FilePoseSource(inputs.poses, args.pose_format, frame, b_from_c)
+        else:
+            frame = "enu" if args.pose_frame == "auto" else args.pose_frame
+            pose_source = BagPoseSource(
+                inputs.log, inputs.pose_topic, args.world_frame, args.body_frame, frame, b_from_c
+            )
+        if inputs.kind == "rosbag":
+            source: DepthSource = BagDepthSource(inputs.log, args.depth_topic, args.camera_info_topic)
+        else:
+            source = PlaybackDepthSource(inputs.log, cfg.camera.filters)
+    except (PoseSourceError, DepthSourceError, ValueError) as exc:
+        raise UserError(str(exc)) from None
+    return source, pose_source
+
+
+def explain(
+    result: ReplayResult, buffer: PoseBuffer, pose_source: PoseSource, source: DepthSource, cfg: Config
+) -> list[str]:
+    """One line per reason frames were lost (or a rate worth knowing), each with what to change."""
+    c = result.counters
+    notes = []
+    if source.error:
+        notes.append(source.error)
+    if c["frames_no_pose"]:
+        d = diagnose(
+            result.frame_stamps_ns,
+            result.no_pose_stamps_ns,
+            pose_source.stamps_ns(),
+            buffer.max_gap_s,
+            cfg.map.camera_clock_offset_s,
+        )
+        notes.append(d.message(pose_source.name))
+        result.clock_offset_estimate_s = d.clock_offset_s
+    frame_hz = result.summary()["frame_rate_hz"]
+    pose_hz = buffer.rate_hz
+    if c["frames_mapped"] and pose_hz and frame_hz and pose_hz < 0.95 * frame_hz:
+        notes.append(
+            f"poses ({pose_hz:.1f} Hz) are slower than the frames ({frame_hz:.1f} Hz): each frame's pose is "
+            f"interpolated across up to {buffer.max_gap_s:.3g} s"
+        )
+    if c["frames_wrong_size"]:
+        notes.append(f"{c['frames_wrong_size']} frames do not match their own intrinsics' size (a corrupt recording?)")
+    if c["frames_backwards"]:
+        notes.append(f"{c['frames_backwards']} frames had a stamp not after the previous frame's: skipped")
+    if c["frames_undecodable"]:
+        notes.append(f"{c['frames_undecodable']} depth images could not be decoded ({source.first_error})")
+    if c["frames_info_mismatch"]:
+        notes.append(f"{c['frames_info_mismatch']} depth images differ in size from their camera info: no intrinsics")
+    if c["frames_rejected"] or c["frames_empty"]:
+        notes.append(
+            f"{c['frames_rejected'] + c['frames_empty']} frames gave the mapper nothing to use "
+            f"({result.first_rejection}; map.min_valid_fraction {cfg.map.min_valid_fraction}, "
+            f"depth scale from the recording)"
+        )
+    jumps = c["pose_rejected_jump"]
+    if jumps:
+        notes.append(
+            f"{jumps} poses jumped faster than map.pose_max_speed_m_s = {cfg.map.pose_max_speed_m_s} and were "
+            "rejected (wrong --pose-frame, or a VIO reset)"
+        )
+    return notes
+
+
+def list_topics_of(log: str) -> int:
+    from common.rosbags_io import BagError, describe_topics, list_topics
+
+    try:
+        topics = list_topics(log)
+    except BagError as exc:
+        raise UserError(str(exc)) from None
+    print(describe_topics(topics))
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
-    log_path, poses_path, meta_path = resolve_inputs(args.log, args.poses)
+    if args.list_topics:
+        return list_topics_of(args.log)
+    inputs = resolve_inputs(args)
+    log_path = inputs.log
     out_dir = (
         Path(args.out)
         if args.out
@@ -328,16 +523,12 @@ def run(args: argparse.Namespace) -> int:
     )
     if args.every < 0:
         raise UserError("--every must be 0 or more")
-    inputs = [log_path, poses_path] + ([meta_path] if meta_path else [])
-    _check_out_dir(out_dir, inputs)
-    b_from_c = camera_extrinsics(cfg, meta_path)
-    try:
-        tum = TumPoseSource(poses_path)
-        source = PlaybackDepthSource(log_path, cfg.camera.filters)
-    except (PoseSourceError, DepthSourceError) as exc:
-        raise UserError(str(exc)) from None
-    buffer = PoseBuffer.from_config(cfg.map)
-    tum.start(buffer.add)
+    input_paths = [log_path] + ([inputs.poses] if inputs.poses else []) + ([inputs.meta] if inputs.meta else [])
+    _check_out_dir(out_dir, input_paths)
+    b_from_c = camera_extrinsics(cfg, inputs.meta)
+    source, pose_source = open_sources(args, cfg, inputs, b_from_c)
+    buffer = PoseBuffer.from_config(cfg.map, capacity=max(len(pose_source.stamps_ns()), 1))  # all of a file
+    pose_source.start(buffer.add)
     transport = None
     groundstation: Child | None = None
     groundstation_seen = False
@@ -376,20 +567,36 @@ def run(args: argparse.Namespace) -> int:
             transport.close()
         if groundstation is not None:
             stop_nodes([groundstation])
+    notes = explain(result, buffer, pose_source, source, cfg)
     summary = {
         "log": str(log_path),
-        "poses": str(poses_path),
+        "log_kind": inputs.kind,
+        "depth_source": source.name,
+        "poses": str(inputs.poses) if inputs.poses else f"{log_path} {inputs.pose_topic}",
+        "pose_source": pose_source.name,
+        "pose_frame": pose_source.frame,
+        "pose_rate_hz": round(buffer.rate_hz, 3),
+        "pose_max_gap_s": round(buffer.max_gap_s, 6),
+        "pose_gap_from": "pose rate" if buffer.auto_gap else "map.pose_max_gap_s",
+        "camera_clock_offset_s": cfg.map.camera_clock_offset_s,
+        "clock_offset_estimate_s": result.clock_offset_estimate_s,
         "mode": "local" if args.local else ("zenoh" if transport else "map-only"),
         "groundstation_seen": groundstation_seen,
         "wall_s": round(time.monotonic() - t0, 3),
         **result.summary(),
+        "notes": notes,
     }
+    out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     counters = result.counters
     print(
         f"replay: {counters['frames_mapped']} of {counters['frames_read']} frames mapped, "
         f"{result.proposals} proposals, median {summary['map_ms_median']:.1f} ms/frame -> {out_dir}"
     )
+    for note in notes:
+        print(f"replay: note: {note}")
     if counters["frames_read"] == 0:
-        raise UserError(f"{log_path}: no frame could be read")
+        raise UserError(f"{log_path}: no frame could be read" + (f" ({notes[0]})" if notes else ""))
+    if counters["frames_mapped"] == 0:
+        raise UserError(f"0 of {counters['frames_read']} frames mapped: " + ("; ".join(notes) or "no reason found"))
     return 0

@@ -42,6 +42,7 @@ FORBIDDEN: dict[str, tuple[str, ...]] = {
 ADAPTERS: dict[str, set[str]] = {
     "zenoh": {"common.transport"},
     "pyrealsense2": {"common.realsense"},
+    "rosbags": {"common.rosbags_io"},
     "mavsdk": {"onboard.mavsdk_link"},
     "pymavlink": {"sim.autopilot.link"},
     "open3d": {"sim.open3d_scene"},

@@ -123,7 +123,7 @@ def test_simulator_sources_over_zenoh_with_bad_frames() -> None:
     cfg = Config()
     with loopback_pair() as (a, b, _):
         maps = collect(a, MAP)
-        # every 3rd frame bad (alternately the wrong size and all zeros), every 5th out of order
+        # every 3rd frame bad (all zeros, alternately at another size), every 5th out of order
         feed = SimFeed(a, bad_every=3)
         feed.thread.start()
         node = OnboardNode(cfg, b, ZenohDepthSource(b), ZenohPoseSource(b, SIM_STATE))
@@ -131,10 +131,7 @@ def test_simulator_sources_over_zenoh_with_bad_frames() -> None:
         try:
             assert wait_until(
                 lambda: (
-                    len(maps) >= 5
-                    and node.counters["frames_wrong_size"] >= 1
-                    and node.counters["frames_empty"] >= 1
-                    and node.counters["frames_backwards"] >= 1
+                    len(maps) >= 5 and node.counters["frames_empty"] >= 2 and node.counters["frames_backwards"] >= 1
                 ),
                 30.0,
             ), dict(node.counters)
@@ -143,7 +140,8 @@ def test_simulator_sources_over_zenoh_with_bad_frames() -> None:
             feed.thread.join()
             node.stop()
     c = node.counters
-    assert c["frames_mapped"] > 0 and c["frames_rejected"] == 0
+    # a frame of another size carries its own intrinsics: refused for its zeros, never for its size
+    assert c["frames_mapped"] > 0 and c["frames_rejected"] == 0 and c["frames_wrong_size"] == 0
     m = maps[-1]
     assert isinstance(m, LocalMap)
     # the wall 2.02 m ahead is in every good frame: row 23 of the window (forward 2.0-2.05 m), marked

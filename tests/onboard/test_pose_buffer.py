@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from common.frames import PoseNED, quat_from_euler, quat_to_euler, wrap_angle_rad
-from onboard.pose_buffer import RESET_AFTER_JUMPS, Lookup, PoseBuffer, interpolate
+from onboard.pose_buffer import RESET_AFTER_JUMPS, Lookup, PoseBuffer, diagnose, interpolate
 
 RADIUS_M = 2.0
 RATE_RAD_S = 0.8  # yaw rate and angular speed around the circle
@@ -75,9 +75,17 @@ class TestDrops:
         assert buf.pose_at(int(0.1e9)) is None
         assert buf.counters["frames_dropped_no_pose"] == 1
 
-    def test_before_first_pose_is_dropped(self) -> None:
-        buf = filled()
-        assert buf.lookup(-1)[0] is Lookup.DROPPED
+    def test_before_first_pose_is_dropped_beyond_the_end_hold(self) -> None:
+        buf = filled()  # gap 0.05 s: frames up to 6.25 ms before the first pose take it
+        assert buf.end_hold_ns == 6_250_000
+        assert buf.lookup(-1) == (Lookup.OK, circle_pose(0.0))
+        assert buf.lookup(-buf.end_hold_ns - 1)[0] is Lookup.DROPPED
+
+    def test_after_last_pose_holds_it_only_when_final_and_close(self) -> None:
+        buf = filled(duration_s=1.0)
+        assert buf.lookup(int(1.001e9))[0] is Lookup.PENDING  # live: a newer pose may still come
+        assert buf.pose_at(int(1.001e9)) == circle_pose(1.0)  # final (replay): the last pose holds
+        assert buf.pose_at(int(1.01e9)) is None
 
     def test_newer_than_newest_pose_waits_then_drops(self) -> None:
         buf = filled(duration_s=1.0)
@@ -120,3 +128,44 @@ class TestBadPoses:
         ]
         assert results[:-1] == [False] * (RESET_AFTER_JUMPS - 1) and results[-1]
         assert buf.resets == 1 and len(buf) == 1
+
+
+class TestAutomaticGap:
+    """map.pose_max_gap_s = 0: the gap is two periods of the poses' own median rate."""
+
+    @pytest.mark.parametrize("rate_hz", [10.0, 15.0, 30.0, 200.0])
+    def test_frames_between_poses_at_any_rate_get_one(self, rate_hz: float) -> None:
+        buf = filled(rate_hz=rate_hz, duration_s=2.0, max_gap_s=0.0)
+        assert buf.rate_hz == pytest.approx(rate_hz, rel=1e-6)
+        assert buf.max_gap_s == pytest.approx(2.0 / rate_hz, rel=1e-6)
+        for t_s in np.arange(0.0, 2.0, 1 / 30) + 0.003:  # a 30 fps camera 3 ms off the pose clock
+            assert buf.pose_at(int(t_s * 1e9)) is not None, t_s
+        assert buf.counters["frames_dropped_no_pose"] == 0
+
+    def test_a_hole_of_several_periods_is_not_bridged(self) -> None:
+        buf = PoseBuffer(max_gap_s=0.0)
+        for k in range(400):  # 200 Hz with poses 100..109 missing (a 55 ms hole)
+            if not 100 <= k < 110:
+                buf.add(k * 5_000_000, circle_pose(k * 0.005))
+        assert buf.max_gap_s == pytest.approx(0.01)
+        assert buf.pose_at(int(0.52e9)) is None and buf.pose_at(int(0.452e9)) is not None
+
+
+class TestDiagnosis:
+    def test_slow_poses_name_the_gap_to_set(self) -> None:
+        frames = [1_000_000_000 + k * 66_666_667 for k in range(150)]  # 15 Hz camera
+        poses = [f + 1_000_000 for f in frames]  # one pose per frame, 1 ms later
+        d = diagnose(frames, frames, poses, 0.05, 0.0)
+        assert d.pose_rate_hz == pytest.approx(15.0, rel=1e-3) and d.offset_to_frames_s == pytest.approx(0.001)
+        assert d.suggested_gap_s == 0.1 and d.clock_offset_s is None
+        assert d.message("pose file") == (
+            "150 of 150 frames had no pose within 0.05 s (pose file 15.0 Hz, 0.001 s offset to the frames): "
+            "use --set map.pose_max_gap_s=0.1"
+        )
+
+    def test_clocks_that_disagree_give_the_offset(self) -> None:
+        frames = [5_000_000_000 + k * 33_333_333 for k in range(30)]
+        poses = [1_000_000_000 + k * 10_000_000 for k in range(100)]
+        d = diagnose(frames, frames, poses, 0.02, 0.0)
+        assert d.clock_offset_s == pytest.approx(-4.0) and d.outside_span == 30
+        assert "map.camera_clock_offset_s=-4" in d.message()

@@ -159,17 +159,28 @@ def test_bad_inputs_are_one_line_errors(log_dir: Path, tmp_path: Path, capsys: p
         assert len(err) == 1 and err[0].startswith("forkpath replay: error:") and expected in err[0], err
 
 
-def test_poses_that_miss_the_frames_are_dropped_and_counted(log_dir: Path, tmp_path: Path) -> None:
-    # a trajectory shifted 10 s later: no frame has a pose near it, none is mapped, all are counted
+def test_poses_on_another_clock_exit_non_zero_with_the_offset_to_set(
+    log_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # a trajectory 10 s later: no frame has a pose near it, none is mapped, all are counted, the run fails
+    # with the estimated clock offset; applied, it maps every frame
     lines = [ln.split() for ln in (log_dir / "vio.tum").read_text().splitlines() if not ln.startswith("#")]
     (tmp_path / "poses").mkdir()
     late = tmp_path / "poses" / "late.tum"
     late.write_text("".join(f"{float(f[0]) + 10:.9f} {' '.join(f[1:])}\n" for f in lines))
     out = tmp_path / "out"
-    assert main(["replay", str(log_dir), "--poses", str(late), "--out", str(out), "--no-send"]) == 0
-    c = json.loads((out / "summary.json").read_text())["counters"]
+    assert main(["replay", str(log_dir), "--poses", str(late), "--out", str(out), "--no-send"]) == 2
+    summary = json.loads((out / "summary.json").read_text())
+    c = summary["counters"]
     n = n_frames(log_dir)
     assert c["frames_read"] == n and c["frames_no_pose"] == n and "frames_mapped" not in c
+    assert summary["clock_offset_estimate_s"] == pytest.approx(10.0, abs=1e-6)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"0 of {n} frames mapped" in err[0] and "map.camera_clock_offset_s=10" in err[0], err
+    out2 = tmp_path / "out2"
+    argv = ["replay", str(log_dir), "--poses", str(late), "--out", str(out2), "--no-send"]
+    assert main([*argv, "--set", "map.camera_clock_offset_s=10"]) == 0
+    assert json.loads((out2 / "summary.json").read_text())["counters"]["frames_mapped"] == n
 
 
 def test_local_runs_the_networks_in_process(log_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
