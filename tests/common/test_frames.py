@@ -13,7 +13,9 @@ from common.frames import (
     body_from_camera,
     cell_centres,
     grid_to_ned,
+    matrix_to_quat,
     ned_to_grid,
+    pose_to_ned,
     quat_from_euler,
     quat_multiply,
     quat_slerp,
@@ -140,3 +142,53 @@ def test_turn_class():
     assert turn_class(-1.5) == "left"
     assert turn_class(3.0) == "back"
     assert turn_class(2 * math.pi + 1.5) == "right"
+
+
+class TestOtherConventions:
+    """pose_to_ned with poses whose NED meaning is known by construction."""
+
+    def test_ros_enu_flu(self) -> None:
+        # ROS: 1 m east, 2 m north, 3 m up, facing north (yaw +90 deg about ENU up, from east)
+        q = np.array([math.cos(math.pi / 4), 0.0, 0.0, math.sin(math.pi / 4)])
+        p = pose_to_ned(np.array([1.0, 2.0, 3.0]), q, "enu")
+        assert p.position == pytest.approx([2.0, 1.0, -3.0])
+        assert p.yaw_rad == pytest.approx(0.0, abs=1e-12)  # north
+        east = pose_to_ned(np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]), "enu")
+        assert east.yaw_rad == pytest.approx(math.pi / 2)  # ROS yaw 0 faces east: NED yaw +90 deg
+        # FLU left (+y) is FRD -right; ENU up is NED -down
+        r = quat_to_matrix(np.asarray(east.q_wxyz))
+        assert r @ np.array([0.0, -1.0, 0.0]) == pytest.approx([1.0, 0.0, 0.0])  # body left -> north
+        assert r @ np.array([0.0, 0.0, -1.0]) == pytest.approx([0.0, 0.0, -1.0])  # body up -> up
+        # a positive turn about FLU +y (left) takes the nose down: NED pitch (positive nose up) is negative
+        nose_down = pose_to_ned(np.zeros(3), quat_from_axis(np.array([0.0, 1.0, 0.0]), 0.3), "enu")
+        assert quat_to_euler(np.asarray(nose_down.q_wxyz))[1] == pytest.approx(-0.3)
+
+    def test_ned_is_unchanged(self) -> None:
+        q = quat_from_euler(0.1, 0.2, 0.3)
+        p = pose_to_ned(np.array([1.0, 2.0, 3.0]), q, "ned")
+        assert p.position == pytest.approx([1.0, 2.0, 3.0]) and np.allclose(p.q_wxyz, q)
+
+    def test_optical_camera_poses(self) -> None:
+        b_c = body_from_camera(0.2, (0.1, 0.0, 0.05))
+        first = pose_to_ned(np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]), "optical", b_c)
+        # the first camera pose is the level, north-facing body at the origin (less the mounting offset)
+        assert first.yaw_rad == pytest.approx(0.0, abs=1e-12)
+        assert quat_to_euler(np.asarray(first.q_wxyz)) == pytest.approx((0.0, 0.0, 0.0), abs=1e-12)
+        # camera moved 1 m along its optical z and turned to look along its old +x (right): the mapper's
+        # camera (pose * body_from_camera) is exactly where the file put it
+        r_cam = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])  # optical z -> old optical x
+        q_cam = matrix_to_quat(r_cam)
+        level = pose_to_ned(np.array([0.0, 0.0, 1.0]), q_cam, "optical", body_from_camera(0.0))
+        assert level.yaw_rad == pytest.approx(math.pi / 2) and level.position == pytest.approx([1.0, 0.0, 0.0])
+        p = pose_to_ned(np.array([0.0, 0.0, 1.0]), q_cam, "optical", b_c)  # pitched and offset camera
+        world_cam = p.matrix() @ b_c
+        ned_from_world = se3_matrix(b_c[:3, :3], np.zeros(3))
+        assert world_cam == pytest.approx(ned_from_world @ se3_matrix(r_cam, np.array([0.0, 0.0, 1.0])), abs=1e-12)
+
+    def test_unknown_frame_is_refused(self) -> None:
+        with pytest.raises(FrameError, match="unknown pose frame"):
+            pose_to_ned(np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]), "ecef")
+
+
+def quat_from_axis(axis: np.ndarray, angle_rad: float) -> np.ndarray:
+    return np.concatenate([[math.cos(angle_rad / 2)], math.sin(angle_rad / 2) * axis / np.linalg.norm(axis)])
