@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import sys
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -16,10 +18,15 @@ from common.cli import main
 from common.config import TransportConfig
 from common.messages import MAP, PROPOSALS, STATUS, Header, LocalMap, Message, Proposals, Status
 from common.net import wait_until
+from common.realsense import Intrinsics, write_recording
 from common.transport import Transport
+from common.tum import write_tum
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # sibling helper module, by path
 from onboard_fixtures import free_port, record_corridor  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "common"))
+from rosbag_fixtures import enu_yaw_quat, write_bag  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -198,3 +205,246 @@ def test_local_runs_the_networks_in_process(log_dir: Path, tmp_path: Path, capsy
     p = np.load(out / "proposals" / f"{n:06d}.npz")
     assert p["waypoints_rc"].shape[0] == p["scores"].shape[0] >= 1 and int(p["map_seq"]) == n
     assert len(list((out / "pictures").glob("*.png"))) == n // 8
+
+
+# --------------------------------------------------------------------------- recordings as people record them
+
+WALL_NORTH_M = 2.3  # a wall across the corridor, 2.3 m north of the start
+SPEED_M_S = 0.5  # flying north towards it, level, 1 m up (the flight height)
+
+
+def wall_intrinsics(width: int, height: int) -> Intrinsics:
+    f = width / 2 / math.tan(math.radians(43.5))  # ~87 deg horizontal, as a D435 in every mode
+    return Intrinsics(width, height, f, f, (width - 1) / 2, (height - 1) / 2, 0.001)
+
+
+def wall_frames(intr: Intrinsics, fps: float, n: int, t0_ns: int = 5_000_000_000) -> list[tuple[int, np.ndarray]]:
+    out = []
+    for k in range(n):
+        stamp = t0_ns + int(round(k * 1e9 / fps))
+        north = SPEED_M_S * (stamp - t0_ns) * 1e-9
+        out.append((stamp, np.full((intr.height_px, intr.width_px), round((WALL_NORTH_M - north) * 1000), np.uint16)))
+    return out
+
+
+def pose_stamps(first_ns: int, last_ns: int, rate_hz: float, offset_s: float) -> np.ndarray:
+    """Poses at rate_hz covering the frames from first to last, their clock offset_s from the frames'."""
+    period = 1e9 / rate_hz
+    k = np.arange(-1, int((last_ns - first_ns) / period) + 3)
+    return (first_ns + int(offset_s * 1e9) + k * period).astype(np.int64)
+
+
+def north_at(stamps_ns: np.ndarray, t0_ns: int) -> np.ndarray:
+    return SPEED_M_S * (stamps_ns - t0_ns) * 1e-9
+
+
+def write_wall_tum(path: Path, stamps: np.ndarray, t0_ns: int) -> None:
+    n = north_at(stamps, t0_ns)
+    write_tum(
+        path, stamps, np.stack([n, np.zeros_like(n), np.full_like(n, -1.0)], 1), np.tile([1.0, 0, 0, 0], (len(n), 1))
+    )
+
+
+def check_wall(out: Path) -> None:
+    """The mosaic holds the wall once, where it is: every occupied cell within a cell of 2.3 m north."""
+    m = np.load(out / "mosaic.npz")
+    rows, _ = np.nonzero(m["occupied"])
+    north = float(m["origin_ne_m"][0]) + (rows + 0.5) * float(m["resolution_m"])
+    assert len(rows) > 40, len(rows)
+    assert np.all(np.abs(north - WALL_NORTH_M) <= 0.05 + 1e-9), (north.min(), north.max())
+    assert (out / "mosaic.png").stat().st_size > 1000
+
+
+def replay_summary(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, dict[str, Any], str]:
+    rc = main(argv)
+    out = Path(argv[argv.index("--out") + 1])
+    text = capsys.readouterr()
+    return rc, json.loads((out / "summary.json").read_text()), text.out + text.err
+
+
+@pytest.mark.parametrize(("width", "height"), [(424, 240), (640, 480), (848, 480), (1280, 720)])
+def test_any_realsense_resolution_maps_every_frame(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], width: int, height: int
+) -> None:
+    intr = wall_intrinsics(width, height)
+    fr = wall_frames(intr, 30, 8)
+    (tmp_path / "rec").mkdir()
+    write_recording(tmp_path / "rec" / "log.db3", fr, intr)  # the camera size config stays 848 x 480
+    write_wall_tum(tmp_path / "rec" / "log.tum", pose_stamps(fr[0][0], fr[-1][0], 30, 0.002), fr[0][0])
+    out = tmp_path / "out"
+    rc, s, text = replay_summary(["replay", str(tmp_path / "rec" / "log.db3"), "--out", str(out), "--no-send"], capsys)
+    assert rc == 0 and s["counters"]["frames_mapped"] == 8 and "frames_wrong_size" not in s["counters"]
+    assert s["resolutions"] == {f"{width}x{height}": 8} and s["notes"] == [] and "note" not in text
+    check_wall(out)
+
+
+@pytest.mark.parametrize(("rate_hz", "offset_s"), [(10.0, 0.004), (15.0, 0.001), (30.0, -0.003), (200.0, 0.0007)])
+def test_pose_files_at_any_rate_map_every_frame_with_at_most_a_rate_note(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], rate_hz: float, offset_s: float
+) -> None:
+    intr = wall_intrinsics(640, 480)
+    fr = wall_frames(intr, 15, 12)
+    for d in ("rec", "poses"):
+        (tmp_path / d).mkdir()
+    write_recording(tmp_path / "rec" / "log.db3", fr, intr)
+    write_wall_tum(tmp_path / "poses" / "p.tum", pose_stamps(fr[0][0], fr[-1][0], rate_hz, offset_s), fr[0][0])
+    out = tmp_path / "out"
+    argv = [
+        "replay",
+        str(tmp_path / "rec" / "log.db3"),
+        "--poses",
+        str(tmp_path / "poses" / "p.tum"),
+        "--out",
+        str(out),
+    ]
+    rc, s, text = replay_summary([*argv, "--no-send"], capsys)
+    assert rc == 0 and s["counters"]["frames_mapped"] == 12, s
+    assert s["pose_rate_hz"] == pytest.approx(rate_hz, rel=1e-3)
+    assert s["pose_max_gap_s"] == pytest.approx(2 / rate_hz, rel=1e-3) and s["pose_gap_from"] == "pose rate"
+    if rate_hz < 15:
+        assert len(s["notes"]) == 1 and s["notes"][0].startswith(f"poses ({rate_hz:.1f} Hz) are slower")
+    else:
+        assert s["notes"] == []
+    check_wall(out)
+
+
+def test_a_gap_set_too_small_names_the_gap_that_maps(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    intr = wall_intrinsics(640, 480)
+    fr = wall_frames(intr, 15, 12)
+    for d in ("rec", "poses"):
+        (tmp_path / d).mkdir()
+    write_recording(tmp_path / "rec" / "log.db3", fr, intr)
+    write_wall_tum(tmp_path / "poses" / "p.tum", np.asarray([s + 3_000_000 for s, _ in fr]), fr[0][0])  # per frame
+    argv = ["replay", str(tmp_path / "rec" / "log.db3"), "--poses", str(tmp_path / "poses" / "p.tum"), "--no-send"]
+    rc, s, text = replay_summary([*argv, "--out", str(tmp_path / "o"), "--set", "map.pose_max_gap_s=0.02"], capsys)
+    assert rc == 2 and "frames_mapped" not in s["counters"]
+    err = [ln for ln in text.splitlines() if ln.startswith("forkpath replay: error:")]
+    assert len(err) == 1
+    assert (
+        "0 of 12 frames mapped: 12 of 12 frames had no pose within 0.02 s (tum:p.tum 15.0 Hz, 0.003 s offset" in err[0]
+    )
+    assert err[0].endswith("use --set map.pose_max_gap_s=0.1"), err
+    rc, s, _ = replay_summary([*argv, "--out", str(tmp_path / "o2"), "--set", "map.pose_max_gap_s=0.1"], capsys)
+    assert rc == 0 and s["counters"]["frames_mapped"] == 12
+
+
+def enu_odometry(stamps: np.ndarray, t0_ns: int) -> list[tuple[int, tuple[float, ...], tuple[float, ...]]]:
+    """The same flight as ROS odometry: x east, y north, z up, FLU body facing north (ENU yaw +90 deg)."""
+    q = enu_yaw_quat(math.pi / 2)
+    return [(int(s), (0.0, float(n), 1.0), q) for s, n in zip(stamps, north_at(stamps, t0_ns), strict=True)]
+
+
+@pytest.mark.parametrize(
+    ("storage", "name", "encoding", "pose_type", "topic", "extra"),
+    [
+        ("sqlite3", "ros2", "16UC1", "nav_msgs/msg/Odometry", "/odom", []),
+        ("mcap", "ros2mcap", "32FC1", "geometry_msgs/msg/PoseStamped", "/vio/pose", []),
+        (
+            "ros1",
+            "ros1.bag",
+            "16UC1",
+            "tf2_msgs/msg/TFMessage",
+            "/tf",
+            ["--world-frame", "odom", "--body-frame", "base_link"],
+        ),
+    ],
+)
+def test_ros_bags_with_depth_and_poses_replay(
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    storage: str,
+    name: str,
+    encoding: str,
+    pose_type: str,
+    topic: str,
+    extra: list[str],
+) -> None:
+    intr = wall_intrinsics(640, 480)
+    fr = wall_frames(intr, 30, 10)
+    (tmp_path / "bags").mkdir()
+    poses = enu_odometry(pose_stamps(fr[0][0], fr[-1][0], 100, 0.0), fr[0][0])
+    bag = write_bag(
+        tmp_path / "bags" / name,
+        fr,
+        intr,
+        poses,
+        encoding=encoding,
+        pose_type=pose_type,
+        pose_topic=topic,
+        storage=storage,
+    )
+    assert main(["replay", str(bag), "--list-topics"]) == 0
+    listed = capsys.readouterr().out
+    assert (
+        f"{topic}  {pose_type}" in listed
+        and "/camera/depth/image_rect_raw  sensor_msgs/msg/Image  (10 messages)" in listed
+    )
+    out = tmp_path / "out"
+    rc, s, _ = replay_summary(["replay", str(bag), "--out", str(out), "--no-send", *extra], capsys)
+    assert rc == 0 and s["log_kind"] == "rosbag" and s["pose_frame"] == "enu", s
+    assert s["counters"]["frames_read"] == 10 and s["counters"]["frames_mapped"] == 10
+    check_wall(out)  # ENU north is NED north: the wall is where the flight put it
+
+
+def test_a_bag_without_poses_needs_a_pose_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    intr = wall_intrinsics(424, 240)
+    fr = wall_frames(intr, 30, 4)
+    (tmp_path / "bags").mkdir()
+    bag = write_bag(tmp_path / "bags" / "depth_only", fr, intr, [])
+    assert main(["replay", str(bag), "--out", str(tmp_path / "o"), "--no-send"]) == 2
+    assert "no pose topic in this bag" in capsys.readouterr().err
+    (tmp_path / "poses").mkdir()
+    write_wall_tum(tmp_path / "poses" / "p.tum", pose_stamps(fr[0][0], fr[-1][0], 30, 0.0), fr[0][0])
+    argv = [
+        "replay",
+        str(bag),
+        "--poses",
+        str(tmp_path / "poses" / "p.tum"),
+        "--out",
+        str(tmp_path / "o2"),
+        "--no-send",
+    ]
+    rc, s, _ = replay_summary(argv, capsys)
+    assert rc == 0 and s["counters"]["frames_mapped"] == 4
+
+
+def test_euroc_and_kitti_pose_files_in_their_own_frames(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    intr = wall_intrinsics(640, 480)
+    fr = wall_frames(intr, 30, 10)
+    for d in ("rec", "euroc", "kitti"):
+        (tmp_path / d).mkdir()
+    write_recording(tmp_path / "rec" / "log.db3", fr, intr)
+    stamps = pose_stamps(fr[0][0], fr[-1][0], 200, 0.0)
+    north = north_at(stamps, fr[0][0])
+    q = enu_yaw_quat(math.pi / 2)  # EuRoC: z-up world, FLU body (here facing north)
+    rows = [f"{s},0.0,{n:.9f},1.0,{q[0]:.12f},{q[1]},{q[2]},{q[3]:.12f}" for s, n in zip(stamps, north, strict=True)]
+    (tmp_path / "euroc" / "data.csv").write_text("#timestamp [ns],x,y,z,qw,qx,qy,qz\n" + "\n".join(rows) + "\n")
+    # KITTI: the camera's optical frame in the first camera's; 1 m up is optical -y, forward optical +z
+    kitti = [f"{s * 1e-9:.9f} 1 0 0 0 0 1 0 -1.0 0 0 1 {n:.9f}" for s, n in zip(stamps, north, strict=True)]
+    (tmp_path / "kitti" / "poses.txt").write_text("\n".join(kitti) + "\n")
+    for fmt, path, frame in (("euroc", "euroc/data.csv", "enu"), ("kitti", "kitti/poses.txt", "optical")):
+        out = tmp_path / f"out_{fmt}"
+        argv = ["replay", str(tmp_path / "rec" / "log.db3"), "--poses", str(tmp_path / path), "--out", str(out)]
+        rc, s, _ = replay_summary([*argv, "--no-send"], capsys)
+        assert rc == 0 and s["pose_frame"] == frame and s["counters"]["frames_mapped"] == 10, s
+        check_wall(out)
+    # the same EuRoC file read as NED puts the drone 1 m under the floor: nothing at flight height, a clear exit
+    argv = ["replay", str(tmp_path / "rec" / "log.db3"), "--poses", str(tmp_path / "euroc/data.csv"), "--no-send"]
+    rc, s, _ = replay_summary([*argv, "--out", str(tmp_path / "wrong"), "--pose-frame", "ned"], capsys)
+    assert s["pose_frame"] == "ned" and not s["mosaic"].get("cells_occupied")
+
+
+def test_a_realsense_ros1_bag_plays_through_pyrealsense2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bag = Path(__file__).resolve().parents[1] / "common" / "data" / "realsense_v255.bag"
+    (tmp_path / "poses").mkdir()
+    stamps = np.arange(0.9e9, 1.3e9, 1e7).astype(np.int64)
+    write_tum(
+        tmp_path / "poses" / "p.tum",
+        stamps,
+        np.tile([0, 0, -1.0], (len(stamps), 1)),
+        np.tile([1.0, 0, 0, 0], (len(stamps), 1)),
+    )
+    argv = ["replay", str(bag), "--poses", str(tmp_path / "poses" / "p.tum"), "--out", str(tmp_path / "o"), "--no-send"]
+    rc, s, _ = replay_summary(argv, capsys)
+    assert s["log_kind"] == "realsense" and s["depth_source"] == "playback" and s["resolutions"] == {"64x48": 5}
+    assert rc == 0 and s["counters"]["frames_read"] == 5 and s["counters"]["frames_mapped"] >= 1
