@@ -12,12 +12,15 @@ import pytest
 from common.config import CameraConfig
 from common.messages import SIM_DEPTH, DepthFrame, Header
 from common.net import wait_until
+from common.realsense import Intrinsics
 from onboard.depth_sources import (
+    BagDepthSource,
     DepthSample,
     DepthSourceError,
     LiveDepthSource,
     PlaybackDepthSource,
     ZenohDepthSource,
+    frame_fits,
 )
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # sibling helper module, by path
@@ -117,3 +120,19 @@ def test_no_camera_is_a_clear_error() -> None:
     # the real SDK with no device attached (CI, this machine): a typed error, not a crash
     with pytest.raises(DepthSourceError, match="RealSense"):
         LiveDepthSource(CameraConfig(serial="000000000000"))
+
+
+def test_bag_depth_source_reads_a_ros2_bag_and_counts_what_it_skips(tmp_path: Path) -> None:
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "common"))
+    from rosbag_fixtures import write_bag
+
+    intr = Intrinsics(424, 240, 220.0, 220.0, 211.5, 119.5, 0.001)
+    frames = [(1_000_000_000 + k * 33_333_333, np.full((240, 424), 1500 + k, np.uint16)) for k in range(3)]
+    bag = write_bag(tmp_path / "bag", frames, intr, [], raw_images=None)
+    with BagDepthSource(bag) as src:
+        got = list(src)
+        assert src.finished and src.counters["frames_read"] == 3 and src.frames_expected == 3
+    assert [s.stamp_ns for s in got] == [s for s, _ in frames] and got[2].depth[0, 0] == 1502
+    assert got[0].intrinsics == intr and all(frame_fits(s) for s in got)
+    with pytest.raises(DepthSourceError, match="no depth image topic"):
+        BagDepthSource(write_bag(tmp_path / "empty", [], intr, []))

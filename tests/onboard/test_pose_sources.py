@@ -13,8 +13,16 @@ import pytest
 from common.frames import PoseNED, quat_from_euler
 from common.messages import MAP, POSE, Header, VehicleState
 from common.net import wait_until
+from common.realsense import Intrinsics
 from onboard.pose_buffer import PoseBuffer
-from onboard.pose_sources import MavsdkPoseSource, PoseSourceError, TumPoseSource, ZenohPoseSource
+from onboard.pose_sources import (
+    BagPoseSource,
+    FilePoseSource,
+    MavsdkPoseSource,
+    PoseSourceError,
+    TumPoseSource,
+    ZenohPoseSource,
+)
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # sibling helper module, by path
 from onboard_fixtures import FakeAutopilot, free_port, loopback_pair  # noqa: E402
@@ -104,3 +112,24 @@ def test_mavsdk_no_autopilot_reports_an_error() -> None:
     assert wait_until(lambda: bool(src.error), 15.0)
     src.close()
     assert "no autopilot" in src.error and src.counters["pose_source_errors"] == 1
+
+
+def test_file_and_bag_pose_sources_deliver_ned(tmp_path: Path) -> None:
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "common"))
+    from rosbag_fixtures import enu_yaw_quat, write_bag
+
+    # ROS odometry 1 m east, 2 m north, 3 m up, facing north, at 50 Hz
+    poses = [(1_000_000_000 + k * 20_000_000, (1.0, 2.0, 3.0), enu_yaw_quat(math.pi / 2)) for k in range(5)]
+    intr = Intrinsics(8, 6, 5.0, 5.0, 3.5, 2.5)
+    bag = write_bag(tmp_path / "bag", [(1_000_000_000, np.full((6, 8), 1000, np.uint16))], intr, poses)
+    src = BagPoseSource(bag, "/odom")
+    got: list[tuple[int, PoseNED]] = []
+    src.start(lambda t, p: got.append((t, p)))
+    assert src.rate_hz == pytest.approx(50.0) and src.frame == "enu" and len(got) == 5
+    assert got[0][1].position == pytest.approx([2.0, 1.0, -3.0]) and got[0][1].yaw_rad == pytest.approx(0.0, abs=1e-9)
+    csv = tmp_path / "data.csv"
+    csv.write_text("".join(f"{t},1.0,2.0,3.0,{q[0]},{q[1]},{q[2]},{q[3]}\n" for t, _, q in poses))
+    f = FilePoseSource(csv, frame="enu")
+    assert f.format == "euroc" and f.poses == got
+    with pytest.raises(PoseSourceError, match="no topic /nope"):
+        BagPoseSource(bag, "/nope")
