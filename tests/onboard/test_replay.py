@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # sibling helper modul
 from onboard_fixtures import free_port, record_corridor  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "common"))
-from rosbag_fixtures import enu_yaw_quat, write_bag  # noqa: E402
+from rosbag_fixtures import enu_yaw_quat, image_msg, write_bag  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -448,3 +448,36 @@ def test_a_realsense_ros1_bag_plays_through_pyrealsense2(tmp_path: Path, capsys:
     rc, s, _ = replay_summary(argv, capsys)
     assert s["log_kind"] == "realsense" and s["depth_source"] == "playback" and s["resolutions"] == {"64x48": 5}
     assert rc == 0 and s["counters"]["frames_read"] == 5 and s["counters"]["frames_mapped"] >= 1
+
+
+@pytest.mark.parametrize("case", ["rgb8", "covered", "info_elsewhere"])
+def test_every_zero_frame_outcome_exits_non_zero_with_its_reason(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], case: str
+) -> None:
+    intr = wall_intrinsics(424, 240)
+    fr = wall_frames(intr, 30, 4)
+    poses = enu_odometry(pose_stamps(fr[0][0], fr[-1][0], 100, 0.0), fr[0][0])
+    (tmp_path / "bags").mkdir()
+    raws = None
+    if case == "covered":  # lens covered: no valid depth anywhere
+        fr = [(s, np.zeros_like(d)) for s, d in fr]
+    if case == "rgb8":
+        from rosbags.typesys import Stores, get_typestore
+
+        ts = get_typestore(Stores.ROS2_HUMBLE)
+        msgs = [image_msg(ts, s, d, "16UC1") for s, d in fr]
+        for m in msgs:
+            m.encoding = "rgb8"
+        raws = [bytes(ts.serialize_cdr(m, "sensor_msgs/msg/Image")) for m in msgs]
+    # info_elsewhere: 424 x 240 images under the camera info of a 640 x 480 mode
+    info = intr if case != "info_elsewhere" else wall_intrinsics(640, 480)
+    bag = write_bag(tmp_path / "bags" / case, fr, info, poses, raw_images=raws)
+    rc, s, text = replay_summary(["replay", str(bag), "--out", str(tmp_path / "o"), "--no-send"], capsys)
+    err = [ln for ln in text.splitlines() if ln.startswith("forkpath replay: error:")]
+    assert rc == 2 and len(err) == 1, text
+    expected = {
+        "rgb8": "4 depth images could not be decoded (depth encoding 'rgb8' is not one of 16UC1, mono16, 32FC1)",
+        "covered": "4 frames gave the mapper nothing to use (too few valid depth pixels",
+        "info_elsewhere": "4 depth images differ in size from their camera info",
+    }[case]
+    assert expected in err[0], err
