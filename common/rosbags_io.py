@@ -9,6 +9,7 @@ Reads what realsense-ros and a VIO node record: ROS 2 bags (a folder with metada
 - `BagDepthReader(path, image_topic, info_topic)`: `sensor_msgs/Image` depth (16UC1 / mono16 in mm,
   32FC1 in metres) with the intrinsics of the newest `sensor_msgs/CameraInfo`, as (stamp_ns, uint16 mm,
   Intrinsics), stamps from the image header.
+- `static_transforms(path)` / `chain(...)`: the camera mounting from `/tf_static` (body -> depth optical frame).
 - `read_bag_poses(path, topic, world_frame, body_frame)`: poses from `nav_msgs/Odometry`,
   `geometry_msgs/PoseStamped`, `PoseWithCovarianceStamped`, `TransformStamped` or `tf2_msgs/TFMessage`
   (one parent -> child edge), in the bag's own frame (ROS: ENU world, FLU body; see frames.pose_to_ned).
@@ -30,6 +31,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from common.frames import quat_to_matrix, se3_inverse, se3_matrix
 from common.realsense import Intrinsics
 
 BAG_SUFFIXES = (".bag", ".db3", ".mcap")
@@ -376,3 +378,66 @@ def read_bag_poses(path: str | Path, topic: str, world_frame: str = "", body_fra
         out.append((stamp, p, q / norm))
     out.sort(key=lambda r: r[0])
     return BagPoses(topic, frames[0], frames[1], out, counters)
+
+
+# --------------------------------------------------------------------------- static transforms (camera mounting)
+
+
+def static_transforms(path: str | Path) -> dict[tuple[str, str], NDArray[np.float64]]:
+    """(parent, child) -> 4x4 parent_from_child of every transform on /tf_static (the newest of each)."""
+    reader = _reader(Path(path))
+    out: dict[tuple[str, str], NDArray[np.float64]] = {}
+    try:
+        conns = [c for c in reader.connections if c.topic == "/tf_static" and c.msgtype == POSE_TYPES[4]]
+        for conn, _t, raw in reader.messages(connections=conns):
+            if len(raw) > MAX_MESSAGE_BYTES:
+                continue
+            try:
+                rows = _pose_rows(reader.deserialize(raw, conn.msgtype), conn.msgtype)
+                for _stamp, pos, rot, parent, child in rows:
+                    p = np.array([float(pos.x), float(pos.y), float(pos.z)])
+                    q = np.array([float(rot.w), float(rot.x), float(rot.y), float(rot.z)])
+                    if np.all(np.isfinite(p)) and 0.9 < float(np.linalg.norm(q)) < 1.1:
+                        out[(_frame(parent), _frame(child))] = se3_matrix(quat_to_matrix(q), p)
+            except Exception:  # a malformed /tf_static message: the mounting falls back to the config
+                continue
+    finally:
+        reader.close()
+    return out
+
+
+def chain(
+    transforms: dict[tuple[str, str], NDArray[np.float64]], parent: str, child: str
+) -> NDArray[np.float64] | None:
+    """parent_from_child through the static tree (edges walked either way), or None if they are not connected."""
+    parent, child = _frame(parent), _frame(child)
+    edges: dict[str, list[tuple[str, NDArray[np.float64]]]] = {}
+    for (a, b), t in transforms.items():
+        edges.setdefault(a, []).append((b, t))
+        edges.setdefault(b, []).append((a, se3_inverse(t)))
+    best: dict[str, NDArray[np.float64]] = {parent: np.eye(4)}
+    todo = [parent]
+    while todo:
+        frame = todo.pop()
+        for nxt, t in edges.get(frame, []):
+            if nxt not in best:
+                best[nxt] = best[frame] @ t
+                todo.append(nxt)
+    return best.get(child)
+
+
+def image_frame_id(path: str | Path, topic: str) -> str:
+    """header.frame_id of the first decodable image on topic ('' if none)."""
+    reader = _reader(Path(path))
+    try:
+        conns = [c for c in reader.connections if c.topic == topic]
+        for conn, _t, raw in reader.messages(connections=conns):
+            if len(raw) > MAX_MESSAGE_BYTES:
+                continue
+            try:
+                return _frame(str(reader.deserialize(raw, conn.msgtype).header.frame_id))
+            except Exception:
+                continue
+    finally:
+        reader.close()
+    return ""

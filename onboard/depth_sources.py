@@ -153,6 +153,10 @@ class BagDepthSource(DepthSource):
     def frames_expected(self) -> int:
         return self._reader.frames_expected
 
+    @property
+    def image_topic(self) -> str:
+        return self._reader.image_topic
+
     def read(self, timeout_s: float = 1.0) -> DepthSample | None:
         if self.finished:
             return None

@@ -451,6 +451,29 @@ def open_sources(
     return source, pose_source
 
 
+def bag_extrinsics(inputs: Inputs, pose_source: PoseSource, source: DepthSource) -> tuple[np.ndarray, str] | None:
+    """body_from_camera from the bag's /tf_static: the pose's body frame (FLU) to the depth images' frame, or
+    None when the bag does not connect them (then camera.pitch_rad says how the camera is mounted)."""
+    if not (isinstance(pose_source, BagPoseSource) and isinstance(source, BagDepthSource)):
+        return None
+    body = pose_source.frames[1]
+    if not body or pose_source.frame != "enu":
+        return None
+    from common.frames import R_FLU_FROM_FRD
+    from common.rosbags_io import BagError, chain, image_frame_id, static_transforms
+
+    try:
+        image_frame = image_frame_id(inputs.log, source.image_topic)
+        t = chain(static_transforms(inputs.log), body, image_frame) if image_frame else None
+    except BagError:
+        return None
+    if t is None:
+        return None
+    frd_from_flu = np.eye(4)
+    frd_from_flu[:3, :3] = R_FLU_FROM_FRD.T
+    return frd_from_flu @ t, f"/tf_static {body} -> {image_frame}"
+
+
 def explain(
     result: ReplayResult, buffer: PoseBuffer, pose_source: PoseSource, source: DepthSource, cfg: Config
 ) -> list[str]:
@@ -526,7 +549,11 @@ def run(args: argparse.Namespace) -> int:
     input_paths = [log_path] + ([inputs.poses] if inputs.poses else []) + ([inputs.meta] if inputs.meta else [])
     _check_out_dir(out_dir, input_paths)
     b_from_c = camera_extrinsics(cfg, inputs.meta)
+    extrinsics_from = "meta.json" if inputs.meta else "camera.pitch_rad"
     source, pose_source = open_sources(args, cfg, inputs, b_from_c)
+    from_bag = bag_extrinsics(inputs, pose_source, source)
+    if from_bag is not None:
+        b_from_c, extrinsics_from = from_bag
     buffer = PoseBuffer.from_config(cfg.map, capacity=max(len(pose_source.stamps_ns()), 1))  # all of a file
     pose_source.start(buffer.add)
     transport = None
@@ -575,6 +602,7 @@ def run(args: argparse.Namespace) -> int:
         "poses": str(inputs.poses) if inputs.poses else f"{log_path} {inputs.pose_topic}",
         "pose_source": pose_source.name,
         "pose_frame": pose_source.frame,
+        "camera_extrinsics_from": extrinsics_from,
         "pose_rate_hz": round(buffer.rate_hz, 3),
         "pose_max_gap_s": round(buffer.max_gap_s, 6),
         "pose_gap_from": "pose rate" if buffer.auto_gap else "map.pose_max_gap_s",

@@ -116,6 +116,7 @@ def write_bag(
     pose_topic: str = "/odom",
     storage: str = "sqlite3",
     raw_images: list[bytes] | None = None,
+    static_tf: list[tuple[str, str, Sequence[float], Sequence[float]]] | None = None,
 ) -> Path:
     """A bag at `path`: a ROS 2 folder (storage 'sqlite3' or 'mcap') or a ROS 1 file (storage 'ros1').
 
@@ -128,9 +129,24 @@ def write_bag(
         items.append((stamp + 1, "image", raw_images[k] if raw_images else image_msg(ts, stamp, depth, encoding, ros1)))
     for stamp, xyz, q in poses:
         items.append((stamp, "pose", pose_msgs(ts, pose_type, stamp, xyz, q, ros1)))
-    items.sort(key=lambda i: i[0])
     types = {"info": "sensor_msgs/msg/CameraInfo", "image": "sensor_msgs/msg/Image", "pose": pose_type}
     topics = {"info": INFO, "image": DEPTH, "pose": pose_topic}
+    if static_tf:  # the camera mounting, latched once at the start as realsense-ros publishes it
+        t = ts.types
+        tfs = [
+            t["geometry_msgs/msg/TransformStamped"](
+                header=_header(ts, frames[0][0], parent, ros1),
+                child_frame_id=child,
+                transform=t["geometry_msgs/msg/Transform"](
+                    translation=t["geometry_msgs/msg/Vector3"](x=xyz[0], y=xyz[1], z=xyz[2]),
+                    rotation=t["geometry_msgs/msg/Quaternion"](x=q[1], y=q[2], z=q[3], w=q[0]),
+                ),
+            )
+            for parent, child, xyz, q in static_tf
+        ]
+        items.append((0, "static", t["tf2_msgs/msg/TFMessage"](transforms=tfs)))
+        types["static"], topics["static"] = "tf2_msgs/msg/TFMessage", "/tf_static"
+    items.sort(key=lambda i: i[0])
     if ros1:
         from rosbags.rosbag1 import Writer as Writer1
 

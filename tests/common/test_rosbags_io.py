@@ -19,6 +19,7 @@ from common.rosbags_io import (
     BagDepthReader,
     BagError,
     bag_path,
+    chain,
     choose_depth_topics,
     choose_pose_topic,
     decode_depth_image,
@@ -191,3 +192,16 @@ def test_fuzz_image_payloads(raw: bytes, cut: int, flip: int) -> None:
         except BagError:
             continue
         assert depth.shape == (msg.height, msg.width)
+
+
+def test_static_chain_walks_the_tree_both_ways() -> None:
+    a_b = np.eye(4)
+    a_b[:3, 3] = [1.0, 0.0, 0.0]
+    b_c = np.eye(4)
+    b_c[:3, :3] = [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]
+    tree = {("a", "b"): a_b, ("b", "c"): b_c, ("x", "y"): np.eye(4)}
+    a_c = chain(tree, "a", "/c")
+    assert a_c is not None and np.allclose(a_c, a_b @ b_c)
+    c_a = chain(tree, "c", "a")
+    assert c_a is not None and np.allclose(c_a @ a_c, np.eye(4))
+    assert chain(tree, "a", "y") is None

@@ -218,11 +218,14 @@ def wall_intrinsics(width: int, height: int) -> Intrinsics:
     return Intrinsics(width, height, f, f, (width - 1) / 2, (height - 1) / 2, 0.001)
 
 
-def wall_frames(intr: Intrinsics, fps: float, n: int, t0_ns: int = 5_000_000_000) -> list[tuple[int, np.ndarray]]:
+def wall_frames(
+    intr: Intrinsics, fps: float, n: int, t0_ns: int = 5_000_000_000, camera_ahead_m: float = 0.0
+) -> list[tuple[int, np.ndarray]]:
+    """Depth of the wall seen by a level camera camera_ahead_m in front of the flying body."""
     out = []
     for k in range(n):
         stamp = t0_ns + int(round(k * 1e9 / fps))
-        north = SPEED_M_S * (stamp - t0_ns) * 1e-9
+        north = SPEED_M_S * (stamp - t0_ns) * 1e-9 + camera_ahead_m
         out.append((stamp, np.full((intr.height_px, intr.width_px), round((WALL_NORTH_M - north) * 1000), np.uint16)))
     return out
 
@@ -245,13 +248,13 @@ def write_wall_tum(path: Path, stamps: np.ndarray, t0_ns: int) -> None:
     )
 
 
-def check_wall(out: Path) -> None:
+def check_wall(out: Path, wall_north_m: float = WALL_NORTH_M) -> None:
     """The mosaic holds the wall once, where it is: every occupied cell within a cell of 2.3 m north."""
     m = np.load(out / "mosaic.npz")
     rows, _ = np.nonzero(m["occupied"])
     north = float(m["origin_ne_m"][0]) + (rows + 0.5) * float(m["resolution_m"])
     assert len(rows) > 40, len(rows)
-    assert np.all(np.abs(north - WALL_NORTH_M) <= 0.05 + 1e-9), (north.min(), north.max())
+    assert np.all(np.abs(north - wall_north_m) <= 0.05 + 1e-9), (north.min(), north.max())
     assert (out / "mosaic.png").stat().st_size > 1000
 
 
@@ -481,3 +484,27 @@ def test_every_zero_frame_outcome_exits_non_zero_with_its_reason(
         "info_elsewhere": "4 depth images differ in size from their camera info",
     }[case]
     assert expected in err[0], err
+
+
+def test_the_camera_mounting_comes_from_tf_static(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """realsense-ros' tree: base_link -> camera_link (10 cm ahead) -> camera_depth_optical_frame."""
+    q_optical = (0.5, -0.5, 0.5, -0.5)  # (w, x, y, z) of realsense-ros' (x -0.5, y 0.5, z -0.5, w 0.5)
+    from common.frames import quat_to_matrix
+
+    assert quat_to_matrix(np.asarray(q_optical)) @ np.array([0.0, 0.0, 1.0]) == pytest.approx([1.0, 0.0, 0.0])
+    tree = [
+        ("base_link", "camera_link", (0.1, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0)),
+        ("camera_link", "camera_depth_optical_frame", (0.0, 0.0, 0.0), q_optical),
+    ]
+    intr = wall_intrinsics(424, 240)
+    fr = wall_frames(intr, 30, 8, camera_ahead_m=0.1)
+    poses = enu_odometry(pose_stamps(fr[0][0], fr[-1][0], 100, 0.0), fr[0][0])
+    (tmp_path / "bags").mkdir()
+    with_tree = write_bag(tmp_path / "bags" / "tree", fr, intr, poses, static_tf=tree)
+    rc, s, _ = replay_summary(["replay", str(with_tree), "--out", str(tmp_path / "o"), "--no-send"], capsys)
+    assert rc == 0 and s["camera_extrinsics_from"] == "/tf_static base_link -> camera_depth_optical_frame"
+    check_wall(tmp_path / "o")
+    without = write_bag(tmp_path / "bags" / "no_tree", fr, intr, poses)  # the camera taken at the body origin
+    rc, s, _ = replay_summary(["replay", str(without), "--out", str(tmp_path / "o2"), "--no-send"], capsys)
+    assert rc == 0 and s["camera_extrinsics_from"] == "camera.pitch_rad"
+    check_wall(tmp_path / "o2", WALL_NORTH_M - 0.1)
