@@ -116,6 +116,7 @@ class ReplayResult:
     resolutions: Counter[str] = field(default_factory=Counter)  # "WxH" -> frames
     first_rejection: str = ""
     mosaic: Mosaic | None = None
+    heights_m: list[float] = field(default_factory=list)  # -down of each mapped frame's pose
     clock_offset_estimate_s: float | None = None  # reported, never applied: map.camera_clock_offset_s applies one
 
     def summary(self) -> dict[str, Any]:
@@ -303,6 +304,7 @@ def replay(
             continue
         c["frames_mapped"] += 1
         mosaic.add_pose(pose.north_m, pose.east_m)
+        result.heights_m.append(-pose.down_m)
         if mapper.origin_ne_m != merged_origin or c["frames_mapped"] % MOSAIC_EVERY == 0:
             # the world grid rolled (cells fell off its edge) or enough has changed: keep it in the mosaic
             mosaic.merge(*mapper.world_layers())
@@ -513,6 +515,14 @@ def explain(
             f"({result.first_rejection}; map.min_valid_fraction {cfg.map.min_valid_fraction}, "
             f"depth scale from the recording)"
         )
+    occupied = result.mosaic.counters()["cells_occupied"] if result.mosaic is not None else 0
+    if c["frames_mapped"] and not occupied:
+        height = float(np.median(result.heights_m))
+        notes.append(
+            f"no frame saw an obstacle at the flight height: the poses fly {height:.2f} m above their origin, the map "
+            f"is cut at map.flight_height_m = {cfg.map.flight_height_m} m (+-{cfg.map.height_band_m / 2:.2f} m); "
+            f"check --pose-frame (now {pose_source.frame}) and map.flight_height_m"
+        )
     jumps = c["pose_rejected_jump"]
     if jumps:
         notes.append(
@@ -522,21 +532,37 @@ def explain(
     return notes
 
 
-def list_topics_of(log: str) -> int:
-    from common.rosbags_io import BagError, describe_topics, list_topics
+def list_topics_of(args: argparse.Namespace) -> int:
+    """Print the bag's topics, then what replay would take from it (or why it needs a flag)."""
+    from common.rosbags_io import BagError, choose_depth_topics, choose_pose_topic, describe_topics, list_topics
 
     try:
-        topics = list_topics(log)
+        topics = list_topics(args.log)
     except BagError as exc:
         raise UserError(str(exc)) from None
     print(describe_topics(topics))
+    if is_realsense_topics(topics):
+        print("replay: a RealSense recording (played by pyrealsense2); poses from --poses FILE")
+        return 0
+    try:
+        image, info = choose_depth_topics(topics, args.depth_topic, args.camera_info_topic)
+        pose = choose_pose_topic(topics, args.pose_topic) or "none (give --poses FILE)"
+        print(f"replay: depth {image}, camera info {info}, poses {pose}")
+    except BagError as exc:
+        print(f"replay: {exc}")
     return 0
+
+
+def is_realsense_topics(topics: list[TopicInfo]) -> bool:
+    from common.rosbags_io import is_realsense
+
+    return is_realsense(topics)
 
 
 def run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     if args.list_topics:
-        return list_topics_of(args.log)
+        return list_topics_of(args)
     inputs = resolve_inputs(args)
     log_path = inputs.log
     out_dir = (

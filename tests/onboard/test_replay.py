@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # sibling helper modul
 from onboard_fixtures import free_port, record_corridor  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "common"))
-from rosbag_fixtures import enu_yaw_quat, image_msg, write_bag  # noqa: E402
+from rosbag_fixtures import DEPTH, INFO, enu_yaw_quat, image_msg, write_bag  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -382,6 +382,8 @@ def test_ros_bags_with_depth_and_poses_replay(
         f"{topic}  {pose_type}" in listed
         and "/camera/depth/image_rect_raw  sensor_msgs/msg/Image  (10 messages)" in listed
     )
+    chosen = f"replay: depth {DEPTH}, camera info {INFO}, poses {topic}"
+    assert chosen in listed, listed
     out = tmp_path / "out"
     rc, s, _ = replay_summary(["replay", str(bag), "--out", str(out), "--no-send", *extra], capsys)
     assert rc == 0 and s["log_kind"] == "rosbag" and s["pose_frame"] == "enu", s
@@ -435,6 +437,7 @@ def test_euroc_and_kitti_pose_files_in_their_own_frames(tmp_path: Path, capsys: 
     argv = ["replay", str(tmp_path / "rec" / "log.db3"), "--poses", str(tmp_path / "euroc/data.csv"), "--no-send"]
     rc, s, _ = replay_summary([*argv, "--out", str(tmp_path / "wrong"), "--pose-frame", "ned"], capsys)
     assert s["pose_frame"] == "ned" and not s["mosaic"].get("cells_occupied")
+    assert any("the poses fly -1.00 m above their origin" in n and "--pose-frame (now ned)" in n for n in s["notes"])
 
 
 def test_a_realsense_ros1_bag_plays_through_pyrealsense2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
