@@ -534,14 +534,21 @@ def explain(
 
 def list_topics_of(args: argparse.Namespace) -> int:
     """Print the bag's topics, then what replay would take from it (or why it needs a flag)."""
-    from common.rosbags_io import BagError, choose_depth_topics, choose_pose_topic, describe_topics, list_topics
+    from common.rosbags_io import (
+        BagError,
+        choose_depth_topics,
+        choose_pose_topic,
+        describe_topics,
+        is_realsense,
+        list_topics,
+    )
 
     try:
         topics = list_topics(args.log)
     except BagError as exc:
         raise UserError(str(exc)) from None
     print(describe_topics(topics))
-    if is_realsense_topics(topics):
+    if is_realsense(topics):
         print("replay: a RealSense recording (played by pyrealsense2); poses from --poses FILE")
         return 0
     try:
@@ -551,12 +558,6 @@ def list_topics_of(args: argparse.Namespace) -> int:
     except BagError as exc:
         print(f"replay: {exc}")
     return 0
-
-
-def is_realsense_topics(topics: list[TopicInfo]) -> bool:
-    from common.rosbags_io import is_realsense
-
-    return is_realsense(topics)
 
 
 def run(args: argparse.Namespace) -> int:
