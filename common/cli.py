@@ -37,6 +37,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     ),
     "train": ("groundstation.training.train", "train TPNet or TSNet"),
     "propose": ("groundstation.evaluation.propose", "batch inference: grids .npz in, k waypoint lists .npz out"),
+    "export": ("groundstation.flight.export", "export TPNet + TSNet to ONNX and OpenVINO IR (the planner's cache)"),
     "eval": ("groundstation.evaluation.evaluate", "quality metrics on the synthetic test split and the real maps"),
     "bench": ("groundstation.evaluation.bench", "benchmarks: planners vs OMPL, mapping cost, latency"),
 }

@@ -127,6 +127,7 @@ class PilotConfig:
 
 
 WAYPOINT_MODES = ("tsnet", "checked", "geodesic")  # planner.waypoints: see groundstation.flight.planner.Planner
+PLANNER_BACKENDS = ("auto", "openvino", "torch")  # planner.backend: see groundstation.models.runtime
 TRAIN_DEVICES = ("cpu", "cuda", "auto")  # train.device: see groundstation.training.train.resolve_device
 TSNET_TARGETS = ("labeller", "geodesic")  # train.tsnet_targets: see groundstation.training.train.tsnet_inputs
 
@@ -134,14 +135,21 @@ TSNET_TARGETS = ("labeller", "geodesic")  # train.tsnet_targets: see groundstati
 @dataclass
 class PlannerConfig:
     weights: str = opt("", "TPNet+TSNet checkpoint; empty = the shipped weights")
-    device: str = opt("cpu", "torch device for inference")
+    device: str = opt("cpu", "torch device for inference ('cuda' needs backend torch or auto)")
+    backend: str = opt(
+        "auto",
+        "'openvino' (exported copies of the checkpoints, cached beside them; faster on a CPU), 'torch' (the "
+        "reference; CUDA) or 'auto' (openvino on the CPU, torch otherwise)",
+    )
     threads: int = opt(
-        1, "torch CPU threads; keep 1 on a machine whose cores other nodes share (threads then wait on each other)"
+        1,
+        "inference intra-op threads (OpenVINO's, unpinned; torch's for backend torch); 1 keeps the latency flat "
+        "when other nodes share the cores (docs/results.md, threads)",
     )
     waypoints: str = opt(
-        "tsnet",
-        "'tsnet' (the paper's network), 'checked' (TSNet's; colliding ones replaced by 'geodesic') or 'geodesic' "
-        "(shortest path inside each proposal)",
+        "checked",
+        "'checked' (TSNet's; those within the drone radius of an obstacle replaced by 'geodesic'), 'geodesic' "
+        "(shortest path inside each proposal) or 'tsnet' (the paper's network alone; may cut corners)",
     )
     policy: str = opt("explore", "'explore' (prefer unknown, avoid track) or 'route' (follow operator route)")
     stale_map_s: float = opt(0.5, "maps older than this on arrival are dropped and counted")
@@ -349,6 +357,7 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
 
 CHOICES: dict[tuple[str, str], tuple[str, ...]] = {
     ("planner", "waypoints"): WAYPOINT_MODES,
+    ("planner", "backend"): PLANNER_BACKENDS,
     ("train", "tsnet_targets"): TSNET_TARGETS,
     ("train", "device"): TRAIN_DEVICES,
 }

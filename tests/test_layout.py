@@ -47,6 +47,8 @@ ADAPTERS: dict[str, set[str]] = {
     "open3d": {"sim.open3d_scene"},
     "ompl": {"groundstation.datagen.ompl_planners"},
     "rerun": {"groundstation.flight.viewer"},
+    "openvino": {"groundstation.models.openvino_runtime"},
+    "onnx": {"groundstation.models.openvino_runtime"},
 }
 
 

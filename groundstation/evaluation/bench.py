@@ -17,6 +17,7 @@ import sys
 from pathlib import Path
 
 from common.cli import UserError, add_config_arguments, config_from_args
+from common.config import WAYPOINT_MODES
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 VERBS = ("planners", "latency", "all")
@@ -44,7 +45,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tpl-limit", type=float, help="T-PL cap per plan in seconds (default 2)")
     parser.add_argument("--max-k", type=int, default=8, help="scaling series k = 1..MAX_K (default 8)")
     parser.add_argument("--repeats", type=int, help="timed calls per forkpath / detection figure (default 3)")
-    parser.add_argument("--torch-threads", type=int, default=1, help="torch threads for forkpath (default 1)")
+    parser.add_argument(
+        "--torch-threads",
+        type=int,
+        default=1,
+        help="inference threads for forkpath, torch's and OpenVINO's (default 1)",
+    )
+    parser.add_argument(
+        "--waypoints",
+        choices=WAYPOINT_MODES,
+        help="forkpath's waypoints (default: planner.waypoints; the paper: tsnet)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--ablations", help="ablation results JSON (default: the first of bench_report.ABLATION_FILES)")
     parser.add_argument(
@@ -118,8 +129,14 @@ def run_planners(args: argparse.Namespace) -> int:
     opts = options_from_args(args)
     try:
         opts.check()
-        # the paper's pipeline, as the benchmark's tables name it (geodesic waypoints: pytest -m bench)
-        planner = Planner(args.weights or cfg.planner.weights or None, cfg.planner.device, waypoints="tsnet")
+        # forkpath as it runs by default (planner.waypoints, planner.backend); --waypoints tsnet: the paper's
+        planner = Planner(
+            args.weights or cfg.planner.weights or None,
+            cfg.planner.device,
+            waypoints=args.waypoints or cfg.planner.waypoints,
+            backend=cfg.planner.backend,
+            threads=args.torch_threads,
+        )
         data = args.data
         if data is None and (Path(cfg.train.data) / "manifest.json").is_file():
             data = cfg.train.data

@@ -261,11 +261,14 @@ def planner_with_k(base: Any, k: int) -> tuple[Any, bool]:
     as the Planner prepares its own (batch norm folded), every weight but the k-sized heads copied
     from base (the heads stay random): the right cost, for timing only.
     """
+    import torch
+
     from groundstation.flight import planner as inference
     from groundstation.models.tpnet import TPNet
 
     if k == base.k:
         return base, True
+    torch.manual_seed(k)  # the same random heads every run: their exports are cached once
     model: Any = TPNet(dataclasses.replace(base.tpnet.cfg, k=k)).eval()
     fold = getattr(inference, "fuse_batchnorm", None)
     if fold is not None:
@@ -274,6 +277,8 @@ def planner_with_k(base: Any, k: int) -> tuple[Any, bool]:
     if set(own) != set(theirs):
         raise BenchError("cannot rebuild the loaded TPNet with other k: its layers differ from a fresh TPNet's")
     model.load_state_dict({n: t for n, t in theirs.items() if own[n].shape == t.shape}, strict=False)
+    if hasattr(base, "with_tpnet"):  # the same backend as base (exports of the rebuilt TPNet: the user's cache)
+        return base.with_tpnet(model), False
     other = copy.copy(base)
     other.tpnet, other.k = model.to(base.device), k
     return other, False
@@ -285,6 +290,11 @@ def tpnet_only(planner: Any, grids: NDArray[np.uint8]) -> NDArray[np.float32]:
 
     from groundstation.models.tpnet import traversable_probability
 
+    if hasattr(planner, "backend"):  # in the planner's runtime
+        from scipy.special import expit
+
+        logits = planner.backend.tpnet(planner.check_grids(grids).astype(np.float32))["logits"]
+        return expit(logits[:, :, 1] - logits[:, :, 0]).astype(np.float32)
     with torch.inference_mode():
         x = torch.from_numpy(planner.check_grids(grids)).to(planner.device).float()
         return traversable_probability(planner.tpnet(x, ends=False)["logits"]).cpu().numpy()

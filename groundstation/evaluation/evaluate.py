@@ -278,15 +278,24 @@ def run(args: argparse.Namespace) -> int:
     planners: dict[str, Any] = {}
     try:
         main_name = "shipped" if weights is None else "model"
-        planners[f"{main_name}+{mode}"] = Planner(weights, cfg.planner.device, waypoints=mode, radius_m=DRONE_RADIUS_M)
+        planners[f"{main_name}+{mode}"] = Planner(
+            weights, cfg.planner.device, waypoints=mode, radius_m=DRONE_RADIUS_M, backend=cfg.planner.backend
+        )
         for m in also:
-            planners[f"{main_name}+{m}"] = Planner(weights, cfg.planner.device, waypoints=m, radius_m=DRONE_RADIUS_M)
+            planners[f"{main_name}+{m}"] = Planner(
+                weights, cfg.planner.device, waypoints=m, radius_m=DRONE_RADIUS_M, backend=cfg.planner.backend
+            )
         for item in args.compare:
             if "=" not in item:
                 raise UserError(f"--compare {item!r}: expected NAME=TPNET.pt")
             name, path = item.split("=", 1)
             planners[f"{name}+{mode}"] = Planner(
-                weights, cfg.planner.device, tpnet=path, waypoints=mode, radius_m=DRONE_RADIUS_M
+                weights,
+                cfg.planner.device,
+                tpnet=path,
+                waypoints=mode,
+                radius_m=DRONE_RADIUS_M,
+                backend=cfg.planner.backend,
             )
     except CheckpointError as exc:
         raise UserError(str(exc)) from exc

@@ -58,8 +58,10 @@ def run(args: argparse.Namespace) -> int:
             device=cfg.planner.device,
             waypoints=args.waypoints or cfg.planner.waypoints,
             radius_m=cfg.pilot.drone_radius_m,
+            backend=cfg.planner.backend,
+            threads=cfg.planner.threads,
         )
-    except CheckpointError as exc:
+    except (CheckpointError, ValueError, OSError) as exc:
         raise UserError(str(exc)) from exc
     if args.describe:
         print(json.dumps(planner.describe()))

@@ -1,8 +1,13 @@
 """The planner the ground station runs: TPNet for k proposals, then waypoints for each.
 
-Waypoints (`planner.waypoints`): 'tsnet' by default (the paper's TSNet on all k in one batch),
-'geodesic' (groundstation.flight.waypoints: a shortest path to where each proposal leaves the map; TSNet only
-for proposals with no such path) or 'checked' (TSNet, colliding ones repaired geodesically).
+Waypoints (`planner.waypoints`): 'checked' by default (TSNet on all k in one batch, those that come within
+the drone radius of an obstacle repaired geodesically), 'tsnet' (the paper's TSNet alone) or 'geodesic'
+(groundstation.flight.waypoints: a shortest path to where each proposal leaves the map; TSNet only for
+proposals with no such path).
+
+The networks run in a backend (`planner.backend`, groundstation.models.runtime): OpenVINO on the CPU (the
+default; exports cached beside the weights, made on first use or by `forkpath export`), torch for CUDA and
+as the reference. Everything after the networks is numpy and the same for both.
 
 `Planner(weights=None)` loads the shipped checkpoints in groundstation/weights/ (tpnet.pt and
 tsnet.pt). `weights` may name another directory holding both files, or one combined file written
@@ -12,18 +17,20 @@ different grids is a `CheckpointError` naming the file.
 
 from __future__ import annotations
 
+import copy
 from pathlib import Path
 from typing import Any, cast
 
 import numpy as np
 import torch
 from numpy.typing import NDArray
+from scipy.special import expit
 from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 from common.config import WAYPOINT_MODES
-from groundstation.models import checkpoints
+from groundstation.models import checkpoints, runtime
 from groundstation.models.checkpoints import CheckpointError
-from groundstation.models.tpnet import TPNet, end_probability, traversable_probability
+from groundstation.models.tpnet import TPNet
 
 WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
 
@@ -102,6 +109,46 @@ def _model(ckpt: dict[str, Any], kind: str, source: str) -> torch.nn.Module:
     return fuse_batchnorm(model.eval())
 
 
+def _traversable_np(logits: NDArray[np.float32]) -> NDArray[np.float32]:
+    """(N, k, 2, H, W) logits -> (N, k, H, W) softmax probability of channel 1 (`traversable_probability`)."""
+    return expit(logits[:, :, 1] - logits[:, :, 0]).astype(np.float32)
+
+
+def _end_probability_np(end_logits: NDArray[np.float32]) -> NDArray[np.float32]:
+    """(N, k, H, W) end logits -> softmax over each map's cells (`end_probability`)."""
+    n, k, h, w = end_logits.shape
+    flat = end_logits.reshape(n, k, h * w)
+    e = np.exp(flat - flat.max(axis=2, keepdims=True))
+    return (e / e.sum(axis=2, keepdims=True)).reshape(n, k, h, w).astype(np.float32)
+
+
+def _tsnet_input_np(prob: NDArray[np.float32], occupied: NDArray[np.float32]) -> NDArray[np.float32]:
+    """`tsnet_input` in numpy: (M, H, W) proposals and occupied cells -> (M, 2, H, W)."""
+    peak = np.maximum(prob.reshape(len(prob), -1).max(axis=1), 1e-3)[:, None, None]
+    return np.stack([prob / peak, occupied], axis=1).astype(np.float32)
+
+
+FLOAT16_TINY = float(np.finfo(np.float16).tiny)
+
+
+def _to_float16(prob: NDArray[np.float32]) -> NDArray[np.float16]:
+    """Probabilities as float16 with values below its smallest normal number as 0: numpy converts
+    subnormals ~20x slower (4 ms for k = 4 proposals), and a probability under 6e-5 is 0 to every reader."""
+    return np.where(prob < FLOAT16_TINY, np.float32(0.0), prob).astype(np.float16)
+
+
+def resolve_backend(backend: str, device: str) -> str:
+    """'auto' -> 'openvino' on the CPU, 'torch' elsewhere; 'openvino' on another device is an error."""
+    if backend not in runtime.BACKENDS:
+        raise ValueError(f"backend: expected one of {', '.join(runtime.BACKENDS)}, got {backend!r}")
+    on_cpu = torch.device(device).type == "cpu"
+    if backend == "auto":
+        return "openvino" if on_cpu else "torch"
+    if backend == "openvino" and not on_cpu:
+        raise ValueError(f"backend 'openvino' runs on the CPU; use backend 'torch' for device {device!r}")
+    return backend
+
+
 class Planner:
     """k trajectory proposals per grid: propose(grids) -> (waypoints, scores, proposals)."""
 
@@ -110,26 +157,39 @@ class Planner:
         weights: str | Path | None = None,
         device: str = "cpu",
         tpnet: str | Path | None = None,
-        waypoints: str = "tsnet",
+        waypoints: str = "checked",
         radius_m: float = 0.2,
+        backend: str = "auto",
+        threads: int = 1,
     ) -> None:
         """weights: directory with tpnet.pt + tsnet.pt, or a combined file (None: the shipped weights).
         tpnet: a TPNet checkpoint to use instead of the one in `weights` (ablations).
-        waypoints: 'tsnet' (the default: the paper's network for every proposal), 'geodesic' (a
-        shortest path to where each proposal leaves the map, groundstation.flight.waypoints; TSNet's waypoints
-        where no such path exists) or 'checked' (TSNet's, those that come within `radius_m` of an
-        obstacle replaced by the geodesic path in the same proposal)."""
+        waypoints: 'checked' (the default: TSNet's, those that come within `radius_m` of an obstacle
+        replaced by the geodesic path in the same proposal), 'tsnet' (the paper's network for every
+        proposal) or 'geodesic' (a shortest path to where each proposal leaves the map,
+        groundstation.flight.waypoints; TSNet's waypoints where no such path exists).
+        backend: 'auto' (OpenVINO on the CPU, torch on CUDA), 'openvino' or 'torch'; threads: the OpenVINO
+        backend's intra-op threads (torch's are the process's: `torch.set_num_threads`)."""
         if waypoints not in WAYPOINT_MODES:
             raise ValueError(f"waypoints: expected one of {', '.join(WAYPOINT_MODES)}, got {waypoints!r}")
+        if threads < 1:
+            raise ValueError(f"threads: expected >= 1, got {threads}")
         self.waypoints = waypoints
         self.radius_m = radius_m
+        self.backend_name = resolve_backend(backend, device)
+        self.threads = int(threads)
         tp_ckpt, ts_ckpt, self.source = _resolve(weights)
+        source_path = Path(weights) if weights else WEIGHTS_DIR
+        home = source_path if source_path.is_dir() else source_path.parent
+        self.weights_dirs: dict[str, Path | None] = {"tpnet": home, "tsnet": home}  # where exports are cached
         if tpnet is not None:
+            self.weights_dirs["tpnet"] = Path(tpnet).parent
             tp_ckpt = checkpoints.load(tpnet, "tpnet")
             self.source = f"{tpnet} + {self.source}"
         self.device = torch.device(device)
         self.tpnet = cast(TPNet, _model(tp_ckpt, "tpnet", self.source).to(self.device))
         self.tsnet = _model(ts_ckpt, "tsnet", self.source).to(self.device)
+        self.tp_config, self.ts_config = dict(tp_ckpt["model_config"]), dict(ts_ckpt["model_config"])
         g_tp, g_ts = tp_ckpt["grid"], ts_ckpt["grid"]
         if (g_tp["rows"], g_tp["cols"]) != (g_ts["rows"], g_ts["cols"]) or abs(
             g_tp["resolution_m"] - g_ts["resolution_m"]
@@ -139,6 +199,32 @@ class Planner:
         self.resolution_m = float(g_tp["resolution_m"])
         self.k = int(tp_ckpt["model_config"]["k"])
         self.n_waypoints = int(ts_ckpt["model_config"]["n_waypoints"])
+        self.backend = self._make_backend()
+
+    def _make_backend(self) -> runtime.Backend:
+        if self.backend_name == "torch":
+            return runtime.TorchBackend(self.tpnet, self.tsnet, self.device)
+        keys = {
+            "tpnet": runtime.digest(self.tpnet, self.tp_config),
+            "tsnet": runtime.digest(self.tsnet, self.ts_config),
+        }
+        try:
+            return runtime.OpenVinoBackend(
+                self.tpnet, self.tsnet, keys, self.weights_dirs, (self.rows, self.cols), self.threads
+            )
+        except OSError as exc:
+            raise CheckpointError(f"{self.source}: cannot export the networks for OpenVINO: {exc}") from exc
+
+    def with_tpnet(self, model: TPNet, weights_dir: Path | None = None) -> Planner:
+        """A copy of this planner with another (prepared, eval-mode) TPNet, e.g. one with other k; its
+        exports go to `weights_dir` (None: the user's cache directory)."""
+        other = copy.copy(self)
+        other.tpnet = cast(TPNet, model.to(self.device))
+        other.k = int(model.cfg.k)
+        other.tp_config = dict(self.tp_config, k=other.k)
+        other.weights_dirs = dict(self.weights_dirs, tpnet=weights_dir)
+        other.backend = other._make_backend()
+        return other
 
     def describe(self) -> dict[str, Any]:
         return {
@@ -149,6 +235,8 @@ class Planner:
             "T": self.n_waypoints,
             "channels": ["occupied", "free", "unknown", "track"],
             "weights": self.source,
+            "backend": self.backend_name,
+            "waypoints": self.waypoints,
         }
 
     def check_grids(self, grids: Any) -> NDArray[np.uint8]:
@@ -166,17 +254,24 @@ class Planner:
             raise PlannerInputError("grids: channels occupied/free/unknown must be one-hot (exactly one set per cell)")
         return grids
 
-    def _tsnet(self, prob: torch.Tensor, occupied: torch.Tensor) -> NDArray[np.float32]:
+    def _tsnet(self, prob: NDArray[np.float32], occupied: NDArray[np.float32]) -> NDArray[np.float32]:
         """(M, H, W) proposals and occupied cells -> (M, T, 2) TSNet waypoints inside the grid."""
-        wps = self.tsnet(tsnet_input(prob, occupied))
-        wps[..., 0].clamp_(0.0, float(self.rows))
-        wps[..., 1].clamp_(0.0, float(self.cols))
-        return wps.cpu().numpy().astype(np.float32)
+        wps = self.backend.tsnet(_tsnet_input_np(prob, occupied))
+        wps[..., 0] = np.clip(wps[..., 0], 0.0, float(self.rows))
+        wps[..., 1] = np.clip(wps[..., 1], 0.0, float(self.cols))
+        return wps.astype(np.float32)
 
-    @torch.inference_mode()
+    def _end_maps(self, out: dict[str, NDArray[np.float32]], idx: NDArray[np.intp]) -> NDArray[np.float32] | None:
+        """End maps (len(idx), k, H, W) of the scenes `idx`, or None without an end head."""
+        if self.tpnet.end_head is None:
+            return None
+        return _end_probability_np(self.backend.end_logits(out["decoder"][idx], out["main_half"][idx]))
+
     def propose(self, grids: NDArray[np.uint8]) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float16]]:
         """grids (N, 4, H, W) uint8 -> waypoints (N, k, T, 2) float32 grid (row, col) from the top-left
         corner, scores (N, k) float32 in [0, 1], proposals (N, k, H, W) float16 traversable probability."""
+        from groundstation.flight import waypoints as wp
+
         g = self.check_grids(grids)
         n, k, t = g.shape[0], self.k, self.n_waypoints
         if n == 0:
@@ -185,49 +280,40 @@ class Planner:
                 np.zeros((0, k), np.float32),
                 np.zeros((0, k, self.rows, self.cols), np.float16),
             )
-        x = torch.from_numpy(g).to(self.device).float()
-        # end maps: geodesic waypoints read them for every proposal, checked ones only where TSNet's collide
-        out = self.tpnet(x, ends=self.waypoints == "geodesic", features=self.waypoints == "checked")
-        prob = traversable_probability(out["logits"])  # (N, k, H, W)
-        scores = torch.sigmoid(out["conf_logits"])
-        prob_np = prob.cpu().numpy()
-        ends = end_probability(out["end_logits"]).cpu().numpy() if "end_logits" in out else None
+        x = g.astype(np.float32)
+        out = self.backend.tpnet(x)
+        prob = _traversable_np(out["logits"])  # (N, k, H, W)
+        scores = expit(out["conf_logits"]).astype(np.float32)
+        occupied = np.broadcast_to(x[:, None, 0], (n, k, self.rows, self.cols))
         if self.waypoints == "geodesic":  # TSNet only for the proposals the geodesic rule cannot serve
-            from groundstation.flight.waypoints import geodesic_waypoints
-
-            wps_np = np.stack(
+            ends = self._end_maps(out, np.arange(n))
+            wps = np.stack(
                 [
-                    geodesic_waypoints(
+                    wp.geodesic_waypoints(
                         g[i],
-                        prob_np[i],
+                        prob[i],
                         np.full((k, t, 2), np.nan, np.float32),
                         end_prob=None if ends is None else ends[i],
                     )
                     for i in range(n)
                 ]
             )
-            missing = np.isnan(wps_np).any(axis=(2, 3))
+            missing = np.isnan(wps).any(axis=(2, 3))
             if missing.any():
-                sel = torch.from_numpy(missing).to(self.device)
-                wps_np[missing] = self._tsnet(prob[sel], x[:, 0:1].expand(n, k, self.rows, self.cols)[sel])
+                wps[missing] = self._tsnet(prob[missing], occupied[missing])
         else:
-            occupied = x[:, 0:1].expand(n, k, self.rows, self.cols).reshape(n * k, self.rows, self.cols)
-            wps_np = self._tsnet(prob.reshape(n * k, self.rows, self.cols), occupied).reshape(n, k, t, 2)
+            wps = self._tsnet(prob.reshape(n * k, self.rows, self.cols), occupied.reshape(n * k, self.rows, self.cols))
+            wps = wps.reshape(n, k, t, 2)
         if self.waypoints == "checked":
-            from groundstation.flight.waypoints import colliding, repair_colliding
-
             radius_cells = self.radius_m / self.resolution_m
-            bad = np.stack([colliding(g[i], wps_np[i], radius_cells) for i in range(n)])  # (N, k)
-            ends_of: dict[int, NDArray[np.float32]] = {}
+            bad = np.stack([wp.colliding(g[i], wps[i], radius_cells) for i in range(n)])  # (N, k)
             need = np.flatnonzero(bad.any(axis=1))
-            if self.tpnet.end_head is not None and len(need):  # only the scenes that need a repair
-                idx = torch.from_numpy(need).to(self.device)
-                maps = end_probability(self.tpnet.end_logits(out["decoder"][idx], out["main_half"][idx])).cpu().numpy()
-                ends_of = {int(i): m for i, m in zip(need, maps, strict=True)}
-            wps_np = np.stack(
+            maps = self._end_maps(out, need) if len(need) else None  # only the scenes that need a repair
+            ends_of = {} if maps is None else {int(i): m for i, m in zip(need, maps, strict=True)}
+            wps = np.stack(
                 [
-                    repair_colliding(g[i], prob_np[i], wps_np[i], radius_cells, ends_of.get(i), bad=bad[i])[0]
+                    wp.repair_colliding(g[i], prob[i], wps[i], radius_cells, ends_of.get(i), bad=bad[i])[0]
                     for i in range(n)
                 ]
             )
-        return wps_np, scores.cpu().numpy().astype(np.float32), prob_np.astype(np.float16)
+        return wps.astype(np.float32), scores, _to_float16(prob)

@@ -19,7 +19,7 @@ import nets_fixtures as nf  # noqa: E402
 
 @pytest.fixture(scope="module")
 def planner() -> Planner:
-    return Planner()
+    return Planner(waypoints="tsnet")
 
 
 def test_shipped_weights_load_by_default(planner: Planner) -> None:
@@ -53,6 +53,7 @@ def test_geodesic_mode_falls_back_to_tsnet_where_nothing_is_reachable(planner: P
     grids[1, :3] = 0
     grids[1, 0] = 1  # the second scene is all wall: no shortest path anywhere, TSNet's waypoints stay
     geo = Planner(waypoints="geodesic").propose(grids)[0]
+    assert Planner().waypoints == "checked"  # the default: collision-free where TSNet's are not
     tsnet = planner.propose(grids)[0]
     assert np.isfinite(geo).all()
     assert np.allclose(geo[1], tsnet[1], atol=1e-4)
@@ -84,20 +85,20 @@ def test_end_maps_reach_the_geodesic_rule(tmp_path: Path, monkeypatch: pytest.Mo
     assert np.allclose(Planner(tpnet=tmp_path / "tpnet.pt").propose(grids)[2], props, atol=1e-3)
 
 
-def test_checked_computes_end_maps_only_for_scenes_it_repairs(monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.mark.parametrize("backend", ["openvino", "torch"])
+def test_checked_computes_end_maps_only_for_scenes_it_repairs(monkeypatch: pytest.MonkeyPatch, backend: str) -> None:
     from groundstation.flight import waypoints as refine
-    from groundstation.models.tpnet import TPNet
 
     grids = nf.make_arrays(3)["grids"]
-    planner = Planner(waypoints="checked")
+    planner = Planner(waypoints="checked", backend=backend)
     calls = iter([np.zeros(4, bool), np.array([False, True, False, False]), np.zeros(4, bool)])
     monkeypatch.setattr(refine, "colliding", lambda *a, **kw: next(calls))  # scene 1 alone needs a repair
     batch_sizes: list[int] = []
-    real_end, real_repair = TPNet.end_logits, refine.repair_colliding
+    real_end, real_repair = planner.backend.end_logits, refine.repair_colliding
 
-    def end_spy(self: TPNet, decoder: torch.Tensor, main_half: torch.Tensor) -> torch.Tensor:
+    def end_spy(decoder: np.ndarray, main_half: np.ndarray) -> np.ndarray:
         batch_sizes.append(decoder.shape[0])
-        return real_end(self, decoder, main_half)
+        return real_end(decoder, main_half)
 
     handed: list[object] = []
 
@@ -105,13 +106,13 @@ def test_checked_computes_end_maps_only_for_scenes_it_repairs(monkeypatch: pytes
         handed.append(args[4])
         return real_repair(*args, **kw)  # type: ignore[arg-type]
 
-    monkeypatch.setattr(TPNet, "end_logits", end_spy)
+    monkeypatch.setattr(planner.backend, "end_logits", end_spy)
     monkeypatch.setattr(refine, "repair_colliding", repair_spy)
     wps = planner.propose(grids)[0]
     assert batch_sizes == [1]  # one end-head pass, for the one scene that needs it
     assert handed[0] is None and handed[2] is None
     assert isinstance(handed[1], np.ndarray) and handed[1].shape == (4, 128, 128)
-    tsnet = Planner().propose(grids)[0]
+    tsnet = Planner(waypoints="tsnet", backend=backend).propose(grids)[0]
     np.testing.assert_allclose(wps[[0, 2]], tsnet[[0, 2]], atol=1e-4)  # nothing repaired there
 
 
@@ -162,7 +163,7 @@ def test_missing_and_mismatched_weights(tmp_path: Path) -> None:
 
 def test_combined_file_round_trip(tmp_path: Path, planner: Planner) -> None:
     save_combined(WEIGHTS_DIR / "tpnet.pt", WEIGHTS_DIR / "tsnet.pt", tmp_path / "planner.pt")
-    other = Planner(tmp_path / "planner.pt")
+    other = Planner(tmp_path / "planner.pt", waypoints="tsnet")
     grids = nf.make_arrays(1)["grids"]
     assert np.allclose(other.propose(grids)[0], planner.propose(grids)[0])
     torch.save({"kind": "something"}, tmp_path / "other.pt")

@@ -1,0 +1,247 @@
+"""Inference backends for TPNet and TSNet: the same three calls in torch (the reference) or in OpenVINO.
+
+A backend takes and returns float32 numpy arrays with exactly the shapes and names the torch modules use:
+- `tpnet(x)`: x (N, 4, H, W) -> logits (N, k, 2, H, W), conf_logits (N, k), decoder (N, w1, H/2, W/2),
+  main_half (N, 2k, H/2, W/2) (`TPNet.forward(x, ends=False, features=True)`);
+- `end_logits(decoder, main_half)` -> (N, k, H, W) (`TPNet.end_logits`; only for a TPNet with an end head);
+- `tsnet(x)`: x (N, 2, H, W) -> waypoints (N, T, 2) (`TSNet.forward`).
+
+'openvino' runs exported copies of the loaded (batch-norm folded) modules: ONNX files and OpenVINO IR
+written once per checkpoint and kept in a cache keyed by `digest` (a hash of the model config, every
+weight, and the export's own version), so a changed checkpoint never meets a stale export. The cache lives
+next to the checkpoint (`CACHE_DIRNAME` in the weights directory), or under the user's cache directory
+(`user_cache_dir`) where that cannot be written (an installed, read-only package). A missing export is
+made on first use (about a second per network) or ahead of time by `forkpath export`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+from common.config import PLANNER_BACKENDS
+from groundstation.models.tpnet import TPNet
+
+BACKENDS = PLANNER_BACKENDS  # planner.backend; auto = openvino on the CPU, torch on CUDA
+EXPORT_VERSION = 1  # bump when what is exported changes (graph wrappers, opset, names)
+CACHE_DIRNAME = ".export-cache"
+
+Array = NDArray[np.float32]
+
+
+class Backend(Protocol):
+    name: str
+
+    def tpnet(self, x: Array) -> dict[str, Array]: ...
+
+    def end_logits(self, decoder: Array, main_half: Array) -> Array: ...
+
+    def tsnet(self, x: Array) -> Array: ...
+
+
+TPNET_OUTPUTS = ("logits", "conf_logits", "decoder", "main_half")
+
+
+class _TPNetGraph(torch.nn.Module):
+    """What the Planner reads from TPNet, as a graph of tensors (no dict, no flags)."""
+
+    def __init__(self, net: TPNet) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        out = self.net(x, ends=False, features=True)
+        return tuple(out[name] for name in TPNET_OUTPUTS)
+
+
+class _EndGraph(torch.nn.Module):
+    def __init__(self, net: TPNet) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, decoder: torch.Tensor, main_half: torch.Tensor) -> torch.Tensor:
+        return self.net.end_logits(decoder, main_half)
+
+
+def digest(module: torch.nn.Module, model_config: dict[str, Any]) -> str:
+    """Hash of a module's weights and config (and EXPORT_VERSION): the name of its exports in the cache."""
+    h = hashlib.sha256(json.dumps({"export": EXPORT_VERSION, "config": model_config}, sort_keys=True).encode())
+    for name, tensor in sorted(module.state_dict().items()):
+        h.update(name.encode())
+        h.update(str(tuple(tensor.shape)).encode())
+        h.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()[:20]
+
+
+def user_cache_dir() -> Path:
+    """Where exports go when the weights' directory is read-only: $XDG_CACHE_HOME/forkpath (~/.cache/forkpath)."""
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "forkpath" / "exports"
+
+
+def _writable_dir(path: Path) -> bool:
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path):
+            pass
+    except OSError:
+        return False
+    return True
+
+
+def cache_roots(weights_dir: Path | None) -> list[Path]:
+    """Cache directories in order of preference: beside the weights, then the user's cache."""
+    roots = [weights_dir / CACHE_DIRNAME] if weights_dir is not None else []
+    return [*roots, user_cache_dir()]
+
+
+@dataclass(frozen=True)
+class Export:
+    """One exported network: its ONNX file and OpenVINO IR."""
+
+    name: str
+    onnx: Path
+    ir: Path
+
+
+def _export_entry(root: Path, name: str, key: str) -> Export:
+    d = root / f"{name}-{key}"
+    return Export(name, d / f"{name}.onnx", d / f"{name}.xml")
+
+
+def ensure_export(
+    name: str,
+    key: str,
+    weights_dir: Path | None,
+    make: Callable[[Path, Path], None],
+) -> Export:
+    """The cached export `name`-`key`, made by make(onnx_path, ir_path) if no cache root holds it yet.
+
+    An entry counts only when its meta.json names this key and the OpenVINO version that wrote it; it is
+    written in a temporary directory and renamed into place, so a killed export leaves nothing half-made."""
+    from groundstation.models import openvino_runtime as ovr
+
+    meta = {"key": key, "export_version": EXPORT_VERSION, "openvino": ovr.version()}
+    roots = cache_roots(weights_dir)
+    for root in roots:
+        entry = _export_entry(root, name, key)
+        meta_path = entry.ir.parent / "meta.json"
+        try:
+            if json.loads(meta_path.read_text()) == meta and entry.ir.is_file() and entry.onnx.is_file():
+                return entry
+        except (OSError, ValueError):
+            continue
+    for root in roots:
+        if not _writable_dir(root):
+            continue
+        entry = _export_entry(root, name, key)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{name}-", dir=root))
+        try:
+            make(tmp / entry.onnx.name, tmp / entry.ir.name)
+            (tmp / "meta.json").write_text(json.dumps(meta))
+            if entry.ir.parent.exists():  # stale or torn: replaced whole
+                shutil.rmtree(entry.ir.parent, ignore_errors=True)
+            try:
+                os.replace(tmp, entry.ir.parent)
+            except OSError:  # another process put it there first; theirs is as good
+                shutil.rmtree(tmp, ignore_errors=True)
+        finally:
+            if tmp.exists():
+                shutil.rmtree(tmp, ignore_errors=True)
+        return entry
+    raise OSError(f"no writable cache directory for the exported models (tried: {', '.join(map(str, roots))})")
+
+
+class TorchBackend:
+    """The torch modules themselves (the reference; the backend for CUDA)."""
+
+    name = "torch"
+
+    def __init__(self, tpnet: TPNet, tsnet: torch.nn.Module, device: torch.device) -> None:
+        self.tpnet_module, self.tsnet_module, self.device = tpnet, tsnet, device
+
+    def _t(self, a: Array) -> torch.Tensor:
+        return torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32)).to(self.device)
+
+    @torch.inference_mode()
+    def tpnet(self, x: Array) -> dict[str, Array]:
+        out = self.tpnet_module(self._t(x), ends=False, features=True)
+        return {name: out[name].cpu().numpy() for name in TPNET_OUTPUTS}
+
+    @torch.inference_mode()
+    def end_logits(self, decoder: Array, main_half: Array) -> Array:
+        return self.tpnet_module.end_logits(self._t(decoder), self._t(main_half)).cpu().numpy()
+
+    @torch.inference_mode()
+    def tsnet(self, x: Array) -> Array:
+        return self.tsnet_module(self._t(x)).cpu().numpy()
+
+
+class OpenVinoBackend:
+    """Exported copies of the modules in OpenVINO on the CPU, `threads` intra-op threads each."""
+
+    name = "openvino"
+
+    def __init__(
+        self,
+        tpnet: TPNet,
+        tsnet: torch.nn.Module,
+        keys: dict[str, str],
+        dirs: dict[str, Path | None],
+        grid_shape: tuple[int, int],
+        threads: int = 1,
+    ) -> None:
+        """keys: 'tpnet' and 'tsnet' -> `digest` of each module; dirs: the same -> where its checkpoint lives
+        (None: the user's cache directory only); grid_shape: (rows, cols) of the grids the networks take."""
+        from groundstation.models import openvino_runtime as ovr
+
+        rows, cols = grid_shape
+        w1, k = tpnet.cfg.widths[0], tpnet.cfg.k
+        x = torch.zeros(1, tpnet.cfg.in_channels, rows, cols)
+        dec, half = torch.zeros(1, w1, rows // 2, cols // 2), torch.zeros(1, 2 * k, rows // 2, cols // 2)
+        xs = torch.zeros(1, 2, rows, cols)
+
+        def make(
+            module: torch.nn.Module, example: tuple[torch.Tensor, ...], ins: tuple[str, ...], outs: tuple[str, ...]
+        ) -> Callable[[Path, Path], None]:
+            return lambda onnx_path, ir_path: ovr.export(module, example, ins, outs, onnx_path, ir_path)
+
+        self.exports = {
+            "tpnet": ensure_export(
+                "tpnet", keys["tpnet"], dirs["tpnet"], make(_TPNetGraph(tpnet), (x,), ("x",), TPNET_OUTPUTS)
+            ),
+            "tsnet": ensure_export("tsnet", keys["tsnet"], dirs["tsnet"], make(tsnet, (xs,), ("x",), ("waypoints",))),
+        }
+        if tpnet.end_head is not None:
+            self.exports["tpnet_end"] = ensure_export(
+                "tpnet_end",
+                keys["tpnet"],
+                dirs["tpnet"],
+                make(_EndGraph(tpnet), (dec, half), ("decoder", "main_half"), ("end_logits",)),
+            )
+        self._tp = ovr.Compiled(self.exports["tpnet"].ir, threads)
+        self._ts = ovr.Compiled(self.exports["tsnet"].ir, threads)
+        self._end = ovr.Compiled(self.exports["tpnet_end"].ir, threads) if "tpnet_end" in self.exports else None
+
+    def tpnet(self, x: Array) -> dict[str, Array]:
+        out = self._tp(x)
+        return {name: out[name] for name in TPNET_OUTPUTS}
+
+    def end_logits(self, decoder: Array, main_half: Array) -> Array:
+        if self._end is None:
+            raise ValueError("this TPNet has no end head (train.end_head)")
+        return self._end(decoder, main_half)["end_logits"]
+
+    def tsnet(self, x: Array) -> Array:
+        return self._ts(x)["waypoints"]

@@ -1,0 +1,148 @@
+"""Inference backends: OpenVINO's outputs against torch's, the export cache (keyed, never stale, read-only
+fallback), `forkpath export`, and the backend choice."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from groundstation.flight.planner import WEIGHTS_DIR, Planner, resolve_backend
+from groundstation.models import checkpoints, openvino_runtime, runtime
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # --import-mode=importlib: sibling helper by path
+import nets_fixtures as nf  # noqa: E402
+
+# fp32 in both runtimes; kernels sum in different orders: a few 1e-5 on logits of magnitude ~10
+MAX_ABS_DIFF = 1e-3
+
+
+@pytest.fixture(scope="module")
+def planners() -> dict[str, Planner]:
+    return {b: Planner(waypoints="tsnet", backend=b) for b in ("torch", "openvino")}
+
+
+@pytest.mark.parametrize("n", [1, 3])
+def test_openvino_outputs_match_torch(planners: dict[str, Planner], n: int) -> None:
+    x = nf.make_arrays(n)["grids"].astype(np.float32)
+    ref, got = planners["torch"].backend, planners["openvino"].backend
+    a, b = ref.tpnet(x), got.tpnet(x)
+    assert set(a) == set(b) == set(runtime.TPNET_OUTPUTS)
+    for name in runtime.TPNET_OUTPUTS:
+        assert a[name].shape == b[name].shape and b[name].dtype == np.float32
+        assert float(np.abs(a[name] - b[name]).max()) < MAX_ABS_DIFF, name
+    ends_a, ends_b = ref.end_logits(a["decoder"], a["main_half"]), got.end_logits(a["decoder"], a["main_half"])
+    assert ends_a.shape == (n, 4, 128, 128) and float(np.abs(ends_a - ends_b).max()) < MAX_ABS_DIFF
+    xs = np.random.default_rng(0).random((2 * n, 2, 128, 128), dtype=np.float32)
+    wa, wb = ref.tsnet(xs), got.tsnet(xs)  # the LSTM steps run inside the runtime too
+    assert wa.shape == wb.shape == (2 * n, 16, 2) and float(np.abs(wa - wb).max()) < MAX_ABS_DIFF
+
+
+@pytest.mark.parametrize("mode", ["tsnet", "checked", "geodesic"])
+def test_planner_backends_agree(mode: str) -> None:
+    grids = nf.make_arrays(2, seed=3)["grids"]
+    a = Planner(waypoints=mode, backend="torch").propose(grids)
+    b = Planner(waypoints=mode, backend="openvino").propose(grids)
+    assert np.abs(a[0] - b[0]).max() < 0.05  # waypoints in cells
+    assert np.abs(a[1] - b[1]).max() < MAX_ABS_DIFF
+    assert np.abs(a[2].astype(np.float32) - b[2]).max() < 2e-3  # float16 proposals
+
+
+def test_backend_choice() -> None:
+    assert resolve_backend("auto", "cpu") == "openvino"
+    assert resolve_backend("auto", "cuda") == "torch"
+    assert resolve_backend("torch", "cpu") == "torch"
+    with pytest.raises(ValueError, match="runs on the CPU"):
+        resolve_backend("openvino", "cuda:0")
+    with pytest.raises(ValueError, match="backend"):
+        resolve_backend("tensorrt", "cpu")
+    assert Planner().describe()["backend"] == "openvino"
+
+
+def _count_exports(monkeypatch: pytest.MonkeyPatch) -> list[str]:
+    made: list[str] = []
+    real = openvino_runtime.export
+
+    def spy(module, example, ins, outs, onnx_path: Path, ir_path: Path) -> None:  # type: ignore[no-untyped-def]
+        made.append(ir_path.stem)
+        real(module, example, ins, outs, onnx_path, ir_path)
+
+    monkeypatch.setattr(openvino_runtime, "export", spy)
+    return made
+
+
+def test_exports_are_cached_by_checkpoint_and_never_stale(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    for name in ("tpnet.pt", "tsnet.pt"):
+        shutil.copy(WEIGHTS_DIR / name, tmp_path / name)
+    made = _count_exports(monkeypatch)
+    grids = nf.make_arrays(1)["grids"]
+    first = Planner(tmp_path, waypoints="tsnet").propose(grids)[0]
+    assert sorted(made) == ["tpnet", "tpnet_end", "tsnet"]
+    cache = tmp_path / runtime.CACHE_DIRNAME
+    entries = sorted(p.name for p in cache.iterdir() if not p.name.startswith("."))
+    assert len(entries) == 3 and all((cache / e / "meta.json").is_file() for e in entries)
+    assert all(list((cache / e).glob("*.onnx")) and list((cache / e).glob("*.bin")) for e in entries)
+    made.clear()
+    assert np.allclose(Planner(tmp_path, waypoints="tsnet").propose(grids)[0], first)
+    assert made == []  # the second planner reads the cache
+    # a retrained TSNet: a new key, so the old export is not used and a new one is made beside it
+    ts = checkpoints.load(tmp_path / "tsnet.pt", "tsnet")
+    ts["state_dict"] = {k: v + 0.01 if v.is_floating_point() else v for k, v in ts["state_dict"].items()}
+    checkpoints.save(tmp_path / "tsnet.pt", ts)
+    changed = Planner(tmp_path, waypoints="tsnet")
+    assert made == ["tsnet"]
+    ref = Planner(tmp_path, waypoints="tsnet", backend="torch").propose(grids)[0]
+    assert np.abs(changed.propose(grids)[0] - ref).max() < 0.05 and not np.allclose(ref, first, atol=0.05)
+    # an entry whose meta does not match (another OpenVINO, a torn write) is rebuilt, not read
+    made.clear()
+    tsnet_entry = changed.backend.exports["tsnet"].ir.parent  # type: ignore[attr-defined]
+    (tsnet_entry / "meta.json").write_text(json.dumps({"key": "something else"}))
+    Planner(tmp_path, waypoints="tsnet")
+    assert made == ["tsnet"] and json.loads((tsnet_entry / "meta.json").read_text())["key"] in tsnet_entry.name
+
+
+def test_unwritable_weights_dir_caches_under_the_user_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    weights = tmp_path / "weights"
+    weights.mkdir()
+    for name in ("tpnet.pt", "tsnet.pt"):
+        shutil.copy(WEIGHTS_DIR / name, weights / name)
+    (weights / runtime.CACHE_DIRNAME).write_text("")  # a file where the cache directory would go: mkdir fails
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "user-cache"))
+    planner = Planner(weights, waypoints="tsnet")
+    for export in planner.backend.exports.values():  # type: ignore[attr-defined]
+        assert export.ir.is_relative_to(tmp_path / "user-cache" / "forkpath")
+    assert planner.propose(nf.make_arrays(1)["grids"])[0].shape == (1, 4, 16, 2)
+
+
+def test_forkpath_export_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from common.cli import main
+
+    for name in ("tpnet.pt", "tsnet.pt"):
+        shutil.copy(WEIGHTS_DIR / name, tmp_path / name)
+    assert main(["export", "--weights", str(tmp_path)]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert set(report["exports"]) == {"tpnet", "tpnet_end", "tsnet"}
+    for paths in report["exports"].values():
+        assert Path(paths["onnx"]).is_file() and Path(paths["ir"]).is_file()
+        assert Path(paths["ir"]).is_relative_to(tmp_path)
+    assert main(["export", "--weights", str(tmp_path / "none")]) == 2
+    assert "forkpath export: error: weights not found" in capsys.readouterr().err
+
+
+def test_digest_follows_weights_and_config() -> None:
+    from groundstation.models.tsnet import TSNet, TSNetConfig
+
+    torch.manual_seed(0)
+    net = TSNet(TSNetConfig())
+    cfg = checkpoints.model_config_dict(net.cfg)
+    key = runtime.digest(net, cfg)
+    assert runtime.digest(net, dict(cfg)) == key
+    assert runtime.digest(net, dict(cfg, hidden=32)) != key
+    with torch.no_grad():
+        net.to_delta.bias.add_(1e-6)
+    assert runtime.digest(net, cfg) != key
