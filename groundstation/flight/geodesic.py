@@ -68,13 +68,14 @@ def effective_unknown(grid: NDArray[np.uint8]) -> BoolGrid:
     return unknown & ~small[labels]
 
 
-def open_space(grid: NDArray[np.uint8]) -> BoolGrid:
-    """Cells a drone may be in: free, past track (unless occupied), and unknown specks inside seen space."""
+def open_space(grid: NDArray[np.uint8], unknown: BoolGrid | None = None) -> BoolGrid:
+    """Cells a drone may be in: free, past track (unless occupied), and unknown specks inside seen space.
+    unknown: the caller's `effective_unknown(grid)`, if it has it."""
     g = check_grid(grid)
     return (
         ((g[GridChannel.FREE] > 0) | (g[GridChannel.TRACK] > 0) | (g[GridChannel.UNKNOWN] > 0))
         & (g[GridChannel.OCCUPIED] == 0)
-        & ~effective_unknown(g)
+        & ~(effective_unknown(g) if unknown is None else unknown)
     )
 
 
@@ -90,8 +91,8 @@ def traversable(grid: NDArray[np.uint8], clearance_cells: float = 2.0) -> BoolGr
 def traversable_levels(grid: NDArray[np.uint8], clearances_cells: tuple[float, ...]) -> list[BoolGrid]:
     """`traversable` at several clearances from one unknown and one wall distance transform."""
     g = check_grid(grid)
-    base = open_space(g)
     unknown = effective_unknown(g)
+    base = open_space(g, unknown)
     if unknown.any():
         base &= ndimage.distance_transform_edt(~unknown) > UNKNOWN_CLEARANCE_CELLS
     wall_dist = (

@@ -74,6 +74,21 @@ def exit_band(grid: NDArray[np.uint8], p: EndParams) -> NDArray[np.bool_]:
     return band | ring
 
 
+def diamond_max(a: NDArray[np.floating], radius_cells: int) -> NDArray[np.floating]:
+    """(..., H, W) -> the maximum over each cell's cells within `radius_cells` 4-connected steps, inside the
+    grid: a max filter with a diamond footprint (as scipy's with mode 'reflect', which for a max adds nothing
+    nearer than the footprint), as `radius_cells` cross-shaped steps on array slices (~10x cheaper)."""
+    out = np.array(a, copy=True)
+    for _ in range(radius_cells):
+        step = out.copy()
+        np.maximum(step[..., 1:, :], out[..., :-1, :], out=step[..., 1:, :])
+        np.maximum(step[..., :-1, :], out[..., 1:, :], out=step[..., :-1, :])
+        np.maximum(step[..., :, 1:], out[..., :, :-1], out=step[..., :, 1:])
+        np.maximum(step[..., :, :-1], out[..., :, 1:], out=step[..., :, :-1])
+        out = step
+    return out
+
+
 def end_candidates(
     rel: NDArray[np.floating],
     dist: NDArray[np.float64],
@@ -91,10 +106,7 @@ def end_candidates(
     h, w = dist.shape
     usable = exits & np.isfinite(dist) & (dist >= p.min_dist_cells)
     # cells up to reach_cells beyond a head's confident ones count, with their confident neighbour's heat
-    grown = rel
-    if p.reach_cells:  # within reach_cells 4-connected steps
-        diamond = ndimage.iterate_structure(ndimage.generate_binary_structure(2, 1), p.reach_cells)
-        grown = ndimage.maximum_filter(rel, footprint=diamond[None])
+    grown = diamond_max(rel, p.reach_cells) if p.reach_cells else rel  # within reach_cells 4-connected steps
     for head in range(rel.shape[0]):
         confident = rel[head] >= p.rel_threshold
         near = (grown[head] >= p.rel_threshold) & ~confident
@@ -154,29 +166,36 @@ def geodesic_waypoints(
     exits = exit_band(grid, p)
     todo = list(range(prob.shape[0]))
     ends: list[Point] = list(taken or [])
-    for clearance in clearances_cells:
-        todo = _pass(grid, rel, exits, out, todo, ends, clearance, p, end_prob)
+    _, h, w = grid.shape
+    # every pass's spaces from one pair of distance transforms; the space smoothing may use keeps a little less
+    levels = geo.scene_traversable_levels(grid, (h / 2.0, w / 2.0), tuple(_pass_clearances(clearances_cells)))
+    for i in range(len(clearances_cells)):
+        todo = _pass(rel, exits, out, todo, ends, levels[2 * i], levels[2 * i + 1], p, end_prob)
         if not todo:
             break
     return out
 
 
+def _pass_clearances(clearances_cells: tuple[float, ...]) -> list[float]:
+    """(path clearance, smoothing clearance) per pass, flat."""
+    return [c for clearance in clearances_cells for c in (clearance, clearance * 0.75)]
+
+
 def _pass(
-    grid: NDArray[np.uint8],
     rel: NDArray[np.floating],
     exits: NDArray[np.bool_],
     out: NDArray[np.float32],
     todo: list[int],
     ends: list[Point],
-    clearance_cells: float,
+    trav: NDArray[np.bool_],
+    space: NDArray[np.bool_],
     p: EndParams,
     end_prob: NDArray[np.floating] | None,
 ) -> list[int]:
-    """Fill out[k] for the heads in `todo` that reach an end at this clearance; returns the rest."""
-    _, h, w = grid.shape
+    """Fill out[k] for the heads in `todo` that reach an end in `trav` (paths) and `space` (their smoothing)
+    at this pass's clearance; returns the rest."""
+    h, w = trav.shape
     start = (h / 2.0, w / 2.0)
-    # the space smoothing may use keeps a little less margin
-    trav, space = geo.scene_traversable_levels(grid, start, (clearance_cells, clearance_cells * 0.75))
     dist, pred = geo.geodesic_field(trav, start)
     cands = end_candidates(
         rel[todo], dist, exits, ndimage.distance_transform_edt(trav), p, None if end_prob is None else end_prob[todo]

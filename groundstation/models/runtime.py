@@ -34,7 +34,7 @@ from common.config import PLANNER_BACKENDS
 from groundstation.models.tpnet import TPNet
 
 BACKENDS = PLANNER_BACKENDS  # planner.backend; auto = openvino on the CPU, torch on CUDA
-EXPORT_VERSION = 1  # bump when what is exported changes (graph wrappers, opset, names)
+EXPORT_VERSION = 2  # bump when what is exported changes (graph wrappers, opset, names)
 CACHE_DIRNAME = ".export-cache"
 
 Array = NDArray[np.float32]

@@ -39,7 +39,8 @@ class TPNetConfig:
 class DilatedConv2d(nn.Conv2d):
     """3x3 conv with dilation d and 'same' zero padding, computed as a plain 3x3 conv on the d x d
     interleaved sub-grids (space-to-batch). Identical result; on CPU the backward pass of PyTorch's
-    native dilated conv is ~4x slower than this. H and W must be divisible by d."""
+    native dilated conv is ~4x slower than this. H and W must be divisible by d. Exported to ONNX it is the
+    native dilated conv: OpenVINO runs that in 60% of the time of the space-to-batch graph."""
 
     def __init__(self, c_in: int, c_out: int, dilation: int) -> None:
         super().__init__(c_in, c_out, 3, padding=dilation, dilation=dilation, bias=False)
@@ -48,6 +49,8 @@ class DilatedConv2d(nn.Conv2d):
         d = self.dilation[0]
         if d == 1:
             return F.conv2d(x, self.weight, self.bias, 1, 1)
+        if torch.onnx.is_in_onnx_export():
+            return F.conv2d(x, self.weight, self.bias, 1, d, d)
         n, c, h, w = x.shape
         if h % d or w % d:
             raise ValueError(f"input {h}x{w} is not divisible by the dilation {d}")

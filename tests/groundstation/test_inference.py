@@ -190,7 +190,8 @@ def test_batchnorm_folding_keeps_the_output() -> None:
 
 
 def _bench_x_junction_one_thread(benchmark, planner: Planner) -> np.ndarray:  # type: ignore[no-untyped-def]
-    """Benchmark planner.propose on the shipped X-junction example with torch on one thread; its waypoints."""
+    """Benchmark planner.propose on the shipped X-junction example on one thread (torch's and the planner's
+    runtime's); its waypoints."""
     with np.load(Path(__file__).resolve().parents[2] / "groundstation" / "examples" / "x_junction.npz") as ex:
         grids = ex["grids"]
     threads = torch.get_num_threads()
@@ -203,12 +204,9 @@ def _bench_x_junction_one_thread(benchmark, planner: Planner) -> np.ndarray:  # 
 
 
 @pytest.mark.bench
-def test_bench_propose_tsnet_one_thread(benchmark, planner: Planner) -> None:  # type: ignore[no-untyped-def]
-    """TPNet + TSNet (the default) for k = 4 on one 128 x 128 grid (target: well under 30 ms on one core)."""
+@pytest.mark.parametrize("backend", ["openvino", "torch"])
+@pytest.mark.parametrize("mode", ["tsnet", "checked", "geodesic"])
+def test_bench_propose_one_thread(benchmark, mode: str, backend: str) -> None:  # type: ignore[no-untyped-def]
+    """TPNet + waypoints for k = 4 on one 128 x 128 grid, per waypoint mode and backend (docs/results.md)."""
+    planner = Planner(waypoints=mode, backend=backend, threads=1)
     assert _bench_x_junction_one_thread(benchmark, planner).shape == (1, 4, 16, 2)
-
-
-@pytest.mark.bench
-def test_bench_propose_geodesic_one_thread(benchmark) -> None:  # type: ignore[no-untyped-def]
-    """Geodesic waypoints (TPNet + shortest paths): the cost of collision-free by construction."""
-    assert _bench_x_junction_one_thread(benchmark, Planner(waypoints="geodesic")).shape == (1, 4, 16, 2)

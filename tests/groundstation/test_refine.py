@@ -7,6 +7,8 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy import ndimage
 
 from common.grid_geometry import collides
@@ -144,3 +146,22 @@ def test_repair_replaces_only_colliding_waypoints() -> None:
     assert np.array_equal(wps[0], good)
     assert not collides(wps[1], clearance, 4.0)
     assert np.linalg.norm(wps[1, -1] - scene["goals"][0]) < 8.0  # still the way the proposal goes
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    st.integers(1, 3),
+    st.integers(1, 9),
+    st.integers(1, 9),
+    st.integers(0, 4),
+    st.integers(0, 2**31 - 1),
+)
+def test_diamond_max_is_scipy_max_filter_with_a_diamond(k: int, h: int, w: int, radius: int, seed: int) -> None:
+    from groundstation.flight.waypoints import diamond_max
+
+    a = np.random.default_rng(seed).random((k, h, w)).astype(np.float32)
+    want = a
+    if radius:
+        diamond = ndimage.iterate_structure(ndimage.generate_binary_structure(2, 1), radius)
+        want = ndimage.maximum_filter(a, footprint=diamond[None])
+    assert np.array_equal(diamond_max(a, radius), want)
