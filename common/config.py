@@ -147,9 +147,10 @@ class PlannerConfig:
         "when other nodes share the cores (docs/results.md, threads)",
     )
     waypoints: str = opt(
-        "checked",
-        "'checked' (TSNet's; those within the drone radius of an obstacle replaced by 'geodesic'), 'geodesic' "
-        "(shortest path inside each proposal) or 'tsnet' (the paper's network alone; may cut corners)",
+        "geodesic",
+        "'geodesic' (a shortest path inside each proposal: collision-free by construction, the best held-out "
+        "coverage), 'checked' (TSNet's; those within the drone radius of an obstacle replaced by 'geodesic'; "
+        "cheaper, less coverage) or 'tsnet' (the paper's network alone; cuts corners)",
     )
     policy: str = opt("explore", "'explore' (prefer unknown, avoid track) or 'route' (follow operator route)")
     stale_map_s: float = opt(0.5, "maps older than this on arrival are dropped and counted")

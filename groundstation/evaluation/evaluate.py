@@ -239,6 +239,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--real-scenes", type=int, default=64, help="scenes per real map (0 = skip the real maps)")
     parser.add_argument("--max-test", type=int, default=0, help="evaluate at most this many test scenes (0 = all)")
+    parser.add_argument(
+        "--no-synthetic", action="store_true", help="skip the synthetic test split (the real maps only; no dataset)"
+    )
     parser.add_argument("--out", default="runs/eval", help="directory for eval.md and eval.json")
     parser.add_argument(
         "--reference",
@@ -300,21 +303,25 @@ def run(args: argparse.Namespace) -> int:
     except CheckpointError as exc:
         raise UserError(str(exc)) from exc
     root = args.data or cfg.train.data
-    sets = [synthetic_test_set(root, args.max_test)]
-    manifests: list[dict[str, Any] | None] = [_manifest_config(root) if args.reference else None]
+    if args.no_synthetic and args.real_scenes <= 0:
+        raise UserError("--no-synthetic with --real-scenes 0 leaves nothing to evaluate")
+    sets: list[tuple[str, EvalSet, dict[str, Any] | None]] = []
+    if not args.no_synthetic:
+        sets.append(
+            ("synthetic", synthetic_test_set(root, args.max_test), _manifest_config(root) if args.reference else None)
+        )
     if args.real_scenes > 0:
-        sets.append(real_map_set(args.real_scenes))
-        manifests.append(None)  # cut with datagen's defaults
+        sets.append(("real", real_map_set(args.real_scenes), None))  # cut with datagen's defaults
     results: dict[str, dict[str, dict[str, Any]]] = {}
     k = next(iter(planners.values())).k
-    for key, data, manifest in zip(("synthetic", "real"), sets, manifests, strict=False):
+    for key, data, manifest in sets:
         results[key] = {name: evaluate_set(p, data) for name, p in planners.items()}
         if args.reference:
             results[key]["labeller, drone 1 cell off"] = evaluate_reference(data, manifest, k)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     md = []
-    for key, data in zip(("synthetic", "real"), sets, strict=False):
+    for key, data, _ in sets:
         md += [f"### {data.name} ({len(data.grids)} scenes)", "", markdown_table(results[key])]
     md += ["Targets (first column):", "", *_target_lines(results), ""]
     (out / "eval.md").write_text("\n".join(md))

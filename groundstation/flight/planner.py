@@ -1,9 +1,9 @@
 """The planner the ground station runs: TPNet for k proposals, then waypoints for each.
 
-Waypoints (`planner.waypoints`): 'checked' by default (TSNet on all k in one batch, those that come within
-the drone radius of an obstacle repaired geodesically), 'tsnet' (the paper's TSNet alone) or 'geodesic'
-(groundstation.flight.waypoints: a shortest path to where each proposal leaves the map; TSNet only for
-proposals with no such path).
+Waypoints (`planner.waypoints`): 'geodesic' by default (groundstation.flight.waypoints: a shortest path to
+where each proposal leaves the map, collision-free by construction; TSNet only for proposals with no such
+path), 'checked' (TSNet on all k in one batch, those that come within the drone radius of an obstacle
+repaired geodesically) or 'tsnet' (the paper's TSNet alone).
 
 The networks run in a backend (`planner.backend`, groundstation.models.runtime): OpenVINO on the CPU (the
 default; exports cached beside the weights, made on first use or by `forkpath export`), torch for CUDA and
@@ -157,17 +157,17 @@ class Planner:
         weights: str | Path | None = None,
         device: str = "cpu",
         tpnet: str | Path | None = None,
-        waypoints: str = "checked",
+        waypoints: str = "geodesic",
         radius_m: float = 0.2,
         backend: str = "auto",
         threads: int = 1,
     ) -> None:
         """weights: directory with tpnet.pt + tsnet.pt, or a combined file (None: the shipped weights).
         tpnet: a TPNet checkpoint to use instead of the one in `weights` (ablations).
-        waypoints: 'checked' (the default: TSNet's, those that come within `radius_m` of an obstacle
-        replaced by the geodesic path in the same proposal), 'tsnet' (the paper's network for every
-        proposal) or 'geodesic' (a shortest path to where each proposal leaves the map,
-        groundstation.flight.waypoints; TSNet's waypoints where no such path exists).
+        waypoints: 'geodesic' (the default: a shortest path to where each proposal leaves the map,
+        groundstation.flight.waypoints; TSNet's waypoints where no such path exists), 'checked' (TSNet's,
+        those that come within `radius_m` of an obstacle replaced by the geodesic path in the same
+        proposal) or 'tsnet' (the paper's network for every proposal).
         backend: 'auto' (OpenVINO on the CPU, torch on CUDA), 'openvino' or 'torch'; threads: the OpenVINO
         backend's intra-op threads (torch's are the process's: `torch.set_num_threads`)."""
         if waypoints not in WAYPOINT_MODES:

@@ -113,3 +113,5 @@ def test_eval_cli_on_a_tiny_dataset(tmp_path: Path, capsys: pytest.CaptureFixtur
     assert "NAME=TPNET.pt" in capsys.readouterr().err
     assert main(["eval", "--data", str(data), "--also-waypoints", "tsnet,astar", "--real-scenes", "0"]) == 2
     assert "unknown mode(s) astar" in capsys.readouterr().err
+    assert main(["eval", "--no-synthetic", "--real-scenes", "0"]) == 2
+    assert "leaves nothing to evaluate" in capsys.readouterr().err

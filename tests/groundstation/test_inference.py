@@ -53,7 +53,7 @@ def test_geodesic_mode_falls_back_to_tsnet_where_nothing_is_reachable(planner: P
     grids[1, :3] = 0
     grids[1, 0] = 1  # the second scene is all wall: no shortest path anywhere, TSNet's waypoints stay
     geo = Planner(waypoints="geodesic").propose(grids)[0]
-    assert Planner().waypoints == "checked"  # the default: collision-free where TSNet's are not
+    assert Planner().waypoints == "geodesic"  # the default: collision-free by construction
     tsnet = planner.propose(grids)[0]
     assert np.isfinite(geo).all()
     assert np.allclose(geo[1], tsnet[1], atol=1e-4)
