@@ -142,9 +142,9 @@ class PlannerConfig:
         "reference; CUDA) or 'auto' (openvino on the CPU, torch otherwise)",
     )
     threads: int = opt(
-        1,
-        "inference intra-op threads (OpenVINO's, unpinned; torch's for backend torch); 1 keeps the latency flat "
-        "when other nodes share the cores (docs/results.md, threads)",
+        0,
+        "inference intra-op threads (OpenVINO's, unpinned); 0 = auto: every core while the 1-minute load leaves "
+        "them idle, else 1 (threads on busy cores wait on each other). Backend torch: torch's threads, 0 = 1",
     )
     waypoints: str = opt(
         "geodesic",

@@ -227,7 +227,7 @@ def run(args: argparse.Namespace) -> int:
                 waypoints=cfg.planner.waypoints,
                 radius_m=cfg.pilot.drone_radius_m,
                 backend=cfg.planner.backend,
-                threads=max(1, cfg.planner.threads),
+                threads=cfg.planner.threads,
             )
         except (CheckpointError, OSError, ValueError) as exc:
             raise UserError(f"cannot load the planner's weights: {exc}") from None

@@ -169,11 +169,12 @@ class Planner:
         those that come within `radius_m` of an obstacle replaced by the geodesic path in the same
         proposal) or 'tsnet' (the paper's network for every proposal).
         backend: 'auto' (OpenVINO on the CPU, torch on CUDA), 'openvino' or 'torch'; threads: the OpenVINO
-        backend's intra-op threads (torch's are the process's: `torch.set_num_threads`)."""
+        backend's intra-op threads, 0 = every core while the cores are idle, else one
+        (groundstation.models.runtime; torch's threads are the process's: `torch.set_num_threads`)."""
         if waypoints not in WAYPOINT_MODES:
             raise ValueError(f"waypoints: expected one of {', '.join(WAYPOINT_MODES)}, got {waypoints!r}")
-        if threads < 1:
-            raise ValueError(f"threads: expected >= 1, got {threads}")
+        if threads < 0:
+            raise ValueError(f"threads: expected >= 0 (0 = auto), got {threads}")
         self.waypoints = waypoints
         self.radius_m = radius_m
         self.backend_name = resolve_backend(backend, device)

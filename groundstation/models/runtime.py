@@ -21,6 +21,7 @@ import json
 import os
 import shutil
 import tempfile
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -188,8 +189,47 @@ class TorchBackend:
         return self.tsnet_module(self._t(x)).cpu().numpy()
 
 
+def cpu_count() -> int:
+    """Cores this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def cores_idle() -> bool:
+    """True when the 1-minute load average leaves more than half a core idle besides this planner's own:
+    intra-op threads then find their cores free; on busy cores they wait on each other (torch's threads were
+    80x slower there), so one thread is used instead."""
+    return os.getloadavg()[0] < cpu_count() - 0.5
+
+
+class _Threaded:
+    """One network compiled for 1 thread and, with threads = 0 (auto), also for every core; each call runs the
+    all-core copy while `cores_idle()` (checked at most every CHECK_S) and the 1-thread copy otherwise."""
+
+    CHECK_S = 1.0
+
+    def __init__(self, ir_path: Path, threads: int) -> None:
+        from groundstation.models import openvino_runtime as ovr
+
+        self.auto = threads == 0 and cpu_count() > 1
+        self.one = ovr.Compiled(ir_path, 1 if threads == 0 else threads)
+        self.all = ovr.Compiled(ir_path, cpu_count()) if self.auto else None
+        self._checked_at, self._idle = -1e9, False
+
+    def __call__(self, *inputs: Array) -> dict[str, Array]:
+        if self.all is None:
+            return self.one(*inputs)
+        now = time.monotonic()
+        if now - self._checked_at > self.CHECK_S:
+            self._checked_at, self._idle = now, cores_idle()
+        return (self.all if self._idle else self.one)(*inputs)
+
+
 class OpenVinoBackend:
-    """Exported copies of the modules in OpenVINO on the CPU, `threads` intra-op threads each."""
+    """Exported copies of the modules in OpenVINO on the CPU, `threads` intra-op threads each (0: auto, every
+    core while they are idle, else one; `_Threaded`)."""
 
     name = "openvino"
 
@@ -230,9 +270,9 @@ class OpenVinoBackend:
                 dirs["tpnet"],
                 make(_EndGraph(tpnet), (dec, half), ("decoder", "main_half"), ("end_logits",)),
             )
-        self._tp = ovr.Compiled(self.exports["tpnet"].ir, threads)
-        self._ts = ovr.Compiled(self.exports["tsnet"].ir, threads)
-        self._end = ovr.Compiled(self.exports["tpnet_end"].ir, threads) if "tpnet_end" in self.exports else None
+        self._tp = _Threaded(self.exports["tpnet"].ir, threads)
+        self._ts = _Threaded(self.exports["tsnet"].ir, threads)
+        self._end = _Threaded(self.exports["tpnet_end"].ir, threads) if "tpnet_end" in self.exports else None
 
     def tpnet(self, x: Array) -> dict[str, Array]:
         out = self._tp(x)

@@ -146,3 +146,24 @@ def test_digest_follows_weights_and_config() -> None:
     with torch.no_grad():
         net.to_delta.bias.add_(1e-6)
     assert runtime.digest(net, cfg) != key
+
+
+def test_auto_threads_use_every_core_only_while_they_are_idle(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(runtime, "cpu_count", lambda: 2)
+    planner = Planner(waypoints="tsnet", threads=0)
+    tp = planner.backend._tp  # type: ignore[attr-defined]
+    assert tp.auto and tp.all is not None
+    used: list[str] = []
+    for name in ("one", "all"):
+        real = getattr(tp, name)
+        monkeypatch.setattr(tp, name, lambda *a, _real=real, _name=name: used.append(_name) or _real(*a))
+    grids = nf.make_arrays(1)["grids"]
+    results = []
+    for load in (3.0, 0.2):  # two busy cores' worth of load, then idle
+        monkeypatch.setattr(runtime.os, "getloadavg", lambda _load=load: (_load, _load, _load))
+        tp._checked_at = -1e9
+        results.append(planner.propose(grids)[0])
+    assert used == ["one", "all"]
+    assert np.abs(results[0] - results[1]).max() < 0.05  # the same network either way
+    fixed = Planner(waypoints="tsnet", threads=1).backend._tp  # type: ignore[attr-defined]
+    assert not fixed.auto and fixed.all is None
