@@ -312,7 +312,9 @@ def markdown(result: dict[str, Any], summary: dict[str, Any], ablations: Path | 
     mach = result["machine"]
     head = (
         f"Run {result['started']} to {result['finished']} on {mach['cpus']} CPUs ({mach['cpu_model']}), "
-        f"torch {mach['torch']} on {result['options']['torch_threads']} thread(s), OMPL {mach['ompl']} in "
+        f"forkpath with {result['planner'].get('waypoints', 'tsnet')} waypoints, "
+        f"{result['planner'].get('backend', 'torch')} backend (torch {mach['torch']}) on "
+        f"{result['options']['torch_threads']} thread(s), OMPL {mach['ompl']} in "
         f"{result['options']['workers']} worker processes; load average at start "
         f"{result['load_average']['start'][0]:.2f}, at end {result['load_average']['end'][0]:.2f}. "
         f"Weights: {result['planner']['weights']}"
