@@ -131,7 +131,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         level=logging.DEBUG if getattr(args, "verbose", False) else logging.INFO,
         format="%(asctime)s %(name)s %(levelname)s %(message)s",
     )
-    signal.signal(signal.SIGTERM, _raise_terminated)
+    # signals reach only the main thread; tests call main() from others
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _raise_terminated)
     try:
         if getattr(args, "print_config", False):
             print(dump_config(config_from_args(args)))
