@@ -66,6 +66,17 @@ OFFBOARD_LOSS_ACTIONS: dict[int, str] = {
 # NAV_RCL_ACT -> what happens (PX4's numbering; 4 is unused)
 RC_LOSS_ACTIONS: dict[int, str] = {0: "none", 1: "hold", 2: "return", 3: "land", 5: "terminate", 6: "disarm"}
 MANUAL_MODES = (FlightMode.MANUAL, FlightMode.STABILIZED, FlightMode.ALTCTL, FlightMode.POSCTL)
+# Modes that need a valid local (horizontal) position estimate: PX4 refuses to arm in them without
+# one, and leaves them (position-loss failsafe) when it goes invalid in flight.
+POSITION_MODES = (
+    FlightMode.POSCTL,
+    FlightMode.ORBIT,
+    FlightMode.MISSION,
+    FlightMode.HOLD,
+    FlightMode.TAKEOFF,
+    FlightMode.RETURN,
+    FlightMode.OFFBOARD,
+)
 RCL_EXCEPT_BITS = {FlightMode.MISSION: 1, FlightMode.HOLD: 2, FlightMode.OFFBOARD: 4}  # COM_RCL_EXCEPT
 LIFTOFF_HEIGHT_M = 0.1  # above this the land detector says "in air"
 TAKEOFF_DONE_M = 0.1  # takeoff ends (-> hold) this close to its altitude, like PX4's navigator
@@ -107,6 +118,9 @@ class Commander:
         self.preflight_ok = True  # False = a failing pre-arm check (for tests of arming refusal)
         self.terminated = False  # flight termination latches until restart, as in PX4
         self.failsafe: str = ""  # active failsafe reason, "" if none
+        # The estimator's "horizontal position valid" (EKF2's, through the vehicle); always valid by default.
+        self.position_valid: Callable[[float], bool] = lambda now_s: True
+        self.descending = False  # Descend: PX4's landing without a position (reported as Land)
         self.failsafe_at_s = math.nan
         self.events: list[Event] = []
         self.version = 0  # bumps on every arm/mode/landed change: send a heartbeat at once
@@ -374,6 +388,8 @@ class Commander:
             self._rc_lost(now_s, state)
         if self.armed:
             self._check_fence(now_s, state)
+        if self.armed and self.mode in POSITION_MODES and not self.position_valid(now_s):
+            self._position_lost(now_s, state)
         if not self.armed:
             return IDLE
         return self._target(now_s, state)
@@ -391,6 +407,8 @@ class Commander:
             return f"{self.mode.name} mode is not armable"
         if self.mode == FlightMode.OFFBOARD and not self._offboard_fresh(now_s):
             return "no offboard setpoints"
+        if self.mode in POSITION_MODES and not self.position_valid(now_s):
+            return "no valid local position estimate"
         return ""
 
     def _rc_fresh(self, now_s: float) -> bool:
@@ -472,6 +490,10 @@ class Commander:
         self._hold_target = Target(position_ned_m=pos, yaw_rad=state.yaw_rad)
 
     def _start_land(self, state: RigidState) -> None:
+        if not self.position_valid(self._now_s):
+            self._start_descend(state)
+            return
+        self.descending = False
         self._hold_target = Target(
             position_ned_m=np.array([state.position_ned_m[0], state.position_ned_m[1], np.nan]),
             velocity_ned_m_s=np.array([np.nan, np.nan, self.params["MPC_LAND_SPEED"]]),
@@ -634,6 +656,27 @@ class Commander:
                 self.disarm(now_s, state, reason="auto disarm on land")
         elif not self._took_off and preflight >= 0 and now_s - self._armed_at_s >= preflight:
             self.disarm(now_s, state, reason="auto preflight disarming")
+
+    def _position_lost(self, now_s: float, state: RigidState) -> None:
+        """Local position invalid in a mode that needs it (PX4 failsafe framework, multicopter):
+        Position mode with RC -> COM_POSCTL_NAVL (0 Altitude, 1 Descend); every other mode -> Land,
+        which itself needs a position, so PX4 falls back to Descend (level, MPC_LAND_SPEED down,
+        reported as AUTO.LAND) and lands and disarms from there."""
+        self.failsafe = "position lost"
+        self.failsafe_at_s = now_s
+        if self.mode == FlightMode.POSCTL and self._rc_fresh(now_s) and int(self.params["COM_POSCTL_NAVL"]) == 0:
+            self._say(2, "Failsafe: no local position, activating altitude mode")
+            self._hold_in(FlightMode.ALTCTL, state)
+            return
+        self._say(2, "Failsafe: no local position, activating descend")
+        self._start_descend(state)
+
+    def _start_descend(self, state: RigidState) -> None:
+        self._hold_target = Target(
+            velocity_ned_m_s=np.array([np.nan, np.nan, self.params["MPC_LAND_SPEED"]]), yaw_rad=state.yaw_rad
+        )
+        self.descending = True
+        self._set_mode(FlightMode.LAND)
 
     def _offboard_lost(self, now_s: float, state: RigidState) -> None:
         action = int(self.params["COM_OBL_RC_ACT"])

@@ -72,10 +72,34 @@ PARAM_SPECS: dict[str, ParamSpec] = {
     ),
     "NAV_RCL_ACT": ParamSpec(2, "i", 0, 6, "RC loss action: 0 none, 1 hold, 2 return, 3 land, 5 terminate, 6 disarm"),
     "COM_RCL_EXCEPT": ParamSpec(0, "i", 0, 7, "RC loss ignored in: bit 0 mission, bit 1 hold, bit 2 offboard"),
+    # EKF2 (PX4 ekf2 module): GPS and external-vision (EV) aiding, see estimator.py
+    "EKF2_GPS_CTRL": ParamSpec(
+        7, "i", 0, 15, "GNSS aiding: bit 0 lon/lat, 1 altitude, 2 3D velocity, 3 dual antenna heading; 0 = no GPS"
+    ),
+    "EKF2_EV_CTRL": ParamSpec(
+        0, "i", 0, 15, "EV aiding: bit 0 horizontal position, 1 vertical position, 2 velocity, 3 yaw"
+    ),
+    "EKF2_HGT_REF": ParamSpec(1, "i", 0, 3, "height reference: 0 baro, 1 GNSS, 2 range sensor, 3 vision"),
+    "EKF2_EV_DELAY": ParamSpec(0.0, "f", 0.0, 300.0, "EV measurement delay relative to the IMU, ms"),
+    "EKF2_EV_NOISE_MD": ParamSpec(
+        0, "i", 0, 1, "EV noise: 0 message variance, parameters as lower bound; 1 parameters"
+    ),
+    "EKF2_EV_QMIN": ParamSpec(0, "i", 0, 100, "EV samples with a quality below this are not fused"),
+    "EKF2_EVP_NOISE": ParamSpec(0.1, "f", 0.01, 10.0, "EV position noise (lower bound), m"),
+    "EKF2_EVP_GATE": ParamSpec(5.0, "f", 1.0, 100.0, "EV position innovation gate, standard deviations"),
+    "EKF2_EVA_NOISE": ParamSpec(0.1, "f", 0.05, 10.0, "EV angle noise (lower bound), rad"),
+    "EKF2_NOAID_TOUT": ParamSpec(
+        5000000, "i", 500000, 50000000, "inertial dead reckoning this long without aiding = position invalid, us"
+    ),
+    "COM_POSCTL_NAVL": ParamSpec(
+        0, "i", 0, 1, "position loss in Position mode with RC: 0 Altitude/Manual, 1 Land/Descend"
+    ),
+    "COM_ARM_WO_GPS": ParamSpec(1, "i", 0, 1, "arming without GPS: 1 allowed (indoors), 0 refused"),
     "MAV_SYS_ID": ParamSpec(1, "i", 1, 1, "MAVLink system id (fixed at 1 here)"),
     "SYS_AUTOSTART": ParamSpec(4001, "i", 0, 9999999, "airframe: 4001 = generic quadrotor x"),
     # Not in PX4: the mock's own model parameters.
     "SIM_LAG_T": ParamSpec(0.15, "f", 0.0, 1.0, "mock only: first-order lag of the acceleration response, s"),
+    "SIM_EKF_RW": ParamSpec(0.01, "f", 0.0, 1.0, "mock only: random walk of the EV-aided estimate's error, m/sqrt(s)"),
     "SIM_BAT_V": ParamSpec(16.2, "f", 0.0, 60.0, "mock only: battery voltage reported, V"),
 }
 

@@ -30,6 +30,7 @@ from sim.autopilot import ftp, telemetry
 from sim.autopilot import mission as msn
 from sim.autopilot.commander import Commander, Result
 from sim.autopilot.dynamics import RigidState
+from sim.autopilot.estimator import Estimator, EvSample
 from sim.autopilot.link import UdpLink, mavlink
 from sim.autopilot.modes import FlightMode, ModeError, mode_from_custom, mode_from_main_sub
 from sim.autopilot.navigator import Sticks
@@ -64,8 +65,10 @@ class Protocol:
         counters: Counter[str],
         state: Callable[[], RigidState],
         snapshot: Callable[[], Snapshot],
+        estimator: Estimator | None = None,
     ) -> None:
         self.commander = commander
+        self.estimator = estimator
         self.params = params
         self.origin = origin
         self.counters = counters
@@ -155,6 +158,8 @@ class Protocol:
                 self._attitude_setpoint(msg, now_s)
             elif kind == "SET_POSITION_TARGET_GLOBAL_INT":
                 self.counters["unsupported_setpoints"] += 1
+            elif kind in ("ODOMETRY", "VISION_POSITION_ESTIMATE"):
+                self._external_vision(msg, now_s)
             else:
                 self.counters[f"ignored_{kind}"] += 1
         except Exception:  # a handler bug must never stop the autopilot; count it and go on
@@ -245,7 +250,8 @@ class Protocol:
             # COMPONENT_INFORMATION / COMPONENT_METADATA / CURRENT_EVENT_SEQUENCE land here: no metadata
             # files and no events service, so clients fall back to STATUSTEXT and their built-in tables.
             return Result.UNSUPPORTED, []
-        return Result.ACCEPTED, [telemetry.build(int(p[0]), self._snapshot())]
+        msg = telemetry.build(int(p[0]), self._snapshot())
+        return (Result.ACCEPTED, [msg]) if msg is not None else (Result.FAILED, [])
 
     # ------------------------------------------------------------------ navigation commands
 
@@ -482,6 +488,50 @@ class Protocol:
             return
         self.counters["setpoints"] += 1
         self.commander.offboard_setpoint(now_s, target)
+
+    # ------------------------------------------------------------------ external vision
+
+    def _external_vision(self, msg: Any, now_s: float) -> None:
+        """ODOMETRY / VISION_POSITION_ESTIMATE -> an EV sample, as PX4's mavlink_receiver reads them.
+
+        ODOMETRY: frame_id MAV_FRAME_LOCAL_NED or MAV_FRAME_LOCAL_FRD, estimator type VISION, VIO or
+        UNKNOWN (legacy) go to EKF2; MOCAP goes to vehicle_mocap_odometry, which EKF2 does not read;
+        anything else is refused. time_usec is the sample time in the autopilot's clock (MAVSDK
+        converts with TIMESYNC); 0 = now."""
+        if self.estimator is None:
+            return
+        if msg.get_type() == "ODOMETRY":
+            if msg.frame_id not in (mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_FRD):
+                self.counters["ev_bad_frame"] += 1
+                return
+            if msg.estimator_type == mavlink.MAV_ESTIMATOR_TYPE_MOCAP:
+                self.counters["ev_mocap_not_fused"] += 1
+                return
+            if msg.estimator_type not in (
+                mavlink.MAV_ESTIMATOR_TYPE_VISION,
+                mavlink.MAV_ESTIMATOR_TYPE_VIO,
+                mavlink.MAV_ESTIMATOR_TYPE_UNKNOWN,
+            ):
+                self.counters["ev_bad_estimator_type"] += 1
+                return
+            q = [float(v) for v in msg.q]
+            yaw = math.atan2(2 * (q[0] * q[3] + q[1] * q[2]), 1 - 2 * (q[2] ** 2 + q[3] ** 2))
+            cov = [float(v) for v in msg.pose_covariance]
+            quality = int(msg.quality)
+            reset = int(msg.reset_counter)
+        else:
+            yaw = float(msg.yaw)
+            cov = [float(v) for v in msg.covariance]
+            quality = 0
+            reset = int(msg.reset_counter)
+        unknown = not math.isfinite(cov[0])
+        var = np.array([math.nan] * 3 if unknown else [cov[0], cov[6], cov[11]], dtype=np.float64)
+        var = np.where(np.isfinite(var) & (var > 0), var, np.nan)
+        yaw_var = math.nan if unknown else cov[20]
+        time_s = msg.time_usec * 1e-6 if msg.time_usec > 0 else now_s
+        sample = EvSample(time_s, np.array([msg.x, msg.y, msg.z], dtype=np.float64), yaw, var, yaw_var, reset, quality)
+        self.counters["ev_received"] += 1
+        self.estimator.fuse(now_s, sample)
 
     # ------------------------------------------------------------------ parameters
 

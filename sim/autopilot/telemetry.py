@@ -45,6 +45,7 @@ ID = {
         "ODOMETRY",
         "AUTOPILOT_VERSION",
         "MISSION_CURRENT",
+        "ESTIMATOR_STATUS",
     )
 }
 
@@ -65,6 +66,7 @@ ONBOARD_RATES_HZ: dict[int, float] = {
     ID["VFR_HUD"]: 10.0,
     ID["ODOMETRY"]: 30.0,
     ID["MISSION_CURRENT"]: 1.0,
+    ID["ESTIMATOR_STATUS"]: 1.0,
 }
 # PX4 MAVLINK_MODE_NORMAL (what QGroundControl gets on 14550)
 GCS_RATES_HZ: dict[int, float] = {
@@ -83,6 +85,7 @@ GCS_RATES_HZ: dict[int, float] = {
     ID["VFR_HUD"]: 4.0,
     ID["ODOMETRY"]: 0.0,
     ID["MISSION_CURRENT"]: 1.0,
+    ID["ESTIMATOR_STATUS"]: 1.0,
 }
 
 # SYS_STATUS sensor bits MAVSDK turns into health: gyro, accel, mag, baro, GPS; plus "pre-arm checks pass"
@@ -146,6 +149,10 @@ class Snapshot:
     mission_seq: int = 0
     mission_total: int = 0
     fence_ok: bool = True
+    position_valid: bool = True  # the estimator's horizontal position (EKF2 xy_valid)
+    gps: bool = True  # GPS fused (EKF2_GPS_CTRL bit 0); indoors without it, no fix is reported
+    estimator_flags: int = 0x7F  # ESTIMATOR_STATUS flags
+    eph_epv_m: tuple[float, float] = (0.5, 0.8)
 
 
 def heartbeat(s: Snapshot) -> Any:
@@ -167,8 +174,9 @@ def sys_status(s: Snapshot) -> Any:
     # The geofence is always present and enabled (PX4 checks GF_ACTION even without a fence plan);
     # its health bit clears only in a breach (MAVProxy shows "fence breach" when it is clear).
     fence = mavlink.MAV_SYS_STATUS_GEOFENCE
-    health = _SENSORS | (mavlink.MAV_SYS_STATUS_PREARM_CHECK if s.prearm_ok else 0) | (fence if s.fence_ok else 0)
-    present = _SENSORS | mavlink.MAV_SYS_STATUS_PREARM_CHECK | fence
+    sensors = _SENSORS if s.gps else _SENSORS & ~mavlink.MAV_SYS_STATUS_SENSOR_GPS
+    health = sensors | (mavlink.MAV_SYS_STATUS_PREARM_CHECK if s.prearm_ok else 0) | (fence if s.fence_ok else 0)
+    present = sensors | mavlink.MAV_SYS_STATUS_PREARM_CHECK | fence
     return mavlink.MAVLink_sys_status_message(
         present, present, health, 250, int(s.battery_v * 1000), -1, s.battery_remaining_pct, 0, 0, 0, 0, 0, 0
     )
@@ -219,6 +227,10 @@ def global_position_int(s: Snapshot) -> Any:
 
 
 def gps_raw_int(s: Snapshot) -> Any:
+    if not s.gps:  # no receiver fused (indoors): PX4 reports no fix
+        return mavlink.MAVLink_gps_raw_int_message(
+            s.time_unix_us, mavlink.GPS_FIX_TYPE_NO_GPS, 0, 0, 0, 65535, 65535, 65535, 65535, 0
+        )
     lat, lon, alt = s.origin.to_global(s.state.position_ned_m)
     v = s.state.velocity_ned_m_s
     speed = float(np.linalg.norm(v[:2]))
@@ -333,6 +345,14 @@ def odometry(s: Snapshot) -> Any:
     )
 
 
+def estimator_status(s: Snapshot) -> Any:
+    """ESTIMATOR_STATUS: what the EKF trusts (flags), its accuracy (eph/epv) and test ratios."""
+    eph, epv = s.eph_epv_m
+    return mavlink.MAVLink_estimator_status_message(
+        s.time_unix_us, s.estimator_flags, 0.0, 0.1, 0.1, 0.1, 0.1, 0.1, 0.0, eph, epv
+    )
+
+
 def autopilot_version(s: Snapshot) -> Any:
     major, minor, patch = PX4_VERSION
     sw = major << 24 | minor << 16 | patch << 8 | 255  # FIRMWARE_VERSION_TYPE_OFFICIAL
@@ -391,13 +411,21 @@ BUILDERS: dict[int, Callable[[Snapshot], Any]] = {
     ID["ALTITUDE"]: altitude,
     ID["VFR_HUD"]: vfr_hud,
     ID["ODOMETRY"]: odometry,
+    ID["ESTIMATOR_STATUS"]: estimator_status,
     ID["AUTOPILOT_VERSION"]: autopilot_version,
     ID["MISSION_CURRENT"]: mission_current,
 }
 
 
+# Withheld while the horizontal position estimate is invalid, so a client sees no stale position as
+# current (MAVSDK marks local position ok on every LOCAL_POSITION_NED).
+NEEDS_POSITION = (ID["LOCAL_POSITION_NED"], ID["ODOMETRY"], ID["GLOBAL_POSITION_INT"])
+
+
 def build(msg_id: int, snap: Snapshot) -> Any:
-    """The message `msg_id` for this snapshot (KeyError if this autopilot cannot produce it)."""
+    """The message `msg_id` for this snapshot, None if withheld (KeyError if this autopilot cannot produce it)."""
+    if msg_id in NEEDS_POSITION and not snap.position_valid:
+        return None
     return BUILDERS[msg_id](snap)
 
 

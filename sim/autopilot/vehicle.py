@@ -27,7 +27,8 @@ import numpy as np
 from common.config import AutopilotConfig
 from common.messages import SIM_STATE, Header, VehicleState
 from sim.autopilot import dynamics, telemetry
-from sim.autopilot.commander import Commander, LandedState
+from sim.autopilot.commander import POSITION_MODES, Commander, LandedState
+from sim.autopilot.estimator import Estimator
 from sim.autopilot.link import LinkError, UdpLink, is_loopback, mavlink
 from sim.autopilot.mission import MissionType
 from sim.autopilot.modes import FlightMode
@@ -66,9 +67,18 @@ class MockAutopilot:
         self._dt_s = 1.0 / cfg.sim_rate_hz
         self._boot_s = time.monotonic()
         self._state = dynamics.RigidState.at_rest(np.zeros(3), 0.0)
+        self.estimator = Estimator(self.params)
+        self._estimate = self._state  # what the autopilot believes (the true state while GPS is on)
         self.commander = Commander(self.params, self._state.position_ned_m, 0.0, self.origin)
+        self.commander.position_valid = self.estimator.xy_valid
         self._protocol = Protocol(
-            self.commander, self.params, self.origin, self._counters, lambda: self._state, self.snapshot
+            self.commander,
+            self.params,
+            self.origin,
+            self._counters,
+            lambda: self._estimate,
+            self.snapshot,
+            self.estimator,
         )
         self._links: list[tuple[UdpLink, Streams]] = []
         self._inbox: queue.Queue[tuple[int, Any]] = queue.Queue(maxsize=10_000)
@@ -92,6 +102,7 @@ class MockAutopilot:
         if pos.shape != (3,) or not np.all(np.isfinite(pos)) or not np.isfinite(yaw_rad):
             raise AutopilotError(f"initial pose must be 3 finite NED metres and a finite yaw, got {position_ned_m!r}")
         self._state = dynamics.RigidState.at_rest(pos, float(yaw_rad))
+        self._estimate = self._state
         self.commander.home_ned_m = pos.copy()
         self._true = (self._state, time.time_ns())
 
@@ -148,6 +159,11 @@ class MockAutopilot:
             state, stamp_ns = self._true
         return state.position_ned_m.copy(), state.velocity_ned_m_s.copy(), state.q_wxyz, stamp_ns
 
+    def estimated_state(self) -> tuple[np.ndarray, float]:
+        """(position_ned_m (3,), yaw_rad) the autopilot believes: LOCAL_POSITION_NED and ODOMETRY report it."""
+        est = self._estimate
+        return est.position_ned_m.copy(), est.yaw_rad
+
     @property
     def flight_mode(self) -> FlightMode:
         return self.commander.mode
@@ -164,6 +180,7 @@ class MockAutopilot:
     def counters(self) -> dict[str, int]:
         """Protocol and link counters (rx, garbage, ignored, commands, setpoints, overruns ...)."""
         out = dict(self._counters)
+        out.update(self.estimator.counters)
         for link, _ in self._links:
             for key, value in link.counters.items():
                 out[f"{link.name}_{key}"] = value
@@ -179,18 +196,24 @@ class MockAutopilot:
         return Snapshot(
             time_boot_ms=int((now - self._boot_s) * 1000) & 0xFFFFFFFF,
             time_unix_us=time.time_ns() // 1000,
-            state=self._state,
+            state=self._estimate,
             armed=self.commander.armed,
             mode=self.commander.mode,
             landed_state=int(self.commander.landed_state),
             home_ned_m=self.commander.home_ned_m.copy(),
             origin=self.origin,
-            prearm_ok=self.commander.preflight_ok and not self.commander.terminated,
+            prearm_ok=self.commander.preflight_ok
+            and not self.commander.terminated
+            and (self.estimator.xy_valid() or self.commander.mode not in POSITION_MODES),
             battery_v=volts,
             battery_remaining_pct=100 if volts > 0 else 0,
             mission_seq=self.commander.mission_seq,
             mission_total=len(self.commander.plans.plans[MissionType.MISSION]),
             fence_ok=self.commander.fence_ok,
+            position_valid=self.estimator.xy_valid(),
+            gps=self.estimator.gps,
+            estimator_flags=self.estimator.status_flags(),
+            eph_epv_m=self.estimator.position_std_m(),
         )
 
     # ------------------------------------------------------------------ threads
@@ -262,8 +285,12 @@ class MockAutopilot:
         if self.params.version != self._limits_version:
             self._limits_version = self.params.version
             self._limits = dynamics.Limits.from_params(self.params)
-        target = self.commander.update(now_s, self._state)
-        self._state = dynamics.step(self._state, target, self._limits, self._dt_s)
+        # The flight logic and the controller act on the estimate; the physics moves the truth.
+        self.estimator.update(now_s, self._state, self._dt_s)
+        self._estimate = self.estimator.estimate(self._state)
+        target = self.commander.update(now_s, self._estimate)
+        self._state = dynamics.step(self._state, self.estimator.to_true_target(target), self._limits, self._dt_s)
+        self._estimate = self.estimator.estimate(self._state)
         with self._snapshot_lock:
             self._true = (self._state, time.time_ns())
         self._send_telemetry(now_s)
@@ -299,7 +326,9 @@ class MockAutopilot:
                 link.send(telemetry.heartbeat(snap))
                 link.send(telemetry.extended_sys_state(snap))
             for msg_id in due:
-                link.send(telemetry.build(msg_id, snap))
+                msg = telemetry.build(msg_id, snap)
+                if msg is not None:
+                    link.send(msg)
             for event in events:
                 link.send(mavlink.MAVLink_statustext_message(event.severity, event.text[:50].encode(), 0, 0))
         for event in events:
