@@ -1,7 +1,8 @@
 """MAVSDK adapter: the only module in forkpath that imports mavsdk.
 
 `MavsdkLink(url)` owns one native MAVSDK instance (mavsdk 4.x, `mavsdk.asyncio`) and the autopilot
-system it finds. For now it offers the telemetry pose: LOCAL_POSITION_NED (position_velocity_ned)
+system it finds. It offers external vision out (Mocap ODOMETRY), parameters (Param), raw messages
+(MavlinkDirect, e.g. ESTIMATOR_STATUS) and the telemetry pose: LOCAL_POSITION_NED (position_velocity_ned)
 combined with the newest ATTITUDE_QUATERNION. With VIO fused by the flight controller this is the
 drone's odometry. Poses are stamped with the host clock (`time.time_ns()`) when they arrive, the
 clock RealSense frames use with global time on; `map.camera_clock_offset_s` absorbs the rest.
@@ -14,17 +15,44 @@ thread). Failures raise `MavsdkLinkError` with the URL named.
 from __future__ import annotations
 
 import asyncio
+import json
 import math
 import time
 from collections.abc import AsyncIterator
+from dataclasses import dataclass
 from typing import Any
 
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkError
 from mavsdk.asyncio.plugins.action import ActionAsync
+from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync
+from mavsdk.asyncio.plugins.mocap import (
+    AngularVelocityBody,
+    Covariance,
+    MocapAsync,
+    Odometry,
+    PositionBody,
+    Quaternion,
+    SpeedBody,
+)
 from mavsdk.asyncio.plugins.offboard import OffboardAsync, PositionNedYaw, VelocityNedYaw
+from mavsdk.asyncio.plugins.param import ParamAsync
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
 from common.frames import PoseNED
+
+
+@dataclass(frozen=True)
+class VisionOdometry:
+    """An external-vision sample for the flight controller (see onboard/vio_bridge.py)."""
+
+    time_usec: int  # host monotonic clock (MAVSDK's steady clock), microseconds
+    position_m: tuple[float, float, float]  # local frame FRD/NED
+    q_wxyz: tuple[float, float, float, float]  # body FRD -> local
+    velocity_body_m_s: tuple[float, float, float]  # NaN = unknown
+    pose_covariance: tuple[float, ...] | None  # 21 upper-right-triangle values; None = unknown
+    velocity_covariance: tuple[float, ...] | None
+    reset_counter: int
+    quality_percent: int  # 0 unknown, 1..100
 
 
 class MavsdkLinkError(RuntimeError):
@@ -41,6 +69,9 @@ class MavsdkLink:
         self.telemetry: Any = None
         self.action: Any = None
         self.offboard: Any = None
+        self.mocap: Any = None
+        self.param: Any = None
+        self.direct: Any = None
 
     async def connect(self, timeout_s: float = 10.0) -> None:
         """Open the link and wait for the autopilot (system 1, component 1) to show up."""
@@ -58,6 +89,9 @@ class MavsdkLink:
         self.telemetry = TelemetryAsync(self.system)
         self.action = ActionAsync(self.system)
         self.offboard = OffboardAsync(self.system)
+        self.mocap = MocapAsync(self.system)
+        self.param = ParamAsync(self.system)
+        self.direct = MavlinkDirectAsync(self.system)
 
     async def poses(self) -> AsyncIterator[tuple[int, PoseNED]]:
         """Yield (host stamp_ns, pose) for every local-position update, with the newest attitude."""
@@ -162,6 +196,67 @@ class MavsdkLink:
             await asyncio.sleep(0.2)
         raise MavsdkLinkError(f"vehicle did not land and disarm within {timeout_s:.0f} s")
 
+    # ------------------------------------------------------------------ external vision, parameters, status
+
+    async def send_vision_odometry(self, ev: VisionOdometry) -> None:
+        """One external-vision sample as MAVLink ODOMETRY through MAVSDK's Mocap plugin (PX4 EKF2 fuses
+        it per EKF2_EV_CTRL). MAVSDK converts `ev.time_usec` (host monotonic clock, microseconds)
+        to the autopilot's clock with TIMESYNC."""
+
+        def cov(values: tuple[float, ...] | None) -> Any:
+            return Covariance(list(values) if values is not None else [math.nan])
+
+        n, e, d = ev.position_m
+        w, x, y, z = ev.q_wxyz
+        vx, vy, vz = ev.velocity_body_m_s
+        odom = Odometry(
+            time_usec=ev.time_usec,
+            frame_id=Odometry.MavFrame.LOCAL_FRD,
+            position_body=PositionBody(n, e, d),
+            q=Quaternion(w, x, y, z),
+            speed_body=SpeedBody(vx, vy, vz),
+            angular_velocity_body=AngularVelocityBody(math.nan, math.nan, math.nan),
+            pose_covariance=cov(ev.pose_covariance),
+            velocity_covariance=cov(ev.velocity_covariance),
+            reset_counter=ev.reset_counter,
+            estimator_type=Odometry.MavEstimatorType.VIO,
+            quality_percent=ev.quality_percent,
+        )
+        await self._call("vision odometry", self.mocap.set_odometry(odom))
+
+    async def get_param(self, name: str, kind: str) -> float:
+        """A PX4 parameter ('i' INT32 or 'f' REAL32) through MAVSDK Param."""
+        if kind == "i":
+            return float(await self._call(f"get {name}", self.param.get_param_int(name)))
+        return float(await self._call(f"get {name}", self.param.get_param_float(name)))
+
+    async def set_param(self, name: str, kind: str, value: float) -> None:
+        if kind == "i":
+            await self._call(f"set {name}", self.param.set_param_int(name, int(value)))
+        else:
+            await self._call(f"set {name}", self.param.set_param_float(name, float(value)))
+
+    async def next_message(self, name: str, timeout_s: float) -> dict[str, Any] | None:
+        """The next MAVLink message `name` (e.g. "ESTIMATOR_STATUS") as its fields, None on time-out."""
+
+        async def first() -> dict[str, Any]:
+            async for msg in self.direct.subscribe_message(name):
+                return dict(json.loads(msg.fields_json))
+            return {}
+
+        try:
+            return await asyncio.wait_for(first(), timeout_s)
+        except TimeoutError:
+            return None
+
+    async def health(self) -> Any:
+        return await self._call("health", self.telemetry.health())
+
+    async def battery(self) -> tuple[float, float]:
+        """(voltage_v, remaining_percent) of the first battery."""
+        b = await self._call("battery", self.telemetry.battery())
+        return float(b.voltage_v), float(b.remaining_percent)
+
     async def close(self) -> None:
         if self._mavsdk is not None:
             self._mavsdk.destroy()
@@ -170,3 +265,6 @@ class MavsdkLink:
         self.telemetry = None
         self.action = None
         self.offboard = None
+        self.mocap = None
+        self.param = None
+        self.direct = None

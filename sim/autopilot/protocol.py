@@ -44,6 +44,7 @@ from sim.autopilot.offboard import (
 from sim.autopilot.params import ParamError, Params, decode_value, encode_value
 from sim.autopilot.telemetry import Origin, Snapshot, Streams
 
+TIMESYNC_MAX_RTT_S = 0.05  # PX4 drops timesync samples with a longer round trip (10 ms there; loaded CI here)
 SYSTEM_ID = 1
 COMPONENT_ID = 1
 FORCE_MAGIC = 21196  # COMPONENT_ARM_DISARM param2 that overrides the checks
@@ -69,6 +70,7 @@ class Protocol:
     ) -> None:
         self.commander = commander
         self.estimator = estimator
+        self.timesync_offset_s: dict[str, float] = {}  # per link: our clock minus the peer's
         self.params = params
         self.origin = origin
         self.counters = counters
@@ -139,6 +141,8 @@ class Protocol:
             elif kind == "TIMESYNC":
                 if msg.tc1 == 0:  # a request: answer with our clock, echo theirs
                     link.send(mavlink.MAVLink_timesync_message(int(now_s * 1e9), msg.ts1))
+                else:
+                    self._timesync_reply(link, msg, now_s)
             elif kind.startswith("MISSION_"):
                 self._mission_message(link, msg, now_s)
             elif kind == "FILE_TRANSFER_PROTOCOL":
@@ -159,7 +163,7 @@ class Protocol:
             elif kind == "SET_POSITION_TARGET_GLOBAL_INT":
                 self.counters["unsupported_setpoints"] += 1
             elif kind in ("ODOMETRY", "VISION_POSITION_ESTIMATE"):
-                self._external_vision(msg, now_s)
+                self._external_vision(link, msg, now_s)
             else:
                 self.counters[f"ignored_{kind}"] += 1
         except Exception:  # a handler bug must never stop the autopilot; count it and go on
@@ -489,15 +493,35 @@ class Protocol:
         self.counters["setpoints"] += 1
         self.commander.offboard_setpoint(now_s, target)
 
+    # ------------------------------------------------------------------ time synchronisation
+
+    def _timesync_reply(self, link: UdpLink, msg: Any, now_s: float) -> None:
+        """An answer to our TIMESYNC request (ts1 = our request's time): the peer's clock offset.
+
+        PX4's Timesync: samples with a round trip over TIMESYNC_MAX_RTT_S are dropped; the offset is
+        smoothed; remote stamps are converted only once it has converged (else: arrival time)."""
+        sent_s = msg.ts1 * 1e-9
+        rtt_s = now_s - sent_s
+        if not 0.0 <= rtt_s <= TIMESYNC_MAX_RTT_S:
+            self.counters["timesync_rejected"] += 1
+            return
+        offset_s = (sent_s + now_s) / 2.0 - msg.tc1 * 1e-9  # ours minus theirs
+        old = self.timesync_offset_s.get(link.name)
+        self.timesync_offset_s[link.name] = offset_s if old is None else old + 0.3 * (offset_s - old)
+        self.counters["timesync_samples"] += 1
+
+    def timesync_request(self, now_s: float) -> Any:
+        return mavlink.MAVLink_timesync_message(0, int(now_s * 1e9))
+
     # ------------------------------------------------------------------ external vision
 
-    def _external_vision(self, msg: Any, now_s: float) -> None:
+    def _external_vision(self, link: UdpLink, msg: Any, now_s: float) -> None:
         """ODOMETRY / VISION_POSITION_ESTIMATE -> an EV sample, as PX4's mavlink_receiver reads them.
 
         ODOMETRY: frame_id MAV_FRAME_LOCAL_NED or MAV_FRAME_LOCAL_FRD, estimator type VISION, VIO or
         UNKNOWN (legacy) go to EKF2; MOCAP goes to vehicle_mocap_odometry, which EKF2 does not read;
-        anything else is refused. time_usec is the sample time in the autopilot's clock (MAVSDK
-        converts with TIMESYNC); 0 = now."""
+        anything else is refused. time_usec is the sample time in the sender's clock, converted
+        with the link's TIMESYNC offset as PX4 does; before that has converged (or for 0): arrival."""
         if self.estimator is None:
             return
         if msg.get_type() == "ODOMETRY":
@@ -528,7 +552,8 @@ class Protocol:
         var = np.array([math.nan] * 3 if unknown else [cov[0], cov[6], cov[11]], dtype=np.float64)
         var = np.where(np.isfinite(var) & (var > 0), var, np.nan)
         yaw_var = math.nan if unknown else cov[20]
-        time_s = msg.time_usec * 1e-6 if msg.time_usec > 0 else now_s
+        offset = self.timesync_offset_s.get(link.name)
+        time_s = msg.time_usec * 1e-6 + offset if msg.time_usec > 0 and offset is not None else now_s
         sample = EvSample(time_s, np.array([msg.x, msg.y, msg.z], dtype=np.float64), yaw, var, yaw_var, reset, quality)
         self.counters["ev_received"] += 1
         self.estimator.fuse(now_s, sample)

@@ -349,7 +349,7 @@ def estimator_status(s: Snapshot) -> Any:
     """ESTIMATOR_STATUS: what the EKF trusts (flags), its accuracy (eph/epv) and test ratios."""
     eph, epv = s.eph_epv_m
     return mavlink.MAVLink_estimator_status_message(
-        s.time_unix_us, s.estimator_flags, 0.0, 0.1, 0.1, 0.1, 0.1, 0.1, 0.0, eph, epv
+        s.time_unix_us, s.estimator_flags, 0.1, 0.1, 0.1, 0.1, 0.0, 0.0, eph, epv
     )
 
 

@@ -91,6 +91,7 @@ class MockAutopilot:
         self._sent_version = -1
         self._sent_mission = (-1, -1)
         self._state_seq = 0
+        self._next_timesync_s = 0.0
 
     # ------------------------------------------------------------------ public API
 
@@ -313,6 +314,11 @@ class MockAutopilot:
         mission = (self.commander.mission_seq, len(self.commander.plans.plans[MissionType.MISSION]))
         mission_changed = mission != self._sent_mission  # PX4 sends MISSION_CURRENT at once on a change
         self._sent_mission = mission
+        timesync = now_s >= self._next_timesync_s  # PX4 asks every link for its clock (TIMESYNC)
+        if timesync:
+            self._next_timesync_s = now_s + 1.0
+            for link, _ in self._links:
+                link.send(self._protocol.timesync_request(now_s))
         for link, streams in self._links:
             due = streams.due(now_s)
             if not due and not urgent_heartbeat and not events and not reached and not mission_changed:
