@@ -28,6 +28,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "groundstation.flight.node",
         "ground station: maps in, TPNet + TSNet, k proposals and the choice out",
     ),
+    "preflight": (
+        "onboard.preflight",
+        "on the drone: camera, VIO, EV fusion, PX4 parameters, link, battery; exit 1 on a failure",
+    ),
     "autopilot": ("sim.autopilot_node", "PX4-like mock autopilot over MAVLink (for MAVSDK, QGroundControl)"),
     "sim": ("sim.sim_node", "simulator: worlds, simulated depth camera and VIO, recording RealSense logs"),
     "replay": ("onboard.replay", "dry-run the mapper (and planner) over a recorded depth log + TUM poses"),

@@ -126,6 +126,36 @@ class PilotConfig:
     mavsdk_url: str = opt("udpin://127.0.0.1:14540", "MAVSDK connection url to the flight controller")
 
 
+@dataclass
+class VioConfig:
+    forward_hz: float = opt(
+        30.0, "VIO poses forwarded to the flight controller (ODOMETRY) at most this often; PX4 wants 30-50"
+    )
+    min_rate_hz: float = opt(20.0, "VIO arriving slower than this fails the rate check (status, preflight)")
+    max_age_s: float = opt(0.2, "a VIO pose older than this is never forwarded: the stream stops, it does not freeze")
+    max_jump_m: float = opt(0.5, "a VIO step larger than this plus max_speed_m_s * dt is a jump: forwarding stops")
+    max_speed_m_s: float = opt(5.0, "fastest the drone can move (for the jump check)")
+    recover_samples: int = opt(
+        15, "after a jump, this many consistent poses resume forwarding with a new reset counter"
+    )
+    position_std_m: float = opt(
+        0.05, "position standard deviation sent with each pose (EKF2 uses max(it, EKF2_EVP_NOISE))"
+    )
+    angle_std_rad: float = opt(0.05, "attitude standard deviation sent with each pose")
+    velocity_std_m_s: float = opt(0.1, "velocity standard deviation sent with each pose")
+
+
+@dataclass
+class PreflightConfig:
+    required: bool = opt(True, "the pilot refuses to take off unless the preflight checks pass")
+    camera_min_fps: float = opt(10.0, "depth frames arriving slower than this fail the camera check")
+    pose_max_age_s: float = opt(0.3, "a newest pose older than this fails the pose check")
+    pose_max_diff_m: float = opt(0.3, "VIO and flight-controller positions further apart than this fail")
+    link_max_latency_ms: float = opt(100.0, "ground-station heartbeat older than this (one way, plus its period) fails")
+    battery_min_v: float = opt(14.0, "battery below this voltage fails (4S LiPo: 3.5 V per cell)")
+    wait_s: float = opt(3.0, "how long the checks collect data before judging")
+
+
 WAYPOINT_MODES = ("tsnet", "checked", "geodesic")  # planner.waypoints: see groundstation.flight.planner.Planner
 TRAIN_DEVICES = ("cpu", "cuda", "auto")  # train.device: see groundstation.training.train.resolve_device
 TSNET_TARGETS = ("labeller", "geodesic")  # train.tsnet_targets: see groundstation.training.train.tsnet_inputs
@@ -263,6 +293,8 @@ class Config:
     camera: CameraConfig = dataclasses.field(default_factory=CameraConfig)
     autopilot: AutopilotConfig = dataclasses.field(default_factory=AutopilotConfig)
     pilot: PilotConfig = dataclasses.field(default_factory=PilotConfig)
+    vio: VioConfig = dataclasses.field(default_factory=VioConfig)
+    preflight: PreflightConfig = dataclasses.field(default_factory=PreflightConfig)
     planner: PlannerConfig = dataclasses.field(default_factory=PlannerConfig)
     sim: SimConfig = dataclasses.field(default_factory=SimConfig)
     train: TrainConfig = dataclasses.field(default_factory=TrainConfig)

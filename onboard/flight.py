@@ -21,6 +21,8 @@ from common.transport import Transport
 from onboard.mavsdk_link import MavsdkLink
 from onboard.pilot import Mode, Pilot
 from onboard.pose_sources import PoseSink, PoseSource
+from onboard.preflight import Check, PreflightProbe
+from onboard.vio_bridge import VioBridge, forward_vio
 
 log = logging.getLogger("forkpath.flight")
 
@@ -42,9 +44,19 @@ class Flight:
     """One flight: wait for takeoff (command or `auto_takeoff`), follow plans until told to land."""
 
     def __init__(
-        self, cfg: Config, transport: Transport, auto_takeoff: bool = False, poses: LinkPoseSource | None = None
+        self,
+        cfg: Config,
+        transport: Transport,
+        auto_takeoff: bool = False,
+        poses: LinkPoseSource | None = None,
+        vio: VioBridge | None = None,
+        preflight: PreflightProbe | None = None,
     ) -> None:
         self.cfg = cfg
+        self.vio = vio  # forwarded to the flight controller as external vision (onboard/vio_bridge.py)
+        self.preflight = preflight  # checked before arming when preflight.required (onboard/preflight.py)
+        self.preflight_checks: list[Check] = []
+        self.groundstation_stamp_ns: int | None = None
         self.poses = poses
         self.transport = transport
         self.drone_id = cfg.transport.drone_id
@@ -80,6 +92,7 @@ class Flight:
             self._loop.call_soon_threadsafe(self._wake.set)
 
     def _on_ground_station(self, status: Status) -> None:
+        self.groundstation_stamp_ns = status.header.stamp_ns
         with self.lock:
             if self.pilot is not None:
                 self.pilot.on_link(time.time_ns())
@@ -111,7 +124,7 @@ class Flight:
             self.state not in ("connecting", "ready", "landed"),
             autopilot_mode,
             counters,
-            f"pilot={mode}",
+            f"pilot={mode}" + "".join(f"; {c.line}" for c in self.preflight_checks if c.status == "FAIL"),
         )
 
     async def fly(self, stop: threading.Event) -> dict[str, Any]:
@@ -119,10 +132,11 @@ class Flight:
         link = MavsdkLink(self.cfg.pilot.mavsdk_url)
         await link.connect(timeout_s=30.0)
         pose_task = asyncio.create_task(self._follow_poses(link)) if self.poses is not None else None
+        vio_task = asyncio.create_task(forward_vio(link, self.vio)) if self.vio is not None else None
         try:
             await link.wait_ready(timeout_s=30.0)
             self.state = "ready"
-            while not self.takeoff_requested.is_set():
+            while not self.takeoff_requested.is_set() or not await self._preflight_passed(link):
                 if stop.is_set():
                     return {}
                 self.transport.publish(STATUS, self._status(None, 0.0))
@@ -145,11 +159,33 @@ class Flight:
             self.state = "landed"
             self.transport.publish(STATUS, self._status(await link.position_ned(), 0.0))
         finally:
-            if pose_task is not None:
-                pose_task.cancel()
+            for task in (pose_task, vio_task):
+                if task is not None:
+                    task.cancel()
             await link.close()
         assert self.pilot is not None
         return {"counters": dict(self.pilot.counters), "latencies_ms": list(self.pilot.latencies_ms)}
+
+    async def _preflight_passed(self, link: MavsdkLink) -> bool:
+        """Before arming: the preflight checks, unless preflight.required is off. A failure is logged
+        line by line, sent in the status text, and the takeoff request is dropped (ask again)."""
+        if not self.cfg.preflight.required:
+            return True
+        if self.preflight is None:
+            self.state = "preflight_failed"
+            log.error("takeoff refused: preflight.required and no preflight probe")
+            self.takeoff_requested.clear()
+            return False
+        self.state = "preflight"
+        self.preflight_checks = await self.preflight.run(link)
+        failed = [c for c in self.preflight_checks if c.status == "FAIL"]
+        for c in self.preflight_checks:
+            log.log(logging.ERROR if c.status == "FAIL" else logging.INFO, "preflight: %s", c.line)
+        if failed:
+            self.state = "preflight_failed"
+            self.takeoff_requested.clear()
+            return False
+        return True
 
     async def _follow_poses(self, link: MavsdkLink) -> None:
         assert self.poses is not None

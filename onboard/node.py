@@ -52,6 +52,7 @@ class OnboardNode:
         self.latest_map: LocalMap | None = None
         self.latest_pose: tuple[int, PoseNED] | None = None
         self.map_listeners: list[Callable[[LocalMap], None]] = []
+        self.extra_counters: list[Counter[str]] = []  # e.g. the VIO bridge's, reported in the status
         self.state = "starting"
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -104,6 +105,10 @@ class OnboardNode:
             if sample.depth.shape != expected or sample.depth.dtype != np.uint16:
                 self.counters["frames_wrong_size"] += 1
                 continue
+            if (
+                np.count_nonzero(sample.depth) * 5 >= sample.depth.size
+            ):  # >= 20% of pixels: the preflight's "depth sane"
+                self.counters["frames_with_depth"] += 1
             if sample.stamp_ns <= last_stamp_ns:  # out of order or repeated: its pose would be wrong
                 self.counters["frames_backwards"] += 1
                 continue
@@ -146,6 +151,8 @@ class OnboardNode:
             latest = self.latest_pose
         counters.update(self.depth.counters)
         counters.update(self.poses.counters)
+        for extra in self.extra_counters:
+            counters.update(extra)
         self._status_seq += 1
         pose = latest[1] if latest else PoseNED(0.0, 0.0, 0.0)
         text = self.poses.error[:1000] if self.poses.error else ""
@@ -220,6 +227,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--auto-takeoff", action="store_true", help="with --fly: take off without waiting for a command"
     )
+    parser.add_argument(
+        "--vio",
+        choices=("none", "zenoh"),
+        default="none",
+        help="with --fly: forward an external VIO (VehicleState on `pose`) to the flight controller as "
+        "external vision (MAVLink ODOMETRY via MAVSDK Mocap), the indoor set-up without GPS",
+    )
     add_config_arguments(parser)
 
 
@@ -259,6 +273,8 @@ def run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     if cfg.map.publish_hz <= 0:
         raise UserError("map.publish_hz must be positive")
+    if args.vio != "none" and not args.fly:
+        raise UserError("--vio forwards the VIO over the flight's MAVSDK link: it needs --fly")
     from common.transport import Transport
 
     transport = Transport(cfg.transport)
@@ -313,12 +329,26 @@ def start_flight(
 
     from onboard.flight import Flight, LinkPoseSource
     from onboard.mavsdk_link import MavsdkLinkError
+    from onboard.preflight import PreflightProbe
+    from onboard.vio_bridge import VioBridge, bridge_from_zenoh
 
+    bridge: VioBridge | None = None
+    if args.vio == "zenoh":
+        bridge = bridge_from_zenoh(cfg.vio, transport)
+        node.extra_counters.append(bridge.counters)
     flight = Flight(
         cfg,
         transport,
         auto_takeoff=args.auto_takeoff,
         poses=node.poses if isinstance(node.poses, LinkPoseSource) else None,
+        vio=bridge,
+    )
+    flight.preflight = PreflightProbe(
+        cfg,
+        lambda: dict(node.status().counters),
+        lambda: node.latest_pose,
+        lambda: flight.groundstation_stamp_ns,
+        bridge,
     )
     node.map_listeners.append(flight.on_map)
 

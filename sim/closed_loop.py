@@ -31,6 +31,9 @@ if TYPE_CHECKING:
     from common.transport import Transport
 
 log = logging.getLogger("forkpath.sim")
+# The mock autopilot rests a landed vehicle with its origin on the floor (down 0); a real camera is
+# mounted above the feet. Rendered from inside the floor plane the camera would see nothing at all.
+CAMERA_MIN_HEIGHT_M = 0.1
 
 
 class ClosedLoopError(ValueError):
@@ -105,6 +108,8 @@ class ClosedLoop:
         if state is None:
             return
         pose, _vel, stamp = state
+        if pose.down_m > -CAMERA_MIN_HEIGHT_M:  # landed: the camera sits above the floor, not in its plane
+            pose = PoseNED(pose.north_m, pose.east_m, -CAMERA_MIN_HEIGHT_M, pose.q_wxyz)
         depth = self.camera.render(pose, self.rng if self.cfg.camera.noise else None)
         k = self.camera.intrinsics
         msg = DepthFrame(

@@ -49,7 +49,22 @@ log = logging.getLogger("forkpath.demo")
 
 
 # A half-size depth stream at 15 Hz keeps all four nodes within two CPU cores; --set overrides these.
-DEMO_DEFAULTS = ["camera.width_px=424", "camera.height_px=240", "camera.fps=15"]
+DEMO_DEFAULTS = ["camera.width_px=424", "camera.height_px=240", "camera.fps=15", "preflight.wait_s=2.0"]
+# The indoor PX4 set-up (docs/real-drone.md): no GPS, EKF2 fuses the forwarded VIO, geofence set. The
+# autopilot's position then comes only from the sim's VIO, through the onboard node, MAVSDK Mocap and
+# its EKF2 emulation; the pilot's preflight checks these and passes (it is required in the demo too).
+INDOOR_PARAMS = [
+    "EKF2_GPS_CTRL=0",
+    "EKF2_EV_CTRL=15",
+    "EKF2_HGT_REF=3",
+    "EKF2_EV_DELAY=0",
+    "COM_ARM_WO_GPS=1",
+    "COM_OF_LOSS_T=0.5",
+    "COM_OBL_RC_ACT=4",
+    "GF_ACTION=5",
+    "GF_MAX_HOR_DIST=100",
+    "GF_MAX_VER_DIST=5",
+]
 
 
 @dataclass
@@ -130,6 +145,7 @@ def run(args: argparse.Namespace) -> int:
     hub.subscribe(PROPOSALS, flight.on_proposals)
     statuses: dict[str, Status] = {}
     hub.subscribe(STATUS, lambda m: statuses.__setitem__(m.node, m))
+    hub.subscribe(STATUS, lambda m: statuses.__setitem__(m.node, m), drone_id="groundstation")
     summary_path = out / "onboard-summary.json"
     op = Operator(demo, hub, cfg.transport.drone_id, flight, statuses, args.kill_groundstation_after_m)
     t_start = time.monotonic()
@@ -148,6 +164,7 @@ def run(args: argparse.Namespace) -> int:
                 str(start.east_m),
                 "--yaw-deg",
                 f"{math.degrees(start.yaw_rad):.3f}",
+                *[arg for p in INDOOR_PARAMS for arg in ("--param", p)],
             ],
         )
         demo.start("sim", ["sim", "run", "--world", str(world_path)])
@@ -159,7 +176,9 @@ def run(args: argparse.Namespace) -> int:
                 "--depth",
                 "sim",
                 "--pose",
-                "sim",
+                "mavsdk",
+                "--vio",
+                "zenoh",
                 "--fly",
                 "--summary",
                 str(summary_path),
@@ -264,12 +283,19 @@ class Operator:
                 return f"{dead.name} exited with {dead.proc.returncode} (see {dead.log_path})"
             if pred():
                 return ""
+            if (p := self.pilot()) is not None and p.state == "preflight_failed":
+                return f"preflight failed: {p.text}"
             time.sleep(0.05)
         return f"timed out waiting for {what}"
 
     def fly(self) -> None:
         deadline = time.monotonic() + self.demo.timeout_s
         err = self.wait(lambda: (p := self.pilot()) is not None and p.state == "ready", "the pilot to be ready", 60.0)
+        if err:
+            self.failure = err
+            return
+        # the pilot's preflight wants the ground station's heartbeat: start flying once it is up
+        err = self.wait(lambda: "groundstation" in self.statuses, "the ground station", 90.0)
         if err:
             self.failure = err
             return
