@@ -39,7 +39,9 @@ failsafes:
   auto-disarm     COM_DISARM_LAND s after landing; COM_DISARM_PRFLT s armed without taking off
   RC loss         no MANUAL_CONTROL for COM_RC_LOSS_T s (after it was seen armed) -> NAV_RCL_ACT
   geofence        breach -> GF_ACTION (0 none, 1 warning, 2 hold, 3 return, 4 terminate, 5 land)
-  arming checks   refused in Land/Return, when not landed, after flight termination
+  arming checks   refused in Land/Return, when not landed, after flight termination, without a position
+  position loss   indoors (EKF2_GPS_CTRL=0) the position comes only from external vision (ODOMETRY /
+                  VISION_POSITION_ESTIMATE per EKF2_EV_CTRL); none for EKF2_NOAID_TOUT -> Descend, land
 
 parameters (PX4 names; set with --param NAME=VALUE or over MAVLink):
 {params}
