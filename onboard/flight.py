@@ -124,7 +124,7 @@ class Flight:
             self.state not in ("connecting", "ready", "landed"),
             autopilot_mode,
             counters,
-            f"pilot={mode}" + "".join(f"; {c.line}" for c in self.preflight_checks if c.status == "FAIL"),
+            (f"pilot={mode}" + "".join(f"; {c.line}" for c in self.preflight_checks if c.status == "FAIL"))[:1000],
         )
 
     async def fly(self, stop: threading.Event) -> dict[str, Any]:

@@ -16,7 +16,8 @@ Rules (and why):
 - covariances: diagonal from `vio.*_std_m`, in MAVLink's 21-element upper-right triangle;
 - a pose is sent once, never repeated: when the VIO stops, the stream stops (PX4 then dead-reckons
   and, after EKF2_NOAID_TOUT, fails safe) rather than freezing the drone at the last pose;
-- a pose older than `vio.max_age_s` is not sent (stale); stamps that do not increase are dropped;
+- a pose older than `vio.max_age_s` is not sent (stale); stamps that do not increase, and stamps
+  more than 50 ms in the future (a wrong clock, which would otherwise block every later pose), are dropped;
 - a jump (a step larger than `max_jump_m + max_speed_m_s * dt`) stops forwarding: EKF2 would
   either reject it at its gate or follow it into a wall. After `recover_samples` consistent poses
   forwarding resumes with the reset counter incremented, so EKF2 resets to the new frame cleanly;
@@ -43,6 +44,7 @@ from onboard.mavsdk_link import MavsdkLink, MavsdkLinkError, VisionOdometry
 log = logging.getLogger("forkpath.onboard.vio")
 
 RATE_WINDOW_S = 1.0
+FUTURE_TOLERANCE_S = 0.05  # poses stamped later than now by more than this come from a wrong clock
 
 
 def diagonal_urt(variances: tuple[float, ...]) -> tuple[float, ...]:
@@ -95,6 +97,9 @@ class VioBridge:
             return
         if abs(math.hypot(*pose.q_wxyz) - 1.0) > 0.1:  # not a rotation: a broken VIO, never forwarded
             self.counters["vio_bad_quaternion"] += 1
+            return
+        if (stamp_ns - time.time_ns()) * 1e-9 > FUTURE_TOLERANCE_S:  # a wrong clock: never let it block later poses
+            self.counters["vio_from_future"] += 1
             return
         with self._lock:
             self.counters["vio_received"] += 1

@@ -62,7 +62,7 @@ def test_stale_pose_is_not_forwarded() -> None:
 
 def test_jump_stops_forwarding_then_resumes_with_a_new_reset_counter() -> None:
     bridge = VioBridge(VioConfig(max_jump_m=0.5, max_speed_m_s=2.0, recover_samples=3))
-    t = time.time_ns()
+    t = time.time_ns() - 150 * MS  # the poses below are up to 80 ms later: all in the past
     bridge.on_pose(t, pose(0.0))
     assert bridge.next_odometry(t) is not None
     bridge.on_pose(t + 20 * MS, pose(3.0))  # 3 m in 20 ms
@@ -83,8 +83,12 @@ def test_backwards_and_broken_poses_are_dropped() -> None:
     bridge.on_pose(t - MS, pose(0.0))
     bridge.on_pose(t + MS, PoseNED(math.nan, 0.0, 0.0))
     bridge.on_pose(t + 2 * MS, PoseNED(0.0, 0.0, 0.0, (0.0, 0.0, 0.0, 0.0)))
+    bridge.on_pose(t + 10**12, pose(0.0))  # from a wrong clock: dropped, and it blocks nothing after it
+    bridge.on_pose(t + 3 * MS, pose(0.01))
     c = bridge.counters
-    assert (c["vio_backwards"], c["vio_not_finite"], c["vio_bad_quaternion"]) == (1, 1, 1)
+    assert (c["vio_backwards"], c["vio_not_finite"], c["vio_bad_quaternion"], c["vio_from_future"]) == (1, 1, 1, 1)
+    latest = bridge.latest()
+    assert latest is not None and latest[0] == t + 3 * MS
 
 
 @settings(max_examples=300, deadline=None)
