@@ -139,3 +139,38 @@ def test_commander_refuses_arming_without_a_position_and_fails_safe_when_it_goes
     assert cmd.mode == FlightMode.LAND and cmd.descending and cmd.failsafe == "position lost"
     assert np.all(np.isnan(target.position_ned_m)) and target.velocity_ned_m_s[2] == params["MPC_LAND_SPEED"]
     assert any("no local position, activating descend" in e.text for e in cmd.events)
+
+
+finite_or_not = st.floats(allow_nan=True, allow_infinity=True, width=32)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.integers(0, 2**64 - 1),
+    st.integers(0, 255),
+    st.integers(0, 255),
+    st.lists(finite_or_not, min_size=7, max_size=7),
+    st.lists(finite_or_not, min_size=21, max_size=21),
+    st.integers(0, 255),
+    st.integers(-128, 127),
+)
+def test_any_odometry_message_is_counted_never_raises(time_usec, frame, estimator_type, v, cov, reset, quality) -> None:
+    """ODOMETRY as a hostile or broken VIO sends it, through the autopilot's message handler."""
+    from collections import Counter
+    from types import SimpleNamespace
+
+    from sim.autopilot.link import mavlink
+    from sim.autopilot.protocol import Protocol
+
+    params = Params(INDOOR)
+    est = Estimator(params)
+    counters: Counter[str] = Counter()
+    truth = RigidState.at_rest(np.zeros(3), 0.0)
+    proto = Protocol(Commander(params, np.zeros(3)), params, None, counters, lambda: truth, None, est)  # type: ignore[arg-type]
+    run(est, truth, 0.0, 0.05)
+    msg = mavlink.MAVLink_odometry_message(
+        time_usec, frame, 18, v[0], v[1], v[2], v[3:7], 0, 0, 0, 0, 0, 0, cov, cov, reset, estimator_type, quality
+    )
+    proto.handle(SimpleNamespace(name="onboard"), None, msg, 0.05)  # type: ignore[arg-type]
+    assert counters["handler_errors"] == 0
+    assert np.all(np.isfinite(est.estimate(truth).position_ned_m))
