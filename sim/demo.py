@@ -49,7 +49,15 @@ log = logging.getLogger("forkpath.demo")
 
 
 # A half-size depth stream at 15 Hz keeps all four nodes within two CPU cores; --set overrides these.
-DEMO_DEFAULTS = ["camera.width_px=424", "camera.height_px=240", "camera.fps=15", "preflight.wait_s=2.0"]
+# The simulated camera renders slower than its 15 Hz on a loaded machine, so the demo's preflight asks
+# for 5 fps (a real camera: preflight.camera_min_fps, 10).
+DEMO_DEFAULTS = [
+    "camera.width_px=424",
+    "camera.height_px=240",
+    "camera.fps=15",
+    "preflight.wait_s=2.0",
+    "preflight.camera_min_fps=5",
+]
 # The indoor PX4 set-up (docs/real-drone.md): no GPS, EKF2 fuses the forwarded VIO, geofence set. The
 # autopilot's position then comes only from the sim's VIO, through the onboard node, MAVSDK Mocap and
 # its EKF2 emulation; the pilot's preflight checks these and passes (it is required in the demo too).
