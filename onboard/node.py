@@ -22,6 +22,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from common.cli import UserError, add_config_arguments, config_from_args, stop_on_signals
 from common.config import Config
 from common.frames import PoseNED, body_from_camera
@@ -102,9 +104,8 @@ class OnboardNode:
             if not frame_fits(sample):
                 self.counters["frames_wrong_size"] += 1
                 continue
-            if (
-                np.count_nonzero(sample.depth) * 5 >= sample.depth.size
-            ):  # >= 20% of pixels: the preflight's "depth sane"
+            # >= 20 % of pixels with depth: the preflight's "depth sane"
+            if np.count_nonzero(sample.depth) * 5 >= sample.depth.size:
                 self.counters["frames_with_depth"] += 1
             if sample.stamp_ns <= last_stamp_ns:  # out of order or repeated: its pose would be wrong
                 self.counters["frames_backwards"] += 1
