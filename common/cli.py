@@ -38,6 +38,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("groundstation.training.train", "train TPNet or TSNet"),
     "propose": ("groundstation.evaluation.propose", "batch inference: grids .npz in, k waypoint lists .npz out"),
     "eval": ("groundstation.evaluation.evaluate", "quality metrics on the synthetic test split and the real maps"),
+    "keys": ("common.keys", "certificates for the secure link: keys init DIR, keys add drone2 --dir DIR"),
     "bench": ("groundstation.evaluation.bench", "benchmarks: planners vs OMPL, mapping cost, latency"),
 }
 

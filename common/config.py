@@ -31,11 +31,18 @@ def opt(default: Any, why: str) -> Any:
 
 @dataclass
 class TransportConfig:
-    mode: str = opt("peer", "zenoh mode: 'peer' (embedded, default) or 'client' (to a zenohd router)")
-    listen: list[str] = opt([], "zenoh listen endpoints, e.g. ['tcp/0.0.0.0:7447'] on the drone's Wi-Fi")
-    connect: list[str] = opt([], "zenoh endpoints to connect to, e.g. ['tcp/192.168.1.10:7447']")
+    mode: str = opt(
+        "auto", "zenoh mode: 'auto' (peer if it listens, else a client of the node it connects to), 'peer', 'client'"
+    )
+    listen: list[str] = opt([], "endpoints to listen on, e.g. ['tls/0.0.0.0:7447'] on the drone; none by default")
+    connect: list[str] = opt([], "endpoints to connect to, e.g. ['tls/192.168.1.10:7447'] (the drone)")
+    security: str = opt(
+        "auto", "'auto' (mtls unless every endpoint is loopback and no keys_dir), 'mtls', or 'none' (loopback only)"
+    )
+    keys_dir: str = opt("", "folder from `forkpath keys init`: ca.pem and this node's <identity>.pem/.key")
+    identity: str = opt("", "certificate (role) this node presents; empty = the node's own (drone_id, groundstation)")
     multicast_scouting: bool = opt(False, "off by default so tests and the demo never leak onto the LAN")
-    config_file: str = opt("", "full Zenoh JSON5 config file; overrides the fields above (TLS, ACL)")
+    config_file: str = opt("", "full Zenoh JSON5 config file; replaces the fields above (forkpath's checks too)")
     drone_id: str = opt("drone1", "first segment after 'forkpath/' in every key expression")
 
 

@@ -12,6 +12,8 @@ import dataclasses
 import enum
 import math
 import re
+import threading
+import time
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Generic, Literal, TypeVar, get_args
 
@@ -82,6 +84,21 @@ def _str(value: Any, name: str, choices: tuple[str, ...] | None = None, max_len:
 
 
 # --------------------------------------------------------------------------- messages
+
+
+class SeqCounter:
+    """Sequence numbers of one sender that increase even across its restarts (a receiver refuses a seq that is
+    not above the last one it accepted: onboard.pilot.Sequences): the wall clock in ns, or one more than the
+    last number if the clock has not moved on."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._last = 0
+
+    def next(self) -> int:
+        with self._lock:
+            self._last = max(self._last + 1, time.time_ns())
+            return self._last
 
 
 @dataclass
@@ -278,15 +295,19 @@ class Topic(Generic[M]):
 
     name: str
     message: type[M]
+    # per_sender: the publisher's certificate name is the key's last segment, `forkpath/<drone_id>/<name>/<sender>`,
+    # so access control can bind it to the certificate and a receiver knows who sent each message
+    per_sender: bool = False
 
-    def key(self, drone_id: str) -> str:
-        """Key expression of this topic for one drone; drone_id '*' matches every drone."""
-        return f"forkpath/{drone_id}/{self.name}"
+    def key(self, drone_id: str, sender: str = "*") -> str:
+        """Key expression of this topic for one drone; drone_id (and sender) '*' match every one."""
+        base = f"forkpath/{drone_id}/{self.name}"
+        return f"{base}/{sender}" if self.per_sender else base
 
 
 MAP = Topic("map", LocalMap)  # onboard -> ground station
 PROPOSALS = Topic("proposals", Proposals)  # ground station -> onboard pilot, viewers
-COMMAND = Topic("command", Command)  # operator -> onboard, ground station
+COMMAND = Topic("command", Command, per_sender=True)  # operator, ground station -> onboard, ground station
 STATUS = Topic("status", Status)  # every node -> operator (the ground station's is the pilot's heartbeat)
 POSE = Topic("pose", VehicleState)  # external VIO -> onboard
 SIM_STATE = Topic("sim/state", VehicleState)  # mock autopilot's true state -> simulator

@@ -1,11 +1,23 @@
 """Zenoh adapter: the only module in forkpath that imports zenoh.
 
-Key expressions are `forkpath/<drone_id>/<topic>`; the topics and their message types are declared
-once, in `common.messages` (`MAP`, `PROPOSALS`, `COMMAND`, `STATUS`, `POSE`, `SIM_STATE`, `SIM_DEPTH`).
+Key expressions are `forkpath/<drone_id>/<topic>` (`.../command/<sender>` for commands); the topics and
+their message types are declared once, in `common.messages` (`MAP`, `PROPOSALS`, `COMMAND`, `STATUS`, `POSE`,
+`SIM_STATE`, `SIM_DEPTH`).
 
-A session opens from `TransportConfig`: by default an embedded peer with multicast scouting off
-(no router); `listen`/`connect` endpoints for Wi-Fi; `mode = "client"` to a zenohd router; or a full
-Zenoh JSON5 file in `config_file` (TLS, access control) that replaces the rest.
+A session opens from `TransportConfig` (docs/architecture.md, "Trust on the link"):
+
+- it listens only on `listen` (nothing by default: never Zenoh's implicit `tcp/[::]:0`) and scouts no LAN;
+  `mode = "auto"` makes a node that listens a peer (it routes for the nodes connected to it) and a node
+  that only connects a client of that node;
+- `security = "auto"` is mutual TLS (`"mtls"`) as soon as any endpoint is not loopback or `keys_dir` is
+  set; the certificates come from `forkpath keys init` (common.keys) and the certificate's common name is
+  the node's role (`identity`). `"none"` (plain TCP) is allowed on loopback only;
+- under mTLS a node that listens also enforces Zenoh's access control, generated from the roles by
+  `access_control()`: deny by default, each role publishes only its own keys, every certificate may read.
+  A node that only connects trusts the node it dialled as far as the CA does (Zenoh's name check is off:
+  certificates name roles, not hosts) and applies no rules of its own, so that a hub can relay.
+
+`config_file` names a full Zenoh JSON5 config that replaces all of this (and forkpath's checks with it).
 
 Payloads that fail to decode are logged and counted in `Transport.rejected[topic]`; the callback is
 never called with them and the subscriber keeps running.
@@ -13,6 +25,7 @@ never called with them and the subscriber keeps running.
 
 from __future__ import annotations
 
+import ipaddress
 import json
 import logging
 import threading
@@ -28,26 +41,177 @@ from common.messages import M, MessageError, Topic, decode, encode
 
 log = logging.getLogger("forkpath.transport")
 
+SECURITY = ("auto", "mtls", "none")
+MODES = ("auto", "peer", "client")
+FIXED_ROLES = ("groundstation", "operator", "viewer")  # common.keys.ROLES; any other certificate name is a drone
+KEYS_HINT = "make certificates with `forkpath keys init keys` and pass --set transport.keys_dir=keys"
 
-def zenoh_config(cfg: TransportConfig) -> zenoh.Config:
-    """Build the zenoh.Config a TransportConfig describes."""
+
+def endpoint_host(endpoint: str) -> str:
+    """'tls/192.168.1.10:7447#iface=wlan0' -> '192.168.1.10'; '[::1]' -> '::1'."""
+    if "/" not in endpoint:
+        raise ConfigError(f"transport endpoint {endpoint!r} is not <protocol>/<host>:<port>")
+    address = endpoint.split("/", 1)[1].split("#", 1)[0].split("?", 1)[0]
+    host = address.rsplit(":", 1)[0] if ":" in address else address
+    return host[1:-1] if host.startswith("[") and host.endswith("]") else host
+
+
+def is_loopback(endpoint: str) -> bool:
+    host = endpoint_host(endpoint)
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False  # a host name: it may resolve to anything
+
+
+def resolve_security(cfg: TransportConfig) -> str:
+    """'mtls' or 'none' for this config; raises ConfigError for 'none' off loopback."""
+    if cfg.security not in SECURITY:
+        raise ConfigError(f"transport.security must be one of {SECURITY}, got {cfg.security!r}")
+    endpoints = [*cfg.listen, *cfg.connect]
+    wide = [e for e in endpoints if not is_loopback(e)]
+    if cfg.security == "none":
+        if wide:
+            raise ConfigError(f"transport.security='none' is allowed on loopback only, not on {wide[0]}; {KEYS_HINT}")
+        return "none"
+    if cfg.security == "mtls" or wide or cfg.keys_dir or any(e.startswith("tls/") for e in endpoints):
+        return "mtls"
+    return "none"
+
+
+def _endpoints(endpoints: list[str], security: str) -> list[str]:
+    """The protocol follows the security: tcp/ is written tls/ under mTLS (and tls/ without keys is an error)."""
+    out = []
+    for e in endpoints:
+        proto = e.split("/", 1)[0]
+        if proto not in ("tcp", "tls"):
+            raise ConfigError(f"transport endpoint {e!r}: only tcp/ (security 'none') or tls/ (mtls) are used")
+        out.append(("tls/" if security == "mtls" else "tcp/") + e.split("/", 1)[1])
+        if proto == "tls" and security == "none":
+            raise ConfigError(f"transport endpoint {e!r} is TLS but transport.security is 'none'")
+    return out
+
+
+def identity_files(cfg: TransportConfig, identity: str) -> tuple[Path, Path, Path]:
+    """(ca.pem, <identity>.pem, <identity>.key) in keys_dir; ConfigError saying how to make them if missing."""
+    if not cfg.keys_dir:
+        where = next((e for e in [*cfg.listen, *cfg.connect] if not is_loopback(e)), "")
+        reason = f"{where} is not loopback, so " if where else ""
+        raise ConfigError(f"transport: {reason}the link needs mutual TLS certificates: {KEYS_HINT}")
+    d = Path(cfg.keys_dir)
+    files = (d / "ca.pem", d / f"{identity}.pem", d / f"{identity}.key")
+    missing = [str(f) for f in files if not f.is_file()]
+    if missing:
+        raise ConfigError(
+            f"transport: {', '.join(missing)} not found (add a certificate with "
+            f"`forkpath keys add {identity} --dir {d}` on the machine that holds ca.key)"
+        )
+    return files
+
+
+def access_control(drones: list[str]) -> dict[str, Any]:
+    """Zenoh 1.x `access_control` from the roles, deny by default (subjects: certificate common names).
+
+    - a drone publishes its own map, status, pose (and, in the simulator, sim/*) and nothing else;
+    - the ground station publishes proposals, its heartbeat status and commands signed with its name;
+    - the operator publishes commands signed with its name;
+    - every certificate (viewer included) may subscribe to and receive forkpath/**; no certificate, no link.
+    """
+    read = ["forkpath/**"]
+    publish: dict[str, list[str]] = {
+        "groundstation": ["forkpath/*/proposals", "forkpath/groundstation/status", "forkpath/*/command/groundstation"],
+        "operator": ["forkpath/*/command/operator"],
+    }
+    for d in drones:
+        publish[d] = [f"forkpath/{d}/{t}" for t in ("map", "status", "pose", "sim/**")]
+    names = sorted({*FIXED_ROLES, *drones})
+    rules: list[dict[str, Any]] = [
+        {
+            "id": "read",
+            "messages": ["declare_subscriber", "put"],
+            "flows": ["egress"],
+            "permission": "allow",
+            "key_exprs": read,
+        },
+        {
+            "id": "subscribe",
+            "messages": ["declare_subscriber"],
+            "flows": ["ingress"],
+            "permission": "allow",
+            "key_exprs": read,
+        },
+    ]
+    subjects = [{"id": f"cn-{n}", "cert_common_names": [n]} for n in names]
+    policies: list[dict[str, Any]] = [
+        {"id": "everyone-reads", "rules": ["read", "subscribe"], "subjects": [s["id"] for s in subjects]}
+    ]
+    for name, keys in sorted(publish.items()):
+        rules.append(
+            {
+                "id": f"publish-{name}",
+                "messages": ["put"],
+                "flows": ["ingress"],
+                "permission": "allow",
+                "key_exprs": keys,
+            }
+        )
+        policies.append({"id": f"policy-{name}", "rules": [f"publish-{name}"], "subjects": [f"cn-{name}"]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
+
+
+def roster(cfg: TransportConfig, identity: str) -> list[str]:
+    """Drone ids the access control names: this node's own (if a drone), transport.drone_id, and every drone
+    certificate in keys_dir (the ground station's folder holds them all; a drone's holds only its own)."""
+    from common.keys import names_in
+
+    names = {cfg.drone_id, *names_in(cfg.keys_dir)} | ({identity} if identity not in FIXED_ROLES else set())
+    return sorted(n for n in names if n not in FIXED_ROLES)
+
+
+def zenoh_config(cfg: TransportConfig, role: str = "") -> zenoh.Config:
+    """Build the zenoh.Config a TransportConfig describes; `role` is the node's own certificate name."""
     if cfg.config_file:
         path = Path(cfg.config_file)
         if not path.is_file():
             raise ConfigError(f"transport.config_file not found: {path}")
+        log.warning("transport.config_file %s replaces forkpath's transport settings and checks", path)
         try:
             return zenoh.Config.from_file(str(path))
         except Exception as exc:  # zenoh raises ZError with the parser's message
             raise ConfigError(f"transport.config_file {path}: {exc}") from None
-    if cfg.mode not in ("peer", "client"):
-        raise ConfigError(f"transport.mode must be 'peer' or 'client', got {cfg.mode!r}")
+    if cfg.mode not in MODES:
+        raise ConfigError(f"transport.mode must be one of {MODES}, got {cfg.mode!r}")
+    security = resolve_security(cfg)
+    listen, connect = _endpoints(cfg.listen, security), _endpoints(cfg.connect, security)
+    mode = cfg.mode if cfg.mode != "auto" else ("client" if connect and not listen else "peer")
+    if mode == "client" and listen:
+        raise ConfigError("transport.mode 'client' listens nowhere; remove transport.listen or use mode 'peer'")
     conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps(cfg.mode))
+    conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
-    if cfg.listen:
-        conf.insert_json5("listen/endpoints", json.dumps(cfg.listen))
-    if cfg.connect:
-        conf.insert_json5("connect/endpoints", json.dumps(cfg.connect))
+    conf.insert_json5("listen/endpoints", json.dumps(listen))  # always explicit: Zenoh's default is tcp/[::]:0
+    conf.insert_json5("connect/endpoints", json.dumps(connect))
+    identity = cfg.identity or role or cfg.drone_id
+    if security == "none":
+        log.info("transport: security 'none' (plain TCP, loopback only: %s): no authentication", listen + connect)
+        return conf
+    ca, cert, key = identity_files(cfg, identity)
+    tls = {
+        "root_ca_certificate": str(ca),
+        "listen_certificate": str(cert),
+        "listen_private_key": str(key),
+        "connect_certificate": str(cert),
+        "connect_private_key": str(key),
+        "enable_mtls": True,
+        "verify_name_on_connect": False,  # certificates name roles, not hosts; the CA and the rules decide
+        "close_link_on_expiration": True,
+    }
+    conf.insert_json5("transport/link/tls", json.dumps(tls))
+    if listen:
+        conf.insert_json5("access_control", json.dumps(access_control(roster(cfg, identity))))
+    log.info("transport: mutual TLS as %r, listening on %s, connecting to %s", identity, listen, connect)
     return conf
 
 
@@ -87,14 +251,15 @@ class LatestOnly(Generic[M]):
 class Transport:
     """A Zenoh session with typed publish/subscribe of forkpath messages."""
 
-    def __init__(self, cfg: TransportConfig) -> None:
+    def __init__(self, cfg: TransportConfig, role: str = "") -> None:
         self.cfg = cfg
+        self.identity = cfg.identity or role or cfg.drone_id  # the certificate name; senders of per-sender topics
         try:
-            self._session = zenoh.open(zenoh_config(cfg))
+            self._session = zenoh.open(zenoh_config(cfg, role))
         except ConfigError:
             raise
-        except Exception as exc:
-            raise ConfigError(f"cannot open zenoh session: {exc}") from None
+        except Exception as exc:  # a refused TLS handshake surfaces here for a client: say where and why
+            raise ConfigError(f"cannot open zenoh session ({[*cfg.listen, *cfg.connect]}): {exc}") from None
         self._publishers: dict[str, Any] = {}
         self._subscribers: list[Any] = []
         self._lock = threading.Lock()
@@ -111,7 +276,7 @@ class Transport:
         """Publish a message on forkpath/<msg.header.drone_id>/<topic>."""
         if not isinstance(msg, topic.message):
             raise ValueError(f"topic {topic.name!r} carries {topic.message.__name__}, not {type(msg).__name__}")
-        self.publish_raw(topic.key(msg.header.drone_id), encode(msg))
+        self.publish_raw(topic.key(msg.header.drone_id, self.identity), encode(msg))
 
     def publish_raw(self, key: str, payload: bytes) -> None:
         """Publish bytes as they are (tests use this to send garbage)."""
@@ -124,13 +289,18 @@ class Transport:
 
     def subscribe(self, topic: Topic[M], callback: Callable[[M], None], drone_id: str | None = None) -> None:
         """Call `callback(msg)` for every valid message of the topic's type; drone_id '*' for all drones."""
+        self.subscribe_from(topic, lambda msg, _sender: callback(msg), drone_id)
+
+    def subscribe_from(self, topic: Topic[M], callback: Callable[[M, str], None], drone_id: str | None = None) -> None:
+        """Like subscribe, with the sender: the key's last segment on a per-sender topic (access control binds
+        it to the publisher's certificate), else ''."""
         key = topic.key(drone_id or self.cfg.drone_id)
 
         def on_sample(sample: Any) -> None:
+            parts = str(sample.key_expr).split("/")
             try:
                 msg: M = decode(sample.payload.to_bytes(), topic.message)  # type: ignore[assignment]
-                sender = str(sample.key_expr).split("/")[1]
-                if msg.header.drone_id != sender:
+                if msg.header.drone_id != parts[1]:
                     raise MessageError(f"drone_id {msg.header.drone_id!r} does not match key {sample.key_expr}")
             except MessageError as exc:
                 self.rejected[topic.name] += 1
@@ -138,7 +308,7 @@ class Transport:
                 return
             self.received[topic.name] += 1
             try:
-                callback(msg)
+                callback(msg, parts[-1] if topic.per_sender else "")
             except Exception:  # a consumer bug must not kill the zenoh callback thread silently
                 log.exception("subscriber callback for %s failed", key)
 

@@ -3,6 +3,14 @@
 Glue only: `Pilot` (pure) decides, `MavsdkLink` (the MAVSDK adapter) talks to the flight
 controller, `Transport` brings proposals and operator commands. The setpoint loop runs at
 `pilot.setpoint_hz` and never stops streaming while in offboard, whatever the ground station does.
+
+Trust (docs/architecture.md): commands arrive on `forkpath/<id>/command/<sender>`, where access control
+lets only the `groundstation` and `operator` certificates publish under their own names; each sender's
+sequence numbers must increase (a replay is refused and counted, `commands_refused_replay`). The
+heartbeat that keeps the pilot following plans is the `groundstation` node's status on
+`forkpath/groundstation/status`, which only the ground station's certificate may publish; it must
+increase its sequence too. The pilot's status carries `command_ack_seq_<sender>`, the newest command
+it accepted from each sender, so `forkpath groundstation --send` can tell whether it was delivered.
 """
 
 from __future__ import annotations
@@ -19,10 +27,12 @@ from common.config import Config
 from common.messages import COMMAND, PROPOSALS, STATUS, Command, Header, LocalMap, Proposals, Status
 from common.transport import Transport
 from onboard.mavsdk_link import MavsdkLink
-from onboard.pilot import Mode, Pilot
+from onboard.pilot import Mode, Pilot, Sequences
 from onboard.pose_sources import PoseSink, PoseSource
 
 log = logging.getLogger("forkpath.flight")
+
+COMMAND_SENDERS = ("groundstation", "operator")  # the roles access control lets publish commands
 
 
 class LinkPoseSource(PoseSource):
@@ -56,21 +66,28 @@ class Flight:
             self.takeoff_requested.set()
         self.land_requested = threading.Event()
         self._early: LocalMap | None = None
+        self._early_ns = 0
         self.state = "connecting"
         self.seq = 0
         self._loop: asyncio.AbstractEventLoop | None = None
         self._wake: asyncio.Event | None = None
+        self.sequences = Sequences()  # commands per sender, and the heartbeat
+        self.counters: dict[str, int] = {}
         transport.subscribe(PROPOSALS, self._on_proposals)
-        transport.subscribe(COMMAND, self._on_command)
+        transport.subscribe_from(COMMAND, self._on_command)
         transport.subscribe(STATUS, self._on_ground_station, drone_id="groundstation")
 
     # inputs arrive on Zenoh threads; the pilot is only touched under the lock
+    def _count(self, name: str) -> None:
+        self.counters[name] = self.counters.get(name, 0) + 1
+
     def on_map(self, m: LocalMap) -> None:
+        """A map this drone has just published (the onboard node calls it; never a map from the link)."""
         with self.lock:
             if self.pilot is not None:
-                self.pilot.on_map(m)
+                self.pilot.on_map(m, time.time_ns())
             else:
-                self._early = m
+                self._early, self._early_ns = m, time.time_ns()
 
     def _on_proposals(self, p: Proposals) -> None:
         with self.lock:
@@ -81,10 +98,24 @@ class Flight:
 
     def _on_ground_station(self, status: Status) -> None:
         with self.lock:
+            if status.node != "groundstation" or not self.sequences.fresh("heartbeat", status.header.seq):
+                self._count("heartbeats_refused")
+                log.warning("heartbeat refused: node %r seq %d", status.node, status.header.seq)
+                return
             if self.pilot is not None:
                 self.pilot.on_link(time.time_ns())
 
-    def _on_command(self, cmd: Command) -> None:
+    def _on_command(self, cmd: Command, sender: str) -> None:
+        with self.lock:
+            if sender not in COMMAND_SENDERS:
+                self._count("commands_refused_sender")
+                log.warning("command %s refused: sender %r may not command", cmd.kind, sender)
+                return
+            if not self.sequences.fresh(f"command/{sender}", cmd.header.seq):
+                self._count("commands_refused_replay")
+                log.warning("command %s refused: seq %d from %s is a replay", cmd.kind, cmd.header.seq, sender)
+                return
+            self.counters[f"command_ack_seq_{sender}"] = cmd.header.seq
         if cmd.kind == "takeoff":
             self.takeoff_requested.set()
         if cmd.kind == "land":
@@ -95,9 +126,10 @@ class Flight:
 
     def _status(self, pos: tuple[float, ...] | None, yaw_rad: float, autopilot_mode: str = "") -> Status:
         self.seq += 1
-        counters: dict[str, int] = {}
-        if self.pilot is not None:
-            counters = {k: int(v) for k, v in self.pilot.counters.items()}
+        with self.lock:
+            counters = dict(self.counters)
+            if self.pilot is not None:
+                counters.update({k: int(v) for k, v in self.pilot.counters.items()})
         n, e, d = (pos[0], pos[1], pos[2]) if pos else (0.0, 0.0, 0.0)
         mode = self.pilot.mode.value if self.pilot is not None else ""
         return Status(
@@ -134,7 +166,7 @@ class Flight:
             with self.lock:
                 self.pilot = Pilot(self.cfg.pilot, self.flight_down_m, np.array([n, e]), yaw, time.time_ns())
                 if self._early is not None:
-                    self.pilot.on_map(self._early)
+                    self.pilot.on_map(self._early, self._early_ns)
             await self._send(link)
             await link.start_offboard()
             self.state = "flying"
@@ -149,7 +181,7 @@ class Flight:
                 pose_task.cancel()
             await link.close()
         assert self.pilot is not None
-        return {"counters": dict(self.pilot.counters), "latencies_ms": list(self.pilot.latencies_ms)}
+        return {"counters": {**self.counters, **self.pilot.counters}, "latencies_ms": list(self.pilot.latencies_ms)}
 
     async def _follow_poses(self, link: MavsdkLink) -> None:
         assert self.poses is not None

@@ -4,9 +4,11 @@ Inputs arrive as they come (newest map, proposals from the ground station, opera
 `setpoint(now_ns)` is called at the setpoint rate and always returns a setpoint, so the flight
 controller never falls out of offboard:
 
-- a plan is accepted only if its chosen trajectory is safe on the *newest* local map (inflated by the
-  drone radius), stays in the geofence, and answers a map younger than `max_plan_age_s`; it is then
-  time-parameterised from the current setpoint (stitching) and followed;
+- a plan is accepted only if its sequence number is above the last one accepted (a replay is refused),
+  it answers (`map_seq`) a map this drone published less than `max_plan_age_s` ago by the drone's own
+  clock (no stamp the sender writes is trusted), and its chosen trajectory is safe on the *newest* local
+  map (inflated by the drone radius) and stays in the geofence; it is then time-parameterised from the
+  current setpoint (stitching) and followed;
 - no fresh valid plan for `plan_timeout_s` -> hold the current setpoint (still streaming);
 - ground station heartbeat silent for `link_hold_s` -> hold at once (a dead ground station is not
   waited out for a whole plan timeout);
@@ -18,7 +20,7 @@ from __future__ import annotations
 
 import enum
 import logging
-from collections import defaultdict
+from collections import OrderedDict, defaultdict
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,6 +33,24 @@ from onboard.trajectory import Trajectory, path_yaw_rad, time_parameterise
 log = logging.getLogger("forkpath.pilot")
 
 YAW_LOOKAHEAD_S = 1.5  # face where the trajectory will be this much later
+PUBLISHED_MAPS_KEPT = 256  # 25 s of maps at 10 Hz: far more than any max_plan_age_s
+
+
+class Sequences:
+    """Sequence numbers only increase per sender: a message whose seq is not above the last one accepted
+    from the same sender is a replay (or a duplicate) and is refused."""
+
+    def __init__(self) -> None:
+        self.last: dict[str, int] = {}
+
+    def fresh(self, sender: str, seq: int) -> bool:
+        if seq <= self.last.get(sender, -1):
+            return False
+        self.last[sender] = seq
+        return True
+
+
+TRUST_CODES = ("replay", "unknown_map")  # refusals that point at a forged or replayed message: logged as warnings
 
 
 class Mode(enum.Enum):
@@ -77,6 +97,8 @@ class Pilot:
         self.last_plan_ns = now_ns  # last accepted plan
         self.last_link_ns = now_ns  # last message of any kind from the ground station
         self.latest_map: LocalMap | None = None
+        self.published: OrderedDict[int, tuple[int, int]] = OrderedDict()  # map seq -> (published at, map stamp)
+        self.sequences = Sequences()
         self.counters: defaultdict[str, int] = defaultdict(int)
         self.last_setpoint = Setpoint(self.home_ne[0], self.home_ne[1], flight_down_m, 0.0, 0.0, start_yaw_rad)
         self._pending_latency_stamp_ns: int | None = None
@@ -84,10 +106,15 @@ class Pilot:
 
     # ------------------------------------------------------------------ inputs
 
-    def on_map(self, m: LocalMap) -> None:
+    def on_map(self, m: LocalMap, published_ns: int) -> None:
+        """A map this drone published at published_ns (its own clock): plans must answer one of these."""
         self.latest_map = m
+        self.published[m.header.seq] = (published_ns, m.header.stamp_ns)
+        while len(self.published) > PUBLISHED_MAPS_KEPT:
+            self.published.popitem(last=False)
 
     def on_command(self, cmd: Command) -> None:
+        """An operator command that has passed the sender and sequence checks (onboard.flight)."""
         if cmd.kind == "hold":
             self._hold(Mode.PAUSED)
         elif cmd.kind == "resume" and self.mode == Mode.PAUSED:
@@ -102,12 +129,22 @@ class Pilot:
 
     def on_proposals(self, p: Proposals, now_ns: int) -> Verdict:
         """Accept or refuse a plan; a refusal is counted by its code."""
-        self.on_link(now_ns)
-        verdict = self._judge(p, now_ns)
+        if not self.sequences.fresh("proposals", p.header.seq):
+            verdict = Verdict(
+                False, "replay", f"plan seq {p.header.seq} is not above {self.sequences.last['proposals']}"
+            )
+        else:
+            self.on_link(now_ns)
+            verdict = self._judge(p, now_ns)
         if not verdict.ok:
             self.counters["plans_refused"] += 1
             self.counters[f"refused_{verdict.code}"] += 1
-            log.debug("plan %d refused: %s", p.header.seq, verdict)
+            log.log(
+                logging.WARNING if verdict.code in TRUST_CODES else logging.DEBUG,
+                "plan %d refused: %s",
+                p.header.seq,
+                verdict,
+            )
             return verdict
         sp = self.last_setpoint
         start = np.array([sp.north_m, sp.east_m])
@@ -121,7 +158,7 @@ class Pilot:
         self.last_plan_ns = now_ns
         self.mode = Mode.FOLLOW
         self.counters["plans_accepted"] += 1
-        self._pending_latency_stamp_ns = p.map_stamp_ns or None
+        self._pending_latency_stamp_ns = self.published[p.map_seq][1]  # the map's own stamp, not the sender's copy
         return verdict
 
     def _judge(self, p: Proposals, now_ns: int) -> Verdict:
@@ -129,10 +166,13 @@ class Pilot:
             return Verdict(False, self.mode.value, f"{self.mode.value} mode: plans ignored")
         if p.chosen < 0:
             return Verdict(False, "no_choice", "the ground station found no valid proposal")
-        if p.map_stamp_ns and (now_ns - p.map_stamp_ns) * 1e-9 > self.cfg.max_plan_age_s:
-            return Verdict(False, "stale", f"plan answers a map {(now_ns - p.map_stamp_ns) * 1e-9:.2f} s old")
         if self.latest_map is None:
             return Verdict(False, "no_map", "no local map to check the plan against")
+        if p.map_seq not in self.published:
+            return Verdict(False, "unknown_map", f"plan answers map {p.map_seq}, which this drone did not publish")
+        age_s = (now_ns - self.published[p.map_seq][0]) * 1e-9
+        if age_s > self.cfg.max_plan_age_s:
+            return Verdict(False, "stale", f"plan answers a map published {age_s:.2f} s ago")
         verdict = check_plan(
             p.waypoints_ne[p.chosen].astype(np.float64),
             self.latest_map,

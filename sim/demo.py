@@ -2,8 +2,11 @@
 
 Starts, as separate processes on this machine, the mock autopilot, the simulator (world, depth
 camera, VIO), the onboard node (mapper + pilot over real MAVSDK) and the ground station (TPNet +
-TSNet with the shipped weights), all talking real Zenoh on 127.0.0.1 (this process is the peer they
-connect to: no router) and real MAVLink over UDP. It then acts as the operator: sends the route and
+TSNet with the shipped weights), all talking real Zenoh on 127.0.0.1 (this process is the one peer
+that listens, the operator; the nodes are its clients and listen nowhere) and real MAVLink over UDP.
+The link is the secure one a drone flies over Wi-Fi: certificates made with `forkpath keys init` in
+`<out>/keys` (kept for the next run), mutual TLS, and access control on this peer (common.transport);
+`--set transport.security=none` flies plain TCP on loopback instead. It then acts as the operator: sends the route and
 takeoff, watches the true vehicle state, sends land at the end of the route, and writes
 `report.json` and `report.png` to the output folder. Exit status: 0 for a completed mission without
 collision, 1 otherwise, 2 for a setup error.
@@ -24,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from common import keys
 from common.cli import add_config_arguments, config_from_args, parse_route
 from common.config import TransportConfig
 from common.messages import (
@@ -35,6 +39,7 @@ from common.messages import (
     CommandKind,
     Header,
     RouteChoice,
+    SeqCounter,
     Status,
 )
 from common.net import free_port
@@ -60,10 +65,16 @@ class Demo:
     mavlink_port: int
     overrides: list[str]
     timeout_s: float
+    keys_dir: str = ""  # empty: plain TCP on loopback
     children: list[Child] = field(default_factory=list)
 
+    def endpoint(self) -> str:
+        return f"{'tls' if self.keys_dir else 'tcp'}/127.0.0.1:{self.zenoh_port}"
+
     def common_args(self) -> list[str]:
-        args = ["--set", f'transport.connect=["tcp/127.0.0.1:{self.zenoh_port}"]']
+        args = ["--set", f'transport.connect=["{self.endpoint()}"]', "--set", "transport.listen=[]"]
+        if self.keys_dir:
+            args += ["--set", f"transport.keys_dir={self.keys_dir}", "--set", "transport.security=mtls"]
         for o in DEMO_DEFAULTS:
             args += ["--set", o]
         for o in self.overrides:
@@ -122,9 +133,20 @@ def run(args: argparse.Namespace) -> int:
     world, route = make_world(args, parse_route(args.route))
     world_path = out / "world.yaml"
     save_world(world, world_path)
-    demo = Demo(out, world, route, free_port(), free_port(socket.SOCK_DGRAM), list(args.overrides), args.timeout_s)
+    keys_dir = "" if cfg.transport.security == "none" else demo_keys(out / "keys", cfg.transport.drone_id)
+    demo = Demo(
+        out, world, route, free_port(), free_port(socket.SOCK_DGRAM), list(args.overrides), args.timeout_s, keys_dir
+    )
     flight = FlightLog()
-    hub = Transport(TransportConfig(listen=[f"tcp/127.0.0.1:{demo.zenoh_port}"], drone_id=cfg.transport.drone_id))
+    hub = Transport(
+        TransportConfig(
+            listen=[demo.endpoint()],
+            drone_id=cfg.transport.drone_id,
+            keys_dir=keys_dir,
+            security="mtls" if keys_dir else "none",
+        ),
+        role="operator",
+    )
     hub.subscribe(SIM_STATE, flight.on_state)
     hub.subscribe(PROPOSALS, flight.on_proposals)
     statuses: dict[str, Status] = {}
@@ -177,6 +199,15 @@ def run(args: argparse.Namespace) -> int:
     write_picture(world, flight, out / "report.png", cfg.map.flight_height_m)
     print(summary_line(report, out))
     return 0 if report["passed"] else 1
+
+
+def demo_keys(keys_dir: Path, drone_id: str) -> str:
+    """The demo's certificates: made once in keys_dir, reused by later runs (keys are never overwritten)."""
+    if not (keys_dir / "ca.key").exists():
+        keys.init(keys_dir, (drone_id, *keys.ROLES))
+    elif not (keys_dir / f"{drone_id}.pem").exists():
+        keys.add(keys_dir, drone_id)
+    return str(keys_dir)
 
 
 def make_report(
@@ -239,12 +270,13 @@ class Operator:
         self.failure = ""
         self.drill: dict[str, Any] = {}
         self.groundstation: Child | None = None
+        self.seqs = SeqCounter()
 
     def start_groundstation(self, route: Sequence[str]) -> None:
         self.groundstation = self.demo.start("groundstation", ["groundstation", "--route", ",".join(route)])
 
     def command(self, kind: CommandKind, route: list[RouteChoice] | None = None) -> None:
-        self.hub.publish(COMMAND, Command(Header(self.drone, int(time.time()), time.time_ns()), kind, route or []))
+        self.hub.publish(COMMAND, Command(Header(self.drone, self.seqs.next(), time.time_ns()), kind, route or []))
 
     def pilot(self) -> Status | None:
         return self.statuses.get("pilot")

@@ -47,6 +47,7 @@ ADAPTERS: dict[str, set[str]] = {
     "open3d": {"sim.open3d_scene"},
     "ompl": {"groundstation.datagen.ompl_planners"},
     "rerun": {"groundstation.flight.viewer"},
+    "cryptography": {"common.keys"},
 }
 
 

@@ -6,7 +6,10 @@ TSNet for all fresh maps in one batch, waypoints go back to NED with each map's 
 policy chooses, and a `Proposals` message goes out per map. Operator commands on
 `forkpath/<drone>/command` set the route or goal heading of that drone.
 
-`forkpath groundstation --send KIND` publishes one operator command and exits.
+`forkpath groundstation --send KIND` publishes one operator command (as the `operator` certificate) and
+exits 0 once the drone's pilot acknowledges it in its status, 1 if it did not within `--timeout-s`: an
+acknowledgement is what a user can trust; a matched subscriber only says a route exists, not that access
+control let the command through or that the pilot accepted it.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import sys
 import threading
 import time
 from collections import defaultdict
@@ -37,6 +41,7 @@ from common.messages import (
     LocalMap,
     Proposals,
     RouteChoice,
+    SeqCounter,
     Status,
 )
 from common.transport import Transport
@@ -91,9 +96,20 @@ class GroundStation:
         self.params = PolicyParams(drone_radius_m=cfg.pilot.drone_radius_m)
         self.policies: defaultdict[str, PolicyState] = defaultdict(PolicyState)
         self.counters: defaultdict[str, int] = defaultdict(int)
+        self.seqs = SeqCounter()  # proposals and heartbeat: increasing across restarts, or the pilot refuses them
         self.seq = 0
+        self._command_seqs: dict[str, int] = {}
         self._maps = transport.latest(MAP, drone_id="*")
-        transport.subscribe(COMMAND, self.on_command, drone_id="*")
+        transport.subscribe_from(COMMAND, self._on_command_from, drone_id="*")
+
+    def _on_command_from(self, cmd: Command, sender: str) -> None:
+        key = f"{cmd.header.drone_id}/{sender}"
+        if cmd.header.seq <= self._command_seqs.get(key, -1):
+            self.counters["commands_refused_replay"] += 1
+            log.warning("command %s from %s refused: seq %d is a replay", cmd.kind, sender, cmd.header.seq)
+            return
+        self._command_seqs[key] = cmd.header.seq
+        self.on_command(cmd)
 
     def on_command(self, cmd: Command) -> None:
         state = self.policies[cmd.header.drone_id]
@@ -141,7 +157,7 @@ class GroundStation:
             self.counters["planned"] += 1
             if chosen < 0:
                 self.counters["no_valid_proposal"] += 1
-            self.seq += 1
+            self.seq = self.seqs.next()
             msg = Proposals(
                 Header(m.header.drone_id, self.seq, time.time_ns()),
                 m.header.seq,
@@ -162,7 +178,7 @@ class GroundStation:
     def status(self) -> Status:
         text = ";".join(f"{d}:{','.join(s.route)}" for d, s in self.policies.items())
         return Status(
-            Header("groundstation", self.seq, time.time_ns()),
+            Header("groundstation", self.seqs.next(), time.time_ns()),
             "groundstation",
             "planning",
             counters=dict(self.counters),
@@ -194,18 +210,45 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="publish one operator command (with --route / --heading-deg) and exit",
     )
+    parser.add_argument(
+        "--timeout-s",
+        type=float,
+        default=5.0,
+        help="--send: give up (exit 1) if the drone has not acknowledged by then",
+    )
     parser.add_argument("--rrd", default="", help="save the live view to this .rrd file (headless)")
     parser.add_argument("--view", action="store_true", help="open a rerun viewer window")
     parser.add_argument("--duration-s", type=float, default=0.0, help="stop after this long (0 = until Ctrl-C)")
 
 
 def send_command(
-    transport: Transport, drone_id: str, kind: CommandKind, route: list[RouteChoice], heading_rad: float
-) -> None:
-    """Publish a command a few times: a fresh peer's routes take a moment to appear."""
-    for seq in range(5):
-        transport.publish(COMMAND, Command(Header(drone_id, seq, time.time_ns()), kind, route, heading_rad))
-        time.sleep(0.2)
+    transport: Transport,
+    drone_id: str,
+    kind: CommandKind,
+    route: list[RouteChoice],
+    heading_rad: float,
+    timeout_s: float = 5.0,
+) -> bool:
+    """Publish a command until the drone's pilot acknowledges it (`command_ack_seq_<sender>` in its status
+    reaches the command's seq) or timeout_s passes; True if acknowledged. Each retry is a new command with a
+    higher seq: the pilot refuses a repeated one as a replay."""
+    ack_key = f"command_ack_seq_{transport.identity}"
+    acked = threading.Event()
+    sent = [0]
+
+    def on_status(s: Status) -> None:
+        if s.node == "pilot" and sent[0] and s.counters.get(ack_key, 0) >= sent[0]:
+            acked.set()
+
+    transport.subscribe(STATUS, on_status, drone_id)
+    seqs = SeqCounter()
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        sent[0] = seqs.next()
+        transport.publish(COMMAND, Command(Header(drone_id, sent[0], time.time_ns()), kind, route, heading_rad))
+        if acked.wait(min(1.0, max(0.0, deadline - time.monotonic()))):
+            return True
+    return False
 
 
 def run(args: argparse.Namespace) -> int:
@@ -217,10 +260,17 @@ def run(args: argparse.Namespace) -> int:
     drone_id = args.drone or cfg.transport.drone_id
     route = parse_route(args.route)
     heading = math.radians(args.heading_deg) if args.heading_deg is not None else None
-    with Transport(cfg.transport) as transport:
+    with Transport(cfg.transport, role="operator" if args.send else "groundstation") as transport:
         if args.send:
-            send_command(transport, drone_id, cast(CommandKind, args.send), route, heading or 0.0)
-            return 0
+            if send_command(transport, drone_id, cast(CommandKind, args.send), route, heading or 0.0, args.timeout_s):
+                log.info("%s: %s acknowledged by the pilot", drone_id, args.send)
+                return 0
+            print(
+                f"forkpath groundstation: {args.send} was not acknowledged by {drone_id}'s pilot within "
+                f"{args.timeout_s:g} s (is `forkpath onboard --fly` running? a refused certificate shows in its log)",
+                file=sys.stderr,
+            )
+            return 1
         import torch
 
         torch.set_num_threads(max(1, cfg.planner.threads))

@@ -1,31 +1,42 @@
+import itertools
+
 import numpy as np
 import pytest
 
 from common.config import PilotConfig
 from common.messages import Command, Header, LocalMap, Proposals
-from onboard.pilot import Mode, Pilot
+from onboard.pilot import Mode, Pilot, Sequences
 
 S = 1_000_000_000  # ns per second
+_SEQ = itertools.count(1)  # the ground station's sequence numbers only increase
 
 
-def free_map(stamp_ns=0) -> LocalMap:
+def free_map(stamp_ns=0, seq=1) -> LocalMap:
     grid = np.zeros((4, 64, 64), np.uint8)
     grid[1] = 1
-    return LocalMap(Header("drone1", 1, stamp_ns), grid, 0.05, 0.0, 0.0, 0.0, -1.0)
+    return LocalMap(Header("drone1", seq, stamp_ns), grid, 0.05, 0.0, 0.0, 0.0, -1.0)
 
 
-def plan(end_ne=(1.5, 0.0), stamp_ns=0, map_stamp_ns=0, chosen=0) -> Proposals:
+def plan(end_ne=(1.5, 0.0), stamp_ns=0, map_stamp_ns=0, chosen=0, seq=None, map_seq=1) -> Proposals:
     line = np.linspace([0.0, 0.0], end_ne, 16).astype(np.float32)
     wp = np.stack([line, line[:, ::-1]])
     return Proposals(
-        Header("drone1", 1, stamp_ns), 1, wp, wp, np.array([0.9, 0.1], np.float32), chosen, 5.0, -1.0, map_stamp_ns
+        Header("drone1", next(_SEQ) if seq is None else seq, stamp_ns),
+        map_seq,
+        wp,
+        wp,
+        np.array([0.9, 0.1], np.float32),
+        chosen,
+        5.0,
+        -1.0,
+        map_stamp_ns,
     )
 
 
 def pilot(**kw) -> Pilot:
     kw.setdefault("link_hold_s", 100.0)  # these tests script the ground station's messages, not its heartbeat
     p = Pilot(PilotConfig(**kw), -1.0, np.zeros(2), 0.0, now_ns=0)
-    p.on_map(free_map())
+    p.on_map(free_map(), 0)
     return p
 
 
@@ -44,7 +55,7 @@ def test_refuses_plan_through_obstacle_in_latest_map():
     m = free_map()
     m.grid[0, 10:14, :] = 1  # a wall 1 m ahead, across the window
     m.grid[1, 10:14, :] = 0
-    p.on_map(m)
+    p.on_map(m, 0)
     verdict = p.on_proposals(plan(), 0)
     assert not verdict.ok and verdict.code == "unsafe" and "obstacle" in verdict.reason
     assert p.counters["plans_refused"] == 1 and p.counters["refused_unsafe"] == 1
@@ -55,7 +66,7 @@ def test_refuses_plan_through_obstacle_in_latest_map():
 
 def test_refuses_stale_and_unchosen_plans():
     p = pilot(max_plan_age_s=1.0)
-    assert p.on_proposals(plan(map_stamp_ns=1), 3 * S).code == "stale"
+    assert p.on_proposals(plan(map_stamp_ns=3 * S), 3 * S).code == "stale"  # published at 0: the stamp is ignored
     assert p.on_proposals(plan(chosen=-1), 0).code == "no_choice"
     q = Pilot(PilotConfig(), -1.0, np.zeros(2), 0.0, 0)
     assert q.on_proposals(plan(), 0).code == "no_map"
@@ -73,7 +84,9 @@ def test_no_fresh_plan_holds_but_keeps_streaming():
     assert held.north_m_s == 0.0
     later = p.setpoint(5 * S)
     assert later.north_m == held.north_m  # still streaming the same hold setpoint
-    assert p.on_proposals(plan(end_ne=(3.0, 0.0)), 5 * S).ok  # a fresh plan resumes the flight
+    p.on_map(free_map(seq=2), 5 * S)
+    assert p.on_proposals(plan(end_ne=(3.0, 0.0), map_seq=1), 5 * S).code == "stale"
+    assert p.on_proposals(plan(end_ne=(3.0, 0.0), map_seq=2), 5 * S).ok  # a fresh plan resumes the flight
     assert p.mode == Mode.FOLLOW
 
 
@@ -101,7 +114,8 @@ def test_operator_hold_resume_land():
 
 def test_latency_recorded_once_per_plan():
     p = pilot(max_plan_age_s=1.0)
-    p.on_proposals(plan(map_stamp_ns=S), int(1.03 * S))
+    p.on_map(free_map(stamp_ns=S, seq=2), S)
+    p.on_proposals(plan(map_seq=2, map_stamp_ns=0), int(1.03 * S))  # the map's own stamp counts, not the copy
     p.setpoint(int(1.05 * S))
     p.setpoint(int(1.10 * S))
     assert p.latencies_ms == [pytest.approx(50.0)]
@@ -125,3 +139,36 @@ def test_silent_ground_station_holds_at_once():
     assert p.mode == Mode.FOLLOW
     p.setpoint(int(0.55 * S))
     assert p.mode == Mode.HOLD and p.counters["link_hold"] == 1
+
+
+def test_replayed_plan_is_refused_and_counted():
+    p = pilot()
+    first = plan(end_ne=(3.0, 0.0))
+    assert p.on_proposals(first, 0).ok
+    assert p.on_proposals(first, S // 10).code == "replay"
+    assert p.on_proposals(plan(seq=first.header.seq - 1), S // 10).code == "replay"
+    assert p.counters["refused_replay"] == 2 and p.counters["plans_accepted"] == 1
+
+
+def test_forged_plan_for_a_map_never_published_is_refused():
+    """The attack that beat the old stamp check: a plan naming a map the drone never published, whatever its
+    stamps say (map_stamp_ns=0 used to skip the age check)."""
+    p = pilot()
+    for forged in (plan(map_seq=999, map_stamp_ns=0), plan(map_seq=999, map_stamp_ns=1), plan(map_seq=0)):
+        assert p.on_proposals(forged, 0).code == "unknown_map"
+    assert p.counters["refused_unknown_map"] == 3 and p.mode == Mode.HOLD
+    assert p.on_proposals(plan(map_seq=1), 0).ok  # the real map's plan still flies
+
+
+def test_published_maps_are_bounded():
+    p = pilot()
+    for seq in range(2, 1000):
+        p.on_map(free_map(seq=seq), 0)
+    assert len(p.published) <= 256 and 999 in p.published and 1 not in p.published
+
+
+def test_sequences_increase_per_sender():
+    seqs = Sequences()
+    assert seqs.fresh("operator", 5) and seqs.fresh("groundstation", 1)
+    assert not seqs.fresh("operator", 5) and not seqs.fresh("operator", 4)
+    assert seqs.fresh("operator", 6)
