@@ -1,15 +1,27 @@
 """Two real Zenoh peers on 127.0.0.1 (multicast scouting off), as the nodes use them."""
 
+import json
 import threading
 import time
 
 import numpy as np
+import psutil
 import pytest
+import zenoh
 
+from common import keys
+from common.cli import main
 from common.config import ConfigError, TransportConfig
-from common.messages import MAP, STATUS, Header, LocalMap, Status, encode
+from common.messages import COMMAND, MAP, PROPOSALS, STATUS, Command, Header, LocalMap, Proposals, Status, encode
 from common.net import free_port, wait_until
-from common.transport import LatestOnly, Transport, loopback_pair_configs, zenoh_config
+from common.transport import (
+    LatestOnly,
+    Transport,
+    access_control,
+    loopback_pair_configs,
+    resolve_security,
+    zenoh_config,
+)
 
 
 @pytest.fixture
@@ -129,3 +141,182 @@ def test_json5_config_file(tmp_path):
     finally:
         a.close()
         b.close()
+
+
+# --------------------------------------------------------------------------- the secure link
+# The drone listens with mutual TLS and access control; the ground station connects. Hostile peers are stock
+# zenoh sessions (nothing of forkpath's), as an attacker would write them.
+
+
+@pytest.fixture(scope="module")
+def key_dirs(tmp_path_factory):
+    ours, theirs = tmp_path_factory.mktemp("keys"), tmp_path_factory.mktemp("other-ca")
+    keys.init(ours)
+    keys.init(theirs)  # a CA of its own, with the same role names
+    return ours, theirs
+
+
+def stock_session(endpoint: str, tls: dict | None = None) -> zenoh.Session:
+    """A plain zenoh peer (no forkpath code) that keeps trying to connect and never blocks the test."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", "[]")
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    conf.insert_json5("connect/timeout_ms", "1000")
+    conf.insert_json5("connect/exit_on_failure", "false")
+    if tls:
+        conf.insert_json5("transport/link/tls", json.dumps(tls))
+    return zenoh.open(conf)
+
+
+def tls_files(d, name: str) -> dict:
+    return {
+        "root_ca_certificate": str(d / "ca.pem"),
+        "connect_certificate": str(d / f"{name}.pem"),
+        "connect_private_key": str(d / f"{name}.key"),
+        "enable_mtls": True,
+        "verify_name_on_connect": False,
+    }
+
+
+def forged(kind: str = "land") -> Command:
+    return Command(Header("drone1", 2**40, time.time_ns()), kind)
+
+
+def forged_proposals() -> Proposals:
+    wp = np.zeros((1, 4, 2), np.float32)
+    return Proposals(Header("drone1", 2**40, time.time_ns()), 999, wp, wp, np.ones(1, np.float32), 0, 1.0, -1.0, 0)
+
+
+@pytest.fixture
+def secure_drone(key_dirs):
+    """The drone's side: listens with mTLS on 127.0.0.1, counts every command and plan it accepts; and the
+    real ground station connected to it."""
+    port = free_port()
+    drone = Transport(TransportConfig(listen=[f"tls/127.0.0.1:{port}"], keys_dir=str(key_dirs[0])))
+    accepted: list = []
+    drone.subscribe_from(COMMAND, lambda m, sender: accepted.append((m.kind, sender)))
+    drone.subscribe(PROPOSALS, lambda m: accepted.append(("proposals", m.map_seq)))
+    gs = Transport(TransportConfig(connect=[f"tls/127.0.0.1:{port}"], keys_dir=str(key_dirs[0])), role="groundstation")
+    yield port, drone, gs, accepted
+    gs.close()
+    drone.close()
+
+
+def attack(session: zenoh.Session, drone: Transport, seconds: float = 1.5) -> list[str]:
+    """Subscribe to everything and publish forged commands and plans on every key a sender could use, while
+    the drone publishes its status; returns the keys the attacker read."""
+    read: list[str] = []
+    own = [COMMAND.key("drone1", sender) for sender in ("operator", "groundstation", "viewer")]
+    own += [PROPOSALS.key("drone1"), STATUS.key("groundstation")]
+    for pattern in ("**", "forkpath/**"):  # its own puts come back too
+        session.declare_subscriber(pattern, lambda s: read.append(str(s.key_expr)))
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        for key in own[:3]:
+            session.put(key, encode(forged()))
+        session.put(PROPOSALS.key("drone1"), encode(forged_proposals()))
+        session.put(
+            STATUS.key("groundstation"), encode(Status(Header("groundstation", 2**40, 1), "groundstation", "x"))
+        )
+        drone.publish(STATUS, status(1))
+        time.sleep(0.05)
+    return [k for k in read if k not in own]
+
+
+def test_the_ground_station_commands_the_drone_over_mtls(secure_drone):
+    """The control for the attacks below: a real certificate with the right role gets through."""
+    _, drone, gs, accepted = secure_drone
+    seen: list = []
+    gs.subscribe(STATUS, seen.append)
+    assert wait_until(lambda: (gs.publish(COMMAND, forged("hold")), ("hold", "groundstation") in accepted)[1], 10.0)
+    assert wait_until(lambda: (drone.publish(STATUS, status(1)), len(seen) > 0)[1], 10.0)
+
+
+@pytest.mark.parametrize("who", ["no certificate (plain TCP)", "no certificate (TLS)", "another CA's certificate"])
+def test_a_peer_without_our_certificate_reads_nothing_and_is_obeyed_in_nothing(secure_drone, key_dirs, who):
+    port, drone, _, accepted = secure_drone
+    ours, theirs = key_dirs
+    if who == "no certificate (plain TCP)":
+        session = stock_session(f"tcp/127.0.0.1:{port}")
+    elif who == "no certificate (TLS)":
+        session = stock_session(f"tls/127.0.0.1:{port}", {"root_ca_certificate": str(ours / "ca.pem")})
+    else:
+        session = stock_session(f"tls/127.0.0.1:{port}", tls_files(theirs, "operator"))
+    try:
+        read = attack(session, drone)
+    finally:
+        session.close()
+    assert read == [] and accepted == []
+
+
+def test_a_viewer_reads_but_its_commands_and_plans_are_dropped(secure_drone, key_dirs):
+    port, drone, _, accepted = secure_drone
+    session = stock_session(f"tls/127.0.0.1:{port}", tls_files(key_dirs[0], "viewer"))
+    try:
+        read = attack(session, drone, 2.0)
+    finally:
+        session.close()
+    assert accepted == []  # not a single forged command or plan reached the drone's subscribers
+    assert STATUS.key("drone1") in read  # the viewer is a certificate holder: it may watch
+
+
+def test_access_control_is_deny_by_default_and_per_role():
+    acl = access_control(["drone1", "drone2"])
+    assert acl["enabled"] and acl["default_permission"] == "deny"
+    puts = {
+        p["subjects"][0]: r
+        for p in acl["policies"]
+        for r in acl["rules"]
+        if r["id"] in p["rules"] and r["flows"] == ["ingress"] and r["messages"] == ["put"]
+    }
+    assert "cn-viewer" not in puts
+    assert puts["cn-operator"]["key_exprs"] == ["forkpath/*/command/operator"]
+    assert all(k.startswith("forkpath/drone2/") for k in puts["cn-drone2"]["key_exprs"])
+    assert not any("proposals" in k or "command" in k for k in puts["cn-drone1"]["key_exprs"])
+
+
+def test_security_follows_the_endpoints(tmp_path):
+    assert resolve_security(TransportConfig(listen=["tcp/127.0.0.1:1"], connect=["tcp/[::1]:2"])) == "none"
+    assert resolve_security(TransportConfig(connect=["tcp/localhost:2"], keys_dir=str(tmp_path))) == "mtls"
+    assert resolve_security(TransportConfig(connect=["tcp/192.168.1.10:7447"])) == "mtls"
+    with pytest.raises(ConfigError, match="loopback only"):
+        resolve_security(TransportConfig(listen=["tcp/0.0.0.0:7447"], security="none"))
+    with pytest.raises(ConfigError, match="forkpath keys init"):
+        zenoh_config(TransportConfig(listen=["tcp/0.0.0.0:7447"]))
+    with pytest.raises(ConfigError, match="forkpath keys add viewer"):
+        zenoh_config(TransportConfig(connect=["tls/10.0.0.1:7447"], keys_dir=str(tmp_path)), role="viewer")
+    with pytest.raises(ConfigError, match="only tcp"):
+        zenoh_config(TransportConfig(connect=["udp/127.0.0.1:7447"]))
+
+
+def test_a_wide_listener_without_certificates_refuses_to_start_in_one_line(capsys):
+    code = main(["groundstation", "--set", f'transport.listen=["tcp/0.0.0.0:{free_port()}"]'])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1
+    assert err.startswith("forkpath groundstation: error:") and "forkpath keys init" in err
+
+
+def listening_ports() -> set[int]:
+    return {c.laddr.port for c in psutil.Process().net_connections("inet") if c.status == psutil.CONN_LISTEN}
+
+
+def test_nodes_listen_only_where_configured(key_dirs):
+    """No implicit tcp/[::]:0: a node that only connects (or is alone) opens no listening socket at all."""
+    port = free_port()
+    before = listening_ports()
+    hub = Transport(TransportConfig(listen=[f"tls/127.0.0.1:{port}"], keys_dir=str(key_dirs[0])))
+    client = Transport(TransportConfig(connect=[f"tls/127.0.0.1:{port}"], keys_dir=str(key_dirs[0])), "operator")
+    alone = Transport(TransportConfig())
+    try:
+        assert listening_ports() - before == {port}
+        listeners = [
+            c
+            for c in psutil.Process().net_connections("inet")
+            if c.laddr.port == port and c.status == psutil.CONN_LISTEN
+        ]
+        assert [c.laddr.ip for c in listeners] == ["127.0.0.1"]
+    finally:
+        for t in (alone, client, hub):
+            t.close()
