@@ -254,6 +254,7 @@ class Transport:
     def __init__(self, cfg: TransportConfig, role: str = "") -> None:
         self.cfg = cfg
         self.identity = cfg.identity or role or cfg.drone_id  # the certificate name; senders of per-sender topics
+        self.security = "config_file" if cfg.config_file else resolve_security(cfg)
         try:
             self._session = zenoh.open(zenoh_config(cfg, role))
         except ConfigError:

@@ -226,6 +226,7 @@ def make_report(
         else {}
     )
     report["pilot_counters"] = onboard.get("counters", {})
+    report["link"] = op.hub.security
     if op.drill:
         report["groundstation_kill"] = op.drill
     decisions_ok = all(j["taken"] == j["asked"] for j in report["junctions"])

@@ -1,12 +1,18 @@
 """End to end: `forkpath demo` as a user runs it (mock autopilot, simulator, onboard node, ground station as
-separate processes; real Zenoh on 127.0.0.1, real MAVSDK over UDP), on a short world."""
+separate processes; real Zenoh with mutual TLS on 127.0.0.1, real MAVSDK over UDP), on a short world."""
 
 import json
 import subprocess
 import sys
+import threading
+import time
 
+import numpy as np
+import psutil
 import pytest
+import zenoh
 
+from common.messages import COMMAND, PROPOSALS, STATUS, Command, Header, Proposals, Status, encode
 from sim.world import save_world
 from sim.world_gen import generate_world
 
@@ -20,9 +26,10 @@ def short_world(tmp_path, route):
     return path
 
 
-def run_demo(tmp_path, *extra):
+def run_demo(tmp_path, *extra, during=None):
+    """Run the demo to its end; `during(pid)` runs while it flies."""
     out = tmp_path / "out"
-    proc = subprocess.run(
+    proc = subprocess.Popen(
         [
             sys.executable,
             "-m",
@@ -38,16 +45,82 @@ def run_demo(tmp_path, *extra):
             "150",
             *extra,
         ],
-        capture_output=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
         text=True,
-        timeout=400,
     )
+    result: dict = {}
+    attack = threading.Thread(target=lambda: result.update(during(proc.pid)), daemon=True) if during else None
+    if attack is not None:
+        attack.start()
+    stdout, stderr = proc.communicate(timeout=400)
+    if attack is not None:
+        attack.join(30.0)
     report = json.loads((out / "report.json").read_text())
-    return proc, report, out
+    return subprocess.CompletedProcess(proc.args, proc.returncode, stdout, stderr), report, out, result
 
 
-def test_short_flight_completes_without_collision(tmp_path):
-    proc, report, out = run_demo(tmp_path)
+def listening_ports(pid: int) -> set[tuple[str, str, int]]:
+    """Every TCP port the demo and its nodes listen on, read from the processes as an attacker on the
+    machine would (the only one should be the hub's TLS port: the nodes listen nowhere)."""
+    ports = set()
+    for p in [psutil.Process(pid), *psutil.Process(pid).children(recursive=True)]:
+        try:
+            found = [(c.laddr.ip, c.laddr.port) for c in p.net_connections("tcp") if c.status == psutil.CONN_LISTEN]
+            ports |= {(" ".join(p.cmdline()[1:4]), ip, port) for ip, port in found}
+        except psutil.NoSuchProcess:
+            continue
+    return ports
+
+
+def hostile_peers(pid: int) -> dict:
+    """The attack that found the open link: once every node runs, a stock zenoh peer with no certificate on
+    every port they opened reads everything it can and forges a land, plans and a heartbeat for 8 s."""
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and len(psutil.Process(pid).children()) < 4:
+        time.sleep(0.2)
+    time.sleep(8.0)  # the nodes are up and the flight has started
+    ports = listening_ports(pid)
+    read: list[str] = []
+    sessions = []
+    for _, _, port in sorted(ports):
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"peer"')
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5("listen/endpoints", "[]")
+        conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+        conf.insert_json5("connect/timeout_ms", "500")
+        conf.insert_json5("connect/exit_on_failure", "false")
+        session = zenoh.open(conf)
+        session.declare_subscriber("forkpath/**", lambda s: read.append(str(s.key_expr)))
+        sessions.append(session)
+    own = [COMMAND.key("drone1", s) for s in ("operator", "groundstation")] + [PROPOSALS.key("drone1")]
+    own.append(STATUS.key("groundstation"))
+    wp = np.zeros((1, 4, 2), np.float32)
+    end = time.monotonic() + 8.0
+    seq = 2**61
+    while time.monotonic() < end:
+        seq += 1
+        for session in sessions:
+            for key in own[:2]:
+                session.put(key, encode(Command(Header("drone1", seq, time.time_ns()), "land")))
+            plan = Proposals(Header("drone1", seq, time.time_ns()), 1, wp, wp, np.ones(1, np.float32), 0, 1.0, -1.0)
+            session.put(own[2], encode(plan))
+            session.put(own[3], encode(Status(Header("groundstation", seq, time.time_ns()), "groundstation", "x")))
+        time.sleep(0.05)
+    for session in sessions:
+        session.close()
+    return {"tcp_ports": ports, "read": [k for k in read if k not in own]}
+
+
+def test_short_flight_completes_without_collision_under_attack(tmp_path):
+    """Secure by default: the demo flies mutual TLS, and hostile peers on every port it opened read nothing
+    and are obeyed in nothing (their forged land would have ended the mission at once)."""
+    proc, report, out, attack = run_demo(tmp_path, during=hostile_peers)
+    ports = attack.get("tcp_ports")
+    assert ports, f"the attack found no port to try: {attack}"
+    assert [(who, ip) for who, ip, _ in ports] == [("-m common.cli demo", "127.0.0.1")]  # the nodes listen nowhere
+    assert attack["read"] == []
     assert "forkpath demo: PASS" in proc.stdout, proc.stdout + proc.stderr
     assert proc.returncode == 0
     assert report["mission_completed"] and report["collisions"] == 0
@@ -55,10 +128,12 @@ def test_short_flight_completes_without_collision(tmp_path):
     assert report["distance_m"] > 4.0
     assert report["latency_ms"]["n"] > 0
     assert (out / "report.png").stat().st_size > 10_000
+    assert report["link"] == "mtls"
+    assert report["pilot_counters"].get("command_land", 0) == 1  # the operator's own, at the end of the route
 
 
 def test_killed_ground_station_holds_in_offboard_and_resumes(tmp_path):
-    proc, report, _ = run_demo(tmp_path, "--kill-groundstation-after-m", "1.5")
+    proc, report, _, _ = run_demo(tmp_path, "--kill-groundstation-after-m", "1.5")
     drill = report["groundstation_kill"]
     assert drill["stayed_offboard"], drill
     assert drill["hold_commanded_in_s"] <= 0.5, drill  # 0.3 s heartbeat timeout, then a hold setpoint
