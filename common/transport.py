@@ -44,6 +44,10 @@ log = logging.getLogger("forkpath.transport")
 SECURITY = ("auto", "mtls", "none")
 MODES = ("auto", "peer", "client")
 FIXED_ROLES = ("groundstation", "operator", "viewer")  # common.keys.ROLES; any other certificate name is a drone
+# Zenoh's own log (stderr) under mTLS: a refused TLS handshake is a warning of its TLS link; the rest stays quiet.
+# RUST_LOG overrides it. Messages that access control drops are dropped silently by Zenoh.
+ZENOH_LOG = "error,zenoh_link_tls::unicast=warn"
+_zenoh_log_started = False
 KEYS_HINT = "make certificates with `forkpath keys init keys` and pass --set transport.keys_dir=keys"
 
 
@@ -198,6 +202,10 @@ def zenoh_config(cfg: TransportConfig, role: str = "") -> zenoh.Config:
         log.info("transport: security 'none' (plain TCP, loopback only: %s): no authentication", listen + connect)
         return conf
     ca, cert, key = identity_files(cfg, identity)
+    global _zenoh_log_started
+    if not _zenoh_log_started:
+        zenoh.init_log_from_env_or(ZENOH_LOG)
+        _zenoh_log_started = True
     tls = {
         "root_ca_certificate": str(ca),
         "listen_certificate": str(cert),

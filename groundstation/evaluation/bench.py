@@ -2,6 +2,7 @@
 
     forkpath bench planners [--quick] [--out DIR] [--scenes N] [--workers K] [--data DATASET]
     forkpath bench all      [same options]   # planners, then `pytest -m bench --benchmark-enable`
+    forkpath bench link     [--quick]        # map round trip, mutual TLS against plain TCP (bench_link)
 
 `planners` writes DIR/bench.md (the tables), DIR/bench.json (every figure) and DIR/scaling.png
 (time against k); see `groundstation.evaluation.bench_planners` for what is measured and how. `--quick` is a
@@ -19,7 +20,7 @@ from pathlib import Path
 from common.cli import UserError, add_config_arguments, config_from_args
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
-VERBS = ("planners", "latency", "all")
+VERBS = ("planners", "latency", "link", "all")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -27,7 +28,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "verb",
         choices=VERBS,
         help="planners: the paper's tables; latency: a demo flight's depth-to-"
-        "setpoint latency; all: planners + latency + pytest benchmarks",
+        "setpoint latency; link: map round trip over mutual TLS vs plain TCP; all: planners + latency + "
+        "pytest benchmarks",
     )
     parser.add_argument("--quick", action="store_true", help="smoke run: 2 scenes, PL budgets 0.05/0.1 s, 1 repeat")
     parser.add_argument("--out", default="out/bench", help="output directory (default: out/bench)")
@@ -179,9 +181,18 @@ def run_latency(args: argparse.Namespace) -> int:
     return proc.returncode
 
 
+def run_link(args: argparse.Namespace) -> int:
+    from groundstation.evaluation.bench_link import measure, report
+
+    print(report(measure(n=20 if args.quick else 400)))
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     if args.verb == "latency":
         return run_latency(args)
+    if args.verb == "link":
+        return run_link(args)
     code = run_planners(args)
     if args.verb == "all":
         code = run_latency(args) or code
