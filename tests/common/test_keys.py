@@ -3,6 +3,8 @@ import stat
 import pytest
 from cryptography import x509
 from cryptography.hazmat.primitives import serialization
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from common import keys
 from common.cli import main
@@ -64,3 +66,14 @@ def test_cli_init_add_and_refusals(tmp_path, capsys):
     assert main(["keys", "add", "drone2", "--dir", str(d)]) == 2
     err = capsys.readouterr().err
     assert err.startswith("forkpath keys: error:") and "never overwritten" in err and len(err.splitlines()) == 1
+
+
+@settings(max_examples=50, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.binary(max_size=2048))
+def test_names_in_skips_files_that_are_not_certificates(tmp_path, data):
+    """keys_dir is read by every node at start: garbage in a .pem file is no role, never a crash."""
+    d = tmp_path / "fuzz"
+    d.mkdir(exist_ok=True)
+    (d / "junk.pem").write_bytes(b"-----BEGIN CERTIFICATE-----\n" + data + b"\n-----END CERTIFICATE-----\n")
+    (d / "raw.pem").write_bytes(data)
+    assert keys.names_in(d) == []

@@ -8,6 +8,8 @@ import numpy as np
 import psutil
 import pytest
 import zenoh
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from common import keys
 from common.cli import main
@@ -18,6 +20,8 @@ from common.transport import (
     LatestOnly,
     Transport,
     access_control,
+    endpoint_host,
+    is_loopback,
     loopback_pair_configs,
     resolve_security,
     zenoh_config,
@@ -320,3 +324,20 @@ def test_nodes_listen_only_where_configured(key_dirs):
     finally:
         for t in (alone, client, hub):
             t.close()
+
+
+@settings(max_examples=200, deadline=None)
+@given(endpoint=st.text(max_size=80))
+def test_endpoint_parsing_never_crashes(endpoint):
+    """Endpoints come from the user's config: anything is a ConfigError or a verdict, never a traceback."""
+    try:
+        assert isinstance(is_loopback(endpoint), bool)
+    except ConfigError:
+        pass
+
+
+def test_endpoint_hosts():
+    assert endpoint_host("tls/192.168.1.10:7447#iface=wlan0") == "192.168.1.10"
+    assert endpoint_host("tcp/[::1]:7447") == "::1"
+    assert is_loopback("tcp/[::1]:7447") and is_loopback("tls/localhost:1") and is_loopback("tcp/127.0.0.2:1")
+    assert not is_loopback("tcp/[::]:0") and not is_loopback("tcp/0.0.0.0:7447") and not is_loopback("tls/drone:1")
