@@ -106,3 +106,28 @@ def test_several_drones(nodes):
     )
     assert all(p.header.drone_id == "alpha" for p in got_a)
     assert all(p.header.drone_id == "bravo" for p in got_b)
+
+
+def test_send_exits_1_when_no_pilot_acknowledges(tmp_path, capsys):
+    """`--send` to a drone that is up but not flying (no pilot): nothing acknowledges, so not delivered."""
+    from common import keys
+    from common.cli import main
+    from common.config import TransportConfig
+
+    keys.init(tmp_path / "keys")
+    port = free_port()
+    drone = Transport(TransportConfig(listen=[f"tls/127.0.0.1:{port}"], keys_dir=str(tmp_path / "keys")))
+    try:
+        code = main(
+            ["groundstation", "--send", "land", "--timeout-s", "1"]
+            + [
+                "--set",
+                f'transport.connect=["tls/127.0.0.1:{port}"]',
+                "--set",
+                f"transport.keys_dir={tmp_path / 'keys'}",
+            ]
+        )
+    finally:
+        drone.close()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1 and any("was not acknowledged by drone1's pilot" in line for line in err)
