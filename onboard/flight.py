@@ -98,9 +98,13 @@ class Flight:
 
     def _on_ground_station(self, status: Status) -> None:
         with self.lock:
-            if status.node != "groundstation" or not self.sequences.fresh("heartbeat", status.header.seq):
-                self._count("heartbeats_refused")
-                log.warning("heartbeat refused: node %r seq %d", status.node, status.header.seq)
+            if status.node != "groundstation":
+                self._count("heartbeats_refused_node")
+                log.warning("heartbeat refused: node %r is not the ground station", status.node)
+                return
+            if not self.sequences.fresh("heartbeat", status.header.seq):
+                self._count("heartbeats_refused_replay")
+                log.warning("heartbeat refused: seq %d is a replay", status.header.seq)
                 return
             if self.pilot is not None:
                 self.pilot.on_link(time.time_ns())

@@ -111,11 +111,13 @@ def test_the_heartbeat_must_be_the_ground_stations_and_fresh(link):
         return Status(Header("groundstation", seq, time.time_ns()), node, "planning")
 
     assert wait_until(lambda: (gs.publish(STATUS, beat("groundstation", 5)), pilot.last_link_ns > 0)[1], 10.0)
-    refused = flight.counters.get("heartbeats_refused", 0)
+    time.sleep(0.2)  # the loop above repeats seq 5 until it lands: those repeats are refused as replays too
+    replays = flight.counters.get("heartbeats_refused_replay", 0)
     pilot.last_link_ns = 0
     gs.publish_raw(STATUS.key("groundstation"), encode(beat("groundstation", 5)))  # replayed
-    gs.publish(STATUS, beat("pilot", 6))  # not the ground station node
-    assert wait_until(lambda: flight.counters.get("heartbeats_refused", 0) == refused + 2, 10.0)
+    gs.publish(STATUS, beat("pilot", 6))  # a fresh seq, but not the ground station node
+    assert wait_until(lambda: flight.counters.get("heartbeats_refused_node", 0) == 1, 10.0)
+    assert wait_until(lambda: flight.counters.get("heartbeats_refused_replay", 0) > replays, 10.0)
     assert pilot.last_link_ns == 0
 
 
