@@ -268,7 +268,8 @@ class Transport:
         except ConfigError:
             raise
         except Exception as exc:  # a refused TLS handshake surfaces here for a client: say where and why
-            raise ConfigError(f"cannot open zenoh session ({[*cfg.listen, *cfg.connect]}): {exc}") from None
+            hint = " (is the node it connects to up, with certificates of the same CA?)" if cfg.connect else ""
+            raise ConfigError(f"cannot open zenoh session ({[*cfg.listen, *cfg.connect]}){hint}: {exc}") from None
         self._publishers: dict[str, Any] = {}
         self._subscribers: list[Any] = []
         self._lock = threading.Lock()

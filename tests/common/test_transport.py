@@ -17,6 +17,7 @@ from common.config import ConfigError, TransportConfig
 from common.messages import COMMAND, MAP, PROPOSALS, STATUS, Command, Header, LocalMap, Proposals, Status, encode
 from common.net import free_port, wait_until
 from common.transport import (
+    FIXED_ROLES,
     LatestOnly,
     Transport,
     access_control,
@@ -267,6 +268,7 @@ def test_a_viewer_reads_but_its_commands_and_plans_are_dropped(secure_drone, key
 
 
 def test_access_control_is_deny_by_default_and_per_role():
+    assert FIXED_ROLES == keys.ROLES  # transport reads the roles without importing cryptography
     acl = access_control(["drone1", "drone2"])
     assert acl["enabled"] and acl["default_permission"] == "deny"
     puts = {
