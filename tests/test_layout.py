@@ -50,6 +50,7 @@ ADAPTERS: dict[str, set[str]] = {
     "rerun": {"groundstation.flight.viewer"},
     "openvino": {"groundstation.models.openvino_runtime"},
     "onnx": {"groundstation.models.openvino_runtime"},
+    "cryptography": {"common.keys"},
 }
 
 
