@@ -23,6 +23,7 @@ $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q -e '.[dev]'
+	$(BIN)/forkpath export >/dev/null  # the planner's OpenVINO exports of the shipped weights, made once here
 	touch $(STAMP)
 
 demo: $(STAMP)

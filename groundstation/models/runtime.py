@@ -135,14 +135,20 @@ def ensure_export(
 
     meta = {"key": key, "export_version": EXPORT_VERSION, "openvino": ovr.version()}
     roots = cache_roots(weights_dir)
-    for root in roots:
-        entry = _export_entry(root, name, key)
-        meta_path = entry.ir.parent / "meta.json"
+
+    def valid(entry: Export) -> bool:
         try:
-            if json.loads(meta_path.read_text()) == meta and entry.ir.is_file() and entry.onnx.is_file():
-                return entry
+            return bool(
+                json.loads((entry.ir.parent / "meta.json").read_text()) == meta
+                and entry.ir.is_file()
+                and entry.onnx.is_file()
+            )
         except (OSError, ValueError):
-            continue
+            return False
+
+    for root in roots:
+        if valid(entry := _export_entry(root, name, key)):
+            return entry
     for root in roots:
         if not _writable_dir(root):
             continue
@@ -151,6 +157,8 @@ def ensure_export(
         try:
             make(tmp / entry.onnx.name, tmp / entry.ir.name)
             (tmp / "meta.json").write_text(json.dumps(meta))
+            if valid(entry):  # another process made it meanwhile (and may be reading it): theirs stays
+                return entry
             if entry.ir.parent.exists():  # stale or torn: replaced whole
                 shutil.rmtree(entry.ir.parent, ignore_errors=True)
             try:
