@@ -10,6 +10,7 @@ keys, and values of the wrong type, raise `ConfigError` with the offending key n
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 import types
 import typing
@@ -171,6 +172,8 @@ WAYPOINT_MODES = ("tsnet", "checked", "geodesic")  # planner.waypoints: see grou
 PLANNER_BACKENDS = ("auto", "openvino", "torch")  # planner.backend: see groundstation.models.runtime
 TRAIN_DEVICES = ("cpu", "cuda", "auto")  # train.device: see groundstation.training.train.resolve_device
 TSNET_TARGETS = ("labeller", "geodesic")  # train.tsnet_targets: see groundstation.training.train.tsnet_inputs
+TRANSPORT_MODES = ("auto", "peer", "client")  # transport.mode: see common.transport
+TRANSPORT_SECURITY = ("auto", "mtls", "none")  # transport.security: see common.transport
 
 
 @dataclass
@@ -394,19 +397,118 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
         if not isinstance(values, dict):
             raise ConfigError(f"config section '{name}' must be a table")
         _apply(getattr(cfg, name), values, f"{name}.")
-    for (name, key), allowed in CHOICES.items():
-        value = getattr(getattr(cfg, name, None), key, None)
-        if value is not None and value not in allowed:
-            raise ConfigError(f"{name}.{key}: {value!r} is not one of {', '.join(allowed)}")
+    if isinstance(cfg, Config):
+        check_values(cfg)
     return typing.cast(T, cfg)
 
 
 CHOICES: dict[tuple[str, str], tuple[str, ...]] = {
     ("planner", "waypoints"): WAYPOINT_MODES,
     ("planner", "backend"): PLANNER_BACKENDS,
+    ("planner", "policy"): ("explore", "route"),
     ("train", "tsnet_targets"): TSNET_TARGETS,
     ("train", "device"): TRAIN_DEVICES,
+    ("train", "optimizer"): ("adamw", "sgd"),
+    ("train", "lr_decay"): ("cosine", "step"),
+    ("train", "mcl"): ("assign", "random"),
+    ("transport", "mode"): TRANSPORT_MODES,
+    ("transport", "security"): TRANSPORT_SECURITY,
+    ("pilot", "link_lost_action"): ("hold", "land"),
+    ("camera", "preset"): ("d435", "d415"),
+    ("datagen", "labeller"): ("geodesic", "rrtstar"),
+    ("datagen", "source"): ("sim", "pgm", "mixed"),
+    ("datagen", "sensor"): ("camera", "visibility"),
+    ("datagen", "rrt_planner"): ("rrtstar", "informed_rrtstar", "bitstar"),
 }
+
+# Numeric ranges, checked once at load. Every number must be finite; unless listed here it must be >= 0, and one
+# named in a rate (`*_hz`) must be > 0. (lo, hi) are inclusive; None leaves that side open.
+RANGES: dict[tuple[str, str], tuple[float | None, float | None]] = {
+    ("map", "rows"): (8, 1024),
+    ("map", "cols"): (8, 1024),
+    ("map", "resolution_m"): (0.005, 1.0),
+    ("map", "flight_height_m"): (0.1, 50.0),
+    ("map", "height_band_m"): (0.01, 5.0),
+    ("map", "world_size_m"): (1.0, 2000.0),
+    ("map", "p_hit"): (0.5, 1.0),
+    ("map", "p_miss"): (0.0, 0.5),
+    ("map", "p_min"): (0.0, 0.5),
+    ("map", "p_max"): (0.5, 1.0),
+    ("map", "p_occupied"): (0.01, 0.99),
+    ("map", "camera_clock_offset_s"): (-10.0, 10.0),
+    ("map", "pixel_stride"): (1, 64),
+    ("map", "min_valid_fraction"): (0.0, 1.0),
+    ("map", "pose_max_speed_m_s"): (0.1, 100.0),
+    ("camera", "width_px"): (16, 4096),
+    ("camera", "height_px"): (16, 4096),
+    ("camera", "fps"): (1, 300),
+    ("camera", "depth_scale_m"): (1e-6, 1.0),
+    ("camera", "pitch_rad"): (-1.6, 1.6),
+    ("camera", "hfov_deg"): (0.0, 179.0),
+    ("camera", "edge_dropout"): (0.0, 1.0),
+    ("camera", "random_dropout"): (0.0, 1.0),
+    ("camera", "grazing_max_deg"): (0.0, 90.0),
+    ("autopilot", "onboard_port"): (1, 65535),
+    ("autopilot", "gcs_port"): (0, 65535),
+    ("autopilot", "local_port"): (0, 65535),
+    ("autopilot", "gcs_local_port"): (0, 65535),
+    ("autopilot", "home_lat_deg"): (-90.0, 90.0),
+    ("autopilot", "home_lon_deg"): (-180.0, 180.0),
+    ("autopilot", "home_alt_m"): (-500.0, 9000.0),
+    ("pilot", "max_speed_m_s"): (0.05, 20.0),
+    ("pilot", "max_accel_m_s2"): (0.05, 20.0),
+    ("pilot", "setpoint_hz"): (2.0, 200.0),
+    ("pilot", "drone_radius_m"): (0.01, 5.0),
+    ("pilot", "geofence_radius_m"): (0.5, 5000.0),
+    ("vio", "forward_hz"): (1.0, 1000.0),
+    ("vio", "recover_samples"): (1, 10_000),
+    ("sim", "vio_hz"): (1.0, 1000.0),
+    ("sim", "pgm_resolution_m"): (0.005, 1.0),
+    ("train", "epochs"): (1, 100_000),
+    ("train", "batch_size"): (1, 65_536),
+    ("train", "k"): (1, 32),
+    ("train", "dilation"): (1, 16),
+    ("train", "lr"): (1e-9, 10.0),
+    ("train", "momentum"): (0.0, 1.0),
+    ("train", "tsnet_tpnet_share"): (0.0, 1.0),
+    ("train", "wta_eps_start"): (0.0, 1.0),
+    ("train", "wta_eps_end"): (0.0, 1.0),
+    ("datagen", "scenes"): (1, 10_000_000),
+    ("datagen", "shard_size"): (1, 100_000),
+    ("datagen", "g_max"): (1, 32),
+    ("datagen", "n_waypoints"): (2, 256),
+    ("datagen", "pgm_every"): (1, 1000),
+    ("datagen", "fov_deg"): (1.0, 360.0),
+}
+
+
+def value_range(section: str, key: str) -> tuple[float | None, float | None]:
+    """The inclusive range of a numeric field: its RANGES entry, else > 0 for a rate, else >= 0."""
+    return RANGES.get((section, key), (1e-12 if key.endswith("_hz") else 0.0, None))
+
+
+def check_values(cfg: Any) -> None:
+    """Every field against its choices or range (see CHOICES and RANGES); raises ConfigError naming the key."""
+    for section in dataclasses.fields(cfg):
+        obj = getattr(cfg, section.name)
+        for f in dataclasses.fields(obj):
+            key = (section.name, f.name)
+            value = getattr(obj, f.name)
+            name = f"{section.name}.{f.name}"
+            if key in CHOICES:
+                if value not in CHOICES[key]:
+                    raise ConfigError(f"{name}: {value!r} is not one of {', '.join(CHOICES[key])}")
+                continue
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                continue
+            if not math.isfinite(value):
+                raise ConfigError(f"{name}: {value!r} is not a finite number")
+            lo, hi = value_range(section.name, f.name)
+            if (lo is not None and value < lo) or (hi is not None and value > hi):
+                raise ConfigError(
+                    f"{name}: {value!r} is outside [{lo if lo is not None else '-inf'}, "
+                    f"{hi if hi is not None else 'inf'}]"
+                )
 
 
 def dump_config(cfg: Any) -> str:
@@ -448,14 +550,20 @@ def reference_markdown(cfg: Any | None = None) -> str:
     cfg = Config() if cfg is None else cfg
     lines = [REFERENCE_HEADER]
     for section in dataclasses.fields(cfg):
-        lines += [f"## [{section.name}]", "", "| key | default | meaning |", "|---|---|---|"]
+        lines += [f"## [{section.name}]", "", "| key | default | allowed | meaning |", "|---|---|---|---|"]
         for f in dataclasses.fields(getattr(cfg, section.name)):
             why = f.metadata.get("why", "").replace("|", "\\|")
+            value = getattr(getattr(cfg, section.name), f.name)
             choices = CHOICES.get((section.name, f.name))
+            allowed = ""
             if choices:
-                why += " (one of " + ", ".join(f"`{c}`" for c in choices) + ")"
-            default = _toml_value(getattr(getattr(cfg, section.name), f.name)).replace("|", "\\|")
-            lines.append(f"| `{f.name}` | `{default}` | {why} |")
+                allowed = ", ".join(f"`{c}`" for c in choices)
+            elif isinstance(value, int | float) and not isinstance(value, bool):
+                lo, hi = value_range(section.name, f.name)
+                lo_text = "> 0" if lo == 1e-12 else f">= {lo:g}" if lo is not None else ""
+                allowed = f"{lo_text} .. {hi:g}" if hi is not None and lo_text else lo_text or f"<= {hi:g}"
+            default = _toml_value(value).replace("|", "\\|")
+            lines.append(f"| `{f.name}` | `{default}` | {allowed} | {why} |")
         lines.append("")
     return "\n".join(lines)
 

@@ -36,13 +36,13 @@ from typing import Any, Generic
 
 import zenoh
 
-from common.config import ConfigError, TransportConfig
+from common.config import TRANSPORT_MODES, TRANSPORT_SECURITY, ConfigError, TransportConfig
 from common.messages import M, MessageError, Topic, decode, encode
 
 log = logging.getLogger("forkpath.transport")
 
-SECURITY = ("auto", "mtls", "none")
-MODES = ("auto", "peer", "client")
+SECURITY = TRANSPORT_SECURITY
+MODES = TRANSPORT_MODES
 FIXED_ROLES = ("groundstation", "operator", "viewer")  # common.keys.ROLES; any other certificate name is a drone
 # Zenoh's own log (stderr) under mTLS: a refused TLS handshake is a warning of its TLS link; the rest stays quiet.
 # RUST_LOG overrides it. Messages that access control drops are dropped silently by Zenoh.

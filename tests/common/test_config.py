@@ -71,7 +71,7 @@ def test_docs_configuration_page_is_generated_from_the_defaults() -> None:
 
     page = Path(__file__).resolve().parents[2] / "docs" / "configuration.md"
     assert page.read_text() == reference_markdown(), "regenerate: python -m common.config > docs/configuration.md"
-    assert "| `threads` |" in page.read_text() and "(one of `tsnet`, `checked`, `geodesic`)" in page.read_text()
+    assert "| `threads` |" in page.read_text() and "`tsnet`, `checked`, `geodesic`" in page.read_text()
 
 
 def test_a_folder_as_config_file_is_one_line(tmp_path) -> None:
@@ -105,3 +105,37 @@ def test_any_override_gives_a_config_or_config_error(overrides: list[str]) -> No
         load_config(None, overrides)
     except ConfigError:
         pass
+
+
+@pytest.mark.parametrize(
+    "override, match",
+    [
+        ("pilot.max_speed_m_s=nan", "finite"),
+        ("pilot.max_speed_m_s=-5.0", "outside"),
+        ("pilot.setpoint_hz=0.0", "outside"),
+        ('pilot.link_lost_action="lnad"', "not one of"),
+        ('transport.mode="router"', "not one of"),
+        ("map.p_hit=1.5", "outside"),
+        ("map.publish_hz=0.0", "outside"),  # the rate rule: every *_hz above 0
+        ("camera.fps=0", "outside"),
+        ("pilot.plan_timeout_s=-1.0", "outside"),  # the default rule: numbers not listed are >= 0
+        ("map.camera_clock_offset_s=inf", "finite"),
+    ],
+)
+def test_every_value_is_checked_once_at_load(override: str, match: str) -> None:
+    with pytest.raises(ConfigError, match=match):
+        load_config(None, [override])
+
+
+def test_signed_fields_take_negative_values() -> None:
+    cfg = load_config(None, ["map.camera_clock_offset_s=-0.02", "camera.pitch_rad=-0.2"])
+    assert cfg.map.camera_clock_offset_s == -0.02 and cfg.camera.pitch_rad == -0.2
+
+
+def test_the_defaults_pass_their_own_checks() -> None:
+    from common.config import CHOICES, RANGES, check_values
+
+    check_values(Config())
+    sections = {f.name: getattr(Config(), f.name) for f in __import__("dataclasses").fields(Config())}
+    for section, key in [*CHOICES, *RANGES]:  # every rule names a real field
+        assert hasattr(sections[section], key), f"{section}.{key}"
