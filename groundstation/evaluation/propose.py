@@ -11,13 +11,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import zipfile
 from pathlib import Path
 
 import numpy as np
 
 from common.cli import UserError, add_config_arguments, config_from_args
 from common.config import WAYPOINT_MODES
+from common.npz import NpzError, read_npz_array
 from groundstation.models.checkpoints import CheckpointError
 
 
@@ -36,16 +36,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_config_arguments(parser)
 
 
-def read_grids(path: Path) -> np.ndarray:
+MAX_INPUT_BYTES = 1 << 30  # 1 GiB of grids: 16,384 maps of 4 x 128 x 128
+
+
+def read_grids(path: Path, rows: int, cols: int) -> np.ndarray:
+    """grids (N, 4, rows, cols) uint8, its size checked before anything is inflated."""
     if not path.is_file():
         raise UserError(f"input not found: {path}")
     try:
-        with np.load(path, allow_pickle=False) as data:
-            if "grids" not in data.files:
-                raise UserError(f"{path}: no 'grids' array (found: {', '.join(data.files) or 'none'})")
-            return data["grids"]
-    except (ValueError, OSError, zipfile.BadZipFile) as exc:
-        raise UserError(f"{path}: not a readable .npz file ({exc})") from exc
+        return read_npz_array(path, "grids", ("|u1",), 4, MAX_INPUT_BYTES, trailing_shape=(4, rows, cols))
+    except NpzError as exc:
+        raise UserError(f"{path}: {exc}") from None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -73,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("--out must not be the input file")
     if args.batch_size < 1:
         raise UserError("--batch-size must be >= 1")
-    grids = read_grids(src)
+    grids = read_grids(src, planner.rows, planner.cols)
     try:
         planner.check_grids(grids)
         parts = [planner.propose(grids[i : i + args.batch_size]) for i in range(0, max(1, len(grids)), args.batch_size)]
