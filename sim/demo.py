@@ -41,7 +41,14 @@ from common.messages import (
 from common.net import free_port
 from common.processes import Child, start_node, stop_nodes
 from common.transport import Transport
-from sim.flight_report import FlightLog, junction_decisions, mission_goal_ne, score_flight, write_picture
+from sim.flight_report import (
+    FlightLog,
+    junction_decisions,
+    mission_goal_ne,
+    route_length_m,
+    score_flight,
+    write_picture,
+)
 from sim.world import World, save_world
 from sim.world_gen import generate_world
 
@@ -87,7 +94,12 @@ class Demo:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_config_arguments(parser)
     parser.add_argument("--seed", type=int, default=3, help="world seed")
-    parser.add_argument("--route", default="left,right", help="junction choices the operator asks for")
+    parser.add_argument(
+        "--route",
+        default=None,
+        help="junction choices the operator asks for (default: the world file's own route; left,right for the "
+        "generated maze)",
+    )
     parser.add_argument("--world", default="", help="fly this world file (YAML/JSON) instead of a generated one")
     parser.add_argument("--out", default="out/demo", help="output folder for logs and the flight report")
     parser.add_argument("--timeout-s", type=float, default=150.0, help="give up on the mission after this long")
@@ -106,32 +118,57 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def make_world(args: argparse.Namespace, route: list[RouteChoice]) -> tuple[World, list[RouteChoice]]:
+def make_world(args: argparse.Namespace) -> tuple[World, list[RouteChoice]]:
+    """The world to fly and its route: a world file flies its own route unless --route names one."""
+    route = parse_route(args.route) if args.route is not None else None
     if args.world:
         from sim.world import load_world
 
         world = load_world(args.world)
-        return world, route or parse_route(",".join(world.route))
+        return world, route if route is not None else parse_route(",".join(world.route))
+    route = route if route is not None else ["left", "right"]
     world = generate_world("maze", seed=args.seed, route=route, width_range_m=(1.6, 2.4), segment_range_m=(5.5, 6.5))
     return world, route
 
 
-def run(args: argparse.Namespace) -> int:
-    cfg = config_from_args(args)
-    out = Path(args.out)
+@dataclass(frozen=True)
+class FlightOptions:
+    """How one flight is flown and judged (the demo's flags; the flight benchmark sets them per world)."""
+
+    overrides: tuple[str, ...] = ()  # --set values for every node
+    timeout_s: float = 150.0
+    collision_radius_m: float = 0.15
+    kill_groundstation_after_m: float = 0.0
+    drone_id: str = "drone1"
+    flight_height_m: float = 1.0
+
+
+def goal_heading_rad(world: World) -> float | None:
+    """The operator's rough goal direction for a world without junctions on its route (rooms, floor
+    plans): the bearing from the start to the end of the route; None where junction choices lead."""
+    if world.junctions or len(world.centerline_ne) < 2:
+        return None
+    d = mission_goal_ne(world) - np.array([world.start.north_m, world.start.east_m])
+    return math.atan2(float(d[1]), float(d[0])) if float(np.linalg.norm(d)) > 1e-6 else None
+
+
+def fly_world(world: World, route: list[RouteChoice], out: Path, opts: FlightOptions) -> dict[str, Any]:
+    """Fly `world` along `route` with the four nodes as child processes; write and return the report.
+
+    Ctrl-C / SIGTERM stops the children and still writes the report, then is raised again."""
     out.mkdir(parents=True, exist_ok=True)
-    world, route = make_world(args, parse_route(args.route))
     world_path = out / "world.yaml"
     save_world(world, world_path)
-    demo = Demo(out, world, route, free_port(), free_port(socket.SOCK_DGRAM), list(args.overrides), args.timeout_s)
+    demo = Demo(out, world, route, free_port(), free_port(socket.SOCK_DGRAM), list(opts.overrides), opts.timeout_s)
     flight = FlightLog()
-    hub = Transport(TransportConfig(listen=[f"tcp/127.0.0.1:{demo.zenoh_port}"], drone_id=cfg.transport.drone_id))
+    hub = Transport(TransportConfig(listen=[f"tcp/127.0.0.1:{demo.zenoh_port}"], drone_id=opts.drone_id))
     hub.subscribe(SIM_STATE, flight.on_state)
     hub.subscribe(PROPOSALS, flight.on_proposals)
     statuses: dict[str, Status] = {}
     hub.subscribe(STATUS, lambda m: statuses.__setitem__(m.node, m))
     summary_path = out / "onboard-summary.json"
-    op = Operator(demo, hub, cfg.transport.drone_id, flight, statuses, args.kill_groundstation_after_m)
+    op = Operator(demo, hub, opts.drone_id, flight, statuses, opts.kill_groundstation_after_m)
+    op.heading_rad = None if route else goal_heading_rad(world)
     t_start = time.monotonic()
     interrupted: KeyboardInterrupt | None = None
     try:
@@ -176,13 +213,32 @@ def run(args: argparse.Namespace) -> int:
     finally:
         demo.stop_all()
         hub.close()
-    report = make_report(world, flight, op, summary_path, args.collision_radius_m, cfg.map.flight_height_m)
+    report = make_report(world, flight, op, summary_path, opts.collision_radius_m, opts.flight_height_m)
+    report["world"] = {"name": world.name, "kind": world.kind, "seed": world.seed}
+    report["route_length_m"] = round(route_length_m(world), 2)
     report["wall_time_s"] = round(time.monotonic() - t_start, 1)
     (out / "report.json").write_text(json.dumps(report, indent=2))
-    write_picture(world, flight, out / "report.png", cfg.map.flight_height_m)
-    print(summary_line(report, out))
+    write_picture(world, flight, out / "report.png", opts.flight_height_m)
     if interrupted is not None:
+        print(summary_line(report, out))
         raise interrupted  # exit 130 / 143, after the children are stopped and the report is written
+    return report
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = config_from_args(args)
+    world, route = make_world(args)
+    opts = FlightOptions(
+        tuple(args.overrides),
+        args.timeout_s,
+        args.collision_radius_m,
+        args.kill_groundstation_after_m,
+        cfg.transport.drone_id,
+        cfg.map.flight_height_m,
+    )
+    out = Path(args.out)
+    report = fly_world(world, route, out, opts)
+    print(summary_line(report, out))
     return 0 if report["passed"] else 1
 
 
@@ -191,7 +247,7 @@ def make_report(
 ) -> dict[str, Any]:
     onboard = json.loads(summary_path.read_text()) if summary_path.exists() else {}
     report = score_flight(world, flight, collision_radius_m, height_m)
-    report["junctions"] = junction_decisions(world, flight)
+    report["junctions"] = junction_decisions(world, flight, height_m)
     report["route_asked"] = op.demo.route
     report["mission_completed"] = not op.failure
     report["failure"] = op.failure
@@ -246,9 +302,13 @@ class Operator:
         self.failure = ""
         self.drill: dict[str, Any] = {}
         self.groundstation: Child | None = None
+        self.heading_rad: float | None = None  # rough goal direction for a route without junction choices
 
     def start_groundstation(self, route: Sequence[str]) -> None:
-        self.groundstation = self.demo.start("groundstation", ["groundstation", "--route", ",".join(route)])
+        argv = ["groundstation", "--route", ",".join(route)]
+        if self.heading_rad is not None:
+            argv += ["--heading-deg", f"{math.degrees(self.heading_rad):.2f}"]
+        self.groundstation = self.demo.start("groundstation", argv)
 
     def command(self, kind: CommandKind, route: list[RouteChoice] | None = None) -> None:
         self.hub.publish(COMMAND, Command(Header(self.drone, int(time.time()), time.time_ns()), kind, route or []))

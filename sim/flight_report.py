@@ -120,26 +120,58 @@ def score_flight(world: World, flight: FlightLog, collision_radius_m: float, hei
     }
 
 
-def junction_decisions(world: World, flight: FlightLog) -> list[dict[str, Any]]:
+def route_length_m(world: World) -> float:
+    """Length of the route's centre-line from the start to the mission goal."""
+    line = world.centerline_ne
+    if len(line) < 2:
+        return 0.0
+    pts = np.concatenate([[[world.start.north_m, world.start.east_m]], line[1:-1], [mission_goal_ne(world)]])
+    return float(np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1)))
+
+
+def _node_radius_m(world: World, centre: NDArray[np.float64], height_m: float, search_m: float = 2.5) -> float:
+    """Half-diagonal of a junction's free square: sqrt(2) x the widest free half-width met within
+    `search_m` of its centre (a junction is as wide as the widest corridor meeting there)."""
+    res = 0.05
+    occ, (origin_n, origin_e) = world.occupancy(height_m, res)
+    dist = ndimage.distance_transform_edt(~occ) * res
+    i0, j0 = int((centre[0] - origin_n) / res), int((centre[1] - origin_e) / res)
+    k = int(search_m / res)
+    patch = dist[max(0, i0 - k) : i0 + k + 1, max(0, j0 - k) : j0 + k + 1]
+    return math.sqrt(2.0) * float(patch.max()) if patch.size else 0.0
+
+
+def junction_decisions(world: World, flight: FlightLog, height_m: float = 1.0) -> list[dict[str, Any]]:
     """For each junction of the world's route: the exit asked for and the exit the drone really took.
 
-    The exit taken is the direction, relative to the junction's arrival heading, of the first point
-    of the track that leaves the junction area after the track entered it.
-    """
+    A junction is reached when the track comes within its free square (the widest corridor meeting
+    there sets its size, not only the arriving one). The exit taken is the direction, relative to the
+    route's arrival heading at that junction (the frame the choice is asked in, whichever arm the drone
+    came from), of the first point of the track that is out of the square and into an arm after the
+    track reached it; a flight that ends out of the square but short of that distance is judged by its
+    last point."""
     track = flight.track()[:, :2]
     out = []
+    centres = [np.array([j.north_m, j.east_m]) for j in world.junctions]
     for k, j in enumerate(world.junctions):
-        centre = np.array([j.north_m, j.east_m])
+        centre = centres[k]
+        node_m = max(0.5 * j.width_m, _node_radius_m(world, centre, height_m))
+        gap_m = min((float(np.linalg.norm(c - centre)) for i, c in enumerate(centres) if i != k), default=math.inf)
+        reach_m = max(0.5 * j.width_m + 0.3, node_m)
+        leave_m = max(0.5 * j.width_m + 1.0, min(node_m + 0.5, 0.6 * gap_m))
         d = np.linalg.norm(track - centre, axis=1) if len(track) else np.zeros(0)
-        inside = np.flatnonzero(d < 0.5 * j.width_m + 0.3)
+        inside = np.flatnonzero(d < reach_m)
         taken = "not reached"
         if len(inside):
-            after = np.flatnonzero((d > 0.5 * j.width_m + 1.0) & (np.arange(len(d)) > inside[0]))
+            later = np.arange(len(d)) > inside[0]
+            after = np.flatnonzero((d > leave_m) & later)
             if len(after):
                 v = track[after[0]] - centre
-                taken = turn_class(math.atan2(v[1], v[0]) - j.heading_in_rad)
+            elif d[-1] > 0.5 * j.width_m and later[-1]:
+                v = track[-1] - centre
             else:
-                taken = "not left"
+                v = None
+            taken = turn_class(math.atan2(v[1], v[0]) - j.heading_in_rad) if v is not None else "not left"
         out.append({"junction": k, "north_m": j.north_m, "east_m": j.east_m, "asked": j.choice, "taken": taken})
     return out
 

@@ -67,3 +67,74 @@ def test_never_reached():
     world = generate_world("corridor_L", seed=0)
     log = fly_along(world.centerline_ne[:1].repeat(2, axis=0) + [[0, 0], [0.1, 0]])
     assert junction_decisions(world, log)[0]["taken"] == "not reached"
+
+
+def _arm(j, choice):
+    from sim.world_gen import _TURN
+
+    h = j.heading_in_rad + _TURN[choice]
+    return np.array([np.cos(h), np.sin(h)])
+
+
+def _wide_x(seed=5):
+    return generate_world("corridor_X", seed=seed, route=["left"], width_range_m=(3.6, 4.0), segment_range_m=(6, 7))
+
+
+def test_wide_junction_cut_corner_is_reached_and_judged_by_its_exit():
+    world = _wide_x()
+    j = world.junctions[0]
+    centre = np.array([j.north_m, j.east_m])
+    ahead = _arm(j, "straight")
+    for choice in ("left", "right", "straight"):
+        arm = _arm(j, choice)
+        # swing through the junction 1.5 m off its centre (cutting the corner), then along the exit arm
+        cut = centre - 1.5 * ahead + 1.2 * arm if choice != "straight" else centre + 1.4 * _arm(j, "left")
+        log = fly_along(np.array([world.centerline_ne[0], centre - 3.0 * ahead, cut, centre + 5.0 * arm]))
+        decision = junction_decisions(world, log)[0]
+        assert decision["taken"] == choice, (choice, decision)
+
+
+def test_wide_exit_entered_past_the_centre_is_judged_a_turn_not_straight():
+    # a narrow corridor opening onto a wide one: the drone goes 1.6 m past the centre before turning right
+    world = generate_world("maze", seed=3, route=["right"], width_range_m=(1.0, 4.0), segment_range_m=(6, 7))
+    j = world.junctions[0]
+    centre = np.array([j.north_m, j.east_m])
+    ahead, right = _arm(j, "straight"), _arm(j, "right")
+    log = fly_along(np.array([world.centerline_ne[0], centre + 1.6 * ahead, centre + 1.6 * ahead + 5.0 * right]))
+    assert junction_decisions(world, log)[0]["taken"] == "right"
+    # and the same swing that ends up going straight on is judged straight, not right
+    log = fly_along(np.array([world.centerline_ne[0], centre + 0.8 * right, centre + 0.8 * right + 5.0 * ahead]))
+    assert junction_decisions(world, log)[0]["taken"] in ("straight", "not left")
+
+
+def test_a_mission_that_ends_soon_after_the_turn_is_judged_by_where_it_ended():
+    world = generate_world("corridor_L", seed=1, route=["right"], width_range_m=(2.0, 2.0), segment_range_m=(4, 4))
+    j = world.junctions[0]
+    centre = np.array([j.north_m, j.east_m])
+    log = fly_along(np.array([world.centerline_ne[0], centre, centre + 1.3 * _arm(j, "right")]))
+    assert junction_decisions(world, log)[0]["taken"] == "right"
+    log = fly_along(np.array([world.centerline_ne[0], centre, centre + 1.3 * _arm(j, "left")]))
+    assert junction_decisions(world, log)[0]["taken"] == "left"  # a wrong turn, judged as the turn it was
+    log = fly_along(np.array([world.centerline_ne[0], centre + 0.2 * _arm(j, "right")]))
+    assert junction_decisions(world, log)[0]["taken"] == "not left"
+
+
+def test_turn_is_judged_in_the_route_frame_when_the_drone_comes_back_from_a_wrong_arm():
+    world = _wide_x(seed=6)
+    j = world.junctions[0]
+    centre = np.array([j.north_m, j.east_m])
+    ahead, left = _arm(j, "straight"), _arm(j, "left")
+    # wrong first: straight on 5 m, back through the junction and out along the left arm (the asked exit)
+    log = fly_along(np.array([world.centerline_ne[0], centre + 5.0 * ahead, centre, centre + 5.0 * left]))
+    assert junction_decisions(world, log)[0]["taken"] == "straight"  # the first exit counts
+    log = fly_along(np.array([world.centerline_ne[0], centre, centre + 5.0 * left]))
+    assert junction_decisions(world, log)[0]["taken"] == "left"
+
+
+def test_route_length_runs_from_the_start_to_the_mission_goal():
+    from sim.flight_report import route_length_m
+
+    world = generate_world("dead_end", seed=2)
+    line = world.centerline_ne
+    expected = float(np.linalg.norm(line[1] - line[0])) + float(np.linalg.norm(mission_goal_ne(world) - line[1]))
+    assert abs(route_length_m(world) - expected) < 1e-9
