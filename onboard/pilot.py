@@ -7,6 +7,10 @@ controller never falls out of offboard:
 - a plan is accepted only if its chosen trajectory is safe on the *newest* local map (inflated by the
   drone radius), stays in the geofence, and answers a map younger than `max_plan_age_s`; it is then
   time-parameterised from the current setpoint (stitching) and followed;
+- the speed along it is governed (onboard.trajectory.Follower): below what stops the vehicle within the
+  checked plan after flying on for the age of that plan's map, below the turn caps ahead, and slow while
+  the camera (yaw, rate-limited like the flight controller's) does not yet face the way it goes; so a slow
+  or loaded ground station makes the drone slower, never closer to walls;
 - no fresh valid plan for `plan_timeout_s` -> hold the current setpoint (still streaming);
 - ground station heartbeat silent for `link_hold_s` -> hold at once (a dead ground station is not
   waited out for a whole plan timeout);
@@ -18,19 +22,25 @@ from __future__ import annotations
 
 import enum
 import logging
+import math
 from collections import defaultdict
 from dataclasses import dataclass
 
 import numpy as np
 
 from common.config import PilotConfig
+from common.frames import wrap_angle_rad
 from common.messages import Command, LocalMap, Proposals
 from common.plan_check import Verdict, check_plan
-from onboard.trajectory import Trajectory, path_yaw_rad, time_parameterise
+from onboard.trajectory import Follower, path_yaw_rad, time_parameterise
 
 log = logging.getLogger("forkpath.pilot")
 
-YAW_LOOKAHEAD_S = 1.5  # face where the trajectory will be this much later
+YAW_LOOKAHEAD_S = 1.5  # face where the trajectory will be this much later (at least YAW_LOOKAHEAD_M ahead)
+YAW_LOOKAHEAD_M = 1.0
+FACING_RAD = math.radians(30)  # the camera (~87 deg wide) sees the way ahead: full speed
+MAX_STEP_S = 0.1  # a late setpoint tick advances the plan by at most this (no leap after a stall)
+BLIND_RAD = math.radians(60)  # the way ahead is at the edge of the camera's view or beyond it: blind speed
 
 
 class Mode(enum.Enum):
@@ -72,8 +82,10 @@ class Pilot:
         self.mode = Mode.HOLD
         self.hold_ne = self.home_ne.copy()
         self.yaw_rad = start_yaw_rad
-        self.trajectory: Trajectory | None = None
+        self.follower: Follower | None = None
         self.trajectory_start_ns = now_ns
+        self.plan_map_stamp_ns = now_ns  # when the map the followed plan answers was made
+        self.last_tick_ns = now_ns
         self.last_plan_ns = now_ns  # last accepted plan
         self.last_link_ns = now_ns  # last message of any kind from the ground station
         self.latest_map: LocalMap | None = None
@@ -114,10 +126,14 @@ class Pilot:
         speed = entry_speed_m_s(
             np.array([sp.north_m_s, sp.east_m_s]), start, p.waypoints_ne[p.chosen].astype(np.float64)
         )
-        self.trajectory = time_parameterise(
+        trajectory = time_parameterise(
             p.waypoints_ne[p.chosen].astype(np.float64), start, speed, self.cfg.max_speed_m_s, self.cfg.max_accel_m_s2
         )
+        self.follower = Follower(trajectory, speed, self.cfg.max_lateral_accel_m_s2)
         self.trajectory_start_ns = now_ns
+        # a map stamp from the future (another clock) is not trusted to make the plan look younger
+        self.plan_map_stamp_ns = min(p.map_stamp_ns, now_ns) if p.map_stamp_ns else now_ns
+        self.last_tick_ns = now_ns  # the new plan is followed from now
         self.last_plan_ns = now_ns
         self.mode = Mode.FOLLOW
         self.counters["plans_accepted"] += 1
@@ -147,7 +163,7 @@ class Pilot:
     def _hold(self, mode: Mode) -> None:
         sp = self.last_setpoint
         self.hold_ne = np.array([sp.north_m, sp.east_m])
-        self.trajectory = None
+        self.follower = None
         if self.mode != mode:
             self.counters[f"enter_{mode.value}"] += 1
         self.mode = mode
@@ -169,11 +185,20 @@ class Pilot:
         if self.mode == Mode.HOLD and silent_s > self.cfg.link_lost_s and self.cfg.link_lost_action == "land":
             self._hold(Mode.LAND)
             self.counters["link_lost"] += 1
-        if self.mode == Mode.FOLLOW and self.trajectory is not None:
-            t_s = (now_ns - self.trajectory_start_ns) * 1e-9
-            pos, vel = self.trajectory.sample(t_s)
-            ahead, _ = self.trajectory.sample(t_s + YAW_LOOKAHEAD_S)
-            yaw = path_yaw_rad(pos, ahead, self.yaw_rad)
+        dt_s = min(MAX_STEP_S, max(0.0, (now_ns - self.last_tick_ns) * 1e-9))
+        self.last_tick_ns = max(self.last_tick_ns, now_ns)
+        if self.mode == Mode.FOLLOW and self.follower is not None:
+            f = self.follower
+            reaction_s = (now_ns - self.plan_map_stamp_ns) * 1e-9
+            direction = f.direction_at(f.s_m)
+            off_rad = abs(float(wrap_angle_rad(math.atan2(direction[1], direction[0]) - self.yaw_rad)))
+            pos, vel = f.step(dt_s, reaction_s, self._facing_cap_m_s(off_rad) if direction.any() else math.inf)
+            ahead = f.position_at(f.s_m + max(YAW_LOOKAHEAD_M, f.speed_m_s * YAW_LOOKAHEAD_S))
+            target = path_yaw_rad(pos, ahead, self.yaw_rad)
+            max_turn = math.radians(self.cfg.max_yaw_rate_deg_s) * dt_s
+            yaw = float(
+                wrap_angle_rad(self.yaw_rad + np.clip(wrap_angle_rad(target - self.yaw_rad), -max_turn, max_turn))
+            )
             if self._pending_latency_stamp_ns is not None:
                 self.latencies_ms.append((now_ns - self._pending_latency_stamp_ns) * 1e-6)
                 self._pending_latency_stamp_ns = None
@@ -184,3 +209,11 @@ class Pilot:
             float(pos[0]), float(pos[1]), self.flight_down_m, float(vel[0]), float(vel[1]), yaw
         )
         return self.last_setpoint
+
+    def _facing_cap_m_s(self, off_rad: float) -> float:
+        """Speed cap while the way ahead is `off_rad` from where the camera looks: full speed within
+        FACING_RAD, `blind_speed_m_s` beyond BLIND_RAD, linear between."""
+        frac = min(1.0, max(0.0, (off_rad - FACING_RAD) / (BLIND_RAD - FACING_RAD)))
+        return self.cfg.max_speed_m_s + frac * (
+            min(self.cfg.blind_speed_m_s, self.cfg.max_speed_m_s) - self.cfg.max_speed_m_s
+        )

@@ -96,3 +96,87 @@ def path_yaw_rad(position_ne: Array, ahead_ne: Array, fallback_yaw_rad: float, m
     if float(np.linalg.norm(d)) < min_distance_m:
         return fallback_yaw_rad
     return math.atan2(float(d[1]), float(d[0]))
+
+
+def stopping_speed_m_s(free_m: float, reaction_s: float, accel_m_s2: float) -> float:
+    """The highest speed from which the vehicle stops within `free_m` if it first flies on for
+    `reaction_s` (the age of the information the free space was checked on) and then brakes at
+    `accel_m_s2`: the v with v * reaction + v^2 / (2 a) = free."""
+    if free_m <= 0.0:
+        return 0.0
+    t = max(0.0, reaction_s)
+    a = accel_m_s2
+    return a * (math.sqrt(t * t + 2.0 * free_m / a) - t)
+
+
+def turn_speed_caps_m_s(points_ne: Array, cum_m: Array, lateral_accel_m_s2: float, max_speed_m_s: float) -> Array:
+    """Speed cap at each polyline vertex from its turn: radius ~ (shorter neighbouring segment) /
+    turn angle, cap sqrt(a_lat * radius); the ends are capped by the whole speed."""
+    caps = np.full(len(points_ne), max_speed_m_s)
+    if len(points_ne) < 3:
+        return caps
+    seg = np.diff(points_ne, axis=0)
+    lengths = np.diff(cum_m)
+    heading = np.arctan2(seg[:, 1], seg[:, 0])
+    turn = np.abs((np.diff(heading) + math.pi) % (2 * math.pi) - math.pi)
+    arm = np.minimum(lengths[:-1], lengths[1:])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        radius = np.where(turn > 1e-3, np.maximum(arm, 0.05) / turn, np.inf)
+    caps[1:-1] = np.minimum(max_speed_m_s, np.sqrt(lateral_accel_m_s2 * radius))
+    return caps
+
+
+@dataclass
+class Follower:
+    """Follows a trajectory's path by arc length with a governed speed (instead of its fixed profile):
+    each step the speed may rise by `accel * dt` and must stay below (a) the turn caps ahead, braking at
+    `accel` to reach them, (b) the speed from which it stops before the end of the checked path after
+    flying on for `reaction_s` (the age of the newest plan's map), and (c) `extra_cap_m_s` (the pilot's
+    yaw rule). So an old plan or a slow ground station slows the vehicle instead of stretching its
+    stopping distance past the space that was checked."""
+
+    trajectory: Trajectory
+    speed_m_s: float
+    lateral_accel_m_s2: float
+    s_m: float = 0.0
+    caps_m_s: Array | None = None
+
+    def __post_init__(self) -> None:
+        t = self.trajectory
+        self.speed_m_s = min(self.speed_m_s, t.speed_m_s)
+        self.caps_m_s = turn_speed_caps_m_s(t.points_ne, t.cum_m, self.lateral_accel_m_s2, t.speed_m_s)
+
+    def allowed_speed_m_s(self, reaction_s: float) -> float:
+        t = self.trajectory
+        assert self.caps_m_s is not None
+        a = t.accel_m_s2
+        ahead = t.cum_m >= self.s_m
+        dist = t.cum_m[ahead] - self.s_m
+        turn_cap = float(np.min(np.sqrt(self.caps_m_s[ahead] ** 2 + 2.0 * a * dist))) if ahead.any() else 0.0
+        stop_cap = stopping_speed_m_s(t.length_m - self.s_m, reaction_s, a)
+        return min(t.speed_m_s, turn_cap, stop_cap)
+
+    def step(self, dt_s: float, reaction_s: float, extra_cap_m_s: float = math.inf) -> tuple[Array, Array]:
+        """Advance by dt_s; (position, velocity) setpoint."""
+        t = self.trajectory
+        dt = max(0.0, dt_s)
+        cap = min(self.allowed_speed_m_s(reaction_s), extra_cap_m_s)
+        self.speed_m_s = max(0.0, min(self.speed_m_s + t.accel_m_s2 * dt, cap))
+        self.s_m = min(t.length_m, self.s_m + self.speed_m_s * dt)
+        return self.position_at(self.s_m), self.speed_m_s * self.direction_at(self.s_m)
+
+    def position_at(self, s_m: float) -> Array:
+        t = self.trajectory
+        if t.length_m < 1e-9:
+            return t.points_ne[-1].copy()
+        s = min(max(0.0, s_m), t.length_m)
+        return np.array([np.interp(s, t.cum_m, t.points_ne[:, 0]), np.interp(s, t.cum_m, t.points_ne[:, 1])])
+
+    def direction_at(self, s_m: float) -> Array:
+        t = self.trajectory
+        if t.length_m < 1e-9:
+            return np.zeros(2)
+        i = int(np.clip(np.searchsorted(t.cum_m, s_m, side="right") - 1, 0, len(t.cum_m) - 2))
+        seg = t.points_ne[i + 1] - t.points_ne[i]
+        n = float(np.linalg.norm(seg))
+        return seg / n if n > 1e-9 else np.zeros(2)

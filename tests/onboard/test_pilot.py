@@ -125,3 +125,33 @@ def test_silent_ground_station_holds_at_once():
     assert p.mode == Mode.FOLLOW
     p.setpoint(int(0.55 * S))
     assert p.mode == Mode.HOLD and p.counters["link_hold"] == 1
+
+
+def _fly(p, t0_s, t1_s, dt_s=0.05):
+    return [p.setpoint(int(t * S)) for t in np.arange(t0_s, t1_s, dt_s)]
+
+
+def test_an_older_plan_is_flown_slower_and_always_stops_within_what_was_checked():
+    peaks = []
+    for age_s in (0.05, 0.6):
+        p = pilot(max_speed_m_s=2.0, max_accel_m_s2=1.2, max_plan_age_s=1.0)
+        assert p.on_proposals(plan(end_ne=(3.0, 0.0), map_stamp_ns=S, stamp_ns=S), int((1.0 + age_s) * S)).ok
+        sps = _fly(p, 1.0 + age_s, 6.0)
+        speeds = [np.hypot(s.north_m_s, s.east_m_s) for s in sps]
+        peaks.append(max(speeds))
+        assert max(s.north_m for s in sps) <= 3.0 + 1e-6  # never past the checked plan
+        assert speeds[-1] == pytest.approx(0.0, abs=1e-6)
+        # at every moment: it could still stop in the checked space after flying on for the plan's age
+        for t, s, v in zip(np.arange(1.0 + age_s, 6.0, 0.05), sps, speeds, strict=True):
+            reaction = t - 1.0
+            assert v * reaction + v * v / (2 * 1.2) <= 3.0 - s.north_m + 0.13
+    assert peaks[1] < peaks[0] - 0.03
+
+
+def test_the_camera_turns_at_a_limited_rate_and_the_drone_waits_for_it():
+    p = pilot(max_speed_m_s=2.0, max_yaw_rate_deg_s=40.0, blind_speed_m_s=0.3)
+    assert p.on_proposals(plan(end_ne=(0.0, 3.0)), 0).ok  # due east; the drone faces north
+    sps = _fly(p, 0.0, 1.0)
+    yaws = [s.yaw_rad for s in sps]
+    assert max(np.diff(yaws)) <= np.radians(40.0) * 0.05 + 1e-9
+    assert max(np.hypot(s.north_m_s, s.east_m_s) for s in sps[:10]) <= 0.3 + 1e-9  # camera 70+ deg off the way
