@@ -2,7 +2,10 @@
 
     forkpath bench planners [--quick] [--out DIR] [--scenes N] [--workers K] [--data DATASET]
     forkpath bench all      [same options]   # planners, then `pytest -m bench --benchmark-enable`
+    forkpath bench flights  [--quick] [--per-kind N] [--kinds K,..] [--workers K] [--load N] [--out DIR]
 
+`flights` flies full closed-loop demos over seeded worlds of every kind (see
+`groundstation.evaluation.bench_flights`): DIR/flights.md, DIR/flights.json, DIR/contact_sheet.png.
 `planners` writes DIR/bench.md (the tables), DIR/bench.json (every figure) and DIR/scaling.png
 (time against k); see `groundstation.evaluation.bench_planners` for what is measured and how. `--quick` is a
 seconds-long smoke version (2 scenes, tiny PL budgets) for CI.
@@ -12,14 +15,16 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 from common.cli import UserError, add_config_arguments, config_from_args
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
-VERBS = ("planners", "latency", "all")
+VERBS = ("planners", "latency", "flights", "all")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -27,7 +32,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "verb",
         choices=VERBS,
         help="planners: the paper's tables; latency: a demo flight's depth-to-"
-        "setpoint latency; all: planners + latency + pytest benchmarks",
+        "setpoint latency; flights: closed-loop flights over seeded worlds of every kind; all: planners + latency + "
+        "pytest benchmarks",
     )
     parser.add_argument("--quick", action="store_true", help="smoke run: 2 scenes, PL budgets 0.05/0.1 s, 1 repeat")
     parser.add_argument("--out", default="out/bench", help="output directory (default: out/bench)")
@@ -53,6 +59,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="no run: render the tables and plot again from an earlier run's bench.json (e.g. once ablations exist)",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    flights = parser.add_argument_group("flights")
+    flights.add_argument("--per-kind", type=int, default=5, help="flights: seeded worlds of each kind (default 5)")
+    flights.add_argument("--kinds", default="", help="flights: world kinds, comma-separated (default: all)")
+    flights.add_argument("--load", type=int, default=0, help="flights: busy processes running beside the flights")
+    flights.add_argument("--flight-timeout-s", type=float, default=150.0, help="flights: give up on a mission after")
+    flights.add_argument(
+        "--real-maps",
+        default=str(REPO_ROOT.parent / "shared" / "data" / "real-maps"),
+        help="flights: folder with intel.pgm and willow-full-0.05.pgm",
+    )
     add_config_arguments(parser)
 
 
@@ -179,7 +195,52 @@ def run_latency(args: argparse.Namespace) -> int:
     return proc.returncode
 
 
+def run_flights(args: argparse.Namespace) -> int:
+    """Closed-loop flights over seeded worlds of every kind; exit 0 when every goal is met."""
+    from groundstation.evaluation import bench_flights as bf
+
+    out = Path(args.out) / "flights"
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"cannot write {out}: {exc}") from None
+    overrides = list(args.overrides)
+    worlds = {}
+    if args.quick:
+        quick = bf.quick_worlds()
+        jobs = [
+            bf.FlightJob(w.name, w.kind, w.seed or 0, str(out / w.name), 120.0, tuple(overrides), args.real_maps)
+            for w in quick
+        ]
+        worlds = {w.name: w for w in quick}
+    else:
+        kinds = [k.strip() for k in args.kinds.split(",") if k.strip()] or list(bf.ALL_KINDS)
+        try:
+            jobs = bf.make_jobs(
+                kinds, args.per_kind, args.seed, out, args.flight_timeout_s, overrides, Path(args.real_maps)
+            )
+        except bf.BenchFlightError as exc:
+            raise UserError(str(exc)) from None
+        if args.per_kind < 1 or args.workers < 1 or args.load < 0:
+            raise UserError("--per-kind and --workers must be at least 1, --load at least 0")
+    meta = {
+        "command": "forkpath bench " + " ".join(sys.argv[2:]),
+        "workers": args.workers,
+        "load": args.load,
+        "cpus": os.cpu_count(),
+    }
+    t0 = time.monotonic()
+    reports = bf.run_flights(jobs, args.workers, args.load, worlds, show_progress=not args.no_progress)
+    meta["wall_s"] = round(time.monotonic() - t0, 1)
+    text, summary = bf.write_outputs(reports, out, meta)
+    print(text)
+    print(f"wrote {out / 'flights.md'}, {out / 'flights.json'}, {out / 'contact_sheet.png'}")
+    return 0 if all(summary["goals_met"].values()) else 1
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.verb == "flights":
+        return run_flights(args)
     if args.verb == "latency":
         return run_latency(args)
     code = run_planners(args)
