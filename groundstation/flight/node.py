@@ -95,6 +95,7 @@ class GroundStation:
         state = self.policies[cmd.header.drone_id]
         if cmd.kind == "route":
             state.route = list(cmd.route)
+            state.route_given = bool(cmd.route)
             state.decided_at_ne = None
             log.info("%s: route %s", cmd.header.drone_id, cmd.route)
         elif cmd.kind == "heading":
@@ -124,6 +125,7 @@ class GroundStation:
             policy = self.policies[m.header.drone_id]
             decisions = len(policy.decisions)
             chosen = choose(policy, m, wp_rc, wp_ne, sc, self.params, valid)
+            wp_rc = ned_to_waypoints(wp_ne, m)  # a retreat out of a dead end replaces a proposal (in NED)
             if len(policy.decisions) > decisions:
                 d = policy.decisions[-1]
                 log.info(
@@ -237,6 +239,7 @@ def run(args: argparse.Namespace) -> int:
         node = GroundStation(cfg, model, transport, viewer)
         if route:
             node.policies[drone_id].route = route
+            node.policies[drone_id].route_given = True
         if heading is not None:
             node.policies[drone_id].goal_heading_rad = heading
         stop = stop_on_signals()

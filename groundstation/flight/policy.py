@@ -12,8 +12,20 @@ its class relative to the direction the operator wants (left / straight / right 
   heading turns with it. Between junctions the policy follows the proposal nearest the desired
   heading, preferring one that ends near the last chosen end, so the drone does not hop between
   ways from map to map.
-- Explore mode (default without a route): prefer proposals that end in unknown space, far from the
-  past track, without turning back, with hysteresis towards the previous heading.
+  Once the route's choices are used up the policy stays in route mode: the end of the route is the
+  way on from the last junction (straight on through junctions it meets, turning with bends) until the
+  operator lands the drone. A junction's size (the free space around the chosen way) stretches the
+  cooldown, so a wide junction's other arms do not take the route's next choice.
+- Goal-heading mode (operator gives a rough direction, no junction choices: rooms, floor plans) and
+  explore mode (neither): prefer proposals that end in unknown space and in places not visited before
+  (a world-fixed visited map over the whole flight, not only the map's short past track), towards the
+  goal heading if there is one.
+- Commitment in every mode: the proposal that continues the last chosen one (its end near the last
+  chosen end) is kept unless another is better by `switch_margin`, so the choice does not flip between
+  two ways from map to map.
+- Dead ends: with no valid proposal for `stuck_maps` maps in a row, the policy backs out along the
+  drone's own flown positions (free space by construction), turns its heading round and marks the
+  place visited, so exploration does not go back into it.
 Proposals are cut before they come within the drone radius of an obstacle; what is left must be at
 least `min_length_m` long to be chosen; if none is, -1.
 """
@@ -41,14 +53,44 @@ class Decision:
     desired_yaw_rad: float
 
 
+VISIT_CELL_M = 0.5  # visited-map cell
+
+
 @dataclass
 class PolicyState:
     route: list[RouteChoice] = field(default_factory=list)  # remaining junction choices
+    route_given: bool = False  # a route was set: route mode to its end, even with no choice left
     desired_yaw_rad: float | None = None
     goal_heading_rad: float | None = None  # operator's rough goal direction, overrides exploration
     decisions: list[Decision] = field(default_factory=list)
     decided_at_ne: tuple[float, float] | None = None  # no new junction until the drone is far from here
     last_goal_ne: tuple[float, float] | None = None  # end of the last chosen proposal (hysteresis)
+    cooldown_m: float = 0.0  # progress along the new heading needed before the next junction
+    visited: dict[tuple[int, int], int] = field(default_factory=dict)  # world-fixed cells -> maps spent there
+    flown_ne: list[tuple[float, float]] = field(default_factory=list)  # positions, at least 0.2 m apart
+    stuck: int = 0  # maps in a row without a valid proposal
+
+    def __post_init__(self) -> None:
+        self.route_given = self.route_given or bool(self.route)
+
+    def visit(self, north_m: float, east_m: float, weight: int = 1) -> None:
+        key = (math.floor(north_m / VISIT_CELL_M), math.floor(east_m / VISIT_CELL_M))
+        self.visited[key] = self.visited.get(key, 0) + weight
+        if not self.flown_ne or math.dist(self.flown_ne[-1], (north_m, east_m)) >= 0.2:
+            self.flown_ne.append((north_m, east_m))
+            del self.flown_ne[:-400]
+
+    def visits_near(self, points_ne: NDArray[np.float64], radius_cells: int = 1) -> NDArray[np.float64]:
+        """Maps spent within `radius_cells` cells of each point (a measure of having been there)."""
+        out = np.zeros(len(points_ne))
+        for k, (n, e) in enumerate(points_ne):
+            i, j = math.floor(n / VISIT_CELL_M), math.floor(e / VISIT_CELL_M)
+            out[k] = sum(
+                self.visited.get((i + a, j + b), 0)
+                for a in range(-radius_cells, radius_cells + 1)
+                for b in range(-radius_cells, radius_cells + 1)
+            )
+        return out
 
 
 @dataclass(frozen=True)
@@ -62,6 +104,12 @@ class PolicyParams:
     hysteresis_per_m: float = 0.3  # cost per metre between a proposal's end and the last chosen end
     max_track_overlap: float = 0.3  # proposals with more of their waypoints on the past track retrace it
     geofence_radius_m: float = 1e6
+    switch_margin: float = 0.35  # another proposal must beat the one continuing the last choice by this
+    continue_radius_m: float = 0.8  # a proposal ending this near the last chosen end continues it
+    visited_weight: float = 0.04  # cost per map already spent near a proposal's end (explore, goal heading)
+    visited_cap: float = 1.5  # ... at most this much
+    stuck_maps: int = 8  # maps in a row without a valid proposal before backing out (~0.8 s at 10 Hz)
+    retreat_m: float = 2.5  # how far back along the flown positions a retreat goes
 
 
 def _endpoint_bearings(
@@ -128,18 +176,30 @@ def choose(
 ) -> int:
     """Pick a proposal index (or -1) and update `state` (route progress, desired heading).
 
-    `valid` comes with waypoints already cut by `usable_proposals`; without it they are cut here."""
+    `valid` comes with waypoints already cut by `usable_proposals`; without it they are cut here. Backing out
+    of a dead end replaces proposal 0 of `waypoints_ne` (and `valid`), in place, by the way back."""
     origin = np.array([local_map.window_north_m, local_map.window_east_m])
+    given_ne = waypoints_ne
     if valid is None:
         waypoints_ne, valid = usable_proposals(waypoints_ne, local_map, params)
-    if not valid.any():
-        return -1
-    bearings, lengths = _endpoint_bearings(waypoints_ne, origin)
+    state.visit(float(origin[0]), float(origin[1]))
     if state.desired_yaw_rad is None:
         state.desired_yaw_rad = local_map.window_yaw_rad
-    if state.goal_heading_rad is not None and not state.route:
+    if not valid.any():
+        state.stuck += 1
+        if state.stuck < params.stuck_maps:
+            return -1
+        chosen = _retreat(state, origin, waypoints_ne, valid, params)
+        given_ne[0] = waypoints_ne[0]  # the retreat is what goes out
+        return chosen
+    state.stuck = 0
+    bearings, lengths = _endpoint_bearings(waypoints_ne, origin)
+    route_mode = state.route_given or bool(state.route)
+    goal_mode = state.goal_heading_rad is not None and not state.route
+    if goal_mode:
+        assert state.goal_heading_rad is not None
         state.desired_yaw_rad = state.goal_heading_rad
-    cooling = state.decided_at_ne is not None and math.dist(state.decided_at_ne, origin) < params.junction_cooldown_m
+    cooling = _cooling(state, origin, params)
     # a drone turned away from its heading (swinging round a corner) sees ways that are not the junction's
     cooling = cooling or abs(float(wrap_angle_rad(local_map.window_yaw_rad - state.desired_yaw_rad))) > params.look_rad
 
@@ -165,28 +225,104 @@ def choose(
             # turn by the choice itself: a proposal's end cuts the corner and would under-turn the heading
             state.desired_yaw_rad = float(wrap_angle_rad(target))
             state.decisions.append(Decision(choice, float(origin[0]), float(origin[1]), state.desired_yaw_rad))
-            state.decided_at_ne = (float(origin[0]), float(origin[1]))
+            _start_cooldown(state, origin, local_map, waypoints_ne[turned], params)
             state.last_goal_ne = (float(waypoints_ne[turned, -1, 0]), float(waypoints_ne[turned, -1, 1]))
             return turned
-    if turn and not cooling:
+    if route_mode and turn and not cooling and not ways & {"straight"}:
         # the corridor bends (and the route does not name it): turn the heading with it, once
         state.desired_yaw_rad = float(wrap_angle_rad(state.desired_yaw_rad + TURN_RAD[turn]))
-        state.decided_at_ne = (float(origin[0]), float(origin[1]))
+        best_turn = min((int(i) for i in np.flatnonzero(fresh) if classes[i] == turn), key=lambda i: -float(lengths[i]))
+        _start_cooldown(state, origin, local_map, waypoints_ne[best_turn], params)
         relative = np.array([wrap_angle_rad(b - state.desired_yaw_rad) for b in bearings])
         classes = [turn_class(r) for r in relative]
 
     cost = np.abs(relative) - 0.1 * lengths - 0.2 * scores.astype(np.float64)
     cost[np.array(classes) == "back"] += 2.0  # turning back is the last resort in every mode
-    if not state.route and state.goal_heading_rad is None:
+    ends = waypoints_ne[:, -1, :].astype(np.float64)
+    if not route_mode:
+        # explore / goal heading: unknown space and places not been to; the heading is a pull, not a rail
+        if goal_mode:
+            cost *= 0.6
         cost -= 1.0 * _explore_gain(waypoints_rc, local_map)
-    if state.last_goal_ne is not None:
-        cost += params.hysteresis_per_m * np.linalg.norm(
-            waypoints_ne[:, -1, :].astype(np.float64) - state.last_goal_ne, axis=1
-        )
+        cost += np.minimum(params.visited_cap, params.visited_weight * state.visits_near(ends))
     cost[~valid] = np.inf
     best = int(np.argmin(cost))
-    state.last_goal_ne = (float(waypoints_ne[best, -1, 0]), float(waypoints_ne[best, -1, 1]))
-    if not state.route and state.goal_heading_rad is None:
+    if state.last_goal_ne is not None:
+        # commit: keep continuing the last choice unless another way is clearly better
+        near = np.linalg.norm(ends - state.last_goal_ne, axis=1)
+        near[~valid] = np.inf
+        incumbent = int(np.argmin(near))
+        if near[incumbent] <= params.continue_radius_m and cost[incumbent] <= cost[best] + params.switch_margin:
+            best = incumbent
+    state.last_goal_ne = (float(ends[best, 0]), float(ends[best, 1]))
+    if not route_mode and not goal_mode:
         # exploring: the heading drifts with the chosen way (hysteresis, not a fixed goal)
         state.desired_yaw_rad = float(wrap_angle_rad(state.desired_yaw_rad + 0.5 * relative[best]))
     return best
+
+
+def _cooling(state: PolicyState, origin: NDArray[np.float64], params: PolicyParams) -> bool:
+    """No new junction until the drone is `junction_cooldown_m` (straight line) from the last decision
+    and has gone `state.cooldown_m` along the new heading: both immune to hovering."""
+    if state.decided_at_ne is None or state.desired_yaw_rad is None:
+        return False
+    d = origin - np.asarray(state.decided_at_ne)
+    along = float(d @ [math.cos(state.desired_yaw_rad), math.sin(state.desired_yaw_rad)])
+    return float(np.linalg.norm(d)) < params.junction_cooldown_m or along < state.cooldown_m
+
+
+def _start_cooldown(
+    state: PolicyState,
+    origin: NDArray[np.float64],
+    local_map: LocalMap,
+    way_ne: NDArray[np.float32],
+    params: PolicyParams,
+) -> None:
+    """The junction is as big as the free space around the way taken: the next junction is looked for
+    only once the drone has gone that far plus the proposals' reach along the new heading."""
+    clearance = clearance_map_m(local_map)
+    rc = ned_to_grid_points(way_ne.astype(np.float64), local_map)
+    rows, cols = clearance.shape
+    idx = np.clip(rc.astype(int), 0, [rows - 1, cols - 1])
+    half_width_m = float(clearance[idx[:, 0], idx[:, 1]].max())
+    state.decided_at_ne = (float(origin[0]), float(origin[1]))
+    state.cooldown_m = min(params.junction_cooldown_m, 2.5 + half_width_m)
+
+
+def ned_to_grid_points(points_ne: NDArray[np.float64], local_map: LocalMap) -> NDArray[np.float64]:
+    from common.frames import GridSpec, WindowPose, ned_to_grid
+
+    rows, cols = local_map.grid.shape[1:]
+    window = WindowPose(local_map.window_north_m, local_map.window_east_m, local_map.window_yaw_rad)
+    return ned_to_grid(points_ne, window, GridSpec(rows, cols, local_map.resolution_m))
+
+
+def _retreat(
+    state: PolicyState,
+    origin: NDArray[np.float64],
+    waypoints_ne: NDArray[np.float32],
+    valid: NDArray[np.bool_],
+    params: PolicyParams,
+) -> int:
+    """Back out of a dead end along the flown positions: proposal 0 is replaced, in place, by that path
+    (its waypoints and `valid`), the heading turns round and the dead end is marked visited."""
+    back: list[tuple[float, float]] = [(float(origin[0]), float(origin[1]))]
+    length = 0.0
+    for p in reversed(state.flown_ne[:-1]):
+        length += math.dist(back[-1], p)
+        back.append(p)
+        if length >= params.retreat_m:
+            break
+    if length < params.min_length_m:
+        return -1
+    path = np.asarray(back)
+    cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+    s = np.linspace(0.0, cum[-1], waypoints_ne.shape[1])
+    waypoints_ne[0] = np.column_stack([np.interp(s, cum, path[:, 0]), np.interp(s, cum, path[:, 1])])
+    valid[0] = True
+    end = path[-1] - origin
+    state.desired_yaw_rad = math.atan2(float(end[1]), float(end[0]))
+    state.visit(float(origin[0]), float(origin[1]), weight=40)
+    state.last_goal_ne = (float(path[-1, 0]), float(path[-1, 1]))
+    state.stuck = 0
+    return 0

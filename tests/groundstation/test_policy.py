@@ -138,3 +138,84 @@ def test_proposal_blocked_at_its_far_end_is_cut_not_dropped():
     assert 0.6 < reach < 1.3 - 0.2  # stops short of the wall by the radius
     assert cut.shape == ne.shape
     assert choose(PolicyState(), m, rc, ne, scores) == 0
+
+
+def test_commits_to_a_choice_instead_of_flipping_between_two_near_equal_ways():
+    # a pillar ahead: ways left and right of it, nearly equal; the scores flip slightly from map to map
+    m = free_map()
+    state = PolicyState()
+    picks = []
+    for k in range(10):
+        rc, ne, _ = proposals(m, [(8, 26), (8, 38)])
+        scores = np.array([0.5 + 0.1 * (-1) ** k, 0.5 - 0.1 * (-1) ** k], np.float32)
+        picks.append(choose(state, m, rc, ne, scores))
+    assert len(set(picks)) == 1, picks
+
+
+def test_after_the_last_choice_the_route_goes_on_straight_not_exploring():
+    m = free_map()
+    rc, ne, scores = proposals(m, [LEFT, STRAIGHT])
+    state = PolicyState(route=["straight"])
+    assert choose(state, m, rc, ne, scores) == 1 and state.route == []
+    # 6 m on: a side way into unknown space is not taken; the route ends straight on
+    m2 = free_map(6.0, 0.0, 0.0)
+    m2.grid[1, :, :20] = 0
+    m2.grid[2, :, :20] = 1
+    rc, ne, scores = proposals(m2, [LEFT, STRAIGHT])
+    assert choose(state, m2, rc, ne, scores) == 1
+    assert abs(state.desired_yaw_rad) < 1e-6
+
+
+def test_backs_out_of_a_dead_end_along_its_own_flown_path():
+    state = PolicyState()
+    for n in np.arange(0.0, 3.0, 0.1):  # flown north up to a wall
+        m = free_map(float(n), 0.0, 0.0)
+        rc, ne, scores = proposals(m, [STRAIGHT])
+        choose(state, m, rc, ne, scores)
+    m = free_map(3.0, 0.0, 0.0)
+    m.grid[0, 0:31, :] = 1  # the wall right ahead: nothing is valid
+    m.grid[1, 0:31, :] = 0
+    rc, ne, scores = proposals(m, [STRAIGHT, LEFT])
+    results = []
+    for _ in range(10):
+        ne_k = ne.copy()
+        results.append((choose(state, m, rc, ne_k, scores), ne_k))
+    assert [r for r, _ in results[:7]] == [-1] * 7  # waits a moment first (a map may just be late)
+    chosen, ne_k = next((r, w) for r, w in results if r >= 0)
+    path = ne_k[chosen]
+    assert path[0, 0] == 3.0 and path[-1, 0] < 1.0 and np.abs(path[:, 1]).max() < 1e-6  # back south on the track
+    assert abs(abs(state.desired_yaw_rad) - math.pi) < 0.05
+    assert state.visits_near(np.array([[3.0, 0.0]]))[0] >= 40  # the dead end is remembered
+
+
+def test_exploration_remembers_where_it_has_been_beyond_the_maps_track():
+    state = PolicyState()
+    # a loop: the drone spent a long time 2 m west of here, long enough ago to be off the map's track channel
+    for _ in range(60):
+        state.visit(1.5, -1.6)
+    m = free_map()
+    rc, ne, scores = proposals(m, [(4, 4), (4, 60)])  # north-west, where it was; north-east, new
+    assert choose(state, m, rc, ne, scores) == 1
+
+
+def test_goal_heading_pulls_but_a_blocked_way_is_explored_around():
+    m = free_map()
+    m.grid[0, 0:24, 24:40] = 1  # a wall straight ahead, towards the goal
+    m.grid[1, 0:24, 24:40] = 0
+    rc, ne, scores = proposals(m, [STRAIGHT, LEFT, RIGHT])
+    state = PolicyState(goal_heading_rad=0.0)
+    chosen = choose(state, m, rc, ne, scores)
+    assert chosen in (1, 2) and state.desired_yaw_rad == 0.0
+
+
+def test_a_wide_junction_keeps_the_next_choice_until_the_drone_is_out_of_it():
+    state = PolicyState(route=["left", "right"])
+    m = free_map()  # all free: a wide junction
+    rc, ne, scores = proposals(m, [LEFT, STRAIGHT, RIGHT])
+    choose(state, m, rc, ne, scores)
+    assert state.cooldown_m > 4.0
+    # 3.5 m into the exit arm (west), a 4.5 m straight-line from the decision: the old junction's arms still show
+    m2 = free_map(-2.9, -3.5, -math.pi / 2)
+    rc, ne, scores = proposals(m2, [LEFT, STRAIGHT, RIGHT])
+    choose(state, m2, rc, ne, scores)
+    assert state.route == ["right"]
