@@ -117,7 +117,7 @@ class PilotConfig:
         1.8, "cruise speed along a trajectory where the checked path, its turns and the camera allow (indoors 1-2)"
     )
     max_accel_m_s2: float = opt(1.2, "acceleration and braking limit along a trajectory (PX4 MPC_ACC_HOR_MAX is 5)")
-    max_lateral_accel_m_s2: float = opt(1.0, "turn speed cap: speed^2 / turn radius stays below this")
+    max_lateral_accel_m_s2: float = opt(1.5, "turn speed cap: speed^2 / turn radius stays below this")
     max_yaw_rate_deg_s: float = opt(
         40.0, "yaw setpoint rate limit, below PX4's MPC_YAWRAUTO_MAX (45): the pilot knows where the camera looks"
     )

@@ -190,7 +190,7 @@ class Pilot:
         if self.mode == Mode.FOLLOW and self.follower is not None:
             f = self.follower
             reaction_s = (now_ns - self.plan_map_stamp_ns) * 1e-9
-            direction = f.direction_at(f.s_m)
+            direction = f.position_at(f.s_m + YAW_LOOKAHEAD_M / 2) - f.position_at(f.s_m)
             off_rad = abs(float(wrap_angle_rad(math.atan2(direction[1], direction[0]) - self.yaw_rad)))
             pos, vel = f.step(dt_s, reaction_s, self._facing_cap_m_s(off_rad) if direction.any() else math.inf)
             ahead = f.position_at(f.s_m + max(YAW_LOOKAHEAD_M, f.speed_m_s * YAW_LOOKAHEAD_S))

@@ -109,21 +109,28 @@ def stopping_speed_m_s(free_m: float, reaction_s: float, accel_m_s2: float) -> f
     return a * (math.sqrt(t * t + 2.0 * free_m / a) - t)
 
 
-def turn_speed_caps_m_s(points_ne: Array, cum_m: Array, lateral_accel_m_s2: float, max_speed_m_s: float) -> Array:
-    """Speed cap at each polyline vertex from its turn: radius ~ (shorter neighbouring segment) /
-    turn angle, cap sqrt(a_lat * radius); the ends are capped by the whole speed."""
+def turn_speed_caps_m_s(
+    points_ne: Array, cum_m: Array, lateral_accel_m_s2: float, max_speed_m_s: float, chord_m: float = 0.4
+) -> Array:
+    """Speed cap at each polyline vertex from its turn: the heading change between the chords `chord_m`
+    back and `chord_m` ahead gives the radius (chord / angle; the chords smooth a network's small
+    wiggles), and the cap sqrt(a_lat * radius)."""
     caps = np.full(len(points_ne), max_speed_m_s)
-    if len(points_ne) < 3:
+    if len(points_ne) < 3 or cum_m[-1] < 1e-9:
         return caps
-    seg = np.diff(points_ne, axis=0)
-    lengths = np.diff(cum_m)
-    heading = np.arctan2(seg[:, 1], seg[:, 0])
-    turn = np.abs((np.diff(heading) + math.pi) % (2 * math.pi) - math.pi)
-    arm = np.minimum(lengths[:-1], lengths[1:])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        radius = np.where(turn > 1e-3, np.maximum(arm, 0.05) / turn, np.inf)
-    caps[1:-1] = np.minimum(max_speed_m_s, np.sqrt(lateral_accel_m_s2 * radius))
-    return caps
+
+    def at(s: Array) -> Array:
+        s = np.clip(s, 0.0, cum_m[-1])
+        return np.column_stack([np.interp(s, cum_m, points_ne[:, 0]), np.interp(s, cum_m, points_ne[:, 1])])
+
+    back, ahead = points_ne - at(cum_m - chord_m), at(cum_m + chord_m) - points_ne
+    ok = (np.linalg.norm(back, axis=1) > 0.5 * chord_m) & (np.linalg.norm(ahead, axis=1) > 0.5 * chord_m)
+    turn = np.abs(
+        (np.arctan2(ahead[:, 1], ahead[:, 0]) - np.arctan2(back[:, 1], back[:, 0]) + math.pi) % (2 * math.pi) - math.pi
+    )
+    with np.errstate(divide="ignore"):
+        radius = np.where(ok & (turn > 1e-3), chord_m / np.maximum(turn, 1e-9), np.inf)
+    return np.minimum(caps, np.sqrt(lateral_accel_m_s2 * radius))
 
 
 @dataclass

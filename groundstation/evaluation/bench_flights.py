@@ -202,7 +202,7 @@ def _busy(stop_at: float) -> None:
         pass
 
 
-def start_load(n: int, duration_s: float) -> list[multiprocessing.Process]:
+def start_load(n: int, duration_s: float) -> list[Any]:
     """N processes that keep a core busy each (stopped by their PID when the benchmark ends)."""
     procs = [
         multiprocessing.get_context("spawn").Process(target=_busy, args=(time.monotonic() + duration_s,), daemon=True)

@@ -40,3 +40,26 @@ class TestTimeParameterise:
 def test_path_yaw():
     assert path_yaw_rad(np.array([1.0, 1.0]), np.array([1.0, 2.0]), 0.3) == pytest.approx(math.pi / 2)
     assert path_yaw_rad(np.array([1.0, 1.0]), np.array([1.0, 1.05]), 0.3) == 0.3
+
+
+def test_turn_caps_follow_the_radius_and_smooth_small_wiggles():
+    from onboard.trajectory import turn_speed_caps_m_s
+
+    th = np.linspace(0, np.pi / 2, 20)
+    arc = np.column_stack([np.sin(th), 1 - np.cos(th)])  # radius 1 m
+    cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(arc, axis=0), axis=1))])
+    caps = turn_speed_caps_m_s(arc, cum, 1.5, 2.0)
+    assert np.allclose(caps[5:15], np.sqrt(1.5 * 1.0), atol=0.03)
+    line = np.column_stack([np.linspace(0, 3, 16), 0.01 * (-1) ** np.arange(16)])  # 1 cm zig-zag
+    cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))])
+    assert turn_speed_caps_m_s(line, cum, 1.5, 2.0).min() > 1.5
+
+
+def test_stopping_speed_stops_within_the_free_space_after_the_reaction_time():
+    from onboard.trajectory import stopping_speed_m_s
+
+    for free, t in ((3.0, 0.1), (3.0, 1.0), (0.5, 0.3)):
+        v = stopping_speed_m_s(free, t, 1.2)
+        assert abs(v * t + v * v / 2.4 - free) < 1e-9
+    assert stopping_speed_m_s(3.0, 1.0, 1.2) < stopping_speed_m_s(3.0, 0.1, 1.2)
+    assert stopping_speed_m_s(0.0, 0.1, 1.2) == 0.0
