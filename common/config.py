@@ -116,12 +116,12 @@ class PilotConfig:
     max_speed_m_s: float = opt(
         1.8, "cruise speed along a trajectory where the checked path, its turns and the camera allow (indoors 1-2)"
     )
-    max_accel_m_s2: float = opt(1.2, "acceleration and braking limit along a trajectory (PX4 MPC_ACC_HOR_MAX is 5)")
+    max_accel_m_s2: float = opt(1.5, "acceleration and braking limit along a trajectory (PX4 MPC_ACC_HOR_MAX is 5)")
     max_lateral_accel_m_s2: float = opt(1.5, "turn speed cap: speed^2 / turn radius stays below this")
     max_yaw_rate_deg_s: float = opt(
         40.0, "yaw setpoint rate limit, below PX4's MPC_YAWRAUTO_MAX (45): the pilot knows where the camera looks"
     )
-    blind_speed_m_s: float = opt(0.3, "speed while the way ahead is 60 deg or more off the camera's heading")
+    blind_speed_m_s: float = opt(0.5, "speed while the way ahead is 70 deg or more off the camera's heading")
     setpoint_hz: float = opt(20.0, "offboard setpoint rate; PX4 needs > 2 Hz, MAVSDK streams 20 Hz")
     plan_timeout_s: float = opt(1.0, "no fresh valid plan for this long -> hold while still streaming")
     link_hold_s: float = opt(0.3, "ground station heartbeat (10 Hz) silent this long -> stop following plans and hold")

@@ -58,6 +58,24 @@ def safe_length_m(
     return float(arc_length(samples)[int(np.argmax(near))])
 
 
+def known_free_length_m(waypoints_ne: Array, local_map: LocalMap, skip_m: float = 0.3) -> float:
+    """Arc length (m) along the polyline (N, 2) that stays on cells the map has seen free: up to the first
+    sample, beyond the first `skip_m` (the drone's own cell), on a cell that is not free or outside the
+    window. What a vehicle may plan to stop within: unknown space may hide what the map has not seen."""
+    pts = np.asarray(waypoints_ne, dtype=np.float64)
+    rows, cols = local_map.grid.shape[1:]
+    res = local_map.resolution_m
+    window = WindowPose(local_map.window_north_m, local_map.window_east_m, local_map.window_yaw_rad)
+    samples = polyline_points(pts, res / 2)
+    arc = arc_length(samples)
+    rc = np.floor(ned_to_grid(samples, window, GridSpec(rows, cols, res))).astype(int)
+    inside = (rc[:, 0] >= 0) & (rc[:, 0] < rows) & (rc[:, 1] >= 0) & (rc[:, 1] < cols)
+    free = np.zeros(len(samples), dtype=bool)
+    free[inside] = local_map.grid[GridChannel.FREE][rc[inside, 0], rc[inside, 1]] > 0
+    bad = ~free & (arc > skip_m)
+    return float(arc[int(np.argmax(bad))]) if bad.any() else float(arc[-1])
+
+
 def truncate_polyline(points_ne: Array, length_m: float) -> Array:
     """The first `length_m` of a polyline (N, 2), resampled to the same N points."""
     pts = np.asarray(points_ne, dtype=np.float64)

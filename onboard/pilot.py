@@ -8,7 +8,8 @@ controller never falls out of offboard:
   drone radius), stays in the geofence, and answers a map younger than `max_plan_age_s`; it is then
   time-parameterised from the current setpoint (stitching) and followed;
 - the speed along it is governed (onboard.trajectory.Follower): below what stops the vehicle within the
-  checked plan after flying on for the age of that plan's map, below the turn caps ahead, and slow while
+  checked plan, and within the part of it the newest map has seen free, after flying on for the age of
+  that plan's map, below the turn caps ahead, and slow while
   the camera (yaw, rate-limited like the flight controller's) does not yet face the way it goes; so a slow
   or loaded ground station makes the drone slower, never closer to walls;
 - no fresh valid plan for `plan_timeout_s` -> hold the current setpoint (still streaming);
@@ -31,16 +32,16 @@ import numpy as np
 from common.config import PilotConfig
 from common.frames import wrap_angle_rad
 from common.messages import Command, LocalMap, Proposals
-from common.plan_check import Verdict, check_plan
+from common.plan_check import Verdict, check_plan, known_free_length_m
 from onboard.trajectory import Follower, path_yaw_rad, time_parameterise
 
 log = logging.getLogger("forkpath.pilot")
 
 YAW_LOOKAHEAD_S = 1.5  # face where the trajectory will be this much later (at least YAW_LOOKAHEAD_M ahead)
 YAW_LOOKAHEAD_M = 1.0
-FACING_RAD = math.radians(30)  # the camera (~87 deg wide) sees the way ahead: full speed
+FACING_RAD = math.radians(35)  # the camera (~87 deg wide) sees the way ahead: full speed
 MAX_STEP_S = 0.1  # a late setpoint tick advances the plan by at most this (no leap after a stall)
-BLIND_RAD = math.radians(60)  # the way ahead is at the edge of the camera's view or beyond it: blind speed
+BLIND_RAD = math.radians(70)  # the way ahead is at the edge of the camera's view or beyond it: blind speed
 
 
 class Mode(enum.Enum):
@@ -129,7 +130,9 @@ class Pilot:
         trajectory = time_parameterise(
             p.waypoints_ne[p.chosen].astype(np.float64), start, speed, self.cfg.max_speed_m_s, self.cfg.max_accel_m_s2
         )
-        self.follower = Follower(trajectory, speed, self.cfg.max_lateral_accel_m_s2)
+        assert self.latest_map is not None  # _judge checked the plan against it
+        free_m = known_free_length_m(trajectory.points_ne, self.latest_map)
+        self.follower = Follower(trajectory, speed, self.cfg.max_lateral_accel_m_s2, free_m)
         self.trajectory_start_ns = now_ns
         # a map stamp from the future (another clock) is not trusted to make the plan look younger
         self.plan_map_stamp_ns = min(p.map_stamp_ns, now_ns) if p.map_stamp_ns else now_ns

@@ -137,7 +137,8 @@ def turn_speed_caps_m_s(
 class Follower:
     """Follows a trajectory's path by arc length with a governed speed (instead of its fixed profile):
     each step the speed may rise by `accel * dt` and must stay below (a) the turn caps ahead, braking at
-    `accel` to reach them, (b) the speed from which it stops before the end of the checked path after
+    `accel` to reach them, (b) the speed from which it stops before the end of the checked path (and
+    before it leaves the space the map has seen free) after
     flying on for `reaction_s` (the age of the newest plan's map), and (c) `extra_cap_m_s` (the pilot's
     yaw rule). So an old plan or a slow ground station slows the vehicle instead of stretching its
     stopping distance past the space that was checked."""
@@ -145,6 +146,7 @@ class Follower:
     trajectory: Trajectory
     speed_m_s: float
     lateral_accel_m_s2: float
+    free_m: float = math.inf  # of the path, the length on space the map has seen free: the stop must fit in it
     s_m: float = 0.0
     caps_m_s: Array | None = None
 
@@ -160,7 +162,7 @@ class Follower:
         ahead = t.cum_m >= self.s_m
         dist = t.cum_m[ahead] - self.s_m
         turn_cap = float(np.min(np.sqrt(self.caps_m_s[ahead] ** 2 + 2.0 * a * dist))) if ahead.any() else 0.0
-        stop_cap = stopping_speed_m_s(t.length_m - self.s_m, reaction_s, a)
+        stop_cap = stopping_speed_m_s(min(t.length_m, self.free_m) - self.s_m, reaction_s, a)
         return min(t.speed_m_s, turn_cap, stop_cap)
 
     def step(self, dt_s: float, reaction_s: float, extra_cap_m_s: float = math.inf) -> tuple[Array, Array]:

@@ -192,6 +192,11 @@ def write_picture(world: World, flight: FlightLog, path: Path, height_m: float) 
     for p in flight.proposals:
         for i, wp in enumerate(p.waypoints_ne):
             ax.plot(wp[:, 1], wp[:, 0], color=colours[i % len(colours)], lw=2.5 if i == p.chosen else 0.8, alpha=0.8)
+    line = world.centerline_ne
+    if len(line) >= 2:
+        goal = mission_goal_ne(world)
+        ax.plot(line[:, 1], line[:, 0], ":", color="tab:gray", lw=1.0, label="route")
+        ax.plot(goal[1], goal[0], "*", color="tab:green", ms=12, label="mission goal")
     track = flight.track()
     if len(track):
         ax.plot(track[:, 1], track[:, 0], color="black", lw=1.5, label="flown path")

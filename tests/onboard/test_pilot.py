@@ -155,3 +155,15 @@ def test_the_camera_turns_at_a_limited_rate_and_the_drone_waits_for_it():
     yaws = [s.yaw_rad for s in sps]
     assert max(np.diff(yaws)) <= np.radians(40.0) * 0.05 + 1e-9
     assert max(np.hypot(s.north_m_s, s.east_m_s) for s in sps[:10]) <= 0.3 + 1e-9  # camera 70+ deg off the way
+
+
+def test_a_plan_into_unseen_space_stops_before_it():
+    p = pilot(max_speed_m_s=2.0)
+    m = free_map()
+    m.grid[1, 0:12, :] = 0  # the map has not seen beyond 1.0 m north of the drone (row 32 is the drone)
+    m.grid[2, 0:12, :] = 1
+    p.on_map(m)
+    assert p.on_proposals(plan(end_ne=(3.0, 0.0)), 0).ok  # no obstacle: the plan is accepted
+    sps = _fly(p, 0.0, 5.0)
+    assert max(s.north_m for s in sps) < 1.05  # ... but flown only as far as the seen free space
+    assert np.hypot(sps[-1].north_m_s, sps[-1].east_m_s) < 1e-6

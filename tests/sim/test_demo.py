@@ -118,3 +118,24 @@ def test_sigterm_stops_every_child_and_still_writes_the_report(tmp_path):
     assert all(gone(p) for p in pids)
     report = json.loads((out / "report.json").read_text())
     assert report["failure"] == "interrupted" and not report["mission_completed"]
+
+
+@pytest.mark.timeout(30)
+def test_world_file_flies_its_own_route_unless_route_is_given(tmp_path):
+    import argparse
+
+    from sim.demo import add_arguments, goal_heading_rad, make_world
+
+    path = tmp_path / "world.yaml"
+    save_world(generate_world("corridor_T", seed=2, route=["straight"]), path)
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    world, route = make_world(parser.parse_args(["--world", str(path)]))
+    assert route == ["straight"] == world.route
+    _, route = make_world(parser.parse_args(["--world", str(path), "--route", "left"]))
+    assert route == ["left"]
+    _, route = make_world(parser.parse_args([]))
+    assert route == ["left", "right"]  # the generated maze's default
+    # a route without junctions (rooms) is flown with a rough goal heading; one with junctions is not
+    assert goal_heading_rad(generate_world("rooms", seed=1)) is not None
+    assert goal_heading_rad(world) is None
