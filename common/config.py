@@ -127,7 +127,10 @@ class PilotConfig:
     link_hold_s: float = opt(0.3, "ground station heartbeat (10 Hz) silent this long -> stop following plans and hold")
     link_lost_s: float = opt(3.0, "ground station silent this long -> link-lost action")
     link_lost_action: str = opt("hold", "'hold' or 'land' when the ground station link is lost")
-    drone_radius_m: float = opt(0.2, "obstacle inflation when checking a trajectory")
+    drone_radius_m: float = opt(
+        0.25,
+        "obstacle inflation when checking a trajectory: a 0.15 m airframe plus 0.1 m for tracking lag and map error",
+    )
     geofence_radius_m: float = opt(50.0, "trajectories leaving this radius around home are refused")
     max_plan_age_s: float = opt(1.0, "plans made from older maps are refused")
     mavsdk_url: str = opt("udpin://127.0.0.1:14540", "MAVSDK connection url to the flight controller")

@@ -102,7 +102,8 @@ def _bfs_path(passable: NDArray[np.bool_], start: tuple[int, int]) -> tuple[NDAr
 
 def _real_cut(kind: str, seed: int, maps_dir: Path, folder: Path) -> World:
     """A CUT_M window of a real map around a random free point; the route is the shortest path (kept
-    0.5 m from walls) from the window's freest point near its centre to a point 7-12 m of path away."""
+    0.6 m from walls) from the window's free point nearest its centre to a point 6-11 m of path away
+    with 0.8 m of room around it."""
     from PIL import Image
     from scipy import ndimage
 
@@ -125,7 +126,7 @@ def _real_cut(kind: str, seed: int, maps_dir: Path, folder: Path) -> World:
         crop[[0, -1], :] = True  # the window is closed: nothing flies out of the cut
         crop[:, [0, -1]] = True
         clear = ndimage.distance_transform_edt(~crop[::-1]) * REAL_RES_M  # grid rows grow northwards
-        passable = clear[::coarse, ::coarse] > 0.5
+        passable = clear[::coarse, ::coarse] > 0.6
         centre = np.array(passable.shape) // 2
         free = np.argwhere(passable & (clear[::coarse, ::coarse] > 0.7))
         if not len(free):
@@ -133,7 +134,7 @@ def _real_cut(kind: str, seed: int, maps_dir: Path, folder: Path) -> World:
         s = tuple(free[np.argmin(np.linalg.norm(free - centre, axis=1))])
         dist, pred = _bfs_path(passable, (int(s[0]), int(s[1])))
         cells_m = coarse * REAL_RES_M
-        goal_ok = np.argwhere((dist * cells_m >= 7.0) & (dist * cells_m <= 12.0))
+        goal_ok = np.argwhere((dist * cells_m >= 6.0) & (dist * cells_m <= 11.0) & (clear[::coarse, ::coarse] > 0.8))
         if not len(goal_ok):
             continue
         g = goal_ok[int(rng.integers(len(goal_ok)))]
@@ -158,7 +159,7 @@ def _real_cut(kind: str, seed: int, maps_dir: Path, folder: Path) -> World:
         world.name, world.kind, world.seed = f"{kind}-{seed}", kind, seed
         world.extras.update({"cut_from": str(path), "cut_rows_cols": [int(i0), int(j0)]})
         return world
-    raise BenchFlightError(f"{kind}: no window with a 7-12 m route found for seed {seed}")
+    raise BenchFlightError(f"{kind}: no window with a 6-11 m route found for seed {seed}")
 
 
 def make_world(kind: str, seed: int, folder: Path, maps_dir: Path) -> World:
