@@ -9,9 +9,9 @@ controller never falls out of offboard:
   time-parameterised from the current setpoint (stitching) and followed;
 - the speed along it is governed (onboard.trajectory.Follower): below what stops the vehicle within the
   checked plan, and within the part of it the newest map has seen free, after flying on for the age of
-  that plan's map, below the turn caps ahead, and slow while
-  the camera (yaw, rate-limited like the flight controller's) does not yet face the way it goes; so a slow
-  or loaded ground station makes the drone slower, never closer to walls;
+  that plan's map; below the turn caps ahead; and slow while the camera (yaw, rate-limited like the
+  flight controller's) does not yet face the way it goes. So a slow or loaded ground station makes the
+  drone slower, never closer to walls;
 - no fresh valid plan for `plan_timeout_s` -> hold the current setpoint (still streaming);
 - ground station heartbeat silent for `link_hold_s` -> hold at once (a dead ground station is not
   waited out for a whole plan timeout);
@@ -40,8 +40,8 @@ log = logging.getLogger("forkpath.pilot")
 YAW_LOOKAHEAD_S = 1.5  # face where the trajectory will be this much later (at least YAW_LOOKAHEAD_M ahead)
 YAW_LOOKAHEAD_M = 1.0
 FACING_RAD = math.radians(35)  # the camera (~87 deg wide) sees the way ahead: full speed
-MAX_STEP_S = 0.1  # a late setpoint tick advances the plan by at most this (no leap after a stall)
 BLIND_RAD = math.radians(70)  # the way ahead is at the edge of the camera's view or beyond it: blind speed
+MAX_STEP_S = 0.1  # a late setpoint tick advances the plan by at most this (no leap after a stall)
 
 
 class Mode(enum.Enum):
