@@ -194,6 +194,8 @@ def _fly(job: FlightJob, world: World | None = None) -> dict[str, Any]:
         report = fly_world(world, route, out, FlightOptions(job.overrides, job.timeout_s))
     except (WorldError, BenchFlightError, OSError) as exc:
         report = {"failure": f"setup: {exc}", "mission_completed": False, "passed": False, "collisions": 0}
+    except Exception as exc:  # noqa: BLE001 - one broken flight is a recorded failure, not a lost benchmark
+        report = {"failure": f"error: {exc!r}", "mission_completed": False, "passed": False, "collisions": 0}
     report["name"], report["kind"], report["seed"], report["out"] = job.name, job.kind, job.seed, job.out
     return report
 
