@@ -14,10 +14,12 @@ contact_sheet.png (every flight's picture), and one folder per flight with its l
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import multiprocessing
 import os
+import signal
 import time
 from collections import deque
 from collections.abc import Sequence
@@ -227,20 +229,28 @@ def run_flights(
 
     load_procs = start_load(load, 24 * 3600.0) if load else []
     reports: list[dict[str, Any]] = []
+    pool = ProcessPoolExecutor(max_workers=max(1, workers), mp_context=multiprocessing.get_context("spawn"))
     try:
-        with ProcessPoolExecutor(max_workers=max(1, workers), mp_context=multiprocessing.get_context("spawn")) as pool:
-            futures = {pool.submit(_fly, j, (worlds or {}).get(j.name)): j for j in jobs}
-            bar = tqdm(total=len(jobs), desc="flights", unit="flight", disable=not show_progress)
-            for fut in as_completed(futures):
-                r = fut.result()
-                reports.append(r)
-                bar.set_postfix_str(f"{r['name']}: {'ok' if r.get('passed') else 'FAIL'}")
-                bar.update()
-            bar.close()
+        futures = {pool.submit(_fly, j, (worlds or {}).get(j.name)): j for j in jobs}
+        bar = tqdm(total=len(jobs), desc="flights", unit="flight", disable=not show_progress)
+        for fut in as_completed(futures):
+            r = fut.result()
+            reports.append(r)
+            bar.set_postfix_str(f"{r['name']}: {'ok' if r.get('passed') else 'FAIL'}")
+            bar.update()
+        bar.close()
+        pool.shutdown()
+    except KeyboardInterrupt:
+        # Ctrl-C or SIGTERM: no new flights; each worker's flight stops its nodes and writes its report
+        for pid in list(getattr(pool, "_processes", {}) or {}):
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGINT)
+        pool.shutdown(wait=True, cancel_futures=True)
+        raise
     finally:
         for p in load_procs:
             if p.pid is not None and p.is_alive():
-                os.kill(p.pid, 15)
+                os.kill(p.pid, signal.SIGTERM)
             p.join(5)
     order = {j.name: i for i, j in enumerate(jobs)}
     return sorted(reports, key=lambda r: order[r["name"]])
