@@ -108,7 +108,8 @@ class PolicyParams:
     continue_radius_m: float = 0.8  # a proposal ending this near the last chosen end continues it
     visited_weight: float = 0.04  # cost per map already spent near a proposal's end (explore, goal heading)
     visited_cap: float = 1.5  # ... at most this much
-    stuck_maps: int = 8  # maps in a row without a valid proposal before backing out (~0.8 s at 10 Hz)
+    stuck_maps: int = 20  # maps in a row without a valid proposal before backing out (2 s at 10 Hz; a narrow
+    # way is often blocked for a moment, and backing out of a place that is not a dead end loses the route)
     retreat_m: float = 2.5  # how far back along the flown positions a retreat goes
 
 

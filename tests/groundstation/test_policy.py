@@ -177,10 +177,10 @@ def test_backs_out_of_a_dead_end_along_its_own_flown_path():
     m.grid[1, 0:31, :] = 0
     rc, ne, scores = proposals(m, [STRAIGHT, LEFT])
     results = []
-    for _ in range(10):
+    for _ in range(22):
         ne_k = ne.copy()
         results.append((choose(state, m, rc, ne_k, scores), ne_k))
-    assert [r for r, _ in results[:7]] == [-1] * 7  # waits a moment first (a map may just be late)
+    assert [r for r, _ in results[:19]] == [-1] * 19  # waits a moment first (a narrow way may be blocked briefly)
     chosen, ne_k = next((r, w) for r, w in results if r >= 0)
     path = ne_k[chosen]
     assert path[0, 0] == 3.0 and path[-1, 0] < 1.0 and np.abs(path[:, 1]).max() < 1e-6  # back south on the track
