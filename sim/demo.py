@@ -171,6 +171,7 @@ def fly_world(world: World, route: list[RouteChoice], out: Path, opts: FlightOpt
     op.heading_rad = None if route else goal_heading_rad(world)
     t_start = time.monotonic()
     interrupted: KeyboardInterrupt | None = None
+    handlers: dict[int, Any] = {}
     try:
         start = world.start
         demo.start(
@@ -209,7 +210,7 @@ def fly_world(world: World, route: list[RouteChoice], out: Path, opts: FlightOpt
         op.failure = "interrupted"
         interrupted = exc
         for sig in (signal.SIGINT, signal.SIGTERM):  # a second signal must not cut the cleanup and report short
-            signal.signal(sig, signal.SIG_IGN)
+            handlers[sig] = signal.signal(sig, signal.SIG_IGN)
     finally:
         demo.stop_all()
         hub.close()
@@ -221,6 +222,8 @@ def fly_world(world: World, route: list[RouteChoice], out: Path, opts: FlightOpt
     write_picture(world, flight, out / "report.png", opts.flight_height_m)
     if interrupted is not None:
         print(summary_line(report, out))
+        for sig, handler in handlers.items():  # the caller (a benchmark worker) must still be stoppable
+            signal.signal(sig, handler)
         raise interrupted  # exit 130 / 143, after the children are stopped and the report is written
     return report
 
