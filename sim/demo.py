@@ -171,7 +171,7 @@ def fly_world(world: World, route: list[RouteChoice], out: Path, opts: FlightOpt
     op.heading_rad = None if route else goal_heading_rad(world)
     t_start = time.monotonic()
     interrupted: KeyboardInterrupt | None = None
-    handlers: dict[int, Any] = {}
+    handlers: dict[signal.Signals, Any] = {}
     try:
         start = world.start
         demo.start(

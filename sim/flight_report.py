@@ -148,8 +148,8 @@ def junction_decisions(world: World, flight: FlightLog, height_m: float = 1.0) -
     there sets its size, not only the arriving one). The exit taken is the direction, relative to the
     route's arrival heading at that junction (the frame the choice is asked in, whichever arm the drone
     came from), of the first point of the track that is out of the square and into an arm after the
-    track reached it; a flight that ends out of the square but short of that distance is judged by its
-    last point."""
+    track's closest approach to the centre; a flight that ends out of the square but short of that
+    distance is judged by its last point."""
     track = flight.track()[:, :2]
     out = []
     centres = [np.array([j.north_m, j.east_m]) for j in world.junctions]
@@ -163,7 +163,12 @@ def junction_decisions(world: World, flight: FlightLog, height_m: float = 1.0) -
         inside = np.flatnonzero(d < reach_m)
         taken = "not reached"
         if len(inside):
-            later = np.arange(len(d)) > inside[0]
+            # the exit is looked for from the track's closest approach to the centre on that visit, not
+            # from where it first came within reach (a wide junction's reach starts in the arriving arm)
+            beyond = np.flatnonzero((d > max(leave_m, reach_m) + 0.5) & (np.arange(len(d)) > inside[0]))
+            visit_end = int(beyond[0]) if len(beyond) else len(d)
+            closest = inside[0] + int(np.argmin(d[inside[0] : visit_end]))
+            later = np.arange(len(d)) > closest
             after = np.flatnonzero((d > leave_m) & later)
             if len(after):
                 v = track[after[0]] - centre

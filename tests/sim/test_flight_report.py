@@ -138,3 +138,16 @@ def test_route_length_runs_from_the_start_to_the_mission_goal():
     line = world.centerline_ne
     expected = float(np.linalg.norm(line[1] - line[0])) + float(np.linalg.norm(mission_goal_ne(world) - line[1]))
     assert abs(route_length_m(world) - expected) < 1e-9
+
+
+def test_close_wide_junctions_flown_with_cut_corners_are_judged_by_their_exits():
+    # maze seeds whose wide junctions are close together: the reach of one starts in the arriving arm
+    for seed in (0, 1):
+        world = generate_world("maze", seed=seed)
+        line = mission_goal_line(world)
+        pts = [line[0]]
+        for a, b, c in zip(line[:-2], line[1:-1], line[2:], strict=True):
+            pts += [b - (b - a) / np.linalg.norm(b - a), b + (c - b) / np.linalg.norm(c - b)]  # 1 m corner cuts
+        pts.append(line[-1])
+        decisions = junction_decisions(world, fly_along(np.array(pts)))
+        assert [d["taken"] for d in decisions] == world.route, (seed, decisions)
