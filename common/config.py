@@ -125,14 +125,24 @@ class AutopilotConfig:
 
 @dataclass
 class PilotConfig:
-    max_speed_m_s: float = opt(0.8, "cruise speed along a trajectory, indoors")
-    max_accel_m_s2: float = opt(1.0, "acceleration limit for time parameterisation")
+    max_speed_m_s: float = opt(
+        1.8, "cruise speed along a trajectory where the checked path, its turns and the camera allow (indoors 1-2)"
+    )
+    max_accel_m_s2: float = opt(1.5, "acceleration and braking limit along a trajectory (PX4 MPC_ACC_HOR_MAX is 5)")
+    max_lateral_accel_m_s2: float = opt(1.5, "turn speed cap: speed^2 / turn radius stays below this")
+    max_yaw_rate_deg_s: float = opt(
+        40.0, "yaw setpoint rate limit, below PX4's MPC_YAWRAUTO_MAX (45): the pilot knows where the camera looks"
+    )
+    blind_speed_m_s: float = opt(0.5, "speed while the way ahead is 70 deg or more off the camera's heading")
     setpoint_hz: float = opt(20.0, "offboard setpoint rate; PX4 needs > 2 Hz, MAVSDK streams 20 Hz")
     plan_timeout_s: float = opt(1.0, "no fresh valid plan for this long -> hold while still streaming")
     link_hold_s: float = opt(0.3, "ground station heartbeat (10 Hz) silent this long -> stop following plans and hold")
     link_lost_s: float = opt(3.0, "ground station silent this long -> link-lost action")
     link_lost_action: str = opt("hold", "'hold' or 'land' when the ground station link is lost")
-    drone_radius_m: float = opt(0.2, "obstacle inflation when checking a trajectory")
+    drone_radius_m: float = opt(
+        0.25,
+        "obstacle inflation when checking a trajectory: a 0.15 m airframe plus 0.1 m for tracking lag and map error",
+    )
     geofence_radius_m: float = opt(50.0, "trajectories leaving this radius around home are refused")
     max_plan_age_s: float = opt(1.0, "plans made from older maps are refused")
     mavsdk_url: str = opt("udpin://127.0.0.1:14540", "MAVSDK connection url to the flight controller")
