@@ -35,6 +35,9 @@ class TransportConfig:
     listen: list[str] = opt([], "zenoh listen endpoints, e.g. ['tcp/0.0.0.0:7447'] on the drone's Wi-Fi")
     connect: list[str] = opt([], "zenoh endpoints to connect to, e.g. ['tcp/192.168.1.10:7447']")
     multicast_scouting: bool = opt(False, "off by default so tests and the demo never leak onto the LAN")
+    shared_memory: bool = opt(
+        True, "large payloads between processes of one machine go through /dev/shm; off to force the network"
+    )
     config_file: str = opt("", "full Zenoh JSON5 config file; overrides the fields above (TLS, ACL)")
     drone_id: str = opt("drone1", "first segment after 'forkpath/' in every key expression")
 

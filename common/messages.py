@@ -1,7 +1,10 @@
 """The one schema for every message between forkpath processes, and the topics that carry them (docs/architecture.md).
 
 Wire format: a msgpack map {"schema": SCHEMA_VERSION, "type": <name>, "drone_id", "seq", "stamp_ns",
-...fields}. Arrays travel as {"dtype", "shape", "data"} and are checked against the schema on decode.
+...fields}. Arrays travel as {"dtype", "shape", "data"} and are checked against the schema on decode. A map's
+grid travels packed (`GRID_CODEC`): each cell's one-hot class in 2 bits and its track bit in 1, zlib-compressed,
+a few hundred bytes for a 4 x 128 x 128 grid (64 KiB unpacked); the decoder inflates at most the bytes that
+rows x cols need, so a decompression bomb is refused before it allocates.
 `decode()` never trusts its input: anything wrong raises `MessageError` with a message that names
 the field, so a node can log it, count it and keep running.
 """
@@ -12,6 +15,7 @@ import dataclasses
 import enum
 import math
 import re
+import zlib
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Generic, Literal, TypeVar, get_args
 
@@ -19,8 +23,19 @@ import msgpack
 import numpy as np
 from numpy.typing import NDArray
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: the map's grid is packed (GRID_CODEC)
 MAX_GRID_CELLS = 1024
+GRID_CODEC = "class2-track1-zlib"
+_ZLIB_LEVEL = 6  # docs/architecture.md: 4 x 128 x 128 maps from the simulator: ~200 B at ~1 ms
+
+
+def _packed_grid_bytes(rows: int, cols: int) -> int:
+    """Length of a packed grid before compression: 2 bits of class and 1 track bit per cell."""
+    n = rows * cols
+    return -(-n // 4) + -(-n // 8)
+
+
+_MAX_PACKED_GRID = _packed_grid_bytes(MAX_GRID_CELLS, MAX_GRID_CELLS)
 MAX_K = 32
 MAX_WAYPOINTS = 256
 MAX_DEPTH_PX = 1280 * 960  # every RealSense depth mode fits (1280 x 720 is the largest)
@@ -28,7 +43,7 @@ _KIB = 1024
 # Payload size per message type, checked before anything is parsed: the largest valid message of the type
 # plus room for its scalar fields. A payload of unknown type may be as large as the largest of them.
 MAX_PAYLOAD_BYTES_BY_TYPE: dict[str, int] = {
-    "map": 4 * MAX_GRID_CELLS * MAX_GRID_CELLS + 4 * _KIB,
+    "map": _MAX_PACKED_GRID + _MAX_PACKED_GRID // 1000 + 4 * _KIB,  # zlib adds < 0.1 % to incompressible data
     "proposals": 2 * MAX_K * MAX_WAYPOINTS * 2 * 4 + MAX_K * 4 + 4 * _KIB,
     "command": 4 * _KIB,
     "status": 32 * _KIB,
@@ -76,6 +91,55 @@ def _unpack_array(obj: Any, name: str, dtype: str, ndim: int) -> NDArray[Any]:
     if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
         raise MessageError(f"{name}: contains NaN or inf")
     return arr
+
+
+_CLASS_SHIFTS = np.array([6, 4, 2, 0], dtype=np.uint8)  # 4 cells per byte, first cell in the high bits
+
+
+def _pack_grid(grid: NDArray[np.uint8]) -> dict[str, Any]:
+    """A valid one-hot grid (4, rows, cols) -> {"codec", "rows", "cols", "data"}."""
+    _, rows, cols = grid.shape
+    n = rows * cols
+    classes = np.zeros(-(-n // 4) * 4, dtype=np.uint8)
+    classes[:n] = np.argmax(grid[MAP_CLASSES], axis=0).ravel()  # one-hot: argmax is the class
+    packed_classes = np.bitwise_or.reduce(classes.reshape(-1, 4) << _CLASS_SHIFTS, axis=1).astype(np.uint8)
+    track = np.packbits(grid[GridChannel.TRACK].ravel())
+    data = zlib.compress(packed_classes.tobytes() + track.tobytes(), _ZLIB_LEVEL)
+    return {"codec": GRID_CODEC, "rows": rows, "cols": cols, "data": data}
+
+
+def _unpack_grid(obj: Any, name: str) -> NDArray[np.uint8]:
+    """{"codec", "rows", "cols", "data"} -> the one-hot grid, inflating no more than rows x cols need."""
+    if not isinstance(obj, dict) or set(obj) != {"codec", "rows", "cols", "data"}:
+        raise MessageError(f"{name}: not a packed grid record")
+    if obj["codec"] != GRID_CODEC:
+        raise MessageError(f"{name}: codec {obj['codec']!r}, expected {GRID_CODEC!r}")
+    rows = _int(obj["rows"], f"{name}.rows", 1, MAX_GRID_CELLS)
+    cols = _int(obj["cols"], f"{name}.cols", 1, MAX_GRID_CELLS)
+    data = obj["data"]
+    if not isinstance(data, bytes):
+        raise MessageError(f"{name}: data is not bytes")
+    n = rows * cols
+    expected = _packed_grid_bytes(rows, cols)
+    inflater = zlib.decompressobj()
+    try:
+        raw = inflater.decompress(data, expected)  # max_length: a bomb stops here
+    except zlib.error as exc:
+        raise MessageError(f"{name}: not zlib data ({exc})") from None
+    if len(raw) != expected or not inflater.eof or inflater.unconsumed_tail or inflater.unused_data:
+        raise MessageError(f"{name}: data does not inflate to the {expected} bytes of a {rows} x {cols} grid")
+    packed = np.frombuffer(raw, dtype=np.uint8)
+    n_class_bytes = -(-n // 4)
+    classes = ((packed[:n_class_bytes, None] >> _CLASS_SHIFTS) & 3).ravel()
+    track = np.unpackbits(packed[n_class_bytes:])
+    if np.any(classes[:n] > 2) or np.any(classes[n:]) or np.any(track[n:]):
+        raise MessageError(f"{name}: a class code of 3, or bits set beyond the last cell")
+    grid = np.zeros((4, rows, cols), dtype=np.uint8)
+    cells = classes[:n].reshape(rows, cols)
+    for channel in (GridChannel.OCCUPIED, GridChannel.FREE, GridChannel.UNKNOWN):
+        grid[channel] = cells == channel
+    grid[GridChannel.TRACK] = track[:n].reshape(rows, cols)
+    return grid
 
 
 def _finite(value: Any, name: str, lo: float = -1e9, hi: float = 1e9) -> float:
@@ -316,7 +380,6 @@ TOPICS: tuple[Topic[Any], ...] = (MAP, PROPOSALS, COMMAND, STATUS, POSE, SIM_STA
 _TYPES: dict[str, type] = {cls.TYPE: cls for cls in (LocalMap, Proposals, Command, Status, VehicleState, DepthFrame)}
 # dtype and ndim of every array field, per message type
 _ARRAYS: dict[str, dict[str, tuple[str, int]]] = {
-    "map": {"grid": ("u1", 3)},
     "proposals": {"waypoints_rc": ("<f4", 3), "waypoints_ne": ("<f4", 3), "scores": ("<f4", 1)},
     "state": {"position_ned_m": ("<f8", 1), "velocity_ned_m_s": ("<f8", 1), "q_wxyz": ("<f8", 1)},
     "depth": {"depth": ("<u2", 2)},
@@ -341,6 +404,8 @@ def encode(msg: Message) -> bytes:
         if f.name in arrays:
             dtype, _ = arrays[f.name]
             value = _pack_array(np.asarray(value, dtype=dtype))
+        elif msg.TYPE == LocalMap.TYPE and f.name == "grid":
+            value = _pack_grid(value)
         out[f.name] = value
     return msgpack.packb(out, use_bin_type=True)
 
@@ -421,6 +486,8 @@ def decode(payload: bytes, expected: type | None = None) -> Message:
         value = obj[f.name]
         if f.name in arrays:
             value = _unpack_array(value, f.name, *arrays[f.name])
+        elif cls is LocalMap and f.name == "grid":
+            value = _unpack_grid(value, f.name)
         elif f.type in ("float",):
             value = _finite(value, f.name)
         elif f.type in ("int",):

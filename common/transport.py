@@ -9,6 +9,10 @@ Zenoh JSON5 file in `config_file` (TLS, access control) that replaces the rest.
 
 Payloads that fail to decode are logged and counted in `Transport.rejected[topic]`; the callback is
 never called with them and the subscriber keeps running.
+
+Every topic is published with the QoS in `TOPIC_QOS` (docs/architecture.md): newest-wins (congestion control
+DROP, best effort) for the streams where a newer message replaces an older one, BLOCK and reliable only for
+operator commands, and priorities command > heartbeat/status > proposals > map > depth.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ import logging
 import threading
 from collections import defaultdict
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Generic
 
@@ -27,6 +32,50 @@ from common.config import ConfigError, TransportConfig
 from common.messages import M, MessageError, Topic, decode, encode
 
 log = logging.getLogger("forkpath.transport")
+
+
+@dataclass(frozen=True)
+class Qos:
+    """How one topic is published. `newest_wins`: congestion control DROP and best effort (a message that
+    cannot go out now is dropped, since the next one replaces it); otherwise BLOCK and reliable.
+    `express`: sent at once, never batched with others (small, latency-critical messages)."""
+
+    priority: zenoh.Priority
+    newest_wins: bool
+    express: bool
+
+
+# Transport policy per topic name (the topics themselves are declared in common.messages). Priorities: the
+# operator's command and the heartbeat that keeps the pilot flying go first, then plans, then maps (a few KB),
+# then the large depth frames, which never leave the drone. Only a lost command matters: every other stream is
+# replaced by its next message within 0.1 s, so queueing an old one behind a lossy link only makes it late.
+TOPIC_QOS: dict[str, Qos] = {
+    "command": Qos(zenoh.Priority.INTERACTIVE_HIGH, newest_wins=False, express=True),
+    "status": Qos(zenoh.Priority.INTERACTIVE_LOW, newest_wins=True, express=True),
+    "proposals": Qos(zenoh.Priority.DATA_HIGH, newest_wins=True, express=True),
+    "pose": Qos(zenoh.Priority.DATA_HIGH, newest_wins=True, express=True),
+    "sim/state": Qos(zenoh.Priority.DATA_HIGH, newest_wins=True, express=True),
+    "map": Qos(zenoh.Priority.DATA, newest_wins=True, express=False),
+    "sim/depth": Qos(zenoh.Priority.DATA_LOW, newest_wins=True, express=False),
+}
+DEFAULT_QOS = Qos(zenoh.Priority.DATA, newest_wins=True, express=False)  # raw keys outside the topic table
+
+
+def topic_qos(key: str) -> Qos:
+    """The QoS of a key expression `forkpath/<drone_id>/<topic>`."""
+    parts = key.split("/", 2)
+    return TOPIC_QOS.get(parts[2], DEFAULT_QOS) if len(parts) == 3 else DEFAULT_QOS
+
+
+def _declare_publisher(session: Any, key: str) -> Any:
+    qos = topic_qos(key)
+    return session.declare_publisher(
+        key,
+        congestion_control=zenoh.CongestionControl.DROP if qos.newest_wins else zenoh.CongestionControl.BLOCK,
+        priority=qos.priority,
+        express=qos.express,
+        reliability=zenoh.Reliability.BEST_EFFORT if qos.newest_wins else zenoh.Reliability.RELIABLE,
+    )
 
 
 def zenoh_config(cfg: TransportConfig) -> zenoh.Config:
@@ -44,6 +93,8 @@ def zenoh_config(cfg: TransportConfig) -> zenoh.Config:
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(cfg.mode))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
+    # processes in different network namespaces still share /dev/shm: a link test must turn this off
+    conf.insert_json5("transport/shared_memory/enabled", json.dumps(cfg.shared_memory))
     if cfg.listen:
         conf.insert_json5("listen/endpoints", json.dumps(cfg.listen))
     if cfg.connect:
@@ -118,7 +169,7 @@ class Transport:
         with self._lock:
             pub = self._publishers.get(key)
             if pub is None:
-                pub = self._session.declare_publisher(key)
+                pub = _declare_publisher(self._session, key)
                 self._publishers[key] = pub
         pub.put(payload)
 

@@ -1,4 +1,5 @@
 import math
+import zlib
 from collections import Counter
 
 import msgpack
@@ -8,6 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from common.messages import (
+    GRID_CODEC,
     MAP,
     MAP_CLASSES,
     MAX_PAYLOAD_BYTES,
@@ -106,15 +108,19 @@ class TestRejects:
             decode(encode(a_map()), Proposals)
 
     def test_wrong_dtype(self):
-        obj = msgpack.unpackb(encode(a_map()))
-        obj["grid"]["dtype"] = "<f4"
-        with pytest.raises(MessageError, match="grid: dtype"):
+        obj = msgpack.unpackb(encode(a_proposals()))
+        obj["scores"]["dtype"] = "<f8"
+        with pytest.raises(MessageError, match="scores: dtype"):
             decode(msgpack.packb(obj))
 
     def test_wrong_shape(self):
-        obj = msgpack.unpackb(encode(a_map()))
-        obj["grid"]["shape"] = [4, 16, 17]
+        obj = msgpack.unpackb(encode(a_proposals()))
+        obj["scores"]["shape"] = [5]
         with pytest.raises(MessageError, match="bytes for shape"):
+            decode(msgpack.packb(obj))
+        obj = msgpack.unpackb(encode(a_map()))
+        obj["grid"]["cols"] = 17
+        with pytest.raises(MessageError, match="inflate"):
             decode(msgpack.packb(obj))
 
     def test_not_one_hot(self):
@@ -240,9 +246,13 @@ class TestHostilePayloads:
     """Each case once got through as another exception, or cost seconds and hundreds of MB."""
 
     def test_huge_shape_with_no_data(self):
+        obj = msgpack.unpackb(encode(a_proposals()))
+        obj["waypoints_rc"] = {"dtype": "<f4", "shape": [4, 2**32, 2**32], "data": b""}
+        with pytest.raises(MessageError, match="waypoints_rc"):
+            decode(msgpack.packb(obj))
         obj = msgpack.unpackb(encode(a_map()))
-        obj["grid"] = {"dtype": "|u1", "shape": [4, 2**32, 2**32], "data": b""}
-        with pytest.raises(MessageError, match="grid"):
+        obj["grid"] = {**obj["grid"], "rows": 2**32, "cols": 2**32, "data": b""}
+        with pytest.raises(MessageError, match="grid.rows"):
             decode(msgpack.packb(obj))
 
     def test_megabytes_of_empty_lists_are_refused_fast_and_small(self):
@@ -308,6 +318,97 @@ def test_fuzz_100k_only_message_error(pytestconfig: pytest.Config) -> None:
     case()
     print(f"fuzzed decode: {sum(outcomes.values())} payloads, {dict(outcomes)}, no other exception")
     assert sum(outcomes.values()) >= 100_000
+
+
+def _with_grid(**grid: object) -> bytes:
+    obj = msgpack.unpackb(encode(a_map()))
+    obj["grid"] = {**obj["grid"], **grid}
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+def _packed(classes: list[int], track: list[int]) -> bytes:
+    """Raw packed grid bytes, built by hand from the format's description (not by the encoder)."""
+    n = len(classes)
+    cls = classes + [0] * (-n % 4)
+    class_bytes = bytes((cls[i] << 6) | (cls[i + 1] << 4) | (cls[i + 2] << 2) | cls[i + 3] for i in range(0, n, 4))
+    return class_bytes + np.packbits(np.array(track, np.uint8)).tobytes()
+
+
+class TestPackedGrid:
+    """The map's grid on the wire: 2-bit class + track bit per cell, zlib (common.messages.GRID_CODEC)."""
+
+    def test_layout_matches_the_description(self):
+        grid = np.zeros((4, 1, 5), np.uint8)
+        labels = [0, 1, 2, 2, 1]
+        for j, c in enumerate(labels):
+            grid[c, 0, j] = 1
+        grid[3, 0, 1] = 1
+        msg = LocalMap(Header("drone1", 1, 1), grid, 0.05, 0.0, 0.0, 0.0, -1.0)
+        wire = msgpack.unpackb(encode(msg))["grid"]
+        assert wire["codec"] == GRID_CODEC and (wire["rows"], wire["cols"]) == (1, 5)
+        assert zlib.decompress(wire["data"]) == _packed(labels, [0, 1, 0, 0, 0])
+        assert_same(msg, decode(encode(msg)))
+
+    def test_a_128_map_is_small(self):
+        grid = np.zeros((4, 128, 128), np.uint8)
+        grid[GridChannel.UNKNOWN] = 1
+        grid[GridChannel.UNKNOWN, 40:90, 50:80] = 0
+        grid[GridChannel.FREE, 40:90, 50:80] = 1
+        grid[GridChannel.TRACK, 60:64, 60:64] = 1
+        payload = encode(LocalMap(Header("drone1", 1, 1), grid, 0.05, 0.0, 0.0, 0.0, -1.0))
+        assert len(payload) < 1024, len(payload)  # 64 KiB as one byte per cell and channel
+
+    def test_decompression_bomb_is_refused_without_inflating_it(self):
+        import tracemalloc
+
+        bomb = zlib.compress(b"\x00" * (256 * 1024 * 1024), 9)  # 256 MiB of zeros in ~250 KiB
+        payload = _with_grid(rows=16, cols=16, data=bomb)
+        tracemalloc.start()
+        with pytest.raises(MessageError, match="inflate"):
+            decode(payload, LocalMap)
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        assert peak < 5e6, peak
+
+    @pytest.mark.parametrize(
+        "grid, match",
+        [
+            ({"codec": "raw"}, "codec"),
+            ({"data": b"not zlib"}, "zlib"),
+            ({"data": zlib.compress(_packed([0] * 256, [0] * 256)[:-1])}, "inflate"),  # one byte short
+            ({"data": zlib.compress(_packed([0] * 256, [0] * 256)) + b"x"}, "inflate"),  # trailing bytes
+            ({"data": zlib.compress(_packed([3] + [0] * 255, [0] * 256))}, "class code"),
+            ({"rows": 1, "cols": 3, "data": zlib.compress(_packed([0, 0, 0, 1], [0, 0, 0, 0]))}, "beyond"),
+            ({"rows": 1, "cols": 3, "data": zlib.compress(_packed([0, 0, 0], [0, 0, 0, 1]))}, "beyond"),
+            ({"rows": 0}, "rows"),
+            ({"cols": True}, "cols"),
+            ({"data": "text"}, "bytes"),
+        ],
+    )
+    def test_rejects(self, grid, match):
+        with pytest.raises(MessageError, match=match):
+            decode(_with_grid(**grid), LocalMap)
+
+    @settings(max_examples=300, deadline=None)
+    @given(st.integers(1, 40), st.integers(1, 40), st.binary(max_size=600))
+    def test_any_packed_bytes_give_a_map_or_message_error(self, rows, cols, raw):
+        """Well-formed zlib of any content and length, so the fuzzer reaches the unpacking after inflation."""
+        for data in (zlib.compress(raw), raw):
+            _decode_or_message_error(_with_grid(rows=rows, cols=cols, data=data))
+
+    @settings(max_examples=100, deadline=None)
+    @given(st.integers(1, 40), st.integers(1, 40), st.data())
+    def test_any_valid_packing_decodes_to_that_grid(self, rows, cols, data):
+        n = rows * cols
+        classes = data.draw(st.lists(st.integers(0, 2), min_size=n, max_size=n))
+        track = data.draw(st.lists(st.integers(0, 1), min_size=n, max_size=n))
+        msg = decode(_with_grid(rows=rows, cols=cols, data=zlib.compress(_packed(classes, track))), LocalMap)
+        assert isinstance(msg, LocalMap)
+        expected = np.zeros((4, rows, cols), np.uint8)
+        for c in range(3):
+            expected[c] = (np.array(classes) == c).reshape(rows, cols)
+        expected[3] = np.array(track).reshape(rows, cols)
+        np.testing.assert_array_equal(msg.grid, expected)
 
 
 class TestTopics:

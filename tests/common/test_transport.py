@@ -129,3 +129,31 @@ def test_json5_config_file(tmp_path):
     finally:
         a.close()
         b.close()
+
+
+def test_every_topic_has_its_qos_and_publishers_carry_it(pair):
+    """Newest-wins (DROP, best effort) for every stream but commands; command > status > proposals > map > depth."""
+    import zenoh
+
+    from common.messages import TOPICS
+    from common.transport import TOPIC_QOS
+
+    assert set(TOPIC_QOS) == {t.name for t in TOPICS}
+    a, _ = pair
+    for topic in TOPICS:
+        a.publish_raw(topic.key("drone1"), b"x")
+    pubs = {key.split("/", 2)[2]: pub for key, pub in a._publishers.items()}
+    assert pubs["command"].congestion_control == zenoh.CongestionControl.BLOCK
+    assert pubs["command"].reliability == zenoh.Reliability.RELIABLE
+    for name in ("map", "proposals", "status", "pose", "sim/depth"):
+        assert pubs[name].congestion_control == zenoh.CongestionControl.DROP, name
+        assert pubs[name].reliability == zenoh.Reliability.BEST_EFFORT, name
+    # zenoh priorities: a lower value goes first
+    order = [int(pubs[n].priority) for n in ("command", "status", "proposals", "map", "sim/depth")]
+    assert order == sorted(order) and len(set(order)) == len(order), order
+
+
+def test_shared_memory_switch():
+    off = zenoh_config(TransportConfig(shared_memory=False))
+    assert "false" in off.get_json("transport/shared_memory/enabled")
+    assert "true" in zenoh_config(TransportConfig()).get_json("transport/shared_memory/enabled")
