@@ -50,12 +50,14 @@ def _die_with_parent(parent_pid: int) -> Callable[[], None]:
     return setup
 
 
-def start_node(name: str, argv: list[str], log_path: Path) -> Child:
-    """Start `forkpath ARGV...` with this interpreter; its stdout and stderr go to log_path."""
+def start_node(name: str, argv: list[str], log_path: Path, netns: str | None = None) -> Child:
+    """Start `forkpath ARGV...` with this interpreter; its stdout and stderr go to log_path. With `netns`, the
+    node runs in that network namespace (`ip netns exec`, which execs it: the PID is still the node's)."""
     env = dict(os.environ, PYTHONUNBUFFERED="1")
+    wrapper = ["ip", "netns", "exec", netns] if netns else []
     with open(log_path, "wb") as fh:  # the child keeps its own copy of the descriptor
         proc = subprocess.Popen(
-            [sys.executable, "-m", "common.cli", *argv],
+            [*wrapper, sys.executable, "-m", "common.cli", *argv],
             stdout=fh,
             stderr=subprocess.STDOUT,
             env=env,

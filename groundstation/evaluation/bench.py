@@ -2,6 +2,7 @@
 
     forkpath bench planners [--quick] [--out DIR] [--scenes N] [--workers K] [--data DATASET]
     forkpath bench all      [same options]   # planners, then `pytest -m bench --benchmark-enable`
+    forkpath bench link     [--loss P] [--delay-ms MS] [--transports tcp,udp,quic]  # see bench_link
 
 `planners` writes DIR/bench.md (the tables), DIR/bench.json (every figure) and DIR/scaling.png
 (time against k); see `groundstation.evaluation.bench_planners` for what is measured and how. `--quick` is a
@@ -19,7 +20,7 @@ from pathlib import Path
 from common.cli import UserError, add_config_arguments, config_from_args
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
-VERBS = ("planners", "latency", "all")
+VERBS = ("planners", "latency", "link", "all")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -27,7 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "verb",
         choices=VERBS,
         help="planners: the paper's tables; latency: a demo flight's depth-to-"
-        "setpoint latency; all: planners + latency + pytest benchmarks",
+        "setpoint latency; link: maps and plans over a lossy link (root); all: planners + latency + pytest benchmarks",
     )
     parser.add_argument("--quick", action="store_true", help="smoke run: 2 scenes, PL budgets 0.05/0.1 s, 1 repeat")
     parser.add_argument("--out", default="out/bench", help="output directory (default: out/bench)")
@@ -53,6 +54,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="no run: render the tables and plot again from an earlier run's bench.json (e.g. once ablations exist)",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    from groundstation.evaluation import bench_link
+
+    bench_link.add_arguments(parser)
     add_config_arguments(parser)
 
 
@@ -180,6 +184,10 @@ def run_latency(args: argparse.Namespace) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.verb == "link":
+        from groundstation.evaluation import bench_link
+
+        return bench_link.run(args)
     if args.verb == "latency":
         return run_latency(args)
     code = run_planners(args)
