@@ -62,6 +62,8 @@ class Demo:
     overrides: list[str]
     timeout_s: float
     children: list[Child] = field(default_factory=list)
+    groundstation_netns: str = ""
+    groundstation_link: str = ""
 
     def common_args(self) -> list[str]:
         args = ["--set", f'transport.connect=["tcp/127.0.0.1:{self.zenoh_port}"]']
@@ -71,8 +73,8 @@ class Demo:
             args += ["--set", o]
         return args
 
-    def start(self, name: str, argv: list[str]) -> Child:
-        child = start_node(name, [*argv, *self.common_args()], self.out / f"{name}.log")
+    def start(self, name: str, argv: list[str], netns: str | None = None) -> Child:
+        child = start_node(name, [*argv, *self.common_args()], self.out / f"{name}.log", netns)
         self.children.append(child)
         log.info("started %s (pid %d), log %s", name, child.proc.pid, child.log_path)
         return child
@@ -96,6 +98,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=float,
         default=0.15,
         help="the airframe's physical radius: closer to a wall than this is a collision",
+    )
+    parser.add_argument(
+        "--groundstation-netns", default="", help="link tests: run the ground station in this network namespace"
+    )
+    parser.add_argument(
+        "--groundstation-link",
+        default="",
+        metavar="ENDPOINT[,ENDPOINT]",
+        help="link tests: the onboard node also listens on the first Zenoh endpoint (e.g. udp/10.0.0.1:7447); the "
+        "ground station connects to these and to nothing else, shared memory off (tests/sim/test_link_faults.py)",
     )
     parser.add_argument(
         "--kill-groundstation-after-m",
@@ -124,6 +136,7 @@ def run(args: argparse.Namespace) -> int:
     world_path = out / "world.yaml"
     save_world(world, world_path)
     demo = Demo(out, world, route, free_port(), free_port(socket.SOCK_DGRAM), list(args.overrides), args.timeout_s)
+    demo.groundstation_netns, demo.groundstation_link = args.groundstation_netns, args.groundstation_link
     flight = FlightLog()
     hub = Transport(TransportConfig(listen=[f"tcp/127.0.0.1:{demo.zenoh_port}"], drone_id=cfg.transport.drone_id))
     hub.subscribe(SIM_STATE, flight.on_state)
@@ -165,6 +178,11 @@ def run(args: argparse.Namespace) -> int:
                 str(summary_path),
                 "--set",
                 f"pilot.mavsdk_url=udpin://127.0.0.1:{demo.mavlink_port}",
+                *(
+                    ["--set", f'transport.listen=["{demo.groundstation_link.split(",")[0]}"]']
+                    if demo.groundstation_link
+                    else []
+                ),
             ],
         )
         op.fly()
@@ -248,7 +266,14 @@ class Operator:
         self.groundstation: Child | None = None
 
     def start_groundstation(self, route: Sequence[str]) -> None:
-        self.groundstation = self.demo.start("groundstation", ["groundstation", "--route", ",".join(route)])
+        argv = ["groundstation", "--route", ",".join(route)]
+        if self.demo.groundstation_link:  # its only path to the drone: the link under test
+            from sim.link_faults import zenoh_json5
+
+            conf = self.demo.out / "groundstation-zenoh.json5"
+            conf.write_text(zenoh_json5([], self.demo.groundstation_link.split(",")))
+            argv += ["--set", f"transport.config_file={conf}"]
+        self.groundstation = self.demo.start("groundstation", argv, self.demo.groundstation_netns or None)
 
     def command(self, kind: CommandKind, route: list[RouteChoice] | None = None) -> None:
         self.hub.publish(COMMAND, Command(Header(self.drone, int(time.time()), time.time_ns()), kind, route or []))

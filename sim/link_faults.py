@@ -453,6 +453,56 @@ def probe_main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
+def observe_main(argv: Sequence[str] | None = None) -> int:
+    """A flight seen from the drone's side of the link (`python -m sim.link_faults observe`), for link drills:
+    every 0.1 s one JSON line with the pilot's status, the true position and speed, and the map ages (s) of the
+    plans that arrived since the last line. Zenoh peers do not forward for each other, so the ground station
+    connects to this observer too (`forkpath demo --groundstation-link ONBOARD,OBSERVER`)."""
+    from common.config import TransportConfig
+    from common.messages import PROPOSALS, SIM_STATE, STATUS, Proposals, Status, VehicleState
+    from common.transport import Transport
+
+    ap = argparse.ArgumentParser(prog="link_faults observe")
+    ap.add_argument("--connect", required=True, help="the onboard node's endpoint (pilot status)")
+    ap.add_argument("--listen", required=True, help="where the ground station connects (its plans)")
+    ap.add_argument("--duration-s", type=float, default=600.0)
+    args = ap.parse_args(argv)
+    lock = threading.Lock()
+    seen: dict[str, Any] = {}
+    ages: list[float] = []
+
+    def on_status(s: Status) -> None:
+        if s.node == "pilot":
+            with lock:
+                seen["pilot"] = {"state": s.state, "text": s.text, "mode": s.flight_mode, "counters": s.counters}
+
+    def on_state(v: VehicleState) -> None:
+        with lock:
+            seen["ne"] = [float(v.position_ned_m[0]), float(v.position_ned_m[1])]
+            seen["speed"] = float(np.linalg.norm(v.velocity_ned_m_s[:2]))
+
+    def on_plan(p: Proposals) -> None:
+        if p.map_stamp_ns:
+            with lock:
+                ages.append(max(0.0, (p.header.stamp_ns - p.map_stamp_ns) * 1e-9 - p.inference_ms * 1e-3))
+
+    with Transport(TransportConfig(listen=[args.listen], connect=[args.connect], shared_memory=False)) as t:
+        t.subscribe(STATUS, on_status)
+        t.subscribe(SIM_STATE, on_state)
+        t.subscribe(PROPOSALS, on_plan)
+        until = time.monotonic() + args.duration_s
+        while time.monotonic() < until:
+            time.sleep(0.1)
+            with lock:
+                line = {"t": time.time(), **seen, "map_ages": list(ages)}
+                ages.clear()
+            try:
+                print(json.dumps(line), flush=True)
+            except BrokenPipeError:
+                return 0
+    return 0
+
+
 # --------------------------------------------------------------------------- the bench
 
 
@@ -590,4 +640,6 @@ def results_table(results: Sequence[LinkResult]) -> str:
 if __name__ == "__main__":
     if len(sys.argv) > 1 and sys.argv[1] == "probe":
         sys.exit(probe_main(sys.argv[2:]))
+    if len(sys.argv) > 1 and sys.argv[1] == "observe":
+        sys.exit(observe_main(sys.argv[2:]))
     sys.exit("usage: python -m sim.link_faults probe ...  (users: forkpath bench link)")
