@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import ctypes
 import fcntl
+import functools
 import heapq
 import itertools
 import json
@@ -138,7 +139,7 @@ class NetnsLink:
             _run(["ip", "-n", ns, "link", "set", tmp, "name", inner])
             # one IP packet per frame (no segmentation offload), so the relay loses packets, not 64 KB bursts
             _run(["ip", "-n", ns, "link", "set", inner, "mtu", str(_MTU), "gso_max_segs", "1"])
-            _in_netns(ns, lambda inner=inner: _disable_tx_checksum(inner))
+            _in_netns(ns, functools.partial(_disable_tx_checksum, inner))
             _run(["ip", "-n", ns, "addr", "add", f"{ip}/24", "dev", inner])
             _run(["ip", "-n", ns, "link", "set", inner, "up"])
             _run(["ip", "link", "set", outer, "netns", self.relay_ns])
@@ -474,7 +475,13 @@ def observe_main(argv: Sequence[str] | None = None) -> int:
     def on_status(s: Status) -> None:
         if s.node == "pilot":
             with lock:
-                seen["pilot"] = {"state": s.state, "text": s.text, "mode": s.flight_mode, "counters": s.counters}
+                seen["pilot"] = {
+                    "state": s.state,
+                    "text": s.text,
+                    "mode": s.flight_mode,
+                    "counters": s.counters,
+                    "stamp_s": s.header.stamp_ns * 1e-9,
+                }
 
     def on_state(v: VehicleState) -> None:
         with lock:

@@ -16,13 +16,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from common.config import PilotConfig
 from sim.link_faults import (
     CLEAN,
     Condition,
+    LinkBenchOptions,
     LinkUnavailable,
     LossyRelay,
     NetnsLink,
     check_available,
+    run_link_bench,
 )
 from sim.world import save_world
 from sim.world_gen import generate_world
@@ -50,20 +53,23 @@ while True:
     s.sendto(data, peer)
 """
 ECHO_CLIENT = """
-import json, socket, sys, time
+import json, socket, sys, threading, time
 s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
 s.settimeout(0.05)
-sent, rtts = int(sys.argv[2]), {}
+sent, rtts, done = int(sys.argv[2]), {}, threading.Event()
+def receive():
+    while not done.is_set():
+        try:
+            data = s.recv(65536)
+        except TimeoutError:
+            continue
+        rtts[int.from_bytes(data[:4], "big")] = time.monotonic() - float.fromhex(data[4:].decode())
+threading.Thread(target=receive).start()
 for i in range(sent):
     s.sendto(i.to_bytes(4, "big") + time.monotonic().hex().encode(), (sys.argv[1], 9999))
     time.sleep(0.005)
-until = time.monotonic() + 2.0
-while time.monotonic() < until:
-    try:
-        data = s.recv(65536)
-    except TimeoutError:
-        continue
-    rtts[int.from_bytes(data[:4], "big")] = time.monotonic() - float.fromhex(data[4:].decode())
+time.sleep(2.0)
+done.set()
 print(json.dumps(sorted(rtts.values())))
 """
 
@@ -118,8 +124,8 @@ def test_namespaces_are_removed(link):
 # --------------------------------------------------------------------------- goal flights (slow)
 
 
-def short_world(tmp_path: Path) -> Path:
-    world = generate_world("corridor_L", seed=4, route=["left"], width_range_m=(1.8, 2.0), segment_range_m=(5.0, 5.5))
+def short_world(tmp_path: Path, segment_m: tuple[float, float]) -> Path:
+    world = generate_world("corridor_L", seed=4, route=["left"], width_range_m=(1.8, 2.0), segment_range_m=segment_m)
     path = tmp_path / "world.yaml"
     save_world(world, path)
     return path
@@ -129,10 +135,13 @@ class LinkFlight:
     """`forkpath demo` in the drone namespace, its ground station behind the relay over Zenoh UDP, and an
     observer on the drone's side of the link that reports pilot status, position and map ages every 0.1 s."""
 
-    def __init__(self, tmp_path: Path, link: NetnsLink) -> None:
+    def __init__(
+        self, tmp_path: Path, link: NetnsLink, segment_m: tuple[float, float] = (5.0, 5.5), transport: str = "udp"
+    ) -> None:
         self.out = tmp_path / "out"
-        self.endpoint, observer = f"udp/{link.drone_ip}:7447", f"udp/{link.drone_ip}:7448"
-        demo = [sys.executable, "-m", "common.cli", "demo", "--world", str(short_world(tmp_path)), "--route", "left"]
+        self.endpoint, observer = f"{transport}/{link.drone_ip}:7447", f"{transport}/{link.drone_ip}:7448"
+        world = short_world(tmp_path, segment_m)
+        demo = [sys.executable, "-m", "common.cli", "demo", "--world", str(world), "--route", "left"]
         demo += ["--out", str(self.out), "--timeout-s", "200", "--groundstation-netns", link.gs_ns]
         demo += ["--groundstation-link", f"{self.endpoint},{observer}"]
         self.demo = subprocess.Popen(
@@ -169,45 +178,68 @@ class LinkFlight:
         stdout, _ = self.demo.communicate(timeout=300)
         self.observer.kill()
         self.observer.wait()
+        (self.out / "observer.jsonl").write_text("".join(json.dumps(ln) + "\n" for ln in self.lines))
+        ages = [a for ln in self.lines for a in ln["map_ages"]]
+        if ages:  # shown with -s; the figures in docs/results.md
+            print(
+                f"map age over {len(ages)} plans: median {np.median(ages):.3f} s, p95 {np.percentile(ages, 95):.3f} s"
+            )
         return stdout, json.loads((self.out / "report.json").read_text())
 
 
 @pytest.mark.slow
 @pytest.mark.timeout(420)
-def test_mission_completes_at_10_percent_loss_and_200_ms(tmp_path, link):
-    with LossyRelay(link, Condition(0.1, 200.0), seed=2) as relay:
+def test_at_10_percent_loss_and_200_ms_maps_stay_fresh_and_the_mission_completes(tmp_path):
+    """Map age as the issue measured it (publication -> the ground station), here even to the moment the planner
+    took the map: `forkpath bench link`'s probe with a real ground station; then the whole mission."""
+    from groundstation.evaluation.bench_link import simulated_maps
+
+    maps = tmp_path / "maps.npz"
+    np.savez_compressed(maps, grids=simulated_maps(n=20))
+    opts = LinkBenchOptions((Condition(0.1, 200.0),), ("udp",), window_s=10.0, settle_s=2.0, out=tmp_path / "bench")
+    (res,) = run_link_bench(opts, maps)
+    assert not res.error, res.error
+    assert res.plans_received > 10 and res.plans_older_than_1s == 0, res
+    assert res.map_age_s["p95"] < 0.5, res.map_age_s
+    with NetnsLink() as link, LossyRelay(link, Condition(0.1, 200.0), seed=2) as relay:
         flight = LinkFlight(tmp_path, link)
         stdout, report = flight.finish()
         assert relay.dropped[0] > 0 and relay.dropped[1] > 0  # the link was lossy both ways
     assert report["mission_completed"] and report["passed"], stdout
     assert report["collisions"] == 0
-    ages = [a for ln in flight.lines for a in ln["map_ages"]]
-    assert len(ages) > 50
-    assert np.percentile(ages, 95) < 0.5, (np.median(ages), np.percentile(ages, 95))
 
 
 @pytest.mark.slow
 @pytest.mark.timeout(420)
 def test_at_30_percent_loss_the_drone_holds_and_resumes_when_the_link_recovers(tmp_path, link):
-    with LossyRelay(link, Condition(0.0, 200.0), seed=3) as relay:
-        flight = LinkFlight(tmp_path, link)
-        assert flight.wait(lambda: flight.flown_m() > 1.5, 150.0), "the drone never got going"
-        n_before = len(flight.lines)
-        relay.set(Condition(0.3, 200.0))
-        bad_until = time.monotonic() + 10.0
-        while time.monotonic() < bad_until:
-            time.sleep(0.1)
-        relay.set(Condition(0.0, 200.0))
-        n_bad = len(flight.lines)
+    """30 % loss + 200 ms, then the link gone for 2.5 s, then back: through all of it the drone stays in offboard
+    and never takes the link-lost action; it holds within pilot.link_hold_s of the last message that got
+    through, and flies on to complete the mission once the link is back."""
+    hold_s = PilotConfig().link_hold_s
+    delay = 0.2
+    with LossyRelay(link, Condition(0.0, delay * 1e3), seed=3) as relay:
+        flight = LinkFlight(tmp_path, link, segment_m=(7.0, 7.5))
+        assert flight.wait(lambda: flight.flown_m() > 1.0, 150.0), "the drone never got going"
+        n0 = len(flight.lines)
+        relay.set(Condition(0.3, delay * 1e3))
+        time.sleep(6.0)
+        n1, t_cut = len(flight.lines), time.time()
+        relay.set(Condition(1.0, delay * 1e3))  # every packet lost
+        time.sleep(2.5)
+        n2 = len(flight.lines)
+        relay.set(Condition(0.0, delay * 1e3))
         stdout, report = flight.finish()
-    before, bad, after = flight.lines[:n_before], flight.lines[n_before:n_bad], flight.lines[n_bad:]
-    holds = [ln["pilot"]["counters"].get("link_hold", 0) for ln in (before[-1], bad[-1])]
-    assert holds[1] > holds[0], "the pilot never held on the lossy link"
-    # holding safely: stopped in the air, in offboard all along, never landing or losing the link for good
-    assert min(ln["speed"] for ln in bad) < 0.1
-    assert {ln["pilot"]["mode"] for ln in bad if "pilot" in ln} == {"OFFBOARD"}
-    assert all(ln["pilot"]["counters"].get("link_lost", 0) == 0 for ln in bad if "pilot" in ln)
-    # the hold is the heartbeat timeout's (its timing, pilot.link_hold_s: tests/onboard/test_pilot.py)
-    # resumed: moving again once the link is back, and the mission completes
-    assert max(ln.get("speed", 0.0) for ln in after) > 0.3
+    lossy, cut, after = flight.lines[n0:n1], flight.lines[n1:n2], flight.lines[n2:]
+    pilot = [ln["pilot"] for ln in flight.lines[n0:] if "pilot" in ln and ln["pilot"]["state"] == "flying"]
+    assert {p["mode"] for p in pilot} == {"OFFBOARD"}
+    assert all(p["counters"].get("link_lost", 0) == 0 for p in pilot)
+    assert max(ln["speed"] for ln in lossy) > 0.3  # 30 % loss: still flying on fresh plans
+    # the last packets in flight arrive up to `delay` after the cut; the pilot's status goes out at 5 Hz
+    holds = [ln["pilot"]["stamp_s"] for ln in cut if ln["pilot"]["text"] == "pilot=hold"]
+    assert holds, "the pilot never held while the link was gone"
+    print(f"link cut: the pilot's first hold status {holds[0] - t_cut:.2f} s later")
+    assert holds[0] - t_cut <= delay + hold_s + 0.2 + 0.1, holds[0] - t_cut
+    assert min(ln["speed"] for ln in cut) < 0.1  # held: stopped in the air
+    stay = np.array(cut[-1]["ne"])
+    assert max(float(np.linalg.norm(np.array(ln["ne"]) - stay)) for ln in after) > 0.5  # resumed
     assert report["mission_completed"] and report["passed"], stdout
