@@ -12,8 +12,8 @@ its own management frames; the loss modelled here is of IP packets).
 proposals flow through it: a real `forkpath groundstation` in the ground-station namespace and, in the drone
 namespace, a probe that publishes maps (simulated ones: the onboard mapper over the simulated depth camera)
 at the onboard map rate and measures the proposals that come back, for every transport (Zenoh tcp, udp,
-quic) and link condition. Zenoh's shared memory is off on both sides: /dev/shm is shared between namespaces and would
-carry large payloads past the link.
+quic) and link condition. Zenoh's shared memory is off on both sides: /dev/shm is shared between
+namespaces and would carry large payloads past the link.
 
 Needs root (namespaces, raw sockets) and the `ip` tool; `check_available()` says why not, in one line.
 """
@@ -567,17 +567,18 @@ def _one_transport(
         folder / "groundstation.log",
         netns=link.gs_ns,
     )
-    probe = subprocess.Popen(
-        [
-            *("ip", "netns", "exec", link.drone_ns, sys.executable, "-m", "sim.link_faults", "probe"),
-            *("--config", str(probe_conf), "--maps", str(maps_path)),
-        ],
-        stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE,
-        stderr=open(folder / "probe.log", "w"),  # noqa: SIM115 - the child keeps its copy
-        text=True,
-        env=dict(os.environ, PYTHONUNBUFFERED="1"),
-    )
+    with open(folder / "probe.log", "w") as probe_log:  # the child keeps its own copy of the descriptor
+        probe = subprocess.Popen(
+            [
+                *("ip", "netns", "exec", link.drone_ns, sys.executable, "-m", "sim.link_faults", "probe"),
+                *("--config", str(probe_conf), "--maps", str(maps_path)),
+            ],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=probe_log,
+            text=True,
+            env=dict(os.environ, PYTHONUNBUFFERED="1"),
+        )
     try:
         ready = _read_line(probe, 200.0)
         if ready != "ready":
