@@ -43,6 +43,9 @@ class TransportConfig:
     keys_dir: str = opt("", "folder from `forkpath keys init`: ca.pem and this node's <identity>.pem/.key")
     identity: str = opt("", "certificate (role) this node presents; empty = the node's own (drone_id, groundstation)")
     multicast_scouting: bool = opt(False, "off by default so tests and the demo never leak onto the LAN")
+    shared_memory: bool = opt(
+        True, "large payloads between processes of one machine go through /dev/shm; off to force the network"
+    )
     config_file: str = opt("", "full Zenoh JSON5 config file; replaces the fields above (forkpath's checks too)")
     drone_id: str = opt("drone1", "first segment after 'forkpath/' in every key expression")
 

@@ -98,6 +98,8 @@ class Demo:
     timeout_s: float
     keys_dir: str = ""  # empty: plain TCP on loopback
     children: list[Child] = field(default_factory=list)
+    groundstation_netns: str = ""
+    groundstation_link: str = ""
 
     def endpoint(self) -> str:
         return f"{'tls' if self.keys_dir else 'tcp'}/127.0.0.1:{self.zenoh_port}"
@@ -112,8 +114,8 @@ class Demo:
             args += ["--set", o]
         return args
 
-    def start(self, name: str, argv: list[str]) -> Child:
-        child = start_node(name, [*argv, *self.common_args()], self.out / f"{name}.log")
+    def start(self, name: str, argv: list[str], netns: str | None = None) -> Child:
+        child = start_node(name, [*argv, *self.common_args()], self.out / f"{name}.log", netns)
         self.children.append(child)
         log.info("started %s (pid %d), log %s", name, child.proc.pid, child.log_path)
         return child
@@ -142,6 +144,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=float,
         default=0.15,
         help="the airframe's physical radius: closer to a wall than this is a collision",
+    )
+    parser.add_argument(
+        "--groundstation-netns", default="", help="link tests: run the ground station in this network namespace"
+    )
+    parser.add_argument(
+        "--groundstation-link",
+        default="",
+        metavar="ENDPOINT[,ENDPOINT]",
+        help="link tests: the onboard node also listens on the first Zenoh endpoint (e.g. udp/10.0.0.1:7447); the "
+        "ground station connects to these and to nothing else, shared memory off (tests/sim/test_link_faults.py)",
     )
     parser.add_argument(
         "--kill-groundstation-after-m",
@@ -176,6 +188,8 @@ class FlightOptions:
     drone_id: str = "drone1"
     flight_height_m: float = 1.0
     security: str = "auto"  # transport.security: "none" flies plain TCP on loopback, anything else mutual TLS
+    groundstation_netns: str = ""  # link drills: run the ground station in this network namespace ...
+    groundstation_link: str = ""  # ... reaching the drone only over these endpoints (sim.link_faults)
 
 
 def goal_heading_rad(world: World) -> float | None:
@@ -199,6 +213,7 @@ def fly_world(world: World, route: list[RouteChoice], out: Path, opts: FlightOpt
     demo = Demo(
         out, world, route, free_port(), free_port(socket.SOCK_DGRAM), list(opts.overrides), opts.timeout_s, keys_dir
     )
+    demo.groundstation_netns, demo.groundstation_link = opts.groundstation_netns, opts.groundstation_link
     flight = FlightLog()
     hub = Transport(
         TransportConfig(
@@ -254,6 +269,11 @@ def fly_world(world: World, route: list[RouteChoice], out: Path, opts: FlightOpt
                 str(summary_path),
                 "--set",
                 f"pilot.mavsdk_url=udpin://127.0.0.1:{demo.mavlink_port}",
+                *(
+                    ["--set", f'transport.listen=["{demo.groundstation_link.split(",")[0]}"]']
+                    if demo.groundstation_link
+                    else []
+                ),
             ],
         )
         op.fly()
@@ -290,6 +310,8 @@ def run(args: argparse.Namespace) -> int:
         cfg.transport.drone_id,
         cfg.map.flight_height_m,
         cfg.transport.security,
+        args.groundstation_netns,
+        args.groundstation_link,
     )
     out = Path(args.out)
     report = fly_world(world, route, out, opts)
@@ -374,7 +396,13 @@ class Operator:
         argv = ["groundstation", "--route", ",".join(route)]
         if self.heading_rad is not None:
             argv += ["--heading-deg", f"{math.degrees(self.heading_rad):.2f}"]
-        self.groundstation = self.demo.start("groundstation", argv)
+        if self.demo.groundstation_link:  # its only path to the drone: the link under test
+            from sim.link_faults import zenoh_json5
+
+            conf = self.demo.out / "groundstation-zenoh.json5"
+            conf.write_text(zenoh_json5([], self.demo.groundstation_link.split(",")))
+            argv += ["--set", f"transport.config_file={conf}"]
+        self.groundstation = self.demo.start("groundstation", argv, self.demo.groundstation_netns or None)
 
     def command(self, kind: CommandKind, route: list[RouteChoice] | None = None) -> None:
         self.hub.publish(COMMAND, Command(Header(self.drone, self.seqs.next(), time.time_ns()), kind, route or []))

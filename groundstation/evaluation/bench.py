@@ -2,8 +2,9 @@
 
     forkpath bench planners [--quick] [--out DIR] [--scenes N] [--workers K] [--data DATASET]
     forkpath bench all      [same options]   # planners, then `pytest -m bench --benchmark-enable`
-    forkpath bench link     [--quick]        # map round trip, mutual TLS against plain TCP (bench_link)
+    forkpath bench tls      [--quick]        # map round trip, mutual TLS against plain TCP (bench_tls)
     forkpath bench flights  [--quick] [--per-kind N] [--kinds K,..] [--workers K] [--load N] [--out DIR]
+    forkpath bench link     [--loss P] [--delay-ms MS] [--transports tcp,udp,quic]  # see bench_link (root)
 
 `flights` flies full closed-loop demos over seeded worlds of every kind (see
 `groundstation.evaluation.bench_flights`): DIR/flights.md, DIR/flights.json, DIR/contact_sheet.png.
@@ -26,7 +27,7 @@ from common.cli import UserError, add_config_arguments, config_from_args
 from common.config import WAYPOINT_MODES
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
-VERBS = ("planners", "latency", "link", "flights", "all")
+VERBS = ("planners", "latency", "tls", "link", "flights", "all")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -34,8 +35,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "verb",
         choices=VERBS,
         help="planners: the paper's tables; latency: a demo flight's depth-to-"
-        "setpoint latency; link: map round trip over mutual TLS vs plain TCP; flights: closed-loop flights over "
-        "seeded worlds of every kind; all: planners + latency + "
+        "setpoint latency; tls: map round trip over mutual TLS vs plain TCP; link: maps and plans over a lossy "
+        "link (root); flights: closed-loop flights over seeded worlds of every kind; all: planners + latency + "
         "pytest benchmarks",
     )
     parser.add_argument("--quick", action="store_true", help="smoke run: 2 scenes, PL budgets 0.05/0.1 s, 1 repeat")
@@ -82,6 +83,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=str(REPO_ROOT.parent / "shared" / "data" / "real-maps"),
         help="flights: folder with intel.pgm and willow-full-0.05.pgm",
     )
+    from groundstation.evaluation import bench_link
+
+    bench_link.add_arguments(parser)
     add_config_arguments(parser)
 
 
@@ -214,8 +218,8 @@ def run_latency(args: argparse.Namespace) -> int:
     return proc.returncode
 
 
-def run_link(args: argparse.Namespace) -> int:
-    from groundstation.evaluation.bench_link import measure, report
+def run_tls(args: argparse.Namespace) -> int:
+    from groundstation.evaluation.bench_tls import measure, report
 
     print(report(measure(n=20 if args.quick else 400)))
     return 0
@@ -267,10 +271,14 @@ def run_flights(args: argparse.Namespace) -> int:
 def run(args: argparse.Namespace) -> int:
     if args.verb == "flights":
         return run_flights(args)
+    if args.verb == "link":
+        from groundstation.evaluation import bench_link
+
+        return bench_link.run(args)
     if args.verb == "latency":
         return run_latency(args)
-    if args.verb == "link":
-        return run_link(args)
+    if args.verb == "tls":
+        return run_tls(args)
     code = run_planners(args)
     if args.verb == "all":
         code = run_latency(args) or code
