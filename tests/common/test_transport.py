@@ -356,7 +356,7 @@ def test_every_topic_has_its_qos_and_publishers_carry_it(pair):
     a, _ = pair
     for topic in TOPICS:
         a.publish_raw(topic.key("drone1"), b"x")
-    pubs = {key.split("/", 2)[2]: pub for key, pub in a._publishers.items()}
+    pubs = {topic.name: a._publishers[topic.key("drone1")] for topic in TOPICS}
     assert pubs["command"].congestion_control == zenoh.CongestionControl.BLOCK
     assert pubs["command"].reliability == zenoh.Reliability.RELIABLE
     for name in ("map", "proposals", "status", "pose", "sim/depth"):
