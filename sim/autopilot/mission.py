@@ -16,7 +16,7 @@ Rules obeyed here (https://mavlink.io/en/services/mission.html, PX4 src/modules/
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import IntEnum
 
 MAX_ITEMS = 2000  # per plan; PX4's dataman holds a few thousand mission items
@@ -135,7 +135,8 @@ class MissionError(ValueError):
 
 @dataclass(frozen=True)
 class Item:
-    """One MISSION_ITEM_INT as stored (x, y: degrees * 1e7 for positional commands)."""
+    """One MISSION_ITEM_INT as stored (x, y: degrees * 1e7 for positional commands). The fields are the message's
+    own, in its order after target system and component, so an Item packs into the message as it is."""
 
     seq: int
     frame: int
@@ -312,24 +313,7 @@ class Plans:
         """Hook for the owner (the commander clears its 'mission finished' flag)."""
 
     def _store(self, mission_type: MissionType, items: list[Item]) -> None:
-        self.plans[mission_type] = [
-            Item(
-                i,
-                it.frame,
-                it.command,
-                it.current,
-                it.autocontinue,
-                it.param1,
-                it.param2,
-                it.param3,
-                it.param4,
-                it.x,
-                it.y,
-                it.z,
-                int(mission_type),
-            )
-            for i, it in enumerate(items)
-        ]
+        self.plans[mission_type] = [replace(it, seq=i, mission_type=int(mission_type)) for i, it in enumerate(items)]
         if mission_type == MissionType.MISSION:
             # PX4 starts a new mission at the item marked current, or at 0
             self.current_seq = next((i for i, it in enumerate(items) if it.current), 0)

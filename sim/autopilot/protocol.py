@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 from collections import Counter
 from collections.abc import Callable
+from dataclasses import astuple
 from typing import Any
 
 import numpy as np
@@ -392,23 +393,7 @@ class Protocol:
 
     @staticmethod
     def _item_int(dst: tuple[int, int], it: msn.Item) -> Any:
-        return mavlink.MAVLink_mission_item_int_message(
-            dst[0],
-            dst[1],
-            it.seq,
-            it.frame,
-            it.command,
-            it.current,
-            it.autocontinue,
-            it.param1,
-            it.param2,
-            it.param3,
-            it.param4,
-            it.x,
-            it.y,
-            it.z,
-            it.mission_type,
-        )
+        return mavlink.MAVLink_mission_item_int_message(dst[0], dst[1], *astuple(it))  # Item keeps the field order
 
     # ------------------------------------------------------------------ FTP, virtual RC
 
