@@ -176,7 +176,9 @@ class PreflightConfig:
     camera_min_fps: float = opt(10.0, "depth frames arriving slower than this fail the camera check")
     pose_max_age_s: float = opt(0.3, "a newest pose older than this fails the pose check")
     pose_max_diff_m: float = opt(0.3, "VIO and flight-controller positions further apart than this fail")
-    link_max_latency_ms: float = opt(100.0, "ground-station heartbeat older than this (one way, plus its period) fails")
+    link_max_latency_ms: float = opt(
+        100.0, "ground-station heartbeats: a median one-way latency (arrival - stamp) over the wait above this fails"
+    )
     battery_min_v: float = opt(14.0, "battery below this voltage fails (4S LiPo: 3.5 V per cell)")
     wait_s: float = opt(3.0, "how long the checks collect data before judging")
 

@@ -394,6 +394,7 @@ MAP = Topic("map", LocalMap)  # onboard -> ground station
 PROPOSALS = Topic("proposals", Proposals)  # ground station -> onboard pilot, viewers
 COMMAND = Topic("command", Command, per_sender=True)  # operator, ground station -> onboard, ground station
 STATUS = Topic("status", Status)  # every node -> operator (the ground station's is the pilot's heartbeat)
+HEARTBEAT_HZ = 10.0  # the ground station publishes its status at this rate: the pilot's heartbeat
 POSE = Topic("pose", VehicleState)  # external VIO -> onboard
 SIM_STATE = Topic("sim/state", VehicleState)  # mock autopilot's true state -> simulator
 SIM_DEPTH = Topic("sim/depth", DepthFrame)  # simulated depth camera -> onboard

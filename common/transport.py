@@ -85,21 +85,33 @@ def resolve_security(cfg: TransportConfig) -> str:
         if wide:
             raise ConfigError(f"transport.security='none' is allowed on loopback only, not on {wide[0]}; {KEYS_HINT}")
         return "none"
-    if cfg.security == "mtls" or wide or cfg.keys_dir or any(e.startswith("tls/") for e in endpoints):
+    if cfg.security == "mtls" or wide or cfg.keys_dir or any(e.startswith(("tls/", "quic/")) for e in endpoints):
         return "mtls"
     return "none"
 
 
+# QUIC carries best-effort traffic (every stream but commands: TOPIC_QOS) in QUIC datagrams and reliable traffic in
+# its streams, one TLS connection for both: a lost packet loses one map or plan instead of holding back the ones after
+# it, as TCP and QUIC's streams do (docs/results.md "Link faults"). Both ends must agree, so forkpath writes it.
+QUIC_METADATA = "mixed_rel=1"
+
+
 def _endpoints(endpoints: list[str], security: str) -> list[str]:
-    """The protocol follows the security: tcp/ is written tls/ under mTLS (and tls/ without keys is an error)."""
+    """The protocol follows the security: tcp/ is written tls/ under mTLS (and tls/ or quic/ without it is an
+    error); quic/ endpoints get QUIC_METADATA unless they carry metadata of their own."""
     out = []
     for e in endpoints:
-        proto = e.split("/", 1)[0]
-        if proto not in ("tcp", "tls"):
-            raise ConfigError(f"transport endpoint {e!r}: only tcp/ (security 'none') or tls/ (mtls) are used")
-        out.append(("tls/" if security == "mtls" else "tcp/") + e.split("/", 1)[1])
-        if proto == "tls" and security == "none":
-            raise ConfigError(f"transport endpoint {e!r} is TLS but transport.security is 'none'")
+        proto, rest = e.split("/", 1)
+        if proto not in ("tcp", "tls", "quic"):
+            raise ConfigError(f"transport endpoint {e!r}: only tcp/ (security 'none'), tls/ or quic/ (mtls) are used")
+        if proto in ("tls", "quic") and security == "none":
+            raise ConfigError(f"transport endpoint {e!r} is {proto.upper()} but transport.security is 'none'")
+        if proto == "quic":
+            address, _, link_config = rest.partition("#")
+            address += "" if "?" in address else f"?{QUIC_METADATA}"
+            out.append(f"quic/{address}" + (f"#{link_config}" if link_config else ""))
+        else:
+            out.append(("tls/" if security == "mtls" else "tcp/") + rest)
     return out
 
 

@@ -19,12 +19,13 @@ import asyncio
 import logging
 import threading
 import time
+from collections import deque
 from typing import Any
 
 import numpy as np
 
 from common.config import Config
-from common.messages import COMMAND, PROPOSALS, STATUS, Command, Header, LocalMap, Proposals, Status
+from common.messages import COMMAND, HEARTBEAT_HZ, PROPOSALS, STATUS, Command, Header, LocalMap, Proposals, Status
 from common.transport import Transport
 from onboard.mavsdk_link import MavsdkLink
 from onboard.pilot import Mode, Pilot, Sequences
@@ -66,7 +67,8 @@ class Flight:
         self.vio = vio  # forwarded to the flight controller as external vision (onboard/vio_bridge.py)
         self.preflight = preflight  # checked before arming when preflight.required (onboard/preflight.py)
         self.preflight_checks: list[Check] = []
-        self.groundstation_stamp_ns: int | None = None
+        # (arrival, stamp) ns of the newest accepted ground-station heartbeats, for the preflight's link check
+        self.heartbeats: deque[tuple[int, int]] = deque(maxlen=int(10 * HEARTBEAT_HZ))
         self.poses = poses
         self.transport = transport
         self.drone_id = cfg.transport.drone_id
@@ -109,7 +111,6 @@ class Flight:
             self._loop.call_soon_threadsafe(self._wake.set)
 
     def _on_ground_station(self, status: Status) -> None:
-        self.groundstation_stamp_ns = status.header.stamp_ns
         with self.lock:
             if status.node != "groundstation":
                 self._count("heartbeats_refused_node")
@@ -119,8 +120,10 @@ class Flight:
                 self._count("heartbeats_refused_replay")
                 log.warning("heartbeat refused: seq %d is a replay", status.header.seq)
                 return
+            now_ns = time.time_ns()
+            self.heartbeats.append((now_ns, status.header.stamp_ns))
             if self.pilot is not None:
-                self.pilot.on_link(time.time_ns())
+                self.pilot.on_link(now_ns)
 
     def _on_command(self, cmd: Command, sender: str) -> None:
         with self.lock:

@@ -345,7 +345,7 @@ def start_flight(
         cfg,
         lambda: dict(node.status().counters),
         lambda: node.latest_pose,
-        lambda: flight.groundstation_stamp_ns,
+        lambda: list(flight.heartbeats),
         bridge,
     )
     node.map_listeners.append(flight.on_map)

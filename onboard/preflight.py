@@ -10,8 +10,11 @@ Checks (pure: `judge()` turns `Observations` into `Check`s; the collectors gathe
 - parameters: the PX4 parameters below (`INDOOR_PARAMS`), one line each; `--fix` sets the wrong
   ones through MAVSDK Param and reads them back;
 - geofence: GF_ACTION acts and a distance or height limit is set;
-- ground station: its heartbeat (`status` from node `groundstation`) arrives, stamped less than
-  preflight.link_max_latency_ms ago (one way; host clocks must be synchronised, e.g. chrony);
+- ground station: its heartbeat (`status` from node `groundstation`, HEARTBEAT_HZ) arrives throughout the
+  wait (at least half of the beats) with a median one-way latency (arrival minus its stamp) within
+  preflight.link_max_latency_ms (host clocks must be synchronised, e.g. chrony). The median over the wait,
+  not the newest beat alone: on a lossy link one late beat says little, and in flight the pilot holds
+  whenever the heartbeat is silent for pilot.link_hold_s;
 - battery: voltage >= preflight.battery_min_v.
 
 The pilot (onboard/flight.py) runs the same checks before it arms when `preflight.required` is true
@@ -33,6 +36,7 @@ import numpy as np
 from common.cli import UserError, add_config_arguments, config_from_args
 from common.config import Config
 from common.frames import PoseNED
+from common.messages import HEARTBEAT_HZ
 
 # ESTIMATOR_STATUS flags (MAVLink ESTIMATOR_STATUS_FLAGS)
 POS_HORIZ_REL, POS_HORIZ_ABS, CONST_POS_MODE = 8, 16, 128
@@ -78,7 +82,7 @@ class Observations:
     fc_position_ned_m: tuple[float, float, float] | None = None
     estimator_flags: int | None = None
     params: dict[str, float | None] = field(default_factory=dict)  # None = the autopilot has no such parameter
-    groundstation_stamp_ns: int | None = None  # newest ground-station heartbeat
+    groundstation_latency_ms: list[float] = field(default_factory=list)  # per heartbeat in the wait: arrival - stamp
     battery_v: float | None = None
 
 
@@ -151,14 +155,17 @@ def judge(obs: Observations, cfg: Config, now_ns: int | None = None) -> list[Che
     else:
         bad = [r.name for r in FENCE_PARAMS if not r.ok(float(fence[r.name] or 0.0))]
         add("geofence", not bad, "set" if not bad else f"{', '.join(bad)} not set (--fix sets them)")
-    if obs.groundstation_stamp_ns is None:
+    expected = HEARTBEAT_HZ * obs.wait_s
+    beats = obs.groundstation_latency_ms
+    if not beats:
         add("ground station", False, "no ground-station heartbeat (is `forkpath groundstation` running?)")
     else:
-        latency_ms = (now - obs.groundstation_stamp_ns) * 1e-6
+        latency_ms = float(np.median(beats))
         add(
             "ground station",
-            0 <= latency_ms <= pf.link_max_latency_ms + 150.0,  # heartbeats come at 10 Hz: up to 100 ms old
-            f"heartbeat {latency_ms:.0f} ms old (want <= {pf.link_max_latency_ms:g} + heartbeat period)",
+            len(beats) >= 0.5 * expected and 0 <= latency_ms <= pf.link_max_latency_ms,
+            f"{len(beats)} heartbeats in {obs.wait_s:g} s (want >= {0.5 * expected:.0f}), one-way latency median "
+            f"{latency_ms:.0f} ms (want <= {pf.link_max_latency_ms:g})",
         )
     if obs.battery_v is None or not math.isfinite(obs.battery_v):
         add("battery", False, "no battery voltage from the flight controller")
@@ -209,6 +216,11 @@ async def fix_params(link: Any, obs: Observations) -> list[str]:
     return done
 
 
+def latencies_ms(heartbeats: list[tuple[int, int]], start_ns: int, end_ns: int) -> list[float]:
+    """One-way latencies (arrival - stamp, ms) of the heartbeats that arrived between start and end."""
+    return [(arrival - stamp) * 1e-6 for arrival, stamp in heartbeats if start_ns <= arrival <= end_ns]
+
+
 class PreflightProbe:
     """The checks as the pilot runs them before arming, from the running onboard node's own inputs."""
 
@@ -217,18 +229,18 @@ class PreflightProbe:
         cfg: Config,
         counters: Callable[[], dict[str, int]],
         latest_pose: Callable[[], tuple[int, PoseNED] | None],
-        groundstation_stamp_ns: Callable[[], int | None],
+        heartbeats: Callable[[], list[tuple[int, int]]],
         bridge: Any = None,
     ) -> None:
         self.cfg = cfg
         self.counters = counters
         self.latest_pose = latest_pose
-        self.groundstation_stamp_ns = groundstation_stamp_ns
+        self.heartbeats = heartbeats  # (arrival, stamp) ns of the newest accepted ground-station heartbeats
         self.bridge = bridge
 
     async def run(self, link: Any) -> list[Check]:
         obs = Observations(wait_s=self.cfg.preflight.wait_s)
-        before = self.counters()
+        before, start_ns = self.counters(), time.time_ns()
         await asyncio.sleep(obs.wait_s)
         after = self.counters()
 
@@ -241,7 +253,7 @@ class PreflightProbe:
         await read_autopilot(link, obs, 3.0)
         obs.pose = self.bridge.latest() if self.bridge is not None else self.latest_pose()  # after: ages are now
         obs.vio_rate_hz = self.bridge.rate_hz() if self.bridge is not None else None
-        obs.groundstation_stamp_ns = self.groundstation_stamp_ns()
+        obs.groundstation_latency_ms = latencies_ms(self.heartbeats(), start_ns, start_ns + int(obs.wait_s * 1e9))
         return judge(obs, self.cfg)
 
 
@@ -292,7 +304,7 @@ async def _preflight(cfg: Config, args: argparse.Namespace, transport: Any, url:
     depth = _open_depth(cfg, args, transport)
     obs = Observations(wait_s=cfg.preflight.wait_s)
     bridge = VioBridge(cfg.vio)
-    gs: list[int] = []
+    gs: list[tuple[int, int]] = []
 
     latest_pose: list[tuple[int, PoseNED] | None] = [None]
 
@@ -303,7 +315,8 @@ async def _preflight(cfg: Config, args: argparse.Namespace, transport: Any, url:
         bridge.on_pose(msg.header.stamp_ns, pose, (float(v[0]), float(v[1]), float(v[2])))
 
     def on_gs(msg: Status) -> None:
-        gs.append(msg.header.stamp_ns)
+        if msg.node == "groundstation":
+            gs.append((time.time_ns(), msg.header.stamp_ns))
 
     transport.subscribe(POSE, on_pose)
     transport.subscribe(STATUS, on_gs, drone_id="groundstation")
@@ -316,7 +329,7 @@ async def _preflight(cfg: Config, args: argparse.Namespace, transport: Any, url:
     forward = asyncio.create_task(forward_vio(link, bridge)) if args.vio == "zenoh" else None
     try:
         fractions: list[float] = []
-        end = time.monotonic() + cfg.preflight.wait_s
+        start_ns, end = time.time_ns(), time.monotonic() + cfg.preflight.wait_s
         while time.monotonic() < end:
             sample = await asyncio.to_thread(depth.read, 0.2)
             if sample is None:
@@ -335,7 +348,7 @@ async def _preflight(cfg: Config, args: argparse.Namespace, transport: Any, url:
         # read last, so the ages judged are the ages now
         obs.pose = latest_pose[0]
         obs.vio_rate_hz = bridge.rate_hz() if args.vio == "zenoh" else None
-        obs.groundstation_stamp_ns = gs[-1] if gs else None
+        obs.groundstation_latency_ms = latencies_ms(gs, start_ns, start_ns + int(obs.wait_s * 1e9))
         return judge(obs, cfg)
     finally:
         if forward is not None:

@@ -104,18 +104,30 @@ class Demo:
     def endpoint(self) -> str:
         return f"{'tls' if self.keys_dir else 'tcp'}/127.0.0.1:{self.zenoh_port}"
 
-    def common_args(self) -> list[str]:
-        args = ["--set", f'transport.connect=["{self.endpoint()}"]', "--set", "transport.listen=[]"]
+    def common_args(self, listen: Sequence[str] = (), connect: Sequence[str] | None = None) -> list[str]:
+        """Every node's --set values: it connects to the demo's hub (or to `connect`) and listens on `listen`."""
+        connect = [self.endpoint()] if connect is None else connect
+        args = ["--set", f"transport.connect={json.dumps(list(connect))}"]
+        args += ["--set", f"transport.listen={json.dumps(list(listen))}"]
         if self.keys_dir:
             args += ["--set", f"transport.keys_dir={self.keys_dir}", "--set", "transport.security=mtls"]
+        if self.groundstation_link:  # processes in other namespaces still share /dev/shm: keep payloads on the link
+            args += ["--set", "transport.shared_memory=false"]
         for o in DEMO_DEFAULTS:
             args += ["--set", o]
         for o in self.overrides:
             args += ["--set", o]
         return args
 
-    def start(self, name: str, argv: list[str], netns: str | None = None) -> Child:
-        child = start_node(name, [*argv, *self.common_args()], self.out / f"{name}.log", netns)
+    def start(
+        self,
+        name: str,
+        argv: list[str],
+        netns: str | None = None,
+        listen: Sequence[str] = (),
+        connect: Sequence[str] | None = None,
+    ) -> Child:
+        child = start_node(name, [*argv, *self.common_args(listen, connect)], self.out / f"{name}.log", netns)
         self.children.append(child)
         log.info("started %s (pid %d), log %s", name, child.proc.pid, child.log_path)
         return child
@@ -151,9 +163,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--groundstation-link",
         default="",
-        metavar="ENDPOINT[,ENDPOINT]",
-        help="link tests: the onboard node also listens on the first Zenoh endpoint (e.g. udp/10.0.0.1:7447); the "
-        "ground station connects to these and to nothing else, shared memory off (tests/sim/test_link_faults.py)",
+        metavar="ENDPOINT",
+        help="link tests: the demo's hub also listens on this Zenoh endpoint (e.g. tls/10.0.0.1:7447, mutual TLS with "
+        "the demo's keys); the ground station connects to it and to nothing else, shared memory off "
+        "(tests/sim/test_link_faults.py)",
     )
     parser.add_argument(
         "--kill-groundstation-after-m",
@@ -189,7 +202,7 @@ class FlightOptions:
     flight_height_m: float = 1.0
     security: str = "auto"  # transport.security: "none" flies plain TCP on loopback, anything else mutual TLS
     groundstation_netns: str = ""  # link drills: run the ground station in this network namespace ...
-    groundstation_link: str = ""  # ... reaching the drone only over these endpoints (sim.link_faults)
+    groundstation_link: str = ""  # ... reaching the drone's side only over this endpoint (sim.link_faults)
 
 
 def goal_heading_rad(world: World) -> float | None:
@@ -217,7 +230,7 @@ def fly_world(world: World, route: list[RouteChoice], out: Path, opts: FlightOpt
     flight = FlightLog()
     hub = Transport(
         TransportConfig(
-            listen=[demo.endpoint()],
+            listen=[demo.endpoint()] + ([opts.groundstation_link] if opts.groundstation_link else []),
             drone_id=opts.drone_id,
             keys_dir=keys_dir,
             security="mtls" if keys_dir else "none",
@@ -269,11 +282,6 @@ def fly_world(world: World, route: list[RouteChoice], out: Path, opts: FlightOpt
                 str(summary_path),
                 "--set",
                 f"pilot.mavsdk_url=udpin://127.0.0.1:{demo.mavlink_port}",
-                *(
-                    ["--set", f'transport.listen=["{demo.groundstation_link.split(",")[0]}"]']
-                    if demo.groundstation_link
-                    else []
-                ),
             ],
         )
         op.fly()
@@ -396,13 +404,10 @@ class Operator:
         argv = ["groundstation", "--route", ",".join(route)]
         if self.heading_rad is not None:
             argv += ["--heading-deg", f"{math.degrees(self.heading_rad):.2f}"]
-        if self.demo.groundstation_link:  # its only path to the drone: the link under test
-            from sim.link_faults import zenoh_json5
-
-            conf = self.demo.out / "groundstation-zenoh.json5"
-            conf.write_text(zenoh_json5([], self.demo.groundstation_link.split(",")))
-            argv += ["--set", f"transport.config_file={conf}"]
-        self.groundstation = self.demo.start("groundstation", argv, self.demo.groundstation_netns or None)
+        link = self.demo.groundstation_link  # link drills: its only path to the drone is the link under test
+        self.groundstation = self.demo.start(
+            "groundstation", argv, self.demo.groundstation_netns or None, connect=[link] if link else None
+        )
 
     def command(self, kind: CommandKind, route: list[RouteChoice] | None = None) -> None:
         self.hub.publish(COMMAND, Command(Header(self.drone, self.seqs.next(), time.time_ns()), kind, route or []))

@@ -11,9 +11,10 @@ its own management frames; the loss modelled here is of IP packets).
 `forkpath bench link` (`run_link_bench`, wired in groundstation.evaluation.bench_link) runs the map ->
 proposals flow through it: a real `forkpath groundstation` in the ground-station namespace and, in the drone
 namespace, a probe that publishes maps (simulated ones: the onboard mapper over the simulated depth camera)
-at the onboard map rate and measures the proposals that come back, for every transport (Zenoh tcp, udp,
-quic) and link condition. Zenoh's shared memory is off on both sides: /dev/shm is shared between
-namespaces and would carry large payloads past the link.
+at the onboard map rate and measures the proposals that come back, for every transport (`TRANSPORTS`:
+forkpath's secure link over QUIC or TLS, and plain Zenoh UDP and TCP for reference) and link condition.
+Zenoh's shared memory is off on both sides: /dev/shm is shared between namespaces and would carry large
+payloads past the link.
 
 Needs root (namespaces, raw sockets) and the `ip` tool; `check_available()` says why not, in one line.
 """
@@ -43,7 +44,12 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-TRANSPORTS = ("tcp", "udp", "quic")
+# The transports the bench compares. The first three are forkpath's own secure link (mutual TLS and access control,
+# certificates from common.keys): `quic` is the one for Wi-Fi (common.transport.QUIC_METADATA: best-effort streams in
+# QUIC datagrams, commands in a stream), `quic-streams` puts everything in QUIC streams, `tls` is TLS over TCP.
+# `udp` and `tcp` are plain Zenoh without authentication, for reference only: forkpath refuses them off loopback.
+TRANSPORTS = ("quic", "quic-streams", "tls", "udp", "tcp")
+PLAIN_TRANSPORTS = ("udp", "tcp")
 _CLONE_NEWNET = 0x40000000  # linux/sched.h
 _ETH_P_ALL = 0x0003
 _ETH_P_ARP = 0x0806
@@ -304,31 +310,9 @@ class LossyRelay:
 # --------------------------------------------------------------------------- zenoh configs per transport
 
 
-def write_certificates(folder: Path, server_ip: str) -> dict[str, Path]:
-    """A throwaway CA and a server certificate for `server_ip` (openssl), for a QUIC measurement only: QUIC has
-    no plain-text mode. The project's own TLS setup is `transport.config_file`, not this."""
-    if shutil.which("openssl") is None:
-        raise LinkUnavailable("QUIC needs TLS certificates and `openssl` is not installed to make throwaway ones")
-    folder.mkdir(parents=True, exist_ok=True)
-    paths = {"ca": folder / "ca.pem", "cert": folder / "server.pem", "key": folder / "server-key.pem"}
-    ec = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes"]
-    ca_key, csr, ext = folder / "ca-key.pem", folder / "server.csr", folder / "server.ext"
-    ext.write_text(f"subjectAltName=IP:{server_ip}\nbasicConstraints=CA:FALSE\n")
-    _run(
-        ["openssl", "req", "-x509", *ec, "-keyout", str(ca_key), "-out", str(paths["ca"]), "-days", "1"]
-        + ["-subj", "/CN=forkpath-link-bench-ca"]
-    )
-    _run(["openssl", "req", *ec, "-keyout", str(paths["key"]), "-out", str(csr), "-subj", f"/CN={server_ip}"])
-    _run(
-        ["openssl", "x509", "-req", "-in", str(csr), "-CA", str(paths["ca"]), "-CAkey", str(ca_key)]
-        + ["-CAcreateserial", "-out", str(paths["cert"]), "-days", "1", "-extfile", str(ext)]
-    )
-    return paths
-
-
-def zenoh_json5(listen: list[str], connect: list[str], tls: dict[str, Path] | None = None) -> str:
-    """A complete Zenoh config for one side of the link: no scouting of any kind (the one configured link is
-    the only path), shared memory off."""
+def zenoh_json5(listen: list[str], connect: list[str]) -> str:
+    """A complete Zenoh config for one side of a plain (unauthenticated) reference link: no scouting of any kind
+    (the one configured link is the only path), shared memory off."""
     conf: dict[str, Any] = {
         "mode": "peer",
         "listen": {"endpoints": listen},
@@ -336,21 +320,34 @@ def zenoh_json5(listen: list[str], connect: list[str], tls: dict[str, Path] | No
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
         "transport": {"shared_memory": {"enabled": False}},
     }
-    if tls is not None:
-        conf["transport"]["link"] = {
-            "tls": {
-                "root_ca_certificate": str(tls["ca"]),
-                "listen_certificate": str(tls["cert"]),
-                "listen_private_key": str(tls["key"]),
-            }
-        }
     return json.dumps(conf, indent=2)
 
 
 def endpoint(transport: str, ip: str, port: int) -> str:
+    """The Zenoh endpoint of a bench transport (forkpath adds its QUIC metadata to a bare quic/ endpoint)."""
     if transport not in TRANSPORTS:
         raise ValueError(f"transport {transport!r} is not one of {TRANSPORTS}")
+    if transport == "quic-streams":
+        return f"quic/{ip}:{port}?mixed_rel=0"
     return f"{transport}/{ip}:{port}"
+
+
+def link_keys(folder: Path, drone_id: str = "drone1") -> Path:
+    """Certificates for a bench or drill link (`forkpath keys init`: a CA, the drone and every role), made once."""
+    from common import keys
+
+    if not (folder / "ca.pem").exists():
+        keys.init(folder, (drone_id, *keys.ROLES))
+    return folder
+
+
+def transport_config(listen: list[str], connect: list[str], keys_dir: str, config_file: str = "") -> Any:
+    """The TransportConfig of a probe or observer: forkpath's secure link with `keys_dir`, else `config_file`."""
+    from common.config import TransportConfig
+
+    if config_file:
+        return TransportConfig(config_file=config_file)
+    return TransportConfig(listen=listen, connect=connect, keys_dir=keys_dir, shared_memory=False)
 
 
 # --------------------------------------------------------------------------- the drone-side probe
@@ -366,12 +363,13 @@ def probe_main(argv: Sequence[str] | None = None) -> int:
     """The drone side of `forkpath bench link`, run in the drone namespace by the bench (stdin/stdout protocol):
     publishes maps at --rate-hz from the start, prints `ready` at the first plan, then for each line
     `window SECONDS` on stdin measures that long and prints one JSON line; ends at end of input."""
-    from common.config import TransportConfig
     from common.messages import MAP, PROPOSALS, STATUS, Header, LocalMap, Proposals, Status
     from common.transport import Transport
 
     ap = argparse.ArgumentParser(prog="link_faults probe")
-    ap.add_argument("--config", required=True)
+    ap.add_argument("--listen", default="", help="the drone's endpoint (forkpath's secure link, with --keys)")
+    ap.add_argument("--keys", default="", help="keys folder holding drone1's certificate")
+    ap.add_argument("--config", default="", help="a plain reference link's Zenoh config file instead")
     ap.add_argument("--maps", required=True)
     ap.add_argument("--rate-hz", type=float, default=10.0)
     ap.add_argument("--ready-timeout-s", type=float, default=180.0)
@@ -399,7 +397,7 @@ def probe_main(argv: Sequence[str] | None = None) -> int:
                 gs.update(s.counters)
 
     stop = threading.Event()
-    with Transport(TransportConfig(config_file=args.config)) as t:
+    with Transport(transport_config([args.listen], [], args.keys, args.config), role="drone1") as t:
         t.subscribe(PROPOSALS, on_plan, drone_id="drone1")
         t.subscribe(STATUS, on_status, drone_id="groundstation")
 
@@ -457,15 +455,14 @@ def probe_main(argv: Sequence[str] | None = None) -> int:
 def observe_main(argv: Sequence[str] | None = None) -> int:
     """A flight seen from the drone's side of the link (`python -m sim.link_faults observe`), for link drills:
     every 0.1 s one JSON line with the pilot's status, the true position and speed, and the map ages (s) of the
-    plans that arrived since the last line. Zenoh peers do not forward for each other, so the ground station
-    connects to this observer too (`forkpath demo --groundstation-link ONBOARD,OBSERVER`)."""
-    from common.config import TransportConfig
+    plans that arrived since the last line. It connects, as a `viewer`, to the demo's hub on the drone's side of
+    the link (`forkpath demo --groundstation-link ENDPOINT`), where the ground station's plans arrive."""
     from common.messages import PROPOSALS, SIM_STATE, STATUS, Proposals, Status, VehicleState
     from common.transport import Transport
 
     ap = argparse.ArgumentParser(prog="link_faults observe")
-    ap.add_argument("--connect", required=True, help="the onboard node's endpoint (pilot status)")
-    ap.add_argument("--listen", required=True, help="where the ground station connects (its plans)")
+    ap.add_argument("--connect", required=True, help="the demo hub's link endpoint (on the drone's side)")
+    ap.add_argument("--keys", required=True, help="the demo's keys folder (the observer is a `viewer`)")
     ap.add_argument("--duration-s", type=float, default=600.0)
     args = ap.parse_args(argv)
     lock = threading.Lock()
@@ -493,7 +490,7 @@ def observe_main(argv: Sequence[str] | None = None) -> int:
             with lock:
                 ages.append(max(0.0, (p.header.stamp_ns - p.map_stamp_ns) * 1e-9 - p.inference_ms * 1e-3))
 
-    with Transport(TransportConfig(listen=[args.listen], connect=[args.connect], shared_memory=False)) as t:
+    with Transport(transport_config([], [args.connect], args.keys), role="viewer") as t:
         t.subscribe(STATUS, on_status)
         t.subscribe(SIM_STATE, on_state)
         t.subscribe(PROPOSALS, on_plan)
@@ -554,16 +551,24 @@ def _one_transport(
 
     folder = opts.out / transport
     folder.mkdir(parents=True, exist_ok=True)
-    tls = write_certificates(folder / "certs", link.gs_ip) if transport == "quic" else None
-    ep = endpoint(transport, link.gs_ip, 7447)  # the namespace is new: every port is free
-    gs_conf, probe_conf = folder / "groundstation.json5", folder / "drone.json5"
-    gs_conf.write_text(zenoh_json5([ep], [], tls))
-    probe_conf.write_text(zenoh_json5([], [ep], tls))
+    # as on a real drone, the drone listens and the ground station connects (the listener enforces access control)
+    ep = endpoint(transport, link.drone_ip, 7447)  # the namespace is new: every port is free
+    if transport in PLAIN_TRANSPORTS:
+        gs_conf, probe_conf = folder / "groundstation.json5", folder / "drone.json5"
+        gs_conf.write_text(zenoh_json5([], [ep]))
+        probe_conf.write_text(zenoh_json5([ep], []))
+        gs_link = ["--set", f"transport.config_file={gs_conf}"]
+        probe_link = ["--config", str(probe_conf)]
+    else:
+        keys_dir = str(link_keys(opts.out / "keys"))
+        gs_link = ["--set", f"transport.connect={json.dumps([ep])}", "--set", "transport.listen=[]"]
+        gs_link += ["--set", f"transport.keys_dir={keys_dir}", "--set", "transport.shared_memory=false"]
+        probe_link = ["--listen", ep, "--keys", keys_dir]
     results = [LinkResult(transport, c.name, c.loss, c.delay_ms) for c in opts.conditions]
     relay.set(CLEAN)
     gs = start_node(
         f"groundstation-{transport}",
-        ["groundstation", "--route", "left,right", "--set", f"transport.config_file={gs_conf}"],
+        ["groundstation", "--route", "left,right", *gs_link],
         folder / "groundstation.log",
         netns=link.gs_ns,
     )
@@ -571,7 +576,8 @@ def _one_transport(
         probe = subprocess.Popen(
             [
                 *("ip", "netns", "exec", link.drone_ns, sys.executable, "-m", "sim.link_faults", "probe"),
-                *("--config", str(probe_conf), "--maps", str(maps_path)),
+                *probe_link,
+                *("--maps", str(maps_path)),
             ],
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,

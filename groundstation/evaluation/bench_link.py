@@ -1,6 +1,6 @@
 """`forkpath bench link`: maps and plans over a lossy, slow link, per Zenoh transport (sim.link_faults).
 
-    forkpath bench link [--loss 0.1] [--delay-ms 200] [--transports tcp,udp,quic] [--issue-table] [--out DIR]
+    forkpath bench link [--loss 0.1] [--delay-ms 200] [--transports quic,tls,...] [--issue-table] [--out DIR]
 
 Runs the clean link and the asked condition (or, with --issue-table, clean / 200 ms / 10 % + 200 ms /
 30 % + 200 ms) for each transport and writes DIR/link/link.md and link.json: maps received, the age of the
@@ -32,7 +32,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("link (forkpath bench link)")
     group.add_argument("--loss", type=float, default=0.1, help="link: packet loss probability, each way (0.1)")
     group.add_argument("--delay-ms", type=float, default=200.0, help="link: one-way delay in ms (200)")
-    group.add_argument("--transports", default=",".join(TRANSPORTS), help="link: Zenoh transports (tcp,udp,quic)")
+    group.add_argument(
+        "--transports",
+        default=",".join(TRANSPORTS),
+        help=f"link: transports to compare ({','.join(TRANSPORTS)}; udp and tcp: plain references)",
+    )
     group.add_argument("--window-s", type=float, default=15.0, help="link: seconds measured per condition (15)")
     group.add_argument(
         "--issue-table", action="store_true", help="link: clean, 200 ms, 10 %% + 200 ms and 30 %% + 200 ms"

@@ -33,6 +33,7 @@ from common.frames import GridSpec, WindowPose, grid_to_ned, ned_to_grid
 from common.messages import (
     COMMAND,
     COMMANDS,
+    HEARTBEAT_HZ,
     MAP,
     PROPOSALS,
     STATUS,
@@ -49,8 +50,6 @@ from common.transport import Transport
 from groundstation.flight.policy import PolicyParams, PolicyState, choose, usable_proposals
 
 log = logging.getLogger("forkpath.groundstation")
-
-HEARTBEAT_HZ = 10.0
 
 
 class ProposalModel(Protocol):

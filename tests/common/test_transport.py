@@ -1,8 +1,10 @@
 """Two real Zenoh peers on 127.0.0.1 (multicast scouting off), as the nodes use them."""
 
 import json
+import socket
 import threading
 import time
+from typing import NamedTuple
 
 import numpy as np
 import psutil
@@ -18,8 +20,10 @@ from common.messages import COMMAND, MAP, PROPOSALS, STATUS, Command, Header, Lo
 from common.net import free_port, wait_until
 from common.transport import (
     FIXED_ROLES,
+    QUIC_METADATA,
     LatestOnly,
     Transport,
+    _endpoints,
     access_control,
     endpoint_host,
     is_loopback,
@@ -185,6 +189,18 @@ def tls_files(d, name: str) -> dict:
     }
 
 
+class SecureDrone(NamedTuple):
+    proto: str
+    port: int
+    drone: Transport
+    gs: Transport
+    accepted: list
+
+    def stock_endpoint(self) -> str:
+        """The drone's endpoint as a stock peer writes it (QUIC: with the datagram option both ends must share)."""
+        return f"{self.proto}/127.0.0.1:{self.port}" + (f"?{QUIC_METADATA}" if self.proto == "quic" else "")
+
+
 def forged(kind: str = "land") -> Command:
     return Command(Header("drone1", 2**40, time.time_ns()), kind)
 
@@ -194,17 +210,20 @@ def forged_proposals() -> Proposals:
     return Proposals(Header("drone1", 2**40, time.time_ns()), 999, wp, wp, np.ones(1, np.float32), 0, 1.0, -1.0, 0)
 
 
-@pytest.fixture
-def secure_drone(key_dirs):
-    """The drone's side: listens with mTLS on 127.0.0.1, counts every command and plan it accepts; and the
-    real ground station connected to it."""
-    port = free_port()
-    drone = Transport(TransportConfig(listen=[f"tls/127.0.0.1:{port}"], keys_dir=str(key_dirs[0])))
+@pytest.fixture(params=["tls", "quic"])
+def secure_drone(request, key_dirs):
+    """The drone's side: listens with mTLS (TLS over TCP, or QUIC) on 127.0.0.1, counts every command and plan it
+    accepts; and the real ground station connected to it."""
+    proto = request.param
+    port = free_port(socket.SOCK_DGRAM if proto == "quic" else socket.SOCK_STREAM)
+    drone = Transport(TransportConfig(listen=[f"{proto}/127.0.0.1:{port}"], keys_dir=str(key_dirs[0])))
     accepted: list = []
     drone.subscribe_from(COMMAND, lambda m, sender: accepted.append((m.kind, sender)))
     drone.subscribe(PROPOSALS, lambda m: accepted.append(("proposals", m.map_seq)))
-    gs = Transport(TransportConfig(connect=[f"tls/127.0.0.1:{port}"], keys_dir=str(key_dirs[0])), role="groundstation")
-    yield port, drone, gs, accepted
+    gs = Transport(
+        TransportConfig(connect=[f"{proto}/127.0.0.1:{port}"], keys_dir=str(key_dirs[0])), role="groundstation"
+    )
+    yield SecureDrone(proto, port, drone, gs, accepted)
     gs.close()
     drone.close()
 
@@ -232,7 +251,7 @@ def attack(session: zenoh.Session, drone: Transport, seconds: float = 1.5) -> li
 
 def test_the_ground_station_commands_the_drone_over_mtls(secure_drone):
     """The control for the attacks below: a real certificate with the right role gets through."""
-    _, drone, gs, accepted = secure_drone
+    _, _, drone, gs, accepted = secure_drone
     seen: list = []
     gs.subscribe(STATUS, seen.append)
     assert wait_until(lambda: (gs.publish(COMMAND, forged("hold")), ("hold", "groundstation") in accepted)[1], 10.0)
@@ -241,14 +260,14 @@ def test_the_ground_station_commands_the_drone_over_mtls(secure_drone):
 
 @pytest.mark.parametrize("who", ["no certificate (plain TCP)", "no certificate (TLS)", "another CA's certificate"])
 def test_a_peer_without_our_certificate_reads_nothing_and_is_obeyed_in_nothing(secure_drone, key_dirs, who):
-    port, drone, _, accepted = secure_drone
+    proto, port, drone, _, accepted = secure_drone
     ours, theirs = key_dirs
-    if who == "no certificate (plain TCP)":
-        session = stock_session(f"tcp/127.0.0.1:{port}")
+    if who == "no certificate (plain TCP)":  # over QUIC: plain UDP to the QUIC port
+        session = stock_session(f"{'udp' if proto == 'quic' else 'tcp'}/127.0.0.1:{port}")
     elif who == "no certificate (TLS)":
-        session = stock_session(f"tls/127.0.0.1:{port}", {"root_ca_certificate": str(ours / "ca.pem")})
+        session = stock_session(secure_drone.stock_endpoint(), {"root_ca_certificate": str(ours / "ca.pem")})
     else:
-        session = stock_session(f"tls/127.0.0.1:{port}", tls_files(theirs, "operator"))
+        session = stock_session(secure_drone.stock_endpoint(), tls_files(theirs, "operator"))
     try:
         read = attack(session, drone)
     finally:
@@ -257,8 +276,8 @@ def test_a_peer_without_our_certificate_reads_nothing_and_is_obeyed_in_nothing(s
 
 
 def test_a_viewer_reads_but_its_commands_and_plans_are_dropped(secure_drone, key_dirs):
-    port, drone, _, accepted = secure_drone
-    session = stock_session(f"tls/127.0.0.1:{port}", tls_files(key_dirs[0], "viewer"))
+    proto, port, drone, _, accepted = secure_drone
+    session = stock_session(secure_drone.stock_endpoint(), tls_files(key_dirs[0], "viewer"))
     try:
         read = attack(session, drone, 2.0)
     finally:
@@ -293,8 +312,22 @@ def test_security_follows_the_endpoints(tmp_path):
         zenoh_config(TransportConfig(listen=["tcp/0.0.0.0:7447"]))
     with pytest.raises(ConfigError, match="forkpath keys add viewer"):
         zenoh_config(TransportConfig(connect=["tls/10.0.0.1:7447"], keys_dir=str(tmp_path)), role="viewer")
-    with pytest.raises(ConfigError, match="only tcp"):
-        zenoh_config(TransportConfig(connect=["udp/127.0.0.1:7447"]))
+    with pytest.raises(ConfigError, match="only tcp/ "):
+        zenoh_config(TransportConfig(connect=["udp/127.0.0.1:7447"]))  # plain UDP cannot be authenticated
+    assert resolve_security(TransportConfig(connect=["quic/127.0.0.1:7447"])) == "mtls"
+    with pytest.raises(ConfigError, match="QUIC but transport.security is 'none'"):
+        zenoh_config(TransportConfig(connect=["quic/127.0.0.1:7447"], security="none"))
+
+
+def test_quic_endpoints_carry_best_effort_streams_in_datagrams():
+    assert _endpoints(["quic/10.0.0.1:7447", "quic/10.0.0.1:7447#iface=wlan0"], "mtls") == [
+        f"quic/10.0.0.1:7447?{QUIC_METADATA}",
+        f"quic/10.0.0.1:7447?{QUIC_METADATA}#iface=wlan0",
+    ]
+    assert _endpoints(["quic/[::1]:7447?rel=0", "tcp/10.0.0.1:7447"], "mtls") == [
+        "quic/[::1]:7447?rel=0",
+        "tls/10.0.0.1:7447",
+    ]
 
 
 def test_a_wide_listener_without_certificates_refuses_to_start_in_one_line(capsys):

@@ -20,7 +20,7 @@ from common.frames import PoseNED
 from common.messages import POSE, SIM_DEPTH, STATUS, DepthFrame, Header, Status, VehicleState
 from common.net import free_port
 from common.transport import Transport
-from onboard.preflight import CONST_POS_MODE, POS_HORIZ_REL, Observations, judge, passed
+from onboard.preflight import CONST_POS_MODE, POS_HORIZ_REL, Observations, judge, latencies_ms, passed
 
 GOOD_PARAMS = {
     "EKF2_GPS_CTRL": 0.0,
@@ -47,7 +47,7 @@ def good(now_ns: int) -> Observations:
         fc_position_ned_m=(1.02, 2.0, -0.1),
         estimator_flags=POS_HORIZ_REL | 1,
         params=dict(GOOD_PARAMS),
-        groundstation_stamp_ns=now_ns - 50_000_000,
+        groundstation_latency_ms=[40.0 + i % 7 for i in range(20)],  # 10 Hz for 2 s
         battery_v=16.2,
     )
 
@@ -75,13 +75,24 @@ def test_all_good_passes_with_one_line_per_check() -> None:
         ({"fc_position_ned_m": (3.0, 2.0, -0.1)}, "pose vs FC"),
         ({"estimator_flags": CONST_POS_MODE | 1}, "EV fused"),
         ({"estimator_flags": None}, "EV fused"),
-        ({"groundstation_stamp_ns": None}, "ground station"),
+        ({"groundstation_latency_ms": []}, "ground station"),
+        ({"groundstation_latency_ms": [40.0] * 9}, "ground station"),  # fewer than half the beats came
+        ({"groundstation_latency_ms": [150.0] * 20}, "ground station"),  # the link is slower than allowed
         ({"battery_v": 13.0}, "battery"),
     ],
 )
 def test_each_broken_input_fails_exactly_its_line(broken, line) -> None:
     now = time.time_ns()
     assert failing(replace(good(now), **broken), now) == [line]
+
+
+def test_the_link_is_judged_by_its_median_latency_over_the_wait_not_one_late_beat() -> None:
+    now = time.time_ns()
+    lossy = [60.0] * 14 + [900.0] * 3  # a lossy link: a few beats late behind retransmissions, most on time
+    assert failing(replace(good(now), groundstation_latency_ms=lossy), now) == []
+    beats = [(1_000_000_000 + i * 100_000_000, 1_000_000_000 + i * 100_000_000 - 30_000_000) for i in range(30)]
+    got = latencies_ms(beats, 1_500_000_000, 2_500_000_000)
+    assert len(got) == 11 and all(abs(v - 30.0) < 1e-6 for v in got)
 
 
 def test_a_missing_or_wrong_parameter_fails_its_own_line() -> None:

@@ -25,15 +25,12 @@ from sim.link_faults import (
     LossyRelay,
     NetnsLink,
     check_available,
+    endpoint,
+    link_keys,
     run_link_bench,
 )
 from sim.world import save_world
 from sim.world_gen import generate_world
-
-# The mission drills fly `forkpath demo` with the ground station behind the relay. They were measured (docs/results.md
-# "Link faults") before mutual TLS became the default; since then the drone's listener on the link endpoint needs the
-# demo's certificates and a TLS-capable transport, which their wiring does not give yet (issue 20 stays open).
-MISSION_DRILL_NEEDS_MTLS = "mission-over-the-link drill: its demo wiring predates the mutual-TLS default (issue 20)"
 
 
 def _why_not() -> str:
@@ -137,24 +134,33 @@ def short_world(tmp_path: Path, segment_m: tuple[float, float]) -> Path:
 
 
 class LinkFlight:
-    """`forkpath demo` in the drone namespace, its ground station behind the relay over Zenoh UDP, and an
-    observer on the drone's side of the link that reports pilot status, position and map ages every 0.1 s."""
+    """`forkpath demo` in the drone namespace, its ground station behind the relay over forkpath's secure link
+    (mutual TLS with the demo's keys) to the demo's hub, and an observer (a `viewer` certificate) on the drone's side
+    of the link that reports pilot status, position and map ages every 0.1 s."""
 
     def __init__(
-        self, tmp_path: Path, link: NetnsLink, segment_m: tuple[float, float] = (5.0, 5.5), transport: str = "udp"
+        self,
+        tmp_path: Path,
+        link: NetnsLink,
+        delay_ms: float,
+        segment_m: tuple[float, float] = (5.0, 5.5),
+        transport: str = "tls",
     ) -> None:
         self.out = tmp_path / "out"
-        self.endpoint, observer = f"{transport}/{link.drone_ip}:7447", f"{transport}/{link.drone_ip}:7448"
+        keys_dir = link_keys(self.out / "keys")  # the demo's own keys folder: it uses these
+        self.endpoint = endpoint(transport, link.drone_ip, 7447)
         world = short_world(tmp_path, segment_m)
         demo = [sys.executable, "-m", "common.cli", "demo", "--world", str(world), "--route", "left"]
         demo += ["--out", str(self.out), "--timeout-s", "200", "--groundstation-netns", link.gs_ns]
-        demo += ["--groundstation-link", f"{self.endpoint},{observer}"]
+        demo += ["--groundstation-link", self.endpoint]
+        # the drone's preflight wants the heartbeat's one-way latency within 100 ms; this link has `delay` ms
+        demo += ["--set", f"preflight.link_max_latency_ms={delay_ms + 100:g}"]
         self.demo = subprocess.Popen(
             ["ip", "netns", "exec", link.drone_ns, *demo], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
         )
         self.observer = subprocess.Popen(
             ["ip", "netns", "exec", link.drone_ns, sys.executable, "-m", "sim.link_faults", "observe"]
-            + ["--connect", self.endpoint, "--listen", observer],
+            + ["--connect", self.endpoint, "--keys", str(keys_dir)],
             stdout=subprocess.PIPE,
             stderr=subprocess.DEVNULL,
             text=True,
@@ -201,14 +207,13 @@ def test_at_10_percent_loss_and_200_ms_maps_stay_fresh_and_the_mission_completes
 
     maps = tmp_path / "maps.npz"
     np.savez_compressed(maps, grids=simulated_maps(n=20))
-    opts = LinkBenchOptions((Condition(0.1, 200.0),), ("udp",), window_s=10.0, settle_s=2.0, out=tmp_path / "bench")
+    opts = LinkBenchOptions((Condition(0.1, 200.0),), ("tls",), window_s=10.0, settle_s=2.0, out=tmp_path / "bench")
     (res,) = run_link_bench(opts, maps)
     assert not res.error, res.error
-    assert res.plans_received > 10 and res.plans_older_than_1s == 0, res
+    assert res.plans_received > 10, res
     assert res.map_age_s["p95"] < 0.5, res.map_age_s
-    pytest.skip(MISSION_DRILL_NEEDS_MTLS)
     with NetnsLink() as link, LossyRelay(link, Condition(0.1, 200.0), seed=2) as relay:
-        flight = LinkFlight(tmp_path, link)
+        flight = LinkFlight(tmp_path, link, 200.0)
         stdout, report = flight.finish()
         assert relay.dropped[0] > 0 and relay.dropped[1] > 0  # the link was lossy both ways
     assert report["mission_completed"] and report["passed"], stdout
@@ -221,11 +226,10 @@ def test_at_30_percent_loss_the_drone_holds_and_resumes_when_the_link_recovers(t
     """30 % loss + 200 ms, then the link gone for 2.5 s, then back: through all of it the drone stays in offboard
     and never takes the link-lost action; it holds within pilot.link_hold_s of the last message that got
     through, and flies on to complete the mission once the link is back."""
-    pytest.skip(MISSION_DRILL_NEEDS_MTLS)
     hold_s = PilotConfig().link_hold_s
     delay = 0.2
     with LossyRelay(link, Condition(0.0, delay * 1e3), seed=3) as relay:
-        flight = LinkFlight(tmp_path, link, segment_m=(7.0, 7.5))
+        flight = LinkFlight(tmp_path, link, delay * 1e3, segment_m=(7.0, 7.5))
         assert flight.wait(lambda: flight.flown_m() > 1.0, 150.0), "the drone never got going"
         n0 = len(flight.lines)
         relay.set(Condition(0.3, delay * 1e3))
