@@ -90,9 +90,10 @@ def resolve_security(cfg: TransportConfig) -> str:
     return "none"
 
 
-# QUIC carries best-effort traffic (every stream but commands: TOPIC_QOS) in QUIC datagrams and reliable traffic in
-# its streams, one TLS connection for both: a lost packet loses one map or plan instead of holding back the ones after
-# it, as TCP and QUIC's streams do (docs/results.md "Link faults"). Both ends must agree, so forkpath writes it.
+# A quic/ endpoint carries best-effort traffic (every stream but commands: TOPIC_QOS) in QUIC datagrams and reliable
+# traffic in a QUIC stream, one TLS connection for both, so that a lost packet loses one message instead of holding
+# back the ones behind it. Both ends must agree, so forkpath writes it. (Measured against tls/ over a lossy link:
+# docs/results.md "Link faults"; tls/ stays the recommended endpoint.)
 QUIC_METADATA = "mixed_rel=1"
 
 

@@ -45,10 +45,10 @@ from typing import Any, TypeVar
 import numpy as np
 
 # The transports the bench compares. The first three are forkpath's own secure link (mutual TLS and access control,
-# certificates from common.keys): `quic` is the one for Wi-Fi (common.transport.QUIC_METADATA: best-effort streams in
-# QUIC datagrams, commands in a stream), `quic-streams` puts everything in QUIC streams, `tls` is TLS over TCP.
+# certificates from common.keys): `tls` (TLS over TCP, the default), `quic` (common.transport.QUIC_METADATA:
+# best-effort streams in QUIC datagrams, commands in a stream) and `quic-streams` (everything in QUIC streams).
 # `udp` and `tcp` are plain Zenoh without authentication, for reference only: forkpath refuses them off loopback.
-TRANSPORTS = ("quic", "quic-streams", "tls", "udp", "tcp")
+TRANSPORTS = ("tls", "quic", "quic-streams", "udp", "tcp")
 PLAIN_TRANSPORTS = ("udp", "tcp")
 _CLONE_NEWNET = 0x40000000  # linux/sched.h
 _ETH_P_ALL = 0x0003
@@ -490,7 +490,18 @@ def observe_main(argv: Sequence[str] | None = None) -> int:
             with lock:
                 ages.append(max(0.0, (p.header.stamp_ns - p.map_stamp_ns) * 1e-9 - p.inference_ms * 1e-3))
 
-    with Transport(transport_config([], [args.connect], args.keys), role="viewer") as t:
+    from common.config import ConfigError
+
+    until_s = time.monotonic() + 60.0  # started beside the demo: its hub comes up within seconds
+    while True:
+        try:
+            session = Transport(transport_config([], [args.connect], args.keys), role="viewer")
+            break
+        except ConfigError:
+            if time.monotonic() > until_s:
+                raise
+            time.sleep(0.5)
+    with session as t:
         t.subscribe(STATUS, on_status)
         t.subscribe(SIM_STATE, on_state)
         t.subscribe(PROPOSALS, on_plan)

@@ -162,7 +162,7 @@ class LinkFlight:
             ["ip", "netns", "exec", link.drone_ns, sys.executable, "-m", "sim.link_faults", "observe"]
             + ["--connect", self.endpoint, "--keys", str(keys_dir)],
             stdout=subprocess.PIPE,
-            stderr=subprocess.DEVNULL,
+            stderr=(self.out / "observer.log").open("w"),
             text=True,
         )
         self.lines: list[dict] = []
