@@ -148,7 +148,7 @@ def ray_cells(
     start_m: NDArray[np.float32],
     end_m: NDArray[np.float32],
     step_m: float,
-    stop_short_m: NDArray[np.float32] | float,
+    stop_short_m: NDArray[np.floating] | float,
 ) -> NDArray[np.float32]:
     """Sample points (M, 2) north/east every step_m along rays (unit directions (B, 2)) from start
     to end - stop_short (B,) metres from origin."""

@@ -306,7 +306,7 @@ def run(args: argparse.Namespace) -> int:
                 write_summary(args.summary, final, flight_result)
     finally:
         transport.close()
-    return 0
+    return 1 if flight_result.get("error") else 0  # the flight could not be flown (its line is logged)
 
 
 def write_summary(path: str, final: Status, flight_result: dict[str, Any]) -> None:

@@ -182,3 +182,21 @@ def test_cli_bad_source_arguments(tmp_path: Path, capsys: pytest.CaptureFixture[
     assert "needs --log" in capsys.readouterr().err
     assert main(["onboard", "--depth", "sim", "--pose", "tum", "--tum", str(tmp_path / "none.tum")]) == 2
     assert "not found" in capsys.readouterr().err
+
+
+def test_a_flight_that_cannot_be_flown_exits_1_with_its_reason_in_the_summary(
+    log_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """No flight controller answers: the node ends, exit 1 (not 0), and the summary says why."""
+    from onboard.flight import Flight
+    from onboard.mavsdk_link import MavsdkLinkError
+
+    async def no_autopilot(self: Flight, stop: object) -> dict:
+        raise MavsdkLinkError("autopilot on udpin://127.0.0.1:1 not ready (local position / armable) in 30 s")
+
+    monkeypatch.setattr(Flight, "fly", no_autopilot)
+    summary = tmp_path / "onboard.json"
+    argv = ["onboard", "--depth", "playback", "--log", str(log_dir / "depth.db3"), "--pose", "tum"]
+    argv += ["--tum", str(log_dir / "vio.tum"), "--fly", "--duration-s", "60", "--summary", str(summary)]
+    assert main(argv) == 1
+    assert "not ready" in json.loads(summary.read_text())["error"]
