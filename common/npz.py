@@ -50,6 +50,9 @@ def read_npz_array(
                 n_bytes = math.prod(shape) * dtype.itemsize
                 if n_bytes > max_bytes:
                     raise NpzError(f"{name}: shape {shape} is {n_bytes} bytes, more than the {max_bytes} allowed")
+                # an empty array may still claim absurd other sides, which numpy refuses to make: bound them too
+                if math.prod(max(d, 1) for d in shape) * dtype.itemsize > max_bytes:
+                    raise NpzError(f"{name}: empty shape {shape} with sides larger than {max_bytes} bytes allow")
                 data = member.read(n_bytes)
                 if len(data) != n_bytes:
                     raise NpzError(f"{name}: truncated ({len(data)} of {n_bytes} bytes)")

@@ -98,3 +98,16 @@ def test_any_header_gives_an_array_or_npz_error(tmp_path_factory, shape, descr, 
         _read(path)
     except NpzError:
         pass
+
+
+def test_an_empty_array_with_absurd_sides_is_refused_in_one_line(tmp_path):
+    """Found by the fuzz test above: (0, 4894, 2189823, 860630532) holds no byte, and numpy cannot make it."""
+    header = io.BytesIO()
+    np.lib.format.write_array_header_1_0(
+        header, {"descr": "|u1", "fortran_order": False, "shape": (0, 4894, 2189823, 860630532)}
+    )
+    path = tmp_path / "empty.npz"
+    with zipfile.ZipFile(path, "w") as z:
+        z.writestr("grids.npy", header.getvalue())  # numpy's own header writer (magic included), no data
+    with pytest.raises(NpzError, match="empty shape"):
+        read_npz_array(path, "grids", ("|u1",), 4, 64 << 20)
