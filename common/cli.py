@@ -14,7 +14,8 @@ import logging
 import signal
 import sys
 import threading
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from typing import cast
 
 from common.config import Config, ConfigError, dump_config, load_config
@@ -57,6 +58,9 @@ class Terminated(KeyboardInterrupt):
     (stopping its children, finalising its outputs) runs for either signal. Exit status 143."""
 
 
+_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
 def _raise_terminated(signum: int, frame: object) -> None:
     raise Terminated
 
@@ -94,9 +98,28 @@ def stop_on_signals() -> threading.Event:
     """An event set by SIGINT or SIGTERM, so nodes shut down cleanly when the demo or a user stops them.
     (Commands that do not call this get KeyboardInterrupt or `Terminated` raised instead.)"""
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
+    for sig in _STOP_SIGNALS:
         signal.signal(sig, lambda *_: stop.set())
     return stop
+
+
+@contextmanager
+def signals_deferred() -> Iterator[None]:
+    """SIGINT and SIGTERM wait until the block ends, then take effect as usual: for finalising an output (a
+    summary, a recording's index) that a second Ctrl-C must not cut in half. Only the main thread gets signals;
+    elsewhere this does nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    pending: list[int] = []
+    previous = {sig: signal.signal(sig, lambda signum, _frame: pending.append(signum)) for sig in _STOP_SIGNALS}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        if pending:
+            signal.raise_signal(pending[0])  # to the handler the block had: KeyboardInterrupt, Terminated, a stop
 
 
 def _top_parser() -> argparse.ArgumentParser:
@@ -113,7 +136,44 @@ def _top_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run one command. SIGTERM raises `Terminated` in the main thread from the start (signals reach only the main
+    thread; tests call main() from others), so a signal at any moment, even while a command's modules import,
+    ends in its cleanup and exit status 130 (SIGINT) or 143 (SIGTERM), never a traceback."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _raise_terminated)
     argv = list(sys.argv[1:] if argv is None else argv)
+    name = argv[0] if argv else ""
+    try:
+        return _run_command(argv)
+    except (UserError, ConfigError) as exc:
+        print(f"forkpath {name}: error: {exc}", file=sys.stderr)
+        return 2
+    except Terminated:
+        return 143
+    except KeyboardInterrupt:
+        return 130
+    except Exception as exc:
+        # a signal inside an import or a library's callback comes out as another error (ImportError
+        # "initialization failed", matplotlib's KeyError ...) with the interrupt as its cause: still the signal
+        interrupt = _interrupt_behind(exc)
+        if interrupt is None:
+            raise
+        return 143 if isinstance(interrupt, Terminated) else 130
+
+
+def _interrupt_behind(exc: BaseException) -> KeyboardInterrupt | None:
+    """The KeyboardInterrupt (or Terminated) among an exception's causes and contexts, if there is one."""
+    seen: set[int] = set()
+    cause: BaseException | None = exc
+    while cause is not None and id(cause) not in seen:
+        if isinstance(cause, KeyboardInterrupt):
+            return cause
+        seen.add(id(cause))
+        cause = cause.__cause__ or cause.__context__
+    return None
+
+
+def _run_command(argv: list[str]) -> int:
     top = _top_parser()
     if not argv or argv[0] in ("-h", "--help"):
         top.print_help()
@@ -136,22 +196,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         level=logging.DEBUG if getattr(args, "verbose", False) else logging.INFO,
         format="%(asctime)s %(name)s %(levelname)s %(message)s",
     )
-    # signals reach only the main thread; tests call main() from others
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, _raise_terminated)
-    try:
-        if getattr(args, "print_config", False):
-            print(dump_config(config_from_args(args)))
-            return 0
-        return int(module.run(args) or 0)
-    except (UserError, ConfigError) as exc:
-        print(f"forkpath {name}: error: {exc}", file=sys.stderr)
-        return 2
-    except Terminated:
-        return 143
-    except KeyboardInterrupt:
-        return 130
+    if getattr(args, "print_config", False):
+        print(dump_config(config_from_args(args)))
+        return 0
+    return int(module.run(args) or 0)
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # `python -m common.cli` runs this file as __main__; the commands import common.cli. Calling that module's
+    # main keeps one UserError and one Terminated class, so their errors and signals are caught, not tracebacks.
+    from common.cli import main as _main
+
+    sys.exit(_main())

@@ -5,7 +5,9 @@
   plays it back. pyrealsense2 2.59 records only the ROS 2 `.db3` (SQLite) format.
 - `Playback(path)` reads `.db3` and the older ROS 1 `.bag` recordings (both are played back by
   2.59) non-real-time: every frame, in order, bit-exact, as (stamp_ns, depth uint16 (H, W),
-  intrinsics). Broken files raise `RecordingError`, never crash the process.
+  intrinsics). Broken files raise `RecordingError`, never crash the process. A damaged `.db3` (cut at
+  any byte, a recorder that stopped short) plays the frames salvaged from its readable part, then raises
+  `RecordingError` saying what was lost (`salvage_db3`).
 - `LiveCamera(cfg)` streams a connected camera with the configured size, rate, depth units and
   SDK post-processing filters; `CameraNotFoundError` when none is plugged in.
 
@@ -17,10 +19,13 @@ inside the file (used only by real-time playback) are the writing times, not the
 
 from __future__ import annotations
 
+import atexit
 import math
 import queue
 import sqlite3
+import tempfile
 import threading
+import weakref
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -199,6 +204,10 @@ def _close_writer(sensor: Any, recorder: Any) -> None:
 # --------------------------------------------------------------------------- playback
 
 
+class _DamagedDb3(RecordingError):
+    """A .db3 whose SQLite file is damaged (truncated, torn): its readable part may still be salvaged."""
+
+
 def _db3_frame_count(p: Path) -> int:
     """Depth image messages in a ROS 2 bag, checking the SQLite file is whole first."""
     try:
@@ -206,7 +215,8 @@ def _db3_frame_count(p: Path) -> int:
         try:
             check = con.execute("PRAGMA quick_check").fetchone()
             if check is None or check[0] != "ok":
-                raise RecordingError(f"{p}: corrupt recording (SQLite: {check})")
+                lines = [ln for ln in str(check[0] if check else "").splitlines() if ln and not ln.startswith("***")]
+                raise _DamagedDb3(f"{p}: damaged recording (SQLite: {lines[0] if lines else 'no check result'})")
             rows = con.execute(
                 "SELECT t.name, COUNT(m.id) FROM topics t LEFT JOIN messages m ON m.topic_id = t.id "
                 "WHERE t.name LIKE '%/image/data%' GROUP BY t.id"
@@ -214,11 +224,82 @@ def _db3_frame_count(p: Path) -> int:
         finally:
             con.close()
     except sqlite3.DatabaseError as exc:
+        if _is_sqlite(p):
+            raise _DamagedDb3(f"{p}: damaged recording (SQLite: {exc})") from None
         raise RecordingError(f"{p}: not a readable .db3 recording ({exc})") from None
     depth_rows = [n for name, n in rows if "Depth" in name]
     if not depth_rows:
         raise RecordingError(f"{p}: no depth stream in this recording")
     return int(depth_rows[0])
+
+
+_SQLITE_MAGIC = b"SQLite format 3\x00"
+# Message rows are numbered 1, 2, ... in the order they were written; after this many unreadable ids in a row
+# the rest of the file is taken as lost (a frame is three rows, a lost page a few frames).
+_SALVAGE_MISSES = 256
+
+
+def _is_sqlite(p: Path) -> bool:
+    with p.open("rb") as fh:
+        return fh.read(16) == _SQLITE_MAGIC
+
+
+def salvage_db3(src: Path, dst: Path) -> int:
+    """Copy the readable rows of a damaged RealSense .db3 (cut at any byte: a copy or a recorder that stopped
+    short) into a new file `dst`; returns the message rows kept.
+
+    SQLite trusts the page count in its header, so a file cut short reads as malformed from the first page
+    on: the copy is taken of the whole pages only, with the header's count set to them. Then every table
+    but `messages` is copied whole and messages are read one id at a time, keeping each readable row (a row
+    whose page or blob was cut off is skipped). The source is only read."""
+    data = src.read_bytes()
+    if len(data) < 100 or not data.startswith(_SQLITE_MAGIC):
+        raise RecordingError(f"{src}: not a SQLite recording")
+    page = int.from_bytes(data[16:18], "big")
+    page = 65536 if page == 1 else page
+    n_pages = len(data) // page
+    if n_pages < 1:
+        raise RecordingError(f"{src}: not even one whole SQLite page")
+    whole = bytearray(data[: n_pages * page])
+    whole[28:32] = n_pages.to_bytes(4, "big")  # the in-header database size
+    cut = dst.with_name(dst.name + ".pages")
+    cut.write_bytes(whole)
+    kept = 0
+    try:
+        con = sqlite3.connect(f"file:{cut}?mode=ro", uri=True)
+        out = sqlite3.connect(dst)
+        try:
+            tables = con.execute("SELECT name, sql FROM sqlite_master WHERE sql IS NOT NULL").fetchall()
+            for _name, sql in tables:
+                out.execute(sql)
+            for name, _sql in tables:
+                if name in ("messages", "timestamp_idx") or name.startswith("sqlite_"):
+                    continue
+                rows = con.execute(f'SELECT * FROM "{name}"').fetchall()  # table names from the schema
+                if rows:
+                    out.executemany(f'INSERT INTO "{name}" VALUES ({",".join("?" * len(rows[0]))})', rows)
+            misses, row_id = 0, 1
+            while misses < _SALVAGE_MISSES:
+                try:
+                    row = con.execute("SELECT * FROM messages WHERE id = ?", (row_id,)).fetchone()
+                except sqlite3.DatabaseError:
+                    row = None
+                if row is None:
+                    misses += 1
+                else:
+                    misses = 0
+                    kept += 1
+                    out.execute(f"INSERT INTO messages VALUES ({','.join('?' * len(row))})", row)
+                row_id += 1
+            out.commit()
+        finally:
+            out.close()
+            con.close()
+    except sqlite3.DatabaseError as exc:
+        raise RecordingError(f"{src}: nothing readable in this recording ({exc})") from None
+    finally:
+        cut.unlink(missing_ok=True)
+    return kept
 
 
 class Playback:
@@ -237,8 +318,14 @@ class Playback:
         if not self.path.is_file():
             raise RecordingError(f"recording not found: {self.path}")
         self.frames_expected: int | None = None
+        self.damage = ""  # a damaged .db3 plays the frames salvaged from it; this says what was lost
+        self._salvage_dir: tempfile.TemporaryDirectory[str] | None = None
+        play_path = self.path
         if self.path.suffix == ".db3":
-            self.frames_expected = _db3_frame_count(self.path)
+            try:
+                self.frames_expected = _db3_frame_count(self.path)
+            except _DamagedDb3 as exc:
+                play_path = self._salvage(str(exc))
         else:
             with self.path.open("rb") as fh:
                 if not fh.read(13) == b"#ROSBAG V2.0\n":
@@ -247,7 +334,7 @@ class Playback:
         self._timeout_s = frame_timeout_s
         self._ctx = rs.context()
         try:
-            self._device = self._ctx.load_device(str(self.path))
+            self._device = self._ctx.load_device(str(play_path))
         except RuntimeError as exc:
             raise RecordingError(f"{self.path}: cannot open recording ({exc})") from None
         self._playback = self._device.as_playback()
@@ -259,7 +346,25 @@ class Playback:
         self.intrinsics = _intrinsics_of(self._profile, self.depth_scale_m)
         self.fps = int(self._profile.fps())
         self._running = False
+        self._closed = False
         self._closing = threading.Event()
+        _OPEN_PLAYBACKS.add(self)
+
+    def _salvage(self, why: str) -> Path:
+        """Play the readable part of a damaged .db3: a copy in a temporary folder (never next to the input)."""
+        self._salvage_dir = tempfile.TemporaryDirectory(prefix="forkpath-salvage-")
+        copy = Path(self._salvage_dir.name) / "depth.db3"
+        try:
+            salvage_db3(self.path, copy)
+            self.frames_expected = _db3_frame_count(copy)
+        except RecordingError as exc:
+            self._salvage_dir.cleanup()
+            raise RecordingError(f"{why}; {exc}") from None
+        if self.frames_expected == 0:
+            self._salvage_dir.cleanup()
+            raise RecordingError(f"{why}; no whole frame in its readable part")
+        self.damage = f"{why}; {self.frames_expected} frames recovered from its readable part, the rest is lost"
+        return copy
 
     def _depth_stream(self) -> tuple[Any, Any]:
         rs = _rs()
@@ -279,6 +384,8 @@ class Playback:
         rs = _rs()
         if self._running:
             raise RecordingError("this Playback is already being iterated")
+        if self._closed:
+            raise RecordingError(f"{self.path}: this Playback is closed")
         filters = make_filters(self._filter_names)
         frames: queue.Queue[Any] = queue.Queue(maxsize=4)
         self._closing.clear()
@@ -333,6 +440,8 @@ class Playback:
                 yield item
             if self._closing.is_set():
                 return
+            if self.damage:
+                raise RecordingError(self.damage)
             if self.frames_expected is not None and count != self.frames_expected:
                 raise RecordingError(f"{self.path}: played {count} of {self.frames_expected} frames (truncated?)")
         finally:
@@ -353,10 +462,42 @@ class Playback:
         except RuntimeError:
             pass
         self._running = False
+        if self._closed:
+            self._release()
 
     def close(self) -> None:
-        """Release the file (an iteration in progress ends at its next frame)."""
+        """Release the file (an iteration in progress ends at its next frame, and releases it then)."""
+        self._closed = True
         self._closing.set()
+        if not self._running:
+            self._release()
+
+    def _release(self) -> None:
+        """Destroy the SDK's device now, in this thread: left to the interpreter's exit, its playback thread
+        calls back into a Python that is shutting down and the process aborts ("exception not rethrown")."""
+        self._sensor = self._profile = self._playback = self._device = self._ctx = None
+        if self._salvage_dir is not None:
+            self._salvage_dir.cleanup()
+
+
+_OPEN_PLAYBACKS: weakref.WeakSet[Playback] = weakref.WeakSet()
+
+
+@atexit.register
+def _release_playbacks() -> None:
+    """Playbacks never closed (a test's `list(Playback(f))`, an exception) are released before the interpreter
+    shuts down, while their SDK threads can still call into Python; later they would abort the process."""
+    for playback in list(_OPEN_PLAYBACKS):
+        playback._closed = True
+        playback._closing.set()
+        if playback._running:  # a generator left suspended: stop its sensor here, it will never resume
+            try:
+                playback._sensor.stop()
+                playback._sensor.close()
+            except RuntimeError:
+                pass
+            playback._running = False
+        playback._release()
 
 
 def _timedelta0() -> Any:

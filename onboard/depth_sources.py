@@ -128,7 +128,14 @@ class PlaybackDepthSource(DepthSource):
         return DepthSample(int(stamp_ns), np.asarray(depth), intr)
 
     def close(self) -> None:
+        """Stop the SDK's playback threads now, even mid-recording (its generator's cleanup stops the sensor): a
+        thread of the SDK still calling into Python as the interpreter exits aborts the process."""
         self._playback.close()
+        try:
+            self._frames.close()  # type: ignore[attr-defined]
+        except ValueError:  # being iterated in another thread: that one stops at its next frame
+            pass
+        self.finished = True
 
 
 class BagDepthSource(DepthSource):

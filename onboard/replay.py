@@ -19,8 +19,12 @@ with a pose close enough is mapped, and `--out` gets:
 Maps go out on Zenoh (`map`, stamped when sent so a ground station does not drop them as stale;
 the log stamp is kept in the npz) and proposals are collected from `proposals` when a ground
 station answers. `--local` starts a ground station as a child process on loopback and plans every
-map with it. The inputs are only ever read: an output folder that holds an input is refused. A run
-that maps no frame exits non-zero with the reason.
+map with it. The inputs are only ever read: an output folder that holds an input is refused.
+
+Exit status: 0 when at least one frame was mapped, even from a truncated or damaged recording (it replays
+what it has; summary.json and a note say what was lost); 2 with the reason when no frame could be read or
+none mapped; 130 (Ctrl-C) or 143 (SIGTERM) when a signal stopped it: the reading stops, and what was mapped
+is written as usual, with `"interrupted": true` in summary.json; a `--local` ground station is stopped.
 """
 
 from __future__ import annotations
@@ -32,13 +36,14 @@ import logging
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from common.cli import UserError, add_config_arguments, config_from_args
+from common.cli import Terminated, UserError, add_config_arguments, config_from_args, signals_deferred
 from common.config import Config
 from common.frames import POSE_FRAMES, body_from_camera
 from common.messages import MAP, PROPOSALS, STATUS, GridChannel, Header, LocalMap, Proposals
@@ -118,6 +123,8 @@ class ReplayResult:
     mosaic: Mosaic | None = None
     heights_m: list[float] = field(default_factory=list)  # -down of each mapped frame's pose
     clock_offset_estimate_s: float | None = None  # reported, never applied: map.camera_clock_offset_s applies one
+    interrupted: KeyboardInterrupt | None = None  # Ctrl-C or SIGTERM (common.cli.Terminated) stopped the reading
+    notes: list[str] = field(default_factory=list)  # what explain() found, as printed and in summary.json
 
     def summary(self) -> dict[str, Any]:
         ms = np.asarray(self.map_ms) if self.map_ms else np.zeros(1)
@@ -130,6 +137,7 @@ class ReplayResult:
             "resolutions": dict(self.resolutions),
             "frame_rate_hz": round(1e9 / float(np.median(np.diff(stamps))), 3) if len(stamps) > 1 else 0.0,
             "mosaic": self.mosaic.counters() if self.mosaic is not None else {},
+            "interrupted": self.interrupted is not None,
         }
 
 
@@ -175,12 +183,16 @@ def start_local_groundstation(args: argparse.Namespace, cfg: Config, out_dir: Pa
     out_dir.mkdir(parents=True, exist_ok=True)
     child = start_node("groundstation", argv, out_dir / "groundstation.log")
     deadline = time.monotonic() + LOCAL_START_S
-    while not seen.take(0.2):
-        if not child.alive() or time.monotonic() > deadline:
+    try:
+        while not seen.take(0.2):
+            if not child.alive() or time.monotonic() > deadline:
+                why = child.log_tail(1) or "no output"
+                raise UserError(f"--local: the ground station did not start ({why}; log {child.log_path})")
+    except BaseException:  # not started, or Ctrl-C / SIGTERM while it starts: it goes with us
+        with signals_deferred():
             stop_nodes([child])
             transport.close()
-            why = child.log_tail(1) or "no output"
-            raise UserError(f"--local: the ground station did not start ({why}; log {child.log_path})")
+        raise
     return transport, child
 
 
@@ -249,12 +261,20 @@ def replay(
     wait_s: float = 1.0,
     b_from_c: np.ndarray | None = None,
     lockstep_s: float = 0.0,
+    finish: Callable[[ReplayResult], None] | None = None,
 ) -> ReplayResult:
     """Map every frame of `source` with `poses`; write the results to out_dir (see module doc).
 
-    lockstep_s > 0: after sending a map, wait up to this long for the proposals answering it."""
+    lockstep_s > 0: after sending a map, wait up to this long for the proposals answering it.
+    Ctrl-C or SIGTERM stops the reading (`result.interrupted`); what was mapped is still written. From the end of
+    the reading, `finish(result)` included, a further signal waits until the outputs are written."""
     for sub in ("maps", "proposals", "pictures"):
         (out_dir / sub).mkdir(parents=True, exist_ok=True)
+    with signals_deferred():  # imported now, whole: the mosaic is drawn after a signal, when 2 s are all there is
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot  # noqa: F401
     result = ReplayResult(out_dir)
     c = result.counters
     mapper = Mapper(cfg.map, body_from_camera(cfg.camera.pitch_rad) if b_from_c is None else b_from_c)
@@ -274,57 +294,83 @@ def replay(
     seq = 0
     last_send = 0.0
     last_stamp_ns = -1
-    for sample in source:  # the source counts frames_read (and recording errors)
-        if not frame_fits(sample):  # its own intrinsics, not the configured camera size
-            c["frames_wrong_size"] += 1
-            continue
-        result.resolutions[f"{sample.intrinsics.width_px}x{sample.intrinsics.height_px}"] += 1
-        if sample.stamp_ns <= last_stamp_ns:
-            c["frames_backwards"] += 1
-            continue
-        last_stamp_ns = sample.stamp_ns
-        result.frame_stamps_ns.append(sample.stamp_ns)
-        pose = poses.pose_at(sample.stamp_ns)
-        if pose is None:
-            c["frames_no_pose"] += 1
-            result.no_pose_stamps_ns.append(sample.stamp_ns)
-            continue
-        t0 = time.perf_counter()
-        try:
-            stats = mapper.integrate(sample.depth, sample.intrinsics, pose)
-        except MapperError as exc:
-            c["frames_rejected"] += 1
-            result.first_rejection = result.first_rejection or str(exc)
-            log.debug("frame %d rejected: %s", c["frames_read"], exc)
-            continue
-        result.map_ms.append((time.perf_counter() - t0) * 1e3)
-        if not stats.used:
-            c["frames_empty"] += 1
-            result.first_rejection = result.first_rejection or stats.reason
-            continue
-        c["frames_mapped"] += 1
-        mosaic.add_pose(pose.north_m, pose.east_m)
-        result.heights_m.append(-pose.down_m)
-        if mapper.origin_ne_m != merged_origin or c["frames_mapped"] % MOSAIC_EVERY == 0:
-            # the world grid rolled (cells fell off its edge) or enough has changed: keep it in the mosaic
-            mosaic.merge(*mapper.world_layers())
-            merged_origin = mapper.origin_ne_m
-        seq += 1
-        m = mapper.local_map(pose, Header(cfg.transport.drone_id, seq, time.time_ns()))
-        save_map(out_dir / "maps" / f"{seq:06d}.npz", m, sample.stamp_ns)
-        maps[seq] = m
-        if transport is not None:
-            if rate_hz > 0:
-                time.sleep(max(0.0, last_send + 1.0 / rate_hz - time.monotonic()))
-            last_send = time.monotonic()
-            transport.publish(MAP, m)
-            c["maps_sent"] += 1
-            if lockstep_s > 0:
-                if not _wait_for_answer(answer, answered, seq, lockstep_s):
-                    c["maps_unanswered"] += 1
-        if every > 0 and seq % every == 0:
-            save_picture(out_dir / "pictures" / f"{seq:06d}.png", m, answered.get(seq))
-    if transport is not None and maps:
+    try:
+        for sample in source:  # the source counts frames_read (and recording errors)
+            if not frame_fits(sample):  # its own intrinsics, not the configured camera size
+                c["frames_wrong_size"] += 1
+                continue
+            result.resolutions[f"{sample.intrinsics.width_px}x{sample.intrinsics.height_px}"] += 1
+            if sample.stamp_ns <= last_stamp_ns:
+                c["frames_backwards"] += 1
+                continue
+            last_stamp_ns = sample.stamp_ns
+            result.frame_stamps_ns.append(sample.stamp_ns)
+            pose = poses.pose_at(sample.stamp_ns)
+            if pose is None:
+                c["frames_no_pose"] += 1
+                result.no_pose_stamps_ns.append(sample.stamp_ns)
+                continue
+            t0 = time.perf_counter()
+            try:
+                stats = mapper.integrate(sample.depth, sample.intrinsics, pose)
+            except MapperError as exc:
+                c["frames_rejected"] += 1
+                result.first_rejection = result.first_rejection or str(exc)
+                log.debug("frame %d rejected: %s", c["frames_read"], exc)
+                continue
+            result.map_ms.append((time.perf_counter() - t0) * 1e3)
+            if not stats.used:
+                c["frames_empty"] += 1
+                result.first_rejection = result.first_rejection or stats.reason
+                continue
+            c["frames_mapped"] += 1
+            mosaic.add_pose(pose.north_m, pose.east_m)
+            result.heights_m.append(-pose.down_m)
+            if mapper.origin_ne_m != merged_origin or c["frames_mapped"] % MOSAIC_EVERY == 0:
+                # the world grid rolled (cells fell off its edge) or enough has changed: keep it in the mosaic
+                mosaic.merge(*mapper.world_layers())
+                merged_origin = mapper.origin_ne_m
+            seq += 1
+            m = mapper.local_map(pose, Header(cfg.transport.drone_id, seq, time.time_ns()))
+            with signals_deferred():  # a map file is written whole or not at all
+                save_map(out_dir / "maps" / f"{seq:06d}.npz", m, sample.stamp_ns)
+            maps[seq] = m
+            if transport is not None:
+                if rate_hz > 0:
+                    time.sleep(max(0.0, last_send + 1.0 / rate_hz - time.monotonic()))
+                last_send = time.monotonic()
+                transport.publish(MAP, m)
+                c["maps_sent"] += 1
+                if lockstep_s > 0:
+                    if not _wait_for_answer(answer, answered, seq, lockstep_s):
+                        c["maps_unanswered"] += 1
+            if every > 0 and seq % every == 0:
+                with signals_deferred():
+                    save_picture(out_dir / "pictures" / f"{seq:06d}.png", m, answered.get(seq))
+    except KeyboardInterrupt as exc:  # stop reading; the outputs of what was mapped are still written
+        result.interrupted = exc
+        log.warning("interrupted: writing what was mapped")
+    with signals_deferred():
+        _finish_outputs(result, mapper, source, poses, maps, answered, transport, wait_s)
+        if finish is not None:
+            finish(result)
+    return result
+
+
+def _finish_outputs(
+    result: ReplayResult,
+    mapper: Mapper,
+    source: DepthSource,
+    poses: PoseBuffer,
+    maps: dict[int, LocalMap],
+    answered: dict[int, Proposals],
+    transport: Transport | None,
+    wait_s: float,
+) -> None:
+    """The proposals that came, the mosaic, the sources' counters."""
+    c = result.counters
+    out_dir = result.out_dir
+    if transport is not None and maps and result.interrupted is None:
         deadline = time.monotonic() + wait_s
         while time.monotonic() < deadline and max(maps) not in answered:
             time.sleep(0.05)
@@ -332,12 +378,11 @@ def replay(
         if map_seq in maps:
             save_proposals(out_dir / "proposals" / f"{map_seq:06d}.npz", p)
             result.proposals += 1
-    if c["frames_mapped"]:
-        mosaic.merge(*mapper.world_layers())
-        mosaic.save(out_dir / "mosaic.npz", out_dir / "mosaic.png")
+    if c["frames_mapped"] and result.mosaic is not None:
+        result.mosaic.merge(*mapper.world_layers())
+        result.mosaic.save(out_dir / "mosaic.npz", out_dir / "mosaic.png")
     c.update({k: v for k, v in source.counters.items() if v})
     c.update({k: v for k, v in poses.counters.items() if v})
-    return result
 
 
 @dataclass
@@ -482,6 +527,9 @@ def explain(
     """One line per reason frames were lost (or a rate worth knowing), each with what to change."""
     c = result.counters
     notes = []
+    if result.interrupted is not None:
+        name = "SIGTERM" if isinstance(result.interrupted, Terminated) else "SIGINT"
+        notes.append(f"interrupted ({name}): stopped after {c['frames_read']} frames; the counts are of those")
     if source.error:
         notes.append(source.error)
     if c["frames_no_pose"]:
@@ -560,67 +608,22 @@ def list_topics_of(args: argparse.Namespace) -> int:
     return 0
 
 
-def run(args: argparse.Namespace) -> int:
-    cfg = config_from_args(args)
-    if args.list_topics:
-        return list_topics_of(args)
-    inputs = resolve_inputs(args)
+def write_summary(
+    result: ReplayResult,
+    args: argparse.Namespace,
+    cfg: Config,
+    inputs: Inputs,
+    source: DepthSource,
+    pose_source: PoseSource,
+    buffer: PoseBuffer,
+    transport: Transport | None,
+    groundstation_seen: bool,
+    extrinsics_from: str,
+    t0: float,
+) -> None:
+    """summary.json in the output folder, and the lines that say what was done."""
     log_path = inputs.log
-    out_dir = (
-        Path(args.out)
-        if args.out
-        else Path(f"replay-{log_path.parent.name if log_path.name == 'depth.db3' else log_path.stem}")
-    )
-    if args.every < 0:
-        raise UserError("--every must be 0 or more")
-    input_paths = [log_path] + ([inputs.poses] if inputs.poses else []) + ([inputs.meta] if inputs.meta else [])
-    _check_out_dir(out_dir, input_paths)
-    b_from_c = camera_extrinsics(cfg, inputs.meta)
-    extrinsics_from = "meta.json" if inputs.meta else "camera.pitch_rad"
-    source, pose_source = open_sources(args, cfg, inputs, b_from_c)
-    from_bag = bag_extrinsics(inputs, pose_source, source)
-    if from_bag is not None:
-        b_from_c, extrinsics_from = from_bag
-    buffer = PoseBuffer.from_config(cfg.map, capacity=max(len(pose_source.stamps_ns()), 1))  # all of a file
-    pose_source.start(buffer.add)
-    transport = None
-    groundstation: Child | None = None
-    groundstation_seen = False
-    if args.local:
-        transport, groundstation = start_local_groundstation(args, cfg, out_dir)
-        groundstation_seen = True
-    elif not args.no_send:
-        from common.transport import Transport
-
-        transport = Transport(cfg.transport)
-        # the ground station publishes its status twice a second: once one arrives, the routes are up
-        # and no map is lost to a session still connecting
-        seen = transport.latest(STATUS, drone_id="groundstation")
-        groundstation_seen = args.connect_s > 0 and bool(seen.take(args.connect_s))
-        if not groundstation_seen:
-            log.warning(
-                "no ground station answered within %.1f s: maps are sent anyway, proposals may not come", args.connect_s
-            )
-    t0 = time.monotonic()
-    try:
-        result = replay(
-            cfg,
-            source,
-            buffer,
-            out_dir,
-            transport,
-            args.every,
-            args.rate_hz,
-            args.wait_s,
-            b_from_c,
-            lockstep_s=LOCAL_ANSWER_S if args.local else 0.0,
-        )
-    finally:
-        source.close()
-        if transport is not None:
-            transport.close()
-        if groundstation is not None:
-            stop_nodes([groundstation])
+    out_dir = result.out_dir
     notes = explain(result, buffer, pose_source, source, cfg)
     summary = {
         "log": str(log_path),
@@ -650,6 +653,100 @@ def run(args: argparse.Namespace) -> int:
     )
     for note in notes:
         print(f"replay: note: {note}")
+    result.notes = notes
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = config_from_args(args)
+    if args.list_topics:
+        return list_topics_of(args)
+    inputs = resolve_inputs(args)
+    log_path = inputs.log
+    out_dir = (
+        Path(args.out)
+        if args.out
+        else Path(f"replay-{log_path.parent.name if log_path.name == 'depth.db3' else log_path.stem}")
+    )
+    if args.every < 0:
+        raise UserError("--every must be 0 or more")
+    input_paths = [log_path] + ([inputs.poses] if inputs.poses else []) + ([inputs.meta] if inputs.meta else [])
+    _check_out_dir(out_dir, input_paths)
+    b_from_c = camera_extrinsics(cfg, inputs.meta)
+    extrinsics_from = "meta.json" if inputs.meta else "camera.pitch_rad"
+    source, pose_source = open_sources(args, cfg, inputs, b_from_c)
+    from_bag = bag_extrinsics(inputs, pose_source, source)
+    if from_bag is not None:
+        b_from_c, extrinsics_from = from_bag
+    buffer = PoseBuffer.from_config(cfg.map, capacity=max(len(pose_source.stamps_ns()), 1))  # all of a file
+    pose_source.start(buffer.add)
+    transport: Transport | None = None
+    groundstation: Child | None = None
+    groundstation_seen = False
+    t0 = time.monotonic()
+    finished: list[ReplayResult] = []
+
+    def finish(result: ReplayResult) -> None:
+        """Stop reading and sending, stop the local ground station, write summary.json and say what was done."""
+        if finished:
+            return
+        finished.append(result)
+        source.close()
+        if transport is not None:
+            transport.close()
+        if groundstation is not None:
+            stop_nodes([groundstation])
+        write_summary(
+            result, args, cfg, inputs, source, pose_source, buffer, transport, groundstation_seen, extrinsics_from, t0
+        )
+
+    try:
+        if args.local:
+            transport, groundstation = start_local_groundstation(args, cfg, out_dir)
+            groundstation_seen = True
+        elif not args.no_send:
+            from common.transport import Transport
+
+            transport = Transport(cfg.transport)
+            # the ground station publishes its status twice a second: once one arrives, the routes are up
+            # and no map is lost to a session still connecting
+            seen = transport.latest(STATUS, drone_id="groundstation")
+            groundstation_seen = args.connect_s > 0 and bool(seen.take(args.connect_s))
+            if not groundstation_seen:
+                log.warning(
+                    "no ground station answered within %.1f s: maps are sent anyway, proposals may not come",
+                    args.connect_s,
+                )
+        t0 = time.monotonic()
+        result = replay(
+            cfg,
+            source,
+            buffer,
+            out_dir,
+            transport,
+            args.every,
+            args.rate_hz,
+            args.wait_s,
+            b_from_c,
+            lockstep_s=LOCAL_ANSWER_S if args.local else 0.0,
+            finish=finish,
+        )
+    except KeyboardInterrupt as exc:  # before the reading began (Zenoh, the local ground station starting)
+        if not finished:
+            with signals_deferred():
+                finish(ReplayResult(out_dir, interrupted=exc))
+        raise
+    except BaseException:
+        if not finished:
+            with signals_deferred():
+                source.close()
+                if transport is not None:
+                    transport.close()
+                if groundstation is not None:
+                    stop_nodes([groundstation])
+        raise
+    if result.interrupted is not None:
+        raise result.interrupted  # exit 130 (Ctrl-C) or 143 (SIGTERM), with the outputs written
+    counters, notes = result.counters, result.notes
     if counters["frames_read"] == 0:
         raise UserError(f"{log_path}: no frame could be read" + (f" ({notes[0]})" if notes else ""))
     if counters["frames_mapped"] == 0:

@@ -130,6 +130,56 @@ class TestBadFiles:
         with pytest.raises(RecordingError, match="cut.db3"):
             list(Playback(cut, frame_timeout_s=5.0))
 
+    @pytest.mark.parametrize("frac", [0.2, 0.55, 0.9, 0.999])
+    def test_a_cut_db3_plays_the_frames_before_the_cut_then_says_what_was_lost(
+        self, tmp_path: Path, frac: float
+    ) -> None:
+        """A recording cut at an arbitrary byte (a copy stopped short, a recorder killed): its whole frames play,
+        bit-exact and in order, then RecordingError says the rest is lost. The cut file is only read."""
+        frames = _frames(60, seed=3)
+        path = tmp_path / "depth.db3"
+        write_recording(path, iter(frames), K)
+        data = path.read_bytes()
+        cut = tmp_path / "cut.db3"
+        cut.write_bytes(data[: int(len(data) * frac)])
+        before = cut.read_bytes()
+        got: list[tuple[int, np.ndarray, Intrinsics]] = []
+        pb = Playback(cut, frame_timeout_s=5.0)
+        with pytest.raises(RecordingError, match="frames recovered from its readable part, the rest is lost"):
+            got.extend(pb)
+        pb.close()
+        assert pb.damage and pb.frames_expected == len(got)
+        assert 0 < len(got) < 60 and len(got) >= int(60 * frac) - 10, len(got)  # ~ what the cut kept
+        for (stamp, depth, _k), (want_stamp, want) in zip(got, frames, strict=False):
+            assert stamp == want_stamp and np.array_equal(depth, want)
+        assert cut.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["cut.db3", "depth.db3"]
+
+    def test_a_cut_that_leaves_no_whole_frame_is_an_error(self, recording: tuple[Path, list]) -> None:
+        path, _ = recording
+        cut = path.with_name("head.db3")
+        cut.write_bytes(path.read_bytes()[:5000])  # the schema and the topics, no frame
+        with pytest.raises(RecordingError, match="head.db3"):
+            Playback(cut)
+
+    def test_a_playback_left_mid_recording_does_not_abort_the_interpreter(
+        self, recording: tuple[Path, list], tmp_path: Path
+    ) -> None:
+        """Stopped after two frames and never closed (an exception, a Ctrl-C): the SDK's playback thread must be
+        gone before the interpreter shuts down, or the process aborts with "FATAL: exception not rethrown"."""
+        import subprocess
+        import sys
+
+        path, _ = recording
+        code = (
+            "from common.realsense import Playback\n"
+            f"frames = iter(Playback({str(path)!r}))\n"
+            "next(frames); next(frames)\n"
+            "print('left', flush=True)\n"
+        )
+        for _ in range(3):  # it aborted 3 of 3 times
+            done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+            assert done.returncode == 0 and "left" in done.stdout and "FATAL" not in done.stderr, done.stderr
+
     def test_garbage(self, tmp_path: Path) -> None:
         for name in ("junk.db3", "junk.bag"):
             (tmp_path / name).write_bytes(b"not a recording at all" * 10)

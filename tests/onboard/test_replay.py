@@ -456,6 +456,49 @@ def test_a_realsense_ros1_bag_plays_through_pyrealsense2(tmp_path: Path, capsys:
     assert rc == 0 and s["counters"]["frames_read"] == 5 and s["counters"]["frames_mapped"] >= 1
 
 
+def noisy_wall_recording(folder: Path, n: int) -> tuple[Path, list[tuple[int, np.ndarray]]]:
+    """A real .db3 written by the recorder (the wall, +-5 mm of noise so that every frame takes pages of its own)
+    and its TUM poses beside it."""
+    intr = wall_intrinsics(424, 240)
+    rng = np.random.default_rng(7)
+    noisy = [(s, d.astype(np.int32) + rng.integers(-5, 6, d.shape)) for s, d in wall_frames(intr, 30, n)]
+    fr = [(s, d.astype(np.uint16)) for s, d in noisy]
+    folder.mkdir()
+    write_recording(folder / "log.db3", fr, intr)
+    write_wall_tum(folder / "log.tum", pose_stamps(fr[0][0], fr[-1][0], 100, 0.0), fr[0][0])
+    return folder / "log.db3", fr
+
+
+@pytest.mark.parametrize("frac", [0.3, 0.77, 0.999])
+def test_a_truncated_recording_replays_what_it_has_and_exits_0_with_a_note(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], frac: float
+) -> None:
+    """A recording cut at an arbitrary byte (a copy or a recorder stopped short): the frames before the cut are
+    mapped, the run succeeds, and the summary and a note say the rest is lost."""
+    log, fr = noisy_wall_recording(tmp_path / "rec", 45)
+    data = log.read_bytes()
+    log.write_bytes(data[: int(len(data) * frac)])
+    rc, s, text = replay_summary(["replay", str(log), "--out", str(tmp_path / "out"), "--no-send"], capsys)
+    c = s["counters"]
+    assert rc == 0, text
+    assert 0 < c["frames_read"] < 45 and c["frames_mapped"] == c["frames_read"] and c["recording_errors"] == 1, c
+    assert c["frames_read"] >= int(45 * frac) - 8  # what the cut kept, give or take the pages of a few frames
+    lost = [n for n in s["notes"] if "damaged recording" in n and "the rest is lost" in n]
+    assert len(lost) == 1 and f"replay: note: {lost[0]}" in text and "error" not in text
+    check_wall(tmp_path / "out")
+
+
+def test_a_recording_with_nothing_usable_left_exits_2_with_the_reason(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    log, _ = noisy_wall_recording(tmp_path / "rec", 10)
+    log.write_bytes(log.read_bytes()[:5000])  # the schema and the device's description, no frame
+    rc = main(["replay", str(log), "--out", str(tmp_path / "out"), "--no-send"])
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("forkpath replay: error:")]
+    assert rc == 2 and len(err) == 1 and "log.db3: damaged recording" in err[0], err
+    assert "nothing readable" in err[0] or "no whole frame" in err[0], err
+
+
 @pytest.mark.parametrize("case", ["rgb8", "covered", "info_elsewhere"])
 def test_every_zero_frame_outcome_exits_non_zero_with_its_reason(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], case: str
