@@ -137,7 +137,9 @@ def write_recording(
     """Record (stamp_ns, depth uint16 (H, W)) frames into a new `.db3` file; returns the frame count.
 
     Refuses to overwrite an existing file. Stamps must increase; every frame must match the
-    intrinsics' size. On a bad frame the partial file is removed and RecordingError raised.
+    intrinsics' size. On a bad frame the partial file is removed and RecordingError raised. On Ctrl-C or SIGTERM
+    (KeyboardInterrupt) the file is closed with the frames written so far, a whole shorter recording, and the
+    interrupt raised again.
     """
     rs = _rs()
     p = Path(path)
@@ -164,7 +166,9 @@ def write_recording(
     sensor.add_read_only_option(rs.option.depth_units, k.depth_scale_m)
     recorder = rs.recorder(str(p), dev)
     sensor.open(profile)
-    sensor.start(lambda _frame: None)  # the recorder taps the stream; nobody else needs the frames
+    # The recorder taps the stream; nobody else needs the frames. A queue, not a Python callback: the SDK calls
+    # the callback in this thread and swallows what it raises, Ctrl-C's KeyboardInterrupt included.
+    sensor.start(rs.frame_queue(1))
     count, last_ns = 0, -1
     try:
         for stamp_ns, depth in frames:
@@ -186,12 +190,20 @@ def write_recording(
             f.profile = profile
             sensor.on_video_frame(f)
             count += 1
+    except KeyboardInterrupt:
+        _close_writer(sensor, recorder)
+        raise
     except BaseException:
         _close_writer(sensor, recorder)
         p.unlink(missing_ok=True)
         raise
     _close_writer(sensor, recorder)
     return count
+
+
+def recorded_frames(path: str | Path) -> int:
+    """Depth frames in a .db3 recording (RecordingError if it is not a whole one)."""
+    return _db3_frame_count(Path(path))
 
 
 def _close_writer(sensor: Any, recorder: Any) -> None:

@@ -2,12 +2,14 @@
 
 Poses are written as TUM trajectories (`common.tum`). A recording folder holds depth.db3 (RealSense),
 vio.tum (noisy VIO), truth.tum (true poses), world.yaml (the world, for scoring) and meta.json
-(intrinsics, extrinsics, rates, seeds).
+(intrinsics, extrinsics, rates, seeds). A recording stopped by Ctrl-C or SIGTERM is a whole, shorter one
+(meta.json `"interrupted": true`, the frames written so far), or nothing when no frame was written.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import math
 from collections.abc import Iterator
 from dataclasses import asdict
@@ -16,6 +18,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from common.cli import signals_deferred
 from common.config import CameraConfig, SimConfig
 from common.frames import PoseNED, body_from_camera
 from common.realsense import write_recording
@@ -23,6 +26,8 @@ from common.tum import Trajectory, write_tum
 from sim.depth_camera import DepthCamera
 from sim.vio import VioNoise, VioSimulator
 from sim.world import World, save_world
+
+log = logging.getLogger("forkpath.sim.recording")
 
 
 class RecordError(ValueError):
@@ -129,6 +134,7 @@ def record_log(
     duration = path.duration_s if duration_s is None else min(duration_s, path.duration_s)
     b_from_c = body_from_camera(camera.pitch_rad)
     cam = DepthCamera(world, camera, b_from_c, nthreads=sim.render_threads)
+    created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
 
     vio_stamps = _stamps(stamp0_ns, sim.vio_hz, duration)
@@ -138,8 +144,90 @@ def record_log(
         np.random.default_rng([sim.seed, 2]),
     )
     estimates = [vio.measure(p, int(s)) for p, s in zip(truth, vio_stamps, strict=True)]
-    write_poses(out, vio_stamps.tolist(), truth, estimates)
+    try:
+        with signals_deferred():  # the pose files are written whole
+            write_poses(out, vio_stamps.tolist(), truth, estimates)
+        meta = _record_depth(world, cam, path, out, camera, sim, duration, stamp0_ns, progress, vio_stamps, b_from_c)
+    except KeyboardInterrupt:
+        with signals_deferred():
+            _finish_interrupted(world, out, camera, sim, stamp0_ns, vio_stamps, b_from_c, cam, created)
+        raise
+    return meta
 
+
+def _meta(
+    frames: int,
+    poses: int,
+    duration_s: float,
+    stamp0_ns: int,
+    cam: DepthCamera,
+    b_from_c: NDArray[np.float64],
+    camera: CameraConfig,
+    sim: SimConfig,
+) -> dict[str, object]:
+    return {
+        "depth": "depth.db3",
+        "vio": "vio.tum",
+        "truth": "truth.tum",
+        "world": "world.yaml",
+        "frames": frames,
+        "poses": poses,
+        "duration_s": duration_s,
+        "stamp0_ns": stamp0_ns,
+        "intrinsics": asdict(cam.intrinsics),
+        "body_from_camera": b_from_c.tolist(),
+        "camera": asdict(camera),
+        "sim": asdict(sim),
+        "tum_convention": "timestamp[s] north east down qx qy qz qw, local NED, body FRD -> NED",
+    }
+
+
+def _finish_interrupted(
+    world: World,
+    out: Path,
+    camera: CameraConfig,
+    sim: SimConfig,
+    stamp0_ns: int,
+    vio_stamps: NDArray[np.int64],
+    b_from_c: NDArray[np.float64],
+    cam: DepthCamera,
+    created: bool,
+) -> None:
+    """Ctrl-C or SIGTERM while recording: the frames written so far make a whole, shorter recording folder
+    (meta.json says `"interrupted": true`); with no frame written, the folder is removed (nothing partial)."""
+    from common.realsense import RecordingError, recorded_frames
+
+    try:
+        frames = recorded_frames(out / "depth.db3") if (out / "depth.db3").exists() else 0
+    except RecordingError:
+        frames = 0
+    if frames == 0:
+        for name in ("depth.db3", "vio.tum", "truth.tum", "world.yaml", "meta.json"):
+            (out / name).unlink(missing_ok=True)
+        if created and not any(out.iterdir()):
+            out.rmdir()
+        return
+    duration = (frames - 1) / camera.fps
+    save_world(world, out / "world.yaml")
+    meta = _meta(frames, len(vio_stamps), duration, stamp0_ns, cam, b_from_c, camera, sim)
+    meta["interrupted"] = True
+    (out / "meta.json").write_text(json.dumps(meta, indent=2))
+    log.warning("interrupted: %s holds the %d frames recorded so far (meta.json: interrupted)", out, frames)
+
+
+def _record_depth(
+    world: World,
+    cam: DepthCamera,
+    path: ScriptedPath,
+    out: Path,
+    camera: CameraConfig,
+    sim: SimConfig,
+    duration: float,
+    stamp0_ns: int,
+    progress: bool,
+    vio_stamps: NDArray[np.int64],
+    b_from_c: NDArray[np.float64],
+) -> dict[str, object]:
     depth_stamps = _stamps(stamp0_ns, camera.fps, duration)
     rng = np.random.default_rng([sim.seed, 1])
 
@@ -153,23 +241,10 @@ def record_log(
             yield int(s), cam.render(path.pose_at((s - stamp0_ns) * 1e-9), rng)
 
     n_frames = write_recording(out / "depth.db3", frames(), cam.intrinsics, fps=camera.fps)
-    save_world(world, out / "world.yaml")
-    meta: dict[str, object] = {
-        "depth": "depth.db3",
-        "vio": "vio.tum",
-        "truth": "truth.tum",
-        "world": "world.yaml",
-        "frames": n_frames,
-        "poses": len(vio_stamps),
-        "duration_s": duration,
-        "stamp0_ns": stamp0_ns,
-        "intrinsics": asdict(cam.intrinsics),
-        "body_from_camera": b_from_c.tolist(),
-        "camera": asdict(camera),
-        "sim": asdict(sim),
-        "tum_convention": "timestamp[s] north east down qx qy qz qw, local NED, body FRD -> NED",
-    }
-    (out / "meta.json").write_text(json.dumps(meta, indent=2))
+    with signals_deferred():
+        save_world(world, out / "world.yaml")
+        meta = _meta(n_frames, len(vio_stamps), duration, stamp0_ns, cam, b_from_c, camera, sim)
+        (out / "meta.json").write_text(json.dumps(meta, indent=2))
     return meta
 
 

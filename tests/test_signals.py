@@ -1,0 +1,266 @@
+"""Every command ends cleanly on a signal: Ctrl-C (SIGINT to its process group, as a terminal sends it) and
+SIGTERM (to its PID, as `kill`, systemd or a parent node send it).
+
+Each case starts the command as a real process (`python -m common.cli ...`), waits until it is doing its work,
+sends the signal and checks: it exits within STOP_S with its status by convention (0 for a node whose normal end
+is being stopped; 130 / 143 for a batch command cut short), writes no traceback, leaves no process of its own
+behind (every descendant, by PID), and leaves its outputs finished and readable.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import psutil
+import pytest
+
+from common.net import free_port
+
+ROOT = Path(__file__).resolve().parents[1]
+STOP_S = 2.0  # the rule: from the signal to the exit
+SIGNALS = [signal.SIGINT, signal.SIGTERM]
+
+
+@dataclass
+class Running:
+    proc: subprocess.Popen[bytes]
+    log: Path
+
+    def text(self) -> str:
+        return self.log.read_text(errors="replace")
+
+
+@dataclass
+class Stopped:
+    rc: int
+    seconds: float
+    log: str
+    descendants: list[int]
+
+
+def start(tmp_path: Path, argv: list[str], name: str = "cmd") -> Running:
+    """`forkpath ARGV` in a session of its own (its own process group, like a job in a terminal)."""
+    env = dict(os.environ, PYTHONUNBUFFERED="1", PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
+    log = tmp_path / f"{name}.log"
+    with open(log, "wb") as fh:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "common.cli", *argv],
+            stdout=fh,
+            stderr=subprocess.STDOUT,
+            cwd=tmp_path,
+            env=env,
+            start_new_session=True,
+        )
+    return Running(proc, log)
+
+
+def wait_for(run: Running, ready: Callable[[], bool], timeout_s: float = 60.0) -> None:
+    """Until `ready()` (the command is doing its work); fails with the end of its log if it ends first."""
+    end = time.monotonic() + timeout_s
+    while not ready():
+        if run.proc.poll() is not None:
+            pytest.fail(f"ended before it was stopped (rc {run.proc.returncode}):\n{run.text()[-3000:]}")
+        if time.monotonic() > end:
+            run.proc.kill()
+            pytest.fail(f"not ready within {timeout_s} s:\n{run.text()[-3000:]}")
+        time.sleep(0.05)
+
+
+def logged(run: Running, pattern: str) -> Callable[[], bool]:
+    return lambda: re.search(pattern, run.text()) is not None
+
+
+def interrupt(run: Running, sig: signal.Signals, wait_s: float = 60.0) -> Stopped:
+    """Send `sig` (SIGINT to the process group, SIGTERM to the PID) and wait for the exit."""
+    kids = [p.pid for p in psutil.Process(run.proc.pid).children(recursive=True)]
+    t0 = time.monotonic()
+    if sig == signal.SIGINT:
+        os.killpg(run.proc.pid, sig)  # Ctrl-C: the whole foreground group
+    else:
+        run.proc.send_signal(sig)
+    try:
+        rc = run.proc.wait(wait_s)
+    except subprocess.TimeoutExpired:
+        run.proc.kill()
+        run.proc.wait()
+        pytest.fail(f"still running {wait_s} s after {sig.name}:\n{run.text()[-3000:]}")
+    seconds = time.monotonic() - t0
+    return Stopped(rc, seconds, run.text(), kids)
+
+
+def alive(pid: int) -> bool:
+    try:
+        return psutil.Process(pid).status() != psutil.STATUS_ZOMBIE
+    except psutil.NoSuchProcess:
+        return False
+
+
+def check_clean(s: Stopped, sig: signal.Signals, by_signal: bool, stop_s: float = STOP_S) -> None:
+    """Exit status by convention, within stop_s, no traceback, no process left (each descendant by PID)."""
+    want = ({signal.SIGINT: 130, signal.SIGTERM: 143}[sig],) if by_signal else (0,)
+    assert s.rc in want, f"{sig.name}: exit {s.rc}, wanted {want}:\n{s.log[-3000:]}"
+    assert s.seconds <= stop_s, f"{sig.name}: took {s.seconds:.2f} s to stop (at most {stop_s}):\n{s.log[-2000:]}"
+    assert "Traceback" not in s.log and "FATAL" not in s.log, s.log[-3000:]
+    time.sleep(0.2)  # a child's last moment after its parent has gone
+    left = [pid for pid in s.descendants if alive(pid)]
+    assert not left, f"{sig.name}: processes left behind: {left}"
+
+
+@pytest.fixture(params=SIGNALS, ids=lambda s: s.name)
+def sig(request: pytest.FixtureRequest) -> signal.Signals:
+    return request.param
+
+
+def _udp_port() -> int:
+    return free_port(socket.SOCK_DGRAM)
+
+
+def _loopback(port: int, listen: bool) -> list[str]:
+    key = "transport.listen" if listen else "transport.connect"
+    return ["--set", f'{key}=["tcp/127.0.0.1:{port}"]']
+
+
+# --------------------------------------------------------------------------- nodes: a signal is their normal end
+
+
+def test_autopilot(tmp_path: Path, sig: signal.Signals) -> None:
+    run = start(tmp_path, ["autopilot", "--onboard-port", str(_udp_port()), *_loopback(free_port(), True)])
+    wait_for(run, logged(run, "autopilot up"))
+    s = interrupt(run, sig)
+    check_clean(s, sig, by_signal=False)
+    assert "autopilot stopped" in s.log
+
+
+@pytest.fixture(scope="module")
+def wall_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A real recording (424 x 240, 300 frames of a wall ~2 m ahead, 10 s at 30 Hz) and its poses, standing still."""
+    from common.realsense import Intrinsics, write_recording
+    from common.tum import write_tum
+
+    folder = tmp_path_factory.mktemp("wall")
+    f = 424 / 2 / np.tan(np.radians(43.5))
+    intr = Intrinsics(424, 240, f, f, 211.5, 119.5, 0.001)
+    rng = np.random.default_rng(1)
+    stamps = [1_000_000_000 + round(k * 1e9 / 30) for k in range(300)]
+    frames = [(s, (2000 + rng.integers(-5, 6, (240, 424))).astype(np.uint16)) for s in stamps]
+    write_recording(folder / "wall.db3", frames, intr)
+    pose_stamps = np.arange(stamps[0] - 10_000_000, stamps[-1] + 20_000_000, 10_000_000, dtype=np.int64)
+    n = len(pose_stamps)
+    write_tum(folder / "wall.tum", pose_stamps, np.tile([0.0, 0.0, -1.0], (n, 1)), np.tile([1.0, 0, 0, 0], (n, 1)))
+    return folder / "wall.db3"
+
+
+def test_onboard(tmp_path: Path, sig: signal.Signals, wall_log: Path) -> None:
+    summary = tmp_path / "summary.json"
+    argv = ["onboard", "--depth", "playback", "--log", str(wall_log), "--realtime", "--poses", "tum"]
+    argv += ["--tum", str(wall_log.with_suffix(".tum")), "--summary", str(summary), *_loopback(free_port(), True)]
+    run = start(tmp_path, argv)
+    wait_for(run, logged(run, "onboard: playback depth"))
+    time.sleep(1.0)  # mapping and publishing
+    s = interrupt(run, sig)
+    check_clean(s, sig, by_signal=False)
+    counters = json.loads(summary.read_text())["mapping_counters"]
+    assert counters["frames_read"] > 0, counters
+
+
+@contextlib.contextmanager
+def true_state(port: int) -> Iterator[None]:
+    """The mock autopilot's part for `sim run`: a true state on sim/state at 50 Hz (hovering 1 m up in
+    test_room, looking north at its pillar, box and wall), from a peer listening on `port`."""
+    from common.config import TransportConfig
+    from common.messages import SIM_STATE, Header, VehicleState
+    from common.transport import Transport
+
+    done = threading.Event()
+    with Transport(TransportConfig(listen=[f"tcp/127.0.0.1:{port}"])) as transport:
+
+        def publish() -> None:
+            seq = 0
+            while not done.wait(0.02):
+                seq += 1
+                stamp = 1_000_000_000 + seq * 20_000_000
+                pos, vel, q = np.array([0.5, 0.0, -1.0]), np.zeros(3), np.array([1.0, 0, 0, 0])
+                transport.publish(SIM_STATE, VehicleState(Header("drone1", seq, stamp), pos, vel, q))
+
+        thread = threading.Thread(target=publish, daemon=True)
+        thread.start()
+        try:
+            yield
+        finally:
+            done.set()
+            thread.join()
+
+
+def test_sim_run_with_a_recording_finishes_the_recording(tmp_path: Path, sig: signal.Signals) -> None:
+    """A flight recorded by `sim run --record` and stopped by a signal is a whole recording: replay reads it."""
+    from common.realsense import Playback
+
+    port = free_port()
+    rec = tmp_path / "flight"
+    argv = ["sim", "run", "--world", "test_room", "--record", str(rec), *_loopback(port, False)]
+    argv += ["--set", "camera.width_px=424", "--set", "camera.height_px=240"]
+    with true_state(port):
+        run = start(tmp_path, argv)
+        wait_for(run, logged(run, "simulating test_room"))
+        time.sleep(2.0)  # frames rendered and recorded
+        s = interrupt(run, sig)
+    check_clean(s, sig, by_signal=False)
+    meta = json.loads((rec / "meta.json").read_text())
+    assert meta["frames"] > 5 and meta["poses"] > 20, meta
+    with Playback(rec / "depth.db3") as pb:
+        assert sum(1 for _ in pb) == meta["frames"] == pb.frames_expected
+    assert all((rec / name).is_file() for name in ("vio.tum", "truth.tum", "world.yaml"))
+    out = tmp_path / "replayed"
+    done = subprocess.run(
+        [sys.executable, "-m", "common.cli", "replay", str(rec), "--out", str(out), "--no-send"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])),
+    )
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert json.loads((out / "summary.json").read_text())["counters"]["frames_mapped"] > 0
+
+
+def _replay(folder: Path, out: Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "common.cli", "replay", str(folder), "--out", str(out), "--no-send"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])),
+    )
+
+
+# --------------------------------------------------------------------------- batch commands: cut short, 130 / 143
+
+
+def test_sim_record_leaves_a_whole_shorter_recording(tmp_path: Path, sig: signal.Signals) -> None:
+    from common.realsense import Playback
+
+    rec = tmp_path / "rec"
+    argv = ["sim", "record", "--out", str(rec), "--world", "test_room"]
+    argv += ["--set", "camera.width_px=424", "--set", "camera.height_px=240"]
+    run = start(tmp_path, argv)
+    wait_for(run, logged(run, r"depth frames: .*\| (\d\d+)/"))  # ten frames or more recorded
+    s = interrupt(run, sig)
+    check_clean(s, sig, by_signal=True)
+    meta = json.loads((rec / "meta.json").read_text())
+    assert meta["interrupted"] and meta["frames"] >= 10, meta
+    with Playback(rec / "depth.db3") as pb:
+        assert sum(1 for _ in pb) == meta["frames"] == pb.frames_expected
+    done = _replay(rec, tmp_path / "replayed")
+    assert done.returncode == 0, done.stdout + done.stderr
