@@ -51,9 +51,14 @@ class Stopped:
     descendants: list[int]
 
 
+def _env() -> dict[str, str]:
+    """This checkout first on the path (the commands run from the test's folder)."""
+    path = os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])
+    return dict(os.environ, PYTHONUNBUFFERED="1", PYTHONPATH=path)
+
+
 def start(tmp_path: Path, argv: list[str], name: str = "cmd") -> Running:
     """`forkpath ARGV` in a session of its own (its own process group, like a job in a terminal)."""
-    env = dict(os.environ, PYTHONUNBUFFERED="1", PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
     log = tmp_path / f"{name}.log"
     with open(log, "wb") as fh:
         proc = subprocess.Popen(
@@ -61,7 +66,7 @@ def start(tmp_path: Path, argv: list[str], name: str = "cmd") -> Running:
             stdout=fh,
             stderr=subprocess.STDOUT,
             cwd=tmp_path,
-            env=env,
+            env=_env(),
             start_new_session=True,
         )
     return Running(proc, log)
@@ -224,13 +229,7 @@ def test_sim_run_with_a_recording_finishes_the_recording(tmp_path: Path, sig: si
         assert sum(1 for _ in pb) == meta["frames"] == pb.frames_expected
     assert all((rec / name).is_file() for name in ("vio.tum", "truth.tum", "world.yaml"))
     out = tmp_path / "replayed"
-    done = subprocess.run(
-        [sys.executable, "-m", "common.cli", "replay", str(rec), "--out", str(out), "--no-send"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        env=dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])),
-    )
+    done = _replay(rec, out)
     assert done.returncode == 0, done.stdout + done.stderr
     assert json.loads((out / "summary.json").read_text())["counters"]["frames_mapped"] > 0
 
@@ -241,7 +240,7 @@ def _replay(folder: Path, out: Path) -> subprocess.CompletedProcess[str]:
         capture_output=True,
         text=True,
         timeout=120,
-        env=dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])),
+        env=_env(),
     )
 
 
