@@ -9,8 +9,10 @@ weights) are raised as `UserError` (or `ConfigError`) and printed as one line, n
 from __future__ import annotations
 
 import argparse
+import atexit
 import importlib
 import logging
+import os
 import signal
 import sys
 import threading
@@ -141,6 +143,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ends in its cleanup and exit status 130 (SIGINT) or 143 (SIGTERM), never a traceback."""
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, _raise_terminated)
+    program = argv is None  # the process's own command line: `forkpath ...`, `python -m common.cli ...`
     argv = list(sys.argv[1:] if argv is None else argv)
     name = argv[0] if argv else ""
     try:
@@ -148,17 +151,34 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (UserError, ConfigError) as exc:
         print(f"forkpath {name}: error: {exc}", file=sys.stderr)
         return 2
-    except Terminated:
-        return 143
-    except KeyboardInterrupt:
-        return 130
+    except KeyboardInterrupt as exc:
+        code = 143 if isinstance(exc, Terminated) else 130
     except Exception as exc:
         # a signal inside an import or a library's callback comes out as another error (ImportError
         # "initialization failed", matplotlib's KeyError ...) with the interrupt as its cause: still the signal
         interrupt = _interrupt_behind(exc)
         if interrupt is None:
             raise
-        return 143 if isinstance(interrupt, Terminated) else 130
+        code = 143 if isinstance(interrupt, Terminated) else 130
+    if program:
+        _exit_now(code)
+    return code
+
+
+def _exit_now(code: int) -> None:
+    """End the process after a signal, once the command has finished its outputs: exit handlers run, streams are
+    flushed, the interpreter's teardown is skipped (freeing open3d, matplotlib and torch takes up to a second on a
+    loaded machine, and a stopped command has 2 s). Not while a thread that is not a daemon still runs: the
+    normal exit waits for it."""
+    if any(t is not threading.current_thread() and not t.daemon for t in threading.enumerate()):
+        return
+    atexit._run_exitfuncs()  # logging's shutdown among them
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(code)
 
 
 def _interrupt_behind(exc: BaseException) -> KeyboardInterrupt | None:
