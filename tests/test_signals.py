@@ -302,3 +302,40 @@ def test_replay_local_stops_its_ground_station(tmp_path: Path, wall_log: Path) -
     check_clean(s, signal.SIGTERM, by_signal=True)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["interrupted"] and summary["mode"] == "local" and summary["counters"]["frames_mapped"] >= 3
+
+
+def check_rrd(path: Path) -> None:
+    """A whole rerun recording, read by rerun's own reader: one recording store and its footer (a file cut short
+    reads with a 'no footer' warning)."""
+    import warnings
+
+    import rerun as rr
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        recordings = rr.chunk.RrdReader(path).recordings()
+    assert [r.application_id for r in recordings] == ["forkpath"], recordings
+    assert not [w for w in caught if "footer" in str(w.message)], [str(w.message) for w in caught]
+
+
+def test_groundstation_during_its_start_up_still_writes_its_rrd(tmp_path: Path, sig: signal.Signals) -> None:
+    """Stopped while torch and the weights load (~18 s): the .rrd it was asked for exists and is whole (once,
+    there was none)."""
+    rrd = tmp_path / "gs.rrd"
+    run = start(tmp_path, ["groundstation", "--rrd", str(rrd), *_loopback(free_port(), True)])
+    wait_for(run, rrd.exists)
+    time.sleep(0.5)  # into the loading of the networks
+    s = interrupt(run, sig)
+    check_clean(s, sig, by_signal=True)
+    check_rrd(rrd)
+
+
+@pytest.mark.slow  # the ground station's start-up, ~20 s here
+def test_groundstation_planning(tmp_path: Path, sig: signal.Signals) -> None:
+    rrd = tmp_path / "gs.rrd"
+    run = start(tmp_path, ["groundstation", "--rrd", str(rrd), *_loopback(free_port(), True)])
+    wait_for(run, logged(run, "ground station planning"), timeout_s=180)
+    s = interrupt(run, sig)
+    check_clean(s, sig, by_signal=False)
+    assert "counters:" in s.log
+    check_rrd(rrd)

@@ -22,12 +22,19 @@ import threading
 import time
 from collections import defaultdict
 from collections.abc import Callable
-from typing import Any, Protocol, cast
+from typing import TYPE_CHECKING, Any, Protocol, cast
 
 import numpy as np
 from numpy.typing import NDArray
 
-from common.cli import UserError, add_config_arguments, config_from_args, parse_route, stop_on_signals
+from common.cli import (
+    UserError,
+    add_config_arguments,
+    config_from_args,
+    parse_route,
+    signals_deferred,
+    stop_on_signals,
+)
 from common.config import Config
 from common.frames import GridSpec, WindowPose, grid_to_ned, ned_to_grid
 from common.messages import (
@@ -47,6 +54,9 @@ from common.messages import (
 )
 from common.transport import Transport
 from groundstation.flight.policy import PolicyParams, PolicyState, choose, usable_proposals
+
+if TYPE_CHECKING:
+    from groundstation.flight.viewer import Viewer
 
 log = logging.getLogger("forkpath.groundstation")
 
@@ -250,11 +260,32 @@ def send_command(
 
 
 def run(args: argparse.Namespace) -> int:
+    cfg = config_from_args(args)
+    if args.send or not (args.rrd or args.view):
+        return _run(args, cfg, None)
+    # The live view (the .rrd) is opened first, before torch and the weights load (~18 s), and closed however
+    # the node ends, so a signal at any moment of the start-up leaves the recording that was asked for, whole.
+    viewer = None
+    try:
+        from groundstation.flight.viewer import Viewer
+
+        viewer = Viewer(rrd_path=args.rrd or None, spawn=args.view)
+        return _run(args, cfg, viewer)
+    finally:
+        with signals_deferred():
+            if viewer is None and args.rrd:  # the signal came while rerun imported: still a readable, empty .rrd
+                from groundstation.flight.viewer import Viewer
+
+                viewer = Viewer(rrd_path=args.rrd)
+            if viewer is not None:
+                viewer.close()
+
+
+def _run(args: argparse.Namespace, cfg: Config, viewer: Viewer | None) -> int:
     # torch is imported only by the node that needs it
     from groundstation.flight.planner import Planner
     from groundstation.models.checkpoints import CheckpointError
 
-    cfg = config_from_args(args)
     drone_id = args.drone or cfg.transport.drone_id
     route = parse_route(args.route)
     heading = math.radians(args.heading_deg) if args.heading_deg is not None else None
@@ -283,11 +314,6 @@ def run(args: argparse.Namespace) -> int:
             )
         except (CheckpointError, OSError, ValueError) as exc:
             raise UserError(f"cannot load the planner's weights: {exc}") from None
-        viewer = None
-        if args.rrd or args.view:
-            from groundstation.flight.viewer import Viewer
-
-            viewer = Viewer(rrd_path=args.rrd or None, spawn=args.view)
         node = GroundStation(cfg, model, transport, viewer)
         if route:
             node.policies[drone_id].route = route
@@ -304,7 +330,5 @@ def run(args: argparse.Namespace) -> int:
             pass
         finally:
             stop.set()
-            if viewer is not None:
-                viewer.close()
         log.info("counters: %s", dict(node.counters))
     return 0
