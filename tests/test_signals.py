@@ -339,3 +339,55 @@ def test_groundstation_planning(tmp_path: Path, sig: signal.Signals) -> None:
     check_clean(s, sig, by_signal=False)
     assert "counters:" in s.log
     check_rrd(rrd)
+
+
+def check_dataset(root: Path) -> dict[str, object]:
+    """Every shard the manifest lists exists and reads; nothing half-written is left."""
+    from groundstation.datagen.dataset import read_manifest, read_shard
+
+    manifest = read_manifest(root)
+    for entry in manifest["shards"]:
+        assert read_shard(root / entry["name"])["grids"].shape[0] == entry["n"]
+    assert not [p.name for p in root.iterdir() if ".tmp" in p.name], list(root.iterdir())
+    return manifest
+
+
+def test_datagen_keeps_a_resumable_dataset(tmp_path: Path, sig: signal.Signals) -> None:
+    root = tmp_path / "data"
+    argv = ["datagen", "--out", str(root), "--scenes", "48", "--shard-size", "4", "--workers", "2"]
+    argv += ["--sensor", "visibility", "--labeller", "geodesic", "--no-progress"]
+    run = start(tmp_path, argv)
+    wait_for(run, lambda: len(list(root.glob("shard-*.npz"))) >= 3)
+    s = interrupt(run, sig)
+    assert len(s.descendants) >= 2  # the worker processes
+    check_clean(s, sig, by_signal=True)
+    manifest = check_dataset(root)
+    assert 3 <= len(manifest["shards"]) < 12 and not manifest["complete"], manifest["shards"]
+    done = subprocess.run([sys.executable, "-m", "common.cli", *argv], capture_output=True, text=True, env=_env())
+    assert done.returncode == 0, done.stderr[-2000:]
+    manifest = check_dataset(root)
+    assert manifest["complete"] and len(manifest["shards"]) == 12
+
+
+def test_train_saves_a_checkpoint_of_every_step_done(tmp_path: Path, sig: signal.Signals) -> None:
+    """last.pt is otherwise written once a minute and at epoch ends: the steps since would be lost."""
+    sys.path.insert(0, str(ROOT / "tests" / "groundstation"))
+    import nets_fixtures
+
+    from groundstation.models import checkpoints
+
+    data = nets_fixtures.write_dataset(tmp_path / "data", n_train=16, n_val=2, n_test=2)
+    out = tmp_path / "run"
+    argv = ["train", "tpnet", "--data", str(data), "--out", str(out), "--no-progress"]
+    for option in ("epochs=1000", "batch_size=2", "k=2", "widths=[4, 8, 16]", "checkpoint_every_s=3600"):
+        argv += ["--set", f"train.{option}"]
+    run = start(tmp_path, argv)
+    wait_for(run, lambda: (out / "metrics.jsonl").exists(), timeout_s=120)  # an epoch done: it is training
+    time.sleep(0.5)  # into the next epoch
+    s = interrupt(run, sig)
+    check_clean(s, sig, by_signal=True)
+    said = re.search(r"interrupted at step (\d+)", s.log)
+    assert said, s.log[-2000:]
+    last = checkpoints.load(out / "last.pt", "tpnet")
+    assert last["step"] == int(said.group(1)) > 0, last["step"]  # the step the signal came at
+    assert not list(out.glob("*.tmp"))

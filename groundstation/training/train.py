@@ -33,7 +33,7 @@ from torch import nn
 from torch.nn import functional as F
 from tqdm import tqdm
 
-from common.cli import UserError, add_config_arguments, config_from_args
+from common.cli import UserError, add_config_arguments, config_from_args, signals_deferred
 from common.config import TRAIN_DEVICES, TrainConfig
 from common.messages import GridChannel
 from groundstation.flight.planner import tsnet_input
@@ -712,9 +712,10 @@ def _train_epoch(
             raise RuntimeError(f"{r.kind}: loss is {float(loss)} at step {pr.step}; lower train.lr")
         r.optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        r.optimizer.step()
-        pr.step += 1
-        pr.batch_in_epoch = b_i + 1
+        with signals_deferred():  # the weights, the optimizer's state and the step count change together
+            r.optimizer.step()
+            pr.step += 1
+            pr.batch_in_epoch = b_i + 1
         n_done += 1
         for k_, v in {"loss": loss.item(), **part_values}.items():
             sums[k_] = sums.get(k_, 0.0) + v
@@ -782,9 +783,16 @@ def train(
     """Train `kind` ('tpnet' | 'tsnet') into cfg.out; returns the last validation metrics."""
     r = _start_run(kind, cfg, train_set, val_set, grid, resume)
     over = False
-    while r.progress.epoch < cfg.epochs and not over:
-        sums, n_done, wins, over = _train_epoch(r, progress, on_step)
-        _end_epoch(r, sums, n_done, wins)
+    try:
+        while r.progress.epoch < cfg.epochs and not over:
+            sums, n_done, wins, over = _train_epoch(r, progress, on_step)
+            _end_epoch(r, sums, n_done, wins)
+    except KeyboardInterrupt:  # Ctrl-C or SIGTERM: keep every step done so far; --resume goes on from it
+        if r.d.main:
+            with signals_deferred():
+                r.save_last()
+            log.warning("interrupted at step %d: %s holds it (--resume continues)", r.progress.step, r.last_path)
+        raise
     return r.metrics
 
 
