@@ -8,6 +8,7 @@ it (Linux PR_SET_PDEATHSIG), so no child outlives a killed parent.
 
 from __future__ import annotations
 
+import concurrent.futures
 import ctypes
 import os
 import signal
@@ -79,3 +80,24 @@ def stop_nodes(children: list[Child], grace_s: float = 5.0) -> None:
         except subprocess.TimeoutExpired:
             c.proc.kill()
             c.proc.wait()
+
+
+def pool_worker_ignores_ctrl_c() -> None:
+    """Initializer of a process pool's workers. Ctrl-C goes to the terminal's whole process group, the workers too:
+    only the parent handles it (stop_pool, then its own outputs), instead of every worker printing a traceback.
+    SIGTERM, the parent's `Terminated` in a forked worker, is back to its default: stop_pool ends them with it."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+def stop_pool(pool: concurrent.futures.ProcessPoolExecutor) -> None:
+    """Stop a process pool now, after Ctrl-C or SIGTERM: queued work is cancelled and the workers are terminated
+    by their PIDs, instead of waiting for the tasks in progress (an OMPL plan, a datagen shard: seconds) when a
+    stopped command has 2 s. The worker list is the executor's own (Python 3.11 has no public way to end them)."""
+    workers = list(getattr(pool, "_processes", {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for worker in workers:
+        if worker.is_alive():
+            worker.terminate()
+    for worker in workers:
+        worker.join(timeout=2.0)

@@ -362,7 +362,9 @@ def test_datagen_keeps_a_resumable_dataset(tmp_path: Path, sig: signal.Signals) 
     assert len(s.descendants) >= 2  # the worker processes
     check_clean(s, sig, by_signal=True)
     manifest = check_dataset(root)
-    assert 3 <= len(manifest["shards"]) < 12 and not manifest["complete"], manifest["shards"]
+    on_disk = sorted(p.name for p in root.glob("shard-*.npz"))
+    assert on_disk == [e["name"] for e in manifest["shards"]]  # a shard is on disk once the manifest lists it
+    assert 2 <= len(on_disk) < 12 and not manifest["complete"], on_disk
     done = subprocess.run([sys.executable, "-m", "common.cli", *argv], capture_output=True, text=True, env=_env())
     assert done.returncode == 0, done.stderr[-2000:]
     manifest = check_dataset(root)
@@ -391,3 +393,69 @@ def test_train_saves_a_checkpoint_of_every_step_done(tmp_path: Path, sig: signal
     last = checkpoints.load(out / "last.pt", "tpnet")
     assert last["step"] == int(said.group(1)) > 0, last["step"]  # the step the signal came at
     assert not list(out.glob("*.tmp"))
+
+
+@pytest.mark.slow  # scenes are made and the networks loaded before the OMPL workers start (~25 s here)
+def test_bench_planners_stops_its_ompl_workers(tmp_path: Path, sig: signal.Signals) -> None:
+    out = tmp_path / "bench"
+    run = start(tmp_path, ["bench", "planners", "--quick", "--out", str(out), "--no-progress"])
+    wait_for(run, lambda: len(psutil.Process(run.proc.pid).children(recursive=True)) >= 2, timeout_s=180)
+    s = interrupt(run, sig)  # while the workers plan (the quick run's plans take ~1 s)
+    assert s.descendants
+    check_clean(s, sig, by_signal=True)
+    assert not out.exists() or {p.name for p in out.iterdir()} == {"bench.json", "bench.md", "scaling.png"}
+
+
+def test_eval_writes_its_report_whole_or_not_at_all(tmp_path: Path, sig: signal.Signals) -> None:
+    sys.path.insert(0, str(ROOT / "tests" / "groundstation"))
+    import nets_fixtures
+
+    data = nets_fixtures.write_dataset(tmp_path / "data", n_train=2, n_val=2, n_test=8)
+    out = tmp_path / "eval"
+    run = start(tmp_path, ["eval", "--data", str(data), "--real-scenes", "2", "--out", str(out)])
+    time.sleep(6.0)  # the networks loaded, scenes being evaluated
+    s = interrupt(run, sig)
+    check_clean(s, sig, by_signal=s.rc != 0)  # it may have finished first (0) on a fast machine
+    if (out / "eval.json").exists():
+        json.loads((out / "eval.json").read_text())
+        assert (out / "eval.md").is_file()
+
+
+def test_export_leaves_the_cache_whole(tmp_path: Path, sig: signal.Signals) -> None:
+    import shutil
+
+    weights = tmp_path / "weights"
+    weights.mkdir()
+    for name in ("tpnet.pt", "tsnet.pt"):
+        shutil.copy(ROOT / "groundstation" / "weights" / name, weights / name)
+    run = start(tmp_path, ["export", "--weights", str(weights)])
+    cache = weights / ".export-cache"
+    wait_for(run, lambda: cache.is_dir() and any(cache.iterdir()), timeout_s=120)  # exporting
+    s = interrupt(run, sig)
+    check_clean(s, sig, by_signal=True)
+    for entry in cache.iterdir():  # no temporary folder left; every entry complete
+        assert not entry.name.startswith("."), entry
+        assert {p.suffix for p in entry.iterdir()} == {".json", ".onnx", ".xml", ".bin"}, list(entry.iterdir())
+
+
+def test_propose_writes_its_output_whole_or_not_at_all(tmp_path: Path, sig: signal.Signals) -> None:
+    out = tmp_path / "proposals.npz"
+    example = ROOT / "groundstation" / "examples" / "x_junction.npz"
+    run = start(tmp_path, ["propose", str(example), "--out", str(out)])
+    time.sleep(3.0)  # torch and the weights loading
+    if run.proc.poll() is not None:
+        pytest.skip("propose finished before the signal (nothing to interrupt on this machine)")
+    s = interrupt(run, sig)
+    check_clean(s, sig, by_signal=s.rc != 0)
+    if out.exists():
+        assert np.load(out)["waypoints"].ndim >= 3
+    assert [p.name for p in tmp_path.iterdir() if p.suffix == ".npz"] in ([], ["proposals.npz"])
+
+
+def test_preflight_waiting_for_its_flight_controller(tmp_path: Path, sig: signal.Signals) -> None:
+    argv = ["preflight", "--depth", "sim", "--url", f"udpin://127.0.0.1:{_udp_port()}", "--vio", "none"]
+    run = start(tmp_path, [*argv, *_loopback(free_port(), True)])
+    wait_for(run, logged(run, "MAVSDK version"))
+    time.sleep(0.5)
+    s = interrupt(run, sig)
+    check_clean(s, sig, by_signal=True)

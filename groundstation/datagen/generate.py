@@ -30,7 +30,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from common.cli import signals_deferred
 from common.config import DatagenConfig, MapConfig
+from common.processes import pool_worker_ignores_ctrl_c, stop_pool
 from groundstation.datagen import dataset as ds
 from groundstation.datagen import goals as goals_mod
 from groundstation.datagen import labellers as lab
@@ -258,11 +260,14 @@ def _run_local(jobs: list[ShardJob], cfg: DatagenJobConfig, workers: int) -> Ite
         for job in jobs:
             yield job, make_shard(job, cfg)
         return
-    with concurrent.futures.ProcessPoolExecutor(max_workers=workers) as pool:
+    with concurrent.futures.ProcessPoolExecutor(max_workers=workers, initializer=pool_worker_ignores_ctrl_c) as pool:
         futures = {pool.submit(make_shard, job, cfg): job for job in jobs}
         try:
             for fut in concurrent.futures.as_completed(futures):
                 yield futures[fut], fut.result()
+        except (KeyboardInterrupt, GeneratorExit):  # Ctrl-C / SIGTERM, here or in the consumer: the workers go
+            stop_pool(pool)  # now, their shards unwritten (a resumed run makes them)
+            raise
         finally:
             for fut in futures:
                 fut.cancel()
@@ -331,12 +336,13 @@ def generate(
     try:
         runner = _run_dask(todo, cfg, scheduler, scheduler_timeout_s) if scheduler else _run_local(todo, cfg, workers)
         for job, (arrays, stats) in runner:
-            name = ds.write_shard(root, job.index, arrays).name
-            ds.add_shard(manifest, name, job.split, arrays, stats["seconds"])
-            manifest["generation_seconds"] = round(manifest["generation_seconds"] + stats["seconds"], 3)
-            manifest["dropped_goals"] = manifest.get("dropped_goals", 0) + int(stats["dropped_goals"])
-            manifest["label_seconds"] = round(manifest.get("label_seconds", 0.0) + stats["label_seconds"], 3)
-            ds.write_manifest(root, manifest)
+            with signals_deferred():  # a shard and its manifest entry are written together
+                name = ds.write_shard(root, job.index, arrays).name
+                ds.add_shard(manifest, name, job.split, arrays, stats["seconds"])
+                manifest["generation_seconds"] = round(manifest["generation_seconds"] + stats["seconds"], 3)
+                manifest["dropped_goals"] = manifest.get("dropped_goals", 0) + int(stats["dropped_goals"])
+                manifest["label_seconds"] = round(manifest.get("label_seconds", 0.0) + stats["label_seconds"], 3)
+                ds.write_manifest(root, manifest)
             bar.update(job.n)
             if on_shard:
                 on_shard(job, stats)

@@ -23,6 +23,8 @@ from ompl import base as ob
 from ompl import geometric as og
 from ompl import util as ou
 
+from common.processes import pool_worker_ignores_ctrl_c
+
 PLANNERS = {"rrtstar": og.RRTstar, "informed": og.InformedRRTstar, "bitstar": og.BITstar}
 SEGMENT_STEP = 0.25  # cells; keep equal to groundstation.datagen.labellers.SEGMENT_STEP
 
@@ -142,7 +144,7 @@ class PlannerPool:
     def __init__(self, workers: int = 2) -> None:
         if workers < 1:
             raise PlannerError(f"workers: must be >= 1, got {workers}")
-        self._pool = concurrent.futures.ProcessPoolExecutor(max_workers=workers)
+        self._pool = concurrent.futures.ProcessPoolExecutor(max_workers=workers, initializer=pool_worker_ignores_ctrl_c)
 
     def map(self, requests: Iterable[PlanRequest]) -> list[NDArray[np.float64] | None]:
         return list(self._pool.map(_run, requests))

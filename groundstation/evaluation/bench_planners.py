@@ -44,6 +44,7 @@ from scipy import ndimage
 
 from common.grid_geometry import collides
 from common.messages import GridChannel
+from common.processes import pool_worker_ignores_ctrl_c, stop_pool
 from groundstation.datagen import goals as goals_mod
 from groundstation.datagen import ompl_planners
 from groundstation.flight import geodesic as geo
@@ -517,16 +518,22 @@ def _run_ompl(
         f"OMPL: {len(tpl_reqs)} T-PL + {len(prop_reqs)} in-proposal plans, then {len(pl_reqs)} PL plans "
         f"(about {pl_wall / 60:.1f} min on {opts.workers} workers)"
     )
-    with concurrent.futures.ProcessPoolExecutor(max_workers=opts.workers) as pool:
+    with concurrent.futures.ProcessPoolExecutor(
+        max_workers=opts.workers, initializer=pool_worker_ignores_ctrl_c
+    ) as pool:
         bar = tqdm(total=len(tpl_reqs) + len(prop_reqs) + len(pl_reqs), desc="OMPL", disable=not show_progress)
 
         def tick(_: int) -> None:
             bar.update(1)
 
-        # one batch at a time, so that short T-PL plans never share the cores with PL runs
-        tpl_out = run_plans(pool, tpl_reqs, tick)
-        prop_out = run_plans(pool, prop_reqs, tick)
-        pl_out = run_plans(pool, pl_reqs, tick)
+        try:
+            # one batch at a time, so that short T-PL plans never share the cores with PL runs
+            tpl_out = run_plans(pool, tpl_reqs, tick)
+            prop_out = run_plans(pool, prop_reqs, tick)
+            pl_out = run_plans(pool, pl_reqs, tick)
+        except KeyboardInterrupt:  # Ctrl-C or SIGTERM: the workers go now, not after their plans
+            stop_pool(pool)
+            raise
         bar.close()
 
     tpl: dict[str, list[list[tuple[FloatArray | None, float]]]] = {m: [] for m in OMPL_METHODS}

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from common.cli import signals_deferred
 from groundstation.evaluation.bench_planners import LABELS, OMPL_METHODS, SOURCES, TIME_METHODS
 from groundstation.evaluation.evaluate import COVERAGE_M
 
@@ -379,11 +380,11 @@ def write_outputs(result: dict[str, Any], out: Path, ablations: Path | None) -> 
     out.mkdir(parents=True, exist_ok=True)
     summary = summarise(result)
     paths = {"json": out / "bench.json", "markdown": out / "bench.md", "plot": out / "scaling.png"}
-    paths["json"].write_text(
-        json.dumps(_finite({"summary": summary, "result": result}), indent=1, default=_json_default, allow_nan=False)
-    )
-    paths["markdown"].write_text(markdown(result, summary, ablations))
-    plot_scaling(result, summary, paths["plot"])
+    figures = _finite({"summary": summary, "result": result})
+    with signals_deferred():  # written whole: a signal now takes effect once they are
+        paths["json"].write_text(json.dumps(figures, indent=1, default=_json_default, allow_nan=False))
+        paths["markdown"].write_text(markdown(result, summary, ablations))
+        plot_scaling(result, summary, paths["plot"])
     return paths
 
 

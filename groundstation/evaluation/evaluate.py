@@ -29,7 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
 
-from common.cli import UserError, add_config_arguments, config_from_args
+from common.cli import UserError, add_config_arguments, config_from_args, signals_deferred
 from common.config import WAYPOINT_MODES
 from common.grid_geometry import collides
 
@@ -324,7 +324,8 @@ def run(args: argparse.Namespace) -> int:
     for key, data, _ in sets:
         md += [f"### {data.name} ({len(data.grids)} scenes)", "", markdown_table(results[key])]
     md += ["Targets (first column):", "", *_target_lines(results), ""]
-    (out / "eval.md").write_text("\n".join(md))
-    (out / "eval.json").write_text(json.dumps(results, indent=1))
+    with signals_deferred():  # written whole: a signal now takes effect once they are
+        (out / "eval.md").write_text("\n".join(md))
+        (out / "eval.json").write_text(json.dumps(results, indent=1))
     print("\n".join(md))
     return 0
