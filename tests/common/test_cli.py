@@ -1,5 +1,6 @@
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -48,3 +49,51 @@ def test_parse_route():
     with pytest.raises(UserError, match="route choices"):
         parse_route("left,up")
     assert parse_route("") == [] and parse_route(None) == []
+
+
+def test_python_m_common_cli_prints_user_errors_as_one_line(tmp_path):
+    """`python -m common.cli` (how nodes start their children) ran cli.py twice, as __main__ and as common.cli:
+    the commands raised common.cli.UserError, main caught __main__.UserError, and a bad input was a traceback."""
+    import os
+
+    root = str(Path(__file__).resolve().parents[2])
+    done = subprocess.run(
+        [sys.executable, "-m", "common.cli", "replay", str(tmp_path / "missing.db3"), "--no-send"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=dict(os.environ, PYTHONPATH=os.pathsep.join([root, os.environ.get("PYTHONPATH", "")])),
+    )
+    assert done.returncode == 2 and "Traceback" not in done.stderr, done.stderr
+    want = f"forkpath replay: error: recording not found: {tmp_path / 'missing.db3'}"
+    assert done.stderr.strip().splitlines()[-1] == want
+
+
+def test_signals_deferred_holds_a_signal_until_the_block_is_done():
+    import os
+    import signal
+
+    from common.cli import signals_deferred
+
+    steps = []
+    with pytest.raises(KeyboardInterrupt):
+        with signals_deferred():
+            os.kill(os.getpid(), signal.SIGINT)
+            steps.append("the block went on")  # a KeyboardInterrupt here would have cut the output short
+        steps.append("never: the signal takes effect as the block ends")
+    assert steps == ["the block went on"]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is back
+
+
+def test_an_interrupt_behind_another_error_is_still_the_interrupt():
+    """A signal inside an import comes out as ImportError("initialization failed") caused by KeyboardInterrupt."""
+    from common.cli import Terminated, _interrupt_behind
+
+    try:
+        try:
+            raise Terminated
+        except Terminated as inner:
+            raise ImportError("initialization failed") from inner
+    except ImportError as exc:
+        assert isinstance(_interrupt_behind(exc), Terminated)
+    assert _interrupt_behind(ValueError("a real error")) is None
