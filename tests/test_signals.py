@@ -352,6 +352,7 @@ def check_dataset(root: Path) -> dict[str, object]:
     return manifest
 
 
+@pytest.mark.slow  # generating, then resuming (~20 s on a loaded machine)
 def test_datagen_keeps_a_resumable_dataset(tmp_path: Path, sig: signal.Signals) -> None:
     root = tmp_path / "data"
     argv = ["datagen", "--out", str(root), "--scenes", "48", "--shard-size", "4", "--workers", "2"]
@@ -371,6 +372,7 @@ def test_datagen_keeps_a_resumable_dataset(tmp_path: Path, sig: signal.Signals) 
     assert manifest["complete"] and len(manifest["shards"]) == 12
 
 
+@pytest.mark.slow  # torch, then an epoch before the signal (~25 s on a loaded machine)
 def test_train_saves_a_checkpoint_of_every_step_done(tmp_path: Path, sig: signal.Signals) -> None:
     """last.pt is otherwise written once a minute and at epoch ends: the steps since would be lost."""
     sys.path.insert(0, str(ROOT / "tests" / "groundstation"))
