@@ -22,6 +22,7 @@ from __future__ import annotations
 import atexit
 import math
 import queue
+import re
 import sqlite3
 import tempfile
 import threading
@@ -249,6 +250,8 @@ _SQLITE_MAGIC = b"SQLite format 3\x00"
 # Message rows are numbered 1, 2, ... in the order they were written; after this many unreadable ids in a row
 # the rest of the file is taken as lost (a frame is three rows, a lost page a few frames).
 _SALVAGE_MISSES = 256
+_SQL_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
+_SQL_CREATE = re.compile(r"CREATE (TABLE|INDEX|UNIQUE INDEX) ", re.IGNORECASE)
 
 
 def _is_sqlite(p: Path) -> bool:
@@ -264,25 +267,32 @@ def salvage_db3(src: Path, dst: Path) -> int:
     on: the copy is taken of the whole pages only, with the header's count set to them. Then every table
     but `messages` is copied whole and messages are read one id at a time, keeping each readable row (a row
     whose page or blob was cut off is skipped). The source is only read."""
-    data = src.read_bytes()
-    if len(data) < 100 or not data.startswith(_SQLITE_MAGIC):
+    with src.open("rb") as fh:
+        header = fh.read(100)
+    if len(header) < 100 or not header.startswith(_SQLITE_MAGIC):
         raise RecordingError(f"{src}: not a SQLite recording")
-    page = int.from_bytes(data[16:18], "big")
+    page = int.from_bytes(header[16:18], "big")
     page = 65536 if page == 1 else page
-    n_pages = len(data) // page
+    n_pages = src.stat().st_size // page
     if n_pages < 1:
         raise RecordingError(f"{src}: not even one whole SQLite page")
-    whole = bytearray(data[: n_pages * page])
-    whole[28:32] = n_pages.to_bytes(4, "big")  # the in-header database size
     cut = dst.with_name(dst.name + ".pages")
-    cut.write_bytes(whole)
+    with src.open("rb") as fh, cut.open("wb") as out_fh:  # copied in chunks: a recording may be larger than memory
+        left = n_pages * page
+        while left > 0 and (chunk := fh.read(min(left, 1 << 20))):
+            out_fh.write(chunk)
+            left -= len(chunk)
+        out_fh.seek(28)
+        out_fh.write(n_pages.to_bytes(4, "big"))  # the in-header database size
     kept = 0
     try:
         con = sqlite3.connect(f"file:{cut}?mode=ro", uri=True)
         out = sqlite3.connect(dst)
         try:
             tables = con.execute("SELECT name, sql FROM sqlite_master WHERE sql IS NOT NULL").fetchall()
-            for _name, sql in tables:
+            for name, sql in tables:  # the schema is the damaged file's text: run only plain CREATE statements
+                if not (_SQL_NAME.fullmatch(name) and _SQL_CREATE.match(sql) and ";" not in sql):
+                    raise RecordingError(f"{src}: unexpected schema entry {name!r}")
                 out.execute(sql)
             for name, _sql in tables:
                 if name in ("messages", "timestamp_idx") or name.startswith("sqlite_"):

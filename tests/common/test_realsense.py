@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from common.config import CameraConfig
 from common.realsense import (
@@ -19,6 +21,7 @@ from common.realsense import (
     RecordingError,
     connected_serials,
     make_filters,
+    salvage_db3,
     write_recording,
 )
 
@@ -160,6 +163,41 @@ class TestBadFiles:
         cut.write_bytes(path.read_bytes()[:5000])  # the schema and the topics, no frame
         with pytest.raises(RecordingError, match="head.db3"):
             Playback(cut)
+
+    def test_salvage_runs_no_sql_of_the_damaged_file_but_plain_creates(self, tmp_path: Path) -> None:
+        """A hostile .db3 whose schema text would make the salvaging copy ATTACH (create) a file elsewhere."""
+        import sqlite3
+
+        path = tmp_path / "hostile.db3"
+        con = sqlite3.connect(path)
+        con.execute("CREATE TABLE messages(id INTEGER PRIMARY KEY, topic_id INTEGER, timestamp INTEGER, data BLOB)")
+        con.execute("PRAGMA writable_schema=ON")
+        victim = tmp_path / "victim.db"
+        con.execute("INSERT INTO sqlite_master VALUES ('table', 'x', 'x', 0, ?)", (f"ATTACH DATABASE '{victim}' AS v",))
+        con.commit()
+        con.close()
+        with pytest.raises(RecordingError):
+            salvage_db3(path, tmp_path / "copy.db3")
+        assert not victim.exists()
+
+    @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+    @given(cut=st.floats(0.0, 1.0), flips=st.lists(st.tuples(st.floats(0.0, 1.0), st.integers(0, 255)), max_size=8))
+    def test_salvage_of_any_damage_gives_frames_or_one_recording_error(
+        self, recording: tuple[Path, list], tmp_path: Path, cut: float, flips: list[tuple[float, int]]
+    ) -> None:
+        path, _ = recording
+        data = bytearray(path.read_bytes()[: int(path.stat().st_size * cut)])
+        for where, value in flips:
+            if data:
+                data[min(int(where * len(data)), len(data) - 1)] = value
+        damaged, copy = tmp_path / "damaged.db3", tmp_path / "copy.db3"
+        damaged.write_bytes(bytes(data))
+        copy.unlink(missing_ok=True)
+        try:
+            kept = salvage_db3(damaged, copy)
+        except RecordingError:
+            return
+        assert kept >= 0 and copy.is_file()
 
     def test_a_playback_left_mid_recording_does_not_abort_the_interpreter(
         self, recording: tuple[Path, list], tmp_path: Path
