@@ -499,6 +499,29 @@ def test_a_recording_with_nothing_usable_left_exits_2_with_the_reason(
     assert "nothing readable" in err[0] or "no whole frame" in err[0], err
 
 
+@pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
+def test_a_cut_ros2_bag_exits_2_with_the_readers_reason(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], storage: str
+) -> None:
+    """Not salvaged (yet): rosbags cannot open a ROS 2 bag whose storage file is cut short; one line says why."""
+    intr = wall_intrinsics(424, 240)
+    fr = wall_frames(intr, 30, 20)
+    (tmp_path / "bags").mkdir()
+    bag = write_bag(
+        tmp_path / "bags" / storage, fr, intr, enu_odometry(pose_stamps(fr[0][0], fr[-1][0], 100, 0), fr[0][0])
+    )
+    storage_file = next(p for p in bag.iterdir() if p.suffix in (".db3", ".mcap"))
+    storage_file.write_bytes(storage_file.read_bytes()[: storage_file.stat().st_size * 3 // 5])
+    rc = main(["replay", str(bag), "--out", str(tmp_path / "o"), "--no-send"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert (
+        rc == 2
+        and len(err) == 1
+        and err[0].startswith("forkpath replay: error:")
+        and "not a readable ROS bag" in err[0]
+    )
+
+
 @pytest.mark.parametrize("case", ["rgb8", "covered", "info_elsewhere"])
 def test_every_zero_frame_outcome_exits_non_zero_with_its_reason(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], case: str
