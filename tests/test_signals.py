@@ -292,6 +292,20 @@ def test_replay_writes_what_was_mapped(tmp_path: Path, sig: signal.Signals, wall
     assert np.load(out / "mosaic.npz")["occupied"].any() and (out / "mosaic.png").stat().st_size > 1000
 
 
+def test_replay_a_second_signal_does_not_cut_the_outputs_short(tmp_path: Path, wall_log: Path) -> None:
+    """An impatient user: SIGTERM, then Ctrl-C at once while the mosaic and summary are being written."""
+    out = tmp_path / "out"
+    run = start(tmp_path, ["replay", str(wall_log), "--out", str(out), "--no-send", "--every", "5"])
+    wait_for(run, lambda: (out / "maps" / "000005.npz").exists())
+    run.proc.send_signal(signal.SIGTERM)
+    time.sleep(0.05)
+    s = interrupt(run, signal.SIGINT)
+    assert s.rc in (130, 143) and "Traceback" not in s.log, s.log[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["interrupted"] and summary["counters"]["frames_mapped"] >= 5
+    assert np.load(out / "mosaic.npz")["occupied"].any()
+
+
 @pytest.mark.slow  # the ground station child loads torch and its weights (~20 s here)
 def test_replay_local_stops_its_ground_station(tmp_path: Path, wall_log: Path) -> None:
     out = tmp_path / "out"
@@ -461,3 +475,23 @@ def test_preflight_waiting_for_its_flight_controller(tmp_path: Path, sig: signal
     time.sleep(0.5)
     s = interrupt(run, sig)
     check_clean(s, sig, by_signal=True)
+
+
+@pytest.mark.slow  # four nodes start, the ground station's networks load (~20 s here)
+def test_demo_on_ctrl_c(tmp_path: Path) -> None:
+    """tests/sim/test_demo.py sends SIGTERM; this is Ctrl-C, to the demo's group (its nodes have sessions of
+    their own: the demo stops them in order)."""
+    from sim.world import save_world
+    from sim.world_gen import generate_world
+
+    world = generate_world("corridor_L", seed=4, route=["left"], width_range_m=(1.8, 2.0), segment_range_m=(5.0, 5.5))
+    save_world(world, tmp_path / "world.yaml")
+    out = tmp_path / "out"
+    run = start(tmp_path, ["demo", "--world", str(tmp_path / "world.yaml"), "--route", "left", "--out", str(out)])
+    wait_for(run, lambda: len(re.findall(r"started \w+ \(pid \d+\)", run.text())) >= 4, timeout_s=180)
+    time.sleep(3.0)  # the nodes are up and talking
+    s = interrupt(run, signal.SIGINT)
+    assert len(s.descendants) >= 4
+    check_clean(s, signal.SIGINT, by_signal=True, stop_s=10.0)  # the demo stops 4 nodes, 5 s grace each at most
+    report = json.loads((out / "report.json").read_text())
+    assert report["failure"] == "interrupted" and not report["mission_completed"]
