@@ -36,6 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common.config import CameraConfig
+from common.db3 import Db3Error, is_sqlite, salvage_db3
 
 RECORDING_SUFFIXES = (".db3", ".bag")
 FILTER_NAMES = ("decimation", "threshold", "spatial", "temporal", "hole_filling")
@@ -236,82 +237,13 @@ def _db3_frame_count(p: Path) -> int:
         finally:
             con.close()
     except sqlite3.DatabaseError as exc:
-        if _is_sqlite(p):
+        if is_sqlite(p):
             raise _DamagedDb3(f"{p}: damaged recording (SQLite: {exc})") from None
         raise RecordingError(f"{p}: not a readable .db3 recording ({exc})") from None
     depth_rows = [n for name, n in rows if "Depth" in name]
     if not depth_rows:
         raise RecordingError(f"{p}: no depth stream in this recording")
     return int(depth_rows[0])
-
-
-_SQLITE_MAGIC = b"SQLite format 3\x00"
-# Message rows are numbered 1, 2, ... in the order they were written; after this many unreadable ids in a row
-# the rest of the file is taken as lost (a frame is three rows, a lost page a few frames).
-_SALVAGE_MISSES = 256
-
-
-def _is_sqlite(p: Path) -> bool:
-    with p.open("rb") as fh:
-        return fh.read(16) == _SQLITE_MAGIC
-
-
-def salvage_db3(src: Path, dst: Path) -> int:
-    """Copy the readable rows of a damaged RealSense .db3 (cut at any byte: a copy or a recorder that stopped
-    short) into a new file `dst`; returns the message rows kept.
-
-    SQLite trusts the page count in its header, so a file cut short reads as malformed from the first page
-    on: the copy is taken of the whole pages only, with the header's count set to them. Then every table
-    but `messages` is copied whole and messages are read one id at a time, keeping each readable row (a row
-    whose page or blob was cut off is skipped). The source is only read."""
-    data = src.read_bytes()
-    if len(data) < 100 or not data.startswith(_SQLITE_MAGIC):
-        raise RecordingError(f"{src}: not a SQLite recording")
-    page = int.from_bytes(data[16:18], "big")
-    page = 65536 if page == 1 else page
-    n_pages = len(data) // page
-    if n_pages < 1:
-        raise RecordingError(f"{src}: not even one whole SQLite page")
-    whole = bytearray(data[: n_pages * page])
-    whole[28:32] = n_pages.to_bytes(4, "big")  # the in-header database size
-    cut = dst.with_name(dst.name + ".pages")
-    cut.write_bytes(whole)
-    kept = 0
-    try:
-        con = sqlite3.connect(f"file:{cut}?mode=ro", uri=True)
-        out = sqlite3.connect(dst)
-        try:
-            tables = con.execute("SELECT name, sql FROM sqlite_master WHERE sql IS NOT NULL").fetchall()
-            for _name, sql in tables:
-                out.execute(sql)
-            for name, _sql in tables:
-                if name in ("messages", "timestamp_idx") or name.startswith("sqlite_"):
-                    continue
-                rows = con.execute(f'SELECT * FROM "{name}"').fetchall()  # table names from the schema
-                if rows:
-                    out.executemany(f'INSERT INTO "{name}" VALUES ({",".join("?" * len(rows[0]))})', rows)
-            misses, row_id = 0, 1
-            while misses < _SALVAGE_MISSES:
-                try:
-                    row = con.execute("SELECT * FROM messages WHERE id = ?", (row_id,)).fetchone()
-                except sqlite3.DatabaseError:
-                    row = None
-                if row is None:
-                    misses += 1
-                else:
-                    misses = 0
-                    kept += 1
-                    out.execute(f"INSERT INTO messages VALUES ({','.join('?' * len(row))})", row)
-                row_id += 1
-            out.commit()
-        finally:
-            out.close()
-            con.close()
-    except sqlite3.DatabaseError as exc:
-        raise RecordingError(f"{src}: nothing readable in this recording ({exc})") from None
-    finally:
-        cut.unlink(missing_ok=True)
-    return kept
 
 
 class Playback:
@@ -369,7 +301,7 @@ class Playback:
         try:
             salvage_db3(self.path, copy)
             self.frames_expected = _db3_frame_count(copy)
-        except RecordingError as exc:
+        except (RecordingError, Db3Error) as exc:
             self._salvage_dir.cleanup()
             raise RecordingError(f"{why}; {exc}") from None
         if self.frames_expected == 0:
@@ -504,6 +436,7 @@ def _release_playbacks() -> None:
         playback._closing.set()
         if playback._running:  # a generator left suspended: stop its sensor here, it will never resume
             try:
+                playback._playback.pause()  # no more frames or status changes while the sensor stops
                 playback._sensor.stop()
                 playback._sensor.close()
             except RuntimeError:

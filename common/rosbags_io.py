@@ -14,6 +14,9 @@ Reads what realsense-ros and a VIO node record: ROS 2 bags (a folder with metada
   `geometry_msgs/PoseStamped`, `PoseWithCovarianceStamped`, `TransformStamped` or `tf2_msgs/TFMessage`
   (one parent -> child edge), in the bag's own frame (ROS: ENU world, FLU body; see frames.pose_to_ned).
 
+A ROS 2 bag whose `.db3` is cut short or damaged is read from a salvaged copy of its readable part
+(`common.db3`; `damage(path)` says so); a cut `.mcap` or ROS 1 `.bag` is not salvaged.
+
 Bounded: a message larger than `MAX_MESSAGE_BYTES` is skipped before it is decoded, an image's
 width x height x step is checked against its data length and `MAX_IMAGE_SIDE_PX` before any array is
 built, and a message that does not decode is counted, never raised mid-stream.
@@ -22,6 +25,8 @@ built, and a message that does not decode is counted, never raised mid-stream.
 from __future__ import annotations
 
 import math
+import shutil
+import tempfile
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -87,8 +92,56 @@ def _reader(path: Path) -> Any:
     try:
         reader.open()
     except Exception as exc:  # AnyReaderError, sqlite3 / mcap / struct errors of a corrupt file
-        raise BagError(f"{path}: not a readable ROS bag ({type(exc).__name__}: {exc})") from None
+        why = f"{path}: not a readable ROS bag ({type(exc).__name__}: {exc})"
+        salvaged = _salvaged(p, why)
+        if salvaged is None:
+            raise BagError(why) from None
+        reader = AnyReader([salvaged], default_typestore=store)
+        try:
+            reader.open()
+        except Exception as exc2:
+            raise BagError(f"{why}; its salvaged part neither ({type(exc2).__name__}: {exc2})") from None
     return reader
+
+
+# a damaged ROS 2 bag -> (its salvaged copy, kept for the process's life, and what was lost)
+_SALVAGED: dict[Path, tuple[tempfile.TemporaryDirectory[str], Path, str]] = {}
+
+
+def _salvaged(p: Path, why: str) -> Path | None:
+    """A ROS 2 bag whose SQLite storage is cut short or damaged, salvaged (common.db3) into a temporary copy
+    (never next to the input; made once per bag); None for any other bag (mcap, ROS 1: not salvaged)."""
+    from common.db3 import Db3Error, is_sqlite, salvage_db3
+
+    key = p.resolve()
+    if key in _SALVAGED:
+        return _SALVAGED[key][1]
+    storage = sorted(p.glob("*.db3")) if p.is_dir() else [p] if p.suffix == ".db3" else []
+    if not storage or not all(is_sqlite(f) for f in storage):
+        return None
+    folder = tempfile.TemporaryDirectory(prefix="forkpath-salvage-")
+    copy = Path(folder.name) / p.name
+    try:
+        if p.is_dir():
+            copy.mkdir()
+            shutil.copy(p / "metadata.yaml", copy / "metadata.yaml")
+            for f in storage:
+                salvage_db3(f, copy / f.name)
+        else:
+            copy = copy.with_suffix(".db3")
+            salvage_db3(p, copy)
+    except (Db3Error, OSError):
+        folder.cleanup()
+        return None
+    _SALVAGED[key] = (folder, copy, f"{why}: read from its salvaged part, the rest is lost")
+    return copy
+
+
+def damage(path: str | Path) -> str:
+    """What was lost of a bag that had to be salvaged ("" for a whole one)."""
+    p = bag_path(path)
+    entry = _SALVAGED.get(p.resolve()) if p is not None else None
+    return entry[2] if entry is not None else ""
 
 
 def list_topics(path: str | Path) -> list[TopicInfo]:

@@ -171,6 +171,11 @@ class BagDepthSource(DepthSource):
             stamp_ns, depth, intr = next(self._frames)
         except StopIteration:
             self.finished = True
+            from common.rosbags_io import damage
+
+            if damage(self.path):  # a cut bag, read from its salvaged part: say what was lost
+                self.counters["recording_errors"] += 1
+                self.error = damage(self.path)
             return None
         except self._error_type as exc:  # no camera info, or a file that breaks mid-way
             self.finished = True

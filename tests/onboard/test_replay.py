@@ -499,19 +499,35 @@ def test_a_recording_with_nothing_usable_left_exits_2_with_the_reason(
     assert "nothing readable" in err[0] or "no whole frame" in err[0], err
 
 
-@pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
-def test_a_cut_ros2_bag_exits_2_with_the_readers_reason(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str], storage: str
-) -> None:
-    """Not salvaged (yet): rosbags cannot open a ROS 2 bag whose storage file is cut short; one line says why."""
+def cut_ros2_bag(tmp_path: Path, storage: str, n: int = 30) -> Path:
+    """A ROS 2 bag written by rosbags (depth, camera info, odometry), its storage file cut at 60 %."""
     intr = wall_intrinsics(424, 240)
-    fr = wall_frames(intr, 30, 20)
+    rng = np.random.default_rng(3)
+    fr = [
+        (s, (d.astype(np.int32) + rng.integers(-5, 6, d.shape)).astype(np.uint16)) for s, d in wall_frames(intr, 30, n)
+    ]
+    poses = enu_odometry(pose_stamps(fr[0][0], fr[-1][0], 100, 0), fr[0][0])
     (tmp_path / "bags").mkdir()
-    bag = write_bag(
-        tmp_path / "bags" / storage, fr, intr, enu_odometry(pose_stamps(fr[0][0], fr[-1][0], 100, 0), fr[0][0])
-    )
+    bag = write_bag(tmp_path / "bags" / storage, fr, intr, poses, storage=storage)
     storage_file = next(p for p in bag.iterdir() if p.suffix in (".db3", ".mcap"))
     storage_file.write_bytes(storage_file.read_bytes()[: storage_file.stat().st_size * 3 // 5])
+    return bag
+
+
+def test_a_cut_ros2_bag_replays_its_salvaged_part(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bag = cut_ros2_bag(tmp_path, "sqlite3")
+    before = {p.name: p.read_bytes() for p in bag.iterdir()}
+    rc, s, text = replay_summary(["replay", str(bag), "--out", str(tmp_path / "o"), "--no-send"], capsys)
+    c = s["counters"]
+    assert rc == 0 and s["log_kind"] == "rosbag" and 0 < c["frames_mapped"] < 30 and c["recording_errors"] == 1, c
+    assert any("read from its salvaged part, the rest is lost" in n for n in s["notes"]), s["notes"]
+    assert {p.name: p.read_bytes() for p in bag.iterdir()} == before  # the input is only read
+    check_wall(tmp_path / "o")
+
+
+def test_a_cut_mcap_bag_exits_2_with_the_readers_reason(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Not salvaged: an .mcap cut short has no summary section, which rosbags needs to open it."""
+    bag = cut_ros2_bag(tmp_path, "mcap", n=10)
     rc = main(["replay", str(bag), "--out", str(tmp_path / "o"), "--no-send"])
     err = capsys.readouterr().err.strip().splitlines()
     assert (
