@@ -76,13 +76,17 @@ def test_signals_deferred_holds_a_signal_until_the_block_is_done():
     from common.cli import signals_deferred
 
     steps = []
-    with pytest.raises(KeyboardInterrupt):
-        with signals_deferred():
-            os.kill(os.getpid(), signal.SIGINT)
-            steps.append("the block went on")  # a KeyboardInterrupt here would have cut the output short
-        steps.append("never: the signal takes effect as the block ends")
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)  # an in-process node may have set its own
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            with signals_deferred():
+                os.kill(os.getpid(), signal.SIGINT)
+                steps.append("the block went on")  # a KeyboardInterrupt here would have cut the output short
+            steps.append("never: the signal takes effect as the block ends")
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is back
+    finally:
+        signal.signal(signal.SIGINT, before)
     assert steps == ["the block went on"]
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is back
 
 
 def test_an_interrupt_behind_another_error_is_still_the_interrupt():
