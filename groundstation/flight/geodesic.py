@@ -21,15 +21,17 @@ occupied, 1.5 from unknown).
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy import interpolate, ndimage
-from scipy.sparse import coo_matrix
+from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from common.messages import GridChannel
+from groundstation.flight import kernels
 
 BoolGrid = NDArray[np.bool_]
 FloatArray = NDArray[np.float64]
@@ -88,24 +90,47 @@ def traversable(grid: NDArray[np.uint8], clearance_cells: float = 2.0) -> BoolGr
     return traversable_levels(grid, (clearance_cells,))[0]
 
 
-def traversable_levels(grid: NDArray[np.uint8], clearances_cells: tuple[float, ...]) -> list[BoolGrid]:
-    """`traversable` at several clearances from one unknown and one wall distance transform."""
+def traversable_levels(
+    grid: NDArray[np.uint8], clearances_cells: tuple[float, ...], unknown: BoolGrid | None = None
+) -> list[BoolGrid]:
+    """`traversable` at several clearances from one unknown and one wall distance transform.
+    unknown: the caller's `effective_unknown(grid)`, if it has it."""
     g = check_grid(grid)
-    unknown = effective_unknown(g)
+    unknown = effective_unknown(g) if unknown is None else unknown
     base = open_space(g, unknown)
     if unknown.any():
-        base &= ndimage.distance_transform_edt(~unknown) > UNKNOWN_CLEARANCE_CELLS
+        base &= ~within(unknown, UNKNOWN_CLEARANCE_CELLS)
     wall_dist = (
         ndimage.distance_transform_edt(g[GridChannel.OCCUPIED] == 0) if any(c > 0 for c in clearances_cells) else None
     )
     return [base & (wall_dist > c) if c > 0 and wall_dist is not None else base.copy() for c in clearances_cells]
 
 
+def within(mask: BoolGrid, radius_cells: float) -> BoolGrid:
+    """Cells whose centre is within `radius_cells` of a `mask` cell's centre: `distance_transform_edt(~mask)
+    <= radius_cells` (for a mask with a cell set), as a dilation by the disc of cell offsets that near, which
+    for small radii costs a fraction of the distance transform."""
+    n = int(math.floor(radius_cells))
+    di, dj = np.mgrid[-n : n + 1, -n : n + 1]
+    disc = np.sqrt((di * di + dj * dj).astype(np.float64)) <= radius_cells
+    if disc.all():  # a square: separable
+        return np.asarray(ndimage.maximum_filter(mask, size=2 * n + 1, mode="constant", cval=False))
+    return np.asarray(ndimage.binary_dilation(mask, structure=disc))
+
+
+@functools.lru_cache(maxsize=16)
+def _start_dist2(h: int, w: int, start_rc: tuple[float, float]) -> FloatArray:
+    """(H, W) squared distance of every cell centre from the drone (read-only, shared by every call)."""
+    rr, cc = np.mgrid[0:h, 0:w]
+    d2 = (rr + 0.5 - start_rc[0]) ** 2 + (cc + 0.5 - start_rc[1]) ** 2
+    d2.setflags(write=False)
+    return d2
+
+
 def with_start_area(trav: BoolGrid, free: BoolGrid, start_rc: tuple[float, float], radius_cells: float) -> BoolGrid:
     """`trav` plus the free cells within `radius_cells` of the drone, so a drone close to a wall can leave."""
     h, w = trav.shape
-    rr, cc = np.mgrid[0:h, 0:w]
-    near = (rr + 0.5 - start_rc[0]) ** 2 + (cc + 0.5 - start_rc[1]) ** 2 <= radius_cells**2
+    near = _start_dist2(h, w, (float(start_rc[0]), float(start_rc[1]))) <= radius_cells**2
     out = trav | (near & free)
     r, c = int(math.floor(start_rc[0])), int(math.floor(start_rc[1]))
     if 0 <= r < h and 0 <= c < w:
@@ -126,11 +151,15 @@ def scene_traversable(grid: NDArray[np.uint8], start_rc: tuple[float, float], cl
 
 
 def scene_traversable_levels(
-    grid: NDArray[np.uint8], start_rc: tuple[float, float], clearances_cells: tuple[float, ...]
+    grid: NDArray[np.uint8],
+    start_rc: tuple[float, float],
+    clearances_cells: tuple[float, ...],
+    unknown: BoolGrid | None = None,
 ) -> list[BoolGrid]:
-    """`scene_traversable` at several clearances, computed together."""
-    levels = traversable_levels(grid, clearances_cells)
-    return [t | start_area(grid, start_rc, c + 1.0) for t, c in zip(levels, clearances_cells, strict=True)]
+    """`scene_traversable` at several clearances, computed together (unknown: as in `traversable_levels`)."""
+    levels = traversable_levels(grid, clearances_cells, unknown)
+    free = check_grid(grid)[GridChannel.OCCUPIED] == 0
+    return [with_start_area(t, free, start_rc, c + 1.0) for t, c in zip(levels, clearances_cells, strict=True)]
 
 
 def scene_open(grid: NDArray[np.uint8], start_rc: tuple[float, float], clearance_cells: float = 2.0) -> BoolGrid:
@@ -160,6 +189,19 @@ def points_valid(trav: BoolGrid, pts: FloatArray) -> NDArray[np.bool_]:
 
 def segments_valid(trav: BoolGrid, a: FloatArray, b: FloatArray) -> NDArray[np.bool_]:
     """Exact validity of segments a[i] -> b[i] (both (M, 2)): every cell a segment crosses is traversable.
+    Returns (M,) bool. The rule is `segments_valid_reference`'s; this runs its compiled twin
+    (`groundstation.flight.kernels`, same answers)."""
+    a = np.ascontiguousarray(np.atleast_2d(np.asarray(a, dtype=np.float64)))
+    b = np.ascontiguousarray(np.atleast_2d(np.asarray(b, dtype=np.float64)))
+    return np.asarray(kernels.segments_valid(_bool_grid(trav), a, b))
+
+
+def _bool_grid(trav: BoolGrid) -> BoolGrid:
+    return np.ascontiguousarray(trav, dtype=bool)
+
+
+def segments_valid_reference(trav: BoolGrid, a: FloatArray, b: FloatArray) -> NDArray[np.bool_]:
+    """`segments_valid` in numpy, the statement of the rule (the compiled kernel must agree: the tests).
 
     The segment is cut where it crosses grid lines; the midpoint of every piece lies inside one
     crossed cell, and those cells plus both endpoints are checked (touching a cell corner only,
@@ -204,8 +246,9 @@ def path_valid(trav: BoolGrid, path: FloatArray, exact: bool = True) -> bool:
     path = np.asarray(path, dtype=np.float64)
     if len(path) == 1:
         return bool(points_valid(trav, path).all())
-    check = segments_valid if exact else segments_valid_sampled
-    return bool(check(trav, path[:-1], path[1:]).all())
+    if exact:
+        return bool(kernels.path_valid(_bool_grid(trav), np.ascontiguousarray(path)))
+    return bool(segments_valid_sampled(trav, path[:-1], path[1:]).all())
 
 
 def path_length(path: FloatArray) -> float:
@@ -216,26 +259,14 @@ def path_length(path: FloatArray) -> float:
 # --------------------------------------------------------------------------- geodesic
 
 
-def _grid_graph(trav: BoolGrid) -> coo_matrix:
-    """Undirected 8-connected graph over traversable cells; diagonals only when both sides are open."""
-    h, w = trav.shape
-    idx = np.arange(h * w).reshape(h, w)
-    rows: list[NDArray[np.int64]] = []
-    cols: list[NDArray[np.int64]] = []
-    weights: list[FloatArray] = []
+def _grid_graph(trav: BoolGrid) -> csr_matrix:
+    """Undirected 8-connected graph over traversable cells; diagonals only when both sides are open.
 
-    def add(mask: BoolGrid, src: NDArray[np.int64], dst: NDArray[np.int64], cost: float) -> None:
-        rows.append(src[mask])
-        cols.append(dst[mask])
-        weights.append(np.full(int(mask.sum()), cost))
-
-    add(trav[:, :-1] & trav[:, 1:], idx[:, :-1], idx[:, 1:], 1.0)
-    add(trav[:-1, :] & trav[1:, :], idx[:-1, :], idx[1:, :], 1.0)
-    side = trav[:-1, :-1] & trav[1:, 1:] & trav[:-1, 1:] & trav[1:, :-1]
-    add(side, idx[:-1, :-1], idx[1:, 1:], math.sqrt(2.0))
-    add(side, idx[:-1, 1:], idx[1:, :-1], math.sqrt(2.0))
-    n = h * w
-    return coo_matrix((np.concatenate(weights), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
+    Each edge is stored once, at its first cell in raster order, as canonical CSR (sorted columns), built
+    in one compiled pass (`kernels.grid_graph`)."""
+    data, indices, indptr = kernels.grid_graph(_bool_grid(trav))
+    n = trav.size
+    return csr_matrix((data, indices, indptr), shape=(n, n))
 
 
 def geodesic_field(trav: BoolGrid, start_rc: tuple[float, float]) -> tuple[FloatArray, NDArray[np.int32]]:
@@ -258,12 +289,18 @@ def _cell_path(pred: NDArray[np.int32], goal_idx: int, w: int) -> FloatArray:
 
 
 def shortcut(trav: BoolGrid, path: FloatArray) -> FloatArray:
-    """Greedy line of sight: from each kept vertex jump to the farthest later vertex it can see."""
+    """Greedy line of sight: from each kept vertex jump to the farthest later vertex it can see (compiled:
+    `kernels.shortcut`, the same as `shortcut_reference`)."""
+    return np.asarray(kernels.shortcut(_bool_grid(trav), np.ascontiguousarray(path, dtype=np.float64)))
+
+
+def shortcut_reference(trav: BoolGrid, path: FloatArray) -> FloatArray:
+    """`shortcut` in numpy (the tests hold the kernel to it)."""
     out = [path[0]]
     i = 0
     while i < len(path) - 1:
         later = path[i + 1 :]
-        ok = segments_valid(trav, np.repeat(path[i][None], len(later), axis=0), later)
+        ok = segments_valid_reference(trav, np.repeat(path[i][None], len(later), axis=0), later)
         j = i + 1 + int(np.nonzero(ok)[0].max()) if ok.any() else i + 1
         out.append(path[j])
         i = j

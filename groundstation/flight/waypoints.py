@@ -33,6 +33,8 @@ head, in `Planner`) runs only in scenes where TSNet cut a corner.
 
 from __future__ import annotations
 
+import functools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -42,7 +44,7 @@ from scipy import ndimage
 from common.grid_geometry import collides
 from common.messages import GridChannel
 from groundstation.flight import geodesic as geo
-from groundstation.flight.geodesic import bearing_rad, way_end_index
+from groundstation.flight.geodesic import bearing_rad
 
 Point = tuple[float, float]
 
@@ -62,15 +64,19 @@ class EndParams:
     clearance_cap_cells: float = 6.0  # more clearance than this does not make a better end
 
 
-def exit_band(grid: NDArray[np.uint8], p: EndParams) -> NDArray[np.bool_]:
-    """(H, W) cells where a path leaves what the window knows: its border band and unknown's rim."""
+def exit_band(grid: NDArray[np.uint8], p: EndParams, unknown: NDArray[np.bool_] | None = None) -> NDArray[np.bool_]:
+    """(H, W) cells where a path leaves what the window knows: its border band and unknown's rim (the cells
+    within `unknown_ring_cells` 8-connected steps of unknown space). unknown: the caller's
+    `geodesic.effective_unknown(grid)`, if it has it."""
     _, h, w = grid.shape
     m = p.edge_margin_cells
     band = np.zeros((h, w), dtype=bool)
     band[:m, :] = band[-m:, :] = band[:, :m] = band[:, -m:] = True
-    ring = ndimage.binary_dilation(
-        geo.effective_unknown(grid), structure=np.ones((3, 3), bool), iterations=p.unknown_ring_cells
-    )
+    unknown = geo.effective_unknown(grid) if unknown is None else unknown
+    if p.unknown_ring_cells < 1:  # scipy's meaning of iterations < 1: dilate until nothing changes
+        return band | ndimage.binary_dilation(unknown, structure=np.ones((3, 3), bool), iterations=p.unknown_ring_cells)
+    # r dilations by the 3 x 3 square are one by the (2r + 1) square: a separable max filter
+    ring = ndimage.maximum_filter(unknown, size=2 * p.unknown_ring_cells + 1, mode="constant", cval=False)
     return band | ring
 
 
@@ -101,28 +107,62 @@ def end_candidates(
 
     rel (k, H, W): each proposal scaled to a peak of 1; dist (H, W): geodesic distance from the drone;
     clearance (H, W): distance from the edge of the traversable space, in cells; end_prob (k, H, W):
-    TPNet's end maps, if it has them."""
-    out = []
-    h, w = dist.shape
+    TPNet's end maps, if it has them.
+
+    Every head's patches are found in one labelling (8-connected within a head's map, never across heads)
+    and each patch's end (`geodesic.way_end_index`'s rule) by per-patch reductions over all patches at once:
+    the work per head is a few array operations, not a Python loop per patch."""
+    k, h, w = rel.shape
     usable = exits & np.isfinite(dist) & (dist >= p.min_dist_cells)
     # cells up to reach_cells beyond a head's confident ones count, with their confident neighbour's heat
     grown = diamond_max(rel, p.reach_cells) if p.reach_cells else rel  # within reach_cells 4-connected steps
-    for head in range(rel.shape[0]):
-        confident = rel[head] >= p.rel_threshold
-        near = (grown[head] >= p.rel_threshold) & ~confident
-        heat = np.where(near, grown[head], rel[head])
-        labels, n = ndimage.label(usable & (confident | near), structure=np.ones((3, 3), bool))
-        for patch in range(1, n + 1):
-            rr, cc = np.nonzero(labels == patch)
-            weights = heat[rr, cc].astype(np.float64)
-            bearings = bearing_rad(np.stack([rr + 0.5, cc + 0.5], axis=1), (h / 2.0, w / 2.0))
-            bearing_w = weights if end_prob is None else weights * (end_prob[head][rr, cc] + 1e-12)
-            # ties: within ~1 cell at 50 cells of the mid bearing
-            j = way_end_index(
-                bearings, clearance[rr, cc], dist[rr, cc], bearing_w, p.good_clearance_frac, p.clearance_cap_cells, 0.02
-            )
-            out.append((float(weights.sum()), head, (rr[j] + 0.5, cc[j] + 0.5)))
+    confident = rel >= p.rel_threshold
+    near = (grown >= p.rel_threshold) & ~confident
+    heat = np.where(near, grown, rel)
+    labels, n = ndimage.label(usable[None] & (confident | near), structure=_PLANE_8)
+    if n == 0:
+        return []
+    flat = labels.reshape(-1)
+    cells = np.flatnonzero(flat)
+    cells = cells[np.argsort(flat[cells], kind="stable")]  # by patch, raster order inside each
+    patch = flat[cells] - 1
+    starts = np.flatnonzero(np.r_[True, patch[1:] != patch[:-1]])
+    pix = cells % (h * w)
+    weights = heat.reshape(-1)[cells].astype(np.float64)
+    bearings = _cell_bearings(h, w).reshape(-1)[pix]
+    bearing_w = weights if end_prob is None else weights * (end_prob.reshape(-1)[cells] + 1e-12)
+    clear = np.minimum(clearance.reshape(-1)[pix], p.clearance_cap_cells)
+    good = clear >= p.good_clearance_frac * np.maximum.reduceat(clear, starts)[patch]
+    gw = np.where(good, bearing_w, 0.0)
+    total = np.add.reduceat(gw, starts)
+    sin_mean = np.add.reduceat(gw * np.sin(bearings), starts) / total
+    mid = np.arctan2(sin_mean, np.add.reduceat(gw * np.cos(bearings), starts) / total)
+    off = np.where(good, np.abs((bearings - mid[patch] + math.pi) % (2 * math.pi) - math.pi), np.inf)
+    tie = off <= np.minimum.reduceat(off, starts)[patch] + 0.02  # ties: within ~1 cell at 50 cells of the mid bearing
+    far = np.where(tie, dist.reshape(-1)[pix], -np.inf)
+    best = far == np.maximum.reduceat(far, starts)[patch]
+    _, first = np.unique(patch[best], return_index=True)  # the first farthest tie of each patch, as argmax takes
+    end_cell = pix[np.flatnonzero(best)[first]]
+    mass = np.add.reduceat(weights, starts)
+    heads = cells[starts] // (h * w)
+    out = [
+        (float(m), int(hd), (float(c // w) + 0.5, float(c % w) + 0.5))
+        for m, hd, c in zip(mass, heads, end_cell, strict=True)
+    ]
     out.sort(key=lambda c: -c[0])
+    return out
+
+
+_PLANE_8 = np.zeros((3, 3, 3), bool)  # 8-connected inside one head's map (the middle plane), never across heads
+_PLANE_8[1] = True
+
+
+@functools.lru_cache(maxsize=8)
+def _cell_bearings(h: int, w: int) -> NDArray[np.float64]:
+    """(H, W) bearing of every cell centre from the drone at the window's centre (read-only, shared)."""
+    rr, cc = np.mgrid[0:h, 0:w]
+    out = bearing_rad(np.stack([rr.ravel() + 0.5, cc.ravel() + 0.5], axis=1), (h / 2.0, w / 2.0)).reshape(h, w)
+    out.setflags(write=False)
     return out
 
 
@@ -163,12 +203,13 @@ def geodesic_waypoints(
     p = params or EndParams()
     out = fallback.astype(np.float32).copy()
     rel = prob / np.maximum(prob.reshape(prob.shape[0], -1).max(axis=1), 1e-6)[:, None, None]
-    exits = exit_band(grid, p)
+    unknown = geo.effective_unknown(grid)  # goal-independent: computed once for the exits and every pass
+    exits = exit_band(grid, p, unknown)
     todo = list(range(prob.shape[0]))
     ends: list[Point] = list(taken or [])
     _, h, w = grid.shape
     # every pass's spaces from one pair of distance transforms; the space smoothing may use keeps a little less
-    levels = geo.scene_traversable_levels(grid, (h / 2.0, w / 2.0), tuple(_pass_clearances(clearances_cells)))
+    levels = geo.scene_traversable_levels(grid, (h / 2.0, w / 2.0), tuple(_pass_clearances(clearances_cells)), unknown)
     for i in range(len(clearances_cells)):
         todo = _pass(rel, exits, out, todo, ends, levels[2 * i], levels[2 * i + 1], p, end_prob)
         if not todo:

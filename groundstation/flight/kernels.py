@@ -1,0 +1,143 @@
+"""Compiled grid kernels (numba) for the hot loops of the geodesic waypoints: exact segment checks and the
+line-of-sight shortcut of a cell path.
+
+Each kernel computes exactly what its numpy reference in `groundstation.flight.geodesic` does (the same
+floating-point operations in the same order, so the same answers; the tests compare them), one segment or
+vertex at a time instead of in padded batches: a path's checks cost microseconds instead of the
+milliseconds of numpy's per-call overhead. Compiled on first use and cached on disk (numba's `cache=True`:
+beside this file, or in numba's user cache directory where that is read-only).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+from numpy.typing import NDArray
+
+
+@njit(cache=True, nogil=True)
+def _point_ok(trav: NDArray[np.bool_], r: float, c: float) -> bool:
+    h, w = trav.shape
+    i, j = math.floor(r), math.floor(c)
+    return 0 <= i < h and 0 <= j < w and trav[int(i), int(j)]
+
+
+@njit(cache=True, nogil=True)
+def _axis_crossings(a: float, b: float) -> tuple[float, int]:
+    """The first grid line a segment from a to b crosses on one axis (lo) and how many it crosses."""
+    lo = math.floor(min(a, b)) + 1.0
+    count = max(math.ceil(max(a, b)) - lo, 0.0)
+    return lo, int(count)
+
+
+@njit(cache=True, nogil=True)
+def segment_valid(trav: NDArray[np.bool_], a0: float, a1: float, b0: float, b1: float) -> bool:
+    """`geodesic.segments_valid` for one segment a -> b: the midpoint of every piece between consecutive
+    grid-line crossings (both axes' crossings merged in order of t, which is the sorted list the reference
+    builds) and both endpoints lie in traversable cells."""
+    if not (_point_ok(trav, a0, a1) and _point_ok(trav, b0, b1)):
+        return False
+    d0, d1 = b0 - a0, b1 - a1
+    lo0, n0 = _axis_crossings(a0, b0)
+    lo1, n1 = _axis_crossings(a1, b1)
+    i0, i1 = 0, 0
+    prev = 0.0
+    while i0 < n0 or i1 < n1:
+        # the next crossing on each axis in order of t (lines run the other way when d < 0)
+        t0, t1 = 2.0, 2.0
+        if i0 < n0:
+            line = lo0 + (i0 if d0 > 0 else n0 - 1 - i0)
+            t0 = min(max((line - a0) / d0, 0.0), 1.0)
+        if i1 < n1:
+            line = lo1 + (i1 if d1 > 0 else n1 - 1 - i1)
+            t1 = min(max((line - a1) / d1, 0.0), 1.0)
+        if t0 <= t1:
+            t, i0 = t0, i0 + 1
+        else:
+            t, i1 = t1, i1 + 1
+        mid = 0.5 * (prev + t)
+        if not _point_ok(trav, a0 + mid * d0, a1 + mid * d1):
+            return False
+        prev = t
+    mid = 0.5 * (prev + 1.0)
+    return _point_ok(trav, a0 + mid * d0, a1 + mid * d1)
+
+
+@njit(cache=True, nogil=True)
+def segments_valid(trav: NDArray[np.bool_], a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.bool_]:
+    """(M,) validity of the segments a[i] -> b[i] ((M, 2) each)."""
+    out = np.empty(a.shape[0], dtype=np.bool_)
+    for i in range(a.shape[0]):
+        out[i] = segment_valid(trav, a[i, 0], a[i, 1], b[i, 0], b[i, 1])
+    return out
+
+
+@njit(cache=True, nogil=True)
+def path_valid(trav: NDArray[np.bool_], path: NDArray[np.float64]) -> bool:
+    """Every segment of the polyline (N >= 2, 2) is valid (stops at the first that is not)."""
+    for i in range(path.shape[0] - 1):
+        if not segment_valid(trav, path[i, 0], path[i, 1], path[i + 1, 0], path[i + 1, 1]):
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def shortcut(trav: NDArray[np.bool_], path: NDArray[np.float64]) -> NDArray[np.float64]:
+    """`geodesic.shortcut`: from each kept vertex jump to the farthest later vertex it sees (the next one
+    when it sees none); the farthest is found by looking back from the path's end."""
+    n = path.shape[0]
+    keep = np.empty(n, dtype=np.int64)
+    keep[0] = 0
+    m = 1
+    i = 0
+    while i < n - 1:
+        j = n - 1
+        while j > i + 1 and not segment_valid(trav, path[i, 0], path[i, 1], path[j, 0], path[j, 1]):
+            j -= 1
+        keep[m] = j
+        m += 1
+        i = j
+    out = np.empty((m, 2), dtype=np.float64)
+    for q in range(m):
+        out[q, 0], out[q, 1] = path[keep[q], 0], path[keep[q], 1]
+    return out
+
+
+@njit(cache=True, nogil=True)
+def grid_graph(trav: NDArray[np.bool_]) -> tuple[NDArray[np.float64], NDArray[np.int32], NDArray[np.int32]]:
+    """CSR arrays (data, indices, indptr) of `geodesic._grid_graph`: each 8-connected edge between
+    traversable cells once, at its first cell in raster order, in ascending column order (right, down-left,
+    down, down-right); a diagonal only when both cells beside it are traversable too."""
+    h, w = trav.shape
+    n = h * w
+    sqrt2 = math.sqrt(2.0)
+    data = np.empty(4 * n, dtype=np.float64)
+    indices = np.empty(4 * n, dtype=np.int32)
+    indptr = np.empty(n + 1, dtype=np.int32)
+    m = 0
+    for r in range(h):
+        for c in range(w):
+            u = r * w + c
+            indptr[u] = m
+            if not trav[r, c]:
+                continue
+            right = c + 1 < w and trav[r, c + 1]
+            left = c > 0 and trav[r, c - 1]
+            if right:
+                data[m], indices[m] = 1.0, u + 1
+                m += 1
+            if r + 1 < h:
+                down = trav[r + 1, c]
+                if c > 0 and left and down and trav[r + 1, c - 1]:
+                    data[m], indices[m] = sqrt2, u + w - 1
+                    m += 1
+                if down:
+                    data[m], indices[m] = 1.0, u + w
+                    m += 1
+                if right and down and trav[r + 1, c + 1]:
+                    data[m], indices[m] = sqrt2, u + w + 1
+                    m += 1
+    indptr[n] = m
+    return data[:m].copy(), indices[:m].copy(), indptr
