@@ -183,6 +183,7 @@ class PreflightConfig:
 
 WAYPOINT_MODES = ("tsnet", "checked", "geodesic")  # planner.waypoints: see groundstation.flight.planner.Planner
 PLANNER_BACKENDS = ("auto", "openvino", "torch")  # planner.backend: see groundstation.models.runtime
+PLANNER_PRECISIONS = ("int8", "fp32")  # planner.precision: see groundstation.models.runtime
 TRAIN_DEVICES = ("cpu", "cuda", "auto")  # train.device: see groundstation.training.train.resolve_device
 TSNET_TARGETS = ("labeller", "geodesic")  # train.tsnet_targets: see groundstation.training.train.tsnet_inputs
 TRANSPORT_MODES = ("auto", "peer", "client")  # transport.mode: see common.transport
@@ -197,6 +198,12 @@ class PlannerConfig:
         "auto",
         "'openvino' (exported copies of the checkpoints, cached beside them; faster on a CPU), 'torch' (the "
         "reference; CUDA) or 'auto' (openvino on the CPU, torch otherwise)",
+    )
+    precision: str = opt(
+        "int8",
+        "TPNet in the OpenVINO backend with geodesic waypoints: 'int8' (NNCF post-training quantisation, "
+        "calibrated on validation scenes, held-out coverage within 0.01 of fp32; exported once and cached) or "
+        "'fp32'. Backend torch and the other waypoint modes run fp32",
     )
     threads: int = opt(
         0,
@@ -418,6 +425,7 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
 CHOICES: dict[tuple[str, str], tuple[str, ...]] = {
     ("planner", "waypoints"): WAYPOINT_MODES,
     ("planner", "backend"): PLANNER_BACKENDS,
+    ("planner", "precision"): PLANNER_PRECISIONS,
     ("planner", "policy"): ("explore", "route"),
     ("train", "tsnet_targets"): TSNET_TARGETS,
     ("train", "device"): TRAIN_DEVICES,

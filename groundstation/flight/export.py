@@ -32,6 +32,8 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(str(exc)) from exc
     backend = planner.backend
     assert isinstance(backend, OpenVinoBackend)
-    exports = {n: {"onnx": str(e.onnx), "ir": str(e.ir)} for n, e in sorted(backend.exports.items())}
+    exports = {
+        n: {"onnx": str(e.onnx) if e.onnx else None, "ir": str(e.ir)} for n, e in sorted(backend.exports.items())
+    }
     print(json.dumps({"weights": planner.source, "exports": exports}))
     return 0

@@ -161,6 +161,7 @@ class Planner:
         radius_m: float = 0.2,
         backend: str = "auto",
         threads: int = 1,
+        precision: str = "int8",
     ) -> None:
         """weights: directory with tpnet.pt + tsnet.pt, or a combined file (None: the shipped weights).
         tpnet: a TPNet checkpoint to use instead of the one in `weights` (ablations).
@@ -170,15 +171,20 @@ class Planner:
         proposal) or 'tsnet' (the paper's network for every proposal).
         backend: 'auto' (OpenVINO on the CPU, torch on CUDA), 'openvino' or 'torch'; threads: the OpenVINO
         backend's intra-op threads, 0 = every core while the cores are idle, else one
-        (groundstation.models.runtime; torch's threads are the process's: `torch.set_num_threads`)."""
+        (groundstation.models.runtime; torch's threads are the process's: `torch.set_num_threads`).
+        precision: 'int8' (the default) or 'fp32', TPNet's in the OpenVINO backend with geodesic waypoints (the
+        only mode that runs the fused network; the others and backend torch run fp32)."""
         if waypoints not in WAYPOINT_MODES:
             raise ValueError(f"waypoints: expected one of {', '.join(WAYPOINT_MODES)}, got {waypoints!r}")
         if threads < 0:
             raise ValueError(f"threads: expected >= 0 (0 = auto), got {threads}")
+        if precision not in runtime.PRECISIONS:
+            raise ValueError(f"precision: expected one of {', '.join(runtime.PRECISIONS)}, got {precision!r}")
         self.waypoints = waypoints
         self.radius_m = radius_m
         self.backend_name = resolve_backend(backend, device)
         self.threads = int(threads)
+        self.precision = precision
         tp_ckpt, ts_ckpt, self.source = _resolve(weights)
         source_path = Path(weights) if weights else WEIGHTS_DIR
         home = source_path if source_path.is_dir() else source_path.parent
@@ -211,7 +217,14 @@ class Planner:
         }
         try:
             return runtime.OpenVinoBackend(
-                self.tpnet, self.tsnet, keys, self.weights_dirs, (self.rows, self.cols), self.threads
+                self.tpnet,
+                self.tsnet,
+                keys,
+                self.weights_dirs,
+                (self.rows, self.cols),
+                self.threads,
+                fused_ends=self.waypoints == "geodesic",
+                precision=self.precision,
             )
         except OSError as exc:
             raise CheckpointError(f"{self.source}: cannot export the networks for OpenVINO: {exc}") from exc
@@ -237,8 +250,14 @@ class Planner:
             "channels": ["occupied", "free", "unknown", "track"],
             "weights": self.source,
             "backend": self.backend_name,
+            "precision": self.effective_precision(),
             "waypoints": self.waypoints,
         }
+
+    def effective_precision(self) -> str:
+        """What TPNet runs in: `precision` where it applies (OpenVINO, geodesic waypoints, an end head), else fp32."""
+        fused = self.backend_name == "openvino" and self.waypoints == "geodesic" and self.tpnet.end_head is not None
+        return self.precision if fused else "fp32"
 
     def check_grids(self, grids: Any) -> NDArray[np.uint8]:
         """Raise PlannerInputError unless grids is (N, 4, rows, cols) uint8 of 0/1, channels 0-2 one-hot."""
@@ -282,12 +301,17 @@ class Planner:
                 np.zeros((0, k, self.rows, self.cols), np.float16),
             )
         x = g.astype(np.float32)
-        out = self.backend.tpnet(x)
-        prob = _traversable_np(out["logits"])  # (N, k, H, W)
+        fused = self.waypoints == "geodesic" and self.tpnet.end_head is not None
+        ends: NDArray[np.float32] | None = None
+        if fused:  # every end map is read: the whole network and its softmaxes in one runtime call
+            out = self.backend.tpnet_ends(x)
+            prob, ends = out["prob"], out["end_prob"]
+        else:
+            out = self.backend.tpnet(x)
+            prob = _traversable_np(out["logits"])  # (N, k, H, W)
         scores = expit(out["conf_logits"]).astype(np.float32)
         occupied = np.broadcast_to(x[:, None, 0], (n, k, self.rows, self.cols))
         if self.waypoints == "geodesic":  # TSNet only for the proposals the geodesic rule cannot serve
-            ends = self._end_maps(out, np.arange(n))
             wps = np.stack(
                 [
                     wp.geodesic_waypoints(

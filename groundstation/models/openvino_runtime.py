@@ -1,6 +1,7 @@
-"""The OpenVINO adapter: torch module -> ONNX file -> OpenVINO IR, and compiled models that run it on the CPU.
+"""The OpenVINO adapter: torch module -> ONNX file -> OpenVINO IR (fp32, or int8 by NNCF's post-training
+quantisation), and compiled models that run it on the CPU.
 
-The only module that imports `openvino` and `onnx` (tests/test_layout.py). `groundstation.models.runtime`
+The only module that imports `openvino`, `onnx` and `nncf` (tests/test_layout.py). `groundstation.models.runtime`
 decides what to export and where the files live; this module only converts and runs them.
 
 Export: `torch.onnx.export` with the TorchScript tracer (the graph of a plain forward pass, batch axis
@@ -12,6 +13,9 @@ and no core pinning: pinned threads on cores that other processes share wait on 
 
 from __future__ import annotations
 
+import contextlib
+import io
+import logging
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
@@ -63,6 +67,37 @@ def export(
         )
     onnx.checker.check_model(str(onnx_path), full_check=True)
     ov.save_model(_core().read_model(str(onnx_path)), str(ir_path), compress_to_fp16=False)
+
+
+def nncf_version() -> str:
+    """NNCF's version, without importing it (imported only to quantise: seconds, never on the planning path)."""
+    import importlib.metadata
+
+    try:
+        return importlib.metadata.version("nncf")
+    except importlib.metadata.PackageNotFoundError as exc:
+        raise OSError("the int8 export needs nncf (pip install nncf; or planner.precision = 'fp32')") from exc
+
+
+def quantize_int8(
+    ir_in: Path, ir_out: Path, calibration: Sequence[Sequence[NDArray[np.float32]]], keep_fp32: Sequence[str]
+) -> None:
+    """Post-training int8 quantisation of the IR at ir_in (NNCF, the default 'performance' preset: symmetric
+    int8 weights and activations), calibrated on `calibration` (each item: one call's inputs, batch of 1),
+    written as IR at ir_out. keep_fp32: regular expressions over node names of the layers left in fp32 (every
+    pattern must match a node)."""
+    import nncf  # noqa: I001 (imported here: see nncf_version)
+
+    model = _core().read_model(str(ir_in))
+    nncf.set_log_level(logging.ERROR)
+    with contextlib.redirect_stdout(io.StringIO()):  # its progress bars: a caller's stdout may be JSON
+        quantized = nncf.quantize(
+            model,
+            nncf.Dataset(list(calibration), lambda item: item[0] if len(item) == 1 else list(item)),
+            subset_size=len(calibration),
+            ignored_scope=nncf.IgnoredScope(patterns=list(keep_fp32)),
+        )
+    ov.save_model(quantized, str(ir_out), compress_to_fp16=False)
 
 
 class Compiled:

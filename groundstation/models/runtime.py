@@ -4,7 +4,10 @@ A backend takes and returns float32 numpy arrays with exactly the shapes and nam
 - `tpnet(x)`: x (N, 4, H, W) -> logits (N, k, 2, H, W), conf_logits (N, k), decoder (N, w1, H/2, W/2),
   main_half (N, 2k, H/2, W/2) (`TPNet.forward(x, ends=False, features=True)`);
 - `end_logits(decoder, main_half)` -> (N, k, H, W) (`TPNet.end_logits`; only for a TPNet with an end head);
-- `tsnet(x)`: x (N, 2, H, W) -> waypoints (N, T, 2) (`TSNet.forward`).
+- `tsnet(x)`: x (N, 2, H, W) -> waypoints (N, T, 2) (`TSNet.forward`);
+- `tpnet_ends(x)`: x (N, 4, H, W) -> prob (N, k, H, W) (`traversable_probability`), conf_logits (N, k) and
+  end_prob (N, k, H, W) (`end_probability`): the whole network and both softmaxes in one call, for a caller
+  that reads every end map (the geodesic waypoints; only for a TPNet with an end head).
 
 'openvino' runs exported copies of the loaded (batch-norm folded) modules: ONNX files and OpenVINO IR
 written once per checkpoint and kept in a cache keyed by `digest` (a hash of the model config, every
@@ -31,12 +34,18 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from common.config import PLANNER_BACKENDS
-from groundstation.models.tpnet import TPNet
+from common.config import PLANNER_BACKENDS, PLANNER_PRECISIONS
+from groundstation.models.tpnet import TPNet, end_probability, traversable_probability
 
 BACKENDS = PLANNER_BACKENDS  # planner.backend; auto = openvino on the CPU, torch on CUDA
+PRECISIONS = PLANNER_PRECISIONS  # planner.precision: the fused TPNet's in OpenVINO (torch is always fp32)
 EXPORT_VERSION = 2  # bump when what is exported changes (graph wrappers, opset, names)
+INT8_RECIPE = 1  # bump when the int8 recipe changes (calibration grids, preset, layers kept in fp32)
 CACHE_DIRNAME = ".export-cache"
+# Layers of the fused TPNet kept in fp32 by the int8 export: the stem (its one-hot input gains nothing from
+# int8) and the output layers (proposal logits, end logits, confidence), whose rounding moves every cell's
+# probability; with them in fp32 the held-out coverage stays within 0.01 (docs/experiments/int8-tpnet.md).
+INT8_KEEP_FP32 = (r".*/stem/.*", r".*/main_head/.*", r".*/end_head/end_head\.3/.*", r".*/conf_head/.*")
 
 Array = NDArray[np.float32]
 
@@ -50,8 +59,11 @@ class Backend(Protocol):
 
     def tsnet(self, x: Array) -> Array: ...
 
+    def tpnet_ends(self, x: Array) -> dict[str, Array]: ...
+
 
 TPNET_OUTPUTS = ("logits", "conf_logits", "decoder", "main_half")
+TPNET_ENDS_OUTPUTS = ("prob", "conf_logits", "end_prob")
 
 
 class _TPNetGraph(torch.nn.Module):
@@ -64,6 +76,19 @@ class _TPNetGraph(torch.nn.Module):
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
         out = self.net(x, ends=False, features=True)
         return tuple(out[name] for name in TPNET_OUTPUTS)
+
+
+class _TPNetEndsGraph(torch.nn.Module):
+    """TPNet with its end head and both softmaxes: what the geodesic waypoints read, in one graph (the decoder
+    features never leave the runtime)."""
+
+    def __init__(self, net: TPNet) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        out = self.net(x, ends=True)
+        return traversable_probability(out["logits"]), out["conf_logits"], end_probability(out["end_logits"])
 
 
 class _EndGraph(torch.nn.Module):
@@ -109,16 +134,16 @@ def cache_roots(weights_dir: Path | None) -> list[Path]:
 
 @dataclass(frozen=True)
 class Export:
-    """One exported network: its ONNX file and OpenVINO IR."""
+    """One exported network: its ONNX file (None for an int8 IR, made from another IR) and OpenVINO IR."""
 
     name: str
-    onnx: Path
+    onnx: Path | None
     ir: Path
 
 
-def _export_entry(root: Path, name: str, key: str) -> Export:
+def _export_entry(root: Path, name: str, key: str, with_onnx: bool = True) -> Export:
     d = root / f"{name}-{key}"
-    return Export(name, d / f"{name}.onnx", d / f"{name}.xml")
+    return Export(name, d / f"{name}.onnx" if with_onnx else None, d / f"{name}.xml")
 
 
 def ensure_export(
@@ -126,14 +151,17 @@ def ensure_export(
     key: str,
     weights_dir: Path | None,
     make: Callable[[Path, Path], None],
+    with_onnx: bool = True,
+    meta_extra: dict[str, Any] | None = None,
 ) -> Export:
-    """The cached export `name`-`key`, made by make(onnx_path, ir_path) if no cache root holds it yet.
+    """The cached export `name`-`key`, made by make(onnx_path, ir_path) if no cache root holds it yet
+    (with_onnx=False: an IR alone; meta_extra: more of what must match for an entry to count).
 
     An entry counts only when its meta.json names this key and the OpenVINO version that wrote it; it is
     written in a temporary directory and renamed into place, so a killed export leaves nothing half-made."""
     from groundstation.models import openvino_runtime as ovr
 
-    meta = {"key": key, "export_version": EXPORT_VERSION, "openvino": ovr.version()}
+    meta = {"key": key, "export_version": EXPORT_VERSION, "openvino": ovr.version(), **(meta_extra or {})}
     roots = cache_roots(weights_dir)
 
     def valid(entry: Export) -> bool:
@@ -141,21 +169,21 @@ def ensure_export(
             return bool(
                 json.loads((entry.ir.parent / "meta.json").read_text()) == meta
                 and entry.ir.is_file()
-                and entry.onnx.is_file()
+                and (entry.onnx is None or entry.onnx.is_file())
             )
         except (OSError, ValueError):
             return False
 
     for root in roots:
-        if valid(entry := _export_entry(root, name, key)):
+        if valid(entry := _export_entry(root, name, key, with_onnx)):
             return entry
     for root in roots:
         if not _writable_dir(root):
             continue
-        entry = _export_entry(root, name, key)
+        entry = _export_entry(root, name, key, with_onnx)
         tmp = Path(tempfile.mkdtemp(prefix=f".{name}-", dir=root))
         try:
-            make(tmp / entry.onnx.name, tmp / entry.ir.name)
+            make(tmp / f"{name}.onnx", tmp / entry.ir.name)
             (tmp / "meta.json").write_text(json.dumps(meta))
             if valid(entry):  # another process made it meanwhile (and may be reading it): theirs stays
                 return entry
@@ -196,6 +224,11 @@ class TorchBackend:
     def tsnet(self, x: Array) -> Array:
         return self.tsnet_module(self._t(x)).cpu().numpy()
 
+    @torch.inference_mode()
+    def tpnet_ends(self, x: Array) -> dict[str, Array]:
+        out = _TPNetEndsGraph(self.tpnet_module)(self._t(x))
+        return {name: t.cpu().numpy() for name, t in zip(TPNET_ENDS_OUTPUTS, out, strict=True)}
+
 
 def cpu_count() -> int:
     """Cores this process may run on."""
@@ -235,6 +268,26 @@ class _Threaded:
         return (self.all if self._idle else self.one)(*inputs)
 
 
+def int8_export(fp32: Export, key: str, weights_dir: Path | None) -> Export:
+    """The int8 quantisation of the fused TPNet export `fp32` (NNCF, calibrated on the shipped validation
+    grids, `groundstation.models.calibration`; INT8_KEEP_FP32 layers stay fp32), cached like every export."""
+    from groundstation.models import calibration
+    from groundstation.models import openvino_runtime as ovr
+
+    def make(_onnx_path: Path, ir_path: Path) -> None:
+        grids = calibration.load().astype(np.float32)
+        ovr.quantize_int8(fp32.ir, ir_path, [(g[None],) for g in grids], INT8_KEEP_FP32)
+
+    return ensure_export(
+        f"{fp32.name}_int8",
+        key,
+        weights_dir,
+        make,
+        with_onnx=False,
+        meta_extra={"int8_recipe": INT8_RECIPE, "nncf": ovr.nncf_version(), "calibration": calibration.digest()},
+    )
+
+
 class OpenVinoBackend:
     """Exported copies of the modules in OpenVINO on the CPU, `threads` intra-op threads each (0: auto, every
     core while they are idle, else one; `_Threaded`)."""
@@ -249,9 +302,16 @@ class OpenVinoBackend:
         dirs: dict[str, Path | None],
         grid_shape: tuple[int, int],
         threads: int = 1,
+        fused_ends: bool = False,
+        precision: str = "int8",
     ) -> None:
         """keys: 'tpnet' and 'tsnet' -> `digest` of each module; dirs: the same -> where its checkpoint lives
-        (None: the user's cache directory only); grid_shape: (rows, cols) of the grids the networks take."""
+        (None: the user's cache directory only); grid_shape: (rows, cols) of the grids the networks take;
+        fused_ends: also export `tpnet_ends` (a TPNet with an end head only); precision: 'int8' runs
+        `tpnet_ends` as its int8 quantisation (`int8_export`), 'fp32' as exported."""
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision: expected one of {', '.join(PRECISIONS)}, got {precision!r}")
+        self.precision = precision
         from groundstation.models import openvino_runtime as ovr
 
         rows, cols = grid_shape
@@ -281,6 +341,17 @@ class OpenVinoBackend:
         self._tp = _Threaded(self.exports["tpnet"].ir, threads)
         self._ts = _Threaded(self.exports["tsnet"].ir, threads)
         self._end = _Threaded(self.exports["tpnet_end"].ir, threads) if "tpnet_end" in self.exports else None
+        self._ends: _Threaded | None = None
+        if fused_ends and tpnet.end_head is not None:
+            self.exports["tpnet_ends"] = ensure_export(
+                "tpnet_ends",
+                keys["tpnet"],
+                dirs["tpnet"],
+                make(_TPNetEndsGraph(tpnet), (x,), ("x",), TPNET_ENDS_OUTPUTS),
+            )
+            if precision == "int8":
+                self.exports["tpnet_ends_int8"] = int8_export(self.exports["tpnet_ends"], keys["tpnet"], dirs["tpnet"])
+            self._ends = _Threaded(self.exports[f"tpnet_ends{'_int8' if precision == 'int8' else ''}"].ir, threads)
 
     def tpnet(self, x: Array) -> dict[str, Array]:
         out = self._tp(x)
@@ -293,3 +364,9 @@ class OpenVinoBackend:
 
     def tsnet(self, x: Array) -> Array:
         return self._ts(x)["waypoints"]
+
+    def tpnet_ends(self, x: Array) -> dict[str, Array]:
+        if self._ends is None:
+            raise ValueError("tpnet_ends: this backend was made without fused_ends, or its TPNet has no end head")
+        out = self._ends(x)
+        return {name: out[name] for name in TPNET_ENDS_OUTPUTS}

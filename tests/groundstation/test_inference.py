@@ -74,7 +74,7 @@ def test_end_maps_reach_the_geodesic_rule(tmp_path: Path, monkeypatch: pytest.Mo
 
     monkeypatch.setattr(refine, "geodesic_waypoints", spy)
     grids = nf.make_arrays(2)["grids"]
-    wps, _, props = Planner(waypoints="geodesic").propose(grids)
+    wps, _, props = Planner(waypoints="geodesic", precision="fp32").propose(grids)  # fp32: compared below
     assert np.isfinite(wps).all() and len(seen) == 2
     ends = [e for e in seen if isinstance(e, np.ndarray)]
     assert len(ends) == 2 and ends[0].shape == (4, 128, 128) and np.allclose(ends[0].sum(axis=(1, 2)), 1.0, atol=1e-3)

@@ -47,10 +47,44 @@ def test_openvino_outputs_match_torch(planners: dict[str, Planner], n: int) -> N
 def test_planner_backends_agree(mode: str) -> None:
     grids = nf.make_arrays(2, seed=3)["grids"]
     a = Planner(waypoints=mode, backend="torch").propose(grids)
-    b = Planner(waypoints=mode, backend="openvino").propose(grids)
+    b = Planner(waypoints=mode, backend="openvino", precision="fp32").propose(grids)
     assert np.abs(a[0] - b[0]).max() < 0.05  # waypoints in cells
     assert np.abs(a[1] - b[1]).max() < MAX_ABS_DIFF
     assert np.abs(a[2].astype(np.float32) - b[2]).max() < 2e-3  # float16 proposals
+
+
+def test_fused_network_is_the_separate_calls() -> None:
+    """`tpnet_ends` (one graph: TPNet, its end head, both softmaxes) gives what the three calls it replaces give."""
+    x = nf.make_arrays(2, seed=5)["grids"].astype(np.float32)
+    for backend in ("torch", "openvino"):
+        b = Planner(backend=backend, precision="fp32").backend
+        parts, fused = b.tpnet(x), b.tpnet_ends(x)
+        assert set(fused) == set(runtime.TPNET_ENDS_OUTPUTS)
+        prob = torch.softmax(torch.from_numpy(parts["logits"]), dim=2)[:, :, 1].numpy()
+        ends = b.end_logits(parts["decoder"], parts["main_half"])
+        end_prob = torch.softmax(torch.from_numpy(ends).flatten(2), dim=2).view(ends.shape).numpy()
+        assert np.abs(fused["prob"] - prob).max() < 1e-4 and np.abs(fused["end_prob"] - end_prob).max() < 1e-6
+        assert np.abs(fused["conf_logits"] - parts["conf_logits"]).max() < 1e-4
+
+
+def test_int8_planner_keeps_the_meaning() -> None:
+    """The default int8 TPNet: its own cached export, near fp32's outputs, and on the shipped X-junction the same
+    three ways, collision-free (held-out quality: docs/experiments/int8-tpnet.md)."""
+    from groundstation.flight import geodesic as geo
+
+    int8, fp32 = Planner(), Planner(precision="fp32")
+    assert int8.describe()["precision"] == "int8" and Planner(waypoints="tsnet").describe()["precision"] == "fp32"
+    assert int8.backend.exports["tpnet_ends_int8"].onnx is None  # type: ignore[attr-defined]
+    grids = np.load(WEIGHTS_DIR.parent / "examples" / "x_junction.npz")["grids"]
+    (wa, sa, pa), (wb, sb, pb) = int8.propose(grids), fp32.propose(grids)
+    assert np.abs(sa - sb).max() < 0.1 and np.abs(pa.astype(np.float32) - pb).mean() < 0.01
+    space = geo.scene_open(grids[0], (64.0, 64.0))
+    assert all(geo.path_valid(space, w) for w in wa[0])
+    ends = lambda w: np.sort(np.degrees(geo.bearing_rad(w[0, :, -1], (64.0, 64.0))))  # noqa: E731
+    ea, eb = ends(wa), ends(wb)
+    assert np.abs(ea - eb).max() < 10.0  # the same ways, ends within 10 degrees
+    with pytest.raises(ValueError, match="precision"):
+        Planner(precision="int4")
 
 
 def test_backend_choice() -> None:
@@ -125,10 +159,11 @@ def test_forkpath_export_command(tmp_path: Path, capsys: pytest.CaptureFixture[s
     for name in ("tpnet.pt", "tsnet.pt"):
         shutil.copy(WEIGHTS_DIR / name, tmp_path / name)
     assert main(["export", "--weights", str(tmp_path)]) == 0
-    report = json.loads(capsys.readouterr().out)
-    assert set(report["exports"]) == {"tpnet", "tpnet_end", "tsnet"}
-    for paths in report["exports"].values():
-        assert Path(paths["onnx"]).is_file() and Path(paths["ir"]).is_file()
+    report = json.loads(capsys.readouterr().out)  # stdout is the JSON alone (NNCF's progress bars stay out)
+    assert set(report["exports"]) == {"tpnet", "tpnet_end", "tpnet_ends", "tpnet_ends_int8", "tsnet"}
+    for name, paths in report["exports"].items():
+        assert (paths["onnx"] is None) == (name == "tpnet_ends_int8")  # the int8 IR is made from the fp32 IR
+        assert (paths["onnx"] is None or Path(paths["onnx"]).is_file()) and Path(paths["ir"]).is_file()
         assert Path(paths["ir"]).is_relative_to(tmp_path)
     assert main(["export", "--weights", str(tmp_path / "none")]) == 2
     assert "forkpath export: error: weights not found" in capsys.readouterr().err

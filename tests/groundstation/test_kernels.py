@@ -1,0 +1,107 @@
+"""The compiled grid kernels give the numpy rules' answers: segment checks, shortcuts, the grid graph (and so
+the geodesic field), on random grids and segments including the awkward ones (on grid lines, through
+corners, axis-aligned, zero length)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy import ndimage
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from groundstation.flight import geodesic as geo
+from groundstation.flight import kernels
+
+
+def _segments(rng: np.random.Generator, m: int, size: int) -> tuple[np.ndarray, np.ndarray]:
+    a = rng.random((m, 2)) * size
+    b = a + rng.normal(0.0, 6.0, (m, 2))
+    q = m // 4
+    a[:q], b[:q] = np.round(a[:q] * 2) / 2, np.round(b[:q] * 2) / 2  # on grid lines and through corners
+    b[q : 2 * q, 0] = a[q : 2 * q, 0]  # along a row
+    b[2 * q : 2 * q + 10] = a[2 * q : 2 * q + 10]  # zero length
+    return a, b
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_segments_valid_is_the_reference_rule(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    trav = rng.random((40, 33)) > 0.08
+    a, b = _segments(rng, 20_000, 40)
+    want = geo.segments_valid_reference(trav, a, b)
+    assert 0.2 < want.mean() < 0.8  # both answers are exercised
+    assert np.array_equal(geo.segments_valid(trav, a, b), want)
+    path = np.stack([a[:50], b[:50]], axis=1).reshape(-1, 2)
+    assert geo.path_valid(trav, path) == bool(
+        want[:50].all() and geo.segments_valid_reference(trav, b[:49], a[1:50]).all()
+    )
+
+
+def test_segments_through_a_blocked_cell_and_its_corners() -> None:
+    trav = np.ones((4, 4), bool)
+    trav[1, 1] = False
+    a = np.array([[0.5, 0.5], [0.0, 2.0], [1.0, 0.5], [0.5, 1.0], [0.5, 2.5]])
+    b = np.array([[2.5, 2.5], [2.0, 0.0], [1.0, 3.5], [3.5, 1.0], [2.5, 2.5]])
+    got = geo.segments_valid(trav, a, b)
+    assert not got[0]  # straight through the cell
+    assert got[4]  # beside it
+    assert np.array_equal(got, geo.segments_valid_reference(trav, a, b))  # corners and edges: the rule's answer
+
+
+def test_shortcut_is_the_reference() -> None:
+    rng = np.random.default_rng(4)
+    trav = rng.random((40, 40)) > 0.06
+    for _ in range(500):
+        p = np.cumsum(rng.normal(0.0, 1.5, (int(rng.integers(2, 30)), 2)), axis=0) + 20.0
+        assert np.array_equal(geo.shortcut(trav, p), geo.shortcut_reference(trav, p))
+
+
+def _graph_reference(trav: np.ndarray) -> coo_matrix:
+    """The 8-connected graph written edge kind by edge kind (what the kernel must build)."""
+    h, w = trav.shape
+    idx = np.arange(h * w).reshape(h, w)
+    side = trav[:-1, :-1] & trav[1:, 1:] & trav[:-1, 1:] & trav[1:, :-1]
+    parts = [
+        (trav[:, :-1] & trav[:, 1:], idx[:, :-1], idx[:, 1:], 1.0),
+        (trav[:-1, :] & trav[1:, :], idx[:-1, :], idx[1:, :], 1.0),
+        (side, idx[:-1, :-1], idx[1:, 1:], math.sqrt(2.0)),
+        (side, idx[:-1, 1:], idx[1:, :-1], math.sqrt(2.0)),
+    ]
+    rows = np.concatenate([s[m] for m, s, _, _ in parts])
+    cols = np.concatenate([d[m] for m, _, d, _ in parts])
+    data = np.concatenate([np.full(int(m.sum()), c) for m, _, _, c in parts])
+    return coo_matrix((data, (rows, cols)), shape=(h * w, h * w))
+
+
+@pytest.mark.parametrize("shape", [(50, 37), (2, 9), (9, 2), (1, 5)])
+def test_grid_graph_and_its_field_are_the_reference(shape: tuple[int, int]) -> None:
+    rng = np.random.default_rng(shape[0])
+    trav = rng.random(shape) > 0.2
+    start = (shape[0] // 2, shape[1] // 2)
+    trav[start] = True
+    got = geo._grid_graph(trav)
+    ref = _graph_reference(trav).tocsr()
+    assert got.has_sorted_indices and (got != ref).nnz == 0
+    s = start[0] * shape[1] + start[1]
+    d_ref, p_ref = dijkstra(ref, directed=False, indices=s, return_predecessors=True)
+    dist, pred = geo.geodesic_field(trav, (start[0] + 0.5, start[1] + 0.5))
+    assert np.array_equal(dist.reshape(-1), d_ref) and np.array_equal(pred, p_ref)
+
+
+def test_within_is_the_distance_transform_rule() -> None:
+    rng = np.random.default_rng(5)
+    for _ in range(100):
+        mask = rng.random((int(rng.integers(3, 50)), int(rng.integers(3, 50)))) > rng.uniform(0.5, 0.999)
+        if not mask.any():
+            continue
+        for r in (0.5, 1.0, 1.5, 2.3, 3.0):
+            assert np.array_equal(geo.within(mask, r), ndimage.distance_transform_edt(~mask) <= r)
+
+
+def test_kernels_take_what_numpy_hands_them() -> None:
+    trav = np.ones((8, 8), bool)[::1, ::1]
+    assert kernels.segments_valid(trav, np.zeros((0, 2)), np.zeros((0, 2))).shape == (0,)
+    assert geo.segments_valid(trav.T, [1.0, 1.0], [6.5, 2.5]).tolist() == [True]  # a view, a list
