@@ -158,6 +158,7 @@ def run_planners(args: argparse.Namespace) -> int:
             waypoints=args.waypoints or cfg.planner.waypoints,
             backend=cfg.planner.backend,
             threads=args.torch_threads,
+            precision=cfg.planner.precision,
         )
         data = args.data
         if data is None and (Path(cfg.train.data) / "manifest.json").is_file():

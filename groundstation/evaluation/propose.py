@@ -61,6 +61,7 @@ def run(args: argparse.Namespace) -> int:
             radius_m=cfg.pilot.drone_radius_m,
             backend=cfg.planner.backend,
             threads=cfg.planner.threads,
+            precision=cfg.planner.precision,
         )
     except (CheckpointError, ValueError, OSError) as exc:
         raise UserError(str(exc)) from exc

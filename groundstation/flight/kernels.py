@@ -141,3 +141,47 @@ def grid_graph(trav: NDArray[np.bool_]) -> tuple[NDArray[np.float64], NDArray[np
                     m += 1
     indptr[n] = m
     return data[:m].copy(), indices[:m].copy(), indptr
+
+
+@njit(cache=True, nogil=True)
+def capped_clearance(trav: NDArray[np.bool_], cells: NDArray[np.bool_], cap: float) -> NDArray[np.float64]:
+    """min(`distance_transform_edt(trav)`, cap) at the `cells` (H, W) bool, cap elsewhere: the distance from
+    each such cell's centre to the nearest cell centre outside `trav`, looked for within the cap only (a few
+    hundred cells of the exit band instead of a transform of the whole grid)."""
+    h, w = trav.shape
+    n = int(math.floor(cap))
+    out = np.full((h, w), cap, dtype=np.float64)
+    for r in range(h):
+        for c in range(w):
+            if not cells[r, c]:
+                continue
+            best = cap
+            for i in range(max(0, r - n), min(h, r + n + 1)):
+                for j in range(max(0, c - n), min(w, c + n + 1)):
+                    if not trav[i, j]:
+                        d = math.sqrt(float((i - r) * (i - r) + (j - c) * (j - c)))
+                        if d < best:
+                            best = d
+            out[r, c] = best
+    return out
+
+
+@njit(cache=True, nogil=True)
+def diamond_max_at(a: NDArray[np.floating], cells: NDArray[np.bool_], radius: int) -> NDArray[np.floating]:
+    """`waypoints.diamond_max(a, radius)` at the `cells` (H, W) bool of every map of a (K, H, W), a itself
+    elsewhere: the maximum over the cells within `radius` 4-connected steps, inside the grid."""
+    k, h, w = a.shape
+    out = a.copy()
+    for r in range(h):
+        for c in range(w):
+            if not cells[r, c]:
+                continue
+            for m in range(k):
+                best = a[m, r, c]
+                for i in range(max(0, r - radius), min(h, r + radius + 1)):
+                    span = radius - abs(i - r)
+                    for j in range(max(0, c - span), min(w, c + span + 1)):
+                        if a[m, i, j] > best:
+                            best = a[m, i, j]
+                out[m, r, c] = best
+    return out

@@ -44,6 +44,7 @@ from scipy import ndimage
 from common.grid_geometry import collides
 from common.messages import GridChannel
 from groundstation.flight import geodesic as geo
+from groundstation.flight import kernels
 from groundstation.flight.geodesic import bearing_rad
 
 Point = tuple[float, float]
@@ -95,6 +96,11 @@ def diamond_max(a: NDArray[np.floating], radius_cells: int) -> NDArray[np.floati
     return out
 
 
+def usable_cells(dist: NDArray[np.float64], exits: NDArray[np.bool_], p: EndParams) -> NDArray[np.bool_]:
+    """(H, W) cells a way may end at: in the exit band, reachable, and not in the camera's blind wedge."""
+    return np.asarray(exits & np.isfinite(dist) & (dist >= p.min_dist_cells))
+
+
 def end_candidates(
     rel: NDArray[np.floating],
     dist: NDArray[np.float64],
@@ -106,16 +112,18 @@ def end_candidates(
     """(mass, head, end) for every patch of a head's confident cells in the exit band, largest mass first.
 
     rel (k, H, W): each proposal scaled to a peak of 1; dist (H, W): geodesic distance from the drone;
-    clearance (H, W): distance from the edge of the traversable space, in cells; end_prob (k, H, W):
-    TPNet's end maps, if it has them.
+    clearance (H, W): distance from the edge of the traversable space, in cells (read only at the
+    `usable_cells`, and only up to `clearance_cap_cells`); end_prob (k, H, W): TPNet's end maps, if it has them.
 
     Every head's patches are found in one labelling (8-connected within a head's map, never across heads)
     and each patch's end (`geodesic.way_end_index`'s rule) by per-patch reductions over all patches at once:
     the work per head is a few array operations, not a Python loop per patch."""
     k, h, w = rel.shape
-    usable = exits & np.isfinite(dist) & (dist >= p.min_dist_cells)
+    usable = usable_cells(dist, exits, p)
     # cells up to reach_cells beyond a head's confident ones count, with their confident neighbour's heat
-    grown = diamond_max(rel, p.reach_cells) if p.reach_cells else rel  # within reach_cells 4-connected steps
+    # (within reach_cells 4-connected steps: `diamond_max`, computed at the usable cells only)
+    rel = np.ascontiguousarray(rel)
+    grown = kernels.diamond_max_at(rel, usable, p.reach_cells) if p.reach_cells else rel
     confident = rel >= p.rel_threshold
     near = (grown >= p.rel_threshold) & ~confident
     heat = np.where(near, grown, rel)
@@ -238,9 +246,9 @@ def _pass(
     h, w = trav.shape
     start = (h / 2.0, w / 2.0)
     dist, pred = geo.geodesic_field(trav, start)
-    cands = end_candidates(
-        rel[todo], dist, exits, ndimage.distance_transform_edt(trav), p, None if end_prob is None else end_prob[todo]
-    )
+    # the capped clearance at the cells end_candidates reads, not a distance transform of the whole grid
+    clearance = kernels.capped_clearance(trav, usable_cells(dist, exits, p), p.clearance_cap_cells)
+    cands = end_candidates(rel[todo], dist, exits, clearance, p, None if end_prob is None else end_prob[todo])
     chosen = choose_ends(cands, list(range(len(todo))), ends, p.separation_cells)
     goals: list[tuple[int, Point]] = [(todo[i], q) for i, q in chosen.items()]
     for i, k in enumerate(todo):

@@ -105,3 +105,29 @@ def test_kernels_take_what_numpy_hands_them() -> None:
     trav = np.ones((8, 8), bool)[::1, ::1]
     assert kernels.segments_valid(trav, np.zeros((0, 2)), np.zeros((0, 2))).shape == (0,)
     assert geo.segments_valid(trav.T, [1.0, 1.0], [6.5, 2.5]).tolist() == [True]  # a view, a list
+
+
+def test_capped_clearance_is_the_capped_distance_transform() -> None:
+    rng = np.random.default_rng(6)
+    for trial in range(40):
+        trav = rng.random((int(rng.integers(5, 60)), int(rng.integers(5, 60)))) > rng.uniform(0.0, 0.3)
+        trav[0, 0] = False  # the transform needs a background cell
+        cells = rng.random(trav.shape) > 0.5
+        for cap in (6.0, 2.5, 1.0):
+            got = kernels.capped_clearance(trav, cells, cap)
+            want = np.minimum(ndimage.distance_transform_edt(trav), cap)
+            assert np.array_equal(got[cells], want[cells]) and np.all(got[~cells] == cap), (trial, cap)
+
+
+def test_diamond_max_at_is_diamond_max_at_those_cells() -> None:
+    from groundstation.flight.waypoints import diamond_max
+
+    rng = np.random.default_rng(7)
+    for dtype in (np.float32, np.float64):
+        a = rng.random((3, 31, 17)).astype(dtype)
+        cells = rng.random((31, 17)) > 0.6
+        for radius in (1, 3):
+            got = kernels.diamond_max_at(a, cells, radius)
+            want = diamond_max(a, radius)
+            assert got.dtype == a.dtype
+            assert np.array_equal(got[:, cells], want[:, cells]) and np.array_equal(got[:, ~cells], a[:, ~cells])
