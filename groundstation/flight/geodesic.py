@@ -281,11 +281,8 @@ def geodesic_field(trav: BoolGrid, start_rc: tuple[float, float]) -> tuple[Float
 
 
 def _cell_path(pred: NDArray[np.int32], goal_idx: int, w: int) -> FloatArray:
-    chain = [goal_idx]
-    while pred[chain[-1]] >= 0:
-        chain.append(int(pred[chain[-1]]))
-    cells = np.array(chain[::-1])
-    return np.stack([cells // w + 0.5, cells % w + 0.5], axis=1).astype(np.float64)
+    """Cell centres (N, 2) from the drone's cell to goal_idx along Dijkstra's predecessors."""
+    return np.asarray(kernels.cell_path(pred, goal_idx, w))
 
 
 def shortcut(trav: BoolGrid, path: FloatArray) -> FloatArray:
@@ -451,7 +448,8 @@ def geodesic_paths(
 def resample_polyline(path: FloatArray, n: int) -> FloatArray:
     """`n` points equally spaced by arc length along a polyline (N, 2); endpoints kept exactly."""
     path = np.asarray(path, dtype=np.float64)
-    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    d = np.diff(path, axis=0)
+    seg = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])  # np.linalg.norm(d, axis=1), without its overhead
     s = np.concatenate([[0.0], np.cumsum(seg)])
     if s[-1] <= 0:
         return np.repeat(path[:1], n, axis=0)

@@ -167,16 +167,19 @@ def capped_clearance(trav: NDArray[np.bool_], cells: NDArray[np.bool_], cap: flo
 
 
 @njit(cache=True, nogil=True)
-def diamond_max_at(a: NDArray[np.floating], cells: NDArray[np.bool_], radius: int) -> NDArray[np.floating]:
-    """`waypoints.diamond_max(a, radius)` at the `cells` (H, W) bool of every map of a (K, H, W), a itself
-    elsewhere: the maximum over the cells within `radius` 4-connected steps, inside the grid."""
+def diamond_max_at(
+    a: NDArray[np.floating], cells: NDArray[np.bool_], radius: int, below: float = np.inf
+) -> NDArray[np.floating]:
+    """`waypoints.diamond_max(a, radius)` at the `cells` (H, W) bool of every map of a (K, H, W) where a is
+    below `below`, a itself elsewhere: the maximum over the cells within `radius` 4-connected steps, inside
+    the grid (a caller that only reads it where a < below skips the rest)."""
     k, h, w = a.shape
     out = a.copy()
-    for r in range(h):
-        for c in range(w):
-            if not cells[r, c]:
-                continue
-            for m in range(k):
+    for m in range(k):
+        for r in range(h):
+            for c in range(w):
+                if not cells[r, c] or a[m, r, c] >= below:
+                    continue
                 best = a[m, r, c]
                 for i in range(max(0, r - radius), min(h, r + radius + 1)):
                     span = radius - abs(i - r)
@@ -184,4 +187,21 @@ def diamond_max_at(a: NDArray[np.floating], cells: NDArray[np.bool_], radius: in
                         if a[m, i, j] > best:
                             best = a[m, i, j]
                 out[m, r, c] = best
+    return out
+
+
+@njit(cache=True, nogil=True)
+def cell_path(pred: NDArray[np.int32], goal: int, w: int) -> NDArray[np.float64]:
+    """Cell centres (N, 2), (row + 0.5, col + 0.5), from the root of Dijkstra's predecessor array `pred` (H*W,)
+    to the cell `goal` (raster index)."""
+    n = 1
+    u = goal
+    while pred[u] >= 0:
+        u = pred[u]
+        n += 1
+    out = np.empty((n, 2), dtype=np.float64)
+    u = goal
+    for i in range(n - 1, -1, -1):
+        out[i, 0], out[i, 1] = u // w + 0.5, u % w + 0.5
+        u = pred[u]
     return out

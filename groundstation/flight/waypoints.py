@@ -121,9 +121,10 @@ def end_candidates(
     k, h, w = rel.shape
     usable = usable_cells(dist, exits, p)
     # cells up to reach_cells beyond a head's confident ones count, with their confident neighbour's heat
-    # (within reach_cells 4-connected steps: `diamond_max`, computed at the usable cells only)
+    # (within reach_cells 4-connected steps: `diamond_max`, computed only where it is read: the usable cells
+    # below the threshold)
     rel = np.ascontiguousarray(rel)
-    grown = kernels.diamond_max_at(rel, usable, p.reach_cells) if p.reach_cells else rel
+    grown = kernels.diamond_max_at(rel, usable, p.reach_cells, p.rel_threshold) if p.reach_cells else rel
     confident = rel >= p.rel_threshold
     near = (grown >= p.rel_threshold) & ~confident
     heat = np.where(near, grown, rel)
@@ -179,19 +180,25 @@ def choose_ends(
 ) -> dict[int, Point]:
     """One end per head from `end_candidates`, kept `separation_cells` apart where the candidates allow."""
     ends: dict[int, Point] = {}
+    placed = np.array(taken, dtype=np.float64).reshape(-1, 2)  # every end so far: the taken ones, then ours
 
     def free(q: Point) -> bool:
-        return all(np.hypot(q[0] - t[0], q[1] - t[1]) >= separation_cells for t in [*taken, *ends.values()])
+        return bool(np.all(np.hypot(q[0] - placed[:, 0], q[1] - placed[:, 1]) >= separation_cells))
+
+    def place(head: int, q: Point) -> None:
+        nonlocal placed
+        ends[head] = q
+        placed = np.concatenate([placed, [q]])
 
     for _, head, q in cands:  # each head's own ways first, the most confident ways first
         if head in heads and head not in ends and free(q):
-            ends[head] = q
+            place(head, q)
     for head in heads:  # a head whose ways are all taken: a way another head saw, else its own best
         if head in ends:
             continue
-        spare = [q for _, _, q in cands if free(q)] or [q for _, h, q in cands if h == head]
-        if spare:
-            ends[head] = spare[0]
+        spare = next((q for _, _, q in cands if free(q)), None) or next((q for _, h, q in cands if h == head), None)
+        if spare is not None:
+            place(head, spare)
     return ends
 
 

@@ -131,3 +131,6 @@ def test_diamond_max_at_is_diamond_max_at_those_cells() -> None:
             want = diamond_max(a, radius)
             assert got.dtype == a.dtype
             assert np.array_equal(got[:, cells], want[:, cells]) and np.array_equal(got[:, ~cells], a[:, ~cells])
+            part = kernels.diamond_max_at(a, cells, radius, 0.5)  # only where a < 0.5
+            low = (a < 0.5) & cells[None]
+            assert np.array_equal(part[low], want[low]) and np.array_equal(part[~low], a[~low])
