@@ -33,13 +33,14 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 from numpy.typing import NDArray
+from torch.nn import functional as F
 
 from common.config import PLANNER_BACKENDS, PLANNER_PRECISIONS
-from groundstation.models.tpnet import TPNet, end_probability, traversable_probability
+from groundstation.models.tpnet import TPNet, end_probability
 
 BACKENDS = PLANNER_BACKENDS  # planner.backend; auto = openvino on the CPU, torch on CUDA
 PRECISIONS = PLANNER_PRECISIONS  # planner.precision: the fused TPNet's in OpenVINO (torch is always fp32)
-EXPORT_VERSION = 2  # bump when what is exported changes (graph wrappers, opset, names)
+EXPORT_VERSION = 3  # bump when what is exported changes (graph wrappers, opset, names)
 INT8_RECIPE = 1  # bump when the int8 recipe changes (calibration grids, preset, layers kept in fp32)
 CACHE_DIRNAME = ".export-cache"
 # Layers of the fused TPNet kept in fp32 by the int8 export: the stem (its one-hot input gains nothing from
@@ -87,8 +88,14 @@ class _TPNetEndsGraph(torch.nn.Module):
         self.net = net
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        out = self.net(x, ends=True)
-        return traversable_probability(out["logits"]), out["conf_logits"], end_probability(out["end_logits"])
+        out = self.net(x, ends=True, features=True)
+        # softmax over a proposal's 2 logits is the sigmoid of their difference, and the bilinear upsampling is
+        # linear: the difference is taken at half resolution, so k maps are upsampled instead of 2k (the same
+        # probabilities to float rounding; the full-resolution logits are then unused and pruned from the graph)
+        n, _, h2, w2 = out["main_half"].shape
+        half = out["main_half"].view(n, -1, 2, h2, w2)
+        diff = F.interpolate(half[:, :, 1] - half[:, :, 0], size=(2 * h2, 2 * w2), mode="bilinear", align_corners=False)
+        return torch.sigmoid(diff), out["conf_logits"], end_probability(out["end_logits"])
 
 
 class _EndGraph(torch.nn.Module):

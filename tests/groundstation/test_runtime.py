@@ -80,9 +80,9 @@ def test_int8_planner_keeps_the_meaning() -> None:
     assert np.abs(sa - sb).max() < 0.1 and np.abs(pa.astype(np.float32) - pb).mean() < 0.01
     space = geo.scene_open(grids[0], (64.0, 64.0))
     assert all(geo.path_valid(space, w) for w in wa[0])
-    ends = lambda w: np.sort(np.degrees(geo.bearing_rad(w[0, :, -1], (64.0, 64.0))))  # noqa: E731
-    ea, eb = ends(wa), ends(wb)
-    assert np.abs(ea - eb).max() < 10.0  # the same ways, ends within 10 degrees
+    ea, eb = (np.degrees(geo.bearing_rad(w[0, :, -1], (64.0, 64.0))) for w in (wa, wb))
+    gap = np.abs(ea[:, None] - eb[None, :])  # the same ways (which heads share one may differ): within 10 degrees
+    assert gap.min(axis=0).max() < 10.0 and gap.min(axis=1).max() < 10.0
     with pytest.raises(ValueError, match="precision"):
         Planner(precision="int4")
 
