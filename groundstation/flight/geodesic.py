@@ -17,6 +17,9 @@ Validity: a continuous point (r, c) is valid when the cell (floor r, floor c) is
 segments are checked exactly (every crossed cell) or sampled every `SEGMENT_STEP` cells (OMPL's
 discrete motion validator). Traversable space is open space eroded by a clearance (2 cells from
 occupied, 1.5 from unknown).
+
+The exact segment checks, the shortcut and the grid graph run as compiled kernels
+(`groundstation.flight.kernels`); their numpy statements stay here as references the tests compare with.
 """
 
 from __future__ import annotations

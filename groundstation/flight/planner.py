@@ -7,7 +7,9 @@ repaired geodesically) or 'tsnet' (the paper's TSNet alone).
 
 The networks run in a backend (`planner.backend`, groundstation.models.runtime): OpenVINO on the CPU (the
 default; exports cached beside the weights, made on first use or by `forkpath export`), torch for CUDA and
-as the reference. Everything after the networks is numpy and the same for both.
+as the reference. Geodesic waypoints read every end map, so that mode runs TPNet, its end head and both
+softmaxes as one call (`tpnet_ends`), in OpenVINO in int8 by default (`planner.precision`). Everything after
+the networks is numpy (and the compiled grid kernels of groundstation.flight.kernels) and the same for both.
 
 `Planner(weights=None)` loads the shipped checkpoints in groundstation/weights/ (tpnet.pt and
 tsnet.pt). `weights` may name another directory holding both files, or one combined file written
