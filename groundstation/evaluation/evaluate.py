@@ -282,11 +282,21 @@ def run(args: argparse.Namespace) -> int:
     try:
         main_name = "shipped" if weights is None else "model"
         planners[f"{main_name}+{mode}"] = Planner(
-            weights, cfg.planner.device, waypoints=mode, radius_m=DRONE_RADIUS_M, backend=cfg.planner.backend
+            weights,
+            cfg.planner.device,
+            waypoints=mode,
+            radius_m=DRONE_RADIUS_M,
+            backend=cfg.planner.backend,
+            precision=cfg.planner.precision,
         )
         for m in also:
             planners[f"{main_name}+{m}"] = Planner(
-                weights, cfg.planner.device, waypoints=m, radius_m=DRONE_RADIUS_M, backend=cfg.planner.backend
+                weights,
+                cfg.planner.device,
+                waypoints=m,
+                radius_m=DRONE_RADIUS_M,
+                backend=cfg.planner.backend,
+                precision=cfg.planner.precision,
             )
         for item in args.compare:
             if "=" not in item:
@@ -299,6 +309,7 @@ def run(args: argparse.Namespace) -> int:
                 waypoints=mode,
                 radius_m=DRONE_RADIUS_M,
                 backend=cfg.planner.backend,
+                precision=cfg.planner.precision,
             )
     except CheckpointError as exc:
         raise UserError(str(exc)) from exc

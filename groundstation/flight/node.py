@@ -310,6 +310,7 @@ def _run(args: argparse.Namespace, cfg: Config, viewer: Viewer | None) -> int:
                 radius_m=cfg.pilot.drone_radius_m,
                 backend=cfg.planner.backend,
                 threads=cfg.planner.threads,
+                precision=cfg.planner.precision,
             )
         except (CheckpointError, OSError, ValueError) as exc:
             raise UserError(f"cannot load the planner's weights: {exc}") from None
