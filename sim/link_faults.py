@@ -154,8 +154,11 @@ class NetnsLink:
         _run(["ip", "netns", "exec", self.relay_ns, "sysctl", "-q", "-w", "net.ipv6.conf.all.disable_ipv6=1"])
 
     def destroy(self) -> None:
-        for ns in (self.drone_ns, self.relay_ns, self.gs_ns):
-            subprocess.run(["ip", "netns", "del", ns], capture_output=True, check=False)
+        from common.cli import signals_deferred
+
+        with signals_deferred():  # a Ctrl-C or SIGTERM now must not leave namespaces behind
+            for ns in (self.drone_ns, self.relay_ns, self.gs_ns):
+                subprocess.run(["ip", "netns", "del", ns], capture_output=True, check=False)
 
     def __enter__(self) -> NetnsLink:
         try:

@@ -6,6 +6,7 @@ Skipped, with the reason, where namespaces cannot be built (not root, no `ip`)."
 from __future__ import annotations
 
 import json
+import signal
 import subprocess
 import sys
 import threading
@@ -14,6 +15,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
+import psutil
 import pytest
 
 from common.config import PilotConfig
@@ -254,3 +256,31 @@ def test_at_30_percent_loss_the_drone_holds_and_resumes_when_the_link_recovers(t
     stay = np.array(cut[-1]["ne"])
     assert max(float(np.linalg.norm(np.array(ln["ne"]) - stay)) for ln in after) > 0.5  # resumed
     assert report["mission_completed"] and report["passed"], stdout
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(180)
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_bench_link_stopped_by_a_signal_removes_its_namespaces_and_children(tmp_path, sig):
+    before = set(subprocess.run(["ip", "netns", "list"], capture_output=True, text=True, check=True).stdout.split())
+    bench = subprocess.Popen(
+        [sys.executable, "-m", "common.cli", "bench", "link", "--transports", "tls", "--window-s", "5"]
+        + ["--out", str(tmp_path)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    children: set[int] = set()
+    until = time.monotonic() + 120.0
+    while time.monotonic() < until and len(children) < 2:  # the ground station and the probe are running
+        children = {p.pid for p in psutil.Process(bench.pid).children(recursive=True)}
+        time.sleep(0.5)
+    assert len(children) >= 2, "the bench never started its ground station and probe"
+    time.sleep(3.0)
+    bench.send_signal(sig)
+    _, err = bench.communicate(timeout=30)
+    assert bench.returncode == (130 if sig == signal.SIGINT else 143) and "Traceback" not in err, err
+    after = set(subprocess.run(["ip", "netns", "list"], capture_output=True, text=True, check=True).stdout.split())
+    assert not {n for n in after - before if n.startswith("fp")}
+    assert not [pid for pid in children if psutil.pid_exists(pid) and psutil.Process(pid).status() != "zombie"]
