@@ -619,6 +619,9 @@ def _one_transport(
             except ValueError:
                 res.error = f"probe gave {line!r}"
         return results
+    except KeyboardInterrupt:  # Ctrl-C or SIGTERM: stop the probe now instead of waiting for its window
+        probe.terminate()
+        raise
     finally:
         relay.set(CLEAN)
         if probe.stdin:
