@@ -234,7 +234,9 @@ class Flight:
         with self.lock:
             assert self.pilot is not None
             sp = self.pilot.setpoint(time.time_ns())
-        await link.set_setpoint(sp.north_m, sp.east_m, sp.down_m, sp.north_m_s, sp.east_m_s, sp.yaw_rad)
+        await link.set_setpoint(
+            sp.north_m, sp.east_m, sp.down_m, sp.north_m_s, sp.east_m_s, sp.yaw_rad, sp.north_m_s2, sp.east_m_s2
+        )
 
     async def _stream(self, link: MavsdkLink, stop: threading.Event) -> None:
         period_s = 1.0 / self.cfg.pilot.setpoint_hz

@@ -6,7 +6,7 @@ system it finds. It offers external vision out (Mocap ODOMETRY), parameters (Par
 combined with the newest ATTITUDE_QUATERNION. With VIO fused by the flight controller this is the
 drone's odometry. Poses are stamped with the host clock (`time.time_ns()`) when they arrive, the
 clock RealSense frames use with global time on; `map.camera_clock_offset_s` absorbs the rest.
-The flight part (arm, takeoff, offboard position+velocity setpoints, land) serves the pilot.
+The flight part (arm, takeoff, offboard position+velocity+acceleration setpoints, land) serves the pilot.
 
 All methods are coroutines; run them on one event loop (the pose source runs a private loop in a
 thread). Failures raise `MavsdkLinkError` with the URL named.
@@ -34,7 +34,7 @@ from mavsdk.asyncio.plugins.mocap import (
     Quaternion,
     SpeedBody,
 )
-from mavsdk.asyncio.plugins.offboard import OffboardAsync, PositionNedYaw, VelocityNedYaw
+from mavsdk.asyncio.plugins.offboard import AccelerationNed, OffboardAsync, PositionNedYaw, VelocityNedYaw
 from mavsdk.asyncio.plugins.param import ParamAsync
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
@@ -168,14 +168,25 @@ class MavsdkLink:
         raise MavsdkLinkError(f"takeoff to {altitude_m:.1f} m not reached in {timeout_s:.0f} s")
 
     async def set_setpoint(
-        self, north_m: float, east_m: float, down_m: float, north_m_s: float, east_m_s: float, yaw_rad: float
+        self,
+        north_m: float,
+        east_m: float,
+        down_m: float,
+        north_m_s: float,
+        east_m_s: float,
+        yaw_rad: float,
+        north_m_s2: float = 0.0,
+        east_m_s2: float = 0.0,
     ) -> None:
-        """One offboard position + velocity setpoint in local NED (MAVSDK repeats it at 20 Hz)."""
+        """One offboard position + velocity + acceleration (feed-forward) setpoint in local NED (MAVSDK repeats it
+        at 20 Hz)."""
         yaw_deg = math.degrees(yaw_rad)
         await self._call(
             "offboard setpoint",
-            self.offboard.set_position_velocity_ned(
-                PositionNedYaw(north_m, east_m, down_m, yaw_deg), VelocityNedYaw(north_m_s, east_m_s, 0.0, yaw_deg)
+            self.offboard.set_position_velocity_acceleration_ned(
+                PositionNedYaw(north_m, east_m, down_m, yaw_deg),
+                VelocityNedYaw(north_m_s, east_m_s, 0.0, yaw_deg),
+                AccelerationNed(north_m_s2, east_m_s2, 0.0),
             ),
         )
 

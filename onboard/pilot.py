@@ -14,6 +14,11 @@ controller never falls out of offboard:
   that plan's map; below the turn caps ahead; and slow while the camera (yaw, rate-limited like the
   flight controller's) does not yet face the way it goes. So a slow or loaded ground station makes the
   drone slower, never closer to walls;
+- a plan that would change the setpoint's velocity by more than MAX_VELOCITY_STEP_M_S at once (a sharp turn, or
+  a way back, at speed) is not switched to at once: the vehicle cannot turn on the spot, and a setpoint that does
+  leaves it sliding on, off both plans, for a third of a metre. The pilot brakes along the plan it is flying (checked
+  free) at `max_accel_m_s2` until the newest such plan starts within that step, checks it on the newest map again
+  and then follows it;
 - no fresh valid plan for `plan_timeout_s` -> hold the current setpoint (still streaming);
 - ground station heartbeat silent for `link_hold_s` -> hold at once (a dead ground station is not
   waited out for a whole plan timeout);
@@ -44,6 +49,7 @@ YAW_LOOKAHEAD_M = 1.0
 FACING_RAD = math.radians(35)  # the camera (~87 deg wide) sees the way ahead: full speed
 BLIND_RAD = math.radians(70)  # the way ahead is at the edge of the camera's view or beyond it: blind speed
 MAX_STEP_S = 0.1  # a late setpoint tick advances the plan by at most this (no leap after a stall)
+MAX_VELOCITY_STEP_M_S = 0.3  # a new plan may change the setpoint's velocity by at most this at once (see below)
 PUBLISHED_MAPS_KEPT = 256  # 25 s of maps at 10 Hz: far more than any max_plan_age_s
 
 
@@ -79,6 +85,18 @@ class Setpoint:
     north_m_s: float
     east_m_s: float
     yaw_rad: float
+    north_m_s2: float = 0.0  # acceleration feed-forward: without it a PX4-style position loop lags a
+    east_m_s2: float = 0.0  # setpoint that speeds up, slows down or turns by accel / (P_pos x P_vel), ~0.5 m here
+
+
+def velocity_step_m_s(velocity_ne: np.ndarray, start_ne: np.ndarray, plan_ne: np.ndarray) -> float:
+    """How much entering `plan_ne` from `start_ne` changes the velocity at once: the part of the current velocity
+    that is not along the plan's first metre (all of it for a plan that turns back)."""
+    speed = entry_speed_m_s(velocity_ne, start_ne, plan_ne)
+    ahead = plan_ne[np.argmax(np.linalg.norm(plan_ne - start_ne, axis=1) > 1.0)] - start_ne
+    norm = float(np.linalg.norm(ahead))
+    along = ahead / norm if norm > 1e-6 else np.zeros(2)
+    return float(np.linalg.norm(np.asarray(velocity_ne, dtype=np.float64) - speed * along))
 
 
 def entry_speed_m_s(velocity_ne: np.ndarray, start_ne: np.ndarray, plan_ne: np.ndarray) -> float:
@@ -115,6 +133,7 @@ class Pilot:
         self.counters: defaultdict[str, int] = defaultdict(int)
         self.last_setpoint = Setpoint(self.home_ne[0], self.home_ne[1], flight_down_m, 0.0, 0.0, start_yaw_rad)
         self._pending_latency_stamp_ns: int | None = None
+        self.pending: Proposals | None = None  # a sharp turn waiting for the vehicle to slow down (see above)
         self.latencies_ms: list[float] = []  # depth frame stamp -> first setpoint that follows a plan made from it
 
     # ------------------------------------------------------------------ inputs
@@ -159,6 +178,21 @@ class Pilot:
                 verdict,
             )
             return verdict
+        self.last_plan_ns = now_ns
+        self.counters["plans_accepted"] += 1
+        sp = self.last_setpoint
+        plan = p.waypoints_ne[p.chosen].astype(np.float64)
+        step = velocity_step_m_s(np.array([sp.north_m_s, sp.east_m_s]), np.array([sp.north_m, sp.east_m]), plan)
+        if self.mode in (Mode.FOLLOW, Mode.HOLD) and self.follower is not None and step > MAX_VELOCITY_STEP_M_S:
+            self.pending = p  # brake first (setpoint), then follow it
+            self.counters["plans_deferred"] += 1
+            return verdict
+        self._follow(p, now_ns)
+        return verdict
+
+    def _follow(self, p: Proposals, now_ns: int) -> None:
+        """Follow an accepted plan from the current setpoint (stitched, entered at the speed along it)."""
+        self.pending = None
         sp = self.last_setpoint
         start = np.array([sp.north_m, sp.east_m])
         speed = entry_speed_m_s(
@@ -176,11 +210,26 @@ class Pilot:
         published_ns, map_stamp_ns = self.published[p.map_seq]
         self.plan_map_stamp_ns = min(published_ns, map_stamp_ns, now_ns)
         self.last_tick_ns = now_ns  # the new plan is followed from now
-        self.last_plan_ns = now_ns
         self.mode = Mode.FOLLOW
-        self.counters["plans_accepted"] += 1
-        self._pending_latency_stamp_ns = self.published[p.map_seq][1]  # the map's own stamp, not the sender's copy
-        return verdict
+        self._pending_latency_stamp_ns = map_stamp_ns  # the map's own stamp, not the sender's copy
+
+    def _take_pending(self, now_ns: int) -> None:
+        """Switch to the waiting plan once it starts within MAX_VELOCITY_STEP_M_S of the setpoint's velocity,
+        if it is still fresh and safe on the newest map; drop it if not."""
+        p = self.pending
+        if p is None:
+            return
+        sp = self.last_setpoint
+        plan = p.waypoints_ne[p.chosen].astype(np.float64)
+        step = velocity_step_m_s(np.array([sp.north_m_s, sp.east_m_s]), np.array([sp.north_m, sp.east_m]), plan)
+        if step > MAX_VELOCITY_STEP_M_S:
+            return
+        verdict = self._judge(p, now_ns)
+        if verdict.ok:
+            self._follow(p, now_ns)
+        else:
+            self.pending = None
+            self.counters[f"deferred_dropped_{verdict.code}"] += 1
 
     def _judge(self, p: Proposals, now_ns: int) -> Verdict:
         if self.mode in (Mode.PAUSED, Mode.LAND):
@@ -206,9 +255,14 @@ class Pilot:
     # ------------------------------------------------------------------ output
 
     def _hold(self, mode: Mode) -> None:
+        """Stop following plans. A moving setpoint brakes to a stop along the plan it was on (at max_accel: what the
+        governor keeps room for in the checked free space) instead of stopping dead, which the vehicle cannot do:
+        it would slide on past the setpoint by ~0.6 m at 1.8 m/s. LAND leaves the stop to the flight controller."""
         sp = self.last_setpoint
         self.hold_ne = np.array([sp.north_m, sp.east_m])
-        self.follower = None
+        if mode == Mode.LAND:
+            self.follower = None
+        self.pending = None
         if self.mode != mode:
             self.counters[f"enter_{mode.value}"] += 1
         self.mode = mode
@@ -232,26 +286,41 @@ class Pilot:
             self.counters["link_lost"] += 1
         dt_s = min(MAX_STEP_S, max(0.0, (now_ns - self.last_tick_ns) * 1e-9))
         self.last_tick_ns = max(self.last_tick_ns, now_ns)
-        if self.mode == Mode.FOLLOW and self.follower is not None:
+        if self.mode in (Mode.FOLLOW, Mode.HOLD):
+            self._take_pending(now_ns)
+        if self.mode in (Mode.FOLLOW, Mode.HOLD, Mode.PAUSED) and self.follower is not None:
             f = self.follower
             reaction_s = (now_ns - self.plan_map_stamp_ns) * 1e-9
             direction = f.position_at(f.s_m + YAW_LOOKAHEAD_M / 2) - f.position_at(f.s_m)
             off_rad = abs(float(wrap_angle_rad(math.atan2(direction[1], direction[0]) - self.yaw_rad)))
-            pos, vel = f.step(dt_s, reaction_s, self._facing_cap_m_s(off_rad) if direction.any() else math.inf)
+            cap = self._facing_cap_m_s(off_rad) if direction.any() else math.inf
+            if self.pending is not None or self.mode != Mode.FOLLOW:  # a sharp turn waits, or a hold: brake
+                cap = min(cap, f.speed_m_s - self.cfg.max_accel_m_s2 * dt_s)
+            pos, vel = f.step(dt_s, reaction_s, cap)
+            acc = f.accel_ne
+            if self.mode != Mode.FOLLOW and f.speed_m_s <= 0.0:  # stopped: hold here
+                self.hold_ne, self.follower, vel, acc = pos, None, np.zeros(2), np.zeros(2)
             ahead = f.position_at(f.s_m + max(YAW_LOOKAHEAD_M, f.speed_m_s * YAW_LOOKAHEAD_S))
             target = path_yaw_rad(pos, ahead, self.yaw_rad)
             max_turn = math.radians(self.cfg.max_yaw_rate_deg_s) * dt_s
             yaw = float(
                 wrap_angle_rad(self.yaw_rad + np.clip(wrap_angle_rad(target - self.yaw_rad), -max_turn, max_turn))
             )
-            if self._pending_latency_stamp_ns is not None:
+            if self._pending_latency_stamp_ns is not None and self.mode == Mode.FOLLOW:
                 self.latencies_ms.append((now_ns - self._pending_latency_stamp_ns) * 1e-6)
                 self._pending_latency_stamp_ns = None
         else:
-            pos, vel, yaw = self.hold_ne, np.zeros(2), self.yaw_rad
+            pos, vel, acc, yaw = self.hold_ne, np.zeros(2), np.zeros(2), self.yaw_rad
         self.yaw_rad = yaw
         self.last_setpoint = Setpoint(
-            float(pos[0]), float(pos[1]), self.flight_down_m, float(vel[0]), float(vel[1]), yaw
+            float(pos[0]),
+            float(pos[1]),
+            self.flight_down_m,
+            float(vel[0]),
+            float(vel[1]),
+            yaw,
+            float(acc[0]),
+            float(acc[1]),
         )
         return self.last_setpoint
 

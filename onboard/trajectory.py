@@ -8,12 +8,13 @@ setpoint (stitching, so the vehicle never jumps) and yields position + velocity 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 
 Array = NDArray[np.float64]
+CHORD_M = 0.4  # curvature is judged over chords this long (a network's small wiggles are not turns)
 
 
 @dataclass
@@ -149,6 +150,7 @@ class Follower:
     free_m: float = math.inf  # of the path, the length on space the map has seen free: the stop must fit in it
     s_m: float = 0.0
     caps_m_s: Array | None = None
+    accel_ne: Array = field(default_factory=lambda: np.zeros(2))  # the last step's acceleration (feed-forward)
 
     def __post_init__(self) -> None:
         t = self.trajectory
@@ -166,13 +168,28 @@ class Follower:
         return min(t.speed_m_s, turn_cap, stop_cap)
 
     def step(self, dt_s: float, reaction_s: float, extra_cap_m_s: float = math.inf) -> tuple[Array, Array]:
-        """Advance by dt_s; (position, velocity) setpoint."""
+        """Advance by dt_s; (position, velocity) setpoint. `accel_ne` is then the acceleration of that step:
+        along the path, the speed's change; across it, speed^2 x the path's curvature (chords of CHORD_M)."""
         t = self.trajectory
         dt = max(0.0, dt_s)
         cap = min(self.allowed_speed_m_s(reaction_s), extra_cap_m_s)
+        before = self.speed_m_s
         self.speed_m_s = max(0.0, min(self.speed_m_s + t.accel_m_s2 * dt, cap))
         self.s_m = min(t.length_m, self.s_m + self.speed_m_s * dt)
-        return self.position_at(self.s_m), self.speed_m_s * self.direction_at(self.s_m)
+        direction = self.direction_at(self.s_m)
+        along = (self.speed_m_s - before) / dt if dt > 0 else 0.0
+        self.accel_ne = along * direction + self.speed_m_s**2 * self.curvature_at(self.s_m) * direction[::-1] * [-1, 1]
+        return self.position_at(self.s_m), self.speed_m_s * direction
+
+    def curvature_at(self, s_m: float) -> float:
+        """Signed curvature (1/m, positive turning clockwise seen from above: towards east from north) from the
+        heading change between the chords CHORD_M behind and ahead of s_m."""
+        back, here, ahead = self.position_at(s_m - CHORD_M), self.position_at(s_m), self.position_at(s_m + CHORD_M)
+        a, b = here - back, ahead - here
+        if float(np.linalg.norm(a)) < 0.5 * CHORD_M or float(np.linalg.norm(b)) < 0.5 * CHORD_M:
+            return 0.0
+        turn = (math.atan2(b[1], b[0]) - math.atan2(a[1], a[0]) + math.pi) % (2 * math.pi) - math.pi
+        return turn / CHORD_M
 
     def position_at(self, s_m: float) -> Array:
         t = self.trajectory

@@ -48,6 +48,7 @@ from common.processes import Child, start_node, stop_nodes
 from common.transport import Transport
 from sim.flight_report import (
     FlightLog,
+    goal_gate,
     junction_decisions,
     mission_goal_ne,
     route_length_m,
@@ -193,8 +194,8 @@ class FlightOptions:
 
 
 def goal_heading_rad(world: World) -> float | None:
-    """The operator's rough goal direction for a world without junctions on its route (rooms, floor
-    plans): the bearing from the start to the end of the route; None where junction choices lead."""
+    """The operator's rough goal direction for a world without junctions (rooms, halls, clutter, a dead end,
+    cuts of real maps): the bearing from the start to the end of the route; None where junction choices lead."""
     if world.junctions or len(world.centerline_ne) < 2:
         return None
     d = mission_goal_ne(world) - np.array([world.start.north_m, world.start.east_m])
@@ -214,7 +215,7 @@ def fly_world(world: World, route: list[RouteChoice], out: Path, opts: FlightOpt
         out, world, route, free_port(), free_port(socket.SOCK_DGRAM), list(opts.overrides), opts.timeout_s, keys_dir
     )
     demo.groundstation_netns, demo.groundstation_link = opts.groundstation_netns, opts.groundstation_link
-    flight = FlightLog()
+    flight = FlightLog(gate=goal_gate(world, opts.flight_height_m))
     hub = Transport(
         TransportConfig(
             listen=[demo.endpoint()],
@@ -231,7 +232,9 @@ def fly_world(world: World, route: list[RouteChoice], out: Path, opts: FlightOpt
     hub.subscribe(STATUS, lambda m: statuses.__setitem__(m.node, m), drone_id="groundstation")
     summary_path = out / "onboard-summary.json"
     op = Operator(demo, hub, opts.drone_id, flight, statuses, opts.kill_groundstation_after_m)
-    op.heading_rad = None if route else goal_heading_rad(world)
+    # a world without junctions (rooms, halls, a dead end) is flown towards its goal's rough direction, whether or
+    # not the route says "straight"
+    op.heading_rad = goal_heading_rad(world)
     t_start = time.monotonic()
     interrupted: KeyboardInterrupt | None = None
     handlers: dict[signal.Signals, Any] = {}
@@ -368,6 +371,10 @@ def summary_line(report: dict[str, Any], out: Path) -> str:
     )
 
 
+HEADING_PERIOD_S = 2.0
+HEADING_CHANGE_RAD = math.radians(20.0)
+
+
 class Operator:
     """The operator's part: send route and takeoff, land at the end of the route (and the failure drill)."""
 
@@ -391,6 +398,7 @@ class Operator:
         self.groundstation: Child | None = None
         self.seqs = SeqCounter()
         self.heading_rad: float | None = None  # rough goal direction for a route without junction choices
+        self._next_heading_s = 0.0
 
     def start_groundstation(self, route: Sequence[str]) -> None:
         argv = ["groundstation", "--route", ",".join(route)]
@@ -404,8 +412,33 @@ class Operator:
             argv += ["--set", f"transport.config_file={conf}"]
         self.groundstation = self.demo.start("groundstation", argv, self.demo.groundstation_netns or None)
 
-    def command(self, kind: CommandKind, route: list[RouteChoice] | None = None) -> None:
-        self.hub.publish(COMMAND, Command(Header(self.drone, self.seqs.next(), time.time_ns()), kind, route or []))
+    def command(self, kind: CommandKind, route: list[RouteChoice] | None = None, heading_rad: float = 0.0) -> None:
+        self.hub.publish(
+            COMMAND, Command(Header(self.drone, self.seqs.next(), time.time_ns()), kind, route or [], heading_rad)
+        )
+
+    def reached_end(self) -> bool:
+        self.point_at_goal()
+        return self.flight.reached_gate
+
+    def point_at_goal(self) -> None:
+        """A world flown by its goal's rough direction: every HEADING_PERIOD_S the operator points again from
+        where the drone is now (as one watching it on a floor plan would), when that has turned by more than
+        HEADING_CHANGE_RAD. The drone still finds its own way (doors, round furniture); only the direction is
+        given."""
+        if self.heading_rad is None or time.monotonic() < self._next_heading_s:
+            return
+        self._next_heading_s = time.monotonic() + HEADING_PERIOD_S
+        here = self.flight.track()
+        if not len(here):
+            return
+        d = mission_goal_ne(self.demo.world) - here[-1, :2]
+        if float(np.linalg.norm(d)) < 1.0:  # at the goal the bearing swings: keep the last one
+            return
+        bearing = math.atan2(float(d[1]), float(d[0]))
+        if abs(math.remainder(bearing - self.heading_rad, 2 * math.pi)) > HEADING_CHANGE_RAD:
+            self.heading_rad = bearing
+            self.command("heading", heading_rad=bearing)
 
     def pilot(self) -> Status | None:
         return self.statuses.get("pilot")
@@ -436,7 +469,6 @@ class Operator:
             return
         self.command("route", self.demo.route)
         self.command("takeoff")
-        goal = mission_goal_ne(self.demo.world)
         if self.kill_after_m > 0:
             err = self.wait(
                 lambda: self.flight.distance_flown_m() >= self.kill_after_m,
@@ -444,9 +476,7 @@ class Operator:
                 deadline - time.monotonic(),
             )
             err = err or self.kill_and_restart()
-        err = err or self.wait(
-            lambda: self.flight.distance_to(goal) < 0.5, "the end of the route", deadline - time.monotonic()
-        )
+        err = err or self.wait(self.reached_end, "the end of the route", deadline - time.monotonic())
         self.command("land")
         landed = self.wait(lambda: (p := self.pilot()) is not None and p.state == "landed", "landing", 40.0)
         self.failure = err or landed

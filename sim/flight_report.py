@@ -20,20 +20,81 @@ from common.frames import turn_class
 from common.messages import Proposals, VehicleState
 from sim.world import World
 
+GOAL_RADIUS_M = 0.5  # within this of the goal point: reached
+GATE_HALF_M = 1.0  # ... or across the goal line within this of the goal point (and no wall between)
+
+
+@dataclass(frozen=True)
+class GoalGate:
+    """The end of a route: its goal point and the line across the way through it, perpendicular to the
+    route's last leg, as far as the walls or GATE_HALF_M on each side. A drone that crosses the line has
+    reached the end of the route even when it flies 0.6 m beside the centre-line in a 2 m corridor; a
+    disc of 0.5 m round one point of a wide way is narrower than the way."""
+
+    goal_ne: NDArray[np.float64]
+    a_ne: NDArray[np.float64]  # the line's two ends
+    b_ne: NDArray[np.float64]
+
+    def reached(self, p_ne: NDArray[np.float64], q_ne: NDArray[np.float64]) -> bool:
+        """Did the move p -> q come within GOAL_RADIUS_M of the goal or cross the line?"""
+        if float(np.linalg.norm(q_ne - self.goal_ne)) < GOAL_RADIUS_M:
+            return True
+        return _segments_cross(p_ne, q_ne, self.a_ne, self.b_ne)
+
+
+def _cross2(u: NDArray[np.float64], v: NDArray[np.float64]) -> float:
+    return float(u[0] * v[1] - u[1] * v[0])
+
+
+def _segments_cross(
+    p: NDArray[np.float64], q: NDArray[np.float64], a: NDArray[np.float64], b: NDArray[np.float64]
+) -> bool:
+    """Do the segments p-q and a-b intersect (touching counts)?"""
+    d1, d2 = _cross2(b - a, p - a), _cross2(b - a, q - a)
+    d3, d4 = _cross2(q - p, a - p), _cross2(q - p, b - p)
+    return d1 * d2 <= 0.0 and d3 * d4 <= 0.0 and (d1 != d2 or d3 != d4)
+
+
+def goal_gate(world: World, height_m: float = 1.0, half_m: float = GATE_HALF_M) -> GoalGate:
+    """The route's goal line (see GoalGate), cut where it meets a wall of the world's slice at `height_m`."""
+    goal = mission_goal_ne(world)
+    line = world.centerline_ne
+    leg = line[-1] - line[-2]
+    normal = np.array([-leg[1], leg[0]]) / max(float(np.linalg.norm(leg)), 1e-9)
+    res = 0.05
+    occ, (origin_n, origin_e) = world.occupancy(height_m, res)
+    ends = []
+    for sign in (1.0, -1.0):
+        reach = 0.0
+        for s in np.arange(res / 2, half_m + 1e-9, res / 2):
+            p = goal + sign * s * normal
+            i, j = int((p[0] - origin_n) / res), int((p[1] - origin_e) / res)
+            if not (0 <= i < occ.shape[0] and 0 <= j < occ.shape[1]) or occ[i, j]:
+                break
+            reach = float(s)
+        ends.append(goal + sign * reach * normal)
+    return GoalGate(goal, ends[0], ends[1])
+
 
 @dataclass
 class FlightLog:
-    """True states and a few proposals, appended from transport threads."""
+    """True states and a few proposals, appended from transport threads. With a `gate`, whether the track
+    has reached it is kept as the states arrive (no crossing between two looks is missed)."""
 
     stamps_ns: list[int] = field(default_factory=list)
     positions_ned_m: list[NDArray[np.float64]] = field(default_factory=list)
     velocities_ned_m_s: list[NDArray[np.float64]] = field(default_factory=list)
     proposals: list[Proposals] = field(default_factory=list)
+    gate: GoalGate | None = None
+    reached_gate: bool = False
     _lock: threading.Lock = field(default_factory=threading.Lock)
     _last_proposal_ns: int = 0
 
     def on_state(self, s: VehicleState) -> None:
         with self._lock:
+            if self.gate is not None and self.positions_ned_m and not self.reached_gate:
+                p, q = self.positions_ned_m[-1][:2], np.asarray(s.position_ned_m[:2], dtype=np.float64)
+                self.reached_gate = self.gate.reached(p, q)
             self.stamps_ns.append(s.header.stamp_ns)
             self.positions_ned_m.append(np.array(s.position_ned_m, dtype=np.float64))
             self.velocities_ned_m_s.append(np.array(s.velocity_ned_m_s, dtype=np.float64))
@@ -202,6 +263,9 @@ def write_picture(world: World, flight: FlightLog, path: Path, height_m: float) 
         goal = mission_goal_ne(world)
         ax.plot(line[:, 1], line[:, 0], ":", color="tab:gray", lw=1.0, label="route")
         ax.plot(goal[1], goal[0], "*", color="tab:green", ms=12, label="mission goal")
+        if flight.gate is not None:
+            g = flight.gate
+            ax.plot([g.a_ne[1], g.b_ne[1]], [g.a_ne[0], g.b_ne[0]], "-", color="tab:green", lw=1.5, label="goal line")
     track = flight.track()
     if len(track):
         ax.plot(track[:, 1], track[:, 0], color="black", lw=1.5, label="flown path")

@@ -20,9 +20,12 @@ its class relative to the direction the operator wants (left / straight / right 
   explore mode (neither): prefer proposals that end in unknown space and in places not visited before
   (a world-fixed visited map over the whole flight, not only the map's short past track), towards the
   goal heading if there is one.
-- Commitment in every mode: the proposal that continues the last chosen one (its end near the last
-  chosen end) is kept unless another is better by `switch_margin`, so the choice does not flip between
-  two ways from map to map.
+- Commitment in every mode: the proposal that continues the last chosen path (its next metres stay within
+  `continue_radius_m` of it, `_departure_m`) is kept unless another is better by `switch_margin` plus
+  `switch_per_m` per metre the other departs from the path being flown, so the choice does not flip between
+  two ways from map to map, least of all between the two sides of an obstacle right in front of it (the
+  far ends of proposals move with every map: they are not what is compared). Every proposal also pays
+  `hysteresis_per_m` per metre of departure.
 - Dead ends: with no valid proposal for `stuck_maps` maps in a row, the policy backs out along the
   drone's own flown positions (free space by construction), turns its heading round and marks the
   place visited, so exploration does not go back into it.
@@ -64,7 +67,7 @@ class PolicyState:
     goal_heading_rad: float | None = None  # operator's rough goal direction, overrides exploration
     decisions: list[Decision] = field(default_factory=list)
     decided_at_ne: tuple[float, float] | None = None  # no new junction until the drone is far from here
-    last_goal_ne: tuple[float, float] | None = None  # end of the last chosen proposal (hysteresis)
+    last_path_ne: NDArray[np.float64] | None = None  # the last chosen proposal (N, 2): commitment
     cooldown_m: float = 0.0  # progress along the new heading needed before the next junction
     visited: dict[tuple[int, int], int] = field(default_factory=dict)  # world-fixed cells -> maps spent there
     flown_ne: list[tuple[float, float]] = field(default_factory=list)  # positions, at least 0.2 m apart
@@ -101,11 +104,13 @@ class PolicyParams:
     junction_cooldown_m: float = 4.5  # straight-line distance from the decision point (immune to hovering)
     way_min_length_m: float = 1.2  # a way out of a junction is an opening at least this long
     look_rad: float = math.radians(45)  # junctions and bends are judged only when the camera faces the desired heading
-    hysteresis_per_m: float = 0.3  # cost per metre between a proposal's end and the last chosen end
+    hysteresis_per_m: float = 0.3  # cost per metre a proposal strays from the last chosen path (see _departure_m)
     max_track_overlap: float = 0.3  # proposals with more of their waypoints on the past track retrace it
     geofence_radius_m: float = 1e6
-    switch_margin: float = 0.35  # another proposal must beat the one continuing the last choice by this
-    continue_radius_m: float = 0.8  # a proposal ending this near the last chosen end continues it
+    switch_margin: float = 0.35  # another proposal must beat the one continuing the last choice by this ...
+    switch_per_m: float = 0.6  # ... plus this per metre it departs from the last chosen path (at most 1.0 more):
+    # swapping one side of a pillar for the other right in front of it is what the vehicle cannot fly
+    continue_radius_m: float = 0.4  # a proposal that departs less than this from the last chosen path continues it
     visited_weight: float = 0.04  # cost per map already spent near a proposal's end (explore, goal heading)
     visited_cap: float = 1.5  # ... at most this much
     stuck_maps: int = 20  # maps in a row without a valid proposal before backing out (2 s at 10 Hz; a narrow
@@ -227,7 +232,7 @@ def choose(
             state.desired_yaw_rad = float(wrap_angle_rad(target))
             state.decisions.append(Decision(choice, float(origin[0]), float(origin[1]), state.desired_yaw_rad))
             _start_cooldown(state, origin, local_map, waypoints_ne[turned], params)
-            state.last_goal_ne = (float(waypoints_ne[turned, -1, 0]), float(waypoints_ne[turned, -1, 1]))
+            state.last_path_ne = waypoints_ne[turned].astype(np.float64)
             return turned
     if route_mode and turn and not cooling and not ways & {"straight"}:
         # the corridor bends (and the route does not name it): turn the heading with it, once
@@ -246,20 +251,47 @@ def choose(
             cost *= 0.6
         cost -= 1.0 * _explore_gain(waypoints_rc, local_map)
         cost += np.minimum(params.visited_cap, params.visited_weight * state.visits_near(ends))
+    departure = _departure_m(waypoints_ne, state.last_path_ne)
+    cost += params.hysteresis_per_m * np.minimum(departure, 3.0)
     cost[~valid] = np.inf
     best = int(np.argmin(cost))
-    if state.last_goal_ne is not None:
-        # commit: keep continuing the last choice unless another way is clearly better
-        near = np.linalg.norm(ends - state.last_goal_ne, axis=1)
-        near[~valid] = np.inf
+    if state.last_path_ne is not None:
+        # commit: keep continuing the last choice unless another way is clearly better; the further the other
+        # way departs from the path being flown, the clearer (a late swap round an obstacle is the dangerous one)
+        near = np.where(valid, departure, np.inf)
         incumbent = int(np.argmin(near))
-        if near[incumbent] <= params.continue_radius_m and cost[incumbent] <= cost[best] + params.switch_margin:
+        margin = params.switch_margin + min(1.0, params.switch_per_m * float(departure[best]))
+        if near[incumbent] <= params.continue_radius_m and cost[incumbent] <= cost[best] + margin:
             best = incumbent
-    state.last_goal_ne = (float(ends[best, 0]), float(ends[best, 1]))
+    state.last_path_ne = waypoints_ne[best].astype(np.float64)
     if not route_mode and not goal_mode:
         # exploring: the heading drifts with the chosen way (hysteresis, not a fixed goal)
         state.desired_yaw_rad = float(wrap_angle_rad(state.desired_yaw_rad + 0.5 * relative[best]))
     return best
+
+
+def _departure_m(
+    waypoints_ne: NDArray[np.float32],
+    last_path_ne: NDArray[np.float64] | None,
+    along_m: tuple[float, ...] = (0.75, 1.5),
+) -> NDArray[np.float64]:
+    """How far each proposal departs from the last chosen path: the largest distance, from the last path's
+    polyline, of the proposal's points `along_m` metres along it (its end where it is shorter). Judged on
+    the first metres, where the vehicle goes next, not at the far end, which moves with every map."""
+    if last_path_ne is None or len(last_path_ne) < 2:
+        return np.zeros(len(waypoints_ne))
+    a, b = last_path_ne[:-1], last_path_ne[1:]
+    ab = b - a
+    ab2 = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12)
+    out = np.zeros(len(waypoints_ne))
+    for i, wp in enumerate(waypoints_ne.astype(np.float64)):
+        cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(wp, axis=0), axis=1))])
+        s = np.minimum(np.asarray(along_m), cum[-1])
+        pts = np.column_stack([np.interp(s, cum, wp[:, 0]), np.interp(s, cum, wp[:, 1])])
+        t = np.clip(np.einsum("pkj,kj->pk", pts[:, None, :] - a[None], ab) / ab2, 0.0, 1.0)
+        d = np.linalg.norm(pts[:, None, :] - (a[None] + t[..., None] * ab[None]), axis=2).min(axis=1)
+        out[i] = float(d.max())
+    return out
 
 
 def _cooling(state: PolicyState, origin: NDArray[np.float64], params: PolicyParams) -> bool:
@@ -324,6 +356,6 @@ def _retreat(
     end = path[-1] - origin
     state.desired_yaw_rad = math.atan2(float(end[1]), float(end[0]))
     state.visit(float(origin[0]), float(origin[1]), weight=40)
-    state.last_goal_ne = (float(path[-1, 0]), float(path[-1, 1]))
+    state.last_path_ne = waypoints_ne[0].astype(np.float64)
     state.stuck = 0
     return 0

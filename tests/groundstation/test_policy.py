@@ -219,3 +219,30 @@ def test_a_wide_junction_keeps_the_next_choice_until_the_drone_is_out_of_it():
     rc, ne, scores = proposals(m2, [LEFT, STRAIGHT, RIGHT])
     choose(state, m2, rc, ne, scores)
     assert state.route == ["right"]
+
+
+def _end_rc(bearing_deg: float, reach_cells: float = 28.0) -> tuple[float, float]:
+    b = math.radians(bearing_deg)
+    return (32.0 - reach_cells * math.cos(b), 32.0 + reach_cells * math.sin(b))
+
+
+def test_keeps_its_side_of_an_obstacle_as_the_other_side_grows_more_attractive():
+    # approaching a pillar: the way left of it bends ever more left, the way right stays near the heading;
+    # swapping sides close to the pillar is what the vehicle cannot fly, so the first side is kept
+    for state in (PolicyState(route_given=True), PolicyState(goal_heading_rad=0.0)):
+        picks = []
+        for k in range(12):
+            m = free_map(0.1 * k, 0.0, 0.0)
+            rc, ne, _ = proposals(m, [_end_rc(-25.0 - 5.0 * k), _end_rc(25.0)])
+            picks.append(choose(state, m, rc, ne, np.array([1.0, 0.0], np.float32)))
+        assert picks == [0] * 12, picks
+
+
+def test_switches_when_the_way_being_flown_is_blocked():
+    state = PolicyState()
+    m = free_map()
+    rc, ne, _ = proposals(m, [_end_rc(-30.0), _end_rc(30.0)])
+    assert choose(state, m, rc, ne, np.array([1.0, 0.0], np.float32)) == 0
+    m.grid[0, 10:20, 14:22] = 1  # an obstacle seen on the left way
+    m.grid[1, 10:20, 14:22] = 0
+    assert choose(state, m, rc, ne, np.array([1.0, 0.0], np.float32)) == 1

@@ -78,12 +78,16 @@ def test_no_fresh_plan_holds_but_keeps_streaming():
     for t in np.arange(0.0, 1.0, 0.05):
         p.setpoint(int(t * S))
     moving = p.setpoint(int(0.99 * S))
-    held = p.setpoint(int(1.05 * S))
+    braking = _fly(p, 1.05, 2.5)
     assert p.mode == Mode.HOLD and p.counters["plan_timeout"] == 1
-    assert held.north_m == pytest.approx(moving.north_m, abs=0.05)
-    assert held.north_m_s == 0.0
+    # it brakes along the plan at max_accel (the vehicle cannot stop dead), then holds still
+    speeds = [moving.north_m_s] + [s.north_m_s for s in braking]
+    assert all(0.0 <= b <= a and a - b <= 1.5 * 0.06 + 1e-9 for a, b in zip(speeds, speeds[1:], strict=False))
+    assert speeds[-1] == 0.0 and all(s.east_m == 0.0 for s in braking)
+    held = braking[-1]
+    assert held.north_m == pytest.approx(moving.north_m + moving.north_m_s**2 / (2 * 1.5), abs=0.05)
     later = p.setpoint(5 * S)
-    assert later.north_m == held.north_m  # still streaming the same hold setpoint
+    assert later.north_m == held.north_m and later.north_m_s == 0.0  # still streaming the same hold setpoint
     p.on_map(free_map(seq=2), 5 * S)
     assert p.on_proposals(plan(end_ne=(3.0, 0.0), map_seq=1), 5 * S).code == "stale"
     assert p.on_proposals(plan(end_ne=(3.0, 0.0), map_seq=2), 5 * S).ok  # a fresh plan resumes the flight
@@ -215,3 +219,52 @@ def test_a_plan_into_unseen_space_stops_before_it():
     sps = _fly(p, 0.0, 5.0)
     assert max(s.north_m for s in sps) < 1.05  # ... but flown only as far as the seen free space
     assert np.hypot(sps[-1].north_m_s, sps[-1].east_m_s) < 1e-6
+
+
+def _plan_from(start_ne, end_ne, stamp_ns, map_seq=1) -> Proposals:
+    line = np.linspace(start_ne, end_ne, 16).astype(np.float32)
+    wp = np.stack([line, line])
+    return Proposals(
+        Header("drone1", next(_SEQ), stamp_ns), map_seq, wp, wp, np.array([0.9, 0.1], np.float32), 0, 5.0, -1.0, 0
+    )
+
+
+def _wide_open(p: Pilot) -> None:
+    grid = np.zeros((4, 256, 256), np.uint8)
+    grid[1] = 1  # 12.8 m seen free all round
+    p.on_map(LocalMap(Header("drone1", 1, 0), grid, 0.05, 0.0, 0.0, 0.0, -1.0), 0)
+
+
+def test_a_sharp_turn_at_speed_is_entered_after_braking_along_the_plan_being_flown():
+    p = pilot(max_speed_m_s=1.5, max_accel_m_s2=1.5, max_plan_age_s=5.0, plan_timeout_s=5.0)
+    _wide_open(p)
+    assert p.on_proposals(plan(end_ne=(6.0, 0.0)), 0).ok
+    sps = _fly(p, 0.0, 1.5)  # north at speed
+    assert sps[-1].north_m_s > 1.0
+    here = np.array([sps[-1].north_m, sps[-1].east_m])
+    turn = []
+    for k, t in enumerate(np.arange(1.5, 4.0, 0.05)):
+        if k % 4 == 0:  # the ground station's new plans, each from where the drone is, due east
+            at = np.array([turn[-1].north_m, turn[-1].east_m]) if turn else here
+            assert p.on_proposals(_plan_from(at, at + [0.0, 2.5], int(t * S)), int(t * S)).ok
+        if k == 0:
+            assert p.counters["plans_deferred"] == 1
+        turn.append(p.setpoint(int(t * S)))
+    vel = np.array([[s.north_m_s, s.east_m_s] for s in [sps[-1], *turn]])
+    # the setpoint's velocity never jumps: it brakes at max_accel, then turns with a step of at most 0.3 m/s
+    assert np.linalg.norm(np.diff(vel, axis=0), axis=1).max() <= 1.5 * 0.05 + 0.3 + 1e-6
+    assert turn[-1].east_m > here[1] + 0.5  # ... and then flies the turn
+    v0 = sps[-1].north_m_s
+    assert max(s.north_m for s in turn) < here[0] + v0 * v0 / (2 * 1.5) + 0.1  # braking distance, along the old plan
+    assert max(abs(s.east_m) for s in turn if s.north_m < here[0] + 0.5) < 1e-6  # no sideways slide while braking
+
+
+def test_a_turn_the_vehicle_can_fly_is_followed_at_once():
+    p = pilot(max_speed_m_s=1.5, max_accel_m_s2=1.5, max_plan_age_s=5.0, plan_timeout_s=5.0)
+    _wide_open(p)
+    assert p.on_proposals(plan(end_ne=(6.0, 0.0)), 0).ok
+    sps = _fly(p, 0.0, 1.5)
+    here = np.array([sps[-1].north_m, sps[-1].east_m])
+    assert p.on_proposals(_plan_from(here, here + [2.5, 0.25], int(1.5 * S)), int(1.5 * S)).ok  # 6 deg right
+    assert p.counters["plans_deferred"] == 0
+    assert p.follower is not None and p.follower.trajectory.points_ne[-1][1] == pytest.approx(here[1] + 0.25)

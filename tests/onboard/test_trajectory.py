@@ -3,7 +3,7 @@ import math
 import numpy as np
 import pytest
 
-from onboard.trajectory import path_yaw_rad, time_parameterise
+from onboard.trajectory import Follower, path_yaw_rad, time_parameterise
 
 
 class TestTimeParameterise:
@@ -63,3 +63,23 @@ def test_stopping_speed_stops_within_the_free_space_after_the_reaction_time():
         assert abs(v * t + v * v / 2.4 - free) < 1e-9
     assert stopping_speed_m_s(3.0, 1.0, 1.2) < stopping_speed_m_s(3.0, 0.1, 1.2)
     assert stopping_speed_m_s(0.0, 0.1, 1.2) == 0.0
+
+
+def test_the_follower_gives_the_acceleration_it_flies_as_a_feed_forward():
+    # a quarter circle of radius 2 m from north towards east (clockwise seen from above), flown at 1 m/s
+    theta = np.linspace(0.0, np.pi / 2, 60)
+    arc = np.column_stack([2.0 * np.sin(theta), 2.0 - 2.0 * np.cos(theta)])
+    traj = time_parameterise(arc, arc[0], 1.0, 1.0, 1.5)
+    f = Follower(traj, 1.0, lateral_accel_m_s2=10.0)
+    for _ in range(20):
+        pos, vel = f.step(0.05, 0.0)
+    centre = np.array([0.0, 2.0])
+    inward = (centre - pos) / np.linalg.norm(centre - pos)
+    assert float(f.accel_ne @ inward) == pytest.approx(1.0**2 / 2.0, rel=0.15)  # v^2 / r towards the centre
+    assert abs(float(f.accel_ne @ (vel / np.linalg.norm(vel)))) < 0.05  # at a steady speed: none along
+    # speeding up on a straight line: the acceleration along it, none across
+    line = np.linspace([0.0, 0.0], [5.0, 0.0], 20)
+    g = Follower(time_parameterise(line, line[0], 0.0, 2.0, 1.5), 0.0, lateral_accel_m_s2=10.0)
+    g.step(0.05, 0.0)
+    g.step(0.05, 0.0)
+    assert g.accel_ne == pytest.approx([1.5, 0.0])

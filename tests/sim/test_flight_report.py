@@ -1,12 +1,19 @@
 import numpy as np
 
 from common.messages import Header, VehicleState
-from sim.flight_report import FlightLog, junction_decisions, mission_goal_ne, score_flight, write_picture
+from sim.flight_report import (
+    FlightLog,
+    goal_gate,
+    junction_decisions,
+    mission_goal_ne,
+    score_flight,
+    write_picture,
+)
 from sim.world_gen import generate_world
 
 
-def fly_along(points_ne: np.ndarray, height_m: float = 1.0, step_m: float = 0.05) -> FlightLog:
-    log = FlightLog()
+def fly_along(points_ne: np.ndarray, height_m: float = 1.0, step_m: float = 0.05, gate=None) -> FlightLog:
+    log = FlightLog(gate=gate)
     t = 0
     for a, b in zip(points_ne[:-1], points_ne[1:], strict=True):
         n = max(1, int(np.linalg.norm(b - a) / step_m))
@@ -151,3 +158,24 @@ def test_close_wide_junctions_flown_with_cut_corners_are_judged_by_their_exits()
         pts.append(line[-1])
         decisions = junction_decisions(world, fly_along(np.array(pts)))
         assert [d["taken"] for d in decisions] == world.route, (seed, decisions)
+
+
+def test_the_end_of_the_route_is_reached_across_the_way_not_only_at_its_centre_point():
+    # a straight 2.4 m wide dead end; the goal is on the centre-line
+    world = generate_world("dead_end", seed=0, width_range_m=(2.4, 2.4))
+    gate = goal_gate(world)
+    goal = mission_goal_ne(world)
+    assert 2.0 <= float(np.linalg.norm(gate.a_ne - gate.b_ne)) <= 2.0 + 1e-6  # 1 m each side, inside the walls
+    start = np.array([world.start.north_m, world.start.east_m])
+    # 0.7 m beside the centre-line: outside the 0.5 m disc, but across the end of the route
+    beside = np.array([[start[0], 0.7], [goal[0] + 0.3, 0.7]])
+    assert fly_along(beside, gate=gate).reached_gate
+    # short of the line, or 1.1 m beside it (beyond the gate's half width): not reached
+    assert not fly_along(np.array([[start[0], 0.0], [goal[0] - 0.6, 0.0]]), gate=gate).reached_gate
+    assert not fly_along(np.array([[start[0], 1.1], [goal[0] + 0.3, 1.1]]), gate=gate).reached_gate
+
+
+def test_the_goal_line_stops_at_the_walls():
+    world = generate_world("dead_end", seed=0, width_range_m=(1.0, 1.0))
+    gate = goal_gate(world)
+    assert float(np.linalg.norm(gate.a_ne - gate.b_ne)) < 1.0  # the corridor's width, not 2 m through its walls
