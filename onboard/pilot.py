@@ -209,7 +209,9 @@ class Pilot:
         # sender writes): the older of its stamp and its publication, both by the drone's clock
         published_ns, map_stamp_ns = self.published[p.map_seq]
         self.plan_map_stamp_ns = min(published_ns, map_stamp_ns, now_ns)
-        self.last_tick_ns = now_ns  # the new plan is followed from now
+        # the new plan starts at the last setpoint, where the vehicle was meant to be at the last tick: the next
+        # tick advances it by all the time since then (not from now, which would lose the time between them and
+        # leave the setpoint behind the vehicle by speed x that, plan after plan)
         self.mode = Mode.FOLLOW
         self._pending_latency_stamp_ns = map_stamp_ns  # the map's own stamp, not the sender's copy
 

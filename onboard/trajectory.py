@@ -15,6 +15,7 @@ from numpy.typing import NDArray
 
 Array = NDArray[np.float64]
 CHORD_M = 0.4  # curvature is judged over chords this long (a network's small wiggles are not turns)
+BRAKE_FACTOR = 2.0  # hardest braking of the setpoint: this x max_accel (PX4's MPC_ACC_HOR_MAX default is 5 m/s^2)
 
 
 @dataclass
@@ -174,8 +175,15 @@ class Follower:
         dt = max(0.0, dt_s)
         cap = min(self.allowed_speed_m_s(reaction_s), extra_cap_m_s)
         before = self.speed_m_s
-        self.speed_m_s = max(0.0, min(self.speed_m_s + t.accel_m_s2 * dt, cap))
-        self.s_m = min(t.length_m, self.s_m + self.speed_m_s * dt)
+        wanted = min(self.speed_m_s + t.accel_m_s2 * dt, cap)
+        # a lower cap (a new, shorter plan) is reached braking at BRAKE_FACTOR x accel, what the vehicle can fly
+        # (it cannot stop dead: a setpoint that does leaves it sliding on, off the plan), but never so late that
+        # the setpoint would not stop by the end of the checked path at that rate
+        hard = BRAKE_FACTOR * t.accel_m_s2
+        last_stop = math.sqrt(2.0 * hard * max(0.0, min(t.length_m, self.free_m) - self.s_m))
+        self.speed_m_s = max(0.0, min(max(wanted, self.speed_m_s - hard * dt), last_stop))
+        end_m = max(self.s_m, min(t.length_m, self.free_m))  # never past the checked, seen-free path
+        self.s_m = min(end_m, self.s_m + self.speed_m_s * dt)
         direction = self.direction_at(self.s_m)
         along = (self.speed_m_s - before) / dt if dt > 0 else 0.0
         self.accel_ne = along * direction + self.speed_m_s**2 * self.curvature_at(self.s_m) * direction[::-1] * [-1, 1]

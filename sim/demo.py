@@ -294,6 +294,7 @@ def fly_world(world: World, route: list[RouteChoice], out: Path, opts: FlightOpt
     report["wall_time_s"] = round(time.monotonic() - t_start, 1)
     (out / "report.json").write_text(json.dumps(report, indent=2))
     write_picture(world, flight, out / "report.png", opts.flight_height_m)
+    flight.save(out / "track.npz")
     if interrupted is not None:
         print(summary_line(report, out))
         for sig, handler in handlers.items():  # the caller (a benchmark worker) must still be stoppable

@@ -122,6 +122,13 @@ class FlightLog:
         track = self.track()
         return float(np.sum(np.linalg.norm(np.diff(track[:, :2], axis=0), axis=1))) if len(track) > 1 else 0.0
 
+    def save(self, path: Path) -> None:
+        """The true track as an .npz (t_s, position (N, 3), velocity (N, 3)) for a closer look after the flight."""
+        with self._lock:
+            positions = np.array(self.positions_ned_m).reshape(-1, 3)
+            velocities = np.array(self.velocities_ned_m_s).reshape(-1, 3)
+        np.savez_compressed(path, t_s=self.times_s(), position_ned_m=positions, velocity_ned_m_s=velocities)
+
     def distance_to(self, point_ne: NDArray[np.float64]) -> float:
         with self._lock:
             if not self.positions_ned_m:

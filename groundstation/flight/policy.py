@@ -29,8 +29,10 @@ its class relative to the direction the operator wants (left / straight / right 
 - Dead ends: with no valid proposal for `stuck_maps` maps in a row, the policy backs out along the
   drone's own flown positions (free space by construction), turns its heading round and marks the
   place visited, so exploration does not go back into it.
-Proposals are cut before they come within the drone radius of an obstacle; what is left must be at
-least `min_length_m` long to be chosen; if none is, -1.
+A proposal that comes within the drone radius of an obstacle is first pushed off it (`push_clear`: a shortest
+path hugs the corners it turns round, and a doorway or narrow side exit is entered only by a path that clears
+them); if that does not clear it, it is cut before it comes that close. What is left must be at least
+`min_length_m` long to be chosen; if none is, -1.
 """
 
 from __future__ import annotations
@@ -41,7 +43,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from common.frames import turn_class, wrap_angle_rad
+from common.frames import GridSpec, WindowPose, grid_to_ned, ned_to_grid, turn_class, wrap_angle_rad
+from common.grid_geometry import arc_length
 from common.messages import GridChannel, LocalMap, RouteChoice
 from common.plan_check import check_plan, clearance_map_m, safe_length_m, truncate_polyline
 
@@ -57,6 +60,7 @@ class Decision:
 
 
 VISIT_CELL_M = 0.5  # visited-map cell
+PUSH_ITERATIONS = 12  # push_clear's steps (each moves a point at most a cell)
 
 
 @dataclass
@@ -101,6 +105,7 @@ class PolicyParams:
     drone_radius_m: float = 0.2
     min_length_m: float = 0.6  # shorter proposals are not a way to go
     cut_margin_m: float = 0.15  # a proposal is cut this far before it would come too close to an obstacle
+    push_margin_m: float = 0.08  # ... unless pushed off the obstacle it clears the radius by this (push_clear)
     junction_cooldown_m: float = 4.5  # straight-line distance from the decision point (immune to hovering)
     way_min_length_m: float = 1.2  # a way out of a junction is an opening at least this long
     look_rad: float = math.radians(45)  # junctions and bends are judged only when the camera faces the desired heading
@@ -140,7 +145,11 @@ def usable_proposals(
     for i in range(len(cut)):
         safe_m = safe_length_m(cut[i], local_map, params.drone_radius_m, clearance)
         if safe_m < math.inf:
-            cut[i] = truncate_polyline(cut[i], max(0.0, safe_m - params.cut_margin_m))
+            pushed = push_clear(cut[i], local_map, clearance, params.drone_radius_m + params.push_margin_m)
+            if safe_length_m(pushed, local_map, params.drone_radius_m, clearance) == math.inf:
+                cut[i] = pushed
+            else:
+                cut[i] = truncate_polyline(cut[i], max(0.0, safe_m - params.cut_margin_m))
         length = float(np.sum(np.linalg.norm(np.diff(cut[i], axis=0), axis=1)))
         valid[i] = (
             length >= params.min_length_m
@@ -323,11 +332,47 @@ def _start_cooldown(
 
 
 def ned_to_grid_points(points_ne: NDArray[np.float64], local_map: LocalMap) -> NDArray[np.float64]:
-    from common.frames import GridSpec, WindowPose, ned_to_grid
-
     rows, cols = local_map.grid.shape[1:]
     window = WindowPose(local_map.window_north_m, local_map.window_east_m, local_map.window_yaw_rad)
     return ned_to_grid(points_ne, window, GridSpec(rows, cols, local_map.resolution_m))
+
+
+def push_clear(
+    path_ne: NDArray[np.float64], local_map: LocalMap, clearance_m: NDArray[np.float64], target_m: float
+) -> NDArray[np.float64]:
+    """The path (N, 2) with its points pushed away from obstacles, up the clearance map's gradient, until they
+    clear `target_m` where the free space allows; the first point (the drone) stays. A shortest path round a
+    corner hugs it: pushed off it, the same way round clears the drone radius instead of being cut at the corner
+    (a narrow side exit or doorway is then entered, not stopped short of). Resampled to N points."""
+    rows, cols = clearance_m.shape
+    res = local_map.resolution_m
+    spec = GridSpec(rows, cols, res)
+    window = WindowPose(local_map.window_north_m, local_map.window_east_m, local_map.window_yaw_rad)
+    clear = np.minimum(clearance_m, 10.0) / res  # cells
+    grad_r, grad_c = np.gradient(clear)
+    arc = arc_length(path_ne)
+    s = np.linspace(0.0, float(arc[-1]), max(2, int(arc[-1] / res) + 1))  # a point a cell
+    dense = np.column_stack([np.interp(s, arc, path_ne[:, 0]), np.interp(s, arc, path_ne[:, 1])])
+    rc = ned_to_grid(dense, window, spec)
+    target = target_m / res
+    for _ in range(PUSH_ITERATIONS):
+        idx = np.clip(np.floor(rc).astype(int), 0, [rows - 1, cols - 1])
+        deficit = target - clear[idx[:, 0], idx[:, 1]]
+        g = np.column_stack([grad_r[idx[:, 0], idx[:, 1]], grad_c[idx[:, 0], idx[:, 1]]])
+        norm = np.linalg.norm(g, axis=1)
+        move = (deficit > 0) & (norm > 1e-6)
+        move[0] = False
+        rc[move] += (np.minimum(deficit[move], 1.0) / norm[move])[:, None] * g[move]
+        rc[1:-1] = 0.5 * rc[1:-1] + 0.25 * (rc[:-2] + rc[2:])  # keep it a path, not a zigzag
+    out = grid_to_ned(rc, window, spec)
+    out[0] = path_ne[0]
+    return _resample(out, len(path_ne))
+
+
+def _resample(path_ne: NDArray[np.float64], n: int) -> NDArray[np.float64]:
+    arc = arc_length(path_ne)
+    s = np.linspace(0.0, float(arc[-1]), n)
+    return np.column_stack([np.interp(s, arc, path_ne[:, 0]), np.interp(s, arc, path_ne[:, 1])])
 
 
 def _retreat(

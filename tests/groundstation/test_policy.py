@@ -246,3 +246,26 @@ def test_switches_when_the_way_being_flown_is_blocked():
     m.grid[0, 10:20, 14:22] = 1  # an obstacle seen on the left way
     m.grid[1, 10:20, 14:22] = 0
     assert choose(state, m, rc, ne, np.array([1.0, 0.0], np.float32)) == 1
+
+
+def test_a_path_hugging_a_doorway_corner_is_pushed_clear_and_enters_it_instead_of_being_cut_at_the_corner():
+    from common.plan_check import check_plan
+    from groundstation.flight.policy import PolicyParams, usable_proposals
+
+    spec = GridSpec(128, 128, 0.05)
+    grid = np.zeros((4, 128, 128), np.uint8)
+    grid[1] = 1
+    grid[0, :50, :] = 1  # a wall 0.7 m north of the drone (row 64) ...
+    grid[0, :50, 70:88] = 0  # ... with a 0.9 m corridor going north through it, its west side 0.3 m east
+    grid[1] = 1 - grid[0]
+    m = LocalMap(Header("drone1", 1, 0), grid, 0.05, 0.0, 0.0, 0.0, -1.0)
+    # the shortest way in: along the corridor's west corner and wall, 0.1 m off them
+    rc = np.concatenate([np.linspace([64.0, 64.0], [51.0, 72.0], 6), np.linspace([49.0, 72.0], [8.0, 72.0], 10)])
+    window = WindowPose(0.0, 0.0, 0.0)
+    ne = grid_to_ned(rc, window, spec)[None].astype(np.float32)
+    params = PolicyParams(drone_radius_m=0.25)
+    cut, valid = usable_proposals(ne, m, params)
+    assert valid[0]
+    assert cut[0, -1, 0] > 2.0  # it goes up the corridor (the entrance is 0.7 m north), not to the corner
+    assert check_plan(cut[0].astype(np.float64), m, 0.25, np.zeros(2), 1e6).ok
+    assert np.allclose(cut[0, 0], ne[0, 0])  # from the drone

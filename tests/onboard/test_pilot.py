@@ -268,3 +268,19 @@ def test_a_turn_the_vehicle_can_fly_is_followed_at_once():
     assert p.on_proposals(_plan_from(here, here + [2.5, 0.25], int(1.5 * S)), int(1.5 * S)).ok  # 6 deg right
     assert p.counters["plans_deferred"] == 0
     assert p.follower is not None and p.follower.trajectory.points_ne[-1][1] == pytest.approx(here[1] + 0.25)
+
+
+def test_plans_arriving_between_ticks_do_not_hold_the_setpoint_back():
+    p = pilot(max_speed_m_s=1.0, max_accel_m_s2=1.5, max_plan_age_s=5.0, plan_timeout_s=5.0)
+    _wide_open(p)
+    assert p.on_proposals(plan(end_ne=(6.0, 0.0)), 0).ok
+    sps = _fly(p, 0.0, 2.0)  # cruising at 1 m/s
+    assert sps[-1].north_m_s == pytest.approx(1.0)
+    start, t = sps[-1].north_m, 2.0
+    for _ in range(20):  # a new plan 40 ms after each tick (the flight node streams one at once when it arrives)
+        here = np.array([p.last_setpoint.north_m, p.last_setpoint.east_m])
+        assert p.on_proposals(_plan_from(here, here + [4.0, 0.0], int((t + 0.04) * S)), int((t + 0.04) * S)).ok
+        p.setpoint(int((t + 0.04) * S))
+        p.setpoint(int((t + 0.05) * S))
+        t += 0.05
+    assert p.last_setpoint.north_m - start == pytest.approx(1.0 * (t - 1.95), abs=0.02)  # 1 m/s since the last tick

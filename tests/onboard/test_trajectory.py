@@ -83,3 +83,17 @@ def test_the_follower_gives_the_acceleration_it_flies_as_a_feed_forward():
     g.step(0.05, 0.0)
     g.step(0.05, 0.0)
     assert g.accel_ne == pytest.approx([1.5, 0.0])
+
+
+def test_a_lower_cap_is_reached_braking_as_the_vehicle_can_but_still_stops_within_the_checked_path():
+    line = np.linspace([0.0, 0.0], [6.0, 0.0], 30)
+    f = Follower(time_parameterise(line, line[0], 1.8, 1.8, 1.5), 1.8, lateral_accel_m_s2=10.0)
+    f.step(0.05, 0.0)
+    f.free_m = f.s_m + 1.0  # the newest map has seen only 1 m more free: 1.8 m/s stops in 1.08 m at 1.5 m/s^2
+    speeds = [f.speed_m_s]
+    for _ in range(60):
+        f.step(0.05, 0.0)
+        speeds.append(f.speed_m_s)
+    steps = -np.diff(speeds)
+    assert steps.max() <= 2.0 * 1.5 * 0.05 + 1e-9  # never a drop the vehicle cannot fly ...
+    assert f.s_m <= f.free_m + 1e-9 and speeds[-1] == 0.0  # ... and stopped within the seen-free space
