@@ -374,6 +374,17 @@ def summary_line(report: dict[str, Any], out: Path) -> str:
 
 HEADING_PERIOD_S = 2.0
 HEADING_CHANGE_RAD = math.radians(20.0)
+HEADING_NEAR_M = 1.0  # nearer the goal than this the bearing swings with every step: it is not pointed again
+
+
+def repointed_heading_rad(heading_rad: float, here_ne: np.ndarray, goal_ne: np.ndarray) -> float | None:
+    """The operator's new rough direction from `here` to the goal, or None to keep `heading_rad` (it differs by
+    less than HEADING_CHANGE_RAD, or the drone is within HEADING_NEAR_M of the goal)."""
+    d = np.asarray(goal_ne, dtype=np.float64) - np.asarray(here_ne, dtype=np.float64)
+    if float(np.linalg.norm(d)) < HEADING_NEAR_M:
+        return None
+    bearing = math.atan2(float(d[1]), float(d[0]))
+    return bearing if abs(math.remainder(bearing - heading_rad, 2 * math.pi)) > HEADING_CHANGE_RAD else None
 
 
 class Operator:
@@ -433,11 +444,8 @@ class Operator:
         here = self.flight.track()
         if not len(here):
             return
-        d = mission_goal_ne(self.demo.world) - here[-1, :2]
-        if float(np.linalg.norm(d)) < 1.0:  # at the goal the bearing swings: keep the last one
-            return
-        bearing = math.atan2(float(d[1]), float(d[0]))
-        if abs(math.remainder(bearing - self.heading_rad, 2 * math.pi)) > HEADING_CHANGE_RAD:
+        bearing = repointed_heading_rad(self.heading_rad, here[-1, :2], mission_goal_ne(self.demo.world))
+        if bearing is not None:
             self.heading_rad = bearing
             self.command("heading", heading_rad=bearing)
 

@@ -206,3 +206,20 @@ def test_world_file_flies_its_own_route_unless_route_is_given(tmp_path):
     # a route without junctions (rooms) is flown with a rough goal heading; one with junctions is not
     assert goal_heading_rad(generate_world("rooms", seed=1)) is not None
     assert goal_heading_rad(world) is None
+
+
+def test_worlds_without_junctions_are_flown_by_a_goal_direction_the_operator_points_again_as_the_drone_goes():
+    import math
+
+    from sim.demo import goal_heading_rad, repointed_heading_rad
+
+    # halls, clutter and dead ends say "straight" but have no junction: they get the goal's direction too
+    for kind in ("hall_pillars", "clutter", "dead_end"):
+        world = generate_world(kind, seed=0)
+        assert world.route == ["straight"] and not world.junctions
+        assert goal_heading_rad(world) is not None
+    goal = np.array([10.0, 0.0])
+    assert repointed_heading_rad(0.0, np.array([0.0, 0.0]), goal) is None  # still the same way
+    # past a wall's corner 3 m to the east: the operator points north-west, back at the goal
+    assert repointed_heading_rad(0.0, np.array([5.0, 3.0]), goal) == pytest.approx(math.atan2(-3.0, 5.0))
+    assert repointed_heading_rad(0.0, np.array([9.5, 0.6]), goal) is None  # at the goal: not pointed again
