@@ -11,7 +11,8 @@ controller never falls out of offboard:
   current setpoint (stitching) and followed;
 - the speed along it is governed (onboard.trajectory.Follower): below what stops the vehicle within the
   checked plan, and within the part of it the newest map has seen free, after flying on for the age of
-  that plan's map; below the turn caps ahead; and slow while the camera (yaw, rate-limited like the
+  that plan's map; below the turn caps ahead; below the clearance caps ahead (slower the closer the path passes
+  an obstacle of the newest map: the vehicle's tracking error is the margin left there); and slow while the camera (yaw, rate-limited like the
   flight controller's) does not yet face the way it goes. So a slow or loaded ground station makes the
   drone slower, never closer to walls;
 - a plan that would change the setpoint's velocity by more than MAX_VELOCITY_STEP_M_S at once (a sharp turn, or
@@ -37,9 +38,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.config import PilotConfig
-from common.frames import wrap_angle_rad
+from common.frames import GridSpec, WindowPose, ned_to_grid, wrap_angle_rad
 from common.messages import Command, LocalMap, Proposals
-from common.plan_check import Verdict, check_plan, known_free_length_m
+from common.plan_check import Verdict, check_plan, clearance_map_m, known_free_length_m
 from onboard.trajectory import Follower, path_yaw_rad, time_parameterise
 
 log = logging.getLogger("forkpath.pilot")
@@ -87,6 +88,17 @@ class Setpoint:
     yaw_rad: float
     north_m_s2: float = 0.0  # acceleration feed-forward: without it a PX4-style position loop lags a
     east_m_s2: float = 0.0  # setpoint that speeds up, slows down or turns by accel / (P_pos x P_vel), ~0.5 m here
+
+
+def clearance_along_m(points_ne: np.ndarray, local_map: LocalMap) -> np.ndarray:
+    """Clearance (m) of each point from the map's occupied cells; inf outside the window (not judged)."""
+    rows, cols = local_map.grid.shape[1:]
+    window = WindowPose(local_map.window_north_m, local_map.window_east_m, local_map.window_yaw_rad)
+    rc = np.floor(ned_to_grid(points_ne, window, GridSpec(rows, cols, local_map.resolution_m))).astype(int)
+    inside = (rc[:, 0] >= 0) & (rc[:, 0] < rows) & (rc[:, 1] >= 0) & (rc[:, 1] < cols)
+    out = np.full(len(points_ne), np.inf)
+    out[inside] = clearance_map_m(local_map)[rc[inside, 0], rc[inside, 1]]
+    return out
 
 
 def velocity_step_m_s(velocity_ne: np.ndarray, start_ne: np.ndarray, plan_ne: np.ndarray) -> float:
@@ -203,7 +215,8 @@ class Pilot:
         )
         assert self.latest_map is not None  # _judge checked the plan against it
         free_m = known_free_length_m(trajectory.points_ne, self.latest_map)
-        self.follower = Follower(trajectory, speed, self.cfg.max_lateral_accel_m_s2, free_m)
+        clearance = clearance_along_m(trajectory.points_ne, self.latest_map)
+        self.follower = Follower(trajectory, speed, self.cfg.max_lateral_accel_m_s2, free_m, clearance_m=clearance)
         self.trajectory_start_ns = now_ns
         # the reaction time counts from when the drone itself made the map the plan answers (never a stamp the
         # sender writes): the older of its stamp and its publication, both by the drone's clock

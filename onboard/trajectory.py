@@ -135,6 +135,18 @@ def turn_speed_caps_m_s(
     return np.minimum(caps, np.sqrt(lateral_accel_m_s2 * radius))
 
 
+CLEAR_SPEED_M_S = 0.6  # speed cap where the path passes an obstacle at CLEAR_FROM_M ...
+CLEAR_FROM_M = 0.25  # (the drone radius the plans are checked with) ...
+CLEAR_SPEED_PER_M = 2.4  # ... rising by this per metre of clearance beyond it (full speed half a metre further)
+
+
+def clearance_speed_caps_m_s(clearance_m: Array, max_speed_m_s: float) -> Array:
+    """Speed cap at each point from its clearance: past a wall or through a gap the vehicle's tracking error
+    (which grows with speed, most in turns) is the margin left, so it is flown slower the closer it passes."""
+    c = np.asarray(clearance_m, dtype=np.float64)
+    return np.minimum(max_speed_m_s, CLEAR_SPEED_M_S + CLEAR_SPEED_PER_M * np.maximum(0.0, c - CLEAR_FROM_M))
+
+
 @dataclass
 class Follower:
     """Follows a trajectory's path by arc length with a governed speed (instead of its fixed profile):
@@ -151,12 +163,18 @@ class Follower:
     free_m: float = math.inf  # of the path, the length on space the map has seen free: the stop must fit in it
     s_m: float = 0.0
     caps_m_s: Array | None = None
+    clearance_m: Array | None = None  # clearance of each trajectory point from the map's obstacles (None: not capped)
+    clear_caps_m_s: Array = field(default_factory=lambda: np.zeros(0))
     accel_ne: Array = field(default_factory=lambda: np.zeros(2))  # the last step's acceleration (feed-forward)
 
     def __post_init__(self) -> None:
         t = self.trajectory
         self.speed_m_s = min(self.speed_m_s, t.speed_m_s)
         self.caps_m_s = turn_speed_caps_m_s(t.points_ne, t.cum_m, self.lateral_accel_m_s2, t.speed_m_s)
+        self.clear_caps_m_s = np.full(len(t.points_ne), t.speed_m_s)
+        if self.clearance_m is not None:
+            self.clear_caps_m_s = clearance_speed_caps_m_s(self.clearance_m, t.speed_m_s)
+            self.caps_m_s = np.minimum(self.caps_m_s, self.clear_caps_m_s)
 
     def allowed_speed_m_s(self, reaction_s: float) -> float:
         t = self.trajectory
@@ -166,7 +184,10 @@ class Follower:
         dist = t.cum_m[ahead] - self.s_m
         turn_cap = float(np.min(np.sqrt(self.caps_m_s[ahead] ** 2 + 2.0 * a * dist))) if ahead.any() else 0.0
         stop_cap = stopping_speed_m_s(min(t.length_m, self.free_m) - self.s_m, reaction_s, a)
-        return min(t.speed_m_s, turn_cap, stop_cap)
+        # a clearance cap holds along the whole segment it bounds, not only at its vertices
+        i = int(np.clip(np.searchsorted(t.cum_m, self.s_m, side="right") - 1, 0, len(t.cum_m) - 2))
+        clear_cap = float(min(self.clear_caps_m_s[i], self.clear_caps_m_s[i + 1])) if len(t.cum_m) > 1 else math.inf
+        return min(t.speed_m_s, turn_cap, stop_cap, clear_cap)
 
     def step(self, dt_s: float, reaction_s: float, extra_cap_m_s: float = math.inf) -> tuple[Array, Array]:
         """Advance by dt_s; (position, velocity) setpoint. `accel_ne` is then the acceleration of that step:

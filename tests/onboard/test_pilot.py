@@ -284,3 +284,18 @@ def test_plans_arriving_between_ticks_do_not_hold_the_setpoint_back():
         p.setpoint(int((t + 0.05) * S))
         t += 0.05
     assert p.last_setpoint.north_m - start == pytest.approx(1.0 * (t - 1.95), abs=0.02)  # 1 m/s since the last tick
+
+
+def test_a_path_past_a_wall_is_flown_slower_than_one_in_the_open():
+    peaks = []
+    for wall in (False, True):
+        p = pilot(max_speed_m_s=1.8, max_accel_m_s2=1.5, max_plan_age_s=5.0, plan_timeout_s=5.0)
+        grid = np.zeros((4, 256, 256), np.uint8)
+        if wall:
+            grid[0, :, 134:140] = 1  # a wall along the way, 0.3 m east of it (the drone is at column 128)
+        grid[1] = 1 - grid[0]
+        p.on_map(LocalMap(Header("drone1", 1, 0), grid, 0.05, 0.0, 0.0, 0.0, -1.0), 0)
+        assert p.on_proposals(plan(end_ne=(5.0, 0.0)), 0).ok
+        peaks.append(max(s.north_m_s for s in _fly(p, 0.0, 4.0)))
+    assert peaks[0] > 1.7  # in the open: full speed
+    assert peaks[1] <= 0.6 + 2.4 * (0.3 - 0.25) + 1e-6  # 0.3 m from the wall: 0.72 m/s
