@@ -105,6 +105,8 @@ class PolicyParams:
     drone_radius_m: float = 0.2
     min_length_m: float = 0.6  # shorter proposals are not a way to go
     cut_margin_m: float = 0.15  # a proposal is cut this far before it would come too close to an obstacle
+    margin_m: float = 0.05  # proposals clear obstacles by the drone radius plus this (the pilot checks the radius):
+    # what the vehicle's tracking error and the map's edges (a door frame seen edge-on) take
     push_margin_m: float = 0.08  # ... unless pushed off the obstacle it clears the radius by this (push_clear)
     junction_cooldown_m: float = 4.5  # straight-line distance from the decision point (immune to hovering)
     way_min_length_m: float = 1.2  # a way out of a junction is an opening at least this long
@@ -116,6 +118,7 @@ class PolicyParams:
     switch_per_m: float = 0.6  # ... plus this per metre it departs from the last chosen path (at most 1.0 more):
     # swapping one side of a pillar for the other right in front of it is what the vehicle cannot fly
     continue_radius_m: float = 0.4  # a proposal that departs less than this from the last chosen path continues it
+    goal_explore_weight: float = 0.4  # weight of unknown space when a goal direction is given (1 when exploring)
     visited_weight: float = 0.04  # cost per map already spent near a proposal's end (explore, goal heading)
     visited_cap: float = 1.5  # ... at most this much
     stuck_maps: int = 20  # maps in a row without a valid proposal before backing out (2 s at 10 Hz; a narrow
@@ -142,18 +145,19 @@ def usable_proposals(
     origin = np.array([local_map.window_north_m, local_map.window_east_m])
     cut = waypoints_ne.astype(np.float64)
     valid = np.zeros(len(cut), dtype=bool)
+    radius_m = params.drone_radius_m + params.margin_m
     for i in range(len(cut)):
-        safe_m = safe_length_m(cut[i], local_map, params.drone_radius_m, clearance)
+        safe_m = safe_length_m(cut[i], local_map, radius_m, clearance)
         if safe_m < math.inf:
-            pushed = push_clear(cut[i], local_map, clearance, params.drone_radius_m + params.push_margin_m)
-            if safe_length_m(pushed, local_map, params.drone_radius_m, clearance) == math.inf:
+            pushed = push_clear(cut[i], local_map, clearance, radius_m + params.push_margin_m)
+            if safe_length_m(pushed, local_map, radius_m, clearance) == math.inf:
                 cut[i] = pushed
             else:
                 cut[i] = truncate_polyline(cut[i], max(0.0, safe_m - params.cut_margin_m))
         length = float(np.sum(np.linalg.norm(np.diff(cut[i], axis=0), axis=1)))
         valid[i] = (
             length >= params.min_length_m
-            and check_plan(cut[i], local_map, params.drone_radius_m, origin, params.geofence_radius_m, clearance).ok
+            and check_plan(cut[i], local_map, radius_m, origin, params.geofence_radius_m, clearance).ok
         )
     return cut.astype(np.float32), valid
 
@@ -256,9 +260,9 @@ def choose(
     ends = waypoints_ne[:, -1, :].astype(np.float64)
     if not route_mode:
         # explore / goal heading: unknown space and places not been to; the heading is a pull, not a rail
-        if goal_mode:
-            cost *= 0.6
-        cost -= 1.0 * _explore_gain(waypoints_rc, local_map)
+        # with a goal direction, unknown space is worth less than the direction: a hall's unseen sides are not
+        # the way; where the direction is blocked (a wall between rooms) the visited map and unknown space lead
+        cost -= (params.goal_explore_weight if goal_mode else 1.0) * _explore_gain(waypoints_rc, local_map)
         cost += np.minimum(params.visited_cap, params.visited_weight * state.visits_near(ends))
     departure = _departure_m(waypoints_ne, state.last_path_ne)
     cost += params.hysteresis_per_m * np.minimum(departure, 3.0)
@@ -349,7 +353,8 @@ def push_clear(
     spec = GridSpec(rows, cols, res)
     window = WindowPose(local_map.window_north_m, local_map.window_east_m, local_map.window_yaw_rad)
     clear = np.minimum(clearance_m, 10.0) / res  # cells
-    grad_r, grad_c = np.gradient(clear)
+    grad: list[NDArray[np.float64]] = list(np.gradient(clear))
+    grad_r, grad_c = grad[0], grad[1]
     arc = arc_length(path_ne)
     s = np.linspace(0.0, float(arc[-1]), max(2, int(arc[-1] / res) + 1))  # a point a cell
     dense = np.column_stack([np.interp(s, arc, path_ne[:, 0]), np.interp(s, arc, path_ne[:, 1])])

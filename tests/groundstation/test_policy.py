@@ -135,7 +135,7 @@ def test_proposal_blocked_at_its_far_end_is_cut_not_dropped():
     cut, valid = usable_proposals(ne, m, PolicyParams(drone_radius_m=0.2))
     assert valid[0]
     reach = float(cut[0, -1, 0])  # north of the drone
-    assert 0.6 < reach < 1.3 - 0.2  # stops short of the wall by the radius
+    assert 0.6 < reach < 1.3 - 0.2 - 0.05  # stops short of the wall by the radius and the margin
     assert cut.shape == ne.shape
     assert choose(PolicyState(), m, rc, ne, scores) == 0
 
@@ -269,3 +269,11 @@ def test_a_path_hugging_a_doorway_corner_is_pushed_clear_and_enters_it_instead_o
     assert cut[0, -1, 0] > 2.0  # it goes up the corridor (the entrance is 0.7 m north), not to the corner
     assert check_plan(cut[0].astype(np.float64), m, 0.25, np.zeros(2), 1e6).ok
     assert np.allclose(cut[0, 0], ne[0, 0])  # from the drone
+
+
+def test_with_a_goal_direction_an_open_way_towards_it_beats_unknown_space_off_to_the_side():
+    m = free_map()
+    m.grid[1, :, 44:] = 0
+    m.grid[2, :, 44:] = 1  # unknown space to the east (a hall's unseen side)
+    rc, ne, scores = proposals(m, [STRAIGHT, _end_rc(50.0)])
+    assert choose(PolicyState(goal_heading_rad=0.0), m, rc, ne, scores) == 0
