@@ -72,6 +72,7 @@ class PolicyState:
     decisions: list[Decision] = field(default_factory=list)
     decided_at_ne: tuple[float, float] | None = None  # no new junction until the drone is far from here
     last_path_ne: NDArray[np.float64] | None = None  # the last chosen proposal (N, 2): commitment
+    last_desired_rad: float = 0.0  # the desired heading when it was chosen
     cooldown_m: float = 0.0  # progress along the new heading needed before the next junction
     visited: dict[tuple[int, int], int] = field(default_factory=dict)  # world-fixed cells -> maps spent there
     flown_ne: list[tuple[float, float]] = field(default_factory=list)  # positions, at least 0.2 m apart
@@ -115,8 +116,10 @@ class PolicyParams:
     max_track_overlap: float = 0.3  # proposals with more of their waypoints on the past track retrace it
     geofence_radius_m: float = 1e6
     switch_margin: float = 0.35  # another proposal must beat the one continuing the last choice by this ...
-    switch_per_m: float = 0.6  # ... plus this per metre it departs from the last chosen path (at most 1.0 more):
+    switch_per_m: float = 0.6  # ... plus this per metre it departs from the last chosen path (switch_extra_max more):
     # swapping one side of a pillar for the other right in front of it is what the vehicle cannot fly
+    switch_extra_max: float = 0.5  # so a way 50 deg or more worse than another is left even so
+    recommit_rad: float = math.radians(20)  # the heading turned by more since the last choice: choose afresh
     continue_radius_m: float = 0.4  # a proposal that departs less than this from the last chosen path continues it
     goal_explore_weight: float = 0.4  # weight of unknown space when a goal direction is given (1 when exploring)
     visited_weight: float = 0.04  # cost per map already spent near a proposal's end (explore, goal heading)
@@ -273,10 +276,13 @@ def choose(
         # way departs from the path being flown, the clearer (a late swap round an obstacle is the dangerous one)
         near = np.where(valid, departure, np.inf)
         incumbent = int(np.argmin(near))
-        margin = params.switch_margin + min(1.0, params.switch_per_m * float(departure[best]))
-        if near[incumbent] <= params.continue_radius_m and cost[incumbent] <= cost[best] + margin:
+        margin = params.switch_margin + min(params.switch_extra_max, params.switch_per_m * float(departure[best]))
+        # a new heading (a junction's turn, the operator pointing again) is a new choice: no commitment to the old
+        turned = abs(float(wrap_angle_rad(state.desired_yaw_rad - state.last_desired_rad))) > params.recommit_rad
+        if not turned and near[incumbent] <= params.continue_radius_m and cost[incumbent] <= cost[best] + margin:
             best = incumbent
     state.last_path_ne = waypoints_ne[best].astype(np.float64)
+    state.last_desired_rad = state.desired_yaw_rad
     if not route_mode and not goal_mode:
         # exploring: the heading drifts with the chosen way (hysteresis, not a fixed goal)
         state.desired_yaw_rad = float(wrap_angle_rad(state.desired_yaw_rad + 0.5 * relative[best]))

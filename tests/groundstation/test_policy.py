@@ -277,3 +277,12 @@ def test_with_a_goal_direction_an_open_way_towards_it_beats_unknown_space_off_to
     m.grid[2, :, 44:] = 1  # unknown space to the east (a hall's unseen side)
     rc, ne, scores = proposals(m, [STRAIGHT, _end_rc(50.0)])
     assert choose(PolicyState(goal_heading_rad=0.0), m, rc, ne, scores) == 0
+
+
+def test_pointed_a_new_way_it_chooses_afresh_instead_of_keeping_to_the_old_choice():
+    state = PolicyState(goal_heading_rad=0.0)
+    m = free_map()
+    rc, ne, scores = proposals(m, [_end_rc(-20.0), _end_rc(40.0)])
+    assert choose(state, m, rc, ne, scores) == 0
+    state.goal_heading_rad = math.radians(45.0)  # the operator points again
+    assert choose(state, m, rc, ne, scores) == 1
