@@ -8,13 +8,13 @@ controller never falls out of offboard:
   it answers (`map_seq`) a map this drone published less than `max_plan_age_s` ago by the drone's own
   clock (no stamp the sender writes is trusted), and its chosen trajectory is safe on the *newest* local
   map (inflated by the drone radius) and stays in the geofence; it is then time-parameterised from the
-  current setpoint (stitching) and followed;
+  current setpoint (stitching) and followed if the stitched path is safe on that map too;
 - the speed along it is governed (onboard.trajectory.Follower): below what stops the vehicle within the
   checked plan, and within the part of it the newest map has seen free, after flying on for the age of
-  that plan's map; below the turn caps ahead; below the clearance caps ahead (slower the closer the path passes
-  an obstacle of the newest map: the vehicle's tracking error is the margin left there); and slow while the camera (yaw, rate-limited like the
-  flight controller's) does not yet face the way it goes. So a slow or loaded ground station makes the
-  drone slower, never closer to walls;
+  that plan's map; below the turn caps ahead; below the clearance caps ahead (slower the closer the path
+  passes an obstacle of the newest map: the vehicle's tracking error is the margin left there); and slow while
+  the camera (yaw, rate-limited like the flight controller's) does not yet face the way it goes. So a slow or
+  loaded ground station makes the drone slower, never closer to walls;
 - a plan that would change the setpoint's velocity by more than MAX_VELOCITY_STEP_M_S at once (a sharp turn, or
   a way back, at speed) is not switched to at once: the vehicle cannot turn on the spot, and a setpoint that does
   leaves it sliding on, off both plans, for a third of a metre. The pilot brakes along the plan it is flying (checked
@@ -214,6 +214,14 @@ class Pilot:
             p.waypoints_ne[p.chosen].astype(np.float64), start, speed, self.cfg.max_speed_m_s, self.cfg.max_accel_m_s2
         )
         assert self.latest_map is not None  # _judge checked the plan against it
+        # the plan was checked from where its map was made; stitched to the setpoint, which has flown on since,
+        # its first leg is a new line (towards a corner the plan itself went round): that must be safe too
+        stitched = check_plan(
+            trajectory.points_ne, self.latest_map, self.cfg.drone_radius_m, self.home_ne, self.cfg.geofence_radius_m
+        )
+        if not stitched.ok:
+            self.counters["stitch_refused_unsafe"] += 1
+            return
         free_m = known_free_length_m(trajectory.points_ne, self.latest_map)
         clearance = clearance_along_m(trajectory.points_ne, self.latest_map)
         self.follower = Follower(trajectory, speed, self.cfg.max_lateral_accel_m_s2, free_m, clearance_m=clearance)

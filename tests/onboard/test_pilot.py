@@ -299,3 +299,24 @@ def test_a_path_past_a_wall_is_flown_slower_than_one_in_the_open():
         peaks.append(max(s.north_m_s for s in _fly(p, 0.0, 4.0)))
     assert peaks[0] > 1.7  # in the open: full speed
     assert peaks[1] <= 0.6 + 2.4 * (0.3 - 0.25) + 1e-6  # 0.3 m from the wall: 0.72 m/s
+
+
+def test_a_plan_whose_stitch_to_the_flown_on_setpoint_would_cut_a_corner_is_not_followed():
+    p = pilot(max_speed_m_s=1.0, max_accel_m_s2=1.5, max_plan_age_s=5.0, plan_timeout_s=5.0)
+    grid = np.zeros((4, 256, 256), np.uint8)
+    grid[0, 68:122, 134:152] = 1  # a block north 0.3-3 m, east 0.3-1.2 m (row 128 / column 128 is the origin)
+    grid[1] = 1 - grid[0]
+    p.on_map(LocalMap(Header("drone1", 1, 0), grid, 0.05, 0.0, 0.0, 0.0, -1.0), 0)
+    assert p.on_proposals(plan(end_ne=(1.5, 0.0)), 0).ok  # north along the block's west face, 0.3 m off it
+    sps = _fly(p, 0.0, 1.0)
+    here = np.array([sps[-1].north_m, sps[-1].east_m])
+    assert here[0] > 0.4
+    # a plan made back at the origin, east along the block's south face (0.3 m off it), then north past it;
+    # from the setpoint, 0.4 m or more further north, its stitch runs back along the face at less than 0.25 m
+    east = np.concatenate([np.linspace([0.0, 0.0], [0.0, 1.6], 12), np.linspace([0.2, 1.6], [1.5, 1.6], 4)])
+    wp = np.stack([east, east]).astype(np.float32)
+    late = Proposals(Header("drone1", next(_SEQ), S), 1, wp, wp, np.array([0.9, 0.1], np.float32), 0, 5.0, -1.0, 0)
+    assert p.on_proposals(late, S).ok  # safe as planned
+    _fly(p, 1.0, 3.0)
+    assert p.counters["stitch_refused_unsafe"] >= 1
+    assert p.follower is None or p.follower.trajectory.points_ne[-1][1] == pytest.approx(0.0)  # not switched to it
