@@ -20,14 +20,19 @@ its class relative to the direction the operator wants (left / straight / right 
   explore mode (neither): prefer proposals that end in unknown space and in places not visited before
   (a world-fixed visited map over the whole flight, not only the map's short past track), towards the
   goal heading if there is one.
-- Commitment in every mode: the proposal that continues the last chosen one (its end near the last
-  chosen end) is kept unless another is better by `switch_margin`, so the choice does not flip between
-  two ways from map to map.
+- Commitment in every mode: the proposal that continues the last chosen path (its next metres stay within
+  `continue_radius_m` of it, `_departure_m`) is kept unless another is better by `switch_margin` plus
+  `switch_per_m` per metre the other departs from the path being flown, so the choice does not flip between
+  two ways from map to map, least of all between the two sides of an obstacle right in front of it (the
+  far ends of proposals move with every map: they are not what is compared). Every proposal also pays
+  `hysteresis_per_m` per metre of departure.
 - Dead ends: with no valid proposal for `stuck_maps` maps in a row, the policy backs out along the
   drone's own flown positions (free space by construction), turns its heading round and marks the
   place visited, so exploration does not go back into it.
-Proposals are cut before they come within the drone radius of an obstacle; what is left must be at
-least `min_length_m` long to be chosen; if none is, -1.
+A proposal that comes within the drone radius of an obstacle is first pushed off it (`push_clear`: a shortest
+path hugs the corners it turns round, and a doorway or narrow side exit is entered only by a path that clears
+them); if that does not clear it, it is cut before it comes that close. What is left must be at least
+`min_length_m` long to be chosen; if none is, -1.
 """
 
 from __future__ import annotations
@@ -38,7 +43,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from common.frames import turn_class, wrap_angle_rad
+from common.frames import GridSpec, WindowPose, grid_to_ned, ned_to_grid, turn_class, wrap_angle_rad
+from common.grid_geometry import arc_length
 from common.messages import GridChannel, LocalMap, RouteChoice
 from common.plan_check import check_plan, clearance_map_m, safe_length_m, truncate_polyline
 
@@ -54,6 +60,7 @@ class Decision:
 
 
 VISIT_CELL_M = 0.5  # visited-map cell
+PUSH_ITERATIONS = 12  # push_clear's steps (each moves a point at most a cell)
 
 
 @dataclass
@@ -64,7 +71,8 @@ class PolicyState:
     goal_heading_rad: float | None = None  # operator's rough goal direction, overrides exploration
     decisions: list[Decision] = field(default_factory=list)
     decided_at_ne: tuple[float, float] | None = None  # no new junction until the drone is far from here
-    last_goal_ne: tuple[float, float] | None = None  # end of the last chosen proposal (hysteresis)
+    last_path_ne: NDArray[np.float64] | None = None  # the last chosen proposal (N, 2): commitment
+    last_desired_rad: float = 0.0  # the desired heading when it was chosen
     cooldown_m: float = 0.0  # progress along the new heading needed before the next junction
     visited: dict[tuple[int, int], int] = field(default_factory=dict)  # world-fixed cells -> maps spent there
     flown_ne: list[tuple[float, float]] = field(default_factory=list)  # positions, at least 0.2 m apart
@@ -98,14 +106,22 @@ class PolicyParams:
     drone_radius_m: float = 0.2
     min_length_m: float = 0.6  # shorter proposals are not a way to go
     cut_margin_m: float = 0.15  # a proposal is cut this far before it would come too close to an obstacle
+    margin_m: float = 0.05  # proposals clear obstacles by the drone radius plus this (the pilot checks the radius):
+    # what the vehicle's tracking error and the map's edges (a door frame seen edge-on) take
+    push_margin_m: float = 0.08  # ... unless pushed off the obstacle it clears the radius by this (push_clear)
     junction_cooldown_m: float = 4.5  # straight-line distance from the decision point (immune to hovering)
     way_min_length_m: float = 1.2  # a way out of a junction is an opening at least this long
     look_rad: float = math.radians(45)  # junctions and bends are judged only when the camera faces the desired heading
-    hysteresis_per_m: float = 0.3  # cost per metre between a proposal's end and the last chosen end
+    hysteresis_per_m: float = 0.3  # cost per metre a proposal strays from the last chosen path (see _departure_m)
     max_track_overlap: float = 0.3  # proposals with more of their waypoints on the past track retrace it
     geofence_radius_m: float = 1e6
-    switch_margin: float = 0.35  # another proposal must beat the one continuing the last choice by this
-    continue_radius_m: float = 0.8  # a proposal ending this near the last chosen end continues it
+    switch_margin: float = 0.35  # another proposal must beat the one continuing the last choice by this ...
+    switch_per_m: float = 0.6  # ... plus this per metre it departs from the last chosen path (switch_extra_max more):
+    # swapping one side of a pillar for the other right in front of it is what the vehicle cannot fly
+    switch_extra_max: float = 0.5  # so a way 50 deg or more worse than another is left even so
+    recommit_rad: float = math.radians(20)  # the heading turned by more since the last choice: choose afresh
+    continue_radius_m: float = 0.4  # a proposal that departs less than this from the last chosen path continues it
+    goal_explore_weight: float = 0.4  # weight of unknown space when a goal direction is given (1 when exploring)
     visited_weight: float = 0.04  # cost per map already spent near a proposal's end (explore, goal heading)
     visited_cap: float = 1.5  # ... at most this much
     stuck_maps: int = 20  # maps in a row without a valid proposal before backing out (2 s at 10 Hz; a narrow
@@ -132,14 +148,19 @@ def usable_proposals(
     origin = np.array([local_map.window_north_m, local_map.window_east_m])
     cut = waypoints_ne.astype(np.float64)
     valid = np.zeros(len(cut), dtype=bool)
+    radius_m = params.drone_radius_m + params.margin_m
     for i in range(len(cut)):
-        safe_m = safe_length_m(cut[i], local_map, params.drone_radius_m, clearance)
+        safe_m = safe_length_m(cut[i], local_map, radius_m, clearance)
         if safe_m < math.inf:
-            cut[i] = truncate_polyline(cut[i], max(0.0, safe_m - params.cut_margin_m))
+            pushed = push_clear(cut[i], local_map, clearance, radius_m + params.push_margin_m)
+            if safe_length_m(pushed, local_map, radius_m, clearance) == math.inf:
+                cut[i] = pushed
+            else:
+                cut[i] = truncate_polyline(cut[i], max(0.0, safe_m - params.cut_margin_m))
         length = float(np.sum(np.linalg.norm(np.diff(cut[i], axis=0), axis=1)))
         valid[i] = (
             length >= params.min_length_m
-            and check_plan(cut[i], local_map, params.drone_radius_m, origin, params.geofence_radius_m, clearance).ok
+            and check_plan(cut[i], local_map, radius_m, origin, params.geofence_radius_m, clearance).ok
         )
     return cut.astype(np.float32), valid
 
@@ -227,7 +248,7 @@ def choose(
             state.desired_yaw_rad = float(wrap_angle_rad(target))
             state.decisions.append(Decision(choice, float(origin[0]), float(origin[1]), state.desired_yaw_rad))
             _start_cooldown(state, origin, local_map, waypoints_ne[turned], params)
-            state.last_goal_ne = (float(waypoints_ne[turned, -1, 0]), float(waypoints_ne[turned, -1, 1]))
+            state.last_path_ne = waypoints_ne[turned].astype(np.float64)
             return turned
     if route_mode and turn and not cooling and not ways & {"straight"}:
         # the corridor bends (and the route does not name it): turn the heading with it, once
@@ -242,24 +263,54 @@ def choose(
     ends = waypoints_ne[:, -1, :].astype(np.float64)
     if not route_mode:
         # explore / goal heading: unknown space and places not been to; the heading is a pull, not a rail
-        if goal_mode:
-            cost *= 0.6
-        cost -= 1.0 * _explore_gain(waypoints_rc, local_map)
+        # with a goal direction, unknown space is worth less than the direction: a hall's unseen sides are not
+        # the way; where the direction is blocked (a wall between rooms) the visited map and unknown space lead
+        cost -= (params.goal_explore_weight if goal_mode else 1.0) * _explore_gain(waypoints_rc, local_map)
         cost += np.minimum(params.visited_cap, params.visited_weight * state.visits_near(ends))
+    departure = _departure_m(waypoints_ne, state.last_path_ne)
+    cost += params.hysteresis_per_m * np.minimum(departure, 3.0)
     cost[~valid] = np.inf
     best = int(np.argmin(cost))
-    if state.last_goal_ne is not None:
-        # commit: keep continuing the last choice unless another way is clearly better
-        near = np.linalg.norm(ends - state.last_goal_ne, axis=1)
-        near[~valid] = np.inf
+    if state.last_path_ne is not None:
+        # commit: keep continuing the last choice unless another way is clearly better; the further the other
+        # way departs from the path being flown, the clearer (a late swap round an obstacle is the dangerous one)
+        near = np.where(valid, departure, np.inf)
         incumbent = int(np.argmin(near))
-        if near[incumbent] <= params.continue_radius_m and cost[incumbent] <= cost[best] + params.switch_margin:
+        margin = params.switch_margin + min(params.switch_extra_max, params.switch_per_m * float(departure[best]))
+        # a new heading (a junction's turn, the operator pointing again) is a new choice: no commitment to the old
+        turned = abs(float(wrap_angle_rad(state.desired_yaw_rad - state.last_desired_rad))) > params.recommit_rad
+        if not turned and near[incumbent] <= params.continue_radius_m and cost[incumbent] <= cost[best] + margin:
             best = incumbent
-    state.last_goal_ne = (float(ends[best, 0]), float(ends[best, 1]))
+    state.last_path_ne = waypoints_ne[best].astype(np.float64)
+    state.last_desired_rad = state.desired_yaw_rad
     if not route_mode and not goal_mode:
         # exploring: the heading drifts with the chosen way (hysteresis, not a fixed goal)
         state.desired_yaw_rad = float(wrap_angle_rad(state.desired_yaw_rad + 0.5 * relative[best]))
     return best
+
+
+def _departure_m(
+    waypoints_ne: NDArray[np.float32],
+    last_path_ne: NDArray[np.float64] | None,
+    along_m: tuple[float, ...] = (0.75, 1.5),
+) -> NDArray[np.float64]:
+    """How far each proposal departs from the last chosen path: the largest distance, from the last path's
+    polyline, of the proposal's points `along_m` metres along it (its end where it is shorter). Judged on
+    the first metres, where the vehicle goes next, not at the far end, which moves with every map."""
+    if last_path_ne is None or len(last_path_ne) < 2:
+        return np.zeros(len(waypoints_ne))
+    a, b = last_path_ne[:-1], last_path_ne[1:]
+    ab = b - a
+    ab2 = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12)
+    out = np.zeros(len(waypoints_ne))
+    for i, wp in enumerate(waypoints_ne.astype(np.float64)):
+        cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(wp, axis=0), axis=1))])
+        s = np.minimum(np.asarray(along_m), cum[-1])
+        pts = np.column_stack([np.interp(s, cum, wp[:, 0]), np.interp(s, cum, wp[:, 1])])
+        t = np.clip(np.einsum("pkj,kj->pk", pts[:, None, :] - a[None], ab) / ab2, 0.0, 1.0)
+        d = np.linalg.norm(pts[:, None, :] - (a[None] + t[..., None] * ab[None]), axis=2).min(axis=1)
+        out[i] = float(d.max())
+    return out
 
 
 def _cooling(state: PolicyState, origin: NDArray[np.float64], params: PolicyParams) -> bool:
@@ -291,11 +342,48 @@ def _start_cooldown(
 
 
 def ned_to_grid_points(points_ne: NDArray[np.float64], local_map: LocalMap) -> NDArray[np.float64]:
-    from common.frames import GridSpec, WindowPose, ned_to_grid
-
     rows, cols = local_map.grid.shape[1:]
     window = WindowPose(local_map.window_north_m, local_map.window_east_m, local_map.window_yaw_rad)
     return ned_to_grid(points_ne, window, GridSpec(rows, cols, local_map.resolution_m))
+
+
+def push_clear(
+    path_ne: NDArray[np.float64], local_map: LocalMap, clearance_m: NDArray[np.float64], target_m: float
+) -> NDArray[np.float64]:
+    """The path (N, 2) with its points pushed away from obstacles, up the clearance map's gradient, until they
+    clear `target_m` where the free space allows; the first point (the drone) stays. A shortest path round a
+    corner hugs it: pushed off it, the same way round clears the drone radius instead of being cut at the corner
+    (a narrow side exit or doorway is then entered, not stopped short of). Resampled to N points."""
+    rows, cols = clearance_m.shape
+    res = local_map.resolution_m
+    spec = GridSpec(rows, cols, res)
+    window = WindowPose(local_map.window_north_m, local_map.window_east_m, local_map.window_yaw_rad)
+    clear = np.minimum(clearance_m, 10.0) / res  # cells
+    grad: list[NDArray[np.float64]] = list(np.gradient(clear))
+    grad_r, grad_c = grad[0], grad[1]
+    arc = arc_length(path_ne)
+    s = np.linspace(0.0, float(arc[-1]), max(2, int(arc[-1] / res) + 1))  # a point a cell
+    dense = np.column_stack([np.interp(s, arc, path_ne[:, 0]), np.interp(s, arc, path_ne[:, 1])])
+    rc = ned_to_grid(dense, window, spec)
+    target = target_m / res
+    for _ in range(PUSH_ITERATIONS):
+        idx = np.clip(np.floor(rc).astype(int), 0, [rows - 1, cols - 1])
+        deficit = target - clear[idx[:, 0], idx[:, 1]]
+        g = np.column_stack([grad_r[idx[:, 0], idx[:, 1]], grad_c[idx[:, 0], idx[:, 1]]])
+        norm = np.linalg.norm(g, axis=1)
+        move = (deficit > 0) & (norm > 1e-6)
+        move[0] = False
+        rc[move] += (np.minimum(deficit[move], 1.0) / norm[move])[:, None] * g[move]
+        rc[1:-1] = 0.5 * rc[1:-1] + 0.25 * (rc[:-2] + rc[2:])  # keep it a path, not a zigzag
+    out = grid_to_ned(rc, window, spec)
+    out[0] = path_ne[0]
+    return _resample(out, len(path_ne))
+
+
+def _resample(path_ne: NDArray[np.float64], n: int) -> NDArray[np.float64]:
+    arc = arc_length(path_ne)
+    s = np.linspace(0.0, float(arc[-1]), n)
+    return np.column_stack([np.interp(s, arc, path_ne[:, 0]), np.interp(s, arc, path_ne[:, 1])])
 
 
 def _retreat(
@@ -324,6 +412,6 @@ def _retreat(
     end = path[-1] - origin
     state.desired_yaw_rad = math.atan2(float(end[1]), float(end[0]))
     state.visit(float(origin[0]), float(origin[1]), weight=40)
-    state.last_goal_ne = (float(path[-1, 0]), float(path[-1, 1]))
+    state.last_path_ne = waypoints_ne[0].astype(np.float64)
     state.stuck = 0
     return 0

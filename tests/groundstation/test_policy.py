@@ -135,7 +135,7 @@ def test_proposal_blocked_at_its_far_end_is_cut_not_dropped():
     cut, valid = usable_proposals(ne, m, PolicyParams(drone_radius_m=0.2))
     assert valid[0]
     reach = float(cut[0, -1, 0])  # north of the drone
-    assert 0.6 < reach < 1.3 - 0.2  # stops short of the wall by the radius
+    assert 0.6 < reach < 1.3 - 0.2 - 0.05  # stops short of the wall by the radius and the margin
     assert cut.shape == ne.shape
     assert choose(PolicyState(), m, rc, ne, scores) == 0
 
@@ -219,3 +219,70 @@ def test_a_wide_junction_keeps_the_next_choice_until_the_drone_is_out_of_it():
     rc, ne, scores = proposals(m2, [LEFT, STRAIGHT, RIGHT])
     choose(state, m2, rc, ne, scores)
     assert state.route == ["right"]
+
+
+def _end_rc(bearing_deg: float, reach_cells: float = 28.0) -> tuple[float, float]:
+    b = math.radians(bearing_deg)
+    return (32.0 - reach_cells * math.cos(b), 32.0 + reach_cells * math.sin(b))
+
+
+def test_keeps_its_side_of_an_obstacle_as_the_other_side_grows_more_attractive():
+    # approaching a pillar: the way left of it bends ever more left, the way right stays near the heading;
+    # swapping sides close to the pillar is what the vehicle cannot fly, so the first side is kept
+    for state in (PolicyState(route_given=True), PolicyState(goal_heading_rad=0.0)):
+        picks = []
+        for k in range(12):
+            m = free_map(0.1 * k, 0.0, 0.0)
+            rc, ne, _ = proposals(m, [_end_rc(-25.0 - 5.0 * k), _end_rc(25.0)])
+            picks.append(choose(state, m, rc, ne, np.array([1.0, 0.0], np.float32)))
+        assert picks == [0] * 12, picks
+
+
+def test_switches_when_the_way_being_flown_is_blocked():
+    state = PolicyState()
+    m = free_map()
+    rc, ne, _ = proposals(m, [_end_rc(-30.0), _end_rc(30.0)])
+    assert choose(state, m, rc, ne, np.array([1.0, 0.0], np.float32)) == 0
+    m.grid[0, 10:20, 14:22] = 1  # an obstacle seen on the left way
+    m.grid[1, 10:20, 14:22] = 0
+    assert choose(state, m, rc, ne, np.array([1.0, 0.0], np.float32)) == 1
+
+
+def test_a_path_hugging_a_doorway_corner_is_pushed_clear_and_enters_it_instead_of_being_cut_at_the_corner():
+    from common.plan_check import check_plan
+    from groundstation.flight.policy import PolicyParams, usable_proposals
+
+    spec = GridSpec(128, 128, 0.05)
+    grid = np.zeros((4, 128, 128), np.uint8)
+    grid[1] = 1
+    grid[0, :50, :] = 1  # a wall 0.7 m north of the drone (row 64) ...
+    grid[0, :50, 70:88] = 0  # ... with a 0.9 m corridor going north through it, its west side 0.3 m east
+    grid[1] = 1 - grid[0]
+    m = LocalMap(Header("drone1", 1, 0), grid, 0.05, 0.0, 0.0, 0.0, -1.0)
+    # the shortest way in: along the corridor's west corner and wall, 0.1 m off them
+    rc = np.concatenate([np.linspace([64.0, 64.0], [51.0, 72.0], 6), np.linspace([49.0, 72.0], [8.0, 72.0], 10)])
+    window = WindowPose(0.0, 0.0, 0.0)
+    ne = grid_to_ned(rc, window, spec)[None].astype(np.float32)
+    params = PolicyParams(drone_radius_m=0.25)
+    cut, valid = usable_proposals(ne, m, params)
+    assert valid[0]
+    assert cut[0, -1, 0] > 2.0  # it goes up the corridor (the entrance is 0.7 m north), not to the corner
+    assert check_plan(cut[0].astype(np.float64), m, 0.25, np.zeros(2), 1e6).ok
+    assert np.allclose(cut[0, 0], ne[0, 0])  # from the drone
+
+
+def test_with_a_goal_direction_an_open_way_towards_it_beats_unknown_space_off_to_the_side():
+    m = free_map()
+    m.grid[1, :, 44:] = 0
+    m.grid[2, :, 44:] = 1  # unknown space to the east (a hall's unseen side)
+    rc, ne, scores = proposals(m, [STRAIGHT, _end_rc(50.0)])
+    assert choose(PolicyState(goal_heading_rad=0.0), m, rc, ne, scores) == 0
+
+
+def test_pointed_a_new_way_it_chooses_afresh_instead_of_keeping_to_the_old_choice():
+    state = PolicyState(goal_heading_rad=0.0)
+    m = free_map()
+    rc, ne, scores = proposals(m, [_end_rc(-20.0), _end_rc(40.0)])
+    assert choose(state, m, rc, ne, scores) == 0
+    state.goal_heading_rad = math.radians(45.0)  # the operator points again
+    assert choose(state, m, rc, ne, scores) == 1

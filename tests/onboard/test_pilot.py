@@ -78,12 +78,16 @@ def test_no_fresh_plan_holds_but_keeps_streaming():
     for t in np.arange(0.0, 1.0, 0.05):
         p.setpoint(int(t * S))
     moving = p.setpoint(int(0.99 * S))
-    held = p.setpoint(int(1.05 * S))
+    braking = _fly(p, 1.05, 2.5)
     assert p.mode == Mode.HOLD and p.counters["plan_timeout"] == 1
-    assert held.north_m == pytest.approx(moving.north_m, abs=0.05)
-    assert held.north_m_s == 0.0
+    # it brakes along the plan at max_accel (the vehicle cannot stop dead), then holds still
+    speeds = [moving.north_m_s] + [s.north_m_s for s in braking]
+    assert all(0.0 <= b <= a and a - b <= 1.5 * 0.06 + 1e-9 for a, b in zip(speeds, speeds[1:], strict=False))
+    assert speeds[-1] == 0.0 and all(s.east_m == 0.0 for s in braking)
+    held = braking[-1]
+    assert held.north_m == pytest.approx(moving.north_m + moving.north_m_s**2 / (2 * 1.5), abs=0.05)
     later = p.setpoint(5 * S)
-    assert later.north_m == held.north_m  # still streaming the same hold setpoint
+    assert later.north_m == held.north_m and later.north_m_s == 0.0  # still streaming the same hold setpoint
     p.on_map(free_map(seq=2), 5 * S)
     assert p.on_proposals(plan(end_ne=(3.0, 0.0), map_seq=1), 5 * S).code == "stale"
     assert p.on_proposals(plan(end_ne=(3.0, 0.0), map_seq=2), 5 * S).ok  # a fresh plan resumes the flight
@@ -215,3 +219,104 @@ def test_a_plan_into_unseen_space_stops_before_it():
     sps = _fly(p, 0.0, 5.0)
     assert max(s.north_m for s in sps) < 1.05  # ... but flown only as far as the seen free space
     assert np.hypot(sps[-1].north_m_s, sps[-1].east_m_s) < 1e-6
+
+
+def _plan_from(start_ne, end_ne, stamp_ns, map_seq=1) -> Proposals:
+    line = np.linspace(start_ne, end_ne, 16).astype(np.float32)
+    wp = np.stack([line, line])
+    return Proposals(
+        Header("drone1", next(_SEQ), stamp_ns), map_seq, wp, wp, np.array([0.9, 0.1], np.float32), 0, 5.0, -1.0, 0
+    )
+
+
+def _wide_open(p: Pilot) -> None:
+    grid = np.zeros((4, 256, 256), np.uint8)
+    grid[1] = 1  # 12.8 m seen free all round
+    p.on_map(LocalMap(Header("drone1", 1, 0), grid, 0.05, 0.0, 0.0, 0.0, -1.0), 0)
+
+
+def test_a_sharp_turn_at_speed_is_entered_after_braking_along_the_plan_being_flown():
+    p = pilot(max_speed_m_s=1.5, max_accel_m_s2=1.5, max_plan_age_s=5.0, plan_timeout_s=5.0)
+    _wide_open(p)
+    assert p.on_proposals(plan(end_ne=(6.0, 0.0)), 0).ok
+    sps = _fly(p, 0.0, 1.5)  # north at speed
+    assert sps[-1].north_m_s > 1.0
+    here = np.array([sps[-1].north_m, sps[-1].east_m])
+    turn = []
+    for k, t in enumerate(np.arange(1.5, 4.0, 0.05)):
+        if k % 4 == 0:  # the ground station's new plans, each from where the drone is, due east
+            at = np.array([turn[-1].north_m, turn[-1].east_m]) if turn else here
+            assert p.on_proposals(_plan_from(at, at + [0.0, 2.5], int(t * S)), int(t * S)).ok
+        if k == 0:
+            assert p.counters["plans_deferred"] == 1
+        turn.append(p.setpoint(int(t * S)))
+    vel = np.array([[s.north_m_s, s.east_m_s] for s in [sps[-1], *turn]])
+    # the setpoint's velocity never jumps: it brakes at max_accel, then turns with a step of at most 0.3 m/s
+    assert np.linalg.norm(np.diff(vel, axis=0), axis=1).max() <= 1.5 * 0.05 + 0.3 + 1e-6
+    assert turn[-1].east_m > here[1] + 0.5  # ... and then flies the turn
+    v0 = sps[-1].north_m_s
+    assert max(s.north_m for s in turn) < here[0] + v0 * v0 / (2 * 1.5) + 0.1  # braking distance, along the old plan
+    assert max(abs(s.east_m) for s in turn if s.north_m < here[0] + 0.5) < 1e-6  # no sideways slide while braking
+
+
+def test_a_turn_the_vehicle_can_fly_is_followed_at_once():
+    p = pilot(max_speed_m_s=1.5, max_accel_m_s2=1.5, max_plan_age_s=5.0, plan_timeout_s=5.0)
+    _wide_open(p)
+    assert p.on_proposals(plan(end_ne=(6.0, 0.0)), 0).ok
+    sps = _fly(p, 0.0, 1.5)
+    here = np.array([sps[-1].north_m, sps[-1].east_m])
+    assert p.on_proposals(_plan_from(here, here + [2.5, 0.25], int(1.5 * S)), int(1.5 * S)).ok  # 6 deg right
+    assert p.counters["plans_deferred"] == 0
+    assert p.follower is not None and p.follower.trajectory.points_ne[-1][1] == pytest.approx(here[1] + 0.25)
+
+
+def test_plans_arriving_between_ticks_do_not_hold_the_setpoint_back():
+    p = pilot(max_speed_m_s=1.0, max_accel_m_s2=1.5, max_plan_age_s=5.0, plan_timeout_s=5.0)
+    _wide_open(p)
+    assert p.on_proposals(plan(end_ne=(6.0, 0.0)), 0).ok
+    sps = _fly(p, 0.0, 2.0)  # cruising at 1 m/s
+    assert sps[-1].north_m_s == pytest.approx(1.0)
+    start, t = sps[-1].north_m, 2.0
+    for _ in range(20):  # a new plan 40 ms after each tick (the flight node streams one at once when it arrives)
+        here = np.array([p.last_setpoint.north_m, p.last_setpoint.east_m])
+        assert p.on_proposals(_plan_from(here, here + [4.0, 0.0], int((t + 0.04) * S)), int((t + 0.04) * S)).ok
+        p.setpoint(int((t + 0.04) * S))
+        p.setpoint(int((t + 0.05) * S))
+        t += 0.05
+    assert p.last_setpoint.north_m - start == pytest.approx(1.0 * (t - 1.95), abs=0.02)  # 1 m/s since the last tick
+
+
+def test_a_path_past_a_wall_is_flown_slower_than_one_in_the_open():
+    peaks = []
+    for wall in (False, True):
+        p = pilot(max_speed_m_s=1.8, max_accel_m_s2=1.5, max_plan_age_s=5.0, plan_timeout_s=5.0)
+        grid = np.zeros((4, 256, 256), np.uint8)
+        if wall:
+            grid[0, :, 134:140] = 1  # a wall along the way, 0.3 m east of it (the drone is at column 128)
+        grid[1] = 1 - grid[0]
+        p.on_map(LocalMap(Header("drone1", 1, 0), grid, 0.05, 0.0, 0.0, 0.0, -1.0), 0)
+        assert p.on_proposals(plan(end_ne=(5.0, 0.0)), 0).ok
+        peaks.append(max(s.north_m_s for s in _fly(p, 0.0, 4.0)))
+    assert peaks[0] > 1.7  # in the open: full speed
+    assert peaks[1] <= 0.6 + 2.4 * (0.3 - 0.25) + 1e-6  # 0.3 m from the wall: 0.72 m/s
+
+
+def test_a_plan_whose_stitch_to_the_flown_on_setpoint_would_cut_a_corner_is_not_followed():
+    p = pilot(max_speed_m_s=1.0, max_accel_m_s2=1.5, max_plan_age_s=5.0, plan_timeout_s=5.0)
+    grid = np.zeros((4, 256, 256), np.uint8)
+    grid[0, 68:122, 134:152] = 1  # a block north 0.3-3 m, east 0.3-1.2 m (row 128 / column 128 is the origin)
+    grid[1] = 1 - grid[0]
+    p.on_map(LocalMap(Header("drone1", 1, 0), grid, 0.05, 0.0, 0.0, 0.0, -1.0), 0)
+    assert p.on_proposals(plan(end_ne=(1.5, 0.0)), 0).ok  # north along the block's west face, 0.3 m off it
+    sps = _fly(p, 0.0, 1.0)
+    here = np.array([sps[-1].north_m, sps[-1].east_m])
+    assert here[0] > 0.4
+    # a plan made back at the origin, east along the block's south face (0.3 m off it), then north past it;
+    # from the setpoint, 0.4 m or more further north, its stitch runs back along the face at less than 0.25 m
+    east = np.concatenate([np.linspace([0.0, 0.0], [0.0, 1.6], 12), np.linspace([0.2, 1.6], [1.5, 1.6], 4)])
+    wp = np.stack([east, east]).astype(np.float32)
+    late = Proposals(Header("drone1", next(_SEQ), S), 1, wp, wp, np.array([0.9, 0.1], np.float32), 0, 5.0, -1.0, 0)
+    assert p.on_proposals(late, S).ok  # safe as planned
+    _fly(p, 1.0, 3.0)
+    assert p.counters["stitch_refused_unsafe"] >= 1
+    assert p.follower is None or p.follower.trajectory.points_ne[-1][1] == pytest.approx(0.0)  # not switched to it
