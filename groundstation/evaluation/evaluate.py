@@ -279,38 +279,28 @@ def run(args: argparse.Namespace) -> int:
     if bad:
         raise UserError(f"--also-waypoints: unknown mode(s) {', '.join(bad)} (known: {', '.join(WAYPOINT_MODES)})")
     planners: dict[str, Any] = {}
-    try:
-        main_name = "shipped" if weights is None else "model"
-        planners[f"{main_name}+{mode}"] = Planner(
+
+    def planner(waypoints: str, tpnet: str | None = None) -> Planner:
+        return Planner(
             weights,
             cfg.planner.device,
-            waypoints=mode,
+            tpnet=tpnet,
+            waypoints=waypoints,
             radius_m=DRONE_RADIUS_M,
             backend=cfg.planner.backend,
             precision=cfg.planner.precision,
         )
+
+    try:
+        main_name = "shipped" if weights is None else "model"
+        planners[f"{main_name}+{mode}"] = planner(mode)
         for m in also:
-            planners[f"{main_name}+{m}"] = Planner(
-                weights,
-                cfg.planner.device,
-                waypoints=m,
-                radius_m=DRONE_RADIUS_M,
-                backend=cfg.planner.backend,
-                precision=cfg.planner.precision,
-            )
+            planners[f"{main_name}+{m}"] = planner(m)
         for item in args.compare:
             if "=" not in item:
                 raise UserError(f"--compare {item!r}: expected NAME=TPNET.pt")
             name, path = item.split("=", 1)
-            planners[f"{name}+{mode}"] = Planner(
-                weights,
-                cfg.planner.device,
-                tpnet=path,
-                waypoints=mode,
-                radius_m=DRONE_RADIUS_M,
-                backend=cfg.planner.backend,
-                precision=cfg.planner.precision,
-            )
+            planners[f"{name}+{mode}"] = planner(mode, path)
     except CheckpointError as exc:
         raise UserError(str(exc)) from exc
     root = args.data or cfg.train.data
