@@ -105,11 +105,11 @@ class Demo:
     def endpoint(self) -> str:
         return f"{'tls' if self.keys_dir else 'tcp'}/127.0.0.1:{self.zenoh_port}"
 
-    def common_args(self, listen: Sequence[str] = (), connect: Sequence[str] | None = None) -> list[str]:
-        """Every node's --set values: it connects to the demo's hub (or to `connect`) and listens on `listen`."""
+    def common_args(self, connect: Sequence[str] | None = None) -> list[str]:
+        """Every node's --set values: it connects to the demo's hub (or to `connect`) and listens nowhere."""
         connect = [self.endpoint()] if connect is None else connect
         args = ["--set", f"transport.connect={json.dumps(list(connect))}"]
-        args += ["--set", f"transport.listen={json.dumps(list(listen))}"]
+        args += ["--set", "transport.listen=[]"]
         if self.keys_dir:
             args += ["--set", f"transport.keys_dir={self.keys_dir}", "--set", "transport.security=mtls"]
         if self.groundstation_link:  # processes in other namespaces still share /dev/shm: keep payloads on the link
@@ -125,10 +125,9 @@ class Demo:
         name: str,
         argv: list[str],
         netns: str | None = None,
-        listen: Sequence[str] = (),
         connect: Sequence[str] | None = None,
     ) -> Child:
-        child = start_node(name, [*argv, *self.common_args(listen, connect)], self.out / f"{name}.log", netns)
+        child = start_node(name, [*argv, *self.common_args(connect)], self.out / f"{name}.log", netns)
         self.children.append(child)
         log.info("started %s (pid %d), log %s", name, child.proc.pid, child.log_path)
         return child

@@ -12,6 +12,7 @@ import psutil
 import pytest
 import zenoh
 
+from common.config import PilotConfig
 from common.messages import COMMAND, PROPOSALS, STATUS, Command, Header, Proposals, Status, encode
 from sim.world import save_world
 from sim.world_gen import generate_world
@@ -142,7 +143,9 @@ def test_killed_ground_station_holds_in_offboard_and_resumes(tmp_path):
     drill = report["groundstation_kill"]
     assert drill["stayed_offboard"], drill
     assert drill["hold_commanded_in_s"] <= 0.5, drill  # 0.3 s heartbeat timeout, then a hold setpoint
-    assert drill["held_in_s"] <= 1.2, drill  # and braking from cruise speed to < 0.1 m/s
+    # then the hold brakes along the plan at max_accel (a dead stop overshoots): from at most cruise speed
+    pilot = PilotConfig()
+    assert drill["held_in_s"] <= drill["hold_commanded_in_s"] + pilot.max_speed_m_s / pilot.max_accel_m_s2, drill
     assert drill["resumed"], drill
     assert report["mission_completed"], report["failure"]
     assert proc.returncode == 0, proc.stdout
