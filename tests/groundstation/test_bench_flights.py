@@ -100,10 +100,10 @@ def test_a_signal_mid_flight_stops_every_node_and_still_writes_the_flights_repor
             nodes = {p.pid for p in psutil.Process(bench.pid).children(recursive=True) if "common.cli" in p.cmdline()}
         time.sleep(0.5)
     assert len(nodes) >= 4, "the first flight never started its nodes"
-    time.sleep(5.0)
+    time.sleep(1.0)  # mid-flight: its preflight alone waits 2 s, and an idle machine flies a tiny world in ~10 s
     bench.send_signal(sig)
     _, err = bench.communicate(timeout=60)
     assert bench.returncode == (130 if sig == signal.SIGINT else 143) and "Traceback" not in err, err
     assert not [p for p in nodes if psutil.pid_exists(p) and psutil.Process(p).status() != psutil.STATUS_ZOMBIE]
     reports = list((tmp_path / "flights").glob("*/report.json"))
-    assert reports and json.loads(reports[0].read_text())["failure"] == "interrupted"
+    assert reports and all(json.loads(r.read_text())["failure"] == "interrupted" for r in reports)  # in flight
