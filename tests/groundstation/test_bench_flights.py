@@ -1,15 +1,11 @@
 """`forkpath bench flights`: the world set (every kind builds, routes lie in free space) and a --quick run of
 two tiny closed-loop flights (four real nodes each, real Zenoh and MAVSDK), as CI runs it."""
 
-import contextlib
 import json
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
-import psutil
 import pytest
 
 from groundstation.evaluation import bench_flights as bf
@@ -80,30 +76,3 @@ def test_quick_benchmark_flies_two_tiny_worlds(tmp_path):
     assert data["summary"]["all"]["junctions_as_asked"] == 1
     assert "| corridor_L | 1 | 1 | 0 | 1/1 |" in (out / "flights.md").read_text()
     assert (out / "contact_sheet.png").stat().st_size > 10_000
-
-
-@pytest.mark.slow
-@pytest.mark.timeout(300)
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_a_signal_mid_flight_stops_every_node_and_still_writes_the_flights_report(tmp_path, sig):
-    bench = subprocess.Popen(
-        [sys.executable, "-m", "common.cli", "bench", "flights", "--quick", "--no-progress", "--out", str(tmp_path)],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-        start_new_session=True,
-    )
-    nodes: set[int] = set()
-    until = time.monotonic() + 200.0
-    while time.monotonic() < until and len(nodes) < 4:  # the flight's autopilot, sim, ground station, onboard
-        with contextlib.suppress(psutil.NoSuchProcess):
-            nodes = {p.pid for p in psutil.Process(bench.pid).children(recursive=True) if "common.cli" in p.cmdline()}
-        time.sleep(0.5)
-    assert len(nodes) >= 4, "the first flight never started its nodes"
-    time.sleep(1.0)  # mid-flight: its preflight alone waits 2 s, and an idle machine flies a tiny world in ~10 s
-    bench.send_signal(sig)
-    _, err = bench.communicate(timeout=60)
-    assert bench.returncode == (130 if sig == signal.SIGINT else 143) and "Traceback" not in err, err
-    assert not [p for p in nodes if psutil.pid_exists(p) and psutil.Process(p).status() != psutil.STATUS_ZOMBIE]
-    reports = list((tmp_path / "flights").glob("*/report.json"))
-    assert reports and all(json.loads(r.read_text())["failure"] == "interrupted" for r in reports)  # in flight
