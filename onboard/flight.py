@@ -203,7 +203,11 @@ class Flight:
                     task.cancel()
             await link.close()
         assert self.pilot is not None
-        return {"counters": {**self.counters, **self.pilot.counters}, "latencies_ms": list(self.pilot.latencies_ms)}
+        return {
+            "counters": {**self.counters, **self.pilot.counters},
+            "latencies_ms": list(self.pilot.latencies_ms),
+            "max_tracking_m": round(self.pilot.max_tracking_m, 3),  # the vehicle's farthest off its setpoints' path
+        }
 
     async def _preflight_passed(self, link: MavsdkLink) -> bool:
         """Before arming: the preflight checks, unless preflight.required is off. A failure is logged
@@ -252,6 +256,9 @@ class Flight:
                 break
             if time.monotonic() >= next_status:
                 pos = await link.position_ned()
+                with self.lock:
+                    if self.pilot is not None:  # how far the vehicle is off its setpoints' path (the pilot slows)
+                        self.pilot.on_vehicle(np.array(pos[:2]), time.time_ns())
                 mode = await link.flight_mode()
                 self.transport.publish(STATUS, self._status(pos, self.pilot.yaw_rad if self.pilot else 0.0, mode))
                 next_status = time.monotonic() + 0.1  # 10 Hz: the operator sees a hold within 0.1 s

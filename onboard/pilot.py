@@ -32,7 +32,7 @@ from __future__ import annotations
 import enum
 import logging
 import math
-from collections import OrderedDict, defaultdict
+from collections import OrderedDict, defaultdict, deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,7 +41,7 @@ from common.config import PilotConfig
 from common.frames import GridSpec, WindowPose, ned_to_grid, wrap_angle_rad
 from common.messages import Command, LocalMap, Proposals
 from common.plan_check import Verdict, check_plan, clearance_map_m, known_free_length_m
-from onboard.trajectory import Follower, path_yaw_rad, time_parameterise
+from onboard.trajectory import BLEND_MIN_SPEED_M_S, Follower, path_yaw_rad, time_parameterise
 
 log = logging.getLogger("forkpath.pilot")
 
@@ -50,6 +50,9 @@ YAW_LOOKAHEAD_M = 1.0
 FACING_RAD = math.radians(35)  # the camera (~87 deg wide) sees the way ahead: full speed
 BLIND_RAD = math.radians(70)  # the way ahead is at the edge of the camera's view or beyond it: blind speed
 MAX_STEP_S = 0.1  # a late setpoint tick advances the plan by at most this (no leap after a stall)
+ENTRY_CHORD_M = 1.0  # a plan's direction is judged over its first metre (a network's wiggles are not turns)
+TRACKING_FRESH_S = 0.5  # an older position says nothing about where the vehicle is now
+TRAIL_TICKS = 20  # the setpoints of the last second at 20 Hz: the path the vehicle is meant to be on
 MAX_VELOCITY_STEP_M_S = 0.3  # a new plan may change the setpoint's velocity by at most this at once (see below)
 PUBLISHED_MAPS_KEPT = 256  # 25 s of maps at 10 Hz: far more than any max_plan_age_s
 
@@ -101,11 +104,21 @@ def clearance_along_m(points_ne: np.ndarray, local_map: LocalMap) -> np.ndarray:
     return out
 
 
+def distance_to_polyline_m(point_ne: np.ndarray, polyline_ne: np.ndarray) -> float:
+    """Distance from a point to the nearest point of a polyline (N, 2) (a single point for N = 1)."""
+    if len(polyline_ne) == 1:
+        return float(np.linalg.norm(point_ne - polyline_ne[0]))
+    a, b = polyline_ne[:-1], polyline_ne[1:]
+    ab = b - a
+    t = np.clip(((point_ne - a) * ab).sum(1) / np.maximum((ab * ab).sum(1), 1e-12), 0.0, 1.0)
+    return float(np.min(np.linalg.norm(a + t[:, None] * ab - point_ne, axis=1)))
+
+
 def velocity_step_m_s(velocity_ne: np.ndarray, start_ne: np.ndarray, plan_ne: np.ndarray) -> float:
     """How much entering `plan_ne` from `start_ne` changes the velocity at once: the part of the current velocity
     that is not along the plan's first metre (all of it for a plan that turns back)."""
     speed = entry_speed_m_s(velocity_ne, start_ne, plan_ne)
-    ahead = plan_ne[np.argmax(np.linalg.norm(plan_ne - start_ne, axis=1) > 1.0)] - start_ne
+    ahead = plan_ne[np.argmax(np.linalg.norm(plan_ne - start_ne, axis=1) > ENTRY_CHORD_M)] - start_ne
     norm = float(np.linalg.norm(ahead))
     along = ahead / norm if norm > 1e-6 else np.zeros(2)
     return float(np.linalg.norm(np.asarray(velocity_ne, dtype=np.float64) - speed * along))
@@ -116,7 +129,7 @@ def entry_speed_m_s(velocity_ne: np.ndarray, start_ne: np.ndarray, plan_ne: np.n
     plan that turns sharply starts slowly and tight instead of swinging wide (the vehicle keeps its
     momentum only in the direction it is asked to go)."""
     speed = float(np.linalg.norm(velocity_ne))
-    ahead = plan_ne[np.argmax(np.linalg.norm(plan_ne - start_ne, axis=1) > 1.0)] - start_ne
+    ahead = plan_ne[np.argmax(np.linalg.norm(plan_ne - start_ne, axis=1) > ENTRY_CHORD_M)] - start_ne
     norm = float(np.linalg.norm(ahead))
     if speed < 1e-6 or norm < 1e-6:
         return speed
@@ -147,6 +160,9 @@ class Pilot:
         self._pending_latency_stamp_ns: int | None = None
         self.pending: Proposals | None = None  # a sharp turn waiting for the vehicle to slow down (see above)
         self.latencies_ms: list[float] = []  # depth frame stamp -> first setpoint that follows a plan made from it
+        self.tracking_m, self.tracking_ns = 0.0, now_ns  # the vehicle's distance off its setpoints' path (on_vehicle)
+        self.trail_ne: deque[tuple[float, float]] = deque(maxlen=TRAIL_TICKS)  # the last setpoints' positions
+        self.max_tracking_m = 0.0
 
     # ------------------------------------------------------------------ inputs
 
@@ -156,6 +172,17 @@ class Pilot:
         self.published[m.header.seq] = (published_ns, m.header.stamp_ns)
         while len(self.published) > PUBLISHED_MAPS_KEPT:
             self.published.popitem(last=False)
+
+    def on_vehicle(self, position_ne: np.ndarray, now_ns: int) -> None:
+        """The vehicle's estimated position (the flight controller's, by the drone's clock): how far it is off the
+        path its last TRAIL_TICKS setpoints traced (lagging along that path is no closer to a wall;
+        the follower slows down while the distance off it eats the clearance, see Follower.set_tracking_error)."""
+        p = np.asarray(position_ne, dtype=np.float64)[:2]
+        if not np.all(np.isfinite(p)):
+            return
+        error_m = distance_to_polyline_m(p, np.array(self.trail_ne)) if self.trail_ne else 0.0
+        self.tracking_m, self.tracking_ns = error_m, now_ns
+        self.max_tracking_m = max(self.max_tracking_m, error_m)
 
     def on_command(self, cmd: Command) -> None:
         """An operator command that has passed the sender and sequence checks (onboard.flight)."""
@@ -207,11 +234,14 @@ class Pilot:
         self.pending = None
         sp = self.last_setpoint
         start = np.array([sp.north_m, sp.east_m])
-        speed = entry_speed_m_s(
-            np.array([sp.north_m_s, sp.east_m_s]), start, p.waypoints_ne[p.chosen].astype(np.float64)
-        )
+        velocity = np.array([sp.north_m_s, sp.east_m_s])
+        plan = p.waypoints_ne[p.chosen].astype(np.float64)
+        # joined along the setpoint's velocity (a curve, no corner): the speed carries on, and the turn caps of the
+        # curve slow it; a plan joined with a corner is entered at the speed along it
+        blend = float(np.linalg.norm(velocity)) >= BLEND_MIN_SPEED_M_S
+        speed = float(np.linalg.norm(velocity)) if blend else entry_speed_m_s(velocity, start, plan)
         trajectory = time_parameterise(
-            p.waypoints_ne[p.chosen].astype(np.float64), start, speed, self.cfg.max_speed_m_s, self.cfg.max_accel_m_s2
+            plan, start, speed, self.cfg.max_speed_m_s, self.cfg.max_accel_m_s2, velocity if blend else None
         )
         assert self.latest_map is not None  # _judge checked the plan against it
         # the plan was checked from where its map was made; stitched to the setpoint, which has flown on since,
@@ -314,6 +344,8 @@ class Pilot:
         if self.mode in (Mode.FOLLOW, Mode.HOLD, Mode.PAUSED) and self.follower is not None:
             f = self.follower
             reaction_s = (now_ns - self.plan_map_stamp_ns) * 1e-9
+            fresh = (now_ns - self.tracking_ns) * 1e-9 <= TRACKING_FRESH_S
+            f.set_tracking_error(self.tracking_m if fresh else 0.0)
             direction = f.position_at(f.s_m + YAW_LOOKAHEAD_M / 2) - f.position_at(f.s_m)
             off_rad = abs(float(wrap_angle_rad(math.atan2(direction[1], direction[0]) - self.yaw_rad)))
             cap = self._facing_cap_m_s(off_rad) if direction.any() else math.inf
@@ -335,6 +367,7 @@ class Pilot:
         else:
             pos, vel, acc, yaw = self.hold_ne, np.zeros(2), np.zeros(2), self.yaw_rad
         self.yaw_rad = yaw
+        self.trail_ne.append((float(pos[0]), float(pos[1])))
         self.last_setpoint = Setpoint(
             float(pos[0]),
             float(pos[1]),

@@ -70,18 +70,65 @@ class Trajectory:
         return self.points_ne[i] + frac * seg, v * direction
 
 
+BLEND_MIN_SPEED_M_S = 0.2  # below this the vehicle can turn where it is: the plan is joined with a straight line
+BLEND_M = 0.3  # the stitch's curve joins the new plan this far along it (longer ones, re-begun at every plan, kept
+# the vehicle on its old heading and swung it wide of turns)
+BLEND_POINTS = 8
+
+
+def _point_at(pts: Array, cum: Array, s_m: float) -> tuple[Array, Array]:
+    """Point and unit tangent at arc length s_m of a polyline."""
+    s = min(max(0.0, s_m), float(cum[-1]))
+    i = int(np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(cum) - 2))
+    seg = pts[i + 1] - pts[i]
+    n = float(np.linalg.norm(seg))
+    frac = (s - cum[i]) / n if n > 1e-9 else 0.0
+    return pts[i] + frac * seg, (seg / n if n > 1e-9 else np.zeros(2))
+
+
+def _blend(start: Array, start_dir: Array, pts: Array) -> Array:
+    """The plan from `start`, leaving it along `start_dir`: a cubic Hermite curve from the setpoint (tangent: the
+    velocity it has) to the plan's point BLEND_M further on (tangent: the plan's), then the rest of the plan. The
+    setpoint's velocity then changes smoothly instead of jumping to the new plan's first segment, which the vehicle
+    cannot follow (it slides on, off both plans)."""
+    cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    nearest = int(np.argmin(np.linalg.norm(pts - start, axis=1)))
+    join_m = min(float(cum[nearest]) + BLEND_M, float(cum[-1]))
+    end, end_dir = _point_at(pts, cum, join_m)
+    span = float(np.linalg.norm(end - start))
+    if span < 0.05:  # the plan ends at the setpoint
+        return np.concatenate([start[None], pts[cum > join_m + 1e-6]])
+    u = start_dir / float(np.linalg.norm(start_dir))
+    h = np.linspace(0.0, 1.0, BLEND_POINTS + 1)[:, None]
+    h00, h10, h01, h11 = 2 * h**3 - 3 * h**2 + 1, h**3 - 2 * h**2 + h, -2 * h**3 + 3 * h**2, h**3 - h**2
+    curve = h00 * start + h10 * span * u + h01 * end + h11 * span * end_dir
+    return np.concatenate([curve, pts[cum > join_m + 1e-6]])
+
+
 def time_parameterise(
-    waypoints_ne: Array, start_ne: Array, start_speed_m_s: float, max_speed_m_s: float, max_accel_m_s2: float
+    waypoints_ne: Array,
+    start_ne: Array,
+    start_speed_m_s: float,
+    max_speed_m_s: float,
+    max_accel_m_s2: float,
+    start_velocity_ne: Array | None = None,
 ) -> Trajectory:
     """Stitch the plan to the current setpoint and give it a trapezoidal speed profile.
 
     The plan's waypoints that lie behind the current setpoint (closer to the plan start than the point
-    of the plan nearest to it) are dropped, so a new plan never makes the vehicle go back.
+    of the plan nearest to it) are dropped, so a new plan never makes the vehicle go back. With the setpoint's
+    velocity given (and above BLEND_MIN_SPEED_M_S), the plan is joined along it (`_blend`): the path has no corner
+    where it starts.
     """
     pts = np.asarray(waypoints_ne, dtype=np.float64)
     start = np.asarray(start_ne, dtype=np.float64)
-    nearest = int(np.argmin(np.linalg.norm(pts - start, axis=1)))
-    pts = np.concatenate([start[None], pts[nearest + 1 :]]) if nearest + 1 < len(pts) else np.stack([start, pts[-1]])
+    velocity = None if start_velocity_ne is None else np.asarray(start_velocity_ne, dtype=np.float64)
+    if velocity is not None and float(np.linalg.norm(velocity)) >= BLEND_MIN_SPEED_M_S and len(pts) >= 2:
+        pts = _blend(start, velocity, pts)
+    else:
+        nearest = int(np.argmin(np.linalg.norm(pts - start, axis=1)))
+        ahead = pts[nearest + 1 :] if nearest + 1 < len(pts) else pts[-1:]
+        pts = np.concatenate([start[None], ahead])
     seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
     keep = np.concatenate([[True], seg > 1e-6])
     pts = pts[keep]
@@ -166,15 +213,25 @@ class Follower:
     clearance_m: Array | None = None  # clearance of each trajectory point from the map's obstacles (None: not capped)
     clear_caps_m_s: Array = field(default_factory=lambda: np.zeros(0))
     accel_ne: Array = field(default_factory=lambda: np.zeros(2))  # the last step's acceleration (feed-forward)
+    turn_caps_m_s: Array = field(default_factory=lambda: np.zeros(0))
+    tracking_m: float = 0.0  # the vehicle's distance from its setpoint (set_tracking_error)
 
     def __post_init__(self) -> None:
         t = self.trajectory
         self.speed_m_s = min(self.speed_m_s, t.speed_m_s)
-        self.caps_m_s = turn_speed_caps_m_s(t.points_ne, t.cum_m, self.lateral_accel_m_s2, t.speed_m_s)
+        self.turn_caps_m_s = turn_speed_caps_m_s(t.points_ne, t.cum_m, self.lateral_accel_m_s2, t.speed_m_s)
+        self.set_tracking_error(0.0)
+
+    def set_tracking_error(self, error_m: float) -> None:
+        """The vehicle is where it is, not where its setpoint is: the clearance caps count each point's clearance
+        less the vehicle's distance from its setpoint (wind, a turn it swung wide in), so a vehicle off its path
+        slows down until it is back on it."""
+        t = self.trajectory
+        self.tracking_m = max(0.0, error_m)
         self.clear_caps_m_s = np.full(len(t.points_ne), t.speed_m_s)
         if self.clearance_m is not None:
-            self.clear_caps_m_s = clearance_speed_caps_m_s(self.clearance_m, t.speed_m_s)
-            self.caps_m_s = np.minimum(self.caps_m_s, self.clear_caps_m_s)
+            self.clear_caps_m_s = clearance_speed_caps_m_s(self.clearance_m - self.tracking_m, t.speed_m_s)
+        self.caps_m_s = np.minimum(self.turn_caps_m_s, self.clear_caps_m_s)
 
     def allowed_speed_m_s(self, reaction_s: float) -> float:
         t = self.trajectory

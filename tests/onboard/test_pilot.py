@@ -320,3 +320,38 @@ def test_a_plan_whose_stitch_to_the_flown_on_setpoint_would_cut_a_corner_is_not_
     _fly(p, 1.0, 3.0)
     assert p.counters["stitch_refused_unsafe"] >= 1
     assert p.follower is None or p.follower.trajectory.points_ne[-1][1] == pytest.approx(0.0)  # not switched to it
+
+
+def test_the_vehicle_lagging_along_its_path_is_on_it_and_one_beside_it_is_off_it():
+    p = pilot(max_speed_m_s=1.0, max_accel_m_s2=1.5, max_plan_age_s=5.0, plan_timeout_s=5.0)
+    _wide_open(p)
+    assert p.on_proposals(plan(end_ne=(6.0, 0.0)), 0).ok
+    sps = _fly(p, 0.0, 2.0)
+    behind = np.array([sps[-8].north_m, sps[-8].east_m])  # where the setpoint was 0.35 s ago
+    p.on_vehicle(behind, 2 * S)
+    assert p.tracking_m == pytest.approx(0.0, abs=1e-9)
+    p.on_vehicle(behind + [0.0, 0.2], 2 * S)
+    assert p.tracking_m == pytest.approx(0.2)
+    p.on_vehicle(np.array([np.nan, 0.0]), 2 * S)  # a broken estimate is not a position
+    assert p.tracking_m == pytest.approx(0.2)
+    assert p.max_tracking_m == pytest.approx(0.2)
+
+
+def test_a_vehicle_blown_off_its_path_past_a_wall_is_slowed_until_it_is_back():
+    p = pilot(max_speed_m_s=1.8, max_accel_m_s2=1.5, max_plan_age_s=5.0, plan_timeout_s=5.0, link_lost_s=100.0)
+    grid = np.zeros((4, 256, 256), np.uint8)
+    grid[0, :, 137:143] = 1  # a wall along the way, 0.45 m east of it
+    grid[1] = 1 - grid[0]
+    p.on_map(LocalMap(Header("drone1", 1, 0), grid, 0.05, 0.0, 0.0, 0.0, -1.0), 0)
+    assert p.on_proposals(plan(end_ne=(6.0, 0.0)), 0).ok
+    sps = _fly(p, 0.0, 1.5)
+    cruise = sps[-1].north_m_s
+    assert cruise == pytest.approx(0.6 + 2.4 * (0.45 - 0.25), abs=0.02)
+    for t in np.arange(1.5, 2.0, 0.05):  # the vehicle 0.15 m east of its setpoints, towards the wall
+        p.on_vehicle(np.array([p.last_setpoint.north_m, 0.15]), int(t * S))
+        slowed = p.setpoint(int(t * S))
+    assert slowed.north_m_s == pytest.approx(0.6 + 2.4 * (0.30 - 0.25), abs=0.02)
+    for t in np.arange(2.0, 2.5, 0.05):  # back on the path
+        p.on_vehicle(np.array([p.last_setpoint.north_m, 0.0]), int(t * S))
+        again = p.setpoint(int(t * S))
+    assert again.north_m_s == pytest.approx(cruise, abs=0.02)

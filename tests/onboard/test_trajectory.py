@@ -97,3 +97,40 @@ def test_a_lower_cap_is_reached_braking_as_the_vehicle_can_but_still_stops_withi
     steps = -np.diff(speeds)
     assert steps.max() <= 2.0 * 1.5 * 0.05 + 1e-9  # never a drop the vehicle cannot fly ...
     assert f.s_m <= f.free_m + 1e-9 and speeds[-1] == 0.0  # ... and stopped within the seen-free space
+
+
+def _headings_deg(points: np.ndarray) -> np.ndarray:
+    d = np.diff(points, axis=0)
+    return np.degrees(np.arctan2(d[:, 1], d[:, 0]))
+
+
+def test_a_plan_joined_at_speed_leaves_along_the_velocity_and_ends_on_the_plan():
+    plan = np.linspace([0.0, 0.0], [3.0 * math.cos(math.radians(40)), 3.0 * math.sin(math.radians(40))], 16)
+    corner = time_parameterise(plan, np.zeros(2), 1.0, 1.5, 1.5)
+    assert _headings_deg(corner.points_ne)[0] == pytest.approx(40.0)  # without the velocity: 40 deg right at once
+    joined = time_parameterise(plan, np.zeros(2), 1.0, 1.5, 1.5, start_velocity_ne=np.array([1.0, 0.0]))
+    heading = _headings_deg(joined.points_ne)
+    assert abs(heading[0]) < 10.0  # leaves north, along the velocity
+    turns = np.abs((np.diff(heading) + 180.0) % 360.0 - 180.0)
+    assert turns.max() < 20.0  # a curve, not a corner
+    np.testing.assert_allclose(joined.points_ne[-1], plan[-1])
+    assert np.allclose(joined.points_ne[-8:], plan[-8:])  # on the plan past the blend's length
+
+
+def test_a_slow_start_is_joined_with_a_straight_line():
+    plan = np.linspace([0.0, 0.0], [0.0, 3.0], 16)
+    slow = time_parameterise(plan, np.zeros(2), 0.1, 1.5, 1.5, start_velocity_ne=np.array([0.1, 0.0]))
+    assert _headings_deg(slow.points_ne)[0] == pytest.approx(90.0)
+
+
+def test_a_vehicle_off_its_path_is_slowed_past_a_wall():
+    line = np.linspace([0.0, 0.0], [5.0, 0.0], 30)
+    traj = time_parameterise(line, line[0], 1.5, 1.8, 1.5)
+    f = Follower(traj, 1.5, lateral_accel_m_s2=10.0, clearance_m=np.full(len(line), 0.45))
+    on_path = f.allowed_speed_m_s(0.1)
+    f.set_tracking_error(0.15)
+    off_path = f.allowed_speed_m_s(0.1)
+    assert on_path == pytest.approx(0.6 + 2.4 * (0.45 - 0.25))
+    assert off_path == pytest.approx(0.6 + 2.4 * (0.30 - 0.25))
+    f.set_tracking_error(0.0)
+    assert f.allowed_speed_m_s(0.1) == pytest.approx(on_path)
