@@ -91,13 +91,16 @@ class FlightLog:
     _last_proposal_ns: int = 0
 
     def on_state(self, s: VehicleState) -> None:
+        self.on_position(s.header.stamp_ns, s.position_ned_m, s.velocity_ned_m_s)
+
+    def on_position(self, stamp_ns: int, position_ned_m: Any, velocity_ned_m_s: Any) -> None:
         with self._lock:
             if self.gate is not None and self.positions_ned_m and not self.reached_gate:
-                p, q = self.positions_ned_m[-1][:2], np.asarray(s.position_ned_m[:2], dtype=np.float64)
+                p, q = self.positions_ned_m[-1][:2], np.asarray(position_ned_m[:2], dtype=np.float64)
                 self.reached_gate = self.gate.reached(p, q)
-            self.stamps_ns.append(s.header.stamp_ns)
-            self.positions_ned_m.append(np.array(s.position_ned_m, dtype=np.float64))
-            self.velocities_ned_m_s.append(np.array(s.velocity_ned_m_s, dtype=np.float64))
+            self.stamps_ns.append(stamp_ns)
+            self.positions_ned_m.append(np.array(position_ned_m, dtype=np.float64))
+            self.velocities_ned_m_s.append(np.array(velocity_ned_m_s, dtype=np.float64))
 
     def on_proposals(self, p: Proposals) -> None:
         with self._lock:  # keep one every 3 s for the picture

@@ -79,6 +79,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     flights.add_argument("--load", type=int, default=0, help="flights: busy processes running beside the flights")
     flights.add_argument("--flight-timeout-s", type=float, default=150.0, help="flights: give up on a mission after")
     flights.add_argument(
+        "--lockstep-ms",
+        type=float,
+        default=None,
+        metavar="MS",
+        help="flights: each in one process on a simulated clock, the ground station answering in MS "
+        "(deterministic: the same flight on any machine; no link, MAVSDK or estimator)",
+    )
+    flights.add_argument(
         "--real-maps",
         default=str(REPO_ROOT.parent / "shared" / "data" / "real-maps"),
         help="flights: folder with intel.pgm and willow-full-0.05.pgm",
@@ -235,12 +243,23 @@ def run_flights(args: argparse.Namespace) -> int:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise UserError(f"cannot write {out}: {exc}") from None
+    if args.lockstep_ms is not None and not 0.0 <= args.lockstep_ms <= 5000.0:
+        raise UserError(f"--lockstep-ms must be within 0-5000 ms, not {args.lockstep_ms:g}")
     overrides = list(args.overrides)
     worlds = {}
     if args.quick:
         quick = bf.quick_worlds()
         jobs = [
-            bf.FlightJob(w.name, w.kind, w.seed or 0, str(out / w.name), 120.0, tuple(overrides), args.real_maps)
+            bf.FlightJob(
+                w.name,
+                w.kind,
+                w.seed or 0,
+                str(out / w.name),
+                120.0,
+                tuple(overrides),
+                args.real_maps,
+                args.lockstep_ms,
+            )
             for w in quick
         ]
         worlds = {w.name: w for w in quick}
@@ -248,7 +267,14 @@ def run_flights(args: argparse.Namespace) -> int:
         kinds = [k.strip() for k in args.kinds.split(",") if k.strip()] or list(bf.ALL_KINDS)
         try:
             jobs = bf.make_jobs(
-                kinds, args.per_kind, args.seed, out, args.flight_timeout_s, overrides, Path(args.real_maps)
+                kinds,
+                args.per_kind,
+                args.seed,
+                out,
+                args.flight_timeout_s,
+                overrides,
+                Path(args.real_maps),
+                args.lockstep_ms,
             )
         except bf.BenchFlightError as exc:
             raise UserError(str(exc)) from None
@@ -259,6 +285,7 @@ def run_flights(args: argparse.Namespace) -> int:
         "workers": args.workers,
         "load": args.load,
         "cpus": os.cpu_count(),
+        "lockstep_ms": args.lockstep_ms,
     }
     t0 = time.monotonic()
     reports = bf.run_flights(jobs, args.workers, args.load, worlds, show_progress=not args.no_progress)

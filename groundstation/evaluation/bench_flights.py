@@ -54,6 +54,7 @@ class FlightJob:
     timeout_s: float
     overrides: tuple[str, ...]
     real_maps: str
+    lockstep_ms: float | None = None  # fly in one process on a simulated clock, the ground station this slow
 
 
 class BenchFlightError(ValueError):
@@ -193,12 +194,26 @@ def _fly(job: FlightJob, world: World | None = None) -> dict[str, Any]:
     try:
         world = world or make_world(job.kind, job.seed, out, Path(job.real_maps))
         route: list[RouteChoice] = list(world.route)  # type: ignore[arg-type]
-        report = fly_world(world, route, out, FlightOptions(job.overrides, job.timeout_s))
+        if job.lockstep_ms is not None:
+            report = _fly_lockstep(world, job, out)
+        else:
+            report = fly_world(world, route, out, FlightOptions(job.overrides, job.timeout_s))
     except (WorldError, BenchFlightError, OSError) as exc:
         report = {"failure": f"setup: {exc}", "mission_completed": False, "passed": False, "collisions": 0}
     except Exception as exc:  # noqa: BLE001 - one broken flight is a recorded failure, not a lost benchmark
         report = {"failure": f"error: {exc!r}", "mission_completed": False, "passed": False, "collisions": 0}
     report["name"], report["kind"], report["seed"], report["out"] = job.name, job.kind, job.seed, job.out
+    return report
+
+
+def _fly_lockstep(world: World, job: FlightJob, out: Path) -> dict[str, Any]:
+    from common.config import load_config
+    from groundstation.evaluation.lockstep import fly
+    from sim.demo import DEMO_DEFAULTS
+
+    assert job.lockstep_ms is not None
+    report = fly(world, load_config(None, [*DEMO_DEFAULTS, *job.overrides]), job.lockstep_ms * 1e-3, job.timeout_s, out)
+    (out / "report.json").write_text(json.dumps(report, indent=1, default=str))
     return report
 
 
@@ -355,6 +370,15 @@ def write_outputs(reports: Sequence[dict[str, Any]], out: Path, meta: dict[str, 
         "",
         f"Command: `{meta.get('command', '')}`",
         "",
+        *(
+            [
+                "Flown in lockstep (one process, simulated clock), the ground station answering in "
+                f"{meta['lockstep_ms']:g} ms.",
+                "",
+            ]
+            if meta.get("lockstep_ms") is not None
+            else []
+        ),
         md,
         f"Mean speed over all flights (distance / airborne time): {summary['all']['mean_speed_all_m_s']:.2f} m/s. "
         f"Goals: " + ", ".join(f"{k} {'met' if v else 'NOT met'}" for k, v in met.items()),
@@ -385,12 +409,13 @@ def make_jobs(
     timeout_s: float,
     overrides: Sequence[str],
     real_maps: Path,
+    lockstep_ms: float | None = None,
 ) -> list[FlightJob]:
     bad = [k for k in kinds if k not in ALL_KINDS]
     if bad:
         raise BenchFlightError(f"unknown world kind(s) {', '.join(bad)} (known: {', '.join(ALL_KINDS)})")
     return [
-        FlightJob(f"{k}-{s}", k, s, str(out / f"{k}-{s}"), timeout_s, tuple(overrides), str(real_maps))
+        FlightJob(f"{k}-{s}", k, s, str(out / f"{k}-{s}"), timeout_s, tuple(overrides), str(real_maps), lockstep_ms)
         for k in kinds
         for s in range(seed, seed + per_kind)
     ]

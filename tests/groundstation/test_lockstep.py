@@ -1,0 +1,41 @@
+"""`groundstation.evaluation.lockstep`: a flight in one process on a simulated clock (the same every time)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from common.cli import main
+from common.config import load_config
+from groundstation.evaluation.lockstep import fly
+from sim.demo import DEMO_DEFAULTS
+from sim.world_gen import generate_world
+
+
+def test_an_l_turn_at_speed_is_flown_clear_of_its_walls(tmp_path: Path) -> None:
+    # corridor_L seed 0: a 90 deg turn from a 2 m corridor at up to 1.8 m/s, where the pilot before 2026-12-21
+    # (new plans joined with a corner, the vehicle's distance off its setpoints unseen) slid into the far wall
+    report = fly(generate_world("corridor_L", seed=0), load_config(None, DEMO_DEFAULTS), 0.15, 60.0, tmp_path)
+    assert report["mission_completed"]
+    assert report["collisions"] == 0
+    assert report["min_clearance_m"] >= 0.25  # the airframe's 0.15 m and 0.1 m to spare
+    assert [j["taken"] for j in report["junctions"]] == ["right"]
+    assert report["tracking_m"]["p95"] <= 0.3
+    assert (tmp_path / "report.png").stat().st_size > 0
+
+
+def test_bench_flights_in_lockstep_writes_its_report_and_refuses_a_bad_latency(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code = main(["bench", "flights", "--quick", "--lockstep-ms", "150", "--out", str(tmp_path), "--no-progress"])
+    out = capsys.readouterr().out
+    summary = json.loads((tmp_path / "flights" / "flights.json").read_text())
+    reports = summary["flights"]
+    assert len(reports) == 2 and all("tracking_m" in r for r in reports)
+    assert "Flown in lockstep" in out
+    assert code == (0 if all(summary["summary"]["goals_met"].values()) else 1)
+    assert main(["bench", "flights", "--quick", "--lockstep-ms", "-5", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--lockstep-ms" in err[0]
