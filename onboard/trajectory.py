@@ -184,14 +184,16 @@ def turn_speed_caps_m_s(
 
 CLEAR_SPEED_M_S = 0.6  # speed cap where the path passes an obstacle at CLEAR_FROM_M ...
 CLEAR_FROM_M = 0.25  # (the drone radius the plans are checked with) ...
-CLEAR_SPEED_PER_M = 2.4  # ... rising by this per metre of clearance beyond it (full speed half a metre further)
+CLEAR_SPEED_PER_M = 2.4  # ... changing by this per metre of clearance (full speed half a metre further) ...
+CLEAR_MIN_SPEED_M_S = 0.2  # ... and never below this (a vehicle off its path, nearer than CLEAR_FROM_M, creeps)
 
 
 def clearance_speed_caps_m_s(clearance_m: Array, max_speed_m_s: float) -> Array:
     """Speed cap at each point from its clearance: past a wall or through a gap the vehicle's tracking error
     (which grows with speed, most in turns) is the margin left, so it is flown slower the closer it passes."""
     c = np.asarray(clearance_m, dtype=np.float64)
-    return np.minimum(max_speed_m_s, CLEAR_SPEED_M_S + CLEAR_SPEED_PER_M * np.maximum(0.0, c - CLEAR_FROM_M))
+    cap = np.maximum(CLEAR_MIN_SPEED_M_S, CLEAR_SPEED_M_S + CLEAR_SPEED_PER_M * (c - CLEAR_FROM_M))
+    return np.minimum(max_speed_m_s, cap)
 
 
 @dataclass

@@ -132,5 +132,9 @@ def test_a_vehicle_off_its_path_is_slowed_past_a_wall():
     off_path = f.allowed_speed_m_s(0.1)
     assert on_path == pytest.approx(0.6 + 2.4 * (0.45 - 0.25))
     assert off_path == pytest.approx(0.6 + 2.4 * (0.30 - 0.25))
+    f.set_tracking_error(0.30)  # nearer the wall than the plans may pass: it creeps
+    assert f.allowed_speed_m_s(0.1) == pytest.approx(max(0.2, 0.6 - 2.4 * (0.25 - 0.15)))
+    f.set_tracking_error(1.0)
+    assert f.allowed_speed_m_s(0.1) == pytest.approx(0.2)
     f.set_tracking_error(0.0)
     assert f.allowed_speed_m_s(0.1) == pytest.approx(on_path)
