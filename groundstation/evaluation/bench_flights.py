@@ -102,6 +102,26 @@ def _bfs_path(passable: NDArray[np.bool_], start: tuple[int, int]) -> tuple[NDAr
     return dist, pred
 
 
+def route_to_goal(path_ne: NDArray[np.float64], margin_m: float = 2.0) -> NDArray[np.float64]:
+    """The route centre-line of a path (N, 2) whose last point is the goal: `sim.flight_report.mission_goal_ne`
+    puts the mission's end `margin_m` (at most half the last leg) before a centre-line's end, so the line
+    goes on past the goal, straight from the last point at least `margin_m` before it, by exactly that much.
+
+    The goal was chosen for its clearance and the path to it for the drone's: a mission end pushed past it
+    lands in the clutter beside it (a wall or a slot the drone cannot enter)."""
+    goal = path_ne[-1]
+    far = np.linalg.norm(path_ne[:-1] - goal, axis=1) >= margin_m
+    last = int(np.flatnonzero(far)[-1]) if far.any() else 0  # the start, on a path that stays near its goal
+    keep = path_ne[: last + 1]
+    leg = goal - keep[-1]
+    length = float(np.linalg.norm(leg))
+    if length < 1e-9:
+        raise BenchFlightError("route: the goal is the start")
+    # the last leg runs back through the goal; mission_goal_ne steps back min(margin, half the leg) from its end
+    extend = min(margin_m, length)
+    return np.concatenate([keep, [goal + leg / length * extend]])
+
+
 def _real_cut(kind: str, seed: int, maps_dir: Path, folder: Path) -> World:
     """A CUT_M window of a real map around a random free point; the route is the shortest path (kept
     0.6 m from walls) from the window's free point nearest its centre to a point 6-11 m of path away
@@ -154,10 +174,7 @@ def _real_cut(kind: str, seed: int, maps_dir: Path, folder: Path) -> World:
         world.start = PoseNED.from_yaw(
             float(line[0, 0]), float(line[0, 1]), world.start.down_m, math.atan2(float(first[1]), float(first[0]))
         )
-        # the route ends 2 m (the mission goal's margin) past its true end, so the drone is asked to reach it
-        end_dir = line[-1] - line[max(0, len(line) - 6)]
-        end_dir /= max(float(np.linalg.norm(end_dir)), 1e-9)
-        world.centerline_ne = np.concatenate([line[keep], [line[-1] + 2.0 * end_dir]])
+        world.centerline_ne = route_to_goal(line[keep])
         world.name, world.kind, world.seed = f"{kind}-{seed}", kind, seed
         world.extras.update({"cut_from": str(path), "cut_rows_cols": [int(i0), int(j0)]})
         return world

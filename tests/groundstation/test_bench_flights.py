@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from groundstation.evaluation import bench_flights as bf
@@ -25,6 +26,56 @@ def test_file_and_real_map_worlds_have_a_route_through_free_space(tmp_path, kind
     assert all(world.is_free(n, e, 1.0, radius_m=0.3) for n, e in line)
     assert world.is_free(world.start.north_m, world.start.east_m, 1.0, radius_m=0.4)
     assert bf.make_world(kind, 3, tmp_path, REAL_MAPS).boxes.shape == world.boxes.shape  # seeded
+
+
+def _rooms_and_corridors_pgm(path: Path) -> None:
+    """A 24 m map of 2 m rooms on a 3.5 m pitch joined by 1.4 m corridors: only a room's middle has 0.8 m of
+    clearance, so a mission end moved off the chosen goal lands in a corridor or a wall."""
+    from PIL import Image
+
+    res = 0.05
+    free = np.zeros((480, 480), dtype=bool)
+    for c in np.arange(1.75, 24.0, 3.5):
+        lo, hi = int((c - 1.0) / res), int((c + 1.0) / res)
+        wlo, whi = int((c - 0.7) / res), int((c + 0.7) / res)
+        free[wlo:whi, :] = True  # corridors along rows ...
+        free[:, wlo:whi] = True  # ... and columns
+        for c2 in np.arange(1.75, 24.0, 3.5):
+            lo2, hi2 = int((c2 - 1.0) / res), int((c2 + 1.0) / res)
+            free[lo:hi, lo2:hi2] = True  # rooms
+    free[[0, -1], :] = free[:, [0, -1]] = False
+    Image.fromarray(np.where(free, 254, 0).astype(np.uint8), mode="L").save(path)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_real_cut_mission_ends_at_its_chosen_goal_where_the_drone_has_room(tmp_path, monkeypatch, seed):
+    from scipy import ndimage
+
+    from sim.flight_report import mission_goal_ne
+
+    _rooms_and_corridors_pgm(tmp_path / "rooms.pgm")
+    monkeypatch.setitem(bf.REAL_MAPS, "real_intel", "rooms.pgm")
+    world = bf.make_world("real_intel", seed, tmp_path / "cut", tmp_path)
+    occ, (origin_n, origin_e) = world.occupancy(1.0, 0.05)
+    clearance = ndimage.distance_transform_edt(~occ) * 0.05
+    goal = mission_goal_ne(world)
+    at_goal = clearance[int((goal[0] - origin_n) / 0.05), int((goal[1] - origin_e) / 0.05)]
+    assert at_goal > 0.75  # the cut chose its goal with 0.8 m of room (one cell of rounding)
+    assert np.linalg.norm(goal - world.centerline_ne[-2]) >= 1.99  # the last leg runs on through the goal
+
+
+def test_route_to_goal_puts_the_mission_end_on_the_goal_whatever_the_path_near_it():
+    from sim.flight_report import mission_goal_ne
+    from sim.world import World
+
+    for path in (
+        np.array([[0.0, 0.0], [5.0, 0.0], [5.0, 3.0], [5.5, 3.5]]),  # a bend 0.7 m before the goal
+        np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0]]),  # a path that never gets 2 m from its goal
+        np.array([[0.0, 0.0], [10.0, 0.0]]),
+    ):
+        world = World(boxes=np.zeros((0, 6)))
+        world.centerline_ne = bf.route_to_goal(path)
+        assert np.allclose(mission_goal_ne(world), path[-1])
 
 
 def test_unknown_kind_is_a_clear_error(tmp_path):
