@@ -29,6 +29,8 @@ its class relative to the direction the operator wants (left / straight / right 
 - Dead ends: with no valid proposal for `stuck_maps` maps in a row, the policy backs out along the
   drone's own flown positions (free space by construction), turns its heading round and marks the
   place visited, so exploration does not go back into it.
+Obstacles, for the policy, are the occupied cells and the unknown ones next to them (`policy_clearance_m`): the
+unseen side of what the camera saw, round a corner or along a thin stroke.
 A proposal that comes within the drone radius of an obstacle is first pushed off it (`push_clear`: a shortest
 path hugs the corners it turns round, and a doorway or narrow side exit is entered only by a path that clears
 them); if that does not clear it, it is cut before it comes that close. What is left must be at least
@@ -44,7 +46,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common.frames import GridSpec, WindowPose, grid_to_ned, ned_to_grid, turn_class, wrap_angle_rad
-from common.grid_geometry import arc_length
+from common.grid_geometry import arc_length, clearance_cells
 from common.messages import GridChannel, LocalMap, RouteChoice
 from common.plan_check import check_plan, clearance_map_m, safe_length_m, truncate_polyline
 
@@ -127,6 +129,7 @@ class PolicyParams:
     stuck_maps: int = 20  # maps in a row without a valid proposal before backing out (2 s at 10 Hz; a narrow
     # way is often blocked for a moment, and backing out of a place that is not a dead end loses the route)
     retreat_m: float = 2.5  # how far back along the flown positions a retreat goes
+    hidden_side_m: float = 0.3  # unknown cells this close to an occupied one count as obstacle (policy_clearance_m)
 
 
 def _endpoint_bearings(
@@ -144,7 +147,7 @@ def usable_proposals(
 
     Cutting rather than dropping keeps the way a proposal shows when only its far end is blocked
     (a dead end ahead, a corner cut short)."""
-    clearance = clearance_map_m(local_map)
+    clearance = policy_clearance_m(local_map, params.hidden_side_m)
     origin = np.array([local_map.window_north_m, local_map.window_east_m])
     cut = waypoints_ne.astype(np.float64)
     valid = np.zeros(len(cut), dtype=bool)
@@ -163,6 +166,20 @@ def usable_proposals(
             and check_plan(cut[i], local_map, radius_m, origin, params.geofence_radius_m, clearance).ok
         )
     return cut.astype(np.float32), valid
+
+
+def policy_clearance_m(local_map: LocalMap, hidden_side_m: float) -> NDArray[np.float64]:
+    """Distance (m) from each cell to the nearest obstacle, where obstacles are the occupied cells and the unknown
+    cells within `hidden_side_m` of one: the side of an obstacle the camera has not seen yet (round a corner, the
+    far part of a thin stroke, a door frame seen edge-on). A shortest path hugs unknown space by a cell or two, so
+    round the corner of a seen face it would run along the unseen face at that distance; once the camera sees it,
+    the drone is already too close to turn away."""
+    occupied = local_map.grid[GridChannel.OCCUPIED].astype(bool)
+    if hidden_side_m > 0 and occupied.any():
+        unknown = local_map.grid[GridChannel.UNKNOWN].astype(bool)
+        near = clearance_cells(occupied) * local_map.resolution_m <= hidden_side_m
+        occupied = occupied | (unknown & near)
+    return clearance_cells(occupied) * local_map.resolution_m
 
 
 def _track_overlap(waypoints_rc: NDArray[np.float32], local_map: LocalMap) -> NDArray[np.float64]:

@@ -2,7 +2,7 @@ import math
 
 import numpy as np
 
-from common.frames import GridSpec, WindowPose, grid_to_ned
+from common.frames import GridSpec, WindowPose, grid_to_ned, ned_to_grid
 from common.messages import Header, LocalMap
 from groundstation.flight.policy import PolicyState, choose
 
@@ -286,3 +286,34 @@ def test_pointed_a_new_way_it_chooses_afresh_instead_of_keeping_to_the_old_choic
     assert choose(state, m, rc, ne, scores) == 0
     state.goal_heading_rad = math.radians(45.0)  # the operator points again
     assert choose(state, m, rc, ne, scores) == 1
+
+
+def test_a_path_round_a_seen_corner_keeps_the_drone_radius_from_the_unseen_side_behind_it():
+    from common.grid_geometry import clearance_cells, polyline_points
+    from groundstation.flight.policy import PolicyParams, policy_clearance_m, usable_proposals
+
+    spec = GridSpec(128, 128, 0.05)
+    grid = np.zeros((4, 128, 128), np.uint8)
+    grid[1] = 1
+    grid[0, 30:51, 70:72] = 1  # the seen west face of an obstacle, 0.3 m east of the drone and ahead of it
+    grid[1, 30:51, 70:72] = 0
+    grid[1, 30:56, 72:] = 0  # behind it and round its south end: not seen (where its south face may be)
+    grid[2, 30:56, 72:] = 1
+    grid[1, 51:56, 70:72] = 0
+    grid[2, 51:56, 70:72] = 1
+    m = LocalMap(Header("drone1", 1, 0), grid, 0.05, 0.0, 0.0, 0.0, -1.0)
+    # a shortest path's way round the corner: 0.35 m from the face's end, one cell off the unknown space
+    rc = np.concatenate([np.linspace([64.0, 64.0], [57.0, 64.0], 4), np.linspace([57.0, 66.0], [57.0, 120.0], 12)])
+    ne = grid_to_ned(rc, WindowPose(0.0, 0.0, 0.0), spec)[None].astype(np.float32)
+    params = PolicyParams(drone_radius_m=0.25)
+    cut, valid = usable_proposals(ne, m, params)
+    hidden = (grid[2] == 1) & (clearance_cells(grid[0].astype(bool)) * 0.05 <= params.hidden_side_m)
+    assert hidden.any()
+    hidden_clear_m = clearance_cells(hidden) * 0.05
+    dense = polyline_points(cut[0].astype(np.float64), 0.025)
+    pts = np.floor(ned_to_grid(dense, WindowPose(0.0, 0.0, 0.0), spec)).astype(int)
+    pts = np.clip(pts, 0, 127)
+    radius_m = params.drone_radius_m + params.margin_m
+    assert hidden_clear_m[pts[:, 0], pts[:, 1]].min() >= radius_m - 0.025  # clear of the unseen side, or cut before
+    assert (policy_clearance_m(m, 0.3) <= policy_clearance_m(m, 0.0)).all()  # it only ever adds obstacles
+    assert valid[0] and np.allclose(cut[0, 0], ne[0, 0])  # still a way to go, from the drone
