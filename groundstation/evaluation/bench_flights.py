@@ -164,12 +164,16 @@ def _real_cut(kind: str, seed: int, maps_dir: Path, folder: Path) -> World:
         while pred.flat[chain[-1]] >= 0:
             chain.append(int(pred.flat[chain[-1]]))
         cells = np.array([divmod(c, passable.shape[1]) for c in chain[::-1]], dtype=np.float64)
-        line = (cells + 0.5) * cells_m
+        # the take-off point is the NED origin, as in the generated worlds: a VIO's frame starts where it was
+        # switched on, and its heading drift turns the map about that point (sim.vio rotates about the origin:
+        # a start 11 m from it turned the map under the drone by 0.1-0.3 m within a minute)
+        offset = (cells[0] + 0.5) * cells_m
+        line = (cells + 0.5) * cells_m - offset
         keep = np.unique(np.concatenate([np.arange(0, len(line), 10), [len(line) - 1]]))
         folder.mkdir(parents=True, exist_ok=True)
         img_path = folder / f"{kind}-{seed}.pgm"
         Image.fromarray(np.where(crop, 0, 254).astype(np.uint8), mode="L").save(img_path)
-        world = world_from_pgm(img_path, REAL_RES_M)
+        world = world_from_pgm(img_path, REAL_RES_M, origin_ne_m=(-float(offset[0]), -float(offset[1])))
         first = line[min(10, len(line) - 1)] - line[0]
         world.start = PoseNED.from_yaw(
             float(line[0, 0]), float(line[0, 1]), world.start.down_m, math.atan2(float(first[1]), float(first[0]))

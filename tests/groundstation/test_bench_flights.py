@@ -62,6 +62,9 @@ def test_a_real_cut_mission_ends_at_its_chosen_goal_where_the_drone_has_room(tmp
     at_goal = clearance[int((goal[0] - origin_n) / 0.05), int((goal[1] - origin_e) / 0.05)]
     assert at_goal > 0.75  # the cut chose its goal with 0.8 m of room (one cell of rounding)
     assert np.linalg.norm(goal - world.centerline_ne[-2]) >= 1.99  # the last leg runs on through the goal
+    # the drone takes off at the NED origin, where its VIO frame starts (and about which sim.vio turns its drift)
+    assert abs(world.start.north_m) < 1e-9 and abs(world.start.east_m) < 1e-9
+    assert world.is_free(0.0, 0.0, 1.0, radius_m=0.4)
 
 
 def test_route_to_goal_puts_the_mission_end_on_the_goal_whatever_the_path_near_it():
