@@ -317,3 +317,27 @@ def test_a_path_round_a_seen_corner_keeps_the_drone_radius_from_the_unseen_side_
     assert hidden_clear_m[pts[:, 0], pts[:, 1]].min() >= radius_m - 0.025  # clear of the unseen side, or cut before
     assert (policy_clearance_m(m, 0.3) <= policy_clearance_m(m, 0.0)).all()  # it only ever adds obstacles
     assert valid[0] and np.allclose(cut[0, 0], ne[0, 0])  # still a way to go, from the drone
+
+
+def test_a_path_past_a_door_frame_is_moved_to_the_middle_of_the_door_where_there_is_room():
+    from common.grid_geometry import clearance_cells, polyline_points
+    from groundstation.flight.policy import PolicyParams, usable_proposals
+
+    spec = GridSpec(128, 128, 0.05)
+    grid = np.zeros((4, 128, 128), np.uint8)
+    grid[0, 44:48, :] = 1  # a wall 0.85 m ahead of the drone (row 64) ...
+    grid[0, 44:48, 58:80] = 0  # ... with a 1.1 m door in it, its west frame 0.3 m west of the drone
+    grid[1] = 1 - grid[0]
+    m = LocalMap(Header("drone1", 1, 0), grid, 0.05, 0.0, 0.0, 0.0, -1.0)
+    # a shortest path through the door, 0.31 m from its west frame (clear of the drone radius, barely)
+    rc = np.linspace([64.0, 64.0], [10.0, 64.0], 12)
+    ne = grid_to_ned(rc, WindowPose(0.0, 0.0, 0.0), spec)[None].astype(np.float32)
+    params = PolicyParams(drone_radius_m=0.25)
+    cut, valid = usable_proposals(ne, m, params)
+    clear_m = clearance_cells(grid[0].astype(bool)) * 0.05
+    pts = np.floor(ned_to_grid(polyline_points(cut[0].astype(np.float64), 0.025), WindowPose(0, 0, 0), spec))
+    pts = np.clip(pts.astype(int), 0, 127)
+    in_door = (pts[:, 0] >= 44) & (pts[:, 0] < 48)
+    assert valid[0] and in_door.any()
+    assert clear_m[pts[in_door, 0], pts[in_door, 1]].min() >= 0.45  # through the door's middle (0.55 m of room)
+    assert np.allclose(cut[0, 0], ne[0, 0]) and cut[0, -1, 0] > 2.0  # from the drone, and on through the door
