@@ -26,6 +26,9 @@ its class relative to the direction the operator wants (left / straight / right 
   two ways from map to map, least of all between the two sides of an obstacle right in front of it (the
   far ends of proposals move with every map: they are not what is compared). Every proposal also pays
   `hysteresis_per_m` per metre of departure.
+- Places given up (goal heading): a room whose only door leads away from the goal holds the drone (turning back
+  costs more than any visited place); after `trapped_maps` maps about one place it is given up, and ways ending
+  there cost `given_up_cost` more from then on; until the drone is out of it, its heading is back the way it came.
 - Dead ends: with no valid proposal for `stuck_maps` maps in a row, the policy backs out along the
   drone's own flown positions (free space by construction), turns its heading round and marks the
   place visited, so exploration does not go back into it.
@@ -81,6 +84,8 @@ class PolicyState:
     visited: dict[tuple[int, int], int] = field(default_factory=dict)  # world-fixed cells -> maps spent there
     flown_ne: list[tuple[float, float]] = field(default_factory=list)  # positions, at least 0.2 m apart
     stuck: int = 0  # maps in a row without a valid proposal
+    given_up_ne: list[tuple[float, float]] = field(default_factory=list)  # centres of places given up (see choose)
+    escape_yaw_rad: float | None = None  # the way out of the place last given up, until the drone is out of it
 
     def __post_init__(self) -> None:
         self.route_given = self.route_given or bool(self.route)
@@ -134,6 +139,10 @@ class PolicyParams:
     prefer_clearance_m: float = 0.45  # paths are pushed this far off obstacles where there is room (a 0.9 m door's
     # middle): the vehicle cuts inside a turn by up to 0.2 m at 1 m/s (rooms-1: 0.14 m from a door frame on a path
     # that cleared it by 0.3 m)
+    trapped_maps: int = 150  # goal heading: this many maps spent about one place (within trapped_cells visited
+    trapped_cells: int = 4  # cells, ~2 m) and the place is given up: the goal's direction leads into a dead end there
+    given_up_m: float = 2.5  # proposals ending this close to a place given up ...
+    given_up_cost: float = 3.0  # ... cost this much more (more than any heading error that does not turn back)
     hidden_side_m: float = 0.3  # unknown cells this close to an occupied one count as obstacle (policy_clearance_m)
 
 
@@ -248,7 +257,11 @@ def choose(
     goal_mode = state.goal_heading_rad is not None and not state.route
     if goal_mode:
         assert state.goal_heading_rad is not None
-        state.desired_yaw_rad = state.goal_heading_rad
+        _give_up_if_trapped(state, origin, params)
+        # leaving a place given up, the heading is the way out (back along the flown path), not the goal's
+        if state.escape_yaw_rad is not None and not _in_given_up(state, origin[None], params)[0]:
+            state.escape_yaw_rad = None
+        state.desired_yaw_rad = state.goal_heading_rad if state.escape_yaw_rad is None else state.escape_yaw_rad
     cooling = _cooling(state, origin, params)
     # a drone turned away from its heading (swinging round a corner) sees ways that are not the junction's
     cooling = cooling or abs(float(wrap_angle_rad(local_map.window_yaw_rad - state.desired_yaw_rad))) > params.look_rad
@@ -295,6 +308,8 @@ def choose(
         # the way; where the direction is blocked (a wall between rooms) the visited map and unknown space lead
         cost -= (params.goal_explore_weight if goal_mode else 1.0) * _explore_gain(waypoints_rc, local_map)
         cost += np.minimum(params.visited_cap, params.visited_weight * state.visits_near(ends))
+        if goal_mode:
+            cost += params.given_up_cost * _in_given_up(state, ends, params)
     departure = _departure_m(waypoints_ne, state.last_path_ne)
     cost += params.hysteresis_per_m * np.minimum(departure, 3.0)
     cost[~valid] = np.inf
@@ -315,6 +330,34 @@ def choose(
         # exploring: the heading drifts with the chosen way (hysteresis, not a fixed goal)
         state.desired_yaw_rad = float(wrap_angle_rad(state.desired_yaw_rad + 0.5 * relative[best]))
     return best
+
+
+def _in_given_up(state: PolicyState, ends_ne: NDArray[np.float64], params: PolicyParams) -> NDArray[np.float64]:
+    """1 for each end within `given_up_m` of a place given up, else 0."""
+    if not state.given_up_ne:
+        return np.zeros(len(ends_ne))
+    d = np.linalg.norm(ends_ne[:, None, :] - np.asarray(state.given_up_ne)[None], axis=2)
+    return (d.min(axis=1) < params.given_up_m).astype(np.float64)
+
+
+def _give_up_if_trapped(state: PolicyState, origin: NDArray[np.float64], params: PolicyParams) -> None:
+    """With a goal direction, the heading pull keeps the drone in a room whose only door leads away from the goal
+    (turning back costs more than any visited place): once it has spent `trapped_maps` maps about one place, that
+    place is given up, and ways ending there cost `given_up_cost` more from then on, wherever the drone is. Its
+    visits are forgotten (the cost stands for them), so the way out is not given up too."""
+    r = params.trapped_cells
+    if float(state.visits_near(origin[None], radius_cells=r)[0]) < params.trapped_maps:
+        return
+    state.given_up_ne.append((float(origin[0]), float(origin[1])))
+    back = next((p for p in reversed(state.flown_ne) if math.dist(p, origin) >= params.given_up_m), None)
+    if back is None:  # never that far from here: turn round
+        state.escape_yaw_rad = float(wrap_angle_rad((state.goal_heading_rad or 0.0) + math.pi))
+    else:
+        state.escape_yaw_rad = math.atan2(back[1] - float(origin[1]), back[0] - float(origin[0]))
+    i, j = math.floor(origin[0] / VISIT_CELL_M), math.floor(origin[1] / VISIT_CELL_M)
+    for a in range(-r, r + 1):
+        for b in range(-r, r + 1):
+            state.visited.pop((i + a, j + b), None)
 
 
 def _departure_m(

@@ -341,3 +341,24 @@ def test_a_path_past_a_door_frame_is_moved_to_the_middle_of_the_door_where_there
     assert valid[0] and in_door.any()
     assert clear_m[pts[in_door, 0], pts[in_door, 1]].min() >= 0.45  # through the door's middle (0.55 m of room)
     assert np.allclose(cut[0, 0], ne[0, 0]) and cut[0, -1, 0] > 2.0  # from the drone, and on through the door
+
+
+def test_with_a_goal_direction_a_room_it_keeps_circling_in_is_given_up_and_left_the_way_it_came():
+    # a room whose only door is behind the drone, the goal beyond its far wall: the way towards the goal ends in
+    # the room (bounded by its wall), the way out through the door turns back
+    state = PolicyState(goal_heading_rad=0.0)
+    for k in range(20):  # in through the door, 3 m behind
+        m = free_map(-3.0 + 0.15 * k, 0.0, 0.0)
+        rc, ne, scores = proposals(m, [STRAIGHT])
+        choose(state, m, rc, ne, scores)
+    picks = []
+    for k in range(200):
+        m = free_map(0.02 * (k % 5), 0.0, 0.0)  # hovering about one place, map after map
+        rc, ne, scores = proposals(m, [_end_rc(10.0, 20.0), BACK])
+        picks.append(choose(state, m, rc, ne, scores))
+    assert picks[0] == 0  # towards the goal while the place is new
+    assert picks[-1] == 1  # given up: out the way it came
+    assert state.given_up_ne
+    m = free_map(-2.0, 0.0, 0.0)  # back at the door, the room ahead again
+    rc, ne, scores = proposals(m, [STRAIGHT, RIGHT])
+    assert choose(state, m, rc, ne, scores) == 1  # the room given up costs more than a way off the goal's direction
