@@ -34,11 +34,11 @@ its class relative to the direction the operator wants (left / straight / right 
   place visited, so exploration does not go back into it.
 Obstacles, for the policy, are the occupied cells and the unknown ones next to them (`policy_clearance_m`): the
 unseen side of what the camera saw, round a corner or along a thin stroke.
-Every proposal that clears the drone radius is pushed off obstacles to `prefer_clearance_m` where the free space
-allows (kept so only if that leaves it clear). A proposal that comes within the drone radius of an obstacle is
-first pushed off it (`push_clear`: a shortest path hugs the corners it turns round, and a doorway or narrow side
-exit is entered only by a path that clears them); if that does not clear it, it is cut before it comes that
-close. What is left must be at least
+Every proposal that clears the drone radius (as given, or once pushed clear as below) is then pushed off obstacles
+to `prefer_clearance_m` where the free space allows (kept so only if that leaves it clear). A proposal that comes
+within the drone radius of an obstacle is first pushed off it (`push_clear`: a shortest path hugs the corners it
+turns round, and a doorway or narrow side exit is entered only by a path that clears them); if that does not clear
+it, it is cut before it comes that close. What is left must be at least
 `min_length_m` long to be chosen; if none is, -1.
 """
 
@@ -139,8 +139,8 @@ class PolicyParams:
     prefer_clearance_m: float = 0.45  # paths are pushed this far off obstacles where there is room (a 0.9 m door's
     # middle): the vehicle cuts inside a turn by up to 0.2 m at 1 m/s (rooms-1: 0.14 m from a door frame on a path
     # that cleared it by 0.3 m)
-    trapped_maps: int = 150  # goal heading: this many maps spent about one place (within trapped_cells visited
-    trapped_cells: int = 4  # cells, ~2 m) and the place is given up: the goal's direction leads into a dead end there
+    trapped_maps: int = 200  # goal heading: this many maps (20 s) spent within trapped_cells visited cells (3 m, a
+    trapped_cells: int = 6  # room) of one place and the place is given up: the goal's direction leads into a dead end
     given_up_m: float = 2.5  # proposals ending this close to a place given up ...
     given_up_cost: float = 3.0  # ... cost this much more (more than any heading error that does not turn back)
     hidden_side_m: float = 0.3  # unknown cells this close to an occupied one count as obstacle (policy_clearance_m)
@@ -168,18 +168,18 @@ def usable_proposals(
     radius_m = params.drone_radius_m + params.margin_m
     for i in range(len(cut)):
         safe_m = safe_length_m(cut[i], local_map, radius_m, clearance)
+        if safe_m < math.inf:
+            pushed = push_clear(cut[i], local_map, clearance, radius_m + params.push_margin_m)
+            if safe_length_m(pushed, local_map, radius_m, clearance) == math.inf:
+                cut[i], safe_m = pushed, math.inf
+            else:
+                cut[i] = truncate_polyline(cut[i], max(0.0, safe_m - params.cut_margin_m))
         if safe_m == math.inf and params.prefer_clearance_m > radius_m:
             # a shortest path passes a corner at the least clearance the planner allows, and the vehicle cuts
             # inside a turn: where the free space allows, the path is moved off the corner (a doorway's middle)
             roomy = push_clear(cut[i], local_map, clearance, params.prefer_clearance_m)
             if safe_length_m(roomy, local_map, radius_m, clearance) == math.inf:
                 cut[i] = roomy
-        elif safe_m < math.inf:
-            pushed = push_clear(cut[i], local_map, clearance, radius_m + params.push_margin_m)
-            if safe_length_m(pushed, local_map, radius_m, clearance) == math.inf:
-                cut[i] = pushed
-            else:
-                cut[i] = truncate_polyline(cut[i], max(0.0, safe_m - params.cut_margin_m))
         length = float(np.sum(np.linalg.norm(np.diff(cut[i], axis=0), axis=1)))
         valid[i] = (
             length >= params.min_length_m

@@ -329,18 +329,20 @@ def test_a_path_past_a_door_frame_is_moved_to_the_middle_of_the_door_where_there
     grid[0, 44:48, 58:80] = 0  # ... with a 1.1 m door in it, its west frame 0.3 m west of the drone
     grid[1] = 1 - grid[0]
     m = LocalMap(Header("drone1", 1, 0), grid, 0.05, 0.0, 0.0, 0.0, -1.0)
-    # a shortest path through the door, 0.31 m from its west frame (clear of the drone radius, barely)
-    rc = np.linspace([64.0, 64.0], [10.0, 64.0], 12)
-    ne = grid_to_ned(rc, WindowPose(0.0, 0.0, 0.0), spec)[None].astype(np.float32)
-    params = PolicyParams(drone_radius_m=0.25)
-    cut, valid = usable_proposals(ne, m, params)
-    clear_m = clearance_cells(grid[0].astype(bool)) * 0.05
-    pts = np.floor(ned_to_grid(polyline_points(cut[0].astype(np.float64), 0.025), WindowPose(0, 0, 0), spec))
-    pts = np.clip(pts.astype(int), 0, 127)
-    in_door = (pts[:, 0] >= 44) & (pts[:, 0] < 48)
-    assert valid[0] and in_door.any()
-    assert clear_m[pts[in_door, 0], pts[in_door, 1]].min() >= 0.45  # through the door's middle (0.55 m of room)
-    assert np.allclose(cut[0, 0], ne[0, 0]) and cut[0, -1, 0] > 2.0  # from the drone, and on through the door
+    # shortest paths through the door, 0.31 m from its west frame (clear of the drone radius, barely) and 0.21 m
+    # (too close: pushed clear first)
+    for col in (64.0, 62.0):
+        rc = np.linspace([64.0, col], [10.0, col], 12)
+        ne = grid_to_ned(rc, WindowPose(0.0, 0.0, 0.0), spec)[None].astype(np.float32)
+        params = PolicyParams(drone_radius_m=0.25)
+        cut, valid = usable_proposals(ne, m, params)
+        clear_m = clearance_cells(grid[0].astype(bool)) * 0.05
+        pts = np.floor(ned_to_grid(polyline_points(cut[0].astype(np.float64), 0.025), WindowPose(0, 0, 0), spec))
+        pts = np.clip(pts.astype(int), 0, 127)
+        in_door = (pts[:, 0] >= 44) & (pts[:, 0] < 48)
+        assert valid[0] and in_door.any()
+        assert clear_m[pts[in_door, 0], pts[in_door, 1]].min() >= 0.45  # through the door's middle (0.55 m of room)
+        assert np.allclose(cut[0, 0], ne[0, 0]) and cut[0, -1, 0] > 2.0  # from the drone, and on through the door
 
 
 def test_with_a_goal_direction_a_room_it_keeps_circling_in_is_given_up_and_left_the_way_it_came():
@@ -352,7 +354,7 @@ def test_with_a_goal_direction_a_room_it_keeps_circling_in_is_given_up_and_left_
         rc, ne, scores = proposals(m, [STRAIGHT])
         choose(state, m, rc, ne, scores)
     picks = []
-    for k in range(200):
+    for k in range(300):
         m = free_map(0.02 * (k % 5), 0.0, 0.0)  # hovering about one place, map after map
         rc, ne, scores = proposals(m, [_end_rc(10.0, 20.0), BACK])
         picks.append(choose(state, m, rc, ne, scores))
