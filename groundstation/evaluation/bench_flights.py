@@ -125,7 +125,7 @@ def route_to_goal(path_ne: NDArray[np.float64], margin_m: float = 2.0) -> NDArra
 def _real_cut(kind: str, seed: int, maps_dir: Path, folder: Path) -> World:
     """A CUT_M window of a real map around a random free point; the route is the shortest path (kept
     0.6 m from walls) from the window's free point nearest its centre to a point 6-11 m of path away
-    with 0.8 m of room around it."""
+    with 0.8 m of room around it, where the mission ends (`route_to_goal`). The start is the NED origin."""
     from PIL import Image
     from scipy import ndimage
 
