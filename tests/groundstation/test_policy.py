@@ -2,7 +2,7 @@ import math
 
 import numpy as np
 
-from common.frames import GridSpec, WindowPose, grid_to_ned
+from common.frames import GridSpec, WindowPose, grid_to_ned, ned_to_grid
 from common.messages import Header, LocalMap
 from groundstation.flight.policy import PolicyState, choose
 
@@ -286,3 +286,81 @@ def test_pointed_a_new_way_it_chooses_afresh_instead_of_keeping_to_the_old_choic
     assert choose(state, m, rc, ne, scores) == 0
     state.goal_heading_rad = math.radians(45.0)  # the operator points again
     assert choose(state, m, rc, ne, scores) == 1
+
+
+def test_a_path_round_a_seen_corner_keeps_the_drone_radius_from_the_unseen_side_behind_it():
+    from common.grid_geometry import clearance_cells, polyline_points
+    from groundstation.flight.policy import PolicyParams, policy_clearance_m, usable_proposals
+
+    spec = GridSpec(128, 128, 0.05)
+    grid = np.zeros((4, 128, 128), np.uint8)
+    grid[1] = 1
+    grid[0, 30:51, 70:72] = 1  # the seen west face of an obstacle, 0.3 m east of the drone and ahead of it
+    grid[1, 30:51, 70:72] = 0
+    grid[1, 30:56, 72:] = 0  # behind it and round its south end: not seen (where its south face may be)
+    grid[2, 30:56, 72:] = 1
+    grid[1, 51:56, 70:72] = 0
+    grid[2, 51:56, 70:72] = 1
+    m = LocalMap(Header("drone1", 1, 0), grid, 0.05, 0.0, 0.0, 0.0, -1.0)
+    # a shortest path's way round the corner: 0.35 m from the face's end, one cell off the unknown space
+    rc = np.concatenate([np.linspace([64.0, 64.0], [57.0, 64.0], 4), np.linspace([57.0, 66.0], [57.0, 120.0], 12)])
+    ne = grid_to_ned(rc, WindowPose(0.0, 0.0, 0.0), spec)[None].astype(np.float32)
+    params = PolicyParams(drone_radius_m=0.25)
+    cut, valid = usable_proposals(ne, m, params)
+    hidden = (grid[2] == 1) & (clearance_cells(grid[0].astype(bool)) * 0.05 <= params.hidden_side_m)
+    assert hidden.any()
+    hidden_clear_m = clearance_cells(hidden) * 0.05
+    dense = polyline_points(cut[0].astype(np.float64), 0.025)
+    pts = np.floor(ned_to_grid(dense, WindowPose(0.0, 0.0, 0.0), spec)).astype(int)
+    pts = np.clip(pts, 0, 127)
+    radius_m = params.drone_radius_m + params.margin_m
+    assert hidden_clear_m[pts[:, 0], pts[:, 1]].min() >= radius_m - 0.025  # clear of the unseen side, or cut before
+    assert (policy_clearance_m(m, 0.3) <= policy_clearance_m(m, 0.0)).all()  # it only ever adds obstacles
+    assert valid[0] and np.allclose(cut[0, 0], ne[0, 0])  # still a way to go, from the drone
+
+
+def test_a_path_past_a_door_frame_is_moved_to_the_middle_of_the_door_where_there_is_room():
+    from common.grid_geometry import clearance_cells, polyline_points
+    from groundstation.flight.policy import PolicyParams, usable_proposals
+
+    spec = GridSpec(128, 128, 0.05)
+    grid = np.zeros((4, 128, 128), np.uint8)
+    grid[0, 44:48, :] = 1  # a wall 0.85 m ahead of the drone (row 64) ...
+    grid[0, 44:48, 58:80] = 0  # ... with a 1.1 m door in it, its west frame 0.3 m west of the drone
+    grid[1] = 1 - grid[0]
+    m = LocalMap(Header("drone1", 1, 0), grid, 0.05, 0.0, 0.0, 0.0, -1.0)
+    # shortest paths through the door, 0.31 m from its west frame (clear of the drone radius, barely) and 0.21 m
+    # (too close: pushed clear first)
+    for col in (64.0, 62.0):
+        rc = np.linspace([64.0, col], [10.0, col], 12)
+        ne = grid_to_ned(rc, WindowPose(0.0, 0.0, 0.0), spec)[None].astype(np.float32)
+        params = PolicyParams(drone_radius_m=0.25)
+        cut, valid = usable_proposals(ne, m, params)
+        clear_m = clearance_cells(grid[0].astype(bool)) * 0.05
+        pts = np.floor(ned_to_grid(polyline_points(cut[0].astype(np.float64), 0.025), WindowPose(0, 0, 0), spec))
+        pts = np.clip(pts.astype(int), 0, 127)
+        in_door = (pts[:, 0] >= 44) & (pts[:, 0] < 48)
+        assert valid[0] and in_door.any()
+        assert clear_m[pts[in_door, 0], pts[in_door, 1]].min() >= 0.45  # through the door's middle (0.55 m of room)
+        assert np.allclose(cut[0, 0], ne[0, 0]) and cut[0, -1, 0] > 2.0  # from the drone, and on through the door
+
+
+def test_with_a_goal_direction_a_room_it_keeps_circling_in_is_given_up_and_left_the_way_it_came():
+    # a room whose only door is behind the drone, the goal beyond its far wall: the way towards the goal ends in
+    # the room (bounded by its wall), the way out through the door turns back
+    state = PolicyState(goal_heading_rad=0.0)
+    for k in range(20):  # in through the door, 3 m behind
+        m = free_map(-3.0 + 0.15 * k, 0.0, 0.0)
+        rc, ne, scores = proposals(m, [STRAIGHT])
+        choose(state, m, rc, ne, scores)
+    picks = []
+    for k in range(300):
+        m = free_map(0.02 * (k % 5), 0.0, 0.0)  # hovering about one place, map after map
+        rc, ne, scores = proposals(m, [_end_rc(10.0, 20.0), BACK])
+        picks.append(choose(state, m, rc, ne, scores))
+    assert picks[0] == 0  # towards the goal while the place is new
+    assert picks[-1] == 1  # given up: out the way it came
+    assert state.given_up_ne
+    m = free_map(-2.0, 0.0, 0.0)  # back at the door, the room ahead again
+    rc, ne, scores = proposals(m, [STRAIGHT, RIGHT])
+    assert choose(state, m, rc, ne, scores) == 1  # the room given up costs more than a way off the goal's direction
