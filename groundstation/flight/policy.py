@@ -143,7 +143,8 @@ class PolicyParams:
     trapped_cells: int = 6  # room) of one place and the place is given up: the goal's direction leads into a dead end
     given_up_m: float = 2.5  # proposals ending this close to a place given up ...
     given_up_cost: float = 3.0  # ... cost this much more (more than any heading error that does not turn back)
-    hidden_side_m: float = 0.3  # unknown cells this close to an occupied one count as obstacle (policy_clearance_m)
+    hidden_side_m: float = 0.15  # unknown cells this close to an occupied one count as obstacle (policy_clearance_m;
+    # 0.3 m left a drone hovering at the start of a narrow maze corridor no way to go: maze-0 never moved)
 
 
 def _endpoint_bearings(
