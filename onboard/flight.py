@@ -20,7 +20,8 @@ import logging
 import threading
 import time
 from collections import deque
-from typing import Any
+from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -33,9 +34,51 @@ from onboard.pose_sources import PoseSink, PoseSource
 from onboard.preflight import Check, PreflightProbe
 from onboard.vio_bridge import VioBridge, forward_vio
 
+if TYPE_CHECKING:
+    from onboard.node import MapTiming
+
 log = logging.getLogger("forkpath.flight")
 
 COMMAND_SENDERS = ("groundstation", "operator")  # the roles access control lets publish commands
+
+# The end-to-end latency (depth frame stamp -> first setpoint following a plan made from it) in stages, each from
+# the previous one's end: the camera and the depth link (the frame read by the mapping loop), the wait for a pose
+# after the frame's stamp, the frame's integration, the map cut and published, the ground station (its queue and
+# the plan, stamped by the ground station's clock: one clock only where both run on one machine, as in the demo),
+# the plan's way back, the pilot (the plan judged, and held back while the vehicle brakes for a sharp turn), and
+# the setpoint loop's tick.
+LATENCY_STAGES = ("camera", "pose_wait", "integrate", "publish", "groundstation", "plan_link", "pilot", "tick")
+
+
+def latency_stages(
+    timing: MapTiming, plan_stamp_ns: int, arrived_ns: int, followed_ns: int, setpoint_ns: int
+) -> dict[str, float]:
+    """One plan's latency split into LATENCY_STAGES (ms); they add up to setpoint - map stamp."""
+    ends = (
+        timing.read_ns,
+        timing.posed_ns,
+        timing.mapped_ns,
+        timing.published_ns,
+        plan_stamp_ns,
+        arrived_ns,
+        followed_ns,
+        setpoint_ns,
+    )
+    starts = (timing.stamp_ns, *ends[:-1])
+    return {name: (end - start) * 1e-6 for name, start, end in zip(LATENCY_STAGES, starts, ends, strict=True)}
+
+
+def stage_summary(rows: Sequence[Mapping[str, float]]) -> dict[str, dict[str, float]]:
+    """Median and p95 (ms) of each stage over the plans, for the flight report."""
+    if not rows:
+        return {}
+    return {
+        name: {
+            "median": round(float(np.median([r[name] for r in rows])), 1),
+            "p95": round(float(np.percentile([r[name] for r in rows], 95)), 1),
+        }
+        for name in LATENCY_STAGES
+    }
 
 
 class LinkPoseSource(PoseSource):
@@ -87,6 +130,10 @@ class Flight:
         self._wake: asyncio.Event | None = None
         self.sequences = Sequences()  # commands per sender, and the heartbeat
         self.counters: dict[str, int] = {}
+        self.map_timings: Mapping[int, MapTiming] = {}  # the onboard node's, for the latency stages
+        self._arrivals: dict[int, int] = {}  # plan seq -> when it arrived, for the plans accepted and not yet followed
+        self._followed: tuple[Proposals, int] | None = None  # the plan the pilot last started to follow, and when
+        self.latency_stages: list[dict[str, float]] = []  # one row per latency the pilot measured (LATENCY_STAGES)
         transport.subscribe(PROPOSALS, self._on_proposals)
         transport.subscribe_from(COMMAND, self._on_command)
         transport.subscribe(STATUS, self._on_ground_station, drone_id="groundstation")
@@ -105,7 +152,12 @@ class Flight:
 
     def _on_proposals(self, p: Proposals) -> None:
         with self.lock:
-            accepted = self.pilot is not None and self.pilot.on_proposals(p, time.time_ns()).ok
+            now_ns = time.time_ns()
+            accepted = self.pilot is not None and self.pilot.on_proposals(p, now_ns).ok
+            if accepted and self.pilot is not None:
+                self._arrivals = {p.header.seq: now_ns}  # only the newest plan can still be followed later
+                if self.pilot.pending is None and self.pilot.trajectory_start_ns == now_ns:
+                    self._followed = (p, now_ns)
         if accepted and self._loop is not None and self._wake is not None:
             # stream the new plan's first setpoint now, not at the next 20 Hz tick (end-to-end latency)
             self._loop.call_soon_threadsafe(self._wake.set)
@@ -203,7 +255,12 @@ class Flight:
                     task.cancel()
             await link.close()
         assert self.pilot is not None
-        return {"counters": {**self.counters, **self.pilot.counters}, "latencies_ms": list(self.pilot.latencies_ms)}
+        return {
+            "counters": {**self.counters, **self.pilot.counters},
+            "latencies_ms": list(self.pilot.latencies_ms),
+            "latency_stages_ms": stage_summary(self.latency_stages),
+            "latency_stage_rows_ms": [{k: round(v, 2) for k, v in row.items()} for row in self.latency_stages],
+        }
 
     async def _preflight_passed(self, link: MavsdkLink) -> bool:
         """Before arming: the preflight checks, unless preflight.required is off. A failure is logged
@@ -236,10 +293,26 @@ class Flight:
     async def _send(self, link: MavsdkLink) -> None:
         with self.lock:
             assert self.pilot is not None
-            sp = self.pilot.setpoint(time.time_ns())
+            pending, measured = self.pilot.pending, len(self.pilot.latencies_ms)
+            now_ns = time.time_ns()
+            sp = self.pilot.setpoint(now_ns)
+            if pending is not None and self.pilot.pending is None and self.pilot.trajectory_start_ns == now_ns:
+                self._followed = (pending, now_ns)  # the sharp turn held back is flown now
+            if len(self.pilot.latencies_ms) > measured and self._followed is not None:
+                self._time_stages(now_ns)
         await link.set_setpoint(
             sp.north_m, sp.east_m, sp.down_m, sp.north_m_s, sp.east_m_s, sp.yaw_rad, sp.north_m_s2, sp.east_m_s2
         )
+
+    def _time_stages(self, setpoint_ns: int) -> None:
+        """The latency the pilot has just measured, in stages (when the node timed the plan's map)."""
+        assert self._followed is not None
+        p, followed_ns = self._followed
+        timing = self.map_timings.get(p.map_seq)
+        arrived_ns = self._arrivals.get(p.header.seq)
+        if timing is None or arrived_ns is None:
+            return
+        self.latency_stages.append(latency_stages(timing, p.header.stamp_ns, arrived_ns, followed_ns, setpoint_ns))
 
     async def _stream(self, link: MavsdkLink, stop: threading.Event) -> None:
         period_s = 1.0 / self.cfg.pilot.setpoint_hz

@@ -17,8 +17,9 @@ import json
 import logging
 import threading
 import time
-from collections import Counter
+from collections import Counter, OrderedDict
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +37,20 @@ from onboard.pose_sources import PoseSource
 log = logging.getLogger("forkpath.onboard")
 
 STATUS_PERIOD_S = 0.5
+MAP_TIMINGS_KEPT = 256  # as many maps as the pilot keeps (onboard.pilot.PUBLISHED_MAPS_KEPT)
+
+
+@dataclass(frozen=True)
+class MapTiming:
+    """When the onboard node handled the depth frame behind one published map (time.time_ns), for the flight's
+    latency breakdown (onboard.flight.latency_stages): the map's stamp, the frame read from the depth source,
+    its pose found, the frame integrated, the map cut and published."""
+
+    stamp_ns: int
+    read_ns: int
+    posed_ns: int
+    mapped_ns: int
+    published_ns: int
 
 
 class OnboardNode:
@@ -52,6 +67,7 @@ class OnboardNode:
         self.latest_map: LocalMap | None = None
         self.latest_pose: tuple[int, PoseNED] | None = None
         self.map_listeners: list[Callable[[LocalMap], None]] = []
+        self.map_timings: OrderedDict[int, MapTiming] = OrderedDict()  # map seq -> when its frame was handled
         self.extra_counters: list[Counter[str]] = []  # e.g. the VIO bridge's, reported in the status
         self.state = "starting"
         self._lock = threading.Lock()
@@ -94,6 +110,7 @@ class OnboardNode:
         last_stamp_ns = -1
         while not self._stop.is_set():
             sample = self.depth.read(0.2)
+            read_ns = time.time_ns()
             if sample is None:
                 if self.depth.finished:
                     self.state = "depth_finished"
@@ -112,6 +129,7 @@ class OnboardNode:
                 continue
             last_stamp_ns = sample.stamp_ns
             pose = self._pose_for(sample)
+            posed_ns = time.time_ns()
             if pose is None:
                 self.counters["frames_no_pose"] += 1
                 self.state = "waiting_for_pose"
@@ -130,14 +148,19 @@ class OnboardNode:
             now = time.monotonic()
             if now - last_publish >= period_s:
                 last_publish = now
-                self.publish_map(sample.stamp_ns + self.buffer.offset_ns, pose)
+                self.publish_map(sample.stamp_ns + self.buffer.offset_ns, pose, (read_ns, posed_ns, time.time_ns()))
 
-    def publish_map(self, stamp_ns: int, pose: PoseNED) -> LocalMap:
+    def publish_map(self, stamp_ns: int, pose: PoseNED, handled_ns: tuple[int, int, int] | None = None) -> LocalMap:
+        """Cut and publish the map at `pose`; `handled_ns` (read, posed, mapped) times its frame (MapTiming)."""
         self._map_seq += 1
         m = self.mapper.local_map(pose, Header(self.cfg.transport.drone_id, self._map_seq, max(stamp_ns, 0)))
         self.transport.publish(MAP, m)
         self.counters["maps_published"] += 1
         self.latest_map = m
+        if handled_ns is not None:
+            self.map_timings[self._map_seq] = MapTiming(m.header.stamp_ns, *handled_ns, time.time_ns())
+            while len(self.map_timings) > MAP_TIMINGS_KEPT:
+                self.map_timings.popitem(last=False)
         for listener in self.map_listeners:
             listener(m)
         return m
@@ -349,6 +372,7 @@ def start_flight(
         bridge,
     )
     node.map_listeners.append(flight.on_map)
+    flight.map_timings = node.map_timings
 
     def fly() -> None:
         try:

@@ -354,6 +354,8 @@ def make_report(
         if lat
         else {}
     )
+    # where the latency goes (onboard.flight.LATENCY_STAGES: median and p95 of each stage, ms)
+    report["latency_stages_ms"] = onboard.get("latency_stages_ms", {})
     report["pilot_counters"] = onboard.get("counters", {})
     report["link"] = op.hub.security
     if op.drill:

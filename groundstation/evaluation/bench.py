@@ -209,13 +209,20 @@ def run_latency(args: argparse.Namespace) -> int:
     print("$ " + " ".join(cmd), flush=True)
     proc = subprocess.run(cmd, cwd=REPO_ROOT, check=False)
     try:
-        lat = json.loads((out / "report.json").read_text())["latency_ms"]
+        report = json.loads((out / "report.json").read_text())
+        lat = report["latency_ms"]
     except (OSError, ValueError, KeyError) as exc:
         raise UserError(f"the demo flight wrote no latency figures ({exc}); see {out}") from None
     print(
         f"end-to-end latency over {lat['n']} plans: median {lat['median']:.1f} ms, p95 {lat['p95']:.1f} ms "
         f"(target p95 <= 66 ms: {'met' if lat['p95'] <= 66.0 else 'not met'})"
     )
+    stages = report.get("latency_stages_ms", {})
+    if stages:
+        print(
+            "  by stage, median / p95 ms: "
+            + ", ".join(f"{k} {v['median']:g} / {v['p95']:g}" for k, v in stages.items())
+        )
     return proc.returncode
 
 

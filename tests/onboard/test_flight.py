@@ -14,7 +14,8 @@ from common.messages import COMMAND, PROPOSALS, STATUS, Command, Header, LocalMa
 from common.net import free_port, wait_until
 from common.transport import Transport
 from groundstation.flight.node import send_command
-from onboard.flight import Flight
+from onboard.flight import LATENCY_STAGES, Flight, latency_stages, stage_summary
+from onboard.node import MapTiming
 from onboard.pilot import Mode, Pilot
 
 
@@ -136,3 +137,32 @@ def test_send_reports_delivery_only_when_the_pilot_acknowledges(link):
         assert flight.takeoff_requested.is_set()
     finally:
         stop.set()
+
+
+def test_latency_stages_add_up_to_the_latency_and_summarise():
+    ms = 1_000_000
+    timing = MapTiming(
+        stamp_ns=1000 * ms, read_ns=1020 * ms, posed_ns=1021 * ms, mapped_ns=1025 * ms, published_ns=1027 * ms
+    )
+    row = latency_stages(
+        timing, plan_stamp_ns=1050 * ms, arrived_ns=1052 * ms, followed_ns=1052 * ms, setpoint_ns=1055 * ms
+    )
+    assert list(row) == list(LATENCY_STAGES)
+    assert row == pytest.approx(
+        {
+            "camera": 20,
+            "pose_wait": 1,
+            "integrate": 4,
+            "publish": 2,
+            "groundstation": 23,
+            "plan_link": 2,
+            "pilot": 0,
+            "tick": 3,
+        }
+    )
+    assert sum(row.values()) == pytest.approx(55.0)
+    slow = latency_stages(timing, 1150 * ms, 1152 * ms, 1252 * ms, 1253 * ms)  # a held-back turn, a busy station
+    summary = stage_summary([row] * 19 + [slow])
+    assert summary["groundstation"]["median"] == 23 and summary["groundstation"]["p95"] == 28.0
+    assert summary["pilot"] == {"median": 0.0, "p95": 5.0}
+    assert stage_summary([]) == {}

@@ -77,6 +77,11 @@ def test_recording_through_the_node_to_a_subscriber(log_dir: Path) -> None:
     last = maps[-1]
     assert isinstance(last, LocalMap) and last.grid[0].sum() > 20 and last.grid[3].sum() > 5
     assert last.header.stamp_ns > 1_000_000_000  # the depth frame's stamp, not the wall clock
+    # every map is timed, its frame's stages in order, stamped with the map's own stamp
+    assert list(node.map_timings) == [m.header.seq for m in maps]
+    for m in maps:
+        t = node.map_timings[m.header.seq]
+        assert t.stamp_ns == m.header.stamp_ns and t.read_ns <= t.posed_ns <= t.mapped_ns <= t.published_ns
     status = node.status()
     assert status.state == "depth_finished" and status.counters["frames_read"] == frames
 
