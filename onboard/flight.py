@@ -43,29 +43,39 @@ COMMAND_SENDERS = ("groundstation", "operator")  # the roles access control lets
 
 # The end-to-end latency (depth frame stamp -> first setpoint following a plan made from it) in stages, each from
 # the previous one's end: the camera and the depth link (the frame read by the mapping loop), the wait for a pose
-# after the frame's stamp, the frame's integration, the map cut and published, the ground station (its queue and
-# the plan, stamped by the ground station's clock: one clock only where both run on one machine, as in the demo),
-# the plan's way back, the pilot (the plan judged, and held back while the vehicle brakes for a sharp turn), and
-# the setpoint loop's tick.
-LATENCY_STAGES = ("camera", "pose_wait", "integrate", "publish", "groundstation", "plan_link", "pilot", "tick")
+# after the frame's stamp, the frame's integration, the map cut and published, the ground station apart from its
+# planner (the map's way there, its queue, the policy; stamped by the ground station's clock: one clock only where
+# both run on one machine, as in the demo), the planner (`Proposals.inference_ms`), the plan's way back, the pilot
+# (the plan judged, and held back while the vehicle brakes for a sharp turn), and the setpoint loop's tick.
+LATENCY_STAGES = (
+    "camera",
+    "pose_wait",
+    "integrate",
+    "publish",
+    "groundstation",
+    "planner",
+    "plan_link",
+    "pilot",
+    "tick",
+)
 
 
 def latency_stages(
-    timing: MapTiming, plan_stamp_ns: int, arrived_ns: int, followed_ns: int, setpoint_ns: int
+    timing: MapTiming, plan: Proposals, arrived_ns: int, followed_ns: int, setpoint_ns: int
 ) -> dict[str, float]:
     """One plan's latency split into LATENCY_STAGES (ms); they add up to setpoint - map stamp."""
-    ends = (
-        timing.read_ns,
-        timing.posed_ns,
-        timing.mapped_ns,
-        timing.published_ns,
-        plan_stamp_ns,
-        arrived_ns,
-        followed_ns,
-        setpoint_ns,
-    )
-    starts = (timing.stamp_ns, *ends[:-1])
-    return {name: (end - start) * 1e-6 for name, start, end in zip(LATENCY_STAGES, starts, ends, strict=True)}
+    ms = 1e-6
+    return {
+        "camera": (timing.read_ns - timing.stamp_ns) * ms,
+        "pose_wait": (timing.posed_ns - timing.read_ns) * ms,
+        "integrate": (timing.mapped_ns - timing.posed_ns) * ms,
+        "publish": (timing.published_ns - timing.mapped_ns) * ms,
+        "groundstation": (plan.header.stamp_ns - timing.published_ns) * ms - plan.inference_ms,
+        "planner": plan.inference_ms,
+        "plan_link": (arrived_ns - plan.header.stamp_ns) * ms,
+        "pilot": (followed_ns - arrived_ns) * ms,
+        "tick": (setpoint_ns - followed_ns) * ms,
+    }
 
 
 def stage_summary(rows: Sequence[Mapping[str, float]]) -> dict[str, dict[str, float]]:
@@ -312,7 +322,7 @@ class Flight:
         arrived_ns = self._arrivals.get(p.header.seq)
         if timing is None or arrived_ns is None:
             return
-        self.latency_stages.append(latency_stages(timing, p.header.stamp_ns, arrived_ns, followed_ns, setpoint_ns))
+        self.latency_stages.append(latency_stages(timing, p, arrived_ns, followed_ns, setpoint_ns))
 
     async def _stream(self, link: MavsdkLink, stop: threading.Event) -> None:
         period_s = 1.0 / self.cfg.pilot.setpoint_hz
