@@ -325,21 +325,31 @@ class Flight:
         self.latency_stages.append(latency_stages(timing, p, arrived_ns, followed_ns, setpoint_ns))
 
     async def _stream(self, link: MavsdkLink, stop: threading.Event) -> None:
+        """Stream setpoints at setpoint_hz, and at once when a plan is accepted; the status goes out from its own
+        task, so its telemetry round trips never hold back a setpoint."""
         period_s = 1.0 / self.cfg.pilot.setpoint_hz
-        next_status = 0.0
         next_tick = time.monotonic() + period_s
         self._loop, self._wake = asyncio.get_running_loop(), asyncio.Event()
-        while not stop.is_set() and not self.land_requested.is_set():
-            await self._send(link)
-            if self.pilot is not None and self.pilot.mode == Mode.LAND:
-                break
-            if time.monotonic() >= next_status:
-                pos = await link.position_ned()
-                mode = await link.flight_mode()
-                self.transport.publish(STATUS, self._status(pos, self.pilot.yaw_rad if self.pilot else 0.0, mode))
-                next_status = time.monotonic() + 0.1  # 10 Hz: the operator sees a hold within 0.1 s
-            try:  # sleep until the next tick, or until a new plan is accepted (then the tick stays)
-                await asyncio.wait_for(self._wake.wait(), max(0.0, next_tick - time.monotonic()))
-            except TimeoutError:
-                next_tick = max(next_tick + period_s, time.monotonic())
-            self._wake.clear()
+        status_task = asyncio.create_task(self._status_loop(link))
+        try:
+            while not stop.is_set() and not self.land_requested.is_set():
+                if status_task.done():
+                    status_task.result()  # the link failed under the status: raise it here, as the setpoint would
+                await self._send(link)
+                if self.pilot is not None and self.pilot.mode == Mode.LAND:
+                    break
+                try:  # sleep until the next tick, or until a new plan is accepted (then the tick stays)
+                    await asyncio.wait_for(self._wake.wait(), max(0.0, next_tick - time.monotonic()))
+                except TimeoutError:
+                    next_tick = max(next_tick + period_s, time.monotonic())
+                self._wake.clear()
+        finally:
+            status_task.cancel()
+
+    async def _status_loop(self, link: MavsdkLink) -> None:
+        """The pilot's status at 10 Hz while it streams (the operator sees a hold within 0.1 s)."""
+        while True:
+            pos = await link.position_ned()
+            mode = await link.flight_mode()
+            self.transport.publish(STATUS, self._status(pos, self.pilot.yaw_rad if self.pilot else 0.0, mode))
+            await asyncio.sleep(0.1)
