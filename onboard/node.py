@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import sys
 import threading
 import time
 from collections import Counter, OrderedDict
@@ -37,6 +38,9 @@ from onboard.pose_sources import PoseSource
 log = logging.getLogger("forkpath.onboard")
 
 STATUS_PERIOD_S = 0.5
+# Python hands the GIL to a waiting thread only after this long (default 5 ms): the mapping thread's numpy work
+# would hold back the plan's arrival and the setpoint loop by up to that at each hand-over.
+GIL_SWITCH_INTERVAL_S = 0.001
 MAP_TIMINGS_KEPT = 256  # as many maps as the pilot keeps (onboard.pilot.PUBLISHED_MAPS_KEPT)
 
 
@@ -51,6 +55,22 @@ class MapTiming:
     posed_ns: int
     mapped_ns: int
     published_ns: int
+
+
+PUBLISH_SLACK = 0.25  # a frame this share of a period early is published on time (frames jitter)
+
+
+def publish_due(due: float, now: float, period_s: float) -> bool:
+    """Is a frame mapped at `now` published, the next map being due at `due`?"""
+    return now >= due - PUBLISH_SLACK * period_s
+
+
+def next_publish(due: float, now: float, period_s: float) -> float:
+    """When the map after one published at `now` (due at `due`) is due: a period after the one before, so that
+    frames faster than publish_hz give maps at publish_hz on average (a period after *now* published every second
+    frame of a 15 Hz camera, 7.5 Hz for 10, and left half the frames' news a frame longer on board); after a stall
+    of more than a period the schedule starts again from `now` (never a burst)."""
+    return (now if now - due > period_s else due) + period_s
 
 
 class OnboardNode:
@@ -106,7 +126,7 @@ class OnboardNode:
     def mapping_loop(self) -> None:
         """Integrate every frame with a pose; publish the map at publish_hz. Returns when stopped."""
         period_s = 1.0 / self.cfg.map.publish_hz if self.cfg.map.publish_hz > 0 else 0.0
-        last_publish = 0.0
+        due = 0.0
         last_stamp_ns = -1
         while not self._stop.is_set():
             sample = self.depth.read(0.2)
@@ -146,8 +166,8 @@ class OnboardNode:
             self.counters["frames_mapped"] += 1
             self.state = "mapping"
             now = time.monotonic()
-            if now - last_publish >= period_s:
-                last_publish = now
+            if publish_due(due, now, period_s):
+                due = next_publish(due, now, period_s)
                 self.publish_map(sample.stamp_ns + self.buffer.offset_ns, pose, (read_ns, posed_ns, time.time_ns()))
 
     def publish_map(self, stamp_ns: int, pose: PoseNED, handled_ns: tuple[int, int, int] | None = None) -> LocalMap:
@@ -294,6 +314,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     if cfg.map.publish_hz <= 0:
         raise UserError("map.publish_hz must be positive")
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     if args.vio != "none" and not args.fly:
         raise UserError("--vio forwards the VIO over the flight's MAVSDK link: it needs --fly")
     from common.transport import Transport
