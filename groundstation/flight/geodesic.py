@@ -449,7 +449,16 @@ def geodesic_paths(
 
 
 def resample_polyline(path: FloatArray, n: int) -> FloatArray:
-    """`n` points equally spaced by arc length along a polyline (N, 2); endpoints kept exactly."""
+    """`n` points equally spaced by arc length along a polyline (N, 2); endpoints kept exactly (compiled:
+    `kernels.resample_polyline`, the same numbers as `resample_polyline_reference`)."""
+    pts = np.ascontiguousarray(path, dtype=np.float64)
+    if n < 1 or pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < 1:
+        return resample_polyline_reference(pts, n)  # the reference's own answer (or error) for odd input
+    return np.asarray(kernels.resample_polyline(pts, int(n)))
+
+
+def resample_polyline_reference(path: FloatArray, n: int) -> FloatArray:
+    """`resample_polyline` in numpy (the tests hold the kernel to it)."""
     path = np.asarray(path, dtype=np.float64)
     d = np.diff(path, axis=0)
     seg = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])  # np.linalg.norm(d, axis=1), without its overhead
@@ -459,6 +468,14 @@ def resample_polyline(path: FloatArray, n: int) -> FloatArray:
     target = np.linspace(0.0, s[-1], n)
     out = np.stack([np.interp(target, s, path[:, 0]), np.interp(target, s, path[:, 1])], axis=1)
     out[0], out[-1] = path[0], path[-1]
+    return out
+
+
+@functools.lru_cache(maxsize=8)
+def _unit_steps(n: int) -> FloatArray:
+    """np.linspace(0, 1, n), read-only and shared (the spline is evaluated there every call)."""
+    out = np.linspace(0.0, 1.0, n)
+    out.setflags(write=False)
     return out
 
 
@@ -494,7 +511,7 @@ def smooth_waypoints(
             tck, _u = interpolate.splprep([dense[:, 0], dense[:, 1]], w=weights, s=s, k=min(3, len(dense) - 1))
         except (ValueError, TypeError):
             break
-        curve = np.stack(interpolate.splev(np.linspace(0.0, 1.0, 8 * n_waypoints), tck), axis=1)
+        curve = np.stack(interpolate.splev(_unit_steps(8 * n_waypoints), tck), axis=1)
         curve[0], curve[-1] = path[0], path[-1]
         if path_valid(space, curve):
             wps = resample_polyline(curve, n_waypoints)

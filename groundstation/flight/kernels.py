@@ -205,3 +205,48 @@ def cell_path(pred: NDArray[np.int32], goal: int, w: int) -> NDArray[np.float64]
         out[i, 0], out[i, 1] = u // w + 0.5, u % w + 0.5
         u = pred[u]
     return out
+
+
+@njit(cache=True, nogil=True)
+def _interp_at(x: float, xp: NDArray[np.float64], fp: NDArray[np.float64], j: int) -> float:
+    """numpy.interp's value at x in the interval j (xp[j] <= x < xp[j + 1], or j the last point): the same
+    expression, and its fall-backs where it is not finite."""
+    if j == xp.shape[0] - 1 or xp[j] == x:
+        return fp[j]
+    slope = (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j])
+    y = slope * (x - xp[j]) + fp[j]
+    if math.isnan(y):
+        y = slope * (x - xp[j + 1]) + fp[j + 1]
+        if math.isnan(y) and fp[j] == fp[j + 1]:
+            y = fp[j]
+    return y
+
+
+@njit(cache=True, nogil=True)
+def resample_polyline(path: NDArray[np.float64], n: int) -> NDArray[np.float64]:
+    """`geodesic.resample_polyline_reference`: `n` points equally spaced by arc length along the polyline
+    (N, 2), endpoints exact; the arc lengths summed in order (numpy's cumsum), the targets as numpy's linspace
+    (i * (s / (n - 1)), the last one s) and numpy.interp's expression at each."""
+    m = path.shape[0]
+    s = np.empty(m, dtype=np.float64)
+    s[0] = 0.0
+    for i in range(m - 1):
+        d0, d1 = path[i + 1, 0] - path[i, 0], path[i + 1, 1] - path[i, 1]
+        s[i + 1] = s[i] + math.sqrt(d0 * d0 + d1 * d1)
+    out = np.empty((n, 2), dtype=np.float64)
+    total = s[m - 1]
+    if not total > 0.0:
+        for q in range(n):
+            out[q, 0], out[q, 1] = path[0, 0], path[0, 1]
+        return out
+    step = total / (n - 1) if n > 1 else 0.0
+    xs0, xs1 = np.ascontiguousarray(path[:, 0]), np.ascontiguousarray(path[:, 1])
+    j = 0
+    for q in range(n):
+        x = q * step if q < n - 1 else total
+        while j < m - 1 and s[j + 1] <= x:  # the last point with s[j] <= x (targets only grow)
+            j += 1
+        out[q, 0], out[q, 1] = _interp_at(x, s, xs0, j), _interp_at(x, s, xs1, j)
+    out[0, 0], out[0, 1] = path[0, 0], path[0, 1]
+    out[n - 1, 0], out[n - 1, 1] = path[m - 1, 0], path[m - 1, 1]
+    return out

@@ -180,25 +180,30 @@ def choose_ends(
 ) -> dict[int, Point]:
     """One end per head from `end_candidates`, kept `separation_cells` apart where the candidates allow."""
     ends: dict[int, Point] = {}
-    placed = np.array(taken, dtype=np.float64).reshape(-1, 2)  # every end so far: the taken ones, then ours
+    cand_rc = np.array([q for _, _, q in cands], dtype=np.float64).reshape(-1, 2)
+    # each candidate's distance to the nearest end placed so far (the taken ones, then ours): a candidate is free
+    # while that is >= separation_cells, as it is to every placed end
+    nearest = np.full(len(cands), np.inf)
 
-    def free(q: Point) -> bool:
-        return bool(np.all(np.hypot(q[0] - placed[:, 0], q[1] - placed[:, 1]) >= separation_cells))
+    def place_at(q: Point) -> None:
+        np.minimum(nearest, np.hypot(q[0] - cand_rc[:, 0], q[1] - cand_rc[:, 1]), out=nearest)
 
-    def place(head: int, q: Point) -> None:
-        nonlocal placed
-        ends[head] = q
-        placed = np.concatenate([placed, [q]])
-
-    for _, head, q in cands:  # each head's own ways first, the most confident ways first
-        if head in heads and head not in ends and free(q):
-            place(head, q)
+    for q in taken:
+        place_at(q)
+    wanted = set(heads)
+    for c, (_, head, q) in enumerate(cands):  # each head's own ways first, the most confident ways first
+        if head in wanted and head not in ends and nearest[c] >= separation_cells:
+            ends[head] = q
+            place_at(q)
     for head in heads:  # a head whose ways are all taken: a way another head saw, else its own best
         if head in ends:
             continue
-        spare = next((q for _, _, q in cands if free(q)), None) or next((q for _, h, q in cands if h == head), None)
+        free = np.flatnonzero(nearest >= separation_cells)
+        own = next((q for _, h, q in cands if h == head), None)
+        spare = cands[int(free[0])][2] if len(free) else own
         if spare is not None:
-            place(head, spare)
+            ends[head] = spare
+            place_at(spare)
     return ends
 
 
@@ -258,18 +263,26 @@ def _pass(
     cands = end_candidates(rel[todo], dist, exits, clearance, p, None if end_prob is None else end_prob[todo])
     chosen = choose_ends(cands, list(range(len(todo))), ends, p.separation_cells)
     goals: list[tuple[int, Point]] = [(todo[i], q) for i, q in chosen.items()]
+    reachable = np.isfinite(dist)
     for i, k in enumerate(todo):
-        cand = np.isfinite(dist) & (rel[k] >= p.fallback_rel_threshold)
-        if i not in chosen and cand.any():
+        if i in chosen:
+            continue
+        cand = reachable & (rel[k] >= p.fallback_rel_threshold)
+        if cand.any():
             gi = int(np.where(cand, dist, -np.inf).reshape(-1).argmax())
             goals.append((k, (gi // w + 0.5, gi % w + 0.5)))
     if not goals:
         return todo
     done = set()
-    paths = geo.geodesic_paths(trav, start, np.array([q for _, q in goals]), field=(dist, pred), exact=False)
-    for (k, q), path in zip(goals, paths, strict=True):
+    # heads that end at the same cell get the same path and the same smoothing: computed once per end
+    unique = list(dict.fromkeys(q for _, q in goals))
+    paths = geo.geodesic_paths(trav, start, np.array(unique), field=(dist, pred), exact=False)
+    smoothed: dict[Point, NDArray[np.float32]] = {}
+    for (k, q), path in zip(goals, (paths[unique.index(q)] for _, q in goals), strict=True):
         if path is not None and len(path) >= 2:
-            out[k] = geo.smooth_waypoints(space, path, out.shape[1]).astype(np.float32)
+            if q not in smoothed:
+                smoothed[q] = geo.smooth_waypoints(space, path, out.shape[1]).astype(np.float32)
+            out[k] = smoothed[q]
             ends.append(q)
             done.add(k)
     return [k for k in todo if k not in done]
