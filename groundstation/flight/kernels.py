@@ -1,8 +1,9 @@
-"""Compiled grid kernels (numba) for the hot loops of the geodesic waypoints: exact segment checks and the
-line-of-sight shortcut of a cell path.
+"""Compiled grid kernels (numba) for the hot loops of the geodesic waypoints: exact segment checks, the
+line-of-sight shortcut of a cell path, the resampling of a polyline, the labelling of the proposals' end patches
+and the proposals' float16 cast.
 
-Each kernel computes exactly what its numpy reference in `groundstation.flight.geodesic` does (the same
-floating-point operations in the same order, so the same answers; the tests compare them), one segment or
+Each kernel computes exactly what its numpy (or scipy) reference does (the same floating-point operations in
+the same order, so the same answers; the tests compare them), one segment or
 vertex at a time instead of in padded batches: a path's checks cost microseconds instead of the
 milliseconds of numpy's per-call overhead. Compiled on first use and cached on disk (numba's `cache=True`:
 beside this file, or in numba's user cache directory where that is read-only).
@@ -167,30 +168,6 @@ def capped_clearance(trav: NDArray[np.bool_], cells: NDArray[np.bool_], cap: flo
 
 
 @njit(cache=True, nogil=True)
-def diamond_max_at(
-    a: NDArray[np.floating], cells: NDArray[np.bool_], radius: int, below: float = np.inf
-) -> NDArray[np.floating]:
-    """`waypoints.diamond_max(a, radius)` at the `cells` (H, W) bool of every map of a (K, H, W) where a is
-    below `below`, a itself elsewhere: the maximum over the cells within `radius` 4-connected steps, inside
-    the grid (a caller that only reads it where a < below skips the rest)."""
-    k, h, w = a.shape
-    out = a.copy()
-    for m in range(k):
-        for r in range(h):
-            for c in range(w):
-                if not cells[r, c] or a[m, r, c] >= below:
-                    continue
-                best = a[m, r, c]
-                for i in range(max(0, r - radius), min(h, r + radius + 1)):
-                    span = radius - abs(i - r)
-                    for j in range(max(0, c - span), min(w, c + span + 1)):
-                        if a[m, i, j] > best:
-                            best = a[m, i, j]
-                out[m, r, c] = best
-    return out
-
-
-@njit(cache=True, nogil=True)
 def cell_path(pred: NDArray[np.int32], goal: int, w: int) -> NDArray[np.float64]:
     """Cell centres (N, 2), (row + 0.5, col + 0.5), from the root of Dijkstra's predecessor array `pred` (H*W,)
     to the cell `goal` (raster index)."""
@@ -249,4 +226,116 @@ def resample_polyline(path: NDArray[np.float64], n: int) -> NDArray[np.float64]:
         out[q, 0], out[q, 1] = _interp_at(x, s, xs0, j), _interp_at(x, s, xs1, j)
     out[0, 0], out[0, 1] = path[0, 0], path[0, 1]
     out[n - 1, 0], out[n - 1, 1] = path[m - 1, 0], path[m - 1, 1]
+    return out
+
+
+@njit(cache=True, nogil=True)
+def half_bits(x: NDArray[np.float32], tiny: float) -> tuple[NDArray[np.uint16], NDArray[np.bool_]]:
+    """The IEEE half-precision bits (round to nearest, ties to even, as numpy's float32 -> float16 cast) of
+    every value of x at least `tiny` (float16's smallest normal number) and below 65504 (its largest finite
+    one), 0 for the values below `tiny`; `rest` marks the others (not finite, or too large), left to numpy."""
+    flat = x.reshape(-1)
+    out = np.zeros(flat.size, dtype=np.uint16)
+    rest = np.zeros(flat.size, dtype=np.bool_)
+    bits = flat.view(np.uint32)
+    for i in range(flat.size):
+        v = flat[i]
+        if v < tiny:
+            continue
+        if not v < 65504.0:  # also NaN
+            rest[i] = True
+            continue
+        b = bits[i]
+        exp = ((b >> 23) & 0xFF) - 112  # float32 bias 127, float16 bias 15
+        mant = b & 0x7FFFFF
+        h = (exp << 10) | (mant >> 13)
+        low = mant & 0x1FFF
+        if low > 0x1000 or (low == 0x1000 and (h & 1)):
+            h += 1  # a carry out of the mantissa steps the exponent, as it should
+        out[i] = h
+    return out, rest
+
+
+@njit(cache=True, nogil=True)
+def _root(parent: NDArray[np.int64], a: int) -> int:
+    while parent[a] != a:
+        parent[a] = parent[parent[a]]
+        a = parent[a]
+    return a
+
+
+@njit(cache=True, nogil=True)
+def _join(parent: NDArray[np.int64], best: int, label: int) -> int:
+    """Union of the patch `best` (0: none yet) with the one holding `label`; the older root wins."""
+    a = _root(parent, label)
+    if best == 0 or a == best:
+        return a
+    lo, hi = min(a, best), max(a, best)
+    parent[hi] = lo
+    return lo
+
+
+@njit(cache=True, nogil=True)
+def label_cells(cells: NDArray[np.int64], h: int, w: int) -> tuple[NDArray[np.int32], int]:
+    """`scipy.ndimage.label` of the (K, H, W) mask whose set cells are `cells` (flat indices, ascending), with
+    8-connectivity inside each (H, W) plane and none across planes: each cell's label (the same as scipy's:
+    1.. in the raster order of each patch's first cell) and their number. Union-find over the set cells only,
+    with the labels of the row above and of this row kept (no array of the whole mask): a patch's root is its
+    oldest label, and roots are numbered in the order they were made."""
+    out = np.empty(cells.size, dtype=np.int32)
+    parent = np.empty(cells.size + 1, dtype=np.int64)
+    row_label = np.zeros((2, w), dtype=np.int32)
+    row_key = np.full((2, w), -1, dtype=np.int64)  # which row (plane * h + row) each entry is from
+    n = 0
+    for i in range(cells.size):
+        u = cells[i]
+        c = u % w
+        key = u // w
+        cur, above = key % 2, (key + 1) % 2
+        best = 0  # the neighbours already visited: left, and the three above (in the same plane)
+        if c > 0 and row_key[cur, c - 1] == key:
+            best = _join(parent, best, row_label[cur, c - 1])
+        if key % h > 0:
+            for j in range(max(c - 1, 0), min(c + 2, w)):
+                if row_key[above, j] == key - 1:
+                    best = _join(parent, best, row_label[above, j])
+        if best == 0:
+            n += 1
+            parent[n] = n
+            best = n
+        row_label[cur, c], row_key[cur, c] = best, key
+        out[i] = best
+    final = np.zeros(n + 1, dtype=np.int32)
+    count = 0
+    for a in range(1, n + 1):
+        if parent[a] == a:
+            count += 1
+            final[a] = count
+    for a in range(1, n + 1):
+        final[a] = final[_root(parent, a)]
+    for i in range(cells.size):
+        out[i] = final[out[i]]
+    return out, count
+
+
+@njit(cache=True, nogil=True)
+def diamond_max_cells(
+    a: NDArray[np.floating], pix: NDArray[np.int64], radius: int, below: float = np.inf
+) -> NDArray[np.floating]:
+    """`waypoints.diamond_max(a, radius)` of a (K, H, W) at the cells `pix` (flat (H, W) indices) where a is below
+    `below`, a itself at the others: (K, len(pix)) (a caller that reads it at a few cells, and only where
+    a < below, skips the rest): the maximum over the cells within `radius` 4-connected steps, inside the grid."""
+    k, h, w = a.shape
+    out = np.empty((k, pix.size), dtype=a.dtype)
+    for m in range(k):
+        for q in range(pix.size):
+            r, c = pix[q] // w, pix[q] % w
+            best = a[m, r, c]
+            if best < below:
+                for i in range(max(0, r - radius), min(h, r + radius + 1)):
+                    span = radius - abs(i - r)
+                    for j in range(max(0, c - span), min(w, c + span + 1)):
+                        if a[m, i, j] > best:
+                            best = a[m, i, j]
+            out[m, q] = best
     return out

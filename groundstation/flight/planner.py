@@ -135,7 +135,21 @@ FLOAT16_TINY = float(np.finfo(np.float16).tiny)
 
 def _to_float16(prob: NDArray[np.float32]) -> NDArray[np.float16]:
     """Probabilities as float16 with values below its smallest normal number as 0: numpy converts
-    subnormals ~20x slower (4 ms for k = 4 proposals), and a probability under 6e-5 is 0 to every reader."""
+    subnormals ~20x slower (4 ms for k = 4 proposals), and a probability under 6e-5 is 0 to every reader.
+    The cast itself is compiled (`kernels.half_bits`: numpy's rounding, bit for bit; numpy's own cast is a
+    scalar loop here, ~5 ns a value); values it does not take (not finite, beyond float16) go to numpy."""
+    from groundstation.flight import kernels
+
+    p = np.ascontiguousarray(prob, dtype=np.float32)
+    bits, rest = kernels.half_bits(p, FLOAT16_TINY)
+    out = bits.view(np.float16).reshape(p.shape)
+    if rest.any():
+        out.reshape(-1)[rest] = p.reshape(-1)[rest].astype(np.float16)
+    return out
+
+
+def _to_float16_reference(prob: NDArray[np.float32]) -> NDArray[np.float16]:
+    """`_to_float16` in numpy (the tests hold the kernel to it)."""
     return np.where(prob < FLOAT16_TINY, np.float32(0.0), prob).astype(np.float16)
 
 

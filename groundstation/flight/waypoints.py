@@ -119,25 +119,28 @@ def end_candidates(
     and each patch's end (`geodesic.way_end_index`'s rule) by per-patch reductions over all patches at once:
     the work per head is a few array operations, not a Python loop per patch."""
     k, h, w = rel.shape
-    usable = usable_cells(dist, exits, p)
+    usable = np.flatnonzero(usable_cells(dist, exits, p))  # only these cells are read, for every head
+    rel = np.ascontiguousarray(rel)
+    rel_u = rel.reshape(k, -1)[:, usable]
     # cells up to reach_cells beyond a head's confident ones count, with their confident neighbour's heat
     # (within reach_cells 4-connected steps: `diamond_max`, computed only where it is read: the usable cells
     # below the threshold)
-    rel = np.ascontiguousarray(rel)
-    grown = kernels.diamond_max_at(rel, usable, p.reach_cells, p.rel_threshold) if p.reach_cells else rel
-    confident = rel >= p.rel_threshold
+    grown = kernels.diamond_max_cells(rel, usable, p.reach_cells, p.rel_threshold) if p.reach_cells else rel_u
+    confident = rel_u >= p.rel_threshold
     near = (grown >= p.rel_threshold) & ~confident
-    heat = np.where(near, grown, rel)
-    labels, n = ndimage.label(usable[None] & (confident | near), structure=_PLANE_8)
+    heat = np.where(near, grown, rel_u)
+    head_of, at = np.nonzero(confident | near)  # head-major, raster order inside a head
+    # the patches: 8-connected within a head's map, never across heads (`kernels.label_cells`, scipy's labels)
+    labels, n = kernels.label_cells(head_of * (h * w) + usable[at], h, w)
     if n == 0:
         return []
-    flat = labels.reshape(-1)
-    cells = np.flatnonzero(flat)
-    cells = cells[np.argsort(flat[cells], kind="stable")]  # by patch, raster order inside each
-    patch = flat[cells] - 1
+    by_patch = np.argsort(labels, kind="stable")  # by patch, raster order inside each
+    head_of, at = head_of[by_patch], at[by_patch]
+    cells = head_of * (h * w) + usable[at]
+    patch = labels[by_patch] - 1
     starts = np.flatnonzero(np.r_[True, patch[1:] != patch[:-1]])
-    pix = cells % (h * w)
-    weights = heat.reshape(-1)[cells].astype(np.float64)
+    pix = usable[at]
+    weights = heat[head_of, at].astype(np.float64)
     bearings = _cell_bearings(h, w).reshape(-1)[pix]
     bearing_w = weights if end_prob is None else weights * (end_prob.reshape(-1)[cells] + 1e-12)
     clear = np.minimum(clearance.reshape(-1)[pix], p.clearance_cap_cells)
@@ -160,10 +163,6 @@ def end_candidates(
     ]
     out.sort(key=lambda c: -c[0])
     return out
-
-
-_PLANE_8 = np.zeros((3, 3, 3), bool)  # 8-connected inside one head's map (the middle plane), never across heads
-_PLANE_8[1] = True
 
 
 @functools.lru_cache(maxsize=8)

@@ -119,18 +119,66 @@ def test_capped_clearance_is_the_capped_distance_transform() -> None:
             assert np.array_equal(got[cells], want[cells]) and np.all(got[~cells] == cap), (trial, cap)
 
 
-def test_diamond_max_at_is_diamond_max_at_those_cells() -> None:
+def test_diamond_max_cells_is_diamond_max_at_those_cells() -> None:
     from groundstation.flight.waypoints import diamond_max
 
     rng = np.random.default_rng(7)
     for dtype in (np.float32, np.float64):
         a = rng.random((3, 31, 17)).astype(dtype)
-        cells = rng.random((31, 17)) > 0.6
+        pix = np.flatnonzero(rng.random((31, 17)) > 0.6)
         for radius in (1, 3):
-            got = kernels.diamond_max_at(a, cells, radius)
-            want = diamond_max(a, radius)
-            assert got.dtype == a.dtype
-            assert np.array_equal(got[:, cells], want[:, cells]) and np.array_equal(got[:, ~cells], a[:, ~cells])
-            part = kernels.diamond_max_at(a, cells, radius, 0.5)  # only where a < 0.5
-            low = (a < 0.5) & cells[None]
-            assert np.array_equal(part[low], want[low]) and np.array_equal(part[~low], a[~low])
+            got = kernels.diamond_max_cells(a, pix, radius)
+            want = diamond_max(a, radius).reshape(3, -1)[:, pix]
+            assert got.dtype == a.dtype and np.array_equal(got, want)
+            part = kernels.diamond_max_cells(a, pix, radius, 0.5)  # only where a < 0.5
+            low = a.reshape(3, -1)[:, pix] < 0.5
+            assert np.array_equal(part[low], want[low]) and np.array_equal(part[~low], a.reshape(3, -1)[:, pix][~low])
+
+
+PLANES_8 = np.zeros((3, 3, 3), bool)  # 8-connected inside each (H, W) plane, never across planes
+PLANES_8[1] = True
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_label_cells_gives_scipys_labels(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    for trial in range(400):
+        k, h, w = (int(v) for v in rng.integers(1, 30, 3))
+        mask = rng.random((k, h, w)) < rng.uniform(0.0, 1.0)
+        if trial % 3 == 0:  # blobs, snakes and rings: patches that merge late in the scan
+            mask = ndimage.binary_dilation(mask, iterations=1) & (rng.random((k, h, w)) < 0.8)
+        want, n = ndimage.label(mask, structure=PLANES_8)
+        got, m = kernels.label_cells(np.flatnonzero(mask).astype(np.int64), h, w)
+        assert m == n and np.array_equal(got, want.reshape(-1)[np.flatnonzero(mask)]), trial
+    u_shape = np.zeros((1, 5, 5), bool)  # two arms meet only at the bottom: one patch, numbered first
+    u_shape[0, :, 0] = u_shape[0, :, 4] = u_shape[0, 4, :] = True
+    got, m = kernels.label_cells(np.flatnonzero(u_shape).astype(np.int64), 5, 5)
+    assert m == 1 and set(got) == {1}
+
+
+def test_resample_polyline_is_the_reference() -> None:
+    rng = np.random.default_rng(3)
+    for trial in range(3000):
+        m = int(rng.integers(1, 30))
+        path = rng.normal(size=(m, 2)) * rng.uniform(0.01, 50.0)
+        if trial % 4 == 0:
+            path[int(rng.integers(0, m))] = path[0]  # repeated points: zero-length segments
+        if trial % 5 == 0:
+            path[:] = path[0]  # no length at all
+        n = int(rng.integers(1, 70))
+        assert np.array_equal(geo.resample_polyline(path, n), geo.resample_polyline_reference(path, n)), trial
+
+
+def test_half_bits_is_numpys_float16_cast() -> None:
+    from groundstation.flight.planner import _to_float16, _to_float16_reference
+
+    # every 7th float32 from 0 to 2 (all of float16's normal exponents below 2, ties among them), and the edges
+    x = np.arange(0, 0x40000000, 7, dtype=np.uint32).view(np.float32)
+    assert np.array_equal(_to_float16(x).view(np.uint16), _to_float16_reference(x).view(np.uint16))
+    edges = np.array(
+        [np.nan, np.inf, -np.inf, 65504, 65519, 65520, 1e9, -1.0, -0.0, 6.1035e-05, 6.1035156e-05], np.float32
+    )
+    with np.errstate(over="ignore"):
+        assert np.array_equal(_to_float16(edges).view(np.uint16), _to_float16_reference(edges).view(np.uint16))
+    p = np.random.default_rng(0).random((2, 4, 8, 8)).astype(np.float32)
+    assert _to_float16(p).shape == p.shape and _to_float16(p).dtype == np.float16
