@@ -29,7 +29,10 @@ ABLATION_FILES = (
     "runs/ablations/eval.json",
     "runs/eval/eval.json",
 )
-TARGETS = {"time_ratio": 0.1, "length_ratio": 1.01, "k_ratio": 1.25}
+# issue 22's goals: time for the trajectories <= 0.5 x BIT* in T-PL mode; path length within 1.01 x Informed-RRT*
+# with the largest PL budget over the goals forkpath reaches; t(k = max) / t(k = 1) <= 1.25
+TARGETS = {"time_ratio": 0.5, "length_ratio": 1.01, "k_ratio": 1.25}
+TIME_TARGET_METHOD = "bitstar"
 
 
 def _stats(values: Sequence[float]) -> dict[str, float]:
@@ -112,21 +115,21 @@ def summarise(result: dict[str, Any]) -> dict[str, Any]:
     ks = sorted(int(k) for k in result["scaling_s"]["forkpath"])
     scaling = {m: {k: float(np.median(result["scaling_s"][m][str(k)])) * 1e3 for k in ks} for m in TIME_METHODS}
     fastest = min(OMPL_METHODS, key=lambda m: times[m]["all"]["median_ms"])
-    time_ratio = times["forkpath"]["all"]["median_ms"] / times[fastest]["all"]["median_ms"]
+    time_ratio = times["forkpath"]["all"]["median_ms"] / times[TIME_TARGET_METHOD]["all"]["median_ms"]
     k_ratio = scaling["forkpath"][ks[-1]] / scaling["forkpath"][ks[0]]
     targets = {
         "time_ratio": {
             "value": time_ratio,
             "bound": TARGETS["time_ratio"],
             "met": bool(time_ratio <= TARGETS["time_ratio"]),
-            "what": f"forkpath / fastest OMPL planner in T-PL mode ({LABELS[fastest]}), median time for "
-            f"{n4} trajectories",
+            "what": f"forkpath / {LABELS[TIME_TARGET_METHOD]} in T-PL mode, median time for {n4} trajectories",
         },
         "length_ratio": {
-            "value": lengths["forkpath"]["ratio_to_reference"],
+            "value": lengths["forkpath"]["ratio_to_reference_reached"],
             "bound": TARGETS["length_ratio"],
-            "met": bool(lengths["forkpath"]["ratio_to_reference"] <= TARGETS["length_ratio"]),
-            "what": f"forkpath path length / {_method_label(ref)} (same goals)",
+            "met": bool(lengths["forkpath"]["ratio_to_reference_reached"] <= TARGETS["length_ratio"]),
+            "what": f"forkpath path length / {_method_label(ref)} over the goals forkpath reaches "
+            f"(within {COVERAGE_M:g} m)",
         },
         "k_ratio": {
             "value": k_ratio,
@@ -301,10 +304,11 @@ def target_lines(summary: dict[str, Any]) -> str:
             f"- {t['what']}: {_f(t['value'], 4)} (target <= {t['bound']:g}): {'met' if t['met'] else 'NOT met'}"
         )
     fork = summary["lengths"]["forkpath"]
+    fastest = summary["fastest_tpl"]
     lines.append(
         f"- for reference: forkpath's nearest trajectory ends within {COVERAGE_M:g} m of {_f(fork['reached'])} "
-        f"of the goals; over those goals its length is {_f(fork['ratio_to_reference_reached'], 4)} x "
-        f"{_method_label(summary['reference'])}"
+        f"of the goals; over all of them its length is {_f(fork['ratio_to_reference'], 4)} x "
+        f"{_method_label(summary['reference'])}; the fastest planner in T-PL mode was {LABELS[fastest]}"
     )
     return "\n".join(lines) + "\n"
 
