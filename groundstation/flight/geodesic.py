@@ -256,7 +256,14 @@ def path_valid(trav: BoolGrid, path: FloatArray, exact: bool = True) -> bool:
 
 def path_length(path: FloatArray) -> float:
     """Euclidean length of a polyline (N, 2), in cells."""
-    return float(np.sum(np.linalg.norm(np.diff(np.asarray(path), axis=0), axis=1)))
+    return float(np.sum(_segment_lengths(np.asarray(path))))
+
+
+def _segment_lengths(path: FloatArray) -> FloatArray:
+    """(N - 1,) lengths of a polyline's segments: np.linalg.norm(np.diff(path, axis=0), axis=1), the same
+    numbers (sqrt of dr * dr + dc * dc) without norm's overhead."""
+    d = path[1:] - path[:-1]
+    return np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])
 
 
 # --------------------------------------------------------------------------- geodesic
@@ -498,9 +505,7 @@ def smooth_waypoints(
     if length < 1e-6:
         return np.repeat(path[:1], n_waypoints, axis=0)
     dense = resample_polyline(path, max(8, int(math.ceil(length / 2.0)) + 1))
-    keep = np.concatenate(
-        [[True], np.linalg.norm(np.diff(dense, axis=0), axis=1) > 1e-9]
-    )  # splprep needs distinct points
+    keep = np.concatenate([[True], _segment_lengths(dense) > 1e-9])  # splprep needs distinct points
     dense = dense[keep]
     weights = np.ones(len(dense))
     weights[[0, -1]] = 100.0  # pin the endpoints

@@ -182,3 +182,11 @@ def test_half_bits_is_numpys_float16_cast() -> None:
         assert np.array_equal(_to_float16(edges).view(np.uint16), _to_float16_reference(edges).view(np.uint16))
     p = np.random.default_rng(0).random((2, 4, 8, 8)).astype(np.float32)
     assert _to_float16(p).shape == p.shape and _to_float16(p).dtype == np.float16
+
+
+def test_segment_lengths_are_norms_of_the_differences() -> None:
+    rng = np.random.default_rng(4)
+    for _ in range(500):
+        path = rng.normal(size=(int(rng.integers(2, 40)), 2)) * rng.uniform(0.001, 100.0)
+        want = np.linalg.norm(np.diff(path, axis=0), axis=1)
+        assert np.array_equal(geo._segment_lengths(path), want) and geo.path_length(path) == float(np.sum(want))
