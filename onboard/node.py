@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import sys
 import threading
 import time
 from collections import Counter, OrderedDict
@@ -38,9 +37,6 @@ from onboard.pose_sources import PoseSource
 log = logging.getLogger("forkpath.onboard")
 
 STATUS_PERIOD_S = 0.5
-# Python hands the GIL to a waiting thread only after this long (default 5 ms): the mapping thread's numpy work
-# would hold back the plan's arrival and the setpoint loop by up to that at each hand-over.
-GIL_SWITCH_INTERVAL_S = 0.001
 MAP_TIMINGS_KEPT = 256  # as many maps as the pilot keeps (onboard.pilot.PUBLISHED_MAPS_KEPT)
 
 
@@ -314,7 +310,6 @@ def run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     if cfg.map.publish_hz <= 0:
         raise UserError("map.publish_hz must be positive")
-    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     if args.vio != "none" and not args.fly:
         raise UserError("--vio forwards the VIO over the flight's MAVSDK link: it needs --fly")
     from common.transport import Transport

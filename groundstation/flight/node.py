@@ -60,9 +60,6 @@ if TYPE_CHECKING:
     from groundstation.flight.viewer import Viewer
 
 log = logging.getLogger("forkpath.groundstation")
-# Python hands the GIL to a waiting thread only after this long (default 5 ms): the planning thread's numpy work
-# would hold back a map's arrival (its decoding on the transport's thread) by up to that.
-GIL_SWITCH_INTERVAL_S = 0.001
 
 
 class ProposalModel(Protocol):
@@ -304,7 +301,6 @@ def _run(args: argparse.Namespace, cfg: Config, viewer: Viewer | None) -> int:
             return 1
         import torch
 
-        sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         torch.set_num_threads(max(1, cfg.planner.threads))
         try:
             model = Planner(
