@@ -50,7 +50,8 @@ POSE_RATE_HZ = 100.0
 # after the frame's stamp, the frame's integration, the map cut and published, the ground station apart from its
 # planner (the map's way there, its queue, the policy; stamped by the ground station's clock: one clock only where
 # both run on one machine, as in the demo), the planner (`Proposals.inference_ms`), the plan's way back, the pilot
-# (the plan judged, and held back while the vehicle brakes for a sharp turn), and the setpoint loop's tick.
+# (the plan judged, stitched and checked, and held back while the vehicle brakes for a sharp turn), and the
+# setpoint loop's wake-up to the setpoint that follows it.
 LATENCY_STAGES = (
     "camera",
     "pose_wait",
@@ -171,7 +172,7 @@ class Flight:
             if accepted and self.pilot is not None:
                 self._arrivals = {p.header.seq: now_ns}  # only the newest plan can still be followed later
                 if self.pilot.pending is None and self.pilot.trajectory_start_ns == now_ns:
-                    self._followed = (p, now_ns)
+                    self._followed = (p, time.time_ns())  # judged, stitched and checked: the pilot's work done
         if accepted and self._loop is not None and self._wake is not None:
             # stream the new plan's first setpoint now, not at the next 20 Hz tick (end-to-end latency)
             self._loop.call_soon_threadsafe(self._wake.set)
