@@ -20,22 +20,20 @@ import logging
 import threading
 import time
 from collections import deque
-from collections.abc import Mapping, Sequence
-from typing import TYPE_CHECKING, Any
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
 from common.config import Config
 from common.messages import COMMAND, HEARTBEAT_HZ, PROPOSALS, STATUS, Command, Header, LocalMap, Proposals, Status
 from common.transport import Transport
+from onboard.latency import MapTiming, latency_stages, stage_summary
 from onboard.mavsdk_link import MavsdkLink, MavsdkLinkError
 from onboard.pilot import Mode, Pilot, Sequences
 from onboard.pose_sources import PoseSink, PoseSource
 from onboard.preflight import Check, PreflightProbe
 from onboard.vio_bridge import VioBridge, forward_vio
-
-if TYPE_CHECKING:
-    from onboard.node import MapTiming
 
 log = logging.getLogger("forkpath.flight")
 
@@ -44,56 +42,6 @@ COMMAND_SENDERS = ("groundstation", "operator")  # the roles access control lets
 # once a pose newer than its stamp has come, so at PX4's onboard default (LOCAL_POSITION_NED at 30 Hz) a frame
 # could wait up to 33 ms for one, at 100 Hz at most 10 ms.
 POSE_RATE_HZ = 100.0
-
-# The end-to-end latency (depth frame stamp -> first setpoint following a plan made from it) in stages, each from
-# the previous one's end: the camera and the depth link (the frame read by the mapping loop), the wait for a pose
-# after the frame's stamp, the frame's integration, the map cut and published, the ground station apart from its
-# planner (the map's way there, its queue, the policy; stamped by the ground station's clock: one clock only where
-# both run on one machine, as in the demo), the planner (`Proposals.inference_ms`), the plan's way back, the pilot
-# (the plan judged, stitched and checked, and held back while the vehicle brakes for a sharp turn), and the
-# setpoint loop's wake-up to the setpoint that follows it.
-LATENCY_STAGES = (
-    "camera",
-    "pose_wait",
-    "integrate",
-    "publish",
-    "groundstation",
-    "planner",
-    "plan_link",
-    "pilot",
-    "tick",
-)
-
-
-def latency_stages(
-    timing: MapTiming, plan: Proposals, arrived_ns: int, followed_ns: int, setpoint_ns: int
-) -> dict[str, float]:
-    """One plan's latency split into LATENCY_STAGES (ms); they add up to setpoint - map stamp."""
-    ms = 1e-6
-    return {
-        "camera": (timing.read_ns - timing.stamp_ns) * ms,
-        "pose_wait": (timing.posed_ns - timing.read_ns) * ms,
-        "integrate": (timing.mapped_ns - timing.posed_ns) * ms,
-        "publish": (timing.published_ns - timing.mapped_ns) * ms,
-        "groundstation": (plan.header.stamp_ns - timing.published_ns) * ms - plan.inference_ms,
-        "planner": plan.inference_ms,
-        "plan_link": (arrived_ns - plan.header.stamp_ns) * ms,
-        "pilot": (followed_ns - arrived_ns) * ms,
-        "tick": (setpoint_ns - followed_ns) * ms,
-    }
-
-
-def stage_summary(rows: Sequence[Mapping[str, float]]) -> dict[str, dict[str, float]]:
-    """Median and p95 (ms) of each stage over the plans, for the flight report."""
-    if not rows:
-        return {}
-    return {
-        name: {
-            "median": round(float(np.median([r[name] for r in rows])), 1),
-            "p95": round(float(np.percentile([r[name] for r in rows], 95)), 1),
-        }
-        for name in LATENCY_STAGES
-    }
 
 
 class LinkPoseSource(PoseSource):
@@ -148,7 +96,7 @@ class Flight:
         self.map_timings: Mapping[int, MapTiming] = {}  # the onboard node's, for the latency stages
         self._arrivals: dict[int, int] = {}  # plan seq -> when it arrived, for the plans accepted and not yet followed
         self._followed: tuple[Proposals, int] | None = None  # the plan the pilot last started to follow, and when
-        self.latency_stages: list[dict[str, float]] = []  # one row per latency the pilot measured (LATENCY_STAGES)
+        self.stage_rows: list[dict[str, float]] = []  # one row per latency the pilot measured (onboard.latency)
         transport.subscribe(PROPOSALS, self._on_proposals)
         transport.subscribe_from(COMMAND, self._on_command)
         transport.subscribe(STATUS, self._on_ground_station, drone_id="groundstation")
@@ -278,8 +226,8 @@ class Flight:
         return {
             "counters": {**self.counters, **self.pilot.counters},
             "latencies_ms": list(self.pilot.latencies_ms),
-            "latency_stages_ms": stage_summary(self.latency_stages),
-            "latency_stage_rows_ms": [{k: round(v, 2) for k, v in row.items()} for row in self.latency_stages],
+            "latency_stages_ms": stage_summary(self.stage_rows),
+            "latency_stage_rows_ms": [{k: round(v, 2) for k, v in row.items()} for row in self.stage_rows],
         }
 
     async def _preflight_passed(self, link: MavsdkLink) -> bool:
@@ -332,7 +280,7 @@ class Flight:
         arrived_ns = self._arrivals.get(p.header.seq)
         if timing is None or arrived_ns is None:
             return
-        self.latency_stages.append(latency_stages(timing, p, arrived_ns, followed_ns, setpoint_ns))
+        self.stage_rows.append(latency_stages(timing, p, arrived_ns, followed_ns, setpoint_ns))
 
     async def _stream(self, link: MavsdkLink, stop: threading.Event) -> None:
         """Stream setpoints at setpoint_hz, and at once when a plan is accepted; the status goes out from its own

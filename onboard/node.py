@@ -19,7 +19,6 @@ import threading
 import time
 from collections import Counter, OrderedDict
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +29,7 @@ from common.config import Config
 from common.frames import PoseNED, body_from_camera
 from common.messages import MAP, POSE, SIM_STATE, STATUS, Header, LocalMap, Status
 from onboard.depth_sources import DepthSample, DepthSource, frame_fits
+from onboard.latency import MapTiming
 from onboard.mapper import Mapper, MapperError
 from onboard.pose_buffer import Lookup, PoseBuffer
 from onboard.pose_sources import PoseSource
@@ -38,19 +38,6 @@ log = logging.getLogger("forkpath.onboard")
 
 STATUS_PERIOD_S = 0.5
 MAP_TIMINGS_KEPT = 256  # as many maps as the pilot keeps (onboard.pilot.PUBLISHED_MAPS_KEPT)
-
-
-@dataclass(frozen=True)
-class MapTiming:
-    """When the onboard node handled the depth frame behind one published map (time.time_ns), for the flight's
-    latency breakdown (onboard.flight.latency_stages): the map's stamp, the frame read from the depth source,
-    its pose found, the frame integrated, the map cut and published."""
-
-    stamp_ns: int
-    read_ns: int
-    posed_ns: int
-    mapped_ns: int
-    published_ns: int
 
 
 PUBLISH_SLACK = 0.25  # a frame this share of a period early is published on time (frames jitter)
