@@ -133,6 +133,9 @@ class TestQuickRun:
         data = json.loads((quick_run[1] / "bench.json").read_text())
         targets = data["summary"]["targets"]
         assert set(targets) == {"time_ratio", "length_ratio", "k_ratio"}
+        # issue 22's goals: <= 0.5 x BIT* T-PL, within 1.01 x Informed-RRT* over the goals reached, t(8)/t(1) <= 1.25
+        assert {k: t["bound"] for k, t in targets.items()} == {"time_ratio": 0.5, "length_ratio": 1.01, "k_ratio": 1.25}
+        assert "BIT*" in targets["time_ratio"]["what"] and "reaches" in targets["length_ratio"]["what"]
         for t in targets.values():
             assert isinstance(t["met"], bool) and t["value"] is not None and t["value"] > 0
 

@@ -133,6 +133,8 @@ def test_short_flight_completes_without_collision_under_attack(tmp_path):
     assert [j["taken"] for j in report["junctions"]] == ["left"]
     assert report["distance_m"] > 4.0
     assert report["latency_ms"]["n"] > 0
+    stages = report["latency_stages_ms"]  # where the latency goes: every stage, medians no larger than p95s
+    assert len(stages) == 9 and all(0 <= s["median"] <= s["p95"] for k, s in stages.items() if k != "groundstation")
     assert (out / "report.png").stat().st_size > 10_000
     assert report["link"] == "mtls"
     assert report["pilot_counters"].get("command_land", 0) == 1  # the operator's own, at the end of the route
