@@ -3,8 +3,13 @@
 # (backend.tpnet_ends) and the grid work (waypoints.geodesic_waypoints). Median ms over scenes x 5 repeats. Run it
 # from a tree's root with PYTHONPATH at that tree, trees alternating (docs/experiments/plan-speed.md):
 #   PYTHONPATH=$PWD python docs/experiments/scripts/k_scaling.py [SCENES.pkl]
-import os, pickle, sys, time
+import os
+import pickle
+import sys
+import time
+
 import numpy as np
+
 from groundstation.evaluation.bench_planners import BenchOptions, load_scenes, planner_with_k
 from groundstation.flight import waypoints as wp
 from groundstation.flight.planner import Planner
@@ -26,10 +31,14 @@ for _ in range(5):
         g = s.grid
         for k in ks:
             m = models[k]
-            t0 = time.process_time(); m.propose(g[None]); t1 = time.process_time()
-            out = m.backend.tpnet_ends(g[None].astype(np.float32)); t2 = time.process_time()
+            t0 = time.process_time()
+            m.propose(g[None])
+            t1 = time.process_time()
+            out = m.backend.tpnet_ends(g[None].astype(np.float32))
+            t2 = time.process_time()
             fallback = np.full((m.k, m.n_waypoints, 2), np.nan, np.float32)
-            wp.geodesic_waypoints(g, out["prob"][0], fallback, end_prob=out["end_prob"][0]); t3 = time.process_time()
+            wp.geodesic_waypoints(g, out["prob"][0], fallback, end_prob=out["end_prob"][0])
+            t3 = time.process_time()
             for name, t in (("propose", t1 - t0), ("net", t2 - t1), ("grid", t3 - t2)):
                 times[k][name].append(t * 1e3)
 for k in ks:

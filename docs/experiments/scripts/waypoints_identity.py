@@ -4,8 +4,11 @@
 # taken ends) and repair_colliding; `check` (in the tree under test) recomputes them and counts differences:
 #   PYTHONPATH=$PWD python docs/experiments/scripts/waypoints_identity.py make DIR [MAPS.pkl]
 #   PYTHONPATH=$PWD python docs/experiments/scripts/waypoints_identity.py check DIR
-import pickle, sys
+import pickle
+import sys
+
 import numpy as np
+
 from groundstation.flight import waypoints as wp
 
 verb, folder = sys.argv[1], sys.argv[2]
