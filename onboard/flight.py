@@ -29,7 +29,7 @@ from common.config import Config
 from common.messages import COMMAND, HEARTBEAT_HZ, PROPOSALS, STATUS, Command, Header, LocalMap, Proposals, Status
 from common.transport import Transport
 from onboard.latency import MapTiming, latency_stages, stage_summary
-from onboard.mavsdk_link import MavsdkLink, MavsdkLinkError
+from onboard.mavsdk_link import MavsdkLink
 from onboard.pilot import Mode, Pilot, Sequences
 from onboard.pose_sources import PoseSink, PoseSource
 from onboard.preflight import Check, PreflightProbe
@@ -38,10 +38,6 @@ from onboard.vio_bridge import VioBridge, forward_vio
 log = logging.getLogger("forkpath.flight")
 
 COMMAND_SENDERS = ("groundstation", "operator")  # the roles access control lets publish commands
-# Poses from the flight controller (map.pose source mavsdk) are asked for at this rate: a depth frame is mapped only
-# once a pose newer than its stamp has come, so at PX4's onboard default (LOCAL_POSITION_NED at 30 Hz) a frame
-# could wait up to 33 ms for one, at 100 Hz at most 10 ms.
-POSE_RATE_HZ = 100.0
 
 
 class LinkPoseSource(PoseSource):
@@ -185,11 +181,6 @@ class Flight:
         """The whole flight; returns a summary (counters, latencies)."""
         link = MavsdkLink(self.cfg.pilot.mavsdk_url)
         await link.connect(timeout_s=30.0)
-        if self.poses is not None:
-            try:
-                await link.set_pose_rate_hz(POSE_RATE_HZ)
-            except MavsdkLinkError as exc:  # the autopilot's default rate still works, only a frame waits longer
-                log.warning("poses stay at the autopilot's rate: %s", exc)
         pose_task = asyncio.create_task(self._follow_poses(link)) if self.poses is not None else None
         vio_task = asyncio.create_task(forward_vio(link, self.vio)) if self.vio is not None else None
         try:

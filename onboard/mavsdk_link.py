@@ -114,11 +114,6 @@ class MavsdkLink:
         finally:
             attitude_task.cancel()
 
-    async def set_pose_rate_hz(self, rate_hz: float) -> None:
-        """Ask the autopilot for LOCAL_POSITION_NED and ATTITUDE_QUATERNION at `rate_hz` (SET_MESSAGE_INTERVAL)."""
-        await self._call("position rate", self.telemetry.set_rate_position_velocity_ned(rate_hz))
-        await self._call("attitude rate", self.telemetry.set_rate_attitude_quaternion(rate_hz))
-
     # ------------------------------------------------------------------ flight (the pilot's side)
 
     async def _call(self, what: str, coro: Any) -> Any:
