@@ -40,22 +40,6 @@ STATUS_PERIOD_S = 0.5
 MAP_TIMINGS_KEPT = 256  # as many maps as the pilot keeps (onboard.pilot.PUBLISHED_MAPS_KEPT)
 
 
-PUBLISH_SLACK = 0.25  # a frame this share of a period early is published on time (frames jitter)
-
-
-def publish_due(due: float, now: float, period_s: float) -> bool:
-    """Is a frame mapped at `now` published, the next map being due at `due`?"""
-    return now >= due - PUBLISH_SLACK * period_s
-
-
-def next_publish(due: float, now: float, period_s: float) -> float:
-    """When the map after one published at `now` (due at `due`) is due: a period after the one before, so that
-    frames faster than publish_hz give maps at publish_hz on average (a period after *now* published every second
-    frame of a 15 Hz camera, 7.5 Hz for 10, and left half the frames' news a frame longer on board); after a stall
-    of more than a period the schedule starts again from `now` (never a burst)."""
-    return (now if now - due > period_s else due) + period_s
-
-
 class OnboardNode:
     """Depth + pose -> map over Zenoh. `start()` runs the loops in threads, `stop()` ends them."""
 
@@ -109,7 +93,7 @@ class OnboardNode:
     def mapping_loop(self) -> None:
         """Integrate every frame with a pose; publish the map at publish_hz. Returns when stopped."""
         period_s = 1.0 / self.cfg.map.publish_hz if self.cfg.map.publish_hz > 0 else 0.0
-        due = 0.0
+        last_publish = 0.0
         last_stamp_ns = -1
         while not self._stop.is_set():
             sample = self.depth.read(0.2)
@@ -149,8 +133,8 @@ class OnboardNode:
             self.counters["frames_mapped"] += 1
             self.state = "mapping"
             now = time.monotonic()
-            if publish_due(due, now, period_s):
-                due = next_publish(due, now, period_s)
+            if now - last_publish >= period_s:
+                last_publish = now
                 self.publish_map(sample.stamp_ns + self.buffer.offset_ns, pose, (read_ns, posed_ns, time.time_ns()))
 
     def publish_map(self, stamp_ns: int, pose: PoseNED, handled_ns: tuple[int, int, int] | None = None) -> LocalMap:

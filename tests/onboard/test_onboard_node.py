@@ -30,7 +30,7 @@ from common.messages import (
 from common.net import wait_until
 from common.transport import Transport
 from onboard.depth_sources import PlaybackDepthSource, ZenohDepthSource
-from onboard.node import OnboardNode, next_publish, publish_due
+from onboard.node import OnboardNode
 from onboard.pose_sources import TumPoseSource, ZenohPoseSource
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # sibling helper module, by path
@@ -205,28 +205,3 @@ def test_a_flight_that_cannot_be_flown_exits_1_with_its_reason_in_the_summary(
     argv += ["--tum", str(log_dir / "vio.tum"), "--fly", "--duration-s", "60", "--summary", str(summary)]
     assert main(argv) == 1
     assert "not ready" in json.loads(summary.read_text())["error"]
-
-
-def published_at(frame_hz: float, publish_hz: float, seconds: float, jitter_s: float = 0.0) -> list[float]:
-    rng = np.random.default_rng(0)
-    period, due, out = 1.0 / publish_hz, 0.0, []
-    for t in np.arange(0.0, seconds, 1.0 / frame_hz) + rng.uniform(0.0, jitter_s, int(np.ceil(seconds * frame_hz))):
-        if publish_due(due, float(t), period):
-            due = next_publish(due, float(t), period)
-            out.append(float(t))
-    return out
-
-
-@pytest.mark.parametrize("frame_hz", [15.0, 30.0, 12.0])
-def test_maps_come_at_publish_hz_from_a_faster_camera(frame_hz: float) -> None:
-    maps = published_at(frame_hz, 10.0, 20.0, jitter_s=0.01)
-    assert 198 <= len(maps) <= 201  # 10 Hz on average, not every second frame (7.5 Hz at 15)
-    assert min(np.diff(maps)) >= 1.0 / frame_hz - 0.011  # one map per frame at most, never a burst
-
-
-def test_a_slower_camera_publishes_every_frame_and_a_stall_starts_the_schedule_afresh() -> None:
-    assert len(published_at(5.0, 10.0, 10.0, jitter_s=0.02)) == 50
-    due = next_publish(1.0, 1.05, 0.1)  # on time: a period after the last due time
-    assert due == pytest.approx(1.1)
-    due = next_publish(due, 3.0, 0.1)  # after a 2 s stall: from now
-    assert due == pytest.approx(3.1) and not publish_due(due, 3.02, 0.1) and publish_due(due, 3.08, 0.1)
