@@ -38,6 +38,7 @@ from onboard.vio_bridge import VioBridge, forward_vio
 log = logging.getLogger("forkpath.flight")
 
 COMMAND_SENDERS = ("groundstation", "operator")  # the roles access control lets publish commands
+EARLY_MAPS_KEPT = 32  # 3 s of maps at 10 Hz: more than any plan takes to come back
 
 
 class LinkPoseSource(PoseSource):
@@ -81,8 +82,9 @@ class Flight:
         if auto_takeoff:
             self.takeoff_requested.set()
         self.land_requested = threading.Event()
-        self._early: LocalMap | None = None
-        self._early_ns = 0
+        # the maps published before the pilot exists (the takeoff): all of them, or the first plans after it answer
+        # maps the pilot never heard of and are refused as forgeries (`unknown_map`, logged as a warning)
+        self._early: deque[tuple[LocalMap, int]] = deque(maxlen=EARLY_MAPS_KEPT)
         self.state = "connecting"
         self.seq = 0
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -107,7 +109,16 @@ class Flight:
             if self.pilot is not None:
                 self.pilot.on_map(m, time.time_ns())
             else:
-                self._early, self._early_ns = m, time.time_ns()
+                self._early.append((m, time.time_ns()))
+
+    def start_pilot(self, north_m: float, east_m: float, yaw_rad: float) -> Pilot:
+        """The pilot, from where the vehicle is after the takeoff, told of every map published before it existed."""
+        with self.lock:
+            self.pilot = Pilot(self.cfg.pilot, self.flight_down_m, np.array([north_m, east_m]), yaw_rad, time.time_ns())
+            for m, published_ns in self._early:
+                self.pilot.on_map(m, published_ns)
+            self._early.clear()
+            return self.pilot
 
     def _on_proposals(self, p: Proposals) -> None:
         with self.lock:
@@ -195,10 +206,7 @@ class Flight:
             await link.arm_and_takeoff(self.cfg.map.flight_height_m)
             n, e, _, _, _ = await link.position_ned()
             yaw = await link.yaw_rad()
-            with self.lock:
-                self.pilot = Pilot(self.cfg.pilot, self.flight_down_m, np.array([n, e]), yaw, time.time_ns())
-                if self._early is not None:
-                    self.pilot.on_map(self._early, self._early_ns)
+            self.start_pilot(n, e, yaw)
             await self._send(link)
             await link.start_offboard()
             self.state = "flying"
