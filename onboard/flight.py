@@ -85,6 +85,7 @@ class Flight:
         # the maps published before the pilot exists (the takeoff): all of them, or the first plans after it answer
         # maps the pilot never heard of and are refused as forgeries (`unknown_map`, logged as a warning)
         self._early: deque[tuple[LocalMap, int]] = deque(maxlen=EARLY_MAPS_KEPT)
+        self._new_maps: deque[tuple[LocalMap, int]] = deque()  # appended by the mapping thread, taken under the lock
         self.state = "connecting"
         self.seq = 0
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -104,16 +105,24 @@ class Flight:
         self.counters[name] = self.counters.get(name, 0) + 1
 
     def on_map(self, m: LocalMap) -> None:
-        """A map this drone has just published (the onboard node calls it; never a map from the link)."""
-        with self.lock:
+        """A map this drone is publishing (the onboard node calls it before it sends the map; never a map from the
+        link). Queued without the lock, so the mapping thread never waits for the pilot; the pilot takes the queue
+        before it judges any plan (`_take_maps`), so a plan can never answer a map it has not heard of."""
+        self._new_maps.append((m, time.time_ns()))
+
+    def _take_maps(self) -> None:
+        """The maps published since the last call, to the pilot (or kept for it until it exists). Under the lock."""
+        while self._new_maps:
+            m, published_ns = self._new_maps.popleft()
             if self.pilot is not None:
-                self.pilot.on_map(m, time.time_ns())
+                self.pilot.on_map(m, published_ns)
             else:
-                self._early.append((m, time.time_ns()))
+                self._early.append((m, published_ns))
 
     def start_pilot(self, north_m: float, east_m: float, yaw_rad: float) -> Pilot:
         """The pilot, from where the vehicle is after the takeoff, told of every map published before it existed."""
         with self.lock:
+            self._take_maps()
             self.pilot = Pilot(self.cfg.pilot, self.flight_down_m, np.array([north_m, east_m]), yaw_rad, time.time_ns())
             for m, published_ns in self._early:
                 self.pilot.on_map(m, published_ns)
@@ -122,6 +131,7 @@ class Flight:
 
     def _on_proposals(self, p: Proposals) -> None:
         with self.lock:
+            self._take_maps()
             now_ns = time.time_ns()
             accepted = self.pilot is not None and self.pilot.on_proposals(p, now_ns).ok
             if accepted and self.pilot is not None:
@@ -260,6 +270,7 @@ class Flight:
     async def _send(self, link: MavsdkLink) -> None:
         with self.lock:
             assert self.pilot is not None
+            self._take_maps()  # a plan held back for a sharp turn is checked again on the newest map
             pending, measured = self.pilot.pending, len(self.pilot.latencies_ms)
             now_ns = time.time_ns()
             sp = self.pilot.setpoint(now_ns)
