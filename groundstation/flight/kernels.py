@@ -339,3 +339,23 @@ def diamond_max_cells(
                             best = a[m, i, j]
             out[m, q] = best
     return out
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) every kernel for the argument types the planner passes, now: compiled
+    on first use instead, a fresh install's first plans in flight waited seconds for it (the drone hovered 8-20 s
+    after its takeoff in the demo), the first plan to reach a way out of the map the longest."""
+    trav = np.ones((4, 4), dtype=np.bool_)
+    pts = np.array([[0.5, 0.5], [2.5, 2.5], [3.5, 0.5]])
+    segments_valid(trav, pts[:2], pts[1:])
+    path_valid(trav, pts)
+    shortcut(trav, pts)
+    grid_graph(trav)
+    capped_clearance(trav, trav, 2.0)
+    cell_path(np.array([-9999, 0, 1, 2], dtype=np.int32), 3, 4)
+    resample_polyline(pts, 5)
+    label_cells(np.array([0, 1, 5], dtype=np.int64), 4, 4)
+    heat = np.ones((2, 4, 4), dtype=np.float32)
+    diamond_max_cells(heat, np.array([0, 5], dtype=np.int64), 1, 0.6)
+    diamond_max_cells(heat.astype(np.float64), np.array([0, 5], dtype=np.int64), 1, 0.6)
+    half_bits(heat[None], 6.1e-5)  # the planner's (N, k, H, W) proposals

@@ -223,6 +223,9 @@ class Planner:
         self.k = int(tp_ckpt["model_config"]["k"])
         self.n_waypoints = int(ts_ckpt["model_config"]["n_waypoints"])
         self.backend = self._make_backend()
+        from groundstation.flight import kernels
+
+        kernels.warm_up()  # compiled now, not in the middle of a flight's first plans
 
     def _make_backend(self) -> runtime.Backend:
         if self.backend_name == "torch":

@@ -190,3 +190,24 @@ def test_segment_lengths_are_norms_of_the_differences() -> None:
         path = rng.normal(size=(int(rng.integers(2, 40)), 2)) * rng.uniform(0.001, 100.0)
         want = np.linalg.norm(np.diff(path, axis=0), axis=1)
         assert np.array_equal(geo._segment_lengths(path), want) and geo.path_length(path) == float(np.sum(want))
+
+
+def test_warm_up_compiles_what_the_planner_calls() -> None:
+    """After `warm_up` the geodesic waypoints and the float16 cast compile nothing more (a flight's first plans
+    used to wait for it)."""
+    from groundstation.flight import waypoints as wp
+    from groundstation.flight.planner import _to_float16
+
+    kernels.warm_up()
+    called = ("segments_valid", "path_valid", "shortcut", "grid_graph", "capped_clearance", "cell_path")
+    called += ("resample_polyline", "label_cells", "diamond_max_cells", "half_bits")  # what the planner calls
+    dispatchers = {n: getattr(kernels, n) for n in called}
+    compiled = {n: len(f.signatures) for n, f in dispatchers.items()}
+    assert all(compiled.values()), compiled
+    grid = np.load("groundstation/examples/x_junction.npz")["grids"][0]
+    free = (grid[1] > 0).astype(np.float32)
+    prob = np.stack([free * 0.9, free * np.linspace(0.2, 1.0, free.shape[1], dtype=np.float32)[None]])
+    out = wp.geodesic_waypoints(grid, prob, np.full((2, 16, 2), np.nan, np.float32), end_prob=prob / prob.sum())
+    assert np.isfinite(out).all()  # ends found, paths smoothed: every kernel ran
+    _to_float16(prob[None])
+    assert {n: len(f.signatures) for n, f in dispatchers.items()} == compiled
