@@ -38,7 +38,6 @@ from onboard.vio_bridge import VioBridge, forward_vio
 log = logging.getLogger("forkpath.flight")
 
 COMMAND_SENDERS = ("groundstation", "operator")  # the roles access control lets publish commands
-EARLY_MAPS_KEPT = 32  # 3 s of maps at 10 Hz: more than any plan takes to come back
 
 
 class LinkPoseSource(PoseSource):
@@ -82,10 +81,8 @@ class Flight:
         if auto_takeoff:
             self.takeoff_requested.set()
         self.land_requested = threading.Event()
-        # the maps published before the pilot exists (the takeoff): all of them, or the first plans after it answer
-        # maps the pilot never heard of and are refused as forgeries (`unknown_map`, logged as a warning)
-        self._early: deque[tuple[LocalMap, int]] = deque(maxlen=EARLY_MAPS_KEPT)
-        self._new_maps: deque[tuple[LocalMap, int]] = deque()  # appended by the mapping thread, taken under the lock
+        self._early: LocalMap | None = None
+        self._early_ns = 0
         self.state = "connecting"
         self.seq = 0
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -105,33 +102,15 @@ class Flight:
         self.counters[name] = self.counters.get(name, 0) + 1
 
     def on_map(self, m: LocalMap) -> None:
-        """A map this drone is publishing (the onboard node calls it before it sends the map; never a map from the
-        link). Queued without the lock, so the mapping thread never waits for the pilot; the pilot takes the queue
-        before it judges any plan (`_take_maps`), so a plan can never answer a map it has not heard of."""
-        self._new_maps.append((m, time.time_ns()))
-
-    def _take_maps(self) -> None:
-        """The maps published since the last call, to the pilot (or kept for it until it exists). Under the lock."""
-        while self._new_maps:
-            m, published_ns = self._new_maps.popleft()
-            if self.pilot is not None:
-                self.pilot.on_map(m, published_ns)
-            else:
-                self._early.append((m, published_ns))
-
-    def start_pilot(self, north_m: float, east_m: float, yaw_rad: float) -> Pilot:
-        """The pilot, from where the vehicle is after the takeoff, told of every map published before it existed."""
+        """A map this drone has just published (the onboard node calls it; never a map from the link)."""
         with self.lock:
-            self._take_maps()
-            self.pilot = Pilot(self.cfg.pilot, self.flight_down_m, np.array([north_m, east_m]), yaw_rad, time.time_ns())
-            for m, published_ns in self._early:
-                self.pilot.on_map(m, published_ns)
-            self._early.clear()
-            return self.pilot
+            if self.pilot is not None:
+                self.pilot.on_map(m, time.time_ns())
+            else:
+                self._early, self._early_ns = m, time.time_ns()
 
     def _on_proposals(self, p: Proposals) -> None:
         with self.lock:
-            self._take_maps()
             now_ns = time.time_ns()
             accepted = self.pilot is not None and self.pilot.on_proposals(p, now_ns).ok
             if accepted and self.pilot is not None:
@@ -216,7 +195,10 @@ class Flight:
             await link.arm_and_takeoff(self.cfg.map.flight_height_m)
             n, e, _, _, _ = await link.position_ned()
             yaw = await link.yaw_rad()
-            self.start_pilot(n, e, yaw)
+            with self.lock:
+                self.pilot = Pilot(self.cfg.pilot, self.flight_down_m, np.array([n, e]), yaw, time.time_ns())
+                if self._early is not None:
+                    self.pilot.on_map(self._early, self._early_ns)
             await self._send(link)
             await link.start_offboard()
             self.state = "flying"
@@ -270,7 +252,6 @@ class Flight:
     async def _send(self, link: MavsdkLink) -> None:
         with self.lock:
             assert self.pilot is not None
-            self._take_maps()  # a plan held back for a sharp turn is checked again on the newest map
             pending, measured = self.pilot.pending, len(self.pilot.latencies_ms)
             now_ns = time.time_ns()
             sp = self.pilot.setpoint(now_ns)
@@ -293,31 +274,21 @@ class Flight:
         self.stage_rows.append(latency_stages(timing, p, arrived_ns, followed_ns, setpoint_ns))
 
     async def _stream(self, link: MavsdkLink, stop: threading.Event) -> None:
-        """Stream setpoints at setpoint_hz, and at once when a plan is accepted; the status goes out from its own
-        task, so its telemetry round trips never hold back a setpoint."""
         period_s = 1.0 / self.cfg.pilot.setpoint_hz
+        next_status = 0.0
         next_tick = time.monotonic() + period_s
         self._loop, self._wake = asyncio.get_running_loop(), asyncio.Event()
-        status_task = asyncio.create_task(self._status_loop(link))
-        try:
-            while not stop.is_set() and not self.land_requested.is_set():
-                if status_task.done():
-                    status_task.result()  # the link failed under the status: raise it here, as the setpoint would
-                await self._send(link)
-                if self.pilot is not None and self.pilot.mode == Mode.LAND:
-                    break
-                try:  # sleep until the next tick, or until a new plan is accepted (then the tick stays)
-                    await asyncio.wait_for(self._wake.wait(), max(0.0, next_tick - time.monotonic()))
-                except TimeoutError:
-                    next_tick = max(next_tick + period_s, time.monotonic())
-                self._wake.clear()
-        finally:
-            status_task.cancel()
-
-    async def _status_loop(self, link: MavsdkLink) -> None:
-        """The pilot's status at 10 Hz while it streams (the operator sees a hold within 0.1 s)."""
-        while True:
-            pos = await link.position_ned()
-            mode = await link.flight_mode()
-            self.transport.publish(STATUS, self._status(pos, self.pilot.yaw_rad if self.pilot else 0.0, mode))
-            await asyncio.sleep(0.1)
+        while not stop.is_set() and not self.land_requested.is_set():
+            await self._send(link)
+            if self.pilot is not None and self.pilot.mode == Mode.LAND:
+                break
+            if time.monotonic() >= next_status:
+                pos = await link.position_ned()
+                mode = await link.flight_mode()
+                self.transport.publish(STATUS, self._status(pos, self.pilot.yaw_rad if self.pilot else 0.0, mode))
+                next_status = time.monotonic() + 0.1  # 10 Hz: the operator sees a hold within 0.1 s
+            try:  # sleep until the next tick, or until a new plan is accepted (then the tick stays)
+                await asyncio.wait_for(self._wake.wait(), max(0.0, next_tick - time.monotonic()))
+            except TimeoutError:
+                next_tick = max(next_tick + period_s, time.monotonic())
+            self._wake.clear()

@@ -138,19 +138,18 @@ class OnboardNode:
                 self.publish_map(sample.stamp_ns + self.buffer.offset_ns, pose, (read_ns, posed_ns, time.time_ns()))
 
     def publish_map(self, stamp_ns: int, pose: PoseNED, handled_ns: tuple[int, int, int] | None = None) -> LocalMap:
-        """Cut the map at `pose`, hand it to the listeners (the flight), publish it; `handled_ns` (read, posed,
-        mapped) times its frame (MapTiming)."""
+        """Cut and publish the map at `pose`; `handled_ns` (read, posed, mapped) times its frame (MapTiming)."""
         self._map_seq += 1
         m = self.mapper.local_map(pose, Header(self.cfg.transport.drone_id, self._map_seq, max(stamp_ns, 0)))
-        self.latest_map = m
-        for listener in self.map_listeners:  # first: the pilot must know the map before an answer to it can come
-            listener(m)
         self.transport.publish(MAP, m)
         self.counters["maps_published"] += 1
+        self.latest_map = m
         if handled_ns is not None:
             self.map_timings[self._map_seq] = MapTiming(m.header.stamp_ns, *handled_ns, time.time_ns())
             while len(self.map_timings) > MAP_TIMINGS_KEPT:
                 self.map_timings.popitem(last=False)
+        for listener in self.map_listeners:
+            listener(m)
         return m
 
     def status(self) -> Status:

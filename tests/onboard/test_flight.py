@@ -136,23 +136,3 @@ def test_send_reports_delivery_only_when_the_pilot_acknowledges(link):
         assert flight.takeoff_requested.is_set()
     finally:
         stop.set()
-
-
-def test_plans_for_maps_of_the_takeoff_and_for_the_newest_map_are_not_refused_as_forgeries(link):
-    flight, _, _ = link
-    grid = np.zeros((4, 128, 128), np.uint8)
-    grid[1] = 1
-    for seq in (1, 2, 3):  # published while the vehicle takes off, before the pilot exists
-        flight.on_map(LocalMap(Header("drone1", seq, time.time_ns()), grid, 0.05, 0.0, 0.0, 0.0, -1.0))
-    pilot = flight.start_pilot(0.0, 0.0, 0.0)
-    assert list(pilot.published) == [1, 2, 3]
-    wp = np.stack([np.linspace([0.0, 0.0], [1.5, 0.0], 8)]).astype(np.float32)
-    plan = Proposals(Header("drone1", 5, time.time_ns()), 1, wp, wp, np.ones(1, np.float32), 0, 1.0, -1.0, 0)
-    assert pilot.on_proposals(plan, time.time_ns()).ok  # it answers the first of them: accepted
-    # a map is handed over before it is sent; a plan answering it, judged before the pilot took the map in (the
-    # mapping thread never waits for the pilot's lock), still finds it
-    flight.on_map(LocalMap(Header("drone1", 4, time.time_ns()), grid, 0.05, 0.0, 0.0, 0.0, -1.0))
-    answer = Proposals(Header("drone1", 6, time.time_ns()), 4, wp, wp, np.ones(1, np.float32), 0, 1.0, -1.0, 0)
-    flight._on_proposals(answer)
-    assert list(pilot.published) == [1, 2, 3, 4] and not flight._early
-    assert pilot.counters["plans_accepted"] == 2 and pilot.counters.get("refused_unknown_map", 0) == 0
