@@ -20,6 +20,7 @@ import logging
 import threading
 import time
 from collections import deque
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -27,6 +28,7 @@ import numpy as np
 from common.config import Config
 from common.messages import COMMAND, HEARTBEAT_HZ, PROPOSALS, STATUS, Command, Header, LocalMap, Proposals, Status
 from common.transport import Transport
+from onboard.latency import MapTiming, latency_stages, stage_summary
 from onboard.mavsdk_link import MavsdkLink
 from onboard.pilot import Mode, Pilot, Sequences
 from onboard.pose_sources import PoseSink, PoseSource
@@ -87,6 +89,10 @@ class Flight:
         self._wake: asyncio.Event | None = None
         self.sequences = Sequences()  # commands per sender, and the heartbeat
         self.counters: dict[str, int] = {}
+        self.map_timings: Mapping[int, MapTiming] = {}  # the onboard node's, for the latency stages
+        self._arrivals: dict[int, int] = {}  # plan seq -> when it arrived, for the plans accepted and not yet followed
+        self._followed: tuple[Proposals, int] | None = None  # the plan the pilot last started to follow, and when
+        self.stage_rows: list[dict[str, float]] = []  # one row per latency the pilot measured (onboard.latency)
         transport.subscribe(PROPOSALS, self._on_proposals)
         transport.subscribe_from(COMMAND, self._on_command)
         transport.subscribe(STATUS, self._on_ground_station, drone_id="groundstation")
@@ -105,7 +111,12 @@ class Flight:
 
     def _on_proposals(self, p: Proposals) -> None:
         with self.lock:
-            accepted = self.pilot is not None and self.pilot.on_proposals(p, time.time_ns()).ok
+            now_ns = time.time_ns()
+            accepted = self.pilot is not None and self.pilot.on_proposals(p, now_ns).ok
+            if accepted and self.pilot is not None:
+                self._arrivals = {p.header.seq: now_ns}  # only the newest plan can still be followed later
+                if self.pilot.pending is None and self.pilot.trajectory_start_ns == now_ns:
+                    self._followed = (p, time.time_ns())  # judged, stitched and checked: the pilot's work done
         if accepted and self._loop is not None and self._wake is not None:
             # stream the new plan's first setpoint now, not at the next 20 Hz tick (end-to-end latency)
             self._loop.call_soon_threadsafe(self._wake.set)
@@ -207,6 +218,8 @@ class Flight:
             "counters": {**self.counters, **self.pilot.counters},
             "latencies_ms": list(self.pilot.latencies_ms),
             "max_tracking_m": round(self.pilot.max_tracking_m, 3),  # the vehicle's farthest off its setpoints' path
+            "latency_stages_ms": stage_summary(self.stage_rows),
+            "latency_stage_rows_ms": [{k: round(v, 2) for k, v in row.items()} for row in self.stage_rows],
         }
 
     async def _preflight_passed(self, link: MavsdkLink) -> bool:
@@ -240,10 +253,26 @@ class Flight:
     async def _send(self, link: MavsdkLink) -> None:
         with self.lock:
             assert self.pilot is not None
-            sp = self.pilot.setpoint(time.time_ns())
+            pending, measured = self.pilot.pending, len(self.pilot.latencies_ms)
+            now_ns = time.time_ns()
+            sp = self.pilot.setpoint(now_ns)
+            if pending is not None and self.pilot.pending is None and self.pilot.trajectory_start_ns == now_ns:
+                self._followed = (pending, now_ns)  # the sharp turn held back is flown now
+            if len(self.pilot.latencies_ms) > measured and self._followed is not None:
+                self._time_stages(now_ns)
         await link.set_setpoint(
             sp.north_m, sp.east_m, sp.down_m, sp.north_m_s, sp.east_m_s, sp.yaw_rad, sp.north_m_s2, sp.east_m_s2
         )
+
+    def _time_stages(self, setpoint_ns: int) -> None:
+        """The latency the pilot has just measured, in stages (when the node timed the plan's map)."""
+        assert self._followed is not None
+        p, followed_ns = self._followed
+        timing = self.map_timings.get(p.map_seq)
+        arrived_ns = self._arrivals.get(p.header.seq)
+        if timing is None or arrived_ns is None:
+            return
+        self.stage_rows.append(latency_stages(timing, p, arrived_ns, followed_ns, setpoint_ns))
 
     async def _stream(self, link: MavsdkLink, stop: threading.Event) -> None:
         period_s = 1.0 / self.cfg.pilot.setpoint_hz

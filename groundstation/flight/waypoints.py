@@ -119,25 +119,28 @@ def end_candidates(
     and each patch's end (`geodesic.way_end_index`'s rule) by per-patch reductions over all patches at once:
     the work per head is a few array operations, not a Python loop per patch."""
     k, h, w = rel.shape
-    usable = usable_cells(dist, exits, p)
+    usable = np.flatnonzero(usable_cells(dist, exits, p))  # only these cells are read, for every head
+    rel = np.ascontiguousarray(rel)
+    rel_u = rel.reshape(k, -1)[:, usable]
     # cells up to reach_cells beyond a head's confident ones count, with their confident neighbour's heat
     # (within reach_cells 4-connected steps: `diamond_max`, computed only where it is read: the usable cells
     # below the threshold)
-    rel = np.ascontiguousarray(rel)
-    grown = kernels.diamond_max_at(rel, usable, p.reach_cells, p.rel_threshold) if p.reach_cells else rel
-    confident = rel >= p.rel_threshold
+    grown = kernels.diamond_max_cells(rel, usable, p.reach_cells, p.rel_threshold) if p.reach_cells else rel_u
+    confident = rel_u >= p.rel_threshold
     near = (grown >= p.rel_threshold) & ~confident
-    heat = np.where(near, grown, rel)
-    labels, n = ndimage.label(usable[None] & (confident | near), structure=_PLANE_8)
+    heat = np.where(near, grown, rel_u)
+    head_of, at = np.nonzero(confident | near)  # head-major, raster order inside a head
+    # the patches: 8-connected within a head's map, never across heads (`kernels.label_cells`, scipy's labels)
+    labels, n = kernels.label_cells(head_of * (h * w) + usable[at], h, w)
     if n == 0:
         return []
-    flat = labels.reshape(-1)
-    cells = np.flatnonzero(flat)
-    cells = cells[np.argsort(flat[cells], kind="stable")]  # by patch, raster order inside each
-    patch = flat[cells] - 1
+    by_patch = np.argsort(labels, kind="stable")  # by patch, raster order inside each
+    head_of, at = head_of[by_patch], at[by_patch]
+    cells = head_of * (h * w) + usable[at]
+    patch = labels[by_patch] - 1
     starts = np.flatnonzero(np.r_[True, patch[1:] != patch[:-1]])
-    pix = cells % (h * w)
-    weights = heat.reshape(-1)[cells].astype(np.float64)
+    pix = usable[at]
+    weights = heat[head_of, at].astype(np.float64)
     bearings = _cell_bearings(h, w).reshape(-1)[pix]
     bearing_w = weights if end_prob is None else weights * (end_prob.reshape(-1)[cells] + 1e-12)
     clear = np.minimum(clearance.reshape(-1)[pix], p.clearance_cap_cells)
@@ -162,10 +165,6 @@ def end_candidates(
     return out
 
 
-_PLANE_8 = np.zeros((3, 3, 3), bool)  # 8-connected inside one head's map (the middle plane), never across heads
-_PLANE_8[1] = True
-
-
 @functools.lru_cache(maxsize=8)
 def _cell_bearings(h: int, w: int) -> NDArray[np.float64]:
     """(H, W) bearing of every cell centre from the drone at the window's centre (read-only, shared)."""
@@ -180,25 +179,30 @@ def choose_ends(
 ) -> dict[int, Point]:
     """One end per head from `end_candidates`, kept `separation_cells` apart where the candidates allow."""
     ends: dict[int, Point] = {}
-    placed = np.array(taken, dtype=np.float64).reshape(-1, 2)  # every end so far: the taken ones, then ours
+    cand_rc = np.array([q for _, _, q in cands], dtype=np.float64).reshape(-1, 2)
+    # each candidate's distance to the nearest end placed so far (the taken ones, then ours): a candidate is free
+    # while that is >= separation_cells, as it is to every placed end
+    nearest = np.full(len(cands), np.inf)
 
-    def free(q: Point) -> bool:
-        return bool(np.all(np.hypot(q[0] - placed[:, 0], q[1] - placed[:, 1]) >= separation_cells))
+    def place_at(q: Point) -> None:
+        np.minimum(nearest, np.hypot(q[0] - cand_rc[:, 0], q[1] - cand_rc[:, 1]), out=nearest)
 
-    def place(head: int, q: Point) -> None:
-        nonlocal placed
-        ends[head] = q
-        placed = np.concatenate([placed, [q]])
-
-    for _, head, q in cands:  # each head's own ways first, the most confident ways first
-        if head in heads and head not in ends and free(q):
-            place(head, q)
+    for q in taken:
+        place_at(q)
+    wanted = set(heads)
+    for c, (_, head, q) in enumerate(cands):  # each head's own ways first, the most confident ways first
+        if head in wanted and head not in ends and nearest[c] >= separation_cells:
+            ends[head] = q
+            place_at(q)
     for head in heads:  # a head whose ways are all taken: a way another head saw, else its own best
         if head in ends:
             continue
-        spare = next((q for _, _, q in cands if free(q)), None) or next((q for _, h, q in cands if h == head), None)
+        free = np.flatnonzero(nearest >= separation_cells)
+        own = next((q for _, h, q in cands if h == head), None)
+        spare = cands[int(free[0])][2] if len(free) else own
         if spare is not None:
-            place(head, spare)
+            ends[head] = spare
+            place_at(spare)
     return ends
 
 
@@ -258,18 +262,26 @@ def _pass(
     cands = end_candidates(rel[todo], dist, exits, clearance, p, None if end_prob is None else end_prob[todo])
     chosen = choose_ends(cands, list(range(len(todo))), ends, p.separation_cells)
     goals: list[tuple[int, Point]] = [(todo[i], q) for i, q in chosen.items()]
+    reachable = np.isfinite(dist)
     for i, k in enumerate(todo):
-        cand = np.isfinite(dist) & (rel[k] >= p.fallback_rel_threshold)
-        if i not in chosen and cand.any():
+        if i in chosen:
+            continue
+        cand = reachable & (rel[k] >= p.fallback_rel_threshold)
+        if cand.any():
             gi = int(np.where(cand, dist, -np.inf).reshape(-1).argmax())
             goals.append((k, (gi // w + 0.5, gi % w + 0.5)))
     if not goals:
         return todo
     done = set()
-    paths = geo.geodesic_paths(trav, start, np.array([q for _, q in goals]), field=(dist, pred), exact=False)
-    for (k, q), path in zip(goals, paths, strict=True):
+    # heads that end at the same cell get the same path and the same smoothing: computed once per end
+    unique = list(dict.fromkeys(q for _, q in goals))
+    paths = geo.geodesic_paths(trav, start, np.array(unique), field=(dist, pred), exact=False)
+    smoothed: dict[Point, NDArray[np.float32]] = {}
+    for (k, q), path in zip(goals, (paths[unique.index(q)] for _, q in goals), strict=True):
         if path is not None and len(path) >= 2:
-            out[k] = geo.smooth_waypoints(space, path, out.shape[1]).astype(np.float32)
+            if q not in smoothed:
+                smoothed[q] = geo.smooth_waypoints(space, path, out.shape[1]).astype(np.float32)
+            out[k] = smoothed[q]
             ends.append(q)
             done.add(k)
     return [k for k in todo if k not in done]
