@@ -93,14 +93,16 @@ class Setpoint:
     east_m_s2: float = 0.0  # setpoint that speeds up, slows down or turns by accel / (P_pos x P_vel), ~0.5 m here
 
 
-def clearance_along_m(points_ne: np.ndarray, local_map: LocalMap) -> np.ndarray:
-    """Clearance (m) of each point from the map's occupied cells; inf outside the window (not judged)."""
+def clearance_along_m(points_ne: np.ndarray, local_map: LocalMap, clearance_m: np.ndarray | None = None) -> np.ndarray:
+    """Clearance (m) of each point from the map's occupied cells (`clearance_m`: the map's clearance grid, if it is
+    at hand); inf outside the window (not judged)."""
     rows, cols = local_map.grid.shape[1:]
     window = WindowPose(local_map.window_north_m, local_map.window_east_m, local_map.window_yaw_rad)
     rc = np.floor(ned_to_grid(points_ne, window, GridSpec(rows, cols, local_map.resolution_m))).astype(int)
     inside = (rc[:, 0] >= 0) & (rc[:, 0] < rows) & (rc[:, 1] >= 0) & (rc[:, 1] < cols)
     out = np.full(len(points_ne), np.inf)
-    out[inside] = clearance_map_m(local_map)[rc[inside, 0], rc[inside, 1]]
+    grid = clearance_map_m(local_map) if clearance_m is None else clearance_m
+    out[inside] = grid[rc[inside, 0], rc[inside, 1]]
     return out
 
 
@@ -153,6 +155,7 @@ class Pilot:
         self.last_plan_ns = now_ns  # last accepted plan
         self.last_link_ns = now_ns  # last message of any kind from the ground station
         self.latest_map: LocalMap | None = None
+        self._latest_clearance: np.ndarray | None = None  # the newest map's clearance grid (m), once per map
         self.published: OrderedDict[int, tuple[int, int]] = OrderedDict()  # map seq -> (published at, map stamp)
         self.sequences = Sequences()
         self.counters: defaultdict[str, int] = defaultdict(int)
@@ -169,6 +172,7 @@ class Pilot:
     def on_map(self, m: LocalMap, published_ns: int) -> None:
         """A map this drone published at published_ns (its own clock): plans must answer one of these."""
         self.latest_map = m
+        self._latest_clearance = None  # computed when a plan is first judged on it (a distance transform)
         self.published[m.header.seq] = (published_ns, m.header.stamp_ns)
         while len(self.published) > PUBLISHED_MAPS_KEPT:
             self.published.popitem(last=False)
@@ -246,14 +250,20 @@ class Pilot:
         assert self.latest_map is not None  # _judge checked the plan against it
         # the plan was checked from where its map was made; stitched to the setpoint, which has flown on since,
         # its first leg is a new line (towards a corner the plan itself went round): that must be safe too
+        clearance_grid = self._clearance()
         stitched = check_plan(
-            trajectory.points_ne, self.latest_map, self.cfg.drone_radius_m, self.home_ne, self.cfg.geofence_radius_m
+            trajectory.points_ne,
+            self.latest_map,
+            self.cfg.drone_radius_m,
+            self.home_ne,
+            self.cfg.geofence_radius_m,
+            clearance_grid,
         )
         if not stitched.ok:
             self.counters["stitch_refused_unsafe"] += 1
             return
         free_m = known_free_length_m(trajectory.points_ne, self.latest_map)
-        clearance = clearance_along_m(trajectory.points_ne, self.latest_map)
+        clearance = clearance_along_m(trajectory.points_ne, self.latest_map, clearance_grid)
         self.follower = Follower(trajectory, speed, self.cfg.max_lateral_accel_m_s2, free_m, clearance_m=clearance)
         self.trajectory_start_ns = now_ns
         # the reaction time counts from when the drone itself made the map the plan answers (never a stamp the
@@ -284,6 +294,13 @@ class Pilot:
             self.pending = None
             self.counters[f"deferred_dropped_{verdict.code}"] += 1
 
+    def _clearance(self) -> np.ndarray:
+        """The newest map's clearance grid (m): one distance transform per map, not one per check."""
+        assert self.latest_map is not None
+        if self._latest_clearance is None:
+            self._latest_clearance = clearance_map_m(self.latest_map)
+        return self._latest_clearance
+
     def _judge(self, p: Proposals, now_ns: int) -> Verdict:
         if self.mode in (Mode.PAUSED, Mode.LAND):
             return Verdict(False, self.mode.value, f"{self.mode.value} mode: plans ignored")
@@ -302,6 +319,7 @@ class Pilot:
             self.cfg.drone_radius_m,
             self.home_ne,
             self.cfg.geofence_radius_m,
+            self._clearance(),
         )
         return verdict if verdict.ok else Verdict(False, "unsafe", str(verdict))
 

@@ -355,3 +355,18 @@ def test_a_vehicle_blown_off_its_path_past_a_wall_is_slowed_until_it_is_back():
         p.on_vehicle(np.array([p.last_setpoint.north_m, 0.0]), int(t * S))
         again = p.setpoint(int(t * S))
     assert again.north_m_s == pytest.approx(cruise, abs=0.02)
+
+
+def test_the_newest_maps_clearance_is_computed_once_for_all_the_plans_judged_on_it(monkeypatch):
+    import onboard.pilot as pilot_module
+
+    calls = []
+    real = pilot_module.clearance_map_m
+    monkeypatch.setattr(pilot_module, "clearance_map_m", lambda m: calls.append(m.header.seq) or real(m))
+    p = pilot(max_speed_m_s=1.0, max_plan_age_s=5.0, plan_timeout_s=5.0)
+    for k in range(3):  # judged, stitched, followed: three plans on one map
+        assert p.on_proposals(plan(end_ne=(1.5 + 0.1 * k, 0.0)), k * 10_000_000).ok
+    assert calls == [1]
+    p.on_map(free_map(seq=2), 50_000_000)
+    assert p.on_proposals(plan(end_ne=(1.5, 0.0), map_seq=2), 60_000_000).ok
+    assert calls == [1, 2]
