@@ -141,6 +141,10 @@ class OnboardNode:
         """Cut and publish the map at `pose`; `handled_ns` (read, posed, mapped) times its frame (MapTiming)."""
         self._map_seq += 1
         m = self.mapper.local_map(pose, Header(self.cfg.transport.drone_id, self._map_seq, max(stamp_ns, 0)))
+        # the pilot learns of the map before the ground station can answer it: a plan for a map the pilot has not
+        # seen is refused as forged (`unknown_map`)
+        for listener in self.map_listeners:
+            listener(m)
         self.transport.publish(MAP, m)
         self.counters["maps_published"] += 1
         self.latest_map = m
@@ -148,8 +152,6 @@ class OnboardNode:
             self.map_timings[self._map_seq] = MapTiming(m.header.stamp_ns, *handled_ns, time.time_ns())
             while len(self.map_timings) > MAP_TIMINGS_KEPT:
                 self.map_timings.popitem(last=False)
-        for listener in self.map_listeners:
-            listener(m)
         return m
 
     def status(self) -> Status:

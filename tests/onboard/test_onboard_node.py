@@ -63,6 +63,11 @@ def test_recording_through_the_node_to_a_subscriber(log_dir: Path) -> None:
             lambda: (a.publish(STATUS, Status(Header("drone1", next(probe), 0), "probe", "x")), len(statuses) > 0)[1]
         )
         node = OnboardNode(cfg, a, PlaybackDepthSource(log_dir / "depth.db3"), TumPoseSource(log_dir / "vio.tum"))
+        # the pilot (a listener) has each map before it goes out: a ground station's answer never finds it unknown
+        unpublished_when_heard = []
+        node.map_listeners.append(
+            lambda m: unpublished_when_heard.append(node.counters["maps_published"] < m.header.seq)
+        )
         node.start()
         try:
             assert node.wait(60.0) and node.state == "depth_finished"
@@ -73,6 +78,7 @@ def test_recording_through_the_node_to_a_subscriber(log_dir: Path) -> None:
         finally:
             node.stop()
     assert node.counters["frames_mapped"] == frames and node.counters["maps_published"] == frames
+    assert len(unpublished_when_heard) == frames and all(unpublished_when_heard)
     assert [m.header.seq for m in maps] == list(range(1, frames + 1))
     last = maps[-1]
     assert isinstance(last, LocalMap) and last.grid[0].sum() > 20 and last.grid[3].sum() > 5
