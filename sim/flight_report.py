@@ -220,7 +220,7 @@ def junction_decisions(world: World, flight: FlightLog, height_m: float = 1.0) -
     route's arrival heading at that junction (the frame the choice is asked in, whichever arm the drone
     came from), of the first point of the track that is out of the square and into an arm after the
     track's closest approach to the centre; a flight that ends out of the square but short of that
-    distance is judged by its last point."""
+    distance, or that reached its goal line on its way out, is judged by its last point."""
     track = flight.track()[:, :2]
     out = []
     centres = [np.array([j.north_m, j.east_m]) for j in world.junctions]
@@ -243,7 +243,9 @@ def junction_decisions(world: World, flight: FlightLog, height_m: float = 1.0) -
             after = np.flatnonzero((d > leave_m) & later)
             if len(after):
                 v = track[after[0]] - centre
-            elif d[-1] > 0.5 * j.width_m and later[-1]:
+            elif later[-1] and (d[-1] > 0.5 * j.width_m or (flight.reached_gate and d[-1] > d[closest] + 0.05)):
+                # a mission that ends soon after the turn (its goal line inside a wide junction's reach) is judged
+                # by where it ended, once it is on its way out
                 v = track[-1] - centre
             else:
                 v = None

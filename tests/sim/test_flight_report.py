@@ -126,6 +126,21 @@ def test_a_mission_that_ends_soon_after_the_turn_is_judged_by_where_it_ended():
     assert junction_decisions(world, log)[0]["taken"] == "not left"
 
 
+def test_a_wide_turn_whose_goal_line_lies_within_the_junction_is_judged_by_where_the_mission_ended():
+    # corridor_L seed 5: a 3.4 m wide L whose goal line is 1.8 m past the corner, inside the junction's reach
+    world = generate_world("corridor_L", seed=5)
+    j = world.junctions[0]
+    centre, ahead, right = np.array([j.north_m, j.east_m]), _arm(j, "straight"), _arm(j, "right")
+    track = np.array([world.centerline_ne[0], centre - 1.2 * ahead + 0.9 * right, centre - 0.35 * ahead + 1.5 * right])
+    log = fly_along(track)
+    assert junction_decisions(world, log)[0]["taken"] == "not left"  # still in the junction, no goal reached
+    log.reached_gate = True  # the mission ended there, across its goal line
+    assert junction_decisions(world, log)[0]["taken"] == "right"
+    wrong = fly_along(np.array([world.centerline_ne[0], centre - 1.2 * ahead, centre - 0.35 * ahead - 1.5 * right]))
+    wrong.reached_gate = True
+    assert junction_decisions(world, wrong)[0]["taken"] == "left"
+
+
 def test_turn_is_judged_in_the_route_frame_when_the_drone_comes_back_from_a_wrong_arm():
     world = _wide_x(seed=6)
     j = world.junctions[0]
