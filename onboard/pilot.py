@@ -116,13 +116,18 @@ def distance_to_polyline_m(point_ne: np.ndarray, polyline_ne: np.ndarray) -> flo
     return float(np.min(np.linalg.norm(a + t[:, None] * ab - point_ne, axis=1)))
 
 
+def _entry_direction(start_ne: np.ndarray, plan_ne: np.ndarray) -> np.ndarray:
+    """Unit vector from `start_ne` to the plan's first point more than ENTRY_CHORD_M away (zeros if none is apart)."""
+    ahead = plan_ne[np.argmax(np.linalg.norm(plan_ne - start_ne, axis=1) > ENTRY_CHORD_M)] - start_ne
+    norm = float(np.linalg.norm(ahead))
+    return ahead / norm if norm > 1e-6 else np.zeros(2)
+
+
 def velocity_step_m_s(velocity_ne: np.ndarray, start_ne: np.ndarray, plan_ne: np.ndarray) -> float:
     """How much entering `plan_ne` from `start_ne` changes the velocity at once: the part of the current velocity
     that is not along the plan's first metre (all of it for a plan that turns back)."""
     speed = entry_speed_m_s(velocity_ne, start_ne, plan_ne)
-    ahead = plan_ne[np.argmax(np.linalg.norm(plan_ne - start_ne, axis=1) > ENTRY_CHORD_M)] - start_ne
-    norm = float(np.linalg.norm(ahead))
-    along = ahead / norm if norm > 1e-6 else np.zeros(2)
+    along = _entry_direction(start_ne, plan_ne)
     return float(np.linalg.norm(np.asarray(velocity_ne, dtype=np.float64) - speed * along))
 
 
@@ -131,11 +136,10 @@ def entry_speed_m_s(velocity_ne: np.ndarray, start_ne: np.ndarray, plan_ne: np.n
     plan that turns sharply starts slowly and tight instead of swinging wide (the vehicle keeps its
     momentum only in the direction it is asked to go)."""
     speed = float(np.linalg.norm(velocity_ne))
-    ahead = plan_ne[np.argmax(np.linalg.norm(plan_ne - start_ne, axis=1) > ENTRY_CHORD_M)] - start_ne
-    norm = float(np.linalg.norm(ahead))
-    if speed < 1e-6 or norm < 1e-6:
+    along = _entry_direction(start_ne, plan_ne)
+    if speed < 1e-6 or not along.any():
         return speed
-    return max(0.0, float(np.dot(velocity_ne, ahead)) / norm)
+    return max(0.0, float(np.dot(velocity_ne, along)))
 
 
 class Pilot:

@@ -18,6 +18,16 @@ CHORD_M = 0.4  # curvature is judged over chords this long (a network's small wi
 BRAKE_FACTOR = 2.0  # hardest braking of the setpoint: this x max_accel (PX4's MPC_ACC_HOR_MAX default is 5 m/s^2)
 
 
+def point_at(pts: Array, cum: Array, s_m: float) -> tuple[Array, Array]:
+    """Point and unit tangent (zeros on a zero-length segment) at arc length s_m of a polyline, clamped to its ends."""
+    s = min(max(0.0, s_m), float(cum[-1]))
+    i = int(np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(cum) - 2))
+    seg = pts[i + 1] - pts[i]
+    n = float(np.linalg.norm(seg))
+    frac = (s - cum[i]) / n if n > 1e-9 else 0.0
+    return pts[i] + frac * seg, (seg / n if n > 1e-9 else np.zeros(2))
+
+
 @dataclass
 class Trajectory:
     """Trapezoidal speed profile along a polyline; `sample(t)` -> (position (2,), velocity (2,))."""
@@ -62,28 +72,14 @@ class Trajectory:
         s, v = self._profile(max(0.0, t_s))
         if self.length_m < 1e-9:
             return self.points_ne[-1].copy(), np.zeros(2)
-        i = int(np.clip(np.searchsorted(self.cum_m, s, side="right") - 1, 0, len(self.cum_m) - 2))
-        seg = self.points_ne[i + 1] - self.points_ne[i]
-        seg_len = float(np.linalg.norm(seg))
-        direction = seg / seg_len if seg_len > 1e-9 else np.zeros(2)
-        frac = (s - self.cum_m[i]) / seg_len if seg_len > 1e-9 else 0.0
-        return self.points_ne[i] + frac * seg, v * direction
+        point, direction = point_at(self.points_ne, self.cum_m, s)
+        return point, v * direction
 
 
 BLEND_MIN_SPEED_M_S = 0.2  # below this the vehicle can turn where it is: the plan is joined with a straight line
 BLEND_M = 0.3  # the stitch's curve joins the new plan this far along it (longer ones, re-begun at every plan, kept
 # the vehicle on its old heading and swung it wide of turns)
 BLEND_POINTS = 8
-
-
-def _point_at(pts: Array, cum: Array, s_m: float) -> tuple[Array, Array]:
-    """Point and unit tangent at arc length s_m of a polyline."""
-    s = min(max(0.0, s_m), float(cum[-1]))
-    i = int(np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(cum) - 2))
-    seg = pts[i + 1] - pts[i]
-    n = float(np.linalg.norm(seg))
-    frac = (s - cum[i]) / n if n > 1e-9 else 0.0
-    return pts[i] + frac * seg, (seg / n if n > 1e-9 else np.zeros(2))
 
 
 def _blend(start: Array, start_dir: Array, pts: Array) -> Array:
@@ -94,7 +90,7 @@ def _blend(start: Array, start_dir: Array, pts: Array) -> Array:
     cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
     nearest = int(np.argmin(np.linalg.norm(pts - start, axis=1)))
     join_m = min(float(cum[nearest]) + BLEND_M, float(cum[-1]))
-    end, end_dir = _point_at(pts, cum, join_m)
+    end, end_dir = point_at(pts, cum, join_m)
     span = float(np.linalg.norm(end - start))
     if span < 0.05:  # the plan ends at the setpoint
         return np.concatenate([start[None], pts[cum > join_m + 1e-6]])
@@ -283,14 +279,10 @@ class Follower:
         t = self.trajectory
         if t.length_m < 1e-9:
             return t.points_ne[-1].copy()
-        s = min(max(0.0, s_m), t.length_m)
-        return np.array([np.interp(s, t.cum_m, t.points_ne[:, 0]), np.interp(s, t.cum_m, t.points_ne[:, 1])])
+        return point_at(t.points_ne, t.cum_m, s_m)[0]
 
     def direction_at(self, s_m: float) -> Array:
         t = self.trajectory
         if t.length_m < 1e-9:
             return np.zeros(2)
-        i = int(np.clip(np.searchsorted(t.cum_m, s_m, side="right") - 1, 0, len(t.cum_m) - 2))
-        seg = t.points_ne[i + 1] - t.points_ne[i]
-        n = float(np.linalg.norm(seg))
-        return seg / n if n > 1e-9 else np.zeros(2)
+        return point_at(t.points_ne, t.cum_m, s_m)[1]
