@@ -41,20 +41,22 @@ def clearance_cells(occupied: NDArray[np.bool_]) -> FloatArray:
     return np.asarray(ndimage.distance_transform_edt(~occ), dtype=np.float64)
 
 
-def too_close(points_rc: FloatArray, clearance: FloatArray, limit_cells: float, clip: bool) -> NDArray[np.bool_]:
-    """(M,) whether each grid point lies in a cell closer than `limit_cells` to an obstacle.
-
-    Points outside the grid are judged at the nearest border cell when `clip`, else never too close
-    (what the window cannot see is not judged)."""
+def clearance_at(points_rc: FloatArray, clearance: FloatArray, clip: bool) -> FloatArray:
+    """(M,) the clearance of the cell holding each grid point. Points outside the grid get the nearest border
+    cell's when `clip`, else inf (what the window cannot see is not judged)."""
     h, w = clearance.shape
     idx = np.floor(points_rc).astype(np.int64)
     if clip:
-        r, c = np.clip(idx[:, 0], 0, h - 1), np.clip(idx[:, 1], 0, w - 1)
-        return np.asarray(clearance[r, c] < limit_cells)
+        return np.asarray(clearance[np.clip(idx[:, 0], 0, h - 1), np.clip(idx[:, 1], 0, w - 1)], dtype=np.float64)
     inside = (idx[:, 0] >= 0) & (idx[:, 0] < h) & (idx[:, 1] >= 0) & (idx[:, 1] < w)
-    near = np.zeros(len(idx), dtype=bool)
-    near[inside] = clearance[idx[inside, 0], idx[inside, 1]] < limit_cells
-    return near
+    out = np.full(len(idx), np.inf)
+    out[inside] = clearance[idx[inside, 0], idx[inside, 1]]
+    return out
+
+
+def too_close(points_rc: FloatArray, clearance: FloatArray, limit_cells: float, clip: bool) -> NDArray[np.bool_]:
+    """(M,) whether each grid point lies in a cell closer than `limit_cells` to an obstacle (see clearance_at)."""
+    return np.asarray(clearance_at(points_rc, clearance, clip) < limit_cells)
 
 
 def collides(waypoints_rc: NDArray[np.floating], clearance: FloatArray, radius_cells: float) -> bool:

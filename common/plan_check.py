@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common.frames import GridSpec, WindowPose, ned_to_grid
-from common.grid_geometry import arc_length, clearance_cells, polyline_points, too_close
+from common.grid_geometry import arc_length, clearance_at, clearance_cells, polyline_points
 from common.messages import GridChannel, LocalMap
 
 Array = NDArray[np.float64]
@@ -39,11 +39,20 @@ def clearance_map_m(local_map: LocalMap) -> Array:
     return clearance_cells(local_map.grid[GridChannel.OCCUPIED].astype(bool)) * local_map.resolution_m
 
 
+ESCAPE_M = 0.5  # a plan that starts within the drone radius must leave it within this much of its length
+
+
 def safe_length_m(
     waypoints_ne: Array, local_map: LocalMap, drone_radius_m: float, clearance_m: Array | None = None
 ) -> float:
     """Arc length (m) along the polyline (N, 2) before it first comes within the drone radius of an
-    obstacle of the map (inf when it never does). Cells outside the window are not judged."""
+    obstacle of the map (inf when it never does). Cells outside the window are not judged.
+
+    A polyline that starts within the radius (a drone pushed there by a gust, a swing wide of a turn, the map
+    shifting under it) may leave it: its first ESCAPE_M are judged by getting no closer than where it starts
+    (half a cell of slack for the grid) until it is out. Refusing every such plan left the drone hovering
+    next to the wall for good; a plan can only lead a drone away from a wall it is already at, so the plan's
+    sender gains nothing from the exception."""
     pts = np.asarray(waypoints_ne, dtype=np.float64)
     rows, cols = local_map.grid.shape[1:]
     res = local_map.resolution_m
@@ -51,11 +60,20 @@ def safe_length_m(
     window = WindowPose(local_map.window_north_m, local_map.window_east_m, local_map.window_yaw_rad)
     dist_m = clearance_map_m(local_map) if clearance_m is None else clearance_m
     samples = polyline_points(pts, res / 2)
+    clear_cells = clearance_at(ned_to_grid(samples, window, spec), dist_m / res, clip=False)
     # A cell centre within radius + half a cell diagonal of an obstacle may put the drone in it.
-    near = too_close(ned_to_grid(samples, window, spec), dist_m / res, drone_radius_m / res + 0.5, clip=False)
-    if not near.any():
-        return math.inf
-    return float(arc_length(samples)[int(np.argmax(near))])
+    near = clear_cells < drone_radius_m / res + 0.5
+    arc = arc_length(samples)
+    if near[0]:
+        out_at_m = float(arc[int(np.argmax(~near))]) if (~near).any() else math.inf
+        escape = arc < min(out_at_m, ESCAPE_M)
+        closer = escape & (clear_cells < clear_cells[0] - 0.5)
+        if closer.any():
+            return float(arc[int(np.argmax(closer))])
+        if out_at_m > ESCAPE_M:
+            return 0.0
+        near &= ~escape
+    return float(arc[int(np.argmax(near))]) if near.any() else math.inf
 
 
 def known_free_length_m(waypoints_ne: Array, local_map: LocalMap, skip_m: float = 0.3) -> float:

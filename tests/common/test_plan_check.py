@@ -53,3 +53,33 @@ class TestCheckPlan:
         m.window_yaw_rad = math.pi / 2
         assert not check_plan(np.array([[0.0, 0.0], [0.0, 1.5]]), m, 0.2, HOME, 50.0).ok
         assert check_plan(np.array([[0.0, 0.0], [1.2, 0.0]]), m, 0.2, HOME, 50.0).ok
+
+
+class TestEscape:
+    """A plan that starts within the drone radius may lead away from the obstacle, and only away."""
+
+    def wall_map(self) -> LocalMap:
+        # a wall along column 35 (east 0.15-0.2 m of the window centre at column 32): the start is within 0.2 m
+        return with_wall(free_map(), slice(0, 64), slice(35, 36))
+
+    def test_away_from_the_wall_ok(self):
+        assert check_plan(np.array([[0.0, 0.0], [0.0, -1.0]]), self.wall_map(), 0.2, HOME, 50.0).ok
+
+    def test_diagonally_away_ok(self):
+        assert check_plan(np.array([[0.0, 0.0], [0.8, -0.8]]), self.wall_map(), 0.2, HOME, 50.0).ok
+
+    def test_along_the_wall_refused(self):
+        verdict = check_plan(np.array([[0.0, 0.0], [1.0, 0.0]]), self.wall_map(), 0.2, HOME, 50.0)
+        assert not verdict.ok and "0.00 m along" in verdict.reason
+
+    def test_towards_the_wall_refused(self):
+        assert not check_plan(np.array([[0.0, 0.0], [0.0, 0.1]]), self.wall_map(), 0.2, HOME, 50.0).ok
+
+    def test_away_then_back_refused(self):
+        plan = np.array([[0.0, 0.0], [0.0, -0.5], [1.0, -0.5], [1.0, 0.05]])
+        assert not check_plan(plan, self.wall_map(), 0.2, HOME, 50.0).ok
+
+    def test_too_slowly_away_refused(self):
+        # leaves the radius only after more than ESCAPE_M of running along the wall
+        plan = np.array([[0.0, 0.0], [1.5, -0.1]])
+        assert not check_plan(plan, self.wall_map(), 0.2, HOME, 50.0).ok

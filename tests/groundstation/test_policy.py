@@ -173,8 +173,11 @@ def test_backs_out_of_a_dead_end_along_its_own_flown_path():
         rc, ne, scores = proposals(m, [STRAIGHT])
         choose(state, m, rc, ne, scores)
     m = free_map(3.0, 0.0, 0.0)
-    m.grid[0, 0:31, :] = 1  # the wall right ahead: nothing is valid
-    m.grid[1, 0:31, :] = 0
+    # a dead end: the wall right ahead, walls 0.25 m either side: nothing is valid (a plan may lead away from a wall
+    # the drone is at, common.plan_check's escape, but there is no room to either side to lead it to)
+    for rows, cols in ((slice(0, 31), slice(None)), (slice(0, 40), slice(0, 27)), (slice(0, 40), slice(38, None))):
+        m.grid[0, rows, cols] = 1
+        m.grid[1, rows, cols] = 0
     rc, ne, scores = proposals(m, [STRAIGHT, LEFT])
     results = []
     for _ in range(22):

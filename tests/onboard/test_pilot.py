@@ -64,6 +64,20 @@ def test_refuses_plan_through_obstacle_in_latest_map():
     assert (sp.north_m, sp.east_m, sp.north_m_s) == (0.0, 0.0, 0.0)
 
 
+def test_a_drone_within_the_radius_of_a_wall_may_fly_away_from_it_only():
+    p = pilot()
+    m = free_map()
+    m.grid[0, :, 35] = 1  # a wall 0.15 m east of the drone: inside its 0.25 m radius
+    m.grid[1, :, 35] = 0
+    p.on_map(m, 0)
+    assert p.on_proposals(plan(end_ne=(1.5, 0.0)), 0).code == "unsafe"  # along the wall
+    assert p.on_proposals(plan(end_ne=(0.0, 0.3)), 0).code == "unsafe"  # towards it
+    assert p.on_proposals(plan(end_ne=(0.5, -1.0)), 0).ok  # away
+    sps = [p.setpoint(int(t * S)) for t in np.arange(0.05, 0.95, 0.05)]  # within the plan timeout
+    assert p.mode == Mode.FOLLOW and sps[-1].east_m < -0.1
+    assert all(s.east_m <= 1e-9 for s in sps)  # never closer
+
+
 def test_refuses_stale_and_unchosen_plans():
     p = pilot(max_plan_age_s=1.0)
     assert p.on_proposals(plan(map_stamp_ns=3 * S), 3 * S).code == "stale"  # published at 0: the stamp is ignored
