@@ -15,11 +15,11 @@ controller never falls out of offboard:
   passes an obstacle of the newest map: the vehicle's tracking error is the margin left there); and slow while
   the camera (yaw, rate-limited like the flight controller's) does not yet face the way it goes. So a slow or
   loaded ground station makes the drone slower, never closer to walls;
-- a plan that would change the setpoint's velocity by more than MAX_VELOCITY_STEP_M_S at once (a sharp turn, or
-  a way back, at speed) is not switched to at once: the vehicle cannot turn on the spot, and a setpoint that does
-  leaves it sliding on, off both plans, for a third of a metre. The pilot brakes along the plan it is flying (checked
-  free) at `max_accel_m_s2` until the newest such plan starts within that step, checks it on the newest map again
-  and then follows it;
+- a plan whose first metre turns the setpoint's velocity by more than MAX_VELOCITY_STEP_M_S (a sharp turn, or
+  a way back, at speed) is not switched to at once: the stitch turns onto a plan over a third of a metre, and the
+  vehicle cannot turn sharper than that at speed (it slides on, off both plans). The pilot brakes along the plan it
+  is flying (checked free) at `max_accel_m_s2` until the newest such plan starts within that step, checks it on the
+  newest map again and then follows it;
 - no fresh valid plan for `plan_timeout_s` -> hold the current setpoint (still streaming);
 - ground station heartbeat silent for `link_hold_s` -> hold at once (a dead ground station is not
   waited out for a whole plan timeout);
@@ -53,7 +53,8 @@ MAX_STEP_S = 0.1  # a late setpoint tick advances the plan by at most this (no l
 ENTRY_CHORD_M = 1.0  # a plan's direction is judged over its first metre (a network's wiggles are not turns)
 TRACKING_FRESH_S = 0.5  # an older position says nothing about where the vehicle is now
 TRAIL_TICKS = 20  # the setpoints of the last second at 20 Hz: the path the vehicle is meant to be on
-MAX_VELOCITY_STEP_M_S = 0.3  # a new plan may change the setpoint's velocity by at most this at once (see below)
+MAX_VELOCITY_STEP_M_S = 0.6  # a new plan turning the setpoint's velocity by more than this is not flown at once
+# (see above): the stitch's 0.3 m curve (trajectory._blend) turns 25 deg at 1.5 m/s within what the vehicle follows
 PUBLISHED_MAPS_KEPT = 256  # 25 s of maps at 10 Hz: far more than any max_plan_age_s
 
 

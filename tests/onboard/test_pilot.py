@@ -5,7 +5,7 @@ import pytest
 
 from common.config import PilotConfig
 from common.messages import Command, Header, LocalMap, Proposals
-from onboard.pilot import Mode, Pilot, Sequences
+from onboard.pilot import MAX_VELOCITY_STEP_M_S, Mode, Pilot, Sequences
 
 S = 1_000_000_000  # ns per second
 _SEQ = itertools.count(1)  # the ground station's sequence numbers only increase
@@ -76,6 +76,22 @@ def test_a_drone_within_the_radius_of_a_wall_may_fly_away_from_it_only():
     sps = [p.setpoint(int(t * S)) for t in np.arange(0.05, 0.95, 0.05)]  # within the plan timeout
     assert p.mode == Mode.FOLLOW and sps[-1].east_m < -0.1
     assert all(s.east_m <= 1e-9 for s in sps)  # never closer
+
+
+def test_a_plan_that_starts_at_a_wall_the_drone_is_not_at_gets_no_escape():
+    p = pilot(max_plan_age_s=5.0, plan_timeout_s=5.0)
+    m = free_map()
+    m.grid[0, :, 44] = 1  # a wall 0.6 m east of the drone
+    m.grid[1, :, 44] = 0
+    p.on_map(m, 0)
+    # a forged plan that starts at the wall, 1 m north, and leads away from it: what the drone would fly is the
+    # stitch from where it is over to that start first, and that is judged without the exception
+    corner = np.array([[1.0, 0.55], [1.2, 0.375], [1.4, 0.2]])
+    line = np.concatenate([corner, np.linspace([1.5, 0.2], [2.5, 0.2], 13)]).astype(np.float32)
+    wp = np.stack([line, line])
+    forged = Proposals(Header("drone1", next(_SEQ), 0), 1, wp, wp, np.array([0.9, 0.1], np.float32), 0, 5.0, -1.0, 0)
+    assert p.on_proposals(forged, 0).ok  # the plan itself leaves the wall it starts at
+    assert p.counters["stitch_refused_unsafe"] == 1 and p.mode == Mode.HOLD
 
 
 def test_refuses_stale_and_unchosen_plans():
@@ -265,23 +281,32 @@ def test_a_sharp_turn_at_speed_is_entered_after_braking_along_the_plan_being_flo
             assert p.counters["plans_deferred"] == 1
         turn.append(p.setpoint(int(t * S)))
     vel = np.array([[s.north_m_s, s.east_m_s] for s in [sps[-1], *turn]])
-    # the setpoint's velocity never jumps: it brakes at max_accel, then turns with a step of at most 0.3 m/s
-    assert np.linalg.norm(np.diff(vel, axis=0), axis=1).max() <= 1.5 * 0.05 + 0.3 + 1e-6
+    # the setpoint's velocity never jumps: it brakes at max_accel, then turns with a step of at most the limit
+    assert np.linalg.norm(np.diff(vel, axis=0), axis=1).max() <= 1.5 * 0.05 + MAX_VELOCITY_STEP_M_S + 1e-6
     assert turn[-1].east_m > here[1] + 0.5  # ... and then flies the turn
     v0 = sps[-1].north_m_s
     assert max(s.north_m for s in turn) < here[0] + v0 * v0 / (2 * 1.5) + 0.1  # braking distance, along the old plan
     assert max(abs(s.east_m) for s in turn if s.north_m < here[0] + 0.5) < 1e-6  # no sideways slide while braking
 
 
-def test_a_turn_the_vehicle_can_fly_is_followed_at_once():
+@pytest.mark.parametrize("turn_deg", [6.0, 20.0])
+def test_a_turn_the_vehicle_can_fly_is_followed_at_once(turn_deg):
     p = pilot(max_speed_m_s=1.5, max_accel_m_s2=1.5, max_plan_age_s=5.0, plan_timeout_s=5.0)
     _wide_open(p)
     assert p.on_proposals(plan(end_ne=(6.0, 0.0)), 0).ok
     sps = _fly(p, 0.0, 1.5)
+    assert sps[-1].north_m_s > 1.4
     here = np.array([sps[-1].north_m, sps[-1].east_m])
-    assert p.on_proposals(_plan_from(here, here + [2.5, 0.25], int(1.5 * S)), int(1.5 * S)).ok  # 6 deg right
+    end = here + 2.5 * np.array([np.cos(np.radians(turn_deg)), np.sin(np.radians(turn_deg))])
+    assert p.on_proposals(_plan_from(here, end, int(1.5 * S)), int(1.5 * S)).ok  # right, from where the setpoint is
     assert p.counters["plans_deferred"] == 0
-    assert p.follower is not None and p.follower.trajectory.points_ne[-1][1] == pytest.approx(here[1] + 0.25)
+    assert p.follower is not None and p.follower.trajectory.points_ne[-1] == pytest.approx(end)
+    turn = [p.setpoint(int(t * S)) for t in np.arange(1.5, 2.5, 0.05)]
+    heading_deg = np.degrees([np.arctan2(s.east_m_s, s.north_m_s) for s in turn])
+    # joined along its velocity: the heading turns over a few ticks (no step to the plan's at once), swings past
+    # it by at most half the turn (the 0.3 m curve back onto the plan) and then flies the plan
+    assert heading_deg[0] < 0.75 * turn_deg and heading_deg.max() < 1.5 * turn_deg
+    assert heading_deg[-1] == pytest.approx(turn_deg, abs=0.5)
 
 
 def test_plans_arriving_between_ticks_do_not_hold_the_setpoint_back():
