@@ -49,10 +49,10 @@ def safe_length_m(
     obstacle of the map (inf when it never does). Cells outside the window are not judged.
 
     A polyline that starts within the radius (a drone pushed there by a gust, a swing wide of a turn, the map
-    shifting under it) may leave it: its first ESCAPE_M are judged by getting no closer than where it starts
-    (half a cell of slack for the grid) until it is out. Refusing every such plan left the drone hovering
-    next to the wall for good; a plan can only lead a drone away from a wall it is already at, so the plan's
-    sender gains nothing from the exception."""
+    shifting under it) may leave it: its first ESCAPE_M are judged by getting no closer than the cell it starts
+    in until it is out. Refusing every such plan left the drone hovering next to the wall for good. No slack:
+    each plan starts where the last one left the drone, so any slack would add up, plan after plan; and a plan
+    can only lead a drone away from a wall it is already at, so its sender gains nothing from the exception."""
     pts = np.asarray(waypoints_ne, dtype=np.float64)
     rows, cols = local_map.grid.shape[1:]
     res = local_map.resolution_m
@@ -67,7 +67,7 @@ def safe_length_m(
     if near[0]:
         out_at_m = float(arc[int(np.argmax(~near))]) if (~near).any() else math.inf
         escape = arc < min(out_at_m, ESCAPE_M)
-        closer = escape & (clear_cells < clear_cells[0] - 0.5)
+        closer = escape & (clear_cells < clear_cells[0])
         if closer.any():
             return float(arc[int(np.argmax(closer))])
         if out_at_m > ESCAPE_M:

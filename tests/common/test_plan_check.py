@@ -83,3 +83,12 @@ class TestEscape:
         # leaves the radius only after more than ESCAPE_M of running along the wall
         plan = np.array([[0.0, 0.0], [1.5, -0.1]])
         assert not check_plan(plan, self.wall_map(), 0.2, HOME, 50.0).ok
+
+    def test_no_step_closer_even_by_a_fraction_of_a_cell(self):
+        # a post 0.2 m north, 0.1 m east of the drone's cell (0.22 m, inside the 0.2 m radius + half a cell); the
+        # cell east of it is 0.02 m nearer: plans from each new spot could otherwise creep up to the post
+        m = free_map()
+        m.grid[0, 28, 34], m.grid[1, 28, 34] = 1, 0
+        start = np.array([-0.025, 0.025])  # the middle of the drone's cell
+        assert check_plan(np.array([start, [-0.5, -0.3]]), m, 0.2, HOME, 50.0).ok  # straight away
+        assert not check_plan(np.array([start, [-0.025, 0.075], [-0.5, -0.3]]), m, 0.2, HOME, 50.0).ok
