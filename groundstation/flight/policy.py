@@ -86,6 +86,7 @@ class PolicyState:
     stuck: int = 0  # maps in a row without a valid proposal
     given_up_ne: list[tuple[float, float]] = field(default_factory=list)  # centres of places given up (see choose)
     escape_yaw_rad: float | None = None  # the way out of the place last given up, until the drone is out of it
+    in_junction: bool = False  # a route choice was taken and the drone is not yet out of its junction (_cooling)
 
     def __post_init__(self) -> None:
         self.route_given = self.route_given or bool(self.route)
@@ -119,7 +120,8 @@ class PolicyParams:
     # what the vehicle's tracking error and the map's edges (a door frame seen edge-on) take
     push_margin_m: float = 0.08  # ... unless pushed off the obstacle it clears the radius by this (push_clear)
     junction_cooldown_m: float = 4.5  # straight-line distance from the decision point (immune to hovering)
-    way_min_length_m: float = 1.2  # a way out of a junction is an opening at least this long
+    way_min_length_m: float = 1.2  # a way out of a junction is an opening at least this long ...
+    way_room_m: float = 1.0  # ... that goes on past its end, in its class's direction, at least this far (_opens)
     look_rad: float = math.radians(45)  # junctions and bends are judged only when the camera faces the desired heading
     hysteresis_per_m: float = 0.3  # cost per metre a proposal strays from the last chosen path (see _departure_m)
     max_track_overlap: float = 0.3  # proposals with more of their waypoints on the past track retrace it
@@ -264,6 +266,7 @@ def choose(
             state.escape_yaw_rad = None
         state.desired_yaw_rad = state.goal_heading_rad if state.escape_yaw_rad is None else state.escape_yaw_rad
     cooling = _cooling(state, origin, params)
+    state.in_junction = state.in_junction and cooling
     # a drone turned away from its heading (swinging round a corner) sees ways that are not the junction's
     cooling = cooling or abs(float(wrap_angle_rad(local_map.window_yaw_rad - state.desired_yaw_rad))) > params.look_rad
 
@@ -274,6 +277,10 @@ def choose(
         & (lengths >= params.way_min_length_m)
         & (_track_overlap(waypoints_rc, local_map) <= params.max_track_overlap)
     )
+    fresh &= _opens(waypoints_ne, classes, state.desired_yaw_rad, local_map, params)
+    # a way ends ahead of the drone (or beside it): one that ends behind it leads into an arm already passed, the
+    # last junction's when that is wide (maze-6: the route's next 'left' taken into the arm of a junction passed)
+    fresh &= np.abs(relative) <= math.pi / 2
     ways = {classes[i] for i in np.flatnonzero(fresh)} - {"back"}
 
     # a junction: several ways; or a bend the route names (an L junction offers one way, and it is the choice)
@@ -283,15 +290,24 @@ def choose(
         candidates = [int(i) for i in np.flatnonzero(fresh) if classes[i] == choice]
         if candidates:  # else the asked way is not (yet) visible: keep the choice for later
             state.route.pop(0)
-            target = state.desired_yaw_rad + TURN_RAD[choice]
-            # the way most aligned with the asked turn, the longer the better
-            turned = min(candidates, key=lambda i: abs(float(wrap_angle_rad(bearings[i] - target))) - 0.05 * lengths[i])
             # turn by the choice itself: a proposal's end cuts the corner and would under-turn the heading
-            state.desired_yaw_rad = float(wrap_angle_rad(target))
+            state.desired_yaw_rad = float(wrap_angle_rad(state.desired_yaw_rad + TURN_RAD[choice]))
+            turned = _most_aligned(candidates, bearings, lengths, state.desired_yaw_rad)
             state.decisions.append(Decision(choice, float(origin[0]), float(origin[1]), state.desired_yaw_rad))
             _start_cooldown(state, origin, local_map, waypoints_ne[turned], params)
             state.last_path_ne = waypoints_ne[turned].astype(np.float64)
+            state.in_junction = True
             return turned
+    way = [int(i) for i in np.flatnonzero(fresh) if classes[i] == "straight"]
+    if state.in_junction and way:
+        # in a junction the commitment is to the way the route chose, not to a path: each map takes the proposal
+        # of that way most aligned with it, as the choice did. A wide junction's proposals slide, map by map, from
+        # the chosen arm towards another one, and the path continuing the last one slid with them (corridor_T-6:
+        # from 4 to 50 deg off the heading, into the left arm, with straight asked); between junctions it holds
+        best = _most_aligned(way, bearings, lengths, state.desired_yaw_rad)
+        state.last_path_ne = waypoints_ne[best].astype(np.float64)
+        state.last_desired_rad = state.desired_yaw_rad
+        return best
     if route_mode and turn and not cooling and not ways & {"straight"}:
         # the corridor bends (and the route does not name it): turn the heading with it, once
         state.desired_yaw_rad = float(wrap_angle_rad(state.desired_yaw_rad + TURN_RAD[turn]))
@@ -331,6 +347,13 @@ def choose(
         # exploring: the heading drifts with the chosen way (hysteresis, not a fixed goal)
         state.desired_yaw_rad = float(wrap_angle_rad(state.desired_yaw_rad + 0.5 * relative[best]))
     return best
+
+
+def _most_aligned(
+    candidates: list[int], bearings: NDArray[np.float64], lengths: NDArray[np.float64], heading_rad: float
+) -> int:
+    """The candidate whose end is most aligned with `heading_rad`, the longer the better."""
+    return min(candidates, key=lambda i: abs(float(wrap_angle_rad(bearings[i] - heading_rad))) - 0.05 * lengths[i])
 
 
 def _in_given_up(state: PolicyState, ends_ne: NDArray[np.float64], params: PolicyParams) -> NDArray[np.float64]:
@@ -382,6 +405,35 @@ def _departure_m(
         t = np.clip(np.einsum("pkj,kj->pk", pts[:, None, :] - a[None], ab) / ab2, 0.0, 1.0)
         d = np.linalg.norm(pts[:, None, :] - (a[None] + t[..., None] * ab[None]), axis=2).min(axis=1)
         out[i] = float(d.max())
+    return out
+
+
+def _opens(
+    waypoints_ne: NDArray[np.float32],
+    classes: list[str],
+    desired_yaw_rad: float,
+    local_map: LocalMap,
+    params: PolicyParams,
+) -> NDArray[np.bool_]:
+    """Whether each proposal is an opening: the drone fits (policy clearance at least its radius) all along
+    `way_room_m` beyond the proposal's end, in the direction of its class (the desired heading turned by it;
+    outside the map counts as open). A shortest path in a wide corridor often ends at the side wall, 1.5-2 m
+    away and 45-70 deg off the heading: a 'right' that leads nowhere, which made a junction of a straight
+    corridor and used the route's choice there (maze-6: 4 m before the junction; the next choice then fell to
+    this junction's other arm). A side arm, or the corridor ahead, goes on past the end of a way into it."""
+    out = np.zeros(len(waypoints_ne), dtype=bool)
+    clearance = policy_clearance_m(local_map, params.hidden_side_m)
+    rows, cols = clearance.shape
+    res = local_map.resolution_m
+    s = np.arange(res, params.way_room_m + 1e-9, res)
+    for i, c in enumerate(classes):
+        if c == "back":
+            continue
+        heading = desired_yaw_rad + TURN_RAD[c]
+        pts = waypoints_ne[i, -1].astype(np.float64) + s[:, None] * np.array([math.cos(heading), math.sin(heading)])
+        rc = np.floor(ned_to_grid_points(pts, local_map)).astype(int)
+        inside = (rc[:, 0] >= 0) & (rc[:, 0] < rows) & (rc[:, 1] >= 0) & (rc[:, 1] < cols)
+        out[i] = bool(np.all(clearance[rc[inside, 0], rc[inside, 1]] >= params.drone_radius_m))
     return out
 
 
