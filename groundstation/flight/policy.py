@@ -16,6 +16,12 @@ its class relative to the direction the operator wants (left / straight / right 
   way on from the last junction (straight on through junctions it meets, turning with bends) until the
   operator lands the drone. A junction's size (the free space around the chosen way) stretches the
   cooldown, so a wide junction's other arms do not take the route's next choice.
+  A way out of a junction is an opening: a proposal at least `way_min_length_m` long that does not retrace the
+  track, ends ahead of the drone or beside it (not in an arm already passed), and has `way_room_m` of room past
+  its end in its class's direction (not a short path to a side wall). Until the drone is out of the junction
+  (its cooldown) the commitment is to the way chosen, not to a path: each map takes that way's proposal most
+  aligned with it, as the choice did, so the path does not slide with the proposals into a wide junction's
+  other arm.
 - Goal-heading mode (operator gives a rough direction, no junction choices: rooms, floor plans) and
   explore mode (neither): prefer proposals that end in unknown space and in places not visited before
   (a world-fixed visited map over the whole flight, not only the map's short past track), towards the

@@ -364,3 +364,55 @@ def test_with_a_goal_direction_a_room_it_keeps_circling_in_is_given_up_and_left_
     m = free_map(-2.0, 0.0, 0.0)  # back at the door, the room ahead again
     rc, ne, scores = proposals(m, [STRAIGHT, RIGHT])
     assert choose(state, m, rc, ne, scores) == 1  # the room given up costs more than a way off the goal's direction
+
+
+def test_a_short_way_to_the_side_wall_of_a_wide_corridor_is_not_a_junction():
+    # a 3 m wide corridor: its right wall 1.5 m east of the drone; a shortest path 1.4 m long ends 0.45 m from
+    # that wall, 50 deg right of the heading: a 'right' that leads nowhere, not a junction's way
+    m = free_map()
+    m.grid[0, :, 62:] = 1
+    m.grid[1, :, 62:] = 0
+    rc, ne, scores = proposals(m, [STRAIGHT, _end_rc(50.0)])
+    state = PolicyState(route=["straight", "left"])
+    assert choose(state, m, rc, ne, scores) == 0
+    assert state.route == ["straight", "left"]  # kept for the junction ahead
+    # where the right wall has a gap beside the end of that way, it is an arm: the junction takes the choice
+    m.grid[0, :24, 62:] = 0
+    m.grid[1, :24, 62:] = 1
+    assert choose(state, m, rc, ne, scores) == 0
+    assert state.route == ["left"]
+
+
+def test_a_way_into_an_arm_the_drone_has_passed_is_not_the_next_junction():
+    # past the middle of a wide junction's left arm (its way ends 120 deg left, behind the drone), the route's
+    # next choice 'left' is kept for the junction ahead
+    m = free_map()
+    rc, ne, scores = proposals(m, [STRAIGHT, _end_rc(-120.0)])
+    state = PolicyState(route=["left"])
+    assert choose(state, m, rc, ne, scores) == 0
+    assert state.route == ["left"]
+    rc, ne, scores = proposals(m, [STRAIGHT, _end_rc(-80.0)])  # an arm beside the drone is one
+    assert choose(state, m, rc, ne, scores) == 1
+    assert state.route == []
+
+
+def test_in_a_junction_it_keeps_to_the_way_chosen_as_the_path_it_flies_slides_into_another_arm():
+    # straight asked at a wide junction: map after map the path continuing the last one bends further left,
+    # into the left arm, while a way 20 deg right of the heading goes on straight
+    state = PolicyState(route=["straight"])
+    m = free_map()
+    rc, ne, scores = proposals(m, [LEFT, _end_rc(-10.0), _end_rc(20.0)])
+    assert choose(state, m, rc, ne, scores) == 1 and state.route == []
+    picks = []
+    for k in range(1, 12):
+        m = free_map(0.1 * k, 0.0, 0.0)
+        rc, ne, _ = proposals(m, [_end_rc(-10.0 - 4.0 * k), _end_rc(20.0)])
+        picks.append(choose(state, m, rc, ne, np.array([1.0, 0.0], np.float32)))
+    assert picks[-1] == 1, picks  # straight on (the other way ends 54 deg left by now)
+    # out of the junction (its cooldown past), the commitment holds again: a pillar's side is kept
+    picks = []
+    for k in range(12):
+        m = free_map(6.0 + 0.1 * k, 0.0, 0.0)
+        rc, ne, _ = proposals(m, [_end_rc(-25.0 - 5.0 * k), _end_rc(25.0)])
+        picks.append(choose(state, m, rc, ne, np.array([1.0, 0.0], np.float32)))
+    assert picks == [0] * 12, picks
