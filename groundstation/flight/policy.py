@@ -19,9 +19,9 @@ its class relative to the direction the operator wants (left / straight / right 
   A way out of a junction is an opening: a proposal at least `way_min_length_m` long that does not retrace the
   track, ends ahead of the drone or beside it (not in an arm already passed), and has `way_room_m` of room past
   its end in its class's direction (not a short path to a side wall). Until the drone is out of the junction
-  (its cooldown) the commitment is to the way chosen, not to a path: each map takes that way's proposal most
-  aligned with it, as the choice did, so the path does not slide with the proposals into a wide junction's
-  other arm.
+  (past its cooldown, and no longer among proposals that lead more than one way) the commitment is to the way
+  chosen, not to a path: each map takes that way's proposal most aligned with it, as the choice did, so the
+  path does not slide with the proposals into a wide junction's other arm.
 - Goal-heading mode (operator gives a rough direction, no junction choices: rooms, floor plans) and
   explore mode (neither): prefer proposals that end in unknown space and in places not visited before
   (a world-fixed visited map over the whole flight, not only the map's short past track), towards the
@@ -271,8 +271,7 @@ def choose(
         if state.escape_yaw_rad is not None and not _in_given_up(state, origin[None], params)[0]:
             state.escape_yaw_rad = None
         state.desired_yaw_rad = state.goal_heading_rad if state.escape_yaw_rad is None else state.escape_yaw_rad
-    cooling = _cooling(state, origin, params)
-    state.in_junction = state.in_junction and cooling
+    cooling = near_decision = _cooling(state, origin, params)
     # a drone turned away from its heading (swinging round a corner) sees ways that are not the junction's
     cooling = cooling or abs(float(wrap_angle_rad(local_map.window_yaw_rad - state.desired_yaw_rad))) > params.look_rad
 
@@ -283,9 +282,14 @@ def choose(
         & (lengths >= params.way_min_length_m)
         & (_track_overlap(waypoints_rc, local_map) <= params.max_track_overlap)
     )
+    # the drone is in a junction (or open space) while its proposals lead more than one way: until it is out of
+    # the one where the route chose, it keeps to the way chosen (below), however early the choice was taken
+    in_view = {classes[i] for i in np.flatnonzero(fresh)} - {"back"}
+    state.in_junction = state.in_junction and (near_decision or len(in_view) >= 2)
+    # a route choice is taken only at an opening that goes on past the proposal's end (not a path to a side wall)
+    # and ends ahead of the drone or beside it: one that ends behind it leads into an arm already passed, the last
+    # junction's when that is wide (maze-6: the route's next 'left' taken into the arm of a junction passed)
     fresh &= _opens(waypoints_ne, classes, state.desired_yaw_rad, local_map, params)
-    # a way ends ahead of the drone (or beside it): one that ends behind it leads into an arm already passed, the
-    # last junction's when that is wide (maze-6: the route's next 'left' taken into the arm of a junction passed)
     fresh &= np.abs(relative) <= math.pi / 2
     ways = {classes[i] for i in np.flatnonzero(fresh)} - {"back"}
 

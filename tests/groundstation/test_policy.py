@@ -416,3 +416,23 @@ def test_in_a_junction_it_keeps_to_the_way_chosen_as_the_path_it_flies_slides_in
         rc, ne, _ = proposals(m, [_end_rc(-25.0 - 5.0 * k), _end_rc(25.0)])
         picks.append(choose(state, m, rc, ne, np.array([1.0, 0.0], np.float32)))
     assert picks == [0] * 12, picks
+
+
+def test_a_choice_taken_early_is_kept_while_the_drone_is_still_in_open_space_past_its_cooldown():
+    # straight asked, the choice taken at the first sign of a junction; 5 m on (its cooldown past) the drone is
+    # still among several ways (the junction itself: a left arm in view) and the path it flies slides right
+    state = PolicyState(route=["straight"])
+    m = free_map()
+    rc, ne, scores = proposals(m, [LEFT, STRAIGHT])
+    assert choose(state, m, rc, ne, scores) == 1 and state.route == []
+    picks = []
+    for k in range(10):
+        m = free_map(5.0 + 0.1 * k, 0.0, 0.0)
+        rc, ne, _ = proposals(m, [_end_rc(-70.0), _end_rc(10.0 + 4.0 * k), _end_rc(-15.0)])
+        picks.append(choose(state, m, rc, ne, np.array([0.0, 1.0, 0.0], np.float32)))
+    assert picks[-1] == 2, picks  # straight on, not 46 deg right with the sliding path
+    # once the way on is the only one in view, the junction is over
+    m = free_map(7.0, 0.0, 0.0)
+    rc, ne, scores = proposals(m, [STRAIGHT])
+    choose(state, m, rc, ne, scores)
+    assert not state.in_junction
