@@ -17,11 +17,13 @@ its class relative to the direction the operator wants (left / straight / right 
   operator lands the drone. A junction's size (the free space around the chosen way) stretches the
   cooldown, so a wide junction's other arms do not take the route's next choice.
   A way out of a junction is an opening: a proposal at least `way_min_length_m` long that does not retrace the
-  track, ends ahead of the drone or beside it (not in an arm already passed), and has `way_room_m` of room past
-  its end in its class's direction (not a short path to a side wall). Until the drone is out of the junction
-  (past its cooldown, and no longer among proposals that lead more than one way) the commitment is to the way
-  chosen, not to a path: each map takes that way's proposal most aligned with it, as the choice did, so the
-  path does not slide with the proposals into a wide junction's other arm.
+  track, ends ahead of the drone or beside it (at most `way_behind_m` behind: not in an arm already passed), and
+  has `way_room_m` of room past its end in its class's direction (not a short path to a side wall). Until the
+  drone is out of the junction (past its cooldown, and no longer among proposals that lead more than one way) the
+  commitment is to the way chosen, not to a path: each map takes that way's proposal most aligned with it, as the
+  choice did (and not one back into an arm behind where it arrived), so the path does not slide with the
+  proposals into a wide junction's other arm; once no proposal leads the chosen way (a dead end) the junction is
+  over.
 - Goal-heading mode (operator gives a rough direction, no junction choices: rooms, floor plans) and
   explore mode (neither): prefer proposals that end in unknown space and in places not visited before
   (a world-fixed visited map over the whole flight, not only the map's short past track), towards the
@@ -93,6 +95,7 @@ class PolicyState:
     given_up_ne: list[tuple[float, float]] = field(default_factory=list)  # centres of places given up (see choose)
     escape_yaw_rad: float | None = None  # the way out of the place last given up, until the drone is out of it
     in_junction: bool = False  # a route choice was taken and the drone is not yet out of its junction (_cooling)
+    arrival_yaw_rad: float = 0.0  # the desired heading the drone arrived at that junction with
 
     def __post_init__(self) -> None:
         self.route_given = self.route_given or bool(self.route)
@@ -128,6 +131,7 @@ class PolicyParams:
     junction_cooldown_m: float = 4.5  # straight-line distance from the decision point (immune to hovering)
     way_min_length_m: float = 1.2  # a way out of a junction is an opening at least this long ...
     way_room_m: float = 1.0  # ... that goes on past its end, in its class's direction, at least this far (_opens)
+    way_behind_m: float = 1.0  # ... and ends no further than this behind the drone (an arm beside it, not one passed)
     look_rad: float = math.radians(45)  # junctions and bends are judged only when the camera faces the desired heading
     hysteresis_per_m: float = 0.3  # cost per metre a proposal strays from the last chosen path (see _departure_m)
     max_track_overlap: float = 0.3  # proposals with more of their waypoints on the past track retrace it
@@ -287,10 +291,11 @@ def choose(
     in_view = {classes[i] for i in np.flatnonzero(fresh)} - {"back"}
     state.in_junction = state.in_junction and (near_decision or len(in_view) >= 2)
     # a route choice is taken only at an opening that goes on past the proposal's end (not a path to a side wall)
-    # and ends ahead of the drone or beside it: one that ends behind it leads into an arm already passed, the last
-    # junction's when that is wide (maze-6: the route's next 'left' taken into the arm of a junction passed)
+    # and ends ahead of the drone, beside it or at most `way_behind_m` behind it: one that ends further behind
+    # leads into an arm already passed, the last junction's when that is wide (maze-6: the route's next 'left'
+    # taken into the arm of a junction passed, its way ending 1.4 m behind the drone)
     fresh &= _opens(waypoints_ne, classes, state.desired_yaw_rad, local_map, params)
-    fresh &= np.abs(relative) <= math.pi / 2
+    fresh &= lengths * np.cos(relative) >= -params.way_behind_m
     ways = {classes[i] for i in np.flatnonzero(fresh)} - {"back"}
 
     # a junction: several ways; or a bend the route names (an L junction offers one way, and it is the choice)
@@ -301,6 +306,7 @@ def choose(
         if candidates:  # else the asked way is not (yet) visible: keep the choice for later
             state.route.pop(0)
             # turn by the choice itself: a proposal's end cuts the corner and would under-turn the heading
+            state.arrival_yaw_rad = state.desired_yaw_rad
             state.desired_yaw_rad = float(wrap_angle_rad(state.desired_yaw_rad + TURN_RAD[choice]))
             turned = _most_aligned(candidates, bearings, lengths, state.desired_yaw_rad)
             state.decisions.append(Decision(choice, float(origin[0]), float(origin[1]), state.desired_yaw_rad))
@@ -308,8 +314,14 @@ def choose(
             state.last_path_ne = waypoints_ne[turned].astype(np.float64)
             state.in_junction = True
             return turned
-    way = [int(i) for i in np.flatnonzero(fresh) if classes[i] == "straight"]
-    if state.in_junction and way:
+    # the way chosen leads out of the junction ahead of where the drone arrived, not back into an arm it passed
+    # (maze-6: 'left' at the second of two junctions 4.5 m apart, then a way back into the first one's left arm)
+    arrived = lengths * np.cos(bearings - state.arrival_yaw_rad) >= -params.way_behind_m
+    way = [int(i) for i in np.flatnonzero(fresh & arrived) if classes[i] == "straight"]
+    # the way chosen no longer in view (a dead end, or the drone turned away): the junction is over, and the
+    # proposals are judged as anywhere else (held to it, the drone went back and forth in a dead end: pgm-4)
+    state.in_junction = state.in_junction and bool(way)
+    if state.in_junction:
         # in a junction the commitment is to the way the route chose, not to a path: each map takes the proposal
         # of that way most aligned with it, as the choice did. A wide junction's proposals slide, map by map, from
         # the chosen arm towards another one, and the path continuing the last one slid with them (corridor_T-6:

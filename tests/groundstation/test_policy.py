@@ -384,15 +384,24 @@ def test_a_short_way_to_the_side_wall_of_a_wide_corridor_is_not_a_junction():
 
 
 def test_a_way_into_an_arm_the_drone_has_passed_is_not_the_next_junction():
-    # past the middle of a wide junction's left arm (its way ends 120 deg left, behind the drone), the route's
-    # next choice 'left' is kept for the junction ahead
-    m = free_map()
-    rc, ne, scores = proposals(m, [STRAIGHT, _end_rc(-120.0)])
+    # past a wide junction's left arm (its way ends 1.2 m behind the drone), the route's next choice 'left' is
+    # kept for the junction ahead; an arm beside the drone (its way ending ahead of it, or a little behind) is one
+    spec = GridSpec(128, 128, 0.05)
+    grid = np.zeros((4, 128, 128), np.uint8)
+    grid[1] = 1
+    m = LocalMap(Header("drone1", 1, 0), grid, 0.05, 0.0, 0.0, 0.0, -1.0)
+
+    def ways(*bearings_deg: float):
+        rad = [math.radians(b) for b in bearings_deg]
+        ends = [(64.0 - 48.0 * math.cos(b), 64.0 + 48.0 * math.sin(b)) for b in rad]
+        rc = np.stack([np.linspace([64.0, 64.0], e, 8) for e in ends]).astype(np.float32)
+        ne = np.stack([grid_to_ned(p, WindowPose(0.0, 0.0, 0.0), spec) for p in rc]).astype(np.float32)
+        return rc, ne, np.full(len(ends), 0.5, np.float32)
+
     state = PolicyState(route=["left"])
-    assert choose(state, m, rc, ne, scores) == 0
+    assert choose(state, m, *ways(0.0, -120.0)) == 0
     assert state.route == ["left"]
-    rc, ne, scores = proposals(m, [STRAIGHT, _end_rc(-80.0)])  # an arm beside the drone is one
-    assert choose(state, m, rc, ne, scores) == 1
+    assert choose(state, m, *ways(0.0, -105.0)) == 1  # 0.6 m behind: the arm beside the drone
     assert state.route == []
 
 
