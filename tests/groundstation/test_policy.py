@@ -445,3 +445,15 @@ def test_a_choice_taken_early_is_kept_while_the_drone_is_still_in_open_space_pas
     rc, ne, scores = proposals(m, [STRAIGHT])
     choose(state, m, rc, ne, scores)
     assert not state.in_junction
+
+
+def test_the_junction_is_over_once_the_way_chosen_leads_nowhere():
+    # left taken; the left arm turns out a dead end: with no proposal leading west the drone is no longer held to it
+    state = PolicyState(route=["left"])
+    m = free_map()
+    rc, ne, scores = proposals(m, [LEFT, STRAIGHT])
+    assert choose(state, m, rc, ne, scores) == 0 and state.in_junction
+    m2 = free_map(0.0, -1.0, -math.pi / 2)
+    rc, ne, scores = proposals(m2, [BACK])  # facing west: the only way is back east
+    assert choose(state, m2, rc, ne, scores) == 0
+    assert not state.in_junction
