@@ -318,10 +318,12 @@ def choose(
     # (maze-6: 'left' at the second of two junctions 4.5 m apart, then a way back into the first one's left arm)
     arrived = lengths * np.cos(bearings - state.arrival_yaw_rad) >= -params.way_behind_m
     way = [int(i) for i in np.flatnonzero(fresh & arrived) if classes[i] == "straight"]
-    # the way chosen no longer in view (a dead end, or the drone turned away): the junction is over, and the
-    # proposals are judged as anywhere else (held to it, the drone went back and forth in a dead end: pgm-4)
-    state.in_junction = state.in_junction and bool(way)
-    if state.in_junction:
+    # no proposal at all leading the way chosen (a dead end, or the drone turned away): the junction is over, and
+    # the proposals are judged as anywhere else (held to it, the drone went back and forth in a dead end: pgm-4);
+    # only short ones for a moment (round the corner into it) is not the end of it
+    leads = valid & arrived & (np.array(classes) == "straight")
+    state.in_junction = state.in_junction and bool(leads.any())
+    if state.in_junction and way:
         # in a junction the commitment is to the way the route chose, not to a path: each map takes the proposal
         # of that way most aligned with it, as the choice did. A wide junction's proposals slide, map by map, from
         # the chosen arm towards another one, and the path continuing the last one slid with them (corridor_T-6:
