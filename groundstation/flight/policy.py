@@ -16,6 +16,14 @@ its class relative to the direction the operator wants (left / straight / right 
   way on from the last junction (straight on through junctions it meets, turning with bends) until the
   operator lands the drone. A junction's size (the free space around the chosen way) stretches the
   cooldown, so a wide junction's other arms do not take the route's next choice.
+  A way out of a junction is an opening: a proposal at least `way_min_length_m` long that does not retrace the
+  track, ends ahead of the drone or beside it (at most `way_behind_m` behind: not in an arm already passed), and
+  has `way_room_m` of room past its end in its class's direction (not a short path to a side wall). Until the
+  drone is out of the junction (past its cooldown, and no longer among proposals that lead more than one way) the
+  commitment is to the way chosen, not to a path: each map takes that way's proposal most aligned with it, as the
+  choice did (and not one back into an arm behind where it arrived), so the path does not slide with the
+  proposals into a wide junction's other arm; once no proposal leads the chosen way (a dead end) the junction is
+  over.
 - Goal-heading mode (operator gives a rough direction, no junction choices: rooms, floor plans) and
   explore mode (neither): prefer proposals that end in unknown space and in places not visited before
   (a world-fixed visited map over the whole flight, not only the map's short past track), towards the
@@ -86,6 +94,8 @@ class PolicyState:
     stuck: int = 0  # maps in a row without a valid proposal
     given_up_ne: list[tuple[float, float]] = field(default_factory=list)  # centres of places given up (see choose)
     escape_yaw_rad: float | None = None  # the way out of the place last given up, until the drone is out of it
+    in_junction: bool = False  # a route choice was taken and the drone is not yet out of its junction (_cooling)
+    arrival_yaw_rad: float = 0.0  # the desired heading the drone arrived at that junction with
 
     def __post_init__(self) -> None:
         self.route_given = self.route_given or bool(self.route)
@@ -119,7 +129,9 @@ class PolicyParams:
     # what the vehicle's tracking error and the map's edges (a door frame seen edge-on) take
     push_margin_m: float = 0.08  # ... unless pushed off the obstacle it clears the radius by this (push_clear)
     junction_cooldown_m: float = 4.5  # straight-line distance from the decision point (immune to hovering)
-    way_min_length_m: float = 1.2  # a way out of a junction is an opening at least this long
+    way_min_length_m: float = 1.2  # a way out of a junction is an opening at least this long ...
+    way_room_m: float = 1.0  # ... that goes on past its end, in its class's direction, at least this far (_opens)
+    way_behind_m: float = 1.0  # ... and ends no further than this behind the drone (an arm beside it, not one passed)
     look_rad: float = math.radians(45)  # junctions and bends are judged only when the camera faces the desired heading
     hysteresis_per_m: float = 0.3  # cost per metre a proposal strays from the last chosen path (see _departure_m)
     max_track_overlap: float = 0.3  # proposals with more of their waypoints on the past track retrace it
@@ -263,7 +275,7 @@ def choose(
         if state.escape_yaw_rad is not None and not _in_given_up(state, origin[None], params)[0]:
             state.escape_yaw_rad = None
         state.desired_yaw_rad = state.goal_heading_rad if state.escape_yaw_rad is None else state.escape_yaw_rad
-    cooling = _cooling(state, origin, params)
+    cooling = near_decision = _cooling(state, origin, params)
     # a drone turned away from its heading (swinging round a corner) sees ways that are not the junction's
     cooling = cooling or abs(float(wrap_angle_rad(local_map.window_yaw_rad - state.desired_yaw_rad))) > params.look_rad
 
@@ -274,6 +286,16 @@ def choose(
         & (lengths >= params.way_min_length_m)
         & (_track_overlap(waypoints_rc, local_map) <= params.max_track_overlap)
     )
+    # the drone is in a junction (or open space) while its proposals lead more than one way: until it is out of
+    # the one where the route chose, it keeps to the way chosen (below), however early the choice was taken
+    in_view = {classes[i] for i in np.flatnonzero(fresh)} - {"back"}
+    state.in_junction = state.in_junction and (near_decision or len(in_view) >= 2)
+    # a route choice is taken only at an opening that goes on past the proposal's end (not a path to a side wall)
+    # and ends ahead of the drone, beside it or at most `way_behind_m` behind it: one that ends further behind
+    # leads into an arm already passed, the last junction's when that is wide (maze-6: the route's next 'left'
+    # taken into the arm of a junction passed, its way ending 1.4 m behind the drone)
+    fresh &= _opens(waypoints_ne, classes, state.desired_yaw_rad, local_map, params)
+    fresh &= lengths * np.cos(relative) >= -params.way_behind_m
     ways = {classes[i] for i in np.flatnonzero(fresh)} - {"back"}
 
     # a junction: several ways; or a bend the route names (an L junction offers one way, and it is the choice)
@@ -283,15 +305,33 @@ def choose(
         candidates = [int(i) for i in np.flatnonzero(fresh) if classes[i] == choice]
         if candidates:  # else the asked way is not (yet) visible: keep the choice for later
             state.route.pop(0)
-            target = state.desired_yaw_rad + TURN_RAD[choice]
-            # the way most aligned with the asked turn, the longer the better
-            turned = min(candidates, key=lambda i: abs(float(wrap_angle_rad(bearings[i] - target))) - 0.05 * lengths[i])
             # turn by the choice itself: a proposal's end cuts the corner and would under-turn the heading
-            state.desired_yaw_rad = float(wrap_angle_rad(target))
+            state.arrival_yaw_rad = state.desired_yaw_rad
+            state.desired_yaw_rad = float(wrap_angle_rad(state.desired_yaw_rad + TURN_RAD[choice]))
+            turned = _most_aligned(candidates, bearings, lengths, state.desired_yaw_rad)
             state.decisions.append(Decision(choice, float(origin[0]), float(origin[1]), state.desired_yaw_rad))
             _start_cooldown(state, origin, local_map, waypoints_ne[turned], params)
             state.last_path_ne = waypoints_ne[turned].astype(np.float64)
+            state.in_junction = True
             return turned
+    # the way chosen leads out of the junction ahead of where the drone arrived, not back into an arm it passed
+    # (maze-6: 'left' at the second of two junctions 4.5 m apart, then a way back into the first one's left arm)
+    arrived = lengths * np.cos(bearings - state.arrival_yaw_rad) >= -params.way_behind_m
+    way = [int(i) for i in np.flatnonzero(fresh & arrived) if classes[i] == "straight"]
+    # no proposal at all leading the way chosen (a dead end, or the drone turned away): the junction is over, and
+    # the proposals are judged as anywhere else (held to it, the drone went back and forth in a dead end: pgm-4);
+    # only short ones for a moment (round the corner into it) is not the end of it
+    leads = valid & arrived & (np.array(classes) == "straight")
+    state.in_junction = state.in_junction and bool(leads.any())
+    if state.in_junction and way:
+        # in a junction the commitment is to the way the route chose, not to a path: each map takes the proposal
+        # of that way most aligned with it, as the choice did. A wide junction's proposals slide, map by map, from
+        # the chosen arm towards another one, and the path continuing the last one slid with them (corridor_T-6:
+        # from 4 to 50 deg off the heading, into the left arm, with straight asked); between junctions it holds
+        best = _most_aligned(way, bearings, lengths, state.desired_yaw_rad)
+        state.last_path_ne = waypoints_ne[best].astype(np.float64)
+        state.last_desired_rad = state.desired_yaw_rad
+        return best
     if route_mode and turn and not cooling and not ways & {"straight"}:
         # the corridor bends (and the route does not name it): turn the heading with it, once
         state.desired_yaw_rad = float(wrap_angle_rad(state.desired_yaw_rad + TURN_RAD[turn]))
@@ -331,6 +371,13 @@ def choose(
         # exploring: the heading drifts with the chosen way (hysteresis, not a fixed goal)
         state.desired_yaw_rad = float(wrap_angle_rad(state.desired_yaw_rad + 0.5 * relative[best]))
     return best
+
+
+def _most_aligned(
+    candidates: list[int], bearings: NDArray[np.float64], lengths: NDArray[np.float64], heading_rad: float
+) -> int:
+    """The candidate whose end is most aligned with `heading_rad`, the longer the better."""
+    return min(candidates, key=lambda i: abs(float(wrap_angle_rad(bearings[i] - heading_rad))) - 0.05 * lengths[i])
 
 
 def _in_given_up(state: PolicyState, ends_ne: NDArray[np.float64], params: PolicyParams) -> NDArray[np.float64]:
@@ -382,6 +429,35 @@ def _departure_m(
         t = np.clip(np.einsum("pkj,kj->pk", pts[:, None, :] - a[None], ab) / ab2, 0.0, 1.0)
         d = np.linalg.norm(pts[:, None, :] - (a[None] + t[..., None] * ab[None]), axis=2).min(axis=1)
         out[i] = float(d.max())
+    return out
+
+
+def _opens(
+    waypoints_ne: NDArray[np.float32],
+    classes: list[str],
+    desired_yaw_rad: float,
+    local_map: LocalMap,
+    params: PolicyParams,
+) -> NDArray[np.bool_]:
+    """Whether each proposal is an opening: the drone fits (policy clearance at least its radius) all along
+    `way_room_m` beyond the proposal's end, in the direction of its class (the desired heading turned by it;
+    outside the map counts as open). A shortest path in a wide corridor often ends at the side wall, 1.5-2 m
+    away and 45-70 deg off the heading: a 'right' that leads nowhere, which made a junction of a straight
+    corridor and used the route's choice there (maze-6: 4 m before the junction; the next choice then fell to
+    this junction's other arm). A side arm, or the corridor ahead, goes on past the end of a way into it."""
+    out = np.zeros(len(waypoints_ne), dtype=bool)
+    clearance = policy_clearance_m(local_map, params.hidden_side_m)
+    rows, cols = clearance.shape
+    res = local_map.resolution_m
+    s = np.arange(res, params.way_room_m + 1e-9, res)
+    for i, c in enumerate(classes):
+        if c == "back":
+            continue
+        heading = desired_yaw_rad + TURN_RAD[c]
+        pts = waypoints_ne[i, -1].astype(np.float64) + s[:, None] * np.array([math.cos(heading), math.sin(heading)])
+        rc = np.floor(ned_to_grid_points(pts, local_map)).astype(int)
+        inside = (rc[:, 0] >= 0) & (rc[:, 0] < rows) & (rc[:, 1] >= 0) & (rc[:, 1] < cols)
+        out[i] = bool(np.all(clearance[rc[inside, 0], rc[inside, 1]] >= params.drone_radius_m))
     return out
 
 

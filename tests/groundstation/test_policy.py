@@ -367,3 +367,96 @@ def test_with_a_goal_direction_a_room_it_keeps_circling_in_is_given_up_and_left_
     m = free_map(-2.0, 0.0, 0.0)  # back at the door, the room ahead again
     rc, ne, scores = proposals(m, [STRAIGHT, RIGHT])
     assert choose(state, m, rc, ne, scores) == 1  # the room given up costs more than a way off the goal's direction
+
+
+def test_a_short_way_to_the_side_wall_of_a_wide_corridor_is_not_a_junction():
+    # a 3 m wide corridor: its right wall 1.5 m east of the drone; a shortest path 1.4 m long ends 0.45 m from
+    # that wall, 50 deg right of the heading: a 'right' that leads nowhere, not a junction's way
+    m = free_map()
+    m.grid[0, :, 62:] = 1
+    m.grid[1, :, 62:] = 0
+    rc, ne, scores = proposals(m, [STRAIGHT, _end_rc(50.0)])
+    state = PolicyState(route=["straight", "left"])
+    assert choose(state, m, rc, ne, scores) == 0
+    assert state.route == ["straight", "left"]  # kept for the junction ahead
+    # where the right wall has a gap beside the end of that way, it is an arm: the junction takes the choice
+    m.grid[0, :24, 62:] = 0
+    m.grid[1, :24, 62:] = 1
+    assert choose(state, m, rc, ne, scores) == 0
+    assert state.route == ["left"]
+
+
+def test_a_way_into_an_arm_the_drone_has_passed_is_not_the_next_junction():
+    # past a wide junction's left arm (its way ends 1.2 m behind the drone), the route's next choice 'left' is
+    # kept for the junction ahead; an arm beside the drone (its way ending ahead of it, or a little behind) is one
+    spec = GridSpec(128, 128, 0.05)
+    grid = np.zeros((4, 128, 128), np.uint8)
+    grid[1] = 1
+    m = LocalMap(Header("drone1", 1, 0), grid, 0.05, 0.0, 0.0, 0.0, -1.0)
+
+    def ways(*bearings_deg: float):
+        rad = [math.radians(b) for b in bearings_deg]
+        ends = [(64.0 - 48.0 * math.cos(b), 64.0 + 48.0 * math.sin(b)) for b in rad]
+        rc = np.stack([np.linspace([64.0, 64.0], e, 8) for e in ends]).astype(np.float32)
+        ne = np.stack([grid_to_ned(p, WindowPose(0.0, 0.0, 0.0), spec) for p in rc]).astype(np.float32)
+        return rc, ne, np.full(len(ends), 0.5, np.float32)
+
+    state = PolicyState(route=["left"])
+    assert choose(state, m, *ways(0.0, -120.0)) == 0
+    assert state.route == ["left"]
+    assert choose(state, m, *ways(0.0, -105.0)) == 1  # 0.6 m behind: the arm beside the drone
+    assert state.route == []
+
+
+def test_in_a_junction_it_keeps_to_the_way_chosen_as_the_path_it_flies_slides_into_another_arm():
+    # straight asked at a wide junction: map after map the path continuing the last one bends further left,
+    # into the left arm, while a way 20 deg right of the heading goes on straight
+    state = PolicyState(route=["straight"])
+    m = free_map()
+    rc, ne, scores = proposals(m, [LEFT, _end_rc(-10.0), _end_rc(20.0)])
+    assert choose(state, m, rc, ne, scores) == 1 and state.route == []
+    picks = []
+    for k in range(1, 12):
+        m = free_map(0.1 * k, 0.0, 0.0)
+        rc, ne, _ = proposals(m, [_end_rc(-10.0 - 4.0 * k), _end_rc(20.0)])
+        picks.append(choose(state, m, rc, ne, np.array([1.0, 0.0], np.float32)))
+    assert picks[-1] == 1, picks  # straight on (the other way ends 54 deg left by now)
+    # out of the junction (its cooldown past), the commitment holds again: a pillar's side is kept
+    picks = []
+    for k in range(12):
+        m = free_map(6.0 + 0.1 * k, 0.0, 0.0)
+        rc, ne, _ = proposals(m, [_end_rc(-25.0 - 5.0 * k), _end_rc(25.0)])
+        picks.append(choose(state, m, rc, ne, np.array([1.0, 0.0], np.float32)))
+    assert picks == [0] * 12, picks
+
+
+def test_a_choice_taken_early_is_kept_while_the_drone_is_still_in_open_space_past_its_cooldown():
+    # straight asked, the choice taken at the first sign of a junction; 5 m on (its cooldown past) the drone is
+    # still among several ways (the junction itself: a left arm in view) and the path it flies slides right
+    state = PolicyState(route=["straight"])
+    m = free_map()
+    rc, ne, scores = proposals(m, [LEFT, STRAIGHT])
+    assert choose(state, m, rc, ne, scores) == 1 and state.route == []
+    picks = []
+    for k in range(10):
+        m = free_map(5.0 + 0.1 * k, 0.0, 0.0)
+        rc, ne, _ = proposals(m, [_end_rc(-70.0), _end_rc(10.0 + 4.0 * k), _end_rc(-15.0)])
+        picks.append(choose(state, m, rc, ne, np.array([0.0, 1.0, 0.0], np.float32)))
+    assert picks[-1] == 2, picks  # straight on, not 46 deg right with the sliding path
+    # once the way on is the only one in view, the junction is over
+    m = free_map(7.0, 0.0, 0.0)
+    rc, ne, scores = proposals(m, [STRAIGHT])
+    choose(state, m, rc, ne, scores)
+    assert not state.in_junction
+
+
+def test_the_junction_is_over_once_the_way_chosen_leads_nowhere():
+    # left taken; the left arm turns out a dead end: with no proposal leading west the drone is no longer held to it
+    state = PolicyState(route=["left"])
+    m = free_map()
+    rc, ne, scores = proposals(m, [LEFT, STRAIGHT])
+    assert choose(state, m, rc, ne, scores) == 0 and state.in_junction
+    m2 = free_map(0.0, -1.0, -math.pi / 2)
+    rc, ne, scores = proposals(m2, [BACK])  # facing west: the only way is back east
+    assert choose(state, m2, rc, ne, scores) == 0
+    assert not state.in_junction
