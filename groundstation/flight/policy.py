@@ -292,8 +292,7 @@ def choose(
     state.in_junction = state.in_junction and (near_decision or len(in_view) >= 2)
     # a route choice is taken only at an opening that goes on past the proposal's end (not a path to a side wall)
     # and ends ahead of the drone, beside it or at most `way_behind_m` behind it: one that ends further behind
-    # leads into an arm already passed, the last junction's when that is wide (maze-6: the route's next 'left'
-    # taken into the arm of a junction passed, its way ending 1.4 m behind the drone)
+    # leads into an arm already passed, the last junction's when that is wide
     fresh &= _opens(waypoints_ne, classes, state.desired_yaw_rad, local_map, params)
     fresh &= lengths * np.cos(relative) >= -params.way_behind_m
     ways = {classes[i] for i in np.flatnonzero(fresh)} - {"back"}
@@ -315,19 +314,19 @@ def choose(
             state.in_junction = True
             return turned
     # the way chosen leads out of the junction ahead of where the drone arrived, not back into an arm it passed
-    # (maze-6: 'left' at the second of two junctions 4.5 m apart, then a way back into the first one's left arm)
+    # (two junctions close together: the first one's arm is still in view at the second)
     arrived = lengths * np.cos(bearings - state.arrival_yaw_rad) >= -params.way_behind_m
     way = [int(i) for i in np.flatnonzero(fresh & arrived) if classes[i] == "straight"]
     # no proposal at all leading the way chosen (a dead end, or the drone turned away): the junction is over, and
-    # the proposals are judged as anywhere else (held to it, the drone went back and forth in a dead end: pgm-4);
+    # the proposals are judged as anywhere else (held to it, a drone in a dead end went back and forth);
     # only short ones for a moment (round the corner into it) is not the end of it
     leads = valid & arrived & (np.array(classes) == "straight")
     state.in_junction = state.in_junction and bool(leads.any())
     if state.in_junction and way:
         # in a junction the commitment is to the way the route chose, not to a path: each map takes the proposal
         # of that way most aligned with it, as the choice did. A wide junction's proposals slide, map by map, from
-        # the chosen arm towards another one, and the path continuing the last one slid with them (corridor_T-6:
-        # from 4 to 50 deg off the heading, into the left arm, with straight asked); between junctions it holds
+        # the chosen arm towards another one, and the path continuing the last one slid with them (into an arm
+        # not asked for); between junctions it holds
         best = _most_aligned(way, bearings, lengths, state.desired_yaw_rad)
         state.last_path_ne = waypoints_ne[best].astype(np.float64)
         state.last_desired_rad = state.desired_yaw_rad
@@ -443,8 +442,8 @@ def _opens(
     `way_room_m` beyond the proposal's end, in the direction of its class (the desired heading turned by it;
     outside the map counts as open). A shortest path in a wide corridor often ends at the side wall, 1.5-2 m
     away and 45-70 deg off the heading: a 'right' that leads nowhere, which made a junction of a straight
-    corridor and used the route's choice there (maze-6: 4 m before the junction; the next choice then fell to
-    this junction's other arm). A side arm, or the corridor ahead, goes on past the end of a way into it."""
+    corridor and used the route's choice there, metres before the junction (whose other arm the next choice then
+    fell to). A side arm, or the corridor ahead, goes on past the end of a way into it."""
     out = np.zeros(len(waypoints_ne), dtype=bool)
     clearance = policy_clearance_m(local_map, params.hidden_side_m)
     rows, cols = clearance.shape
