@@ -22,7 +22,7 @@ from common.frames import PoseNED, body_from_camera
 from common.messages import Header, LocalMap, Proposals, RouteChoice
 from groundstation.flight.node import ned_to_waypoints, waypoints_to_ned
 from groundstation.flight.planner import Planner
-from groundstation.flight.policy import PolicyParams, PolicyState, choose, usable_proposals
+from groundstation.flight.policy import PolicyParams, PolicyState, choose, policy_clearance_m, usable_proposals
 from onboard.mapper import Mapper
 from onboard.pilot import Pilot
 from sim.autopilot.dynamics import Limits, RigidState, Target, step
@@ -107,8 +107,9 @@ def fly(
         if queued is not None and t_s >= busy_until_s:  # the ground station takes the newest map when free
             m, queued = queued, None
             waypoints, scores, _ = planner.propose(m.grid[None])
-            wp_ne, valid = usable_proposals(waypoints_to_ned(waypoints[0], m), m, params)
-            chosen = choose(policy, m, ned_to_waypoints(wp_ne, m), wp_ne, scores[0], params, valid)
+            clearance_m = policy_clearance_m(m, params.hidden_side_m)
+            wp_ne, valid = usable_proposals(waypoints_to_ned(waypoints[0], m), m, params, clearance_m)
+            chosen = choose(policy, m, ned_to_waypoints(wp_ne, m), wp_ne, scores[0], params, valid, clearance_m)
             plan_seq += 1
             p = Proposals(
                 Header("groundstation", plan_seq, _ns(t_s)),

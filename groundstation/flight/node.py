@@ -54,7 +54,7 @@ from common.messages import (
     Status,
 )
 from common.transport import Transport
-from groundstation.flight.policy import PolicyParams, PolicyState, choose, usable_proposals
+from groundstation.flight.policy import PolicyParams, PolicyState, choose, policy_clearance_m, usable_proposals
 
 if TYPE_CHECKING:
     from groundstation.flight.viewer import Viewer
@@ -145,11 +145,12 @@ class GroundStation:
         out = []
         for m, wp_net, sc in zip(fresh, waypoints, scores, strict=True):
             # proposals are cut short of obstacles; what goes out is what the policy judged
-            wp_ne, valid = usable_proposals(waypoints_to_ned(wp_net, m), m, self.params)
+            clearance_m = policy_clearance_m(m, self.params.hidden_side_m)  # one distance transform per map
+            wp_ne, valid = usable_proposals(waypoints_to_ned(wp_net, m), m, self.params, clearance_m)
             wp_rc = ned_to_waypoints(wp_ne, m)
             policy = self.policies[m.header.drone_id]
             decisions = len(policy.decisions)
-            chosen = choose(policy, m, wp_rc, wp_ne, sc, self.params, valid)
+            chosen = choose(policy, m, wp_rc, wp_ne, sc, self.params, valid, clearance_m)
             wp_rc = ned_to_waypoints(wp_ne, m)  # a retreat out of a dead end replaces a proposal (in NED)
             if len(policy.decisions) > decisions:
                 d = policy.decisions[-1]

@@ -167,14 +167,18 @@ def _endpoint_bearings(
 
 
 def usable_proposals(
-    waypoints_ne: NDArray[np.float32], local_map: LocalMap, params: PolicyParams
+    waypoints_ne: NDArray[np.float32],
+    local_map: LocalMap,
+    params: PolicyParams,
+    clearance_m: NDArray[np.float64] | None = None,
 ) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
     """Cut each proposal (k, T, 2) in NED where it first comes within the drone radius of an obstacle
     (less a margin), resampled to T points; valid = what is left is long enough and in the geofence.
+    `clearance_m`: the map's `policy_clearance_m`, where the caller has it (computed here otherwise).
 
     Cutting rather than dropping keeps the way a proposal shows when only its far end is blocked
     (a dead end ahead, a corner cut short)."""
-    clearance = policy_clearance_m(local_map, params.hidden_side_m)
+    clearance = policy_clearance_m(local_map, params.hidden_side_m) if clearance_m is None else clearance_m
     origin = np.array([local_map.window_north_m, local_map.window_east_m])
     cut = waypoints_ne.astype(np.float64)
     valid = np.zeros(len(cut), dtype=bool)
@@ -245,15 +249,19 @@ def choose(
     scores: NDArray[np.float32],
     params: PolicyParams = PolicyParams(),
     valid: NDArray[np.bool_] | None = None,
+    clearance_m: NDArray[np.float64] | None = None,
 ) -> int:
     """Pick a proposal index (or -1) and update `state` (route progress, desired heading).
 
-    `valid` comes with waypoints already cut by `usable_proposals`; without it they are cut here. Backing out
+    `valid` comes with waypoints already cut by `usable_proposals`; without it they are cut here. `clearance_m`:
+    the map's `policy_clearance_m` where the caller has it (one distance transform per map, not two). Backing out
     of a dead end replaces proposal 0 of `waypoints_ne` (and `valid`), in place, by the way back."""
     origin = np.array([local_map.window_north_m, local_map.window_east_m])
     given_ne = waypoints_ne
+    if clearance_m is None:
+        clearance_m = policy_clearance_m(local_map, params.hidden_side_m)
     if valid is None:
-        waypoints_ne, valid = usable_proposals(waypoints_ne, local_map, params)
+        waypoints_ne, valid = usable_proposals(waypoints_ne, local_map, params, clearance_m)
     state.visit(float(origin[0]), float(origin[1]))
     if state.desired_yaw_rad is None:
         state.desired_yaw_rad = local_map.window_yaw_rad
@@ -293,7 +301,7 @@ def choose(
     # a route choice is taken only at an opening that goes on past the proposal's end (not a path to a side wall)
     # and ends ahead of the drone, beside it or at most `way_behind_m` behind it: one that ends further behind
     # leads into an arm already passed, the last junction's when that is wide
-    fresh &= _opens(waypoints_ne, classes, state.desired_yaw_rad, local_map, params)
+    fresh &= _opens(waypoints_ne, classes, state.desired_yaw_rad, local_map, clearance_m, params)
     fresh &= lengths * np.cos(relative) >= -params.way_behind_m
     ways = {classes[i] for i in np.flatnonzero(fresh)} - {"back"}
 
@@ -436,6 +444,7 @@ def _opens(
     classes: list[str],
     desired_yaw_rad: float,
     local_map: LocalMap,
+    clearance: NDArray[np.float64],
     params: PolicyParams,
 ) -> NDArray[np.bool_]:
     """Whether each proposal is an opening: the drone fits (policy clearance at least its radius) all along
@@ -445,7 +454,6 @@ def _opens(
     corridor and used the route's choice there, metres before the junction (whose other arm the next choice then
     fell to). A side arm, or the corridor ahead, goes on past the end of a way into it."""
     out = np.zeros(len(waypoints_ne), dtype=bool)
-    clearance = policy_clearance_m(local_map, params.hidden_side_m)
     rows, cols = clearance.shape
     res = local_map.resolution_m
     s = np.arange(res, params.way_room_m + 1e-9, res)

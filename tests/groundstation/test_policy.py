@@ -460,3 +460,24 @@ def test_the_junction_is_over_once_the_way_chosen_leads_nowhere():
     rc, ne, scores = proposals(m2, [BACK])  # facing west: the only way is back east
     assert choose(state, m2, rc, ne, scores) == 0
     assert not state.in_junction
+
+
+def test_the_clearance_a_caller_passes_is_the_one_the_opening_rule_uses():
+    # the node and the lockstep loop compute the map's policy clearance once and pass it to both steps
+    from groundstation.flight.policy import PolicyParams, policy_clearance_m, usable_proposals
+
+    m = free_map()
+    m.grid[0, :, 62:] = 1  # the wide corridor's right wall, a gap beside the end of the right way
+    m.grid[1, :, 62:] = 0
+    m.grid[0, :24, 62:] = 0
+    m.grid[1, :24, 62:] = 1
+    rc, ne, scores = proposals(m, [STRAIGHT, _end_rc(50.0)])
+    params = PolicyParams()
+    clearance = policy_clearance_m(m, params.hidden_side_m)
+    cut, valid = usable_proposals(ne, m, params, clearance)
+    state = PolicyState(route=["straight", "left"])
+    assert choose(state, m, rc, cut, scores, params, valid, clearance) == 0 and state.route == ["left"]
+    blocked = clearance.copy()
+    blocked[:24, 40:] = 0.0  # the same map, its gap given as blocked: the right way opens onto nothing
+    state = PolicyState(route=["straight", "left"])
+    assert choose(state, m, rc, cut, scores, params, valid, blocked) == 0 and state.route == ["straight", "left"]
