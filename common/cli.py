@@ -17,7 +17,7 @@ import signal
 import sys
 import threading
 from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from typing import cast
 
 from common.config import Config, ConfigError, dump_config, load_config
@@ -98,10 +98,27 @@ def parse_route(text: str | None) -> list[RouteChoice]:
 
 def stop_on_signals() -> threading.Event:
     """An event set by SIGINT or SIGTERM, so nodes shut down cleanly when the demo or a user stops them.
-    (Commands that do not call this get KeyboardInterrupt or `Terminated` raised instead.)"""
+    (Commands that do not call this get KeyboardInterrupt or `Terminated` raised instead.)
+
+    The handler takes no lock: it writes a byte to a pipe, and a thread waiting on the pipe sets the event. A
+    handler that set the event itself could be interrupted inside the event's lock by the next signal (the demo's
+    SIGTERM, the kernel's parent-death SIGTERM and a Ctrl-C often come together), whose handler then waited for
+    that lock forever: the node hung instead of stopping."""
     stop = threading.Event()
+    read_fd, write_fd = os.pipe()
+    os.set_blocking(write_fd, False)  # a flood of signals fills the pipe; the first byte is all that counts
+
+    def wait_for_signal() -> None:
+        os.read(read_fd, 1)
+        stop.set()
+
+    def on_signal(signum: int, frame: object) -> None:
+        with suppress(BlockingIOError):
+            os.write(write_fd, b"\0")
+
+    threading.Thread(target=wait_for_signal, name="stop-on-signals", daemon=True).start()
     for sig in _STOP_SIGNALS:
-        signal.signal(sig, lambda *_: stop.set())
+        signal.signal(sig, on_signal)
     return stop
 
 

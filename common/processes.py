@@ -101,3 +101,21 @@ def stop_pool(pool: concurrent.futures.ProcessPoolExecutor) -> None:
             worker.terminate()
     for worker in workers:
         worker.join(timeout=2.0)
+
+
+def run_in_foreground(cmd: list[str], cwd: Path, grace_s: float = 30.0) -> int:
+    """Run a command whose output goes to this terminal, and return its exit status. Stopped (Ctrl-C, SIGTERM),
+    this process passes SIGTERM to the child by its PID and gives it `grace_s` to stop its own children and write
+    its report (subprocess.run would SIGKILL it at once, losing both), then SIGKILL, then re-raises."""
+    proc = subprocess.Popen(cmd, cwd=cwd, preexec_fn=_die_with_parent(os.getpid()))
+    try:
+        return proc.wait()
+    except BaseException:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(grace_s)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        raise

@@ -101,6 +101,7 @@ class Demo:
     children: list[Child] = field(default_factory=list)
     groundstation_netns: str = ""
     groundstation_link: str = ""
+    config_file: str = ""  # the demo's --config, for every node (its --set values come after it)
 
     def endpoint(self) -> str:
         return f"{'tls' if self.keys_dir else 'tcp'}/127.0.0.1:{self.zenoh_port}"
@@ -108,7 +109,8 @@ class Demo:
     def common_args(self, connect: Sequence[str] | None = None) -> list[str]:
         """Every node's --set values: it connects to the demo's hub (or to `connect`) and listens nowhere."""
         connect = [self.endpoint()] if connect is None else connect
-        args = ["--set", f"transport.connect={json.dumps(list(connect))}"]
+        args = ["--config", self.config_file] if self.config_file else []
+        args += ["--set", f"transport.connect={json.dumps(list(connect))}"]
         args += ["--set", "transport.listen=[]"]
         if self.keys_dir:
             args += ["--set", f"transport.keys_dir={self.keys_dir}", "--set", "transport.security=mtls"]
@@ -203,6 +205,7 @@ class FlightOptions:
     security: str = "auto"  # transport.security: "none" flies plain TCP on loopback, anything else mutual TLS
     groundstation_netns: str = ""  # link drills: run the ground station in this network namespace ...
     groundstation_link: str = ""  # ... reaching the drone's side only over this endpoint (sim.link_faults)
+    config_file: str = ""  # --config for every node
 
 
 def goal_heading_rad(world: World) -> float | None:
@@ -227,6 +230,7 @@ def fly_world(world: World, route: list[RouteChoice], out: Path, opts: FlightOpt
         out, world, route, free_port(), free_port(socket.SOCK_DGRAM), list(opts.overrides), opts.timeout_s, keys_dir
     )
     demo.groundstation_netns, demo.groundstation_link = opts.groundstation_netns, opts.groundstation_link
+    demo.config_file = str(Path(opts.config_file).resolve()) if opts.config_file else ""
     flight = FlightLog(gate=goal_gate(world, opts.flight_height_m))
     hub = Transport(
         TransportConfig(
@@ -323,6 +327,7 @@ def run(args: argparse.Namespace) -> int:
         cfg.transport.security,
         args.groundstation_netns,
         args.groundstation_link,
+        args.config or "",
     )
     out = Path(args.out)
     report = fly_world(world, route, out, opts)

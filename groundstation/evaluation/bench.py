@@ -18,13 +18,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 from common.cli import UserError, add_config_arguments, config_from_args
 from common.config import WAYPOINT_MODES
+from common.processes import run_in_foreground
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 VERBS = ("planners", "latency", "tls", "link", "flights", "all")
@@ -202,20 +202,23 @@ def run_pytest_benchmarks() -> int:
         str(REPO_ROOT / "tests"),
     ]
     print("$ " + " ".join(cmd), flush=True)
-    proc = subprocess.run(cmd, cwd=REPO_ROOT, check=False)
-    if proc.returncode == 5:  # pytest: no tests collected
+    returncode = run_in_foreground(cmd, REPO_ROOT)
+    if returncode == 5:  # pytest: no tests collected
         print("no benchmarks collected")
         return 0
-    return proc.returncode
+    return returncode
 
 
 def run_latency(args: argparse.Namespace) -> int:
     """End-to-end latency (depth frame stamp -> first setpoint following a plan made from it) over one
     `forkpath demo` flight: four processes, real Zenoh on loopback, real MAVSDK. Target p95 <= 66 ms."""
     out = Path(args.out) / "latency"
-    cmd = [sys.executable, "-m", "common.cli", "demo", "--out", str(out)]
+    config = ["--config", args.config] if args.config else []  # the flight flown with the config given here
+    cmd = [sys.executable, "-m", "common.cli", "demo", "--out", str(out), *config]
+    for o in args.overrides:
+        cmd += ["--set", o]
     print("$ " + " ".join(cmd), flush=True)
-    proc = subprocess.run(cmd, cwd=REPO_ROOT, check=False)
+    returncode = run_in_foreground(cmd, REPO_ROOT)
     try:
         report = json.loads((out / "report.json").read_text())
         lat = report["latency_ms"]
@@ -231,7 +234,7 @@ def run_latency(args: argparse.Namespace) -> int:
             "  by stage, median / p95 ms: "
             + ", ".join(f"{k} {v['median']:g} / {v['p95']:g}" for k, v in stages.items())
         )
-    return proc.returncode
+    return returncode
 
 
 def run_tls(args: argparse.Namespace) -> int:

@@ -101,3 +101,45 @@ def test_an_interrupt_behind_another_error_is_still_the_interrupt():
     except ImportError as exc:
         assert isinstance(_interrupt_behind(exc), Terminated)
     assert _interrupt_behind(ValueError("a real error")) is None
+
+
+STORM_CHILD = """
+import threading, time
+from common.cli import stop_on_signals
+stop = stop_on_signals()
+wake = threading.Condition()
+print("ready", flush=True)
+while not stop.is_set():  # a node's main loop: waiting on a queue's condition, as the ground station does
+    with wake:
+        wake.wait(0.001)
+end = time.monotonic() + 1.0
+while time.monotonic() < end:  # shutting down takes a while (threads joined, the transport closed)
+    stop.wait(0.001)
+print("stopped", flush=True)
+"""
+
+
+def test_a_burst_of_signals_stops_a_node_instead_of_deadlocking_it():
+    """The demo's SIGTERM, the kernel's parent-death SIGTERM and an operator's Ctrl-C can come together: a handler that
+    sets the stop event itself can be interrupted inside the event's lock by the next signal, whose handler then waits
+    for that lock forever (the ground station hung so, orphaned, after its parent was killed)."""
+    import os
+    import signal
+    import time
+
+    root = str(Path(__file__).resolve().parents[2])
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]))
+    for _ in range(3):
+        child = subprocess.Popen([sys.executable, "-c", STORM_CHILD], stdout=subprocess.PIPE, text=True, env=env)
+        try:
+            assert child.stdout is not None and child.stdout.readline().strip() == "ready"
+            deadline = time.monotonic() + 1.5
+            while time.monotonic() < deadline and child.poll() is None:
+                for _ in range(50):
+                    os.kill(child.pid, signal.SIGTERM)
+            out, _ = child.communicate(timeout=10)  # deadlocked, it never ends
+            assert "stopped" in out  # (a signal after its loop ended may still kill it as it exits)
+        finally:
+            if child.poll() is None:
+                child.kill()
+                child.wait()

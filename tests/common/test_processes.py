@@ -60,3 +60,47 @@ def test_a_child_dies_with_a_killed_parent(tmp_path: Path) -> None:
         if parent.poll() is None:
             parent.kill()
         parent.wait()
+
+
+FOREGROUND_PARENT = """
+import sys
+from pathlib import Path
+from common.cli import Terminated, _raise_terminated
+import signal
+signal.signal(signal.SIGTERM, _raise_terminated)
+from common.processes import run_in_foreground
+child = [sys.executable, "-c", '''
+import signal, sys, time
+from pathlib import Path
+def done(*_):
+    Path(sys.argv[1]).write_text("report written")
+    sys.exit(143)
+signal.signal(signal.SIGTERM, done)
+print("child ready", flush=True)
+time.sleep(60)
+''', sys.argv[1]]
+try:
+    run_in_foreground(child, Path.cwd(), grace_s=10.0)
+except Terminated:
+    sys.exit(143)
+"""
+
+
+def test_a_foreground_command_stopped_passes_sigterm_on_and_waits_for_its_report(tmp_path: Path) -> None:
+    """`forkpath bench latency` runs the demo in the foreground: SIGTERM to the bench must reach the demo as SIGTERM
+    (it stops its nodes and writes its report), not as subprocess.run's SIGKILL."""
+    report = tmp_path / "report.txt"
+    root = str(Path(__file__).resolve().parents[2])
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]))
+    parent = subprocess.Popen(
+        [sys.executable, "-c", FOREGROUND_PARENT, str(report)], stdout=subprocess.PIPE, text=True, env=env
+    )
+    try:
+        assert parent.stdout is not None and parent.stdout.readline().strip() == "child ready"
+        parent.send_signal(signal.SIGTERM)
+        assert parent.wait(timeout=20) == 143
+        assert report.read_text() == "report written"
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+            parent.wait()

@@ -286,3 +286,20 @@ def test_bench_bitstar_four_goals_tpl(benchmark, t_scene: bp.BenchScene) -> None
         return found
 
     assert benchmark(four) == 4
+
+
+def test_bench_latency_flies_the_demo_with_the_config_it_was_given(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`--set` and `--config` reach the flight (they were dropped: an A/B of a setting flew the defaults twice)."""
+    from groundstation.evaluation import bench
+
+    ran: list[list[str]] = []
+    monkeypatch.setattr(bench, "run_in_foreground", lambda cmd, cwd: ran.append(cmd) or 1)
+    config = tmp_path / "c.toml"
+    config.write_text("[map]\npose_extrapolate_s = 0.0\n")
+    args = ["bench", "latency", "--out", str(tmp_path), "--config", str(config), "--set", "pilot.max_speed_m_s=1.0"]
+    assert cli_main(args) == 2  # no report: a user error, one line
+    cmd = ran[0]
+    assert cmd[cmd.index("--config") + 1] == str(config)
+    assert cmd[cmd.index("--set") + 1] == "pilot.max_speed_m_s=1.0"

@@ -228,3 +228,14 @@ def test_worlds_without_junctions_are_flown_by_a_goal_direction_the_operator_poi
     # past a wall's corner 3 m to the east: the operator points north-west, back at the goal
     assert repointed_heading_rad(0.0, np.array([5.0, 3.0]), goal) == pytest.approx(math.atan2(-3.0, 5.0))
     assert repointed_heading_rad(0.0, np.array([9.5, 0.6]), goal) is None  # at the goal: not pointed again
+
+
+def test_every_node_gets_the_demos_config_file_before_its_own_settings(tmp_path):
+    from sim.demo import Demo
+
+    world = generate_world("corridor_L", seed=1)
+    demo = Demo(tmp_path, world, [], 1, 2, ["pilot.max_speed_m_s=1.0"], 10.0, config_file="/x/c.toml")
+    args = demo.common_args()
+    assert args[:2] == ["--config", "/x/c.toml"]
+    assert args[-2:] == ["--set", "pilot.max_speed_m_s=1.0"]  # a --set still wins over the file
+    assert "--config" not in Demo(tmp_path, world, [], 1, 2, [], 10.0).common_args()
