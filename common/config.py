@@ -69,6 +69,11 @@ class MapConfig:
     pose_max_gap_s: float = opt(
         0.0, "depth frames with no pose within this gap are dropped; 0 = two periods of the poses' own rate"
     )
+    pose_extrapolate_s: float = opt(
+        0.035,
+        "a live frame up to this much newer than the newest pose takes it extrapolated from the newest two "
+        "(0: it waits for the next pose; 35 ms covers one period of a 30 Hz pose stream)",
+    )
     camera_clock_offset_s: float = opt(
         0.0, "added to camera stamps to bring them into the pose clock (replay estimates it when they disagree)"
     )
@@ -459,6 +464,7 @@ RANGES: dict[tuple[str, str], tuple[float | None, float | None]] = {
     ("map", "p_max"): (0.5, 1.0),
     ("map", "p_occupied"): (0.01, 0.99),
     ("map", "camera_clock_offset_s"): (-10.0, 10.0),
+    ("map", "pose_extrapolate_s"): (0.0, 0.1),
     ("map", "pixel_stride"): (1, 64),
     ("map", "min_valid_fraction"): (0.0, 1.0),
     ("map", "pose_max_speed_m_s"): (0.1, 100.0),

@@ -1,10 +1,13 @@
 """Pose buffer: time-ordered poses interpolated (position lerp, attitude slerp) to depth-frame stamps.
 
 Pure code. Poses arrive in the pose source's clock; camera stamps are moved into it by adding
-`camera_clock_offset_s`. A frame gets a pose only when poses bracket its stamp, each within
+`camera_clock_offset_s`. A frame gets a pose when poses bracket its stamp, each within
 `pose_max_gap_s` of it (0: `AUTO_GAP_PERIODS` periods of the poses' own median rate, so a 15 Hz
-trajectory bridges its 67 ms and a 200 Hz one does not bridge a 50 ms hole). No extrapolation: a
-frame newer than the newest pose waits (`PENDING`) and one with no close pose is dropped and counted.
+trajectory bridges its 67 ms and a 200 Hz one does not bridge a 50 ms hole). A frame newer than the
+newest pose by at most `pose_extrapolate_s` takes the pose extrapolated from the newest two (constant
+velocity and turn rate: a frame one 30 Hz pose period past it at 5 m/s^2 is 5 mm off, where waiting for the
+next pose costs the whole period in latency); newer than that it waits (`PENDING`), and one with no
+close pose is dropped and counted.
 Incoming poses that are non-finite, not newer than the previous one, or imply a jump faster than
 `pose_max_speed_m_s` are rejected and counted; `RESET_AFTER_JUMPS` consecutive jumps are taken as a
 VIO reset: the buffer restarts from the new pose and `resets` tells the owner to clear its map.
@@ -46,8 +49,10 @@ class PoseBuffer:
         camera_clock_offset_s: float = 0.0,
         max_speed_m_s: float = 10.0,
         capacity: int = 2000,
+        extrapolate_s: float = 0.0,
     ) -> None:
         self.auto_gap = max_gap_s <= 0
+        self.extrapolate_ns = int(round(max(0.0, extrapolate_s) * 1e9))
         self._fixed_gap_ns = int(max_gap_s * 1e9)
         self._periods_ns: deque[int] = deque(maxlen=RATE_WINDOW)
         self._auto_gap_ns: int | None = None
@@ -61,7 +66,9 @@ class PoseBuffer:
 
     @staticmethod
     def from_config(cfg: MapConfig, capacity: int = 2000) -> PoseBuffer:
-        return PoseBuffer(cfg.pose_max_gap_s, cfg.camera_clock_offset_s, cfg.pose_max_speed_m_s, capacity)
+        return PoseBuffer(
+            cfg.pose_max_gap_s, cfg.camera_clock_offset_s, cfg.pose_max_speed_m_s, capacity, cfg.pose_extrapolate_s
+        )
 
     @property
     def max_gap_ns(self) -> int:
@@ -126,12 +133,18 @@ class PoseBuffer:
         return True
 
     def lookup(self, camera_stamp_ns: int) -> tuple[Lookup, PoseNED | None]:
-        """Pose at a camera stamp (camera clock), interpolated between the bracketing poses."""
+        """Pose at a camera stamp (camera clock), interpolated between the bracketing poses (or extrapolated
+        from the newest two, at most `extrapolate_ns` past the newest, when they are no more than a gap apart)."""
         t = camera_stamp_ns + self.offset_ns
         if not self._stamps or t > self._stamps[-1]:
             newest = self.newest_stamp_ns
             if newest is not None and t - newest > self.max_gap_ns:
                 return Lookup.DROPPED, None
+            if newest is not None and len(self._stamps) >= 2 and t - newest <= self.extrapolate_ns:
+                t0 = self._stamps[-2]
+                if newest - t0 <= self.max_gap_ns:
+                    self.counters["frames_extrapolated"] += 1
+                    return Lookup.OK, interpolate(self._poses[-2], self._poses[-1], (t - t0) / (newest - t0))
             return Lookup.PENDING, None
         stamps = self._stamps
         i = bisect.bisect_left(stamps, t)
@@ -164,7 +177,8 @@ class PoseBuffer:
 
 
 def interpolate(a: PoseNED, b: PoseNED, t: float) -> PoseNED:
-    """Pose a fraction t in [0, 1] of the way from a to b: linear position, slerp attitude."""
+    """Pose a fraction t of the way from a to b: linear position, slerp attitude (t > 1 goes on past b at the same
+    velocity and turn rate)."""
     p = a.position + t * (b.position - a.position)
     q = quat_slerp(np.asarray(a.q_wxyz), np.asarray(b.q_wxyz), t)
     return PoseNED(float(p[0]), float(p[1]), float(p[2]), (float(q[0]), float(q[1]), float(q[2]), float(q[3])))

@@ -99,6 +99,42 @@ class TestDrops:
         assert buf.counters["frames_posed"] == 1
 
 
+class TestExtrapolation:
+    """map.pose_extrapolate_s: a live frame just newer than the newest pose need not wait for the next one."""
+
+    def test_a_frame_past_the_newest_pose_takes_it_extrapolated_within_a_millimetre(self) -> None:
+        buf = filled(rate_hz=30.0, duration_s=1.0, extrapolate_s=0.035)
+        for ahead_s in (0.001, 0.02, 0.035):
+            status, pose = buf.lookup(int((1.0 + ahead_s) * 1e9))
+            truth = circle_pose(1.0 + ahead_s)
+            assert status is Lookup.OK and pose is not None
+            # off by a t (t + T) / 2 at acceleration a (the circle: 1.3 m/s^2), T the poses' period: 1.5 mm at 35 ms
+            assert float(np.linalg.norm(pose.position - truth.position)) < 2e-3
+            yaw, truth_yaw = quat_to_euler(np.asarray(pose.q_wxyz))[2], quat_to_euler(np.asarray(truth.q_wxyz))[2]
+            assert abs(wrap_angle_rad(yaw - truth_yaw)) < 1e-4  # a steady turn goes on at its rate
+        held = circle_pose(1.0)  # what holding the newest pose would give: 2.8 cm off at 35 ms
+        assert float(np.linalg.norm(held.position - circle_pose(1.035).position)) > 0.02
+        assert buf.counters["frames_extrapolated"] == 3
+
+    def test_beyond_the_horizon_it_waits_and_across_a_hole_it_does_not_extrapolate(self) -> None:
+        buf = filled(rate_hz=30.0, duration_s=1.0, extrapolate_s=0.035)
+        assert buf.lookup(int(1.04e9))[0] is Lookup.PENDING
+        holed = PoseBuffer(max_gap_s=0.05, extrapolate_s=0.035)
+        holed.add(0, circle_pose(0.0))
+        holed.add(int(0.1e9), circle_pose(0.1))  # 100 ms apart: no velocity to trust
+        assert holed.lookup(int(0.11e9))[0] is Lookup.PENDING
+        one = PoseBuffer(extrapolate_s=0.035)
+        one.add(0, circle_pose(0.0))
+        assert one.lookup(int(0.01e9))[0] is Lookup.PENDING
+        assert filled(rate_hz=30.0, duration_s=1.0).lookup(int(1.01e9))[0] is Lookup.PENDING  # off by default
+
+    def test_the_config_default_extrapolates_one_30_hz_period(self) -> None:
+        from common.config import MapConfig
+
+        buf = PoseBuffer.from_config(MapConfig())
+        assert buf.extrapolate_ns == 35_000_000
+
+
 class TestBadPoses:
     def test_nan_rejected(self) -> None:
         buf = filled(duration_s=0.1)
