@@ -154,15 +154,11 @@ def stopping_speed_m_s(free_m: float, reaction_s: float, accel_m_s2: float) -> f
     return a * (math.sqrt(t * t + 2.0 * free_m / a) - t)
 
 
-def turn_speed_caps_m_s(
-    points_ne: Array, cum_m: Array, lateral_accel_m_s2: float, max_speed_m_s: float, chord_m: float = 0.4
-) -> Array:
-    """Speed cap at each polyline vertex from its turn: the heading change between the chords `chord_m`
-    back and `chord_m` ahead gives the radius (chord / angle; the chords smooth a network's small
-    wiggles), and the cap sqrt(a_lat * radius)."""
-    caps = np.full(len(points_ne), max_speed_m_s)
+def vertex_turns_rad(points_ne: Array, cum_m: Array, chord_m: float = 0.4) -> Array:
+    """The heading change (rad, >= 0) at each polyline vertex between the chords `chord_m` back and `chord_m`
+    ahead (the chords smooth a network's small wiggles); 0 where either chord is shorter than half that."""
     if len(points_ne) < 3 or cum_m[-1] < 1e-9:
-        return caps
+        return np.zeros(len(points_ne))
 
     def at(s: Array) -> Array:
         s = np.clip(s, 0.0, cum_m[-1])
@@ -173,30 +169,47 @@ def turn_speed_caps_m_s(
     turn = np.abs(
         (np.arctan2(ahead[:, 1], ahead[:, 0]) - np.arctan2(back[:, 1], back[:, 0]) + math.pi) % (2 * math.pi) - math.pi
     )
+    return np.where(ok, turn, 0.0)
+
+
+def turn_speed_caps_m_s(
+    points_ne: Array, cum_m: Array, lateral_accel_m_s2: float, max_speed_m_s: float, chord_m: float = 0.4
+) -> Array:
+    """Speed cap at each polyline vertex from its turn: the heading change over the chords around it gives the
+    radius (chord / angle), and the cap sqrt(a_lat * radius)."""
+    turn = vertex_turns_rad(points_ne, cum_m, chord_m)
     with np.errstate(divide="ignore"):
-        radius = np.where(ok & (turn > 1e-3), chord_m / np.maximum(turn, 1e-9), np.inf)
-    return np.minimum(caps, np.sqrt(lateral_accel_m_s2 * radius))
+        radius = np.where(turn > 1e-3, chord_m / np.maximum(turn, 1e-9), np.inf)
+    return np.minimum(np.full(len(points_ne), max_speed_m_s), np.sqrt(lateral_accel_m_s2 * radius))
 
 
 CLEAR_SPEED_M_S = 0.6  # speed cap where the path passes an obstacle at CLEAR_FROM_M ...
 CLEAR_FROM_M = 0.25  # (the drone radius the plans are checked with) ...
 CLEAR_SPEED_PER_M = 2.4  # ... changing by this per metre of clearance (full speed half a metre further) ...
 CLEAR_MIN_SPEED_M_S = 0.2  # ... and never below this (a vehicle off its path, nearer than CLEAR_FROM_M, creeps)
+TURN_LAG_S = 0.3  # where the path turns, the vehicle slides off it by about speed x this x the turn (rad)
 
 
-def clearance_speed_caps_m_s(clearance_m: Array, max_speed_m_s: float) -> Array:
+def clearance_speed_caps_m_s(clearance_m: Array, max_speed_m_s: float, turn_rad: Array | None = None) -> Array:
     """Speed cap at each point from its clearance: past a wall or through a gap the vehicle's tracking error
-    (which grows with speed, most in turns) is the margin left, so it is flown slower the closer it passes."""
+    (which grows with speed, most in turns) is the margin left, so it is flown slower the closer it passes.
+    With `turn_rad` (vertex_turns_rad), also where it turns near a wall: the vehicle follows a change of heading
+    late, sliding off the path by about speed x TURN_LAG_S x the turn, which must fit in the clearance left."""
     c = np.asarray(clearance_m, dtype=np.float64)
     cap = np.maximum(CLEAR_MIN_SPEED_M_S, CLEAR_SPEED_M_S + CLEAR_SPEED_PER_M * (c - CLEAR_FROM_M))
+    if turn_rad is not None:
+        with np.errstate(divide="ignore"):
+            slide = np.where(turn_rad > 1e-3, (c - CLEAR_FROM_M) / (TURN_LAG_S * np.maximum(turn_rad, 1e-9)), np.inf)
+        cap = np.minimum(cap, np.maximum(CLEAR_MIN_SPEED_M_S, slide))
     return np.minimum(max_speed_m_s, cap)
 
 
 @dataclass
 class Follower:
     """Follows a trajectory's path by arc length with a governed speed (instead of its fixed profile):
-    each step the speed may rise by `accel * dt` and must stay below (a) the turn caps ahead, braking at
-    `accel` to reach them, (b) the speed from which it stops before the end of the checked path (and
+    each step the speed may rise by `accel * dt` and must stay below (a) the turn caps and the clearance caps
+    ahead (slower past a wall, and slower still where the path turns near one), braking at `accel` to reach
+    them, (b) the speed from which it stops before the end of the checked path (and
     before it leaves the space the map has seen free) after
     flying on for `reaction_s` (the age of the newest plan's map), and (c) `extra_cap_m_s` (the pilot's
     yaw rule). So an old plan or a slow ground station slows the vehicle instead of stretching its
@@ -212,12 +225,14 @@ class Follower:
     clear_caps_m_s: Array = field(default_factory=lambda: np.zeros(0))
     accel_ne: Array = field(default_factory=lambda: np.zeros(2))  # the last step's acceleration (feed-forward)
     turn_caps_m_s: Array = field(default_factory=lambda: np.zeros(0))
+    turns_rad: Array = field(default_factory=lambda: np.zeros(0))  # each point's turn (vertex_turns_rad)
     tracking_m: float = 0.0  # the vehicle's distance from its setpoint (set_tracking_error)
 
     def __post_init__(self) -> None:
         t = self.trajectory
         self.speed_m_s = min(self.speed_m_s, t.speed_m_s)
         self.turn_caps_m_s = turn_speed_caps_m_s(t.points_ne, t.cum_m, self.lateral_accel_m_s2, t.speed_m_s)
+        self.turns_rad = vertex_turns_rad(t.points_ne, t.cum_m, CHORD_M)
         self.set_tracking_error(0.0)
 
     def set_tracking_error(self, error_m: float) -> None:
@@ -228,7 +243,8 @@ class Follower:
         self.tracking_m = max(0.0, error_m)
         self.clear_caps_m_s = np.full(len(t.points_ne), t.speed_m_s)
         if self.clearance_m is not None:
-            self.clear_caps_m_s = clearance_speed_caps_m_s(self.clearance_m - self.tracking_m, t.speed_m_s)
+            caps = clearance_speed_caps_m_s(self.clearance_m - self.tracking_m, t.speed_m_s, self.turns_rad)
+            self.clear_caps_m_s = caps
         self.caps_m_s = np.minimum(self.turn_caps_m_s, self.clear_caps_m_s)
 
     def allowed_speed_m_s(self, reaction_s: float) -> float:

@@ -138,3 +138,26 @@ def test_a_vehicle_off_its_path_is_slowed_past_a_wall():
     assert f.allowed_speed_m_s(0.1) == pytest.approx(0.2)
     f.set_tracking_error(0.0)
     assert f.allowed_speed_m_s(0.1) == pytest.approx(on_path)
+
+
+def test_a_turn_near_a_wall_is_flown_slower_than_the_same_turn_in_the_open_or_a_straight_past_the_wall():
+    """The vehicle follows a change of heading late and slides off the path by about speed x TURN_LAG_S x the turn:
+    where that would eat the clearance (a turn through a door), the turn is flown slower."""
+    from onboard.trajectory import CLEAR_FROM_M, TURN_LAG_S
+
+    corner = np.concatenate([np.linspace([0.0, 0.0], [3.0, 0.0], 16)[:-1], np.linspace([3.0, 0.0], [3.0, 3.0], 16)])
+    straight = np.linspace([0.0, 0.0], [6.0, 0.0], 31)
+
+    def peak_cap(points: np.ndarray, clearance_m: float) -> tuple[float, float]:
+        traj = time_parameterise(points, points[0], 0.0, 2.0, 1.5)
+        f = Follower(traj, 0.0, lateral_accel_m_s2=100.0, clearance_m=np.full(len(traj.points_ne), clearance_m))
+        at_turn = int(np.argmin(np.linalg.norm(traj.points_ne - [3.0, 0.0], axis=1)))
+        return float(f.clear_caps_m_s[at_turn]), float(f.turns_rad[at_turn])
+
+    near, turn = peak_cap(corner, 0.45)
+    open_cap, _ = peak_cap(corner, 2.0)
+    along, _ = peak_cap(straight, 0.45)
+    assert turn == pytest.approx(math.pi / 2, abs=0.1)
+    assert near == pytest.approx(max(0.2, (0.45 - CLEAR_FROM_M) / (TURN_LAG_S * turn)), rel=1e-6)
+    assert near < 0.5 < along == pytest.approx(0.6 + 2.4 * (0.45 - 0.25))  # past the wall, straight: as before
+    assert open_cap == pytest.approx(2.0)  # in the open the turn's own cap (lateral acceleration) is what limits
