@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import functools
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -526,6 +527,119 @@ def smooth_waypoints(
                 fallback = wps
         s = s * 0.5 if s > 0.05 else 0.0
     return fallback if fallback is not None else resample_polyline(path, n_waypoints)
+
+
+SMOOTH_POINTS = 64  # `smooth_paths` fits each path through this many points, equally spaced along it
+SMOOTH_KNOTS = (0, 1, 2, 3, 4, 5, 6, 8, 10, 12, 14, 16, 20, 24, 28, 32, 40, 48)  # interior knots of its fits
+SMOOTH_TRIES = 6  # fits tried per path from the first smooth enough one (as `smooth_waypoints` halves s 5 times)
+SMOOTH_EVAL_PER_WAYPOINT = 8  # curve points per waypoint where a fit is checked and resampled
+
+
+@dataclass(frozen=True)
+class LsqOperators:
+    """The least-squares cubic B-spline fits of `smooth_paths`, one level per entry of SMOOTH_KNOTS (interior
+    knots equally spaced in the parameter u in [0, 1]), as matrices padded to the most coefficients:
+    coef (L, C, N): a fit's coefficients from N points at u = linspace(0, 1, N) (weights 100 at both ends, 1
+    elsewhere, as `smooth_waypoints`); basis_fit (L, N, C) and basis_eval (L, M, C): scipy's B-spline basis
+    (`BSpline.design_matrix`) at those points and at linspace(0, 1, M); n_coef (L,): each level's C."""
+
+    coef: FloatArray
+    basis_fit: FloatArray
+    basis_eval: FloatArray
+    weights: FloatArray
+    n_coef: NDArray[np.int64]
+
+
+@functools.lru_cache(maxsize=4)
+def lsq_operators(n_points: int, n_eval: int) -> LsqOperators:
+    """`LsqOperators` for n_points fitted points and n_eval curve points (read-only, shared). A fit's
+    coefficients pinv(w B) w y are those `scipy.interpolate.make_lsq_spline` gives (the tests)."""
+    u, ue = np.linspace(0.0, 1.0, n_points), np.linspace(0.0, 1.0, n_eval)
+    w = np.ones(n_points)
+    w[[0, -1]] = 100.0
+    n_coef = np.array([m + 4 for m in SMOOTH_KNOTS], dtype=np.int64)
+    c = int(n_coef.max())
+    coef = np.zeros((len(SMOOTH_KNOTS), c, n_points))
+    basis_fit = np.zeros((len(SMOOTH_KNOTS), n_points, c))
+    basis_eval = np.zeros((len(SMOOTH_KNOTS), n_eval, c))
+    for j, m in enumerate(SMOOTH_KNOTS):
+        t = np.r_[np.zeros(4), np.linspace(0.0, 1.0, m + 2)[1:-1], np.ones(4)]
+        basis = interpolate.BSpline.design_matrix(u, t, 3).toarray()
+        coef[j, : m + 4] = np.linalg.pinv(w[:, None] * basis) * w[None, :]
+        basis_fit[j, :, : m + 4] = basis
+        basis_eval[j, :, : m + 4] = interpolate.BSpline.design_matrix(ue, t, 3).toarray()
+    ops = LsqOperators(coef, basis_fit, basis_eval, w, n_coef)
+    for a in (coef, basis_fit, basis_eval, w, n_coef):
+        a.setflags(write=False)
+    return ops
+
+
+def smooth_paths(
+    space: BoolGrid, paths: list[FloatArray], n_waypoints: int = 16, smoothing_cells: float = 1.0
+) -> FloatArray:
+    """`n_waypoints` (P, T, 2) smoothed waypoints for each of P paths (N_p, 2) in one compiled call: the run-time
+    twin of `smooth_waypoints` (the same contract; a simpler smoother, its fits fixed linear maps).
+
+    Each path is resampled to SMOOTH_POINTS points equally spaced along it and fitted by least-squares cubic
+    B-splines with SMOOTH_KNOTS interior knots (`lsq_operators`); a path's first fit is the one with the fewest
+    knots whose weighted squared residuals sum to at most SMOOTH_POINTS * smoothing_cells**2 (splprep's
+    smoothing condition, as `smooth_waypoints` asks of it; the most knots if none does), and up to
+    SMOOTH_TRIES fits from there, knots growing, are tried in order: the first whose curve (at
+    SMOOTH_EVAL_PER_WAYPOINT * T points, endpoints pinned to the path's) stays in `space` and whose T
+    waypoints equally spaced along it have chords in `space` gives them; else the first curve that stays in
+    `space`; else the path itself resampled. A path shorter than 1e-6 cells: its first point T times.
+    The rule one path at a time in scipy: `smooth_path_reference` (the tests hold the kernel to it)."""
+    t = int(n_waypoints)
+    if not paths:
+        return np.empty((0, t, 2), dtype=np.float64)
+    pts = [np.asarray(p, dtype=np.float64).reshape(-1, 2) for p in paths]
+    offsets = np.cumsum([0] + [len(p) for p in pts], dtype=np.int64)
+    ops = lsq_operators(SMOOTH_POINTS, SMOOTH_EVAL_PER_WAYPOINT * t)
+    return np.asarray(
+        kernels.smooth_paths(
+            _bool_grid(space),
+            np.ascontiguousarray(np.concatenate(pts)),
+            offsets,
+            ops.coef,
+            ops.basis_fit,
+            ops.basis_eval,
+            ops.weights,
+            ops.n_coef,
+            float(SMOOTH_POINTS * smoothing_cells**2),
+            SMOOTH_TRIES,
+            t,
+        )
+    )
+
+
+def smooth_path_reference(
+    space: BoolGrid, path: FloatArray, n_waypoints: int = 16, smoothing_cells: float = 1.0
+) -> FloatArray:
+    """`smooth_paths` for one path, in scipy and numpy (the tests hold the batched version to it)."""
+    path = np.asarray(path, dtype=np.float64)
+    if path_length(path) < 1e-6:
+        return np.repeat(path[:1], n_waypoints, axis=0)
+    dense = resample_polyline_reference(path, SMOOTH_POINTS)
+    u = np.linspace(0.0, 1.0, SMOOTH_POINTS)
+    w = np.ones(SMOOTH_POINTS)
+    w[[0, -1]] = 100.0
+    fits = []
+    for m in SMOOTH_KNOTS:
+        knots = np.r_[np.zeros(4), np.linspace(0.0, 1.0, m + 2)[1:-1], np.ones(4)]
+        fits.append(interpolate.make_lsq_spline(u, dense, knots, k=3, w=w))
+    sq = [float(np.sum((w[:, None] * (dense - f(u))) ** 2)) for f in fits]
+    first = next((j for j, v in enumerate(sq) if v <= SMOOTH_POINTS * smoothing_cells**2), len(fits) - 1)
+    fallback: FloatArray | None = None
+    for f in fits[first : first + SMOOTH_TRIES]:
+        curve = f(np.linspace(0.0, 1.0, SMOOTH_EVAL_PER_WAYPOINT * n_waypoints))
+        curve[0], curve[-1] = path[0], path[-1]
+        if path_valid(space, curve):
+            wps = resample_polyline_reference(curve, n_waypoints)
+            if path_valid(space, wps):
+                return wps
+            if fallback is None:
+                fallback = wps
+    return fallback if fallback is not None else resample_polyline_reference(path, n_waypoints)
 
 
 # --------------------------------------------------------------------------- where a way ends

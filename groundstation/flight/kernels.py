@@ -230,6 +230,97 @@ def resample_polyline(path: NDArray[np.float64], n: int) -> NDArray[np.float64]:
 
 
 @njit(cache=True, nogil=True)
+def _lsq_fit(dense: NDArray[np.float64], coef_op: NDArray[np.float64], n_coef: int, coef: NDArray[np.float64]) -> None:
+    """coef[:n_coef] = coef_op[:n_coef] @ dense: a least-squares fit's B-spline coefficients (n_coef, 2)."""
+    for a in range(n_coef):
+        c0, c1 = 0.0, 0.0
+        for i in range(dense.shape[0]):
+            c0 += coef_op[a, i] * dense[i, 0]
+            c1 += coef_op[a, i] * dense[i, 1]
+        coef[a, 0], coef[a, 1] = c0, c1
+
+
+@njit(cache=True, nogil=True)
+def _spline_at(basis: NDArray[np.float64], coef: NDArray[np.float64], n_coef: int) -> NDArray[np.float64]:
+    """basis[:, :n_coef] @ coef[:n_coef]: the fitted curve at the basis' points (M, 2)."""
+    out = np.empty((basis.shape[0], 2), dtype=np.float64)
+    for q in range(basis.shape[0]):
+        v0, v1 = 0.0, 0.0
+        for a in range(n_coef):
+            v0 += basis[q, a] * coef[a, 0]
+            v1 += basis[q, a] * coef[a, 1]
+        out[q, 0], out[q, 1] = v0, v1
+    return out
+
+
+@njit(cache=True, nogil=True)
+def smooth_paths(
+    space: NDArray[np.bool_],
+    points: NDArray[np.float64],
+    offsets: NDArray[np.int64],
+    coef_op: NDArray[np.float64],
+    basis_fit: NDArray[np.float64],
+    basis_eval: NDArray[np.float64],
+    weights: NDArray[np.float64],
+    n_coef: NDArray[np.int64],
+    max_sq: float,
+    tries: int,
+    n: int,
+) -> NDArray[np.float64]:
+    """`geodesic.smooth_paths` for the paths points[offsets[p]:offsets[p + 1]] ((N_p, 2) each) -> (P, n, 2).
+
+    Level j's fit: coefficients coef_op[j, :n_coef[j]] @ dense (dense: the path resampled to the basis'
+    points), the curve basis_eval[j] @ coefficients; its weighted squared residual
+    sum((weights * (dense - basis_fit[j] @ coefficients)) ** 2) must be at most max_sq for the first level
+    tried (the last level if none is)."""
+    n_levels, n_eval = basis_eval.shape[0], basis_eval.shape[1]
+    n_pts = basis_fit.shape[1]
+    out = np.empty((offsets.shape[0] - 1, n, 2), dtype=np.float64)
+    coef = np.empty((coef_op.shape[1], 2), dtype=np.float64)
+    for p in range(offsets.shape[0] - 1):
+        path = points[offsets[p] : offsets[p + 1]]
+        length = 0.0
+        for i in range(path.shape[0] - 1):
+            d0, d1 = path[i + 1, 0] - path[i, 0], path[i + 1, 1] - path[i, 1]
+            length += math.sqrt(d0 * d0 + d1 * d1)
+        if length < 1e-6:
+            for q in range(n):
+                out[p, q, 0], out[p, q, 1] = path[0, 0], path[0, 1]
+            continue
+        dense = resample_polyline(path, n_pts)
+        first = n_levels - 1
+        for j in range(n_levels):
+            _lsq_fit(dense, coef_op[j], n_coef[j], coef)
+            fit = _spline_at(basis_fit[j], coef, n_coef[j])
+            sq = 0.0
+            for i in range(n_pts):
+                r0, r1 = weights[i] * (dense[i, 0] - fit[i, 0]), weights[i] * (dense[i, 1] - fit[i, 1])
+                sq += r0 * r0 + r1 * r1
+            if sq <= max_sq:
+                first = j
+                break
+        found = False
+        for j in range(first, min(first + tries, n_levels)):
+            _lsq_fit(dense, coef_op[j], n_coef[j], coef)
+            curve = _spline_at(basis_eval[j], coef, n_coef[j])
+            curve[0, 0], curve[0, 1] = path[0, 0], path[0, 1]
+            last = path.shape[0] - 1
+            curve[n_eval - 1, 0], curve[n_eval - 1, 1] = path[last, 0], path[last, 1]
+            if not path_valid(space, curve):
+                continue
+            wps = resample_polyline(curve, n)
+            if not found:
+                out[p] = wps
+                found = True
+            if path_valid(space, wps):
+                out[p] = wps
+                break
+        if not found:
+            out[p] = resample_polyline(path, n)
+    return out
+
+
+@njit(cache=True, nogil=True)
 def half_bits(x: NDArray[np.float32], tiny: float) -> tuple[NDArray[np.uint16], NDArray[np.bool_]]:
     """The IEEE half-precision bits (round to nearest, ties to even, as numpy's float32 -> float16 cast) of
     every value of x at least `tiny` (float16's smallest normal number) and below 65504 (its largest finite
@@ -358,4 +449,8 @@ def warm_up() -> None:
     heat = np.ones((2, 4, 4), dtype=np.float32)
     diamond_max_cells(heat, np.array([0, 5], dtype=np.int64), 1, 0.6)
     diamond_max_cells(heat.astype(np.float64), np.array([0, 5], dtype=np.int64), 1, 0.6)
+    ops, weights, n_coef = np.ones((1, 2, 2)), np.ones(2), np.array([2], dtype=np.int64)
+    for a in (ops, weights, n_coef):  # read-only, as `geodesic.lsq_operators` hands them out
+        a.setflags(write=False)
+    smooth_paths(trav, pts, np.array([0, 3], dtype=np.int64), ops, ops, ops, weights, n_coef, 1.0, 1, 3)
     half_bits(heat[None], 6.1e-5)  # the planner's (N, k, H, W) proposals

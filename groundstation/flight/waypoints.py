@@ -276,12 +276,17 @@ def _pass(
     # heads that end at the same cell get the same path and the same smoothing: computed once per end
     unique = list(dict.fromkeys(q for _, q in goals))
     paths = geo.geodesic_paths(trav, start, np.array(unique), field=(dist, pred), exact=False)
-    smoothed: dict[Point, NDArray[np.float32]] = {}
-    for (k, q), path in zip(goals, (paths[unique.index(q)] for _, q in goals), strict=True):
+    ok: list[Point] = []
+    found: list[NDArray[np.float64]] = []
+    for q, path in zip(unique, paths, strict=True):
         if path is not None and len(path) >= 2:
-            if q not in smoothed:
-                smoothed[q] = geo.smooth_waypoints(space, path, out.shape[1]).astype(np.float32)
-            out[k] = smoothed[q]
+            ok.append(q)
+            found.append(path)
+    # every path's smoothing at once (`geodesic.smooth_paths`: its fits are matrix products over all paths)
+    smoothed = geo.smooth_paths(space, found, out.shape[1]).astype(np.float32)
+    for k, q in goals:
+        if q in ok:
+            out[k] = smoothed[ok.index(q)]
             ends.append(q)
             done.add(k)
     return [k for k in todo if k not in done]

@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 import pytest
-from scipy import ndimage
+from scipy import interpolate, ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
@@ -200,7 +200,7 @@ def test_warm_up_compiles_what_the_planner_calls() -> None:
 
     kernels.warm_up()
     called = ("segments_valid", "path_valid", "shortcut", "grid_graph", "capped_clearance", "cell_path")
-    called += ("resample_polyline", "label_cells", "diamond_max_cells", "half_bits")  # what the planner calls
+    called += ("resample_polyline", "label_cells", "diamond_max_cells", "half_bits", "smooth_paths")  # the planner's
     dispatchers = {n: getattr(kernels, n) for n in called}
     compiled = {n: len(f.signatures) for n, f in dispatchers.items()}
     assert all(compiled.values()), compiled
@@ -211,3 +211,75 @@ def test_warm_up_compiles_what_the_planner_calls() -> None:
     assert np.isfinite(out).all()  # ends found, paths smoothed: every kernel ran
     _to_float16(prob[None])
     assert {n: len(f.signatures) for n, f in dispatchers.items()} == compiled
+
+
+def _smoothing_cases(seed: int) -> tuple[np.ndarray, list[np.ndarray]]:
+    """A random open space and paths through it: geodesic paths (mostly smoothed), random walks (that leave
+    the space: the path itself resampled) and the odd ones (two points, repeated points, zero length)."""
+    rng = np.random.default_rng(seed)
+    wall_dist = ndimage.distance_transform_edt(~ndimage.binary_dilation(rng.random((64, 64)) > 0.985, iterations=2))
+    space, trav = wall_dist > 1.0, wall_dist > 1.5  # paths near walls: the smoothing has little room
+    start = (32.5, 32.5)
+    trav[31:34, 31:34] = space[31:34, 31:34] = True
+    goals = np.argwhere(trav)[rng.choice(int(trav.sum()), 40, replace=False)] + 0.5
+    paths = [p for p in geo.geodesic_paths(trav, start, goals, exact=False) if p is not None]
+    paths += [np.cumsum(rng.normal(0.0, 4.0, (int(rng.integers(2, 12)), 2)), axis=0) + 32.0 for _ in range(10)]
+    paths += [np.array([[10.5, 10.5], [50.5, 12.5]]), np.array([[5.0, 5.0], [5.0, 5.0], [9.0, 30.0], [9.0, 30.0]])]
+    paths += [np.array([[4.0, 4.0], [4.0, 4.0]]), np.array([[4.0, 4.0], [4.0, 4.0 + 1e-8]])]
+    return space, paths
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_smooth_paths_is_the_reference_rule(seed: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The compiled smoother of all paths at once gives `smooth_path_reference`'s waypoints (scipy's
+    make_lsq_spline per path), whichever branch of the rule a path takes."""
+    space, paths = _smoothing_cases(seed)
+    got = geo.smooth_paths(space, paths, 16)
+    with monkeypatch.context() as m:
+        m.setattr(geo, "SMOOTH_TRIES", 1)
+        assert not np.allclose(geo.smooth_paths(space, paths, 16), got)  # some paths need a later fit
+    assert got.shape == (len(paths), 16, 2) and got.dtype == np.float64
+    kinds = set()
+    for path, wps in zip(paths, got, strict=True):
+        want = geo.smooth_path_reference(space, path, 16)
+        np.testing.assert_allclose(wps, want, rtol=0, atol=1e-9)
+        if np.array_equal(want, geo.resample_polyline_reference(path, 16)):
+            kinds.add("path resampled" if geo.path_length(path) > 1e-6 else "zero length")
+        else:
+            kinds.add("chords in space" if geo.path_valid(space, want) else "curve in space only")
+    assert {"path resampled", "zero length", "chords in space"} <= kinds, kinds
+    assert len(geo.smooth_paths(space, [], 16)) == 0
+
+
+def test_lsq_operators_are_scipys_least_squares_splines() -> None:
+    ops = geo.lsq_operators(geo.SMOOTH_POINTS, 50)
+    u, ue = np.linspace(0.0, 1.0, geo.SMOOTH_POINTS), np.linspace(0.0, 1.0, 50)
+    y = np.random.default_rng(0).normal(size=(geo.SMOOTH_POINTS, 2))
+    for j, m in enumerate(geo.SMOOTH_KNOTS):
+        knots = np.r_[np.zeros(4), np.linspace(0.0, 1.0, m + 2)[1:-1], np.ones(4)]
+        want = interpolate.make_lsq_spline(u, y, knots, k=3, w=ops.weights)
+        c = int(ops.n_coef[j])
+        coef = ops.coef[j, :c] @ y
+        np.testing.assert_allclose(coef, want.c, atol=1e-9)
+        np.testing.assert_allclose(ops.basis_fit[j, :, :c] @ coef, want(u), atol=1e-9)
+        np.testing.assert_allclose(ops.basis_eval[j, :, :c] @ coef, want(ue), atol=1e-9)
+        assert not ops.coef[j, c:].any() and not ops.basis_eval[j, :, c:].any()  # padding reads as nothing
+
+
+def test_smooth_paths_rounds_corners_inside_the_space() -> None:
+    space = np.ones((64, 64), bool)
+    corner = np.array([[60.0, 4.0], [10.0, 4.0], [10.0, 60.0]])
+    wps = geo.smooth_paths(space, [corner, corner[:2]], 16)
+    assert np.min(np.linalg.norm(wps[0] - [10.0, 4.0], axis=1)) > 0.5  # the corner is cut, not followed
+    assert geo.path_length(wps[0]) < geo.path_length(corner)
+    np.testing.assert_array_equal(wps[:, 0], [corner[0], corner[0]])  # endpoints exact
+    np.testing.assert_array_equal(wps[:, -1], [corner[-1], corner[1]])
+    np.testing.assert_allclose(wps[1, :, 1], 4.0, atol=1e-9)  # a straight path stays straight
+    steps = np.linalg.norm(np.diff(wps[0], axis=0), axis=1)
+    assert steps.max() < 1.2 * steps.min()  # evenly spread along the curve
+    walled = space.copy()
+    walled[11:16, 5:10] = False  # inside the turn, where the free curve cuts it
+    assert not geo.path_valid(walled, wps[0])
+    inner = geo.smooth_paths(walled, [corner], 16)[0]  # more knots, until the curve keeps out of the wall
+    assert geo.points_valid(walled, inner).all()  # on a curve in the space (16 chords cannot follow it here)
+    assert np.min(np.linalg.norm(inner - [10.0, 4.0], axis=1)) < np.min(np.linalg.norm(wps[0] - [10.0, 4.0], axis=1))
