@@ -324,26 +324,29 @@ def smooth_paths(
 def half_bits(x: NDArray[np.float32], tiny: float) -> tuple[NDArray[np.uint16], NDArray[np.bool_]]:
     """The IEEE half-precision bits (round to nearest, ties to even, as numpy's float32 -> float16 cast) of
     every value of x at least `tiny` (float16's smallest normal number) and below 65504 (its largest finite
-    one), 0 for the values below `tiny`; `rest` marks the others (not finite, or too large), left to numpy."""
+    one), 0 for the values below `tiny`; `rest` marks the others (not finite, or too large), left to numpy
+    (0 in the bits). The loop has no branch (every value's bits computed, the ones below `tiny` dropped by a
+    select), so it runs vectorised; a second pass finds the rest only where the first counted some."""
     flat = x.reshape(-1)
-    out = np.zeros(flat.size, dtype=np.uint16)
-    rest = np.zeros(flat.size, dtype=np.bool_)
+    out = np.empty(flat.size, dtype=np.uint16)
     bits = flat.view(np.uint32)
+    n_rest = 0
     for i in range(flat.size):
-        v = flat[i]
-        if v < tiny:
-            continue
-        if not v < 65504.0:  # also NaN
-            rest[i] = True
-            continue
         b = bits[i]
-        exp = ((b >> 23) & 0xFF) - 112  # float32 bias 127, float16 bias 15
-        mant = b & 0x7FFFFF
-        h = (exp << 10) | (mant >> 13)
-        low = mant & 0x1FFF
-        if low > 0x1000 or (low == 0x1000 and (h & 1)):
-            h += 1  # a carry out of the mantissa steps the exponent, as it should
-        out[i] = h
+        # float32 bias 127, float16 bias 15: the exponent less 112, the mantissa's top 10 bits, rounded on the
+        # 13 dropped ones (a carry out of the mantissa steps the exponent, as it should)
+        h = ((((b >> 23) & 0xFF) - np.uint32(112)) << np.uint32(10)) | ((b & 0x7FFFFF) >> np.uint32(13))
+        low = b & 0x1FFF
+        h = (h + ((low > 0x1000) | ((low == 0x1000) & ((h & 1) == 1)))) & 0xFFFF
+        out[i] = h if flat[i] >= tiny else 0
+        n_rest += not flat[i] < 65504.0  # also NaN
+    rest = np.zeros(flat.size, dtype=np.bool_)
+    if n_rest:
+        for i in range(flat.size):
+            v = flat[i]
+            if not v < 65504.0 and not v < tiny:  # too large, +inf or NaN
+                rest[i] = True
+                out[i] = 0
     return out, rest
 
 

@@ -180,6 +180,10 @@ def test_half_bits_is_numpys_float16_cast() -> None:
     )
     with np.errstate(over="ignore"):
         assert np.array_equal(_to_float16(edges).view(np.uint16), _to_float16_reference(edges).view(np.uint16))
+    bits, rest = kernels.half_bits(edges, float(np.finfo(np.float16).tiny))
+    with np.errstate(invalid="ignore"):
+        assert np.array_equal(rest, ~(edges < 65504) & ~(edges < np.finfo(np.float16).tiny))  # NaN, +inf, too large
+    assert not bits[rest].any() and rest.sum() == 6
     p = np.random.default_rng(0).random((2, 4, 8, 8)).astype(np.float32)
     assert _to_float16(p).shape == p.shape and _to_float16(p).dtype == np.float16
 
