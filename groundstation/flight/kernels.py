@@ -414,24 +414,31 @@ def label_cells(cells: NDArray[np.int64], h: int, w: int) -> tuple[NDArray[np.in
 
 @njit(cache=True, nogil=True)
 def diamond_max_cells(
-    a: NDArray[np.floating], pix: NDArray[np.int64], radius: int, below: float = np.inf
+    a: NDArray[np.floating],
+    pix: NDArray[np.int64],
+    radius: int,
+    below: float = np.inf,
+    peak: NDArray[np.floating] | None = None,
 ) -> NDArray[np.floating]:
     """`waypoints.diamond_max(a, radius)` of a (K, H, W) at the cells `pix` (flat (H, W) indices) where a is below
     `below`, a itself at the others: (K, len(pix)) (a caller that reads it at a few cells, and only where
-    a < below, skips the rest): the maximum over the cells within `radius` 4-connected steps, inside the grid."""
+    a < below, skips the rest): the maximum over the cells within `radius` 4-connected steps, inside the grid.
+    peak (K,): read a as a / peak (the same numbers as dividing first: division by a positive number keeps the
+    order, so the maximum of the quotients is the quotient of the maximum)."""
     k, h, w = a.shape
     out = np.empty((k, pix.size), dtype=a.dtype)
     for m in range(k):
+        scale = a.dtype.type(1.0) if peak is None else peak[m]
         for q in range(pix.size):
             r, c = pix[q] // w, pix[q] % w
             best = a[m, r, c]
-            if best < below:
+            if best / scale < below:
                 for i in range(max(0, r - radius), min(h, r + radius + 1)):
                     span = radius - abs(i - r)
                     for j in range(max(0, c - span), min(w, c + span + 1)):
                         if a[m, i, j] > best:
                             best = a[m, i, j]
-            out[m, q] = best
+            out[m, q] = best / scale
     return out
 
 
@@ -450,10 +457,10 @@ def warm_up() -> None:
     resample_polyline(pts, 5)
     label_cells(np.array([0, 1, 5], dtype=np.int64), 4, 4)
     heat = np.ones((2, 4, 4), dtype=np.float32)
-    diamond_max_cells(heat, np.array([0, 5], dtype=np.int64), 1, 0.6)
-    diamond_max_cells(heat.astype(np.float64), np.array([0, 5], dtype=np.int64), 1, 0.6)
+    for maps in (heat, heat.astype(np.float64)):  # the network's proposals, and float64 ones
+        diamond_max_cells(maps, np.array([0, 5], dtype=np.int64), 1, 0.6, maps.max(axis=(1, 2)))
     ops, weights, n_coef = np.ones((1, 2, 2)), np.ones(2), np.array([2], dtype=np.int64)
-    for a in (ops, weights, n_coef):  # read-only, as `geodesic.lsq_operators` hands them out
-        a.setflags(write=False)
+    for arr in (ops, weights, n_coef):  # read-only, as `geodesic.lsq_operators` hands them out
+        arr.setflags(write=False)
     smooth_paths(trav, pts, np.array([0, 3], dtype=np.int64), ops, ops, ops, weights, n_coef, 1.0, 1, 3)
     half_bits(heat[None], 6.1e-5)  # the planner's (N, k, H, W) proposals

@@ -108,10 +108,12 @@ def end_candidates(
     clearance: NDArray[np.float64],
     p: EndParams,
     end_prob: NDArray[np.floating] | None = None,
+    peak: NDArray[np.floating] | None = None,
 ) -> list[tuple[float, int, Point]]:
     """(mass, head, end) for every patch of a head's confident cells in the exit band, largest mass first.
 
-    rel (k, H, W): each proposal scaled to a peak of 1; dist (H, W): geodesic distance from the drone;
+    rel (k, H, W): each proposal scaled to a peak of 1, or with `peak` (k,) the proposals themselves, read as
+    rel / peak (the same numbers, divided only at the cells read); dist (H, W): geodesic distance from the drone;
     clearance (H, W): distance from the edge of the traversable space, in cells (read only at the
     `usable_cells`, and only up to `clearance_cap_cells`); end_prob (k, H, W): TPNet's end maps, if it has them.
 
@@ -121,11 +123,12 @@ def end_candidates(
     k, h, w = rel.shape
     usable = np.flatnonzero(usable_cells(dist, exits, p))  # only these cells are read, for every head
     rel = np.ascontiguousarray(rel)
-    rel_u = rel.reshape(k, -1)[:, usable]
+    peak = np.ones(k, dtype=rel.dtype) if peak is None else np.asarray(peak, dtype=rel.dtype)
+    rel_u = rel.reshape(k, -1)[:, usable] / peak[:, None]
     # cells up to reach_cells beyond a head's confident ones count, with their confident neighbour's heat
     # (within reach_cells 4-connected steps: `diamond_max`, computed only where it is read: the usable cells
     # below the threshold)
-    grown = kernels.diamond_max_cells(rel, usable, p.reach_cells, p.rel_threshold) if p.reach_cells else rel_u
+    grown = kernels.diamond_max_cells(rel, usable, p.reach_cells, p.rel_threshold, peak) if p.reach_cells else rel_u
     confident = rel_u >= p.rel_threshold
     near = (grown >= p.rel_threshold) & ~confident
     heat = np.where(near, grown, rel_u)
@@ -221,7 +224,9 @@ def geodesic_waypoints(
     end_prob (k, H, W): TPNet's end maps (None: ends by the goal labeller's rule)."""
     p = params or EndParams()
     out = fallback.astype(np.float32).copy()
-    rel = prob / np.maximum(prob.reshape(prob.shape[0], -1).max(axis=1), 1e-6)[:, None, None]
+    # each proposal scaled to a peak of 1 (rel = prob / peak), divided only at the cells read: a (k, H, W)
+    # quotient would cost a pass over every map and, fresh memory, its page faults
+    peak = np.maximum(prob.reshape(prob.shape[0], -1).max(axis=1), 1e-6)
     unknown = geo.effective_unknown(grid)  # goal-independent: computed once for the exits and every pass
     exits = exit_band(grid, p, unknown)
     todo = list(range(prob.shape[0]))
@@ -230,7 +235,7 @@ def geodesic_waypoints(
     # every pass's spaces from one pair of distance transforms; the space smoothing may use keeps a little less
     levels = geo.scene_traversable_levels(grid, (h / 2.0, w / 2.0), tuple(_pass_clearances(clearances_cells)), unknown)
     for i in range(len(clearances_cells)):
-        todo = _pass(rel, exits, out, todo, ends, levels[2 * i], levels[2 * i + 1], p, end_prob)
+        todo = _pass(prob, peak, exits, out, todo, ends, levels[2 * i], levels[2 * i + 1], p, end_prob)
         if not todo:
             break
     return out
@@ -242,7 +247,8 @@ def _pass_clearances(clearances_cells: tuple[float, ...]) -> list[float]:
 
 
 def _pass(
-    rel: NDArray[np.floating],
+    prob: NDArray[np.floating],
+    peak: NDArray[np.floating],
     exits: NDArray[np.bool_],
     out: NDArray[np.float32],
     todo: list[int],
@@ -253,20 +259,22 @@ def _pass(
     end_prob: NDArray[np.floating] | None,
 ) -> list[int]:
     """Fill out[k] for the heads in `todo` that reach an end in `trav` (paths) and `space` (their smoothing)
-    at this pass's clearance; returns the rest."""
+    at this pass's clearance; returns the rest. prob / peak: each proposal scaled to a peak of 1."""
     h, w = trav.shape
     start = (h / 2.0, w / 2.0)
     dist, pred = geo.geodesic_field(trav, start)
     # the capped clearance at the cells end_candidates reads, not a distance transform of the whole grid
     clearance = kernels.capped_clearance(trav, usable_cells(dist, exits, p), p.clearance_cap_cells)
-    cands = end_candidates(rel[todo], dist, exits, clearance, p, None if end_prob is None else end_prob[todo])
+    cands = end_candidates(
+        _heads(prob, todo), dist, exits, clearance, p, None if end_prob is None else _heads(end_prob, todo), peak[todo]
+    )
     chosen = choose_ends(cands, list(range(len(todo))), ends, p.separation_cells)
     goals: list[tuple[int, Point]] = [(todo[i], q) for i, q in chosen.items()]
     reachable = np.isfinite(dist)
     for i, k in enumerate(todo):
         if i in chosen:
             continue
-        cand = reachable & (rel[k] >= p.fallback_rel_threshold)
+        cand = reachable & (prob[k] / peak[k] >= p.fallback_rel_threshold)
         if cand.any():
             gi = int(np.where(cand, dist, -np.inf).reshape(-1).argmax())
             goals.append((k, (gi // w + 0.5, gi % w + 0.5)))
@@ -290,6 +298,11 @@ def _pass(
             ends.append(q)
             done.add(k)
     return [k for k in todo if k not in done]
+
+
+def _heads(maps: NDArray[np.floating], todo: list[int]) -> NDArray[np.floating]:
+    """maps[todo] (todo: sorted head indices), without copying the maps where todo is every head."""
+    return maps if len(todo) == len(maps) else maps[todo]
 
 
 def colliding(grid: NDArray[np.uint8], waypoints: NDArray[np.float32], radius_cells: float) -> NDArray[np.bool_]:

@@ -133,6 +133,13 @@ def test_diamond_max_cells_is_diamond_max_at_those_cells() -> None:
             part = kernels.diamond_max_cells(a, pix, radius, 0.5)  # only where a < 0.5
             low = a.reshape(3, -1)[:, pix] < 0.5
             assert np.array_equal(part[low], want[low]) and np.array_equal(part[~low], a.reshape(3, -1)[:, pix][~low])
+            peak = rng.uniform(0.2, 3.0, 3).astype(dtype)  # a read as a / peak: the quotients' answer, bit for bit
+            rel = a / peak[:, None, None]
+            scaled = kernels.diamond_max_cells(a, pix, radius, 0.5, peak)
+            low = rel.reshape(3, -1)[:, pix] < 0.5
+            want = diamond_max(rel, radius).reshape(3, -1)[:, pix]
+            assert scaled.dtype == a.dtype and np.array_equal(scaled[low], want[low])
+            assert np.array_equal(scaled[~low], rel.reshape(3, -1)[:, pix][~low])
 
 
 PLANES_8 = np.zeros((3, 3, 3), bool)  # 8-connected inside each (H, W) plane, never across planes

@@ -165,3 +165,18 @@ def test_diamond_max_is_scipy_max_filter_with_a_diamond(k: int, h: int, w: int, 
         diamond = ndimage.iterate_structure(ndimage.generate_binary_structure(2, 1), radius)
         want = ndimage.maximum_filter(a, footprint=diamond[None])
     assert np.array_equal(diamond_max(a, radius), want)
+
+
+def test_end_candidates_of_unscaled_proposals_with_their_peaks() -> None:
+    """end_candidates(prob, ..., peak=peak) reads prob / peak only where it looks: the scaled maps' answer exactly."""
+    dist, exits, clearance = _open_space_top_exit()
+    rng = np.random.default_rng(3)
+    prob = np.zeros((3, 128, 128), np.float32)
+    prob[:, :12, 30:90] = rng.random((3, 12, 60), dtype=np.float32)  # several patches per head, near the border
+    prob[:, :, 50:58] = prob[:, :, 70:78] = 0.0  # gaps wider than the reach: three patches a head
+    prob[1] *= 0.3  # a faint head: its confident cells only after scaling to its peak
+    peak = np.maximum(prob.reshape(3, -1).max(axis=1), 1e-6)
+    for reach in (0, 3):
+        want = end_candidates(prob / peak[:, None, None], dist, exits, clearance, EndParams(reach_cells=reach))
+        assert len({h for _, h, _ in want}) == 3 and len(want) > 3
+        assert end_candidates(prob, dist, exits, clearance, EndParams(reach_cells=reach), peak=peak) == want
