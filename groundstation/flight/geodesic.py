@@ -531,7 +531,8 @@ def smooth_waypoints(
 
 SMOOTH_POINTS = 64  # `smooth_paths` fits each path through this many points, equally spaced along it
 SMOOTH_KNOTS = (0, 1, 2, 3, 4, 5, 6, 8, 10, 12, 14, 16, 20, 24, 28, 32, 40, 48)  # interior knots of its fits
-SMOOTH_TRIES = 6  # fits tried per path from the first smooth enough one (as `smooth_waypoints` halves s 5 times)
+SMOOTH_TRIES = len(SMOOTH_KNOTS)  # fits tried from a path's first smooth enough one: all (fewer leave more
+# waypoints cutting corners where the first fits leave the space)
 SMOOTH_EVAL_PER_WAYPOINT = 8  # curve points per waypoint where a fit is checked and resampled
 
 
