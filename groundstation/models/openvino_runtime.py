@@ -115,6 +115,9 @@ class Compiled:
         self.output_names = [o.get_any_name() for o in self._model.outputs]
 
     def __call__(self, *inputs: NDArray[np.float32]) -> dict[str, NDArray[np.float32]]:
-        result = self._request.infer([np.ascontiguousarray(a, dtype=np.float32) for a in inputs])
-        # the request reuses its output buffers on the next call: hand out copies
-        return {name: np.array(result[o]) for name, o in zip(self.output_names, self._model.outputs, strict=True)}
+        """The outputs by name, fresh arrays (the request's own buffers are overwritten by its next call): copied
+        once, by the request (`share_outputs=False`). The inputs are read in place (`share_inputs`: the call
+        returns when the network is done with them)."""
+        arrays = [np.ascontiguousarray(a, dtype=np.float32) for a in inputs]
+        result = self._request.infer(arrays, share_inputs=True, share_outputs=False)
+        return {name: result[o] for name, o in zip(self.output_names, self._model.outputs, strict=True)}

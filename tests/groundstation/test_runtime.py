@@ -67,6 +67,22 @@ def test_fused_network_is_the_separate_calls() -> None:
         assert np.abs(fused["conf_logits"] - parts["conf_logits"]).max() < 1e-4
 
 
+def test_outputs_are_fresh_arrays() -> None:
+    """The runtime's outputs are the caller's: its next call (which overwrites the request's own buffers) leaves
+    them as they were."""
+    x = nf.make_arrays(2, seed=5)["grids"].astype(np.float32)
+    b = Planner().backend
+    first = b.tpnet_ends(x[:1])
+    kept = {n: a.copy() for n, a in first.items()}
+    second = b.tpnet_ends(x[1:])
+    assert not np.array_equal(second["prob"], kept["prob"])
+    assert all(np.array_equal(first[n], kept[n]) and not np.shares_memory(first[n], second[n]) for n in first)
+    waypoints = b.tsnet(np.zeros((1, 2, 128, 128), np.float32))
+    kept_wps = waypoints.copy()
+    b.tsnet(np.ones((1, 2, 128, 128), np.float32))
+    assert np.array_equal(waypoints, kept_wps)
+
+
 def test_int8_planner_keeps_the_meaning() -> None:
     """The default int8 TPNet: its own cached export, near fp32's outputs, and on the shipped X-junction the same
     three ways, collision-free (held-out quality: docs/experiments/int8-tpnet.md)."""
