@@ -11,7 +11,8 @@ around the cell path (shortest paths among obstacles bend only at convex corners
 line-of-sight shortcutting is the safety net (the shorter of the two is kept), and local vertex
 pulling the fallback when a corridor holds too many corners. `smooth_waypoints` turns a path into
 T B-spline-smoothed waypoints, first at the drone, last at the goal, checked to stay in traversable
-space.
+space (scipy's smoothing spline: the labellers' targets); `smooth_paths` does the same for many paths in
+one compiled call with least-squares splines on a fixed knot ladder (the planner's, at run time).
 
 Validity: a continuous point (r, c) is valid when the cell (floor r, floor c) is traversable;
 segments are checked exactly (every crossed cell) or sampled every `SEGMENT_STEP` cells (OMPL's

@@ -1,9 +1,10 @@
 """Compiled grid kernels (numba) for the hot loops of the geodesic waypoints: exact segment checks, the
-line-of-sight shortcut of a cell path, the resampling of a polyline, the labelling of the proposals' end patches
-and the proposals' float16 cast.
+line-of-sight shortcut of a cell path, the resampling of a polyline, the smoothing of paths, the labelling of the
+proposals' end patches and the proposals' float16 cast.
 
 Each kernel computes exactly what its numpy (or scipy) reference does (the same floating-point operations in
-the same order, so the same answers; the tests compare them), one segment or
+the same order, so the same answers; the tests compare them; the smoothing's least-squares fits to 1e-9 of
+scipy's `make_lsq_spline`, whose solver differs), one segment or
 vertex at a time instead of in padded batches: a path's checks cost microseconds instead of the
 milliseconds of numpy's per-call overhead. Compiled on first use and cached on disk (numba's `cache=True`:
 beside this file, or in numba's user cache directory where that is read-only).

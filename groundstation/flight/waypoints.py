@@ -20,7 +20,8 @@ second), else its own best. With a TPNet that has an end head (`train.end_head`)
 is weighted by heat times the head's end map (where TPNet expects the way to end) instead of by heat
 alone.
 A head with no candidate ends at its farthest cell above `fallback_rel_threshold` of its peak. The
-chosen ends get shortest paths, B-spline smoothed to T waypoints: collision-free at that clearance
+chosen ends get shortest paths, B-spline smoothed to T waypoints (all of a pass's paths in one call:
+`geodesic.smooth_paths`): collision-free at that clearance
 by construction; slower than TSNet (milliseconds per scene on a CPU). Proposals with no reachable
 end keep the fallback waypoints. The thresholds are chosen on the validation splits only (how, and
 what else was tried: docs/experiments/).
