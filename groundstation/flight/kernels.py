@@ -414,6 +414,86 @@ def label_cells(cells: NDArray[np.int64], h: int, w: int) -> tuple[NDArray[np.in
 
 
 @njit(cache=True, nogil=True)
+def patch_ends(
+    labels: NDArray[np.int32],
+    n: int,
+    head_of: NDArray[np.int64],
+    at: NDArray[np.int64],
+    heat: NDArray[np.floating],
+    usable: NDArray[np.int64],
+    end_prob: NDArray[np.floating],
+    end_eps: NDArray[np.floating],
+    bearings: NDArray[np.float64],
+    clearance: NDArray[np.float64],
+    dist: NDArray[np.float64],
+    clearance_cap: float,
+    good_frac: float,
+    tie_rad: float,
+) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.int64]]:
+    """`waypoints.end_candidates`' per-patch rule for the n patches `labels` (1..n) of the cells (head_of[i],
+    usable[at[i]]), head-major: each patch's mass (its cells' heat summed), head and end cell (flat (H, W)
+    index). A patch's cells in raster order (a stable counting sort by label, as numpy's stable argsort); of its
+    cells with capped clearance at least good_frac of the patch's best, the mean bearing weighted by heat (times
+    end_prob[head, cell] + end_eps[0] where end_prob has cells, in end_prob's type), then the farthest (by dist)
+    of the cells within tie_rad of the smallest angle off it, the first in raster order on ties. Sums run in
+    cell order (numpy's reduceat may group them otherwise: the same to a few ulp)."""
+    m = labels.shape[0]
+    hw = bearings.shape[0]
+    count = np.zeros(n + 1, dtype=np.int64)
+    for i in range(m):
+        count[labels[i]] += 1
+    start = np.zeros(n + 1, dtype=np.int64)
+    for q in range(1, n + 1):
+        start[q] = start[q - 1] + count[q - 1] if q > 1 else 0
+    order = np.empty(m, dtype=np.int64)
+    fill = start.copy()
+    for i in range(m):
+        q = labels[i]
+        order[fill[q]] = i
+        fill[q] += 1
+    mass = np.zeros(n, dtype=np.float64)
+    heads = np.zeros(n, dtype=np.int64)
+    ends = np.zeros(n, dtype=np.int64)
+    has_end = end_prob.shape[0] > 0
+    for q in range(1, n + 1):
+        lo, hi = start[q], start[q] + count[q]
+        best_clear = -np.inf
+        for t in range(lo, hi):
+            pix = usable[at[order[t]]]
+            best_clear = max(best_clear, min(clearance[pix], clearance_cap))
+        total, s_sum, c_sum, heat_sum = 0.0, 0.0, 0.0, 0.0
+        for t in range(lo, hi):
+            i = order[t]
+            pix = usable[at[i]]
+            w = np.float64(heat[head_of[i], at[i]])
+            heat_sum += w
+            if min(clearance[pix], clearance_cap) >= good_frac * best_clear:
+                if has_end:
+                    w = w * (end_prob[head_of[i] * hw + pix] + end_eps[0])
+                total += w
+                s_sum += w * math.sin(bearings[pix])
+                c_sum += w * math.cos(bearings[pix])
+        mid = math.atan2(s_sum / total, c_sum / total)
+        min_off = np.inf
+        for t in range(lo, hi):
+            pix = usable[at[order[t]]]
+            if min(clearance[pix], clearance_cap) >= good_frac * best_clear:
+                min_off = min(min_off, abs((bearings[pix] - mid + math.pi) % (2 * math.pi) - math.pi))
+        best_far, best_pix = -np.inf, -1
+        for t in range(lo, hi):
+            pix = usable[at[order[t]]]
+            if min(clearance[pix], clearance_cap) < good_frac * best_clear:
+                continue
+            if abs((bearings[pix] - mid + math.pi) % (2 * math.pi) - math.pi) <= min_off + tie_rad:
+                if best_pix < 0 or dist[pix] > best_far:
+                    best_far, best_pix = dist[pix], pix
+        mass[q - 1] = heat_sum
+        heads[q - 1] = head_of[order[lo]]
+        ends[q - 1] = best_pix
+    return mass, heads, ends
+
+
+@njit(cache=True, nogil=True)
 def diamond_max_cells(
     a: NDArray[np.floating],
     pix: NDArray[np.int64],
@@ -460,6 +540,13 @@ def warm_up() -> None:
     heat = np.ones((2, 4, 4), dtype=np.float32)
     for maps in (heat, heat.astype(np.float64)):  # the network's proposals, and float64 ones
         diamond_max_cells(maps, np.array([0, 5], dtype=np.int64), 1, 0.6, maps.max(axis=(1, 2)))
+    cells, labels, grid = np.array([0, 1], dtype=np.int64), np.array([1, 1], dtype=np.int32), np.ones(16)
+    bearings = grid.copy()
+    bearings.setflags(write=False)  # read-only, as `waypoints._cell_bearings` hands them out
+    for end_maps in (np.ones(32, np.float32), np.zeros(0, np.float32)):  # with the end head's maps and without
+        patch_ends(
+            labels, 1, cells, cells, heat[0], cells, end_maps, end_maps[:1], bearings, grid, grid, 6.0, 0.7, 0.02
+        )
     ops, weights, n_coef = np.ones((1, 2, 2)), np.ones(2), np.array([2], dtype=np.int64)
     for arr in (ops, weights, n_coef):  # read-only, as `geodesic.lsq_operators` hands them out
         arr.setflags(write=False)

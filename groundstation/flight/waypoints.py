@@ -119,8 +119,8 @@ def end_candidates(
     `usable_cells`, and only up to `clearance_cap_cells`); end_prob (k, H, W): TPNet's end maps, if it has them.
 
     Every head's patches are found in one labelling (8-connected within a head's map, never across heads)
-    and each patch's end (`geodesic.way_end_index`'s rule) by per-patch reductions over all patches at once:
-    the work per head is a few array operations, not a Python loop per patch."""
+    and each patch's end (`geodesic.way_end_index`'s rule) in one compiled pass over all patches
+    (`kernels.patch_ends`; the rule as per-patch reductions in numpy: `patch_ends_reference`)."""
     k, h, w = rel.shape
     usable = np.flatnonzero(usable_cells(dist, exits, p))  # only these cells are read, for every head
     rel = np.ascontiguousarray(rel)
@@ -138,6 +138,48 @@ def end_candidates(
     labels, n = kernels.label_cells(head_of * (h * w) + usable[at], h, w)
     if n == 0:
         return []
+    # each patch's mass, head and end in one compiled pass (`patch_ends_reference`: the rule in numpy)
+    mass, heads, end_cell = kernels.patch_ends(
+        labels,
+        n,
+        np.ascontiguousarray(head_of),
+        np.ascontiguousarray(at),
+        heat,
+        usable,
+        np.zeros(0, np.float32) if end_prob is None else np.ascontiguousarray(end_prob).reshape(-1),
+        np.array([1e-12], dtype=np.float32 if end_prob is None else end_prob.dtype),  # numpy's end_prob + 1e-12
+        _cell_bearings(h, w).reshape(-1),
+        np.ascontiguousarray(clearance, dtype=np.float64).reshape(-1),
+        np.ascontiguousarray(dist, dtype=np.float64).reshape(-1),
+        p.clearance_cap_cells,
+        p.good_clearance_frac,
+        END_TIE_RAD,
+    )
+    out = [
+        (float(m), int(hd), (float(c // w) + 0.5, float(c % w) + 0.5))
+        for m, hd, c in zip(mass, heads, end_cell, strict=True)
+    ]
+    out.sort(key=lambda c: -c[0])
+    return out
+
+
+END_TIE_RAD = 0.02  # a patch's end ties: within ~1 cell at 50 cells of its mid bearing
+
+
+def patch_ends_reference(
+    labels: NDArray[np.int32],
+    head_of: NDArray[np.intp],
+    at: NDArray[np.intp],
+    heat: NDArray[np.floating],
+    usable: NDArray[np.intp],
+    end_prob: NDArray[np.floating] | None,
+    dist: NDArray[np.float64],
+    clearance: NDArray[np.float64],
+    p: EndParams,
+) -> tuple[NDArray[np.float64], NDArray[np.intp], NDArray[np.intp]]:
+    """`kernels.patch_ends` in numpy, per-patch reductions over all patches at once (the tests hold the kernel to
+    it): labels (M,) 1..n of the cells (head_of, usable[at]) -> each patch's mass, head and end cell."""
+    h, w = dist.shape
     by_patch = np.argsort(labels, kind="stable")  # by patch, raster order inside each
     head_of, at = head_of[by_patch], at[by_patch]
     cells = head_of * (h * w) + usable[at]
@@ -154,19 +196,12 @@ def end_candidates(
     sin_mean = np.add.reduceat(gw * np.sin(bearings), starts) / total
     mid = np.arctan2(sin_mean, np.add.reduceat(gw * np.cos(bearings), starts) / total)
     off = np.where(good, np.abs((bearings - mid[patch] + math.pi) % (2 * math.pi) - math.pi), np.inf)
-    tie = off <= np.minimum.reduceat(off, starts)[patch] + 0.02  # ties: within ~1 cell at 50 cells of the mid bearing
+    tie = off <= np.minimum.reduceat(off, starts)[patch] + END_TIE_RAD
     far = np.where(tie, dist.reshape(-1)[pix], -np.inf)
     best = far == np.maximum.reduceat(far, starts)[patch]
     _, first = np.unique(patch[best], return_index=True)  # the first farthest tie of each patch, as argmax takes
     end_cell = pix[np.flatnonzero(best)[first]]
-    mass = np.add.reduceat(weights, starts)
-    heads = cells[starts] // (h * w)
-    out = [
-        (float(m), int(hd), (float(c // w) + 0.5, float(c % w) + 0.5))
-        for m, hd, c in zip(mass, heads, end_cell, strict=True)
-    ]
-    out.sort(key=lambda c: -c[0])
-    return out
+    return np.add.reduceat(weights, starts), cells[starts] // (h * w), end_cell
 
 
 @functools.lru_cache(maxsize=8)

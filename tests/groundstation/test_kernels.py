@@ -211,7 +211,7 @@ def test_warm_up_compiles_what_the_planner_calls() -> None:
 
     kernels.warm_up()
     called = ("segments_valid", "path_valid", "shortcut", "grid_graph", "capped_clearance", "cell_path")
-    called += ("resample_polyline", "label_cells", "diamond_max_cells", "half_bits", "smooth_paths")  # the planner's
+    called += ("resample_polyline", "label_cells", "diamond_max_cells", "half_bits", "smooth_paths", "patch_ends")
     dispatchers = {n: getattr(kernels, n) for n in called}
     compiled = {n: len(f.signatures) for n, f in dispatchers.items()}
     assert all(compiled.values()), compiled
@@ -294,3 +294,33 @@ def test_smooth_paths_rounds_corners_inside_the_space() -> None:
     inner = geo.smooth_paths(walled, [corner], 16)[0]  # more knots, until the curve keeps out of the wall
     assert geo.points_valid(walled, inner).all()  # on a curve in the space (16 chords cannot follow it here)
     assert np.min(np.linalg.norm(inner - [10.0, 4.0], axis=1)) < np.min(np.linalg.norm(wps[0] - [10.0, 4.0], axis=1))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_patch_ends_is_the_reference_rule(seed: int) -> None:
+    """Each patch's mass, head and end cell as `waypoints.patch_ends_reference` gives them (numpy's per-patch
+    reductions), on random heat in a random exit band, with end maps (float32 and float64) and without."""
+    from groundstation.flight import waypoints as wp
+
+    rng = np.random.default_rng(seed)
+    k, h, w = 3, 48, 40
+    usable = np.flatnonzero(rng.random((h, w)) > 0.5)
+    heat = (rng.random((k, usable.size)) * 1.2).astype(np.float32)
+    head_of, at = np.nonzero(heat >= 0.6)
+    labels, n = kernels.label_cells(head_of * (h * w) + usable[at], h, w)
+    assert n > 20  # many patches, of one cell and of many
+    dist = rng.random((h, w)) * 60.0
+    dist.reshape(-1)[usable[::7]] = 30.0  # ties on the distance: the first in raster order
+    clearance = np.round(rng.random((h, w)) * 8.0)  # ties on the clearance, some above the cap
+    bearings = wp._cell_bearings(h, w).reshape(-1)
+    p = wp.EndParams()
+    for end_prob in (None, rng.random((k, h, w)).astype(np.float32), rng.random((k, h, w)) * 1e-3):
+        want = wp.patch_ends_reference(labels, head_of, at, heat, usable, end_prob, dist, clearance, p)
+        ep = np.zeros(0, np.float32) if end_prob is None else end_prob.reshape(-1)
+        eps = np.array([1e-12], np.float32 if end_prob is None else end_prob.dtype)
+        got = kernels.patch_ends(
+            labels, n, head_of, at, heat, usable, ep, eps, bearings, clearance.reshape(-1), dist.reshape(-1),
+            p.clearance_cap_cells, p.good_clearance_frac, wp.END_TIE_RAD,
+        )  # fmt: skip
+        np.testing.assert_allclose(got[0], want[0], rtol=1e-12)  # masses: sums in another order
+        assert np.array_equal(got[1], want[1]) and np.array_equal(got[2], want[2])
