@@ -116,8 +116,7 @@ class Compiled:
 
     def __call__(self, *inputs: NDArray[np.float32]) -> dict[str, NDArray[np.float32]]:
         """The outputs by name, fresh arrays (the request's own buffers are overwritten by its next call): copied
-        once, by the request (`share_outputs=False`). The inputs are read in place (`share_inputs`: the call
-        returns when the network is done with them)."""
+        once, by the request (`share_outputs=False`; a second copy of k maps per output cost ~0.1-0.3 ms)."""
         arrays = [np.ascontiguousarray(a, dtype=np.float32) for a in inputs]
-        result = self._request.infer(arrays, share_inputs=True, share_outputs=False)
+        result = self._request.infer(arrays, share_outputs=False)
         return {name: result[o] for name, o in zip(self.output_names, self._model.outputs, strict=True)}
