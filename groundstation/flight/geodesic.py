@@ -432,7 +432,9 @@ def geodesic_paths(
     goals = np.asarray(goals_rc, dtype=np.float64).reshape(-1, 2)
     dist, pred = field if field is not None else geodesic_field(trav, (float(start[0]), float(start[1])))
     w = trav.shape[1]
-    corners = convex_corners(trav) if exact else np.zeros((0, 2))
+    if not exact:
+        return _taut_paths(trav, start, goals, dist, pred)
+    corners = convex_corners(trav)
     out: list[FloatArray | None] = []
     for g in goals:
         g = check_point(g, trav.shape, "goal")
@@ -443,15 +445,31 @@ def geodesic_paths(
         cells = _cell_path(pred, gi, w)
         cells[0], cells[-1] = start, g  # exact endpoints; they lie in the first / last cell
         taut = shortcut(trav, cells)
-        if not exact:
-            out.append(taut)
-            continue
         refined = visibility_refine(trav, cells, corners)
         if refined is not None and path_length(refined) <= path_length(taut):
             out.append(refined)
         else:  # too many corners around the path: local pulling gets within a fraction of a cell
             out.append(pull_taut(trav, taut))
     return out
+
+
+def _taut_paths(
+    trav: BoolGrid, start: FloatArray, goals: FloatArray, dist: FloatArray, pred: NDArray[np.int32]
+) -> list[FloatArray | None]:
+    """`geodesic_paths(..., exact=False)`: every reachable goal's cell path, its ends exact, shortcut, in one
+    compiled call (`kernels.shortcut_paths`: `_cell_path` then `shortcut`, goal by goal)."""
+    h, w = trav.shape
+    inside = np.isfinite(goals).all(axis=1)
+    inside &= (goals[:, 0] >= 0.0) & (goals[:, 0] < h) & (goals[:, 1] >= 0.0) & (goals[:, 1] < w)
+    if not inside.all():
+        check_point(goals[int(np.argmin(inside))], trav.shape, "goal")  # its error
+    cell = goals[:, 0].astype(np.int64) * w + goals[:, 1].astype(np.int64)
+    reach = np.isfinite(dist.reshape(-1)[cell])
+    pts, offsets = kernels.shortcut_paths(
+        _bool_grid(trav), np.ascontiguousarray(pred, dtype=np.int32), start, np.ascontiguousarray(goals[reach])
+    )
+    paths = iter([pts[offsets[i] : offsets[i + 1]].copy() for i in range(len(offsets) - 1)])
+    return [next(paths) if r else None for r in reach]
 
 
 # --------------------------------------------------------------------------- targets

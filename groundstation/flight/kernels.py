@@ -108,6 +108,32 @@ def shortcut(trav: NDArray[np.bool_], path: NDArray[np.float64]) -> NDArray[np.f
 
 
 @njit(cache=True, nogil=True)
+def shortcut_paths(
+    trav: NDArray[np.bool_],
+    pred: NDArray[np.int32],
+    start: NDArray[np.float64],
+    goals: NDArray[np.float64],
+) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """`geodesic.geodesic_paths(..., exact=False)` for goals (G, 2) on reachable cells: each goal's cell path
+    along `pred` (`cell_path`), its ends moved to the exact start and goal, then `shortcut`; the paths
+    concatenated (N, 2), path g at offsets[g]:offsets[g + 1]."""
+    w = trav.shape[1]
+    parts = []
+    offsets = np.zeros(goals.shape[0] + 1, dtype=np.int64)
+    for g in range(goals.shape[0]):
+        cells = cell_path(pred, int(goals[g, 0]) * w + int(goals[g, 1]), w)
+        cells[0, 0], cells[0, 1] = start[0], start[1]
+        last = cells.shape[0] - 1
+        cells[last, 0], cells[last, 1] = goals[g, 0], goals[g, 1]
+        parts.append(shortcut(trav, cells))
+        offsets[g + 1] = offsets[g] + parts[g].shape[0]
+    out = np.empty((offsets[-1], 2), dtype=np.float64)
+    for g in range(goals.shape[0]):
+        out[offsets[g] : offsets[g + 1]] = parts[g]
+    return out, offsets
+
+
+@njit(cache=True, nogil=True)
 def grid_graph(trav: NDArray[np.bool_]) -> tuple[NDArray[np.float64], NDArray[np.int32], NDArray[np.int32]]:
     """CSR arrays (data, indices, indptr) of `geodesic._grid_graph`: each 8-connected edge between
     traversable cells once, at its first cell in raster order, in ascending column order (right, down-left,
@@ -535,6 +561,7 @@ def warm_up() -> None:
     grid_graph(trav)
     capped_clearance(trav, trav, 2.0)
     cell_path(np.array([-9999, 0, 1, 2], dtype=np.int32), 3, 4)
+    shortcut_paths(trav, np.array([-9999, 0, 1, 2] * 4, dtype=np.int32), pts[0], pts[1:])
     resample_polyline(pts, 5)
     label_cells(np.array([0, 1, 5], dtype=np.int64), 4, 4)
     heat = np.ones((2, 4, 4), dtype=np.float32)

@@ -212,6 +212,7 @@ def test_warm_up_compiles_what_the_planner_calls() -> None:
     kernels.warm_up()
     called = ("segments_valid", "path_valid", "shortcut", "grid_graph", "capped_clearance", "cell_path")
     called += ("resample_polyline", "label_cells", "diamond_max_cells", "half_bits", "smooth_paths", "patch_ends")
+    called += ("shortcut_paths",)
     dispatchers = {n: getattr(kernels, n) for n in called}
     compiled = {n: len(f.signatures) for n, f in dispatchers.items()}
     assert all(compiled.values()), compiled
@@ -324,3 +325,29 @@ def test_patch_ends_is_the_reference_rule(seed: int) -> None:
         )  # fmt: skip
         np.testing.assert_allclose(got[0], want[0], rtol=1e-12)  # masses: sums in another order
         assert np.array_equal(got[1], want[1]) and np.array_equal(got[2], want[2])
+
+
+def test_taut_paths_are_each_goals_shortcut_cell_path() -> None:
+    """geodesic_paths(exact=False), all goals in one compiled call: per goal, the cell path along Dijkstra's
+    predecessors with exact ends, shortcut by the numpy rule; None where unreachable; a goal off the grid an error."""
+    rng = np.random.default_rng(6)
+    trav = rng.random((50, 44)) > 0.2
+    trav[:, 30] = False  # a wall: the cells beyond it are unreachable
+    start = (25.5, 10.5)
+    trav[25, 10] = True
+    dist, pred = geo.geodesic_field(trav, start)
+    goals = np.argwhere(trav)[rng.choice(int(trav.sum()), 200, replace=False)] + rng.random((200, 2))
+    got = geo.geodesic_paths(trav, start, goals, field=(dist, pred), exact=False)
+    assert 20 < sum(p is None for p in got) < 180  # both kinds
+    w = trav.shape[1]
+    for g, path in zip(goals, got, strict=True):
+        gi = int(g[0]) * w + int(g[1])
+        if not np.isfinite(dist.reshape(-1)[gi]):
+            assert path is None
+            continue
+        cells = geo._cell_path(pred, gi, w)
+        cells[0], cells[-1] = start, g
+        assert path is not None and np.array_equal(path, geo.shortcut_reference(trav, cells))
+    assert geo.geodesic_paths(trav, start, np.zeros((0, 2)), exact=False) == []
+    with pytest.raises(geo.GridPathError, match="goal"):
+        geo.geodesic_paths(trav, start, np.array([[3.5, 3.5], [60.0, 2.0]]), exact=False)
