@@ -11,7 +11,8 @@ around the cell path (shortest paths among obstacles bend only at convex corners
 line-of-sight shortcutting is the safety net (the shorter of the two is kept), and local vertex
 pulling the fallback when a corridor holds too many corners. `smooth_waypoints` turns a path into
 T B-spline-smoothed waypoints, first at the drone, last at the goal, checked to stay in traversable
-space.
+space (scipy's smoothing spline: the labellers' targets); `smooth_paths` does the same for many paths in
+one compiled call with least-squares splines on a fixed knot ladder (the planner's, at run time).
 
 Validity: a continuous point (r, c) is valid when the cell (floor r, floor c) is traversable;
 segments are checked exactly (every crossed cell) or sampled every `SEGMENT_STEP` cells (OMPL's
@@ -26,6 +27,7 @@ from __future__ import annotations
 
 import functools
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -430,7 +432,9 @@ def geodesic_paths(
     goals = np.asarray(goals_rc, dtype=np.float64).reshape(-1, 2)
     dist, pred = field if field is not None else geodesic_field(trav, (float(start[0]), float(start[1])))
     w = trav.shape[1]
-    corners = convex_corners(trav) if exact else np.zeros((0, 2))
+    if not exact:
+        return _taut_paths(trav, start, goals, dist, pred)
+    corners = convex_corners(trav)
     out: list[FloatArray | None] = []
     for g in goals:
         g = check_point(g, trav.shape, "goal")
@@ -441,15 +445,31 @@ def geodesic_paths(
         cells = _cell_path(pred, gi, w)
         cells[0], cells[-1] = start, g  # exact endpoints; they lie in the first / last cell
         taut = shortcut(trav, cells)
-        if not exact:
-            out.append(taut)
-            continue
         refined = visibility_refine(trav, cells, corners)
         if refined is not None and path_length(refined) <= path_length(taut):
             out.append(refined)
         else:  # too many corners around the path: local pulling gets within a fraction of a cell
             out.append(pull_taut(trav, taut))
     return out
+
+
+def _taut_paths(
+    trav: BoolGrid, start: FloatArray, goals: FloatArray, dist: FloatArray, pred: NDArray[np.int32]
+) -> list[FloatArray | None]:
+    """`geodesic_paths(..., exact=False)`: every reachable goal's cell path, its ends exact, shortcut, in one
+    compiled call (`kernels.shortcut_paths`: `_cell_path` then `shortcut`, goal by goal)."""
+    h, w = trav.shape
+    inside = np.isfinite(goals).all(axis=1)
+    inside &= (goals[:, 0] >= 0.0) & (goals[:, 0] < h) & (goals[:, 1] >= 0.0) & (goals[:, 1] < w)
+    if not inside.all():
+        check_point(goals[int(np.argmin(inside))], trav.shape, "goal")  # its error
+    cell = goals[:, 0].astype(np.int64) * w + goals[:, 1].astype(np.int64)
+    reach = np.isfinite(dist.reshape(-1)[cell])
+    pts, offsets = kernels.shortcut_paths(
+        _bool_grid(trav), np.ascontiguousarray(pred, dtype=np.int32), start, np.ascontiguousarray(goals[reach])
+    )
+    paths = iter([pts[offsets[i] : offsets[i + 1]].copy() for i in range(len(offsets) - 1)])
+    return [next(paths) if r else None for r in reach]
 
 
 # --------------------------------------------------------------------------- targets
@@ -526,6 +546,120 @@ def smooth_waypoints(
                 fallback = wps
         s = s * 0.5 if s > 0.05 else 0.0
     return fallback if fallback is not None else resample_polyline(path, n_waypoints)
+
+
+SMOOTH_POINTS = 64  # `smooth_paths` fits each path through this many points, equally spaced along it
+SMOOTH_KNOTS = (0, 1, 2, 3, 4, 5, 6, 8, 10, 12, 14, 16, 20, 24, 28, 32, 40, 48)  # interior knots of its fits
+SMOOTH_TRIES = len(SMOOTH_KNOTS)  # fits tried from a path's first smooth enough one: all (fewer leave more
+# waypoints cutting corners where the first fits leave the space)
+SMOOTH_EVAL_PER_WAYPOINT = 8  # curve points per waypoint where a fit is checked and resampled
+
+
+@dataclass(frozen=True)
+class LsqOperators:
+    """The least-squares cubic B-spline fits of `smooth_paths`, one level per entry of SMOOTH_KNOTS (interior
+    knots equally spaced in the parameter u in [0, 1]), as matrices padded to the most coefficients:
+    coef (L, C, N): a fit's coefficients from N points at u = linspace(0, 1, N) (weights 100 at both ends, 1
+    elsewhere, as `smooth_waypoints`); basis_fit (L, N, C) and basis_eval (L, M, C): scipy's B-spline basis
+    (`BSpline.design_matrix`) at those points and at linspace(0, 1, M); n_coef (L,): each level's C."""
+
+    coef: FloatArray
+    basis_fit: FloatArray
+    basis_eval: FloatArray
+    weights: FloatArray
+    n_coef: NDArray[np.int64]
+
+
+@functools.lru_cache(maxsize=4)
+def lsq_operators(n_points: int, n_eval: int) -> LsqOperators:
+    """`LsqOperators` for n_points fitted points and n_eval curve points (read-only, shared). A fit's
+    coefficients pinv(w B) w y are those `scipy.interpolate.make_lsq_spline` gives (the tests)."""
+    u, ue = np.linspace(0.0, 1.0, n_points), np.linspace(0.0, 1.0, n_eval)
+    w = np.ones(n_points)
+    w[[0, -1]] = 100.0
+    n_coef = np.array([m + 4 for m in SMOOTH_KNOTS], dtype=np.int64)
+    c = int(n_coef.max())
+    coef = np.zeros((len(SMOOTH_KNOTS), c, n_points))
+    basis_fit = np.zeros((len(SMOOTH_KNOTS), n_points, c))
+    basis_eval = np.zeros((len(SMOOTH_KNOTS), n_eval, c))
+    for j, m in enumerate(SMOOTH_KNOTS):
+        t = np.r_[np.zeros(4), np.linspace(0.0, 1.0, m + 2)[1:-1], np.ones(4)]
+        basis = interpolate.BSpline.design_matrix(u, t, 3).toarray()
+        coef[j, : m + 4] = np.linalg.pinv(w[:, None] * basis) * w[None, :]
+        basis_fit[j, :, : m + 4] = basis
+        basis_eval[j, :, : m + 4] = interpolate.BSpline.design_matrix(ue, t, 3).toarray()
+    ops = LsqOperators(coef, basis_fit, basis_eval, w, n_coef)
+    for a in (coef, basis_fit, basis_eval, w, n_coef):
+        a.setflags(write=False)
+    return ops
+
+
+def smooth_paths(
+    space: BoolGrid, paths: list[FloatArray], n_waypoints: int = 16, smoothing_cells: float = 1.0
+) -> FloatArray:
+    """`n_waypoints` (P, T, 2) smoothed waypoints for each of P paths (N_p, 2) in one compiled call: the run-time
+    twin of `smooth_waypoints` (the same contract; a simpler smoother, its fits fixed linear maps).
+
+    Each path is resampled to SMOOTH_POINTS points equally spaced along it and fitted by least-squares cubic
+    B-splines with SMOOTH_KNOTS interior knots (`lsq_operators`); a path's first fit is the one with the fewest
+    knots whose weighted squared residuals sum to at most SMOOTH_POINTS * smoothing_cells**2 (splprep's
+    smoothing condition, as `smooth_waypoints` asks of it; the most knots if none does), and up to
+    SMOOTH_TRIES fits from there, knots growing, are tried in order: the first whose curve (at
+    SMOOTH_EVAL_PER_WAYPOINT * T points, endpoints pinned to the path's) stays in `space` and whose T
+    waypoints equally spaced along it have chords in `space` gives them; else the first curve that stays in
+    `space`; else the path itself resampled. A path shorter than 1e-6 cells: its first point T times.
+    The rule one path at a time in scipy: `smooth_path_reference` (the tests hold the kernel to it)."""
+    t = int(n_waypoints)
+    if not paths:
+        return np.empty((0, t, 2), dtype=np.float64)
+    pts = [np.asarray(p, dtype=np.float64).reshape(-1, 2) for p in paths]
+    offsets = np.cumsum([0] + [len(p) for p in pts], dtype=np.int64)
+    ops = lsq_operators(SMOOTH_POINTS, SMOOTH_EVAL_PER_WAYPOINT * t)
+    return np.asarray(
+        kernels.smooth_paths(
+            _bool_grid(space),
+            np.ascontiguousarray(np.concatenate(pts)),
+            offsets,
+            ops.coef,
+            ops.basis_fit,
+            ops.basis_eval,
+            ops.weights,
+            ops.n_coef,
+            float(SMOOTH_POINTS * smoothing_cells**2),
+            SMOOTH_TRIES,
+            t,
+        )
+    )
+
+
+def smooth_path_reference(
+    space: BoolGrid, path: FloatArray, n_waypoints: int = 16, smoothing_cells: float = 1.0
+) -> FloatArray:
+    """`smooth_paths` for one path, in scipy and numpy (the tests hold the batched version to it)."""
+    path = np.asarray(path, dtype=np.float64)
+    if path_length(path) < 1e-6:
+        return np.repeat(path[:1], n_waypoints, axis=0)
+    dense = resample_polyline_reference(path, SMOOTH_POINTS)
+    u = np.linspace(0.0, 1.0, SMOOTH_POINTS)
+    w = np.ones(SMOOTH_POINTS)
+    w[[0, -1]] = 100.0
+    fits = []
+    for m in SMOOTH_KNOTS:
+        knots = np.r_[np.zeros(4), np.linspace(0.0, 1.0, m + 2)[1:-1], np.ones(4)]
+        fits.append(interpolate.make_lsq_spline(u, dense, knots, k=3, w=w))
+    sq = [float(np.sum((w[:, None] * (dense - f(u))) ** 2)) for f in fits]
+    first = next((j for j, v in enumerate(sq) if v <= SMOOTH_POINTS * smoothing_cells**2), len(fits) - 1)
+    fallback: FloatArray | None = None
+    for f in fits[first : first + SMOOTH_TRIES]:
+        curve = f(np.linspace(0.0, 1.0, SMOOTH_EVAL_PER_WAYPOINT * n_waypoints))
+        curve[0], curve[-1] = path[0], path[-1]
+        if path_valid(space, curve):
+            wps = resample_polyline_reference(curve, n_waypoints)
+            if path_valid(space, wps):
+                return wps
+            if fallback is None:
+                fallback = wps
+    return fallback if fallback is not None else resample_polyline_reference(path, n_waypoints)
 
 
 # --------------------------------------------------------------------------- where a way ends

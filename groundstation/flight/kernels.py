@@ -1,9 +1,10 @@
 """Compiled grid kernels (numba) for the hot loops of the geodesic waypoints: exact segment checks, the
-line-of-sight shortcut of a cell path, the resampling of a polyline, the labelling of the proposals' end patches
-and the proposals' float16 cast.
+line-of-sight shortcut of a cell path, the resampling of a polyline, the smoothing of paths, the labelling of the
+proposals' end patches and the proposals' float16 cast.
 
 Each kernel computes exactly what its numpy (or scipy) reference does (the same floating-point operations in
-the same order, so the same answers; the tests compare them), one segment or
+the same order, so the same answers; the tests compare them; the smoothing's least-squares fits to 1e-9 of
+scipy's `make_lsq_spline`, whose solver differs), one segment or
 vertex at a time instead of in padded batches: a path's checks cost microseconds instead of the
 milliseconds of numpy's per-call overhead. Compiled on first use and cached on disk (numba's `cache=True`:
 beside this file, or in numba's user cache directory where that is read-only).
@@ -104,6 +105,32 @@ def shortcut(trav: NDArray[np.bool_], path: NDArray[np.float64]) -> NDArray[np.f
     for q in range(m):
         out[q, 0], out[q, 1] = path[keep[q], 0], path[keep[q], 1]
     return out
+
+
+@njit(cache=True, nogil=True)
+def shortcut_paths(
+    trav: NDArray[np.bool_],
+    pred: NDArray[np.int32],
+    start: NDArray[np.float64],
+    goals: NDArray[np.float64],
+) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """`geodesic.geodesic_paths(..., exact=False)` for goals (G, 2) on reachable cells: each goal's cell path
+    along `pred` (`cell_path`), its ends moved to the exact start and goal, then `shortcut`; the paths
+    concatenated (N, 2), path g at offsets[g]:offsets[g + 1]."""
+    w = trav.shape[1]
+    parts = []
+    offsets = np.zeros(goals.shape[0] + 1, dtype=np.int64)
+    for g in range(goals.shape[0]):
+        cells = cell_path(pred, int(goals[g, 0]) * w + int(goals[g, 1]), w)
+        cells[0, 0], cells[0, 1] = start[0], start[1]
+        last = cells.shape[0] - 1
+        cells[last, 0], cells[last, 1] = goals[g, 0], goals[g, 1]
+        parts.append(shortcut(trav, cells))
+        offsets[g + 1] = offsets[g] + parts[g].shape[0]
+    out = np.empty((offsets[-1], 2), dtype=np.float64)
+    for g in range(goals.shape[0]):
+        out[offsets[g] : offsets[g + 1]] = parts[g]
+    return out, offsets
 
 
 @njit(cache=True, nogil=True)
@@ -230,29 +257,123 @@ def resample_polyline(path: NDArray[np.float64], n: int) -> NDArray[np.float64]:
 
 
 @njit(cache=True, nogil=True)
+def _lsq_fit(dense: NDArray[np.float64], coef_op: NDArray[np.float64], n_coef: int, coef: NDArray[np.float64]) -> None:
+    """coef[:n_coef] = coef_op[:n_coef] @ dense: a least-squares fit's B-spline coefficients (n_coef, 2)."""
+    for a in range(n_coef):
+        c0, c1 = 0.0, 0.0
+        for i in range(dense.shape[0]):
+            c0 += coef_op[a, i] * dense[i, 0]
+            c1 += coef_op[a, i] * dense[i, 1]
+        coef[a, 0], coef[a, 1] = c0, c1
+
+
+@njit(cache=True, nogil=True)
+def _spline_at(basis: NDArray[np.float64], coef: NDArray[np.float64], n_coef: int) -> NDArray[np.float64]:
+    """basis[:, :n_coef] @ coef[:n_coef]: the fitted curve at the basis' points (M, 2)."""
+    out = np.empty((basis.shape[0], 2), dtype=np.float64)
+    for q in range(basis.shape[0]):
+        v0, v1 = 0.0, 0.0
+        for a in range(n_coef):
+            v0 += basis[q, a] * coef[a, 0]
+            v1 += basis[q, a] * coef[a, 1]
+        out[q, 0], out[q, 1] = v0, v1
+    return out
+
+
+@njit(cache=True, nogil=True)
+def smooth_paths(
+    space: NDArray[np.bool_],
+    points: NDArray[np.float64],
+    offsets: NDArray[np.int64],
+    coef_op: NDArray[np.float64],
+    basis_fit: NDArray[np.float64],
+    basis_eval: NDArray[np.float64],
+    weights: NDArray[np.float64],
+    n_coef: NDArray[np.int64],
+    max_sq: float,
+    tries: int,
+    n: int,
+) -> NDArray[np.float64]:
+    """`geodesic.smooth_paths` for the paths points[offsets[p]:offsets[p + 1]] ((N_p, 2) each) -> (P, n, 2).
+
+    Level j's fit: coefficients coef_op[j, :n_coef[j]] @ dense (dense: the path resampled to the basis'
+    points), the curve basis_eval[j] @ coefficients; its weighted squared residual
+    sum((weights * (dense - basis_fit[j] @ coefficients)) ** 2) must be at most max_sq for the first level
+    tried (the last level if none is)."""
+    n_levels, n_eval = basis_eval.shape[0], basis_eval.shape[1]
+    n_pts = basis_fit.shape[1]
+    out = np.empty((offsets.shape[0] - 1, n, 2), dtype=np.float64)
+    coef = np.empty((coef_op.shape[1], 2), dtype=np.float64)
+    for p in range(offsets.shape[0] - 1):
+        path = points[offsets[p] : offsets[p + 1]]
+        length = 0.0
+        for i in range(path.shape[0] - 1):
+            d0, d1 = path[i + 1, 0] - path[i, 0], path[i + 1, 1] - path[i, 1]
+            length += math.sqrt(d0 * d0 + d1 * d1)
+        if length < 1e-6:
+            for q in range(n):
+                out[p, q, 0], out[p, q, 1] = path[0, 0], path[0, 1]
+            continue
+        dense = resample_polyline(path, n_pts)
+        first = n_levels - 1
+        for j in range(n_levels):
+            _lsq_fit(dense, coef_op[j], n_coef[j], coef)
+            fit = _spline_at(basis_fit[j], coef, n_coef[j])
+            sq = 0.0
+            for i in range(n_pts):
+                r0, r1 = weights[i] * (dense[i, 0] - fit[i, 0]), weights[i] * (dense[i, 1] - fit[i, 1])
+                sq += r0 * r0 + r1 * r1
+            if sq <= max_sq:
+                first = j
+                break
+        found = False
+        for j in range(first, min(first + tries, n_levels)):
+            _lsq_fit(dense, coef_op[j], n_coef[j], coef)
+            curve = _spline_at(basis_eval[j], coef, n_coef[j])
+            curve[0, 0], curve[0, 1] = path[0, 0], path[0, 1]
+            last = path.shape[0] - 1
+            curve[n_eval - 1, 0], curve[n_eval - 1, 1] = path[last, 0], path[last, 1]
+            if not path_valid(space, curve):
+                continue
+            wps = resample_polyline(curve, n)
+            if not found:
+                out[p] = wps
+                found = True
+            if path_valid(space, wps):
+                out[p] = wps
+                break
+        if not found:
+            out[p] = resample_polyline(path, n)
+    return out
+
+
+@njit(cache=True, nogil=True)
 def half_bits(x: NDArray[np.float32], tiny: float) -> tuple[NDArray[np.uint16], NDArray[np.bool_]]:
     """The IEEE half-precision bits (round to nearest, ties to even, as numpy's float32 -> float16 cast) of
     every value of x at least `tiny` (float16's smallest normal number) and below 65504 (its largest finite
-    one), 0 for the values below `tiny`; `rest` marks the others (not finite, or too large), left to numpy."""
+    one), 0 for the values below `tiny`; `rest` marks the others (not finite, or too large), left to numpy
+    (0 in the bits). The loop has no branch (every value's bits computed, the ones below `tiny` dropped by a
+    select), so it runs vectorised; a second pass finds the rest only where the first counted some."""
     flat = x.reshape(-1)
-    out = np.zeros(flat.size, dtype=np.uint16)
-    rest = np.zeros(flat.size, dtype=np.bool_)
+    out = np.empty(flat.size, dtype=np.uint16)
     bits = flat.view(np.uint32)
+    n_rest = 0
     for i in range(flat.size):
-        v = flat[i]
-        if v < tiny:
-            continue
-        if not v < 65504.0:  # also NaN
-            rest[i] = True
-            continue
         b = bits[i]
-        exp = ((b >> 23) & 0xFF) - 112  # float32 bias 127, float16 bias 15
-        mant = b & 0x7FFFFF
-        h = (exp << 10) | (mant >> 13)
-        low = mant & 0x1FFF
-        if low > 0x1000 or (low == 0x1000 and (h & 1)):
-            h += 1  # a carry out of the mantissa steps the exponent, as it should
-        out[i] = h
+        # float32 bias 127, float16 bias 15: the exponent less 112, the mantissa's top 10 bits, rounded on the
+        # 13 dropped ones (a carry out of the mantissa steps the exponent, as it should)
+        h = ((((b >> 23) & 0xFF) - np.uint32(112)) << np.uint32(10)) | ((b & 0x7FFFFF) >> np.uint32(13))
+        low = b & 0x1FFF
+        h = (h + ((low > 0x1000) | ((low == 0x1000) & ((h & 1) == 1)))) & 0xFFFF
+        out[i] = h if flat[i] >= tiny else 0
+        n_rest += not flat[i] < 65504.0  # also NaN
+    rest = np.zeros(flat.size, dtype=np.bool_)
+    if n_rest:
+        for i in range(flat.size):
+            v = flat[i]
+            if not v < 65504.0 and not v < tiny:  # too large, +inf or NaN
+                rest[i] = True
+                out[i] = 0
     return out, rest
 
 
@@ -319,25 +440,112 @@ def label_cells(cells: NDArray[np.int64], h: int, w: int) -> tuple[NDArray[np.in
 
 
 @njit(cache=True, nogil=True)
+def patch_ends(
+    labels: NDArray[np.int32],
+    n: int,
+    head_of: NDArray[np.int64],
+    at: NDArray[np.int64],
+    heat: NDArray[np.floating],
+    usable: NDArray[np.int64],
+    end_prob: NDArray[np.floating],
+    end_eps: NDArray[np.floating],
+    bearings: NDArray[np.float64],
+    clearance: NDArray[np.float64],
+    dist: NDArray[np.float64],
+    clearance_cap: float,
+    good_frac: float,
+    tie_rad: float,
+) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.int64]]:
+    """`waypoints.end_candidates`' per-patch rule for the n patches `labels` (1..n) of the cells (head_of[i],
+    usable[at[i]]), head-major: each patch's mass (its cells' heat summed), head and end cell (flat (H, W)
+    index). A patch's cells in raster order (a stable counting sort by label, as numpy's stable argsort); of its
+    cells with capped clearance at least good_frac of the patch's best, the mean bearing weighted by heat (times
+    end_prob[head, cell] + end_eps[0] where end_prob has cells, in end_prob's type), then the farthest (by dist)
+    of the cells within tie_rad of the smallest angle off it, the first in raster order on ties. Sums run in
+    cell order (numpy's reduceat may group them otherwise: the same to a few ulp)."""
+    m = labels.shape[0]
+    hw = bearings.shape[0]
+    count = np.zeros(n + 1, dtype=np.int64)
+    for i in range(m):
+        count[labels[i]] += 1
+    start = np.zeros(n + 1, dtype=np.int64)
+    for q in range(1, n + 1):
+        start[q] = start[q - 1] + count[q - 1] if q > 1 else 0
+    order = np.empty(m, dtype=np.int64)
+    fill = start.copy()
+    for i in range(m):
+        q = labels[i]
+        order[fill[q]] = i
+        fill[q] += 1
+    mass = np.zeros(n, dtype=np.float64)
+    heads = np.zeros(n, dtype=np.int64)
+    ends = np.zeros(n, dtype=np.int64)
+    has_end = end_prob.shape[0] > 0
+    for q in range(1, n + 1):
+        lo, hi = start[q], start[q] + count[q]
+        best_clear = -np.inf
+        for t in range(lo, hi):
+            pix = usable[at[order[t]]]
+            best_clear = max(best_clear, min(clearance[pix], clearance_cap))
+        total, s_sum, c_sum, heat_sum = 0.0, 0.0, 0.0, 0.0
+        for t in range(lo, hi):
+            i = order[t]
+            pix = usable[at[i]]
+            w = np.float64(heat[head_of[i], at[i]])
+            heat_sum += w
+            if min(clearance[pix], clearance_cap) >= good_frac * best_clear:
+                if has_end:
+                    w = w * (end_prob[head_of[i] * hw + pix] + end_eps[0])
+                total += w
+                s_sum += w * math.sin(bearings[pix])
+                c_sum += w * math.cos(bearings[pix])
+        mid = math.atan2(s_sum / total, c_sum / total)
+        min_off = np.inf
+        for t in range(lo, hi):
+            pix = usable[at[order[t]]]
+            if min(clearance[pix], clearance_cap) >= good_frac * best_clear:
+                min_off = min(min_off, abs((bearings[pix] - mid + math.pi) % (2 * math.pi) - math.pi))
+        best_far, best_pix = -np.inf, -1
+        for t in range(lo, hi):
+            pix = usable[at[order[t]]]
+            if min(clearance[pix], clearance_cap) < good_frac * best_clear:
+                continue
+            if abs((bearings[pix] - mid + math.pi) % (2 * math.pi) - math.pi) <= min_off + tie_rad:
+                if best_pix < 0 or dist[pix] > best_far:
+                    best_far, best_pix = dist[pix], pix
+        mass[q - 1] = heat_sum
+        heads[q - 1] = head_of[order[lo]]
+        ends[q - 1] = best_pix
+    return mass, heads, ends
+
+
+@njit(cache=True, nogil=True)
 def diamond_max_cells(
-    a: NDArray[np.floating], pix: NDArray[np.int64], radius: int, below: float = np.inf
+    a: NDArray[np.floating],
+    pix: NDArray[np.int64],
+    radius: int,
+    below: float = np.inf,
+    peak: NDArray[np.floating] | None = None,
 ) -> NDArray[np.floating]:
     """`waypoints.diamond_max(a, radius)` of a (K, H, W) at the cells `pix` (flat (H, W) indices) where a is below
     `below`, a itself at the others: (K, len(pix)) (a caller that reads it at a few cells, and only where
-    a < below, skips the rest): the maximum over the cells within `radius` 4-connected steps, inside the grid."""
+    a < below, skips the rest): the maximum over the cells within `radius` 4-connected steps, inside the grid.
+    peak (K,): read a as a / peak (the same numbers as dividing first: division by a positive number keeps the
+    order, so the maximum of the quotients is the quotient of the maximum)."""
     k, h, w = a.shape
     out = np.empty((k, pix.size), dtype=a.dtype)
     for m in range(k):
+        scale = a.dtype.type(1.0) if peak is None else peak[m]
         for q in range(pix.size):
             r, c = pix[q] // w, pix[q] % w
             best = a[m, r, c]
-            if best < below:
+            if best / scale < below:
                 for i in range(max(0, r - radius), min(h, r + radius + 1)):
                     span = radius - abs(i - r)
                     for j in range(max(0, c - span), min(w, c + span + 1)):
                         if a[m, i, j] > best:
                             best = a[m, i, j]
-            out[m, q] = best
+            out[m, q] = best / scale
     return out
 
 
@@ -353,9 +561,21 @@ def warm_up() -> None:
     grid_graph(trav)
     capped_clearance(trav, trav, 2.0)
     cell_path(np.array([-9999, 0, 1, 2], dtype=np.int32), 3, 4)
+    shortcut_paths(trav, np.array([-9999, 0, 1, 2] * 4, dtype=np.int32), pts[0], pts[1:])
     resample_polyline(pts, 5)
     label_cells(np.array([0, 1, 5], dtype=np.int64), 4, 4)
     heat = np.ones((2, 4, 4), dtype=np.float32)
-    diamond_max_cells(heat, np.array([0, 5], dtype=np.int64), 1, 0.6)
-    diamond_max_cells(heat.astype(np.float64), np.array([0, 5], dtype=np.int64), 1, 0.6)
+    for maps in (heat, heat.astype(np.float64)):  # the network's proposals, and float64 ones
+        diamond_max_cells(maps, np.array([0, 5], dtype=np.int64), 1, 0.6, maps.max(axis=(1, 2)))
+    cells, labels, grid = np.array([0, 1], dtype=np.int64), np.array([1, 1], dtype=np.int32), np.ones(16)
+    bearings = grid.copy()
+    bearings.setflags(write=False)  # read-only, as `waypoints._cell_bearings` hands them out
+    for end_maps in (np.ones(32, np.float32), np.zeros(0, np.float32)):  # with the end head's maps and without
+        patch_ends(
+            labels, 1, cells, cells, heat[0], cells, end_maps, end_maps[:1], bearings, grid, grid, 6.0, 0.7, 0.02
+        )
+    ops, weights, n_coef = np.ones((1, 2, 2)), np.ones(2), np.array([2], dtype=np.int64)
+    for arr in (ops, weights, n_coef):  # read-only, as `geodesic.lsq_operators` hands them out
+        arr.setflags(write=False)
+    smooth_paths(trav, pts, np.array([0, 3], dtype=np.int64), ops, ops, ops, weights, n_coef, 1.0, 1, 3)
     half_bits(heat[None], 6.1e-5)  # the planner's (N, k, H, W) proposals

@@ -20,7 +20,8 @@ second), else its own best. With a TPNet that has an end head (`train.end_head`)
 is weighted by heat times the head's end map (where TPNet expects the way to end) instead of by heat
 alone.
 A head with no candidate ends at its farthest cell above `fallback_rel_threshold` of its peak. The
-chosen ends get shortest paths, B-spline smoothed to T waypoints: collision-free at that clearance
+chosen ends get shortest paths, B-spline smoothed to T waypoints (all of a pass's paths in one call:
+`geodesic.smooth_paths`): collision-free at that clearance
 by construction; slower than TSNet (milliseconds per scene on a CPU). Proposals with no reachable
 end keep the fallback waypoints. The thresholds are chosen on the validation splits only (how, and
 what else was tried: docs/experiments/).
@@ -108,24 +109,27 @@ def end_candidates(
     clearance: NDArray[np.float64],
     p: EndParams,
     end_prob: NDArray[np.floating] | None = None,
+    peak: NDArray[np.floating] | None = None,
 ) -> list[tuple[float, int, Point]]:
     """(mass, head, end) for every patch of a head's confident cells in the exit band, largest mass first.
 
-    rel (k, H, W): each proposal scaled to a peak of 1; dist (H, W): geodesic distance from the drone;
+    rel (k, H, W): each proposal scaled to a peak of 1, or with `peak` (k,) the proposals themselves, read as
+    rel / peak (the same numbers, divided only at the cells read); dist (H, W): geodesic distance from the drone;
     clearance (H, W): distance from the edge of the traversable space, in cells (read only at the
     `usable_cells`, and only up to `clearance_cap_cells`); end_prob (k, H, W): TPNet's end maps, if it has them.
 
     Every head's patches are found in one labelling (8-connected within a head's map, never across heads)
-    and each patch's end (`geodesic.way_end_index`'s rule) by per-patch reductions over all patches at once:
-    the work per head is a few array operations, not a Python loop per patch."""
+    and each patch's end (`geodesic.way_end_index`'s rule) in one compiled pass over all patches
+    (`kernels.patch_ends`; the rule as per-patch reductions in numpy: `patch_ends_reference`)."""
     k, h, w = rel.shape
     usable = np.flatnonzero(usable_cells(dist, exits, p))  # only these cells are read, for every head
     rel = np.ascontiguousarray(rel)
-    rel_u = rel.reshape(k, -1)[:, usable]
+    peak = np.ones(k, dtype=rel.dtype) if peak is None else np.asarray(peak, dtype=rel.dtype)
+    rel_u = rel.reshape(k, -1)[:, usable] / peak[:, None]
     # cells up to reach_cells beyond a head's confident ones count, with their confident neighbour's heat
     # (within reach_cells 4-connected steps: `diamond_max`, computed only where it is read: the usable cells
     # below the threshold)
-    grown = kernels.diamond_max_cells(rel, usable, p.reach_cells, p.rel_threshold) if p.reach_cells else rel_u
+    grown = kernels.diamond_max_cells(rel, usable, p.reach_cells, p.rel_threshold, peak) if p.reach_cells else rel_u
     confident = rel_u >= p.rel_threshold
     near = (grown >= p.rel_threshold) & ~confident
     heat = np.where(near, grown, rel_u)
@@ -134,6 +138,48 @@ def end_candidates(
     labels, n = kernels.label_cells(head_of * (h * w) + usable[at], h, w)
     if n == 0:
         return []
+    # each patch's mass, head and end in one compiled pass (`patch_ends_reference`: the rule in numpy)
+    mass, heads, end_cell = kernels.patch_ends(
+        labels,
+        n,
+        np.ascontiguousarray(head_of),
+        np.ascontiguousarray(at),
+        heat,
+        usable,
+        np.zeros(0, np.float32) if end_prob is None else np.ascontiguousarray(end_prob).reshape(-1),
+        np.array([1e-12], dtype=np.float32 if end_prob is None else end_prob.dtype),  # numpy's end_prob + 1e-12
+        _cell_bearings(h, w).reshape(-1),
+        np.ascontiguousarray(clearance, dtype=np.float64).reshape(-1),
+        np.ascontiguousarray(dist, dtype=np.float64).reshape(-1),
+        p.clearance_cap_cells,
+        p.good_clearance_frac,
+        END_TIE_RAD,
+    )
+    out = [
+        (float(m), int(hd), (float(c // w) + 0.5, float(c % w) + 0.5))
+        for m, hd, c in zip(mass, heads, end_cell, strict=True)
+    ]
+    out.sort(key=lambda c: -c[0])
+    return out
+
+
+END_TIE_RAD = 0.02  # a patch's end ties: within ~1 cell at 50 cells of its mid bearing
+
+
+def patch_ends_reference(
+    labels: NDArray[np.int32],
+    head_of: NDArray[np.intp],
+    at: NDArray[np.intp],
+    heat: NDArray[np.floating],
+    usable: NDArray[np.intp],
+    end_prob: NDArray[np.floating] | None,
+    dist: NDArray[np.float64],
+    clearance: NDArray[np.float64],
+    p: EndParams,
+) -> tuple[NDArray[np.float64], NDArray[np.intp], NDArray[np.intp]]:
+    """`kernels.patch_ends` in numpy, per-patch reductions over all patches at once (the tests hold the kernel to
+    it): labels (M,) 1..n of the cells (head_of, usable[at]) -> each patch's mass, head and end cell."""
+    h, w = dist.shape
     by_patch = np.argsort(labels, kind="stable")  # by patch, raster order inside each
     head_of, at = head_of[by_patch], at[by_patch]
     cells = head_of * (h * w) + usable[at]
@@ -150,19 +196,12 @@ def end_candidates(
     sin_mean = np.add.reduceat(gw * np.sin(bearings), starts) / total
     mid = np.arctan2(sin_mean, np.add.reduceat(gw * np.cos(bearings), starts) / total)
     off = np.where(good, np.abs((bearings - mid[patch] + math.pi) % (2 * math.pi) - math.pi), np.inf)
-    tie = off <= np.minimum.reduceat(off, starts)[patch] + 0.02  # ties: within ~1 cell at 50 cells of the mid bearing
+    tie = off <= np.minimum.reduceat(off, starts)[patch] + END_TIE_RAD
     far = np.where(tie, dist.reshape(-1)[pix], -np.inf)
     best = far == np.maximum.reduceat(far, starts)[patch]
     _, first = np.unique(patch[best], return_index=True)  # the first farthest tie of each patch, as argmax takes
     end_cell = pix[np.flatnonzero(best)[first]]
-    mass = np.add.reduceat(weights, starts)
-    heads = cells[starts] // (h * w)
-    out = [
-        (float(m), int(hd), (float(c // w) + 0.5, float(c % w) + 0.5))
-        for m, hd, c in zip(mass, heads, end_cell, strict=True)
-    ]
-    out.sort(key=lambda c: -c[0])
-    return out
+    return np.add.reduceat(weights, starts), cells[starts] // (h * w), end_cell
 
 
 @functools.lru_cache(maxsize=8)
@@ -221,7 +260,9 @@ def geodesic_waypoints(
     end_prob (k, H, W): TPNet's end maps (None: ends by the goal labeller's rule)."""
     p = params or EndParams()
     out = fallback.astype(np.float32).copy()
-    rel = prob / np.maximum(prob.reshape(prob.shape[0], -1).max(axis=1), 1e-6)[:, None, None]
+    # each proposal scaled to a peak of 1 (rel = prob / peak), divided only at the cells read: a (k, H, W)
+    # quotient would cost a pass over every map and, fresh memory, its page faults
+    peak = np.maximum(prob.reshape(prob.shape[0], -1).max(axis=1), 1e-6)
     unknown = geo.effective_unknown(grid)  # goal-independent: computed once for the exits and every pass
     exits = exit_band(grid, p, unknown)
     todo = list(range(prob.shape[0]))
@@ -230,7 +271,7 @@ def geodesic_waypoints(
     # every pass's spaces from one pair of distance transforms; the space smoothing may use keeps a little less
     levels = geo.scene_traversable_levels(grid, (h / 2.0, w / 2.0), tuple(_pass_clearances(clearances_cells)), unknown)
     for i in range(len(clearances_cells)):
-        todo = _pass(rel, exits, out, todo, ends, levels[2 * i], levels[2 * i + 1], p, end_prob)
+        todo = _pass(prob, peak, exits, out, todo, ends, levels[2 * i], levels[2 * i + 1], p, end_prob)
         if not todo:
             break
     return out
@@ -242,7 +283,8 @@ def _pass_clearances(clearances_cells: tuple[float, ...]) -> list[float]:
 
 
 def _pass(
-    rel: NDArray[np.floating],
+    prob: NDArray[np.floating],
+    peak: NDArray[np.floating],
     exits: NDArray[np.bool_],
     out: NDArray[np.float32],
     todo: list[int],
@@ -253,20 +295,22 @@ def _pass(
     end_prob: NDArray[np.floating] | None,
 ) -> list[int]:
     """Fill out[k] for the heads in `todo` that reach an end in `trav` (paths) and `space` (their smoothing)
-    at this pass's clearance; returns the rest."""
+    at this pass's clearance; returns the rest. prob / peak: each proposal scaled to a peak of 1."""
     h, w = trav.shape
     start = (h / 2.0, w / 2.0)
     dist, pred = geo.geodesic_field(trav, start)
     # the capped clearance at the cells end_candidates reads, not a distance transform of the whole grid
     clearance = kernels.capped_clearance(trav, usable_cells(dist, exits, p), p.clearance_cap_cells)
-    cands = end_candidates(rel[todo], dist, exits, clearance, p, None if end_prob is None else end_prob[todo])
+    cands = end_candidates(
+        _heads(prob, todo), dist, exits, clearance, p, None if end_prob is None else _heads(end_prob, todo), peak[todo]
+    )
     chosen = choose_ends(cands, list(range(len(todo))), ends, p.separation_cells)
     goals: list[tuple[int, Point]] = [(todo[i], q) for i, q in chosen.items()]
     reachable = np.isfinite(dist)
     for i, k in enumerate(todo):
         if i in chosen:
             continue
-        cand = reachable & (rel[k] >= p.fallback_rel_threshold)
+        cand = reachable & (prob[k] / peak[k] >= p.fallback_rel_threshold)
         if cand.any():
             gi = int(np.where(cand, dist, -np.inf).reshape(-1).argmax())
             goals.append((k, (gi // w + 0.5, gi % w + 0.5)))
@@ -276,15 +320,25 @@ def _pass(
     # heads that end at the same cell get the same path and the same smoothing: computed once per end
     unique = list(dict.fromkeys(q for _, q in goals))
     paths = geo.geodesic_paths(trav, start, np.array(unique), field=(dist, pred), exact=False)
-    smoothed: dict[Point, NDArray[np.float32]] = {}
-    for (k, q), path in zip(goals, (paths[unique.index(q)] for _, q in goals), strict=True):
+    ok: list[Point] = []
+    found: list[NDArray[np.float64]] = []
+    for q, path in zip(unique, paths, strict=True):
         if path is not None and len(path) >= 2:
-            if q not in smoothed:
-                smoothed[q] = geo.smooth_waypoints(space, path, out.shape[1]).astype(np.float32)
-            out[k] = smoothed[q]
+            ok.append(q)
+            found.append(path)
+    # every path's smoothing at once (`geodesic.smooth_paths`: its fits are matrix products over all paths)
+    smoothed = geo.smooth_paths(space, found, out.shape[1]).astype(np.float32)
+    for k, q in goals:
+        if q in ok:
+            out[k] = smoothed[ok.index(q)]
             ends.append(q)
             done.add(k)
     return [k for k in todo if k not in done]
+
+
+def _heads(maps: NDArray[np.floating], todo: list[int]) -> NDArray[np.floating]:
+    """maps[todo] (todo: sorted head indices), without copying the maps where todo is every head."""
+    return maps if len(todo) == len(maps) else maps[todo]
 
 
 def colliding(grid: NDArray[np.uint8], waypoints: NDArray[np.float32], radius_cells: float) -> NDArray[np.bool_]:

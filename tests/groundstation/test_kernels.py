@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 import pytest
-from scipy import ndimage
+from scipy import interpolate, ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
@@ -133,6 +133,13 @@ def test_diamond_max_cells_is_diamond_max_at_those_cells() -> None:
             part = kernels.diamond_max_cells(a, pix, radius, 0.5)  # only where a < 0.5
             low = a.reshape(3, -1)[:, pix] < 0.5
             assert np.array_equal(part[low], want[low]) and np.array_equal(part[~low], a.reshape(3, -1)[:, pix][~low])
+            peak = rng.uniform(0.2, 3.0, 3).astype(dtype)  # a read as a / peak: the quotients' answer, bit for bit
+            rel = a / peak[:, None, None]
+            scaled = kernels.diamond_max_cells(a, pix, radius, 0.5, peak)
+            low = rel.reshape(3, -1)[:, pix] < 0.5
+            want = diamond_max(rel, radius).reshape(3, -1)[:, pix]
+            assert scaled.dtype == a.dtype and np.array_equal(scaled[low], want[low])
+            assert np.array_equal(scaled[~low], rel.reshape(3, -1)[:, pix][~low])
 
 
 PLANES_8 = np.zeros((3, 3, 3), bool)  # 8-connected inside each (H, W) plane, never across planes
@@ -180,6 +187,10 @@ def test_half_bits_is_numpys_float16_cast() -> None:
     )
     with np.errstate(over="ignore"):
         assert np.array_equal(_to_float16(edges).view(np.uint16), _to_float16_reference(edges).view(np.uint16))
+    bits, rest = kernels.half_bits(edges, float(np.finfo(np.float16).tiny))
+    with np.errstate(invalid="ignore"):
+        assert np.array_equal(rest, ~(edges < 65504) & ~(edges < np.finfo(np.float16).tiny))  # NaN, +inf, too large
+    assert not bits[rest].any() and rest.sum() == 6
     p = np.random.default_rng(0).random((2, 4, 8, 8)).astype(np.float32)
     assert _to_float16(p).shape == p.shape and _to_float16(p).dtype == np.float16
 
@@ -200,7 +211,8 @@ def test_warm_up_compiles_what_the_planner_calls() -> None:
 
     kernels.warm_up()
     called = ("segments_valid", "path_valid", "shortcut", "grid_graph", "capped_clearance", "cell_path")
-    called += ("resample_polyline", "label_cells", "diamond_max_cells", "half_bits")  # what the planner calls
+    called += ("resample_polyline", "label_cells", "diamond_max_cells", "half_bits", "smooth_paths", "patch_ends")
+    called += ("shortcut_paths",)
     dispatchers = {n: getattr(kernels, n) for n in called}
     compiled = {n: len(f.signatures) for n, f in dispatchers.items()}
     assert all(compiled.values()), compiled
@@ -211,3 +223,131 @@ def test_warm_up_compiles_what_the_planner_calls() -> None:
     assert np.isfinite(out).all()  # ends found, paths smoothed: every kernel ran
     _to_float16(prob[None])
     assert {n: len(f.signatures) for n, f in dispatchers.items()} == compiled
+
+
+def _smoothing_cases(seed: int) -> tuple[np.ndarray, list[np.ndarray]]:
+    """A random open space and paths through it: geodesic paths (mostly smoothed), random walks (that leave
+    the space: the path itself resampled) and the odd ones (two points, repeated points, zero length)."""
+    rng = np.random.default_rng(seed)
+    wall_dist = ndimage.distance_transform_edt(~ndimage.binary_dilation(rng.random((64, 64)) > 0.985, iterations=2))
+    space, trav = wall_dist > 1.0, wall_dist > 1.5  # paths near walls: the smoothing has little room
+    start = (32.5, 32.5)
+    trav[31:34, 31:34] = space[31:34, 31:34] = True
+    goals = np.argwhere(trav)[rng.choice(int(trav.sum()), 40, replace=False)] + 0.5
+    paths = [p for p in geo.geodesic_paths(trav, start, goals, exact=False) if p is not None]
+    paths += [np.cumsum(rng.normal(0.0, 4.0, (int(rng.integers(2, 12)), 2)), axis=0) + 32.0 for _ in range(10)]
+    paths += [np.array([[10.5, 10.5], [50.5, 12.5]]), np.array([[5.0, 5.0], [5.0, 5.0], [9.0, 30.0], [9.0, 30.0]])]
+    paths += [np.array([[4.0, 4.0], [4.0, 4.0]]), np.array([[4.0, 4.0], [4.0, 4.0 + 1e-8]])]
+    return space, paths
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_smooth_paths_is_the_reference_rule(seed: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The compiled smoother of all paths at once gives `smooth_path_reference`'s waypoints (scipy's
+    make_lsq_spline per path), whichever branch of the rule a path takes."""
+    space, paths = _smoothing_cases(seed)
+    got = geo.smooth_paths(space, paths, 16)
+    with monkeypatch.context() as m:
+        m.setattr(geo, "SMOOTH_TRIES", 1)
+        assert not np.allclose(geo.smooth_paths(space, paths, 16), got)  # some paths need a later fit
+    assert got.shape == (len(paths), 16, 2) and got.dtype == np.float64
+    kinds = set()
+    for path, wps in zip(paths, got, strict=True):
+        want = geo.smooth_path_reference(space, path, 16)
+        np.testing.assert_allclose(wps, want, rtol=0, atol=1e-9)
+        if np.array_equal(want, geo.resample_polyline_reference(path, 16)):
+            kinds.add("path resampled" if geo.path_length(path) > 1e-6 else "zero length")
+        else:
+            kinds.add("chords in space" if geo.path_valid(space, want) else "curve in space only")
+    assert {"path resampled", "zero length", "chords in space"} <= kinds, kinds
+    assert len(geo.smooth_paths(space, [], 16)) == 0
+
+
+def test_lsq_operators_are_scipys_least_squares_splines() -> None:
+    ops = geo.lsq_operators(geo.SMOOTH_POINTS, 50)
+    u, ue = np.linspace(0.0, 1.0, geo.SMOOTH_POINTS), np.linspace(0.0, 1.0, 50)
+    y = np.random.default_rng(0).normal(size=(geo.SMOOTH_POINTS, 2))
+    for j, m in enumerate(geo.SMOOTH_KNOTS):
+        knots = np.r_[np.zeros(4), np.linspace(0.0, 1.0, m + 2)[1:-1], np.ones(4)]
+        want = interpolate.make_lsq_spline(u, y, knots, k=3, w=ops.weights)
+        c = int(ops.n_coef[j])
+        coef = ops.coef[j, :c] @ y
+        np.testing.assert_allclose(coef, want.c, atol=1e-9)
+        np.testing.assert_allclose(ops.basis_fit[j, :, :c] @ coef, want(u), atol=1e-9)
+        np.testing.assert_allclose(ops.basis_eval[j, :, :c] @ coef, want(ue), atol=1e-9)
+        assert not ops.coef[j, c:].any() and not ops.basis_eval[j, :, c:].any()  # padding reads as nothing
+
+
+def test_smooth_paths_rounds_corners_inside_the_space() -> None:
+    space = np.ones((64, 64), bool)
+    corner = np.array([[60.0, 4.0], [10.0, 4.0], [10.0, 60.0]])
+    wps = geo.smooth_paths(space, [corner, corner[:2]], 16)
+    assert np.min(np.linalg.norm(wps[0] - [10.0, 4.0], axis=1)) > 0.5  # the corner is cut, not followed
+    assert geo.path_length(wps[0]) < geo.path_length(corner)
+    np.testing.assert_array_equal(wps[:, 0], [corner[0], corner[0]])  # endpoints exact
+    np.testing.assert_array_equal(wps[:, -1], [corner[-1], corner[1]])
+    np.testing.assert_allclose(wps[1, :, 1], 4.0, atol=1e-9)  # a straight path stays straight
+    steps = np.linalg.norm(np.diff(wps[0], axis=0), axis=1)
+    assert steps.max() < 1.2 * steps.min()  # evenly spread along the curve
+    walled = space.copy()
+    walled[11:16, 5:10] = False  # inside the turn, where the free curve cuts it
+    assert not geo.path_valid(walled, wps[0])
+    inner = geo.smooth_paths(walled, [corner], 16)[0]  # more knots, until the curve keeps out of the wall
+    assert geo.points_valid(walled, inner).all()  # on a curve in the space (16 chords cannot follow it here)
+    assert np.min(np.linalg.norm(inner - [10.0, 4.0], axis=1)) < np.min(np.linalg.norm(wps[0] - [10.0, 4.0], axis=1))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_patch_ends_is_the_reference_rule(seed: int) -> None:
+    """Each patch's mass, head and end cell as `waypoints.patch_ends_reference` gives them (numpy's per-patch
+    reductions), on random heat in a random exit band, with end maps (float32 and float64) and without."""
+    from groundstation.flight import waypoints as wp
+
+    rng = np.random.default_rng(seed)
+    k, h, w = 3, 48, 40
+    usable = np.flatnonzero(rng.random((h, w)) > 0.5)
+    heat = (rng.random((k, usable.size)) * 1.2).astype(np.float32)
+    head_of, at = np.nonzero(heat >= 0.6)
+    labels, n = kernels.label_cells(head_of * (h * w) + usable[at], h, w)
+    assert n > 20  # many patches, of one cell and of many
+    dist = rng.random((h, w)) * 60.0
+    dist.reshape(-1)[usable[::7]] = 30.0  # ties on the distance: the first in raster order
+    clearance = np.round(rng.random((h, w)) * 8.0)  # ties on the clearance, some above the cap
+    bearings = wp._cell_bearings(h, w).reshape(-1)
+    p = wp.EndParams()
+    for end_prob in (None, rng.random((k, h, w)).astype(np.float32), rng.random((k, h, w)) * 1e-3):
+        want = wp.patch_ends_reference(labels, head_of, at, heat, usable, end_prob, dist, clearance, p)
+        ep = np.zeros(0, np.float32) if end_prob is None else end_prob.reshape(-1)
+        eps = np.array([1e-12], np.float32 if end_prob is None else end_prob.dtype)
+        got = kernels.patch_ends(
+            labels, n, head_of, at, heat, usable, ep, eps, bearings, clearance.reshape(-1), dist.reshape(-1),
+            p.clearance_cap_cells, p.good_clearance_frac, wp.END_TIE_RAD,
+        )  # fmt: skip
+        np.testing.assert_allclose(got[0], want[0], rtol=1e-12)  # masses: sums in another order
+        assert np.array_equal(got[1], want[1]) and np.array_equal(got[2], want[2])
+
+
+def test_taut_paths_are_each_goals_shortcut_cell_path() -> None:
+    """geodesic_paths(exact=False), all goals in one compiled call: per goal, the cell path along Dijkstra's
+    predecessors with exact ends, shortcut by the numpy rule; None where unreachable; a goal off the grid an error."""
+    rng = np.random.default_rng(6)
+    trav = rng.random((50, 44)) > 0.2
+    trav[:, 30] = False  # a wall: the cells beyond it are unreachable
+    start = (25.5, 10.5)
+    trav[25, 10] = True
+    dist, pred = geo.geodesic_field(trav, start)
+    goals = np.argwhere(trav)[rng.choice(int(trav.sum()), 200, replace=False)] + rng.random((200, 2))
+    got = geo.geodesic_paths(trav, start, goals, field=(dist, pred), exact=False)
+    assert 20 < sum(p is None for p in got) < 180  # both kinds
+    w = trav.shape[1]
+    for g, path in zip(goals, got, strict=True):
+        gi = int(g[0]) * w + int(g[1])
+        if not np.isfinite(dist.reshape(-1)[gi]):
+            assert path is None
+            continue
+        cells = geo._cell_path(pred, gi, w)
+        cells[0], cells[-1] = start, g
+        assert path is not None and np.array_equal(path, geo.shortcut_reference(trav, cells))
+    assert geo.geodesic_paths(trav, start, np.zeros((0, 2)), exact=False) == []
+    with pytest.raises(geo.GridPathError, match="goal"):
+        geo.geodesic_paths(trav, start, np.array([[3.5, 3.5], [60.0, 2.0]]), exact=False)
