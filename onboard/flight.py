@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import threading
 import time
 from collections import deque
@@ -38,6 +39,7 @@ from onboard.vio_bridge import VioBridge, forward_vio
 log = logging.getLogger("forkpath.flight")
 
 COMMAND_SENDERS = ("groundstation", "operator")  # the roles access control lets publish commands
+LAND_BRAKE_MAX_S = 5.0  # braking from 2 m/s at 0.5 m/s^2 takes 4 s: then the autopilot lands whatever the setpoint does
 
 
 class LinkPoseSource(PoseSource):
@@ -279,10 +281,13 @@ class Flight:
         next_status = 0.0
         next_tick = time.monotonic() + period_s
         self._loop, self._wake = asyncio.get_running_loop(), asyncio.Event()
-        while not stop.is_set() and not self.land_requested.is_set():
+        land_by = math.inf  # a land request waits for the setpoint to brake to a stop along its plan, this long at most
+        while not stop.is_set():
             await self._send(link)
-            if self.pilot is not None and self.pilot.mode == Mode.LAND:
-                break
+            if self.land_requested.is_set() or (self.pilot is not None and self.pilot.mode == Mode.LAND):
+                land_by = min(land_by, time.monotonic() + LAND_BRAKE_MAX_S)
+                if self.pilot is None or self.pilot.stopped or time.monotonic() > land_by:
+                    break
             if time.monotonic() >= next_status:
                 pos = await link.position_ned()
                 with self.lock:

@@ -79,7 +79,7 @@ class Mode(enum.Enum):
     FOLLOW = "follow"  # following the newest accepted plan
     HOLD = "hold"  # holding position, waiting for a fresh valid plan
     PAUSED = "paused"  # operator said hold: plans are ignored until resume
-    LAND = "land"  # the flight node must land the vehicle
+    LAND = "land"  # braking along the plan; once stopped the flight node lands the vehicle
 
 
 @dataclass(frozen=True)
@@ -333,15 +333,20 @@ class Pilot:
     def _hold(self, mode: Mode) -> None:
         """Stop following plans. A moving setpoint brakes to a stop along the plan it was on (at max_accel: what the
         governor keeps room for in the checked free space) instead of stopping dead, which the vehicle cannot do:
-        it would slide on past the setpoint by ~0.6 m at 1.8 m/s. LAND leaves the stop to the flight controller."""
+        it would slide on past the setpoint by ~0.6 m at 1.8 m/s. LAND brakes the same way first (`stopped`): the
+        flight controller's own landing brakes straight on from where it starts, off a plan that curves round an
+        obstacle."""
         sp = self.last_setpoint
         self.hold_ne = np.array([sp.north_m, sp.east_m])
-        if mode == Mode.LAND:
-            self.follower = None
         self.pending = None
         if self.mode != mode:
             self.counters[f"enter_{mode.value}"] += 1
         self.mode = mode
+
+    @property
+    def stopped(self) -> bool:
+        """No plan being flown or braked along: the setpoint stands still (LAND may be handed to the autopilot)."""
+        return self.follower is None
 
     def setpoint(self, now_ns: int) -> Setpoint:
         """The setpoint to stream now (position + velocity at the flight height, yaw along the path)."""
@@ -364,7 +369,7 @@ class Pilot:
         self.last_tick_ns = max(self.last_tick_ns, now_ns)
         if self.mode in (Mode.FOLLOW, Mode.HOLD):
             self._take_pending(now_ns)
-        if self.mode in (Mode.FOLLOW, Mode.HOLD, Mode.PAUSED) and self.follower is not None:
+        if self.follower is not None:
             f = self.follower
             reaction_s = (now_ns - self.plan_map_stamp_ns) * 1e-9
             fresh = (now_ns - self.tracking_ns) * 1e-9 <= TRACKING_FRESH_S

@@ -409,3 +409,27 @@ def test_the_newest_maps_clearance_is_computed_once_for_all_the_plans_judged_on_
     p.on_map(free_map(seq=2), 50_000_000)
     assert p.on_proposals(plan(end_ne=(1.5, 0.0), map_seq=2), 60_000_000).ok
     assert calls == [1, 2]
+
+
+def test_land_at_speed_brakes_along_the_plan_before_the_autopilot_is_told_to_land():
+    """The autopilot's own landing brakes straight on from where it starts: round a bend that is off the plan."""
+    p = pilot(max_speed_m_s=1.5, max_accel_m_s2=1.5, max_plan_age_s=5.0, plan_timeout_s=5.0, link_lost_s=100.0)
+    _wide_open(p)
+    bend = np.concatenate([np.linspace([0.0, 0.0], [2.0, 0.0], 9)[:-1], np.linspace([2.0, 0.0], [2.0, 3.0], 9)])
+    wp = np.stack([bend, bend]).astype(np.float32)
+    props = Proposals(Header("drone1", next(_SEQ), 0), 1, wp, wp, np.array([0.9, 0.1], np.float32), 0, 5.0, -1.0, 0)
+    assert p.on_proposals(props, 0).ok
+    _fly(p, 0.0, 1.6)
+    moving = p.last_setpoint
+    assert np.hypot(moving.north_m_s, moving.east_m_s) > 1.0 and not p.stopped
+    p.on_command(Command(Header("drone1", 9, 0), "land"))
+    assert p.mode == Mode.LAND and not p.stopped  # still braking: not yet the autopilot's to land
+    sps = _fly(p, 1.6, 4.0)
+    assert p.stopped and np.hypot(sps[-1].north_m_s, sps[-1].east_m_s) == 0.0
+    for s in sps:  # every setpoint on the plan (within the stitch's curve), none past the bend straight on
+        d = min(
+            np.hypot(*(np.array([s.north_m, s.east_m]) - q))
+            for q in np.linspace(bend[:-1], bend[1:], 20).reshape(-1, 2)
+        )
+        assert d < 0.12
+    assert max(s.north_m for s in sps) < 2.0 + 0.12
