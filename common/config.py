@@ -189,6 +189,7 @@ class PreflightConfig:
 
 
 WAYPOINT_MODES = ("tsnet", "checked", "geodesic")  # planner.waypoints: see groundstation.flight.planner.Planner
+SMOOTHING_MODES = ("spline", "batched")  # planner.smoothing: see groundstation.flight.waypoints.geodesic_waypoints
 PLANNER_BACKENDS = ("auto", "openvino", "torch")  # planner.backend: see groundstation.models.runtime
 PLANNER_PRECISIONS = ("int8", "fp32")  # planner.precision: see groundstation.models.runtime
 TRAIN_DEVICES = ("cpu", "cuda", "auto")  # train.device: see groundstation.training.train.resolve_device
@@ -222,6 +223,12 @@ class PlannerConfig:
         "'geodesic' (a shortest path inside each proposal: collision-free by construction, the best held-out "
         "coverage), 'checked' (TSNet's; those within the drone radius of an obstacle replaced by 'geodesic'; "
         "cheaper, less coverage) or 'tsnet' (the paper's network alone; cuts corners)",
+    )
+    smoothing: str = opt(
+        "spline",
+        "geodesic waypoints' smoothing: 'spline' (scipy's smoothing spline per path, as the labellers') or "
+        "'batched' (least-squares B-splines of every head in one compiled call: the same held-out quality, less "
+        "time per head, but flights through real-map worlds wandered with it: docs/experiments/plan-speed.md)",
     )
     policy: str = opt("explore", "'explore' (prefer unknown, avoid track) or 'route' (follow operator route)")
     stale_map_s: float = opt(0.5, "maps older than this on arrival are dropped and counted")
@@ -431,6 +438,7 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
 
 CHOICES: dict[tuple[str, str], tuple[str, ...]] = {
     ("planner", "waypoints"): WAYPOINT_MODES,
+    ("planner", "smoothing"): SMOOTHING_MODES,
     ("planner", "backend"): PLANNER_BACKENDS,
     ("planner", "precision"): PLANNER_PRECISIONS,
     ("planner", "policy"): ("explore", "route"),

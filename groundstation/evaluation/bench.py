@@ -167,6 +167,7 @@ def run_planners(args: argparse.Namespace) -> int:
             backend=cfg.planner.backend,
             threads=args.torch_threads,
             precision=cfg.planner.precision,
+            smoothing=cfg.planner.smoothing,
         )
         data = args.data
         if data is None and (Path(cfg.train.data) / "manifest.json").is_file():

@@ -289,6 +289,7 @@ def run(args: argparse.Namespace) -> int:
             radius_m=DRONE_RADIUS_M,
             backend=cfg.planner.backend,
             precision=cfg.planner.precision,
+            smoothing=cfg.planner.smoothing,
         )
 
     try:

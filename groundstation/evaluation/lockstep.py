@@ -68,6 +68,7 @@ def fly(
         backend=cfg.planner.backend,
         threads=1,
         precision=cfg.planner.precision,
+        smoothing=cfg.planner.smoothing,
     )
     params = PolicyParams(drone_radius_m=cfg.pilot.drone_radius_m)
     route: list[RouteChoice] = list(world.route)  # type: ignore[arg-type]

@@ -62,6 +62,7 @@ def run(args: argparse.Namespace) -> int:
             backend=cfg.planner.backend,
             threads=cfg.planner.threads,
             precision=cfg.planner.precision,
+            smoothing=cfg.planner.smoothing,
         )
     except (CheckpointError, ValueError, OSError) as exc:
         raise UserError(str(exc)) from exc

@@ -312,6 +312,7 @@ def _run(args: argparse.Namespace, cfg: Config, viewer: Viewer | None) -> int:
                 backend=cfg.planner.backend,
                 threads=cfg.planner.threads,
                 precision=cfg.planner.precision,
+                smoothing=cfg.planner.smoothing,
             )
         except (CheckpointError, OSError, ValueError) as exc:
             raise UserError(f"cannot load the planner's weights: {exc}") from None

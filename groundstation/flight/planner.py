@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 from scipy.special import expit
 from torch.nn.utils.fusion import fuse_conv_bn_eval
 
-from common.config import WAYPOINT_MODES
+from common.config import SMOOTHING_MODES, WAYPOINT_MODES
 from groundstation.models import checkpoints, runtime
 from groundstation.models.checkpoints import CheckpointError
 from groundstation.models.tpnet import TPNet
@@ -178,6 +178,7 @@ class Planner:
         backend: str = "auto",
         threads: int = 1,
         precision: str = "int8",
+        smoothing: str = "spline",
     ) -> None:
         """weights: directory with tpnet.pt + tsnet.pt, or a combined file (None: the shipped weights).
         tpnet: a TPNet checkpoint to use instead of the one in `weights` (ablations).
@@ -189,9 +190,12 @@ class Planner:
         backend's intra-op threads, 0 = every core while the cores are idle, else one
         (groundstation.models.runtime; torch's threads are the process's: `torch.set_num_threads`).
         precision: 'int8' (the default) or 'fp32', TPNet's in the OpenVINO backend with geodesic waypoints (the
-        only mode that runs the fused network; the others and backend torch run fp32)."""
+        only mode that runs the fused network; the others and backend torch run fp32).
+        smoothing: the geodesic paths' ('spline' per path, or 'batched': `waypoints.geodesic_waypoints`)."""
         if waypoints not in WAYPOINT_MODES:
             raise ValueError(f"waypoints: expected one of {', '.join(WAYPOINT_MODES)}, got {waypoints!r}")
+        if smoothing not in SMOOTHING_MODES:
+            raise ValueError(f"smoothing: expected one of {', '.join(SMOOTHING_MODES)}, got {smoothing!r}")
         if threads < 0:
             raise ValueError(f"threads: expected >= 0 (0 = auto), got {threads}")
         if precision not in runtime.PRECISIONS:
@@ -201,6 +205,7 @@ class Planner:
         self.backend_name = resolve_backend(backend, device)
         self.threads = int(threads)
         self.precision = precision
+        self.smoothing = smoothing
         tp_ckpt, ts_ckpt, self.source = _resolve(weights)
         source_path = Path(weights) if weights else WEIGHTS_DIR
         home = source_path if source_path.is_dir() else source_path.parent
@@ -338,6 +343,7 @@ class Planner:
                         prob[i],
                         np.full((k, t, 2), np.nan, np.float32),
                         end_prob=None if ends is None else ends[i],
+                        batched=self.smoothing == "batched",
                     )
                     for i in range(n)
                 ]

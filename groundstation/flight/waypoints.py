@@ -253,11 +253,13 @@ def geodesic_waypoints(
     params: EndParams | None = None,
     taken: list[Point] | None = None,
     end_prob: NDArray[np.floating] | None = None,
+    batched: bool = False,
 ) -> NDArray[np.float32]:
     """grid (4, H, W) uint8, prob (k, H, W) traversable probability, fallback (k, T, 2) -> (k, T, 2) float32.
 
     taken: ends of other trajectories of the scene (row, col) that the chosen ends keep away from;
-    end_prob (k, H, W): TPNet's end maps (None: ends by the goal labeller's rule)."""
+    end_prob (k, H, W): TPNet's end maps (None: ends by the goal labeller's rule); batched: every path smoothed in
+    one call (`geodesic.smooth_paths`) instead of scipy's smoothing spline per path (`geodesic.smooth_waypoints`)."""
     p = params or EndParams()
     out = fallback.astype(np.float32).copy()
     # each proposal scaled to a peak of 1 (rel = prob / peak), divided only at the cells read: a (k, H, W)
@@ -271,7 +273,7 @@ def geodesic_waypoints(
     # every pass's spaces from one pair of distance transforms; the space smoothing may use keeps a little less
     levels = geo.scene_traversable_levels(grid, (h / 2.0, w / 2.0), tuple(_pass_clearances(clearances_cells)), unknown)
     for i in range(len(clearances_cells)):
-        todo = _pass(prob, peak, exits, out, todo, ends, levels[2 * i], levels[2 * i + 1], p, end_prob)
+        todo = _pass(prob, peak, exits, out, todo, ends, levels[2 * i], levels[2 * i + 1], p, end_prob, batched)
         if not todo:
             break
     return out
@@ -293,6 +295,7 @@ def _pass(
     space: NDArray[np.bool_],
     p: EndParams,
     end_prob: NDArray[np.floating] | None,
+    batched: bool = False,
 ) -> list[int]:
     """Fill out[k] for the heads in `todo` that reach an end in `trav` (paths) and `space` (their smoothing)
     at this pass's clearance; returns the rest. prob / peak: each proposal scaled to a peak of 1."""
@@ -326,8 +329,10 @@ def _pass(
         if path is not None and len(path) >= 2:
             ok.append(q)
             found.append(path)
-    # every path's smoothing at once (`geodesic.smooth_paths`: its fits are matrix products over all paths)
-    smoothed = geo.smooth_paths(space, found, out.shape[1]).astype(np.float32)
+    if batched:  # every path's smoothing at once (`geodesic.smooth_paths`: its fits are matrix products over all paths)
+        smoothed = list(geo.smooth_paths(space, found, out.shape[1]).astype(np.float32))
+    else:
+        smoothed = [geo.smooth_waypoints(space, path, out.shape[1]).astype(np.float32) for path in found]
     for k, q in goals:
         if q in ok:
             out[k] = smoothed[ok.index(q)]

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import ndimage
@@ -24,14 +25,17 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # --import-mode=import
 import nets_fixtures as nf  # noqa: E402
 
 
-def test_follows_each_proposal_to_its_far_end_without_collisions() -> None:
+@pytest.mark.parametrize("batched", [False, True])  # planner.smoothing 'spline' and 'batched'
+def test_follows_each_proposal_to_its_far_end_without_collisions(batched: bool) -> None:
     scene = nf.make_scene("x", half_width=10)
     grid = scene["grids"]
     prob = np.zeros((3, 128, 128), np.float32)
     for g in range(3):  # perfect proposals: the ground-truth corridors, widened
         prob[g] = ndimage.binary_dilation(scene["path_masks"][g], iterations=3)
     fallback = np.full((3, 16, 2), 64.0, np.float32)
-    wps = geodesic_waypoints(grid, prob, fallback)
+    wps = geodesic_waypoints(grid, prob, fallback, batched=batched)
+    other = geodesic_waypoints(grid, prob, fallback, batched=not batched)
+    assert not np.array_equal(wps, other)  # two smoothers, not one under two names
     clearance = ndimage.distance_transform_edt(grid[0] == 0)
     for g in range(3):
         assert np.allclose(wps[g, 0], 64.0, atol=0.6)
