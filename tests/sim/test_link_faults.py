@@ -155,9 +155,9 @@ class LinkFlight:
         demo = [sys.executable, "-m", "common.cli", "demo", "--world", str(world), "--route", "left"]
         demo += ["--out", str(self.out), "--timeout-s", "200", "--groundstation-netns", link.gs_ns]
         demo += ["--groundstation-link", self.endpoint]
-        # the drone's preflight wants the heartbeat's one-way latency within 100 ms; this link has `delay` ms, and
-        # at 10 % loss TCP's retransmissions (200 ms at the least) lift the median of 2 s of heartbeats by up to a
-        # third of that (301 ms measured once against a 300 ms bound): the drill is the mission, not the preflight
+        # the drone's preflight wants the heartbeat's one-way latency within 100 ms; this link has `delay` ms, and at
+        # 10 % loss a TCP retransmission (200 ms at the least) holds back every heartbeat behind a lost segment, which
+        # lifts the median (301 ms once against delay + 100): the drill is about the mission, not the preflight
         demo += ["--set", f"preflight.link_max_latency_ms={delay_ms + 170:g}"]
         self.demo = subprocess.Popen(
             ["ip", "netns", "exec", link.drone_ns, *demo], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
