@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from scipy import ndimage
 
@@ -130,6 +130,7 @@ class TestSegments:
 
     @settings(max_examples=25, deadline=None)
     @given(st.lists(st.tuples(st.floats(0.0, 31.99), st.floats(0.0, 31.99)), min_size=2, max_size=5))
+    @example([(0.0, 15.0), (15.0, 0.0)])  # through lattice corners: hypothesis found it
     def test_mask_is_4_connected_and_matches_crossed_cells(self, pts: list[tuple[float, float]]) -> None:
         path = np.array(pts)
         mask = lab.rasterise_4conn(path, (32, 32))
@@ -143,6 +144,9 @@ class TestSegments:
                 if not geo.segments_valid(only, a[None], b[None])[0]:
                     crossed[r, c] = True
         dense = geo.resample_polyline(path, 4000)
+        # a point exactly on a corner where four cells meet touches them all and enters none (a diagonal through
+        # lattice points, e.g. (0, 15) -> (15, 0)): it says nothing about which of them the mask must hold
+        dense = dense[~(np.abs(dense - np.round(dense)) < 1e-9).all(axis=1)]
         on_path = np.zeros((32, 32), bool)
         on_path[np.floor(dense[:, 0]).astype(int), np.floor(dense[:, 1]).astype(int)] = True
         assert (mask.astype(bool) >= on_path).all()  # every cell the path visits is in the mask
