@@ -103,7 +103,8 @@ def stop_on_signals() -> threading.Event:
     The handler takes no lock: it writes a byte to a pipe, and a thread waiting on the pipe sets the event. A
     handler that set the event itself could be interrupted inside the event's lock by the next signal (the demo's
     SIGTERM, the kernel's parent-death SIGTERM and a Ctrl-C often come together), whose handler then waited for
-    that lock forever: the node hung instead of stopping."""
+    that lock forever: the node hung instead of stopping. After the first signal the rest are ignored (a flood of
+    them would otherwise nest handler in handler until the recursion limit)."""
     stop = threading.Event()
     read_fd, write_fd = os.pipe()
     os.set_blocking(write_fd, False)  # a flood of signals fills the pipe; the first byte is all that counts
@@ -113,6 +114,8 @@ def stop_on_signals() -> threading.Event:
         stop.set()
 
     def on_signal(signum: int, frame: object) -> None:
+        for sig in _STOP_SIGNALS:  # the stop is under way: later signals are not let in to nest inside this one
+            signal.signal(sig, signal.SIG_IGN)
         with suppress(BlockingIOError):
             os.write(write_fd, b"\0")
 
