@@ -243,8 +243,9 @@ class Follower:
         self.tracking_m = max(0.0, error_m)
         self.clear_caps_m_s = np.full(len(t.points_ne), t.speed_m_s)
         if self.clearance_m is not None:
-            caps = clearance_speed_caps_m_s(self.clearance_m - self.tracking_m, t.speed_m_s, self.turns_rad)
-            self.clear_caps_m_s = caps
+            self.clear_caps_m_s = clearance_speed_caps_m_s(
+                self.clearance_m - self.tracking_m, t.speed_m_s, self.turns_rad
+            )
         self.caps_m_s = np.minimum(self.turn_caps_m_s, self.clear_caps_m_s)
 
     def allowed_speed_m_s(self, reaction_s: float) -> float:
