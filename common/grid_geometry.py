@@ -7,8 +7,6 @@ point is looked up in the cell that contains it (floor of its grid coordinates).
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
@@ -17,14 +15,17 @@ FloatArray = NDArray[np.float64]
 
 
 def polyline_points(points: NDArray[np.floating], step: float) -> FloatArray:
-    """(N, 2) polyline -> (M, 2) points along it at most `step` apart, both ends included."""
-    pts = np.asarray(points, dtype=np.float64)
-    out = [pts[:1]]
-    for a, b in zip(pts[:-1], pts[1:], strict=True):
-        n = max(1, int(math.ceil(float(np.linalg.norm(b - a)) / step)))
-        t = np.arange(1, n + 1)[:, None] / n
-        out.append(a + t * (b - a))
-    return np.concatenate(out)
+    """(N, 2) polyline -> (M, 2) points along it at most `step` apart, both ends included: each segment a -> b
+    in n = ceil(|b - a| / step) equal pieces (at least one), its points a + (i / n) (b - a), i = 1..n."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    if len(pts) < 2:
+        return pts.copy()
+    seg = pts[1:] - pts[:-1]
+    n = np.maximum(1, np.ceil(np.hypot(seg[:, 0], seg[:, 1]) / step)).astype(np.int64)
+    which = np.repeat(np.arange(len(seg)), n)  # the segment of each point after the first
+    i = np.arange(1, len(which) + 1) - np.repeat(np.cumsum(n) - n, n)  # 1..n within its segment
+    t = (i / n[which])[:, None]
+    return np.concatenate([pts[:1], pts[which] + t * seg[which]])
 
 
 def arc_length(points: NDArray[np.floating]) -> FloatArray:

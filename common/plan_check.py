@@ -112,15 +112,24 @@ def check_plan(
 ) -> Verdict:
     """Is the polyline (N, 2) in NED safe to fly on this map? Cells outside the window are not judged."""
     pts = np.asarray(waypoints_ne, dtype=np.float64)
+    bounds = check_bounds(pts, home_ne, geofence_radius_m)
+    if not bounds.ok:
+        return bounds
+    unsafe_at_m = safe_length_m(pts, local_map, drone_radius_m, clearance_m)
+    if unsafe_at_m < math.inf:
+        return Verdict(
+            False, "obstacle", f"plan passes within {drone_radius_m:.2f} m of an obstacle {unsafe_at_m:.2f} m along it"
+        )
+    return ACCEPTED
+
+
+def check_bounds(waypoints_ne: Array, home_ne: Array, geofence_radius_m: float) -> Verdict:
+    """`check_plan` without the map: a polyline (N >= 2, 2) of finite points inside the geofence."""
+    pts = np.asarray(waypoints_ne, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < 2:
         return Verdict(False, "shape", f"plan has shape {pts.shape}, expected (N >= 2, 2)")
     if not np.all(np.isfinite(pts)):
         return Verdict(False, "not_finite", "plan contains NaN or inf")
     if np.any(np.linalg.norm(pts - home_ne, axis=1) > geofence_radius_m):
         return Verdict(False, "geofence", "plan leaves the geofence")
-    unsafe_at_m = safe_length_m(pts, local_map, drone_radius_m, clearance_m)
-    if unsafe_at_m < math.inf:
-        return Verdict(
-            False, "obstacle", f"plan passes within {drone_radius_m:.2f} m of an obstacle {unsafe_at_m:.2f} m along it"
-        )
     return ACCEPTED

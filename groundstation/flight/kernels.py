@@ -549,6 +549,40 @@ def diamond_max_cells(
     return out
 
 
+@njit(cache=True, nogil=True)
+def push_points(
+    rc: NDArray[np.float64],
+    clear: NDArray[np.float64],
+    grad_r: NDArray[np.float64],
+    grad_c: NDArray[np.float64],
+    target: float,
+    iterations: int,
+) -> None:
+    """`policy.push_steps_reference` on the points rc (N, 2) in cells, in place: each step moves every point but
+    the first up the clearance gradient of its cell by min(deficit, 1) / |gradient|, then averages each inner
+    point with its neighbours (0.5 itself, 0.25 each, from the moved positions)."""
+    n = rc.shape[0]
+    h, w = clear.shape
+    prev = np.empty_like(rc)
+    for _ in range(iterations):
+        for p in range(1, n):
+            if not (math.isfinite(rc[p, 0]) and math.isfinite(rc[p, 1])):
+                continue  # not a point (the plan check refuses it)
+            i = min(max(int(math.floor(rc[p, 0])), 0), h - 1)
+            j = min(max(int(math.floor(rc[p, 1])), 0), w - 1)
+            deficit = target - clear[i, j]
+            g0, g1 = grad_r[i, j], grad_c[i, j]
+            norm = math.sqrt(g0 * g0 + g1 * g1)
+            if deficit > 0 and norm > 1e-6:
+                step = min(deficit, 1.0) / norm
+                rc[p, 0] += step * g0
+                rc[p, 1] += step * g1
+        prev[:] = rc
+        for p in range(1, n - 1):
+            for a in range(2):
+                rc[p, a] = 0.5 * prev[p, a] + 0.25 * (prev[p - 1, a] + prev[p + 1, a])
+
+
 def warm_up() -> None:
     """Compile (or load from numba's cache) every kernel for the argument types the planner passes, now: compiled
     on first use instead, a fresh install's first plans in flight waited seconds for it (the drone hovered 8-20 s
@@ -579,3 +613,4 @@ def warm_up() -> None:
         arr.setflags(write=False)
     smooth_paths(trav, pts, np.array([0, 3], dtype=np.int64), ops, ops, ops, weights, n_coef, 1.0, 1, 3)
     half_bits(heat[None], 6.1e-5)  # the planner's (N, k, H, W) proposals
+    push_points(pts.copy(), grid.reshape(4, 4), grid.reshape(4, 4), grid.reshape(4, 4), 2.0, 2)  # the policy's

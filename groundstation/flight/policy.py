@@ -61,7 +61,8 @@ from numpy.typing import NDArray
 from common.frames import GridSpec, WindowPose, grid_to_ned, ned_to_grid, turn_class, wrap_angle_rad
 from common.grid_geometry import arc_length, clearance_cells
 from common.messages import GridChannel, LocalMap, RouteChoice
-from common.plan_check import check_plan, clearance_map_m, safe_length_m, truncate_polyline
+from common.plan_check import check_bounds, check_plan, clearance_map_m, safe_length_m, truncate_polyline
+from groundstation.flight import kernels
 
 TURN_RAD = {"left": -math.pi / 2, "straight": 0.0, "right": math.pi / 2}
 
@@ -183,10 +184,12 @@ def usable_proposals(
     cut = waypoints_ne.astype(np.float64)
     valid = np.zeros(len(cut), dtype=bool)
     radius_m = params.drone_radius_m + params.margin_m
+    pushing: PushField | None = None  # made on the first push
     for i in range(len(cut)):
         safe_m = safe_length_m(cut[i], local_map, radius_m, clearance)
         if safe_m < math.inf:
-            pushed = push_clear(cut[i], local_map, clearance, radius_m + params.push_margin_m)
+            pushing = pushing or push_field(clearance, local_map.resolution_m)
+            pushed = push_clear(cut[i], local_map, pushing, radius_m + params.push_margin_m)
             if safe_length_m(pushed, local_map, radius_m, clearance) == math.inf:
                 cut[i], safe_m = pushed, math.inf
             else:
@@ -194,14 +197,18 @@ def usable_proposals(
         if safe_m == math.inf and params.prefer_clearance_m > radius_m:
             # a shortest path passes a corner at the least clearance the planner allows, and the vehicle cuts
             # inside a turn: where the free space allows, the path is moved off the corner (a doorway's middle)
-            roomy = push_clear(cut[i], local_map, clearance, params.prefer_clearance_m)
+            pushing = pushing or push_field(clearance, local_map.resolution_m)
+            roomy = push_clear(cut[i], local_map, pushing, params.prefer_clearance_m)
             if safe_length_m(roomy, local_map, radius_m, clearance) == math.inf:
                 cut[i] = roomy
         length = float(np.sum(np.linalg.norm(np.diff(cut[i], axis=0), axis=1)))
-        valid[i] = (
-            length >= params.min_length_m
-            and check_plan(cut[i], local_map, radius_m, origin, params.geofence_radius_m, clearance).ok
+        # cut[i] is the polyline last measured safe when safe_m is inf: only its bounds are left to check
+        verdict = (
+            check_bounds(cut[i], origin, params.geofence_radius_m)
+            if safe_m == math.inf
+            else check_plan(cut[i], local_map, radius_m, origin, params.geofence_radius_m, clearance)
         )
+        valid[i] = length >= params.min_length_m and verdict.ok
     return cut.astype(np.float32), valid
 
 
@@ -502,37 +509,58 @@ def ned_to_grid_points(points_ne: NDArray[np.float64], local_map: LocalMap) -> N
     return ned_to_grid(points_ne, window, GridSpec(rows, cols, local_map.resolution_m))
 
 
+@dataclass(frozen=True)
+class PushField:
+    """What `push_clear` reads of a map, computed once per map: the clearance in cells (capped at 10 m) and its
+    gradient along rows and columns."""
+
+    clear_cells: NDArray[np.float64]
+    grad_r: NDArray[np.float64]
+    grad_c: NDArray[np.float64]
+
+
+def push_field(clearance_m: NDArray[np.float64], resolution_m: float) -> PushField:
+    """`PushField` of a map from its policy clearance (m) and cell size (m)."""
+    clear = np.minimum(clearance_m, 10.0) / resolution_m
+    grad_r, grad_c = (np.asarray(g, dtype=np.float64) for g in np.gradient(clear))
+    return PushField(clear, grad_r, grad_c)
+
+
 def push_clear(
-    path_ne: NDArray[np.float64], local_map: LocalMap, clearance_m: NDArray[np.float64], target_m: float
+    path_ne: NDArray[np.float64], local_map: LocalMap, field: PushField, target_m: float
 ) -> NDArray[np.float64]:
     """The path (N, 2) with its points pushed away from obstacles, up the clearance map's gradient, until they
     clear `target_m` where the free space allows; the first point (the drone) stays. A shortest path round a
     corner hugs it: pushed off it, the same way round clears the drone radius instead of being cut at the corner
     (a narrow side exit or doorway is then entered, not stopped short of). Resampled to N points."""
-    rows, cols = clearance_m.shape
+    clear, grad_r, grad_c = field.clear_cells, field.grad_r, field.grad_c
+    rows, cols = clear.shape
     res = local_map.resolution_m
     spec = GridSpec(rows, cols, res)
     window = WindowPose(local_map.window_north_m, local_map.window_east_m, local_map.window_yaw_rad)
-    clear = np.minimum(clearance_m, 10.0) / res  # cells
-    grad: list[NDArray[np.float64]] = list(np.gradient(clear))
-    grad_r, grad_c = grad[0], grad[1]
     arc = arc_length(path_ne)
     s = np.linspace(0.0, float(arc[-1]), max(2, int(arc[-1] / res) + 1))  # a point a cell
     dense = np.column_stack([np.interp(s, arc, path_ne[:, 0]), np.interp(s, arc, path_ne[:, 1])])
     rc = ned_to_grid(dense, window, spec)
-    target = target_m / res
+    kernels.push_points(rc, clear, grad_r, grad_c, target_m / res, PUSH_ITERATIONS)
+    out = grid_to_ned(rc, window, spec)
+    out[0] = path_ne[0]
+    return _resample(out, len(path_ne))
+
+
+def push_steps_reference(rc: NDArray[np.float64], field: PushField, target_cells: float) -> None:
+    """`push_clear`'s PUSH_ITERATIONS steps on the points rc (N, 2) in cells, in place, in numpy: the rule
+    `kernels.push_points` compiles (the tests hold it to this)."""
+    rows, cols = field.clear_cells.shape
     for _ in range(PUSH_ITERATIONS):
         idx = np.clip(np.floor(rc).astype(int), 0, [rows - 1, cols - 1])
-        deficit = target - clear[idx[:, 0], idx[:, 1]]
-        g = np.column_stack([grad_r[idx[:, 0], idx[:, 1]], grad_c[idx[:, 0], idx[:, 1]]])
+        deficit = target_cells - field.clear_cells[idx[:, 0], idx[:, 1]]
+        g = np.column_stack([field.grad_r[idx[:, 0], idx[:, 1]], field.grad_c[idx[:, 0], idx[:, 1]]])
         norm = np.linalg.norm(g, axis=1)
         move = (deficit > 0) & (norm > 1e-6)
         move[0] = False
         rc[move] += (np.minimum(deficit[move], 1.0) / norm[move])[:, None] * g[move]
         rc[1:-1] = 0.5 * rc[1:-1] + 0.25 * (rc[:-2] + rc[2:])  # keep it a path, not a zigzag
-    out = grid_to_ned(rc, window, spec)
-    out[0] = path_ne[0]
-    return _resample(out, len(path_ne))
 
 
 def _resample(path_ne: NDArray[np.float64], n: int) -> NDArray[np.float64]:

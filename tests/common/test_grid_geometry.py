@@ -38,6 +38,20 @@ class TestCollides:
         pts = polyline_points(np.array([[0.0, 0.0], [1.0, 0.0]]), 0.1)
         assert len(pts) == 11 and np.allclose(pts[-1], [1.0, 0.0])
 
+    def test_every_vertex_kept_and_no_gap_over_the_step(self) -> None:
+        rng = np.random.default_rng(5)
+        for trial in range(300):
+            poly = rng.normal(size=(int(rng.integers(1, 12)), 2)) * rng.choice([0.01, 1.0, 20.0])
+            if trial % 3 == 0 and len(poly) > 2:
+                poly[1] = poly[0]  # a zero-length segment: one point, the vertex again
+            step = float(rng.choice([0.05, 0.25, 1.0]))
+            pts = polyline_points(poly, step)
+            seg = np.linalg.norm(np.diff(poly, axis=0), axis=1)
+            assert len(pts) == 1 + int(np.maximum(1, np.ceil(seg / step)).sum())
+            assert np.all(np.linalg.norm(np.diff(pts, axis=0), axis=1) <= step * (1 + 1e-9))
+            ends = np.cumsum(np.r_[0, np.maximum(1, np.ceil(seg / step)).astype(int)])
+            assert np.allclose(pts[ends], poly, rtol=0, atol=1e-12 * (1 + np.abs(poly).max()))  # the vertices
+
 
 class TestClearance:
     def test_no_obstacle_is_infinitely_clear(self) -> None:

@@ -176,6 +176,32 @@ def test_resample_polyline_is_the_reference() -> None:
         assert np.array_equal(geo.resample_polyline(path, n), geo.resample_polyline_reference(path, n)), trial
 
 
+def test_push_points_is_the_policys_reference() -> None:
+    from groundstation.flight.policy import PUSH_ITERATIONS, push_field, push_steps_reference
+
+    rng = np.random.default_rng(4)
+    occ = rng.random((64, 64)) < 0.03
+    occ[20:40, 30] = True  # a wall to push off
+    field = push_field(ndimage.distance_transform_edt(~occ) * 0.1, 0.1)
+    for trial in range(200):
+        n = int(rng.integers(2, 60))
+        rc = np.cumsum(rng.normal(0.0, 1.5, (n, 2)), axis=0) + rng.uniform(-5.0, 70.0, 2)  # some off the grid
+        target = float(rng.uniform(1.0, 8.0))
+        want, got = rc.copy(), rc.copy()
+        push_steps_reference(want, field, target)
+        kernels.push_points(got, field.clear_cells, field.grad_r, field.grad_c, target, PUSH_ITERATIONS)
+        assert np.array_equal(got, want), trial
+        assert np.array_equal(got[0], rc[0])  # the drone stays
+    wall = np.zeros((64, 64), bool)
+    wall[10:50, 30] = True
+    field = push_field(ndimage.distance_transform_edt(~wall) * 0.1, 0.1)
+    moved = np.column_stack([np.arange(15.5, 46.0), np.full(31, 28.5)])  # along the wall, 1.5 cells off it
+    moved[0, 1] = 20.5  # the drone, further out
+    kernels.push_points(moved, field.clear_cells, field.grad_r, field.grad_c, 4.0, PUSH_ITERATIONS)
+    after = field.clear_cells[np.floor(moved[:, 0]).astype(int), np.floor(moved[:, 1]).astype(int)]
+    assert np.all(after >= 3.0) and np.all(moved[:, 1] < 30)  # off it, on its own side
+
+
 def test_half_bits_is_numpys_float16_cast() -> None:
     from groundstation.flight.planner import _to_float16, _to_float16_reference
 
