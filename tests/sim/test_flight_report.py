@@ -141,6 +141,24 @@ def test_a_wide_turn_whose_goal_line_lies_within_the_junction_is_judged_by_where
     assert junction_decisions(world, wrong)[0]["taken"] == "left"
 
 
+def test_a_goal_line_crossed_while_still_nearing_the_centre_is_the_exit_taken():
+    # corridor_L seed 5 flown in lockstep at 120 ms: the drone hugged the inside of the 3.4 m corner and crossed
+    # the goal line with every point of its track nearer the centre than the one before
+    world = generate_world("corridor_L", seed=5)
+    j = world.junctions[0]
+    centre, ahead, right = np.array([j.north_m, j.east_m]), _arm(j, "straight"), _arm(j, "right")
+    gate = goal_gate(world)
+    track = np.array([world.centerline_ne[0], centre - 4.5 * ahead + 1.2 * right, centre - 0.25 * ahead + 1.4 * right])
+    log = fly_along(track, gate=gate)
+    d = np.linalg.norm(log.track()[:, :2] - centre, axis=1)
+    assert np.all(np.diff(d) <= 1e-9)  # never once further from the centre
+    assert junction_decisions(world, log)[0]["taken"] == "not left"  # not across the goal line: undecided
+    log.reached_gate = True
+    assert junction_decisions(world, log)[0]["taken"] == "right"
+    log.gate = None  # no goal line to judge by
+    assert junction_decisions(world, log)[0]["taken"] == "not left"
+
+
 def test_turn_is_judged_in_the_route_frame_when_the_drone_comes_back_from_a_wrong_arm():
     world = _wide_x(seed=6)
     j = world.junctions[0]
