@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from common.messages import Header, LocalMap
-from common.plan_check import check_plan
+from common.plan_check import check_bounds, check_plan
 
 
 def free_map(rows=64, cols=64, res=0.05) -> LocalMap:
@@ -46,6 +46,14 @@ class TestCheckPlan:
     @pytest.mark.parametrize("plan", [np.zeros((1, 2)), np.zeros((3, 3)), np.array([[0.0, 0.0], [np.nan, 1.0]])])
     def test_malformed(self, plan):
         assert not check_plan(plan, free_map(), 0.2, HOME, 50.0).ok
+
+    def test_the_bounds_alone_are_the_plan_check_without_the_map(self):
+        through_wall = np.array([[0.0, 0.0], [1.5, 0.0]])
+        m = with_wall(free_map(), slice(10, 13), slice(0, 64))
+        assert check_bounds(through_wall, HOME, 50.0).ok and not check_plan(through_wall, m, 0.2, HOME, 50.0).ok
+        for plan, code in ((np.zeros((1, 2)), "shape"), (np.array([[0.0, 0.0], [math.inf, 1.0]]), "not_finite")):
+            assert check_bounds(plan, HOME, 50.0).code == code == check_plan(plan, free_map(), 0.2, HOME, 50.0).code
+        assert check_bounds(through_wall, HOME, 1.0).code == "geofence"
 
     def test_rotated_window(self):
         # window facing east: the wall 1 m ahead in the window is 1 m east in NED
