@@ -212,6 +212,9 @@ def _fly(job: FlightJob, world: World | None = None) -> dict[str, Any]:
     from sim.demo import FlightOptions, fly_world
 
     out = Path(job.out)
+    # Ctrl-C is let in only during a flight (it stops the flight's nodes, which write its report); between flights
+    # the worker waits on the pool's queue, and an interrupt there broke the queue and hung the benchmark's stop
+    signal.signal(signal.SIGINT, _interrupt_once)
     try:
         world = world or make_world(job.kind, job.seed, out, Path(job.real_maps))
         route: list[RouteChoice] = list(world.route)  # type: ignore[arg-type]
@@ -223,8 +226,24 @@ def _fly(job: FlightJob, world: World | None = None) -> dict[str, Any]:
         report = {"failure": f"setup: {exc}", "mission_completed": False, "passed": False, "collisions": 0}
     except Exception as exc:  # noqa: BLE001 - one broken flight is a recorded failure, not a lost benchmark
         report = {"failure": f"error: {exc!r}", "mission_completed": False, "passed": False, "collisions": 0}
+    finally:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
     report["name"], report["kind"], report["seed"], report["out"] = job.name, job.kind, job.seed, job.out
     return report
+
+
+def _interrupt_once(signum: int, frame: object) -> None:
+    """Ctrl-C in a flight: KeyboardInterrupt once, the rest ignored (the terminal's and the benchmark's both come,
+    and a second one would cut the flight's own cleanup short)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    raise KeyboardInterrupt
+
+
+def _worker_init() -> None:
+    """A flight worker ignores Ctrl-C until a flight starts (`_fly`), and SIGTERM altogether: the benchmark stops
+    its workers itself (`run_flights`)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
 
 def _fly_lockstep(world: World, job: FlightJob, out: Path) -> dict[str, Any]:
@@ -236,6 +255,9 @@ def _fly_lockstep(world: World, job: FlightJob, out: Path) -> dict[str, Any]:
     report = fly(world, load_config(None, [*DEMO_DEFAULTS, *job.overrides]), job.lockstep_ms * 1e-3, job.timeout_s, out)
     (out / "report.json").write_text(json.dumps(report, indent=1, default=str))
     return report
+
+
+STOP_GRACE_S = 30.0  # a stopped benchmark's flights have this long to stop their nodes and write their reports
 
 
 def _busy(stop_at: float) -> None:
@@ -265,7 +287,9 @@ def run_flights(
 
     load_procs = start_load(load, 24 * 3600.0) if load else []
     reports: list[dict[str, Any]] = []
-    pool = ProcessPoolExecutor(max_workers=max(1, workers), mp_context=multiprocessing.get_context("spawn"))
+    pool = ProcessPoolExecutor(
+        max_workers=max(1, workers), mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init
+    )
     try:
         futures = {pool.submit(_fly, j, (worlds or {}).get(j.name)): j for j in jobs}
         bar = tqdm(total=len(jobs), desc="flights", unit="flight", disable=not show_progress)
@@ -277,11 +301,19 @@ def run_flights(
         bar.close()
         pool.shutdown()
     except KeyboardInterrupt:
-        # Ctrl-C or SIGTERM: no new flights; each worker's flight stops its nodes and writes its report
-        for pid in list(getattr(pool, "_processes", {}) or {}):
+        # Ctrl-C or SIGTERM: no new flights; each worker's flight stops its nodes and writes its report, within
+        # STOP_GRACE_S, or its worker is killed (its nodes die with it: their parent-death signal)
+        workers_alive = list((getattr(pool, "_processes", None) or {}).values())
+        for proc in workers_alive:
             with contextlib.suppress(ProcessLookupError):
-                os.kill(pid, signal.SIGINT)
-        pool.shutdown(wait=True, cancel_futures=True)
+                os.kill(proc.pid, signal.SIGINT)
+        pool.shutdown(wait=False, cancel_futures=True)
+        deadline = time.monotonic() + STOP_GRACE_S
+        for proc in workers_alive:
+            proc.join(max(0.0, deadline - time.monotonic()))
+            if proc.is_alive():
+                proc.kill()
+                proc.join(2.0)
         raise
     finally:
         for p in load_procs:

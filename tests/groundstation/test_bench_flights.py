@@ -2,8 +2,10 @@
 two tiny closed-loop flights (four real nodes each, real Zenoh and MAVSDK), as CI runs it."""
 
 import json
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -130,3 +132,30 @@ def test_quick_benchmark_flies_two_tiny_worlds(tmp_path):
     assert data["summary"]["all"]["junctions_as_asked"] == 1
     assert "| corridor_L | 1 | 1 | 0 | 1/1 |" in (out / "flights.md").read_text()
     assert (out / "contact_sheet.png").stat().st_size > 10_000
+
+
+def _children(pid: int) -> list[int]:
+    out = subprocess.run(["ps", "-o", "pid=", "--ppid", str(pid)], capture_output=True, text=True).stdout
+    return [int(x) for x in out.split()]
+
+
+def test_sigterm_stops_the_benchmark_and_its_workers_mid_flight(tmp_path):
+    # two workers: a short dead end and a long maze in lockstep; SIGTERM once the dead end is done, while the maze
+    # still flies and the other worker waits on the pool's queue (an interrupt there broke the queue: a hang)
+    cmd = [sys.executable, "-m", "common.cli", "bench", "flights", "--kinds", "dead_end,maze", "--per-kind", "1"]
+    cmd += ["--seed", "2", "--lockstep-ms", "150", "--workers", "2", "--no-progress", "--out", str(tmp_path)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not list(tmp_path.glob("flights/dead_end-*/report.json")):
+            time.sleep(0.2)
+        workers = [p for p in _children(proc.pid) if "spawn_main" in Path(f"/proc/{p}/cmdline").read_text()]
+        assert len(workers) == 2 and not list(tmp_path.glob("flights/maze-*/report.json"))  # the maze in the air
+        proc.send_signal(signal.SIGTERM)
+        output, _ = proc.communicate(timeout=bf.STOP_GRACE_S + 20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 143, output
+    assert "Traceback" not in output, output
+    assert not [p for p in workers if Path(f"/proc/{p}").exists()]  # the workers went with it
