@@ -61,15 +61,7 @@ def fly(
     vehicle's distance from its setpoint (`tracking_m`: median, p95, max). With `out`, report.png beside it."""
     camera = DepthCamera(world, cfg.camera, body_from_camera(cfg.camera.pitch_rad), nthreads=1)
     mapper = Mapper(cfg.map, body_from_camera(cfg.camera.pitch_rad))
-    planner = Planner(
-        cfg.planner.weights or None,
-        waypoints=cfg.planner.waypoints,
-        radius_m=cfg.pilot.drone_radius_m,
-        backend=cfg.planner.backend,
-        threads=1,
-        precision=cfg.planner.precision,
-        smoothing=cfg.planner.smoothing,
-    )
+    planner = Planner.from_config(cfg, device="cpu", threads=1)  # one core per flight, the same flight anywhere
     params = PolicyParams(drone_radius_m=cfg.pilot.drone_radius_m)
     route: list[RouteChoice] = list(world.route)  # type: ignore[arg-type]
     policy = PolicyState(route=route, route_given=bool(route))

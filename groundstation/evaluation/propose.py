@@ -54,15 +54,8 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = config_from_args(args)
     try:
-        planner = Planner(
-            args.weights or cfg.planner.weights or None,
-            device=cfg.planner.device,
-            waypoints=args.waypoints or cfg.planner.waypoints,
-            radius_m=cfg.pilot.drone_radius_m,
-            backend=cfg.planner.backend,
-            threads=cfg.planner.threads,
-            precision=cfg.planner.precision,
-            smoothing=cfg.planner.smoothing,
+        planner = Planner.from_config(
+            cfg, weights=args.weights or cfg.planner.weights or None, waypoints=args.waypoints or cfg.planner.waypoints
         )
     except (CheckpointError, ValueError, OSError) as exc:
         raise UserError(str(exc)) from exc

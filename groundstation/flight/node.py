@@ -304,16 +304,7 @@ def _run(args: argparse.Namespace, cfg: Config, viewer: Viewer | None) -> int:
 
         torch.set_num_threads(max(1, cfg.planner.threads))
         try:
-            model = Planner(
-                cfg.planner.weights or None,
-                device=cfg.planner.device,
-                waypoints=cfg.planner.waypoints,
-                radius_m=cfg.pilot.drone_radius_m,
-                backend=cfg.planner.backend,
-                threads=cfg.planner.threads,
-                precision=cfg.planner.precision,
-                smoothing=cfg.planner.smoothing,
-            )
+            model = Planner.from_config(cfg)
         except (CheckpointError, OSError, ValueError) as exc:
             raise UserError(f"cannot load the planner's weights: {exc}") from None
         node = GroundStation(cfg, model, transport, viewer)

@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 from scipy.special import expit
 from torch.nn.utils.fusion import fuse_conv_bn_eval
 
-from common.config import SMOOTHING_MODES, WAYPOINT_MODES
+from common.config import SMOOTHING_MODES, WAYPOINT_MODES, Config
 from groundstation.models import checkpoints, runtime
 from groundstation.models.checkpoints import CheckpointError
 from groundstation.models.tpnet import TPNet
@@ -167,6 +167,22 @@ def resolve_backend(backend: str, device: str) -> str:
 
 class Planner:
     """k trajectory proposals per grid: propose(grids) -> (waypoints, scores, proposals)."""
+
+    @classmethod
+    def from_config(cls, cfg: Config, **overrides: Any) -> Planner:
+        """The planner a configuration flies with (planner.*, the pilot's drone radius); keyword arguments of
+        `Planner` override single settings (a command line's --weights, a harness's one thread)."""
+        settings: dict[str, Any] = {
+            "weights": cfg.planner.weights or None,
+            "device": cfg.planner.device,
+            "waypoints": cfg.planner.waypoints,
+            "radius_m": cfg.pilot.drone_radius_m,
+            "backend": cfg.planner.backend,
+            "threads": cfg.planner.threads,
+            "precision": cfg.planner.precision,
+            "smoothing": cfg.planner.smoothing,
+        }
+        return cls(**{**settings, **overrides})
 
     def __init__(
         self,

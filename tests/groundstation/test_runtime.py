@@ -218,3 +218,13 @@ def test_auto_threads_use_every_core_only_while_they_are_idle(monkeypatch: pytes
     assert np.abs(results[0] - results[1]).max() < 0.05  # the same network either way
     fixed = Planner(waypoints="tsnet", threads=1).backend._tp  # type: ignore[attr-defined]
     assert not fixed.auto and fixed.all is None
+
+
+def test_a_planner_from_the_config_is_the_one_it_names_and_a_keyword_overrides_a_setting() -> None:
+    from common.config import load_config
+
+    cfg = load_config(None, ["planner.smoothing=batched", "planner.waypoints=checked", "pilot.drone_radius_m=0.3"])
+    planner = Planner.from_config(cfg, threads=1, waypoints="tsnet")
+    assert (planner.smoothing, planner.waypoints, planner.radius_m, planner.threads) == ("batched", "tsnet", 0.3, 1)
+    with pytest.raises(ValueError, match="smoothing"):
+        Planner.from_config(cfg, smoothing="cubic")
