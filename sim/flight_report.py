@@ -221,7 +221,8 @@ def junction_decisions(world: World, flight: FlightLog, height_m: float = 1.0) -
     came from), of the first point of the track that is out of the square and into an arm after the
     track's closest approach to the centre; a flight that ends out of the square but short of that
     distance, or that reached its goal line on its way out, is judged by its last point, and one that crossed
-    its goal line while still nearing the centre by the goal line's side."""
+    its goal line before it was on its way out (still nearing the centre, or within 5 cm of its closest approach)
+    by the goal line's side."""
     track = flight.track()[:, :2]
     out = []
     centres = [np.array([j.north_m, j.east_m]) for j in world.junctions]
@@ -248,9 +249,10 @@ def junction_decisions(world: World, flight: FlightLog, height_m: float = 1.0) -
                 # a mission that ends soon after the turn (its goal line inside a wide junction's reach) is judged
                 # by where it ended, once it is on its way out
                 v = track[-1] - centre
-            elif flight.reached_gate and flight.gate is not None and closest == len(d) - 1:
-                # the mission crossed its goal line while still nearing the centre (a wide corner cut close
-                # inside, the goal line within the junction's reach): it left by the goal line's exit
+            elif flight.reached_gate and flight.gate is not None:
+                # the mission crossed its goal line while still nearing the centre, or just past its closest
+                # approach (a wide corner cut close inside, the goal line within the junction's reach): it left by
+                # the goal line's exit
                 v = 0.5 * (flight.gate.a_ne + flight.gate.b_ne) - centre
             else:
                 v = None

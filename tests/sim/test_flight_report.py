@@ -157,6 +157,15 @@ def test_a_goal_line_crossed_while_still_nearing_the_centre_is_the_exit_taken():
     assert junction_decisions(world, log)[0]["taken"] == "right"
     log.gate = None  # no goal line to judge by
     assert junction_decisions(world, log)[0]["taken"] == "not left"
+    # the same corner, the goal line crossed 4 cm past the closest approach (corridor_L-5 at 120 ms, a later flight:
+    # 4.9 cm), before the track was on its way out
+    turned = centre - 0.3 * ahead + 1.43 * right
+    past = fly_along(np.concatenate([track, [turned, turned]]), gate=gate)  # fly_along logs each segment's start
+    d = np.linalg.norm(past.track()[:, :2] - centre, axis=1)
+    assert past.reached_gate and 0.0 < d[-1] - d.min() < 0.05
+    assert junction_decisions(world, past)[0]["taken"] == "right"
+    past.gate = None
+    assert junction_decisions(world, past)[0]["taken"] == "not left"
 
 
 def test_turn_is_judged_in_the_route_frame_when_the_drone_comes_back_from_a_wrong_arm():
