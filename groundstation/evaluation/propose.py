@@ -54,9 +54,9 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = config_from_args(args)
     try:
-        planner = Planner.from_config(
-            cfg, weights=args.weights or cfg.planner.weights or None, waypoints=args.waypoints or cfg.planner.waypoints
-        )
+        # the command line's --weights and --waypoints, where given, over the configured ones
+        flags = {"weights": args.weights, "waypoints": args.waypoints}
+        planner = Planner.from_config(cfg, **{key: value for key, value in flags.items() if value})
     except (CheckpointError, ValueError, OSError) as exc:
         raise UserError(str(exc)) from exc
     if args.describe:

@@ -35,8 +35,11 @@ def unseen_share(m, radius_m=1.0):
     return round(float(g[GridChannel.UNKNOWN][own].astype(bool).mean()), 3)
 
 
-def edge_share(m, way_ne):
-    near = ndimage.distance_transform_edt(m.grid[GridChannel.UNKNOWN] == 0) * m.resolution_m <= 0.2
+def near_unknown(m):
+    return ndimage.distance_transform_edt(m.grid[GridChannel.UNKNOWN] == 0) * m.resolution_m <= 0.2
+
+
+def edge_share(m, near, way_ne):
     pts = polyline_points(way_ne.astype(float), m.resolution_m)
     pts = pts[np.linalg.norm(pts - pts[0], axis=1) >= 0.3]
     rc = np.floor(policy.ned_to_grid_points(pts, m)).astype(int)
@@ -62,8 +65,9 @@ def main() -> None:
             origin = np.array([m.window_north_m, m.window_east_m])
             bearings, lengths = policy._endpoint_bearings(wne, origin)
             classes = [turn_class(float(wrap_angle_rad(b - heading))) for b in bearings]
+            near = near_unknown(m)  # once per map, for every side way
             sides = [
-                (i, classes[i], round(float(lengths[i]), 2), edge_share(m, wne[i]))
+                (i, classes[i], round(float(lengths[i]), 2), edge_share(m, near, wne[i]))
                 for i in range(len(wne))
                 if valid[i] and lengths[i] >= 1.2 and classes[i] in ("left", "right")
             ]
