@@ -76,7 +76,7 @@ def fly(
     pilot = Pilot(cfg.pilot, -height_m, np.array([s.north_m, s.east_m]), s.yaw_rad, 0)
     flight = FlightLog(gate=goal_gate(world, height_m))
     goal_ne = mission_goal_ne(world)
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(cfg.sim.seed)  # the camera noise: sim.seed, as in the simulator process
     target = Target(position_ned_m=state.position_ned_m.copy(), yaw_rad=s.yaw_rad)
     queued: LocalMap | None = None
     answers: list[_Planned] = []

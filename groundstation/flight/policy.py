@@ -24,6 +24,9 @@ its class relative to the direction the operator wants (left / straight / right 
   choice did (and not one back into an arm behind where it arrived), so the path does not slide with the
   proposals into a wide junction's other arm; once no proposal leads the chosen way (a dead end) the junction is
   over.
+  A 'straight' choice is looked at again once the drone is `phantom_check_m` on: if none of the ways it left runs
+  through seen space and still opens in the map by then, the junction was the edge of the seen space (the first
+  maps' wedge at take-off: phantoms.py) and the choice goes back to the route.
 - Goal-heading mode (operator gives a rough direction, no junction choices: rooms, floor plans) and
   explore mode (neither): prefer proposals that end in unknown space and in places not visited before
   (a world-fixed visited map over the whole flight, not only the map's short past track), towards the
@@ -62,7 +65,7 @@ from common.frames import GridSpec, WindowPose, grid_to_ned, ned_to_grid, turn_c
 from common.grid_geometry import arc_length, clearance_cells
 from common.messages import GridChannel, LocalMap, RouteChoice
 from common.plan_check import check_bounds, check_plan, clearance_map_m, safe_length_m, truncate_polyline
-from groundstation.flight import kernels
+from groundstation.flight import kernels, phantoms
 
 TURN_RAD = {"left": -math.pi / 2, "straight": 0.0, "right": math.pi / 2}
 
@@ -97,6 +100,9 @@ class PolicyState:
     escape_yaw_rad: float | None = None  # the way out of the place last given up, until the drone is out of it
     in_junction: bool = False  # a route choice was taken and the drone is not yet out of its junction (_cooling)
     arrival_yaw_rad: float = 0.0  # the desired heading the drone arrived at that junction with
+    # a 'straight' choice to look at again (_recheck_phantom): where it was taken, the heading, the ways it left
+    # (class, NED points), until the drone is `phantom_check_m` on
+    unconfirmed: tuple[tuple[float, float], float, list[tuple[str, NDArray[np.float64]]]] | None = None
 
     def __post_init__(self) -> None:
         self.route_given = self.route_given or bool(self.route)
@@ -156,6 +162,9 @@ class PolicyParams:
     trapped_cells: int = 6  # room) of one place and the place is given up: the goal's direction leads into a dead end
     given_up_m: float = 2.5  # proposals ending this close to a place given up ...
     given_up_cost: float = 3.0  # ... cost this much more (more than any heading error that does not turn back)
+    phantom_edge_share: float = 0.5  # a way with at least this share along unseen space's edge is not seen ...
+    phantom_check_m: float = 1.5  # ... and a 'straight' choice none of whose other ways is seen and still opens
+    # this far on is given back to the route (a phantom junction at take-off: phantoms.py)
     hidden_side_m: float = 0.15  # unknown cells this close to an occupied one count as obstacle (policy_clearance_m;
     # 0.3 m left a drone hovering at the start of a narrow maze corridor no way to go: maze-0 never moved)
 
@@ -290,6 +299,7 @@ def choose(
         if state.escape_yaw_rad is not None and not _in_given_up(state, origin[None], params)[0]:
             state.escape_yaw_rad = None
         state.desired_yaw_rad = state.goal_heading_rad if state.escape_yaw_rad is None else state.escape_yaw_rad
+    _recheck_phantom(state, local_map, origin, clearance_m, params)
     cooling = near_decision = _cooling(state, origin, params)
     # a drone turned away from its heading (swinging round a corner) sees ways that are not the junction's
     cooling = cooling or abs(float(wrap_angle_rad(local_map.window_yaw_rad - state.desired_yaw_rad))) > params.look_rad
@@ -325,6 +335,11 @@ def choose(
             turned = _most_aligned(candidates, bearings, lengths, state.desired_yaw_rad)
             state.decisions.append(Decision(choice, float(origin[0]), float(origin[1]), state.desired_yaw_rad))
             _start_cooldown(state, origin, local_map, waypoints_ne[turned], params)
+            if choice == "straight":
+                left_ways = ways - {choice}
+                others = [(classes[i], waypoints_ne[i].astype(np.float64)) for i in np.flatnonzero(fresh)]
+                others = [(c, way) for c, way in others if c in left_ways]
+                state.unconfirmed = ((float(origin[0]), float(origin[1])), state.desired_yaw_rad, others)
             state.last_path_ne = waypoints_ne[turned].astype(np.float64)
             state.in_junction = True
             return turned
@@ -473,6 +488,37 @@ def _opens(
         inside = (rc[:, 0] >= 0) & (rc[:, 0] < rows) & (rc[:, 1] >= 0) & (rc[:, 1] < cols)
         out[i] = bool(np.all(clearance[rc[inside, 0], rc[inside, 1]] >= params.drone_radius_m))
     return out
+
+
+def _recheck_phantom(
+    state: PolicyState,
+    local_map: LocalMap,
+    origin: NDArray[np.float64],
+    clearance_m: NDArray[np.float64],
+    params: PolicyParams,
+) -> None:
+    """Once the drone is `phantom_check_m` from where it chose 'straight', the ways it left are looked at again in
+    the map it has now: a real junction's side way runs through seen space (phantoms.py) and still opens
+    (`_opens`); if none does, the junction was the edge of the seen space at take-off, or a wide corridor's side
+    wall not yet seen: the choice goes back to the front of the route, and the next junction is looked for at
+    once. Undoing 'straight' changes no heading: the drone flew on as it would have."""
+    if state.unconfirmed is None:
+        return
+    (north_m, east_m), heading_rad, others = state.unconfirmed
+    if math.dist((float(origin[0]), float(origin[1])), (north_m, east_m)) < params.phantom_check_m:
+        return
+    state.unconfirmed = None
+    near = phantoms.near_unknown(local_map)
+    ways = np.stack([way for _, way in others]).astype(np.float32)
+    opens = _opens(ways, [c for c, _ in others], heading_rad, local_map, clearance_m, params)
+    # a way no longer in the map cannot be judged: it stands as seen
+    seen = [not phantoms.edge_share(local_map, way, near) >= params.phantom_edge_share for _, way in others]
+    if any(o and v for o, v in zip(opens, seen, strict=True)):
+        return
+    if state.decisions and (state.decisions[-1].north_m, state.decisions[-1].east_m) == (north_m, east_m):
+        state.decisions.pop()
+    state.route.insert(0, "straight")
+    state.decided_at_ne, state.cooldown_m, state.in_junction = None, 0.0, False
 
 
 def _cooling(state: PolicyState, origin: NDArray[np.float64], params: PolicyParams) -> bool:

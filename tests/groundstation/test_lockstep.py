@@ -39,3 +39,17 @@ def test_bench_flights_in_lockstep_writes_its_report_and_refuses_a_bad_latency(
     assert main(["bench", "flights", "--quick", "--lockstep-ms", "-5", "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--lockstep-ms" in err[0]
+
+
+def test_the_camera_noise_follows_sim_seed_and_nothing_else() -> None:
+    # the benchmark's spread between noise draws (docs/experiments) is measured with sim.seed: the same seed
+    # flies the same flight, another seed another one
+    world = generate_world("corridor_L", seed=0)
+
+    def flown(seed: int) -> tuple[float, float]:
+        r = fly(world, load_config(None, [*DEMO_DEFAULTS, f"sim.seed={seed}"]), 0.15, 4.0, None)
+        return r["distance_m"], r["min_clearance_m"]
+
+    first = flown(0)
+    assert flown(0) == first
+    assert flown(1) != first

@@ -481,3 +481,63 @@ def test_the_clearance_a_caller_passes_is_the_one_the_opening_rule_uses():
     blocked[:24, 40:] = 0.0  # the same map, its gap given as blocked: the right way opens onto nothing
     state = PolicyState(route=["straight", "left"])
     assert choose(state, m, rc, cut, scores, params, valid, blocked) == 0 and state.route == ["straight", "left"]
+
+
+def _seen_strip_map(north: float = 0.0) -> LocalMap:
+    """Take-off: the camera has seen a strip straight ahead (north), the rest of the window is unknown."""
+    m = free_map(north)
+    m.grid[1] = 0
+    m.grid[2] = 1
+    m.grid[1, :, 26:38] = 1
+    m.grid[2, :, 26:38] = 0
+    return m
+
+
+def test_a_straight_choice_at_the_edge_of_the_seen_space_goes_back_to_the_route():
+    # at take-off a way runs off into the unseen space beside the seen strip: a 'junction' that takes 'straight'
+    state = PolicyState(route=["straight", "left"])
+    m = _seen_strip_map()
+    rc, ne, scores = proposals(m, [LEFT, STRAIGHT])
+    assert choose(state, m, rc, ne, scores) == 1
+    assert state.route == ["left"]
+    # 1 m on that way is still unseen: nothing decided yet
+    m1 = _seen_strip_map(1.0)
+    rc, ne, scores = proposals(m1, [STRAIGHT])
+    choose(state, m1, rc, ne, scores)
+    assert state.route == ["left"]
+    # 1.5 m on it never came into seen space: no junction was there, 'straight' is the next junction's again
+    m2 = _seen_strip_map(1.5)
+    rc, ne, scores = proposals(m2, [STRAIGHT])
+    choose(state, m2, rc, ne, scores)
+    assert state.route == ["straight", "left"]
+    assert state.decisions == []
+    # and that junction is judged at once (no cooldown left from the phantom)
+    m3 = free_map(2.5)
+    rc, ne, scores = proposals(m3, [LEFT, STRAIGHT, RIGHT])
+    assert choose(state, m3, rc, ne, scores) == 1
+    assert state.route == ["left"]
+
+
+def test_a_straight_choice_past_a_seen_side_way_or_a_turn_at_the_edge_is_kept():
+    # the side way runs through seen free space: a real junction, the choice stands
+    state = PolicyState(route=["straight", "left"])
+    m = free_map()
+    rc, ne, scores = proposals(m, [LEFT, STRAIGHT])
+    choose(state, m, rc, ne, scores)
+    m2 = free_map(2.0)
+    rc, ne, scores = proposals(m2, [STRAIGHT])
+    choose(state, m2, rc, ne, scores)
+    assert state.route == ["left"] and [d.choice for d in state.decisions] == ["straight"]
+    # a turn is never given back, whatever the ways it left (the drone has flown it)
+    state = PolicyState(route=["left", "right"])
+    m = _seen_strip_map()
+    m.grid[1, 26:38, :] = 1
+    m.grid[2, 26:38, :] = 0
+    rc, ne, scores = proposals(m, [LEFT, STRAIGHT])
+    assert choose(state, m, rc, ne, scores) == 0
+    m2 = free_map(0.0, -2.0, -math.pi / 2)
+    m2.grid[1] = 0
+    m2.grid[2] = 1
+    rc, ne, scores = proposals(m2, [STRAIGHT])
+    choose(state, m2, rc, ne, scores)
+    assert state.route == ["right"] and [d.choice for d in state.decisions] == ["left"]
