@@ -122,6 +122,7 @@ class GroundStation:
             state.route = list(cmd.route)
             state.route_given = bool(cmd.route)
             state.decided_at_ne = None
+            state.unconfirmed = None  # a choice of the old route is not given back to the new one
             log.info("%s: route %s", cmd.header.drone_id, cmd.route)
         elif cmd.kind == "heading":
             state.goal_heading_rad = cmd.goal_heading_rad

@@ -131,3 +131,12 @@ def test_send_exits_1_when_no_pilot_acknowledges(tmp_path, capsys):
         drone.close()
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 1 and any("was not acknowledged by drone1's pilot" in line for line in err)
+
+
+def test_a_new_route_is_not_handed_a_choice_of_the_old_one(nodes):
+    # a 'straight' still to be looked at again (policy._recheck_phantom) would go back into the new route
+    gs, _, _ = nodes
+    state = gs.policies["drone1"]
+    state.unconfirmed = ((0.0, 0.0), 0.0, [])
+    gs.on_command(Command(Header("drone1", 1, time.time_ns()), "route", ["left"]))
+    assert state.route == ["left"] and state.unconfirmed is None
