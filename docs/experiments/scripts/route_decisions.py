@@ -1,8 +1,8 @@
 # every route decision of lockstep flights of the tree on PYTHONPATH, as JSON lines: where it was taken (distance
 # from the start and from the nearest junction of the world), the unknown share of the space within 1 m of the
 # drone that it can reach without crossing an occupied cell, and per side way (valid, >= 1.2 m, left or right of
-# the desired heading) its length and the share of its points beyond 0.3 m within 0.2 m of an unknown cell; a last
-# line per flight with its junctions as judged. The measurements of flight-benchmark-2026-12-24.md's phantoms:
+# the desired heading) its length and the share of its points beyond 0.3 m within 0.2 m of an unknown cell
+# (groundstation/flight/phantoms.py); a last line per flight with its junctions as judged. The measurements of flight-benchmark-2026-12-24.md's phantoms:
 #   PYTHONPATH=$PWD python docs/experiments/scripts/route_decisions.py 0.15 maze-10 pgm-13 corridor_T-7
 import json
 import math
@@ -15,11 +15,10 @@ from scipy import ndimage
 
 from common.config import load_config
 from common.frames import turn_class, wrap_angle_rad
-from common.grid_geometry import polyline_points
 from common.messages import GridChannel
 from groundstation.evaluation import lockstep
 from groundstation.evaluation.bench_flights import make_world
-from groundstation.flight import policy
+from groundstation.flight import phantoms, policy
 from sim.demo import DEMO_DEFAULTS
 
 REAL_MAPS = Path(__file__).resolve().parents[4] / "shared" / "data" / "real-maps"
@@ -33,20 +32,6 @@ def unseen_share(m, radius_m=1.0):
     labels, _ = ndimage.label(disc & (g[GridChannel.OCCUPIED] == 0))
     own = labels == labels[rows // 2, cols // 2]
     return round(float(g[GridChannel.UNKNOWN][own].astype(bool).mean()), 3)
-
-
-def near_unknown(m):
-    return ndimage.distance_transform_edt(m.grid[GridChannel.UNKNOWN] == 0) * m.resolution_m <= 0.2
-
-
-def edge_share(m, near, way_ne):
-    pts = polyline_points(way_ne.astype(float), m.resolution_m)
-    pts = pts[np.linalg.norm(pts - pts[0], axis=1) >= 0.3]
-    rc = np.floor(policy.ned_to_grid_points(pts, m)).astype(int)
-    inside = (rc >= 0).all(axis=1) & (rc[:, 0] < near.shape[0]) & (rc[:, 1] < near.shape[1])
-    edge = np.ones(len(rc), dtype=bool)
-    edge[inside] = near[rc[inside, 0], rc[inside, 1]]
-    return round(float(edge.mean()), 2) if len(rc) else 1.0
 
 
 def main() -> None:
@@ -65,9 +50,9 @@ def main() -> None:
             origin = np.array([m.window_north_m, m.window_east_m])
             bearings, lengths = policy._endpoint_bearings(wne, origin)
             classes = [turn_class(float(wrap_angle_rad(b - heading))) for b in bearings]
-            near = near_unknown(m)  # once per map, for every side way
+            near = phantoms.near_unknown(m)  # once per map, for every side way
             sides = [
-                (i, classes[i], round(float(lengths[i]), 2), edge_share(m, near, wne[i]))
+                (i, classes[i], round(float(lengths[i]), 2), round(phantoms.edge_share(m, wne[i], near), 2))
                 for i in range(len(wne))
                 if valid[i] and lengths[i] >= 1.2 and classes[i] in ("left", "right")
             ]
