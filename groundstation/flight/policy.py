@@ -102,7 +102,7 @@ class PolicyState:
     arrival_yaw_rad: float = 0.0  # the desired heading the drone arrived at that junction with
     # a 'straight' choice to look at again (_recheck_phantom): where it was taken, the heading, the ways it left
     # (class, NED points), until the drone is `phantom_check_m` on
-    unconfirmed: tuple[tuple[float, float], float, list[tuple[str, NDArray[np.float64]]]] | None = None
+    unconfirmed: tuple[tuple[float, float], float, list[tuple[str, NDArray[np.float32]]]] | None = None
 
     def __post_init__(self) -> None:
         self.route_given = self.route_given or bool(self.route)
@@ -337,7 +337,7 @@ def choose(
             _start_cooldown(state, origin, local_map, waypoints_ne[turned], params)
             if choice == "straight":
                 left_ways = ways - {choice}
-                others = [(classes[i], waypoints_ne[i].astype(np.float64)) for i in np.flatnonzero(fresh)]
+                others = [(classes[i], waypoints_ne[i].copy()) for i in np.flatnonzero(fresh)]
                 others = [(c, way) for c, way in others if c in left_ways]
                 state.unconfirmed = ((float(origin[0]), float(origin[1])), state.desired_yaw_rad, others)
             state.last_path_ne = waypoints_ne[turned].astype(np.float64)
@@ -509,7 +509,7 @@ def _recheck_phantom(
         return
     state.unconfirmed = None
     near = phantoms.near_unknown(local_map)
-    ways = np.stack([way for _, way in others]).astype(np.float32)
+    ways = np.stack([way for _, way in others])
     opens = _opens(ways, [c for c, _ in others], heading_rad, local_map, clearance_m, params)
     # a way no longer in the map cannot be judged: it stands as seen
     seen = [not phantoms.edge_share(local_map, way, near) >= params.phantom_edge_share for _, way in others]

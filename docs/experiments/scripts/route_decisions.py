@@ -2,7 +2,8 @@
 # from the start and from the nearest junction of the world), the unknown share of the space within 1 m of the
 # drone that it can reach without crossing an occupied cell, and per side way (valid, >= 1.2 m, left or right of
 # the desired heading) its length and the share of its points beyond 0.3 m within 0.2 m of an unknown cell
-# (groundstation/flight/phantoms.py); a last line per flight with its junctions as judged. The measurements of flight-benchmark-2026-12-24.md's phantoms:
+# (groundstation/flight/phantoms.py); a last line per flight with its junctions as judged. The measurements of
+# flight-benchmark-2026-12-24.md's phantoms:
 #   PYTHONPATH=$PWD python docs/experiments/scripts/route_decisions.py 0.15 maze-10 pgm-13 corridor_T-7
 import json
 import math
