@@ -58,7 +58,8 @@ def fly(
     world: World, cfg: Config, latency_s: float = 0.15, timeout_s: float = 120.0, out: Path | None = None
 ) -> dict[str, Any]:
     """Fly `world` along its route; the demo's report (completed, collisions, clearance, junctions, speed) plus the
-    vehicle's distance from its setpoint (`tracking_m`: median, p95, max). With `out`, report.png beside it."""
+    vehicle's distance from its setpoint (`tracking_m`: median, p95, max) and off their path (`off_path_max_m`, the
+    pilot's own measure: a lag or lead along the path is not off it). With `out`, report.png beside it."""
     camera = DepthCamera(world, cfg.camera, body_from_camera(cfg.camera.pitch_rad), nthreads=1)
     mapper = Mapper(cfg.map, body_from_camera(cfg.camera.pitch_rad))
     planner = Planner.from_config(cfg, device="cpu", threads=1)  # one core per flight, the same flight anywhere
@@ -149,6 +150,7 @@ def fly(
     off = np.array(errors_m) if errors_m else np.zeros(1)
     stats = (("median", np.median(off)), ("p95", np.percentile(off, 95)), ("max", off.max()))
     report["tracking_m"] = {k: round(float(v), 3) for k, v in stats}
+    report["off_path_max_m"] = round(pilot.max_tracking_m, 3)  # off the setpoints' path (flight.py's max_tracking_m)
     report["pilot_counters"] = dict(pilot.counters)
     report["latency_ms"] = {"median": latency_s * 1e3, "p95": latency_s * 1e3, "n": plan_seq}
     report["passed"] = bool(

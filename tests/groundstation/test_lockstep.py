@@ -23,6 +23,7 @@ def test_an_l_turn_at_speed_is_flown_clear_of_its_walls(tmp_path: Path) -> None:
     assert report["min_clearance_m"] >= 0.25  # the airframe's 0.15 m and 0.1 m to spare
     assert [j["taken"] for j in report["junctions"]] == ["right"]
     assert report["tracking_m"]["p95"] <= 0.3
+    assert report["off_path_max_m"] <= 0.25  # beside its path: what the clearance pays for
     assert (tmp_path / "report.png").stat().st_size > 0
 
 
