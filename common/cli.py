@@ -167,7 +167,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     name = argv[0] if argv else ""
     try:
-        return _run_command(argv)
+        code = _run_command(argv)
+        if program and threading.current_thread() is threading.main_thread():
+            # done, its outputs final: the interpreter's teardown (~1 s unloading torch and OpenVINO) puts the
+            # default handlers back, and a Ctrl-C then would only turn exit 0 into a death by SIGINT
+            for sig in _STOP_SIGNALS:
+                signal.signal(sig, signal.SIG_IGN)
+        return code
     except (UserError, ConfigError) as exc:
         print(f"forkpath {name}: error: {exc}", file=sys.stderr)
         return 2

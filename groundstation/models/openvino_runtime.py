@@ -109,6 +109,9 @@ class Compiled:
             "NUM_STREAMS": 1,
             "INFERENCE_NUM_THREADS": max(1, int(threads)),
             "ENABLE_CPU_PINNING": False,
+            # float32 wherever the network is not int8: on a CPU with bf16 (AVX512_BF16, AMX) OpenVINO otherwise
+            # runs it in bf16, and the logits moved by 0.4-0.6 and waypoints by 1.4 cells from torch's
+            "INFERENCE_PRECISION_HINT": "f32",
         }
         self._model = _core().compile_model(_core().read_model(str(ir_path)), "CPU", config)
         self._request = self._model.create_infer_request()

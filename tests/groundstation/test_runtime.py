@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import openvino as ov
 import pytest
 import torch
 
@@ -228,3 +229,15 @@ def test_a_planner_from_the_config_is_the_one_it_names_and_a_keyword_overrides_a
     assert (planner.smoothing, planner.waypoints, planner.radius_m, planner.threads) == ("batched", "tsnet", 0.3, 1)
     with pytest.raises(ValueError, match="smoothing"):
         Planner.from_config(cfg, smoothing="cubic")
+
+
+def test_compiled_networks_run_in_float32_on_a_cpu_with_bf16(tmp_path: Path) -> None:
+    # OpenVINO's CPU default on AVX512_BF16 / AMX cores is bf16: the logits moved by 0.4-0.6 from torch's there
+    net = torch.nn.Sequential(torch.nn.Conv2d(2, 3, 3, padding=1)).eval()
+    openvino_runtime.export(net, [torch.zeros(1, 2, 8, 8)], ["x"], ["y"], tmp_path / "n.onnx", tmp_path / "n.xml")
+    compiled = openvino_runtime.Compiled(tmp_path / "n.xml", 1)
+    assert compiled._model.get_property("INFERENCE_PRECISION_HINT") == ov.Type.f32
+    x = np.random.default_rng(0).normal(size=(1, 2, 8, 8)).astype(np.float32) * 100
+    with torch.no_grad():
+        want = net(torch.from_numpy(x)).numpy()
+    assert np.abs(compiled(x)["y"] - want).max() < 1e-3
