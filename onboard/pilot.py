@@ -53,7 +53,6 @@ MAX_STEP_S = 0.1  # a late setpoint tick advances the plan by at most this (no l
 ENTRY_CHORD_M = 1.0  # a plan's direction is judged over its first metre (a network's wiggles are not turns)
 TRACKING_FRESH_S = 0.5  # an older position says nothing about where the vehicle is now
 TRAIL_TICKS = 20  # the setpoints of the last second at 20 Hz: the path the vehicle is meant to be on
-AHEAD_M = 1.0  # and the followed plan this far past the setpoint (a vehicle braking later than it is ahead, not off)
 MAX_VELOCITY_STEP_M_S = 0.6  # a new plan turning the setpoint's velocity by more than this is not flown at once
 # (see above): the stitch's 0.3 m curve (trajectory._blend) turns 25 deg at 1.5 m/s within what the vehicle follows
 PUBLISHED_MAPS_KEPT = 256  # 25 s of maps at 10 Hz: far more than any max_plan_age_s
@@ -185,17 +184,12 @@ class Pilot:
 
     def on_vehicle(self, position_ne: np.ndarray, now_ns: int) -> None:
         """The vehicle's estimated position (the flight controller's, by the drone's clock): how far it is off the
-        path its last TRAIL_TICKS setpoints traced and the followed plan AHEAD_M on (lagging or leading along that
-        path is no closer to a wall; the follower slows down while the distance off it eats the clearance, see
-        Follower.set_tracking_error, and a lead counted as off would slow the setpoint and grow the lead)."""
+        path its last TRAIL_TICKS setpoints traced (lagging along that path is no closer to a wall;
+        the follower slows down while the distance off it eats the clearance, see Follower.set_tracking_error)."""
         p = np.asarray(position_ne, dtype=np.float64)[:2]
         if not np.all(np.isfinite(p)):
             return
-        path = list(self.trail_ne)
-        if self.follower is not None:
-            f = self.follower
-            path += [tuple(f.position_at(f.s_m + d)) for d in np.linspace(0.1, AHEAD_M, 10)]
-        error_m = distance_to_polyline_m(p, np.array(path)) if path else 0.0
+        error_m = distance_to_polyline_m(p, np.array(self.trail_ne)) if self.trail_ne else 0.0
         self.tracking_m, self.tracking_ns = error_m, now_ns
         self.max_tracking_m = max(self.max_tracking_m, error_m)
 

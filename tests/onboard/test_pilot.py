@@ -361,7 +361,7 @@ def test_a_plan_whose_stitch_to_the_flown_on_setpoint_would_cut_a_corner_is_not_
     assert p.follower is None or p.follower.trajectory.points_ne[-1][1] == pytest.approx(0.0)  # not switched to it
 
 
-def test_the_vehicle_lagging_or_leading_along_its_path_is_on_it_and_one_beside_it_is_off_it():
+def test_the_vehicle_lagging_along_its_path_is_on_it_and_one_beside_it_is_off_it():
     p = pilot(max_speed_m_s=1.0, max_accel_m_s2=1.5, max_plan_age_s=5.0, plan_timeout_s=5.0)
     _wide_open(p)
     assert p.on_proposals(plan(end_ne=(6.0, 0.0)), 0).ok
@@ -369,12 +369,6 @@ def test_the_vehicle_lagging_or_leading_along_its_path_is_on_it_and_one_beside_i
     behind = np.array([sps[-8].north_m, sps[-8].east_m])  # where the setpoint was 0.35 s ago
     p.on_vehicle(behind, 2 * S)
     assert p.tracking_m == pytest.approx(0.0, abs=1e-9)
-    # ahead of the setpoint along the plan (braking later than it): 0.4 m past the trail's end, on the plan
-    here = np.array([sps[-1].north_m, sps[-1].east_m])
-    p.on_vehicle(here + [0.4, 0.0], 2 * S)
-    assert p.tracking_m == pytest.approx(0.0, abs=1e-9)
-    p.on_vehicle(here + [0.4, 0.15], 2 * S)
-    assert p.tracking_m == pytest.approx(0.15)
     p.on_vehicle(behind + [0.0, 0.2], 2 * S)
     assert p.tracking_m == pytest.approx(0.2)
     p.on_vehicle(np.array([np.nan, 0.0]), 2 * S)  # a broken estimate is not a position
