@@ -59,7 +59,7 @@ def fly(
 ) -> dict[str, Any]:
     """Fly `world` along its route; the demo's report (completed, collisions, clearance, junctions, speed) plus the
     vehicle's distance from its setpoint (`tracking_m`: median, p95, max) and off their path (`off_path_max_m`, the
-    pilot's own measure: a lag or lead along the path is not off it). With `out`, report.png beside it."""
+    pilot's own measure: lagging along the path is not off it). With `out`, report.png beside it."""
     camera = DepthCamera(world, cfg.camera, body_from_camera(cfg.camera.pitch_rad), nthreads=1)
     mapper = Mapper(cfg.map, body_from_camera(cfg.camera.pitch_rad))
     planner = Planner.from_config(cfg, device="cpu", threads=1)  # one core per flight, the same flight anywhere
