@@ -109,8 +109,8 @@ class Compiled:
             "NUM_STREAMS": 1,
             "INFERENCE_NUM_THREADS": max(1, int(threads)),
             "ENABLE_CPU_PINNING": False,
-            # float32 wherever the network is not int8: on a CPU with bf16 (AVX512_BF16, AMX) OpenVINO otherwise
-            # runs it in bf16, and the logits moved by 0.4-0.6 and waypoints by 1.4 cells from torch's
+            # float32 wherever the network is not int8: OpenVINO's CPU default is bf16 on cores that have it
+            # (AVX512_BF16, AMX), which are then not the networks torch checks (experiments/inference-runtime.md)
             "INFERENCE_PRECISION_HINT": "f32",
         }
         self._model = _core().compile_model(_core().read_model(str(ir_path)), "CPU", config)

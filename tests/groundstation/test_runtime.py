@@ -232,7 +232,7 @@ def test_a_planner_from_the_config_is_the_one_it_names_and_a_keyword_overrides_a
 
 
 def test_compiled_networks_run_in_float32_on_a_cpu_with_bf16(tmp_path: Path) -> None:
-    # OpenVINO's CPU default on AVX512_BF16 / AMX cores is bf16: the logits moved by 0.4-0.6 from torch's there
+    # OpenVINO's CPU default on AVX512_BF16 / AMX cores is bf16; the planner asks for float32 everywhere
     net = torch.nn.Sequential(torch.nn.Conv2d(2, 3, 3, padding=1)).eval()
     openvino_runtime.export(net, [torch.zeros(1, 2, 8, 8)], ["x"], ["y"], tmp_path / "n.onnx", tmp_path / "n.xml")
     compiled = openvino_runtime.Compiled(tmp_path / "n.xml", 1)
