@@ -162,6 +162,8 @@ class PolicyParams:
     trapped_cells: int = 6  # room) of one place and the place is given up: the goal's direction leads into a dead end
     given_up_m: float = 2.5  # proposals ending this close to a place given up ...
     given_up_cost: float = 3.0  # ... cost this much more (more than any heading error that does not turn back)
+    goal_way_max_m: float = 3.0  # goal heading: the straight way that way through seen free space, at most this long
+    goal_way_gain_m: float = 0.5  # ... is offered where it leads this much further that way than every proposal
     phantom_edge_share: float = 0.5  # a way with at least this share along unseen space's edge is not seen ...
     phantom_check_m: float = 1.5  # ... and a 'straight' choice none of whose other ways is seen and still opens
     # this far on is given back to the route (a phantom junction at take-off: phantoms.py)
@@ -289,7 +291,6 @@ def choose(
         given_ne[0] = waypoints_ne[0]  # the retreat is what goes out
         return chosen
     state.stuck = 0
-    bearings, lengths = _endpoint_bearings(waypoints_ne, origin)
     route_mode = state.route_given or bool(state.route)
     goal_mode = state.goal_heading_rad is not None and not state.route
     if goal_mode:
@@ -299,6 +300,9 @@ def choose(
         if state.escape_yaw_rad is not None and not _in_given_up(state, origin[None], params)[0]:
             state.escape_yaw_rad = None
         state.desired_yaw_rad = state.goal_heading_rad if state.escape_yaw_rad is None else state.escape_yaw_rad
+        if state.escape_yaw_rad is None:
+            _offer_goal_way(state, local_map, origin, waypoints_rc, waypoints_ne, given_ne, valid, clearance_m, params)
+    bearings, lengths = _endpoint_bearings(waypoints_ne, origin)
     _recheck_phantom(state, local_map, origin, clearance_m, params)
     cooling = near_decision = _cooling(state, origin, params)
     # a drone turned away from its heading (swinging round a corner) sees ways that are not the junction's
@@ -400,6 +404,58 @@ def choose(
         # exploring: the heading drifts with the chosen way (hysteresis, not a fixed goal)
         state.desired_yaw_rad = float(wrap_angle_rad(state.desired_yaw_rad + 0.5 * relative[best]))
     return best
+
+
+def _offer_goal_way(
+    state: PolicyState,
+    local_map: LocalMap,
+    origin: NDArray[np.float64],
+    waypoints_rc: NDArray[np.float32],
+    waypoints_ne: NDArray[np.float32],
+    given_ne: NDArray[np.float32],
+    valid: NDArray[np.bool_],
+    clearance_m: NDArray[np.float64],
+    params: PolicyParams,
+) -> None:
+    """The straight way along the goal heading, offered where the proposals do not lead that way.
+
+    The networks propose ways out into unknown space; a goal in a seen pocket (a room's corner, the end of a dead
+    end) is where none of them leads, and the drone turned away 1 m short of it. So where the straight line from the
+    drone along the heading, through seen free cells and clear of obstacles by the radius plus margin (cut
+    `cut_margin_m` short, at most `goal_way_max_m`), is at least `min_length_m` long and reaches `goal_way_gain_m`
+    further along the heading than every valid proposal, it replaces a proposal in place (an invalid one, else the
+    one most off the heading; its waypoints in NED and grid, and `valid`), and is judged with the others."""
+    assert state.desired_yaw_rad is not None
+    heading = np.array([math.cos(state.desired_yaw_rad), math.sin(state.desired_yaw_rad)])
+    steps = max(2, int(params.goal_way_max_m / local_map.resolution_m) + 1)
+    line = origin + np.linspace(0.0, params.goal_way_max_m, steps)[:, None] * heading
+    rc = np.floor(ned_to_grid_points(line, local_map)).astype(np.int64)
+    rows, cols = local_map.grid.shape[1:]
+    inside = (rc[:, 0] >= 0) & (rc[:, 0] < rows) & (rc[:, 1] >= 0) & (rc[:, 1] < cols)
+    seen = np.zeros(steps, dtype=bool)
+    seen[inside] = local_map.grid[GridChannel.FREE][rc[inside, 0], rc[inside, 1]] == 1
+    seen[0] = True  # the drone's own cell
+    free_m = params.goal_way_max_m * (int(np.argmin(seen)) - 1) / (steps - 1) if not seen.all() else params.goal_way_max_m
+    radius_m = params.drone_radius_m + params.margin_m
+    reach_m = min(free_m, safe_length_m(line, local_map, radius_m, clearance_m) - params.cut_margin_m)
+    if reach_m < params.min_length_m:
+        return
+    along = (waypoints_ne.astype(np.float64) - origin) @ heading  # (k, T): how far each proposal leads that way
+    best_m = float(along[valid].max(initial=0.0)) if valid.any() else 0.0
+    if reach_m < best_m + params.goal_way_gain_m:
+        return
+    way = origin + np.linspace(0.0, reach_m, waypoints_ne.shape[1])[:, None] * heading
+    if not check_plan(way, local_map, radius_m, origin, params.geofence_radius_m, clearance_m).ok:
+        return
+    if (~valid).any():
+        i = int(np.flatnonzero(~valid)[0])
+    else:
+        bearings, _ = _endpoint_bearings(waypoints_ne, origin)
+        i = int(np.argmax([abs(float(wrap_angle_rad(b - state.desired_yaw_rad))) for b in bearings]))
+    waypoints_ne[i] = way
+    given_ne[i] = way
+    waypoints_rc[i] = ned_to_grid_points(way, local_map)
+    valid[i] = True
 
 
 def _most_aligned(
