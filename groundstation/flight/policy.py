@@ -422,8 +422,9 @@ def _offer_goal_way(
     The networks propose ways out into unknown space; a goal in a seen pocket (a room's corner, the end of a dead
     end) is where none of them leads, and the drone turned away 1 m short of it. So where the straight line from the
     drone along the heading, through seen free cells and clear of obstacles by the radius plus margin (cut
-    `cut_margin_m` short, at most `goal_way_max_m`), is at least `min_length_m` long and reaches `goal_way_gain_m`
-    further along the heading than every valid proposal, it replaces a proposal in place (an invalid one, else the
+    `cut_margin_m` short, at most `goal_way_max_m`), is at least `min_length_m` long, no valid proposal leads
+    `way_min_length_m` that way (what counts as a way), and it reaches `goal_way_gain_m` further that way than each
+    of them, it replaces a proposal in place (an invalid one, else the
     one most off the heading; its waypoints in NED and grid, and `valid`), and is judged with the others."""
     assert state.desired_yaw_rad is not None
     heading = np.array([math.cos(state.desired_yaw_rad), math.sin(state.desired_yaw_rad)])
@@ -442,7 +443,7 @@ def _offer_goal_way(
         return
     along = (waypoints_ne.astype(np.float64) - origin) @ heading  # (k, T): how far each proposal leads that way
     best_m = float(along[valid].max(initial=0.0)) if valid.any() else 0.0
-    if reach_m < best_m + params.goal_way_gain_m:
+    if best_m >= params.way_min_length_m or reach_m < best_m + params.goal_way_gain_m:
         return
     way = origin + np.linspace(0.0, reach_m, waypoints_ne.shape[1])[:, None] * heading
     if not check_plan(way, local_map, radius_m, origin, params.geofence_radius_m, clearance_m).ok:
