@@ -301,7 +301,7 @@ def choose(
             state.escape_yaw_rad = None
         state.desired_yaw_rad = state.goal_heading_rad if state.escape_yaw_rad is None else state.escape_yaw_rad
         if state.escape_yaw_rad is None:
-            _offer_goal_way(state, local_map, origin, waypoints_rc, waypoints_ne, given_ne, valid, clearance_m, params)
+            _offer_goal_way(state, local_map, origin, (waypoints_rc, waypoints_ne, given_ne), scores, valid, clearance_m, params)
     bearings, lengths = _endpoint_bearings(waypoints_ne, origin)
     _recheck_phantom(state, local_map, origin, clearance_m, params)
     cooling = near_decision = _cooling(state, origin, params)
@@ -410,9 +410,8 @@ def _offer_goal_way(
     state: PolicyState,
     local_map: LocalMap,
     origin: NDArray[np.float64],
-    waypoints_rc: NDArray[np.float32],
-    waypoints_ne: NDArray[np.float32],
-    given_ne: NDArray[np.float32],
+    proposals: tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32]],
+    scores: NDArray[np.float32],
     valid: NDArray[np.bool_],
     clearance_m: NDArray[np.float64],
     params: PolicyParams,
@@ -420,13 +419,15 @@ def _offer_goal_way(
     """The straight way along the goal heading, offered where the proposals do not lead that way.
 
     The networks propose ways out into unknown space; a goal in a seen pocket (a room's corner, the end of a dead
-    end) is where none of them leads, and the drone turned away 1 m short of it. So where the straight line from the
-    drone along the heading, through seen free cells and clear of obstacles by the radius plus margin (cut
-    `cut_margin_m` short, at most `goal_way_max_m`), is at least `min_length_m` long, no valid proposal leads
-    `way_min_length_m` that way (what counts as a way), and it reaches `goal_way_gain_m` further that way than each
-    of them, it replaces a proposal in place (an invalid one, else the
-    one most off the heading; its waypoints in NED and grid, and `valid`), and is judged with the others."""
+    end) is where none of them leads, and the drone turned away 1 m short of it. The way: the straight line from the
+    drone along the heading, through seen free cells and clear of obstacles by the radius plus margin, cut
+    `cut_margin_m` short, at most `goal_way_max_m`. It is offered where it is at least `min_length_m` long, no valid
+    proposal leads `way_min_length_m` that way (what counts as a way) and it leads `goal_way_gain_m` further that
+    way than each of them. It then replaces a proposal in place (an invalid one, else the one most off the heading:
+    in `proposals` (grid, NED as judged, NED as given), `scores` (0: not the network's) and `valid`), and is judged
+    with the others."""
     assert state.desired_yaw_rad is not None
+    waypoints_rc, waypoints_ne, given_ne = proposals
     heading = np.array([math.cos(state.desired_yaw_rad), math.sin(state.desired_yaw_rad)])
     steps = max(2, int(params.goal_way_max_m / local_map.resolution_m) + 1)
     line = origin + np.linspace(0.0, params.goal_way_max_m, steps)[:, None] * heading
@@ -456,6 +457,7 @@ def _offer_goal_way(
     waypoints_ne[i] = way
     given_ne[i] = way
     waypoints_rc[i] = ned_to_grid_points(way, local_map)
+    scores[i] = 0.0
     valid[i] = True
 
 
