@@ -54,3 +54,19 @@ def test_the_camera_noise_follows_sim_seed_and_nothing_else() -> None:
     first = flown(0)
     assert flown(0) == first
     assert flown(1) != first
+
+
+REAL_MAPS = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "real-maps"
+
+
+def test_a_goal_in_a_seen_pocket_of_a_real_map_is_reached(tmp_path: Path) -> None:
+    # real_intel-5: the goal 1 m inside a pocket of the lab's map that the camera had seen whole; no proposal led
+    # into it, and before the goal way (2026-12-24) the drone turned back there and wandered 109 m in 150 s
+    if not REAL_MAPS.is_dir():
+        pytest.skip("real maps not present")
+    from groundstation.evaluation.bench_flights import make_world
+
+    world = make_world("real_intel", 5, tmp_path, REAL_MAPS)
+    report = fly(world, load_config(None, [*DEMO_DEFAULTS, "sim.seed=1"]), 0.12, 30.0)
+    assert report["mission_completed"] and report["collisions"] == 0
+    assert report["distance_m"] <= 1.5 * report["route_length_m"]

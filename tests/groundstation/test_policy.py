@@ -541,3 +541,37 @@ def test_a_straight_choice_past_a_seen_side_way_or_a_turn_at_the_edge_is_kept():
     rc, ne, scores = proposals(m2, [STRAIGHT])
     choose(state, m2, rc, ne, scores)
     assert state.route == ["right"] and [d.choice for d in state.decisions] == ["left"]
+
+
+def _pocket_map() -> LocalMap:
+    """Seen all round, a wall 1.4 m ahead (north): a goal in a room's corner, where no proposal leads."""
+    m = free_map()
+    m.grid[0, :4, :] = 1
+    m.grid[1, :4, :] = 0
+    return m
+
+
+def test_with_a_goal_direction_a_seen_pocket_no_proposal_leads_into_is_flown_into_straight():
+    m = _pocket_map()
+    rc, ne, scores = proposals(m, [LEFT, RIGHT, BACK])
+    chosen = choose(PolicyState(goal_heading_rad=0.0), m, rc, ne, scores)
+    assert chosen == 2  # the proposal most off the heading gave way to the goal's
+    way = ne[chosen]
+    assert np.allclose(way[:, 1], 0.0, atol=1e-5) and np.all(np.diff(way[:, 0]) > 0)  # straight north, from the drone
+    assert 0.6 <= way[-1, 0] <= 1.425 - 0.25  # up to the wall, short of it by more than the radius and margin
+    assert scores[chosen] == 0.0
+
+
+def test_the_goal_way_is_not_offered_into_unknown_space_where_a_proposal_leads_or_without_a_goal():
+    unseen = free_map()
+    unseen.grid[1, :24, :] = 0
+    unseen.grid[2, :24, :] = 1  # unknown from 0.4 m ahead: the proposals' business
+    rc, ne, scores = proposals(unseen, [LEFT, RIGHT, BACK])
+    assert choose(PolicyState(goal_heading_rad=0.0), unseen, rc, ne, scores) in (0, 1)
+    assert np.allclose(ne[2], proposals(unseen, [BACK])[1][0])
+    rc, ne, scores = proposals(free_map(), [_end_rc(30.0), BACK])  # leads 1.2 m that way: a way towards the goal
+    assert choose(PolicyState(goal_heading_rad=0.0), free_map(), rc, ne, scores) == 0
+    assert np.allclose(ne[1], proposals(free_map(), [BACK])[1][0])
+    rc, ne, scores = proposals(_pocket_map(), [LEFT, RIGHT, BACK])
+    choose(PolicyState(), _pocket_map(), rc, ne, scores)  # exploring: no goal, no goal way
+    assert np.allclose(ne, proposals(_pocket_map(), [LEFT, RIGHT, BACK])[1])
