@@ -270,13 +270,15 @@ ROUTE_CHOICES: tuple[RouteChoice, ...] = get_args(RouteChoice)
 
 @dataclass
 class Command:
-    """Operator command. `route` carries junction choices; `heading` a rough goal direction in NED."""
+    """Operator command. `route` carries junction choices; `heading` a rough goal direction in NED and, where the
+    operator knows it, how far the goal is that way from where the drone was (0: not known)."""
 
     TYPE: ClassVar[str] = "command"
     header: Header
     kind: CommandKind
     route: list[RouteChoice] = field(default_factory=list)
     goal_heading_rad: float = 0.0
+    goal_distance_m: float = 0.0
 
     def validate(self) -> None:
         _str(self.kind, "kind", COMMANDS)
@@ -285,6 +287,7 @@ class Command:
         for i, choice in enumerate(self.route):
             _str(choice, f"route[{i}]", ROUTE_CHOICES)
         _finite(self.goal_heading_rad, "goal_heading_rad", -10.0, 10.0)
+        _finite(self.goal_distance_m, "goal_distance_m", 0.0, 1e4)
 
 
 @dataclass

@@ -430,15 +430,28 @@ class Operator:
         argv = ["groundstation", "--route", ",".join(route)]
         if self.heading_rad is not None:
             argv += ["--heading-deg", f"{math.degrees(self.heading_rad):.2f}"]
+            argv += ["--goal-distance-m", f"{self.goal_distance_m():.2f}"]
         link = self.demo.groundstation_link  # link drills: its only path to the drone is the link under test
         self.groundstation = self.demo.start(
             "groundstation", argv, self.demo.groundstation_netns or None, connect=[link] if link else None
         )
 
-    def command(self, kind: CommandKind, route: list[RouteChoice] | None = None, heading_rad: float = 0.0) -> None:
-        self.hub.publish(
-            COMMAND, Command(Header(self.drone, self.seqs.next(), time.time_ns()), kind, route or [], heading_rad)
-        )
+    def command(
+        self,
+        kind: CommandKind,
+        route: list[RouteChoice] | None = None,
+        heading_rad: float = 0.0,
+        distance_m: float = 0.0,
+    ) -> None:
+        header = Header(self.drone, self.seqs.next(), time.time_ns())
+        self.hub.publish(COMMAND, Command(header, kind, route or [], heading_rad, distance_m))
+
+    def goal_distance_m(self) -> float:
+        """How far the goal is from the drone, as the operator watching it on a floor plan sees it."""
+        here = self.flight.track()
+        start = self.demo.world.start
+        at = here[-1, :2] if len(here) else np.array([start.north_m, start.east_m])
+        return float(np.linalg.norm(mission_goal_ne(self.demo.world) - at))
 
     def reached_end(self) -> bool:
         self.point_at_goal()
@@ -458,7 +471,7 @@ class Operator:
         bearing = repointed_heading_rad(self.heading_rad, here[-1, :2], mission_goal_ne(self.demo.world))
         if bearing is not None:
             self.heading_rad = bearing
-            self.command("heading", heading_rad=bearing)
+            self.command("heading", heading_rad=bearing, distance_m=self.goal_distance_m())
 
     def pilot(self) -> Status | None:
         return self.statuses.get("pilot")

@@ -67,16 +67,17 @@ def fly(
     route: list[RouteChoice] = list(world.route)  # type: ignore[arg-type]
     policy = PolicyState(route=route, route_given=bool(route))
     heading = goal_heading_rad(world)
-    policy.goal_heading_rad = policy.desired_yaw_rad = heading
     height_m = cfg.map.flight_height_m
     s = world.start
+    goal_ne = mission_goal_ne(world)
+    if heading is not None:  # the operator points at the goal, and knows how far it is (as the demo's operator)
+        policy.point(heading, float(np.hypot(goal_ne[0] - s.north_m, goal_ne[1] - s.east_m)))
     # in the air at the flight height (the takeoff is the demo's business)
     state = replace(RigidState.at_rest(np.array([s.north_m, s.east_m, -height_m]), s.yaw_rad), ground_down_m=0.0)
     state = replace(state, on_ground=False)
     limits = Limits.from_params(Params())
     pilot = Pilot(cfg.pilot, -height_m, np.array([s.north_m, s.east_m]), s.yaw_rad, 0)
     flight = FlightLog(gate=goal_gate(world, height_m))
-    goal_ne = mission_goal_ne(world)
     rng = np.random.default_rng(cfg.sim.seed)  # the camera noise: sim.seed, as in the simulator process
     target = Target(position_ned_m=state.position_ned_m.copy(), yaw_rad=s.yaw_rad)
     queued: LocalMap | None = None
@@ -127,7 +128,8 @@ def fly(
             next_heading_s += HEADING_PERIOD_S
             bearing = repointed_heading_rad(heading, state.position_ned_m[:2], goal_ne)
             if bearing is not None:
-                heading = policy.goal_heading_rad = policy.desired_yaw_rad = bearing
+                heading = bearing
+                policy.point(bearing, float(np.linalg.norm(goal_ne - state.position_ned_m[:2])))
         if t_s >= next_setpoint_s:
             next_setpoint_s += 1.0 / cfg.pilot.setpoint_hz
             pilot.on_vehicle(state.position_ned_m[:2], _ns(t_s))

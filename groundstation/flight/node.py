@@ -125,8 +125,7 @@ class GroundStation:
             state.unconfirmed = None  # a choice of the old route is not given back to the new one
             log.info("%s: route %s", cmd.header.drone_id, cmd.route)
         elif cmd.kind == "heading":
-            state.goal_heading_rad = cmd.goal_heading_rad
-            state.desired_yaw_rad = cmd.goal_heading_rad
+            state.point(cmd.goal_heading_rad, cmd.goal_distance_m)
 
     def step(self, timeout_s: float = 0.2) -> list[Proposals]:
         maps = self._maps.take(timeout_s)
@@ -212,6 +211,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_config_arguments(parser)
     parser.add_argument("--route", default="", help="junction choices for --drone, e.g. left,straight,right")
     parser.add_argument("--heading-deg", type=float, default=None, help="rough goal direction in NED (0 = north)")
+    parser.add_argument(
+        "--goal-distance-m",
+        type=float,
+        default=0.0,
+        help="with --heading-deg: how far the goal is that way from the drone (0 = not known); a goal in plain view "
+        "is then flown to straight",
+    )
     parser.add_argument("--drone", default=None, help="drone id the route/command is for (default transport.drone_id)")
     parser.add_argument(
         "--send",
@@ -237,6 +243,7 @@ def send_command(
     route: list[RouteChoice],
     heading_rad: float,
     timeout_s: float = 5.0,
+    goal_distance_m: float = 0.0,
 ) -> bool:
     """Publish a command until the drone's pilot acknowledges it (`command_ack_seq_<sender>` in its status
     reaches the command's seq) or timeout_s passes; True if acknowledged. Each retry is a new command with a
@@ -254,7 +261,8 @@ def send_command(
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         sent[0] = seqs.next()
-        transport.publish(COMMAND, Command(Header(drone_id, sent[0], time.time_ns()), kind, route, heading_rad))
+        header = Header(drone_id, sent[0], time.time_ns())
+        transport.publish(COMMAND, Command(header, kind, route, heading_rad, goal_distance_m))
         if acked.wait(min(1.0, max(0.0, deadline - time.monotonic()))):
             return True
     return False
@@ -290,9 +298,12 @@ def _run(args: argparse.Namespace, cfg: Config, viewer: Viewer | None) -> int:
     drone_id = args.drone or cfg.transport.drone_id
     route = parse_route(args.route)
     heading = math.radians(args.heading_deg) if args.heading_deg is not None else None
+    if not (0.0 <= args.goal_distance_m <= 1e4):  # also NaN
+        raise UserError(f"--goal-distance-m {args.goal_distance_m:g}: expected 0 (not known) to 10000 m")
     with Transport(cfg.transport, role="operator" if args.send else "groundstation") as transport:
         if args.send:
-            if send_command(transport, drone_id, cast(CommandKind, args.send), route, heading or 0.0, args.timeout_s):
+            kind = cast(CommandKind, args.send)
+            if send_command(transport, drone_id, kind, route, heading or 0.0, args.timeout_s, args.goal_distance_m):
                 log.info("%s: %s acknowledged by the pilot", drone_id, args.send)
                 return 0
             print(
@@ -313,7 +324,7 @@ def _run(args: argparse.Namespace, cfg: Config, viewer: Viewer | None) -> int:
             node.policies[drone_id].route = route
             node.policies[drone_id].route_given = True
         if heading is not None:
-            node.policies[drone_id].goal_heading_rad = heading
+            node.policies[drone_id].point(heading, args.goal_distance_m)
         stop = stop_on_signals()
         if args.duration_s > 0:
             threading.Timer(args.duration_s, stop.set).start()

@@ -88,6 +88,8 @@ class PolicyState:
     route_given: bool = False  # a route was set: route mode to its end, even with no choice left
     desired_yaw_rad: float | None = None
     goal_heading_rad: float | None = None  # operator's rough goal direction, overrides exploration
+    goal_distance_m: float = 0.0  # how far the goal is along it from where the drone was when pointed (0: not known)
+    goal_ne: tuple[float, float] | None = None  # that point, placed at the first map after the pointing (choose)
     decisions: list[Decision] = field(default_factory=list)
     decided_at_ne: tuple[float, float] | None = None  # no new junction until the drone is far from here
     last_path_ne: NDArray[np.float64] | None = None  # the last chosen proposal (N, 2): commitment
@@ -106,6 +108,12 @@ class PolicyState:
 
     def __post_init__(self) -> None:
         self.route_given = self.route_given or bool(self.route)
+
+    def point(self, heading_rad: float, distance_m: float = 0.0) -> None:
+        """The operator points: the goal's rough direction and, where known, its distance (0: not known)."""
+        self.goal_heading_rad = self.desired_yaw_rad = heading_rad
+        self.goal_distance_m = max(0.0, distance_m)
+        self.goal_ne = None
 
     def visit(self, north_m: float, east_m: float, weight: int = 1) -> None:
         key = (math.floor(north_m / VISIT_CELL_M), math.floor(east_m / VISIT_CELL_M))
@@ -162,8 +170,8 @@ class PolicyParams:
     trapped_cells: int = 6  # room) of one place and the place is given up: the goal's direction leads into a dead end
     given_up_m: float = 2.5  # proposals ending this close to a place given up ...
     given_up_cost: float = 3.0  # ... cost this much more (more than any heading error that does not turn back)
-    goal_way_max_m: float = 3.0  # goal heading: the straight way that way through seen free space, at most this long
-    goal_way_gain_m: float = 0.5  # ... is offered where it leads this much further that way than every proposal
+    goal_way_max_m: float = 3.0  # a goal this near, in plain view (seen free, clear), is offered the straight way ...
+    goal_way_past_m: float = 0.5  # ... to it, and on this far past it where the space allows (_offer_goal_way)
     phantom_edge_share: float = 0.5  # a way with at least this share along unseen space's edge is not seen ...
     phantom_check_m: float = 1.5  # ... and a 'straight' choice none of whose other ways is seen and still opens
     # this far on is given back to the route (a phantom junction at take-off: phantoms.py)
@@ -300,8 +308,14 @@ def choose(
         if state.escape_yaw_rad is not None and not _in_given_up(state, origin[None], params)[0]:
             state.escape_yaw_rad = None
         state.desired_yaw_rad = state.goal_heading_rad if state.escape_yaw_rad is None else state.escape_yaw_rad
-        if state.escape_yaw_rad is None:
-            _offer_goal_way(state, local_map, origin, (waypoints_rc, waypoints_ne, given_ne), scores, valid, clearance_m, params)
+        if state.goal_ne is None and state.goal_distance_m > 0:
+            state.goal_ne = (
+                float(origin[0] + state.goal_distance_m * math.cos(state.goal_heading_rad)),
+                float(origin[1] + state.goal_distance_m * math.sin(state.goal_heading_rad)),
+            )
+        _offer_goal_way(
+            state, local_map, origin, (waypoints_rc, waypoints_ne, given_ne), scores, valid, clearance_m, params
+        )
     bearings, lengths = _endpoint_bearings(waypoints_ne, origin)
     _recheck_phantom(state, local_map, origin, clearance_m, params)
     cooling = near_decision = _cooling(state, origin, params)
@@ -416,35 +430,36 @@ def _offer_goal_way(
     clearance_m: NDArray[np.float64],
     params: PolicyParams,
 ) -> None:
-    """The straight way along the goal heading, offered where the proposals do not lead that way.
+    """The straight way to the goal, offered where the goal is in plain view.
 
     The networks propose ways out into unknown space; a goal in a seen pocket (a room's corner, the end of a dead
-    end) is where none of them leads, and the drone turned away 1 m short of it. The way: the straight line from the
-    drone along the heading, through seen free cells and clear of obstacles by the radius plus margin, cut
-    `cut_margin_m` short, at most `goal_way_max_m`. It is offered where it is at least `min_length_m` long, no valid
-    proposal leads `way_min_length_m` that way (what counts as a way) and it leads `goal_way_gain_m` further that
-    way than each of them. It then replaces a proposal in place (an invalid one, else the one most off the heading:
-    in `proposals` (grid, NED as judged, NED as given), `scores` (0: not the network's) and `valid`), and is judged
-    with the others."""
-    assert state.desired_yaw_rad is not None
+    end) is where none of them leads, and the drone turned back 1 m short of it. So where the goal's place is known
+    (`goal_ne`) and at most `goal_way_max_m` away, the straight line from the drone to it and on, up to
+    `goal_way_past_m` past it (a goal line is crossed, not touched), through seen free cells and clear of obstacles
+    by the radius plus margin (cut `cut_margin_m` short), is offered where it reaches the goal. It replaces a
+    proposal in place (an invalid one, else the one most off its direction: in `proposals` (grid, NED as judged,
+    NED as given), `scores` (0: not the network's) and `valid`), and is judged with the others."""
+    if state.goal_ne is None:
+        return
+    to_goal = np.asarray(state.goal_ne) - origin
+    goal_m = float(np.linalg.norm(to_goal))
+    if goal_m < 1e-6 or goal_m > params.goal_way_max_m:
+        return
     waypoints_rc, waypoints_ne, given_ne = proposals
-    heading = np.array([math.cos(state.desired_yaw_rad), math.sin(state.desired_yaw_rad)])
-    steps = max(2, int(params.goal_way_max_m / local_map.resolution_m) + 1)
-    line = origin + np.linspace(0.0, params.goal_way_max_m, steps)[:, None] * heading
+    heading = to_goal / goal_m
+    total_m = goal_m + params.goal_way_past_m
+    steps = max(2, int(total_m / (0.5 * local_map.resolution_m)) + 1)
+    line = origin + np.linspace(0.0, total_m, steps)[:, None] * heading
     rc = np.floor(ned_to_grid_points(line, local_map)).astype(np.int64)
     rows, cols = local_map.grid.shape[1:]
     inside = (rc[:, 0] >= 0) & (rc[:, 0] < rows) & (rc[:, 1] >= 0) & (rc[:, 1] < cols)
     seen = np.zeros(steps, dtype=bool)
     seen[inside] = local_map.grid[GridChannel.FREE][rc[inside, 0], rc[inside, 1]] == 1
     seen[0] = True  # the drone's own cell
-    free_m = params.goal_way_max_m * (int(np.argmin(seen)) - 1) / (steps - 1) if not seen.all() else params.goal_way_max_m
+    free_m = total_m if seen.all() else total_m * (int(np.argmin(seen)) - 1) / (steps - 1)
     radius_m = params.drone_radius_m + params.margin_m
     reach_m = min(free_m, safe_length_m(line, local_map, radius_m, clearance_m) - params.cut_margin_m)
-    if reach_m < params.min_length_m:
-        return
-    along = (waypoints_ne.astype(np.float64) - origin) @ heading  # (k, T): how far each proposal leads that way
-    best_m = float(along[valid].max(initial=0.0)) if valid.any() else 0.0
-    if best_m >= params.way_min_length_m or reach_m < best_m + params.goal_way_gain_m:
+    if reach_m < max(goal_m, params.min_length_m):
         return
     way = origin + np.linspace(0.0, reach_m, waypoints_ne.shape[1])[:, None] * heading
     if not check_plan(way, local_map, radius_m, origin, params.geofence_radius_m, clearance_m).ok:
@@ -453,7 +468,8 @@ def _offer_goal_way(
         i = int(np.flatnonzero(~valid)[0])
     else:
         bearings, _ = _endpoint_bearings(waypoints_ne, origin)
-        i = int(np.argmax([abs(float(wrap_angle_rad(b - state.desired_yaw_rad))) for b in bearings]))
+        towards = math.atan2(float(heading[1]), float(heading[0]))
+        i = int(np.argmax([abs(float(wrap_angle_rad(b - towards))) for b in bearings]))
     waypoints_ne[i] = way
     given_ne[i] = way
     waypoints_rc[i] = ned_to_grid_points(way, local_map)

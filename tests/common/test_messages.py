@@ -58,6 +58,7 @@ def examples():
         a_proposals(),
         Command(Header("drone1", 1, 2), "route", ["left", "straight"], 0.0),
         Command(Header("drone1", 2, 3), "heading", [], 1.2),
+        Command(Header("drone1", 2, 3), "heading", [], -0.4, 7.5),
         Status(Header("drone1", 3, 4), "onboard", "flying", 1.0, 2.0, -1.0, 0.1, True, "OFFBOARD", {"rejected": 2}),
         VehicleState(Header("drone1", 4, 5), np.array([1.0, 2, -1]), np.zeros(3), np.array([1.0, 0, 0, 0])),
         DepthFrame(
@@ -161,6 +162,12 @@ class TestRejects:
             encode(Command(Header("drone1", 1, 1), "selfdestruct"))
         with pytest.raises(MessageError, match="route"):
             encode(Command(Header("drone1", 1, 1), "route", ["up"]))
+        for distance in (-1.0, 2e4, float("nan")):  # a goal behind the drone, past any map, or no number at all
+            with pytest.raises(MessageError, match="goal_distance_m"):
+                encode(Command(Header("drone1", 1, 1), "heading", [], 0.5, distance))
+        old = msgpack.unpackb(encode(Command(Header("drone1", 1, 1), "heading", [], 0.5)))
+        del old["goal_distance_m"]  # a sender from before the field: the distance is not known
+        assert decode(msgpack.packb(old)).goal_distance_m == 0.0
 
     def test_bad_quaternion(self):
         with pytest.raises(MessageError, match="unit quaternion"):

@@ -551,27 +551,40 @@ def _pocket_map() -> LocalMap:
     return m
 
 
-def test_with_a_goal_direction_a_seen_pocket_no_proposal_leads_into_is_flown_into_straight():
+def _pointed(distance_m: float) -> PolicyState:
+    state = PolicyState()
+    state.point(0.0, distance_m)  # the goal straight ahead (north), this far
+    return state
+
+
+def test_a_goal_in_plain_view_in_a_seen_pocket_no_proposal_leads_into_is_flown_to_straight():
     m = _pocket_map()
     rc, ne, scores = proposals(m, [LEFT, RIGHT, BACK])
-    chosen = choose(PolicyState(goal_heading_rad=0.0), m, rc, ne, scores)
-    assert chosen == 2  # the proposal most off the heading gave way to the goal's
+    state = _pointed(0.9)
+    chosen = choose(state, m, rc, ne, scores)
+    assert state.goal_ne == (0.9, 0.0)  # placed from the drone's position at the first map
+    assert chosen == 2  # the proposal most off the goal's direction gave way to the goal's
     way = ne[chosen]
     assert np.allclose(way[:, 1], 0.0, atol=1e-5) and np.all(np.diff(way[:, 0]) > 0)  # straight north, from the drone
-    assert 0.6 <= way[-1, 0] <= 1.425 - 0.25  # up to the wall, short of it by more than the radius and margin
+    assert 0.9 <= way[-1, 0] <= 1.425 - 0.25  # to the goal and on, short of the wall by the radius and margin
     assert scores[chosen] == 0.0
 
 
-def test_the_goal_way_is_not_offered_into_unknown_space_where_a_proposal_leads_or_without_a_goal():
+def test_the_goal_way_is_offered_only_to_a_known_goal_in_plain_view():
+    def offered(m: LocalMap, state: PolicyState) -> bool:
+        rc, ne, scores = proposals(m, [LEFT, RIGHT, BACK])
+        choose(state, m, rc, ne, scores)
+        return not np.allclose(ne, proposals(m, [LEFT, RIGHT, BACK])[1])
+
+    assert offered(_pocket_map(), _pointed(0.9))
+    assert not offered(_pocket_map(), _pointed(0.0))  # the distance not known
+    assert not offered(_pocket_map(), _pointed(2.0))  # behind the pocket's wall
+    assert not offered(free_map(), _pointed(3.5))  # further than goal_way_max_m: the proposals' business
     unseen = free_map()
     unseen.grid[1, :24, :] = 0
-    unseen.grid[2, :24, :] = 1  # unknown from 0.4 m ahead: the proposals' business
-    rc, ne, scores = proposals(unseen, [LEFT, RIGHT, BACK])
-    assert choose(PolicyState(goal_heading_rad=0.0), unseen, rc, ne, scores) in (0, 1)
-    assert np.allclose(ne[2], proposals(unseen, [BACK])[1][0])
-    rc, ne, scores = proposals(free_map(), [_end_rc(30.0), BACK])  # leads 1.2 m that way: a way towards the goal
-    assert choose(PolicyState(goal_heading_rad=0.0), free_map(), rc, ne, scores) == 0
-    assert np.allclose(ne[1], proposals(free_map(), [BACK])[1][0])
-    rc, ne, scores = proposals(_pocket_map(), [LEFT, RIGHT, BACK])
-    choose(PolicyState(), _pocket_map(), rc, ne, scores)  # exploring: no goal, no goal way
-    assert np.allclose(ne, proposals(_pocket_map(), [LEFT, RIGHT, BACK])[1])
+    unseen.grid[2, :24, :] = 1  # unknown from 0.4 m ahead
+    assert not offered(unseen, _pointed(0.9))
+    assert not offered(_pocket_map(), PolicyState())  # exploring: no goal
+    state = _pointed(0.9)
+    state.point(math.pi / 2, 0.0)  # pointed again, without a distance: the old goal is forgotten
+    assert state.goal_ne is None and not offered(_pocket_map(), state)
