@@ -30,7 +30,9 @@ its class relative to the direction the operator wants (left / straight / right 
 - Goal-heading mode (operator gives a rough direction, no junction choices: rooms, floor plans) and
   explore mode (neither): prefer proposals that end in unknown space and in places not visited before
   (a world-fixed visited map over the whole flight, not only the map's short past track), towards the
-  goal heading if there is one.
+  goal heading if there is one. Where the operator also gave the goal's distance and the goal is in plain view
+  (seen free and clear, within `goal_way_max_m`), the straight way to it is offered among the proposals
+  (`_offer_goal_way`): a goal in a seen pocket, a room's corner, is where no proposal leads.
 - Commitment in every mode: the proposal that continues the last chosen path (its next metres stay within
   `continue_radius_m` of it, `_departure_m`) is kept unless another is better by `switch_margin` plus
   `switch_per_m` per metre the other departs from the path being flown, so the choice does not flip between

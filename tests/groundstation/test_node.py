@@ -140,3 +140,21 @@ def test_a_new_route_is_not_handed_a_choice_of_the_old_one(nodes):
     state.unconfirmed = ((0.0, 0.0), 0.0, [])
     gs.on_command(Command(Header("drone1", 1, time.time_ns()), "route", ["left"]))
     assert state.route == ["left"] and state.unconfirmed is None
+
+
+def test_a_heading_command_points_the_policy_and_forgets_the_old_goal(nodes):
+    gs, _, _ = nodes
+    state = gs.policies["drone1"]
+    state.goal_ne = (4.0, 0.0)  # placed from an earlier pointing
+    gs.on_command(Command(Header("drone1", 1, time.time_ns()), "heading", [], 1.0, 6.5))
+    assert state.goal_heading_rad == state.desired_yaw_rad == 1.0
+    assert state.goal_distance_m == 6.5 and state.goal_ne is None  # placed again at the next map
+
+
+def test_an_out_of_range_goal_distance_is_one_line(capsys):
+    from common.cli import main
+
+    for bad in ("-1", "nan", "2e4"):
+        assert main(["groundstation", "--send", "heading", "--heading-deg", "90", "--goal-distance-m", bad]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "--goal-distance-m" in err[0]
