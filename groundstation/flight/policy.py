@@ -66,7 +66,14 @@ from numpy.typing import NDArray
 from common.frames import GridSpec, WindowPose, grid_to_ned, ned_to_grid, turn_class, wrap_angle_rad
 from common.grid_geometry import arc_length, clearance_cells
 from common.messages import GridChannel, LocalMap, RouteChoice
-from common.plan_check import check_bounds, check_plan, clearance_map_m, safe_length_m, truncate_polyline
+from common.plan_check import (
+    check_bounds,
+    check_plan,
+    clearance_map_m,
+    known_free_length_m,
+    safe_length_m,
+    truncate_polyline,
+)
 from groundstation.flight import kernels, phantoms
 
 TURN_RAD = {"left": -math.pi / 2, "straight": 0.0, "right": math.pi / 2}
@@ -449,17 +456,9 @@ def _offer_goal_way(
         return
     waypoints_rc, waypoints_ne, given_ne = proposals
     heading = to_goal / goal_m
-    total_m = goal_m + params.goal_way_past_m
-    steps = max(2, int(total_m / (0.5 * local_map.resolution_m)) + 1)
-    line = origin + np.linspace(0.0, total_m, steps)[:, None] * heading
-    rc = np.floor(ned_to_grid_points(line, local_map)).astype(np.int64)
-    rows, cols = local_map.grid.shape[1:]
-    inside = (rc[:, 0] >= 0) & (rc[:, 0] < rows) & (rc[:, 1] >= 0) & (rc[:, 1] < cols)
-    seen = np.zeros(steps, dtype=bool)
-    seen[inside] = local_map.grid[GridChannel.FREE][rc[inside, 0], rc[inside, 1]] == 1
-    seen[0] = True  # the drone's own cell
-    free_m = total_m if seen.all() else total_m * (int(np.argmin(seen)) - 1) / (steps - 1)
+    line = origin + np.array([[0.0], [goal_m + params.goal_way_past_m]]) * heading
     radius_m = params.drone_radius_m + params.margin_m
+    free_m = known_free_length_m(line, local_map)
     reach_m = min(free_m, safe_length_m(line, local_map, radius_m, clearance_m) - params.cut_margin_m)
     if reach_m < max(goal_m, params.min_length_m):
         return
