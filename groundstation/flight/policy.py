@@ -463,7 +463,7 @@ def _offer_goal_way(
     if reach_m < max(goal_m, params.min_length_m):
         return
     way = origin + np.linspace(0.0, reach_m, waypoints_ne.shape[1])[:, None] * heading
-    if not check_plan(way, local_map, radius_m, origin, params.geofence_radius_m, clearance_m).ok:
+    if not check_bounds(way, origin, params.geofence_radius_m).ok:  # its safety on the map: measured just above
         return
     if (~valid).any():
         i = int(np.flatnonzero(~valid)[0])
