@@ -133,6 +133,27 @@ def test_send_exits_1_when_no_pilot_acknowledges(tmp_path, capsys):
     assert code == 1 and any("was not acknowledged by drone1's pilot" in line for line in err)
 
 
+def test_send_heading_carries_the_goals_distance(tmp_path):
+    """`--send heading --goal-distance-m` as a drone receives it over mutual TLS (no pilot: not acknowledged)."""
+    from common import keys
+    from common.cli import main
+    from common.config import TransportConfig
+
+    keys.init(tmp_path / "keys")
+    port = free_port()
+    drone = Transport(TransportConfig(listen=[f"tls/127.0.0.1:{port}"], keys_dir=str(tmp_path / "keys")))
+    got: list[Command] = []
+    drone.subscribe(COMMAND, got.append)
+    try:
+        argv = ["groundstation", "--send", "heading", "--heading-deg", "90", "--goal-distance-m", "7.5"]
+        argv += ["--timeout-s", "1", "--set", f'transport.connect=["tls/127.0.0.1:{port}"]']
+        assert main([*argv, "--set", f"transport.keys_dir={tmp_path / 'keys'}"]) == 1
+    finally:
+        drone.close()
+    assert got and got[-1].kind == "heading"
+    assert got[-1].goal_heading_rad == pytest.approx(np.pi / 2) and got[-1].goal_distance_m == 7.5
+
+
 def test_a_new_route_is_not_handed_a_choice_of_the_old_one(nodes):
     # a 'straight' still to be looked at again (policy._recheck_phantom) would go back into the new route
     gs, _, _ = nodes
