@@ -27,6 +27,7 @@ from numpy.typing import NDArray
 
 SCHEMA_VERSION = 2  # 2: the map's grid is packed (GRID_CODEC)
 MAX_GRID_CELLS = 1024
+GOAL_DISTANCE_MAX_M = 1e4  # a heading command's goal distance: 0 (not known) up to this
 GRID_CODEC = "class2-track1-zlib"
 _ZLIB_LEVEL = 6  # docs/architecture.md: 4 x 128 x 128 maps from the simulator: ~200 B at ~1 ms
 
@@ -287,7 +288,7 @@ class Command:
         for i, choice in enumerate(self.route):
             _str(choice, f"route[{i}]", ROUTE_CHOICES)
         _finite(self.goal_heading_rad, "goal_heading_rad", -10.0, 10.0)
-        _finite(self.goal_distance_m, "goal_distance_m", 0.0, 1e4)
+        _finite(self.goal_distance_m, "goal_distance_m", 0.0, GOAL_DISTANCE_MAX_M)
 
 
 @dataclass

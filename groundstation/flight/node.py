@@ -40,6 +40,7 @@ from common.frames import GridSpec, WindowPose, grid_to_ned, ned_to_grid
 from common.messages import (
     COMMAND,
     COMMANDS,
+    GOAL_DISTANCE_MAX_M,
     HEARTBEAT_HZ,
     MAP,
     PROPOSALS,
@@ -298,8 +299,10 @@ def _run(args: argparse.Namespace, cfg: Config, viewer: Viewer | None) -> int:
     drone_id = args.drone or cfg.transport.drone_id
     route = parse_route(args.route)
     heading = math.radians(args.heading_deg) if args.heading_deg is not None else None
-    if not (0.0 <= args.goal_distance_m <= 1e4):  # also NaN
-        raise UserError(f"--goal-distance-m {args.goal_distance_m:g}: expected 0 (not known) to 10000 m")
+    if not (0.0 <= args.goal_distance_m <= GOAL_DISTANCE_MAX_M):  # also NaN: the message's own bound, checked here
+        raise UserError(
+            f"--goal-distance-m {args.goal_distance_m:g}: expected 0 (not known) to {GOAL_DISTANCE_MAX_M:g} m"
+        )
     with Transport(cfg.transport, role="operator" if args.send else "groundstation") as transport:
         if args.send:
             kind = cast(CommandKind, args.send)
