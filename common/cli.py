@@ -16,7 +16,7 @@ import os
 import signal
 import sys
 import threading
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager, suppress
 from typing import cast
 
@@ -61,6 +61,8 @@ class Terminated(KeyboardInterrupt):
 
 
 _STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+_EXIT_CODES = {signal.SIGINT: 130, signal.SIGTERM: 143}
+_own_process = False  # set by main() when it runs the process's own command line, so it may end the process
 
 
 def _raise_terminated(signum: int, frame: object) -> None:
@@ -144,6 +146,33 @@ def signals_deferred() -> Iterator[None]:
             signal.raise_signal(pending[0])  # to the handler the block had: KeyboardInterrupt, Terminated, a stop
 
 
+@contextmanager
+def signals_exit_at_once(finalise: Callable[[], None] | None = None) -> Iterator[None]:
+    """For a start-up spent in native libraries (importing torch, loading OpenVINO models): SIGINT or SIGTERM there
+    finalises the outputs and ends the process at once, 130 or 143. A KeyboardInterrupt raised instead can land in
+    a Python callback that C++ code made, and crossing such a frame aborts the process (pybind11's `terminate
+    called ... error_already_set`, exit -6) with its outputs unfinished. Only in the main thread of the process's
+    own command; elsewhere, and while a thread that is not a daemon runs, signals raise as usual."""
+    if not _own_process or threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def on_signal(signum: int, frame: object) -> None:
+        for sig in _STOP_SIGNALS:  # one stop: a second Ctrl-C must not cut the finalising in half
+            signal.signal(sig, signal.SIG_IGN)
+        if finalise is not None:
+            finalise()
+        _exit_now(_EXIT_CODES[signal.Signals(signum)])
+        raise Terminated if signum == signal.SIGTERM else KeyboardInterrupt  # a thread still runs: the usual way
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in _STOP_SIGNALS}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
 def _top_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="forkpath",
@@ -163,7 +192,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ends in its cleanup and exit status 130 (SIGINT) or 143 (SIGTERM), never a traceback."""
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, _raise_terminated)
+    global _own_process
     program = argv is None  # the process's own command line: `forkpath ...`, `python -m common.cli ...`
+    _own_process = program
     argv = list(sys.argv[1:] if argv is None else argv)
     name = argv[0] if argv else ""
     try:

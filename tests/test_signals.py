@@ -332,13 +332,17 @@ def check_rrd(path: Path) -> None:
     assert not [w for w in caught if "footer" in str(w.message)], [str(w.message) for w in caught]
 
 
-def test_groundstation_during_its_start_up_still_writes_its_rrd(tmp_path: Path, sig: signal.Signals) -> None:
-    """Stopped while torch and the weights load (~18 s): the .rrd it was asked for exists and is whole (once,
-    there was none)."""
+@pytest.mark.parametrize("after_s", [0.5, 2.0], ids=["importing", "loading"])
+def test_groundstation_during_its_start_up_still_writes_its_rrd(
+    tmp_path: Path, sig: signal.Signals, after_s: float
+) -> None:
+    """Stopped while torch and OpenVINO import or the weights load (~3 s): the .rrd it was asked for exists and is
+    whole (once, there was none), and the process ends by its own exit (once, a KeyboardInterrupt inside a C++
+    callback aborted it: exit -6)."""
     rrd = tmp_path / "gs.rrd"
     run = start(tmp_path, ["groundstation", "--rrd", str(rrd), *_loopback(free_port(), True)])
     wait_for(run, rrd.exists)
-    time.sleep(0.5)  # into the loading of the networks
+    time.sleep(after_s)
     s = interrupt(run, sig)
     check_clean(s, sig, by_signal=True)
     check_rrd(rrd)

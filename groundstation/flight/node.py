@@ -33,6 +33,7 @@ from common.cli import (
     config_from_args,
     parse_route,
     signals_deferred,
+    signals_exit_at_once,
     stop_on_signals,
 )
 from common.config import Config
@@ -291,11 +292,21 @@ def run(args: argparse.Namespace) -> int:
                 viewer.close()
 
 
-def _run(args: argparse.Namespace, cfg: Config, viewer: Viewer | None) -> int:
-    # torch is imported only by the node that needs it
+def _load_planner(cfg: Config) -> ProposalModel:
+    """torch, OpenVINO and the weights (~3 s): imported only by the node that needs them."""
+    import torch
+
     from groundstation.flight.planner import Planner
     from groundstation.models.checkpoints import CheckpointError
 
+    torch.set_num_threads(max(1, cfg.planner.threads))
+    try:
+        return Planner.from_config(cfg)
+    except (CheckpointError, OSError, ValueError) as exc:
+        raise UserError(f"cannot load the planner's weights: {exc}") from None
+
+
+def _run(args: argparse.Namespace, cfg: Config, viewer: Viewer | None) -> int:
     drone_id = args.drone or cfg.transport.drone_id
     route = parse_route(args.route)
     heading = math.radians(args.heading_deg) if args.heading_deg is not None else None
@@ -315,13 +326,8 @@ def _run(args: argparse.Namespace, cfg: Config, viewer: Viewer | None) -> int:
                 file=sys.stderr,
             )
             return 1
-        import torch
-
-        torch.set_num_threads(max(1, cfg.planner.threads))
-        try:
-            model = Planner.from_config(cfg)
-        except (CheckpointError, OSError, ValueError) as exc:
-            raise UserError(f"cannot load the planner's weights: {exc}") from None
+        with signals_exit_at_once(viewer.close if viewer is not None else None):
+            model = _load_planner(cfg)
         node = GroundStation(cfg, model, transport, viewer)
         if route:
             node.policies[drone_id].route = route

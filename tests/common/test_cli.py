@@ -89,6 +89,59 @@ def test_signals_deferred_holds_a_signal_until_the_block_is_done():
     assert steps == ["the block went on"]
 
 
+EXIT_AT_ONCE_CHILD = """
+import sys, time
+import common.cli as cli
+cli._own_process = True  # as main() sets it for `forkpath ...`
+out = sys.argv[1]
+with cli.signals_exit_at_once(lambda: open(out, "w").write("finalised")):
+    print("loading", flush=True)
+    while True:
+        time.sleep(0.01)  # the native libraries' imports and loads, where no exception may be raised
+"""
+
+
+@pytest.mark.parametrize("signame,code", [("SIGINT", 130), ("SIGTERM", 143)])
+def test_a_signal_in_a_start_up_finalises_and_exits_at_once(tmp_path, signame, code):
+    """A signal raised as KeyboardInterrupt inside a C++ callback once aborted the ground station (exit -6)."""
+    import os
+    import signal
+    import time
+
+    root = str(Path(__file__).resolve().parents[2])
+    out = tmp_path / "out"
+    child = subprocess.Popen(
+        [sys.executable, "-c", EXIT_AT_ONCE_CHILD, str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=dict(os.environ, PYTHONPATH=os.pathsep.join([root, os.environ.get("PYTHONPATH", "")])),
+    )
+    assert child.stdout is not None and child.stdout.readline() == "loading\n"
+    t0 = time.monotonic()
+    child.send_signal(getattr(signal, signame))
+    rc = child.wait(timeout=10)
+    assert rc == code and time.monotonic() - t0 < 2.0, (rc, child.stderr.read() if child.stderr else "")
+    assert out.read_text() == "finalised"
+
+
+def test_signals_exit_at_once_leaves_an_in_process_command_alone():
+    """main(argv) from a test: the signal raises as usual and the handler is put back."""
+    import os
+    import signal
+
+    from common.cli import signals_exit_at_once
+
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            with signals_exit_at_once(lambda: pytest.fail("not finalised in-process")):
+                os.kill(os.getpid(), signal.SIGINT)
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    finally:
+        signal.signal(signal.SIGINT, before)
+
+
 def test_an_interrupt_behind_another_error_is_still_the_interrupt():
     """A signal inside an import comes out as ImportError("initialization failed") caused by KeyboardInterrupt."""
     from common.cli import Terminated, _interrupt_behind
