@@ -77,6 +77,9 @@ from common.plan_check import (
 )
 from groundstation.flight import kernels, phantoms
 
+BEND_CUT_M = 0.05  # a proposal shorter than this was cut at the drone: the drone is beside an obstacle (_bends)
+BEND_TAIL_M = 1.0  # a bend's way ends heading the turn's way over its last metre ...
+BEND_TAIL_RAD = math.radians(45)  # ... to within this
 TURN_RAD = {"left": -math.pi / 2, "straight": 0.0, "right": math.pi / 2}
 
 
@@ -401,7 +404,8 @@ def choose(
         state.last_path_ne = waypoints_ne[best].astype(np.float64)
         state.last_desired_rad = state.desired_yaw_rad
         return best
-    if route_mode and turn and not cooling and not ways & {"straight"}:
+    bend = route_mode and turn and not cooling and not ways & {"straight"}
+    if bend and _bends(waypoints_ne, lengths, classes, fresh, turn, state.desired_yaw_rad):
         # the corridor bends (and the route does not name it): turn the heading with it, once
         state.desired_yaw_rad = float(wrap_angle_rad(state.desired_yaw_rad + TURN_RAD[turn]))
         best_turn = min((int(i) for i in np.flatnonzero(fresh) if classes[i] == turn), key=lambda i: -float(lengths[i]))
@@ -577,6 +581,32 @@ def _opens(
         inside = (rc[:, 0] >= 0) & (rc[:, 0] < rows) & (rc[:, 1] >= 0) & (rc[:, 1] < cols)
         out[i] = bool(np.all(clearance[rc[inside, 0], rc[inside, 1]] >= params.drone_radius_m))
     return out
+
+
+def _bends(
+    waypoints_ne: NDArray[np.float32],
+    lengths: NDArray[np.float64],
+    classes: list[str],
+    fresh: NDArray[np.bool_],
+    turn: str,
+    desired_yaw_rad: float,
+) -> bool:
+    """Whether the one way the proposals offer is the corridor bending. Not judged from a map where a proposal was
+    cut to nothing at the drone: beside a corner its ways on are cut at the start (lockstep corridor_T-5 took a
+    junction's wide side for a bend, the north way cut). And only where a way of the turn ends heading the turn's
+    way (`bend_tail_m` before its end): one that swings out and back into a corridor ahead ends heading on (maze-8,
+    from a side arm, took the way into the arm ahead for a bend to the right)."""
+    if bool(np.any(lengths < BEND_CUT_M)):
+        return False
+    want = desired_yaw_rad + TURN_RAD[turn]
+    for i in np.flatnonzero(fresh):
+        if classes[i] != turn:
+            continue
+        way = waypoints_ne[i].astype(np.float64)
+        tail = way[-1] - truncate_polyline(way[::-1], BEND_TAIL_M)[-1]  # the last metre's direction
+        if abs(float(wrap_angle_rad(math.atan2(tail[1], tail[0]) - want))) <= BEND_TAIL_RAD:
+            return True
+    return False
 
 
 def _recheck_phantom(

@@ -74,6 +74,33 @@ def test_bend_updates_desired_heading():
     assert state.route == ["left"]
 
 
+def test_no_bend_is_judged_beside_a_corner_where_the_way_on_was_cut_at_the_drone():
+    # corridor_T-5: the straight way's proposals cut to nothing at the drone, beside the narrower corridor's corner;
+    # the one way left, into a wide junction's side, was taken for a bend
+    m = free_map()
+    rc, ne, scores = proposals(m, [RIGHT, STRAIGHT])
+    ne[1] = ne[1, :1]  # cut at its first point
+    valid = np.array([True, False])
+    state = PolicyState(route=["left"])
+    assert choose(state, m, rc, ne, scores, valid=valid) == 0
+    assert abs(state.desired_yaw_rad) < 1e-6 and state.route == ["left"]
+    ne[1] = ne[0]  # the way on not cut: the one way right is the corridor bending
+    state = PolicyState(route=["left"])
+    choose(state, m, rc, ne, scores, valid=np.array([True, True]))
+    assert abs(state.desired_yaw_rad - math.pi / 2) < 1e-6
+
+
+def test_a_way_that_swings_out_and_ends_heading_on_is_not_a_bend():
+    # maze-8, from a side arm: the one way ends 49 deg right of the heading, in the corridor ahead, heading on
+    m = free_map()
+    swing = np.concatenate([np.linspace([32.0, 32.0], [32.0, 54.0], 4), np.linspace([28.0, 55.0], [12.0, 55.0], 4)])
+    window = WindowPose(0.0, 0.0, 0.0)
+    ne = grid_to_ned(swing, window, SPEC).astype(np.float32)[None]
+    state = PolicyState(route=["left"])
+    assert choose(state, m, swing[None].astype(np.float32), ne, np.full(1, 0.5, np.float32)) == 0
+    assert abs(state.desired_yaw_rad) < 1e-6  # the heading stays: not a bend
+
+
 def test_blocked_proposals_never_chosen():
     m = free_map()
     m.grid[0, 2:24, 28:36] = 1  # wall ahead
