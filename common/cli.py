@@ -260,7 +260,8 @@ def _run_command(argv: list[str]) -> int:
         top.error(f"unknown command {name!r}")
     module_name, help_text = COMMANDS[name]
     try:
-        module = importlib.import_module(module_name)
+        with signals_exit_at_once():  # a command's imports (torch, open3d) are native code; nothing to finalise yet
+            module = importlib.import_module(module_name)
     except ModuleNotFoundError as exc:
         if exc.name == module_name:
             print(f"forkpath {name}: not available in this build", file=sys.stderr)
