@@ -24,10 +24,9 @@ its class relative to the direction the operator wants (left / straight / right 
   choice did (and not one back into an arm behind where it arrived), so the path does not slide with the
   proposals into a wide junction's other arm; once no proposal leads the chosen way (a dead end) the junction is
   over.
-  A route choice is looked at again once the drone is `phantom_check_m` on: if none of the ways that made it a
-  junction (for 'straight' the ways it left, for a turn the way it took) runs through seen space and still opens in
-  the map by then, the junction was the edge of the seen space (the first maps' wedge at take-off: phantoms.py) and
-  the choice goes back to the route, the heading back to the one the drone arrived with.
+  A 'straight' choice is looked at again once the drone is `phantom_check_m` on: if none of the ways it left runs
+  through seen space and still opens in the map by then, the junction was the edge of the seen space (the first
+  maps' wedge at take-off: phantoms.py) and the choice goes back to the route.
 - Goal-heading mode (operator gives a rough direction, no junction choices: rooms, floor plans) and
   explore mode (neither): prefer proposals that end in unknown space and in places not visited before
   (a world-fixed visited map over the whole flight, not only the map's short past track), towards the
@@ -95,19 +94,6 @@ VISIT_CELL_M = 0.5  # visited-map cell
 PUSH_ITERATIONS = 12  # push_clear's steps (each moves a point at most a cell)
 
 
-@dataclass(frozen=True)
-class Unconfirmed:
-    """A route choice to look at again once the drone is `phantom_check_m` on (_recheck_phantom): where it was taken,
-    the heading the drone arrived with, and the ways that make it a junction (class, NED points): for 'straight' the
-    ways it left, for a turn the way it took."""
-
-    choice: RouteChoice
-    north_m: float
-    east_m: float
-    arrival_yaw_rad: float
-    ways: list[tuple[str, NDArray[np.float32]]]
-
-
 @dataclass
 class PolicyState:
     route: list[RouteChoice] = field(default_factory=list)  # remaining junction choices
@@ -128,7 +114,9 @@ class PolicyState:
     escape_yaw_rad: float | None = None  # the way out of the place last given up, until the drone is out of it
     in_junction: bool = False  # a route choice was taken and the drone is not yet out of its junction (_cooling)
     arrival_yaw_rad: float = 0.0  # the desired heading the drone arrived at that junction with
-    unconfirmed: Unconfirmed | None = None  # the last route choice, until it is looked at again (_recheck_phantom)
+    # a 'straight' choice to look at again (_recheck_phantom): where it was taken, the heading, the ways it left
+    # (class, NED points), until the drone is `phantom_check_m` on
+    unconfirmed: tuple[tuple[float, float], float, list[tuple[str, NDArray[np.float32]]]] | None = None
 
     def __post_init__(self) -> None:
         self.route_given = self.route_given or bool(self.route)
@@ -197,8 +185,8 @@ class PolicyParams:
     goal_way_max_m: float = 3.0  # a goal this near, in plain view (seen free, clear), is offered the straight way ...
     goal_way_past_m: float = 0.5  # ... to it, and on this far past it where the space allows (_offer_goal_way)
     phantom_edge_share: float = 0.5  # a way with at least this share along unseen space's edge is not seen ...
-    phantom_check_m: float = 1.5  # ... and a route choice none of whose ways is seen and still opens this far on is
-    # given back to the route (a phantom junction at take-off: phantoms.py)
+    phantom_check_m: float = 1.5  # ... and a 'straight' choice none of whose other ways is seen and still opens
+    # this far on is given back to the route (a phantom junction at take-off: phantoms.py)
     hidden_side_m: float = 0.15  # unknown cells this close to an occupied one count as obstacle (policy_clearance_m;
     # 0.3 m left a drone hovering at the start of a narrow maze corridor no way to go: maze-0 never moved)
 
@@ -377,12 +365,11 @@ def choose(
             turned = _most_aligned(candidates, bearings, lengths, state.desired_yaw_rad)
             state.decisions.append(Decision(choice, float(origin[0]), float(origin[1]), state.desired_yaw_rad))
             _start_cooldown(state, origin, local_map, waypoints_ne[turned], params)
-            if choice == "straight":  # a junction by the ways it left
-                checked = [(classes[i], waypoints_ne[i].copy()) for i in np.flatnonzero(fresh) if classes[i] != choice]
-                checked = [(c, way) for c, way in checked if c in ways]
-            else:  # a turn by the way it took
-                checked = [(choice, waypoints_ne[turned].copy())]
-            state.unconfirmed = Unconfirmed(choice, float(origin[0]), float(origin[1]), state.arrival_yaw_rad, checked)
+            if choice == "straight":
+                left_ways = ways - {choice}
+                others = [(classes[i], waypoints_ne[i].copy()) for i in np.flatnonzero(fresh)]
+                others = [(c, way) for c, way in others if c in left_ways]
+                state.unconfirmed = ((float(origin[0]), float(origin[1])), state.desired_yaw_rad, others)
             state.last_path_ne = waypoints_ne[turned].astype(np.float64)
             state.in_junction = True
             return turned
@@ -616,28 +603,27 @@ def _recheck_phantom(
     clearance_m: NDArray[np.float64],
     params: PolicyParams,
 ) -> None:
-    """Once the drone is `phantom_check_m` from where it took a route choice, the ways that made it a junction are
-    looked at again in the map it has now: a real junction's way runs through seen space (phantoms.py) and still
-    opens (`_opens`). If none does, the junction was the edge of the seen space at take-off, or a wide corridor's
-    side wall not yet seen: the choice goes back to the front of the route, the heading back to the one the drone
-    arrived with, and the next junction is looked for at once. For 'straight' those ways are the ones it left (the
-    heading stays: the drone flew on as it would have); for a turn, the way it took (lockstep corridor_T-19: a
-    -45 deg proposal in a 3.8 m wide stem took 'left' 0.2 m after take-off, 5 m before the junction)."""
-    check = state.unconfirmed
-    if check is None or math.dist(origin, (check.north_m, check.east_m)) < params.phantom_check_m:
+    """Once the drone is `phantom_check_m` from where it chose 'straight', the ways it left are looked at again in
+    the map it has now: a real junction's side way runs through seen space (phantoms.py) and still opens
+    (`_opens`); if none does, the junction was the edge of the seen space at take-off, or a wide corridor's side
+    wall not yet seen: the choice goes back to the front of the route, and the next junction is looked for at
+    once. Undoing 'straight' changes no heading: the drone flew on as it would have."""
+    if state.unconfirmed is None:
+        return
+    (north_m, east_m), heading_rad, others = state.unconfirmed
+    if math.dist((float(origin[0]), float(origin[1])), (north_m, east_m)) < params.phantom_check_m:
         return
     state.unconfirmed = None
     near = phantoms.near_unknown(local_map)
-    ways = np.stack([way for _, way in check.ways]) if check.ways else np.zeros((0, 1, 2), np.float32)
-    opens = _opens(ways, [c for c, _ in check.ways], check.arrival_yaw_rad, local_map, clearance_m, params)
+    ways = np.stack([way for _, way in others])
+    opens = _opens(ways, [c for c, _ in others], heading_rad, local_map, clearance_m, params)
     # a way no longer in the map cannot be judged: it stands as seen
-    seen = [not phantoms.edge_share(local_map, way, near) >= params.phantom_edge_share for _, way in check.ways]
+    seen = [not phantoms.edge_share(local_map, way, near) >= params.phantom_edge_share for _, way in others]
     if any(o and v for o, v in zip(opens, seen, strict=True)):
         return
-    if state.decisions and (state.decisions[-1].north_m, state.decisions[-1].east_m) == (check.north_m, check.east_m):
+    if state.decisions and (state.decisions[-1].north_m, state.decisions[-1].east_m) == (north_m, east_m):
         state.decisions.pop()
-    state.route.insert(0, check.choice)
-    state.desired_yaw_rad = check.arrival_yaw_rad
+    state.route.insert(0, "straight")
     state.decided_at_ne, state.cooldown_m, state.in_junction = None, 0.0, False
 
 

@@ -12,7 +12,6 @@ from common.messages import COMMAND, MAP, PROPOSALS, Command, Header, LocalMap, 
 from common.net import free_port, wait_until
 from common.transport import Transport, loopback_pair_configs
 from groundstation.flight.node import GroundStation, waypoints_to_ned
-from groundstation.flight.policy import Unconfirmed
 
 ENDS = np.array([[64.0, 8.0], [8.0, 64.0], [64.0, 120.0], [120.0, 64.0]])  # left, straight, right, back
 
@@ -159,7 +158,7 @@ def test_a_new_route_is_not_handed_a_choice_of_the_old_one(nodes):
     # a 'straight' still to be looked at again (policy._recheck_phantom) would go back into the new route
     gs, _, _ = nodes
     state = gs.policies["drone1"]
-    state.unconfirmed = Unconfirmed("straight", 0.0, 0.0, 0.0, [])
+    state.unconfirmed = ((0.0, 0.0), 0.0, [])
     gs.on_command(Command(Header("drone1", 1, time.time_ns()), "route", ["left"]))
     assert state.route == ["left"] and state.unconfirmed is None
 

@@ -555,7 +555,7 @@ def test_a_straight_choice_past_a_seen_side_way_or_a_turn_at_the_edge_is_kept():
     rc, ne, scores = proposals(m2, [STRAIGHT])
     choose(state, m2, rc, ne, scores)
     assert state.route == ["left"] and [d.choice for d in state.decisions] == ["straight"]
-    # a turn whose way runs through seen space and opens on past its end stands (the drone has flown it)
+    # a turn is never given back, whatever the ways it left (the drone has flown it)
     state = PolicyState(route=["left", "right"])
     m = _seen_strip_map()
     m.grid[1, 26:38, :] = 1
@@ -563,33 +563,10 @@ def test_a_straight_choice_past_a_seen_side_way_or_a_turn_at_the_edge_is_kept():
     rc, ne, scores = proposals(m, [LEFT, STRAIGHT])
     assert choose(state, m, rc, ne, scores) == 0
     m2 = free_map(0.0, -2.0, -math.pi / 2)
+    m2.grid[1] = 0
+    m2.grid[2] = 1
     rc, ne, scores = proposals(m2, [STRAIGHT])
     choose(state, m2, rc, ne, scores)
-    assert state.route == ["right"] and [d.choice for d in state.decisions] == ["left"]
-    assert abs(state.desired_yaw_rad + math.pi / 2) < 1e-6
-
-
-def test_a_turn_at_the_edge_of_the_seen_space_into_a_side_wall_goes_back_to_the_route():
-    # take-off in a wide stem: a way into the unseen space beside the seen strip takes 'left' (corridor_T-19)
-    state = PolicyState(route=["left", "right"])
-    rc, ne, scores = proposals(_seen_strip_map(), [LEFT, STRAIGHT])
-    assert choose(state, _seen_strip_map(), rc, ne, scores) == 0
-    assert state.route == ["right"] and abs(state.desired_yaw_rad + math.pi / 2) < 1e-6
-    # 1.5 m on, north-west, the stem's west wall is seen 0.1 m past where that way ended: no way was there
-    m2 = free_map(1.0, -1.2)
-    m2.grid[0, :, :27] = 1  # east <= -1.5 m
-    m2.grid[1, :, :27] = 0
-    rc, ne, scores = proposals(m2, [STRAIGHT])
-    choose(state, m2, rc, ne, scores)
-    assert state.route == ["left", "right"] and state.decisions == []
-    assert abs(state.desired_yaw_rad) < 1e-6  # north again, the heading the drone arrived with
-    # the same way with the wall 1.5 m further: a real side way, and the turn stands
-    state = PolicyState(route=["left", "right"])
-    choose(state, _seen_strip_map(), *proposals(_seen_strip_map(), [LEFT, STRAIGHT]))
-    m3 = free_map(1.0, -1.2)
-    m3.grid[0, :, :3] = 1
-    m3.grid[1, :, :3] = 0
-    choose(state, m3, *proposals(m3, [STRAIGHT]))
     assert state.route == ["right"] and [d.choice for d in state.decisions] == ["left"]
 
 
