@@ -332,7 +332,8 @@ def choose(
     _recheck_phantom(state, local_map, origin, clearance_m, params)
     cooling = near_decision = _cooling(state, origin, params)
     # a drone turned away from its heading (swinging round a corner) sees ways that are not the junction's
-    cooling = cooling or abs(float(wrap_angle_rad(local_map.window_yaw_rad - state.desired_yaw_rad))) > params.look_rad
+    turned_away = not _faces(local_map, state.desired_yaw_rad, params)
+    cooling = cooling or turned_away
 
     relative = np.array([wrap_angle_rad(b - state.desired_yaw_rad) for b in bearings])
     classes = [turn_class(r) for r in relative]
@@ -354,6 +355,11 @@ def choose(
 
     # a junction: several ways; or a bend the route names (an L junction offers one way, and it is the choice)
     turn = next(iter(ways)) if len(ways) == 1 and ways <= {"left", "right"} else ""
+    if turn and turned_away and not near_decision and _faces(local_map, state.desired_yaw_rad + TURN_RAD[turn], params):
+        # the drone followed the one way round a corner before the policy judged it (a junction's cooldown still
+        # ran there): the camera looks along the turn, and the turn is judged (lockstep maze-27 flew an L junction
+        # 4.2 m after the last choice and kept its old heading, so the next junction's 'left' went right)
+        cooling = False
     if state.route and not cooling and (len(ways) >= 2 or turn == state.route[0]):
         choice = state.route[0]
         candidates = [int(i) for i in np.flatnonzero(fresh) if classes[i] == choice]
@@ -568,6 +574,11 @@ def _opens(
         inside = (rc[:, 0] >= 0) & (rc[:, 0] < rows) & (rc[:, 1] >= 0) & (rc[:, 1] < cols)
         out[i] = bool(np.all(clearance[rc[inside, 0], rc[inside, 1]] >= params.drone_radius_m))
     return out
+
+
+def _faces(local_map: LocalMap, yaw_rad: float, params: PolicyParams) -> bool:
+    """Whether the camera (the map's window) looks within `look_rad` of a heading."""
+    return abs(float(wrap_angle_rad(local_map.window_yaw_rad - yaw_rad))) <= params.look_rad
 
 
 def _bends(

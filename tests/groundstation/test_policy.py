@@ -101,6 +101,23 @@ def test_a_way_that_swings_out_and_ends_heading_on_is_not_a_bend():
     assert abs(state.desired_yaw_rad) < 1e-6  # the heading stays: not a bend
 
 
+def test_an_l_junction_flown_round_before_it_was_judged_still_takes_the_route_choice():
+    # maze-27: the drone followed the one way north round an L junction while the heading was still east (the last
+    # choice's cooldown ran there); facing along the turn, the turn is the route's 'left' and the heading north
+    m = free_map()  # the camera faces north
+    rc, ne, scores = proposals(m, [STRAIGHT])
+    state = PolicyState(route=["left", "right"])
+    state.desired_yaw_rad = math.pi / 2
+    assert choose(state, m, rc, ne, scores) == 0
+    assert state.route == ["right"] and abs(state.desired_yaw_rad) < 1e-6
+    # still looking 45 deg or more off both the heading and the turn: nothing judged
+    m2 = free_map(0.0, 0.0, -math.pi / 4 - 0.1)
+    state = PolicyState(route=["left", "right"])
+    state.desired_yaw_rad = math.pi / 2
+    choose(state, m2, *proposals(m2, [STRAIGHT]))
+    assert state.route == ["left", "right"]
+
+
 def test_blocked_proposals_never_chosen():
     m = free_map()
     m.grid[0, 2:24, 28:36] = 1  # wall ahead
