@@ -9,9 +9,10 @@ its class relative to the direction the operator wants (left / straight / right 
   choice, turns the desired heading by it (a quarter turn for left/right), and does not look for a
   new junction until the drone is `junction_cooldown_m` away from where it decided (proposals see a
   junction about 3 m before and after it). A single turn the route does not name is a bend: the
-  heading turns with it. Between junctions the policy follows the proposal nearest the desired
-  heading, preferring one that ends near the last chosen end, so the drone does not hop between
-  ways from map to map.
+  heading turns with it (`_bends`: not judged where a proposal was cut to nothing at the drone, beside a
+  corner, and only where a way of the turn ends heading the turn's way). Between junctions the policy
+  follows the proposal nearest the desired heading, preferring one that ends near the last chosen end,
+  so the drone does not hop between ways from map to map.
   Once the route's choices are used up the policy stays in route mode: the end of the route is the
   way on from the last junction (straight on through junctions it meets, turning with bends) until the
   operator lands the drone. A junction's size (the free space around the chosen way) stretches the
@@ -160,6 +161,7 @@ class PolicyParams:
     way_room_m: float = 1.0  # ... that goes on past its end, in its class's direction, at least this far (_opens)
     way_behind_m: float = 1.0  # ... and ends no further than this behind the drone (an arm beside it, not one passed)
     look_rad: float = math.radians(45)  # junctions and bends are judged only when the camera faces the desired heading
+    # (or, a turn flown round once no cooldown holds, the heading turned by it)
     hysteresis_per_m: float = 0.3  # cost per metre a proposal strays from the last chosen path (see _departure_m)
     max_track_overlap: float = 0.3  # proposals with more of their waypoints on the past track retrace it
     geofence_radius_m: float = 1e6
