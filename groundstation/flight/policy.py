@@ -594,7 +594,7 @@ def _bends(
     """Whether the one way the proposals offer is the corridor bending. Not judged from a map where a proposal was
     cut to nothing at the drone: beside a corner its ways on are cut at the start (lockstep corridor_T-5 took a
     junction's wide side for a bend, the north way cut). And only where a way of the turn ends heading the turn's
-    way (`bend_tail_m` before its end): one that swings out and back into a corridor ahead ends heading on (maze-8,
+    way (over `BEND_TAIL_M` before its end): one that swings out and back into a corridor ahead ends heading on (maze-8,
     from a side arm, took the way into the arm ahead for a bend to the right)."""
     if bool(np.any(lengths < BEND_CUT_M)):
         return False
