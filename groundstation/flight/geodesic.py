@@ -536,7 +536,8 @@ def smooth_waypoints(
             tck, _u = interpolate.splprep([dense[:, 0], dense[:, 1]], w=weights, s=s, k=min(3, len(dense) - 1))
         except (ValueError, TypeError):
             break
-        curve = np.stack(interpolate.splev(_unit_steps(8 * n_waypoints), tck), axis=1)
+        knots, coefs, degree = tck  # splev's numbers from one vectorised evaluation of both coordinates
+        curve = interpolate.BSpline.construct_fast(knots, np.stack(coefs, axis=1), degree)(_unit_steps(8 * n_waypoints))
         curve[0], curve[-1] = path[0], path[-1]
         if path_valid(space, curve):
             wps = resample_polyline(curve, n_waypoints)
