@@ -57,6 +57,7 @@ from common.messages import (
 )
 from common.transport import Transport
 from groundstation.flight.policy import PolicyParams, PolicyState, choose, policy_clearance_m, usable_proposals
+from groundstation.flight.route_events import RouteSnapshot, route_events
 
 if TYPE_CHECKING:
     from groundstation.flight.viewer import Viewer
@@ -151,19 +152,11 @@ class GroundStation:
             wp_ne, valid = usable_proposals(waypoints_to_ned(wp_net, m), m, self.params, clearance_m)
             wp_rc = ned_to_waypoints(wp_ne, m)
             policy = self.policies[m.header.drone_id]
-            decisions = len(policy.decisions)
+            before = RouteSnapshot.of(policy)
             chosen = choose(policy, m, wp_rc, wp_ne, sc, self.params, valid, clearance_m)
             wp_rc = ned_to_waypoints(wp_ne, m)  # a retreat out of a dead end replaces a proposal (in NED)
-            if len(policy.decisions) > decisions:
-                d = policy.decisions[-1]
-                log.info(
-                    "%s: junction at (%.1f, %.1f) N/E: took %s, heading %.0f deg",
-                    m.header.drone_id,
-                    d.north_m,
-                    d.east_m,
-                    d.choice,
-                    math.degrees(d.desired_yaw_rad),
-                )
+            for line in route_events(before, policy, m):
+                log.info("%s: %s", m.header.drone_id, line)
             self.counters["planned"] += 1
             if chosen < 0:
                 self.counters["no_valid_proposal"] += 1

@@ -1,0 +1,57 @@
+"""What one `policy.choose` call did to a drone's route, as lines for the ground station's log.
+
+A junction taken was the only route event logged; a bend, a 'straight' given back and a retreat out of a dead end
+turn the heading (or the route) too, and a flight that turns round without one of them logged cannot be read
+afterwards (a real demo that flew back to its start from the second junction left one log line).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from common.frames import wrap_angle_rad
+from common.messages import LocalMap
+from groundstation.flight.policy import PolicyState
+
+TURNED_RAD = math.radians(1.0)  # a heading change below this is not an event (bends and retreats turn far more)
+
+
+@dataclass(frozen=True)
+class RouteSnapshot:
+    """The parts of a `PolicyState` an event changes, before a `choose` call."""
+
+    decisions: int
+    route: tuple[str, ...]
+    desired_yaw_rad: float | None
+    stuck: int
+
+    @staticmethod
+    def of(state: PolicyState) -> RouteSnapshot:
+        return RouteSnapshot(len(state.decisions), tuple(state.route), state.desired_yaw_rad, state.stuck)
+
+
+def route_events(before: RouteSnapshot, state: PolicyState, local_map: LocalMap) -> list[str]:
+    """Lines for what changed since `before`: a junction taken, a choice given back to the route, a retreat, or
+    the heading turned without either (a bend, or the way out of a place given up). Exploring (no route, no goal
+    heading), the heading drifts with every way chosen: only retreats are events there."""
+    at = f"at ({local_map.window_north_m:.1f}, {local_map.window_east_m:.1f}) N/E"
+    heading = "none" if state.desired_yaw_rad is None else f"{math.degrees(state.desired_yaw_rad):.0f} deg"
+    if len(state.decisions) > before.decisions:
+        d = state.decisions[-1]
+        return [f"junction at ({d.north_m:.1f}, {d.east_m:.1f}) N/E: took {d.choice}, heading {heading}"]
+    lines = []
+    if len(state.route) > len(before.route):
+        lines.append(f"{at}: {state.route[0]!r} given back (that junction was none), route {list(state.route)}")
+    if before.stuck > 0 and state.stuck == 0 and before.desired_yaw_rad != state.desired_yaw_rad and not lines:
+        lines.append(f"{at}: no way on for {before.stuck + 1} maps: backing out, heading {heading}")
+    elif (
+        (state.route_given or state.goal_heading_rad is not None)
+        and before.desired_yaw_rad is not None
+        and state.desired_yaw_rad is not None
+        and not lines
+    ):
+        turned = float(wrap_angle_rad(state.desired_yaw_rad - before.desired_yaw_rad))
+        if abs(turned) >= TURNED_RAD:
+            lines.append(f"{at}: heading turned {math.degrees(turned):+.0f} deg to {heading} (no route choice used)")
+    return lines

@@ -1,0 +1,68 @@
+import math
+
+import numpy as np
+
+from groundstation.flight.policy import Decision, PolicyState, choose
+from groundstation.flight.route_events import RouteSnapshot, route_events
+from tests.groundstation.test_policy import LEFT, RIGHT, STRAIGHT, free_map, proposals
+
+
+def test_a_junction_taken_is_one_line_with_its_place_and_heading():
+    m = free_map()
+    rc, ne, scores = proposals(m, [LEFT, STRAIGHT, RIGHT])
+    state = PolicyState(route=["left", "right"])
+    before = RouteSnapshot.of(state)
+    choose(state, m, rc, ne, scores)
+    assert route_events(before, state, m) == ["junction at (0.0, 0.0) N/E: took left, heading -90 deg"]
+
+
+def test_nothing_changed_is_no_line_and_exploring_drift_is_not_an_event():
+    m = free_map()
+    rc, ne, scores = proposals(m, [STRAIGHT])
+    state = PolicyState(route=["left"])
+    choose(state, m, rc, ne, scores)  # a corridor: no junction, no bend
+    before = RouteSnapshot.of(state)
+    choose(state, m, rc, ne, scores)
+    assert route_events(before, state, m) == []
+    exploring = PolicyState()
+    exploring.desired_yaw_rad = 0.0
+    before = RouteSnapshot.of(exploring)
+    exploring.desired_yaw_rad = 0.4  # the heading drifting with the ways chosen
+    assert route_events(before, exploring, m) == []
+
+
+def test_a_bend_and_a_choice_given_back_are_logged():
+    m = free_map(2.0, 1.0)
+    state = PolicyState(route=["left"], desired_yaw_rad=0.0)
+    before = RouteSnapshot.of(state)
+    state.desired_yaw_rad = math.pi / 2  # a bend to the right, no route choice used
+    assert route_events(before, state, m) == [
+        "at (2.0, 1.0) N/E: heading turned +90 deg to 90 deg (no route choice used)"
+    ]
+    state = PolicyState(route=["left"], desired_yaw_rad=0.0)
+    state.decisions.append(Decision("straight", 0.5, 0.0, 0.0))
+    before = RouteSnapshot.of(state)
+    state.decisions.pop()
+    state.route.insert(0, "straight")  # what the phantom re-check does
+    assert route_events(before, state, m) == [
+        "at (2.0, 1.0) N/E: 'straight' given back (that junction was none), route ['straight', 'left']"
+    ]
+
+
+def test_backing_out_of_a_dead_end_is_logged_once_with_the_new_heading():
+    state = PolicyState()
+    for n in np.arange(0.0, 3.0, 0.1):  # flown north up to a wall
+        m = free_map(float(n), 0.0, 0.0)
+        rc, ne, scores = proposals(m, [STRAIGHT])
+        choose(state, m, rc, ne, scores)
+    m = free_map(3.0, 0.0, 0.0)
+    for rows, cols in ((slice(0, 31), slice(None)), (slice(0, 40), slice(0, 27)), (slice(0, 40), slice(38, None))):
+        m.grid[0, rows, cols] = 1
+        m.grid[1, rows, cols] = 0
+    rc, ne, scores = proposals(m, [STRAIGHT, LEFT])
+    lines = []
+    for _ in range(22):
+        before = RouteSnapshot.of(state)
+        choose(state, m, rc, ne.copy(), scores)
+        lines += route_events(before, state, m)
+    assert lines == ["at (3.0, 0.0) N/E: no way on for 20 maps: backing out, heading 180 deg"]
