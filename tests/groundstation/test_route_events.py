@@ -4,7 +4,7 @@ import numpy as np
 
 from groundstation.flight.policy import Decision, PolicyState, choose
 from groundstation.flight.route_events import RouteSnapshot, route_events
-from tests.groundstation.test_policy import LEFT, RIGHT, STRAIGHT, free_map, proposals
+from tests.groundstation.test_policy import BACK, LEFT, RIGHT, STRAIGHT, free_map, proposals
 
 
 def test_a_junction_taken_is_one_line_with_its_place_and_heading():
@@ -66,3 +66,17 @@ def test_backing_out_of_a_dead_end_is_logged_once_with_the_new_heading():
         choose(state, m, rc, ne.copy(), scores)
         lines += route_events(before, state, m)
     assert lines == ["at (3.0, 0.0) N/E: no way on for 20 maps: backing out, heading 180 deg"]
+
+
+def test_a_way_back_taken_in_route_mode_is_logged_when_it_begins():
+    m = free_map()
+    state = PolicyState(route=["left"], desired_yaw_rad=0.0)
+    rc, ne, scores = proposals(m, [BACK])  # the only way: behind the drone
+    before = RouteSnapshot.of(state)
+    assert choose(state, m, rc, ne, scores) == 0
+    assert route_events(before, state, m) == [
+        "at (0.0, 0.0) N/E: the way chosen leads back (no valid way on), heading 0 deg"
+    ]
+    before = RouteSnapshot.of(state)
+    choose(state, m, rc, ne, scores)
+    assert route_events(before, state, m) == []  # once, when it begins
