@@ -10,8 +10,8 @@ its class relative to the direction the operator wants (left / straight / right 
   new junction until the drone is `junction_cooldown_m` away from where it decided (proposals see a
   junction about 3 m before and after it). A single turn the route does not name is a bend: the
   heading turns with it (`_bends`: not judged where a proposal was cut to nothing at the drone, beside a
-  corner, and only where a way of the turn ends heading the turn's way). Between junctions the policy
-  follows the proposal nearest the desired heading, preferring one that ends near the last chosen end,
+  corner, and only where a way of the turn ends heading the turn's way, not behind the drone). Between junctions
+  the policy follows the proposal nearest the desired heading, preferring one that ends near the last chosen end,
   so the drone does not hop between ways from map to map.
   Once the route's choices are used up the policy stays in route mode: the end of the route is the
   way on from the last junction (straight on through junctions it meets, turning with bends) until the
@@ -80,6 +80,7 @@ from groundstation.flight import kernels, phantoms
 BEND_CUT_M = 0.05  # a proposal shorter than this was cut at the drone: the drone is beside an obstacle (_bends)
 BEND_TAIL_M = 1.0  # a bend's way ends heading the turn's way over its last metre ...
 BEND_TAIL_RAD = math.radians(45)  # ... to within this
+BEND_BEHIND_M = 0.5  # ... and ends no further than this behind the drone (a corridor bends on ahead, not back)
 TURN_RAD = {"left": -math.pi / 2, "straight": 0.0, "right": math.pi / 2}
 
 
@@ -595,14 +596,20 @@ def _bends(
     cut to nothing at the drone: beside a corner its ways on are cut at the start (lockstep corridor_T-5 took a
     junction's wide side for a bend, the north way cut). And only where a way of the turn ends heading the turn's
     way (over `BEND_TAIL_M` before its end): one that swings out and back into a corridor ahead ends heading on (maze-8,
-    from a side arm, took the way into the arm ahead for a bend to the right)."""
+    from a side arm, took the way into the arm ahead for a bend to the right). And only where that way ends at most
+    `BEND_BEHIND_M` behind the drone: in the demo's real loop a way back and to the left, into space beside the
+    corridor the map had not marked, ending 0.9 m behind and 134 deg off the heading, was taken for a bend at the
+    second junction, and the drone flew back to its start."""
     if bool(np.any(lengths < BEND_CUT_M)):
         return False
     want = desired_yaw_rad + TURN_RAD[turn]
+    ahead = np.array([math.cos(desired_yaw_rad), math.sin(desired_yaw_rad)])
     for i in np.flatnonzero(fresh):
         if classes[i] != turn:
             continue
         way = waypoints_ne[i].astype(np.float64)
+        if float((way[-1] - way[0]) @ ahead) < -BEND_BEHIND_M:
+            continue
         tail = way[-1] - truncate_polyline(way[::-1], BEND_TAIL_M)[-1]  # the last metre's direction
         if abs(float(wrap_angle_rad(math.atan2(tail[1], tail[0]) - want))) <= BEND_TAIL_RAD:
             return True

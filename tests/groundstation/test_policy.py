@@ -101,6 +101,21 @@ def test_a_way_that_swings_out_and_ends_heading_on_is_not_a_bend():
     assert abs(state.desired_yaw_rad) < 1e-6  # the heading stays: not a bend
 
 
+def test_a_way_back_beside_the_corridor_is_not_a_bend():
+    # the demo's real loop, its second junction: the one fresh way ended 0.9 m behind the drone and 134 deg left of
+    # the heading (its last metre 44 deg off a left turn), into space beside the corridor the map had not marked
+    m = free_map()
+    behind_left = (32 + 0.92 / 0.05, 32 - 0.97 / 0.05)
+    rc, ne, scores = proposals(m, [behind_left, BACK])
+    state = PolicyState(route=["right"])
+    choose(state, m, rc, ne, scores)
+    assert abs(state.desired_yaw_rad) < 1e-6 and state.route == ["right"]  # the heading stays: not a bend
+    rc, ne, scores = proposals(m, [LEFT, BACK])  # the same way ending beside the drone: the corridor bends left
+    state = PolicyState(route=["right"])
+    choose(state, m, rc, ne, scores)
+    assert abs(state.desired_yaw_rad + math.pi / 2) < 1e-6 and state.route == ["right"]
+
+
 def test_an_l_junction_flown_round_before_it_was_judged_still_takes_the_route_choice():
     # maze-27: the drone followed the one way north round an L junction while the heading was still east (the last
     # choice's cooldown ran there); facing along the turn, the turn is the route's 'left' and the heading north
