@@ -225,8 +225,8 @@ def test_after_the_last_choice_the_route_goes_on_straight_not_exploring():
     assert abs(state.desired_yaw_rad) < 1e-6
 
 
-def test_backs_out_of_a_dead_end_along_its_own_flown_path():
-    state = PolicyState()
+def fly_into_a_dead_end(state: PolicyState):
+    """Fly `state` north up to a wall (3 m); the dead end's map there and its proposals (none valid)."""
     for n in np.arange(0.0, 3.0, 0.1):  # flown north up to a wall
         m = free_map(float(n), 0.0, 0.0)
         rc, ne, scores = proposals(m, [STRAIGHT])
@@ -237,7 +237,12 @@ def test_backs_out_of_a_dead_end_along_its_own_flown_path():
     for rows, cols in ((slice(0, 31), slice(None)), (slice(0, 40), slice(0, 27)), (slice(0, 40), slice(38, None))):
         m.grid[0, rows, cols] = 1
         m.grid[1, rows, cols] = 0
-    rc, ne, scores = proposals(m, [STRAIGHT, LEFT])
+    return (m, *proposals(m, [STRAIGHT, LEFT]))
+
+
+def test_backs_out_of_a_dead_end_along_its_own_flown_path():
+    state = PolicyState()
+    m, rc, ne, scores = fly_into_a_dead_end(state)
     results = []
     for _ in range(22):
         ne_k = ne.copy()

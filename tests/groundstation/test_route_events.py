@@ -1,10 +1,8 @@
 import math
 
-import numpy as np
-
 from groundstation.flight.policy import Decision, PolicyState, choose
 from groundstation.flight.route_events import RouteSnapshot, route_events
-from tests.groundstation.test_policy import BACK, LEFT, RIGHT, STRAIGHT, free_map, proposals
+from tests.groundstation.test_policy import BACK, LEFT, RIGHT, STRAIGHT, fly_into_a_dead_end, free_map, proposals
 
 
 def test_a_junction_taken_is_one_line_with_its_place_and_heading():
@@ -51,15 +49,7 @@ def test_a_bend_and_a_choice_given_back_are_logged():
 
 def test_backing_out_of_a_dead_end_is_logged_once_with_the_new_heading():
     state = PolicyState()
-    for n in np.arange(0.0, 3.0, 0.1):  # flown north up to a wall
-        m = free_map(float(n), 0.0, 0.0)
-        rc, ne, scores = proposals(m, [STRAIGHT])
-        choose(state, m, rc, ne, scores)
-    m = free_map(3.0, 0.0, 0.0)
-    for rows, cols in ((slice(0, 31), slice(None)), (slice(0, 40), slice(0, 27)), (slice(0, 40), slice(38, None))):
-        m.grid[0, rows, cols] = 1
-        m.grid[1, rows, cols] = 0
-    rc, ne, scores = proposals(m, [STRAIGHT, LEFT])
+    m, rc, ne, scores = fly_into_a_dead_end(state)
     lines = []
     for _ in range(22):
         before = RouteSnapshot.of(state)
