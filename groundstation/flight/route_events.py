@@ -1,8 +1,8 @@
 """What one `policy.choose` call did to a drone's route, as lines for the ground station's log.
 
-A junction taken was the only route event logged; a bend, a 'straight' given back and a retreat out of a dead end
-turn the heading (or the route) too, and a flight that turns round without one of them logged cannot be read
-afterwards (a real demo that flew back to its start from the second junction left one log line).
+Every event that turns the heading or changes the route is logged, not only a junction taken: a bend, a 'straight'
+given back, a retreat out of a dead end and a way back turn a flight round too, and without them its log cannot be
+read afterwards.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 from common.frames import turn_class, wrap_angle_rad
 from common.messages import LocalMap
-from groundstation.flight.policy import PolicyState
+from groundstation.flight.policy import PolicyParams, PolicyState
 
 TURNED_RAD = math.radians(1.0)  # a heading change below this is not an event (bends and retreats turn far more)
 
@@ -46,10 +46,13 @@ def going_back(state: PolicyState) -> bool:
     return turn_class(math.atan2(float(d[1]), float(d[0])) - state.desired_yaw_rad) == "back"
 
 
-def route_events(before: RouteSnapshot, state: PolicyState, local_map: LocalMap) -> list[str]:
+def route_events(
+    before: RouteSnapshot, state: PolicyState, local_map: LocalMap, stuck_maps: int = PolicyParams.stuck_maps
+) -> list[str]:
     """Lines for what changed since `before`: a junction taken, a choice given back to the route, a retreat, the
     heading turned without either (a bend, or the way out of a place given up), or a way back taken (route mode).
-    Exploring (no route, no goal heading), the heading drifts with every way chosen: only retreats are events there."""
+    Exploring (no route, no goal heading), the heading drifts with every way chosen: only retreats are events there.
+    `stuck_maps`: the policy's (a retreat is the map that ends that many without a valid proposal)."""
     at = f"at ({local_map.window_north_m:.1f}, {local_map.window_east_m:.1f}) N/E"
     heading = "none" if state.desired_yaw_rad is None else f"{math.degrees(state.desired_yaw_rad):.0f} deg"
     if len(state.decisions) > before.decisions:
@@ -58,7 +61,7 @@ def route_events(before: RouteSnapshot, state: PolicyState, local_map: LocalMap)
     lines = []
     if len(state.route) > len(before.route):
         lines.append(f"{at}: {state.route[0]!r} given back (that junction was none), route {list(state.route)}")
-    if before.stuck > 0 and state.stuck == 0 and before.desired_yaw_rad != state.desired_yaw_rad and not lines:
+    if before.stuck + 1 >= stuck_maps and state.stuck == 0 and not lines:
         lines.append(f"{at}: no way on for {before.stuck + 1} maps: backing out, heading {heading}")
     elif (
         (state.route_given or state.goal_heading_rad is not None)

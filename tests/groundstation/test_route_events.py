@@ -70,3 +70,14 @@ def test_a_way_back_taken_in_route_mode_is_logged_when_it_begins():
     before = RouteSnapshot.of(state)
     choose(state, m, rc, ne, scores)
     assert route_events(before, state, m) == []  # once, when it begins
+
+
+def test_a_bend_after_a_few_maps_without_a_way_is_a_bend_not_a_retreat():
+    m = free_map()
+    state = PolicyState(route=["left"], desired_yaw_rad=0.0)
+    state.stuck = 3  # a narrow way blocked for a moment
+    before = RouteSnapshot.of(state)
+    state.stuck, state.desired_yaw_rad = 0, math.pi / 2  # then a valid map, and the corridor bends right
+    assert route_events(before, state, m) == [
+        "at (0.0, 0.0) N/E: heading turned +90 deg to 90 deg (no route choice used)"
+    ]
