@@ -323,18 +323,20 @@ def replay(
                 c["frames_empty"] += 1
                 result.first_rejection = result.first_rejection or stats.reason
                 continue
-            c["frames_mapped"] += 1
-            mosaic.add_pose(pose.north_m, pose.east_m)
-            result.heights_m.append(-pose.down_m)
-            if mapper.origin_ne_m != merged_origin or c["frames_mapped"] % MOSAIC_EVERY == 0:
+            if mapper.origin_ne_m != merged_origin or (c["frames_mapped"] + 1) % MOSAIC_EVERY == 0:
                 # the world grid rolled (cells fell off its edge) or enough has changed: keep it in the mosaic
                 mosaic.merge(*mapper.world_layers())
                 merged_origin = mapper.origin_ne_m
             seq += 1
             m = mapper.local_map(pose, Header(cfg.transport.drone_id, seq, time.time_ns()))
-            with signals_deferred():  # a map file is written whole or not at all
+            # a map file is written whole or not at all, and a frame counts as mapped with its file: a signal
+            # between the two left the summary counting a map that was never written
+            with signals_deferred():
                 save_map(out_dir / "maps" / f"{seq:06d}.npz", m, sample.stamp_ns)
-            maps[seq] = m
+                c["frames_mapped"] += 1
+                mosaic.add_pose(pose.north_m, pose.east_m)
+                result.heights_m.append(-pose.down_m)
+                maps[seq] = m
             if transport is not None:
                 if rate_hz > 0:
                     time.sleep(max(0.0, last_send + 1.0 / rate_hz - time.monotonic()))
