@@ -155,7 +155,7 @@ class GroundStation:
             before = RouteSnapshot.of(policy)
             chosen = choose(policy, m, wp_rc, wp_ne, sc, self.params, valid, clearance_m)
             wp_rc = ned_to_waypoints(wp_ne, m)  # a retreat out of a dead end replaces a proposal (in NED)
-            for line in route_events(before, policy, m, self.params.stuck_maps):
+            for line in route_events(before, policy, m):
                 log.info("%s: %s", m.header.drone_id, line)
             self.counters["planned"] += 1
             if chosen < 0:

@@ -112,6 +112,7 @@ class PolicyState:
     visited: dict[tuple[int, int], int] = field(default_factory=dict)  # world-fixed cells -> maps spent there
     flown_ne: list[tuple[float, float]] = field(default_factory=list)  # positions, at least 0.2 m apart
     stuck: int = 0  # maps in a row without a valid proposal
+    retreats: int = 0  # backings out of a dead end so far (_retreat)
     given_up_ne: list[tuple[float, float]] = field(default_factory=list)  # centres of places given up (see choose)
     escape_yaw_rad: float | None = None  # the way out of the place last given up, until the drone is out of it
     in_junction: bool = False  # a route choice was taken and the drone is not yet out of its junction (_cooling)
@@ -769,4 +770,5 @@ def _retreat(
     state.visit(float(origin[0]), float(origin[1]), weight=40)
     state.last_path_ne = waypoints_ne[0].astype(np.float64)
     state.stuck = 0
+    state.retreats += 1
     return 0

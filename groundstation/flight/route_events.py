@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 from common.frames import turn_class, wrap_angle_rad
 from common.messages import LocalMap
-from groundstation.flight.policy import PolicyParams, PolicyState
+from groundstation.flight.policy import PolicyState
 
 TURNED_RAD = math.radians(1.0)  # a heading change below this is not an event (bends and retreats turn far more)
 
@@ -25,12 +25,18 @@ class RouteSnapshot:
     route: tuple[str, ...]
     desired_yaw_rad: float | None
     stuck: int
+    retreats: int
     going_back: bool
 
     @staticmethod
     def of(state: PolicyState) -> RouteSnapshot:
         return RouteSnapshot(
-            len(state.decisions), tuple(state.route), state.desired_yaw_rad, state.stuck, going_back(state)
+            len(state.decisions),
+            tuple(state.route),
+            state.desired_yaw_rad,
+            state.stuck,
+            state.retreats,
+            going_back(state),
         )
 
 
@@ -46,13 +52,10 @@ def going_back(state: PolicyState) -> bool:
     return turn_class(math.atan2(float(d[1]), float(d[0])) - state.desired_yaw_rad) == "back"
 
 
-def route_events(
-    before: RouteSnapshot, state: PolicyState, local_map: LocalMap, stuck_maps: int = PolicyParams.stuck_maps
-) -> list[str]:
+def route_events(before: RouteSnapshot, state: PolicyState, local_map: LocalMap) -> list[str]:
     """Lines for what changed since `before`: a junction taken, a choice given back to the route, a retreat, the
     heading turned without either (a bend, or the way out of a place given up), or a way back taken (route mode).
-    Exploring (no route, no goal heading), the heading drifts with every way chosen: only retreats are events there.
-    `stuck_maps`: the policy's (a retreat is the map that ends that many without a valid proposal)."""
+    Exploring (no route, no goal heading), the heading drifts with every way chosen: only retreats are events there."""
     at = f"at ({local_map.window_north_m:.1f}, {local_map.window_east_m:.1f}) N/E"
     heading = "none" if state.desired_yaw_rad is None else f"{math.degrees(state.desired_yaw_rad):.0f} deg"
     if len(state.decisions) > before.decisions:
@@ -61,7 +64,7 @@ def route_events(
     lines = []
     if len(state.route) > len(before.route):
         lines.append(f"{at}: {state.route[0]!r} given back (that junction was none), route {list(state.route)}")
-    if before.stuck + 1 >= stuck_maps and state.stuck == 0 and not lines:
+    if state.retreats > before.retreats and not lines:
         lines.append(f"{at}: no way on for {before.stuck + 1} maps: backing out, heading {heading}")
     elif (
         (state.route_given or state.goal_heading_rad is not None)

@@ -81,3 +81,10 @@ def test_a_bend_after_a_few_maps_without_a_way_is_a_bend_not_a_retreat():
     assert route_events(before, state, m) == [
         "at (0.0, 0.0) N/E: heading turned +90 deg to 90 deg (no route choice used)"
     ]
+    state = PolicyState(route=["left"], desired_yaw_rad=0.0)
+    state.stuck = 25  # stuck past stuck_maps where the flown path was too short to back out along
+    before = RouteSnapshot.of(state)
+    state.stuck, state.desired_yaw_rad = 0, math.pi / 2
+    assert route_events(before, state, m) == [
+        "at (0.0, 0.0) N/E: heading turned +90 deg to 90 deg (no route choice used)"
+    ]
