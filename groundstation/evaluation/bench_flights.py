@@ -257,6 +257,15 @@ def _fly_lockstep(world: World, job: FlightJob, out: Path) -> dict[str, Any]:
     return report
 
 
+class FlightsStopped(Exception):
+    """The benchmark was stopped (Ctrl-C, SIGTERM): the reports of the flights that ended, and the signal's
+    exception, for the caller to write what was flown and then exit as that signal asks."""
+
+    def __init__(self, reports: list[dict[str, Any]], signal_exc: KeyboardInterrupt) -> None:
+        super().__init__(f"stopped after {len(reports)} flights")
+        self.reports, self.signal_exc = reports, signal_exc
+
+
 STOP_GRACE_S = 30.0  # a stopped benchmark's flights have this long to stop their nodes and write their reports
 
 
@@ -300,9 +309,12 @@ def run_flights(
             bar.update()
         bar.close()
         pool.shutdown()
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as stop:
         # Ctrl-C or SIGTERM: no new flights; each worker's flight stops its nodes and writes its report, within
-        # STOP_GRACE_S, or its worker is killed (its nodes die with it: their parent-death signal)
+        # STOP_GRACE_S, or its worker is killed (its nodes die with it: their parent-death signal). Later signals
+        # are ignored: one that came while the pool's own exit hook joined its threads left the benchmark hung
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, signal.SIG_IGN)
         workers_alive = list((getattr(pool, "_processes", None) or {}).values())
         for proc in workers_alive:
             with contextlib.suppress(ProcessLookupError):
@@ -314,7 +326,12 @@ def run_flights(
             if proc.is_alive():
                 proc.kill()
                 proc.join(2.0)
-        raise
+        # the flights that ended, those stopped in the grace included (their reports say how far they got)
+        seen = {r["name"] for r in reports}
+        for f in futures:
+            if f.done() and not f.cancelled() and f.exception() is None and f.result()["name"] not in seen:
+                reports.append(f.result())
+        raise FlightsStopped(reports, stop) from None
     finally:
         for p in load_procs:
             if p.pid is not None and p.is_alive():
@@ -392,7 +409,10 @@ def goals_met(summary: dict[str, Any], loaded: bool) -> dict[str, bool]:
 
 
 def contact_sheet(reports: Sequence[dict[str, Any]], path: Path) -> None:
-    """Every flight's picture in one grid, titled with its name and outcome."""
+    """Every flight's picture in one grid, titled with its name and outcome (none without flights: a benchmark
+    stopped before its first flight ended)."""
+    if not reports:
+        return
     import matplotlib
 
     matplotlib.use("Agg")
@@ -423,6 +443,11 @@ def write_outputs(reports: Sequence[dict[str, Any]], out: Path, meta: dict[str, 
         "",
         f"Command: `{meta.get('command', '')}`",
         "",
+        *(
+            [f"**Stopped** (Ctrl-C or SIGTERM) after {len(reports)} of {meta.get('flights_planned')} flights.", ""]
+            if meta.get("stopped")
+            else []
+        ),
         *(
             [
                 "Flown in lockstep (one process, simulated clock), the ground station answering in "

@@ -152,10 +152,18 @@ def test_sigterm_stops_the_benchmark_and_its_workers_mid_flight(tmp_path):
         workers = [p for p in _children(proc.pid) if "spawn_main" in Path(f"/proc/{p}/cmdline").read_text()]
         assert len(workers) == 2 and not list(tmp_path.glob("flights/maze-*/report.json"))  # the maze in the air
         proc.send_signal(signal.SIGTERM)
+        time.sleep(0.5)
+        proc.send_signal(signal.SIGTERM)  # a second one, while it stops (one in the pool's exit hook hung it)
         output, _ = proc.communicate(timeout=bf.STOP_GRACE_S + 20)
     finally:
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 143, output
-    assert "Traceback" not in output, output
+    assert "Traceback" not in output and "Exception ignored" not in output, output
     assert not [p for p in workers if Path(f"/proc/{p}").exists()]  # the workers went with it
+    # what was flown is written: the dead end, and the maze's flight as far as it got, marked stopped
+    data = json.loads((tmp_path / "flights" / "flights.json").read_text())
+    assert data["meta"]["stopped"] and data["meta"]["flights_planned"] == 2
+    names = [f["name"] for f in data["flights"]]
+    assert names[0].startswith("dead_end-") and data["flights"][0]["mission_completed"]
+    assert "**Stopped**" in (tmp_path / "flights" / "flights.md").read_text()
