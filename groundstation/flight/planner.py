@@ -310,7 +310,9 @@ class Planner:
             raise PlannerInputError(f"grids: expected shape (N, {', '.join(map(str, want))}), got {grids.shape}")
         if grids.size and int(grids.max()) > 1:
             raise PlannerInputError(f"grids: values must be 0 or 1, found {int(grids.max())}")
-        if grids.size and not np.all(grids[:, :3].sum(axis=1) == 1):
+        # the three uint8 channels added as uint8 (each 0 or 1, checked above): a sum over the axis widens every
+        # cell to uint64 first, ~6x the time
+        if grids.size and not np.all(grids[:, 0] + grids[:, 1] + grids[:, 2] == 1):
             raise PlannerInputError("grids: channels occupied/free/unknown must be one-hot (exactly one set per cell)")
         return grids
 
