@@ -6,9 +6,8 @@ A backend takes and returns float32 numpy arrays with exactly the shapes and nam
 - `end_logits(decoder, main_half)` -> (N, k, H, W) (`TPNet.end_logits`; only for a TPNet with an end head);
 - `tsnet(x)`: x (N, 2, H, W) -> waypoints (N, T, 2) (`TSNet.forward`);
 - `tpnet_ends(x)`: x (N, 4, H, W) -> prob (N, k, H, W) (`traversable_probability`), conf_logits (N, k) and
-  end_prob (N, k, H, W) (`end_probability`): the whole network in one call, for a caller that reads every end map
-  (the geodesic waypoints; only for a TPNet with an end head). In OpenVINO the graph ends at the half-resolution
-  maps, and `postprocess` upsamples them and takes both softmaxes.
+  end_prob (N, k, H, W) (`end_probability`): the whole network and both softmaxes in one call, for a caller
+  that reads every end map (the geodesic waypoints; only for a TPNet with an end head).
 
 'openvino' runs exported copies of the loaded (batch-norm folded) modules: ONNX files and OpenVINO IR
 written once per checkpoint and kept in a cache keyed by `digest` (a hash of the model config, every
@@ -37,12 +36,11 @@ from numpy.typing import NDArray
 from torch.nn import functional as F
 
 from common.config import PLANNER_BACKENDS, PLANNER_PRECISIONS
-from groundstation.models import postprocess
 from groundstation.models.tpnet import TPNet, end_probability
 
 BACKENDS = PLANNER_BACKENDS  # planner.backend; auto = openvino on the CPU, torch on CUDA
 PRECISIONS = PLANNER_PRECISIONS  # planner.precision: the fused TPNet's in OpenVINO (torch is always fp32)
-EXPORT_VERSION = 4  # bump when what is exported changes (graph wrappers, opset, names)
+EXPORT_VERSION = 3  # bump when what is exported changes (graph wrappers, opset, names)
 INT8_RECIPE = 1  # bump when the int8 recipe changes (calibration grids, preset, layers kept in fp32)
 CACHE_DIRNAME = ".export-cache"
 # Layers of the fused TPNet kept in fp32 by the int8 export: the stem (its one-hot input gains nothing from
@@ -67,7 +65,6 @@ class Backend(Protocol):
 
 TPNET_OUTPUTS = ("logits", "conf_logits", "decoder", "main_half")
 TPNET_ENDS_OUTPUTS = ("prob", "conf_logits", "end_prob")
-TPNET_ENDS_GRAPH_OUTPUTS = ("diff_half", "conf_logits", "end_half")  # `_TPNetEndsGraph`'s
 
 
 class _TPNetGraph(torch.nn.Module):
@@ -83,22 +80,22 @@ class _TPNetGraph(torch.nn.Module):
 
 
 class _TPNetEndsGraph(torch.nn.Module):
-    """TPNet with its end head, up to the half-resolution maps the geodesic waypoints' inputs are made from, in one
-    graph (the decoder features never leave the runtime); `postprocess` upsamples them and takes both softmaxes."""
+    """TPNet with its end head and both softmaxes: what the geodesic waypoints read, in one graph (the decoder
+    features never leave the runtime)."""
 
     def __init__(self, net: TPNet) -> None:
         super().__init__()
         self.net = net
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        out = self.net(x, ends=False, features=True)
-        # the softmax over a proposal's 2 logits is the sigmoid of their difference, and the bilinear upsampling is
-        # linear: the difference is taken at half resolution, so k maps are upsampled instead of 2k (the
-        # full-resolution logits are then unused and pruned from the graph)
+        out = self.net(x, ends=True, features=True)
+        # softmax over a proposal's 2 logits is the sigmoid of their difference, and the bilinear upsampling is
+        # linear: the difference is taken at half resolution, so k maps are upsampled instead of 2k (the same
+        # probabilities to float rounding; the full-resolution logits are then unused and pruned from the graph)
         n, _, h2, w2 = out["main_half"].shape
         half = out["main_half"].view(n, -1, 2, h2, w2)
-        end_half = self.net.end_half_logits(out["decoder"], out["main_half"])
-        return half[:, :, 1] - half[:, :, 0], out["conf_logits"], end_half
+        diff = F.interpolate(half[:, :, 1] - half[:, :, 0], size=(2 * h2, 2 * w2), mode="bilinear", align_corners=False)
+        return torch.sigmoid(diff), out["conf_logits"], end_probability(out["end_logits"])
 
 
 class _EndGraph(torch.nn.Module):
@@ -236,11 +233,7 @@ class TorchBackend:
 
     @torch.inference_mode()
     def tpnet_ends(self, x: Array) -> dict[str, Array]:
-        diff_half, conf_logits, end_half = _TPNetEndsGraph(self.tpnet_module)(self._t(x))
-        size = (2 * diff_half.shape[2], 2 * diff_half.shape[3])
-        diff = F.interpolate(diff_half, size=size, mode="bilinear", align_corners=False)
-        ends = F.interpolate(end_half, size=size, mode="bilinear", align_corners=False)
-        out = (torch.sigmoid(diff), conf_logits, end_probability(ends))
+        out = _TPNetEndsGraph(self.tpnet_module)(self._t(x))
         return {name: t.cpu().numpy() for name, t in zip(TPNET_ENDS_OUTPUTS, out, strict=True)}
 
 
@@ -361,7 +354,7 @@ class OpenVinoBackend:
                 "tpnet_ends",
                 keys["tpnet"],
                 dirs["tpnet"],
-                make(_TPNetEndsGraph(tpnet), (x,), ("x",), TPNET_ENDS_GRAPH_OUTPUTS),
+                make(_TPNetEndsGraph(tpnet), (x,), ("x",), TPNET_ENDS_OUTPUTS),
             )
             if precision == "int8":
                 self.exports["tpnet_ends_int8"] = int8_export(self.exports["tpnet_ends"], keys["tpnet"], dirs["tpnet"])
@@ -383,8 +376,4 @@ class OpenVinoBackend:
         if self._ends is None:
             raise ValueError("tpnet_ends: this backend was made without fused_ends, or its TPNet has no end head")
         out = self._ends(x)
-        return {
-            "prob": postprocess.traversable_from_half(out["diff_half"]),
-            "conf_logits": out["conf_logits"],
-            "end_prob": postprocess.end_probability_from_half(out["end_half"]),
-        }
+        return {name: out[name] for name in TPNET_ENDS_OUTPUTS}

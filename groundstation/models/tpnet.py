@@ -129,17 +129,13 @@ class TPNet(nn.Module):
 
     def end_logits(self, decoder: torch.Tensor, main_half: torch.Tensor) -> torch.Tensor:
         """Decoder features (N, w1, H/2, W/2) and main-head logits (N, 2k, H/2, W/2) -> end logits (N, k, H, W)."""
-        end = self.end_half_logits(decoder, main_half)
-        return F.interpolate(end, size=(2 * end.shape[2], 2 * end.shape[3]), mode="bilinear", align_corners=False)
-
-    def end_half_logits(self, decoder: torch.Tensor, main_half: torch.Tensor) -> torch.Tensor:
-        """`end_logits` before its upsampling: (N, k, H/2, W/2)."""
         if self.end_head is None:
             raise ValueError("this TPNet has no end head (train.end_head)")
         n, _, h2, w2 = main_half.shape
         # the heat enters detached: the end loss must not reshape the proposals
         heat = torch.softmax(main_half.detach().view(n, self.cfg.k, 2, h2, w2), dim=2)[:, :, 1]
-        return self.end_head(torch.cat([decoder, heat], dim=1))
+        end = self.end_head(torch.cat([decoder, heat], dim=1))
+        return F.interpolate(end, size=(2 * h2, 2 * w2), mode="bilinear", align_corners=False)
 
 
 def traversable_probability(logits: torch.Tensor) -> torch.Tensor:
