@@ -304,8 +304,7 @@ def run_flights(args: argparse.Namespace) -> int:
     except bf.FlightsStopped as stopped:
         # what was flown is written (marked stopped, of how many), then the command ends as the signal asks
         meta.update(wall_s=round(time.monotonic() - t0, 1), stopped=True, flights_planned=len(jobs))
-        order = {j.name: i for i, j in enumerate(jobs)}
-        bf.write_outputs(sorted(stopped.reports, key=lambda r: order[r["name"]]), out, meta)
+        bf.write_outputs(stopped.reports, out, meta)
         print(f"stopped: wrote {len(stopped.reports)} of {len(jobs)} flights to {out / 'flights.json'}", flush=True)
         raise stopped.signal_exc from None
     meta["wall_s"] = round(time.monotonic() - t0, 1)

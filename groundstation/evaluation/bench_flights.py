@@ -258,8 +258,8 @@ def _fly_lockstep(world: World, job: FlightJob, out: Path) -> dict[str, Any]:
 
 
 class FlightsStopped(Exception):
-    """The benchmark was stopped (Ctrl-C, SIGTERM): the reports of the flights that ended, and the signal's
-    exception, for the caller to write what was flown and then exit as that signal asks."""
+    """The benchmark was stopped (Ctrl-C, SIGTERM): the reports of the flights that ended (in the jobs' order), and
+    the signal's exception, for the caller to write what was flown and then exit as that signal asks."""
 
     def __init__(self, reports: list[dict[str, Any]], signal_exc: KeyboardInterrupt) -> None:
         super().__init__(f"stopped after {len(reports)} flights")
@@ -294,6 +294,11 @@ def run_flights(
 ) -> list[dict[str, Any]]:
     from tqdm import tqdm
 
+    order = {j.name: i for i, j in enumerate(jobs)}
+
+    def in_job_order(rs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+        return sorted(rs, key=lambda r: order[r["name"]])
+
     load_procs = start_load(load, 24 * 3600.0) if load else []
     reports: list[dict[str, Any]] = []
     pool = ProcessPoolExecutor(
@@ -326,19 +331,19 @@ def run_flights(
             if proc.is_alive():
                 proc.kill()
                 proc.join(2.0)
-        # the flights that ended, those stopped in the grace included (their reports say how far they got)
+        # the flights that ended, also in the grace (a flight stopped in the air ends in the signal's exception: it
+        # is not one of them; a real one writes its own report in its folder)
         seen = {r["name"] for r in reports}
         for f in futures:
             if f.done() and not f.cancelled() and f.exception() is None and f.result()["name"] not in seen:
                 reports.append(f.result())
-        raise FlightsStopped(reports, stop) from None
+        raise FlightsStopped(in_job_order(reports), stop) from None
     finally:
         for p in load_procs:
             if p.pid is not None and p.is_alive():
                 os.kill(p.pid, signal.SIGTERM)
             p.join(5)
-    order = {j.name: i for i, j in enumerate(jobs)}
-    return sorted(reports, key=lambda r: order[r["name"]])
+    return in_job_order(reports)
 
 
 # --------------------------------------------------------------------------- report

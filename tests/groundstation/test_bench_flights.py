@@ -161,9 +161,8 @@ def test_sigterm_stops_the_benchmark_and_its_workers_mid_flight(tmp_path):
     assert proc.returncode == 143, output
     assert "Traceback" not in output and "Exception ignored" not in output, output
     assert not [p for p in workers if Path(f"/proc/{p}").exists()]  # the workers went with it
-    # what was flown is written: the dead end, and the maze's flight as far as it got, marked stopped
+    # what was flown is written, marked stopped: the dead end (the maze, stopped in the air, ended in the signal)
     data = json.loads((tmp_path / "flights" / "flights.json").read_text())
     assert data["meta"]["stopped"] and data["meta"]["flights_planned"] == 2
-    names = [f["name"] for f in data["flights"]]
-    assert names[0].startswith("dead_end-") and data["flights"][0]["mission_completed"]
+    assert [f["name"] for f in data["flights"]] == ["dead_end-2"] and data["flights"][0]["mission_completed"]
     assert "**Stopped**" in (tmp_path / "flights" / "flights.md").read_text()
