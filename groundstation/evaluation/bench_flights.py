@@ -301,11 +301,13 @@ def run_flights(
 
     load_procs = start_load(load, 24 * 3600.0) if load else []
     reports: list[dict[str, Any]] = []
+    futures: dict[Any, FlightJob] = {}  # bound before the try: a signal while the jobs are submitted reads it too
     pool = ProcessPoolExecutor(
         max_workers=max(1, workers), mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init
     )
     try:
-        futures = {pool.submit(_fly, j, (worlds or {}).get(j.name)): j for j in jobs}
+        for j in jobs:
+            futures[pool.submit(_fly, j, (worlds or {}).get(j.name))] = j
         bar = tqdm(total=len(jobs), desc="flights", unit="flight", disable=not show_progress)
         for fut in as_completed(futures):
             r = fut.result()
