@@ -216,6 +216,8 @@ def _fly(job: FlightJob, world: World | None = None) -> dict[str, Any]:
     # the worker waits on the pool's queue, and an interrupt there broke the queue and hung the benchmark's stop
     signal.signal(signal.SIGINT, _interrupt_once)
     try:
+        if _stopping:  # the stop came before this flight (the pool hands a worker its next job early): not flown
+            raise KeyboardInterrupt
         world = world or make_world(job.kind, job.seed, out, Path(job.real_maps))
         route: list[RouteChoice] = list(world.route)  # type: ignore[arg-type]
         if job.lockstep_ms is not None:
@@ -227,22 +229,33 @@ def _fly(job: FlightJob, world: World | None = None) -> dict[str, Any]:
     except Exception as exc:  # noqa: BLE001 - one broken flight is a recorded failure, not a lost benchmark
         report = {"failure": f"error: {exc!r}", "mission_completed": False, "passed": False, "collisions": 0}
     finally:
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGINT, _note_stop)
     report["name"], report["kind"], report["seed"], report["out"] = job.name, job.kind, job.seed, job.out
     return report
+
+
+_stopping = False  # this worker was told to stop (Ctrl-C from run_flights or the terminal): it flies nothing more
 
 
 def _interrupt_once(signum: int, frame: object) -> None:
     """Ctrl-C in a flight: KeyboardInterrupt once, the rest ignored (the terminal's and the benchmark's both come,
     and a second one would cut the flight's own cleanup short)."""
+    global _stopping
+    _stopping = True
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     raise KeyboardInterrupt
 
 
+def _note_stop(signum: int, frame: object) -> None:
+    """Ctrl-C between flights: noted, not raised (raised there, it broke the pool's queue)."""
+    global _stopping
+    _stopping = True
+
+
 def _worker_init() -> None:
-    """A flight worker ignores Ctrl-C until a flight starts (`_fly`), and SIGTERM altogether: the benchmark stops
-    its workers itself (`run_flights`)."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    """A flight worker notes Ctrl-C until a flight starts (`_fly`), and ignores SIGTERM: the benchmark stops its
+    workers itself (`run_flights`)."""
+    signal.signal(signal.SIGINT, _note_stop)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
 
@@ -317,7 +330,8 @@ def run_flights(
         bar.close()
         pool.shutdown()
     except KeyboardInterrupt as stop:
-        # Ctrl-C or SIGTERM: no new flights; each worker's flight stops its nodes and writes its report, within
+        # Ctrl-C or SIGTERM: no new flights (the jobs a worker already holds are refused by it: `_fly`); each worker's
+        # flight stops its nodes and writes its report, within
         # STOP_GRACE_S, or its worker is killed (its nodes die with it: their parent-death signal). Later signals
         # are ignored: one that came while the pool's own exit hook joined its threads left the benchmark hung
         for sig in (signal.SIGINT, signal.SIGTERM):

@@ -166,3 +166,30 @@ def test_sigterm_stops_the_benchmark_and_its_workers_mid_flight(tmp_path):
     assert data["meta"]["stopped"] and data["meta"]["flights_planned"] == 2
     assert [f["name"] for f in data["flights"]] == ["dead_end-2"] and data["flights"][0]["mission_completed"]
     assert "**Stopped**" in (tmp_path / "flights" / "flights.md").read_text()
+
+
+def test_a_stopped_benchmark_flies_none_of_the_jobs_its_workers_already_hold(tmp_path):
+    # one worker: a dead end, a maze, a corridor. Once the dead end is done the pool has handed the worker both the
+    # others, so cancelling the queue does not reach the corridor; flown after the stop, it was counted as flown and
+    # kept the stop waiting (a real flight's nodes, started then, were killed only at the grace's end)
+    kinds = "dead_end,maze,corridor_L"
+    cmd = [sys.executable, "-m", "common.cli", "bench", "flights", "--kinds", kinds, "--per-kind", "1", "--seed", "2"]
+    cmd += ["--lockstep-ms", "150", "--workers", "1", "--no-progress", "--out", str(tmp_path)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not list(tmp_path.glob("flights/dead_end-*/report.json")):
+            time.sleep(0.2)
+        time.sleep(1.0)  # the maze in the air
+        assert not list(tmp_path.glob("flights/maze-*/report.json"))
+        proc.send_signal(signal.SIGTERM)
+        stopped_at = time.monotonic()
+        output, _ = proc.communicate(timeout=bf.STOP_GRACE_S + 20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 143, output
+    assert time.monotonic() - stopped_at < 15.0, output  # not the grace: the worker left once its flight stopped
+    assert not list(tmp_path.glob("flights/corridor_L-*/report.json")), output  # never flown
+    data = json.loads((tmp_path / "flights" / "flights.json").read_text())
+    assert [f["name"] for f in data["flights"]] == ["dead_end-2"] and data["meta"]["flights_planned"] == 3
