@@ -15,6 +15,10 @@ controller never falls out of offboard:
   passes an obstacle of the newest map: the vehicle's tracking error is the margin left there); and slow while
   the camera (yaw, rate-limited like the flight controller's) does not yet face the way it goes. So a slow or
   loaded ground station makes the drone slower, never closer to walls;
+- the vehicle's own motion is watched too (its velocity from its positions): where its velocity off the setpoint's
+  would carry it nearer an obstacle of the newest map than the plans pass, before the autopilot's loop takes that
+  velocity away, the setpoint's acceleration feed-forward brakes it back towards the checked path (a setpoint that
+  has slowed near a wall does not by itself brake a vehicle coming on faster than the autopilot's gains do);
 - a plan whose first metre turns the setpoint's velocity by more than MAX_VELOCITY_STEP_M_S (a sharp turn, or
   a way back, at speed) is not switched to at once: the stitch turns onto a plan over a third of a metre, and the
   vehicle cannot turn sharper than that at speed (it slides on, off both plans). The pilot brakes along the plan it
@@ -55,6 +59,9 @@ TRACKING_FRESH_S = 0.5  # an older position says nothing about where the vehicle
 TRAIL_TICKS = 20  # the setpoints of the last second at 20 Hz: the path the vehicle is meant to be on
 MAX_VELOCITY_STEP_M_S = 0.6  # a new plan turning the setpoint's velocity by more than this is not flown at once
 # (see above): the stitch's 0.3 m curve (trajectory._blend) turns 25 deg at 1.5 m/s within what the vehicle follows
+MOMENTUM_S = 0.5  # the vehicle's velocity off its setpoint's carries it about this long (PX4's velocity loop, 1.8 /s)
+MOMENTUM_BRAKE_M_S2 = 3.0  # the most acceleration feed-forward added against it (PX4's MPC_ACC_HOR_MAX is 5)
+VELOCITY_WINDOW_S = 0.2  # the vehicle's velocity is read from its positions over this long
 PUBLISHED_MAPS_KEPT = 256  # 25 s of maps at 10 Hz: far more than any max_plan_age_s
 
 
@@ -170,6 +177,8 @@ class Pilot:
         self.latencies_ms: list[float] = []  # depth frame stamp -> first setpoint that follows a plan made from it
         self.tracking_m, self.tracking_ns = 0.0, now_ns  # the vehicle's distance off its setpoints' path (on_vehicle)
         self.trail_ne: deque[tuple[float, float]] = deque(maxlen=TRAIL_TICKS)  # the last setpoints' positions
+        self._positions: deque[tuple[int, np.ndarray]] = deque(maxlen=16)  # the vehicle's (time, position) reports
+        self.vehicle_velocity_ne: np.ndarray | None = None  # from them (on_vehicle); None until two are apart
         self.max_tracking_m = 0.0
 
     # ------------------------------------------------------------------ inputs
@@ -191,6 +200,12 @@ class Pilot:
             return
         error_m = distance_to_polyline_m(p, np.array(self.trail_ne)) if self.trail_ne else 0.0
         self.tracking_m, self.tracking_ns = error_m, now_ns
+        self._positions.append((now_ns, p))
+        while len(self._positions) > 2 and (now_ns - self._positions[1][0]) * 1e-9 >= VELOCITY_WINDOW_S:
+            self._positions.popleft()
+        t0, p0 = self._positions[0]
+        dt_s = (now_ns - t0) * 1e-9
+        self.vehicle_velocity_ne = (p - p0) / dt_s if dt_s >= 0.04 else None
         self.max_tracking_m = max(self.max_tracking_m, error_m)
 
     def on_command(self, cmd: Command) -> None:
@@ -380,7 +395,7 @@ class Pilot:
             if self.pending is not None or self.mode != Mode.FOLLOW:  # a sharp turn waits, or a hold: brake
                 cap = min(cap, f.speed_m_s - self.cfg.max_accel_m_s2 * dt_s)
             pos, vel = f.step(dt_s, reaction_s, cap)
-            acc = f.accel_ne
+            acc = f.accel_ne + (self._momentum_brake_ne(vel) if fresh else 0.0)
             if self.mode != Mode.FOLLOW and f.speed_m_s <= 0.0:  # stopped: hold here
                 self.hold_ne, self.follower, vel, acc = pos, None, np.zeros(2), np.zeros(2)
             ahead = f.position_at(f.s_m + max(YAW_LOOKAHEAD_M, f.speed_m_s * YAW_LOOKAHEAD_S))
@@ -407,6 +422,27 @@ class Pilot:
             float(acc[1]),
         )
         return self.last_setpoint
+
+    def _momentum_brake_ne(self, setpoint_velocity_ne: np.ndarray) -> np.ndarray:
+        """Acceleration feed-forward against the vehicle's velocity relative to its setpoint's, where that velocity
+        carries it (for MOMENTUM_S: how long the autopilot's velocity loop takes to take it away) nearer an obstacle
+        of the newest map than the plans may pass (`drone_radius_m`). The setpoint stays on the checked path; the
+        vehicle, which a slower setpoint does not brake faster than its loop does, is braked towards it harder:
+        by its relative speed / MOMENTUM_S, at most MOMENTUM_BRAKE_M_S2."""
+        v = self.vehicle_velocity_ne
+        if v is None or self.latest_map is None or not self._positions:
+            return np.zeros(2)
+        rel = v - setpoint_velocity_ne
+        speed = float(np.linalg.norm(rel))
+        if speed < 0.1:
+            return np.zeros(2)
+        here = self._positions[-1][1]
+        course = here + np.linspace(0.0, MOMENTUM_S, 6)[:, None] * rel
+        clear = clearance_along_m(course, self.latest_map, self._clearance())
+        if not (float(clear[1:].min()) < self.cfg.drone_radius_m and clear[-1] < clear[0]):
+            return np.zeros(2)
+        self.counters["momentum_brakes"] += 1
+        return -rel / speed * min(MOMENTUM_BRAKE_M_S2, speed / MOMENTUM_S)
 
     def _facing_cap_m_s(self, off_rad: float) -> float:
         """Speed cap while the way ahead is `off_rad` from where the camera looks: full speed within

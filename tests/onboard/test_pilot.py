@@ -5,7 +5,7 @@ import pytest
 
 from common.config import PilotConfig
 from common.messages import Command, Header, LocalMap, Proposals
-from onboard.pilot import MAX_VELOCITY_STEP_M_S, Mode, Pilot, Sequences
+from onboard.pilot import MAX_VELOCITY_STEP_M_S, MOMENTUM_S, Mode, Pilot, Sequences
 
 S = 1_000_000_000  # ns per second
 _SEQ = itertools.count(1)  # the ground station's sequence numbers only increase
@@ -433,3 +433,42 @@ def test_land_at_speed_brakes_along_the_plan_before_the_autopilot_is_told_to_lan
         )
         assert d < 0.12
     assert max(s.north_m for s in sps) < 2.0 + 0.12
+
+
+def _past_a_wall(p: Pilot) -> None:
+    grid = np.zeros((4, 256, 256), np.uint8)
+    grid[0, :, 136:142] = 1  # a wall along the way, 0.4-0.7 m east of it (the drone is at column 128)
+    grid[1] = 1 - grid[0]
+    p.on_map(LocalMap(Header("drone1", 1, 0), grid, 0.05, 0.0, 0.0, 0.0, -1.0), 0)
+
+
+@pytest.mark.parametrize("wall", [False, True])
+def test_a_vehicle_sliding_towards_a_wall_is_braked_back_towards_its_setpoint(wall):
+    p = pilot(max_speed_m_s=1.0, max_accel_m_s2=1.5, max_plan_age_s=5.0, plan_timeout_s=5.0)
+    _past_a_wall(p) if wall else _wide_open(p)
+    assert p.on_proposals(plan(end_ne=(5.0, 0.0)), 0).ok  # north, 0.4 m from the wall
+    sps = _fly(p, 0.0, 2.0)
+    t = 2.0
+    for k in range(5):  # the vehicle 0.1 m east of its setpoint and sliding east at 0.6 m/s, towards the wall
+        here = np.array([sps[-1].north_m, sps[-1].east_m + 0.1 + 0.03 * k])
+        p.on_vehicle(here, int(t * S))
+        sps.append(p.setpoint(int(t * S)))
+        t += 0.05
+    east_accel = sps[-1].east_m_s2
+    if wall:  # braked west, against the slide: 0.6 m/s / MOMENTUM_S
+        assert east_accel == pytest.approx(-0.6 / MOMENTUM_S, rel=0.05) and p.counters["momentum_brakes"] >= 1
+    else:  # in the open the autopilot takes it back at its own pace
+        assert abs(east_accel) < 1e-6 and p.counters["momentum_brakes"] == 0
+
+
+def test_a_vehicle_near_a_wall_moving_away_from_it_is_not_braked():
+    p = pilot(max_speed_m_s=1.0, max_accel_m_s2=1.5, max_plan_age_s=5.0, plan_timeout_s=5.0)
+    _past_a_wall(p)
+    assert p.on_proposals(plan(end_ne=(5.0, 0.0)), 0).ok
+    sps = _fly(p, 0.0, 2.0)
+    t = 2.0
+    for k in range(5):  # 0.2 m from the wall, nearer than the plans pass, but going back west at 0.6 m/s
+        p.on_vehicle(np.array([sps[-1].north_m, 0.2 - 0.03 * k]), int(t * S))
+        sps.append(p.setpoint(int(t * S)))
+        t += 0.05
+    assert p.counters["momentum_brakes"] == 0 and abs(sps[-1].east_m_s2) < 1e-6
