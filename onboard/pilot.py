@@ -430,7 +430,7 @@ class Pilot:
         vehicle, which a slower setpoint does not brake faster than its loop does, is braked towards it harder:
         by its relative speed / MOMENTUM_S, at most MOMENTUM_BRAKE_M_S2."""
         v = self.vehicle_velocity_ne
-        if v is None or self.latest_map is None or not self._positions:
+        if v is None or self.latest_map is None:  # a velocity is only read from positions: _positions holds some
             return np.zeros(2)
         rel = v - setpoint_velocity_ne
         speed = float(np.linalg.norm(rel))

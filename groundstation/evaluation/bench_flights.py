@@ -240,8 +240,7 @@ _stopping = False  # this worker was told to stop (Ctrl-C from run_flights or th
 def _interrupt_once(signum: int, frame: object) -> None:
     """Ctrl-C in a flight: KeyboardInterrupt once, the rest ignored (the terminal's and the benchmark's both come,
     and a second one would cut the flight's own cleanup short)."""
-    global _stopping
-    _stopping = True
+    _note_stop(signum, frame)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     raise KeyboardInterrupt
 
@@ -330,10 +329,10 @@ def run_flights(
         bar.close()
         pool.shutdown()
     except KeyboardInterrupt as stop:
-        # Ctrl-C or SIGTERM: no new flights (the jobs a worker already holds are refused by it: `_fly`); each worker's
-        # flight stops its nodes and writes its report, within
-        # STOP_GRACE_S, or its worker is killed (its nodes die with it: their parent-death signal). Later signals
-        # are ignored: one that came while the pool's own exit hook joined its threads left the benchmark hung
+        # Ctrl-C or SIGTERM: no new flights (the jobs a worker already holds are refused by it: `_fly`); each
+        # worker's flight stops its nodes and writes its report, within STOP_GRACE_S, or its worker is killed (its
+        # nodes die with it: their parent-death signal). Later signals are ignored: one that came while the pool's
+        # own exit hook joined its threads left the benchmark hung
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, signal.SIG_IGN)
         workers_alive = list((getattr(pool, "_processes", None) or {}).values())
