@@ -216,7 +216,9 @@ class PlannerConfig:
     threads: int = opt(
         0,
         "inference intra-op threads (OpenVINO's, unpinned); 0 = auto: every core while the 1-minute load leaves "
-        "them idle, else 1 (threads on busy cores wait on each other). Backend torch: torch's threads, 0 = 1",
+        "them idle, else 1 (threads on busy cores wait on each other). Backend torch: torch's threads, 0 = 1. "
+        "Where it allows two cores (auto while idle, or >= 2), geodesic waypoints' grid work also starts on a "
+        "second thread beside the networks (the same waypoints, ~0.6x the time on two idle cores)",
     )
     waypoints: str = opt(
         "geodesic",

@@ -58,7 +58,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--torch-threads",
         type=int,
         default=1,
-        help="inference threads for forkpath, torch's and OpenVINO's (default 1)",
+        help="forkpath's threads, torch's and OpenVINO's (default 1: one core, like each OMPL plan; 2: a ground "
+        "station's two idle cores, the networks' threads and the grid work beside them)",
     )
     parser.add_argument(
         "--waypoints",

@@ -117,12 +117,14 @@ def summarise(result: dict[str, Any]) -> dict[str, Any]:
     fastest = min(OMPL_METHODS, key=lambda m: times[m]["all"]["median_ms"])
     time_ratio = times["forkpath"]["all"]["median_ms"] / times[TIME_TARGET_METHOD]["all"]["median_ms"]
     k_ratio = scaling["forkpath"][ks[-1]] / scaling["forkpath"][ks[0]]
+    threads = result["options"]["torch_threads"]
     targets = {
         "time_ratio": {
             "value": time_ratio,
             "bound": TARGETS["time_ratio"],
             "met": bool(time_ratio <= TARGETS["time_ratio"]),
-            "what": f"forkpath / {LABELS[TIME_TARGET_METHOD]} in T-PL mode, median time for {n4} trajectories",
+            "what": f"forkpath ({threads} thread(s)) / {LABELS[TIME_TARGET_METHOD]} (one core a plan) in T-PL mode, "
+            f"median time for {n4} trajectories",
         },
         "length_ratio": {
             "value": lengths["forkpath"]["ratio_to_reference_reached"],

@@ -19,6 +19,7 @@ different grids is a `CheckpointError` naming the file.
 
 from __future__ import annotations
 
+import concurrent.futures
 import copy
 from pathlib import Path
 from typing import Any, cast
@@ -204,7 +205,8 @@ class Planner:
         proposal) or 'tsnet' (the paper's network for every proposal).
         backend: 'auto' (OpenVINO on the CPU, torch on CUDA), 'openvino' or 'torch'; threads: the OpenVINO
         backend's intra-op threads, 0 = every core while the cores are idle, else one
-        (groundstation.models.runtime; torch's threads are the process's: `torch.set_num_threads`).
+        (groundstation.models.runtime; torch's threads are the process's: `torch.set_num_threads`); where
+        that allows a second core, geodesic waypoints' goal-independent grid work runs beside the networks.
         precision: 'int8' (the default) or 'fp32', TPNet's in the OpenVINO backend with geodesic waypoints (the
         only mode that runs the fused network; the others and backend torch run fp32).
         smoothing: the geodesic paths' ('spline' per path, or 'batched': `waypoints.geodesic_waypoints`)."""
@@ -244,6 +246,8 @@ class Planner:
         self.k = int(tp_ckpt["model_config"]["k"])
         self.n_waypoints = int(ts_ckpt["model_config"]["n_waypoints"])
         self.backend = self._make_backend()
+        self._more_cores = runtime.more_cores(self.threads)
+        self._setup_pool: concurrent.futures.ThreadPoolExecutor | None = None  # made on first use
         from groundstation.flight import kernels
 
         kernels.warm_up()  # compiled now, not in the middle of a flight's first plans
@@ -329,6 +333,18 @@ class Planner:
             return None
         return _end_probability_np(self.backend.end_logits(out["decoder"][idx], out["main_half"][idx]))
 
+    def _setups_ahead(self, g: NDArray[np.uint8]) -> list[concurrent.futures.Future[Any]] | None:
+        """The geodesic waypoints' goal-independent grid work (`waypoints.scene_setup`) of each grid, started on
+        a second thread, where this planner may use a second core now (`runtime.more_cores`): the network
+        and the grid kernels release the GIL, so the two run side by side. The same numbers either way."""
+        if self.waypoints != "geodesic" or not self._more_cores():
+            return None
+        from groundstation.flight import waypoints as wp
+
+        if self._setup_pool is None:
+            self._setup_pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="forkpath-scene-setup")
+        return [self._setup_pool.submit(wp.scene_setup, g[i]) for i in range(len(g))]
+
     def propose(self, grids: NDArray[np.uint8]) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float16]]:
         """grids (N, 4, H, W) uint8 -> waypoints (N, k, T, 2) float32 grid (row, col) from the top-left
         corner, scores (N, k) float32 in [0, 1], proposals (N, k, H, W) float16 traversable probability."""
@@ -342,6 +358,7 @@ class Planner:
                 np.zeros((0, k), np.float32),
                 np.zeros((0, k, self.rows, self.cols), np.float16),
             )
+        ahead = self._setups_ahead(g)  # before the network, which it runs beside
         x = g.astype(np.float32)
         fused = self.waypoints == "geodesic" and self.tpnet.end_head is not None
         ends: NDArray[np.float32] | None = None
@@ -362,6 +379,7 @@ class Planner:
                         np.full((k, t, 2), np.nan, np.float32),
                         end_prob=None if ends is None else ends[i],
                         batched=self.smoothing == "batched",
+                        setup=None if ahead is None else ahead[i].result(),
                     )
                     for i in range(n)
                 ]

@@ -245,35 +245,90 @@ def choose_ends(
     return ends
 
 
+CLEARANCES_CELLS = (5.5, 3.0)  # the passes' path clearances (module doc)
+
+
+@dataclass
+class SceneSetup:
+    """The goal-independent part of `geodesic_waypoints` for one grid, the same for every head and for any
+    TPNet output: so a planner can compute it while the network runs (`scene_setup`).
+
+    unknown: `geo.effective_unknown`; exits: `exit_band`; levels: (path space, smoothing space) per pass,
+    flat; fields: per pass, once computed, the Dijkstra field from the drone in its path space (distances,
+    predecessors) and the capped clearance at the cells `end_candidates` reads."""
+
+    grid: NDArray[np.uint8]
+    params: EndParams
+    clearances_cells: tuple[float, ...]
+    unknown: NDArray[np.bool_]
+    exits: NDArray[np.bool_]
+    levels: list[NDArray[np.bool_]]
+    fields: dict[int, tuple[NDArray[np.float64], NDArray[np.int32], NDArray[np.float64]]]
+
+    def field(self, i: int) -> tuple[NDArray[np.float64], NDArray[np.int32], NDArray[np.float64]]:
+        """Pass i's (distances, predecessors, capped clearance), computed on first use."""
+        if i not in self.fields:
+            trav = self.levels[2 * i]
+            h, w = trav.shape
+            dist, pred = geo.geodesic_field(trav, (h / 2.0, w / 2.0))
+            p = self.params
+            clearance = kernels.capped_clearance(trav, usable_cells(dist, self.exits, p), p.clearance_cap_cells)
+            self.fields[i] = (dist, pred, clearance)
+        return self.fields[i]
+
+
+def scene_setup(
+    grid: NDArray[np.uint8],
+    clearances_cells: tuple[float, ...] = CLEARANCES_CELLS,
+    params: EndParams | None = None,
+    passes: int = 1,
+) -> SceneSetup:
+    """`SceneSetup` of grid (4, H, W) with the fields of its first `passes` passes computed (the first pass
+    serves almost every head; later ones are computed when a head needs them)."""
+    p = params or EndParams()
+    unknown = geo.effective_unknown(grid)  # computed once for the exits and every pass
+    _, h, w = grid.shape
+    # every pass's spaces from one pair of distance transforms; the space smoothing may use keeps a little less
+    levels = geo.scene_traversable_levels(grid, (h / 2.0, w / 2.0), tuple(_pass_clearances(clearances_cells)), unknown)
+    setup = SceneSetup(grid, p, tuple(clearances_cells), unknown, exit_band(grid, p, unknown), levels, {})
+    for i in range(min(passes, len(clearances_cells))):
+        setup.field(i)
+    return setup
+
+
 def geodesic_waypoints(
     grid: NDArray[np.uint8],
     prob: NDArray[np.floating],
     fallback: NDArray[np.float32],
-    clearances_cells: tuple[float, ...] = (5.5, 3.0),
+    clearances_cells: tuple[float, ...] = CLEARANCES_CELLS,
     params: EndParams | None = None,
     taken: list[Point] | None = None,
     end_prob: NDArray[np.floating] | None = None,
     batched: bool = False,
+    setup: SceneSetup | None = None,
 ) -> NDArray[np.float32]:
     """grid (4, H, W) uint8, prob (k, H, W) traversable probability, fallback (k, T, 2) -> (k, T, 2) float32.
 
     taken: ends of other trajectories of the scene (row, col) that the chosen ends keep away from;
     end_prob (k, H, W): TPNet's end maps (None: ends by the goal labeller's rule); batched: every path smoothed in
-    one call (`geodesic.smooth_paths`) instead of scipy's smoothing spline per path (`geodesic.smooth_waypoints`)."""
-    p = params or EndParams()
-    out = fallback.astype(np.float32).copy()
+    one call (`geodesic.smooth_paths`) instead of scipy's smoothing spline per path (`geodesic.smooth_waypoints`);
+    setup: this grid's `scene_setup` with these clearances and params, if the caller made it already."""
+    if setup is None:
+        setup = scene_setup(grid, clearances_cells, params, passes=0)
+    elif (
+        not np.array_equal(setup.grid, grid)
+        or setup.clearances_cells != tuple(clearances_cells)
+        or setup.params != (params or EndParams())
+    ):
+        raise ValueError("setup: made for another grid, clearances or params")
     # each proposal scaled to a peak of 1 (rel = prob / peak), divided only at the cells read: a (k, H, W)
     # quotient would cost a pass over every map and, fresh memory, its page faults
     peak = np.maximum(prob.reshape(prob.shape[0], -1).max(axis=1), 1e-6)
-    unknown = geo.effective_unknown(grid)  # goal-independent: computed once for the exits and every pass
-    exits = exit_band(grid, p, unknown)
+    out = fallback.astype(np.float32).copy()
     todo = list(range(prob.shape[0]))
     ends: list[Point] = list(taken or [])
-    _, h, w = grid.shape
-    # every pass's spaces from one pair of distance transforms; the space smoothing may use keeps a little less
-    levels = geo.scene_traversable_levels(grid, (h / 2.0, w / 2.0), tuple(_pass_clearances(clearances_cells)), unknown)
     for i in range(len(clearances_cells)):
-        todo = _pass(prob, peak, exits, out, todo, ends, levels[2 * i], levels[2 * i + 1], p, end_prob, batched)
+        todo = _pass(prob, peak, setup, i, out, todo, ends, end_prob, batched)
         if not todo:
             break
     return out
@@ -287,23 +342,22 @@ def _pass_clearances(clearances_cells: tuple[float, ...]) -> list[float]:
 def _pass(
     prob: NDArray[np.floating],
     peak: NDArray[np.floating],
-    exits: NDArray[np.bool_],
+    setup: SceneSetup,
+    i_pass: int,
     out: NDArray[np.float32],
     todo: list[int],
     ends: list[Point],
-    trav: NDArray[np.bool_],
-    space: NDArray[np.bool_],
-    p: EndParams,
     end_prob: NDArray[np.floating] | None,
     batched: bool = False,
 ) -> list[int]:
-    """Fill out[k] for the heads in `todo` that reach an end in `trav` (paths) and `space` (their smoothing)
-    at this pass's clearance; returns the rest. prob / peak: each proposal scaled to a peak of 1."""
+    """Fill out[k] for the heads in `todo` that reach an end in pass `i_pass`'s path space (paths) and
+    smoothing space at its clearance; returns the rest. prob / peak: each proposal scaled to a peak of 1."""
+    trav, space = setup.levels[2 * i_pass], setup.levels[2 * i_pass + 1]
+    exits, p = setup.exits, setup.params
     h, w = trav.shape
     start = (h / 2.0, w / 2.0)
-    dist, pred = geo.geodesic_field(trav, start)
     # the capped clearance at the cells end_candidates reads, not a distance transform of the whole grid
-    clearance = kernels.capped_clearance(trav, usable_cells(dist, exits, p), p.clearance_cap_cells)
+    dist, pred, clearance = setup.field(i_pass)
     cands = end_candidates(
         _heads(prob, todo), dist, exits, clearance, p, None if end_prob is None else _heads(end_prob, todo), peak[todo]
     )

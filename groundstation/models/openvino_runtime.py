@@ -118,8 +118,12 @@ class Compiled:
         self.output_names = [o.get_any_name() for o in self._model.outputs]
 
     def __call__(self, *inputs: NDArray[np.float32]) -> dict[str, NDArray[np.float32]]:
-        """The outputs by name, fresh arrays (the request's own buffers are overwritten by its next call): copied
-        once, by the request (`share_outputs=False`; a second copy of k maps per output cost ~0.1-0.3 ms)."""
-        arrays = [np.ascontiguousarray(a, dtype=np.float32) for a in inputs]
-        result = self._request.infer(arrays, share_outputs=False)
-        return {name: result[o] for name, o in zip(self.output_names, self._model.outputs, strict=True)}
+        """The outputs by name, fresh arrays (the request's own buffers are overwritten by its next call), each
+        copied once. The inputs are handed over as tensors on their own memory and the request run without
+        arguments: `infer(inputs)` inspects and dispatches them in Python first (~0.3 ms a call)."""
+        if len(inputs) != len(self._model.inputs):
+            raise ValueError(f"expected {len(self._model.inputs)} inputs, got {len(inputs)}")
+        for i, a in enumerate(inputs):
+            self._request.set_input_tensor(i, ov.Tensor(np.ascontiguousarray(a, dtype=np.float32), shared_memory=True))
+        self._request.infer()
+        return {name: self._request.get_output_tensor(i).data.copy() for i, name in enumerate(self.output_names)}

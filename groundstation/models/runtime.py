@@ -252,11 +252,33 @@ def cores_idle() -> bool:
     return os.getloadavg()[0] < cpu_count() - 0.5
 
 
-class _Threaded:
-    """One network compiled for 1 thread and, with threads = 0 (auto), also for every core; each call runs the
-    all-core copy while `cores_idle()` (checked at most every CHECK_S) and the 1-thread copy otherwise."""
+class IdleCores:
+    """`cores_idle()`, read at most every CHECK_S (the load average moves over seconds; each read is a
+    syscall and a file parse)."""
 
     CHECK_S = 1.0
+
+    def __init__(self) -> None:
+        self._checked_at, self._idle = -1e9, False
+
+    def __call__(self) -> bool:
+        now = time.monotonic()
+        if now - self._checked_at > self.CHECK_S:
+            self._checked_at, self._idle = now, cores_idle()
+        return self._idle
+
+
+def more_cores(threads: int) -> Callable[[], bool]:
+    """Whether work may use more than one core now, for a `threads` setting (0 = auto): threads >= 2 always,
+    auto while `cores_idle()`, one thread never."""
+    if threads == 0 and cpu_count() > 1:
+        return IdleCores()
+    return lambda: threads >= 2
+
+
+class _Threaded:
+    """One network compiled for 1 thread and, with threads = 0 (auto), also for every core; each call runs the
+    all-core copy while `cores_idle()` (`IdleCores`) and the 1-thread copy otherwise."""
 
     def __init__(self, ir_path: Path, threads: int) -> None:
         from groundstation.models import openvino_runtime as ovr
@@ -264,15 +286,12 @@ class _Threaded:
         self.auto = threads == 0 and cpu_count() > 1
         self.one = ovr.Compiled(ir_path, 1 if threads == 0 else threads)
         self.all = ovr.Compiled(ir_path, cpu_count()) if self.auto else None
-        self._checked_at, self._idle = -1e9, False
+        self._idle = IdleCores()
 
     def __call__(self, *inputs: Array) -> dict[str, Array]:
         if self.all is None:
             return self.one(*inputs)
-        now = time.monotonic()
-        if now - self._checked_at > self.CHECK_S:
-            self._checked_at, self._idle = now, cores_idle()
-        return (self.all if self._idle else self.one)(*inputs)
+        return (self.all if self._idle() else self.one)(*inputs)
 
 
 def int8_export(fp32: Export, key: str, weights_dir: Path | None) -> Export:

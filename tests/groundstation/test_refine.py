@@ -19,6 +19,7 @@ from groundstation.flight.waypoints import (
     end_candidates,
     geodesic_waypoints,
     repair_colliding,
+    scene_setup,
 )
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # --import-mode=importlib: sibling helper by path
@@ -41,6 +42,26 @@ def test_follows_each_proposal_to_its_far_end_without_collisions(batched: bool) 
         assert np.allclose(wps[g, 0], 64.0, atol=0.6)
         assert np.linalg.norm(wps[g, -1] - scene["goals"][g]) < 8.0  # within 0.4 m of the exit
         assert not collides(wps[g], clearance, 4.0)
+
+
+def test_a_scene_setup_made_ahead_gives_the_same_waypoints() -> None:
+    scene = nf.make_scene("x", half_width=10)
+    grid = scene["grids"]
+    prob = np.stack([ndimage.binary_dilation(m, iterations=3) for m in scene["path_masks"][:3]]).astype(np.float32)
+    fallback = np.full((3, 16, 2), np.nan, np.float32)
+    setup = scene_setup(grid.copy())  # another array with the same cells, as a planner's thread gets
+    assert list(setup.fields) == [0]  # the first pass's field; a later pass's only when a head needs it
+    assert list(scene_setup(grid, passes=2).fields) == [0, 1]
+    ahead = geodesic_waypoints(grid, prob, fallback, setup=setup)
+    assert np.array_equal(ahead, geodesic_waypoints(grid, prob, fallback))
+    assert np.isfinite(ahead).all()
+    other = grid.copy()
+    other[0, 70:80, 60:70] = 1
+    other[1:3, 70:80, 60:70] = 0
+    with pytest.raises(ValueError, match="another grid"):
+        geodesic_waypoints(other, prob, fallback, setup=setup)
+    with pytest.raises(ValueError, match="another grid"):
+        geodesic_waypoints(grid, prob, fallback, clearances_cells=(4.0,), setup=setup)
 
 
 def test_unreachable_proposal_keeps_the_fallback() -> None:

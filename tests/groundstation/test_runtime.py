@@ -213,12 +213,46 @@ def test_auto_threads_use_every_core_only_while_they_are_idle(monkeypatch: pytes
     results = []
     for load in (3.0, 0.2):  # two busy cores' worth of load, then idle
         monkeypatch.setattr(runtime.os, "getloadavg", lambda _load=load: (_load, _load, _load))
-        tp._checked_at = -1e9
+        tp._idle._checked_at = -1e9
         results.append(planner.propose(grids)[0])
     assert used == ["one", "all"]
     assert np.abs(results[0] - results[1]).max() < 0.05  # the same network either way
     fixed = Planner(waypoints="tsnet", threads=1).backend._tp  # type: ignore[attr-defined]
     assert not fixed.auto and fixed.all is None
+
+
+def test_the_grid_work_runs_beside_the_network_only_where_a_second_core_is_free(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import threading
+
+    from groundstation.flight import waypoints as wp
+
+    monkeypatch.setattr(runtime, "cpu_count", lambda: 2)
+    threads_seen: list[str] = []
+    real_setup = wp.scene_setup
+
+    def setup(*a: object, **kw: object) -> wp.SceneSetup:
+        threads_seen.append(threading.current_thread().name)
+        return real_setup(*a, **kw)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(wp, "scene_setup", setup)
+    grids = nf.make_arrays(2)["grids"].copy()
+    grids[1, :3] = 0
+    grids[1, 0] = 1  # all wall: no shortest path anywhere, TSNet's waypoints either way
+    one = Planner(threads=1).propose(grids)
+    assert threads_seen == ["MainThread", "MainThread"]  # one core: made in turn, inside the waypoints' call
+    auto = Planner(threads=0)
+    results = []
+    for load in (0.2, 3.0):  # idle, then two busy cores' worth of load
+        threads_seen.clear()
+        monkeypatch.setattr(runtime.os, "getloadavg", lambda _load=load: (_load, _load, _load))
+        auto._more_cores._checked_at = -1e9  # type: ignore[attr-defined]
+        results.append(auto.propose(grids))
+        assert all(n.startswith("forkpath-scene-setup") == (load < 1.0) for n in threads_seen) and threads_seen
+    for res in results:  # the same waypoints either way (the networks' threads may move the last bits elsewhere)
+        assert np.allclose(res[0], one[0], atol=1e-3)
+    assert runtime.more_cores(2)() and not runtime.more_cores(1)()
 
 
 def test_a_planner_from_the_config_is_the_one_it_names_and_a_keyword_overrides_a_setting() -> None:
