@@ -101,9 +101,13 @@ def quantize_int8(
 
 
 class Compiled:
-    """One network compiled for the CPU: call it with float32 arrays, get its outputs by name."""
+    """One network compiled for the CPU: call it with float32 arrays, get its outputs by name.
 
-    def __init__(self, ir_path: Path, threads: int) -> None:
+    batch_one: also compile a copy whose inputs are fixed at a batch of 1, for the calls with one item (a plan for
+    one map): with every shape known at compile time OpenVINO plans the layers' memory once (the fused TPNet's call
+    ~12 % faster, the same outputs)."""
+
+    def __init__(self, ir_path: Path, threads: int, batch_one: bool = False) -> None:
         config = {
             "PERFORMANCE_HINT": "LATENCY",
             "NUM_STREAMS": 1,
@@ -116,6 +120,11 @@ class Compiled:
         self._model = _core().compile_model(_core().read_model(str(ir_path)), "CPU", config)
         self._request = self._model.create_infer_request()
         self.output_names = [o.get_any_name() for o in self._model.outputs]
+        self._one: ov.InferRequest | None = None
+        if batch_one:
+            model = _core().read_model(str(ir_path))
+            model.reshape({i.get_any_name(): [1, *list(i.get_partial_shape())[1:]] for i in model.inputs})
+            self._one = _core().compile_model(model, "CPU", config).create_infer_request()
 
     def __call__(self, *inputs: NDArray[np.float32]) -> dict[str, NDArray[np.float32]]:
         """The outputs by name, fresh arrays (the request's own buffers are overwritten by its next call), each
@@ -123,7 +132,9 @@ class Compiled:
         arguments: `infer(inputs)` inspects and dispatches them in Python first (~0.3 ms a call)."""
         if len(inputs) != len(self._model.inputs):
             raise ValueError(f"expected {len(self._model.inputs)} inputs, got {len(inputs)}")
+        one = self._one is not None and all(a.shape[:1] == (1,) for a in inputs)
+        request = self._one if one and self._one is not None else self._request
         for i, a in enumerate(inputs):
-            self._request.set_input_tensor(i, ov.Tensor(np.ascontiguousarray(a, dtype=np.float32), shared_memory=True))
-        self._request.infer()
-        return {name: self._request.get_output_tensor(i).data.copy() for i, name in enumerate(self.output_names)}
+            request.set_input_tensor(i, ov.Tensor(np.ascontiguousarray(a, dtype=np.float32), shared_memory=True))
+        request.infer()
+        return {name: request.get_output_tensor(i).data.copy() for i, name in enumerate(self.output_names)}

@@ -280,12 +280,12 @@ class _Threaded:
     """One network compiled for 1 thread and, with threads = 0 (auto), also for every core; each call runs the
     all-core copy while `cores_idle()` (`IdleCores`) and the 1-thread copy otherwise."""
 
-    def __init__(self, ir_path: Path, threads: int) -> None:
+    def __init__(self, ir_path: Path, threads: int, batch_one: bool = False) -> None:
         from groundstation.models import openvino_runtime as ovr
 
         self.auto = threads == 0 and cpu_count() > 1
-        self.one = ovr.Compiled(ir_path, 1 if threads == 0 else threads)
-        self.all = ovr.Compiled(ir_path, cpu_count()) if self.auto else None
+        self.one = ovr.Compiled(ir_path, 1 if threads == 0 else threads, batch_one)
+        self.all = ovr.Compiled(ir_path, cpu_count(), batch_one) if self.auto else None
         self._idle = IdleCores()
 
     def __call__(self, *inputs: Array) -> dict[str, Array]:
@@ -364,9 +364,13 @@ class OpenVinoBackend:
                 dirs["tpnet"],
                 make(_EndGraph(tpnet), (dec, half), ("decoder", "main_half"), ("end_logits",)),
             )
-        self._tp = _Threaded(self.exports["tpnet"].ir, threads)
+        # the networks that take one map per plan also get a copy fixed at a batch of 1 (`ovr.Compiled`); TSNet
+        # takes the proposals that need it, a number that varies
+        self._tp = _Threaded(self.exports["tpnet"].ir, threads, batch_one=True)
         self._ts = _Threaded(self.exports["tsnet"].ir, threads)
-        self._end = _Threaded(self.exports["tpnet_end"].ir, threads) if "tpnet_end" in self.exports else None
+        self._end = (
+            _Threaded(self.exports["tpnet_end"].ir, threads, batch_one=True) if "tpnet_end" in self.exports else None
+        )
         self._ends: _Threaded | None = None
         if fused_ends and tpnet.end_head is not None:
             self.exports["tpnet_ends"] = ensure_export(
@@ -377,7 +381,8 @@ class OpenVinoBackend:
             )
             if precision == "int8":
                 self.exports["tpnet_ends_int8"] = int8_export(self.exports["tpnet_ends"], keys["tpnet"], dirs["tpnet"])
-            self._ends = _Threaded(self.exports[f"tpnet_ends{'_int8' if precision == 'int8' else ''}"].ir, threads)
+            ends_ir = self.exports[f"tpnet_ends{'_int8' if precision == 'int8' else ''}"].ir
+            self._ends = _Threaded(ends_ir, threads, batch_one=True)
 
     def tpnet(self, x: Array) -> dict[str, Array]:
         out = self._tp(x)

@@ -275,3 +275,21 @@ def test_compiled_networks_run_in_float32_on_a_cpu_with_bf16(tmp_path: Path) -> 
     with torch.no_grad():
         want = net(torch.from_numpy(x)).numpy()
     assert np.abs(compiled(x)["y"] - want).max() < 1e-3
+
+
+def test_a_batch_of_one_runs_in_the_copy_fixed_at_one_and_larger_batches_in_the_other(tmp_path: Path) -> None:
+    net = torch.nn.Sequential(torch.nn.Conv2d(2, 3, 3, padding=1), torch.nn.ReLU(), torch.nn.Conv2d(3, 1, 1)).eval()
+    openvino_runtime.export(net, [torch.zeros(1, 2, 8, 8)], ["x"], ["y"], tmp_path / "n.onnx", tmp_path / "n.xml")
+    compiled = openvino_runtime.Compiled(tmp_path / "n.xml", 1, batch_one=True)
+    plain = openvino_runtime.Compiled(tmp_path / "n.xml", 1)
+    assert compiled._one is not None and plain._one is None
+    x = np.random.default_rng(1).normal(size=(3, 2, 8, 8)).astype(np.float32)
+    batch = compiled(x)["y"]  # the copy fixed at one cannot take three: this is the other one
+    assert batch.shape == (3, 1, 8, 8)
+    for i in range(3):
+        one = compiled(x[i : i + 1])["y"]
+        assert np.array_equal(compiled._one.get_input_tensor(0).data, x[i : i + 1])  # it went to the fixed copy
+        assert np.array_equal(one, plain(x[i : i + 1])["y"])
+        assert np.abs(one[0] - batch[i]).max() < 1e-5
+    with pytest.raises(ValueError, match="expected 1 inputs"):
+        compiled(x, x)
