@@ -121,6 +121,7 @@ class Compiled:
         self._request = self._model.create_infer_request()
         self.output_names = [o.get_any_name() for o in self._model.outputs]
         self._one: ov.InferRequest | None = None
+        self._held: list[NDArray[np.float32]] = []
         if batch_one:
             model = _core().read_model(str(ir_path))
             model.reshape({i.get_any_name(): [1, *list(i.get_partial_shape())[1:]] for i in model.inputs})
@@ -134,7 +135,9 @@ class Compiled:
             raise ValueError(f"expected {len(self._model.inputs)} inputs, got {len(inputs)}")
         one = self._one is not None and all(a.shape[:1] == (1,) for a in inputs)
         request = self._one if one and self._one is not None else self._request
-        for i, a in enumerate(inputs):
-            request.set_input_tensor(i, ov.Tensor(np.ascontiguousarray(a, dtype=np.float32), shared_memory=True))
+        # a tensor on an array's memory does not keep the array alive: held here until the next call replaces them
+        self._held = [np.ascontiguousarray(a, dtype=np.float32) for a in inputs]
+        for i, a in enumerate(self._held):
+            request.set_input_tensor(i, ov.Tensor(a, shared_memory=True))
         request.infer()
         return {name: request.get_output_tensor(i).data.copy() for i, name in enumerate(self.output_names)}
