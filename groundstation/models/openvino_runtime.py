@@ -105,7 +105,7 @@ class Compiled:
 
     batch_one: also compile a copy whose inputs are fixed at a batch of 1, for the calls with one item (a plan for
     one map): with every shape known at compile time OpenVINO plans the layers' memory once (the fused TPNet's call
-    ~12 % faster, the same outputs)."""
+    6-10 % faster, the same outputs)."""
 
     def __init__(self, ir_path: Path, threads: int, batch_one: bool = False) -> None:
         config = {
