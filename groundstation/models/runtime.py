@@ -19,7 +19,9 @@ made on first use (about a second per network) or ahead of time by `forkpath exp
 
 from __future__ import annotations
 
+import functools
 import hashlib
+import inspect
 import json
 import os
 import shutil
@@ -45,7 +47,7 @@ INT8_RECIPE = 1  # bump when the int8 recipe changes (calibration grids, preset,
 CACHE_DIRNAME = ".export-cache"
 # Layers of the fused TPNet kept in fp32 by the int8 export: the stem (its one-hot input gains nothing from
 # int8) and the output layers (proposal logits, end logits, confidence), whose rounding moves every cell's
-# probability; with them in fp32 the held-out coverage stays within 0.01 (docs/experiments/int8-tpnet.md).
+# probability; with them in fp32 the held-out coverage stays within 0.01 (docs/experiments/plan-speed.md, "int8").
 INT8_KEEP_FP32 = (r".*/stem/.*", r".*/main_head/.*", r".*/end_head/end_head\.3/.*", r".*/conf_head/.*")
 
 Array = NDArray[np.float32]
@@ -107,9 +109,23 @@ class _EndGraph(torch.nn.Module):
         return self.net.end_logits(decoder, main_half)
 
 
+@functools.lru_cache(maxsize=1)
+def graph_code() -> str:
+    """sha256 of the source that shapes an export: the networks' modules and the graph wrappers above. In each
+    export's name, so a cache entry made by other code (an older checkout, an experiment) is never taken for this
+    code's, whether or not EXPORT_VERSION was bumped."""
+    from groundstation.models import tpnet, tsnet
+
+    parts = [inspect.getsource(m) for m in (tpnet, tsnet, _TPNetGraph, _TPNetEndsGraph, _EndGraph)]
+    return hashlib.sha256("\n".join(parts).encode()).hexdigest()
+
+
 def digest(module: torch.nn.Module, model_config: dict[str, Any]) -> str:
-    """Hash of a module's weights and config (and EXPORT_VERSION): the name of its exports in the cache."""
-    h = hashlib.sha256(json.dumps({"export": EXPORT_VERSION, "config": model_config}, sort_keys=True).encode())
+    """Hash of a module's weights and config, EXPORT_VERSION and `graph_code()`: the name of its exports in the
+    cache."""
+    h = hashlib.sha256(
+        json.dumps({"export": EXPORT_VERSION, "code": graph_code(), "config": model_config}, sort_keys=True).encode()
+    )
     for name, tensor in sorted(module.state_dict().items()):
         h.update(name.encode())
         h.update(str(tuple(tensor.shape)).encode())
@@ -310,7 +326,12 @@ def int8_export(fp32: Export, key: str, weights_dir: Path | None) -> Export:
         weights_dir,
         make,
         with_onnx=False,
-        meta_extra={"int8_recipe": INT8_RECIPE, "nncf": ovr.nncf_version(), "calibration": calibration.digest()},
+        meta_extra={
+            "int8_recipe": INT8_RECIPE,
+            "int8_keep_fp32": list(INT8_KEEP_FP32),
+            "nncf": ovr.nncf_version(),
+            "calibration": calibration.digest(),
+        },
     )
 
 

@@ -86,7 +86,7 @@ def test_outputs_are_fresh_arrays() -> None:
 
 def test_int8_planner_keeps_the_meaning() -> None:
     """The default int8 TPNet: its own cached export, near fp32's outputs, and on the shipped X-junction the same
-    three ways, collision-free (held-out quality: docs/experiments/int8-tpnet.md)."""
+    three ways, collision-free (held-out quality: docs/experiments/plan-speed.md, "int8")."""
     from groundstation.flight import geodesic as geo
 
     int8, fp32 = Planner(), Planner(precision="fp32")
@@ -197,6 +197,17 @@ def test_digest_follows_weights_and_config() -> None:
     assert runtime.digest(net, dict(cfg, hidden=32)) != key
     with torch.no_grad():
         net.to_delta.bias.add_(1e-6)
+    assert runtime.digest(net, cfg) != key
+
+
+def test_digest_follows_the_code_that_shapes_the_export(monkeypatch: pytest.MonkeyPatch) -> None:
+    from groundstation.models.tsnet import TSNet, TSNetConfig
+
+    net = TSNet(TSNetConfig())
+    cfg = checkpoints.model_config_dict(net.cfg)
+    key = runtime.digest(net, cfg)
+    assert len(runtime.graph_code()) == 64
+    monkeypatch.setattr(runtime, "graph_code", lambda: "0" * 64)  # an export made by other code
     assert runtime.digest(net, cfg) != key
 
 
