@@ -253,14 +253,13 @@ class SceneSetup:
     """The goal-independent part of `geodesic_waypoints` for one grid, the same for every head and for any
     TPNet output: so a planner can compute it while the network runs (`scene_setup`).
 
-    unknown: `geo.effective_unknown`; exits: `exit_band`; levels: (path space, smoothing space) per pass,
-    flat; fields: per pass, once computed, the Dijkstra field from the drone in its path space (distances,
-    predecessors) and the capped clearance at the cells `end_candidates` reads."""
+    exits: `exit_band`; levels: (path space, smoothing space) per pass, flat; fields: per pass, once computed, the
+    Dijkstra field from the drone in its path space (distances, predecessors) and the capped clearance at the
+    cells `end_candidates` reads."""
 
     grid: NDArray[np.uint8]
     params: EndParams
     clearances_cells: tuple[float, ...]
-    unknown: NDArray[np.bool_]
     exits: NDArray[np.bool_]
     levels: list[NDArray[np.bool_]]
     fields: dict[int, tuple[NDArray[np.float64], NDArray[np.int32], NDArray[np.float64]]]
@@ -272,6 +271,7 @@ class SceneSetup:
             h, w = trav.shape
             dist, pred = geo.geodesic_field(trav, (h / 2.0, w / 2.0))
             p = self.params
+            # the capped clearance at the cells end_candidates reads, not a distance transform of the whole grid
             clearance = kernels.capped_clearance(trav, usable_cells(dist, self.exits, p), p.clearance_cap_cells)
             self.fields[i] = (dist, pred, clearance)
         return self.fields[i]
@@ -290,7 +290,7 @@ def scene_setup(
     _, h, w = grid.shape
     # every pass's spaces from one pair of distance transforms; the space smoothing may use keeps a little less
     levels = geo.scene_traversable_levels(grid, (h / 2.0, w / 2.0), tuple(_pass_clearances(clearances_cells)), unknown)
-    setup = SceneSetup(grid, p, tuple(clearances_cells), unknown, exit_band(grid, p, unknown), levels, {})
+    setup = SceneSetup(grid, p, tuple(clearances_cells), exit_band(grid, p, unknown), levels, {})
     for i in range(min(passes, len(clearances_cells))):
         setup.field(i)
     return setup
@@ -356,7 +356,6 @@ def _pass(
     exits, p = setup.exits, setup.params
     h, w = trav.shape
     start = (h / 2.0, w / 2.0)
-    # the capped clearance at the cells end_candidates reads, not a distance transform of the whole grid
     dist, pred, clearance = setup.field(i_pass)
     cands = end_candidates(
         _heads(prob, todo), dist, exits, clearance, p, None if end_prob is None else _heads(end_prob, todo), peak[todo]

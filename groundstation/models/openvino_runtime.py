@@ -133,8 +133,7 @@ class Compiled:
         arguments: `infer(inputs)` inspects and dispatches them in Python first (~0.3 ms a call)."""
         if len(inputs) != len(self._model.inputs):
             raise ValueError(f"expected {len(self._model.inputs)} inputs, got {len(inputs)}")
-        one = self._one is not None and all(a.shape[:1] == (1,) for a in inputs)
-        request = self._one if one and self._one is not None else self._request
+        request = self._one if self._one is not None and all(a.shape[:1] == (1,) for a in inputs) else self._request
         # a tensor on an array's memory does not keep the array alive: held here until the next call replaces them
         self._held = [np.ascontiguousarray(a, dtype=np.float32) for a in inputs]
         for i, a in enumerate(self._held):
