@@ -385,15 +385,14 @@ class OpenVinoBackend:
                 dirs["tpnet"],
                 make(_EndGraph(tpnet), (dec, half), ("decoder", "main_half"), ("end_logits",)),
             )
-        # the networks that take one map per plan also get a copy fixed at a batch of 1 (`ovr.Compiled`); TSNet
-        # takes the proposals that need it, a number that varies
-        self._tp = _Threaded(self.exports["tpnet"].ir, threads, batch_one=True)
+        # the network each plan runs first (the fused one with geodesic waypoints, else TPNet) also gets a copy fixed
+        # at a batch of 1 (`ovr.Compiled`), for a plan of one map; every compiled copy costs start-up and shut-down
+        fused = fused_ends and tpnet.end_head is not None
+        self._tp = _Threaded(self.exports["tpnet"].ir, threads, batch_one=not fused)
         self._ts = _Threaded(self.exports["tsnet"].ir, threads)
-        self._end = (
-            _Threaded(self.exports["tpnet_end"].ir, threads, batch_one=True) if "tpnet_end" in self.exports else None
-        )
+        self._end = _Threaded(self.exports["tpnet_end"].ir, threads) if "tpnet_end" in self.exports else None
         self._ends: _Threaded | None = None
-        if fused_ends and tpnet.end_head is not None:
+        if fused:
             self.exports["tpnet_ends"] = ensure_export(
                 "tpnet_ends",
                 keys["tpnet"],
