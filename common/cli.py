@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import atexit
+import gc
 import importlib
 import logging
 import os
@@ -200,8 +201,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         code = _run_command(argv)
         if program and threading.current_thread() is threading.main_thread():
-            # done, its outputs final: the interpreter's teardown (~1 s unloading torch and OpenVINO) puts the
-            # default handlers back, and a Ctrl-C then would only turn exit 0 into a death by SIGINT
+            # done, its outputs final: the interpreter's teardown puts the default handlers back, and a Ctrl-C
+            # then would only turn exit 0 into a death by SIGINT
             for sig in _STOP_SIGNALS:
                 signal.signal(sig, signal.SIG_IGN)
         return code
@@ -217,9 +218,20 @@ def main(argv: Sequence[str] | None = None) -> int:
         if interrupt is None:
             raise
         code = 143 if isinstance(interrupt, Terminated) else 130
+    finally:
+        if program:  # however it ended, but for _exit_now, which skips the teardown
+            _teardown_without_collection()
     if program:
         _exit_now(code)
     return code
+
+
+def _teardown_without_collection() -> None:
+    """Leave every object alive now out of the interpreter's last garbage collections. A node that loaded torch and
+    OpenVINO holds ~270 k objects, and the teardown's collections walk all of them: most of a ground station's time
+    to end after SIGTERM (docs/running.md, "Stopping"). The teardown still frees every object and runs its finaliser
+    (a file left open is flushed and closed); only reference cycles that nothing holds are left to the OS."""
+    gc.freeze()
 
 
 def _exit_now(code: int) -> None:

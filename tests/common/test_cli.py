@@ -69,6 +69,38 @@ def test_python_m_common_cli_prints_user_errors_as_one_line(tmp_path):
     assert done.stderr.strip().splitlines()[-1] == want
 
 
+TEARDOWN_CHILD = """
+import atexit, gc, sys
+import common.cli as cli
+held = open(sys.argv[1], "w")
+held.write("written when freed")  # never closed: its buffer reaches the file only when the teardown frees it
+atexit.register(lambda: print("frozen", gc.get_freeze_count(), flush=True))
+sys.argv = ["forkpath", "--help"]
+sys.exit(cli.main())
+"""
+
+
+def test_a_command_that_ends_leaves_its_objects_out_of_the_last_collections(tmp_path):
+    """The teardown of a node holding torch and OpenVINO spent ~1 s collecting their objects (a ground station took
+    1.4-1.7 s to stop on SIGTERM, against a 2 s rule): they are frozen when the command ends, and the teardown still
+    frees what is left (a file never closed is still written)."""
+    import os
+
+    root = str(Path(__file__).resolve().parents[2])
+    out = tmp_path / "held.txt"
+    done = subprocess.run(
+        [sys.executable, "-c", TEARDOWN_CHILD, str(out)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=dict(os.environ, PYTHONPATH=os.pathsep.join([root, os.environ.get("PYTHONPATH", "")])),
+    )
+    assert done.returncode == 0, done.stderr
+    frozen = [int(line.split()[1]) for line in done.stdout.splitlines() if line.startswith("frozen")]
+    assert frozen and frozen[0] > 1000, done.stdout[-500:]
+    assert out.read_text() == "written when freed"
+
+
 def test_signals_deferred_holds_a_signal_until_the_block_is_done():
     import os
     import signal
