@@ -284,10 +284,16 @@ class IdleCores:
         return self._idle
 
 
+def threads_follow_load(threads: int) -> bool:
+    """Whether a `threads` setting leaves the number of cores to the load, call by call: 0 (auto) on a machine
+    with more than one core."""
+    return threads == 0 and cpu_count() > 1
+
+
 def more_cores(threads: int) -> Callable[[], bool]:
     """Whether work may use more than one core now, for a `threads` setting (0 = auto): threads >= 2 always,
     auto while `cores_idle()`, one thread never."""
-    if threads == 0 and cpu_count() > 1:
+    if threads_follow_load(threads):
         return IdleCores()
     return lambda: threads >= 2
 
@@ -299,7 +305,7 @@ class _Threaded:
     def __init__(self, ir_path: Path, threads: int, batch_one: bool = False) -> None:
         from groundstation.models import openvino_runtime as ovr
 
-        self.auto = threads == 0 and cpu_count() > 1
+        self.auto = threads_follow_load(threads)
         self.one = ovr.Compiled(ir_path, 1 if threads == 0 else threads, batch_one)
         self.all = ovr.Compiled(ir_path, cpu_count(), batch_one) if self.auto else None
         self._idle = IdleCores()
