@@ -21,7 +21,6 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
-import onnx
 import openvino as ov
 import torch
 from numpy.typing import NDArray
@@ -52,6 +51,8 @@ def export(
     ir_path: Path,
 ) -> None:
     """Write `module` (eval mode) as ONNX at onnx_path and as OpenVINO IR at ir_path (.xml, with its .bin)."""
+    import onnx  # only to export: its import (~0.5 s, most of it ml_dtypes) stays off every planner's start-up
+
     dynamic = {name: {0: "batch"} for name in [*input_names, *output_names]}
     with warnings.catch_warnings():  # the tracer's notes on shape arithmetic: the batch axis stays dynamic
         warnings.simplefilter("ignore")

@@ -304,3 +304,25 @@ def test_a_batch_of_one_runs_in_the_copy_fixed_at_one_and_larger_batches_in_the_
         assert np.abs(one[0] - batch[i]).max() < 1e-5
     with pytest.raises(ValueError, match="expected 1 inputs"):
         compiled(x, x)
+
+
+def test_a_planner_whose_exports_are_cached_starts_without_onnx() -> None:
+    """onnx is for making exports only: its import (~0.5 s, most of it ml_dtypes) was half a second of every ground
+    station's start-up. Once the default planner's exports are cached (here, or by the set-up's `forkpath export`),
+    a fresh process starts on them without onnx or nncf."""
+    import os
+    import subprocess
+
+    Planner()  # the default planner's exports, made here where none are cached
+    root = Path(__file__).resolve().parents[2]
+    child = "import sys\nfrom groundstation.flight.planner import Planner\nPlanner()\n"
+    child += "print(sorted({'onnx', 'nncf'} & set(sys.modules)))"
+    done = subprocess.run(
+        [sys.executable, "-c", child],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=dict(os.environ, PYTHONPATH=os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")])),
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip().splitlines()[-1] == "[]", done.stdout
