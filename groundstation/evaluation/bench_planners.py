@@ -11,7 +11,10 @@ On the same scenes and the same goal points, in one run on one machine:
 - path length to each goal (the scene's first `n_goals` goals): OMPL planners in T-PL mode and with
   the PL budgets (`budgets_s`, the paper's 2 s and 5 s); forkpath and TPNet + RRT*: the trajectory
   whose end is nearest the goal. Means are over the goals every method reached with a path; the
-  share of collision-free paths is checked against the occupied cells inflated by the drone radius;
+  share of collision-free paths is checked against the occupied cells inflated by the drone radius.
+  forkpath's trajectory ends near a goal, not at it (within `evaluate.COVERAGE_M` where it reaches it), so
+  its length to the goal compares paths to two ends. Like for like: where it reaches a goal, Informed-RRT*
+  with the largest PL budget (and the grid geodesic) also plan to forkpath's own end (`OWN_END_METHODS`);
 - scaling: time per scene against k = 1..max_k. OMPL planners plan k goals (the scene's goals in
   turn, repeated when the scene has fewer); forkpath runs a TPNet with k heads (random-initialised
   heads where no checkpoint has k heads: same cost, meaningless output, timing only).
@@ -65,6 +68,12 @@ TIME_METHODS = ("forkpath", "tpnet_rrtstar", *OMPL_METHODS)
 SOURCES = ("synthetic", "real")
 PROPOSAL_THRESHOLD = 0.5  # a cell belongs to a proposal above this traversable probability
 GOAL_SNAP_CELLS = 6.0  # detected goals this close to the planning space are moved into it
+OWN_END_PLANNER = "informed"  # plans to forkpath's own ends, with the largest PL budget
+
+
+def own_end_methods(budgets_s: Sequence[float]) -> tuple[str, str]:
+    """The path records of the plans to forkpath's own end: the reference planner's, the grid geodesic's."""
+    return f"{OWN_END_PLANNER}/PL {max(budgets_s):g} s, forkpath's end", "geodesic/forkpath's end"
 
 
 class BenchError(ValueError):
@@ -163,6 +172,22 @@ def prepare_scene(
     return BenchScene(
         name, source, g, start, goal_arr[[i for i, _ in keep]], space, [p for _, p in keep], detect_s, clearance
     )
+
+
+def snapped_into_space(scene: BenchScene, point: FloatArray) -> FloatArray | None:
+    """`point` (row, col) moved into the part of the planning space the drone reaches, as the goals are (to the
+    nearest reachable cell's centre, if it is not in one already); None if it is farther than GOAL_SNAP_CELLS."""
+    dist, _ = geo.geodesic_field(scene.space, scene.start_rc)
+    reach = np.isfinite(dist)
+    r, c = int(point[0]), int(point[1])
+    if not (0 <= r < reach.shape[0] and 0 <= c < reach.shape[1]):
+        return None
+    if reach[r, c]:
+        return np.asarray(point, dtype=np.float64)
+    far, (near_r, near_c) = ndimage.distance_transform_edt(~reach, return_indices=True)
+    if far[r, c] > GOAL_SNAP_CELLS:
+        return None
+    return np.array([near_r[r, c] + 0.5, near_c[r, c] + 0.5])
 
 
 def _spread(n_available: int, n: int) -> list[int]:
@@ -407,6 +432,7 @@ class OmplResults:
     prop_paths: list[list[FloatArray | None]]
     prop_time: list[list[float]]
     pl: dict[tuple[str, float], list[list[FloatArray | None]]]
+    own_end: list[list[FloatArray | None]]  # per scene and goal: the reference planner to forkpath's end (or None)
 
 
 def _time_forkpath(
@@ -453,13 +479,43 @@ def _time_forkpath(
     return out
 
 
+def own_ends(
+    scenes: Sequence[BenchScene], fork: ForkpathTimes, opts: BenchOptions, res_m: float
+) -> list[list[FloatArray | None]]:
+    """Per scene and goal (the first n_goals): the end of forkpath's trajectory nearest the goal, moved into the
+    planning space, where that trajectory reaches the goal (ends within COVERAGE_M of it); else None."""
+    from groundstation.evaluation.evaluate import COVERAGE_M
+
+    out: list[list[FloatArray | None]] = []
+    for s, scene in enumerate(scenes):
+        ends: list[FloatArray | None] = []
+        for j in range(min(opts.n_goals, len(scene.goals))):
+            path = _nearest_end(list(fork.wps4[s]), scene.goals[j])
+            end = None if path is None else np.asarray(path[-1], np.float64)
+            reached = end is not None and float(np.linalg.norm(end - scene.goals[j])) * res_m <= COVERAGE_M
+            ends.append(snapped_into_space(scene, end) if end is not None and reached else None)
+        out.append(ends)
+    return out
+
+
 def _ompl_requests(
-    scenes: Sequence[BenchScene], fork: ForkpathTimes, ks: list[int], opts: BenchOptions
-) -> tuple[list[ompl_planners.PlanRequest], list[ompl_planners.PlanRequest], list[ompl_planners.PlanRequest]]:
-    """Phase B's plans: T-PL (k goals per scene, cycled), RRT* inside proposals, then PL."""
+    scenes: Sequence[BenchScene],
+    fork: ForkpathTimes,
+    ks: list[int],
+    opts: BenchOptions,
+    ends: Sequence[Sequence[FloatArray | None]],
+) -> tuple[
+    list[ompl_planners.PlanRequest],
+    list[ompl_planners.PlanRequest],
+    list[ompl_planners.PlanRequest],
+    list[ompl_planners.PlanRequest],
+]:
+    """Phase B's plans: T-PL (k goals per scene, cycled), RRT* inside proposals, PL, then the reference planner
+    to forkpath's own ends (`ends`, from `own_ends`)."""
     tpl_reqs: list[ompl_planners.PlanRequest] = []
     prop_reqs: list[ompl_planners.PlanRequest] = []
     pl_reqs: list[ompl_planners.PlanRequest] = []
+    end_reqs: list[ompl_planners.PlanRequest] = []
     seed = opts.seed * 1_000_003
     for s, scene in enumerate(scenes):
         for m in OMPL_METHODS:
@@ -498,7 +554,20 @@ def _ompl_requests(
                             scene.space, scene.start_rc, tuple(scene.goals[j]), m, b, None, seed + 11 + j
                         )
                     )
-    return tpl_reqs, prop_reqs, pl_reqs
+        for j, end in enumerate(ends[s]):
+            if end is not None:
+                end_reqs.append(
+                    ompl_planners.PlanRequest(
+                        scene.space,
+                        scene.start_rc,
+                        (float(end[0]), float(end[1])),
+                        OWN_END_PLANNER,
+                        max(opts.budgets_s),
+                        None,
+                        seed + 11 + j,
+                    )
+                )
+    return tpl_reqs, prop_reqs, pl_reqs, end_reqs
 
 
 def _run_ompl(
@@ -506,22 +575,24 @@ def _run_ompl(
     fork: ForkpathTimes,
     ks: list[int],
     opts: BenchOptions,
+    ends: Sequence[Sequence[FloatArray | None]],
     log: Callable[[str], None],
     show_progress: bool,
 ) -> OmplResults:
     """Phase B on OMPL worker processes, one batch at a time, unpacked in request order."""
     from tqdm import tqdm
 
-    tpl_reqs, prop_reqs, pl_reqs = _ompl_requests(scenes, fork, ks, opts)
-    pl_wall = sum(r.time_limit_s for r in pl_reqs) / opts.workers
+    tpl_reqs, prop_reqs, pl_reqs, end_reqs = _ompl_requests(scenes, fork, ks, opts, ends)
+    pl_wall = sum(r.time_limit_s for r in (*pl_reqs, *end_reqs)) / opts.workers
     log(
-        f"OMPL: {len(tpl_reqs)} T-PL + {len(prop_reqs)} in-proposal plans, then {len(pl_reqs)} PL plans "
-        f"(about {pl_wall / 60:.1f} min on {opts.workers} workers)"
+        f"OMPL: {len(tpl_reqs)} T-PL + {len(prop_reqs)} in-proposal plans, then {len(pl_reqs)} PL plans and "
+        f"{len(end_reqs)} to forkpath's ends (about {pl_wall / 60:.1f} min on {opts.workers} workers)"
     )
     with concurrent.futures.ProcessPoolExecutor(
         max_workers=opts.workers, initializer=pool_worker_ignores_ctrl_c
     ) as pool:
-        bar = tqdm(total=len(tpl_reqs) + len(prop_reqs) + len(pl_reqs), desc="OMPL", disable=not show_progress)
+        total = len(tpl_reqs) + len(prop_reqs) + len(pl_reqs) + len(end_reqs)
+        bar = tqdm(total=total, desc="OMPL", disable=not show_progress)
 
         def tick(_: int) -> None:
             bar.update(1)
@@ -531,6 +602,7 @@ def _run_ompl(
             tpl_out = run_plans(pool, tpl_reqs, tick)
             prop_out = run_plans(pool, prop_reqs, tick)
             pl_out = run_plans(pool, pl_reqs, tick)
+            end_out = run_plans(pool, end_reqs, tick)
         except KeyboardInterrupt:  # Ctrl-C or SIGTERM: the workers go now, not after their plans
             stop_pool(pool)
             raise
@@ -558,7 +630,9 @@ def _run_ompl(
         for b in opts.budgets_s:
             for m in OMPL_METHODS:
                 pl.setdefault((m, b), []).append([next(pl_it)[0] for _ in range(min(opts.n_goals, len(scene.goals)))])
-    return OmplResults(tpl, prop_paths, prop_time, pl)
+    end_it = iter(end_out)
+    own_end = [[None if end is None else next(end_it)[0] for end in scene_ends] for scene_ends in ends]
+    return OmplResults(tpl, prop_paths, prop_time, pl, own_end)
 
 
 def _scaling(
@@ -580,10 +654,12 @@ def _path_records(
     fork: ForkpathTimes,
     ompl: OmplResults,
     opts: BenchOptions,
+    ends: Sequence[Sequence[FloatArray | None]],
     res_m: float,
     radius_cells: float,
 ) -> list[PathRecord]:
-    """Every method's path to each of the first n_goals goals of each scene."""
+    """Every method's path to each of the first n_goals goals of each scene, and where forkpath reached a goal, the
+    reference planner's and the grid geodesic's to forkpath's own end (their end error: from that goal)."""
     records: list[PathRecord] = []
     for s, scene in enumerate(scenes):
         for j in range(min(opts.n_goals, len(scene.goals))):
@@ -597,6 +673,12 @@ def _path_records(
                 records.append(_record(scene, j, f"{m}/T-PL", ompl.tpl[m][s][j][0], res_m, radius_cells))
                 for b in opts.budgets_s:
                     records.append(_record(scene, j, f"{m}/PL {b:g} s", ompl.pl[(m, b)][s][j], res_m, radius_cells))
+            end = ends[s][j]
+            if end is not None:  # forkpath reached this goal: the same planning to its own end
+                planned, exact = own_end_methods(opts.budgets_s)
+                optimum = geo.geodesic_paths(scene.space, scene.start_rc, end[None])[0]
+                records.append(_record(scene, j, planned, ompl.own_end[s][j], res_m, radius_cells))
+                records.append(_record(scene, j, exact, optimum, res_m, radius_cells))
     return records
 
 
@@ -620,9 +702,10 @@ def run_benchmark(
     load_start = os.getloadavg()
     weights_files = weights_digest(planner.source)  # now: a file replaced during the run must not be credited
     fork = _time_forkpath(models, ks, k0, scenes, opts, show_progress)
-    ompl = _run_ompl(scenes, fork, ks, opts, log, show_progress)
+    ends = own_ends(scenes, fork, opts, res_m)
+    ompl = _run_ompl(scenes, fork, ks, opts, ends, log, show_progress)
     scaling = _scaling(scenes, fork, ompl, ks, k0)
-    records = _path_records(scenes, fork, ompl, opts, res_m, radius_cells)
+    records = _path_records(scenes, fork, ompl, opts, ends, res_m, radius_cells)
     return {
         "options": dataclasses.asdict(opts),
         "machine": machine_info(),

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from common.cli import signals_deferred
-from groundstation.evaluation.bench_planners import LABELS, OMPL_METHODS, SOURCES, TIME_METHODS
+from groundstation.evaluation.bench_planners import LABELS, OMPL_METHODS, SOURCES, TIME_METHODS, own_end_methods
 from groundstation.evaluation.evaluate import COVERAGE_M
 
 # Where the networks' evaluation may leave ablation results (first existing file wins).
@@ -30,7 +30,8 @@ ABLATION_FILES = (
     "runs/eval/eval.json",
 )
 # issue 22's goals: time for the trajectories <= 0.5 x BIT* in T-PL mode; path length within 1.01 x Informed-RRT*
-# with the largest PL budget over the goals forkpath reaches; t(k = max) / t(k = 1) <= 1.25
+# with the largest PL budget over the goals forkpath reaches (planned to forkpath's own end: the same start and
+# end); t(k = max) / t(k = 1) <= 1.25
 TARGETS = {"time_ratio": 0.5, "length_ratio": 1.01, "k_ratio": 1.25}
 TIME_TARGET_METHOD = "bitstar"
 
@@ -112,6 +113,16 @@ def summarise(result: dict[str, Any]) -> dict[str, Any]:
             entry[f"common_{src}_m"] = float(np.mean([by_key[k][m]["length_m"] for k in keys])) if keys else math.nan
         lengths[m] = entry
 
+    planned, exact = own_end_methods(result["options"]["budgets_s"])
+    same_end = [
+        (recs["forkpath"]["length_m"], recs[planned]["length_m"], recs[exact]["length_m"])
+        for recs in by_key.values()
+        if recs.get(planned, {}).get("length_m") is not None and recs.get(exact, {}).get("length_m") is not None
+    ]
+    lengths["forkpath"]["same_end_goals"] = len(same_end)
+    lengths["forkpath"]["ratio_same_end"] = _ratio([(a, b) for a, b, _ in same_end])
+    lengths["forkpath"]["ratio_same_end_geodesic"] = _ratio([(a, c) for a, _, c in same_end])
+
     ks = sorted(int(k) for k in result["scaling_s"]["forkpath"])
     scaling = {m: {k: float(np.median(result["scaling_s"][m][str(k)])) * 1e3 for k in ks} for m in TIME_METHODS}
     fastest = min(OMPL_METHODS, key=lambda m: times[m]["all"]["median_ms"])
@@ -127,11 +138,11 @@ def summarise(result: dict[str, Any]) -> dict[str, Any]:
             f"median time for {n4} trajectories",
         },
         "length_ratio": {
-            "value": lengths["forkpath"]["ratio_to_reference_reached"],
+            "value": lengths["forkpath"]["ratio_same_end"],
             "bound": TARGETS["length_ratio"],
-            "met": bool(lengths["forkpath"]["ratio_to_reference_reached"] <= TARGETS["length_ratio"]),
-            "what": f"forkpath path length / {_method_label(ref)} over the goals forkpath reaches "
-            f"(within {COVERAGE_M:g} m)",
+            "met": bool(lengths["forkpath"]["ratio_same_end"] <= TARGETS["length_ratio"]),
+            "what": f"forkpath path length / {_method_label(planned)} (the same start and end) over the "
+            f"{len(same_end)} goals forkpath reaches (within {COVERAGE_M:g} m)",
         },
         "k_ratio": {
             "value": k_ratio,
@@ -309,8 +320,10 @@ def target_lines(summary: dict[str, Any]) -> str:
     fastest = summary["fastest_tpl"]
     lines.append(
         f"- for reference: forkpath's nearest trajectory ends within {COVERAGE_M:g} m of {_f(fork['reached'])} "
-        f"of the goals; over all of them its length is {_f(fork['ratio_to_reference'], 4)} x "
-        f"{_method_label(summary['reference'])}; the fastest planner in T-PL mode was {LABELS[fastest]}"
+        f"of the goals; over those its length is {_f(fork['ratio_to_reference_reached'], 4)} x "
+        f"{_method_label(summary['reference'])} to the goal (two ends up to {COVERAGE_M:g} m apart) and "
+        f"{_f(fork.get('ratio_same_end_geodesic', math.nan), 4)} x the grid geodesic (optimum) to its own end; over "
+        f"all goals {_f(fork['ratio_to_reference'], 4)} x; the fastest planner in T-PL mode was {LABELS[fastest]}"
     )
     return "\n".join(lines) + "\n"
 

@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from common.cli import main as cli_main
+from common.messages import GridChannel
 from groundstation.datagen.scenes import REAL_MAPS_DIR
 from groundstation.evaluation import bench_planners as bp
 from groundstation.evaluation import bench_report as br
@@ -139,11 +140,54 @@ class TestQuickRun:
         for t in targets.values():
             assert isinstance(t["met"], bool) and t["value"] is not None and t["value"] > 0
 
+    def test_the_length_target_compares_paths_with_the_same_end(self, quick_run: tuple[int, Path]) -> None:
+        """forkpath's trajectory ends near a goal (within COVERAGE_M), not at it: its length is held against the
+        reference planner's, and the grid geodesic's, planned to forkpath's own end, on every goal it reached."""
+        data = json.loads((quick_run[1] / "bench.json").read_text())
+        result, summary = data["result"], data["summary"]
+        planned, exact = bp.own_end_methods(result["options"]["budgets_s"])
+        by_goal: dict[tuple[str, int], dict[str, dict]] = {}
+        for r in result["paths"]:
+            by_goal.setdefault((r["scene"], r["goal"]), {})[r["method"]] = r
+        reached = {k for k, recs in by_goal.items() if (recs["forkpath"]["end_error_m"] or 99.0) <= br.COVERAGE_M}
+        assert reached, "random weights reach no goal: nothing is compared"
+        assert {k for k, recs in by_goal.items() if exact in recs} == reached
+        pairs = []
+        for k in reached:
+            recs = by_goal[k]
+            assert recs[exact]["length_m"] is not None  # forkpath got there, so the optimum does
+            if recs[planned]["length_m"] is not None:
+                assert recs[exact]["length_m"] <= recs[planned]["length_m"] * 1.001  # nothing beats the optimum
+                # both end where forkpath's trajectory ends, so both are as far from the goal as it is
+                assert abs(recs[planned]["end_error_m"] - recs["forkpath"]["end_error_m"]) <= 0.1
+                pairs.append((recs["forkpath"]["length_m"], recs[planned]["length_m"]))
+        target = summary["targets"]["length_ratio"]
+        assert target["value"] == pytest.approx(sum(a for a, _ in pairs) / sum(b for _, b in pairs))
+        assert f"{len(pairs)} goals" in target["what"] and "same start and end" in target["what"]
+
     def test_from_json_renders_the_same_tables(self, quick_run: tuple[int, Path], tmp_path: Path) -> None:
         out = quick_run[1]
         assert cli_main(["bench", "planners", "--from-json", str(out / "bench.json"), "--out", str(tmp_path)]) == 0
         assert (tmp_path / "bench.md").read_text() == (out / "bench.md").read_text()
         assert (tmp_path / "scaling.png").is_file()
+
+
+def test_an_end_is_moved_into_the_reachable_space_like_a_goal() -> None:
+    grid = np.zeros((4, 40, 40), np.uint8)
+    grid[GridChannel.FREE] = 1
+    grid[GridChannel.FREE, :, 30:] = 0
+    grid[GridChannel.OCCUPIED, :, 30:] = 1  # a wall from column 30 on
+    scene = bp.BenchScene(
+        "s", "synthetic", grid, (20.0, 10.0), np.array([[20.5, 20.5]]), np.zeros((40, 40), bool), [], 0.0
+    )
+    scene.space = geo.scene_traversable(grid, scene.start_rc, 4.0)
+    inside = bp.snapped_into_space(scene, np.array([20.3, 12.7]))
+    assert inside is not None and np.array_equal(inside, [20.3, 12.7])  # reachable already: unchanged
+    near_wall = bp.snapped_into_space(scene, np.array([20.5, 27.5]))  # within the drone radius of the wall
+    assert near_wall is not None and scene.space[int(near_wall[0]), int(near_wall[1])]
+    assert np.linalg.norm(near_wall - [20.5, 27.5]) <= bp.GOAL_SNAP_CELLS
+    assert bp.snapped_into_space(scene, np.array([20.5, 38.5])) is None  # deep in the wall: no end to plan to
+    assert bp.snapped_into_space(scene, np.array([-3.0, 5.0])) is None  # off the grid
 
 
 def test_from_json_of_another_file_is_a_user_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
