@@ -226,11 +226,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     return code
 
 
+# Extensions built with nanobind check at their own teardown that every object they made was freed, and print a
+# leak report for each one a frozen cycle still holds: with one of them loaded, the teardown keeps its collections.
+LEAK_CHECKED_EXTENSIONS = ("ompl",)
+
+
 def _teardown_without_collection() -> None:
     """Leave every object alive now out of the interpreter's last garbage collections. A node that loaded torch and
     OpenVINO holds ~270 k objects, and the teardown's collections walk all of them: most of a ground station's time
     to end after SIGTERM (docs/running.md, "Stopping"). The teardown still frees every object and runs its finaliser
     (a file left open is flushed and closed); only reference cycles that nothing holds are left to the OS."""
+    if any(name in sys.modules for name in LEAK_CHECKED_EXTENSIONS):
+        return
     gc.freeze()
 
 

@@ -101,6 +101,25 @@ def test_a_command_that_ends_leaves_its_objects_out_of_the_last_collections(tmp_
     assert out.read_text() == "written when freed"
 
 
+def test_a_command_that_loaded_ompl_ends_without_a_leak_report(tmp_path):
+    """OMPL's bindings (nanobind) report every object of theirs still alive at their teardown: frozen cycles would
+    make `bench planners` and `datagen` end on a 1600-line leak report. With OMPL loaded the teardown collects."""
+    import os
+
+    root = str(Path(__file__).resolve().parents[2])
+    child = "import groundstation.datagen.ompl_planners\n" + TEARDOWN_CHILD
+    done = subprocess.run(
+        [sys.executable, "-c", child, str(tmp_path / "held.txt")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=dict(os.environ, PYTHONPATH=os.pathsep.join([root, os.environ.get("PYTHONPATH", "")])),
+    )
+    assert done.returncode == 0, done.stderr
+    assert "leaked" not in done.stderr, done.stderr[:2000]
+    assert "frozen 0" in done.stdout
+
+
 def test_signals_deferred_holds_a_signal_until_the_block_is_done():
     import os
     import signal
