@@ -142,7 +142,8 @@ def summarise(result: dict[str, Any]) -> dict[str, Any]:
             "bound": TARGETS["length_ratio"],
             "met": bool(lengths["forkpath"]["ratio_same_end"] <= TARGETS["length_ratio"]),
             "what": f"forkpath path length / {_method_label(planned)} (the same start and end) over the "
-            f"{len(same_end)} goals forkpath reaches (within {COVERAGE_M:g} m)",
+            f"{len(same_end)} goals forkpath reaches (within {COVERAGE_M:g} m)"
+            + ("" if same_end else "; none here: this run planned nothing to forkpath's ends (older bench.json)"),
         },
         "k_ratio": {
             "value": k_ratio,
