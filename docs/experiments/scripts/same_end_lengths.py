@@ -35,8 +35,14 @@ for s in scenes:
         if optimum is None:
             continue
         fork_m, goal_m, end_m = (geo.path_length(p) * res for p in (path, s.geodesic[j], optimum))
+        # the optimum at forkpath's path clearance (waypoints.CLEARANCES_CELLS[0]) instead of the drone radius
+        wide = geo.geodesic_paths(geo.scene_traversable(s.grid, s.start_rc, 5.5), s.start_rc, end[None])[0]
+        wide_ratio = f"{geo.path_length(wide) * res / end_m:.3f}" if wide is not None else "-"
         to_goal += fork_m
         optimum_goal += goal_m
         optimum_end += end_m
-        print(f"{s.name} goal {j}: / optimum to the goal {fork_m / goal_m:.3f}, to its own end {fork_m / end_m:.3f}")
+        print(
+            f"{s.name} goal {j}: / optimum to the goal {fork_m / goal_m:.3f}, to its own end {fork_m / end_m:.3f}; "
+            f"the optimum at 5.5 cells / at the radius, to that end: {wide_ratio}"
+        )
 print(f"over the goals reached: to the goal {to_goal / optimum_goal:.4f}, to its own end {to_goal / optimum_end:.4f}")
