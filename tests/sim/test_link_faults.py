@@ -156,9 +156,10 @@ class LinkFlight:
         demo += ["--out", str(self.out), "--timeout-s", "200", "--groundstation-netns", link.gs_ns]
         demo += ["--groundstation-link", self.endpoint]
         # the drone's preflight wants the heartbeat's one-way latency within 100 ms; this link has `delay` ms, and at
-        # 10 % loss a TCP retransmission (200 ms at the least) holds back every heartbeat behind a lost segment, which
-        # lifts the median (301 ms once against delay + 100): the drill is about the mission, not the preflight
-        demo += ["--set", f"preflight.link_max_latency_ms={delay_ms + 170:g}"]
+        # 10 % loss a TCP retransmission (200 ms at the least, doubled for each loss in a row) holds back every
+        # heartbeat behind a lost segment, which lifts the median of the 2 s wait (301 ms once, 465 ms once in CI, at
+        # 200 ms delay): the drill is about the mission, not the preflight
+        demo += ["--set", f"preflight.link_max_latency_ms={delay_ms + 600:g}"]
         self.demo = subprocess.Popen(
             ["ip", "netns", "exec", link.drone_ns, *demo], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
         )
