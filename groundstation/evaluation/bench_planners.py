@@ -14,7 +14,7 @@ On the same scenes and the same goal points, in one run on one machine:
   share of collision-free paths is checked against the occupied cells inflated by the drone radius.
   forkpath's trajectory ends near a goal, not at it (within `evaluate.COVERAGE_M` where it reaches it), so
   its length to the goal compares paths to two ends. Like for like: where it reaches a goal, Informed-RRT*
-  with the largest PL budget (and the grid geodesic) also plan to forkpath's own end (`OWN_END_METHODS`);
+  with the largest PL budget (and the grid geodesic) also plan to forkpath's own end (`own_end_methods`);
 - scaling: time per scene against k = 1..max_k. OMPL planners plan k goals (the scene's goals in
   turn, repeated when the scene has fewer); forkpath runs a TPNet with k heads (random-initialised
   heads where no checkpoint has k heads: same cost, meaningless output, timing only).
