@@ -1,3 +1,4 @@
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -5,6 +6,13 @@ from pathlib import Path
 import pytest
 
 from common.cli import COMMANDS, UserError, main, parse_route
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def child_env() -> dict[str, str]:
+    """The environment of a child Python process: this checkout first on its path."""
+    return dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
 
 
 def test_top_help_lists_commands(capsys):
@@ -54,15 +62,13 @@ def test_parse_route():
 def test_python_m_common_cli_prints_user_errors_as_one_line(tmp_path):
     """`python -m common.cli` (how nodes start their children) ran cli.py twice, as __main__ and as common.cli:
     the commands raised common.cli.UserError, main caught __main__.UserError, and a bad input was a traceback."""
-    import os
 
-    root = str(Path(__file__).resolve().parents[2])
     done = subprocess.run(
         [sys.executable, "-m", "common.cli", "replay", str(tmp_path / "missing.db3"), "--no-send"],
         capture_output=True,
         text=True,
         timeout=120,
-        env=dict(os.environ, PYTHONPATH=os.pathsep.join([root, os.environ.get("PYTHONPATH", "")])),
+        env=child_env(),
     )
     assert done.returncode == 2 and "Traceback" not in done.stderr, done.stderr
     want = f"forkpath replay: error: recording not found: {tmp_path / 'missing.db3'}"
@@ -82,18 +88,16 @@ sys.exit(cli.main())
 
 def test_a_command_that_ends_leaves_its_objects_out_of_the_last_collections(tmp_path):
     """The teardown of a node holding torch and OpenVINO spent ~1 s collecting their objects (a ground station took
-    1.4-1.7 s to stop on SIGTERM, against a 2 s rule): they are frozen when the command ends, and the teardown still
+    up to 1.7 s to stop on SIGTERM, against a 2 s rule): they are frozen when the command ends, and the teardown still
     frees what is left (a file never closed is still written)."""
-    import os
 
-    root = str(Path(__file__).resolve().parents[2])
     out = tmp_path / "held.txt"
     done = subprocess.run(
         [sys.executable, "-c", TEARDOWN_CHILD, str(out)],
         capture_output=True,
         text=True,
         timeout=60,
-        env=dict(os.environ, PYTHONPATH=os.pathsep.join([root, os.environ.get("PYTHONPATH", "")])),
+        env=child_env(),
     )
     assert done.returncode == 0, done.stderr
     frozen = [int(line.split()[1]) for line in done.stdout.splitlines() if line.startswith("frozen")]
@@ -104,16 +108,14 @@ def test_a_command_that_ends_leaves_its_objects_out_of_the_last_collections(tmp_
 def test_a_command_that_loaded_ompl_ends_without_a_leak_report(tmp_path):
     """OMPL's bindings (nanobind) report every object of theirs still alive at their teardown: frozen cycles would
     make `bench planners` and `datagen` end on a 1600-line leak report. With OMPL loaded the teardown collects."""
-    import os
 
-    root = str(Path(__file__).resolve().parents[2])
     child = "import groundstation.datagen.ompl_planners\n" + TEARDOWN_CHILD
     done = subprocess.run(
         [sys.executable, "-c", child, str(tmp_path / "held.txt")],
         capture_output=True,
         text=True,
         timeout=60,
-        env=dict(os.environ, PYTHONPATH=os.pathsep.join([root, os.environ.get("PYTHONPATH", "")])),
+        env=child_env(),
     )
     assert done.returncode == 0, done.stderr
     assert "leaked" not in done.stderr, done.stderr[:2000]
@@ -121,7 +123,6 @@ def test_a_command_that_loaded_ompl_ends_without_a_leak_report(tmp_path):
 
 
 def test_signals_deferred_holds_a_signal_until_the_block_is_done():
-    import os
     import signal
 
     from common.cli import signals_deferred
@@ -155,18 +156,16 @@ with cli.signals_exit_at_once(lambda: open(out, "w").write("finalised")):
 @pytest.mark.parametrize("signame,code", [("SIGINT", 130), ("SIGTERM", 143)])
 def test_a_signal_in_a_start_up_finalises_and_exits_at_once(tmp_path, signame, code):
     """A signal raised as KeyboardInterrupt inside a C++ callback once aborted the ground station (exit -6)."""
-    import os
     import signal
     import time
 
-    root = str(Path(__file__).resolve().parents[2])
     out = tmp_path / "out"
     child = subprocess.Popen(
         [sys.executable, "-c", EXIT_AT_ONCE_CHILD, str(out)],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
-        env=dict(os.environ, PYTHONPATH=os.pathsep.join([root, os.environ.get("PYTHONPATH", "")])),
+        env=child_env(),
     )
     assert child.stdout is not None and child.stdout.readline() == "loading\n"
     t0 = time.monotonic()
@@ -178,7 +177,6 @@ def test_a_signal_in_a_start_up_finalises_and_exits_at_once(tmp_path, signame, c
 
 def test_signals_exit_at_once_leaves_an_in_process_command_alone():
     """main(argv) from a test: the signal raises as usual and the handler is put back."""
-    import os
     import signal
 
     from common.cli import signals_exit_at_once
@@ -227,12 +225,10 @@ def test_a_burst_of_signals_stops_a_node_instead_of_deadlocking_it():
     """The demo's SIGTERM, the kernel's parent-death SIGTERM and an operator's Ctrl-C can come together: a handler that
     sets the stop event itself can be interrupted inside the event's lock by the next signal, whose handler then waits
     for that lock forever (the ground station hung so, orphaned, after its parent was killed)."""
-    import os
     import signal
     import time
 
-    root = str(Path(__file__).resolve().parents[2])
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]))
+    env = child_env()
     for _ in range(3):
         child = subprocess.Popen([sys.executable, "-c", STORM_CHILD], stdout=subprocess.PIPE, text=True, env=env)
         try:
