@@ -151,15 +151,11 @@ def prepare_scene(
     reach = np.isfinite(dist)
     if not reach.any() or len(detected) == 0:
         return None
-    # nearest reachable cell for every cell: a detected goal may sit closer to a wall than the radius
-    far, (near_r, near_c) = ndimage.distance_transform_edt(~reach, return_indices=True)
+    snap = snapper(reach)  # a detected goal may sit closer to a wall than the radius
     goals: list[FloatArray] = []
     for goal in detected:
-        r, c = int(goal[0]), int(goal[1])
-        if far[r, c] > GOAL_SNAP_CELLS:
-            continue
-        snapped = np.array([near_r[r, c] + 0.5, near_c[r, c] + 0.5]) if far[r, c] > 0 else np.asarray(goal, float)
-        if all(np.linalg.norm(snapped - q) > 1.0 for q in goals):
+        snapped = snap(np.asarray(goal, float))
+        if snapped is not None and all(np.linalg.norm(snapped - q) > 1.0 for q in goals):
             goals.append(snapped)
     if not goals:
         return None
@@ -174,20 +170,29 @@ def prepare_scene(
     )
 
 
-def snapped_into_space(scene: BenchScene, point: FloatArray) -> FloatArray | None:
-    """`point` (row, col) moved into the part of the planning space the drone reaches, as the goals are (to the
-    nearest reachable cell's centre, if it is not in one already); None if it is farther than GOAL_SNAP_CELLS."""
-    dist, _ = geo.geodesic_field(scene.space, scene.start_rc)
-    reach = np.isfinite(dist)
-    r, c = int(point[0]), int(point[1])
-    if not (0 <= r < reach.shape[0] and 0 <= c < reach.shape[1]):
-        return None
-    if reach[r, c]:
-        return np.asarray(point, dtype=np.float64)
+def snapper(reach: BoolGrid) -> Callable[[FloatArray], FloatArray | None]:
+    """A function moving a point (row, col) into `reach` (H, W): unchanged where its cell is reachable, else to the
+    nearest reachable cell's centre; None off the grid or farther than GOAL_SNAP_CELLS. The goals are moved so, and
+    forkpath's ends before the plans to them."""
     far, (near_r, near_c) = ndimage.distance_transform_edt(~reach, return_indices=True)
-    if far[r, c] > GOAL_SNAP_CELLS:
-        return None
-    return np.array([near_r[r, c] + 0.5, near_c[r, c] + 0.5])
+
+    def snap(point: FloatArray) -> FloatArray | None:
+        r, c = int(point[0]), int(point[1])
+        if not (0 <= r < reach.shape[0] and 0 <= c < reach.shape[1]) or far[r, c] > GOAL_SNAP_CELLS:
+            return None
+        return (
+            np.asarray(point, dtype=np.float64)
+            if far[r, c] == 0
+            else np.array([near_r[r, c] + 0.5, near_c[r, c] + 0.5])
+        )
+
+    return snap
+
+
+def space_snapper(scene: BenchScene) -> Callable[[FloatArray], FloatArray | None]:
+    """`snapper` into the part of a scene's planning space the drone reaches."""
+    dist, _ = geo.geodesic_field(scene.space, scene.start_rc)
+    return snapper(np.isfinite(dist))
 
 
 def _spread(n_available: int, n: int) -> list[int]:
@@ -488,12 +493,13 @@ def own_ends(
 
     out: list[list[FloatArray | None]] = []
     for s, scene in enumerate(scenes):
+        snap = space_snapper(scene)
         ends: list[FloatArray | None] = []
         for j in range(min(opts.n_goals, len(scene.goals))):
             path = _nearest_end(list(fork.wps4[s]), scene.goals[j])
             end = None if path is None else np.asarray(path[-1], np.float64)
             reached = end is not None and float(np.linalg.norm(end - scene.goals[j])) * res_m <= COVERAGE_M
-            ends.append(snapped_into_space(scene, end) if end is not None and reached else None)
+            ends.append(snap(end) if end is not None and reached else None)
         out.append(ends)
     return out
 

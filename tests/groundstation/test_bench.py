@@ -181,13 +181,14 @@ def test_an_end_is_moved_into_the_reachable_space_like_a_goal() -> None:
         "s", "synthetic", grid, (20.0, 10.0), np.array([[20.5, 20.5]]), np.zeros((40, 40), bool), [], 0.0
     )
     scene.space = geo.scene_traversable(grid, scene.start_rc, 4.0)
-    inside = bp.snapped_into_space(scene, np.array([20.3, 12.7]))
+    snap = bp.space_snapper(scene)
+    inside = snap(np.array([20.3, 12.7]))
     assert inside is not None and np.array_equal(inside, [20.3, 12.7])  # reachable already: unchanged
-    near_wall = bp.snapped_into_space(scene, np.array([20.5, 27.5]))  # within the drone radius of the wall
+    near_wall = snap(np.array([20.5, 27.5]))  # within the drone radius of the wall
     assert near_wall is not None and scene.space[int(near_wall[0]), int(near_wall[1])]
     assert np.linalg.norm(near_wall - [20.5, 27.5]) <= bp.GOAL_SNAP_CELLS
-    assert bp.snapped_into_space(scene, np.array([20.5, 38.5])) is None  # deep in the wall: no end to plan to
-    assert bp.snapped_into_space(scene, np.array([-3.0, 5.0])) is None  # off the grid
+    assert snap(np.array([20.5, 38.5])) is None  # deep in the wall: no end to plan to
+    assert snap(np.array([-3.0, 5.0])) is None  # off the grid
 
 
 def test_from_json_of_another_file_is_a_user_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

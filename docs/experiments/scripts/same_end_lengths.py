@@ -30,7 +30,7 @@ for s in scenes:
         path = bp._nearest_end(list(wps), s.goals[j])
         if path is None or np.linalg.norm(path[-1] - s.goals[j]) * res > COVERAGE_M:
             continue
-        end = bp.snapped_into_space(s, path[-1])
+        end = bp.space_snapper(s)(path[-1])
         optimum = None if end is None else geo.geodesic_paths(s.space, s.start_rc, end[None])[0]
         if optimum is None:
             continue
