@@ -520,31 +520,34 @@ def smooth_waypoints(
     first valid curve are returned, and with no valid curve the path itself is resampled. The
     waypoints always lie on a collision-free curve, hence in `space`.
     """
-    path = np.asarray(path, dtype=np.float64)
+    path = np.ascontiguousarray(path, dtype=np.float64)
     length = path_length(path)
     if length < 1e-6:
         return np.repeat(path[:1], n_waypoints, axis=0)
+    if len(path) == 2:  # a straight path: its spline is the chord itself (to ~1e-13 cells), so no fit is needed
+        return resample_polyline(path, n_waypoints)
     dense = resample_polyline(path, max(8, int(math.ceil(length / 2.0)) + 1))
     keep = np.concatenate([[True], _segment_lengths(dense) > 1e-9])  # splprep needs distinct points
     dense = dense[keep]
     weights = np.ones(len(dense))
     weights[[0, -1]] = 100.0  # pin the endpoints
     s = len(dense) * smoothing_cells**2
+    space = _bool_grid(space)
     fallback: FloatArray | None = None
     for _ in range(6):
         try:
-            tck, _u = interpolate.splprep([dense[:, 0], dense[:, 1]], w=weights, s=s, k=min(3, len(dense) - 1))
+            tck, _u = interpolate.splprep(dense.T, w=weights, s=s, k=min(3, len(dense) - 1))
         except (ValueError, TypeError):
             break
-        knots, coefs, degree = tck  # splev's numbers from one vectorised evaluation of both coordinates
-        curve = interpolate.BSpline.construct_fast(knots, np.stack(coefs, axis=1), degree)(_unit_steps(8 * n_waypoints))
-        curve[0], curve[-1] = path[0], path[-1]
-        if path_valid(space, curve):
-            wps = resample_polyline(curve, n_waypoints)
-            if path_valid(space, wps):
-                return wps
-            if fallback is None:
-                fallback = wps
+        knots, (c0, c1), degree = tck
+        # the curve at 8 points a waypoint, checked, and resampled, in one compiled call (scipy's BSpline's numbers)
+        status, wps = kernels.spline_waypoints(
+            space, knots, c0, c1, degree, _unit_steps(8 * n_waypoints), path, n_waypoints
+        )
+        if status == 2:
+            return wps
+        if status == 1 and fallback is None:
+            fallback = wps
         s = s * 0.5 if s > 0.05 else 0.0
     return fallback if fallback is not None else resample_polyline(path, n_waypoints)
 

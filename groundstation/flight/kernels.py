@@ -1,6 +1,6 @@
 """Compiled grid kernels (numba) for the hot loops of the geodesic waypoints: exact segment checks, the
-line-of-sight shortcut of a cell path, the resampling of a polyline, the smoothing of paths, the labelling of the
-proposals' end patches and the proposals' float16 cast.
+line-of-sight shortcut of a cell path, the resampling of a polyline, the smoothing of paths (and the evaluation of
+scipy's smoothing splines), the labelling of the proposals' end patches and the proposals' float16 cast.
 
 Each kernel computes exactly what its numpy (or scipy) reference does (the same floating-point operations in
 the same order, so the same answers; the tests compare them; the smoothing's least-squares fits to 1e-9 of
@@ -348,6 +348,78 @@ def smooth_paths(
 
 
 @njit(cache=True, nogil=True)
+def spline_curve(
+    knots: NDArray[np.float64], c0: NDArray[np.float64], c1: NDArray[np.float64], degree: int, u: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """scipy's `BSpline(knots, stack([c0, c1], 1), degree)(u)` (its extrapolation included) -> (M, 2): at each u,
+    the knot interval found from the last one, the degree + 1 B-splines not zero there by the Cox-de Boor
+    recurrence, summed against the coefficients in their order: scipy's operations in scipy's order (the tests
+    hold it to scipy bit for bit)."""
+    n_intervals = knots.shape[0] - degree - 1
+    basis = np.empty(degree + 1, dtype=np.float64)
+    out = np.empty((u.shape[0], 2), dtype=np.float64)
+    left = degree
+    for q in range(u.shape[0]):
+        x = u[q]
+        if x != x:  # NaN: no interval
+            out[q, 0], out[q, 1] = np.nan, np.nan
+            continue
+        # the interval: knots[left] <= x < knots[left + 1], clamped to the first and last (extrapolation)
+        if not (degree < left < n_intervals):
+            left = degree
+        while x < knots[left] and left != degree:
+            left -= 1
+        left += 1
+        while x >= knots[left] and left != n_intervals:
+            left += 1
+        left -= 1
+        # the recurrence in place: `carry` is the share the previous B-spline of this order passes on
+        basis[0] = 1.0
+        for j in range(1, degree + 1):
+            carry = 0.0
+            for r in range(1, j + 1):
+                hi, lo = knots[left + r], knots[left + r - j]
+                if hi == lo:
+                    basis[r - 1] = carry
+                    carry = 0.0
+                    continue
+                share = basis[r - 1] / (hi - lo)
+                basis[r - 1] = carry + share * (hi - x)
+                carry = share * (x - lo)
+            basis[j] = carry
+        v0, v1 = 0.0, 0.0
+        for a in range(degree + 1):
+            v0 += c0[left + a - degree] * basis[a]
+            v1 += c1[left + a - degree] * basis[a]
+        out[q, 0], out[q, 1] = v0, v1
+    return out
+
+
+@njit(cache=True, nogil=True)
+def spline_waypoints(
+    space: NDArray[np.bool_],
+    knots: NDArray[np.float64],
+    c0: NDArray[np.float64],
+    c1: NDArray[np.float64],
+    degree: int,
+    u: NDArray[np.float64],
+    path: NDArray[np.float64],
+    n: int,
+) -> tuple[int, NDArray[np.float64]]:
+    """One try of `geodesic.smooth_waypoints`: the spline at u (`spline_curve`), its ends moved to the path's, and,
+    where that curve stays in `space`, `n` waypoints resampled along it -> (0: the curve leaves the space, 1: it
+    stays but a chord between the waypoints does not, 2: both stay; the waypoints, (n, 2), empty for 0)."""
+    curve = spline_curve(knots, c0, c1, degree, u)
+    last, end = curve.shape[0] - 1, path.shape[0] - 1
+    curve[0, 0], curve[0, 1] = path[0, 0], path[0, 1]
+    curve[last, 0], curve[last, 1] = path[end, 0], path[end, 1]
+    if not path_valid(space, curve):
+        return 0, np.empty((0, 2), dtype=np.float64)
+    wps = resample_polyline(curve, n)
+    return (2 if path_valid(space, wps) else 1), wps
+
+
+@njit(cache=True, nogil=True)
 def half_bits(x: NDArray[np.float32], tiny: float) -> tuple[NDArray[np.uint16], NDArray[np.bool_]]:
     """The IEEE half-precision bits (round to nearest, ties to even, as numpy's float32 -> float16 cast) of
     every value of x at least `tiny` (float16's smallest normal number) and below 65504 (its largest finite
@@ -612,5 +684,9 @@ def warm_up() -> None:
     for arr in (ops, weights, n_coef):  # read-only, as `geodesic.lsq_operators` hands them out
         arr.setflags(write=False)
     smooth_paths(trav, pts, np.array([0, 3], dtype=np.int64), ops, ops, ops, weights, n_coef, 1.0, 1, 3)
+    knots, coefs = np.array([0.0, 0.0, 1.0, 1.0]), np.array([0.5, 2.5])
+    u = np.linspace(0.0, 1.0, 4)
+    u.setflags(write=False)  # read-only, as `geodesic._unit_steps` hands them out
+    spline_waypoints(trav, knots, coefs, coefs, 1, u, pts, 3)
     half_bits(heat[None], 6.1e-5)  # the planner's (N, k, H, W) proposals
     push_points(pts.copy(), grid.reshape(4, 4), grid.reshape(4, 4), grid.reshape(4, 4), 2.0, 2)  # the policy's

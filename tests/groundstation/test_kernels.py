@@ -229,6 +229,53 @@ def test_segment_lengths_are_norms_of_the_differences() -> None:
         assert np.array_equal(geo._segment_lengths(path), want) and geo.path_length(path) == float(np.sum(want))
 
 
+def _splines(seed: int) -> list[tuple[np.ndarray, np.ndarray, int]]:
+    """(knots, coefficients (C, 2), degree) of splprep's fits to random paths (degrees 1 to 3, smoothed and
+    interpolating) and of splines with repeated interior knots."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(60):
+        m = int(rng.integers(2, 30))
+        pts = np.cumsum(rng.normal(0.0, 3.0, (m, 2)), axis=0) + 40.0
+        (knots, coefs, degree), _u = interpolate.splprep(pts.T, s=float(rng.choice([0.0, m])), k=min(3, m - 1))
+        out.append((knots, np.stack(coefs, axis=1), degree))
+    for degree in (1, 2, 3):
+        knots = np.r_[[0.0] * (degree + 1), 0.25, 0.5, 0.5, 0.5, 0.8, [1.0] * (degree + 1)]
+        out.append((knots, rng.normal(size=(len(knots) - degree - 1, 2)) * 20.0, degree))
+    return out
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_spline_curve_is_scipys_bspline_bit_for_bit(seed: int) -> None:
+    u = np.r_[np.linspace(0.0, 1.0, 128), -0.1, 1.2, 0.5, np.nan, 0.25, 0.0, 1.0]  # out of range: extrapolated
+    for knots, coefs, degree in _splines(seed):
+        want = interpolate.BSpline(knots, coefs, degree)(u)
+        got = kernels.spline_curve(
+            knots, np.ascontiguousarray(coefs[:, 0]), np.ascontiguousarray(coefs[:, 1]), degree, u
+        )
+        assert np.array_equal(got, want, equal_nan=True)
+
+
+def test_spline_waypoints_checks_the_curve_then_the_chords() -> None:
+    path = np.array([[4.5, 4.5], [4.5, 28.5], [28.5, 28.5]])
+    (knots, (c0, c1), degree), _u = interpolate.splprep(path.T, s=0.0, k=2)
+    u = np.linspace(0.0, 1.0, 64)
+    curve = interpolate.BSpline(knots, np.stack([c0, c1], axis=1), degree)(u)
+    curve[0], curve[-1] = path[0], path[-1]
+    space = np.ones((32, 32), bool)
+    status, wps = kernels.spline_waypoints(space, knots, c0, c1, degree, u, path, 8)
+    assert status == 2 and np.array_equal(wps, geo.resample_polyline(curve, 8))
+    space[np.floor(curve[:, 0]).astype(int), np.floor(curve[:, 1]).astype(int)] = False
+    space[path[:, 0].astype(int), path[:, 1].astype(int)] = True  # the ends are in, the curve is not
+    assert kernels.spline_waypoints(space, knots, c0, c1, degree, u, path, 8)[0] == 0
+    # a band of cells around the curve: it holds the curve, not the chords between 3 waypoints across the corner
+    space = np.zeros((32, 32), bool)
+    space[np.floor(curve[:, 0]).astype(int), np.floor(curve[:, 1]).astype(int)] = True
+    space = ndimage.binary_dilation(space)
+    status, wps = kernels.spline_waypoints(space, knots, c0, c1, degree, u, path, 3)
+    assert status == 1 and np.array_equal(wps, geo.resample_polyline(curve, 3)) and not geo.path_valid(space, wps)
+
+
 def test_warm_up_compiles_what_the_planner_calls() -> None:
     """After `warm_up` the geodesic waypoints and the float16 cast compile nothing more (a flight's first plans
     used to wait for it)."""
@@ -238,7 +285,7 @@ def test_warm_up_compiles_what_the_planner_calls() -> None:
     kernels.warm_up()
     called = ("segments_valid", "path_valid", "shortcut", "grid_graph", "capped_clearance", "cell_path")
     called += ("resample_polyline", "label_cells", "diamond_max_cells", "half_bits", "smooth_paths", "patch_ends")
-    called += ("shortcut_paths",)
+    called += ("shortcut_paths", "spline_waypoints", "spline_curve")
     dispatchers = {n: getattr(kernels, n) for n in called}
     compiled = {n: len(f.signatures) for n, f in dispatchers.items()}
     assert all(compiled.values()), compiled

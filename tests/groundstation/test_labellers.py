@@ -180,6 +180,17 @@ class TestWaypoints:
         assert corner > 0.5  # the corner is cut, not followed
         assert geo.path_length(wps) < geo.path_length(path)
 
+    def test_a_straight_path_is_its_spline_resampled(self) -> None:
+        """A two-point path skips the fit: its waypoints are those the spline of the same line gives (the line
+        with a point in its middle, which takes the fit), to rounding."""
+        space = np.ones((64, 64), bool)
+        for a, b in (([32.5, 32.5], [3.2, 60.1]), ([32.5, 32.5], [32.5, 40.0]), ([10.0, 5.0], [50.25, 5.0])):
+            line = np.array([a, b])
+            wps = geo.smooth_waypoints(space, line, 16)
+            fitted = geo.smooth_waypoints(space, np.array([a, np.add(a, b) / 2.0, b]), 16)
+            np.testing.assert_allclose(wps, fitted, atol=1e-9)
+            np.testing.assert_array_equal(wps[[0, -1]], line)
+
     def test_zero_length_path(self) -> None:
         wps = geo.smooth_waypoints(np.ones((8, 8), bool), np.array([[4.0, 4.0], [4.0, 4.0]]), 5)
         assert wps.shape == (5, 2) and np.all(wps == 4.0)
