@@ -281,6 +281,21 @@ def _spline_at(basis: NDArray[np.float64], coef: NDArray[np.float64], n_coef: in
 
 
 @njit(cache=True, nogil=True)
+def _checked_waypoints(
+    space: NDArray[np.bool_], curve: NDArray[np.float64], path: NDArray[np.float64], n: int
+) -> tuple[int, NDArray[np.float64]]:
+    """A smoothing try's curve (M, 2), changed in place: its ends moved to the path's, then checked in `space`
+    and resampled to `n` waypoints -> (status 0 / 1 / 2 as `spline_waypoints`, the waypoints)."""
+    last, end = curve.shape[0] - 1, path.shape[0] - 1
+    curve[0, 0], curve[0, 1] = path[0, 0], path[0, 1]
+    curve[last, 0], curve[last, 1] = path[end, 0], path[end, 1]
+    if not path_valid(space, curve):
+        return 0, np.empty((0, 2), dtype=np.float64)
+    wps = resample_polyline(curve, n)
+    return (2 if path_valid(space, wps) else 1), wps
+
+
+@njit(cache=True, nogil=True)
 def smooth_paths(
     space: NDArray[np.bool_],
     points: NDArray[np.float64],
@@ -300,7 +315,7 @@ def smooth_paths(
     points), the curve basis_eval[j] @ coefficients; its weighted squared residual
     sum((weights * (dense - basis_fit[j] @ coefficients)) ** 2) must be at most max_sq for the first level
     tried (the last level if none is)."""
-    n_levels, n_eval = basis_eval.shape[0], basis_eval.shape[1]
+    n_levels = basis_eval.shape[0]
     n_pts = basis_fit.shape[1]
     out = np.empty((offsets.shape[0] - 1, n, 2), dtype=np.float64)
     coef = np.empty((coef_op.shape[1], 2), dtype=np.float64)
@@ -329,17 +344,13 @@ def smooth_paths(
         found = False
         for j in range(first, min(first + tries, n_levels)):
             _lsq_fit(dense, coef_op[j], n_coef[j], coef)
-            curve = _spline_at(basis_eval[j], coef, n_coef[j])
-            curve[0, 0], curve[0, 1] = path[0, 0], path[0, 1]
-            last = path.shape[0] - 1
-            curve[n_eval - 1, 0], curve[n_eval - 1, 1] = path[last, 0], path[last, 1]
-            if not path_valid(space, curve):
+            status, wps = _checked_waypoints(space, _spline_at(basis_eval[j], coef, n_coef[j]), path, n)
+            if status == 0:
                 continue
-            wps = resample_polyline(curve, n)
             if not found:
                 out[p] = wps
                 found = True
-            if path_valid(space, wps):
+            if status == 2:
                 out[p] = wps
                 break
         if not found:
@@ -409,14 +420,7 @@ def spline_waypoints(
     """One try of `geodesic.smooth_waypoints`: the spline at u (`spline_curve`), its ends moved to the path's, and,
     where that curve stays in `space`, `n` waypoints resampled along it -> (0: the curve leaves the space, 1: it
     stays but a chord between the waypoints does not, 2: both stay; the waypoints, (n, 2), empty for 0)."""
-    curve = spline_curve(knots, c0, c1, degree, u)
-    last, end = curve.shape[0] - 1, path.shape[0] - 1
-    curve[0, 0], curve[0, 1] = path[0, 0], path[0, 1]
-    curve[last, 0], curve[last, 1] = path[end, 0], path[end, 1]
-    if not path_valid(space, curve):
-        return 0, np.empty((0, 2), dtype=np.float64)
-    wps = resample_polyline(curve, n)
-    return (2 if path_valid(space, wps) else 1), wps
+    return _checked_waypoints(space, spline_curve(knots, c0, c1, degree, u), path, n)
 
 
 @njit(cache=True, nogil=True)
