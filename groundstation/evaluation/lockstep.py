@@ -3,9 +3,11 @@
 The world's depth camera -> the onboard mapper -> the ground station's planner and policy (their answer delayed by
 a fixed latency, one map at a time, as a busy ground station answers) -> the pilot -> the mock autopilot's
 dynamics (PX4's cascaded position and velocity loops, `sim.autopilot.dynamics`). No transport, MAVLink, threads or
-noise: the machine's load changes nothing, so a contact seen once is seen every time. What it leaves out (the link,
-MAVSDK, the estimator, VIO noise, real timing) is what `forkpath demo` and `forkpath bench flights` fly;
-`forkpath bench flights --lockstep-ms L` flies the benchmark's worlds this way.
+noise: the machine's load changes nothing, so a contact seen once is seen every time on that machine (the
+networks' floats follow the CPU's vector instructions, which OpenVINO picks its kernels by: on another kind of CPU
+the same flight may fly a few centimetres differently). What it leaves out (the link, MAVSDK, the estimator, VIO
+noise, real timing) is what `forkpath demo` and `forkpath bench flights` fly; `forkpath bench flights
+--lockstep-ms L` flies the benchmark's worlds this way.
 """
 
 from __future__ import annotations
