@@ -182,7 +182,9 @@ class PreflightConfig:
     pose_max_age_s: float = opt(0.3, "a newest pose older than this fails the pose check")
     pose_max_diff_m: float = opt(0.3, "VIO and flight-controller positions further apart than this fail")
     link_max_latency_ms: float = opt(
-        100.0, "ground-station heartbeats: a median one-way latency (arrival - stamp) over the wait above this fails"
+        100.0,
+        "ground-station heartbeats: a median one-way latency (arrival - stamp) over the wait above this fails; a "
+        "beat sent in the wait counts when it arrives within this of the wait's end",
     )
     battery_min_v: float = opt(14.0, "battery below this voltage fails (4S LiPo: 3.5 V per cell)")
     wait_s: float = opt(3.0, "how long the checks collect data before judging")

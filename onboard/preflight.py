@@ -10,11 +10,11 @@ Checks (pure: `judge()` turns `Observations` into `Check`s; the collectors gathe
 - parameters: the PX4 parameters below (`INDOOR_PARAMS`), one line each; `--fix` sets the wrong
   ones through MAVSDK Param and reads them back;
 - geofence: GF_ACTION acts and a distance or height limit is set;
-- ground station: its heartbeat (`status` from node `groundstation`, HEARTBEAT_HZ) arrives throughout the
-  wait (at least half of the beats) with a median one-way latency (arrival minus its stamp) within
-  preflight.link_max_latency_ms (host clocks must be synchronised, e.g. chrony). The median over the wait,
-  not the newest beat alone: on a lossy link one late beat says little, and in flight the pilot holds
-  whenever the heartbeat is silent for pilot.link_hold_s;
+- ground station: at least half of the heartbeats (`status` from node `groundstation`, HEARTBEAT_HZ) it
+  stamped during the wait arrive, each within preflight.link_max_latency_ms of the wait's end, with a median
+  one-way latency (arrival minus its stamp) within preflight.link_max_latency_ms (host clocks must be
+  synchronised, e.g. chrony). The median over the wait, not the newest beat alone: on a lossy link one late
+  beat says little, and in flight the pilot holds whenever the heartbeat is silent for pilot.link_hold_s;
 - battery: voltage >= preflight.battery_min_v.
 
 The pilot (onboard/flight.py) runs the same checks before it arms when `preflight.required` is true
@@ -216,9 +216,20 @@ async def fix_params(link: Any, obs: Observations) -> list[str]:
     return done
 
 
-def latencies_ms(heartbeats: list[tuple[int, int]], start_ns: int, end_ns: int) -> list[float]:
-    """One-way latencies (arrival - stamp, ms) of the heartbeats that arrived between start and end."""
-    return [(arrival - stamp) * 1e-6 for arrival, stamp in heartbeats if start_ns <= arrival <= end_ns]
+def latencies_ms(heartbeats: list[tuple[int, int]], start_ns: int, end_ns: int, late_ms: float) -> list[float]:
+    """One-way latencies (arrival - stamp, ms) of the heartbeats the ground station sent between start and end
+    that arrived within late_ms of the end. The beats sent in the wait, not those that arrived in it: over TCP a
+    retransmission holds back every beat behind a lost segment, and a burst that lands just after the wait is a
+    late link (the latency's median judges that), not a silent one."""
+    last_ns = end_ns + int(late_ms * 1e6)
+    return [(a - s) * 1e-6 for a, s in heartbeats if start_ns <= s <= end_ns and start_ns <= a <= last_ns]
+
+
+async def sleep_until_late_beats(start_ns: int, wait_s: float, late_ms: float) -> None:
+    """Wait until the beats sent in the wait have had late_ms to arrive (see latencies_ms)."""
+    left_s = (start_ns + int(wait_s * 1e9) - time.time_ns()) * 1e-9 + late_ms * 1e-3
+    if left_s > 0:
+        await asyncio.sleep(left_s)
 
 
 class PreflightProbe:
@@ -251,9 +262,12 @@ class PreflightProbe:
         obs.depth_wrong_size = delta("frames_wrong_size")
         obs.depth_valid_fraction = delta("frames_with_depth") / max(delta("frames"), 1)
         await read_autopilot(link, obs, 3.0)
+        late_ms = self.cfg.preflight.link_max_latency_ms
+        await sleep_until_late_beats(start_ns, obs.wait_s, late_ms)
         obs.pose = self.bridge.latest() if self.bridge is not None else self.latest_pose()  # after: ages are now
         obs.vio_rate_hz = self.bridge.rate_hz() if self.bridge is not None else None
-        obs.groundstation_latency_ms = latencies_ms(self.heartbeats(), start_ns, start_ns + int(obs.wait_s * 1e9))
+        end_ns = start_ns + int(obs.wait_s * 1e9)
+        obs.groundstation_latency_ms = latencies_ms(self.heartbeats(), start_ns, end_ns, late_ms)
         return judge(obs, self.cfg)
 
 
@@ -345,10 +359,12 @@ async def _preflight(cfg: Config, args: argparse.Namespace, transport: Any, url:
             for item in await fix_params(link, obs):
                 print(f"fix  set {item}", flush=True)
             await read_autopilot(link, obs, 3.0)
+        late_ms = cfg.preflight.link_max_latency_ms
+        await sleep_until_late_beats(start_ns, obs.wait_s, late_ms)
         # read last, so the ages judged are the ages now
         obs.pose = latest_pose[0]
         obs.vio_rate_hz = bridge.rate_hz() if args.vio == "zenoh" else None
-        obs.groundstation_latency_ms = latencies_ms(gs, start_ns, start_ns + int(obs.wait_s * 1e9))
+        obs.groundstation_latency_ms = latencies_ms(gs, start_ns, start_ns + int(obs.wait_s * 1e9), late_ms)
         return judge(obs, cfg)
     finally:
         if forward is not None:

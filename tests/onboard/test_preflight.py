@@ -4,6 +4,7 @@ real Zenoh."""
 
 from __future__ import annotations
 
+import asyncio
 import os
 import socket
 import subprocess
@@ -11,6 +12,7 @@ import sys
 import threading
 import time
 from dataclasses import replace
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -20,7 +22,15 @@ from common.frames import PoseNED
 from common.messages import POSE, SIM_DEPTH, STATUS, DepthFrame, Header, Status, VehicleState
 from common.net import free_port
 from common.transport import Transport
-from onboard.preflight import CONST_POS_MODE, POS_HORIZ_REL, Observations, judge, latencies_ms, passed
+from onboard.preflight import (
+    CONST_POS_MODE,
+    POS_HORIZ_REL,
+    Observations,
+    PreflightProbe,
+    judge,
+    latencies_ms,
+    passed,
+)
 
 GOOD_PARAMS = {
     "EKF2_GPS_CTRL": 0.0,
@@ -91,8 +101,66 @@ def test_the_link_is_judged_by_its_median_latency_over_the_wait_not_one_late_bea
     lossy = [60.0] * 14 + [900.0] * 3  # a lossy link: a few beats late behind retransmissions, most on time
     assert failing(replace(good(now), groundstation_latency_ms=lossy), now) == []
     beats = [(1_000_000_000 + i * 100_000_000, 1_000_000_000 + i * 100_000_000 - 30_000_000) for i in range(30)]
-    got = latencies_ms(beats, 1_500_000_000, 2_500_000_000)
-    assert len(got) == 11 and all(abs(v - 30.0) < 1e-6 for v in got)
+    got = latencies_ms(beats, 1_500_000_000, 2_500_000_000, 100.0)
+    assert len(got) == 10 and all(abs(v - 30.0) < 1e-6 for v in got)  # stamped 1.57 ... 2.47 s
+
+
+def test_the_beats_counted_are_those_sent_in_the_wait_that_arrive_within_the_latency_allowance() -> None:
+    ms = 1_000_000
+    stalled = [(2_600 * ms, s * ms) for s in (2_200, 2_300, 2_400)]  # behind a retransmission, out 100 ms after
+    before = [(1_050 * ms, 950 * ms)]  # sent before the wait, arrived in it
+    too_late = [(2_700 * ms, 2_450 * ms)]  # arrived 200 ms after the wait
+    on_time = [((s + 30) * ms, s * ms) for s in range(1_000, 2_200, 100)]
+    got = latencies_ms(before + on_time + stalled + too_late, 1_000 * ms, 2_500 * ms, 150.0)
+    assert sorted(got) == pytest.approx([30.0] * 12 + [200.0, 300.0, 400.0])
+
+
+class QuietLink:
+    """The flight controller's side of the probe: an indoor-ready autopilot that answers at once."""
+
+    async def get_param(self, name: str, kind: str) -> float:
+        return GOOD_PARAMS[name]
+
+    async def next_message(self, name: str, timeout_s: float) -> dict:
+        return {"flags": POS_HORIZ_REL | 1}
+
+    async def health(self) -> SimpleNamespace:
+        return SimpleNamespace(is_local_position_ok=True)
+
+    async def position_ned(self) -> tuple[float, ...]:
+        return (1.0, 2.0, -0.1, 0.0, 0.0)
+
+    async def battery(self) -> tuple[float, float]:
+        return (16.2, 0.9)
+
+
+def test_the_pilots_probe_counts_a_burst_that_lands_after_the_wait() -> None:
+    """The ground station's beats of the wait's last 0.6 s held back by a TCP retransmission and let out 0.2 s after
+    the wait (10 % loss + 200 ms as `tests/sim/test_link_faults.py` flies it): 4 of 10 beats arrive in the wait,
+    all 10 within link_max_latency_ms of its end. The probe waits for them and passes; counting by arrival failed."""
+    cfg = load_config(None, ["preflight.wait_s=1.0", "preflight.link_max_latency_ms=500"])
+    start: list[int] = []
+
+    def counters() -> dict[str, int]:
+        start.append(time.time_ns())
+        return {"frames": 30 * len(start), "frames_with_depth": 30 * len(start)}
+
+    def heartbeats() -> list[tuple[int, int]]:
+        t0, now, ms = start[0], time.time_ns(), 1_000_000
+        beats = []
+        for s in range(t0 - 500 * ms, now, 100 * ms):
+            arrival = t0 + 1_200 * ms if s > t0 + 350 * ms else s + 30 * ms  # the stall: out at the wait + 0.2 s
+            if arrival <= now:
+                beats.append((arrival, s))
+        return beats
+
+    def pose() -> tuple[int, PoseNED]:
+        return (time.time_ns() - 20 * 1_000_000, PoseNED(1.0, 2.0, -0.1))
+
+    checks = asyncio.run(PreflightProbe(cfg, counters, pose, heartbeats).run(QuietLink()))
+    link = next(c for c in checks if c.name == "ground station")
+    assert link.status == "ok" and link.detail.startswith("10 heartbeats in 1 s"), link.detail
+    assert [c.line for c in checks if c.status == "FAIL"] == []
 
 
 def test_a_missing_or_wrong_parameter_fails_its_own_line() -> None:

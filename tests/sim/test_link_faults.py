@@ -157,9 +157,11 @@ class LinkFlight:
         demo += ["--groundstation-link", self.endpoint]
         # the drone's preflight wants the heartbeat's one-way latency within 100 ms; this link has `delay` ms, and at
         # 10 % loss a TCP retransmission (200 ms at the least, doubled for each loss in a row) holds back every
-        # heartbeat behind a lost segment, which lifts the median of the 2 s wait (301 ms once, 465 ms once in CI, at
-        # 200 ms delay): the drill is about the mission, not the preflight
-        demo += ["--set", f"preflight.link_max_latency_ms={delay_ms + 600:g}"]
+        # heartbeat behind a lost segment (and behind the maps on the same connection), which lifts the median of the
+        # wait (at 10 % loss and 200 ms delay: 301-504 ms over the demo's 2 s in six flights, 307-616 ms over 5 s in
+        # three) and once held back 12 of a 2 s wait's 20 beats past its end: the drill is about the mission, not the
+        # preflight, so the wait is 5 s and the latency allowed delay + 1000 ms
+        demo += ["--set", f"preflight.link_max_latency_ms={delay_ms + 1000:g}", "--set", "preflight.wait_s=5"]
         self.demo = subprocess.Popen(
             ["ip", "netns", "exec", link.drone_ns, *demo], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
         )
