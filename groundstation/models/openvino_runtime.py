@@ -101,14 +101,47 @@ def quantize_int8(
     ov.save_model(quantized, str(ir_out), compress_to_fp16=False)
 
 
+RESIZE_SEARCH_DEPTH = 8  # nodes walked up from an output to find its last resize
+
+
+def cut_at_resizes(model: ov.Model, cuts: dict[str, str]) -> ov.Model:
+    """`model` with each output named in `cuts` replaced by the input of the last resize (`Interpolate`) before it,
+    under the new name `cuts[name]`; the other outputs as they are. The nodes kept are the model's own (in an int8
+    IR its quantisers too), so the new outputs are the values the resize read; what followed the resize is left
+    out of the compiled graph."""
+    outputs = []
+    for out in model.outputs:
+        name = out.get_any_name()
+        source = out.get_node().input_value(0)  # what the Result reads
+        if name in cuts:
+            node = source.get_node()
+            for _ in range(RESIZE_SEARCH_DEPTH):
+                if node.get_type_name() == "Interpolate":
+                    break
+                if node.get_input_size() == 0:
+                    raise ValueError(f"cut_at_resizes: no resize before output {name!r}")
+                node = node.input_value(0).get_node()
+            else:
+                raise ValueError(f"cut_at_resizes: no resize within {RESIZE_SEARCH_DEPTH} nodes of output {name!r}")
+            source = node.input_value(0)
+            source.get_tensor().set_names({cuts[name]})
+        outputs.append(ov.opset13.result(source))
+    missing = set(cuts) - {o.get_any_name() for o in model.outputs}
+    if missing:
+        raise ValueError(f"cut_at_resizes: the model has no output {sorted(missing)}")
+    return ov.Model(outputs, model.get_parameters(), model.get_friendly_name())
+
+
 class Compiled:
     """One network compiled for the CPU: call it with float32 arrays, get its outputs by name.
 
     batch_one: also compile a copy whose inputs are fixed at a batch of 1, for the calls with one item (a plan for
     one map): with every shape known at compile time OpenVINO plans the layers' memory once (the fused TPNet's call
-    6-10 % faster, the same outputs)."""
+    6-10 % faster, the same outputs). cuts: outputs ended at their last resize (`cut_at_resizes`)."""
 
-    def __init__(self, ir_path: Path, threads: int, batch_one: bool = False) -> None:
+    def __init__(
+        self, ir_path: Path, threads: int, batch_one: bool = False, cuts: dict[str, str] | None = None
+    ) -> None:
         config = {
             "PERFORMANCE_HINT": "LATENCY",
             "NUM_STREAMS": 1,
@@ -118,13 +151,18 @@ class Compiled:
             # (AVX512_BF16, AMX), which are then not the networks torch checks (experiments/inference-runtime.md)
             "INFERENCE_PRECISION_HINT": "f32",
         }
-        self._model = _core().compile_model(_core().read_model(str(ir_path)), "CPU", config)
+
+        def read() -> ov.Model:
+            model = _core().read_model(str(ir_path))
+            return cut_at_resizes(model, cuts) if cuts else model
+
+        self._model = _core().compile_model(read(), "CPU", config)
         self._request = self._model.create_infer_request()
         self.output_names = [o.get_any_name() for o in self._model.outputs]
         self._one: ov.InferRequest | None = None
         self._held: list[NDArray[np.float32]] = []
         if batch_one:
-            model = _core().read_model(str(ir_path))
+            model = read()
             model.reshape({i.get_any_name(): [1, *list(i.get_partial_shape())[1:]] for i in model.inputs})
             self._one = _core().compile_model(model, "CPU", config).create_infer_request()
 

@@ -7,7 +7,8 @@ A backend takes and returns float32 numpy arrays with exactly the shapes and nam
 - `tsnet(x)`: x (N, 2, H, W) -> waypoints (N, T, 2) (`TSNet.forward`);
 - `tpnet_ends(x)`: x (N, 4, H, W) -> prob (N, k, H, W) (`traversable_probability`), conf_logits (N, k) and
   end_prob (N, k, H, W) (`end_probability`): the whole network and both softmaxes in one call, for a caller
-  that reads every end map (the geodesic waypoints; only for a TPNet with an end head).
+  that reads every end map (the geodesic waypoints; only for a TPNet with an end head). OpenVINO compiles the
+  exported graph up to its two last resizes (`ENDS_CUTS`) and `postprocess` upsamples and takes both softmaxes.
 
 'openvino' runs exported copies of the loaded (batch-norm folded) modules: ONNX files and OpenVINO IR
 written once per checkpoint and kept in a cache keyed by `digest` (a hash of the model config, every
@@ -38,6 +39,7 @@ from numpy.typing import NDArray
 from torch.nn import functional as F
 
 from common.config import PLANNER_BACKENDS, PLANNER_PRECISIONS
+from groundstation.models import postprocess
 from groundstation.models.tpnet import TPNet, end_probability
 
 BACKENDS = PLANNER_BACKENDS  # planner.backend; auto = openvino on the CPU, torch on CUDA
@@ -67,6 +69,10 @@ class Backend(Protocol):
 
 TPNET_OUTPUTS = ("logits", "conf_logits", "decoder", "main_half")
 TPNET_ENDS_OUTPUTS = ("prob", "conf_logits", "end_prob")
+# The fused graph's outputs compiled up to their last resize: OpenVINO's upsampling vectorises over channels, of
+# which these maps have k, and was a fifth of the int8 network's time (docs/experiments/plan-speed.md). Cut from the
+# exported IR, not exported anew, so an int8 IR keeps its quantisers and every value the resizes read.
+ENDS_CUTS = {"prob": "diff_half", "end_prob": "end_half"}
 
 
 class _TPNetGraph(torch.nn.Module):
@@ -302,12 +308,14 @@ class _Threaded:
     """One network compiled for 1 thread and, with threads = 0 (auto), also for every core; each call runs the
     all-core copy while `cores_idle()` (`IdleCores`) and the 1-thread copy otherwise."""
 
-    def __init__(self, ir_path: Path, threads: int, batch_one: bool = False) -> None:
+    def __init__(
+        self, ir_path: Path, threads: int, batch_one: bool = False, cuts: dict[str, str] | None = None
+    ) -> None:
         from groundstation.models import openvino_runtime as ovr
 
         self.auto = threads_follow_load(threads)
-        self.one = ovr.Compiled(ir_path, 1 if threads == 0 else threads, batch_one)
-        self.all = ovr.Compiled(ir_path, cpu_count(), batch_one) if self.auto else None
+        self.one = ovr.Compiled(ir_path, 1 if threads == 0 else threads, batch_one, cuts)
+        self.all = ovr.Compiled(ir_path, cpu_count(), batch_one, cuts) if self.auto else None
         self._idle = IdleCores()
 
     def __call__(self, *inputs: Array) -> dict[str, Array]:
@@ -408,7 +416,7 @@ class OpenVinoBackend:
             if precision == "int8":
                 self.exports["tpnet_ends_int8"] = int8_export(self.exports["tpnet_ends"], keys["tpnet"], dirs["tpnet"])
             ends_ir = self.exports[f"tpnet_ends{'_int8' if precision == 'int8' else ''}"].ir
-            self._ends = _Threaded(ends_ir, threads, batch_one=True)
+            self._ends = _Threaded(ends_ir, threads, batch_one=True, cuts=ENDS_CUTS)
 
     def tpnet(self, x: Array) -> dict[str, Array]:
         out = self._tp(x)
@@ -426,4 +434,8 @@ class OpenVinoBackend:
         if self._ends is None:
             raise ValueError("tpnet_ends: this backend was made without fused_ends, or its TPNet has no end head")
         out = self._ends(x)
-        return {name: out[name] for name in TPNET_ENDS_OUTPUTS}
+        return {
+            "prob": postprocess.traversable_from_half(out["diff_half"]),
+            "conf_logits": out["conf_logits"],
+            "end_prob": postprocess.end_probability_from_half(out["end_half"]),
+        }

@@ -68,6 +68,45 @@ def test_fused_network_is_the_separate_calls() -> None:
         assert np.abs(fused["conf_logits"] - parts["conf_logits"]).max() < 1e-4
 
 
+@pytest.mark.parametrize("precision", ["int8", "fp32"])
+def test_the_fused_graph_cut_at_its_resizes_gives_the_whole_graphs_maps(precision: str) -> None:
+    """`tpnet_ends` compiles the exported IR up to its two last resizes (`runtime.ENDS_CUTS`) and does the rest in
+    `postprocess`: the maps OpenVINO's whole graph gives, to float rounding, and the same waypoints (int8 keeps its
+    quantisers: the cut is made in the quantised IR)."""
+    planner = Planner(precision=precision)
+    name = "tpnet_ends_int8" if precision == "int8" else "tpnet_ends"
+    whole = openvino_runtime.Compiled(planner.backend.exports[name].ir, 1, batch_one=True)  # type: ignore[attr-defined]
+    cut = openvino_runtime.Compiled(planner.backend.exports[name].ir, 1, cuts=runtime.ENDS_CUTS)  # type: ignore[attr-defined]
+    assert cut.output_names == ["diff_half", "conf_logits", "end_half"] and whole.output_names == [
+        "prob",
+        "conf_logits",
+        "end_prob",
+    ]
+    grids = np.concatenate(
+        [np.load(WEIGHTS_DIR.parent / "examples" / "x_junction.npz")["grids"], nf.make_arrays(2, seed=6)["grids"]]
+    )
+    for g in grids:
+        x = g[None].astype(np.float32)
+        a, b = whole(x), planner.backend.tpnet_ends(x)
+        assert b["prob"].shape == b["end_prob"].shape == (1, 4, 128, 128) and b["prob"].dtype == np.float32
+        assert np.abs(a["prob"] - b["prob"]).max() < 1e-6 and np.abs(a["end_prob"] - b["end_prob"]).max() < 1e-6
+        assert np.array_equal(a["conf_logits"], b["conf_logits"])
+        cut_wps = planner.propose(g[None])[0]
+        planner.backend.tpnet_ends = whole  # type: ignore[method-assign]
+        whole_wps = planner.propose(g[None])[0]
+        del planner.backend.tpnet_ends
+        assert np.array_equal(cut_wps, whole_wps, equal_nan=True)
+
+
+def test_a_cut_that_finds_no_resize_or_no_output_is_refused(tmp_path: Path) -> None:
+    net = torch.nn.Sequential(torch.nn.Conv2d(2, 3, 3, padding=1), torch.nn.Sigmoid()).eval()
+    openvino_runtime.export(net, [torch.zeros(1, 2, 8, 8)], ["x"], ["y"], tmp_path / "n.onnx", tmp_path / "n.xml")
+    with pytest.raises(ValueError, match="no resize before output 'y'"):
+        openvino_runtime.Compiled(tmp_path / "n.xml", 1, cuts={"y": "y_half"})
+    with pytest.raises(ValueError, match="no output"):
+        openvino_runtime.Compiled(tmp_path / "n.xml", 1, cuts={"z": "z_half"})
+
+
 def test_outputs_are_fresh_arrays() -> None:
     """The runtime's outputs are the caller's: its next call (which overwrites the request's own buffers) leaves
     them as they were."""
