@@ -501,6 +501,9 @@ RANGES: dict[tuple[str, str], tuple[float | None, float | None]] = {
     ("pilot", "setpoint_hz"): (2.0, 200.0),
     ("pilot", "drone_radius_m"): (0.01, 5.0),
     ("pilot", "geofence_radius_m"): (0.5, 5000.0),
+    # the pilot keeps the newest 10 s of heartbeats (onboard/flight.py): the wait and the late beats after it fit
+    ("preflight", "wait_s"): (0.5, 8.0),
+    ("preflight", "link_max_latency_ms"): (0.0, 2000.0),
     ("vio", "forward_hz"): (1.0, 1000.0),
     ("vio", "recover_samples"): (1, 10_000),
     ("sim", "vio_hz"): (1.0, 1000.0),

@@ -120,6 +120,8 @@ def test_any_override_gives_a_config_or_config_error(overrides: list[str]) -> No
         ("camera.fps=0", "outside"),
         ("pilot.plan_timeout_s=-1.0", "outside"),  # the default rule: numbers not listed are >= 0
         ("map.camera_clock_offset_s=inf", "finite"),
+        ("preflight.link_max_latency_ms=5000", "outside"),  # it would wait for beats the pilot no longer keeps
+        ("preflight.wait_s=30", "outside"),
     ],
 )
 def test_every_value_is_checked_once_at_load(override: str, match: str) -> None:
