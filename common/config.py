@@ -308,7 +308,7 @@ class SimConfig:
     world: str = opt(
         "maze",
         "world kind (corridor_L, corridor_T, corridor_X, rooms, hall_pillars, clutter, dead_end, maze) or a "
-        ".yaml/.json/.pgm file",
+        ".yaml/.json/.pgm file (a .yaml may be a ROS map_server map: its image extruded into walls)",
     )
     world_seed: int = opt(0, "seed of a generated world (same seed, same world)")
     pgm_resolution_m: float = opt(0.05, "cell size of a .pgm world")

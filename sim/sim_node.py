@@ -37,7 +37,8 @@ def resolve_world(
     pgm_resolution_m: float = 0.05,
     flight_height_m: float = 1.0,
 ) -> World:
-    """A world from a kind name (generated with `seed`), a shipped example name, or a .yaml/.json/.pgm file."""
+    """A world from a kind name (generated with `seed`), a shipped example name, or a .yaml/.json/.pgm file (a
+    .yaml may also be a ROS map_server map's, `sim.world.load_world`)."""
     try:
         if spec in KINDS:
             return generate_world(spec, seed, route=route or None, flight_height_m=flight_height_m)

@@ -9,9 +9,9 @@ Ground-truth occupancy grids (`World.occupancy`) are indexed [i, j] with cell (i
 north = origin_n + (i + 0.5) * res, east = origin_e + (j + 0.5) * res: row index grows northwards,
 column index eastwards. A cell is occupied when its centre lies inside a box that spans the height.
 
-Worlds load from YAML/JSON (`load_world`, `save_world`) and from 2D occupancy images
-(`world_from_pgm`, ROS map_server thresholds) extruded into walls; procedural ones come from
-`sim.world_gen.generate_world`.
+Worlds load from YAML/JSON (`load_world`, `save_world`) and from 2D occupancy images extruded into
+walls (`world_from_pgm`, ROS map_server thresholds; `world_from_ros_map`, a map_server map's YAML);
+procedural ones come from `sim.world_gen.generate_world`.
 """
 
 from __future__ import annotations
@@ -368,13 +368,41 @@ def world_from_pgm(
     bottom-left pixel. Unknown pixels are solid by default (nobody should fly into them). The start
     pose is the free point farthest from any wall, facing north.
     """
+    occ_image = read_pgm_occupancy(path, unknown_as_occupied)
+    return world_from_image(occ_image, resolution_m, path, wall_height_m, origin_ne_m, flight_height_m)
+
+
+def world_from_ros_map(
+    path: str | Path, wall_height_m: float = 2.6, unknown_as_occupied: bool = True, flight_height_m: float = 1.0
+) -> World:
+    """A ROS map_server map (its YAML file, `sim.ros_map`) extruded as `world_from_pgm` does, at its own
+    resolution and origin."""
+    from sim.ros_map import RosMapError, read_ros_map
+
+    try:
+        m = read_ros_map(path)
+    except RosMapError as exc:
+        raise WorldError(str(exc)) from None
+    occ_image = m.solid(unknown_as_occupied)
+    return world_from_image(occ_image, m.resolution_m, path, wall_height_m, m.origin_ne_m, flight_height_m)
+
+
+def world_from_image(
+    occ_image: BoolGrid,
+    resolution_m: float,
+    source: str | Path,
+    wall_height_m: float = 2.6,
+    origin_ne_m: tuple[float, float] = (0.0, 0.0),
+    flight_height_m: float = 1.0,
+) -> World:
+    """Solid cells in image orientation (row 0 the top, north) extruded into walls; the start pose is the free
+    point farthest from any wall, facing north."""
     from scipy import ndimage
 
-    occ_image = read_pgm_occupancy(path, unknown_as_occupied)
     occ = occ_image[::-1]  # image rows run top (north) to bottom; grid rows grow northwards
     free = ~occ
     if not free.any():
-        raise WorldError(f"{path}: the map has no free cell")
+        raise WorldError(f"{source}: the map has no free cell")
     clearance = ndimage.distance_transform_edt(free)
     i, j = np.unravel_index(int(np.argmax(clearance)), clearance.shape)
     on, oe = origin_ne_m
@@ -386,10 +414,10 @@ def world_from_pgm(
         resolution_m,
         wall_height_m,
         origin_ne_m,
-        name=Path(path).stem,
+        name=Path(source).stem,
         kind="pgm",
         start=start,
-        extras={"source": str(path), "resolution_m": resolution_m},
+        extras={"source": str(source), "resolution_m": resolution_m},
     )
 
 
@@ -493,7 +521,8 @@ def world_from_dict(data: Any, where: str = "world") -> World:
 
 
 def load_world(path: str | Path) -> World:
-    """Load a world from a .yaml/.yml or .json file (the format `save_world` writes)."""
+    """Load a world from a .yaml/.yml or .json file (the format `save_world` writes), or a ROS map_server map's
+    YAML file (`world_from_ros_map`)."""
     p = Path(path)
     try:
         text = p.read_text()
@@ -505,6 +534,10 @@ def load_world(path: str | Path) -> World:
         data = json.loads(text) if p.suffix.lower() == ".json" else yaml.safe_load(text)
     except (json.JSONDecodeError, yaml.YAMLError) as exc:
         raise WorldError(f"{p}: not valid {'JSON' if p.suffix.lower() == '.json' else 'YAML'}: {exc}") from None
+    from sim.ros_map import is_map_yaml
+
+    if is_map_yaml(data):
+        return world_from_ros_map(p)
     return world_from_dict(data, where=p.name)
 
 

@@ -102,13 +102,16 @@ def sim_world(kind: str, seed: int):  # -> sim.world.World
 
 
 def pgm_world(name: str, maps_dir: Path = REAL_MAPS_DIR):  # -> sim.world.World
-    """A real floor plan extruded into walls (unknown pixels are solid)."""
-    from sim.world import WorldError, world_from_pgm
+    """A real floor plan extruded into walls (unknown pixels are solid): one of PGM_MAPS by name, or a ROS
+    map_server map by the path of its YAML file."""
+    from sim.world import WorldError, world_from_pgm, world_from_ros_map
 
-    if name not in PGM_MAPS:
-        raise SceneError(f"unknown real map {name!r} (known: {', '.join(PGM_MAPS)})")
-    file, res = PGM_MAPS[name]
     try:
+        if name.endswith((".yaml", ".yml")):
+            return world_from_ros_map(name)
+        if name not in PGM_MAPS:
+            raise SceneError(f"unknown real map {name!r} (known: {', '.join(PGM_MAPS)}, or a map_server map's .yaml)")
+        file, res = PGM_MAPS[name]
         return world_from_pgm(maps_dir / file, res)
     except WorldError as exc:
         raise SceneError(str(exc)) from None

@@ -92,6 +92,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=str(REPO_ROOT.parent / "shared" / "data" / "real-maps"),
         help="flights: folder with intel.pgm and willow-full-0.05.pgm",
     )
+    flights.add_argument(
+        "--map",
+        action="append",
+        default=[],
+        metavar="MAP.yaml",
+        help="flights: also fly windows cut from this ROS map_server map (its YAML file), world kind map_<name>; "
+        "repeatable. With --map and no --kinds only these maps are flown",
+    )
     from groundstation.evaluation import bench_link
 
     bench_link.add_arguments(parser)
@@ -276,7 +284,7 @@ def run_flights(args: argparse.Namespace) -> int:
         ]
         worlds = {w.name: w for w in quick}
     else:
-        kinds = [k.strip() for k in args.kinds.split(",") if k.strip()] or list(bf.ALL_KINDS)
+        kinds = [k.strip() for k in args.kinds.split(",") if k.strip()] or ([] if args.map else list(bf.ALL_KINDS))
         try:
             jobs = bf.make_jobs(
                 kinds,
@@ -287,6 +295,7 @@ def run_flights(args: argparse.Namespace) -> int:
                 overrides,
                 Path(args.real_maps),
                 args.lockstep_ms,
+                args.map,
             )
         except bf.BenchFlightError as exc:
             raise UserError(str(exc)) from None

@@ -41,6 +41,7 @@ REAL_MAPS = {"real_intel": "intel.pgm", "real_willow": "willow-full-0.05.pgm"}
 ALL_KINDS = (*KINDS, PGM_KIND, *REAL_MAPS)
 REAL_RES_M = 0.05  # both real maps: 5 cm a pixel (see their README)
 CUT_M = 16.0  # side of the window cut from a real map
+MAP_ROUTE_CLEARANCES_M = (0.6, 0.45, 0.35)  # a --map map's route keeps the first of these from walls that fits
 GOALS = {"completed": 0.96, "junctions": 0.98, "mean_speed_m_s": 1.0, "collisions": 0}
 LOADED_GOALS = {"completed": 0.90, "collisions": 0}
 
@@ -55,6 +56,7 @@ class FlightJob:
     overrides: tuple[str, ...]
     real_maps: str
     lockstep_ms: float | None = None  # fly in one process on a simulated clock, the ground station this slow
+    maps: tuple[tuple[str, str], ...] = ()  # (kind, map_server YAML path) of the maps given with --map
 
 
 class BenchFlightError(ValueError):
@@ -123,41 +125,90 @@ def route_to_goal(path_ne: NDArray[np.float64], margin_m: float = 2.0) -> NDArra
     return np.concatenate([keep, [goal + leg / length * extend]])
 
 
-def _real_cut(kind: str, seed: int, maps_dir: Path, folder: Path) -> World:
-    """A CUT_M window of a real map around a random free point; the route is the shortest path (kept
-    0.6 m from walls) from the window's free point nearest its centre to a point 6-11 m of path away
-    with 0.8 m of room around it, where the mission ends (`route_to_goal`). The start is the NED origin."""
-    from PIL import Image
+def map_kind(path: str | Path) -> str:
+    """The world kind of a map given with --map: `map_` and the YAML's name (its folder's, for a map.yaml)."""
+    p = Path(path)
+    stem = p.parent.name if p.stem == "map" and p.parent.name else p.stem
+    return "map_" + "".join(c if c.isalnum() or c in "-_" else "_" for c in stem)
+
+
+def _map_solid(path: Path) -> NDArray[np.bool_]:
+    """A map_server map's solid cells (occupied or unknown) on REAL_RES_M cells, in image orientation."""
+    from sim.ros_map import RosMapError, read_ros_map, resample
+
+    try:
+        m = read_ros_map(path)
+    except RosMapError as exc:
+        raise BenchFlightError(str(exc)) from None
+    return resample(m.solid(), m.resolution_m, REAL_RES_M)
+
+
+def _real_cut(kind: str, seed: int, maps_dir: Path, folder: Path, map_file: str | None = None) -> World:
+    """A CUT_M window of a real map (or of a map_server map: `map_file`) around a random free point; the route is
+    the shortest path (kept 0.6 m from walls; a `map_file`'s as near as MAP_ROUTE_CLEARANCES_M allow) from the
+    window's free point nearest its centre to a point 6-11 m of path away with 0.2 m more room
+    around it, where the mission ends (`route_to_goal`). The start is the NED origin."""
     from scipy import ndimage
 
-    path = maps_dir / REAL_MAPS[kind]
-    if not path.is_file():
-        raise BenchFlightError(f"{kind}: real map {path} not found (give --real-maps DIR)")
-    occ_img = read_pgm_occupancy(path)
+    if map_file is not None:
+        path = Path(map_file)
+        occ_img = _map_solid(path)
+    else:
+        path = maps_dir / REAL_MAPS[kind]
+        if not path.is_file():
+            raise BenchFlightError(f"{kind}: real map {path} not found (give --real-maps DIR)")
+        occ_img = read_pgm_occupancy(path)
     rng = np.random.default_rng(seed)
     side = int(CUT_M / REAL_RES_M)
     coarse = 2  # paths are searched at 10 cm
     clearance = ndimage.distance_transform_edt(~occ_img) * REAL_RES_M
-    candidates = np.argwhere(clearance > 0.8)
+    # the shipped maps' routes keep 0.6 m from walls; a map given with --map may be a home or a lab whose doors
+    # that rules out, so its route may come as near as 0.35 m (0.1 m beside a 0.25 m drone) where none is wider
+    for route_clear_m in (0.6,) if map_file is None else MAP_ROUTE_CLEARANCES_M:
+        world = _cut_window(kind, seed, path, folder, occ_img, clearance, rng, side, coarse, route_clear_m)
+        if world is not None:
+            return world
+    raise BenchFlightError(f"{kind}: no window with a 6-11 m route found for seed {seed}")
+
+
+def _cut_window(
+    kind: str,
+    seed: int,
+    path: Path,
+    folder: Path,
+    occ_img: NDArray[np.bool_],
+    clearance: NDArray[np.float64],
+    rng: np.random.Generator,
+    side: int,
+    coarse: int,
+    route_clear_m: float,
+) -> World | None:
+    """One try of `_real_cut` with routes `route_clear_m` from walls: the world, or None where 60 windows gave none."""
+    from PIL import Image
+    from scipy import ndimage
+
+    candidates = np.argwhere(clearance > route_clear_m + 0.2)
     for _attempt in range(60):
         ci, cj = candidates[int(rng.integers(len(candidates)))]
         i0, j0 = max(0, ci - side // 2), max(0, cj - side // 2)
-        crop = occ_img[i0 : i0 + side, j0 : j0 + side]
-        if crop.shape != (side, side):
+        crop = np.ones((side, side), dtype=bool)  # a map smaller than the window is solid around it
+        part = occ_img[i0 : i0 + side, j0 : j0 + side]
+        crop[: part.shape[0], : part.shape[1]] = part
+        if part.shape != (side, side) and min(occ_img.shape) >= side:
             continue
-        crop = crop.copy()
         crop[[0, -1], :] = True  # the window is closed: nothing flies out of the cut
         crop[:, [0, -1]] = True
         clear = ndimage.distance_transform_edt(~crop[::-1]) * REAL_RES_M  # grid rows grow northwards
-        passable = clear[::coarse, ::coarse] > 0.6
+        passable = clear[::coarse, ::coarse] > route_clear_m
         centre = np.array(passable.shape) // 2
-        free = np.argwhere(passable & (clear[::coarse, ::coarse] > 0.7))
+        free = np.argwhere(passable & (clear[::coarse, ::coarse] > route_clear_m + 0.1))
         if not len(free):
             continue
         s = tuple(free[np.argmin(np.linalg.norm(free - centre, axis=1))])
         dist, pred = _bfs_path(passable, (int(s[0]), int(s[1])))
         cells_m = coarse * REAL_RES_M
-        goal_ok = np.argwhere((dist * cells_m >= 6.0) & (dist * cells_m <= 11.0) & (clear[::coarse, ::coarse] > 0.8))
+        roomy = clear[::coarse, ::coarse] > route_clear_m + 0.2
+        goal_ok = np.argwhere((dist * cells_m >= 6.0) & (dist * cells_m <= 11.0) & roomy)
         if not len(goal_ok):
             continue
         g = goal_ok[int(rng.integers(len(goal_ok)))]
@@ -181,12 +232,17 @@ def _real_cut(kind: str, seed: int, maps_dir: Path, folder: Path) -> World:
         )
         world.centerline_ne = route_to_goal(line[keep])
         world.name, world.kind, world.seed = f"{kind}-{seed}", kind, seed
-        world.extras.update({"cut_from": str(path), "cut_rows_cols": [int(i0), int(j0)]})
+        world.extras.update(
+            {"cut_from": str(path), "cut_rows_cols": [int(i0), int(j0)], "route_clearance_m": route_clear_m}
+        )
         return world
-    raise BenchFlightError(f"{kind}: no window with a 6-11 m route found for seed {seed}")
+    return None
 
 
-def make_world(kind: str, seed: int, folder: Path, maps_dir: Path) -> World:
+def make_world(kind: str, seed: int, folder: Path, maps_dir: Path, maps: Sequence[tuple[str, str]] = ()) -> World:
+    given = dict(maps)
+    if kind in given:
+        return _real_cut(kind, seed, maps_dir, folder, given[kind])
     if kind in KINDS:
         return generate_world(kind, seed=seed)
     if kind == PGM_KIND:
@@ -218,7 +274,7 @@ def _fly(job: FlightJob, world: World | None = None) -> dict[str, Any]:
     try:
         if _stopping:  # the stop came before this flight (the pool hands a worker its next job early): not flown
             raise KeyboardInterrupt
-        world = world or make_world(job.kind, job.seed, out, Path(job.real_maps))
+        world = world or make_world(job.kind, job.seed, out, Path(job.real_maps), job.maps)
         route: list[RouteChoice] = list(world.route)  # type: ignore[arg-type]
         if job.lockstep_ms is not None:
             report = _fly_lockstep(world, job, out)
@@ -508,12 +564,21 @@ def make_jobs(
     overrides: Sequence[str],
     real_maps: Path,
     lockstep_ms: float | None = None,
+    map_files: Sequence[str] = (),
 ) -> list[FlightJob]:
-    bad = [k for k in kinds if k not in ALL_KINDS]
+    """The flights: `per_kind` seeds of each kind, and of each map_server map in `map_files` (kind `map_kind`)."""
+    maps = tuple((map_kind(p), str(p)) for p in map_files)
+    known = (*ALL_KINDS, *(k for k, _ in maps))
+    bad = [k for k in kinds if k not in known]
     if bad:
-        raise BenchFlightError(f"unknown world kind(s) {', '.join(bad)} (known: {', '.join(ALL_KINDS)})")
+        raise BenchFlightError(f"unknown world kind(s) {', '.join(bad)} (known: {', '.join(known)})")
+    if len({k for k, _ in maps}) < len(maps):
+        raise BenchFlightError(f"--map: two maps with the same name ({', '.join(k for k, _ in maps)})")
+    kinds = [*kinds, *(k for k, _ in maps if k not in kinds)]
     return [
-        FlightJob(f"{k}-{s}", k, s, str(out / f"{k}-{s}"), timeout_s, tuple(overrides), str(real_maps), lockstep_ms)
+        FlightJob(
+            f"{k}-{s}", k, s, str(out / f"{k}-{s}"), timeout_s, tuple(overrides), str(real_maps), lockstep_ms, maps
+        )
         for k in kinds
         for s in range(seed, seed + per_kind)
     ]

@@ -183,6 +183,22 @@ def synthetic_test_set(root: str, limit: int = 0) -> EvalSet:
     return EvalSet("synthetic test", arrays["grids"][keep], arrays["waypoints"][keep], arrays["n_goals"][keep])
 
 
+def map_file_set(path: str, scenes: int, seed: int = 0) -> EvalSet:
+    """Scenes from a ROS map_server map (its YAML file) that no training run saw: datagen's flights over the whole
+    map, labelled as the test splits are."""
+    from groundstation.datagen import generate as datagen
+    from groundstation.datagen.dataset import DatasetError
+    from groundstation.datagen.scenes import SceneError
+
+    cfg = datagen.DatagenJobConfig(n_scenes=scenes, seed=seed, source="pgm", shard_size=scenes)
+    job = datagen.ShardJob(20_000, "test", scenes, "pgm", str(path), 0, 2 * REAL_WORLD_ID_MIN, -1)
+    try:
+        arrays, _ = datagen.make_shard(job, cfg)
+    except (SceneError, DatasetError) as exc:
+        raise UserError(f"--map {path}: {exc}") from None
+    return EvalSet(f"map {path}", arrays["grids"], arrays["waypoints"], arrays["n_goals"])
+
+
 def real_map_set(scenes_per_map: int, seed: int = 0) -> EvalSet:
     """Scenes from the real floor plans, cut by datagen's flights in each map's held-out test region."""
     from groundstation.datagen import generate as datagen
@@ -238,6 +254,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="also evaluate the main model with these waypoint modes, e.g. tsnet,geodesic",
     )
     parser.add_argument("--real-scenes", type=int, default=64, help="scenes per real map (0 = skip the real maps)")
+    parser.add_argument(
+        "--map",
+        action="append",
+        default=[],
+        metavar="MAP.yaml",
+        help="evaluate on scenes from this ROS map_server map (its YAML file), e.g. your own building's, instead of "
+        "the shipped real maps; repeatable (--real-scenes scenes each; the real-map targets apply)",
+    )
     parser.add_argument("--max-test", type=int, default=0, help="evaluate at most this many test scenes (0 = all)")
     parser.add_argument(
         "--no-synthetic", action="store_true", help="skip the synthetic test split (the real maps only; no dataset)"
@@ -254,8 +278,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _target_lines(results: dict[str, dict[str, dict[str, Any]]]) -> list[str]:
     lines = []
-    for set_name, targets in TARGETS.items():
-        if set_name not in results:
+    for set_name in results:
+        targets = TARGETS.get("real" if set_name.startswith("map") else set_name)
+        if targets is None:
             continue
         first = next(iter(results[set_name].values()))
         for key, (op, bound) in targets.items():
@@ -305,6 +330,8 @@ def run(args: argparse.Namespace) -> int:
     except CheckpointError as exc:
         raise UserError(str(exc)) from exc
     root = args.data or cfg.train.data
+    if args.map and args.real_scenes <= 0:
+        raise UserError("--map needs --real-scenes > 0 (the scenes taken from each map)")
     if args.no_synthetic and args.real_scenes <= 0:
         raise UserError("--no-synthetic with --real-scenes 0 leaves nothing to evaluate")
     sets: list[tuple[str, EvalSet, dict[str, Any] | None]] = []
@@ -312,8 +339,10 @@ def run(args: argparse.Namespace) -> int:
         sets.append(
             ("synthetic", synthetic_test_set(root, args.max_test), _manifest_config(root) if args.reference else None)
         )
-    if args.real_scenes > 0:
+    if args.real_scenes > 0 and not args.map:
         sets.append(("real", real_map_set(args.real_scenes), None))  # cut with datagen's defaults
+    for i, path in enumerate(args.map):
+        sets.append((f"map{i}", map_file_set(path, args.real_scenes), None))
     results: dict[str, dict[str, dict[str, Any]]] = {}
     k = next(iter(planners.values())).k
     for key, data, manifest in sets:

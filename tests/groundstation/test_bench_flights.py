@@ -193,3 +193,49 @@ def test_a_stopped_benchmark_flies_none_of_the_jobs_its_workers_already_hold(tmp
     assert not list(tmp_path.glob("flights/corridor_L-*/report.json")), output  # never flown
     data = json.loads((tmp_path / "flights" / "flights.json").read_text())
     assert [f["name"] for f in data["flights"]] == ["dead_end-2"] and data["meta"]["flights_planned"] == 3
+
+
+def _doorway_map(folder: Path, door_m: float, res_m: float = 0.025) -> Path:
+    """A map_server map (PNG + YAML) of two 5 x 7 m rooms joined by one door `door_m` wide, at `res_m` a cell."""
+    from PIL import Image
+
+    n = int(round(12.0 / res_m))
+    free = np.zeros((n, n), dtype=bool)
+    a, b = int(0.5 / res_m), int(5.5 / res_m)
+    free[a:b, int(0.5 / res_m) : int(7.5 / res_m)] = True
+    free[int(6.5 / res_m) : int(11.5 / res_m), int(0.5 / res_m) : int(7.5 / res_m)] = True
+    mid = int(4.0 / res_m)
+    half = int(round(door_m / 2 / res_m))
+    free[b : int(6.5 / res_m), mid - half : mid + half] = True
+    Image.fromarray(np.where(free, 254, 0).astype(np.uint8)).save(folder / "rooms.png")
+    (folder / "map.yaml").write_text(f"image: rooms.png\nresolution: {res_m}\norigin: [0.0, 0.0, 0.0]\n")
+    return folder / "map.yaml"
+
+
+def test_a_map_server_map_is_flown_as_its_own_kind_with_routes_through_its_narrow_door(tmp_path):
+    folder = tmp_path / "lab"
+    folder.mkdir()
+    path = _doorway_map(folder, door_m=1.0)  # 1.0 m door at 2.5 cm cells: no route keeps 0.6 m from its walls
+    jobs = bf.make_jobs([], 2, 7, tmp_path / "out", 60.0, [], REAL_MAPS, 150.0, [str(path)])
+    assert [j.name for j in jobs] == ["map_lab-7", "map_lab-8"] and jobs[0].maps == (("map_lab", str(path)),)
+    world = bf.make_world("map_lab", 7, tmp_path / "cut", REAL_MAPS, jobs[0].maps)
+    assert world.kind == "map_lab" and world.extras["route_clearance_m"] == 0.45
+    assert route_length_m(world) > 5.0
+    assert all(world.is_free(n, e, 1.0, radius_m=0.4) for n, e in world.centerline_ne[:-1])
+    with pytest.raises(bf.BenchFlightError, match="unknown world kind"):
+        bf.make_jobs(["map_other"], 1, 0, tmp_path, 60.0, [], REAL_MAPS, None, [str(path)])
+    with pytest.raises(bf.BenchFlightError, match="two maps with the same name"):
+        bf.make_jobs([], 1, 0, tmp_path, 60.0, [], REAL_MAPS, None, [str(path), str(path)])
+
+
+def test_a_map_with_no_route_or_a_broken_yaml_is_one_recorded_setup_failure(tmp_path):
+    folder = tmp_path / "tight"
+    folder.mkdir()
+    path = _doorway_map(folder, door_m=0.5)  # each room alone has no 6 m route, and the door is too narrow
+    with pytest.raises(bf.BenchFlightError, match="no window with a 6-11 m route"):
+        bf.make_world("map_tight", 0, tmp_path / "cut", REAL_MAPS, (("map_tight", str(path)),))
+    (folder / "map.yaml").write_text("image: rooms.png\nresolution: -1\n")
+    job = bf.make_jobs([], 1, 0, tmp_path / "out", 60.0, [], REAL_MAPS, 150.0, [str(path)])[0]
+    report = bf._fly(job)
+    assert report["failure"].startswith("setup: ") and "'resolution'" in report["failure"]
+    assert report["passed"] is False and "\n" not in report["failure"]

@@ -115,3 +115,21 @@ def test_eval_cli_on_a_tiny_dataset(tmp_path: Path, capsys: pytest.CaptureFixtur
     assert "unknown mode(s) astar" in capsys.readouterr().err
     assert main(["eval", "--no-synthetic", "--real-scenes", "0"]) == 2
     assert "leaves nothing to evaluate" in capsys.readouterr().err
+
+
+def test_eval_takes_a_map_server_map_of_a_building_it_never_saw(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    from groundstation.evaluation.evaluate import map_file_set
+
+    pgm = Path(__file__).resolve().parents[3] / "shared" / "data" / "real-maps" / "intel.pgm"
+    if not pgm.is_file():
+        pytest.skip("real maps not present")
+    path = tmp_path / "intel.yaml"
+    path.write_text(f"image: {pgm}\nresolution: 0.05\norigin: [0, 0, 0]\n")
+    data = map_file_set(str(path), 3)
+    assert data.grids.shape == (3, 4, 128, 128) and data.name == f"map {path}"
+    assert (data.n_goals >= 1).all()  # labelled as the test splits are: each scene has its ways to go
+    assert main(["eval", "--no-synthetic", "--real-scenes", "0", "--map", str(path)]) == 2
+    assert "--map needs --real-scenes > 0" in capsys.readouterr().err
+    assert main(["eval", "--no-synthetic", "--real-scenes", "2", "--map", str(tmp_path / "none.yaml")]) == 2
+    err = capsys.readouterr().err
+    assert "map file not found" in err and "Traceback" not in err
