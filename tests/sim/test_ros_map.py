@@ -26,6 +26,8 @@ def _map(tmp_path: Path, pixels: np.ndarray, yaml_text: str, image: str = "m.png
 
 def test_the_willow_floor_plan_through_a_yaml_reads_as_the_pgm_reader_does(tmp_path: Path) -> None:
     pgm = REAL_MAPS / "willow-full-0.05.pgm"
+    if not pgm.is_file():
+        pytest.skip(f"{pgm} not available")
     path = tmp_path / "willow.yaml"
     # as navigation_stage's willow map YAML (map_server's defaults written out)
     path.write_text(
