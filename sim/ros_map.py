@@ -178,10 +178,10 @@ def occupancy(params: MapParams) -> RosMap:
     return RosMap(occupied, ~(occupied | free), params.resolution_m, params.origin_ne_m, params.image)
 
 
-def read_ros_map(path: str | Path) -> RosMap:
-    """A map_server map from its YAML file."""
+def read_ros_map(path: str | Path, data: Any = None) -> RosMap:
+    """A map_server map from its YAML file (`data`: the file's parsed YAML, where the caller has read it)."""
     p = Path(path)
-    return occupancy(map_params(read_yaml(p), p.parent, p.name))
+    return occupancy(map_params(read_yaml(p) if data is None else data, p.parent, p.name))
 
 
 def resample(solid: BoolGrid, resolution_m: float, target_m: float) -> BoolGrid:
@@ -191,7 +191,6 @@ def resample(solid: BoolGrid, resolution_m: float, target_m: float) -> BoolGrid:
         return solid.copy()
     h, w = solid.shape
     rows, cols = max(1, int(round(h * resolution_m / target_m))), max(1, int(round(w * resolution_m / target_m)))
-    out = np.zeros((rows, cols), dtype=bool)
     ratio = target_m / resolution_m
     r0 = np.floor(np.arange(rows) * ratio).astype(int).clip(0, h - 1)
     r1 = np.maximum(r0 + 1, np.ceil((np.arange(rows) + 1) * ratio).astype(int)).clip(1, h)
@@ -201,5 +200,4 @@ def resample(solid: BoolGrid, resolution_m: float, target_m: float) -> BoolGrid:
     summed = np.zeros((h + 1, w + 1), dtype=np.int64)
     summed[1:, 1:] = solid.astype(np.int64).cumsum(0).cumsum(1)
     total = summed[r1][:, c1] - summed[r0][:, c1] - summed[r1][:, c0] + summed[r0][:, c0]
-    out[:] = total > 0
-    return out
+    return total > 0

@@ -373,14 +373,18 @@ def world_from_pgm(
 
 
 def world_from_ros_map(
-    path: str | Path, wall_height_m: float = 2.6, unknown_as_occupied: bool = True, flight_height_m: float = 1.0
+    path: str | Path,
+    wall_height_m: float = 2.6,
+    unknown_as_occupied: bool = True,
+    flight_height_m: float = 1.0,
+    data: Any = None,
 ) -> World:
-    """A ROS map_server map (its YAML file, `sim.ros_map`) extruded as `world_from_pgm` does, at its own
-    resolution and origin."""
+    """A ROS map_server map (its YAML file, `sim.ros_map`; `data`: that file's parsed YAML where the caller has
+    it) extruded as `world_from_pgm` does, at its own resolution and origin."""
     from sim.ros_map import RosMapError, read_ros_map
 
     try:
-        m = read_ros_map(path)
+        m = read_ros_map(path, data)
     except RosMapError as exc:
         raise WorldError(str(exc)) from None
     occ_image = m.solid(unknown_as_occupied)
@@ -537,7 +541,7 @@ def load_world(path: str | Path) -> World:
     from sim.ros_map import is_map_yaml
 
     if is_map_yaml(data):
-        return world_from_ros_map(p)
+        return world_from_ros_map(p, data=data)
     return world_from_dict(data, where=p.name)
 
 
