@@ -151,6 +151,11 @@ class PilotConfig:
         0.25,
         "obstacle inflation when checking a trajectory: a 0.15 m airframe plus 0.1 m for tracking lag and map error",
     )
+    airframe_radius_m: float = opt(
+        0.15,
+        "the airframe's own radius: the drone slows to stop before its body would sweep a cell not seen free "
+        "(unknown space may hide a pole the camera never faced); 0 = only the path's centre line",
+    )
     geofence_radius_m: float = opt(50.0, "trajectories leaving this radius around home are refused")
     max_plan_age_s: float = opt(1.0, "plans made from older maps are refused")
     mavsdk_url: str = opt("udpin://127.0.0.1:14540", "MAVSDK connection url to the flight controller")
@@ -500,6 +505,7 @@ RANGES: dict[tuple[str, str], tuple[float | None, float | None]] = {
     ("pilot", "max_accel_m_s2"): (0.05, 20.0),
     ("pilot", "setpoint_hz"): (2.0, 200.0),
     ("pilot", "drone_radius_m"): (0.01, 5.0),
+    ("pilot", "airframe_radius_m"): (0.0, 5.0),
     ("pilot", "geofence_radius_m"): (0.5, 5000.0),
     # the pilot keeps the newest 10 s of heartbeats (onboard/flight.py): the wait and the late beats after it fit
     ("preflight", "wait_s"): (0.5, 8.0),

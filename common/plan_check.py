@@ -17,6 +17,7 @@ from common.grid_geometry import arc_length, clearance_at, clearance_cells, poly
 from common.messages import GridChannel, LocalMap
 
 Array = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
 
 
 @dataclass(frozen=True)
@@ -76,10 +77,39 @@ def safe_length_m(
     return float(arc[int(np.argmax(near))]) if near.any() else math.inf
 
 
-def known_free_length_m(waypoints_ne: Array, local_map: LocalMap, skip_m: float = 0.3) -> float:
+WALL_SIDE_M = 0.15  # unknown cells this close to an occupied one are the unseen side of that obstacle
+
+
+def open_unknown(local_map: LocalMap, clearance_m: Array | None = None, wall_side_m: float = WALL_SIDE_M) -> BoolArray:
+    """(rows, cols) the unknown cells farther than `wall_side_m` from every occupied one (`clearance_m`: the
+    caller's `clearance_map_m` of this map, if it has it). What is nearer a wall is that wall's unseen side, which
+    a plan's clearance from the wall already keeps off; open unknown may hide an obstacle no camera has seen (a
+    pole beside the way, outside the camera's view while it was near enough to be marked)."""
+    unknown = local_map.grid[GridChannel.UNKNOWN] > 0
+    dist_m = clearance_map_m(local_map) if clearance_m is None else clearance_m
+    return unknown & (dist_m > wall_side_m)
+
+
+def disc_offsets(radius_cells: float) -> NDArray[np.int64]:
+    """(K, 2) the (row, col) offsets of the cells whose centres are closer than `radius_cells` to a cell's centre."""
+    r = int(math.floor(radius_cells))
+    dr, dc = np.mgrid[-r : r + 1, -r : r + 1]
+    keep = dr**2 + dc**2 < radius_cells**2
+    return np.stack([dr[keep], dc[keep]], axis=1).astype(np.int64)
+
+
+def known_free_length_m(
+    waypoints_ne: Array,
+    local_map: LocalMap,
+    skip_m: float = 0.3,
+    radius_m: float = 0.0,
+    clearance_m: Array | None = None,
+) -> float:
     """Arc length (m) along the polyline (N, 2) that stays on cells the map has seen free: up to the first
     sample, beyond the first `skip_m` (the drone's own cell), on a cell that is not free or outside the
-    window. What a vehicle may plan to stop within: unknown space may hide what the map has not seen."""
+    window, or (with `radius_m`, the airframe's) closer than `radius_m` to open unknown (`open_unknown`;
+    `clearance_m` as there): the airframe sweeps that much on either side of the path. What a vehicle may plan
+    to stop within: unknown space may hide what the map has not seen."""
     pts = np.asarray(waypoints_ne, dtype=np.float64)
     rows, cols = local_map.grid.shape[1:]
     res = local_map.resolution_m
@@ -90,6 +120,13 @@ def known_free_length_m(waypoints_ne: Array, local_map: LocalMap, skip_m: float 
     inside = (rc[:, 0] >= 0) & (rc[:, 0] < rows) & (rc[:, 1] >= 0) & (rc[:, 1] < cols)
     free = np.zeros(len(samples), dtype=bool)
     free[inside] = local_map.grid[GridChannel.FREE][rc[inside, 0], rc[inside, 1]] > 0
+    if radius_m > 0:
+        unseen = open_unknown(local_map, clearance_m)
+        near = rc[:, None, :] + disc_offsets(radius_m / res)[None]  # (M, K, 2): each sample's disc of cells
+        within = (near[..., 0] >= 0) & (near[..., 0] < rows) & (near[..., 1] >= 0) & (near[..., 1] < cols)
+        hit = np.zeros(within.shape, dtype=bool)
+        hit[within] = unseen[near[within][:, 0], near[within][:, 1]]
+        free &= ~hit.any(axis=1)
     bad = ~free & (arc > skip_m)
     return float(arc[int(np.argmax(bad))]) if bad.any() else float(arc[-1])
 

@@ -282,7 +282,9 @@ class Pilot:
         if not stitched.ok:
             self.counters["stitch_refused_unsafe"] += 1
             return
-        free_m = known_free_length_m(trajectory.points_ne, self.latest_map)
+        free_m = known_free_length_m(
+            trajectory.points_ne, self.latest_map, radius_m=self.cfg.airframe_radius_m, clearance_m=clearance_grid
+        )
         clearance = clearance_along_m(trajectory.points_ne, self.latest_map, clearance_grid)
         self.follower = Follower(trajectory, speed, self.cfg.max_lateral_accel_m_s2, free_m, clearance_m=clearance)
         self.trajectory_start_ns = now_ns

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from common.messages import Header, LocalMap
-from common.plan_check import check_bounds, check_plan
+from common.plan_check import check_bounds, check_plan, disc_offsets, known_free_length_m, open_unknown
 
 
 def free_map(rows=64, cols=64, res=0.05) -> LocalMap:
@@ -100,3 +100,45 @@ class TestEscape:
         start = np.array([-0.025, 0.025])  # the middle of the drone's cell
         assert check_plan(np.array([start, [-0.5, -0.3]]), m, 0.2, HOME, 50.0).ok  # straight away
         assert not check_plan(np.array([start, [-0.025, 0.075], [-0.5, -0.3]]), m, 0.2, HOME, 50.0).ok
+
+
+def with_unknown(m: LocalMap, rows: slice, cols: slice) -> LocalMap:
+    m.grid[1, rows, cols] = 0
+    m.grid[2, rows, cols] = 1
+    return m
+
+
+NORTH_1_5 = np.array([[0.0, 0.0], [1.5, 0.0]])  # the drone at the window's centre (row 32), facing north
+
+
+class TestKnownFreeLength:
+    # cell (11, 33) is centred 1.025 m north, 0.075 m east of the drone: 0.075 m beside the way north
+    def test_an_unseen_cell_beside_the_way_ends_it_where_the_airframe_would_sweep_it(self):
+        m = with_unknown(free_map(), slice(11, 12), slice(33, 34))
+        assert known_free_length_m(NORTH_1_5, m) == pytest.approx(1.5)  # the centre line alone never meets it
+        length = known_free_length_m(NORTH_1_5, m, radius_m=0.15)
+        assert 1.025 - 0.15 - 0.03 < length < 1.025 - math.sqrt(0.15**2 - 0.075**2) + 0.03
+
+    def test_unknown_beyond_the_airframe_or_at_a_walls_side_does_not_end_it(self):
+        far = with_unknown(free_map(), slice(11, 12), slice(36, 37))  # 0.225 m beside the way
+        assert known_free_length_m(NORTH_1_5, far, radius_m=0.15) == pytest.approx(1.5)
+        # the unseen side of a seen obstacle is that obstacle's: its clearance judges it (check_plan)
+        wall = with_wall(with_unknown(free_map(), slice(11, 12), slice(33, 34)), slice(11, 12), slice(34, 35))
+        assert known_free_length_m(NORTH_1_5, wall, radius_m=0.15) == pytest.approx(1.5)
+        assert not open_unknown(wall).any()
+
+    def test_open_unknown_leaves_out_a_walls_side_by_the_callers_clearance(self):
+        m = with_unknown(free_map(), slice(11, 12), slice(33, 34))
+        assert open_unknown(m).sum() == 1 and not open_unknown(free_map()).any()
+        near_a_wall = np.full((64, 64), 0.1)  # the caller's clearance grid is the one read
+        assert not open_unknown(m, near_a_wall).any()
+        assert known_free_length_m(NORTH_1_5, m, radius_m=0.15, clearance_m=near_a_wall) == pytest.approx(1.5)
+
+    def test_disc_offsets_are_the_cells_whose_centres_are_closer_than_the_radius(self):
+        assert len(disc_offsets(1.0)) == 1 and len(disc_offsets(1.01)) == 5 and len(disc_offsets(1.5)) == 9
+        assert len(disc_offsets(3.0)) == 25 and (np.hypot(*disc_offsets(3.0).T) < 3.0).all()
+
+    def test_unknown_at_the_windows_edge_is_judged_inside_it_only(self):
+        m = with_unknown(free_map(), slice(0, 1), slice(0, 64))  # the far edge row unseen
+        edge = np.array([[0.0, 0.0], [1.55, 0.0]])  # ends in row 1, beside it
+        assert known_free_length_m(edge, m, radius_m=0.15) < 1.55 - 0.05

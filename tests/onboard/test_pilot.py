@@ -251,6 +251,21 @@ def test_a_plan_into_unseen_space_stops_before_it():
     assert np.hypot(sps[-1].north_m_s, sps[-1].east_m_s) < 1e-6
 
 
+def test_a_plan_past_an_unseen_cell_stops_before_the_airframe_would_sweep_it():
+    # one cell never seen free (a thin pole the camera never faced), 1.0 m on and 0.075 m beside the way: nothing is
+    # occupied, so the plan is safe by its clearance; the airframe (0.15 m) would sweep the cell, so the drone
+    # stops short of it, and without the airframe's width it flies past
+    reached = []
+    for airframe_m in (0.15, 0.0):
+        p = pilot(max_speed_m_s=2.0, airframe_radius_m=airframe_m, plan_timeout_s=10.0, link_lost_s=10.0)
+        m = free_map()
+        m.grid[1, 11, 33], m.grid[2, 11, 33] = 0, 1  # centred 1.025 m north, 0.075 m east
+        p.on_map(m, 0)
+        assert p.on_proposals(plan(end_ne=(1.5, 0.0)), 0).ok
+        reached.append(max(s.north_m for s in _fly(p, 0.0, 5.0)))
+    assert reached[0] < 1.025 - 0.13 and reached[1] > 1.25  # (the plan's age slows it on: it creeps to the end)
+
+
 def _plan_from(start_ne, end_ne, stamp_ns, map_seq=1) -> Proposals:
     line = np.linspace(start_ne, end_ne, 16).astype(np.float32)
     wp = np.stack([line, line])
