@@ -2,6 +2,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from common.messages import Header, LocalMap
 from common.plan_check import check_bounds, check_plan, disc_offsets, known_free_length_m, open_unknown
@@ -142,3 +144,18 @@ class TestKnownFreeLength:
         m = with_unknown(free_map(), slice(0, 1), slice(0, 64))  # the far edge row unseen
         edge = np.array([[0.0, 0.0], [1.55, 0.0]])  # ends in row 1, beside it
         assert known_free_length_m(edge, m, radius_m=0.15) < 1.55 - 0.05
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    cells=st.lists(st.tuples(st.integers(0, 63), st.integers(0, 63), st.sampled_from((0, 2))), max_size=40),
+    ends=st.lists(st.tuples(st.floats(-1.6, 1.6), st.floats(-1.6, 1.6)), min_size=1, max_size=4),
+)
+def test_a_wider_airframe_never_flies_farther(cells, ends):
+    m = free_map()
+    for r, c, channel in cells:  # occupied (0) or unknown (2) cells
+        m.grid[:3, r, c] = 0
+        m.grid[channel, r, c] = 1
+    path = np.array([(0.0, 0.0), *ends])
+    lengths = [known_free_length_m(path, m, radius_m=r) for r in (0.0, 0.1, 0.15, 0.3)]
+    assert (np.diff(lengths) <= 0).all()
