@@ -98,18 +98,22 @@ def disc_offsets(radius_cells: float) -> NDArray[np.int64]:
     return np.stack([dr[keep], dc[keep]], axis=1).astype(np.int64)
 
 
+NEAR_FIELD_M = 0.3  # the path's first metres beside the drone, which a forward camera facing the way cannot see
+
+
 def known_free_length_m(
     waypoints_ne: Array,
     local_map: LocalMap,
-    skip_m: float = 0.3,
+    skip_m: float = NEAR_FIELD_M,
     radius_m: float = 0.0,
     clearance_m: Array | None = None,
 ) -> float:
     """Arc length (m) along the polyline (N, 2) that stays on cells the map has seen free: up to the first
     sample, beyond the first `skip_m` (the drone's own cell), on a cell that is not free or outside the
     window, or (with `radius_m`, the airframe's) closer than `radius_m` to open unknown (`open_unknown`;
-    `clearance_m` as there): the airframe sweeps that much on either side of the path. What a vehicle may plan
-    to stop within: unknown space may hide what the map has not seen."""
+    `clearance_m` as there): the airframe sweeps that much on either side of the path. The airframe's own
+    place, `radius_m` round the first point, is not judged: the drone is in it. What a vehicle may plan to stop
+    within: unknown space may hide what the map has not seen."""
     pts = np.asarray(waypoints_ne, dtype=np.float64)
     rows, cols = local_map.grid.shape[1:]
     res = local_map.resolution_m
@@ -122,6 +126,10 @@ def known_free_length_m(
     free[inside] = local_map.grid[GridChannel.FREE][rc[inside, 0], rc[inside, 1]] > 0
     if radius_m > 0:
         unseen = open_unknown(local_map, clearance_m)
+        here = rc[0] + disc_offsets(radius_m / res)  # the airframe's own cells
+        keep = (here[:, 0] >= 0) & (here[:, 0] < rows) & (here[:, 1] >= 0) & (here[:, 1] < cols)
+        unseen[here[keep, 0], here[keep, 1]] = False
+        free |= np.linalg.norm(samples - samples[0], axis=1) < radius_m
         near = rc[:, None, :] + disc_offsets(radius_m / res)[None]  # (M, K, 2): each sample's disc of cells
         within = (near[..., 0] >= 0) & (near[..., 0] < rows) & (near[..., 1] >= 0) & (near[..., 1] < cols)
         hit = np.zeros(within.shape, dtype=bool)

@@ -46,8 +46,8 @@ import numpy as np
 from common.config import PilotConfig
 from common.frames import GridSpec, WindowPose, ned_to_grid, wrap_angle_rad
 from common.messages import Command, LocalMap, Proposals
-from common.plan_check import Verdict, check_plan, clearance_map_m, known_free_length_m
-from onboard.trajectory import BLEND_MIN_SPEED_M_S, Follower, path_yaw_rad, time_parameterise
+from common.plan_check import NEAR_FIELD_M, Verdict, check_plan, clearance_map_m, known_free_length_m
+from onboard.trajectory import BLEND_MIN_SPEED_M_S, Follower, path_yaw_rad, point_at, time_parameterise
 
 log = logging.getLogger("forkpath.pilot")
 
@@ -284,8 +284,16 @@ class Pilot:
         if not stitched.ok:
             self.counters["stitch_refused_unsafe"] += 1
             return
+        # the near field beside the drone, which the camera cannot see even facing the way, is taken on trust only
+        # while it faces the way: turned away, the drone moves only where its map has seen its airframe's width free
+        lead = point_at(trajectory.points_ne, trajectory.cum_m, NEAR_FIELD_M)[0] - trajectory.points_ne[0]
+        off_rad = abs(float(wrap_angle_rad(math.atan2(lead[1], lead[0]) - self.yaw_rad))) if lead.any() else 0.0
         free_m = known_free_length_m(
-            trajectory.points_ne, self.latest_map, radius_m=self.cfg.airframe_radius_m, clearance_m=clearance_grid
+            trajectory.points_ne,
+            self.latest_map,
+            skip_m=NEAR_FIELD_M if off_rad <= FACING_RAD else 0.0,
+            radius_m=self.cfg.airframe_radius_m,
+            clearance_m=clearance_grid,
         )
         clearance = clearance_along_m(trajectory.points_ne, self.latest_map, clearance_grid)
         self.follower = Follower(trajectory, speed, self.cfg.max_lateral_accel_m_s2, free_m, clearance_m=clearance)

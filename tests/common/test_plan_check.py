@@ -129,6 +129,14 @@ class TestKnownFreeLength:
         assert known_free_length_m(NORTH_1_5, wall, radius_m=0.15) == pytest.approx(1.5)
         assert not open_unknown(wall).any()
 
+    def test_the_airframes_own_place_is_not_judged(self):
+        m = with_unknown(free_map(), slice(31, 33), slice(31, 34))  # the drone's own cells, never seen
+        assert known_free_length_m(NORTH_1_5, m, skip_m=0.0) < 0.05  # the centre line alone: its own cell
+        # with the airframe: the cells it is in are where it is; the way on is judged from there
+        assert known_free_length_m(NORTH_1_5, m, skip_m=0.0, radius_m=0.15) == pytest.approx(1.5)
+        ahead = with_unknown(free_map(), slice(28, 29), slice(33, 34))  # 0.175 m on, 0.075 m beside: not its own
+        assert known_free_length_m(NORTH_1_5, ahead, skip_m=0.0, radius_m=0.15) < 0.1
+
     def test_open_unknown_leaves_out_a_walls_side_by_the_callers_clearance(self):
         m = with_unknown(free_map(), slice(11, 12), slice(33, 34))
         assert open_unknown(m).sum() == 1 and not open_unknown(free_map()).any()

@@ -266,6 +266,22 @@ def test_a_plan_past_an_unseen_cell_stops_before_the_airframe_would_sweep_it():
     assert reached[0] < 1.025 - 0.13 and reached[1] > 1.25  # (the plan's age slows it on: it creeps to the end)
 
 
+def test_turned_away_from_the_way_the_drone_takes_nothing_beside_it_on_trust():
+    # one unseen cell 0.125 m on and 0.125 m beside the way north, in the near field a forward camera cannot see:
+    # facing north the drone takes the near field on trust and flies on (its airframe passes the cell 0.2 m off);
+    # facing east (the way 90 deg off the camera) it moves only where its airframe's width has been seen free
+    reached = []
+    for yaw_rad in (0.0, np.pi / 2):
+        cfg = PilotConfig(max_speed_m_s=2.0, plan_timeout_s=10.0, link_lost_s=10.0, link_hold_s=100.0)
+        p = Pilot(cfg, -1.0, np.zeros(2), yaw_rad, now_ns=0)
+        m = free_map()
+        m.grid[1, 29, 34], m.grid[2, 29, 34] = 0, 1  # centred 0.125 m north, 0.125 m east
+        p.on_map(m, 0)
+        assert p.on_proposals(plan(end_ne=(1.5, 0.0)), 0).ok
+        reached.append(max(s.north_m for s in _fly(p, 0.0, 5.0)))
+    assert reached[0] > 1.25 and reached[1] < 0.06
+
+
 def _plan_from(start_ne, end_ne, stamp_ns, map_seq=1) -> Proposals:
     line = np.linspace(start_ne, end_ne, 16).astype(np.float32)
     wp = np.stack([line, line])
