@@ -12,7 +12,8 @@ controller never falls out of offboard:
 - the speed along it is governed (onboard.trajectory.Follower): below what stops the vehicle within the
   checked plan, and within the part of it the newest map has seen free across the airframe's width
   (`pilot.airframe_radius_m`: open unknown space beside the path may hide a thin pole the camera never faced;
-  unknown cells at a wall's side are the wall's), after flying on for the age of that plan's map; below the
+  unknown cells at a wall's side are the wall's; the first 0.3 m beside the drone, which the camera cannot see,
+  only while it faces the way), after flying on for the age of that plan's map; below the
   turn caps ahead; below the clearance caps ahead (slower the closer the path passes an obstacle of the newest
   map: the vehicle's tracking error is the margin left there); and slow while the camera (yaw, rate-limited
   like the flight controller's) does not yet face the way it goes. So a slow or loaded ground station makes

@@ -2,7 +2,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from common.messages import Header, LocalMap
@@ -155,6 +155,7 @@ class TestKnownFreeLength:
 
 
 @settings(max_examples=60, deadline=None)
+@example(cells=[(32, 32, 0)], ends=[(-1.0, 0.0), (0.0, 0.0)])  # back to the start, whose cell is not free
 @given(
     cells=st.lists(st.tuples(st.integers(0, 63), st.integers(0, 63), st.sampled_from((0, 2))), max_size=40),
     ends=st.lists(st.tuples(st.floats(-1.6, 1.6), st.floats(-1.6, 1.6)), min_size=1, max_size=4),
