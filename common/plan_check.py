@@ -126,11 +126,12 @@ def known_free_length_m(
     free[inside] = local_map.grid[GridChannel.FREE][rc[inside, 0], rc[inside, 1]] > 0
     if radius_m > 0:
         unseen = open_unknown(local_map, clearance_m)
-        here = rc[0] + disc_offsets(radius_m / res)  # the airframe's own cells
+        disc = disc_offsets(radius_m / res)
+        here = rc[0] + disc  # the airframe's own cells
         keep = (here[:, 0] >= 0) & (here[:, 0] < rows) & (here[:, 1] >= 0) & (here[:, 1] < cols)
         unseen[here[keep, 0], here[keep, 1]] = False
         free |= np.logical_and.accumulate(np.linalg.norm(samples - samples[0], axis=1) < radius_m)  # until it leaves
-        near = rc[:, None, :] + disc_offsets(radius_m / res)[None]  # (M, K, 2): each sample's disc of cells
+        near = rc[:, None, :] + disc[None]  # (M, K, 2): each sample's disc of cells
         within = (near[..., 0] >= 0) & (near[..., 0] < rows) & (near[..., 1] >= 0) & (near[..., 1] < cols)
         hit = np.zeros(within.shape, dtype=bool)
         hit[within] = unseen[near[within][:, 0], near[within][:, 1]]

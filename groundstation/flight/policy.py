@@ -68,6 +68,7 @@ from common.frames import GridSpec, WindowPose, grid_to_ned, ned_to_grid, turn_c
 from common.grid_geometry import arc_length, clearance_cells
 from common.messages import GridChannel, LocalMap, RouteChoice
 from common.plan_check import (
+    WALL_SIDE_M,
     check_bounds,
     check_plan,
     clearance_map_m,
@@ -191,8 +192,9 @@ class PolicyParams:
     phantom_edge_share: float = 0.5  # a way with at least this share along unseen space's edge is not seen ...
     phantom_check_m: float = 1.5  # ... and a 'straight' choice none of whose other ways is seen and still opens
     # this far on is given back to the route (a phantom junction at take-off: phantoms.py)
-    hidden_side_m: float = 0.15  # unknown cells this close to an occupied one count as obstacle (policy_clearance_m;
-    # 0.3 m left a drone hovering at the start of a narrow maze corridor no way to go: maze-0 never moved)
+    hidden_side_m: float = WALL_SIDE_M  # unknown cells this close to an occupied one count as obstacle
+    # (policy_clearance_m; the pilot's rule for a wall's unseen side too; 0.3 m left a drone hovering at the start of a
+    # narrow maze corridor no way to go: maze-0 never moved)
 
 
 def _endpoint_bearings(
