@@ -119,7 +119,8 @@ class TestKnownFreeLength:
         m = with_unknown(free_map(), slice(11, 12), slice(33, 34))
         assert known_free_length_m(NORTH_1_5, m) == pytest.approx(1.5)  # the centre line alone never meets it
         length = known_free_length_m(NORTH_1_5, m, radius_m=0.15)
-        assert 1.025 - 0.15 - 0.03 < length < 1.025 - math.sqrt(0.15**2 - 0.075**2) + 0.03
+        reaches_m = 1.025 - math.sqrt(0.15**2 - 0.075**2)  # where the airframe's edge first reaches the cell's centre
+        assert reaches_m - 0.05 < length < reaches_m + 0.03
 
     def test_unknown_beyond_the_airframe_or_at_a_walls_side_does_not_end_it(self):
         far = with_unknown(free_map(), slice(11, 12), slice(36, 37))  # 0.225 m beside the way
