@@ -288,7 +288,7 @@ class Pilot:
         # the near field beside the drone, which the camera cannot see even facing the way, is taken on trust only
         # while it faces the way: turned away, the drone moves only where its map has seen its airframe's width free
         lead = point_at(trajectory.points_ne, trajectory.cum_m, NEAR_FIELD_M)[0] - trajectory.points_ne[0]
-        off_rad = abs(float(wrap_angle_rad(math.atan2(lead[1], lead[0]) - self.yaw_rad))) if lead.any() else 0.0
+        off_rad = self._off_camera_rad(lead) if lead.any() else 0.0
         free_m = known_free_length_m(
             trajectory.points_ne,
             self.latest_map,
@@ -403,8 +403,7 @@ class Pilot:
             fresh = (now_ns - self.tracking_ns) * 1e-9 <= TRACKING_FRESH_S
             f.set_tracking_error(self.tracking_m if fresh else 0.0)
             direction = f.position_at(f.s_m + YAW_LOOKAHEAD_M / 2) - f.position_at(f.s_m)
-            off_rad = abs(float(wrap_angle_rad(math.atan2(direction[1], direction[0]) - self.yaw_rad)))
-            cap = self._facing_cap_m_s(off_rad) if direction.any() else math.inf
+            cap = self._facing_cap_m_s(self._off_camera_rad(direction)) if direction.any() else math.inf
             if self.pending is not None or self.mode != Mode.FOLLOW:  # a sharp turn waits, or a hold: brake
                 cap = min(cap, f.speed_m_s - self.cfg.max_accel_m_s2 * dt_s)
             pos, vel = f.step(dt_s, reaction_s, cap)
@@ -456,6 +455,10 @@ class Pilot:
             return np.zeros(2)
         self.counters["momentum_brakes"] += 1
         return -rel / speed * min(MOMENTUM_BRAKE_M_S2, speed / MOMENTUM_S)
+
+    def _off_camera_rad(self, direction_ne: np.ndarray) -> float:
+        """How far (rad, 0..pi) the direction (north, east) is from where the camera looks."""
+        return abs(float(wrap_angle_rad(math.atan2(direction_ne[1], direction_ne[0]) - self.yaw_rad)))
 
     def _facing_cap_m_s(self, off_rad: float) -> float:
         """Speed cap while the way ahead is `off_rad` from where the camera looks: full speed within
