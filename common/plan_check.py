@@ -130,7 +130,10 @@ def known_free_length_m(
         here = rc[0] + disc  # the airframe's own cells
         keep = (here[:, 0] >= 0) & (here[:, 0] < rows) & (here[:, 1] >= 0) & (here[:, 1] < cols)
         unseen[here[keep, 0], here[keep, 1]] = False
-        free |= np.logical_and.accumulate(np.linalg.norm(samples - samples[0], axis=1) < radius_m)  # until it leaves
+        occupied = np.zeros(len(samples), dtype=bool)
+        occupied[inside] = local_map.grid[GridChannel.OCCUPIED][rc[inside, 0], rc[inside, 1]] > 0
+        own = np.logical_and.accumulate(np.linalg.norm(samples - samples[0], axis=1) < radius_m)  # until it leaves
+        free |= own & ~occupied  # what the drone is in may be unseen, never an obstacle the map has
         near = rc[:, None, :] + disc[None]  # (M, K, 2): each sample's disc of cells
         within = (near[..., 0] >= 0) & (near[..., 0] < rows) & (near[..., 1] >= 0) & (near[..., 1] < cols)
         hit = np.zeros(within.shape, dtype=bool)

@@ -157,6 +157,7 @@ class TestKnownFreeLength:
 
 @settings(max_examples=60, deadline=None)
 @example(cells=[(32, 32, 0)], ends=[(-1.0, 0.0), (0.0, 0.0)])  # back to the start, whose cell is not free
+@example(cells=[(29, 37, 0)], ends=[(0.0, 0.125), (1.0, 1.0)])  # an occupied cell in the airframe's own place
 @given(
     cells=st.lists(st.tuples(st.integers(0, 63), st.integers(0, 63), st.sampled_from((0, 2))), max_size=40),
     ends=st.lists(st.tuples(st.floats(-1.6, 1.6), st.floats(-1.6, 1.6)), min_size=1, max_size=4),
@@ -164,8 +165,18 @@ class TestKnownFreeLength:
 def test_a_wider_airframe_never_flies_farther(cells, ends):
     m = free_map()
     for r, c, channel in cells:  # occupied (0) or unknown (2) cells
+        if channel == 2 and (r - 32) ** 2 + (c - 32) ** 2 < 6**2:
+            continue  # inside the widest airframe's own place (0.3 m round the drone's cell), which is not judged
         m.grid[:3, r, c] = 0
         m.grid[channel, r, c] = 1
     path = np.array([(0.0, 0.0), *ends])
     lengths = [known_free_length_m(path, m, radius_m=r) for r in (0.0, 0.1, 0.15, 0.3)]
     assert (np.diff(lengths) <= 0).all()
+
+
+def test_an_unseen_cell_in_a_wider_airframes_own_place_is_where_that_airframe_is():
+    # 0.24 m from the drone: beside the way west for a 0.15 m airframe, inside a 0.3 m one (which the drone is in)
+    m = with_unknown(free_map(), slice(30, 31), slice(27, 28))
+    west = np.array([[0.0, 0.0], [0.0, -1.0]])
+    assert known_free_length_m(west, m, radius_m=0.15) < 0.4
+    assert known_free_length_m(west, m, radius_m=0.3) == pytest.approx(1.0)
